@@ -1,0 +1,32 @@
+# arcoord: `make demo` runs the main job end to end, `make test` runs the test suite.
+# Both set up a virtual environment in .venv first (Python 3.11, the pinned requirements).
+
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+DATA   ?= data
+
+.PHONY: setup demo test suite vocab clean
+
+$(STAMP): pyproject.toml requirements.txt
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install --quiet --upgrade pip
+	$(BIN)/pip install --quiet -r requirements.txt
+	$(BIN)/pip install --quiet --no-deps -e .
+	touch $@
+
+setup: $(STAMP)
+
+demo: setup
+	$(BIN)/arcoord demo --out $(DATA)/demo
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+# The standard benchmark suite (rendered once, reused on reruns).
+suite: setup
+	$(BIN)/arcoord dataset suite --out $(DATA)/suite
+
+clean:
+	rm -rf $(VENV) $(DATA)/demo .pytest_cache

@@ -1,0 +1,87 @@
+"""``arcoord bench``: benchmarks that write JSON (speed targets live here, not in unit tests)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+
+def add_parser(subparsers) -> None:
+    parser = subparsers.add_parser("bench", help="benchmarks; each writes a JSON report")
+    sub = parser.add_subparsers(dest="bench_command", required=True)
+    render = sub.add_parser("render", help="synthetic rendering speed at 640x480, with and without motion blur")
+    render.add_argument("--seconds", type=float, default=60.0, help="length of each rendered sequence")
+    render.add_argument("--trajectory", default="walk")
+    render.add_argument("--cores", type=int, default=1, help="pin the process (and llvmpipe) to this many cores")
+    render.add_argument("--modes", nargs="*", default=["no-blur", "blur", "blur+rolling-shutter"],
+                        choices=["ideal", "no-blur", "blur", "blur+rolling-shutter"])
+    render.add_argument("--json", type=Path, required=True)
+    render.set_defaults(func=run_render)
+
+
+def _photometry(mode: str):
+    from arcoord.device.synth.photometric import Photometry
+
+    return {
+        "ideal": Photometry.ideal(),
+        "no-blur": Photometry(motion_blur=False),
+        "blur": Photometry(),
+        "blur+rolling-shutter": Photometry(rolling_shutter_s=0.02),
+    }[mode]
+
+
+def run_render(args: argparse.Namespace) -> int:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    from arcoord.device.synth.sequence import DeviceSpec, SynthConfig, synthesize
+
+    cores = sorted(os.sched_getaffinity(0))[: max(1, args.cores)]
+    os.sched_setaffinity(0, cores)
+    os.environ["LP_NUM_THREADS"] = str(len(cores))  # llvmpipe's rasteriser threads, read at context creation
+    report = {
+        "benchmark": "render",
+        "machine": {"cpus": os.cpu_count(), "cores_used": len(cores), "python": platform.python_version()},
+        "resolution": [640, 480],
+        "trajectory": args.trajectory,
+        "seconds": args.seconds,
+        "modes": {},
+    }
+    with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
+                  TimeRemainingColumn()) as bar:
+        for mode in args.modes:
+            task = bar.add_task(mode, total=None)
+            config = SynthConfig(devices=(DeviceSpec(trajectory=args.trajectory, seconds=args.seconds),),
+                                 photometry=_photometry(mode))
+            out = Path(tempfile.mkdtemp(prefix="arcoord-bench-render-"))
+            try:
+                t0 = time.perf_counter()
+                cpu0 = time.process_time()
+                results = synthesize(config, out / "seq",
+                                     progress=lambda d, n: bar.update(task, completed=d, total=n))
+                wall = time.perf_counter() - t0
+                cpu = time.process_time() - cpu0
+                frames = results[0].frames
+                size = sum(f.stat().st_size for f in (out / "seq").rglob("*") if f.is_file())
+            finally:
+                shutil.rmtree(out, ignore_errors=True)
+            report["modes"][mode] = {
+                "frames": frames,
+                "wall_s": round(wall, 2),
+                "cpu_s": round(cpu, 2),
+                "fps": round(frames / wall, 2),
+                "ms_per_frame": round(1000 * wall / frames, 2),
+                "bytes_per_frame": int(size / frames),
+            }
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(report, indent=2))
+    for mode, row in report["modes"].items():
+        print(f"{mode:22s} {row['frames']} frames  {row['wall_s']:7.1f} s  {row['fps']:6.1f} frames/s  "
+              f"{row['ms_per_frame']:6.1f} ms/frame  ({len(cores)} core)")
+    print(f"wrote {args.json}")
+    return 0

@@ -1,0 +1,1 @@
+"""Code shared by every arcoord service: errors, geometry, trajectories, metrics, dataset formats."""

@@ -1,0 +1,1 @@
+"""Dataset formats arcoord reads and writes: EuRoC ASL folders and TUM trajectory files."""

@@ -1,0 +1,70 @@
+"""Rigid-body helpers on numpy arrays: rotations, quaternions (w, x, y, z) and 4x4 transforms.
+
+Conventions used across arcoord: ``T_a_b`` maps points from frame ``b`` into frame ``a``
+(``p_a = T_a_b @ p_b``); quaternions are Hamilton, scalar first (``quat_wxyz``);
+every function accepts a single item or a stack along the first axis.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+def rotation_from_quat_wxyz(quat_wxyz: np.ndarray) -> np.ndarray:
+    """Rotation matrices (…, 3, 3) from unit quaternions (…, 4) in w, x, y, z order."""
+    return Rotation.from_quat(np.asarray(quat_wxyz, dtype=float), scalar_first=True).as_matrix()
+
+
+def quat_wxyz_from_rotation(R: np.ndarray) -> np.ndarray:
+    """Unit quaternions (…, 4), w first and w >= 0, from rotation matrices (…, 3, 3)."""
+    q = Rotation.from_matrix(np.asarray(R, dtype=float)).as_quat(scalar_first=True)
+    return q * np.where(q[..., :1] < 0, -1.0, 1.0)
+
+
+def make_transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """4x4 homogeneous transforms (…, 4, 4) from rotations (…, 3, 3) and translations (…, 3)."""
+    R = np.asarray(R, dtype=float)
+    t = np.asarray(t, dtype=float)
+    T = np.zeros(R.shape[:-2] + (4, 4))
+    T[..., :3, :3] = R
+    T[..., :3, 3] = t
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def invert_transform(T: np.ndarray) -> np.ndarray:
+    """Inverse of rigid transforms (…, 4, 4), using the rotation's transpose."""
+    T = np.asarray(T, dtype=float)
+    R_inv = np.swapaxes(T[..., :3, :3], -1, -2)
+    return make_transform(R_inv, -np.einsum("...ij,...j->...i", R_inv, T[..., :3, 3]))
+
+
+def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Apply one transform (4, 4) to points (N, 3)."""
+    return points @ T[:3, :3].T + T[:3, 3]
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """Skew-symmetric matrices (…, 3, 3) such that ``skew(a) @ b == cross(a, b)``."""
+    v = np.asarray(v, dtype=float)
+    S = np.zeros(v.shape[:-1] + (3, 3))
+    S[..., 0, 1], S[..., 0, 2] = -v[..., 2], v[..., 1]
+    S[..., 1, 0], S[..., 1, 2] = v[..., 2], -v[..., 0]
+    S[..., 2, 0], S[..., 2, 1] = -v[..., 1], v[..., 0]
+    return S
+
+
+def so3_exp(omega_rad: np.ndarray) -> np.ndarray:
+    """Rotation matrices from rotation vectors (axis * angle, radians)."""
+    return Rotation.from_rotvec(np.asarray(omega_rad, dtype=float)).as_matrix()
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """Rotation vectors (axis * angle, radians) from rotation matrices."""
+    return Rotation.from_matrix(np.asarray(R, dtype=float)).as_rotvec()
+
+
+def rotation_angle_rad(R: np.ndarray) -> np.ndarray:
+    """Angle of rotation matrices in radians, robust near 0 and pi."""
+    return np.linalg.norm(so3_log(R), axis=-1)

@@ -1,0 +1,1 @@
+"""The device side: SDK, simulator and synthetic dataset generation."""

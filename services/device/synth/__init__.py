@@ -1,0 +1,1 @@
+"""Synthetic camera + IMU sequences with exact ground truth, rendered from real or parametric motion."""

@@ -1,0 +1,91 @@
+"""Whole synthetic sequences and scenes written as EuRoC folders, read back with the project's reader."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import yaml
+
+from arcoord.cli.__main__ import main as arcoord_main
+from arcoord.common.datasets.euroc import read_euroc
+from arcoord.common.geometry import make_transform, rotation_from_quat_wxyz
+from arcoord.device.synth.camera import PinholeCamera
+from arcoord.device.synth.imu import DEFAULT_BASE_STAMP_NS, ImuNoise
+from arcoord.device.synth.photometric import Photometry
+from arcoord.device.synth.sequence import CAMERA_LEVER_ARM_M, DeviceSpec, SynthConfig, read_scene, synthesize
+from arcoord.device.synth.trajectories import load_motion
+
+SMALL_CAMERA = PinholeCamera.from_fov(160, 120, 70.0)
+
+
+def test_single_device_sequence_round_trips_through_euroc(tmp_path):
+    spec = DeviceSpec(trajectory="walk", seconds=3.0, seed=2, timeshift_cam_imu_s=0.003)
+    config = SynthConfig(devices=(spec,), fps=10.0, camera=SMALL_CAMERA)
+    calls = []
+    results = synthesize(config, tmp_path / "seq", progress=lambda d, n: calls.append((d, n)))
+    seq = read_euroc(tmp_path / "seq")
+    n = results[0].frames
+    assert n == len(seq) == 30 and calls[-1] == (30, 30)
+    assert seq.camera.width == 160 and seq.camera.rate_hz == 10.0
+    assert seq.imu_calibration.timeshift_cam_imu_s == pytest.approx(0.003)
+    # Frames every 100 ms, stamped at mid-exposure less the camera-IMU shift.
+    assert np.all(np.diff(seq.frame_stamps_ns) == 100_000_000)
+    assert seq.frame_stamps_ns[0] == DEFAULT_BASE_STAMP_NS + 50_000_000 - 3_000_000
+    # T_BS is the levelled camera rotation with the phone lever arm.
+    _, R_body_cam = load_motion("walk", seconds=3.0, seed=2)
+    np.testing.assert_allclose(seq.camera.T_body_cam, make_transform(R_body_cam, np.array(CAMERA_LEVER_ARM_M)))
+    imu, gt = seq.imu, seq.groundtruth
+    assert len(imu) == len(gt) == 601 and np.all(np.diff(imu.stamps_ns) == 5_000_000)
+    assert np.abs(gt.gyro_bias_rad_s).max() > 0, "true biases are written to the ground truth"
+    assert seq.image(10).std() > 10
+    meta = yaml.safe_load((tmp_path / "seq" / "arcoord.yaml").read_text())
+    assert meta["frames"] == n and meta["device"]["trajectory"] == "walk"
+
+
+def test_multi_device_scene_shares_a_world_and_states_each_start(tmp_path):
+    devices = (
+        DeviceSpec(name="a", trajectory="walk", seconds=3.0, seed=1),
+        DeviceSpec(name="b", trajectory="walk", seconds=3.0, seed=5, delay_s=0.5),
+    )
+    config = SynthConfig(devices=devices, fps=4.0, camera=SMALL_CAMERA, photometry=Photometry.ideal(),
+                         imu_noise=ImuNoise.none())
+    synthesize(config, tmp_path / "scene")
+    scene = read_scene(tmp_path / "scene")
+    assert [d["name"] for d in scene["devices"]] == ["a", "b"]
+    a, b = read_euroc(tmp_path / "scene" / "a"), read_euroc(tmp_path / "scene" / "b")
+    assert b.frame_stamps_ns[0] - a.frame_stamps_ns[0] == 500_000_000, "the second device starts 0.5 s later"
+    for dev, seq in zip(scene["devices"], (a, b)):
+        gt = seq.groundtruth
+        i = int(np.searchsorted(gt.stamps_ns, seq.frame_stamps_ns[0]))
+        assert gt.stamps_ns[i] == seq.frame_stamps_ns[0]
+        T = make_transform(rotation_from_quat_wxyz(gt.quats_wxyz[i]), gt.positions_m[i])
+        np.testing.assert_allclose(dev["T_world_start"], T, atol=1e-9)
+    assert not np.allclose(scene["devices"][0]["T_world_start"], scene["devices"][1]["T_world_start"])
+
+
+def test_cli_synth_writes_a_sequence_and_rejects_an_unknown_trajectory(tmp_path, capsys):
+    out = tmp_path / "cli"
+    code = arcoord_main(["dataset", "synth", "--trajectory", "arc", "--seconds", "3", "--fps", "2",
+                         "--width", "96", "--height", "72", "--blur", "off", "--out", str(out)])
+    assert code == 0
+    assert len(read_euroc(out)) == 6
+    assert "frames/s" in capsys.readouterr().out
+    code = arcoord_main(["dataset", "synth", "--trajectory", "nowhere.txt", "--out", str(tmp_path / "x")])
+    assert code == 1
+    assert "nowhere.txt" in capsys.readouterr().err
+
+
+def test_tum_driven_sequence_keeps_real_motion(tmp_path, trajectory_path):
+    path = trajectory_path("table_01.txt")
+    spec = DeviceSpec(trajectory=str(path), seconds=1.0, start_s=10.0)
+    synthesize(SynthConfig(devices=(spec,), fps=10.0, camera=SMALL_CAMERA), tmp_path / "t")
+    seq = read_euroc(tmp_path / "t")
+    gt = seq.groundtruth
+    # The ground truth is the file's own motion (same world frame), not a shrunk copy.
+    from arcoord.common.trajectory import read_tum
+
+    real = read_tum(path)
+    t_real = (real.stamps_ns - real.stamps_ns[0]) / 1e9
+    k = int(np.searchsorted(t_real, 10.5))
+    j = int(np.searchsorted((gt.stamps_ns - gt.stamps_ns[0]) / 1e9, t_real[k] - 10.0))
+    assert np.linalg.norm(gt.positions_m[j] - real.positions_m[k]) < 0.01

@@ -1,0 +1,1 @@
+"""SLAM engines: one contract, one image per engine."""
