@@ -63,6 +63,14 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         metavar="M",
         help=f"ORB features per image (default {ORB_N_FEATURES})",
     )
+    build.add_argument(
+        "--min-split",
+        type=int,
+        default=2,
+        metavar="S",
+        help="do not split nodes of fewer than S descriptors: larger words when training images overlap "
+        "the scenes to track (default 2, DBoW2's rule)",
+    )
     build.add_argument("--seed", type=int, default=0, help="random seed of the k-medians seeding (default 0)")
     build.set_defaults(func=run_build)
 
@@ -119,7 +127,13 @@ def run_build(args: argparse.Namespace) -> int:
     console.print(f"{len(descriptors)} descriptors from {len(loaders)} images in {extracted - started:.1f} s")
     with console.status(f"training k={args.k} L={args.depth} vocabulary on {len(descriptors)} descriptors"):
         vocabulary = train_vocabulary(
-            descriptors, image_index, k=args.k, depth=args.depth, seed=args.seed, n_images=len(loaders)
+            descriptors,
+            image_index,
+            k=args.k,
+            depth=args.depth,
+            seed=args.seed,
+            n_images=len(loaders),
+            min_split_size=args.min_split,
         )
     trained = time.perf_counter()
     vocabulary.write_text(args.out)

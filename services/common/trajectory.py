@@ -155,6 +155,31 @@ class Trajectory:
         quats = quat_wxyz_from_rotation(R @ self.rotations) if len(self) else self.quats_wxyz
         return Trajectory(self.stamps_ns, positions, quats)
 
+    def of_sensor(self, T_body_sensor: np.ndarray) -> Trajectory:
+        """The poses of a sensor rigidly mounted on the body: T_ref_sensor = T_ref_body @ T_body_sensor."""
+        T = np.asarray(T_body_sensor, dtype=np.float64)
+        if T.shape != (4, 4):
+            raise TrajectoryError(f"transform must have shape (4, 4), got {T.shape}")
+        return Trajectory.from_poses(self.stamps_ns, self.poses() @ T)
+
+    def interpolate(self, stamps_ns: np.ndarray) -> Trajectory:
+        """Poses at other stamps inside the span: positions linearly, rotations by slerp."""
+        from scipy.spatial.transform import Rotation, Slerp
+
+        query = np.asarray(stamps_ns, dtype=np.int64)
+        if len(self) < 2:
+            raise TrajectoryError("interpolation needs at least two poses")
+        if query.size and (query.min() < self.stamps_ns[0] or query.max() > self.stamps_ns[-1]):
+            raise TrajectoryError(
+                f"stamps [{query.min()}, {query.max()}] ns fall outside the trajectory "
+                f"[{self.stamps_ns[0]}, {self.stamps_ns[-1]}] ns"
+            )
+        t = (self.stamps_ns - self.stamps_ns[0]).astype(np.float64)
+        tq = (query - self.stamps_ns[0]).astype(np.float64)
+        positions = np.stack([np.interp(tq, t, self.positions_m[:, k]) for k in range(3)], axis=1)
+        slerp = Slerp(t, Rotation.from_quat(self.quats_wxyz, scalar_first=True))
+        return Trajectory(query, positions, slerp(tq).as_quat(scalar_first=True))
+
 
 # ----------------------------------------------------------------------------------------------
 # TUM text format: one pose a line, "t tx ty tz qx qy qz qw", t in seconds, '#' starts a comment.

@@ -36,14 +36,7 @@ def tum_pair(tmp_path: Path) -> tuple[Path, Path]:
     return gt_path, est_path
 
 
-SHARED_DATA_DIR = Path(__file__).resolve().parents[3] / "shared" / "data"  # the repo's ../shared/data
-
-
 @pytest.fixture(scope="session")
-def euroc_excerpt_and_tum() -> tuple[Path, Path]:
+def euroc_excerpt_and_tum(euroc_excerpt: Path, trajectory_path) -> tuple[Path, Path]:
     """The real EuRoC V1_01 excerpt folder and the same sequence's TUM ground truth (shared data)."""
-    folder = SHARED_DATA_DIR / "euroc_v1_01_first5s"
-    tum = SHARED_DATA_DIR / "trajectories" / "V1_01_easy.txt"
-    if not (folder.is_dir() and tum.is_file()):
-        pytest.skip(f"shared real data not found under {SHARED_DATA_DIR}")
-    return folder, tum
+    return euroc_excerpt, trajectory_path("V1_01_easy.txt")

@@ -11,32 +11,8 @@ import pytest
 from arcoord.common.geometry import make_transform, quat_wxyz_from_rotation, so3_exp
 from arcoord.common.trajectory import Trajectory
 
-# /work/main/services/common/tests/conftest.py -> /work/shared/data (the repo's ../shared/data)
-SHARED_DATA_DIR = Path(__file__).resolve().parents[4] / "shared" / "data"
-
 # A realistic Unix-epoch start (EuRoC V1_01), so float-second round-off is exercised too.
 T0_NS = 1_403_715_273_262_140_000
-
-
-# ----------------------------------------------------------------------------------------------
-# Real data (read-only, outside the repository): skip clearly when it is absent.
-
-
-@pytest.fixture(scope="session")
-def shared_data_dir() -> Path:
-    """The shared real-data folder (../shared/data beside the repository)."""
-    if not SHARED_DATA_DIR.is_dir():
-        pytest.skip(f"shared real data not found at {SHARED_DATA_DIR}")
-    return SHARED_DATA_DIR
-
-
-@pytest.fixture(scope="session")
-def shared_trajectory_files(shared_data_dir: Path) -> list[Path]:
-    """Every TUM ground-truth file of shared_data_dir/trajectories."""
-    files = sorted((shared_data_dir / "trajectories").glob("*.txt"))
-    if not files:
-        pytest.skip(f"no trajectory files in {shared_data_dir / 'trajectories'}")
-    return files
 
 
 # ----------------------------------------------------------------------------------------------

@@ -18,16 +18,6 @@ from arcoord.common.datasets.euroc import (
 )
 from arcoord.common.errors import DatasetError
 
-EXCERPT = Path(__file__).resolve().parents[4] / "shared" / "data" / "euroc_v1_01_first5s"
-
-
-@pytest.fixture(scope="module")
-def euroc_excerpt() -> Path:
-    """The real EuRoC V1_01 excerpt in ../shared/data (tests using it skip when it is absent)."""
-    if not (EXCERPT / "mav0").is_dir():
-        pytest.skip(f"real EuRoC excerpt not found at {EXCERPT}")
-    return EXCERPT
-
 
 def make_camera(width: int = 64, height: int = 48) -> CameraCalibration:
     T = np.eye(4)

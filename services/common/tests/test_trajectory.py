@@ -249,3 +249,19 @@ def test_evo_reads_our_tum_files_unchanged(tmp_path: Path, make_smooth_trajector
     np.testing.assert_allclose(theirs.timestamps, traj.stamps_s, rtol=0, atol=1e-6)
     np.testing.assert_allclose(theirs.positions_xyz, traj.positions_m, atol=1e-9)
     np.testing.assert_allclose(theirs.orientations_quat_wxyz, traj.quats_wxyz, atol=1e-9)
+
+
+def test_interpolate_and_sensor_poses():
+    from arcoord.common.geometry import make_transform, so3_exp
+
+    stamps = np.array([0, 1_000_000_000, 2_000_000_000], dtype=np.int64)
+    R = so3_exp(np.array([[0, 0, 0], [0, 0, 0.2], [0, 0, 0.4]]))
+    traj = Trajectory.from_poses(stamps, make_transform(R, np.array([[0, 0, 0], [1, 0, 0], [2, 2, 0]])))
+    mid = traj.interpolate(np.array([500_000_000, 1_500_000_000]))
+    np.testing.assert_allclose(mid.positions_m, [[0.5, 0, 0], [1.5, 1, 0]])
+    np.testing.assert_allclose(mid.rotations[0], so3_exp(np.array([0, 0, 0.1])), atol=1e-12)
+    with pytest.raises(TrajectoryError, match="outside"):
+        traj.interpolate(np.array([3_000_000_000]))
+    T_body_cam = make_transform(so3_exp(np.array([0.1, 0, 0])), np.array([0.0, 0.5, 0.0]))
+    cam = traj.of_sensor(T_body_cam)
+    np.testing.assert_allclose(cam.poses()[2], traj.poses()[2] @ T_body_cam, atol=1e-12)

@@ -39,6 +39,7 @@ import scipy.sparse.linalg as spla
 from scipy.interpolate import BSpline
 
 from arcoord.common.errors import TrajectoryError
+from arcoord.common.trajectory import read_tum
 from arcoord.common.geometry import make_transform, quat_wxyz_from_rotation, rotation_from_quat_wxyz
 
 log = logging.getLogger(__name__)
@@ -199,8 +200,9 @@ class BodyMotion:
         """
         if start_s < 0 or (seconds is not None and not seconds > 0):
             raise TrajectoryError(f"need start_s >= 0 and seconds > 0, got start_s={start_s}, seconds={seconds}")
-        t, p, q = read_tum_poses(path)
-        t = t - t[0] - start_s
+        traj = read_tum(path)
+        t = (traj.stamps_ns - traj.stamps_ns[0]) / 1e9 - start_s
+        p, q = traj.positions_m, traj.quats_wxyz
         end = t[-1] if seconds is None else min(seconds, t[-1])
         first = max(int(np.searchsorted(t, 0.0, side="right")) - 1, 0)
         last = min(int(np.searchsorted(t, end, side="left")), len(t) - 1)
@@ -311,42 +313,6 @@ class BodyMotion:
 
     def __repr__(self) -> str:
         return f"BodyMotion([{self.t_start_s:.3f}, {self.t_end_s:.3f}] s, {len(self._pos.c)} coefficients)"
-
-
-def read_tum_poses(path: str | Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(stamps_s (N,), positions_m (N, 3), quats_wxyz (N, 4)) from a TUM file, sorted, duplicates dropped."""
-    path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except OSError as exc:
-        raise TrajectoryError(f"cannot read TUM trajectory {path}: {exc.strerror or exc}") from exc
-    rows = []
-    for number, line in enumerate(lines, start=1):
-        text = line.strip()
-        if not text or text.startswith("#"):
-            continue
-        fields = text.replace(",", " ").split()
-        if len(fields) != 8:
-            raise TrajectoryError(f"{path}:{number}: expected 8 fields 't tx ty tz qx qy qz qw', got {len(fields)}")
-        try:
-            rows.append([float(f) for f in fields])
-        except ValueError as exc:
-            raise TrajectoryError(f"{path}:{number}: not a number in {text!r}") from exc
-    if len(rows) < 2:
-        raise TrajectoryError(f"{path}: fewer than 2 poses")
-    data = np.array(rows)
-    if not np.all(np.isfinite(data)):
-        raise TrajectoryError(f"{path}: contains NaN or infinite values")
-    order = np.argsort(data[:, 0], kind="stable")
-    data = data[order]
-    keep = np.concatenate([[True], np.diff(data[:, 0]) > 0])
-    if not keep.all():
-        log.warning("%s: dropped %d poses with repeated stamps", path, int((~keep).sum()))
-    data = data[keep]
-    quats_wxyz = data[:, [7, 4, 5, 6]]
-    if np.any(np.linalg.norm(quats_wxyz, axis=1) < 1e-6):
-        raise TrajectoryError(f"{path}: contains a zero quaternion")
-    return data[:, 0], data[:, 1:4], quats_wxyz
 
 
 def peak_dynamics(motion: BodyMotion, rate_hz: float = 200.0) -> dict[str, float]:

@@ -13,35 +13,6 @@ from arcoord.common.geometry import quat_wxyz_from_rotation, so3_exp
 from arcoord.device.synth.motion import BodyMotion
 
 
-def _shared_data_dir() -> Path:
-    env = os.environ.get("ARCOORD_SHARED_DATA")
-    if env:
-        return Path(env).resolve()
-    return (Path(__file__).parents[3] / ".." / "shared" / "data").resolve()
-
-
-@pytest.fixture(scope="session")
-def shared_data_dir() -> Path:
-    """The read-only real data folder (../shared/data beside the repo, or $ARCOORD_SHARED_DATA)."""
-    path = _shared_data_dir()
-    if not path.is_dir():
-        pytest.skip(f"shared real data not found at {path} (set ARCOORD_SHARED_DATA to its folder)")
-    return path
-
-
-@pytest.fixture(scope="session")
-def trajectory_path(shared_data_dir: Path) -> Callable[[str], Path]:
-    """Path of a named real TUM trajectory; skips when that file is missing."""
-
-    def find(name: str) -> Path:
-        path = shared_data_dir / "trajectories" / name
-        if not path.is_file():
-            pytest.skip(f"real trajectory {path} not found")
-        return path
-
-    return find
-
-
 @pytest.fixture(scope="session")
 def make_constant_rate_motion() -> Callable[..., BodyMotion]:
     """Factory of a motion rotating at a constant body rate from a tilted start, moving on a parabola."""

@@ -14,7 +14,8 @@ from arcoord.common.geometry import (
     so3_exp,
     so3_log,
 )
-from arcoord.device.synth.motion import BodyMotion, level_camera_rotation, peak_dynamics, read_tum_poses
+from arcoord.common.trajectory import read_tum
+from arcoord.device.synth.motion import BodyMotion, level_camera_rotation, peak_dynamics
 from arcoord.device.synth.trajectories import (
     HOUSE_CORNERS_M,
     PHONE_R_BODY_CAM,
@@ -47,8 +48,8 @@ def _interior_times(motion: BodyMotion, n: int = 400, margin_s: float = 0.5) -> 
 def test_fit_follows_real_samples(trajectory_path, name, seconds):
     path = trajectory_path(name)
     motion = BodyMotion.from_tum(path, seconds=seconds)
-    t, p, q = read_tum_poses(path)
-    t = t - t[0]
+    real = read_tum(path)
+    t, p, q = (real.stamps_ns - real.stamps_ns[0]) / 1e9, real.positions_m, real.quats_wxyz
     keep = t <= seconds
     positions, quats = motion.sample(t[keep])
     rms_mm = 1e3 * np.sqrt(np.mean(np.sum((positions - p[keep]) ** 2, axis=1)))
@@ -103,7 +104,7 @@ def test_from_tum_parses_and_rejects(tmp_path):
     bad.write_text("0 0 0 0 0 0 0 1\n0.1 0 0 0 0 0 1\n")
     with pytest.raises(TrajectoryError, match="bad.txt:2"):
         BodyMotion.from_tum(bad)
-    with pytest.raises(TrajectoryError, match="cannot read"):
+    with pytest.raises(TrajectoryError, match="not found"):
         BodyMotion.from_tum(tmp_path / "missing.txt")
     with pytest.raises(TrajectoryError, match="no poses in the window"):
         BodyMotion.from_tum(good, start_s=50.0)

@@ -185,7 +185,8 @@ def run_orbslam3(
     track_time = np.zeros(n)
     with tempfile.TemporaryDirectory(prefix="arcoord-orbslam3-") as tmp:
         tmp = Path(tmp)
-        settings = write_settings(tmp / "settings.yaml", sequence.camera, sequence.imu_calibration if inertial else None, orb)
+        imu_calibration = sequence.imu_calibration if inertial else None
+        settings = write_settings(tmp / "settings.yaml", sequence.camera, imu_calibration, orb)
         sensor = pyorbslam3.Sensor.IMU_MONOCULAR if inertial else pyorbslam3.Sensor.MONOCULAR
         started = time.perf_counter()
         _systems_created += 1

@@ -19,12 +19,16 @@ getting one leaf per descriptor, down to depth L; then each training descriptor 
 tree to count, per word, the images it appears in. Here every level is clustered for all its
 nodes at once with numpy, so the cost is a few passes over the data per level rather than one
 Python call per node.
+
+With fewer training descriptors than k^L leaves (250k against 10^6), DBoW2's rule leaves most
+words with a single training descriptor, so views of a scene that was in the training set land
+in different words. ``min_split_size`` (not in DBoW2; 2 reproduces it) stops splitting smaller
+nodes, giving larger words; the file format does not change.
 """
 
 from __future__ import annotations
 
 import logging
-import math
 import time
 from dataclasses import dataclass
 from functools import cached_property
@@ -74,12 +78,17 @@ def _hamming_to_candidates(x64: np.ndarray, cand64: np.ndarray) -> np.ndarray:
     return np.bitwise_count(x64[:, None, :] ^ cand64).sum(axis=2, dtype=np.uint16)
 
 
-def _nearest(x64: np.ndarray, table64: np.ndarray, valid: np.ndarray, rows: np.ndarray) -> np.ndarray:
-    """Index of the nearest valid candidate of ``table64[rows[i]]`` for each x64[i]; ties go to the first."""
+def _nearest(
+    x64: np.ndarray, rows: np.ndarray, candidates: np.ndarray, valid: np.ndarray, vectors64: np.ndarray
+) -> np.ndarray:
+    """For each x64[i], the slot (0..C-1) of its nearest valid candidate; ties go to the first slot.
+
+    Row i's candidates are ``vectors64[candidates[rows[i]]]``, ``valid[rows[i]]`` masking padding.
+    """
     out = np.empty(x64.shape[0], dtype=np.int64)
     for s in range(0, x64.shape[0], _CHUNK_ROWS):
         r = rows[s : s + _CHUNK_ROWS]
-        d = _hamming_to_candidates(x64[s : s + _CHUNK_ROWS], table64[r])
+        d = _hamming_to_candidates(x64[s : s + _CHUNK_ROWS], vectors64[candidates[r]])
         d[~valid[r]] = _FAR
         out[s : s + _CHUNK_ROWS] = np.argmin(d, axis=1)
     return out
@@ -154,7 +163,8 @@ def _kmedians_groups(
         new = _hamming_rows(x64[member], _words64(centres[:, j])[groups[member]])
         min_dist[member] = np.minimum(min_dist[member], new)
 
-    labels = _nearest(x64, _words64(centres.reshape(-1, DESCRIPTOR_BYTES)).reshape(n_groups, k, 4), valid, groups)
+    slots = np.arange(n_groups * k).reshape(n_groups, k)  # centre (g, j) is row g * k + j
+    labels = _nearest(x64, groups, slots, valid, _words64(centres.reshape(-1, DESCRIPTOR_BYTES)))
     live = np.ones(n_groups, dtype=bool)
     iterations = 0
     for iterations in range(1, max_iterations + 1):
@@ -166,8 +176,7 @@ def _kmedians_groups(
         g_of, c_of = np.divmod(unique_keys, k)
         centres[g_of, c_of] = means
         valid[g_of, c_of] = True
-        table64 = _words64(centres.reshape(-1, DESCRIPTOR_BYTES)).reshape(n_groups, k, 4)
-        new_labels = _nearest(x64[rows], table64, valid, groups[rows])
+        new_labels = _nearest(x64[rows], groups[rows], slots, valid, _words64(centres.reshape(-1, DESCRIPTOR_BYTES)))
         changed = new_labels != labels[rows]
         labels[rows] = new_labels
         still = np.bincount(groups[rows][changed], minlength=n_groups) > 0
@@ -275,11 +284,11 @@ class Vocabulary:
         d = _as_descriptors(descriptors)
         x64 = _words64(d)
         children, valid = self._children
-        node64 = _words64(self.descriptors)[children]  # (M, C, 4)
+        node64 = _words64(self.descriptors)
         current = np.zeros(d.shape[0], dtype=np.int64)
         active = np.arange(d.shape[0])
         while active.size:
-            pick = _nearest(x64[active], node64, valid, current[active])
+            pick = _nearest(x64[active], current[active], children, valid, node64)
             current[active] = children[current[active], pick]
             active = active[~self.is_leaf[current[active]]]
         return current
@@ -398,7 +407,6 @@ def bundled_training_images(
         yield from augmented_views(image, scales, angles_deg)
 
 
-
 def make_orb(n_features: int = ORB_N_FEATURES) -> cv2.ORB:
     """An OpenCV ORB detector with ORB-SLAM3's pyramid and FAST settings."""
     return cv2.ORB_create(
@@ -456,8 +464,9 @@ def train_vocabulary(
     ``image_index[i]`` is the training image descriptor ``i`` came from; the IDF of a word is
     ln(n_images / number of images with the word), ``n_images`` defaulting to max(image_index)+1.
     DBoW2 runs each k-medians to convergence (here within ~35 iterations on ORB descriptors);
-    ``max_iterations`` is only a safety cap.
-    Deterministic for a given seed.
+    ``max_iterations`` is only a safety cap. Nodes with fewer than ``min_split_size``
+    descriptors become words (DBoW2: 2), except above level depth - 4, where ORB-SLAM3 reads
+    the node each feature passes through. Deterministic for a given seed.
     """
     d = _as_descriptors(descriptors)
     image_index = np.asarray(image_index, dtype=np.int64)

@@ -16,8 +16,6 @@ from arcoord.engines.orbslam3.vocabulary import (
     train_vocabulary,
 )
 
-EUROC_EXCERPT = Path(__file__).resolve().parents[5] / "shared" / "data" / "euroc_v1_01_first5s"
-
 
 @pytest.fixture(scope="session")
 def training_descriptors():
@@ -35,14 +33,6 @@ def small_vocabulary(training_descriptors):
 @pytest.fixture(scope="session")
 def small_vocabulary_path(small_vocabulary, tmp_path_factory) -> Path:
     return small_vocabulary.write_text(tmp_path_factory.mktemp("vocabulary") / "small_voc.txt")
-
-
-@pytest.fixture(scope="session")
-def euroc_excerpt() -> Path:
-    """The real EuRoC V1_01 excerpt in ../shared/data (tests using it skip when it is absent)."""
-    if not (EUROC_EXCERPT / "mav0").is_dir():
-        pytest.skip(f"real EuRoC excerpt not found at {EUROC_EXCERPT}")
-    return EUROC_EXCERPT
 
 
 def planar_texture() -> np.ndarray:

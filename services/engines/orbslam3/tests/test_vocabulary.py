@@ -209,3 +209,40 @@ def test_train_rejects_bad_input():
         train_vocabulary(np.zeros((5, 16), np.uint8), np.zeros(5))
     with pytest.raises(VocabularyError, match="k must be"):
         train_vocabulary(random_descriptors(5), np.zeros(5), k=25)
+
+
+
+def test_cli_builds_a_loadable_vocabulary(tmp_path, capsys):
+    import argparse
+
+    import skimage.data
+
+    from arcoord.cli import vocab
+
+    parser = argparse.ArgumentParser(prog="arcoord")
+    vocab.add_parser(parser.add_subparsers(dest="command", required=True))
+
+    def run(*argv):
+        args = parser.parse_args(["vocab", "build", *argv])
+        return args.func(args)
+
+    images = tmp_path / "images" / "nested"
+    images.mkdir(parents=True)
+    for name in ("camera", "brick", "coins", "astronaut"):
+        image = getattr(skimage.data, name)()
+        cv2.imwrite(str(images / f"{name}.png"), image if image.ndim == 2 else image[..., ::-1])
+    out = tmp_path / "voc.txt"
+    assert run("--images", str(tmp_path / "images"), "--out", str(out), "--depth", "4", "--max-images", "3") == 0
+    assert f"{out}: " in capsys.readouterr().out
+    voc = Vocabulary.read_text(out)
+    assert voc.depth == 4 and voc.k == 10 and voc.n_words > 1000
+    assert np.log(3) == pytest.approx(voc.weights.max())  # IDF over the 3 images kept
+    with pytest.raises(VocabularyError, match="--images"):
+        run("--out", str(out))
+    with pytest.raises(VocabularyError, match=r"\*.txt"):
+        run("--images", str(tmp_path / "images"), "--out", str(tmp_path / "voc.bin"))
+    with pytest.raises(VocabularyError, match="not a folder"):
+        run("--images", str(tmp_path / "none"), "--out", str(out))
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(VocabularyError, match="no images"):
+        run("--images", str(tmp_path / "empty"), "--out", str(out))

@@ -1,0 +1,58 @@
+"""Fixtures every test folder shares: the read-only real data beside the repository.
+
+The real data lives in ``../shared/data`` (or ``$ARCOORD_SHARED_DATA``); it is never copied into
+the project. A test that needs it skips with a message saying where it looked.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+
+
+def shared_data_path() -> Path:
+    env = os.environ.get("ARCOORD_SHARED_DATA")
+    return Path(env).resolve() if env else (Path(__file__).resolve().parent / ".." / "shared" / "data").resolve()
+
+
+@pytest.fixture(scope="session")
+def shared_data_dir() -> Path:
+    """The shared real-data folder; skips when absent."""
+    path = shared_data_path()
+    if not path.is_dir():
+        pytest.skip(f"shared real data not found at {path} (set ARCOORD_SHARED_DATA to its folder)")
+    return path
+
+
+@pytest.fixture(scope="session")
+def trajectory_path(shared_data_dir: Path) -> Callable[[str], Path]:
+    """Path of a named real TUM trajectory of shared_data_dir/trajectories; skips when it is missing."""
+
+    def find(name: str) -> Path:
+        path = shared_data_dir / "trajectories" / name
+        if not path.is_file():
+            pytest.skip(f"real trajectory {path} not found")
+        return path
+
+    return find
+
+
+@pytest.fixture(scope="session")
+def shared_trajectory_files(shared_data_dir: Path) -> list[Path]:
+    """Every TUM ground-truth file of shared_data_dir/trajectories."""
+    files = sorted((shared_data_dir / "trajectories").glob("*.txt"))
+    if not files:
+        pytest.skip(f"no trajectory files in {shared_data_dir / 'trajectories'}")
+    return files
+
+
+@pytest.fixture(scope="session")
+def euroc_excerpt(shared_data_dir: Path) -> Path:
+    """The real EuRoC V1_01 excerpt (95 frames, the whole IMU, 20 Hz ground truth)."""
+    path = shared_data_dir / "euroc_v1_01_first5s"
+    if not (path / "mav0").is_dir():
+        pytest.skip(f"real EuRoC excerpt not found at {path}")
+    return path
