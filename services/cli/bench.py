@@ -19,8 +19,12 @@ def add_parser(subparsers) -> None:
     render.add_argument("--seconds", type=float, default=60.0, help="length of each rendered sequence")
     render.add_argument("--trajectory", default="walk")
     render.add_argument("--cores", type=int, default=1, help="pin the process (and llvmpipe) to this many cores")
-    render.add_argument("--modes", nargs="*", default=["no-blur", "blur", "blur+rolling-shutter"],
-                        choices=["ideal", "no-blur", "blur", "blur+rolling-shutter"])
+    render.add_argument(
+        "--modes",
+        nargs="*",
+        default=["no-blur", "blur", "blur+rolling-shutter"],
+        choices=["ideal", "no-blur", "blur", "blur+rolling-shutter"],
+    )
     render.add_argument("--json", type=Path, required=True)
     render.set_defaults(func=run_render)
 
@@ -52,18 +56,19 @@ def run_render(args: argparse.Namespace) -> int:
         "seconds": args.seconds,
         "modes": {},
     }
-    with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
-                  TimeRemainingColumn()) as bar:
+    with Progress(
+        "[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn()
+    ) as bar:
         for mode in args.modes:
             task = bar.add_task(mode, total=None)
-            config = SynthConfig(devices=(DeviceSpec(trajectory=args.trajectory, seconds=args.seconds),),
-                                 photometry=_photometry(mode))
+            config = SynthConfig(
+                devices=(DeviceSpec(trajectory=args.trajectory, seconds=args.seconds),), photometry=_photometry(mode)
+            )
             out = Path(tempfile.mkdtemp(prefix="arcoord-bench-render-"))
             try:
                 t0 = time.perf_counter()
                 cpu0 = time.process_time()
-                results = synthesize(config, out / "seq",
-                                     progress=lambda d, n: bar.update(task, completed=d, total=n))
+                results = synthesize(config, out / "seq", progress=lambda d, n: bar.update(task, completed=d, total=n))
                 wall = time.perf_counter() - t0
                 cpu = time.process_time() - cpu0
                 frames = results[0].frames
@@ -81,7 +86,9 @@ def run_render(args: argparse.Namespace) -> int:
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(report, indent=2))
     for mode, row in report["modes"].items():
-        print(f"{mode:22s} {row['frames']} frames  {row['wall_s']:7.1f} s  {row['fps']:6.1f} frames/s  "
-              f"{row['ms_per_frame']:6.1f} ms/frame  ({len(cores)} core)")
+        print(
+            f"{mode:22s} {row['frames']} frames  {row['wall_s']:7.1f} s  {row['fps']:6.1f} frames/s  "
+            f"{row['ms_per_frame']:6.1f} ms/frame  ({len(cores)} core)"
+        )
     print(f"wrote {args.json}")
     return 0

@@ -33,7 +33,9 @@ def add_parser(subparsers) -> None:
     synth.add_argument("--rolling-shutter-ms", type=float, default=0.0, help="readout time; 0 = global shutter")
     synth.add_argument("--lighting", choices=("steady", "stress"), default="steady", help="dimming and flicker")
     synth.add_argument("--imu-noise", choices=("on", "off"), default="on", help="ADIS16448 noise and bias walk")
-    synth.add_argument("--time-offset-ms", type=float, default=0.0, help="camera-IMU time shift (t_imu = t_cam + shift)")
+    synth.add_argument(
+        "--time-offset-ms", type=float, default=0.0, help="camera-IMU time shift (t_imu = t_cam + shift)"
+    )
     synth.add_argument("--seed", type=int, default=0)
     synth.add_argument("--out", required=True, type=Path)
     synth.set_defaults(func=run_synth)
@@ -41,13 +43,16 @@ def add_parser(subparsers) -> None:
     suite = sub.add_parser("suite", help="render (or reuse) the standard benchmark suite")
     suite.add_argument("--out", required=True, type=Path)
     suite.add_argument(
-        "--trajectories", type=Path, default=None,
+        "--trajectories",
+        type=Path,
+        default=None,
         help="folder of the shared real TUM trajectories (default: ../shared/data/trajectories if present)",
     )
     suite.add_argument("--only", nargs="*", default=None, help="render only these entries")
     suite.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     suite.add_argument(
-        "--split", default=None,
+        "--split",
+        default=None,
         help="held-out sequences as a comma list (default: the suite's own split); the rest are for training",
     )
     suite.set_defaults(func=run_suite)
@@ -95,8 +100,14 @@ def _config_from_args(args):
             )
         )
     imu_noise = ImuNoise() if args.imu_noise == "on" else ImuNoise.none()
-    return SynthConfig(devices=tuple(devices), fps=args.fps, camera=camera, photometry=photometry,
-                       imu_noise=imu_noise, scene_seed=args.seed)
+    return SynthConfig(
+        devices=tuple(devices),
+        fps=args.fps,
+        camera=camera,
+        photometry=photometry,
+        imu_noise=imu_noise,
+        scene_seed=args.seed,
+    )
 
 
 def run_synth(args: argparse.Namespace) -> int:
@@ -106,8 +117,9 @@ def run_synth(args: argparse.Namespace) -> int:
 
     config = _config_from_args(args)
     t0 = time.perf_counter()
-    with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
-                  TimeRemainingColumn()) as bar:
+    with Progress(
+        "[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn()
+    ) as bar:
         task = bar.add_task(f"rendering {args.trajectory}", total=None)
 
         def progress(done, total):
@@ -116,8 +128,10 @@ def run_synth(args: argparse.Namespace) -> int:
         results = synthesize(config, args.out, progress=progress)
     seconds = time.perf_counter() - t0
     frames = sum(r.frames for r in results)
-    print(f"wrote {frames} frames of {len(results)} device(s) to {args.out} in {seconds:.1f} s "
-          f"({frames / seconds:.1f} frames/s at {config.camera.width}x{config.camera.height})")
+    print(
+        f"wrote {frames} frames of {len(results)} device(s) to {args.out} in {seconds:.1f} s "
+        f"({frames / seconds:.1f} frames/s at {config.camera.width}x{config.camera.height})"
+    )
     return 0
 
 
@@ -132,16 +146,18 @@ def run_suite(args: argparse.Namespace) -> int:
         trajectories = guess.resolve() if guess.is_dir() else None
     held_out = {s.strip() for s in args.split.split(",") if s.strip()} if args.split else None
     tasks: dict[str, int] = {}
-    with Progress("[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(),
-                  TimeElapsedColumn()) as bar:
+    with Progress(
+        "[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(), TimeElapsedColumn()
+    ) as bar:
 
         def on_progress(name, done, total):
             if name not in tasks:
                 tasks[name] = bar.add_task(name, total=total)
             bar.update(tasks[name], completed=done, total=total)
 
-        manifest = suite_mod.render_suite(args.out, trajectories, only=args.only, jobs=args.jobs,
-                                          on_progress=on_progress, held_out=held_out)
+        manifest = suite_mod.render_suite(
+            args.out, trajectories, only=args.only, jobs=args.jobs, on_progress=on_progress, held_out=held_out
+        )
     total = sum(s["frames"] for s in manifest["sequences"])
     for s in manifest["sequences"]:
         state = "cached" if s["cached"] else f"{s['render_s']} s, {s['fps']} frames/s"

@@ -20,7 +20,7 @@ def add_parser(subparsers) -> None:
     parser = subparsers.add_parser("demo", help="render a sequence, track it with ORB-SLAM3, report accuracy")
     parser.add_argument("--out", type=Path, default=Path("data/demo"))
     parser.add_argument("--trajectory", default="walk")
-    parser.add_argument("--seconds", type=float, default=20.0)
+    parser.add_argument("--seconds", type=float, default=36.0)
     parser.add_argument("--vocabulary", type=Path, default=None, help="ORB vocabulary (default: build into --out)")
     parser.set_defaults(func=run)
 
@@ -91,7 +91,9 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         with Progress(console=console) as bar:
             task = bar.add_task(f"rendering {args.trajectory} ({args.seconds:.0f} s, 640x480, blur + noise)")
-            synthesize(config, seq_dir.with_suffix(".partial"), progress=lambda d, n: bar.update(task, completed=d, total=n))
+            synthesize(
+                config, seq_dir.with_suffix(".partial"), progress=lambda d, n: bar.update(task, completed=d, total=n)
+            )
         seq_dir.with_suffix(".partial").rename(seq_dir)
         timings["render_s"] = round(time.perf_counter() - t0, 1)
     sequence = read_euroc(seq_dir)
@@ -126,7 +128,10 @@ def run(args: argparse.Namespace) -> int:
         "frames": len(sequence),
         "timings": timings,
         "orbslam3_vocabulary_load_s": round(live.load_time_s, 2),
-        "orbslam3_ms_per_frame": {"p50": round(float(np.percentile(ms, 50)), 1), "p95": round(float(np.percentile(ms, 95)), 1)},
+        "orbslam3_ms_per_frame": {
+            "p50": round(float(np.percentile(ms, 50)), 1),
+            "p95": round(float(np.percentile(ms, 95)), 1),
+        },
         "tracked_share": round(float(live.pose_valid.mean()), 3),
         "imu_initialised_share": round(float(live.imu_initialized.mean()), 3),
         "reports": reports,
@@ -143,8 +148,12 @@ def run(args: argparse.Namespace) -> int:
         se3, sim3 = rep
         rpe = se3["rpe"]["translation_m"]["rmse"] if se3.get("rpe") else float("nan")
         table.add_row(
-            name, str(se3["association"]["matched"]), f"{se3['ate']['translation_m']['rmse']:.3f}",
-            f"{sim3['ate']['translation_m']['rmse']:.3f}", f"{sim3['alignment']['scale']:.3f}", f"{rpe:.3f}",
+            name,
+            str(se3["association"]["matched"]),
+            f"{se3['ate']['translation_m']['rmse']:.3f}",
+            f"{sim3['ate']['translation_m']['rmse']:.3f}",
+            f"{sim3['alignment']['scale']:.3f}",
+            f"{rpe:.3f}",
             f"{se3['largest_jump']['translation_m']:.3f}",
         )
     console.print(table)

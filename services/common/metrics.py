@@ -516,7 +516,10 @@ def evaluate(
     comp = completion(gt, est, max_gap_s=max_gap_s)
     if len(gt_m) >= 3:
         try:
-            scale = ScaleError(alignment.scale, abs(1.0 - alignment.scale)) if method == "sim3" else scale_error(gt_m, est_m)
+            if method == "sim3":
+                scale = ScaleError(alignment.scale, abs(1.0 - alignment.scale))
+            else:
+                scale = scale_error(gt_m, est_m)
         except TrajectoryError as exc:
             log.warning("scale not computed: %s", exc)
             scale = None

@@ -290,7 +290,7 @@ def test_writer_rejects_bad_input(tmp_path):
 
 def test_groundtruth_trajectory_property(written_sequence):
     gt = written_sequence[4]
-    trajectory_module = pytest.importorskip("arcoord.common.trajectory", reason="Trajectory not written yet")
+    import arcoord.common.trajectory as trajectory_module
     traj = gt.trajectory
     assert isinstance(traj, trajectory_module.Trajectory)
     np.testing.assert_array_equal(traj.stamps_ns, gt.stamps_ns)

@@ -39,8 +39,8 @@ import scipy.sparse.linalg as spla
 from scipy.interpolate import BSpline
 
 from arcoord.common.errors import TrajectoryError
-from arcoord.common.trajectory import read_tum
 from arcoord.common.geometry import make_transform, quat_wxyz_from_rotation, rotation_from_quat_wxyz
+from arcoord.common.trajectory import read_tum
 
 log = logging.getLogger(__name__)
 
@@ -158,9 +158,7 @@ class BodyMotion:
         p = np.asarray(positions_m, dtype=float)
         q = np.asarray(quats_wxyz, dtype=float)
         if p.shape != (len(t), 3) or q.shape != (len(t), 4):
-            raise TrajectoryError(
-                f"need t (N,), positions (N, 3), quats (N, 4); got {t.shape}, {p.shape}, {q.shape}"
-            )
+            raise TrajectoryError(f"need t (N,), positions (N, 3), quats (N, 4); got {t.shape}, {p.shape}, {q.shape}")
         if len(t) < 2:
             raise TrajectoryError(f"need at least 2 pose samples to fit a motion, got {len(t)}")
         if not (np.all(np.isfinite(t)) and np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
@@ -177,7 +175,9 @@ class BodyMotion:
         if n_gaps:
             log.info(
                 "%d sample gaps longer than the knot spacing %.3f s (longest %.2f s): bridged smoothly",
-                n_gaps, knot_spacing_s, gaps.max(),
+                n_gaps,
+                knot_spacing_s,
+                gaps.max(),
             )
         pos = fit_penalised_spline(t, p, knots, SPLINE_DEGREE)
         quat = fit_penalised_spline(t, sign_continuous_quats(q), knots, SPLINE_DEGREE)

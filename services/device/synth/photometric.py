@@ -150,7 +150,9 @@ class AutoExposure:
             return
         alpha = 1.0 - np.exp(-dt_s / self.p.ae_time_constant_s)
         ratio = (self.p.target_level / max(mean_level, 1e-3)) ** alpha
-        total = np.clip(self.exposure_s * self.gain * ratio, self.p.exposure_min_s, self.p.exposure_max_s * self.p.max_gain)
+        total = np.clip(
+            self.exposure_s * self.gain * ratio, self.p.exposure_min_s, self.p.exposure_max_s * self.p.max_gain
+        )
         self.exposure_s = float(min(total, self.p.exposure_max_s))
         self.gain = float(max(total / self.exposure_s, 1.0))
 
@@ -162,7 +164,9 @@ class Sensor:
         self.p = photometry
         self.rng = np.random.default_rng(seed)
         yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
-        r2 = ((xx - (width - 1) / 2) ** 2 + (yy - (height - 1) / 2) ** 2) / (((width - 1) / 2) ** 2 + ((height - 1) / 2) ** 2)
+        r2 = ((xx - (width - 1) / 2) ** 2 + (yy - (height - 1) / 2) ** 2) / (
+            ((width - 1) / 2) ** 2 + ((height - 1) / 2) ** 2
+        )
         self.vignette = (1.0 - photometry.vignetting * r2).astype(np.float32)
 
     def expose(self, radiance: np.ndarray, exposure_s: float, gain: float, lighting: float) -> np.ndarray:

@@ -138,7 +138,8 @@ class Renderer:
             pos[i], rng[i] = light.position_m, light.range_m
         self._program["light_pos"].write(pos.tobytes())
         self._program["light_range"].write(rng.tobytes())
-        self._base_gain = np.array([l.intensity for l in lights] + [0.0] * (MAX_LIGHTS - len(lights)), np.float32)
+        self._base_gain = np.zeros(MAX_LIGHTS, np.float32)
+        self._base_gain[: len(lights)] = [light.intensity for light in lights]
         self._proj_bytes = self._proj.T.astype(np.float32).tobytes()  # GL wants column-major
 
     def _upload(self, scene: Scene):

@@ -175,7 +175,7 @@ def build_room(
     dx, dy, dz = size
     ex, ey, ez = np.array([dx, 0, 0]), np.array([0, dy, 0]), np.array([0, 0, dz])
     quads: list[Quad] = [
-        _rect(lo, ey, ex, "gravel", tile_m=1.0, albedo=0.9),  # floor, normal +z
+        _rect(lo, ey, ex, "gravel", tile_m=1.6, albedo=0.9),  # floor, normal +z
         _rect(lo + ez, ex, ey, PAINT, albedo=1.0),  # ceiling, normal -z
     ]
     # Walls with inward normals; which ones are plain paint is drawn at random.
@@ -187,22 +187,17 @@ def build_room(
     ]
     plain = set(rng.choice(4, size=min(low_texture_walls, 4), replace=False).tolist())
     for i, (o, up, along) in enumerate(walls):
-        # scikit-image's brick photo has its courses vertical: texture u runs up the wall, so they lie flat.
-        if i in plain:
-            quads.append(_rect(o, up, along, PAINT, albedo=0.95))
-        else:
-            # Brick walls; tile size varied per wall so neighbouring walls do not look alike.
-            quads.append(_rect(o, up, along, "brick", tile_m=float(rng.uniform(0.9, 1.4)), albedo=1.0))
+        quads += _wall_panels(o, up, along, rng, low_texture=i in plain)
     # A grass rug on the floor, slightly above it.
     rug_size = np.minimum(size[:2] * 0.4, 3.0)
     rug_lo = lo[:2] + rng.uniform(0.1, 0.9, 2) * (size[:2] - rug_size)
-    quads.append(
-        _rect([rug_lo[0], rug_lo[1], floor_z + 0.005], [0, rug_size[1], 0], [rug_size[0], 0, 0], "grass", 0.8)
-    )
+    quads.append(_rect([rug_lo[0], rug_lo[1], floor_z + 0.005], [0, rug_size[1], 0], [rug_size[0], 0, 0], "grass", 0.8))
     quads += _posters(walls, plain, rng, n_posters, floor_z)
     boxes = _place_boxes(p, lo, hi, rng, n_boxes, clearance_m)
     for b_lo, b_hi in boxes:
-        tex = [str(rng.choice(PHOTO_TEXTURES)) for _ in range(2)] + [PAINT if rng.random() < 0.3 else "brick"]
+        tex = [str(rng.choice(PHOTO_TEXTURES)) for _ in range(2)] + [
+            PAINT if rng.random() < 0.3 else str(rng.choice(PHOTO_TEXTURES))
+        ]
         quads += box_quads(b_lo, b_hi, tex, albedo=float(rng.uniform(0.7, 1.0)))
     lights = [
         Light(np.array([lo[0] + fx * dx, lo[1] + fy * dy, ceiling_z - 0.2]), 1.0, range_m=max(dx, dy) * 0.6)
@@ -213,6 +208,42 @@ def build_room(
     if nearest < clearance_m * 0.5:
         raise SynthesisError(f"a camera position comes {nearest:.2f} m from a surface; the room cannot be built")
     return scene
+
+
+# Texture of a wall panel: mostly photographs (distinctive, mid-frequency structure), some brick
+# and gravel (repetitive), some plain paint (low texture). A low-texture wall is mostly paint.
+_PANEL_CHOICES = ("photo", "brick", "gravel", "paint")
+_PANEL_WEIGHTS = (0.55, 0.2, 0.1, 0.15)
+_LOW_TEXTURE_PANEL_WEIGHTS = (0.15, 0.05, 0.0, 0.8)
+
+
+def _wall_panels(o, up, along, rng, low_texture: bool) -> list[Quad]:
+    """A wall as full-height vertical panels 0.8-1.8 m wide, each with its own texture."""
+    length = float(np.linalg.norm(along))
+    a = along / length
+    height = float(np.linalg.norm(up))
+    quads: list[Quad] = []
+    s = 0.0
+    weights = _LOW_TEXTURE_PANEL_WEIGHTS if low_texture else _PANEL_WEIGHTS
+    while s < length - 1e-6:
+        w = min(float(rng.uniform(0.8, 1.8)), length - s)
+        if length - s - w < 0.4:  # no sliver at the end
+            w = length - s
+        kind = str(rng.choice(_PANEL_CHOICES, p=weights))
+        origin = o + a * s
+        if kind == "photo":
+            # The photo upright across the panel, tiled upward; run against ``along`` so it is not mirrored.
+            name = str(rng.choice(PHOTO_TEXTURES))
+            img = load_texture(name)
+            repeats_v = height / (w * img.shape[0] / img.shape[1])
+            quads.append(Quad(origin + a * w, -a * w, up, name, 1.0, repeats_v, float(rng.uniform(0.8, 1.0))))
+        elif kind == "paint":
+            quads.append(_rect(origin, up, a * w, PAINT, albedo=float(rng.uniform(0.85, 1.0))))
+        else:
+            # scikit-image's brick photo has its courses vertical: texture u runs up the wall, so they lie flat.
+            quads.append(_rect(origin, up, a * w, kind, tile_m=float(rng.uniform(0.9, 1.6)), albedo=1.0))
+        s += w
+    return quads
 
 
 def _posters(walls, plain, rng, n_posters, floor_z) -> list[Quad]:

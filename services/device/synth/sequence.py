@@ -90,7 +90,9 @@ def _plain(obj):
     return obj
 
 
-def _calibrations(config: SynthConfig, T_body_cam: np.ndarray, spec: DeviceSpec) -> tuple[CameraCalibration, ImuCalibration]:
+def _calibrations(
+    config: SynthConfig, T_body_cam: np.ndarray, spec: DeviceSpec
+) -> tuple[CameraCalibration, ImuCalibration]:
     cam = config.camera
     n = config.imu_noise
     camera = CameraCalibration(
@@ -142,13 +144,16 @@ def synthesize(
         motion, R_body_cam = load_motion(spec.trajectory, seconds=spec.seconds, start_s=spec.start_s, seed=spec.seed)
         if motion.duration_s + 1e-9 < spec.seconds:
             raise SynthesisError(
-                f"device {spec.name}: trajectory {spec.trajectory} has {motion.duration_s:.1f} s from {spec.start_s} s, "
-                f"{spec.seconds} s asked"
+                f"device {spec.name}: trajectory {spec.trajectory} has {motion.duration_s:.1f} s "
+                f"from {spec.start_s} s, {spec.seconds} s asked"
             )
         motions.append((motion, make_transform(R_body_cam, np.asarray(CAMERA_LEVER_ARM_M))))
     # One room around every device's camera path.
     all_positions = np.concatenate(
-        [(m.transforms(np.linspace(0, s.seconds, max(int(s.seconds * 20), 2))) @ T_bc)[:, :3, 3] for (m, T_bc), s in zip(motions, config.devices)]
+        [
+            (m.transforms(np.linspace(0, s.seconds, max(int(s.seconds * 20), 2))) @ T_bc)[:, :3, 3]
+            for (m, T_bc), s in zip(motions, config.devices)
+        ]
     )
     scene = build_room(all_positions, seed=config.scene_seed)
     total = sum(len(frame_times_s(s.seconds, config.fps)) for s in config.devices)
@@ -181,9 +186,10 @@ def _write_device(config, spec, scene, motion, T_body_cam, root: Path, base_ns: 
     times = frame_times_s(spec.seconds, config.fps)
     shift_ns = int(round(spec.timeshift_cam_imu_s * 1e9))
     stats = {"samples": [], "exposure_s": [], "gain": []}
-    with EurocWriter(root, camera_cal, imu_cal) as writer, FrameSynthesizer(
-        scene, config.camera, config.photometry, motion, T_body_cam, seed=spec.seed
-    ) as synth:
+    with (
+        EurocWriter(root, camera_cal, imu_cal) as writer,
+        FrameSynthesizer(scene, config.camera, config.photometry, motion, T_body_cam, seed=spec.seed) as synth,
+    ):
         for i, t in enumerate(times):
             frame = synth.render(float(t))
             # The image shows the world at IMU time stamp + shift: stamp it shift earlier.

@@ -15,7 +15,7 @@ import logging
 import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -23,13 +23,20 @@ import yaml
 
 from arcoord.common.errors import SynthesisError
 
+from .camera import PinholeCamera
 from .photometric import LightingChange, Photometry
 from .sequence import DeviceSpec, SynthConfig, synthesize
 
 log = logging.getLogger(__name__)
 
 # Shared real trajectories the suite needs (TUM files), found in the --trajectories folder.
-REAL_TRAJECTORIES = ("dataset-room1_512_16.txt", "dataset-room2_512_16.txt", "dataset-room3_512_16.txt", "table_01.txt", "V1_01_easy.txt")
+REAL_TRAJECTORIES = (
+    "dataset-room1_512_16.txt",
+    "dataset-room2_512_16.txt",
+    "dataset-room3_512_16.txt",
+    "table_01.txt",
+    "V1_01_easy.txt",
+)
 
 _BLUR = Photometry()
 _STRESS = Photometry(
@@ -53,7 +60,8 @@ class SuiteEntry:
     stress: str  # what makes it hard, for people reading the manifest
     scene_seed: int = 0
     needs_real: bool = False
-    notes: str = ""
+    camera: PinholeCamera = field(default_factory=PinholeCamera.from_fov)
+    fps: float = 30.0
 
     def config(self, trajectories_dir: Path | None) -> SynthConfig:
         devices = self.devices
@@ -61,7 +69,9 @@ class SuiteEntry:
             if trajectories_dir is None:
                 raise SynthesisError(f"suite entry {self.name} needs the shared real trajectories (--trajectories)")
             devices = tuple(replace(d, trajectory=str(Path(trajectories_dir) / d.trajectory)) for d in devices)
-        return SynthConfig(devices=devices, photometry=self.photometry, scene_seed=self.scene_seed)
+        return SynthConfig(
+            devices=devices, fps=self.fps, camera=self.camera, photometry=self.photometry, scene_seed=self.scene_seed
+        )
 
 
 def _one(trajectory: str, seconds: float, start_s: float = 0.0, seed: int = 0) -> tuple[DeviceSpec, ...]:
@@ -70,23 +80,52 @@ def _one(trajectory: str, seconds: float, start_s: float = 0.0, seed: int = 0) -
 
 SUITE: tuple[SuiteEntry, ...] = (
     SuiteEntry("arc", _one("arc", 30.0), _CLEAN, "test", "simple robot-arm arc, no blur", scene_seed=1),
-    SuiteEntry("house", _one("house", 40.0), _BLUR, "train", "sharp turns and altitude changes, motion blur", scene_seed=2),
-    SuiteEntry("walk", _one("walk", 45.0, seed=3), _STRESS, "train", "handheld walk, blur, dimmed lights and flicker", scene_seed=3),
     SuiteEntry(
-        "room1", _one("dataset-room1_512_16.txt", 45.0, start_s=8.0, seed=4), _BLUR, "train",
-        "real TUM-VI handheld motion, blur", scene_seed=4, needs_real=True,
+        "house", _one("house", 40.0), _BLUR, "train", "sharp turns and altitude changes, motion blur", scene_seed=2
     ),
     SuiteEntry(
-        "table1", _one("table_01.txt", 40.0, start_s=5.0, seed=5), _STRESS, "train",
-        "real AR-table handheld motion, lighting stress", scene_seed=5, needs_real=True,
+        "walk",
+        _one("walk", 45.0, seed=3),
+        _STRESS,
+        "train",
+        "handheld walk, blur, dimmed lights and flicker",
+        scene_seed=3,
     ),
     SuiteEntry(
-        "room2", _one("dataset-room2_512_16.txt", 40.0, start_s=10.0, seed=6), _BLUR, "test",
-        "real TUM-VI handheld motion, blur", scene_seed=6, needs_real=True,
+        "room1",
+        _one("dataset-room1_512_16.txt", 45.0, start_s=8.0, seed=4),
+        _BLUR,
+        "train",
+        "real TUM-VI handheld motion, blur",
+        scene_seed=4,
+        needs_real=True,
     ),
     SuiteEntry(
-        "v101", _one("V1_01_easy.txt", 40.0, start_s=2.0, seed=7), _STRESS, "test",
-        "real EuRoC drone motion, lighting stress", scene_seed=7, needs_real=True,
+        "table1",
+        _one("table_01.txt", 40.0, start_s=5.0, seed=5),
+        _STRESS,
+        "train",
+        "real AR-table handheld motion, lighting stress",
+        scene_seed=5,
+        needs_real=True,
+    ),
+    SuiteEntry(
+        "room2",
+        _one("dataset-room2_512_16.txt", 40.0, start_s=10.0, seed=6),
+        _BLUR,
+        "test",
+        "real TUM-VI handheld motion, blur",
+        scene_seed=6,
+        needs_real=True,
+    ),
+    SuiteEntry(
+        "v101",
+        _one("V1_01_easy.txt", 40.0, start_s=2.0, seed=7),
+        _STRESS,
+        "test",
+        "real EuRoC drone motion, lighting stress",
+        scene_seed=7,
+        needs_real=True,
     ),
     SuiteEntry(
         "multi2",
@@ -94,16 +133,27 @@ SUITE: tuple[SuiteEntry, ...] = (
             DeviceSpec(name="dev0", trajectory="walk", seconds=30.0, seed=11),
             DeviceSpec(name="dev1", trajectory="walk", seconds=30.0, seed=12, delay_s=3.0),
         ),
-        _BLUR, "test", "two handheld walks in one room, the second starting 3 s later", scene_seed=8,
+        _BLUR,
+        "test",
+        "two handheld walks in one room, the second starting 3 s later",
+        scene_seed=8,
     ),
     SuiteEntry(
         "multi3",
         (
             DeviceSpec(name="dev0", trajectory="dataset-room1_512_16.txt", seconds=30.0, start_s=30.0, seed=21),
-            DeviceSpec(name="dev1", trajectory="dataset-room2_512_16.txt", seconds=30.0, start_s=30.0, seed=22, delay_s=2.0),
-            DeviceSpec(name="dev2", trajectory="dataset-room3_512_16.txt", seconds=30.0, start_s=30.0, seed=23, delay_s=4.0),
+            DeviceSpec(
+                name="dev1", trajectory="dataset-room2_512_16.txt", seconds=30.0, start_s=30.0, seed=22, delay_s=2.0
+            ),
+            DeviceSpec(
+                name="dev2", trajectory="dataset-room3_512_16.txt", seconds=30.0, start_s=30.0, seed=23, delay_s=4.0
+            ),
         ),
-        _BLUR, "test", "three real TUM-VI walks of one room, staggered starts", scene_seed=9, needs_real=True,
+        _BLUR,
+        "test",
+        "three real TUM-VI walks of one room, staggered starts",
+        scene_seed=9,
+        needs_real=True,
     ),
 )
 
@@ -149,6 +199,7 @@ def render_suite(
     jobs: int = 2,
     on_progress: Callable[[str, int, int], None] | None = None,
     held_out: set[str] | None = None,
+    suite: tuple[SuiteEntry, ...] = SUITE,
 ) -> dict:
     """Render (or reuse) every suite entry into ``out_dir`` and write ``suite.yaml``; returns the manifest.
 
@@ -156,16 +207,16 @@ def render_suite(
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    suite = SUITE
+    names = [e.name for e in suite]
     if held_out is not None:
-        unknown = sorted(set(held_out) - {e.name for e in SUITE})
+        unknown = sorted(set(held_out) - set(names))
         if unknown:
-            raise SynthesisError(f"held-out names {unknown} are not suite entries; known: {[e.name for e in SUITE]}")
-        suite = tuple(replace(e, split="test" if e.name in held_out else "train") for e in SUITE)
+            raise SynthesisError(f"held-out names {unknown} are not suite entries; known: {names}")
+        suite = tuple(replace(e, split="test" if e.name in held_out else "train") for e in suite)
     entries = [e for e in suite if not only or e.name in only]
     if only and len(entries) != len(set(only)):
-        unknown = sorted(set(only) - {e.name for e in SUITE})
-        raise SynthesisError(f"unknown suite entries {unknown}; known: {[e.name for e in SUITE]}")
+        unknown = sorted(set(only) - set(names))
+        raise SynthesisError(f"unknown suite entries {unknown}; known: {names}")
     missing = [e.name for e in entries if e.needs_real and trajectories_dir is None]
     if missing:
         raise SynthesisError(

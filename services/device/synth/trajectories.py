@@ -109,7 +109,11 @@ def arc(seconds: float = 30.0, seed: int = 0) -> tuple[BodyMotion, np.ndarray]:
 # The house in the plane y = 0: a 1 m square (z 0.8-1.8 m) with a 0.5 m roof, drawn in one stroke
 # ("Haus vom Nikolaus"): every edge once, diagonals included.
 HOUSE_CORNERS_M = {
-    "BL": (-0.5, 0.8), "BR": (0.5, 0.8), "TR": (0.5, 1.8), "TL": (-0.5, 1.8), "A": (0.0, 2.3),
+    "BL": (-0.5, 0.8),
+    "BR": (0.5, 0.8),
+    "TR": (0.5, 1.8),
+    "TL": (-0.5, 1.8),
+    "A": (0.0, 2.3),
 }
 HOUSE_STROKE = ("BL", "BR", "TL", "A", "TR", "TL", "BL", "TR", "BR")
 
@@ -119,6 +123,7 @@ def _segment_profile(
 ) -> tuple[float, Callable[[np.ndarray], np.ndarray]]:
     """(duration, distance(t)) of a stop-to-stop move: cruise at ``speed_m_s``, continuous-acceleration ramps."""
     duration = length_m / speed_m_s + ramp_s
+
     # Speed v(t) = V (S(t / r) - S((t - T + r) / r)) with S the cubic smoothstep 3x^2 - 2x^3: its integral.
     def ramp_integral(x: np.ndarray) -> np.ndarray:
         x = np.clip(x, 0.0, 1.0)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
+import pycolmap
 import pytest
 
 from arcoord.common.datasets.euroc import read_euroc
@@ -16,8 +17,6 @@ from arcoord.common.geometry import rotation_angle_rad, so3_exp
 from arcoord.device.synth.imu import ImuNoise
 from arcoord.device.synth.photometric import Photometry
 from arcoord.device.synth.sequence import DeviceSpec, SynthConfig, synthesize
-
-pycolmap = pytest.importorskip("pycolmap", reason="pycolmap estimates the two-view geometry")
 
 
 @pytest.fixture(scope="module")
@@ -112,6 +111,30 @@ def test_a_wrong_time_offset_is_detected(ideal_sequence):
     R_img, _ = image_rotation(seq.image(i), seq.image(j), seq.camera.K)
     errs = {}
     for shift_ns in (4_000_000, -20_000_000):
-        R_gyro = R_bc.T @ gyro_rotation(imu.stamps_ns, imu.gyro_rad_s, stamps[i] + shift_ns, stamps[j] + shift_ns) @ R_bc
+        R_gyro = (
+            R_bc.T @ gyro_rotation(imu.stamps_ns, imu.gyro_rad_s, stamps[i] + shift_ns, stamps[j] + shift_ns) @ R_bc
+        )
         errs[shift_ns] = np.degrees(rotation_angle_rad(R_img @ R_gyro))
     assert errs[-20_000_000] > 3 * errs[4_000_000]
+
+
+def test_written_imu_dead_reckons_the_written_ground_truth(ideal_sequence):
+    """The IMU file, integrated from the ground-truth state, follows the ground-truth file for 3 s."""
+    from arcoord.common.geometry import rotation_from_quat_wxyz
+    from arcoord.device.synth.imu import integrate_imu
+
+    imu, gt = ideal_sequence.imu, ideal_sequence.groundtruth
+    assert np.array_equal(imu.stamps_ns, gt.stamps_ns)
+    k0, k1 = 100, 700  # 0.5 s to 3.5 s
+    t = (imu.stamps_ns[k0:k1] - imu.stamps_ns[k0]) / 1e9
+    R, p, _ = integrate_imu(
+        rotation_from_quat_wxyz(gt.quats_wxyz[k0]),
+        gt.positions_m[k0],
+        gt.velocities_m_s[k0],
+        t,
+        imu.gyro_rad_s[k0:k1] - gt.gyro_bias_rad_s[k0:k1],
+        imu.accel_m_s2[k0:k1] - gt.accel_bias_m_s2[k0:k1],
+    )
+    assert np.linalg.norm(p - gt.positions_m[k0:k1], axis=1).max() < 0.01
+    R_gt = rotation_from_quat_wxyz(gt.quats_wxyz[k0:k1])
+    assert np.degrees(rotation_angle_rad(np.swapaxes(R, 1, 2) @ R_gt)).max() < 0.05

@@ -128,7 +128,7 @@ def test_bad_inputs_raise(make_constant_rate_motion):
 
 
 def test_preintegration_agrees_with_gtsam():
-    gtsam = pytest.importorskip("gtsam")
+    import gtsam
     motion, _ = TRAJECTORIES["walk"](seconds=8.0)
     imu = synthesize_imu(motion.restricted(4.0, 5.0), rate_hz=200.0, noise=ImuNoise.none())
     params = gtsam.PreintegrationParams.MakeSharedU(imu.gravity_m_s2)

@@ -94,7 +94,9 @@ def spinning_motion() -> BodyMotion:
     return BodyMotion.from_samples(t, np.tile([0.0, 0.0, 1.4], (len(t), 1)), quat_wxyz_from_rotation(R), 0.05)
 
 
-T_BODY_CAM_FORWARD_X = make_transform(np.column_stack([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]), np.zeros(3))
+T_BODY_CAM_FORWARD_X = make_transform(
+    np.column_stack([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]]), np.zeros(3)
+)
 
 
 def _render(motion, photometry, t):
@@ -105,8 +107,9 @@ def _render(motion, photometry, t):
 
 
 def test_motion_blur_is_integrated_around_mid_exposure(spinning_motion):
-    plain = Photometry(motion_blur=False, auto_exposure=False, exposure_s=0.02, noise=False, vignetting=0.0,
-                       psf_sigma_px=0.0)
+    plain = Photometry(
+        motion_blur=False, auto_exposure=False, exposure_s=0.02, noise=False, vignetting=0.0, psf_sigma_px=0.0
+    )
     sharp = _render(spinning_motion, plain, 1.5)
     blurred = _render(spinning_motion, replace(plain, motion_blur=True), 1.5)
     early = _render(spinning_motion, plain, 1.5 - 0.01)
@@ -114,8 +117,11 @@ def test_motion_blur_is_integrated_around_mid_exposure(spinning_motion):
     assert 7 <= blurred.samples <= 9
     lap = lambda im: cv2.Laplacian(im, cv2.CV_64F).var()  # noqa: E731
     assert lap(blurred.image) < 0.5 * lap(sharp.image)
-    # Stamped at mid-exposure: the blurred frame is centred on the sharp frame at its stamp.
-    f = lambda im: np.float32(im)  # noqa: E731
-    (dx_mid, _), _ = cv2.phaseCorrelate(f(sharp.image), f(blurred.image))
-    (dx_early, _), _ = cv2.phaseCorrelate(f(sharp.image), f(early.image))
-    assert abs(dx_mid) < 0.5 and abs(dx_early) > 2.0
+    # Stamped at mid-exposure: the blurred frame equals the sharp frame at its stamp smeared by the
+    # motion (a horizontal box of the blur length: the camera yaws), not a sharp frame from earlier.
+    length_px = blurred.image_speed_px_s * 0.02
+    kernel = np.ones((1, int(round(length_px)))) / round(length_px)
+    smear = lambda im: cv2.filter2D(np.float32(im), -1, kernel)  # noqa: E731
+    err_mid = np.abs(smear(sharp.image) - np.float32(blurred.image))[20:-20, 20:-20].mean()
+    err_early = np.abs(smear(early.image) - np.float32(blurred.image))[20:-20, 20:-20].mean()
+    assert err_mid < 0.5 * err_early

@@ -17,9 +17,15 @@ R_WORLD_CAM_FORWARD_X = np.column_stack([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.
 
 def wall_scene(distance_m: float = 3.0, with_panel: bool = False) -> Scene:
     """A large brick wall facing the origin at x = distance_m, optionally a photo panel 1 m nearer."""
-    quads = [Quad(np.array([distance_m, -5.0, -4.0]), np.array([0.0, 10.0, 0.0]), np.array([0.0, 0.0, 8.0]), "brick", 8, 6)]
+    quads = [
+        Quad(np.array([distance_m, -5.0, -4.0]), np.array([0.0, 10.0, 0.0]), np.array([0.0, 0.0, 8.0]), "brick", 8, 6)
+    ]
     if with_panel:
-        quads.append(Quad(np.array([distance_m - 1.0, -0.4, -0.3]), np.array([0.0, 0.8, 0.0]), np.array([0.0, 0.0, 0.6]), "coffee"))
+        quads.append(
+            Quad(
+                np.array([distance_m - 1.0, -0.4, -0.3]), np.array([0.0, 0.8, 0.0]), np.array([0.0, 0.0, 0.6]), "coffee"
+            )
+        )
     return Scene(quads, [Light(np.array([0.0, 0.0, 2.0]))], np.array([-10.0, -10, -10]), np.array([10.0, 10, 10]))
 
 
@@ -35,8 +41,8 @@ def test_room_encloses_path_with_clearance(walk_positions):
     assert scene.distance_to_surfaces_m(walk_positions).min() >= 0.45
     assert len(scene.boxes) >= 4, "furniture should fit around a 4 x 3 m loop"
     for lo, hi in scene.boxes:
-        inside = np.all((walk_positions >= lo - 0.45) & (walk_positions <= hi + 0.45), axis=1)
-        assert not inside.any()
+        outside_m = np.maximum(np.maximum(lo - walk_positions, walk_positions - hi), 0.0)
+        assert np.linalg.norm(outside_m, axis=1).min() >= 0.45
 
 
 def test_room_uses_only_licensed_textures_and_has_low_texture(walk_positions):

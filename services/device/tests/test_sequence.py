@@ -47,8 +47,9 @@ def test_multi_device_scene_shares_a_world_and_states_each_start(tmp_path):
         DeviceSpec(name="a", trajectory="walk", seconds=3.0, seed=1),
         DeviceSpec(name="b", trajectory="walk", seconds=3.0, seed=5, delay_s=0.5),
     )
-    config = SynthConfig(devices=devices, fps=4.0, camera=SMALL_CAMERA, photometry=Photometry.ideal(),
-                         imu_noise=ImuNoise.none())
+    config = SynthConfig(
+        devices=devices, fps=4.0, camera=SMALL_CAMERA, photometry=Photometry.ideal(), imu_noise=ImuNoise.none()
+    )
     synthesize(config, tmp_path / "scene")
     scene = read_scene(tmp_path / "scene")
     assert [d["name"] for d in scene["devices"]] == ["a", "b"]
@@ -65,8 +66,26 @@ def test_multi_device_scene_shares_a_world_and_states_each_start(tmp_path):
 
 def test_cli_synth_writes_a_sequence_and_rejects_an_unknown_trajectory(tmp_path, capsys):
     out = tmp_path / "cli"
-    code = arcoord_main(["dataset", "synth", "--trajectory", "arc", "--seconds", "3", "--fps", "2",
-                         "--width", "96", "--height", "72", "--blur", "off", "--out", str(out)])
+    code = arcoord_main(
+        [
+            "dataset",
+            "synth",
+            "--trajectory",
+            "arc",
+            "--seconds",
+            "3",
+            "--fps",
+            "2",
+            "--width",
+            "96",
+            "--height",
+            "72",
+            "--blur",
+            "off",
+            "--out",
+            str(out),
+        ]
+    )
     assert code == 0
     assert len(read_euroc(out)) == 6
     assert "frames/s" in capsys.readouterr().out

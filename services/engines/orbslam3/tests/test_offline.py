@@ -7,14 +7,16 @@ import sys
 
 import cv2
 import numpy as np
+import pyorbslam3  # noqa: F401  (the ORB-SLAM3 bindings are a test requirement: fail loudly if missing)
 import pytest
 
 from arcoord.common.datasets.euroc import CameraCalibration, ImuCalibration, read_euroc
 from arcoord.common.errors import VocabularyError
-from arcoord.engines.orbslam3.offline import check_vocabulary_file, run_orbslam3_isolated
+from arcoord.engines.orbslam3.offline import (
+    check_vocabulary_file,
+    run_orbslam3_isolated,
+)
 from arcoord.engines.orbslam3.settings import settings_yaml, write_settings
-
-pytest.importorskip("pyorbslam3", reason="the ORB-SLAM3 bindings (pip install arcoord[orbslam3]) are not installed")
 
 
 def read_with_opencv(path) -> cv2.FileStorage:

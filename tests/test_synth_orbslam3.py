@@ -1,0 +1,44 @@
+"""An outside check of the synthetic data: bare ORB-SLAM3 mono-inertial recovers its metric scale.
+
+If images, IMU, extrinsic and stamps disagreed, a visual-inertial system could not find the true
+scale. A 36 s handheld walk (640x480, no blur, sensor noise, ADIS16448-like IMU noise) is rendered,
+an ORB vocabulary is trained on rendered views of other rooms, and ORB-SLAM3 (pyorbslam3, in its
+own process) tracks it. Its final, bundle-adjusted trajectory must match the ground truth's size
+within 2 % (Sim3 scale). The walk pauses only after ORB-SLAM3's second inertial bundle adjustment:
+ORB-SLAM3 resets its map when the device stops within its first ~10 s of inertial tracking.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from arcoord.cli.demo import camera_groundtruth, ensure_vocabulary
+from arcoord.common.datasets.euroc import read_euroc
+from arcoord.common.metrics import evaluate
+from arcoord.device.synth.photometric import Photometry
+from arcoord.device.synth.sequence import DeviceSpec, SynthConfig, synthesize
+from arcoord.engines.orbslam3.offline import run_orbslam3_isolated
+
+
+@pytest.mark.slow
+def test_orbslam3_mono_inertial_recovers_metric_scale(tmp_path):
+    from rich.console import Console
+
+    vocabulary = tmp_path / "vocabulary.txt"
+    ensure_vocabulary(vocabulary, Console(quiet=True))
+    config = SynthConfig(
+        devices=(DeviceSpec(trajectory="walk", seconds=36.0, seed=7),), photometry=Photometry(motion_blur=False)
+    )
+    synthesize(config, tmp_path / "walk")
+    sequence = read_euroc(tmp_path / "walk")
+    live, final = run_orbslam3_isolated(sequence, vocabulary, mode="mono_inertial")
+    assert live.imu_initialized.mean() > 0.5, "ORB-SLAM3 never initialised its IMU on the render"
+    assert final is not None and len(final) > 0.8 * len(sequence)
+    report = evaluate(camera_groundtruth(sequence), final, align="sim3")
+    scale = report["alignment"]["scale"]
+    assert abs(scale - 1.0) < 0.02, f"ORB-SLAM3's metric scale is off by {abs(scale - 1) * 100:.1f} %"
+    # Metric without help: the SE3 alignment (no scale) is accurate too.
+    se3 = evaluate(camera_groundtruth(sequence), final, align="se3")
+    assert se3["ate"]["translation_m"]["rmse"] < 0.05
+    assert np.isfinite(se3["rpe"]["translation_m"]["rmse"])
