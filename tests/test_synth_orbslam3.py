@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from arcoord.cli.demo import camera_groundtruth, ensure_vocabulary
+from arcoord.cli.demo import ensure_vocabulary
 from arcoord.common.datasets.euroc import read_euroc
 from arcoord.common.metrics import evaluate
 from arcoord.device.synth.photometric import Photometry
@@ -35,10 +35,10 @@ def test_orbslam3_mono_inertial_recovers_metric_scale(tmp_path):
     live, final = run_orbslam3_isolated(sequence, vocabulary, mode="mono_inertial")
     assert live.imu_initialized.mean() > 0.5, "ORB-SLAM3 never initialised its IMU on the render"
     assert final is not None and len(final) > 0.8 * len(sequence)
-    report = evaluate(camera_groundtruth(sequence), final, align="sim3")
+    report = evaluate(sequence.camera_trajectory(), final, align="sim3")
     scale = report["alignment"]["scale"]
     assert abs(scale - 1.0) < 0.02, f"ORB-SLAM3's metric scale is off by {abs(scale - 1) * 100:.1f} %"
     # Metric without help: the SE3 alignment (no scale) is accurate too.
-    se3 = evaluate(camera_groundtruth(sequence), final, align="se3")
+    se3 = evaluate(sequence.camera_trajectory(), final, align="se3")
     assert se3["ate"]["translation_m"]["rmse"] < 0.05
     assert np.isfinite(se3["rpe"]["translation_m"]["rmse"])

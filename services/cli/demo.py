@@ -53,19 +53,6 @@ def ensure_vocabulary(path: Path, console) -> float:
     return time.perf_counter() - t0
 
 
-def camera_groundtruth(sequence):
-    """Ground-truth camera poses at the frame stamps (camera clock), from the IMU-rate body ground truth."""
-    import numpy as np
-
-    from arcoord.common.trajectory import Trajectory
-
-    gt = sequence.groundtruth.trajectory
-    shift_ns = int(round(sequence.imu_calibration.timeshift_cam_imu_s * 1e9))
-    imu_time = np.clip(sequence.frame_stamps_ns + shift_ns, gt.stamps_ns[0], gt.stamps_ns[-1])
-    cam = gt.interpolate(imu_time).of_sensor(sequence.camera.T_body_cam)
-    return Trajectory(sequence.frame_stamps_ns, cam.positions_m, cam.quats_wxyz)
-
-
 def run(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.progress import Progress
@@ -103,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     live, final = run_orbslam3_isolated(sequence, vocab_path, mode="mono_inertial")
     timings["orbslam3_s"] = round(time.perf_counter() - t0, 1)
-    gt_cam = camera_groundtruth(sequence)
+    gt_cam = sequence.camera_trajectory()
 
     import numpy as np
 

@@ -10,9 +10,9 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
+from arcoord.common.datasets import SENSORS, load_trajectory
 from arcoord.common.errors import TrajectoryError
 from arcoord.common.metrics import ALIGN_METHODS, DELTA_UNITS, Alignment, evaluate
-from arcoord.common.trajectory import load_trajectory
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -23,6 +23,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "GT and EST are TUM files, or EuRoC ground truth (a sequence folder, its mav0 folder or a csv).",
     )
     parser.add_argument("--gt", type=Path, required=True, help="ground-truth trajectory")
+    parser.add_argument(
+        "--gt-sensor", choices=SENSORS, default="body",
+        help="for a EuRoC folder: score against the body (IMU) poses or the camera's (cam0) at its frame stamps",
+    )
     parser.add_argument("--est", type=Path, required=True, help="estimated trajectory")
     parser.add_argument("--align", choices=ALIGN_METHODS, default="se3", help="alignment of the estimate (default se3)")
     parser.add_argument("--delta", type=float, default=10, help="RPE pair distance (default 10)")
@@ -79,7 +83,7 @@ def print_report(report: dict[str, Any], console: Console) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    gt = load_trajectory(args.gt)
+    gt = load_trajectory(args.gt, sensor=args.gt_sensor)
     est = load_trajectory(args.est)
     report = evaluate(gt, est, align=args.align, delta=args.delta, delta_unit=args.delta_unit, max_diff_s=args.max_diff)
     report = {"gt": str(args.gt), "est": str(args.est), **report}

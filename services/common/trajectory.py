@@ -265,20 +265,3 @@ def write_tum(path: str | Path, traj: Trajectory) -> None:
     except OSError as exc:
         raise TrajectoryError(f"cannot write trajectory file {path}: {exc}") from None
     log.debug("wrote %d poses to %s", len(traj), path)
-
-
-def load_trajectory(path: str | Path) -> Trajectory:
-    """Read a trajectory from a TUM file, or from EuRoC ground truth (a folder or a .csv)."""
-    path = Path(path)
-    if not path.exists():
-        raise TrajectoryError(f"trajectory not found: {path}")
-    if path.is_dir() or path.suffix.lower() == ".csv":
-        # --- EuRoC hook: arcoord.common.datasets.euroc (written separately) reads a sequence
-        # folder, its mav0 folder or a state_groundtruth_estimate0 csv. Imported lazily so that
-        # TUM reading never depends on it.
-        try:
-            from arcoord.common.datasets.euroc import read_groundtruth
-        except ImportError as exc:
-            raise TrajectoryError(f"cannot read {path}: EuRoC support is not available ({exc})") from None
-        return read_groundtruth(path).trajectory
-    return read_tum(path)

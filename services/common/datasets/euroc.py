@@ -449,6 +449,25 @@ class EurocSequence:
         """IMU samples with t0_ns < stamp <= t1_ns."""
         return self.imu.between(t0_ns, t1_ns)
 
+    def camera_trajectory(self):
+        """Ground-truth camera poses T_world_cam at the frame stamps (camera clock).
+
+        The body ground truth is interpolated at each frame's IMU-clock time (stamp + Kalibr's
+        ``timeshift_cam_imu``), moved to the camera by T_BS, and stamped with the frame stamp, so it
+        compares directly with an engine's camera poses. Frames outside the ground truth are left out.
+        """
+        from arcoord.common.trajectory import Trajectory
+
+        gt = self.groundtruth
+        if gt is None:
+            raise DatasetError(f"{self.root}: no ground truth to give camera poses from")
+        body = gt.trajectory
+        shift_ns = int(round(self.imu_calibration.timeshift_cam_imu_s * 1e9))
+        imu_time = self.frame_stamps_ns + shift_ns
+        inside = (imu_time >= body.stamps_ns[0]) & (imu_time <= body.stamps_ns[-1])
+        cam = body.interpolate(imu_time[inside]).of_sensor(self.camera.T_body_cam)
+        return Trajectory(self.frame_stamps_ns[inside], cam.positions_m, cam.quats_wxyz)
+
 
 def read_euroc(root: str | Path) -> EurocSequence:
     """Open a EuRoC sequence given its folder or its mav0 folder."""

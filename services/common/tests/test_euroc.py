@@ -295,3 +295,43 @@ def test_groundtruth_trajectory_property(written_sequence):
     assert isinstance(traj, trajectory_module.Trajectory)
     np.testing.assert_array_equal(traj.stamps_ns, gt.stamps_ns)
     np.testing.assert_allclose(traj.quats_wxyz, gt.quats_wxyz, atol=1e-12)
+
+
+def test_camera_trajectory_is_the_body_ground_truth_moved_by_T_BS(tmp_path):
+    from arcoord.common.datasets import load_trajectory
+    from arcoord.common.geometry import so3_exp
+    from arcoord.common.trajectory import write_tum
+
+    stamps = 1_000_000_000 + np.arange(0, 2_000_000_001, 5_000_000, dtype=np.int64)  # 200 Hz for 2 s
+    t = (stamps - stamps[0]) / 1e9
+    R = so3_exp(np.c_[0.1 * t, 0.2 * t, 0.3 * t])
+    from arcoord.common.geometry import quat_wxyz_from_rotation
+
+    gt = GroundTruth(stamps, np.c_[t, 0.5 * t**2, np.zeros_like(t)], quat_wxyz_from_rotation(R),
+                     np.zeros((len(t), 3)), np.zeros((len(t), 3)), np.zeros((len(t), 3)))
+    camera = make_camera()
+    imu_cal = ImuCalibration(timeshift_cam_imu_s=0.002)
+    frames = stamps[10] + np.arange(0, 1_500_000_000, 33_333_333, dtype=np.int64)
+    with EurocWriter(tmp_path / "seq", camera, imu_cal) as w:
+        for s in frames:
+            w.write_frame(int(s), np.zeros((camera.height, camera.width), np.uint8))
+        w.write_imu(ImuSamples(stamps, np.zeros((len(t), 3)), np.zeros((len(t), 3))))
+        w.write_groundtruth(gt)
+    cam = read_euroc(tmp_path / "seq").camera_trajectory()
+    assert np.array_equal(cam.stamps_ns, frames)
+    # Frame k shows the body at IMU time stamp + 2 ms: check one against the analytic motion.
+    k = 7
+    tk = (frames[k] + 2_000_000 - stamps[0]) / 1e9
+    T_world_body = np.eye(4)
+    T_world_body[:3, :3] = so3_exp(np.array([0.1, 0.2, 0.3]) * tk)
+    T_world_body[:3, 3] = [tk, 0.5 * tk**2, 0.0]
+    np.testing.assert_allclose(cam.poses()[k], T_world_body @ camera.T_body_cam, atol=2e-5)
+    # load_trajectory: the same through the sensor switch; a TUM file as it is.
+    assert load_trajectory(tmp_path / "seq", sensor="cam0") == cam
+    assert len(load_trajectory(tmp_path / "seq")) == len(stamps)
+    write_tum(tmp_path / "cam.txt", cam)
+    tum = load_trajectory(tmp_path / "cam.txt")
+    assert np.array_equal(tum.stamps_ns, cam.stamps_ns)
+    np.testing.assert_allclose(tum.positions_m, cam.positions_m, atol=1e-9)
+    with pytest.raises(Exception, match="EuRoC sequence folder"):
+        load_trajectory(tmp_path / "cam.txt", sensor="cam0")

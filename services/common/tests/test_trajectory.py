@@ -1,9 +1,7 @@
-"""Trajectory container, TUM reading and writing, load_trajectory dispatch."""
+"""Trajectory container, TUM reading and writing."""
 
 from __future__ import annotations
 
-import sys
-import types
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +12,6 @@ from arcoord.common.geometry import make_transform, so3_exp
 from arcoord.common.trajectory import (
     Trajectory,
     format_stamp_s,
-    load_trajectory,
     parse_stamp_ns,
     read_tum,
     write_tum,
@@ -202,42 +199,6 @@ def test_shared_stamp_parsed_without_float(shared_trajectory_files: list[Path]):
     if v1 is None:
         pytest.skip("V1_01_easy.txt not among the shared trajectories")
     assert read_tum(v1).stamps_ns[0] == 1403715273262140000
-
-
-# ----------------------------------------------------------------------------------------------
-# load_trajectory
-
-
-def test_load_trajectory_reads_tum_and_reports_missing(tmp_path: Path):
-    traj = _three_poses()
-    write_tum(tmp_path / "a.txt", traj)
-    assert load_trajectory(tmp_path / "a.txt") == read_tum(tmp_path / "a.txt")
-    with pytest.raises(TrajectoryError, match="not found"):
-        load_trajectory(tmp_path / "nope.txt")
-
-
-def test_load_trajectory_delegates_folders_and_csv_to_euroc(tmp_path: Path, monkeypatch):
-    seen: list[Path] = []
-    expected = _three_poses()
-
-    def read_groundtruth(path: Path):
-        seen.append(Path(path))
-        return types.SimpleNamespace(trajectory=expected)
-
-    fake = types.ModuleType("arcoord.common.datasets.euroc")
-    fake.read_groundtruth = read_groundtruth
-    monkeypatch.setitem(sys.modules, "arcoord.common.datasets.euroc", fake)
-    (tmp_path / "seq").mkdir()
-    (tmp_path / "gt.csv").write_text("#\n")
-    assert load_trajectory(tmp_path / "seq") is expected
-    assert load_trajectory(tmp_path / "gt.csv") is expected
-    assert seen == [tmp_path / "seq", tmp_path / "gt.csv"]
-
-
-def test_load_trajectory_without_euroc_module_is_a_clear_error(tmp_path: Path, monkeypatch):
-    monkeypatch.setitem(sys.modules, "arcoord.common.datasets.euroc", None)  # import fails
-    with pytest.raises(TrajectoryError, match="EuRoC support is not available"):
-        load_trajectory(tmp_path)
 
 
 def test_evo_reads_our_tum_files_unchanged(tmp_path: Path, make_smooth_trajectory):

@@ -155,7 +155,7 @@ def run_orbslam3(
     frame period of them.
     """
     import pyorbslam3
-    from tqdm import tqdm
+    from rich.progress import track
 
     from arcoord.common.trajectory import Trajectory
 
@@ -194,7 +194,7 @@ def run_orbslam3(
         load_time = time.perf_counter() - started
         log.info("ORB-SLAM3 %s ready in %.2f s (vocabulary %s)", mode, load_time, vocabulary_path.name)
         try:
-            for i in tqdm(range(n), desc=f"ORB-SLAM3 {mode}", unit="frame", disable=not progress):
+            for i in track(range(n), description=f"ORB-SLAM3 {mode}", disable=not progress):
                 t_ns = int(stamps[i])
                 imu = None
                 if inertial:
