@@ -28,5 +28,9 @@ test: setup
 suite: setup
 	$(BIN)/arcoord dataset suite --out $(DATA)/suite
 
+# An ORB vocabulary for ORB-SLAM3, trained on views the renderer makes (none can be downloaded).
+vocab: setup
+	$(BIN)/arcoord vocab build --rendered 240 --out $(DATA)/orb_vocabulary.txt
+
 clean:
 	rm -rf $(VENV) $(DATA)/demo .pytest_cache

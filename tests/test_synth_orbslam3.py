@@ -1,11 +1,12 @@
 """An outside check of the synthetic data: bare ORB-SLAM3 mono-inertial recovers its metric scale.
 
 If images, IMU, extrinsic and stamps disagreed, a visual-inertial system could not find the true
-scale. A 36 s handheld walk (640x480, no blur, sensor noise, ADIS16448-like IMU noise) is rendered,
+scale. A 44 s handheld walk (640x480, no blur, sensor noise, ADIS16448-like IMU noise) is rendered,
 an ORB vocabulary is trained on rendered views of other rooms, and ORB-SLAM3 (pyorbslam3, in its
 own process) tracks it. Its final, bundle-adjusted trajectory must match the ground truth's size
 within 2 % (Sim3 scale). The walk pauses only after ORB-SLAM3's second inertial bundle adjustment:
-ORB-SLAM3 resets its map when the device stops within its first ~10 s of inertial tracking.
+ORB-SLAM3 resets its map when the device stops within its first ~10 s of inertial tracking, and
+the walk's pause comes at 55 % of it. Frames are fed at the camera's rate, as ORB-SLAM3's examples do.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ def test_orbslam3_mono_inertial_recovers_metric_scale(tmp_path):
     vocabulary = tmp_path / "vocabulary.txt"
     ensure_vocabulary(vocabulary, Console(quiet=True))
     config = SynthConfig(
-        devices=(DeviceSpec(trajectory="walk", seconds=36.0, seed=7),), photometry=Photometry(motion_blur=False)
+        devices=(DeviceSpec(trajectory="walk", seconds=44.0, seed=7),), photometry=Photometry(motion_blur=False)
     )
     synthesize(config, tmp_path / "walk")
     sequence = read_euroc(tmp_path / "walk")

@@ -21,6 +21,10 @@ def add_parser(subparsers) -> None:
     synth.add_argument("--start", type=float, default=0.0, help="start offset into a TUM trajectory, s")
     synth.add_argument("--stagger", type=float, default=None, help="TUM: offset between devices' windows, s")
     synth.add_argument("--delay", type=float, default=2.0, help="start-time offset between devices, s")
+    synth.add_argument(
+        "--spread", type=float, default=0.0,
+        help="devices' paths shifted this far apart along x, m (0: the same area; more: less overlap)",
+    )
     synth.add_argument("--fps", type=float, default=30.0)
     synth.add_argument("--width", type=int, default=640)
     synth.add_argument("--height", type=int, default=480)
@@ -97,6 +101,7 @@ def _config_from_args(args):
                 delay_s=i * args.delay,
                 seed=args.seed + i,
                 timeshift_cam_imu_s=args.time_offset_ms / 1000.0,
+                offset_m=(i * args.spread, 0.0, 0.0),
             )
         )
     imu_noise = ImuNoise() if args.imu_noise == "on" else ImuNoise.none()

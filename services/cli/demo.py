@@ -20,7 +20,7 @@ def add_parser(subparsers) -> None:
     parser = subparsers.add_parser("demo", help="render a sequence, track it with ORB-SLAM3, report accuracy")
     parser.add_argument("--out", type=Path, default=Path("data/demo"))
     parser.add_argument("--trajectory", default="walk")
-    parser.add_argument("--seconds", type=float, default=36.0)
+    parser.add_argument("--seconds", type=float, default=40.0)
     parser.add_argument("--vocabulary", type=Path, default=None, help="ORB vocabulary (default: build into --out)")
     parser.set_defaults(func=run)
 

@@ -52,6 +52,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="also train on scikit-image's bundled photos at 3 scales and 4 rotations (216 images)",
     )
+    build.add_argument(
+        "--rendered",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also train on N views of random synthetic rooms, rendered here (arcoord demo uses 240)",
+    )
     build.add_argument("--out", type=Path, required=True, help="vocabulary file to write (*.txt)")
     build.add_argument("--k", type=int, default=10, help="branching factor (default 10)")
     build.add_argument("--depth", type=int, default=6, help="depth levels L (default 6)")
@@ -82,7 +89,7 @@ def _read_image(path: Path) -> np.ndarray:
     return image
 
 
-def image_loaders(sources: list[Path], with_skimage: bool) -> list[ImageLoader]:
+def image_loaders(sources: list[Path], with_skimage: bool, rendered: int = 0) -> list[ImageLoader]:
     """One loader per training image, in a stable order: each source in turn, then the bundled photos."""
     loaders: list[ImageLoader] = []
     for source in sources:
@@ -98,16 +105,21 @@ def image_loaders(sources: list[Path], with_skimage: bool) -> list[ImageLoader]:
             raise VocabularyError(f"--images {source}: not a folder")
     if with_skimage:
         loaders += [lambda image=image: image for image in bundled_training_images()]
+    if rendered > 0:
+        from arcoord.device.synth.views import random_views
+
+        views = random_views(rendered, seed=1000)  # rendered lazily, in order, as the loaders are called
+        loaders += [lambda: next(views) for _ in range(rendered)]
     return loaders
 
 
 def run_build(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
-    if not args.images and not args.skimage:
-        raise VocabularyError("give training images: --images DIR_OR_EUROC (repeatable) and/or --skimage")
+    if not args.images and not args.skimage and args.rendered <= 0:
+        raise VocabularyError("give training images: --images DIR_OR_EUROC (repeatable), --skimage, --rendered N")
     if args.out.suffix != ".txt":
         raise VocabularyError(f"--out {args.out}: ORB-SLAM3 loads text vocabularies from *.txt files")
-    loaders = image_loaders(args.images, args.skimage)
+    loaders = image_loaders(args.images, args.skimage, args.rendered)
     if args.max_images is not None and args.max_images < len(loaders):
         keep = np.linspace(0, len(loaders) - 1, max(args.max_images, 1)).round().astype(int)
         loaders = [loaders[i] for i in np.unique(keep)]

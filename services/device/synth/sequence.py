@@ -48,6 +48,8 @@ class DeviceSpec:
     delay_s: float = 0.0  # start time in the shared clock, relative to the scene's first device
     seed: int = 0
     timeshift_cam_imu_s: float = 0.0  # Kalibr convention: t_imu = t_cam + shift
+    offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # where the path is placed in the world
+    yaw_deg: float = 0.0  # and turned about the world z axis (sets how much devices' paths overlap)
 
 
 @dataclass(frozen=True)
@@ -142,6 +144,10 @@ def synthesize(
     motions = []
     for spec in config.devices:
         motion, R_body_cam = load_motion(spec.trajectory, seconds=spec.seconds, start_s=spec.start_s, seed=spec.seed)
+        if spec.yaw_deg or any(spec.offset_m):
+            yaw = np.radians(spec.yaw_deg)
+            R_z = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+            motion = motion.transformed(make_transform(R_z, np.asarray(spec.offset_m, float)))
         if motion.duration_s + 1e-9 < spec.seconds:
             raise SynthesisError(
                 f"device {spec.name}: trajectory {spec.trajectory} has {motion.duration_s:.1f} s "

@@ -45,7 +45,7 @@ def test_single_device_sequence_round_trips_through_euroc(tmp_path):
 def test_multi_device_scene_shares_a_world_and_states_each_start(tmp_path):
     devices = (
         DeviceSpec(name="a", trajectory="walk", seconds=3.0, seed=1),
-        DeviceSpec(name="b", trajectory="walk", seconds=3.0, seed=5, delay_s=0.5),
+        DeviceSpec(name="b", trajectory="walk", seconds=3.0, seed=5, delay_s=0.5, offset_m=(2.0, 0.0, 0.0), yaw_deg=90),
     )
     config = SynthConfig(
         devices=devices, fps=4.0, camera=SMALL_CAMERA, photometry=Photometry.ideal(), imu_noise=ImuNoise.none()
@@ -61,7 +61,11 @@ def test_multi_device_scene_shares_a_world_and_states_each_start(tmp_path):
         assert gt.stamps_ns[i] == seq.frame_stamps_ns[0]
         T = make_transform(rotation_from_quat_wxyz(gt.quats_wxyz[i]), gt.positions_m[i])
         np.testing.assert_allclose(dev["T_world_start"], T, atol=1e-9)
-    assert not np.allclose(scene["devices"][0]["T_world_start"], scene["devices"][1]["T_world_start"])
+    # The second path is placed 2 m along x and turned 90 degrees: its start says so.
+    motion, _ = load_motion("walk", seconds=3.0, seed=5)
+    R0, p0 = motion.pose(np.array([0.05]))
+    R_z = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    np.testing.assert_allclose(scene["devices"][1]["T_world_start"][:3, 3], R_z @ p0[0] + [2.0, 0.0, 0.0], atol=1e-9)
 
 
 def test_cli_synth_writes_a_sequence_and_rejects_an_unknown_trajectory(tmp_path, capsys):

@@ -143,6 +143,7 @@ def run_orbslam3(
     mode: Mode = "mono",
     progress: bool = True,
     max_frames: int | None = None,
+    realtime: bool = True,
     orb: OrbExtractorSettings = OrbExtractorSettings(),
 ):
     """Track every frame (with its IMU samples in inertial mode); return (live, final).
@@ -153,6 +154,10 @@ def run_orbslam3(
     ORB-SLAM3 made no keyframe. In inertial mode frame i gets the IMU samples in
     (t_{i-1}, t_i], shifted to the camera clock by ``timeshift_cam_imu_s``; frame 0 gets one
     frame period of them.
+
+    ``realtime`` paces the frames at the camera's rate, as ORB-SLAM3's own EuRoC examples do: its
+    local mapping runs in a thread beside tracking and falls behind when frames come faster than
+    real time on a loaded machine, and then tracking gets lost. ``False`` feeds as fast as tracking goes.
     """
     import pyorbslam3
     from rich.progress import track
@@ -204,6 +209,10 @@ def run_orbslam3(
                 tick = time.perf_counter()
                 result = slam.track_monocular(image, t_ns * 1e-9, imu=imu)
                 track_time[i] = time.perf_counter() - tick
+                if realtime and i + 1 < n:
+                    wait_s = (int(stamps[i + 1]) - t_ns) * 1e-9 - track_time[i]
+                    if wait_s > 0:
+                        time.sleep(wait_s)
                 states.append(result.state.name)
                 points[i] = result.num_tracked_points
                 if result.pose_valid:

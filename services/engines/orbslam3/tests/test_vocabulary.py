@@ -246,3 +246,9 @@ def test_cli_builds_a_loadable_vocabulary(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     with pytest.raises(VocabularyError, match="no images"):
         run("--images", str(tmp_path / "empty"), "--out", str(out))
+    # Images the project renders itself: views of random synthetic rooms.
+    rendered = tmp_path / "rendered.txt"
+    assert run("--rendered", "6", "--out", str(rendered), "--depth", "3") == 0
+    voc = Vocabulary.read_text(rendered)
+    assert voc.depth == 3 and voc.n_words > 500
+    assert np.log(6) == pytest.approx(voc.weights.max())
