@@ -11,6 +11,8 @@ import tempfile
 import time
 from pathlib import Path
 
+import yaml
+
 
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser("bench", help="benchmarks; each writes a JSON report")
@@ -73,6 +75,7 @@ def run_render(args: argparse.Namespace) -> int:
                 cpu = time.process_time() - cpu0
                 frames = results[0].frames
                 size = sum(f.stat().st_size for f in (out / "seq").rglob("*") if f.is_file())
+                meta = yaml.safe_load((out / "seq" / "arcoord.yaml").read_text())
             finally:
                 shutil.rmtree(out, ignore_errors=True)
             report["modes"][mode] = {
@@ -82,6 +85,8 @@ def run_render(args: argparse.Namespace) -> int:
                 "fps": round(frames / wall, 2),
                 "ms_per_frame": round(1000 * wall / frames, 2),
                 "bytes_per_frame": int(size / frames),
+                "exposure_samples_mean": round(meta["exposure_samples"]["mean"], 2),
+                "exposure_samples_max": meta["exposure_samples"]["max"],
             }
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(report, indent=2))

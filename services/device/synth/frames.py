@@ -17,6 +17,8 @@ from .photometric import AutoExposure, Photometry, Sensor, integrate, plan_expos
 from .render import Renderer
 from .scene import Scene
 
+BLURRED_ANISOTROPY = 1.0
+
 
 @dataclass
 class RenderedFrame:
@@ -49,6 +51,7 @@ class FrameSynthesizer:
         self.T_body_cam = np.asarray(T_body_cam, float)
         self._resampler = DistortionResampler(camera)
         self._renderer = Renderer(scene, self._resampler.render_camera)
+        self._anisotropy = self._renderer.anisotropy
         self._ae = AutoExposure(photometry)
         self._sensor = Sensor(photometry, camera.width, camera.height, seed)
         self._z_ref_m = 1.0
@@ -79,6 +82,9 @@ class FrameSynthesizer:
         plan = plan_exposure(t_center_s, self._ae.exposure_s, self._ae.gain, speed, self._renderer.camera.height, p)
         poses = self.T_world_cam(plan.sample_times_s)
         mid = len(poses) // 2
+        # Anisotropic filtering costs about half of a sample's time on llvmpipe; once several samples
+        # smear the image along the motion anyway, trilinear filtering is enough.
+        self._renderer.set_anisotropy(BLURRED_ANISOTROPY if len(poses) >= 3 else self._anisotropy)
         radiances = []
         depth = None
         for j, T in enumerate(poses):

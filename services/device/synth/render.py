@@ -169,6 +169,17 @@ class Renderer:
             groups.append((vao, tex))
         return groups
 
+    @property
+    def anisotropy(self) -> float:
+        return self._anisotropy
+
+    def set_anisotropy(self, anisotropy: float) -> None:
+        """Texture filtering for the next renders: 1 is trilinear, higher keeps oblique surfaces sharp."""
+        if anisotropy != self._anisotropy:
+            self._anisotropy = anisotropy
+            for _, tex in self._groups:
+                tex.anisotropy = anisotropy
+
     def render(
         self, T_world_cam: np.ndarray, light_gains: np.ndarray | None = None, want_depth: bool = False
     ) -> tuple[np.ndarray, np.ndarray | None]:

@@ -65,7 +65,7 @@ class SynthConfig:
     scene_seed: int = 0
 
     def to_dict(self) -> dict:
-        return _plain(asdict(self))
+        return to_plain(asdict(self))
 
 
 @dataclass
@@ -79,12 +79,12 @@ class DeviceResult:
     render_s: float
 
 
-def _plain(obj):
+def to_plain(obj):
     """A YAML-safe copy: tuples to lists, numpy to Python."""
     if isinstance(obj, dict):
-        return {k: _plain(v) for k, v in obj.items()}
+        return {k: to_plain(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_plain(v) for v in obj]
+        return [to_plain(v) for v in obj]
     if isinstance(obj, np.ndarray):
         return obj.tolist()
     if isinstance(obj, np.generic):
@@ -220,7 +220,7 @@ def _write_device(config, spec, scene, motion, T_body_cam, root: Path, base_ns: 
     T_world_start = make_transform(R0[0], p0[0])
     meta = {
         "generator": "arcoord dataset synth",
-        "device": _plain(asdict(spec)),
+        "device": to_plain(asdict(spec)),
         "config": config.to_dict(),
         "frames": len(times),
         "T_world_start": T_world_start.tolist(),

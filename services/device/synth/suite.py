@@ -9,6 +9,7 @@ file with the hash of its configuration; a rerun skips entries whose hash still 
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -25,7 +26,7 @@ from arcoord.common.errors import SynthesisError
 
 from .camera import PinholeCamera
 from .photometric import LightingChange, Photometry
-from .sequence import DeviceSpec, SynthConfig, synthesize
+from .sequence import DeviceSpec, SynthConfig, synthesize, to_plain
 
 log = logging.getLogger(__name__)
 
@@ -158,9 +159,34 @@ SUITE: tuple[SuiteEntry, ...] = (
 )
 
 
+def _non_default(obj):
+    """A plain copy of a dataclass tree without the fields left at their defaults.
+
+    So an option added later with a default that keeps the old behaviour does not invalidate
+    the renders already cached.
+    """
+    if dataclasses.is_dataclass(obj):
+        out = {}
+        for f in dataclasses.fields(obj):
+            value = getattr(obj, f.name)
+            if f.default is not dataclasses.MISSING:
+                default = f.default
+            elif f.default_factory is not dataclasses.MISSING:
+                default = f.default_factory()
+            else:
+                default = dataclasses.MISSING
+            if default is not dataclasses.MISSING and to_plain(value) == to_plain(default):
+                continue
+            out[f.name] = _non_default(value)
+        return out
+    if isinstance(obj, (list, tuple)):
+        return [_non_default(v) for v in obj]
+    return to_plain(obj)
+
+
 def config_hash(config: SynthConfig) -> str:
-    """A stable hash of everything that defines a render (and the generator's format version)."""
-    doc = {"format": 1, "config": config.to_dict()}
+    """A stable hash of what defines a render (fields at their defaults left out) and the format version."""
+    doc = {"format": 2, "config": _non_default(config)}  # bump when the renderer's output changes
     return hashlib.sha256(json.dumps(doc, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

@@ -59,3 +59,17 @@ def test_standard_suite_shape():
 def test_suite_refuses_real_entries_without_the_trajectories(tmp_path):
     with pytest.raises(SynthesisError, match="--trajectories"):
         render_suite(tmp_path, None, only=["room1"])
+
+
+def test_config_hash_ignores_fields_left_at_their_defaults():
+    from dataclasses import replace
+
+    from arcoord.device.synth.suite import config_hash
+
+    entry = tiny_suite()[0]
+    config = entry.config(None)
+    same = replace(config, devices=(replace(config.devices[0], offset_m=(0.0, 0.0, 0.0)),))
+    moved = replace(config, devices=(replace(config.devices[0], offset_m=(1.0, 0.0, 0.0)),))
+    assert config_hash(same) == config_hash(config)
+    assert config_hash(moved) != config_hash(config)
+    assert config_hash(replace(config, fps=3.0)) != config_hash(config)
