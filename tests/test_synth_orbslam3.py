@@ -39,7 +39,7 @@ def test_orbslam3_mono_inertial_recovers_metric_scale(tmp_path):
     report = evaluate(sequence.camera_trajectory(), final, align="sim3")
     scale = report["alignment"]["scale"]
     assert abs(scale - 1.0) < 0.02, f"ORB-SLAM3's metric scale is off by {abs(scale - 1) * 100:.1f} %"
-    # Metric without help: aligned without scale, the ~35 m walk stays within decimetres. ORB-SLAM3's
+    # Metric without help: aligned without scale, the ~30 m walk stays within decimetres. ORB-SLAM3's
     # threads make runs differ: measured here 1.4 to 14.7 cm RMSE.
     se3 = evaluate(sequence.camera_trajectory(), final, align="se3")
     assert se3["ate"]["translation_m"]["rmse"] < 0.25
