@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     from rich.table import Table
 
     from arcoord.common.datasets.euroc import read_euroc
-    from arcoord.common.metrics import align, evaluate
+    from arcoord.common.metrics import Alignment, evaluate
     from arcoord.common.plots import plot_evaluation
     from arcoord.common.trajectory import write_tum
     from arcoord.device.synth.sequence import DeviceSpec, SynthConfig, synthesize
@@ -107,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
         rows.append((name, (se3, sim3)))
     if final is not None and len(final) >= 12:
         write_tum(out / "orbslam3_final.txt", final)
-        aligned = align(gt_cam, final, "sim3").apply(final)
+        aligned = Alignment.from_dict(reports["final (bundle-adjusted)"]["sim3"]["alignment"]).apply(final)
         plot_evaluation(gt_cam, aligned, reports["final (bundle-adjusted)"]["sim3"], out / "orbslam3_final.png")
     ms = 1000 * live.track_time_s
     summary = {
