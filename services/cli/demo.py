@@ -86,9 +86,12 @@ def run(args: argparse.Namespace) -> int:
     sequence = read_euroc(seq_dir)
     timings["render_fps"] = round(len(sequence) / timings["render_s"], 1) if "render_s" in timings else None
 
-    console.print(f"tracking {len(sequence)} frames with ORB-SLAM3 mono-inertial (own process) ...")
+    console.print(
+        f"tracking {len(sequence)} frames with ORB-SLAM3 mono-inertial at camera rate (own process, "
+        f"its output in {out / 'orbslam3.log'}) ..."
+    )
     t0 = time.perf_counter()
-    live, final = run_orbslam3_isolated(sequence, vocab_path, mode="mono_inertial")
+    live, final = run_orbslam3_isolated(sequence, vocab_path, log_path=out / "orbslam3.log", mode="mono_inertial")
     timings["orbslam3_s"] = round(time.perf_counter() - t0, 1)
     gt_cam = sequence.camera_trajectory()
 

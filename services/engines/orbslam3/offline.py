@@ -241,19 +241,37 @@ def run_orbslam3(
     return live, final
 
 
-def _run_in_child(queue, mav0: str, vocabulary_path: str, kwargs: dict) -> None:
+def _run_in_child(queue, mav0: str, vocabulary_path: str, kwargs: dict, log_path: str | None) -> None:
+    if log_path:  # ORB-SLAM3 prints to the process's stdout/stderr: send both to the log file
+        import os
+
+        fd = os.open(log_path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        os.dup2(fd, 1)
+        os.dup2(fd, 2)
     try:
         queue.put(("ok", run_orbslam3(read_euroc(mav0), vocabulary_path, **kwargs)))
     except BaseException as exc:  # report every failure to the parent, which re-raises it
         queue.put(("error", f"{type(exc).__name__}: {exc}"))
 
 
-def run_orbslam3_isolated(sequence: EurocSequence, vocabulary_path: str | Path, **kwargs):
-    """``run_orbslam3`` in a spawned process, so an ORB-SLAM3 crash or ``exit`` cannot kill the caller."""
+def run_orbslam3_isolated(
+    sequence: EurocSequence, vocabulary_path: str | Path, log_path: str | Path | None = None, **kwargs
+):
+    """``run_orbslam3`` in a spawned process, so an ORB-SLAM3 crash or ``exit`` cannot kill the caller.
+
+    ``log_path``: a file that receives ORB-SLAM3's own console output (otherwise it goes to ours).
+    """
     context = multiprocessing.get_context("spawn")
     queue = context.Queue()
     process = context.Process(
-        target=_run_in_child, args=(queue, str(sequence.mav0), str(vocabulary_path), {"progress": False, **kwargs})
+        target=_run_in_child,
+        args=(
+            queue,
+            str(sequence.mav0),
+            str(vocabulary_path),
+            {"progress": False, **kwargs},
+            None if log_path is None else str(log_path),
+        ),
     )
     process.start()
     try:

@@ -100,13 +100,15 @@ def test_vocabulary_file_checks(tmp_path, small_vocabulary_path):
 
 
 @pytest.mark.parametrize("mode", ["mono", "mono_inertial"])
-def test_static_real_drone_does_not_initialise(euroc_excerpt, small_vocabulary_path, mode):
+def test_static_real_drone_does_not_initialise(euroc_excerpt, small_vocabulary_path, mode, tmp_path):
     """The V1_01 drone rests on the ground: no parallax, so ORB-SLAM3 honestly never initialises.
 
     This also proves ORB-SLAM3 loads the trained vocabulary (a bad file makes it exit).
     """
     sequence = read_euroc(euroc_excerpt)
-    live, final = run_orbslam3_isolated(sequence, small_vocabulary_path, mode=mode, max_frames=40)
+    log_path = tmp_path / "orbslam3.log"
+    live, final = run_orbslam3_isolated(sequence, small_vocabulary_path, log_path=log_path, mode=mode, max_frames=40)
+    assert "Vocabulary loaded" in log_path.read_text(), "ORB-SLAM3's own output goes to the log file"
     assert len(live) == 40
     np.testing.assert_array_equal(live.stamps_ns, sequence.frame_stamps_ns[:40])
     assert set(live.states) == {"NOT_INITIALIZED"}
