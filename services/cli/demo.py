@@ -47,7 +47,7 @@ def ensure_vocabulary(path: Path, console) -> float:
     console.print(f"training a k=10, depth 6 vocabulary on {len(descriptors)} ORB descriptors ...")
     vocab = train_vocabulary(descriptors, index, k=10, depth=6, seed=0)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".partial")
+    tmp = path.with_name(path.stem + ".partial.txt")
     vocab.write_text(tmp)
     tmp.rename(path)
     return time.perf_counter() - t0
