@@ -35,7 +35,7 @@ def test_orbslam3_mono_inertial_recovers_metric_scale(tmp_path):
     sequence = read_euroc(tmp_path / "walk")
     gt = sequence.camera_trajectory()
     # ORB-SLAM3's tracking and mapping threads make runs differ; now and then a run keeps a map whose
-    # inertial initialisation went wrong (one of six runs here: scale 0.49). Inconsistent data would
+    # inertial initialisation went wrong (two of seven runs here: scale 0.49, 0.79). Inconsistent data would
     # fail every run, so up to three runs are made and the first within 2 % passes.
     scales = []
     for _ in range(3):
