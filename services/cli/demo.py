@@ -29,26 +29,12 @@ def ensure_vocabulary(path: Path, console) -> float:
     """Build the ORB vocabulary at ``path`` from rendered views unless it exists; returns seconds spent."""
     if path.is_file():
         return 0.0
-    from rich.progress import Progress
-
-    from arcoord.device.synth.views import random_views
-    from arcoord.engines.orbslam3.vocabulary import extract_descriptors, train_vocabulary
+    from arcoord.cli.vocab import build_vocabulary, image_loaders
 
     t0 = time.perf_counter()
-    with Progress(console=console) as bar:
-        task = bar.add_task("rendering vocabulary training views", total=VOCAB_TRAINING_VIEWS)
-
-        def views():
-            for image in random_views(VOCAB_TRAINING_VIEWS, seed=1000):
-                bar.advance(task)
-                yield image
-
-        descriptors, index = extract_descriptors(views())
-    console.print(f"training a k=10, depth 6 vocabulary on {len(descriptors)} ORB descriptors ...")
-    vocab = train_vocabulary(descriptors, index, k=10, depth=6, seed=0)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.stem + ".partial.txt")
-    vocab.write_text(tmp)
+    build_vocabulary(image_loaders([], with_skimage=False, rendered=VOCAB_TRAINING_VIEWS), tmp, console)
     tmp.rename(path)
     return time.perf_counter() - t0
 

@@ -113,6 +113,41 @@ def image_loaders(sources: list[Path], with_skimage: bool, rendered: int = 0) ->
     return loaders
 
 
+def build_vocabulary(
+    loaders: list[ImageLoader],
+    out: Path,
+    console: Console,
+    k: int = 10,
+    depth: int = 6,
+    seed: int = 0,
+    max_per_image: int = ORB_N_FEATURES,
+    min_split: int = 2,
+):
+    """Extract ORB features from every loader's image (with a progress bar), train, write ``out``.
+
+    Returns the vocabulary and the perf-counter time at which extraction ended.
+    """
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    started = time.perf_counter()
+    with Progress(*columns, console=console) as progress:
+        task = progress.add_task("ORB features", total=len(loaders))
+
+        def images():
+            for load in loaders:
+                yield load()
+                progress.advance(task)
+
+        descriptors, image_index = extract_descriptors(images(), max_per_image=max_per_image)
+    extracted = time.perf_counter()
+    console.print(f"{len(descriptors)} descriptors from {len(loaders)} images in {extracted - started:.1f} s")
+    with console.status(f"training k={k} L={depth} vocabulary on {len(descriptors)} descriptors"):
+        vocabulary = train_vocabulary(
+            descriptors, image_index, k=k, depth=depth, seed=seed, n_images=len(loaders), min_split_size=min_split
+        )
+    vocabulary.write_text(out)
+    return vocabulary, extracted
+
+
 def run_build(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     if not args.images and not args.skimage and args.rendered <= 0:
@@ -125,30 +160,17 @@ def run_build(args: argparse.Namespace) -> int:
         loaders = [loaders[i] for i in np.unique(keep)]
 
     started = time.perf_counter()
-    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
-    with Progress(*columns, console=console) as progress:
-        task = progress.add_task("ORB features", total=len(loaders))
-
-        def images():
-            for load in loaders:
-                yield load()
-                progress.advance(task)
-
-        descriptors, image_index = extract_descriptors(images(), max_per_image=args.max_per_image)
-    extracted = time.perf_counter()
-    console.print(f"{len(descriptors)} descriptors from {len(loaders)} images in {extracted - started:.1f} s")
-    with console.status(f"training k={args.k} L={args.depth} vocabulary on {len(descriptors)} descriptors"):
-        vocabulary = train_vocabulary(
-            descriptors,
-            image_index,
-            k=args.k,
-            depth=args.depth,
-            seed=args.seed,
-            n_images=len(loaders),
-            min_split_size=args.min_split,
-        )
+    vocabulary, extracted = build_vocabulary(
+        loaders,
+        args.out,
+        console,
+        k=args.k,
+        depth=args.depth,
+        seed=args.seed,
+        max_per_image=args.max_per_image,
+        min_split=args.min_split,
+    )
     trained = time.perf_counter()
-    vocabulary.write_text(args.out)
     size_mb = args.out.stat().st_size / 1e6
     print(
         f"{args.out}: {vocabulary.n_words} words, {vocabulary.n_nodes} nodes, {size_mb:.1f} MB; "
