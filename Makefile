@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 DATA   ?= data
 
-.PHONY: setup demo test suite vocab clean
+.PHONY: setup demo test proto suite vocab up bench clean
 
 $(STAMP): pyproject.toml requirements.txt
 	$(PYTHON) -m venv $(VENV)
@@ -23,6 +23,14 @@ demo: setup
 
 test: setup
 	$(BIN)/python -m pytest -q
+
+# Protobuf + gRPC code from proto/arcoord/v1 into services/common/pb (a test fails when it is stale).
+proto: setup
+	$(BIN)/python proto/generate.py
+
+# The local stack (in-process Zenoh router, gateway, orchestrator API) until Ctrl-C.
+up: setup
+	$(BIN)/arcoord up
 
 # The standard benchmark suite (rendered once, reused on reruns).
 suite: setup

@@ -56,3 +56,22 @@ def euroc_excerpt(shared_data_dir: Path) -> Path:
     if not (path / "mav0").is_dir():
         pytest.skip(f"real EuRoC excerpt not found at {path}")
     return path
+
+
+@pytest.fixture
+def zenoh_router():
+    """A real Zenoh router on a free loopback port (multicast scouting off); yields its endpoint."""
+    from arcoord.common.bus import open_router
+    from arcoord.common.net import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with open_router(endpoint):
+        yield endpoint
+
+
+@pytest.fixture
+def bus_client(zenoh_router):
+    """``BusSettings`` of a client of ``zenoh_router``."""
+    from arcoord.common.bus import client_settings
+
+    return client_settings(zenoh_router)

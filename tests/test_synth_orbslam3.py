@@ -7,6 +7,12 @@ own process) tracks it. Its final, bundle-adjusted trajectory must match the gro
 within 2 % (Sim3 scale). The walk pauses only after ORB-SLAM3's second inertial bundle adjustment:
 ORB-SLAM3 resets its map when the device stops within its first ~10 s of inertial tracking, and
 the walk's pause comes at 55 % of it. Frames are fed at the camera's rate, as ORB-SLAM3's examples do.
+
+ORB-SLAM3 extracts 2000 ORB features per frame here, not its EuRoC default of 1000: before the IMU is
+initialised it drops a map whose frame has fewer than 50 inlier matches, and with 1000 features the
+walk's first seconds sit near that bound (median 117 tracked points; 4-8 map resets, the IMU initialised
+only after 5-11 s, and on the CI machine runs whose late initialisation left the scale off by 40 %).
+With 2000: median 314, no reset, the IMU initialised within 2 s in every run seen.
 """
 
 from __future__ import annotations
@@ -20,6 +26,7 @@ from arcoord.common.metrics import evaluate
 from arcoord.device.synth.photometric import Photometry
 from arcoord.device.synth.sequence import DeviceSpec, SynthConfig, synthesize
 from arcoord.engines.orbslam3.offline import run_orbslam3_isolated
+from arcoord.engines.orbslam3.settings import OrbExtractorSettings
 
 
 @pytest.mark.slow
@@ -35,11 +42,13 @@ def test_orbslam3_mono_inertial_recovers_metric_scale(tmp_path):
     sequence = read_euroc(tmp_path / "walk")
     gt = sequence.camera_trajectory()
     # ORB-SLAM3's tracking and mapping threads make runs differ; now and then a run keeps a map whose
-    # inertial initialisation went wrong (two of seven runs here: scale 0.49, 0.79). Inconsistent data would
-    # fail every run, so up to three runs are made and the first within 2 % passes.
+    # inertial initialisation went wrong. Inconsistent data would fail every run, so up to three runs are
+    # made and the first within 2 % passes.
     scales = []
     for _ in range(3):
-        live, final = run_orbslam3_isolated(sequence, vocabulary, mode="mono_inertial")
+        live, final = run_orbslam3_isolated(
+            sequence, vocabulary, mode="mono_inertial", orb=OrbExtractorSettings(n_features=2000)
+        )
         if live.imu_initialized.mean() < 0.5 or final is None or len(final) < 0.8 * len(sequence):
             scales.append(None)
             continue

@@ -23,3 +23,31 @@ class SynthesisError(ArcoordError):
 
 class VocabularyError(ArcoordError):
     """An ORB vocabulary cannot be built or read."""
+
+
+class SettingsError(ArcoordError):
+    """A service's settings are missing or invalid (named in the message)."""
+
+
+class BusError(ArcoordError):
+    """The bus cannot be reached, or a payload on it is malformed."""
+
+
+class KeyExprError(ArcoordError):
+    """An identifier that cannot be part of a Zenoh key expression."""
+
+
+class WireError(ArcoordError):
+    """A datagram or control message that does not follow the device protocol."""
+
+
+class AuthError(ArcoordError):
+    """A token, MAC or session that does not authenticate."""
+
+
+class EngineError(ArcoordError):
+    """A SLAM engine cannot be built, configured or run."""
+
+
+class OrchestratorError(ArcoordError):
+    """A device cannot be admitted, placed, started or stopped."""

@@ -21,7 +21,6 @@ from functools import cached_property
 from pathlib import Path
 from typing import Iterator
 
-import cv2
 import numpy as np
 import yaml
 
@@ -414,6 +413,8 @@ class EurocSequence:
     def image(self, i: int) -> np.ndarray:
         """Frame ``i`` as an 8-bit grayscale array (height, width)."""
         path = self.frame_paths[i]
+        import cv2  # OpenCV only where images are read or written (API images carry none)
+
         image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if image is None:
             raise DatasetError(f"cannot decode image {path}")
@@ -600,6 +601,8 @@ class EurocWriter:
             raise DatasetError(f"frame must be uint8 of shape {expected}, got {image.dtype} {image.shape}")
         name = f"{stamp_ns}.png"
         path = self.mav0 / "cam0" / "data" / name
+        import cv2
+
         if not cv2.imwrite(str(path), image, [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION]):
             raise DatasetError(f"cannot write {path}")
         self._cam_csv.write(f"{stamp_ns},{name}\n")

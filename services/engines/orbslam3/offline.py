@@ -75,6 +75,17 @@ class LivePoses:
         return Trajectory(self.stamps_ns[valid], T[:, :3, 3], quat_wxyz_from_rotation(T[:, :3, :3]))
 
 
+def claim_system() -> None:
+    """Count the ORB-SLAM3 system about to be made; ``ArcoordError`` if this process made one already."""
+    global _systems_created
+    if _systems_created:
+        raise ArcoordError(
+            "ORB-SLAM3 already ran in this process and keeps static state between systems: "
+            "run each system in its own process"
+        )
+    _systems_created += 1
+
+
 def check_vocabulary_file(path: Path) -> None:
     """Fail early, with a message, on what would make ORB-SLAM3 exit or crash while loading."""
     if not path.is_file():
@@ -143,7 +154,7 @@ def run_orbslam3(
     mode: Mode = "mono",
     progress: bool = True,
     max_frames: int | None = None,
-    realtime: bool = True,
+    pace: float | None = 1.0,
     orb: OrbExtractorSettings = OrbExtractorSettings(),
 ):
     """Track every frame (with its IMU samples in inertial mode); return (live, final).
@@ -155,9 +166,11 @@ def run_orbslam3(
     (t_{i-1}, t_i], shifted to the camera clock by ``timeshift_cam_imu_s``; frame 0 gets one
     frame period of them.
 
-    ``realtime`` paces the frames at the camera's rate, as ORB-SLAM3's own EuRoC examples do: its
-    local mapping runs in a thread beside tracking and falls behind when frames come faster than
-    real time on a loaded machine, and then tracking gets lost. ``False`` feeds as fast as tracking goes.
+    ``pace`` feeds the frames at that fraction of the camera's rate (1.0: real time, as ORB-SLAM3's
+    own EuRoC examples do; 0.5: half speed; None: as fast as tracking goes). Local mapping (and the
+    inertial initialisation in it) runs in a thread beside tracking and falls behind when frames come
+    faster than the machine maps them; then keyframes are skipped and the inertial initialisation
+    sees fewer of them. Stamps, and so ORB-SLAM3's own timing rules, do not depend on the pace.
     """
     import pyorbslam3
     from rich.progress import track
@@ -166,7 +179,6 @@ def run_orbslam3(
 
     if mode not in ("mono", "mono_inertial"):
         raise ArcoordError(f"mode must be 'mono' or 'mono_inertial', got {mode!r}")
-    global _systems_created
     if _systems_created:
         raise ArcoordError(
             "ORB-SLAM3 already ran in this process and keeps static state between systems: "
@@ -194,7 +206,7 @@ def run_orbslam3(
         settings = write_settings(tmp / "settings.yaml", sequence.camera, imu_calibration, orb)
         sensor = pyorbslam3.Sensor.IMU_MONOCULAR if inertial else pyorbslam3.Sensor.MONOCULAR
         started = time.perf_counter()
-        _systems_created += 1
+        claim_system()
         slam = pyorbslam3.Slam(str(vocabulary_path), str(settings), sensor)
         load_time = time.perf_counter() - started
         log.info("ORB-SLAM3 %s ready in %.2f s (vocabulary %s)", mode, load_time, vocabulary_path.name)
@@ -209,8 +221,8 @@ def run_orbslam3(
                 tick = time.perf_counter()
                 result = slam.track_monocular(image, t_ns * 1e-9, imu=imu)
                 track_time[i] = time.perf_counter() - tick
-                if realtime and i + 1 < n:
-                    wait_s = (int(stamps[i + 1]) - t_ns) * 1e-9 - track_time[i]
+                if pace and i + 1 < n:
+                    wait_s = (int(stamps[i + 1]) - t_ns) * 1e-9 / pace - track_time[i]
                     if wait_s > 0:
                         time.sleep(wait_s)
                 states.append(result.state.name)

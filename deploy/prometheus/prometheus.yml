@@ -1,0 +1,42 @@
+# Prometheus of docker-compose.yml: scrapes every arcoord service's /metrics on the compose network.
+# (On Kubernetes use kubernetes.yml beside this file: it finds the chart's pods by their annotations.)
+global:
+  scrape_interval: 5s
+  evaluation_interval: 5s
+  external_labels:
+    deployment: compose
+
+rule_files:
+  - alerts.yml
+
+scrape_configs:
+  - job_name: arcoord-gateway
+    static_configs:
+      - targets: ["gateway:9100"]
+        labels: {service: gateway}
+
+  - job_name: arcoord-orchestrator
+    metrics_path: /metrics
+    static_configs:
+      - targets: ["orchestrator:7700"]
+        labels: {service: orchestrator}
+
+  # The static device pipeline (one per device; its metrics carry space and device labels themselves).
+  - job_name: arcoord-decoder
+    static_configs:
+      - targets: ["decoder:9101"]
+        labels: {service: decoder}
+
+  - job_name: arcoord-engine
+    static_configs:
+      - targets: ["engine-orbslam3:9110"]
+        labels: {service: engine, engine: orbslam3-mono-inertial}
+
+  - job_name: arcoord-selector
+    static_configs:
+      - targets: ["selector:9102"]
+        labels: {service: selector}
+
+  - job_name: prometheus
+    static_configs:
+      - targets: ["localhost:9090"]

@@ -1,0 +1,203 @@
+# arcoord on one machine: the Zenoh router, the gateway, the orchestrator, ONE static device pipeline
+# (decoder + ORB-SLAM3 engine + selector for the device $ARCOORD_SPACE/$ARCOORD_DEVICE) and Prometheus.
+#
+#   cp .env.example .env          # then set the two secrets (and the calibration of your device)
+#   docker compose up --build     # first build trains the ORB vocabulary inside the engine image (~25 s)
+#   docker compose --profile sim up --build    # ... plus the device simulator streaming $ARCOORD_SIM_SEQUENCE
+#
+# Why a static pipeline: the orchestrator normally starts a device's services when the device registers (OS
+# processes with its local backend, pods on Kubernetes). Inside compose its local backend would have to run
+# them inside its own container, which would then need PyAV and the GPL ORB-SLAM3 bindings, one container
+# holding every device's processes: the opposite of one image per service. So compose starts the pipeline of
+# one known device as containers of their own, and the orchestrator runs with the `static` backend: it admits
+# only that device, issues its token, and finds its services (already SERVING) at the addresses below instead
+# of starting them. More devices means more pipeline blocks (or the Helm chart).
+#
+# Ports published on the host: 7600/udp + 7601 (gateway: devices), 7700 (orchestrator: registration, admin API),
+# 9090 (Prometheus), 7447 on 127.0.0.1 only (Zenoh, for services run by hand). Port plan inside the network
+# (also the images' defaults, the same as in the Helm chart): decoder gRPC 7801 / metrics 9101, selector
+# 7802 / 9102, engines 7810+i / 9110+i, gateway metrics 9100, orchestrator metrics on its API port.
+
+name: arcoord
+
+x-bus: &bus
+  ARCOORD_BUS__MODE: client
+  ARCOORD_BUS__CONNECT: tcp/zenoh:7447
+  ARCOORD_LOG_LEVEL: ${ARCOORD_LOG_LEVEL:-INFO}
+
+x-device: &device
+  ARCOORD_SPACE: ${ARCOORD_SPACE:-demo}
+  ARCOORD_DEVICE: ${ARCOORD_DEVICE:-phone1}
+
+x-grpc-health: &grpc-health
+  test: ["CMD", "python", "/opt/arcoord/healthcheck.py", "grpc"]
+  interval: 5s
+  timeout: 5s
+  start_period: 30s
+  retries: 5
+
+x-after-zenoh: &after-zenoh
+  zenoh:
+    condition: service_healthy
+
+services:
+  zenoh:
+    image: ${ZENOH_IMAGE:-eclipse/zenoh:1.10.2}
+    command: ["-c", "/etc/zenoh/router.json5"]
+    volumes:
+      - ./deploy/zenoh/router.json5:/etc/zenoh/router.json5:ro
+    ports:
+      - "127.0.0.1:7447:7447/tcp"
+    environment:
+      RUST_LOG: info
+    healthcheck:
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/@/*/router"]
+      interval: 5s
+      timeout: 3s
+      start_period: 5s
+      retries: 5
+    restart: unless-stopped
+
+  gateway:
+    build:
+      context: .
+      dockerfile: services/gateway/Dockerfile
+    image: ${ARCOORD_REGISTRY:-arcoord}/gateway:${ARCOORD_TAG:-0.1.0}
+    environment:
+      <<: *bus
+      ARCOORD_TOKEN_SECRET: ${ARCOORD_TOKEN_SECRET:?set ARCOORD_TOKEN_SECRET in .env (see .env.example)}
+      ARCOORD_PUBLIC_HOST: ${ARCOORD_PUBLIC_HOST:-127.0.0.1}
+      ARCOORD_UDP_PORT: "7600"
+      ARCOORD_HTTP_PORT: "7601"
+      ARCOORD_METRICS_PORT: "9100"
+    ports:
+      - "7600:7600/udp"
+      - "7601:7601/tcp"
+    depends_on: *after-zenoh
+    healthcheck:
+      test: ["CMD", "python", "/opt/arcoord/healthcheck.py", "http", "ARCOORD_HTTP_PORT", "/healthz"]
+      interval: 5s
+      timeout: 5s
+      start_period: 20s
+      retries: 5
+    restart: unless-stopped
+
+  # The static pipeline of $ARCOORD_SPACE/$ARCOORD_DEVICE.
+  decoder:
+    build:
+      context: .
+      dockerfile: services/decoder/Dockerfile
+    image: ${ARCOORD_REGISTRY:-arcoord}/decoder:${ARCOORD_TAG:-0.1.0}
+    environment:
+      <<: [*bus, *device]
+      ARCOORD_GRPC_PORT: "7801"
+      ARCOORD_METRICS_PORT: "9101"
+    depends_on: *after-zenoh
+    healthcheck: *grpc-health
+    restart: unless-stopped
+
+  engine-orbslam3:
+    build:
+      context: .
+      dockerfile: services/engines/orbslam3/Dockerfile
+    image: ${ARCOORD_REGISTRY:-arcoord}/engine-orbslam3:${ARCOORD_TAG:-0.1.0}
+    environment:
+      <<: [*bus, *device]
+      ARCOORD_ENGINE: ${ARCOORD_ENGINE:-orbslam3-mono-inertial}
+      ARCOORD_CALIBRATION: ${ARCOORD_CALIBRATION:?set ARCOORD_CALIBRATION in .env (see .env.example)}
+      ARCOORD_VOCABULARY: /opt/arcoord/orb_vocabulary.txt
+      ARCOORD_GRPC_PORT: "7810"
+      ARCOORD_METRICS_PORT: "9110"
+    depends_on: *after-zenoh
+    healthcheck: *grpc-health
+    restart: unless-stopped
+
+  selector:
+    build:
+      context: .
+      dockerfile: services/selector/Dockerfile
+    image: ${ARCOORD_REGISTRY:-arcoord}/selector:${ARCOORD_TAG:-0.1.0}
+    environment:
+      <<: [*bus, *device]
+      ARCOORD_ENGINES: ${ARCOORD_ENGINE:-orbslam3-mono-inertial}
+      ARCOORD_GRPC_PORT: "7802"
+      ARCOORD_METRICS_PORT: "9102"
+    depends_on: *after-zenoh
+    healthcheck: *grpc-health
+    restart: unless-stopped
+
+  orchestrator:
+    build:
+      context: .
+      dockerfile: services/orchestrator/Dockerfile
+    image: ${ARCOORD_REGISTRY:-arcoord}/orchestrator:${ARCOORD_TAG:-0.1.0}
+    environment:
+      <<: *bus
+      ARCOORD_API_PORT: "7700"
+      ARCOORD_TOKEN_SECRET: ${ARCOORD_TOKEN_SECRET:?set ARCOORD_TOKEN_SECRET in .env (see .env.example)}
+      ARCOORD_ADMIN_TOKEN: ${ARCOORD_ADMIN_TOKEN:?set ARCOORD_ADMIN_TOKEN in .env (see .env.example)}
+      ARCOORD_GATEWAY_UDP_HOST: ${ARCOORD_PUBLIC_HOST:-127.0.0.1}
+      ARCOORD_GATEWAY_UDP_PORT: "7600"
+      ARCOORD_GATEWAY_WS_URL: ws://${ARCOORD_PUBLIC_HOST:-127.0.0.1}:7601/v1/ws
+      # The static backend: admits only ARCOORD_STATIC_DEVICE (space/device), whose services already run in the
+      # containers above, at ARCOORD_STATIC_SERVICES (service name = host:gRPC port, as in device_plan's names).
+      ARCOORD_BACKEND: static
+      ARCOORD_STATIC_DEVICE: ${ARCOORD_SPACE:-demo}/${ARCOORD_DEVICE:-phone1}
+      ARCOORD_STATIC_SERVICES: >-
+        decoder=decoder:7801,engine:${ARCOORD_ENGINE:-orbslam3-mono-inertial}=engine-orbslam3:7810,selector=selector:7802
+    ports:
+      - "7700:7700/tcp"
+    depends_on:
+      gateway:
+        condition: service_healthy
+      decoder:
+        condition: service_healthy
+      engine-orbslam3:
+        condition: service_healthy
+      selector:
+        condition: service_healthy
+    healthcheck:
+      test: ["CMD", "python", "/opt/arcoord/healthcheck.py", "http", "ARCOORD_API_PORT", "/healthz"]
+      interval: 5s
+      timeout: 5s
+      start_period: 20s
+      retries: 5
+    restart: unless-stopped
+
+  prometheus:
+    image: ${PROMETHEUS_IMAGE:-prom/prometheus:v2.53.4}
+    volumes:
+      - ./deploy/prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - ./deploy/prometheus/alerts.yml:/etc/prometheus/alerts.yml:ro
+    ports:
+      - "9090:9090/tcp"
+    healthcheck:
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:9090/-/ready"]
+      interval: 10s
+      timeout: 3s
+      retries: 5
+    restart: unless-stopped
+
+  # Optional (`--profile sim`): a simulated phone. It uses the host's network so that it reaches the gateway and
+  # the orchestrator through their published ports, exactly as a device outside the machine would (Linux hosts).
+  device:
+    profiles: ["sim"]
+    build:
+      context: .
+      dockerfile: services/device/Dockerfile
+    image: ${ARCOORD_REGISTRY:-arcoord}/device:${ARCOORD_TAG:-0.1.0}
+    network_mode: host
+    user: ${ARCOORD_SIM_USER:-10001:10001}
+    command:
+      - ${ARCOORD_SIM_SEQUENCE:-/data/walk}
+      - --api=http://127.0.0.1:7700
+      - --space=${ARCOORD_SPACE:-demo}
+      - --device=${ARCOORD_DEVICE:-phone1}
+      - --engines=${ARCOORD_ENGINE:-orbslam3-mono-inertial}
+      - --json=/data/sim_${ARCOORD_DEVICE:-phone1}.json
+      - --tum=/data/sim_${ARCOORD_DEVICE:-phone1}.txt
+    volumes:
+      - ./data:/data
+    depends_on:
+      orchestrator:
+        condition: service_healthy

@@ -1,0 +1,15 @@
+apiVersion: v2
+name: arcoord
+description: >-
+  arcoord, edge-cloud coordination for multi-user AR: the Zenoh router, the device gateway and the orchestrator,
+  which creates each device's pipeline pod (decoder, SLAM engines, selector) from this chart's template.
+type: application
+version: 0.1.0
+appVersion: "0.1.0"
+# gRPC readiness probes (the per-device services' grpc.health.v1) are GA since Kubernetes 1.27.
+kubeVersion: ">=1.27.0-0"
+keywords: [augmented-reality, slam, edge, zenoh]
+annotations:
+  # The chart and the images it names by default are Apache-2.0, except the ORB-SLAM3 engine image
+  # (arcoord/engine-orbslam3), which contains GPL-3.0 code: see values.yaml, pipeline.engines.
+  artifacthub.io/license: Apache-2.0

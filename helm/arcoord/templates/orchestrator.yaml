@@ -1,0 +1,166 @@
+{{- /* The orchestrator: admin REST API and device registration; creates each device's pipeline pod. */ -}}
+{{- $name := include "arcoord.component" (dict "root" . "component" "orchestrator") }}
+{{- $o := .Values.orchestrator }}
+{{- $g := .Values.gateway }}
+apiVersion: v1
+kind: ServiceAccount
+metadata:
+  name: {{ $name }}
+  labels:
+    {{- include "arcoord.labels" (dict "root" . "component" "orchestrator") | nindent 4 }}
+automountServiceAccountToken: true
+---
+# What the kubernetes backend does, in its own namespace only: create and delete the devices' pipeline pods
+# (and services), and watch them.
+apiVersion: rbac.authorization.k8s.io/v1
+kind: Role
+metadata:
+  name: {{ $name }}
+  labels:
+    {{- include "arcoord.labels" (dict "root" . "component" "orchestrator") | nindent 4 }}
+rules:
+  - apiGroups: [""]
+    resources: ["pods"]
+    verbs: ["create", "delete", "get", "list", "watch"]
+  - apiGroups: [""]
+    resources: ["services"]
+    verbs: ["create", "delete", "get", "list"]
+  - apiGroups: [""]
+    resources: ["pods/log"]
+    verbs: ["get"]
+---
+apiVersion: rbac.authorization.k8s.io/v1
+kind: RoleBinding
+metadata:
+  name: {{ $name }}
+  labels:
+    {{- include "arcoord.labels" (dict "root" . "component" "orchestrator") | nindent 4 }}
+roleRef:
+  apiGroup: rbac.authorization.k8s.io
+  kind: Role
+  name: {{ $name }}
+subjects:
+  - kind: ServiceAccount
+    name: {{ $name }}
+    namespace: {{ .Release.Namespace }}
+---
+apiVersion: apps/v1
+kind: Deployment
+metadata:
+  name: {{ $name }}
+  labels:
+    {{- include "arcoord.labels" (dict "root" . "component" "orchestrator") | nindent 4 }}
+spec:
+  # One orchestrator: it holds the registry of devices.
+  replicas: 1
+  strategy:
+    type: Recreate
+  selector:
+    matchLabels:
+      {{- include "arcoord.selectorLabels" (dict "root" . "component" "orchestrator") | nindent 6 }}
+  template:
+    metadata:
+      labels:
+        {{- include "arcoord.labels" (dict "root" . "component" "orchestrator") | nindent 8 }}
+      annotations:
+        prometheus.io/scrape: "true"
+        prometheus.io/port: {{ $o.apiPort | quote }}
+        prometheus.io/path: /metrics
+        checksum/pipeline: {{ include "arcoord.pipelinePod" . | sha256sum }}
+    spec:
+      serviceAccountName: {{ $name }}
+      {{- with (include "arcoord.imagePullSecrets" .) }}
+      {{- . | nindent 6 }}
+      {{- end }}
+      {{- with (include "arcoord.placement" (dict "root" . "tier" $o.tier)) }}
+      {{- . | nindent 6 }}
+      {{- end }}
+      securityContext:
+        {{- toYaml .Values.podSecurityContext | nindent 8 }}
+      containers:
+        - name: orchestrator
+          image: {{ include "arcoord.image" (dict "root" . "image" $o.image) | quote }}
+          imagePullPolicy: {{ .Values.global.imagePullPolicy }}
+          env:
+            {{- include "arcoord.commonEnv" . | nindent 12 }}
+            - name: ARCOORD_API_PORT
+              value: {{ $o.apiPort | quote }}
+            - name: ARCOORD_BACKEND
+              value: {{ $o.backend | quote }}
+            - name: ARCOORD_MAX_DEVICES
+              value: {{ $o.maxDevices | quote }}
+            - name: ARCOORD_TOKEN_SECRET
+              valueFrom:
+                secretKeyRef:
+                  name: {{ include "arcoord.secretName" . }}
+                  key: token-secret
+            - name: ARCOORD_ADMIN_TOKEN
+              valueFrom:
+                secretKeyRef:
+                  name: {{ include "arcoord.secretName" . }}
+                  key: admin-token
+            # What a registered device is told to connect to.
+            - name: ARCOORD_GATEWAY_UDP_HOST
+              value: {{ $g.publicHost | quote }}
+            - name: ARCOORD_GATEWAY_UDP_PORT
+              value: {{ $g.udpPort | quote }}
+            - name: ARCOORD_GATEWAY_WS_URL
+              value: {{ printf "%s://%s:%d/v1/ws" $g.wsScheme $g.publicHost (int $g.httpPort) | quote }}
+            # The kubernetes backend: its namespace and the pipeline pod template (the ConfigMap below).
+            - name: ARCOORD_KUBERNETES__NAMESPACE
+              valueFrom:
+                fieldRef:
+                  fieldPath: metadata.namespace
+            - name: ARCOORD_KUBERNETES__POD_TEMPLATE
+              value: /etc/arcoord/pipeline/device-pod.yaml
+            - name: ARCOORD_KUBERNETES__TIERS
+              value: /etc/arcoord/pipeline/tiers.yaml
+          ports:
+            - name: api
+              containerPort: {{ $o.apiPort }}
+              protocol: TCP
+          readinessProbe:
+            httpGet:
+              path: /healthz
+              port: api
+            periodSeconds: 5
+          livenessProbe:
+            httpGet:
+              path: /healthz
+              port: api
+            periodSeconds: 10
+          securityContext:
+            {{- toYaml .Values.containerSecurityContext | nindent 12 }}
+          resources:
+            {{- toYaml $o.resources | nindent 12 }}
+          volumeMounts:
+            - name: pipeline
+              mountPath: /etc/arcoord/pipeline
+              readOnly: true
+            {{- include "arcoord.tmpVolumeMount" . | nindent 12 }}
+      volumes:
+        - name: pipeline
+          configMap:
+            name: {{ include "arcoord.component" (dict "root" . "component" "pipeline") }}
+        - name: tmp
+          emptyDir: {}
+---
+apiVersion: v1
+kind: Service
+metadata:
+  name: {{ $name }}
+  labels:
+    {{- include "arcoord.labels" (dict "root" . "component" "orchestrator") | nindent 4 }}
+  {{- with $o.service.annotations }}
+  annotations:
+    {{- toYaml . | nindent 4 }}
+  {{- end }}
+spec:
+  type: {{ $o.service.type }}
+  selector:
+    {{- include "arcoord.selectorLabels" (dict "root" . "component" "orchestrator") | nindent 4 }}
+  ports:
+    - name: api
+      port: {{ $o.apiPort }}
+      targetPort: api
+      protocol: TCP

@@ -1,0 +1,23 @@
+{{- /* The token secret (gateway + orchestrator) and the admin API token, unless an existing Secret is named. */ -}}
+{{- if not .Values.secrets.existingSecret }}
+{{- $name := include "arcoord.secretName" . }}
+{{- $previous := (lookup "v1" "Secret" .Release.Namespace $name).data | default dict }}
+{{- $token := .Values.secrets.tokenSecret | default (index $previous "token-secret" | default "" | b64dec) | default (randAlphaNum 64) }}
+{{- $admin := .Values.secrets.adminToken | default (index $previous "admin-token" | default "" | b64dec) | default (randAlphaNum 48) }}
+{{- if lt (len $token) 32 }}
+{{- fail "secrets.tokenSecret must be at least 32 bytes (HS256 key)" }}
+{{- end }}
+apiVersion: v1
+kind: Secret
+metadata:
+  name: {{ $name }}
+  labels:
+    {{- include "arcoord.labels" (dict "root" . "component" "secrets") | nindent 4 }}
+  annotations:
+    # Generated values must survive `helm uninstall` + reinstall only if you want old tokens to stay valid.
+    helm.sh/resource-policy: keep
+type: Opaque
+data:
+  token-secret: {{ $token | b64enc | quote }}
+  admin-token: {{ $admin | b64enc | quote }}
+{{- end }}

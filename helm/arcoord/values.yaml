@@ -1,0 +1,146 @@
+# arcoord Helm chart values. Static here: the Zenoh router, the gateway and the orchestrator. A device's pipeline
+# (decoder + engines + selector, one pod per device) is created by the orchestrator when the device registers,
+# from the pod template this chart renders into the ConfigMap <release>-arcoord-pipeline (see `pipeline`).
+#
+#   helm install ar helm/arcoord --set gateway.publicHost=ar.example.com
+
+global:
+  # Prefix of every arcoord image ("" = the repositories as written, e.g. arcoord/gateway on Docker Hub).
+  imageRegistry: ""
+  # Tag of every arcoord image that sets none; "" = the chart's appVersion.
+  imageTag: ""
+  imagePullPolicy: IfNotPresent
+  imagePullSecrets: []
+  logLevel: INFO
+
+# Placement tiers. Edge nodes are close to the devices (the gateway, the Zenoh router, device pipelines:
+# every frame crosses them); cloud nodes hold what is not on the real-time path (the orchestrator). Label your
+# nodes and fill in the selectors, e.g. `kubectl label node n1 arcoord.io/tier=edge`. Empty selectors place
+# pods anywhere (a one-node cluster). The orchestrator reads both tiers to place each device's pipeline.
+tiers:
+  edge:
+    nodeSelector: {}
+    #  arcoord.io/tier: edge
+    tolerations: []
+  cloud:
+    nodeSelector: {}
+    #  arcoord.io/tier: cloud
+    tolerations: []
+
+# Device tokens are signed with the token secret (gateway and orchestrator share it); the admin token guards
+# the orchestrator's admin API. Give an existing Secret (keys token-secret, admin-token), or values, or leave
+# both empty: the chart then generates random ones once and keeps them across upgrades.
+secrets:
+  existingSecret: ""
+  tokenSecret: ""
+  adminToken: ""
+
+# Security context of every arcoord container (the images run as uid 10001).
+podSecurityContext:
+  runAsNonRoot: true
+  runAsUser: 10001
+  runAsGroup: 10001
+  fsGroup: 10001
+  seccompProfile:
+    type: RuntimeDefault
+containerSecurityContext:
+  allowPrivilegeEscalation: false
+  readOnlyRootFilesystem: true
+  capabilities:
+    drop: [ALL]
+
+zenoh:
+  image:
+    repository: eclipse/zenoh
+    tag: "1.10.2"  # the router of the eclipse-zenoh Python binding arcoord pins
+  tier: edge
+  port: 7447
+  resources:
+    requests: {cpu: 100m, memory: 64Mi}
+    limits: {cpu: "1", memory: 256Mi}
+
+gateway:
+  image:
+    repository: arcoord/gateway
+    tag: ""
+  tier: edge
+  # More than one replica relies on the Service's client-IP affinity to keep a device's UDP and WebSocket on
+  # one gateway.
+  replicas: 1
+  # The address devices reach the gateway at (the LoadBalancer's DNS name or IP): required. The orchestrator
+  # hands it out at registration (udp host, ws_url).
+  publicHost: ""
+  udpPort: 7600
+  httpPort: 7601
+  metricsPort: 9100
+  # Scheme of the WebSocket URL handed out: "ws", or "wss" behind a TLS-terminating proxy.
+  wsScheme: ws
+  service:
+    type: LoadBalancer
+    # Local keeps the devices' source addresses (the gateway answers UDP to them) and saves a hop.
+    externalTrafficPolicy: Local
+    annotations: {}
+  resources:
+    requests: {cpu: 500m, memory: 256Mi}
+    limits: {cpu: "2", memory: 1Gi}
+
+orchestrator:
+  image:
+    repository: arcoord/orchestrator
+    tag: ""
+  tier: cloud
+  apiPort: 7700
+  # Where device pipelines run: kubernetes (pods in this namespace, from the pipeline template).
+  backend: kubernetes
+  maxDevices: 16
+  service:
+    type: ClusterIP
+    annotations: {}
+  resources:
+    requests: {cpu: 100m, memory: 128Mi}
+    limits: {cpu: "1", memory: 512Mi}
+
+# The per-device pipeline pod template (not deployed by the chart: the orchestrator creates one pod per device).
+pipeline:
+  tier: edge
+  # Shared memory of the pod (/dev/shm, a memory-backed emptyDir), for frames between its containers.
+  shmSizeLimit: 256Mi
+  decoder:
+    image:
+      repository: arcoord/decoder
+      tag: ""
+    grpcPort: 7801
+    metricsPort: 9101
+    resources:
+      requests: {cpu: 250m, memory: 128Mi}
+      limits: {cpu: "1", memory: 512Mi}
+  selector:
+    image:
+      repository: arcoord/selector
+      tag: ""
+    grpcPort: 7802
+    metricsPort: 9102
+    resources:
+      requests: {cpu: 100m, memory: 128Mi}
+      limits: {cpu: 500m, memory: 512Mi}
+  # One container per engine; the orchestrator keeps those the device's engine preset names. The ORB-SLAM3
+  # image is GPL-3.0 (it contains ORB-SLAM3); the other arcoord images are Apache-2.0.
+  engines:
+    - name: orbslam3-mono-inertial
+      image:
+        repository: arcoord/engine-orbslam3
+        tag: ""
+      grpcPort: 7810
+      metricsPort: 9110
+      resources:
+        requests: {cpu: "1", memory: 1Gi}
+        limits: {cpu: "2", memory: 2Gi}
+    - name: orbslam3-mono
+      image:
+        repository: arcoord/engine-orbslam3
+        tag: ""
+      grpcPort: 7811
+      metricsPort: 9111
+      resources:
+        requests: {cpu: "1", memory: 1Gi}
+        limits: {cpu: "2", memory: 2Gi}

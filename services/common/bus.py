@@ -1,0 +1,86 @@
+"""Zenoh sessions opened from settings, and the publishing and decoding helpers every service uses.
+
+Sessions are context managers (``with open_session(settings.bus) as session:``). A local stack runs
+one process in router mode (``open_router``) that every other process reaches as a client.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+from collections.abc import Iterator
+
+import zenoh
+
+from arcoord.common.errors import BusError
+from arcoord.common.settings import BusSettings
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def zenoh_config(bus: BusSettings) -> zenoh.Config:
+    """The Zenoh configuration for ``bus``: mode, endpoints, scouting, shared memory."""
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(bus.mode))
+    conf.insert_json5("connect/endpoints", json.dumps(bus.connect_endpoints if bus.mode != "router" else []))
+    conf.insert_json5("listen/endpoints", json.dumps(bus.listen_endpoints))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
+    conf.insert_json5("transport/shared_memory/enabled", json.dumps(bus.shared_memory))
+    return conf
+
+
+@contextlib.contextmanager
+def open_session(bus: BusSettings) -> Iterator[zenoh.Session]:
+    """An open Zenoh session for ``bus``, closed on exit."""
+    try:
+        session = zenoh.open(zenoh_config(bus))
+    except zenoh.ZError as exc:
+        raise BusError(f"cannot open a Zenoh {bus.mode} session ({bus.connect or bus.listen}): {exc}") from None
+    try:
+        yield session
+    finally:
+        session.close()
+
+
+def router_settings(listen: str = DEFAULT_ROUTER_ENDPOINT) -> BusSettings:
+    """Settings of the in-process router a local stack runs (clients connect to ``listen``)."""
+    return BusSettings(mode="router", listen=listen, connect="")
+
+
+def client_settings(connect: str = DEFAULT_ROUTER_ENDPOINT) -> BusSettings:
+    return BusSettings(mode="client", connect=connect)
+
+
+def open_router(listen: str = DEFAULT_ROUTER_ENDPOINT):
+    """``open_session`` for a router listening on ``listen``."""
+    return open_session(router_settings(listen))
+
+
+def realtime_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher for per-frame data: sent at once (express), dropped rather than queued when congested."""
+    return session.declare_publisher(
+        key,
+        congestion_control=zenoh.CongestionControl.DROP,
+        priority=zenoh.Priority.INTERACTIVE_HIGH,
+        express=True,
+    )
+
+
+def reliable_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
+    """A publisher for what must not be dropped (alignments, anchors, control): blocks when congested."""
+    return session.declare_publisher(
+        key, congestion_control=zenoh.CongestionControl.BLOCK, priority=zenoh.Priority.DATA_HIGH
+    )
+
+
+def parse(message_type, sample: zenoh.Sample):
+    """``sample``'s payload parsed as ``message_type`` (a protobuf class); ``BusError`` if it is not one."""
+    message = message_type()
+    try:
+        message.ParseFromString(sample.payload.to_bytes())
+    except Exception as exc:  # protobuf raises DecodeError, or others on truncated input
+        raise BusError(f"{sample.key_expr}: not a {message_type.__name__} ({type(exc).__name__})") from None
+    return message

@@ -1,0 +1,68 @@
+"""A device's camera and IMU calibration as plain JSON, for registration and for the per-device services.
+
+The dict mirrors EuRoC's ``sensor.yaml`` fields (``CameraCalibration``, ``ImuCalibration``); 4x4
+transforms are row-major lists of 16 numbers.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+
+from arcoord.common.datasets.euroc import CameraCalibration, EurocSequence, ImuCalibration
+from arcoord.common.errors import DatasetError
+
+
+@dataclass(frozen=True, eq=False)
+class DeviceCalibration:
+    camera: CameraCalibration
+    imu: ImuCalibration
+
+    @classmethod
+    def of_sequence(cls, sequence: EurocSequence) -> DeviceCalibration:
+        return cls(sequence.camera, sequence.imu_calibration)
+
+    def to_dict(self) -> dict:
+        c, i = self.camera, self.imu
+        return {
+            "camera": {
+                "width": c.width, "height": c.height, "fu": c.fu, "fv": c.fv, "cu": c.cu, "cv": c.cv,
+                "distortion_model": c.distortion_model,
+                "distortion_coefficients": list(c.distortion_coefficients),
+                "T_body_cam": np.asarray(c.T_body_cam, dtype=float).ravel().tolist(),
+                "rate_hz": c.rate_hz,
+            },
+            "imu": {
+                "T_body_imu": np.asarray(i.T_body_imu, dtype=float).ravel().tolist(),
+                "rate_hz": i.rate_hz,
+                "gyroscope_noise_density": i.gyroscope_noise_density,
+                "gyroscope_random_walk": i.gyroscope_random_walk,
+                "accelerometer_noise_density": i.accelerometer_noise_density,
+                "accelerometer_random_walk": i.accelerometer_random_walk,
+                "timeshift_cam_imu_s": i.timeshift_cam_imu_s,
+            },
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict) -> DeviceCalibration:
+        try:
+            cam = dict(data["camera"])
+            imu = dict(data.get("imu", {}))
+            cam["T_body_cam"] = np.asarray(cam.get("T_body_cam", np.eye(4).ravel()), dtype=float).reshape(4, 4)
+            if "T_body_imu" in imu:
+                imu["T_body_imu"] = np.asarray(imu["T_body_imu"], dtype=float).reshape(4, 4)
+            return cls(CameraCalibration(**cam), ImuCalibration(**imu))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise DatasetError(f"invalid device calibration: {type(exc).__name__}: {exc}") from None
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict())
+
+    @classmethod
+    def from_json(cls, text: str) -> DeviceCalibration:
+        try:
+            return cls.from_dict(json.loads(text))
+        except json.JSONDecodeError as exc:
+            raise DatasetError(f"device calibration is not JSON: {exc}") from None

@@ -1,0 +1,297 @@
+from google.protobuf.internal import containers as _containers
+from google.protobuf.internal import enum_type_wrapper as _enum_type_wrapper
+from google.protobuf import descriptor as _descriptor
+from google.protobuf import message as _message
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
+
+DESCRIPTOR: _descriptor.FileDescriptor
+
+class Codec(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    CODEC_UNSPECIFIED: _ClassVar[Codec]
+    CODEC_H264: _ClassVar[Codec]
+
+class TrackingState(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
+    __slots__ = ()
+    TRACKING_STATE_UNSPECIFIED: _ClassVar[TrackingState]
+    TRACKING_STATE_NOT_INITIALIZED: _ClassVar[TrackingState]
+    TRACKING_STATE_OK: _ClassVar[TrackingState]
+    TRACKING_STATE_RECENTLY_LOST: _ClassVar[TrackingState]
+    TRACKING_STATE_LOST: _ClassVar[TrackingState]
+CODEC_UNSPECIFIED: Codec
+CODEC_H264: Codec
+TRACKING_STATE_UNSPECIFIED: TrackingState
+TRACKING_STATE_NOT_INITIALIZED: TrackingState
+TRACKING_STATE_OK: TrackingState
+TRACKING_STATE_RECENTLY_LOST: TrackingState
+TRACKING_STATE_LOST: TrackingState
+
+class Hop(_message.Message):
+    __slots__ = ("service", "event", "stamp_ns", "host")
+    SERVICE_FIELD_NUMBER: _ClassVar[int]
+    EVENT_FIELD_NUMBER: _ClassVar[int]
+    STAMP_NS_FIELD_NUMBER: _ClassVar[int]
+    HOST_FIELD_NUMBER: _ClassVar[int]
+    service: str
+    event: str
+    stamp_ns: int
+    host: str
+    def __init__(self, service: _Optional[str] = ..., event: _Optional[str] = ..., stamp_ns: _Optional[int] = ..., host: _Optional[str] = ...) -> None: ...
+
+class Header(_message.Message):
+    __slots__ = ("space", "device", "frame_seq", "capture_stamp_ns", "capture_server_ns", "trace")
+    SPACE_FIELD_NUMBER: _ClassVar[int]
+    DEVICE_FIELD_NUMBER: _ClassVar[int]
+    FRAME_SEQ_FIELD_NUMBER: _ClassVar[int]
+    CAPTURE_STAMP_NS_FIELD_NUMBER: _ClassVar[int]
+    CAPTURE_SERVER_NS_FIELD_NUMBER: _ClassVar[int]
+    TRACE_FIELD_NUMBER: _ClassVar[int]
+    space: str
+    device: str
+    frame_seq: int
+    capture_stamp_ns: int
+    capture_server_ns: int
+    trace: _containers.RepeatedCompositeFieldContainer[Hop]
+    def __init__(self, space: _Optional[str] = ..., device: _Optional[str] = ..., frame_seq: _Optional[int] = ..., capture_stamp_ns: _Optional[int] = ..., capture_server_ns: _Optional[int] = ..., trace: _Optional[_Iterable[_Union[Hop, _Mapping]]] = ...) -> None: ...
+
+class Vec3(_message.Message):
+    __slots__ = ("x", "y", "z")
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    Z_FIELD_NUMBER: _ClassVar[int]
+    x: float
+    y: float
+    z: float
+    def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ...) -> None: ...
+
+class Pose(_message.Message):
+    __slots__ = ("position_m", "qw", "qx", "qy", "qz")
+    POSITION_M_FIELD_NUMBER: _ClassVar[int]
+    QW_FIELD_NUMBER: _ClassVar[int]
+    QX_FIELD_NUMBER: _ClassVar[int]
+    QY_FIELD_NUMBER: _ClassVar[int]
+    QZ_FIELD_NUMBER: _ClassVar[int]
+    position_m: Vec3
+    qw: float
+    qx: float
+    qy: float
+    qz: float
+    def __init__(self, position_m: _Optional[_Union[Vec3, _Mapping]] = ..., qw: _Optional[float] = ..., qx: _Optional[float] = ..., qy: _Optional[float] = ..., qz: _Optional[float] = ...) -> None: ...
+
+class ImuSample(_message.Message):
+    __slots__ = ("stamp_ns", "gyro_rad_s", "accel_m_s2")
+    STAMP_NS_FIELD_NUMBER: _ClassVar[int]
+    GYRO_RAD_S_FIELD_NUMBER: _ClassVar[int]
+    ACCEL_M_S2_FIELD_NUMBER: _ClassVar[int]
+    stamp_ns: int
+    gyro_rad_s: Vec3
+    accel_m_s2: Vec3
+    def __init__(self, stamp_ns: _Optional[int] = ..., gyro_rad_s: _Optional[_Union[Vec3, _Mapping]] = ..., accel_m_s2: _Optional[_Union[Vec3, _Mapping]] = ...) -> None: ...
+
+class ImuBatch(_message.Message):
+    __slots__ = ("header", "samples")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    SAMPLES_FIELD_NUMBER: _ClassVar[int]
+    header: Header
+    samples: _containers.RepeatedCompositeFieldContainer[ImuSample]
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., samples: _Optional[_Iterable[_Union[ImuSample, _Mapping]]] = ...) -> None: ...
+
+class VideoPacket(_message.Message):
+    __slots__ = ("header", "codec", "access_unit", "keyframe", "width", "height")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    CODEC_FIELD_NUMBER: _ClassVar[int]
+    ACCESS_UNIT_FIELD_NUMBER: _ClassVar[int]
+    KEYFRAME_FIELD_NUMBER: _ClassVar[int]
+    WIDTH_FIELD_NUMBER: _ClassVar[int]
+    HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    header: Header
+    codec: Codec
+    access_unit: bytes
+    keyframe: bool
+    width: int
+    height: int
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., codec: _Optional[_Union[Codec, str]] = ..., access_unit: _Optional[bytes] = ..., keyframe: _Optional[bool] = ..., width: _Optional[int] = ..., height: _Optional[int] = ...) -> None: ...
+
+class Frame(_message.Message):
+    __slots__ = ("header", "width", "height", "gray8", "blur_laplacian_var", "imu", "keyframe")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    WIDTH_FIELD_NUMBER: _ClassVar[int]
+    HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    GRAY8_FIELD_NUMBER: _ClassVar[int]
+    BLUR_LAPLACIAN_VAR_FIELD_NUMBER: _ClassVar[int]
+    IMU_FIELD_NUMBER: _ClassVar[int]
+    KEYFRAME_FIELD_NUMBER: _ClassVar[int]
+    header: Header
+    width: int
+    height: int
+    gray8: bytes
+    blur_laplacian_var: float
+    imu: _containers.RepeatedCompositeFieldContainer[ImuSample]
+    keyframe: bool
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., gray8: _Optional[bytes] = ..., blur_laplacian_var: _Optional[float] = ..., imu: _Optional[_Iterable[_Union[ImuSample, _Mapping]]] = ..., keyframe: _Optional[bool] = ...) -> None: ...
+
+class FrameMeta(_message.Message):
+    __slots__ = ("header", "width", "height", "blur_laplacian_var", "imu", "keyframe")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    WIDTH_FIELD_NUMBER: _ClassVar[int]
+    HEIGHT_FIELD_NUMBER: _ClassVar[int]
+    BLUR_LAPLACIAN_VAR_FIELD_NUMBER: _ClassVar[int]
+    IMU_FIELD_NUMBER: _ClassVar[int]
+    KEYFRAME_FIELD_NUMBER: _ClassVar[int]
+    header: Header
+    width: int
+    height: int
+    blur_laplacian_var: float
+    imu: _containers.RepeatedCompositeFieldContainer[ImuSample]
+    keyframe: bool
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., blur_laplacian_var: _Optional[float] = ..., imu: _Optional[_Iterable[_Union[ImuSample, _Mapping]]] = ..., keyframe: _Optional[bool] = ...) -> None: ...
+
+class EnginePose(_message.Message):
+    __slots__ = ("header", "engine", "map_epoch", "state", "pose_valid", "T_local_cam", "metric", "tracked_points", "processing_ms", "frames_dropped")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    ENGINE_FIELD_NUMBER: _ClassVar[int]
+    MAP_EPOCH_FIELD_NUMBER: _ClassVar[int]
+    STATE_FIELD_NUMBER: _ClassVar[int]
+    POSE_VALID_FIELD_NUMBER: _ClassVar[int]
+    T_LOCAL_CAM_FIELD_NUMBER: _ClassVar[int]
+    METRIC_FIELD_NUMBER: _ClassVar[int]
+    TRACKED_POINTS_FIELD_NUMBER: _ClassVar[int]
+    PROCESSING_MS_FIELD_NUMBER: _ClassVar[int]
+    FRAMES_DROPPED_FIELD_NUMBER: _ClassVar[int]
+    header: Header
+    engine: str
+    map_epoch: int
+    state: TrackingState
+    pose_valid: bool
+    T_local_cam: Pose
+    metric: bool
+    tracked_points: int
+    processing_ms: float
+    frames_dropped: int
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., engine: _Optional[str] = ..., map_epoch: _Optional[int] = ..., state: _Optional[_Union[TrackingState, str]] = ..., pose_valid: _Optional[bool] = ..., T_local_cam: _Optional[_Union[Pose, _Mapping]] = ..., metric: _Optional[bool] = ..., tracked_points: _Optional[int] = ..., processing_ms: _Optional[float] = ..., frames_dropped: _Optional[int] = ...) -> None: ...
+
+class SelectedPose(_message.Message):
+    __slots__ = ("header", "source", "pose_valid", "T_local_cam", "global_valid", "T_global_cam", "predicted_error_m", "metric")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    SOURCE_FIELD_NUMBER: _ClassVar[int]
+    POSE_VALID_FIELD_NUMBER: _ClassVar[int]
+    T_LOCAL_CAM_FIELD_NUMBER: _ClassVar[int]
+    GLOBAL_VALID_FIELD_NUMBER: _ClassVar[int]
+    T_GLOBAL_CAM_FIELD_NUMBER: _ClassVar[int]
+    PREDICTED_ERROR_M_FIELD_NUMBER: _ClassVar[int]
+    METRIC_FIELD_NUMBER: _ClassVar[int]
+    header: Header
+    source: str
+    pose_valid: bool
+    T_local_cam: Pose
+    global_valid: bool
+    T_global_cam: Pose
+    predicted_error_m: float
+    metric: bool
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., source: _Optional[str] = ..., pose_valid: _Optional[bool] = ..., T_local_cam: _Optional[_Union[Pose, _Mapping]] = ..., global_valid: _Optional[bool] = ..., T_global_cam: _Optional[_Union[Pose, _Mapping]] = ..., predicted_error_m: _Optional[float] = ..., metric: _Optional[bool] = ...) -> None: ...
+
+class Keypoint(_message.Message):
+    __slots__ = ("x_px", "y_px", "octave", "angle_deg", "landmark_id")
+    X_PX_FIELD_NUMBER: _ClassVar[int]
+    Y_PX_FIELD_NUMBER: _ClassVar[int]
+    OCTAVE_FIELD_NUMBER: _ClassVar[int]
+    ANGLE_DEG_FIELD_NUMBER: _ClassVar[int]
+    LANDMARK_ID_FIELD_NUMBER: _ClassVar[int]
+    x_px: float
+    y_px: float
+    octave: int
+    angle_deg: float
+    landmark_id: int
+    def __init__(self, x_px: _Optional[float] = ..., y_px: _Optional[float] = ..., octave: _Optional[int] = ..., angle_deg: _Optional[float] = ..., landmark_id: _Optional[int] = ...) -> None: ...
+
+class Landmark(_message.Message):
+    __slots__ = ("id", "position_local_m")
+    ID_FIELD_NUMBER: _ClassVar[int]
+    POSITION_LOCAL_M_FIELD_NUMBER: _ClassVar[int]
+    id: int
+    position_local_m: Vec3
+    def __init__(self, id: _Optional[int] = ..., position_local_m: _Optional[_Union[Vec3, _Mapping]] = ...) -> None: ...
+
+class Keyframe(_message.Message):
+    __slots__ = ("header", "engine", "map_epoch", "keyframe_id", "T_local_cam", "keypoints", "descriptors", "descriptor_bytes", "landmarks", "fx_px", "fy_px", "cx_px", "cy_px")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    ENGINE_FIELD_NUMBER: _ClassVar[int]
+    MAP_EPOCH_FIELD_NUMBER: _ClassVar[int]
+    KEYFRAME_ID_FIELD_NUMBER: _ClassVar[int]
+    T_LOCAL_CAM_FIELD_NUMBER: _ClassVar[int]
+    KEYPOINTS_FIELD_NUMBER: _ClassVar[int]
+    DESCRIPTORS_FIELD_NUMBER: _ClassVar[int]
+    DESCRIPTOR_BYTES_FIELD_NUMBER: _ClassVar[int]
+    LANDMARKS_FIELD_NUMBER: _ClassVar[int]
+    FX_PX_FIELD_NUMBER: _ClassVar[int]
+    FY_PX_FIELD_NUMBER: _ClassVar[int]
+    CX_PX_FIELD_NUMBER: _ClassVar[int]
+    CY_PX_FIELD_NUMBER: _ClassVar[int]
+    header: Header
+    engine: str
+    map_epoch: int
+    keyframe_id: int
+    T_local_cam: Pose
+    keypoints: _containers.RepeatedCompositeFieldContainer[Keypoint]
+    descriptors: bytes
+    descriptor_bytes: int
+    landmarks: _containers.RepeatedCompositeFieldContainer[Landmark]
+    fx_px: float
+    fy_px: float
+    cx_px: float
+    cy_px: float
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., engine: _Optional[str] = ..., map_epoch: _Optional[int] = ..., keyframe_id: _Optional[int] = ..., T_local_cam: _Optional[_Union[Pose, _Mapping]] = ..., keypoints: _Optional[_Iterable[_Union[Keypoint, _Mapping]]] = ..., descriptors: _Optional[bytes] = ..., descriptor_bytes: _Optional[int] = ..., landmarks: _Optional[_Iterable[_Union[Landmark, _Mapping]]] = ..., fx_px: _Optional[float] = ..., fy_px: _Optional[float] = ..., cx_px: _Optional[float] = ..., cy_px: _Optional[float] = ...) -> None: ...
+
+class Alignment(_message.Message):
+    __slots__ = ("space", "device", "engine", "map_epoch", "T_global_local", "scale", "residual_m", "version", "stamp_ns")
+    SPACE_FIELD_NUMBER: _ClassVar[int]
+    DEVICE_FIELD_NUMBER: _ClassVar[int]
+    ENGINE_FIELD_NUMBER: _ClassVar[int]
+    MAP_EPOCH_FIELD_NUMBER: _ClassVar[int]
+    T_GLOBAL_LOCAL_FIELD_NUMBER: _ClassVar[int]
+    SCALE_FIELD_NUMBER: _ClassVar[int]
+    RESIDUAL_M_FIELD_NUMBER: _ClassVar[int]
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    STAMP_NS_FIELD_NUMBER: _ClassVar[int]
+    space: str
+    device: str
+    engine: str
+    map_epoch: int
+    T_global_local: Pose
+    scale: float
+    residual_m: float
+    version: int
+    stamp_ns: int
+    def __init__(self, space: _Optional[str] = ..., device: _Optional[str] = ..., engine: _Optional[str] = ..., map_epoch: _Optional[int] = ..., T_global_local: _Optional[_Union[Pose, _Mapping]] = ..., scale: _Optional[float] = ..., residual_m: _Optional[float] = ..., version: _Optional[int] = ..., stamp_ns: _Optional[int] = ...) -> None: ...
+
+class Anchor(_message.Message):
+    __slots__ = ("space", "anchor_id", "T_global_anchor", "created_by", "created_stamp_ns", "attributes")
+    class AttributesEntry(_message.Message):
+        __slots__ = ("key", "value")
+        KEY_FIELD_NUMBER: _ClassVar[int]
+        VALUE_FIELD_NUMBER: _ClassVar[int]
+        key: str
+        value: str
+        def __init__(self, key: _Optional[str] = ..., value: _Optional[str] = ...) -> None: ...
+    SPACE_FIELD_NUMBER: _ClassVar[int]
+    ANCHOR_ID_FIELD_NUMBER: _ClassVar[int]
+    T_GLOBAL_ANCHOR_FIELD_NUMBER: _ClassVar[int]
+    CREATED_BY_FIELD_NUMBER: _ClassVar[int]
+    CREATED_STAMP_NS_FIELD_NUMBER: _ClassVar[int]
+    ATTRIBUTES_FIELD_NUMBER: _ClassVar[int]
+    space: str
+    anchor_id: str
+    T_global_anchor: Pose
+    created_by: str
+    created_stamp_ns: int
+    attributes: _containers.ScalarMap[str, str]
+    def __init__(self, space: _Optional[str] = ..., anchor_id: _Optional[str] = ..., T_global_anchor: _Optional[_Union[Pose, _Mapping]] = ..., created_by: _Optional[str] = ..., created_stamp_ns: _Optional[int] = ..., attributes: _Optional[_Mapping[str, str]] = ...) -> None: ...
+
+class KeyframeRequest(_message.Message):
+    __slots__ = ("header", "reason")
+    HEADER_FIELD_NUMBER: _ClassVar[int]
+    REASON_FIELD_NUMBER: _ClassVar[int]
+    header: Header
+    reason: str
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., reason: _Optional[str] = ...) -> None: ...

@@ -1,0 +1,77 @@
+"""Typed service settings from the environment, read once at start-up and passed down.
+
+Every variable starts with ``ARCOORD_``; nested groups use ``__`` (``ARCOORD_BUS__CONNECT``).
+A missing or invalid value fails at start with the variable's name (``SettingsError``).
+"""
+
+from __future__ import annotations
+
+from typing import Literal, TypeVar
+
+from pydantic import BaseModel, ValidationError, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from arcoord.common.errors import KeyExprError, SettingsError
+from arcoord.common.keys import check_id
+
+ENV_PREFIX = "ARCOORD_"
+
+
+class BusSettings(BaseModel):
+    """How a service joins the Zenoh bus."""
+
+    mode: Literal["peer", "client", "router"] = "client"
+    connect: str = "tcp/127.0.0.1:7447"  # comma-separated endpoints
+    listen: str = ""  # comma-separated endpoints (routers and listening peers)
+    multicast_scouting: bool = False  # off by default: arcoord's deployments name their routers
+    shared_memory: bool = True  # large frames between processes of one host through shared memory
+
+    @property
+    def connect_endpoints(self) -> list[str]:
+        return [e.strip() for e in self.connect.split(",") if e.strip()]
+
+    @property
+    def listen_endpoints(self) -> list[str]:
+        return [e.strip() for e in self.listen.split(",") if e.strip()]
+
+
+class ArcoordSettings(BaseSettings):
+    """What every arcoord process reads: logging, metrics and the bus."""
+
+    model_config = SettingsConfigDict(env_prefix=ENV_PREFIX, env_nested_delimiter="__", extra="ignore")
+
+    log_level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    metrics_port: int = 0  # Prometheus /metrics; 0 = none
+    host: str = "127.0.0.1"  # address the service's own servers bind to
+    bus: BusSettings = BusSettings()
+
+
+class DeviceServiceSettings(ArcoordSettings):
+    """A per-device service (decoder, engine, selector): whose data it serves and its gRPC control port."""
+
+    space: str
+    device: str
+    grpc_port: int = 0  # gRPC control + health; 0 = pick a free port
+
+    @field_validator("space", "device")
+    @classmethod
+    def _valid_id(cls, value: str, info) -> str:
+        try:
+            return check_id(value, info.field_name)
+        except KeyExprError as exc:
+            raise ValueError(str(exc)) from None
+
+
+S = TypeVar("S", bound=BaseSettings)
+
+
+def load_settings(cls: type[S], **overrides) -> S:
+    """``cls`` built from the environment (and ``overrides``), with one readable error if it cannot be."""
+    try:
+        return cls(**overrides)
+    except ValidationError as exc:
+        problems = []
+        for error in exc.errors():
+            name = ENV_PREFIX + "__".join(str(p) for p in error["loc"]).upper()
+            problems.append(f"{name}: {error['msg']}")
+        raise SettingsError(f"{cls.__name__}: " + "; ".join(problems)) from None

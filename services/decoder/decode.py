@@ -1,0 +1,159 @@
+"""H.264 access units to gray frames, the blur metric, and the IMU slice of each frame: no bus, no threads.
+
+``H264Decoder`` wraps FFmpeg's decoder (PyAV) single-threaded with ``low_delay``, so one access unit in
+gives its picture out at once (the device's encoder makes no B-frames). A corrupt access unit raises
+``DecodeError``; the decoder then skips every access unit up to the next IDR, where it starts afresh.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import av
+import av.codec.context
+import cv2
+import numpy as np
+
+from arcoord.common.datasets.euroc import ImuSamples
+from arcoord.common.errors import ArcoordError
+
+NAL_IDR_SLICE = 5
+
+
+class DecodeError(ArcoordError):
+    """An access unit that does not decode to a clean picture (garbage, truncated, or missing references)."""
+
+
+def nal_unit_types(access_unit: bytes) -> list[int]:
+    """The NAL unit types of an Annex B access unit, in order (5 = IDR slice, 7 = SPS, 8 = PPS)."""
+    types = []
+    i, n = 0, len(access_unit)
+    while True:
+        i = access_unit.find(b"\x00\x00\x01", i)
+        if i < 0 or i + 3 >= n:
+            return types
+        types.append(access_unit[i + 3] & 0x1F)
+        i += 3
+
+
+def is_idr(access_unit: bytes) -> bool:
+    """Whether the access unit holds an IDR slice (a decoder can start there)."""
+    return NAL_IDR_SLICE in nal_unit_types(access_unit)
+
+
+class H264Decoder:
+    """Annex B access units in, gray8 pictures out, one for one; waits for an IDR at start and after errors."""
+
+    def __init__(self) -> None:
+        self._codec: av.CodecContext | None = None
+        self.awaiting_idr = True  # nothing decodable until an IDR comes
+
+    def _open(self) -> av.CodecContext:
+        codec = av.CodecContext.create("h264", "r")
+        codec.thread_count = 1  # frame threads would hold pictures back by one frame per thread
+        codec.thread_type = av.codec.context.ThreadType.NONE
+        codec.flags |= av.codec.context.Flags.low_delay
+        codec.open()
+        return codec
+
+    def decode(self, access_unit: bytes) -> np.ndarray | None:
+        """The picture of ``access_unit`` as a (height, width) uint8 array, or None while waiting for an IDR.
+
+        Raises ``DecodeError`` when the access unit is corrupt; the decoder then waits for the next IDR.
+        """
+        if self.awaiting_idr:
+            if not is_idr(access_unit):
+                return None
+            self._codec = self._open()  # a fresh decoder: nothing of the broken stream survives
+            self.awaiting_idr = False
+        try:
+            frames = self._codec.decode(av.Packet(access_unit))
+        except (av.error.FFmpegError, ValueError) as exc:
+            self._fail()
+            raise DecodeError(f"corrupt access unit ({len(access_unit)} bytes): {exc}") from None
+        if len(frames) != 1:
+            self._fail()
+            raise DecodeError(f"access unit of {len(access_unit)} bytes gave {len(frames)} pictures, not one")
+        frame = frames[0]
+        if frame.is_corrupt:
+            self._fail()
+            raise DecodeError(f"access unit of {len(access_unit)} bytes decoded to a corrupt picture")
+        return _luma(frame)
+
+    def _fail(self) -> None:
+        self.awaiting_idr = True
+        self._codec = None
+
+    def close(self) -> None:
+        self._codec = None
+
+
+def _luma(frame: av.VideoFrame) -> np.ndarray:
+    """The Y plane of a YUV picture (its gray image), copied out of FFmpeg's padded buffer."""
+    plane = frame.planes[0]
+    rows = np.frombuffer(plane, np.uint8).reshape(frame.height, plane.line_size)
+    return np.ascontiguousarray(rows[:, : frame.width])
+
+
+def blur_laplacian_var(gray: np.ndarray) -> float:
+    """Variance of the Laplacian of ``gray`` (higher is sharper): the blur metric of every frame."""
+    return float(cv2.Laplacian(gray, cv2.CV_64F).var())
+
+
+class ImuSync:
+    """Buffers a device's IMU samples and hands each frame the samples since the last frame handed out.
+
+    A frame captured at ``t`` (camera clock) gets the samples whose camera-clock stamp
+    ``stamp - timeshift`` lies in (t of the last frame handed out, t]: every sample goes to exactly one
+    frame, and when frames are lost the next one reaches back to the last frame handed out. Stamps
+    stay on the IMU's clock, as the device sent them. Samples that come after their frame was handed
+    out are dropped and counted (``late``); repeated stamps are dropped. Thread-safe.
+    """
+
+    def __init__(self, timeshift_cam_imu_ns: int = 0, max_samples: int = 20_000):
+        self._shift_ns = int(timeshift_cam_imu_ns)
+        self._max = int(max_samples)
+        self._stamps = np.empty(0, np.int64)
+        self._values = np.empty((0, 6), np.float64)  # gyro xyz, accel xyz
+        self._last_frame_ns: int | None = None
+        self._lock = threading.Lock()
+        self.late = 0  # samples dropped because their frame was already handed out
+        self.overflow = 0  # samples dropped because no frame came for max_samples samples
+
+    def add(self, stamps_ns: np.ndarray, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray) -> int:
+        """Buffer samples (any order; known stamps are ignored); return how many were kept."""
+        stamps = np.asarray(stamps_ns, np.int64).reshape(-1)
+        values = np.column_stack([np.asarray(gyro_rad_s, float).reshape(-1, 3), np.asarray(accel_m_s2, float)])
+        with self._lock:
+            if self._last_frame_ns is not None:
+                fresh = stamps - self._shift_ns > self._last_frame_ns
+                self.late += int((~fresh).sum())
+                stamps, values = stamps[fresh], values[fresh]
+            if stamps.size == 0:
+                return 0
+            before = self._stamps.size
+            all_stamps = np.concatenate([self._stamps, stamps])
+            all_values = np.concatenate([self._values, values])
+            unique, first = np.unique(all_stamps, return_index=True)  # sorted, first occurrence kept
+            self._stamps, self._values = unique, all_values[first]
+            if self._stamps.size > self._max:
+                cut = self._stamps.size - self._max
+                self.overflow += cut
+                self._stamps, self._values = self._stamps[cut:], self._values[cut:]
+            return int(self._stamps.size - before)
+
+    def take(self, capture_ns: int) -> ImuSamples:
+        """The samples of the frame captured at ``capture_ns`` (camera clock); empty if it is not newer."""
+        capture_ns = int(capture_ns)
+        with self._lock:
+            if self._last_frame_ns is not None and capture_ns <= self._last_frame_ns:
+                return ImuSamples(np.empty(0, np.int64), np.empty((0, 3)), np.empty((0, 3)))
+            end = int(np.searchsorted(self._stamps - self._shift_ns, capture_ns, side="right"))
+            stamps, values = self._stamps[:end], self._values[:end]
+            self._stamps, self._values = self._stamps[end:], self._values[end:]
+            self._last_frame_ns = capture_ns
+        return ImuSamples(stamps, values[:, :3], values[:, 3:])
+
+    @property
+    def buffered(self) -> int:
+        return int(self._stamps.size)

@@ -1,0 +1,51 @@
+"""Settings of the decoder (``python -m arcoord.decoder``), from ``ARCOORD_*`` environment variables."""
+
+from __future__ import annotations
+
+from pydantic import field_validator
+
+from arcoord.common.calibration import DeviceCalibration
+from arcoord.common.errors import DatasetError
+from arcoord.common.settings import DeviceServiceSettings
+
+
+class DecoderSettings(DeviceServiceSettings):
+    """A device's decoder. ``width``/``height`` (0 = any) reject frames of another size.
+
+    ``calibration`` (ARCOORD_CALIBRATION, optional, the JSON the engines get) gives the camera-IMU
+    time shift the IMU slices follow (and the frame size when width/height are 0).
+    """
+
+    width: int = 0
+    height: int = 0
+    calibration: str = ""
+    keyframe_request_interval_s: float = 1.0  # at most one keyframe request per interval
+    queue_access_units: int = 30  # access units waiting to be decoded before the decoder resyncs
+    imu_wait_ms: float = 10.0  # how long a frame may wait for its IMU batch (callbacks run on several threads)
+
+    @field_validator("calibration")
+    @classmethod
+    def _valid_calibration(cls, value: str) -> str:
+        if value.strip():
+            try:
+                DeviceCalibration.from_json(value)
+            except DatasetError as exc:
+                raise ValueError(str(exc)) from None
+        return value
+
+    @property
+    def device_calibration(self) -> DeviceCalibration | None:
+        return DeviceCalibration.from_json(self.calibration) if self.calibration.strip() else None
+
+    @property
+    def timeshift_cam_imu_ns(self) -> int:
+        calibration = self.device_calibration
+        return 0 if calibration is None else int(round(calibration.imu.timeshift_cam_imu_s * 1e9))
+
+    @property
+    def frame_size(self) -> tuple[int, int] | None:
+        """(width, height) frames must have, or None for any."""
+        if self.width and self.height:
+            return self.width, self.height
+        calibration = self.device_calibration
+        return None if calibration is None else (int(calibration.camera.width), int(calibration.camera.height))

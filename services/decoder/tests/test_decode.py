@@ -1,0 +1,98 @@
+"""The decoder's pure parts on real H.264: decoding, corruption and resync, blur, IMU slicing."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from arcoord.decoder.decode import DecodeError, H264Decoder, ImuSync, blur_laplacian_var, is_idr
+
+
+def psnr_db(a: np.ndarray, b: np.ndarray) -> float:
+    mse = np.mean((a.astype(float) - b.astype(float)) ** 2)
+    return float(10 * np.log10(255.0**2 / mse))
+
+
+def test_every_access_unit_gives_its_picture_at_once(stream):
+    decoder = H264Decoder()
+    for frame, au in zip(stream.frames, stream.access_units):
+        gray = decoder.decode(au)
+        assert gray is not None and gray.shape == frame.shape and gray.dtype == np.uint8
+        assert psnr_db(gray, frame) > 30.0
+
+
+def test_decoding_starts_at_an_idr(stream):
+    decoder = H264Decoder()
+    assert [is_idr(au) for au in stream.access_units[:12]] == stream.keyframes[:12]
+    assert all(decoder.decode(au) is None for au in stream.access_units[3:10])  # joined mid-GOP
+    assert decoder.decode(stream.access_units[10]) is not None and not decoder.awaiting_idr
+
+
+@pytest.mark.parametrize(
+    "damage",
+    [
+        lambda au: b"\x00\x00\x00\x01" + bytes(np.random.default_rng(0).integers(0, 256, 3000, np.uint8)),
+        lambda au: bytes(np.random.default_rng(1).integers(0, 256, 3000, np.uint8)),
+        lambda au: au[: len(au) // 2],  # a lost fragment at the end
+    ],
+    ids=["garbage-nal", "garbage", "truncated"],
+)
+def test_a_corrupt_access_unit_raises_then_the_decoder_waits_for_the_next_idr(stream, damage):
+    decoder = H264Decoder()
+    for au in stream.access_units[:5]:
+        assert decoder.decode(au) is not None
+    with pytest.raises(DecodeError):
+        decoder.decode(damage(stream.access_units[5]))
+    assert decoder.awaiting_idr
+    assert all(decoder.decode(au) is None for au in stream.access_units[6:10])
+    gray = decoder.decode(stream.access_units[10])
+    assert gray is not None and psnr_db(gray, stream.frames[10]) > 30.0
+
+
+def test_blur_metric_is_the_variance_of_the_laplacian(stream):
+    sharp = stream.frames[0]
+    blurred = cv2.GaussianBlur(sharp, (9, 9), 3)
+    assert blur_laplacian_var(sharp) == pytest.approx(float(cv2.Laplacian(sharp, cv2.CV_64F).var()))
+    assert blur_laplacian_var(blurred) < 0.3 * blur_laplacian_var(sharp)
+
+
+def test_imu_slices_partition_the_samples_whatever_the_batching(stream):
+    rng = np.random.default_rng(3)
+    sync = ImuSync()
+    imu = stream.imu
+    cuts = np.sort(rng.choice(np.arange(1, len(imu)), 25, replace=False))
+    batches = np.split(np.arange(len(imu)), cuts)
+    slices = []
+    for i, stamp_ns in enumerate(stream.stamps_ns):
+        # everything up to ~this frame arrives, in uneven batches, some repeated
+        while batches and imu.stamps_ns[batches[0][0]] <= stamp_ns + 20_000_000:
+            idx = batches.pop(0)
+            sync.add(imu.stamps_ns[idx], imu.gyro_rad_s[idx], imu.accel_m_s2[idx])
+            sync.add(imu.stamps_ns[idx[:2]], imu.gyro_rad_s[idx[:2]], imu.accel_m_s2[idx[:2]])
+        if i % 7 == 3:
+            continue  # a frame lost before the decoder: its samples go to the next frame
+        got = sync.take(stamp_ns)
+        assert np.all(got.stamps_ns <= stamp_ns)
+        if slices:
+            assert np.all(got.stamps_ns > slices[-1][0])
+        slices.append((stamp_ns, got))
+    together = np.concatenate([s.stamps_ns for _, s in slices])
+    expected = imu.stamps_ns[imu.stamps_ns <= stream.stamps_ns[-1]]
+    np.testing.assert_array_equal(together, expected)  # none lost, none twice, in order
+    np.testing.assert_allclose(np.concatenate([s.gyro_rad_s for _, s in slices]), imu.gyro_rad_s[: len(expected)])
+    assert sync.late == 0
+
+
+def test_imu_slices_follow_the_camera_clock_and_count_late_samples(stream):
+    imu = stream.imu
+    shift_ns = 5_000_000  # t_imu = t_cam + 5 ms
+    sync = ImuSync(timeshift_cam_imu_ns=shift_ns)
+    sync.add(imu.stamps_ns, imu.gyro_rad_s, imu.accel_m_s2)
+    first = sync.take(int(stream.stamps_ns[0]))
+    assert first.stamps_ns.max() - shift_ns <= stream.stamps_ns[0]
+    second = sync.take(int(stream.stamps_ns[1]))
+    assert second.stamps_ns.min() - shift_ns > stream.stamps_ns[0]
+    assert second.stamps_ns.max() - shift_ns <= stream.stamps_ns[1]
+    assert sync.add(first.stamps_ns, first.gyro_rad_s, first.accel_m_s2) == 0 and sync.late == len(first)
+    assert len(sync.take(int(stream.stamps_ns[1]))) == 0  # not newer than the last frame: nothing

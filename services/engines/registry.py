@@ -1,0 +1,75 @@
+"""Engines by name: the presets a device's registration (and ``ARCOORD_ENGINE``) can ask for.
+
+A preset's name is also the engine's name on the bus (``keys.engine_pose(space, device, preset)``),
+so one device can run several presets side by side. Factories import their engine lazily: only the
+image of an engine installs its libraries (``pyorbslam3`` for ORB-SLAM3).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from arcoord.common.calibration import DeviceCalibration
+from arcoord.common.errors import EngineError
+from arcoord.engines.base import Engine
+
+Factory = Callable[[str, DeviceCalibration, Path | None], Engine]
+
+
+@dataclass(frozen=True)
+class EnginePreset:
+    name: str
+    description: str
+    factory: Factory  # (preset name, calibration, vocabulary path) -> Engine
+    inertial: bool = False
+    needs_vocabulary: bool = False
+
+
+_PRESETS: dict[str, EnginePreset] = {}
+
+
+def register(preset: EnginePreset) -> EnginePreset:
+    if preset.name in _PRESETS:
+        raise EngineError(f"engine preset {preset.name!r} is registered twice")
+    _PRESETS[preset.name] = preset
+    return preset
+
+
+def presets() -> tuple[str, ...]:
+    """The known preset names, sorted."""
+    return tuple(sorted(_PRESETS))
+
+
+def preset(name: str) -> EnginePreset:
+    try:
+        return _PRESETS[name]
+    except KeyError:
+        raise EngineError(f"unknown engine preset {name!r}; known: {', '.join(presets())}") from None
+
+
+def build_engine(name: str, calibration: DeviceCalibration, vocabulary_path: str | Path | None = None) -> Engine:
+    """The engine of preset ``name`` for a device with ``calibration``; ``EngineError`` if it cannot be built."""
+    p = preset(name)
+    if p.needs_vocabulary and vocabulary_path is None:
+        raise EngineError(f"engine preset {name!r} needs a vocabulary (ARCOORD_VOCABULARY)")
+    return p.factory(name, calibration, None if vocabulary_path is None else Path(vocabulary_path))
+
+
+def _orbslam3(inertial: bool) -> Factory:
+    def make(name: str, calibration: DeviceCalibration, vocabulary_path: Path | None) -> Engine:
+        from arcoord.engines.orbslam3.engine import OrbSlam3Engine
+
+        return OrbSlam3Engine(name, calibration, vocabulary_path, inertial=inertial)
+
+    return make
+
+
+register(EnginePreset("orbslam3-mono", "ORB-SLAM3, monocular (scale arbitrary)", _orbslam3(False), False, True))
+register(
+    EnginePreset(
+        "orbslam3-mono-inertial", "ORB-SLAM3, monocular-inertial (metric once the IMU initialises)",
+        _orbslam3(True), True, True,
+    )
+)  # fmt: skip

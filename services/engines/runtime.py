@@ -1,0 +1,242 @@
+"""The engine's module wrapper: frames from the bus into a latest-frame-wins slot, one tracking thread, poses out.
+
+The engine never sees a queue. When it is slower than the camera, the slot keeps only the newest
+frame; a replaced frame's IMU samples are merged into its successor, so an inertial engine still
+integrates every sample. An engine that raises on a frame gets that frame reported as LOST and the
+next one as usual; a crash inside a native library ends the process (the orchestrator restarts it).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Generic, TypeVar
+
+import numpy as np
+import zenoh
+from prometheus_client import Counter, Gauge, Histogram
+
+from arcoord.common import keys
+from arcoord.common.bus import parse, realtime_publisher
+from arcoord.common.datasets.euroc import ImuSamples
+from arcoord.common.errors import ArcoordError, BusError
+from arcoord.common.pb import bus_pb2
+from arcoord.common.poses import set_pose
+from arcoord.common.service import DeviceService
+from arcoord.common.settings import DeviceServiceSettings
+from arcoord.common.telemetry import RateLimitedLog, stamp
+from arcoord.engines.base import Engine, EngineInput, EngineOutput
+
+log = logging.getLogger(__name__)
+
+_LABELS = ("space", "device", "engine")
+FRAMES_IN = Counter("arcoord_engine_frames_received_total", "Frames received", _LABELS)
+FRAMES_TRACKED = Counter("arcoord_engine_frames_tracked_total", "Frames given to the engine", _LABELS)
+FRAMES_DROPPED = Counter(
+    "arcoord_engine_frames_dropped_total", "Frames replaced by a newer one before the engine took them", _LABELS
+)
+ERRORS = Counter("arcoord_engine_errors_total", "Frames the engine raised on", _LABELS)
+REJECTED = Counter("arcoord_engine_rejected_total", "Frames rejected before tracking", (*_LABELS, "reason"))
+POSES_VALID = Counter("arcoord_engine_poses_valid_total", "Poses published with pose_valid", _LABELS)
+MAP_EPOCH = Gauge("arcoord_engine_map_epoch", "The engine's current map epoch", _LABELS)
+TRACK_MS = Histogram(
+    "arcoord_engine_track_ms",
+    "Engine time per frame (ms)",
+    _LABELS,
+    buckets=(2, 5, 10, 15, 20, 25, 30, 40, 50, 75, 100, 150, 250, 500),
+)
+
+T = TypeVar("T")
+
+
+class LatestSlot(Generic[T]):
+    """A one-item hand-over where the newest item wins; ``merge(old, new)`` folds a replaced item into the new.
+
+    ``put`` never blocks; ``take`` waits for an item. ``dropped`` counts replaced items.
+    """
+
+    def __init__(self, merge: Callable[[T, T], T] | None = None):
+        self._merge = merge
+        self._item: T | None = None
+        self._full = False
+        self._closed = False
+        self._cond = threading.Condition()
+        self.dropped = 0
+
+    def put(self, item: T) -> bool:
+        """Offer ``item``; return True if it replaced one the taker had not taken yet."""
+        with self._cond:
+            replaced = self._full
+            if replaced:
+                self.dropped += 1
+                if self._merge is not None:
+                    item = self._merge(self._item, item)
+            self._item, self._full = item, True
+            self._cond.notify()
+            return replaced
+
+    def take(self, timeout_s: float | None = None) -> T | None:
+        """The newest item (removed from the slot), or None after ``timeout_s`` or once closed."""
+        with self._cond:
+            if not self._cond.wait_for(lambda: self._full or self._closed, timeout_s) or not self._full:
+                return None
+            item, self._item, self._full = self._item, None, False
+            return item
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+
+def merge_frames(older: bus_pb2.Frame, newer: bus_pb2.Frame) -> bus_pb2.Frame:
+    """``newer`` with ``older``'s IMU samples before its own (a sample's stamp kept once)."""
+    own = {s.stamp_ns for s in newer.imu}
+    samples = [s for s in older.imu if s.stamp_ns not in own] + list(newer.imu)
+    samples.sort(key=lambda s: s.stamp_ns)
+    del newer.imu[:]
+    newer.imu.extend(samples)
+    return newer
+
+
+def frame_imu(frame: bus_pb2.Frame) -> ImuSamples:
+    n = len(frame.imu)
+    stamps = np.fromiter((s.stamp_ns for s in frame.imu), np.int64, n)
+    gyro = np.array([(s.gyro_rad_s.x, s.gyro_rad_s.y, s.gyro_rad_s.z) for s in frame.imu]).reshape(n, 3)
+    accel = np.array([(s.accel_m_s2.x, s.accel_m_s2.y, s.accel_m_s2.z) for s in frame.imu]).reshape(n, 3)
+    return ImuSamples(stamps, gyro, accel)
+
+
+class EngineModule:
+    """Runs ``engine`` on one device's frames and publishes its poses; ``close()`` stops it (and the engine)."""
+
+    def __init__(self, session: zenoh.Session, settings: DeviceServiceSettings, engine: Engine):
+        self.settings = settings
+        self.engine = engine
+        self.name = engine.name
+        self.service = f"engine:{engine.name}"
+        space, device = settings.space, settings.device
+        labels = {"space": space, "device": device, "engine": self.name}
+        self._labels = labels
+        self._m_in = FRAMES_IN.labels(**labels)
+        self._m_tracked = FRAMES_TRACKED.labels(**labels)
+        self._m_dropped = FRAMES_DROPPED.labels(**labels)
+        self._m_errors = ERRORS.labels(**labels)
+        self._m_valid = POSES_VALID.labels(**labels)
+        self._m_epoch = MAP_EPOCH.labels(**labels)
+        self._m_track_ms = TRACK_MS.labels(**labels)
+        self._warn = RateLimitedLog(log)
+        self._epoch = 0
+        self._slot: LatestSlot[bus_pb2.Frame] = LatestSlot(merge_frames)
+        self._stop = threading.Event()
+        self._publisher = realtime_publisher(session, keys.engine_pose(space, device, self.name))
+        self._thread = threading.Thread(target=self._run, name=f"{self.service}-{device}", daemon=True)
+        self._thread.start()
+        self._subscriber = session.declare_subscriber(keys.frame(space, device), self._on_frame)
+
+    @property
+    def frames_dropped(self) -> int:
+        return self._slot.dropped
+
+    def _on_frame(self, sample: zenoh.Sample) -> None:
+        try:
+            frame = parse(bus_pb2.Frame, sample)
+        except BusError as exc:
+            self._reject("bad_frame", str(exc))
+            return
+        stamp(frame.header, self.service, "received")
+        self._m_in.inc()
+        if self._slot.put(frame):
+            self._m_dropped.inc()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            frame = self._slot.take(timeout_s=0.1)
+            if frame is not None:
+                try:
+                    self._track(frame)
+                except Exception:  # a bug of this wrapper: keep serving, with the traceback
+                    log.exception("%s: frame %d not handled", self.service, frame.header.frame_seq)
+
+    def _track(self, frame: bus_pb2.Frame) -> None:
+        stamp(frame.header, self.service, "started")
+        if len(frame.gray8) != frame.width * frame.height or not frame.width:
+            self._reject("size", f"frame {frame.header.frame_seq}: {len(frame.gray8)} bytes for {frame.width}x"
+                                 f"{frame.height}")  # fmt: skip
+            return
+        inp = EngineInput(
+            stamp_ns=int(frame.header.capture_stamp_ns),
+            gray=np.frombuffer(frame.gray8, np.uint8).reshape(frame.height, frame.width),
+            imu=frame_imu(frame),
+            frame_seq=int(frame.header.frame_seq),
+        )
+        self._m_tracked.inc()
+        started = time.perf_counter()
+        try:
+            out = self.engine.track(inp)
+        except Exception as exc:  # any engine failure is one lost frame, never the end of the service
+            self._m_errors.inc()
+            kind = "" if isinstance(exc, ArcoordError) else f"{type(exc).__name__}: "
+            self._warn.warning("track", "%s failed on frame %d: %s%s", self.service, inp.frame_seq, kind, exc)
+            out = EngineOutput.lost(self._epoch)
+        processing_ms = 1e3 * (time.perf_counter() - started)
+        self._m_track_ms.observe(processing_ms)
+        stamp(frame.header, self.service, "tracked")
+        self._epoch = out.map_epoch
+        self._m_epoch.set(out.map_epoch)
+        pose = bus_pb2.EnginePose(
+            engine=self.name,
+            map_epoch=out.map_epoch,
+            state=bus_pb2.TrackingState.Value(f"TRACKING_STATE_{out.state}"),
+            pose_valid=out.pose_valid,
+            metric=out.metric,
+            tracked_points=out.tracked_points,
+            processing_ms=processing_ms,
+            frames_dropped=self._slot.dropped,
+        )
+        pose.header.CopyFrom(frame.header)
+        if out.pose_valid:
+            set_pose(pose.T_local_cam, out.T_local_cam)
+            self._m_valid.inc()
+        stamp(pose.header, self.service, "published")
+        self._publisher.put(pose.SerializeToString())
+
+    def _reject(self, reason: str, message: str) -> None:
+        REJECTED.labels(**self._labels, reason=reason).inc()
+        self._warn.warning(reason, "%s: %s", self.service, message)
+
+    def close(self) -> None:
+        """Stop taking frames, finish the one in hand, close the engine."""
+        self._subscriber.undeclare()
+        self._stop.set()
+        self._slot.close()
+        self._thread.join(timeout=30.0)
+        self.engine.close()
+
+
+def main(settings, stop_event: threading.Event | None = None) -> None:
+    """Build the engine of ``settings.engine`` and run it until SIGTERM/SIGINT (or ``stop_event``)."""
+    from arcoord.common.bus import open_session
+    from arcoord.engines.registry import build_engine, preset
+
+    preset(settings.engine)  # an unknown preset fails before anything starts
+    params = {"engine": settings.engine}
+
+    def apply(changes: dict[str, str]) -> None:
+        raise ValueError("the engine preset is fixed at start (ARCOORD_ENGINE)")
+
+    with (
+        open_session(settings.bus) as session,
+        DeviceService(
+            f"engine:{settings.engine}", settings, params, apply, handle_signals=stop_event is None
+        ) as service,
+    ):
+        engine = build_engine(settings.engine, settings.device_calibration, settings.vocabulary)
+        module = EngineModule(session, settings, engine)
+        try:
+            service.ready()
+            (stop_event or service.stop_event).wait()
+        finally:
+            module.close()

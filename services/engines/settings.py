@@ -1,0 +1,46 @@
+"""Settings of an engine process (``python -m arcoord.engines``), from ``ARCOORD_*`` environment variables."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import field_validator
+
+from arcoord.common.calibration import DeviceCalibration
+from arcoord.common.errors import DatasetError, KeyExprError
+from arcoord.common.keys import check_id
+from arcoord.common.settings import DeviceServiceSettings
+
+
+class EngineSettings(DeviceServiceSettings):
+    """One engine of one device: preset (ARCOORD_ENGINE), calibration JSON, vocabulary path."""
+
+    engine: str  # registry preset, e.g. orbslam3-mono-inertial; also the engine's name on the bus
+    calibration: str  # JSON of arcoord.common.calibration.DeviceCalibration
+    vocabulary: Path | None = None  # ORB vocabulary (text) for the ORB-SLAM3 presets
+
+    @field_validator("vocabulary", mode="before")
+    @classmethod
+    def _empty_is_none(cls, value):
+        return None if isinstance(value, str) and not value.strip() else value
+
+    @field_validator("engine")
+    @classmethod
+    def _valid_engine(cls, value: str) -> str:
+        try:
+            return check_id(value, "engine")
+        except KeyExprError as exc:
+            raise ValueError(str(exc)) from None
+
+    @field_validator("calibration")
+    @classmethod
+    def _valid_calibration(cls, value: str) -> str:
+        try:
+            DeviceCalibration.from_json(value)
+        except DatasetError as exc:
+            raise ValueError(str(exc)) from None
+        return value
+
+    @property
+    def device_calibration(self) -> DeviceCalibration:
+        return DeviceCalibration.from_json(self.calibration)

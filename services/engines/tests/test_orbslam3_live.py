@@ -1,0 +1,128 @@
+"""The live ORB-SLAM3 engine in its deployment shape: ``python -m arcoord.engines`` as its own process on a
+real Zenoh router, fed by the real decoder with the H.264 of a rendered walk at camera rate."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from arcoord.common import keys
+from arcoord.common.bus import open_session
+from arcoord.common.calibration import DeviceCalibration
+from arcoord.common.control import stats, wait_healthy
+from arcoord.common.datasets.euroc import read_euroc
+from arcoord.common.geometry import quat_wxyz_from_rotation
+from arcoord.common.metrics import evaluate
+from arcoord.common.net import free_port
+from arcoord.common.pb import bus_pb2
+from arcoord.common.poses import pose_matrix
+from arcoord.common.trajectory import Trajectory
+from arcoord.decoder.service import DecoderModule
+from arcoord.decoder.settings import DecoderSettings
+from arcoord.decoder.testing import Inbox, Stream, play_stream
+from arcoord.device.sdk.encoder import EncoderSettings, H264Encoder
+
+SPACE, DEVICE, ENGINE = "lab", "walker", "orbslam3-mono"
+
+
+@pytest.fixture(scope="session")
+def vocabulary(tmp_path_factory):
+    from rich.console import Console
+
+    from arcoord.cli.demo import ensure_vocabulary
+
+    path = tmp_path_factory.mktemp("orb") / "vocabulary.txt"
+    ensure_vocabulary(path, Console(quiet=True))
+    return path
+
+
+@pytest.fixture(scope="session")
+def walk(tmp_path_factory):
+    """A rendered 7 s handheld walk (640x480 at 30 Hz, 200 Hz IMU, no motion blur), as a EuRoC folder."""
+    from arcoord.device.synth.photometric import Photometry
+    from arcoord.device.synth.sequence import DeviceSpec, SynthConfig, synthesize
+
+    root = tmp_path_factory.mktemp("walk")
+    config = SynthConfig(devices=(DeviceSpec(trajectory="walk", seconds=7.0, seed=1),),
+                         photometry=Photometry(motion_blur=False))  # fmt: skip
+    synthesize(config, root)
+    return read_euroc(root)
+
+
+def device_stream(sequence) -> Stream:
+    """The walk as the device SDK would send it: H.264 access units at the camera's stamps, its IMU."""
+    frames = [sequence.image(i) for i in range(len(sequence))]
+    encoder = H264Encoder(EncoderSettings(sequence.camera.width, sequence.camera.height, sequence.camera.rate_hz))
+    encoded = [encoder.encode(f) for f in frames]
+    encoder.close()
+    return Stream(frames, sequence.frame_stamps_ns, [e.access_unit for e in encoded],
+                  [e.keyframe for e in encoded], sequence.imu)  # fmt: skip
+
+
+@pytest.mark.slow
+def test_orbslam3_behind_the_engine_module_tracks_a_walk(bus_client, zenoh_router, vocabulary, walk, tmp_path):
+    calibration = DeviceCalibration.of_sequence(walk)
+    stream = device_stream(walk)
+    grpc_port = free_port()
+    env = {
+        **os.environ, "ARCOORD_SPACE": SPACE, "ARCOORD_DEVICE": DEVICE, "ARCOORD_ENGINE": ENGINE,
+        "ARCOORD_CALIBRATION": calibration.to_json(), "ARCOORD_VOCABULARY": str(vocabulary),
+        "ARCOORD_BUS__MODE": "client", "ARCOORD_BUS__CONNECT": zenoh_router, "ARCOORD_GRPC_PORT": str(grpc_port),
+    }  # fmt: skip
+    log_path = tmp_path / "engine.log"
+    with open(log_path, "w") as log_file:
+        engine = subprocess.Popen([sys.executable, "-m", "arcoord.engines"], env=env, stdout=log_file,
+                                  stderr=subprocess.STDOUT)  # fmt: skip
+    try:
+        address = f"127.0.0.1:{grpc_port}"
+        wait_healthy(address, timeout_s=120)
+        decoder_settings = DecoderSettings(space=SPACE, device=DEVICE, bus=bus_client,
+                                           calibration=calibration.to_json())  # fmt: skip
+        with open_session(bus_client) as gateway, open_session(bus_client) as node, open_session(bus_client) as sink:
+            poses = Inbox(sink, keys.engine_pose(SPACE, DEVICE, ENGINE), bus_pb2.EnginePose)
+            decoder = DecoderModule(node, decoder_settings)
+            time.sleep(0.5)
+            play_stream(gateway, SPACE, DEVICE, stream, period_s=1.0 / walk.camera.rate_hz)
+            got = poses.quiet(quiet_s=1.5)
+            decoder.close()
+        reply = stats(address)
+        engine.send_signal(signal.SIGTERM)
+        assert engine.wait(timeout=60) == 0
+    finally:
+        if engine.poll() is None:
+            engine.kill()
+            engine.wait()
+    output = log_path.read_text()
+
+    n = len(stream.frames)
+    seqs = [p.header.frame_seq for p in got]
+    assert seqs == sorted(seqs) and len(got) >= 0.5 * n, output[-2000:]
+    assert got[-1].frames_dropped == n - len(got)  # every frame reached the engine or was counted as dropped
+    valid = [p for p in got if p.pose_valid]
+    assert valid, output[-2000:]
+    first = seqs.index(valid[0].header.frame_seq)
+    assert len(valid) >= 0.9 * (len(got) - first), "tracking lost after initialisation"
+    assert valid[0].header.frame_seq < n // 3, "initialised late"
+    assert all(p.engine == ENGINE and p.state in (bus_pb2.TRACKING_STATE_OK, bus_pb2.TRACKING_STATE_RECENTLY_LOST)
+               for p in valid)  # fmt: skip
+    assert not any(p.metric for p in got)  # monocular: no metric scale
+    assert {p.map_epoch for p in valid} == {0}
+    assert np.median([p.processing_ms for p in got]) < 200
+    events = {(h.service, h.event) for h in got[-1].header.trace}
+    assert {("decoder", "published"), (f"engine:{ENGINE}", "tracked"), (f"engine:{ENGINE}", "published")} <= events
+
+    T = np.stack([pose_matrix(p.T_local_cam) for p in valid])
+    estimate = Trajectory(np.array([p.header.capture_stamp_ns for p in valid], np.int64), T[:, :3, 3],
+                          quat_wxyz_from_rotation(T[:, :3, :3]))  # fmt: skip
+    report = evaluate(walk.camera_trajectory(), estimate, align="sim3")
+    assert report["ate"]["translation_m"]["rmse"] < 0.10, report["ate"]  # measured: 9 mm on the ~5 m walk
+
+    labels = f'device="{DEVICE}",engine="{ENGINE}",space="{SPACE}"'
+    tracked = reply.values[f"arcoord_engine_frames_tracked_total{{{labels}}}"]
+    assert reply.service == f"engine:{ENGINE}" and tracked == len(got)

@@ -1,0 +1,117 @@
+"""The engine module wrapper on a real Zenoh router: latest-frame-wins, IMU merging, failing engines."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from arcoord.common import keys
+from arcoord.common.bus import open_session, realtime_publisher
+from arcoord.common.errors import EngineError
+from arcoord.common.pb import bus_pb2
+from arcoord.common.settings import DeviceServiceSettings
+from arcoord.common.telemetry import metric_values
+from arcoord.decoder.testing import Inbox
+from arcoord.engines.base import EngineOutput
+from arcoord.engines.runtime import EngineModule, LatestSlot
+
+SPACE = "lab"
+
+
+def metric(name: str, device: str, engine: str) -> float:
+    return metric_values().get(f'{name}{{device="{device}",engine="{engine}",space="{SPACE}"}}', 0.0)
+
+
+def run_frames(bus, device, engine, frames, period_s):
+    """Publish ``frames`` to an EngineModule running ``engine``; return the poses once they stop coming."""
+    settings = DeviceServiceSettings(space=SPACE, device=device, bus=bus)
+    with open_session(bus) as decoder, open_session(bus) as node, open_session(bus) as sink:
+        poses = Inbox(sink, keys.engine_pose(SPACE, device, engine.name), bus_pb2.EnginePose)
+        module = EngineModule(node, settings, engine)
+        publisher = realtime_publisher(decoder, keys.frame(SPACE, device))
+        time.sleep(0.5)
+        for frame in frames:
+            publisher.put(frame.SerializeToString())
+            time.sleep(period_s)
+        got = poses.quiet(quiet_s=0.6)
+        module.close()
+    return got
+
+
+def test_a_slow_engine_gets_the_latest_frame_and_every_imu_sample(
+    bus_client, device_id, recording_engine, frames_with_imu
+):
+    engine = recording_engine("slowpoke", delay_s=0.08)
+    frames, imu_stamps = frames_with_imu(SPACE, device_id, 30)
+    poses = run_frames(bus_client, device_id, engine, frames, period_s=0.01)
+
+    tracked = [inp.frame_seq for inp in engine.inputs]
+    assert 3 <= len(tracked) < 20 and tracked == sorted(tracked)
+    assert tracked[0] == 0 and tracked[-1] == 29  # the newest frame is never the one dropped
+    dropped = metric("arcoord_engine_frames_dropped_total", device_id, "slowpoke")
+    assert dropped == 30 - len(tracked) == poses[-1].frames_dropped
+    # the dropped frames' samples reached the engine with the next frame it tracked: none lost, none twice
+    seen = np.concatenate([inp.imu.stamps_ns for inp in engine.inputs])
+    np.testing.assert_array_equal(seen, imu_stamps)
+    for inp in engine.inputs:
+        assert np.all(inp.imu.stamps_ns <= inp.stamp_ns)
+        assert inp.gray.shape == (48, 64)
+    # one pose per tracked frame, with the frame's header and the engine's hops after the decoder's
+    assert [p.header.frame_seq for p in poses] == tracked
+    pose = poses[-1]
+    assert pose.engine == "slowpoke" and pose.pose_valid and pose.state == bus_pb2.TRACKING_STATE_OK
+    assert pose.map_epoch == 1 and pose.metric and pose.tracked_points == 129
+    assert pose.T_local_cam.position_m.x == pytest.approx(0.29) and pose.T_local_cam.qw == pytest.approx(1.0)
+    assert 70 < pose.processing_ms < 500
+    assert pose.header.capture_stamp_ns == frames[29].header.capture_stamp_ns
+    events = [(h.service, h.event) for h in pose.header.trace]
+    assert events == [("gateway", "published")] + [("engine:slowpoke", e) for e in
+                                                   ("received", "started", "tracked", "published")]  # fmt: skip
+    stamps = [h.stamp_ns for h in pose.header.trace[1:]]
+    assert stamps == sorted(stamps)
+
+
+def test_an_engine_that_raises_loses_that_frame_only(bus_client, device_id, recording_engine, frames_with_imu):
+    failures = {3: EngineError("no features"), 4: RuntimeError("segfault-ish"), 7: ValueError("bad matrix")}
+    engine = recording_engine("flaky", fail_on=failures)
+    frames, _ = frames_with_imu(SPACE, device_id, 10)
+    poses = run_frames(bus_client, device_id, engine, frames, period_s=0.03)
+
+    assert [p.header.frame_seq for p in poses] == list(range(10))
+    for p in poses:
+        failed = p.header.frame_seq in failures
+        assert p.pose_valid is not failed
+        assert p.state == (bus_pb2.TRACKING_STATE_LOST if failed else bus_pb2.TRACKING_STATE_OK)
+        assert p.map_epoch == 1  # a failed frame keeps the last epoch the engine gave
+    assert metric("arcoord_engine_errors_total", device_id, "flaky") == 3
+    assert metric("arcoord_engine_poses_valid_total", device_id, "flaky") == 7
+    assert engine.closed.is_set()
+
+
+def test_frames_with_wrong_sizes_are_rejected_not_tracked(bus_client, device_id, recording_engine, frames_with_imu):
+    engine = recording_engine("picky")
+    frames, _ = frames_with_imu(SPACE, device_id, 3)
+    frames[1].gray8 = frames[1].gray8[:-5]
+    poses = run_frames(bus_client, device_id, engine, frames, period_s=0.03)
+    assert [p.header.frame_seq for p in poses] == [0, 2]
+    assert [inp.frame_seq for inp in engine.inputs] == [0, 2]
+
+
+def test_latest_slot_merges_what_it_replaces():
+    slot = LatestSlot(merge=lambda old, new: old + new)
+    assert not slot.put([1])
+    assert slot.put([2]) and slot.put([3])
+    assert slot.take(0.1) == [1, 2, 3] and slot.dropped == 2
+    assert slot.take(0.01) is None
+    slot.close()
+    assert slot.take(None) is None
+
+
+def test_engine_output_checks_its_fields():
+    with pytest.raises(ValueError, match="state"):
+        EngineOutput(False, None, "CONFUSED")
+    with pytest.raises(ValueError, match="4x4"):
+        EngineOutput(True, None, "OK")
+    assert EngineOutput.lost(4).state == "LOST" and EngineOutput.lost(4).map_epoch == 4

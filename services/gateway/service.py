@@ -1,0 +1,617 @@
+"""The gateway's module wrapper: device sessions, the UDP endpoint, bus publishing and the pose downlink.
+
+Everything runs on one asyncio loop (the WebSocket server of ``app.py``, the UDP endpoint, session
+state); Zenoh callbacks arrive on Zenoh's threads and are handed to the loop with
+``call_soon_threadsafe``. Per device and authenticated datagram: replay check, reassembly, then
+``ImuBatch`` (new samples) before ``VideoPacket`` on that device's keys. Poses and keyframe requests
+from the bus go to their own device only (looked up by the space and device of their key).
+
+``main(settings, session)`` runs it until SIGTERM/SIGINT; ``GatewayRunner`` runs it in a thread of
+another process (tests, ``arcoord up``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+
+import uvicorn
+import zenoh
+from prometheus_client import Counter, Gauge
+
+from arcoord.common import keys, wire
+from arcoord.common.auth import Claims, TokenRejected, session_key, verify_token
+from arcoord.common.bus import parse, realtime_publisher
+from arcoord.common.clock import ClockModel
+from arcoord.common.errors import ArcoordError, AuthError, BusError, KeyExprError, WireError
+from arcoord.common.pb import bus_pb2
+from arcoord.common.telemetry import RateLimitedLog, setup_logging, stamp, start_metrics
+from arcoord.gateway.settings import GatewaySettings
+
+log = logging.getLogger(__name__)
+
+SERVICE = "gateway"
+DEVICE_SERVICE = "device"
+OUTBOX_SIZE = 64  # control messages queued for one device's WebSocket; more are dropped (and counted)
+UDP_RECEIVE_BUFFER_BYTES = 8 << 20  # asked for; the kernel caps it at net.core.rmem_max
+KEYFRAME_REQUEST_INTERVAL_NS = 500_000_000  # after a lost frame, ask for an IDR at most this often
+
+_per_device = ["space", "device"]
+DATAGRAMS_RECEIVED = Counter("arcoord_gateway_datagrams_received_total", "UDP datagrams received (all)")
+DATAGRAMS_REJECTED = Counter(
+    "arcoord_gateway_datagrams_rejected_total", "UDP datagrams rejected, by reason", ["reason"]
+)
+FRAMES_REASSEMBLED = Counter("arcoord_gateway_frames_reassembled_total", "Access units completed", _per_device)
+FRAMES_LOST = Counter("arcoord_gateway_frames_lost_total", "Access units dropped incomplete", _per_device)
+FRAGMENTS_LOST = Counter("arcoord_gateway_fragments_lost_total", "Uplink datagrams that never came", _per_device)
+IMU_PUBLISHED = Counter("arcoord_gateway_imu_samples_published_total", "IMU samples published", _per_device)
+POSES_SENT = Counter("arcoord_gateway_poses_sent_total", "POSE datagrams sent", _per_device)
+POSES_DROPPED = Counter(
+    "arcoord_gateway_poses_dropped_total",
+    "Poses not sent, by reason (no_session: the device is not connected to this gateway)",
+    ["reason"],
+)
+POSE_TRACES_SHORTENED = Counter(
+    "arcoord_gateway_pose_traces_shortened_total", "Poses whose trace was cut to fit a datagram", _per_device
+)
+KEYFRAME_REQUESTS = Counter(
+    "arcoord_gateway_keyframe_requests_sent_total", "Keyframe requests sent to devices", _per_device
+)
+WS_REJECTED = Counter("arcoord_gateway_ws_messages_rejected_total", "WebSocket messages rejected", ["reason"])
+TOKENS_REJECTED = Counter("arcoord_gateway_tokens_rejected_total", "Tokens rejected, by reason", ["reason"])
+CONTROL_DROPPED = Counter(
+    "arcoord_gateway_control_messages_dropped_total", "Control messages dropped (device outbox full)", _per_device
+)
+SESSIONS = Gauge("arcoord_gateway_sessions", "Devices connected")
+CLOCK_OFFSET = Gauge("arcoord_gateway_clock_offset_ns", "Device minus gateway clock", _per_device)
+CLOCK_DRIFT = Gauge("arcoord_gateway_clock_drift_ppm", "Device clock drift against the gateway's", _per_device)
+CLOCK_RTT = Gauge("arcoord_gateway_clock_rtt_ns", "Smallest ping round trip kept", _per_device)
+_CLOCK_GAUGES = (CLOCK_OFFSET, CLOCK_DRIFT, CLOCK_RTT)
+
+
+class UnknownSession(AuthError):
+    reason = "unknown_session"
+
+
+@dataclass
+class DeviceSession:
+    """One device's state, kept per session id for the token's lifetime (so reconnects keep replay state)."""
+
+    claims: Claims
+    key: bytes
+    clock: ClockModel
+    replay: wire.ReplayWindow = field(default_factory=wire.ReplayWindow)
+    reassembler: wire.Reassembler = field(default_factory=wire.Reassembler)
+    addr: tuple | None = None  # the device's UDP address: where the last authenticated datagram came from
+    down_seq: int = 0
+    stream: dict = field(default_factory=dict)  # width, height, rate_hz of the device's "stream" message
+    outbox: asyncio.Queue | None = None  # control messages to the device's WebSocket, None while detached
+    connection: int = 0  # which WebSocket connection owns it (a newer one replaces an older)
+    attached_at: float = 0.0
+    pings: dict[int, None] = field(default_factory=dict)  # server_ns of recent pings (ordered)
+    last_keyframe_request_ns: int = 0
+    publishers: tuple = ()
+
+    @property
+    def space(self) -> str:
+        return self.claims.space
+
+    @property
+    def device(self) -> str:
+        return self.claims.device
+
+    @property
+    def sid(self) -> int:
+        return self.claims.sid
+
+    @property
+    def attached(self) -> bool:
+        return self.outbox is not None
+
+    def send(self, message: dict) -> bool:
+        """Queue a control message for the device's WebSocket; False if detached or its outbox is full."""
+        if self.outbox is None:
+            return False
+        try:
+            self.outbox.put_nowait(message)
+            return True
+        except asyncio.QueueFull:
+            CONTROL_DROPPED.labels(self.space, self.device).inc()
+            return False
+
+
+class Gateway:
+    """Sessions, UDP and the bus; ``app.create_app(gateway)`` adds the WebSocket and HTTP side."""
+
+    def __init__(self, settings: GatewaySettings, session: zenoh.Session):
+        self.settings = settings
+        self.bus = session
+        self._sessions: dict[int, DeviceSession] = {}
+        self._by_device: dict[tuple[str, str], DeviceSession] = {}
+        self._connections = 0
+        self._bad = RateLimitedLog(log)
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._transport: asyncio.DatagramTransport | None = None
+        self._subscribers: list = []
+        self.udp_port = 0
+
+    # ------------------------------------------------------------------------------------------ lifecycle
+
+    async def start(self) -> None:
+        """Bind the UDP endpoint and subscribe to every device's poses and keyframe requests."""
+        self._loop = asyncio.get_running_loop()
+        sock = _bind(socket.SOCK_DGRAM, self.settings.host, self.settings.udp_port)
+        self._transport, _ = await self._loop.create_datagram_endpoint(lambda: _UdpProtocol(self), sock=sock)
+        self.udp_port = sock.getsockname()[1]
+        self._subscribers = [
+            self.bus.declare_subscriber(keys.ALL_SELECTED_POSES, self._on_pose_sample),
+            self.bus.declare_subscriber(keys.ALL_KEYFRAME_REQUESTS, self._on_keyframe_request_sample),
+        ]
+        log.info("gateway: UDP on %s:%d", self.settings.host, self.udp_port)
+
+    def close(self) -> None:
+        for subscriber in self._subscribers:
+            try:
+                subscriber.undeclare()
+            except zenoh.ZError:
+                pass
+        self._subscribers = []
+        for session in list(self._sessions.values()):
+            self._release(session)
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+
+    @property
+    def public_host(self) -> str:
+        return self.settings.public_host or self.settings.host
+
+    @property
+    def devices_connected(self) -> int:
+        return len(self._by_device)
+
+    def session(self, sid: int) -> DeviceSession | None:
+        return self._sessions.get(sid)
+
+    def device_session(self, space: str, device: str) -> DeviceSession | None:
+        """The attached session of a device, if any."""
+        return self._by_device.get((space, device))
+
+    # ------------------------------------------------------------------------------------------ WebSocket side
+
+    def authenticate(self, token) -> Claims:
+        """The token's claims; ``TokenRejected`` (counted by reason) if it does not verify."""
+        try:
+            return verify_token(self.settings.token_secret, token)
+        except TokenRejected as exc:
+            TOKENS_REJECTED.labels(exc.reason).inc()
+            raise
+
+    def attach(self, claims: Claims) -> tuple[DeviceSession, int]:
+        """Make ``claims``' session live for a new WebSocket connection; (session, connection id).
+
+        An older connection of the same session or device is told to close (4409).
+        """
+        self._prune()
+        self._connections += 1
+        connection = self._connections
+        old = self._by_device.get((claims.space, claims.device))
+        if old is not None:
+            old.send({"type": "_close", "code": 4409, "reason": "replaced by a newer connection"})
+            self._release(old)
+        session = self._sessions.get(claims.sid)
+        if session is None or (session.space, session.device) != (claims.space, claims.device):
+            session = DeviceSession(
+                claims, session_key(self.settings.token_secret, claims.sid),
+                ClockModel(window_ns=int(self.settings.clock_window_s * 1e9)),
+            )
+            self._sessions[claims.sid] = session
+        else:
+            if session.attached:
+                session.send({"type": "_close", "code": 4409, "reason": "replaced by a newer connection"})
+                self._release(session)
+            # A new connection may restart its frame numbers; its datagrams continue after the welcome's
+            # next_uplink_seq, so the replay window (kept) still refuses everything sent before.
+            session.reassembler = wire.Reassembler()
+        session.claims = claims
+        session.outbox = asyncio.Queue(OUTBOX_SIZE)
+        session.connection = connection
+        session.attached_at = time.monotonic()
+        session.pings = {}
+        session.publishers = (
+            realtime_publisher(self.bus, keys.imu(claims.space, claims.device)),
+            realtime_publisher(self.bus, keys.video(claims.space, claims.device)),
+        )
+        self._by_device[(claims.space, claims.device)] = session
+        SESSIONS.set(len(self._by_device))
+        log.info("device %s/%s connected (session %d)", claims.space, claims.device, claims.sid)
+        return session, connection
+
+    def detach(self, session: DeviceSession, connection: int) -> None:
+        """The WebSocket ``connection`` of ``session`` ended (nothing if a newer one took over)."""
+        if session.connection == connection and session.attached:
+            self._release(session)
+            log.info("device %s/%s disconnected (session %d)", session.space, session.device, session.sid)
+
+    def _release(self, session: DeviceSession) -> None:
+        session.outbox = None
+        for publisher in session.publishers:
+            try:
+                publisher.undeclare()
+            except zenoh.ZError:
+                pass
+        session.publishers = ()
+        if self._by_device.get((session.space, session.device)) is session:
+            del self._by_device[(session.space, session.device)]
+            for gauge in _CLOCK_GAUGES:
+                try:
+                    gauge.remove(session.space, session.device)
+                except KeyError:
+                    pass
+        SESSIONS.set(len(self._by_device))
+
+    def _prune(self) -> None:
+        now = time.time()
+        for sid in [s for s, v in self._sessions.items() if not v.attached and v.claims.expires_at < now]:
+            del self._sessions[sid]
+
+    def on_stream(self, session: DeviceSession, message: dict) -> None:
+        try:
+            width, height = int(message["width"]), int(message["height"])
+            rate_hz = float(message.get("rate_hz", 0.0))
+        except (KeyError, TypeError, ValueError):
+            raise WireError("stream message needs integer width and height (and a number rate_hz)") from None
+        if not (0 < width <= 8192 and 0 < height <= 8192 and 0 <= rate_hz <= 1000):
+            raise WireError(f"stream {width}x{height} at {rate_hz} Hz is out of range")
+        session.stream = {"width": width, "height": height, "rate_hz": rate_hz}
+
+    def ping_sent(self, session: DeviceSession, server_ns: int) -> None:
+        session.pings[server_ns] = None
+        while len(session.pings) > 32:
+            session.pings.pop(next(iter(session.pings)))
+
+    def on_pong(self, session: DeviceSession, message: dict, received_ns: int) -> None:
+        server_ns, device_ns = message.get("server_ns"), message.get("device_ns")
+        if not isinstance(server_ns, int) or not isinstance(device_ns, int) or isinstance(device_ns, bool):
+            raise WireError("pong needs integer server_ns and device_ns")
+        if server_ns not in session.pings:
+            raise WireError(f"pong for server_ns {server_ns}, which was not pinged (or answered already)")
+        del session.pings[server_ns]
+        clock = session.clock
+        clock.add(server_ns, device_ns, received_ns)
+        CLOCK_OFFSET.labels(session.space, session.device).set(clock.offset_ns)
+        CLOCK_DRIFT.labels(session.space, session.device).set(clock.drift_ppm)
+        CLOCK_RTT.labels(session.space, session.device).set(clock.rtt_ns)
+
+    def ping_interval_s(self, session: DeviceSession) -> float:
+        fast = time.monotonic() - session.attached_at < self.settings.ping_fast_period_s
+        return self.settings.ping_fast_interval_s if fast else self.settings.ping_interval_s
+
+    # ------------------------------------------------------------------------------------------ UDP uplink
+
+    def datagram_received(self, data: bytes, addr: tuple) -> None:
+        arrival_ns = time.monotonic_ns()
+        DATAGRAMS_RECEIVED.inc()
+        session = None
+        try:
+            datagram = wire.peek(data, wire.UPLINK_TYPES)
+            session = self._sessions.get(datagram.session_id)
+            if session is None or not session.attached:
+                raise UnknownSession(f"session {datagram.session_id} is not connected")
+            wire.verify(data, session.key)
+            session.replay.accept(datagram.seq)
+            session.addr = addr
+            if datagram.type == wire.HELLO:
+                self._count_losses(session, session.reassembler.note_seq, datagram.seq)
+            else:
+                fragment = wire.decode_video_body(datagram.body)
+                events = self._count_losses(session, session.reassembler.add, datagram.seq, fragment, arrival_ns)
+                for event in events:
+                    self._act(session, event, arrival_ns)
+        except (WireError, AuthError) as exc:
+            reason = getattr(exc, "reason", "malformed")
+            DATAGRAMS_REJECTED.labels(reason).inc()
+            who = f"{session.space}/{session.device}" if session is not None else f"{addr[0]}:{addr[1]}"
+            self._bad.warning(f"{reason}:{who}", "datagram from %s rejected (%s): %s", who, reason, exc)
+        except Exception:  # a bug must not stop the endpoint for every other device
+            DATAGRAMS_REJECTED.labels("internal").inc()
+            if self._bad.warning(f"internal:{addr[0]}", "datagram from %s:%s failed", *addr[:2]):
+                log.exception("datagram handling failed")
+
+    def _count_losses(self, session: DeviceSession, call, *args):
+        before = session.reassembler.stats.fragments_lost
+        result = call(*args)
+        lost = session.reassembler.stats.fragments_lost - before
+        if lost:
+            FRAGMENTS_LOST.labels(session.space, session.device).inc(lost)
+        return result
+
+    def _header(self, session: DeviceSession, frame_seq: int, capture_ns: int) -> bus_pb2.Header:
+        header = bus_pb2.Header(
+            space=session.space, device=session.device, frame_seq=frame_seq, capture_stamp_ns=capture_ns,
+            capture_server_ns=session.clock.to_server(capture_ns) if session.clock.ready else 0,
+        )
+        hop = header.trace.add()
+        hop.service, hop.event, hop.stamp_ns, hop.host = DEVICE_SERVICE, "capture", capture_ns, session.device
+        return header
+
+    def _act(self, session: DeviceSession, event, arrival_ns: int) -> None:
+        imu_publisher, video_publisher = session.publishers
+        if isinstance(event, wire.ImuReleased):
+            batch = bus_pb2.ImuBatch(header=self._header(session, event.frame_seq, event.capture_stamp_ns))
+            stamp(batch.header, SERVICE, "received", arrival_ns)
+            for s in event.samples.tolist():
+                sample = batch.samples.add(stamp_ns=s[0])
+                sample.gyro_rad_s.x, sample.gyro_rad_s.y, sample.gyro_rad_s.z = s[1]
+                sample.accel_m_s2.x, sample.accel_m_s2.y, sample.accel_m_s2.z = s[2]
+            stamp(batch.header, SERVICE, "published")
+            imu_publisher.put(batch.SerializeToString())
+            IMU_PUBLISHED.labels(session.space, session.device).inc(len(event.samples))
+        elif isinstance(event, wire.FrameCompleted):
+            packet = bus_pb2.VideoPacket(
+                header=self._header(session, event.frame_seq, event.capture_stamp_ns),
+                codec=bus_pb2.CODEC_H264, access_unit=event.access_unit, keyframe=event.keyframe,
+                width=session.stream.get("width", 0), height=session.stream.get("height", 0),
+            )
+            stamp(packet.header, SERVICE, "received", event.first_arrival_ns)
+            stamp(packet.header, SERVICE, "reassembled")
+            stamp(packet.header, SERVICE, "published")
+            video_publisher.put(packet.SerializeToString())
+            FRAMES_REASSEMBLED.labels(session.space, session.device).inc()
+            if event.keyframe:
+                session.last_keyframe_request_ns = 0
+        elif isinstance(event, wire.FrameDropped):
+            FRAMES_LOST.labels(session.space, session.device).inc()
+            self._bad.warning(
+                f"frame_lost:{session.space}/{session.device}", "%s/%s: frame %d lost (%s, %d of %d fragments)",
+                session.space, session.device, event.frame_seq, event.reason, event.fragments_received,
+                event.fragments,
+            )
+            now = time.monotonic_ns()
+            if now - session.last_keyframe_request_ns > KEYFRAME_REQUEST_INTERVAL_NS:
+                session.last_keyframe_request_ns = now
+                self._request_keyframe(session, "frame_lost", event.frame_seq)
+
+    def _request_keyframe(self, session: DeviceSession, reason: str, frame_seq: int = 0) -> None:
+        if session.send({"type": "keyframe_request", "reason": reason, "frame_seq": frame_seq}):
+            KEYFRAME_REQUESTS.labels(session.space, session.device).inc()
+
+    # ------------------------------------------------------------------------------------------ downlink
+
+    def _on_pose_sample(self, sample: zenoh.Sample) -> None:  # a Zenoh thread
+        received_ns = time.monotonic_ns()
+        try:
+            space, device, rest = keys.parse_device_key(str(sample.key_expr))
+            pose = parse(bus_pb2.SelectedPose, sample)
+        except (KeyExprError, BusError) as exc:
+            POSES_DROPPED.labels("malformed").inc()
+            self._bad.warning("pose:malformed", "pose on %s dropped: %s", sample.key_expr, exc)
+            return
+        if rest != "pose":
+            return
+        self._call_soon(self._send_pose, space, device, pose, received_ns)
+
+    def _on_keyframe_request_sample(self, sample: zenoh.Sample) -> None:  # a Zenoh thread
+        try:
+            space, device, _ = keys.parse_device_key(str(sample.key_expr))
+            request = parse(bus_pb2.KeyframeRequest, sample)
+        except (KeyExprError, BusError) as exc:
+            self._bad.warning("keyframe_request:malformed", "keyframe request on %s dropped: %s", sample.key_expr, exc)
+            return
+        self._call_soon(self._forward_keyframe_request, space, device, request)
+
+    def _call_soon(self, callback, *args) -> None:
+        loop = self._loop
+        if loop is None or loop.is_closed():
+            return
+        try:
+            loop.call_soon_threadsafe(callback, *args)
+        except RuntimeError:  # the loop closed meanwhile
+            pass
+
+    def _forward_keyframe_request(self, space: str, device: str, request: bus_pb2.KeyframeRequest) -> None:
+        session = self._by_device.get((space, device))
+        if session is not None:
+            self._request_keyframe(session, request.reason or "requested", request.header.frame_seq)
+
+    def _send_pose(self, space: str, device: str, pose: bus_pb2.SelectedPose, received_ns: int) -> None:
+        session = self._by_device.get((space, device))
+        if session is None or session.addr is None or self._transport is None:
+            POSES_DROPPED.labels("no_session" if session is None else "no_address").inc()
+            return
+        if pose.header.device and (pose.header.space, pose.header.device) != (space, device):
+            POSES_DROPPED.labels("mismatch").inc()
+            self._bad.warning(
+                f"pose_mismatch:{space}/{device}", "pose for %s/%s on %s/%s's key dropped",
+                pose.header.space, pose.header.device, space, device,
+            )
+            return
+        stamp(pose.header, SERVICE, "pose_received", received_ns)
+        stamp(pose.header, SERVICE, "pose_sent")
+        body = pose.SerializeToString()
+        if len(body) > wire.BODY_ROOM:
+            body = _shortened(pose)
+            POSE_TRACES_SHORTENED.labels(space, device).inc()
+        session.down_seq += 1
+        try:
+            datagram = wire.encode(wire.POSE, session.sid, session.down_seq, body, session.key)
+        except WireError as exc:
+            POSES_DROPPED.labels("too_large").inc()
+            self._bad.warning(f"pose_too_large:{space}/{device}", "%s/%s: pose dropped: %s", space, device, exc)
+            return
+        self._transport.sendto(datagram, session.addr)
+        POSES_SENT.labels(space, device).inc()
+
+
+def _shortened(pose: bus_pb2.SelectedPose) -> bytes:
+    """The pose with a trace that fits a datagram: hosts left out, then only the device's and gateway's hops."""
+    room = wire.BODY_ROOM
+    short = bus_pb2.SelectedPose()
+    short.CopyFrom(pose)
+    for hop in short.header.trace:
+        hop.host = ""
+    body = short.SerializeToString()
+    if len(body) <= room:
+        return body
+    kept = [h for h in short.header.trace if h.service in (DEVICE_SERVICE, SERVICE)]
+    del short.header.trace[:]
+    short.header.trace.extend(kept)
+    return short.SerializeToString()
+
+
+class _UdpProtocol(asyncio.DatagramProtocol):
+    def __init__(self, gateway: Gateway):
+        self.gateway = gateway
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        self.gateway.datagram_received(data, addr)
+
+    def error_received(self, exc: Exception) -> None:  # e.g. ICMP port unreachable after a device left
+        log.debug("UDP error: %s", exc)
+
+
+def _bind(kind: int, host: str, port: int) -> socket.socket:
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, kind)
+    if kind == socket.SOCK_STREAM:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    else:  # a keyframe is a burst of ~100 datagrams per device: room for many devices' bursts
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RECEIVE_BUFFER_BYTES)
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        what = "UDP" if kind == socket.SOCK_DGRAM else "HTTP"
+        raise ArcoordError(f"gateway: cannot bind {what} {host}:{port}: {exc}") from None
+    sock.setblocking(False)
+    return sock
+
+
+# ---------------------------------------------------------------------------------------------- running
+
+
+class GatewayRunner:
+    """The gateway on its own asyncio loop in a thread: ``start()`` returns once both ports accept.
+
+    Ports 0 in the settings are replaced by free ones: read ``udp_port``, ``http_port``, ``ws_url``.
+    """
+
+    def __init__(self, settings: GatewaySettings, session: zenoh.Session):
+        self.settings = settings
+        self.session = session
+        self.gateway: Gateway | None = None
+        self.udp_port = 0
+        self.http_port = 0
+        self._thread: threading.Thread | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._server: uvicorn.Server | None = None
+        self._started = threading.Event()
+        self._error: BaseException | None = None
+
+    @property
+    def ws_url(self) -> str:
+        return f"ws://{_url_host(self.settings.public_host or self.settings.host)}:{self.http_port}/v1/ws"
+
+    @property
+    def http_url(self) -> str:
+        return f"http://{_url_host(self.settings.public_host or self.settings.host)}:{self.http_port}"
+
+    def start(self, timeout_s: float = 15.0) -> GatewayRunner:
+        self._thread = threading.Thread(target=self._run, name="gateway", daemon=True)
+        self._thread.start()
+        if not self._started.wait(timeout_s):
+            self.stop()
+            raise ArcoordError(f"gateway did not start within {timeout_s} s")
+        if self._error is not None:
+            self._thread.join(timeout_s)
+            raise self._error if isinstance(self._error, ArcoordError) else ArcoordError(
+                f"gateway failed to start: {self._error}"
+            )
+        return self
+
+    def _run(self) -> None:
+        try:
+            asyncio.run(self._serve())
+        except BaseException as exc:  # reported to start(); the thread ends
+            if not self._started.is_set():
+                self._error = exc
+            else:
+                log.exception("gateway stopped on an error")
+        finally:
+            self._started.set()
+
+    async def _serve(self) -> None:
+        from arcoord.gateway.app import create_app  # app imports this module
+
+        self._loop = asyncio.get_running_loop()
+        gateway = Gateway(self.settings, self.session)
+        http_sock = _bind(socket.SOCK_STREAM, self.settings.host, self.settings.http_port)
+        try:
+            await gateway.start()
+            config = uvicorn.Config(
+                create_app(gateway), log_config=None, access_log=False, lifespan="off", ws="websockets-sansio",
+                ws_max_size=self.settings.max_ws_message_bytes, timeout_graceful_shutdown=3,
+                log_level="debug" if self.settings.log_level == "DEBUG" else "warning",
+            )
+            server = uvicorn.Server(config)
+            self._server = server
+            serving = asyncio.create_task(server.serve(sockets=[http_sock]))
+            while not server.started and not serving.done():
+                await asyncio.sleep(0.01)
+            if serving.done():
+                serving.result()
+                raise ArcoordError("gateway HTTP server ended at start-up")
+            self.gateway, self.udp_port, self.http_port = gateway, gateway.udp_port, http_sock.getsockname()[1]
+            log.info("gateway: HTTP and WebSocket on %s:%d", self.settings.host, self.http_port)
+            self._started.set()
+            await serving
+        finally:
+            gateway.close()
+            http_sock.close()
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        loop, server = self._loop, self._server
+        if loop is not None and server is not None and not loop.is_closed():
+            try:
+                loop.call_soon_threadsafe(setattr, server, "should_exit", True)
+            except RuntimeError:
+                pass
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            if self._thread.is_alive():
+                log.warning("gateway thread did not stop within %.0f s", timeout_s)
+
+    def __enter__(self) -> GatewayRunner:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def _url_host(host: str) -> str:
+    return f"[{host}]" if ":" in host else host
+
+
+def main(settings: GatewaySettings, session: zenoh.Session) -> None:
+    """Run the gateway until SIGTERM or SIGINT."""
+    setup_logging(settings.log_level)
+    start_metrics(settings.metrics_port, settings.host)
+    stop = threading.Event()
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, lambda *_: stop.set())
+    runner = GatewayRunner(settings, session).start()
+    log.info("gateway ready: UDP %d, WebSocket %s", runner.udp_port, runner.ws_url)
+    try:
+        while not stop.wait(0.5):
+            if runner._thread is not None and not runner._thread.is_alive():
+                raise ArcoordError("gateway stopped unexpectedly (see the log)")
+    finally:
+        runner.stop()

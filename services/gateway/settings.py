@@ -1,0 +1,28 @@
+"""The gateway's settings (environment ``ARCOORD_*``, read once in ``__main__``)."""
+
+from __future__ import annotations
+
+from pydantic import field_validator
+
+from arcoord.common.auth import MIN_SECRET_BYTES
+from arcoord.common.settings import ArcoordSettings
+
+
+class GatewaySettings(ArcoordSettings):
+    udp_port: int = 7600  # device datagrams; 0 = pick a free port
+    http_port: int = 7601  # WebSocket /v1/ws, /healthz, /metrics; 0 = pick a free port
+    token_secret: str  # shared with the orchestrator, which issues the tokens
+    public_host: str = ""  # the address devices reach this gateway at, told in the welcome ("" = host)
+    max_ws_message_bytes: int = 65536
+    hello_timeout_s: float = 10.0  # a WebSocket that sends no hello within this is closed (4401)
+    ping_fast_interval_s: float = 0.2  # clock pings this often for the first ping_fast_period_s ...
+    ping_fast_period_s: float = 5.0
+    ping_interval_s: float = 1.0  # ... then this often
+    clock_window_s: float = 1.0  # one minimum-round-trip exchange kept per window
+
+    @field_validator("token_secret")
+    @classmethod
+    def _long_enough(cls, value: str) -> str:
+        if len(value.encode()) < MIN_SECRET_BYTES:
+            raise ValueError(f"must be at least {MIN_SECRET_BYTES} bytes (HS256 key)")
+        return value

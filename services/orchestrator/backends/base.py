@@ -1,0 +1,233 @@
+"""The backend contract: what a device needs (``DeviceSpec``), what runs for it (``device_plan``), and the
+``Backend`` interface every placement target implements, chosen by name from ``BACKENDS``.
+
+``device_plan`` is the one place that turns a device into its services and their environment (the
+process/env contract of the per-device services); backends add only ports, the bus and where it runs.
+"""
+
+from __future__ import annotations
+
+import abc
+import enum
+import importlib
+import time
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, NamedTuple
+
+from arcoord.common.calibration import DeviceCalibration
+from arcoord.common.errors import OrchestratorError
+from arcoord.common.keys import check_id
+from arcoord.engines import registry as engine_registry
+
+if TYPE_CHECKING:
+    from arcoord.orchestrator.settings import OrchestratorSettings
+
+
+class UnknownDeviceError(OrchestratorError):
+    """No device of that space and id is registered."""
+
+
+class DeviceExistsError(OrchestratorError):
+    """The device is already registered (or being started)."""
+
+
+class CapacityError(OrchestratorError):
+    """The backend admits no more devices now."""
+
+
+class StartError(OrchestratorError):
+    """A device's services could not all be started; none of them is left running."""
+
+
+class UnknownServiceError(OrchestratorError):
+    """The device has no service of that name."""
+
+
+class ServiceNotServingError(OrchestratorError):
+    """The service exists but is not serving (it ended, or is starting)."""
+
+
+# Presets a registration's ``engines`` field may name, and the engines each starts (one process each):
+# every engine preset of ``arcoord.engines.registry`` alone, and "none" (decoder and selector only: the
+# transport path without SLAM, for tests and for the latency of the hops). Combinations go here too.
+ENGINE_PRESETS: dict[str, tuple[str, ...]] = {
+    **{name: (name,) for name in engine_registry.presets()},
+    "none": (),
+}
+
+
+class DeviceId(NamedTuple):
+    space: str
+    device: str
+
+    def __str__(self) -> str:
+        return f"{self.space}/{self.device}"
+
+
+@dataclass(frozen=True)
+class VideoSpec:
+    width: int
+    height: int
+    rate_hz: float
+    codec: str = "h264"
+
+
+@dataclass(frozen=True, eq=False)
+class DeviceSpec:
+    """A device to serve: who it is, its calibration, its engine preset and its video stream."""
+
+    space: str
+    device: str
+    calibration: DeviceCalibration
+    video: VideoSpec
+    preset: str = "orbslam3-mono-inertial"
+
+    def __post_init__(self):
+        check_id(self.space, "space")
+        check_id(self.device, "device")
+        if self.preset not in ENGINE_PRESETS:
+            raise OrchestratorError(f"unknown engine preset {self.preset!r} (known: {', '.join(ENGINE_PRESETS)})")
+
+    @property
+    def id(self) -> DeviceId:
+        return DeviceId(self.space, self.device)
+
+    @property
+    def engines(self) -> tuple[str, ...]:
+        return ENGINE_PRESETS[self.preset]
+
+
+@dataclass(frozen=True)
+class ServicePlan:
+    """One per-device service to run: its name, module (``python -m``) and own environment."""
+
+    name: str  # "decoder", "engine:<engine>", "selector"
+    module: str
+    env: dict[str, str]
+
+
+def device_plan(spec: DeviceSpec, settings: OrchestratorSettings) -> list[ServicePlan]:
+    """The services of ``spec`` with the environment each needs beyond the common per-device variables."""
+    needing = [e for e in spec.engines if engine_registry.preset(e).needs_vocabulary]
+    if needing and (settings.vocabulary is None or not settings.vocabulary.is_file()):
+        where = "ARCOORD_VOCABULARY is unset" if settings.vocabulary is None else f"{settings.vocabulary} is missing"
+        raise StartError(
+            f"{spec.id}: {', '.join(needing)} need an ORB vocabulary and {where} "
+            "(build one with `arcoord vocab build --rendered 240 --out FILE.txt`)"
+        )
+    calibration = spec.calibration.to_json()
+    plans = [
+        ServicePlan(
+            "decoder",
+            "arcoord.decoder",
+            {
+                "ARCOORD_WIDTH": str(spec.video.width),
+                "ARCOORD_HEIGHT": str(spec.video.height),
+                "ARCOORD_CALIBRATION": calibration,  # the camera-IMU time shift of the IMU slices
+            },
+        )
+    ]
+    for engine in spec.engines:
+        env = {"ARCOORD_ENGINE": engine, "ARCOORD_CALIBRATION": calibration}
+        if settings.vocabulary is not None:
+            env["ARCOORD_VOCABULARY"] = str(settings.vocabulary)
+        plans.append(ServicePlan(f"engine:{engine}", "arcoord.engines", env))
+    plans.append(ServicePlan("selector", "arcoord.selector", {"ARCOORD_ENGINES": ",".join(spec.engines)}))
+    return plans
+
+
+class ServiceState(str, enum.Enum):
+    STARTING = "starting"
+    SERVING = "serving"
+    EXITED = "exited"  # ended on its own (crash or exit): the device is degraded
+    STOPPED = "stopped"  # ended because the device was stopped
+
+
+@dataclass
+class ServiceStatus:
+    """A snapshot of one running (or ended) service of a device."""
+
+    name: str
+    grpc: str  # host:port of its Control + health server
+    metrics_port: int
+    state: ServiceState
+    pid: int | None = None
+    exit_code: int | None = None
+    log_path: str | None = None
+
+
+@dataclass
+class DeviceHandle:
+    """A snapshot of a device placed on a backend."""
+
+    id: DeviceId
+    spec: DeviceSpec
+    services: list[ServiceStatus]
+    started_at: float = field(default_factory=time.time)  # Unix seconds
+
+    @property
+    def state(self) -> str:
+        """``running`` (every service serving), ``degraded`` (one ended on its own), or ``starting``."""
+        states = {s.state for s in self.services}
+        if ServiceState.EXITED in states:
+            return "degraded"
+        if states == {ServiceState.SERVING}:
+            return "running"
+        if states == {ServiceState.STOPPED}:
+            return "stopped"
+        return "starting"
+
+    def service(self, name: str) -> ServiceStatus:
+        for status in self.services:
+            if status.name == name:
+                return status
+        raise UnknownServiceError(
+            f"{self.id} has no service {name!r} (it has {', '.join(s.name for s in self.services)})"
+        )
+
+
+class Backend(abc.ABC):
+    """Runs the services of devices. Thread-safe: the API calls it from several threads."""
+
+    name: str
+
+    @abc.abstractmethod
+    def start_device(self, spec: DeviceSpec) -> DeviceHandle:
+        """Start every service of ``spec`` and return once all report SERVING.
+
+        Raises ``DeviceExistsError``, or ``StartError`` (having stopped whatever it started).
+        """
+
+    @abc.abstractmethod
+    def stop_device(self, device_id: DeviceId) -> None:
+        """Stop every service of the device and forget it; ``UnknownDeviceError`` if it is not there."""
+
+    @abc.abstractmethod
+    def status(self, device_id: DeviceId) -> DeviceHandle:
+        """The device's current state; ``UnknownDeviceError`` if it is not there."""
+
+    @abc.abstractmethod
+    def list(self) -> list[DeviceHandle]:
+        """Every device placed here."""
+
+    @abc.abstractmethod
+    def close(self) -> None:
+        """Stop every device; the backend is unusable afterwards."""
+
+
+# Backends by name, as "module:Class", imported only when chosen (a local run needs no Kubernetes client).
+BACKENDS: dict[str, str] = {
+    "local": "arcoord.orchestrator.backends.local:LocalBackend",
+}
+
+
+def create_backend(settings: OrchestratorSettings) -> Backend:
+    """The backend ``settings.backend`` names, built from ``settings``."""
+    try:
+        target = BACKENDS[settings.backend]
+    except KeyError:
+        raise OrchestratorError(
+            f"ARCOORD_BACKEND={settings.backend!r} is not a backend (known: {', '.join(BACKENDS)})"
+        ) from None
+    module, cls = target.split(":")
+    return getattr(importlib.import_module(module), cls)(settings)

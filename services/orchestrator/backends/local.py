@@ -1,0 +1,259 @@
+"""The local backend: each per-device service is an OS process on this host.
+
+For a device it starts the decoder, one engine process per engine of the preset, and the selector,
+each in its own process group with its output in ``<run_dir>/<space>/<device>/<service>.log``, on free
+ports it allocates; it returns once every one reports SERVING on its gRPC health check. A watcher
+notices a service that ends on its own (logged once, counted, shown in ``status``); stopping a device
+sends SIGTERM and SIGKILL after ``stop_grace_s``.
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from prometheus_client import Counter, Histogram
+
+from arcoord.common.control import ControlError, wait_healthy
+from arcoord.common.errors import OrchestratorError
+from arcoord.orchestrator.backends.base import (
+    Backend,
+    DeviceExistsError,
+    DeviceHandle,
+    DeviceId,
+    DeviceSpec,
+    ServiceState,
+    ServiceStatus,
+    StartError,
+    UnknownDeviceError,
+    device_plan,
+)
+from arcoord.orchestrator.processes import ChildProcess, PortAllocator, stop_all
+from arcoord.orchestrator.settings import OrchestratorSettings
+
+log = logging.getLogger(__name__)
+
+SERVICE_EXITS = Counter(
+    "arcoord_orchestrator_service_exits_total",
+    "Per-device services that ended on their own (not stopped by the orchestrator)",
+    ["space", "device", "service"],
+)
+DEVICE_START_SECONDS = Histogram(
+    "arcoord_orchestrator_device_start_seconds",
+    "Time from starting a device's services until all report SERVING",
+    ["backend"],
+    buckets=(0.5, 1, 2, 3, 5, 8, 13, 20, 30, 60),
+)
+
+WATCH_INTERVAL_S = 0.25
+
+
+@dataclass
+class _Service:
+    name: str
+    process: ChildProcess
+    grpc_port: int
+    metrics_port: int
+    host: str
+    state: ServiceState = ServiceState.STARTING
+    exit_code: int | None = None
+
+    @property
+    def grpc(self) -> str:
+        return f"{self.host}:{self.grpc_port}"
+
+    def snapshot(self) -> ServiceStatus:
+        return ServiceStatus(
+            name=self.name,
+            grpc=self.grpc,
+            metrics_port=self.metrics_port,
+            state=self.state,
+            pid=self.process.pid,
+            exit_code=self.exit_code,
+            log_path=str(self.process.log_path),
+        )
+
+
+@dataclass
+class _Device:
+    spec: DeviceSpec
+    services: list[_Service]
+    started_at: float = field(default_factory=time.time)
+
+    def snapshot(self) -> DeviceHandle:
+        return DeviceHandle(self.spec.id, self.spec, [s.snapshot() for s in self.services], self.started_at)
+
+
+class LocalBackend(Backend):
+    name = "local"
+
+    def __init__(self, settings: OrchestratorSettings):
+        self._settings = settings
+        self.run_dir = Path(settings.run_dir or tempfile.mkdtemp(prefix="arcoord-run-"))
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self._ports = PortAllocator(settings.host)
+        self._devices: dict[DeviceId, _Device] = {}
+        self._starting: set[DeviceId] = set()
+        self._lock = threading.Lock()
+        self._closed = threading.Event()
+        self._watcher = threading.Thread(target=self._watch, name="arcoord-local-watcher", daemon=True)
+        self._watcher.start()
+
+    # -- Backend -------------------------------------------------------------------------------------
+
+    def start_device(self, spec: DeviceSpec) -> DeviceHandle:
+        device_id = spec.id
+        with self._lock:
+            if self._closed.is_set():
+                raise OrchestratorError("the local backend is closed")
+            if device_id in self._devices or device_id in self._starting:
+                raise DeviceExistsError(f"device {device_id} is already running")
+            self._starting.add(device_id)
+        try:
+            started = time.monotonic()
+            device = _Device(spec, self._spawn(spec))
+            try:
+                self._wait_serving(device, started + self._settings.start_timeout_s)
+            except StartError:
+                self._stop(device)
+                raise
+            DEVICE_START_SECONDS.labels(self.name).observe(time.monotonic() - started)
+            with self._lock:
+                self._devices[device_id] = device
+            log.info(
+                "%s started in %.1f s: %s",
+                device_id,
+                time.monotonic() - started,
+                ", ".join(f"{s.name} (pid {s.process.pid}, grpc {s.grpc})" for s in device.services),
+            )
+            return device.snapshot()
+        finally:
+            with self._lock:
+                self._starting.discard(device_id)
+
+    def stop_device(self, device_id: DeviceId) -> None:
+        with self._lock:
+            device = self._devices.pop(device_id, None)
+        if device is None:
+            raise UnknownDeviceError(f"no device {device_id}")
+        self._stop(device)
+        log.info("%s stopped", device_id)
+
+    def status(self, device_id: DeviceId) -> DeviceHandle:
+        with self._lock:
+            device = self._devices.get(device_id)
+            if device is None:
+                raise UnknownDeviceError(f"no device {device_id}")
+            return device.snapshot()
+
+    def list(self) -> list[DeviceHandle]:
+        with self._lock:
+            return [device.snapshot() for device in self._devices.values()]
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed.set()
+            devices = list(self._devices.values())
+            self._devices.clear()
+        for device in devices:
+            self._stop(device)
+        self._watcher.join(timeout=2.0)
+
+    # -- processes -----------------------------------------------------------------------------------
+
+    def _spawn(self, spec: DeviceSpec) -> list[_Service]:
+        s = self._settings
+        folder = self.run_dir / spec.space / spec.device
+        services: list[_Service] = []
+        try:
+            for plan in device_plan(spec, s):
+                grpc_port, metrics_port = self._ports.allocate(), self._ports.allocate()
+                env = {
+                    "ARCOORD_SPACE": spec.space,
+                    "ARCOORD_DEVICE": spec.device,
+                    "ARCOORD_HOST": s.host,
+                    "ARCOORD_GRPC_PORT": str(grpc_port),
+                    "ARCOORD_METRICS_PORT": str(metrics_port),
+                    "ARCOORD_LOG_LEVEL": s.child_log_level,
+                    "ARCOORD_BUS__MODE": "client",
+                    "ARCOORD_BUS__CONNECT": s.bus.connect,
+                    "ARCOORD_BUS__SHARED_MEMORY": str(s.bus.shared_memory).lower(),
+                    **plan.env,
+                }
+                log_path = folder / f"{plan.name.replace(':', '-')}.log"
+                try:
+                    process = ChildProcess(plan.name, s.python, plan.module, env, log_path)
+                except OrchestratorError as exc:
+                    self._ports.release(grpc_port)
+                    self._ports.release(metrics_port)
+                    raise StartError(f"{spec.id}: {exc}") from None
+                services.append(_Service(plan.name, process, grpc_port, metrics_port, s.host))
+        except StartError:
+            self._stop(_Device(spec, services))
+            raise
+        return services
+
+    def _wait_serving(self, device: _Device, deadline: float) -> None:
+        """Every service SERVING before ``deadline``, else ``StartError`` naming the first one that is not."""
+        for service in device.services:
+            while True:
+                code = service.process.poll()
+                if code is not None:
+                    service.state, service.exit_code = ServiceState.EXITED, code
+                    raise StartError(
+                        f"{device.spec.id}: {service.name} exited with code {code} before serving; "
+                        f"its log ({service.process.log_path}) ends:\n{service.process.log_tail()}"
+                    )
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise StartError(
+                        f"{device.spec.id}: {service.name} not SERVING after {self._settings.start_timeout_s:.0f} s; "
+                        f"its log ({service.process.log_path}) ends:\n{service.process.log_tail()}"
+                    )
+                try:
+                    wait_healthy(service.grpc, timeout_s=min(1.0, remaining))
+                except ControlError:
+                    continue
+                service.state = ServiceState.SERVING
+                break
+
+    def _stop(self, device: _Device) -> None:
+        for service in device.services:
+            if service.state in (ServiceState.STARTING, ServiceState.SERVING):
+                service.state = ServiceState.STOPPED
+        stop_all([s.process for s in device.services], self._settings.stop_grace_s)
+        for service in device.services:
+            if service.exit_code is None:
+                service.exit_code = service.process.poll()
+            self._ports.release(service.grpc_port)
+            self._ports.release(service.metrics_port)
+
+    def _watch(self) -> None:
+        while not self._closed.wait(WATCH_INTERVAL_S):
+            with self._lock:
+                devices = list(self._devices.values())
+            for device in devices:
+                for service in device.services:
+                    if service.state is not ServiceState.SERVING:
+                        continue
+                    code = service.process.poll()
+                    if code is None:
+                        continue
+                    with self._lock:
+                        if self._devices.get(device.spec.id) is not device or service.state is not ServiceState.SERVING:
+                            continue  # being stopped on purpose
+                        service.state, service.exit_code = ServiceState.EXITED, code
+                    SERVICE_EXITS.labels(device.spec.space, device.spec.device, service.name).inc()
+                    log.warning(
+                        "%s: %s (pid %d) exited with code %d; its log (%s) ends:\n%s",
+                        device.spec.id,
+                        service.name,
+                        service.process.pid,
+                        code,
+                        service.process.log_path,
+                        service.process.log_tail(),
+                    )

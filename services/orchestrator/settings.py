@@ -1,0 +1,49 @@
+"""The orchestrator's settings, from ``ARCOORD_*`` environment variables (read once, in ``__main__``)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from pydantic import Field, field_validator
+
+from arcoord.common.settings import ArcoordSettings
+
+DEFAULT_ENGINES = "orbslam3-mono-inertial"
+
+
+class OrchestratorSettings(ArcoordSettings):
+    """What the orchestrator needs; ``bus.connect`` is what it hands to the services it starts."""
+
+    api_port: int = 7700  # REST admin API (and /metrics, /healthz, /docs); 0 = pick a free port
+    token_secret: str = Field(min_length=32)  # HS256 secret shared with the gateway (required, >= 32 bytes)
+    token_ttl_s: float = Field(default=24 * 3600.0, gt=0)
+    backend: str = "local"  # where per-device services run: "local" (OS processes); later "kubernetes"
+    # Bearer token of the admin API. Unset: the API is open, allowed only with the local backend
+    # (a developer's machine); any other backend requires it.
+    admin_token: str = Field(default="", validate_default=True)
+    max_devices: int = Field(default=16, ge=1)  # admission: further registrations get 503
+
+    # What a registered device is told to connect to (the shared gateway).
+    gateway_udp_host: str = "127.0.0.1"
+    gateway_udp_port: int = 7600
+    gateway_ws_url: str = "ws://127.0.0.1:7601/v1/ws"
+
+    # Handed to the per-device services.
+    vocabulary: Path | None = None  # ORB vocabulary for ORB-SLAM3 engines (ARCOORD_VOCABULARY)
+    default_engines: str = DEFAULT_ENGINES  # engine preset of a registration that names none
+    child_log_level: str = "INFO"
+
+    # Local backend.
+    python: str = sys.executable  # interpreter that runs ``python -m arcoord.<service>``
+    run_dir: Path | None = None  # per-service log files; unset = a fresh temporary folder
+    start_timeout_s: float = Field(default=60.0, gt=0)  # every service of a device SERVING within this
+    stop_grace_s: float = Field(default=5.0, ge=0)  # SIGTERM, then SIGKILL after this
+
+    @field_validator("admin_token")
+    @classmethod
+    def _admin_token_outside_local(cls, value: str, info) -> str:
+        backend = info.data.get("backend", "local")
+        if not value and backend != "local":
+            raise ValueError(f"required with the {backend!r} backend (only local runs may leave the API open)")
+        return value

@@ -1,0 +1,238 @@
+"""The whole local stack in one process: Zenoh router, gateway (a child process) and orchestrator API.
+
+``arcoord up`` runs it until Ctrl-C; the demo, benchmarks and end-to-end tests embed it and register
+devices through the REST API::
+
+    with LocalStack(vocabulary=path) as stack:          # every port ephemeral by default
+        reply = stack.register("lab", "phone1", calibration, engines="orbslam3-mono-inertial")
+        ...  # a device (SDK / simulator) uses reply["token"], reply["udp"], reply["ws_url"]
+        stack.unregister("lab", "phone1")
+    # router, gateway and every per-device service are gone here
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import secrets
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+
+from arcoord.common.bus import open_router
+from arcoord.common.calibration import DeviceCalibration
+from arcoord.common.errors import OrchestratorError
+from arcoord.common.net import free_port
+from arcoord.orchestrator.processes import ChildProcess
+from arcoord.orchestrator.service import OrchestratorRunner
+from arcoord.orchestrator.settings import OrchestratorSettings
+
+log = logging.getLogger(__name__)
+
+GATEWAY_START_TIMEOUT_S = 30.0
+
+
+def _endpoint_with_port(endpoint: str) -> str:
+    """``endpoint`` (``tcp/HOST:PORT``) with a free port in place of port 0."""
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.rpartition(":")
+    if not proto or not host or not port.isdigit():
+        raise OrchestratorError(f"router endpoint {endpoint!r} is not of the form tcp/HOST:PORT")
+    if int(port) == 0:
+        port = str(free_port("tcp", host.strip("[]") if host != "0.0.0.0" else "127.0.0.1"))
+    return f"{proto}/{host}:{port}"
+
+
+def _connect_endpoint(listen: str) -> str:
+    """Where local clients reach a router listening on ``listen`` (a wildcard host becomes loopback)."""
+    return listen.replace("/0.0.0.0:", "/127.0.0.1:").replace("/[::]:", "/[::1]:")
+
+
+class LocalStack:
+    """Router + gateway + orchestrator on this host; a context manager (``start()`` / ``close()``).
+
+    Ports given as 0 are picked free; the chosen ones are the attributes ``api_port``, ``udp_port``,
+    ``ws_port`` and ``router``. ``settings`` are further ``OrchestratorSettings`` fields (``vocabulary``,
+    ``start_timeout_s``, ``max_devices``...); what is not given comes from ``ARCOORD_*`` variables.
+    """
+
+    def __init__(
+        self,
+        *,
+        api_port: int = 0,
+        udp_port: int = 0,
+        ws_port: int = 0,
+        router: str = "tcp/127.0.0.1:0",
+        host: str = "127.0.0.1",
+        public_host: str | None = None,
+        run_dir: Path | str | None = None,
+        token_secret: str | None = None,
+        admin_token: str = "",
+        gateway: bool = True,
+        python: str = sys.executable,
+        **settings,
+    ):
+        self.api_port, self.udp_port, self.ws_port = api_port, udp_port, ws_port
+        self.router_listen = router
+        self.host = host
+        self.public_host = public_host or ("127.0.0.1" if host in ("0.0.0.0", "") else host)
+        self.run_dir = Path(run_dir) if run_dir else None
+        self.token_secret = token_secret or secrets.token_urlsafe(32)
+        self.admin_token = admin_token
+        self.with_gateway = gateway
+        self.python = python
+        self._settings = {k: v for k, v in settings.items() if v is not None}
+        self.gateway: ChildProcess | None = None
+        self.orchestrator: OrchestratorRunner | None = None
+        self._exit = contextlib.ExitStack()
+
+    # -- endpoints -----------------------------------------------------------------------------------
+
+    @property
+    def router(self) -> str:
+        """The endpoint bus clients connect to."""
+        return _connect_endpoint(self.router_listen)
+
+    @property
+    def api_url(self) -> str:
+        return self.orchestrator.url
+
+    @property
+    def ws_url(self) -> str:
+        return f"ws://{self.public_host}:{self.ws_port}/v1/ws"
+
+    @property
+    def gateway_url(self) -> str:
+        return f"http://{self.public_host}:{self.ws_port}"
+
+    # -- life ----------------------------------------------------------------------------------------
+
+    def start(self) -> LocalStack:
+        """Start router, gateway and orchestrator (once; a started stack is returned as it is)."""
+        if self.orchestrator is not None:
+            return self
+        try:
+            self._start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def _start(self) -> None:
+        if self.run_dir is None:
+            self.run_dir = Path(tempfile.mkdtemp(prefix="arcoord-stack-"))
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.router_listen = _endpoint_with_port(self.router_listen)
+        self._exit.enter_context(open_router(self.router_listen))
+        log.info("Zenoh router listening on %s", self.router_listen)
+        self.udp_port = self.udp_port or free_port("udp", self.host)
+        self.ws_port = self.ws_port or free_port("tcp", self.host)
+        if self.with_gateway:
+            self._start_gateway()
+        settings = OrchestratorSettings(
+            **{
+                "host": self.host,
+                "api_port": self.api_port,
+                "token_secret": self.token_secret,
+                "admin_token": self.admin_token,
+                "backend": "local",
+                "bus": {"mode": "client", "connect": self.router},
+                "gateway_udp_host": self.public_host,
+                "gateway_udp_port": self.udp_port,
+                "gateway_ws_url": self.ws_url,
+                "python": self.python,
+                "run_dir": self.run_dir / "devices",
+                **self._settings,
+            }
+        )
+        self.orchestrator = OrchestratorRunner(settings).start()
+        self._exit.callback(self.orchestrator.stop)
+        self.api_port = self.orchestrator.port
+
+    def _start_gateway(self) -> None:
+        env = {
+            "ARCOORD_HOST": self.host,
+            "ARCOORD_UDP_PORT": str(self.udp_port),
+            "ARCOORD_HTTP_PORT": str(self.ws_port),
+            "ARCOORD_TOKEN_SECRET": self.token_secret,
+            "ARCOORD_PUBLIC_HOST": self.public_host,
+            "ARCOORD_BUS__MODE": "client",
+            "ARCOORD_BUS__CONNECT": self.router,
+        }
+        self.gateway = ChildProcess("gateway", self.python, "arcoord.gateway", env, self.run_dir / "gateway.log")
+        self._exit.callback(self.gateway.stop, self._settings.get("stop_grace_s", 5.0))
+        deadline = time.monotonic() + GATEWAY_START_TIMEOUT_S
+        url = f"{self.gateway_url}/healthz"
+        while True:
+            code = self.gateway.poll()
+            if code is not None:
+                raise OrchestratorError(
+                    f"the gateway exited with code {code}; its log ({self.gateway.log_path}) ends:\n"
+                    f"{self.gateway.log_tail()}"
+                )
+            try:
+                if httpx.get(url, timeout=1.0).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                raise OrchestratorError(f"the gateway did not answer {url} within {GATEWAY_START_TIMEOUT_S:.0f} s")
+            time.sleep(0.1)
+        log.info("gateway (pid %d): UDP %s:%d, WebSocket %s", self.gateway.pid, self.host, self.udp_port, self.ws_url)
+
+    def close(self) -> None:
+        """Stop the orchestrator (and every device), then the gateway, then the router."""
+        self._exit.close()
+
+    def __enter__(self) -> LocalStack:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- the REST API --------------------------------------------------------------------------------
+
+    def client(self, timeout_s: float | None = None) -> httpx.Client:
+        """An HTTP client of the orchestrator API carrying the admin token."""
+        headers = {"Authorization": f"Bearer {self.admin_token}"} if self.admin_token else {}
+        timeout = timeout_s if timeout_s is not None else self.orchestrator.settings.start_timeout_s + 15.0
+        return httpx.Client(base_url=self.api_url, headers=headers, timeout=timeout)
+
+    def register(
+        self,
+        space: str,
+        device: str,
+        calibration: DeviceCalibration | dict,
+        engines: str | None = None,
+        rate_hz: float | None = None,
+    ) -> dict:
+        """``POST /v1/devices`` (video size from the calibration); the reply, or ``OrchestratorError``."""
+        cal = calibration.to_dict() if isinstance(calibration, DeviceCalibration) else dict(calibration)
+        camera = cal["camera"]
+        body = {
+            "space": space,
+            "device": device,
+            "calibration": cal,
+            "video": {
+                "width": int(camera["width"]),
+                "height": int(camera["height"]),
+                "rate_hz": float(rate_hz or camera.get("rate_hz", 30.0)),
+                "codec": "h264",
+            },
+        }
+        if engines is not None:
+            body["engines"] = engines
+        with self.client() as client:
+            response = client.post("/v1/devices", json=body)
+        if response.status_code != 201:
+            raise OrchestratorError(f"registering {space}/{device}: HTTP {response.status_code}: {response.text}")
+        return response.json()
+
+    def unregister(self, space: str, device: str) -> None:
+        with self.client() as client:
+            response = client.delete(f"/v1/devices/{space}/{device}")
+        if response.status_code != 204:
+            raise OrchestratorError(f"stopping {space}/{device}: HTTP {response.status_code}: {response.text}")

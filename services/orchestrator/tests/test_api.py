@@ -1,0 +1,183 @@
+"""The REST API over the local backend, served by uvicorn, with real decoder and selector processes."""
+
+from __future__ import annotations
+
+import base64
+import os
+import signal
+import time
+
+import pytest
+
+from arcoord.common import auth
+
+
+def wait_for(predicate, timeout_s: float = 10.0, what: str = "condition"):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_register_get_configure_delete(api, registration, token_secret, alive):
+    reply = api.http.post("/v1/devices", json=registration("phone1"))
+    assert reply.status_code == 201, reply.text
+    body = reply.json()
+
+    # The session: a token the gateway's verify_token accepts, and the key derived from its sid.
+    claims = auth.verify_token(token_secret, body["token"])
+    assert (claims.space, claims.device, claims.sid) == ("lab", "phone1", body["session_id"])
+    assert base64.b64decode(body["session_key"]) == auth.session_key(token_secret, body["session_id"])
+    assert len(base64.b64decode(body["session_key"])) == 32
+    assert body["udp"] == {"host": "127.0.0.1", "port": 17600}
+    assert body["ws_url"] == "ws://127.0.0.1:17601/v1/ws"
+    assert body["expires_at"].startswith(time.strftime("%Y", time.gmtime(claims.expires_at)))
+
+    # Every service is its own live process, serving.
+    services = {s["name"]: s for s in body["services"]}
+    assert set(services) == {"decoder", "selector"}
+    assert all(s["state"] == "serving" and alive(s["pid"]) for s in services.values())
+    assert len({s["pid"] for s in services.values()}) == 2
+
+    listed = api.http.get("/v1/devices").json()
+    assert [(d["space"], d["device"], d["state"]) for d in listed] == [("lab", "phone1", "running")]
+
+    detail = api.http.get("/v1/devices/lab/phone1").json()
+    assert detail["state"] == "running" and detail["session_id"] == body["session_id"]
+    for service in detail["services"]:
+        assert service["stats_error"] is None
+        assert service["stats"]["uptime_s"] > 0
+    decoder = next(s for s in detail["services"] if s["name"] == "decoder")
+    assert any(name.startswith("arcoord_decoder_") for name in decoder["stats"]["values"])
+
+    # Configure passes through to the decoder over gRPC, refusals included.
+    configured = api.http.post(
+        "/v1/devices/lab/phone1/configure",
+        json={"service": "decoder", "params": {"keyframe_request_interval_s": "0.5"}},
+    ).json()
+    assert configured["applied"] is True
+    assert configured["params"]["keyframe_request_interval_s"] == "0.5"
+    refused = api.http.post(
+        "/v1/devices/lab/phone1/configure", json={"service": "decoder", "params": {"no_such_param": "1"}}
+    ).json()
+    assert refused["applied"] is False and "no_such_param" in refused["message"]
+    assert api.http.post("/v1/devices/lab/phone1/configure", json={"service": "nope", "params": {}}).status_code == 404
+
+    # A second registration of the same device is refused and leaves the first one alone.
+    duplicate = api.http.post("/v1/devices", json=registration("phone1"))
+    assert duplicate.status_code == 409 and "already registered" in duplicate.json()["detail"]
+    assert all(alive(s["pid"]) for s in services.values())
+
+    assert api.http.delete("/v1/devices/lab/phone1").status_code == 204
+    assert not any(alive(s["pid"]) for s in services.values())
+    assert api.http.get("/v1/devices").json() == []
+    assert api.http.delete("/v1/devices/lab/phone1").status_code == 404
+
+
+def test_unknown_device_is_404(api):
+    assert api.http.get("/v1/devices/lab/ghost").status_code == 404
+    assert api.http.delete("/v1/devices/lab/ghost").status_code == 404
+    reply = api.http.post("/v1/devices/lab/ghost/configure", json={"service": "decoder", "params": {}})
+    assert reply.status_code == 404 and "no device lab/ghost" in reply.json()["detail"]
+
+
+@pytest.mark.parametrize(
+    "change, needle",
+    [
+        ({"space": "a/b"}, "space"),
+        ({"device": "x" * 65}, "device"),
+        ({"video": {"width": 640, "height": 480, "rate_hz": 30.0, "codec": "vp8"}}, "codec"),
+        ({"video": {"width": 320, "height": 240, "rate_hz": 30.0}}, "does not match the calibrated camera"),
+        ({"video": {"width": 640, "height": 480, "rate_hz": 0}}, "rate_hz"),
+        ({"calibration": {"imu": {}}}, "invalid device calibration"),
+        ({"engines": "no-such-engine"}, "unknown engine preset"),
+        ({"extra": 1}, "extra"),
+    ],
+)
+def test_bad_body_is_422(api, registration, change, needle):
+    reply = api.http.post("/v1/devices", json=registration(**change))
+    assert reply.status_code == 422, reply.text
+    assert needle in reply.text
+    assert api.http.get("/v1/devices").json() == []
+
+
+def test_missing_field_is_422(api, registration):
+    body = registration()
+    del body["video"]
+    reply = api.http.post("/v1/devices", json=body)
+    assert reply.status_code == 422 and "video" in reply.text
+
+
+def test_admin_token_enforced(serve, registration):
+    api = serve(admin_token="admin-secret")
+    anonymous = api.http.__class__(base_url=api.runner.url)
+    wrong = api.http.__class__(base_url=api.runner.url, headers={"Authorization": "Bearer nope"})
+    with anonymous, wrong:
+        for client in (anonymous, wrong):
+            assert client.get("/v1/devices").status_code == 401
+            assert client.post("/v1/devices", json=registration()).status_code == 401
+            assert client.delete("/v1/devices/lab/phone1").status_code == 401
+            assert client.get("/v1/devices").headers["www-authenticate"] == "Bearer"
+        # Operations endpoints and the API description stay open.
+        assert anonymous.get("/healthz").json()["status"] == "ok"
+        assert anonymous.get("/metrics").status_code == 200
+        assert "/v1/devices" in anonymous.get("/openapi.json").json()["paths"]
+    assert api.http.get("/v1/devices").status_code == 200  # with the right token
+
+
+def test_killed_service_is_reported(api, registration, alive):
+    body = api.http.post("/v1/devices", json=registration("phone2")).json()
+    decoder = next(s for s in body["services"] if s["name"] == "decoder")
+    os.kill(decoder["pid"], signal.SIGKILL)
+
+    def degraded():
+        detail = api.http.get("/v1/devices/lab/phone2").json()
+        return detail if detail["state"] == "degraded" else None
+
+    detail = wait_for(degraded, what="the device to be degraded")
+    service = next(s for s in detail["services"] if s["name"] == "decoder")
+    assert service["state"] == "exited" and service["exit_code"] == -signal.SIGKILL
+    assert service["stats"] is None and "exited" in service["stats_error"]
+    selector = next(s for s in detail["services"] if s["name"] == "selector")
+    assert selector["state"] == "serving" and alive(selector["pid"])
+    metrics = api.http.get("/metrics").text
+    assert 'arcoord_orchestrator_service_exits_total{device="phone2",service="decoder",space="lab"} 1.0' in metrics
+    configure = api.http.post("/v1/devices/lab/phone2/configure", json={"service": "decoder", "params": {}})
+    assert configure.status_code == 409
+
+    assert api.http.delete("/v1/devices/lab/phone2").status_code == 204
+    assert not alive(selector["pid"])
+
+
+def test_start_failure_is_503_and_leaves_nothing(api, registration):
+    reply = api.http.post("/v1/devices", json=registration(engines="orbslam3-mono-inertial"))
+    assert reply.status_code == 503
+    assert "ARCOORD_VOCABULARY" in reply.json()["detail"]
+    assert api.http.get("/v1/devices").json() == []
+    metrics = api.http.get("/metrics").text
+    assert 'arcoord_orchestrator_registrations_total{result="failed"}' in metrics
+
+
+def test_capacity_is_503(serve, registration):
+    api = serve(max_devices=1)
+    assert api.http.post("/v1/devices", json=registration("a")).status_code == 201
+    full = api.http.post("/v1/devices", json=registration("b"))
+    assert full.status_code == 503 and "at most 1" in full.json()["detail"]
+
+
+def test_stopping_the_orchestrator_stops_every_device(serve, registration, alive):
+    api = serve()
+    pids = []
+    for device in ("d1", "d2"):
+        reply = api.http.post("/v1/devices", json=registration(device))
+        assert reply.status_code == 201
+        pids += [s["pid"] for s in reply.json()["services"]]
+    assert all(alive(pid) for pid in pids) and len(pids) == 4
+    health = api.http.get("/healthz").json()
+    assert health == {"status": "ok", "backend": "local", "devices": 2}
+    assert "arcoord_orchestrator_devices 2.0" in api.http.get("/metrics").text
+    api.close()
+    assert not any(alive(pid) for pid in pids)

@@ -1,0 +1,91 @@
+"""The whole local stack (router + gateway + orchestrator), embedded and as ``arcoord up``."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+
+import httpx
+import psutil
+import pytest
+
+from arcoord.device.sdk.client import DeviceClient
+from arcoord.orchestrator.stack import LocalStack
+
+
+def test_local_stack_registers_a_device_the_gateway_accepts(calibration, tmp_path, alive, no_children_left):
+    with LocalStack(run_dir=tmp_path / "stack") as stack:
+        assert alive(stack.gateway.pid)
+        health = httpx.get(f"{stack.gateway_url}/healthz", timeout=5).json()
+        assert health["status"] == "ok" and health["udp_port"] == stack.udp_port
+        assert httpx.get(f"{stack.api_url}/healthz", timeout=5).json()["status"] == "ok"
+
+        reply = stack.register("lab", "phone1", calibration, engines="none")
+        assert reply["udp"] == {"host": "127.0.0.1", "port": stack.udp_port}
+        assert reply["ws_url"] == stack.ws_url
+        pids = [s["pid"] for s in reply["services"]]
+        assert all(alive(pid) for pid in pids)
+        # The real gateway verifies the token and welcomes the session.
+        with DeviceClient(reply) as client:
+            assert client.welcome["session_id"] == reply["session_id"]
+            assert client.welcome["device"] == "phone1"
+        stack.unregister("lab", "phone1")
+        assert not any(alive(pid) for pid in pids)
+
+        reply = stack.register("lab", "phone2", calibration, engines="none")
+        pids = [s["pid"] for s in reply["services"]] + [stack.gateway.pid]
+    # Closing the stack stops the devices still registered and the gateway.
+    assert not any(alive(pid) for pid in pids)
+    assert (tmp_path / "stack" / "gateway.log").is_file()
+    assert (tmp_path / "stack" / "devices" / "lab" / "phone2" / "decoder.log").is_file()
+
+
+def test_local_stack_admin_token(calibration, no_children_left):
+    with LocalStack(gateway=False, admin_token="admin-secret") as stack:
+        assert httpx.get(f"{stack.api_url}/v1/devices", timeout=5).status_code == 401
+        with stack.client() as client:
+            assert client.get("/v1/devices").json() == []
+        assert stack.register("lab", "phone1", calibration, engines="none")["device"] == "phone1"
+
+
+@pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM])
+def test_arcoord_up_runs_and_stops_everything(stop_signal, registration, tmp_path):
+    command = [
+        sys.executable, "-m", "arcoord.cli", "up", "--api-port", "0", "--udp-port", "0", "--ws-port", "0",
+        "--router", "tcp/127.0.0.1:0", "--run-dir", str(tmp_path / "up"),
+    ]  # fmt: skip
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ARCOORD_")} | {"PYTHONUNBUFFERED": "1"}
+    up = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+    output: list[str] = []
+    try:
+        api_url = None
+        deadline = time.monotonic() + 60.0
+        while api_url is None and time.monotonic() < deadline:
+            line = up.stdout.readline()
+            if not line:
+                break
+            output.append(line)
+            match = re.search(r"orchestrator API\s+(http://\S+)", line)
+            api_url = match.group(1) if match else None
+        assert api_url, "".join(output)
+        while "Ctrl-C stops everything" not in output[-1]:
+            output.append(up.stdout.readline())
+        reply = httpx.post(f"{api_url}/v1/devices", json=registration("phone1"), timeout=60)
+        assert reply.status_code == 201, reply.text
+        descendants = psutil.Process(up.pid).children(recursive=True)
+        assert len(descendants) == 3  # gateway, decoder, selector
+        up.send_signal(stop_signal)
+        rest, _ = up.communicate(timeout=30)
+        output.append(rest)
+    finally:
+        if up.poll() is None:
+            up.kill()
+            up.wait()
+    assert up.returncode == 0, "".join(output)
+    assert "stopped" in output[-1]
+    gone, alive = psutil.wait_procs(descendants, timeout=5)
+    assert not alive, f"left running: {alive}"

@@ -1,0 +1,36 @@
+# syntax=docker/dockerfile:1
+# arcoord selector (one per device): picks (later fuses) the engines' poses; reads frame_meta and poses, no pixels.
+#   docker build -f services/selector/Dockerfile -t arcoord/selector .    (from the repository root)
+
+FROM python:3.11-slim-bookworm AS wheel
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY services/ services/
+RUN pip wheel --no-cache-dir --no-deps --wheel-dir /wheels .
+
+FROM python:3.11-slim-bookworm
+LABEL org.opencontainers.image.title="arcoord-selector" \
+      org.opencontainers.image.description="arcoord selector: one continuous pose per device from its engines' poses" \
+      org.opencontainers.image.licenses="Apache-2.0" \
+      org.opencontainers.image.vendor="arcoord"
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+COPY deploy/requirements/base.txt /tmp/requirements/
+RUN pip install --no-cache-dir -r /tmp/requirements/base.txt && rm -rf /tmp/requirements
+COPY --from=wheel /wheels/ /tmp/wheels/
+RUN pip install --no-cache-dir --no-deps /tmp/wheels/arcoord-*.whl && rm -rf /tmp/wheels
+COPY deploy/healthcheck.py /opt/arcoord/healthcheck.py
+RUN groupadd --gid 10001 arcoord \
+    && useradd --no-log-init --create-home --uid 10001 --gid arcoord --shell /usr/sbin/nologin arcoord
+USER 10001:10001
+WORKDIR /home/arcoord
+# ARCOORD_SPACE, ARCOORD_DEVICE and ARCOORD_ENGINES (engine names to read) are set per device.
+ENV ARCOORD_HOST=0.0.0.0 \
+    ARCOORD_GRPC_PORT=7802 \
+    ARCOORD_METRICS_PORT=9102 \
+    ARCOORD_BUS__MODE=client
+EXPOSE 7802/tcp 9102/tcp
+HEALTHCHECK --interval=10s --timeout=5s --start-period=20s --retries=3 \
+    CMD ["python", "/opt/arcoord/healthcheck.py", "grpc"]
+ENTRYPOINT ["python", "-m", "arcoord.selector"]

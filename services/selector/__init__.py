@@ -1,0 +1,1 @@
+"""The per-device selector: engine poses (and pixel-free frame metadata) in, the device's pose out."""

@@ -1,0 +1,107 @@
+"""How the selector chooses a device's pose from its engines' poses: no bus, no threads.
+
+A policy sees the latest estimate of every engine (and the frame's pixel-free features) each time a
+new engine pose arrives, and says what to send the device, or nothing. ``ForwardingPolicy`` forwards
+the preferred engine that is tracking; the learned selector (predicted error from blur, IMU and
+engine health) implements the same ``SelectionPolicy``.
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True, eq=False)
+class EngineEstimate:
+    """One engine's pose of one frame, as the selector reads it."""
+
+    engine: str
+    frame_seq: int
+    capture_stamp_ns: int
+    map_epoch: int
+    state: str  # NOT_INITIALIZED, OK, RECENTLY_LOST, LOST
+    pose_valid: bool
+    T_local_cam: np.ndarray | None  # 4x4 in the engine's local frame of map_epoch
+    metric: bool = False
+    tracked_points: int = 0
+    processing_ms: float = 0.0
+
+
+@dataclass(frozen=True, eq=False)
+class FrameFeatures:
+    """What the selector may know of a frame besides poses (from FrameMeta: never pixels)."""
+
+    frame_seq: int
+    blur_laplacian_var: float
+    imu_samples: int
+    keyframe: bool
+
+
+@dataclass(frozen=True, eq=False)
+class Selection:
+    """The fields of the SelectedPose to send for ``frame_seq`` (the estimate of ``source``'s frame)."""
+
+    source: str
+    frame_seq: int
+    pose_valid: bool
+    T_local_cam: np.ndarray | None
+    global_valid: bool = False
+    T_global_cam: np.ndarray | None = None
+    predicted_error_m: float = 0.0
+    metric: bool = False
+
+
+class SelectionPolicy(abc.ABC):
+    @abc.abstractmethod
+    def select(
+        self,
+        latest: Mapping[str, EngineEstimate],
+        arrived: EngineEstimate,
+        features: FrameFeatures | None = None,
+    ) -> Selection | None:
+        """On ``arrived`` (also in ``latest``, the newest estimate of each engine): what to send, or None."""
+
+
+class ForwardingPolicy(SelectionPolicy):
+    """Forward the first engine (in preference order) whose latest pose is valid and recent.
+
+    The device's local frame is that engine's, and T_global_cam = T_local_cam with ``global_valid``
+    False until a global map aligns the device. When no engine tracks, the most preferred engine's
+    (invalid) poses are forwarded, so the device still hears the state. Engines not in ``preference``
+    come after it, in the order first heard.
+    """
+
+    def __init__(self, preference: Sequence[str] = (), max_lag_frames: int = 15):
+        self.preference = list(preference)
+        self.max_lag_frames = int(max_lag_frames)
+        self._heard: list[str] = []
+
+    def _order(self, latest: Mapping[str, EngineEstimate]) -> list[str]:
+        for name in latest:
+            if name not in self._heard:
+                self._heard.append(name)
+        return [n for n in self.preference if n in latest] + [
+            n for n in self._heard if n in latest and n not in self.preference
+        ]
+
+    def select(self, latest, arrived, features=None):
+        order = self._order(latest)
+        recent = [n for n in order if latest[n].frame_seq + self.max_lag_frames >= arrived.frame_seq]
+        tracking = [n for n in recent if latest[n].pose_valid]
+        chosen = tracking[0] if tracking else (recent[0] if recent else arrived.engine)
+        if chosen != arrived.engine:
+            return None
+        return Selection(
+            source=arrived.engine,
+            frame_seq=arrived.frame_seq,
+            pose_valid=arrived.pose_valid,
+            T_local_cam=arrived.T_local_cam,
+            global_valid=False,
+            T_global_cam=arrived.T_local_cam,
+            predicted_error_m=0.0,
+            metric=arrived.metric,
+        )

@@ -1,0 +1,189 @@
+"""The selector's module wrapper: engine poses and frame metadata in, the device's SelectedPose out.
+
+It reads ``engine_poses`` and ``frame_meta`` only, never frames. Selection is microseconds of work, so
+it runs in the Zenoh callback: each engine pose that arrives is offered to the policy at once.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections import OrderedDict
+
+import zenoh
+from prometheus_client import Counter
+
+from arcoord.common import keys
+from arcoord.common.bus import parse, realtime_publisher
+from arcoord.common.errors import BusError, KeyExprError
+from arcoord.common.pb import bus_pb2
+from arcoord.common.poses import pose_matrix, set_pose
+from arcoord.common.service import DeviceService
+from arcoord.common.telemetry import RateLimitedLog, stamp
+from arcoord.selector.select import EngineEstimate, ForwardingPolicy, FrameFeatures, Selection, SelectionPolicy
+from arcoord.selector.settings import SelectorSettings, parse_engine_names
+
+log = logging.getLogger(__name__)
+
+SERVICE = "selector"
+_LABELS = ("space", "device")
+POSES_IN = Counter("arcoord_selector_poses_received_total", "Engine poses received", (*_LABELS, "engine"))
+POSES_OUT = Counter("arcoord_selector_poses_published_total", "Selected poses published", (*_LABELS, "source"))
+SWITCHES = Counter("arcoord_selector_switches_total", "Changes of the engine forwarded", _LABELS)
+META_IN = Counter("arcoord_selector_frame_meta_received_total", "Frame metadata received", _LABELS)
+REJECTED = Counter("arcoord_selector_rejected_total", "Messages ignored", (*_LABELS, "reason"))
+
+_FEATURES_KEPT = 64  # frames of metadata kept for poses still to come
+
+
+def estimate_of(pose: bus_pb2.EnginePose, engine: str) -> EngineEstimate:
+    return EngineEstimate(
+        engine=engine,
+        frame_seq=int(pose.header.frame_seq),
+        capture_stamp_ns=int(pose.header.capture_stamp_ns),
+        map_epoch=int(pose.map_epoch),
+        state=bus_pb2.TrackingState.Name(pose.state).removeprefix("TRACKING_STATE_"),
+        pose_valid=bool(pose.pose_valid),
+        T_local_cam=pose_matrix(pose.T_local_cam) if pose.pose_valid else None,
+        metric=bool(pose.metric),
+        tracked_points=int(pose.tracked_points),
+        processing_ms=float(pose.processing_ms),
+    )
+
+
+def features_of(meta: bus_pb2.FrameMeta) -> FrameFeatures:
+    return FrameFeatures(
+        frame_seq=int(meta.header.frame_seq),
+        blur_laplacian_var=float(meta.blur_laplacian_var),
+        imu_samples=len(meta.imu),
+        keyframe=bool(meta.keyframe),
+    )
+
+
+def selected_pose(selection: Selection, header: bus_pb2.Header) -> bus_pb2.SelectedPose:
+    out = bus_pb2.SelectedPose(
+        source=selection.source,
+        pose_valid=selection.pose_valid,
+        global_valid=selection.global_valid,
+        predicted_error_m=selection.predicted_error_m,
+        metric=selection.metric,
+    )
+    out.header.CopyFrom(header)
+    if selection.T_local_cam is not None:
+        set_pose(out.T_local_cam, selection.T_local_cam)
+    if selection.T_global_cam is not None:
+        set_pose(out.T_global_cam, selection.T_global_cam)
+    return out
+
+
+class SelectorModule:
+    """Selects one device's pose from its engines' poses; ``close()`` stops it."""
+
+    def __init__(self, session: zenoh.Session, settings: SelectorSettings, policy: SelectionPolicy | None = None):
+        self.settings = settings
+        space, device = settings.space, settings.device
+        self._labels = {"space": space, "device": device}
+        self._engines = settings.engine_names
+        self.policy = policy or ForwardingPolicy(self._engines, settings.max_lag_frames)
+        self._m_meta = META_IN.labels(**self._labels)
+        self._m_switches = SWITCHES.labels(**self._labels)
+        self._warn = RateLimitedLog(log)
+        self._lock = threading.Lock()
+        self._latest: dict[str, EngineEstimate] = {}
+        self._features: OrderedDict[int, FrameFeatures] = OrderedDict()
+        self._source: str | None = None
+        self._publisher = realtime_publisher(session, keys.selected_pose(space, device))
+        self._subscribers = [
+            session.declare_subscriber(keys.frame_meta(space, device), self._on_meta),
+            session.declare_subscriber(keys.engine_poses(space, device), self._on_pose),
+        ]
+
+    @staticmethod
+    def params(settings: SelectorSettings) -> dict[str, str]:
+        return {"engines": settings.engines}
+
+    def configure(self, changes: dict[str, str]) -> None:
+        if "engines" in changes:
+            try:
+                engines = parse_engine_names(changes["engines"])
+            except KeyExprError as exc:
+                raise ValueError(str(exc)) from None
+            with self._lock:
+                self._engines = engines
+                self._latest = {k: v for k, v in self._latest.items() if not engines or k in engines}
+                if isinstance(self.policy, ForwardingPolicy):
+                    self.policy.preference = list(engines)
+
+    def _on_meta(self, sample: zenoh.Sample) -> None:
+        try:
+            meta = parse(bus_pb2.FrameMeta, sample)
+        except BusError as exc:
+            self._reject("bad_frame_meta", str(exc))
+            return
+        self._m_meta.inc()
+        with self._lock:
+            self._features[int(meta.header.frame_seq)] = features_of(meta)
+            while len(self._features) > _FEATURES_KEPT:
+                self._features.popitem(last=False)
+
+    def _on_pose(self, sample: zenoh.Sample) -> None:
+        engine = str(sample.key_expr).rsplit("/", 1)[-1]  # the key names the engine (access rules are per key)
+        try:
+            pose = parse(bus_pb2.EnginePose, sample)
+        except BusError as exc:
+            self._reject("bad_pose", str(exc))
+            return
+        if pose.engine and pose.engine != engine:
+            self._reject("engine_mismatch", f"pose of {pose.engine!r} published on {sample.key_expr}")
+            return
+        stamp(pose.header, SERVICE, "received")
+        with self._lock:
+            if self._engines and engine not in self._engines:
+                return
+            POSES_IN.labels(**self._labels, engine=engine).inc()
+            estimate = estimate_of(pose, engine)
+            self._latest[engine] = estimate
+            selection = self.policy.select(dict(self._latest), estimate, self._features.get(estimate.frame_seq))
+            if selection is None:
+                return
+            if self._source is not None and selection.source != self._source:
+                self._m_switches.inc()
+                log.info("selector: %s -> %s at frame %d", self._source, selection.source, selection.frame_seq)
+            self._source = selection.source
+        out = selected_pose(selection, pose.header)
+        stamp(out.header, SERVICE, "published")
+        self._publisher.put(out.SerializeToString())
+        POSES_OUT.labels(**self._labels, source=selection.source).inc()
+
+    def _reject(self, reason: str, message: str) -> None:
+        REJECTED.labels(**self._labels, reason=reason).inc()
+        self._warn.warning(reason, "selector: %s", message)
+
+    def close(self) -> None:
+        for subscriber in self._subscribers:
+            subscriber.undeclare()
+
+
+def main(settings: SelectorSettings, stop_event: threading.Event | None = None) -> None:
+    """Run the selector until SIGTERM/SIGINT, or until ``stop_event`` is set (in-process runs: no signals)."""
+    from arcoord.common.bus import open_session
+
+    module: SelectorModule | None = None
+
+    def apply(changes: dict[str, str]) -> None:
+        if module is None:
+            raise ValueError("selector not started yet")
+        module.configure(changes)
+
+    with (
+        open_session(settings.bus) as session,
+        DeviceService(
+            SERVICE, settings, SelectorModule.params(settings), apply, handle_signals=stop_event is None
+        ) as service,
+    ):
+        module = SelectorModule(session, settings)
+        try:
+            service.ready()
+            (stop_event or service.stop_event).wait()
+        finally:
+            module.close()

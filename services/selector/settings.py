@@ -1,0 +1,34 @@
+"""Settings of the selector (``python -m arcoord.selector``), from ``ARCOORD_*`` environment variables."""
+
+from __future__ import annotations
+
+from pydantic import field_validator
+
+from arcoord.common.errors import KeyExprError
+from arcoord.common.keys import check_id
+from arcoord.common.settings import DeviceServiceSettings
+
+
+def parse_engine_names(value: str) -> tuple[str, ...]:
+    """A comma list of engine names, checked as identifiers (``KeyExprError`` otherwise)."""
+    return tuple(check_id(name.strip(), "engine") for name in value.split(",") if name.strip())
+
+
+class SelectorSettings(DeviceServiceSettings):
+    """A device's selector. ``engines`` (ARCOORD_ENGINES): the engines it reads, in order of preference;
+    empty reads every engine of the device, preferring the first one heard."""
+
+    engines: str = ""
+    max_lag_frames: int = 15  # an engine whose latest pose is this many frames behind no longer counts
+
+    @field_validator("engines")
+    @classmethod
+    def _valid_engines(cls, value: str) -> str:
+        try:
+            return ",".join(parse_engine_names(value))
+        except KeyExprError as exc:
+            raise ValueError(str(exc)) from None
+
+    @property
+    def engine_names(self) -> tuple[str, ...]:
+        return parse_engine_names(self.engines)

@@ -1,0 +1,111 @@
+"""The selector on a real Zenoh router: engine poses in, the device's pose out with its whole trace."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from arcoord.common import keys
+from arcoord.common.bus import open_session, realtime_publisher
+from arcoord.common.control import configure, stats, wait_healthy
+from arcoord.common.net import free_port
+from arcoord.common.pb import bus_pb2
+from arcoord.common.poses import pose_matrix, set_pose
+from arcoord.common.telemetry import metric_values, stamp
+from arcoord.decoder.testing import Inbox
+from arcoord.selector.service import SelectorModule, main
+from arcoord.selector.settings import SelectorSettings
+
+SPACE = "lab"
+
+
+def engine_pose(device: str, engine: str, seq: int, valid: bool = True) -> bus_pb2.EnginePose:
+    pose = bus_pb2.EnginePose(engine=engine, map_epoch=2, pose_valid=valid, metric=True, processing_ms=20.0,
+                              state=bus_pb2.TRACKING_STATE_OK if valid else bus_pb2.TRACKING_STATE_LOST)  # fmt: skip
+    pose.header.space, pose.header.device, pose.header.frame_seq = SPACE, device, seq
+    pose.header.capture_stamp_ns, pose.header.capture_server_ns = 1_000_000 * seq, 2_000_000 * seq
+    for service, event in (("device", "capture"), ("gateway", "published"), ("decoder", "published")):
+        stamp(pose.header, service, event)
+    stamp(pose.header, f"engine:{engine}", "published")
+    if valid:
+        T = np.eye(4)
+        T[:3, 3] = (0.1 * seq, -0.2, 1.5)
+        T[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
+        set_pose(pose.T_local_cam, T)
+    return pose
+
+
+def test_the_engine_pose_is_forwarded_with_header_and_trace(bus_client):
+    device = "phone-sel"
+    settings = SelectorSettings(space=SPACE, device=device, bus=bus_client, engines="orbslam3-mono")
+    with open_session(bus_client) as engines, open_session(bus_client) as node, open_session(bus_client) as sink:
+        out = Inbox(sink, keys.selected_pose(SPACE, device), bus_pb2.SelectedPose)
+        module = SelectorModule(node, settings)
+        mono = realtime_publisher(engines, keys.engine_pose(SPACE, device, "orbslam3-mono"))
+        other = realtime_publisher(engines, keys.engine_pose(SPACE, device, "vio"))  # not in ARCOORD_ENGINES
+        meta = realtime_publisher(engines, keys.frame_meta(SPACE, device))
+        time.sleep(0.5)
+        sent = []
+        for seq in range(5):
+            frame_meta = bus_pb2.FrameMeta(header=bus_pb2.Header(frame_seq=seq), blur_laplacian_var=50.0)
+            meta.put(frame_meta.SerializeToString())
+            other.put(engine_pose(device, "vio", seq).SerializeToString())
+            pose = engine_pose(device, "orbslam3-mono", seq, valid=seq != 2)
+            sent.append(pose)
+            mono.put(pose.SerializeToString())
+            time.sleep(0.02)
+        got = out.quiet()
+        module.close()
+
+    assert [p.header.frame_seq for p in got] == list(range(5))
+    for pose, selected in zip(sent, got):
+        assert selected.source == "orbslam3-mono" and selected.pose_valid == pose.pose_valid
+        assert selected.metric and not selected.global_valid and selected.predicted_error_m == 0.0
+        assert selected.header.capture_stamp_ns == pose.header.capture_stamp_ns
+        assert selected.header.capture_server_ns == pose.header.capture_server_ns
+        assert [(h.service, h.event, h.stamp_ns) for h in selected.header.trace][: len(pose.header.trace)] == [
+            (h.service, h.event, h.stamp_ns) for h in pose.header.trace
+        ]
+        assert [(h.service, h.event) for h in selected.header.trace][-2:] == [("selector", "received"),
+                                                                             ("selector", "published")]  # fmt: skip
+        if pose.pose_valid:
+            np.testing.assert_allclose(pose_matrix(selected.T_local_cam), pose_matrix(pose.T_local_cam), atol=1e-12)
+            np.testing.assert_allclose(pose_matrix(selected.T_global_cam), pose_matrix(pose.T_local_cam), atol=1e-12)
+    values = metric_values()
+    labels = f'device="{device}",engine="orbslam3-mono",space="{SPACE}"'
+    assert values[f"arcoord_selector_poses_received_total{{{labels}}}"] == 5
+    assert values[f'arcoord_selector_frame_meta_received_total{{device="{device}",space="{SPACE}"}}'] == 5
+    assert f'arcoord_selector_poses_received_total{{device="{device}",engine="vio",space="{SPACE}"}}' not in values
+
+
+def test_service_health_control_and_stats(bus_client):
+    device = "phone-selctl"
+    settings = SelectorSettings(space=SPACE, device=device, bus=bus_client, engines="a,b", grpc_port=free_port())
+    assert settings.engine_names == ("a", "b")
+    stop = threading.Event()
+    runner = threading.Thread(target=main, args=(settings, stop))
+    runner.start()
+    try:
+        address = f"127.0.0.1:{settings.grpc_port}"
+        wait_healthy(address, timeout_s=10)
+        refused = configure(address, {"engines": "a", "blend": "0.5"})
+        assert not refused.applied and "blend" in refused.message and refused.params["engines"] == "a,b"
+        assert not configure(address, {"engines": "a/../b"}).applied
+        assert configure(address, {"engines": "b"}).params["engines"] == "b"
+        reply = stats(address)
+        assert (reply.service, reply.space, reply.device) == ("selector", SPACE, device) and reply.uptime_s > 0
+    finally:
+        stop.set()
+        runner.join(timeout=10)
+    assert not runner.is_alive()
+
+
+def test_engine_names_are_checked():
+    from arcoord.common.errors import SettingsError
+    from arcoord.common.settings import load_settings
+
+    with pytest.raises(SettingsError, match="ARCOORD_ENGINES"):
+        load_settings(SelectorSettings, space=SPACE, device="d", engines="ok,not ok")

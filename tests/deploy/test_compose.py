@@ -1,0 +1,193 @@
+"""docker-compose.yml: valid for the compose CLI with .env.example, consistent with the Dockerfiles, the services'
+settings, the Zenoh router and the Prometheus scrape targets."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[2]
+PIPELINE = ("decoder", "engine-orbslam3", "selector")
+# Compose service -> the settings class its process reads (every ARCOORD_* variable given must be a field).
+SETTINGS = {
+    "gateway": "arcoord.gateway.settings:GatewaySettings",
+    "orchestrator": "arcoord.orchestrator.settings:OrchestratorSettings",
+    "decoder": "arcoord.decoder.settings:DecoderSettings",
+    "engine-orbslam3": "arcoord.engines.settings:EngineSettings",
+    "selector": "arcoord.selector.settings:SelectorSettings",
+}
+
+
+def test_compose_config_is_valid(compose_bin, deploy, clean_env):
+    for profile in ([], ["--profile", "sim"]):
+        result = deploy.run([compose_bin, "--env-file", ".env.example", *profile, "config", "-q"], env=clean_env)
+        assert result.returncode == 0, result.stderr
+
+
+def test_compose_refuses_to_start_without_the_secrets(compose_bin, deploy, clean_env, tmp_path):
+    """Without an env file the required variables are named, not silently empty."""
+    empty = tmp_path / "empty.env"
+    empty.write_text("")
+    result = deploy.run([compose_bin, "--env-file", empty, "config", "-q"], env=clean_env)
+    assert result.returncode != 0
+    for variable in ("ARCOORD_TOKEN_SECRET", "ARCOORD_ADMIN_TOKEN", "ARCOORD_CALIBRATION"):
+        assert variable in result.stderr
+
+
+def test_every_built_service_has_its_dockerfile(compose_config, deploy):
+    built = {}
+    for name, service in compose_config["services"].items():
+        if "build" in service:
+            assert Path(service["build"]["context"]).resolve() == REPO, f"{name}: build context is not the repo"
+            built[name] = Path(service["build"]["dockerfile"])
+            assert (REPO / built[name]).is_file(), f"{name}: {built[name]} missing"
+    assert built == deploy.IMAGES, "compose builds exactly the images arcoord has (one Dockerfile each)"
+
+
+def test_healthchecks_and_start_order(compose_config):
+    services = compose_config["services"]
+    for name, service in services.items():
+        if name != "device":
+            assert service.get("healthcheck", {}).get("test"), f"{name} has no healthcheck"
+        for dependency, how in service.get("depends_on", {}).items():
+            assert how["condition"] == "service_healthy", f"{name} -> {dependency}: {how}"
+            assert services[dependency].get("healthcheck"), f"{name} waits for {dependency}, which has no check"
+    assert set(services["orchestrator"]["depends_on"]) >= {"gateway", *PIPELINE}
+    for name in ("gateway", *PIPELINE):
+        assert "zenoh" in services[name]["depends_on"]
+
+
+def test_everything_joins_the_compose_router(compose_config, repo):
+    import zenoh
+
+    listen = json.loads(zenoh.Config.from_file(str(repo / "deploy/zenoh/router.json5")).get_json("listen/endpoints"))
+    port = listen[0].rsplit(":", 1)[1]
+    for name, service in compose_config["services"].items():
+        env = service.get("environment", {})
+        if name in SETTINGS:
+            assert env.get("ARCOORD_BUS__CONNECT") == f"tcp/zenoh:{port}", name
+            assert env.get("ARCOORD_BUS__MODE") == "client", name
+
+
+def test_zenoh_router_image_matches_the_python_binding(compose_config, deploy):
+    image = compose_config["services"]["zenoh"]["image"]
+    assert image == f"eclipse/zenoh:{deploy.pins(REPO / 'requirements.txt')['eclipse-zenoh']}"
+
+
+@pytest.mark.parametrize("service", sorted(SETTINGS))
+def test_environment_builds_the_services_settings(service, compose_config, monkeypatch):
+    """The service's settings class accepts the compose environment (plus the image's ENV) and uses all of it."""
+    import importlib
+
+    module, cls_name = SETTINGS[service].split(":")
+    try:
+        cls = getattr(importlib.import_module(module), cls_name)
+    except ModuleNotFoundError as exc:
+        pytest.fail(f"{service}: {module} does not exist (yet): {exc}")
+    from arcoord.common.settings import load_settings
+
+    env = compose_config["services"][service]["environment"]
+    for key in list(os.environ):
+        if key.startswith("ARCOORD_"):
+            monkeypatch.delenv(key)
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    settings = load_settings(cls)
+    unknown = sorted(
+        key for key in env if key.startswith("ARCOORD_")
+        and key[len("ARCOORD_"):].lower().split("__")[0] not in cls.model_fields
+    )
+    assert not unknown, f"{service}: {cls_name} has no field for {', '.join(unknown)} (ignored silently)"
+    if hasattr(settings, "space"):
+        assert (settings.space, settings.device) == (env["ARCOORD_SPACE"], env["ARCOORD_DEVICE"])
+
+
+def test_static_pipeline_addresses_match_the_services(compose_config):
+    """The orchestrator's static backend is told where the pipeline's gRPC servers are: the ports they listen on."""
+    services = compose_config["services"]
+    orchestrator = services["orchestrator"]["environment"]
+    assert orchestrator["ARCOORD_BACKEND"] == "static"
+    assert orchestrator["ARCOORD_STATIC_DEVICE"] == (
+        f"{services['decoder']['environment']['ARCOORD_SPACE']}/{services['decoder']['environment']['ARCOORD_DEVICE']}"
+    )
+    engine = services["engine-orbslam3"]["environment"]["ARCOORD_ENGINE"]
+    addresses = dict(item.split("=", 1) for item in orchestrator["ARCOORD_STATIC_SERVICES"].split(","))
+    assert addresses == {
+        "decoder": f"decoder:{services['decoder']['environment']['ARCOORD_GRPC_PORT']}",
+        f"engine:{engine}": f"engine-orbslam3:{services['engine-orbslam3']['environment']['ARCOORD_GRPC_PORT']}",
+        "selector": f"selector:{services['selector']['environment']['ARCOORD_GRPC_PORT']}",
+    }
+    assert services["selector"]["environment"]["ARCOORD_ENGINES"] == engine
+    for name in PIPELINE:
+        env = services[name]["environment"]
+        assert (env["ARCOORD_SPACE"], env["ARCOORD_DEVICE"]) == tuple(orchestrator["ARCOORD_STATIC_DEVICE"].split("/"))
+
+
+def test_calibration_example_is_a_device_calibration(compose_config):
+    from arcoord.common.calibration import DeviceCalibration
+
+    calibration = DeviceCalibration.from_json(compose_config["services"]["engine-orbslam3"]["environment"][
+        "ARCOORD_CALIBRATION"])
+    assert (calibration.camera.width, calibration.camera.height) == (640, 480)
+
+
+def test_prometheus_scrapes_every_service_where_it_serves_metrics(compose_config, repo):
+    """Each static target is a compose service's metrics port; each service with metrics is a target."""
+    config = yaml.safe_load((repo / "deploy/prometheus/prometheus.yml").read_text())
+    targets = {
+        target: job.get("metrics_path", "/metrics")
+        for job in config["scrape_configs"] if job["job_name"].startswith("arcoord-")
+        for static in job["static_configs"] for target in static["targets"]
+    }
+    expected = {}
+    for name, service in compose_config["services"].items():
+        env = service.get("environment", {})
+        if "ARCOORD_METRICS_PORT" in env:
+            expected[f"{name}:{env['ARCOORD_METRICS_PORT']}"] = "/metrics"
+        elif name == "orchestrator":  # /metrics on its API port
+            expected[f"{name}:{env['ARCOORD_API_PORT']}"] = "/metrics"
+    assert targets == expected
+    mounted = {v["source"]: v["target"] for v in compose_config["services"]["prometheus"]["volumes"]}
+    assert mounted[str(repo / "deploy/prometheus/prometheus.yml")] == "/etc/prometheus/prometheus.yml"
+    for rule_file in config["rule_files"]:
+        assert mounted[str(repo / "deploy/prometheus" / rule_file)] == f"/etc/prometheus/{rule_file}"
+
+
+def test_published_ports(compose_config):
+    """Devices reach the gateway (UDP + TCP) and the orchestrator; Zenoh only from this host; metrics not at all."""
+    published = {
+        (name, int(p["target"]), p["protocol"]): p.get("host_ip", "")
+        for name, service in compose_config["services"].items() for p in service.get("ports", [])
+    }
+    gateway = compose_config["services"]["gateway"]["environment"]
+    assert published[("gateway", int(gateway["ARCOORD_UDP_PORT"]), "udp")] == ""
+    assert published[("gateway", int(gateway["ARCOORD_HTTP_PORT"]), "tcp")] == ""
+    assert published[("zenoh", 7447, "tcp")] == "127.0.0.1"
+    assert not any(name in PIPELINE for name, _, _ in published), "per-device services are not published"
+    assert ("gateway", int(gateway["ARCOORD_METRICS_PORT"]), "tcp") not in published
+
+
+def test_third_party_images_are_pinned(compose_config):
+    for name, service in compose_config["services"].items():
+        if "build" not in service:
+            repository, _, tag = service["image"].rpartition(":")
+            assert repository and tag and tag != "latest", f"{name}: image {service['image']} has no pinned tag"
+
+
+def test_image_names_match_the_helm_chart(compose_config):
+    """compose tags what it builds as the chart's default repositories (arcoord/<image>), at the chart's version."""
+    chart = yaml.safe_load((REPO / "helm/arcoord/values.yaml").read_text())
+    app_version = yaml.safe_load((REPO / "helm/arcoord/Chart.yaml").read_text())["appVersion"]
+    repositories = {
+        "gateway": chart["gateway"]["image"]["repository"],
+        "orchestrator": chart["orchestrator"]["image"]["repository"],
+        "decoder": chart["pipeline"]["decoder"]["image"]["repository"],
+        "selector": chart["pipeline"]["selector"]["image"]["repository"],
+        "engine-orbslam3": chart["pipeline"]["engines"][0]["image"]["repository"],
+    }
+    for name, repository in repositories.items():
+        assert compose_config["services"][name]["image"] == f"{repository}:{app_version}", name

@@ -1,0 +1,254 @@
+"""The Helm chart: lints and renders with Helm's own SDK (helm-python-sdk, offline), and what it renders is valid
+Kubernetes (kubernetes-validate's offline schemas, strict) and consistent with the images and services."""
+
+from __future__ import annotations
+
+import importlib
+import json
+import re
+from pathlib import Path
+
+import helm_python as helm
+import kubernetes_validate
+import pytest
+import yaml
+
+REPO = Path(__file__).resolve().parents[2]
+CHART = REPO / "helm" / "arcoord"
+VALUES = {"gateway": {"publicHost": "ar.example.com"}}
+KUBE_VERSIONS = ("1.27.0", kubernetes_validate.utils.latest_version() + ".0")  # the chart's kubeVersion, newest
+SETTINGS = {
+    "gateway": "arcoord.gateway.settings:GatewaySettings",
+    "orchestrator": "arcoord.orchestrator.settings:OrchestratorSettings",
+    "decoder": "arcoord.decoder.settings:DecoderSettings",
+    "engine": "arcoord.engines.settings:EngineSettings",
+    "selector": "arcoord.selector.settings:SelectorSettings",
+}
+# Settings of the orchestrator's kubernetes backend, which a later issue implements (ARCOORD_KUBERNETES__*).
+LATER = {"orchestrator": {"kubernetes"}}
+
+
+def chart_values() -> dict:
+    with helm.Chart.load(CHART) as chart:
+        return chart.values
+
+
+def merge(base: dict, extra: dict) -> dict:
+    out = dict(base)
+    for key, value in extra.items():
+        out[key] = merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
+    return out
+
+
+def manifests(chart_render, values: dict | None = None) -> list[dict]:
+    rendered = chart_render(merge(VALUES, values or {}))
+    docs = []
+    for path, text in sorted(rendered.items()):
+        if path.endswith(".yaml"):
+            docs += [d for d in yaml.safe_load_all(text) if d]
+    return docs
+
+
+def by_kind(docs: list[dict], kind: str) -> dict[str, dict]:
+    return {d["metadata"]["name"]: d for d in docs if d["kind"] == kind}
+
+
+def pipeline_pod(docs: list[dict]) -> dict:
+    config = by_kind(docs, "ConfigMap")["ar-arcoord-pipeline"]
+    pod = yaml.safe_load(config["data"]["device-pod.yaml"])
+    pod["metadata"]["name"] = "ar-arcoord-dev-demo-phone1"  # what the orchestrator adds
+    return pod
+
+
+def pods(docs: list[dict]) -> dict[str, dict]:
+    """Pod specs: each Deployment's template and the pipeline pod (component name -> spec)."""
+    specs = {name.removeprefix("ar-arcoord-"): d["spec"]["template"]["spec"]
+             for name, d in by_kind(docs, "Deployment").items()}
+    specs["pipeline"] = pipeline_pod(docs)["spec"]
+    return specs
+
+
+def test_chart_lints_clean():
+    report = helm.lint(CHART, VALUES, strict=True, kube_version="v1.27.0")
+    assert not report["errors"], report
+    assert [m for m in report["messages"] if m["severity"] >= 2] == [], report
+
+
+def test_public_host_is_required(chart_render):
+    with pytest.raises(helm.HelmError, match="gateway.publicHost is required"):
+        chart_render({})
+
+
+def test_rendered_manifests_validate(chart_render):
+    docs = manifests(chart_render)
+    kinds = sorted(d["kind"] for d in docs)
+    assert kinds == sorted(["ConfigMap", "ConfigMap", "Deployment", "Deployment", "Deployment", "Role",
+                            "RoleBinding", "Secret", "Service", "Service", "Service", "ServiceAccount"])
+    for version in KUBE_VERSIONS:
+        for doc in [*docs, pipeline_pod(docs)]:
+            kubernetes_validate.validate(doc, version, strict=True)
+
+
+def test_variants_validate(chart_render):
+    """Tiers with selectors and tolerations, an existing Secret, a registry, two gateways behind a NodePort."""
+    values = {
+        "global": {"imageRegistry": "registry.example.com/ar/", "imageTag": "9.9.9", "imagePullSecrets": [
+            {"name": "pull"}]},
+        "tiers": {"edge": {"nodeSelector": {"arcoord.io/tier": "edge"},
+                           "tolerations": [{"key": "edge", "operator": "Exists", "effect": "NoSchedule"}]},
+                  "cloud": {"nodeSelector": {"arcoord.io/tier": "cloud"}, "tolerations": []}},
+        "secrets": {"existingSecret": "my-arcoord"},
+        "gateway": {"replicas": 2, "service": {"type": "NodePort"}},
+    }
+    docs = manifests(chart_render, values)
+    for doc in [*docs, pipeline_pod(docs)]:
+        kubernetes_validate.validate(doc, KUBE_VERSIONS[-1], strict=True)
+    assert "Secret" not in {d["kind"] for d in docs}
+    specs = pods(docs)
+    for component in ("gateway", "zenoh", "pipeline"):
+        assert specs[component]["nodeSelector"] == {"arcoord.io/tier": "edge"}, component
+        assert specs[component]["tolerations"][0]["key"] == "edge"
+    assert specs["orchestrator"]["nodeSelector"] == {"arcoord.io/tier": "cloud"}
+    assert specs["gateway"]["containers"][0]["image"] == "registry.example.com/ar/arcoord/gateway:9.9.9"
+    assert specs["zenoh"]["containers"][0]["image"].startswith("eclipse/zenoh:")  # not ours: no registry prefix
+    secret_refs = {e["valueFrom"]["secretKeyRef"]["name"] for s in specs.values() for c in s["containers"]
+                   for e in c.get("env", []) if "valueFrom" in e and "secretKeyRef" in e["valueFrom"]}
+    assert secret_refs == {"my-arcoord"}
+    gateway_service = by_kind(docs, "Service")["ar-arcoord-gateway"]["spec"]
+    assert gateway_service["sessionAffinity"] == "ClientIP"
+    tiers = yaml.safe_load(by_kind(docs, "ConfigMap")["ar-arcoord-pipeline"]["data"]["tiers.yaml"])
+    assert tiers == values["tiers"]
+
+
+def test_short_token_secret_is_refused(chart_render):
+    with pytest.raises(helm.HelmError, match="at least 32 bytes"):
+        chart_render(merge(VALUES, {"secrets": {"tokenSecret": "short"}}))
+
+
+def test_names_ports_and_selectors(chart_render):
+    docs = manifests(chart_render)
+    for component, spec in pods(docs).items():
+        names = []
+        for container in spec["containers"]:
+            assert re.fullmatch(r"[a-z0-9]([-a-z0-9]{0,61}[a-z0-9])?", container["name"]), container["name"]
+            names += [p["name"] for p in container.get("ports", [])]
+        assert len(names) == len(set(names)), f"{component}: port names repeat: {names}"
+        assert all(re.fullmatch(r"[a-z0-9]([-a-z0-9]*[a-z0-9])?", n) and len(n) <= 15 for n in names), names
+        numbers = [p["containerPort"] for c in spec["containers"] for p in c.get("ports", [])]
+        assert len(numbers) == len(set(numbers)), f"{component}: containers of one pod share ports: {numbers}"
+    deployments = by_kind(docs, "Deployment")
+    for name, service in by_kind(docs, "Service").items():
+        labels = deployments[name]["spec"]["template"]["metadata"]["labels"]
+        assert service["spec"]["selector"].items() <= labels.items(), name
+        container_ports = {p["name"] for c in deployments[name]["spec"]["template"]["spec"]["containers"]
+                           for p in c["ports"]}
+        assert {p["targetPort"] for p in service["spec"]["ports"]} <= container_ports
+    gateway = by_kind(docs, "Service")["ar-arcoord-gateway"]["spec"]
+    assert {(p["port"], p["protocol"]) for p in gateway["ports"]} == {(7600, "UDP"), (7601, "TCP")}
+    assert gateway["type"] == "LoadBalancer" and gateway["externalTrafficPolicy"] == "Local"
+
+
+def test_orchestrator_may_manage_pods_in_its_namespace(chart_render):
+    docs = manifests(chart_render)
+    role = by_kind(docs, "Role")["ar-arcoord-orchestrator"]
+    verbs = {resource: set(rule["verbs"]) for rule in role["rules"] for resource in rule["resources"]}
+    assert {"create", "delete", "get", "list", "watch"} <= verbs["pods"]
+    assert {"create", "delete"} <= verbs["services"]
+    binding = by_kind(docs, "RoleBinding")["ar-arcoord-orchestrator"]
+    assert binding["roleRef"]["name"] == role["metadata"]["name"]
+    assert binding["subjects"] == [{"kind": "ServiceAccount", "name": "ar-arcoord-orchestrator", "namespace": "arns"}]
+    spec = pods(docs)["orchestrator"]
+    assert spec["serviceAccountName"] == "ar-arcoord-orchestrator"
+    mounted = {m["mountPath"]: m["name"] for m in spec["containers"][0]["volumeMounts"]}
+    env = {e["name"]: e.get("value") for e in spec["containers"][0]["env"]}
+    assert Path(env["ARCOORD_KUBERNETES__POD_TEMPLATE"]).parent.as_posix() in mounted
+    volume = {v["name"]: v for v in spec["volumes"]}[mounted["/etc/arcoord/pipeline"]]
+    assert volume["configMap"]["name"] == "ar-arcoord-pipeline"
+    assert env["ARCOORD_GATEWAY_WS_URL"] == "ws://ar.example.com:7601/v1/ws"
+
+
+def test_prometheus_annotations(chart_render):
+    docs = manifests(chart_render)
+    for name in ("ar-arcoord-gateway", "ar-arcoord-orchestrator"):
+        template = by_kind(docs, "Deployment")[name]["spec"]["template"]
+        annotations = template["metadata"]["annotations"]
+        assert annotations["prometheus.io/scrape"] == "true"
+        ports = {p["containerPort"] for c in template["spec"]["containers"] for p in c["ports"]}
+        assert int(annotations["prometheus.io/port"]) in ports
+    pod = pipeline_pod(docs)
+    assert pod["metadata"]["annotations"]["prometheus.io/scrape"] == "true"
+    for container in pod["spec"]["containers"]:
+        env = {e["name"]: e.get("value") for e in container["env"]}
+        metrics = [p for p in container["ports"] if p["name"].startswith("metrics-")]
+        assert [p["containerPort"] for p in metrics] == [int(env["ARCOORD_METRICS_PORT"])], container["name"]
+
+
+def _image_env(deploy, image: str) -> dict[str, str]:
+    dockerfile = deploy.parse_dockerfile(deploy.IMAGES[image])
+    return dockerfile.env(dockerfile.final)
+
+
+def test_ports_match_the_images_defaults(chart_render, deploy):
+    """The chart's ports are the images' defaults (so compose, the chart and the images agree)."""
+    values = chart_values()
+    assert _image_env(deploy, "gateway")["ARCOORD_UDP_PORT"] == str(values["gateway"]["udpPort"])
+    assert _image_env(deploy, "gateway")["ARCOORD_HTTP_PORT"] == str(values["gateway"]["httpPort"])
+    assert _image_env(deploy, "gateway")["ARCOORD_METRICS_PORT"] == str(values["gateway"]["metricsPort"])
+    assert _image_env(deploy, "orchestrator")["ARCOORD_API_PORT"] == str(values["orchestrator"]["apiPort"])
+    for image, key in (("decoder", "decoder"), ("selector", "selector")):
+        env = _image_env(deploy, image)
+        assert env["ARCOORD_GRPC_PORT"] == str(values["pipeline"][key]["grpcPort"])
+        assert env["ARCOORD_METRICS_PORT"] == str(values["pipeline"][key]["metricsPort"])
+    engine_env = _image_env(deploy, "engine-orbslam3")
+    first = values["pipeline"]["engines"][0]
+    assert (engine_env["ARCOORD_ENGINE"], engine_env["ARCOORD_GRPC_PORT"]) == (first["name"], str(first["grpcPort"]))
+    assert values["zenoh"]["image"]["tag"] == deploy.pins(REPO / "requirements.txt")["eclipse-zenoh"]
+
+
+def test_engines_are_known_presets(chart_render):
+    from arcoord.engines import registry
+
+    values = chart_values()
+    for engine in values["pipeline"]["engines"]:
+        registry.preset(engine["name"])  # raises for an unknown engine
+
+
+def _settings_fields(component: str) -> set[str]:
+    module, cls_name = SETTINGS[component].split(":")
+    return set(getattr(importlib.import_module(module), cls_name).model_fields)
+
+
+def test_environment_names_are_settings_fields(chart_render):
+    """Every ARCOORD_* variable the chart sets is a field of that service's settings (a typo would be ignored)."""
+    specs = pods(manifests(chart_render))
+    containers = {"gateway": specs["gateway"]["containers"][0], "orchestrator": specs["orchestrator"]["containers"][0]}
+    for container in specs["pipeline"]["containers"]:
+        containers[container["name"].split("-")[0]] = container
+    problems = []
+    for component, container in containers.items():
+        fields = _settings_fields(component) | LATER.get(component, set())
+        for name in (e["name"] for e in container["env"] if e["name"].startswith("ARCOORD_")):
+            if name[len("ARCOORD_"):].lower().split("__")[0] not in fields:
+                problems.append(f"{component}: {name}")
+    assert not problems, "not a settings field: " + ", ".join(problems)
+
+
+def test_zenoh_router_config_equals_the_compose_one(chart_render, repo):
+    import zenoh
+
+    docs = manifests(chart_render)
+    rendered = zenoh.Config.from_json5(by_kind(docs, "ConfigMap")["ar-arcoord-zenoh"]["data"]["router.json5"])
+    reference = zenoh.Config.from_file(str(repo / "deploy/zenoh/router.json5"))
+    for key in ("mode", "listen/endpoints", "scouting/multicast/enabled", "scouting/gossip/enabled", "adminspace",
+                "plugins/rest"):
+        assert json.loads(rendered.get_json(key)) == json.loads(reference.get_json(key)), key
+    service = by_kind(docs, "Service")["ar-arcoord-zenoh"]["spec"]
+    assert [p["port"] for p in service["ports"]] == [7447], "only the Zenoh port: the REST plugin stays private"
+
+
+def test_chart_app_version_is_the_package_version():
+    import tomllib
+
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    with helm.Chart.load(CHART) as chart:
+        assert chart.metadata["appVersion"] == project["version"]
