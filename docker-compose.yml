@@ -90,6 +90,8 @@ services:
     image: ${ARCOORD_REGISTRY:-arcoord}/decoder:${ARCOORD_TAG:-0.1.0}
     environment:
       <<: [*bus, *device]
+      # The camera-IMU time shift of the IMU slices (and the frame size), as the local backend gives it.
+      ARCOORD_CALIBRATION: ${ARCOORD_CALIBRATION:?set ARCOORD_CALIBRATION in .env (see .env.example)}
       ARCOORD_GRPC_PORT: "7801"
       ARCOORD_METRICS_PORT: "9101"
     depends_on: *after-zenoh
@@ -142,6 +144,7 @@ services:
       # The static backend: admits only ARCOORD_STATIC_DEVICE (space/device), whose services already run in the
       # containers above, at ARCOORD_STATIC_SERVICES (service name = host:gRPC port, as in device_plan's names).
       ARCOORD_BACKEND: static
+      ARCOORD_DEFAULT_ENGINES: ${ARCOORD_ENGINE:-orbslam3-mono-inertial}  # a registration naming none gets these
       ARCOORD_STATIC_DEVICE: ${ARCOORD_SPACE:-demo}/${ARCOORD_DEVICE:-phone1}
       ARCOORD_STATIC_SERVICES: >-
         decoder=decoder:7801,engine:${ARCOORD_ENGINE:-orbslam3-mono-inertial}=engine-orbslam3:7810,selector=selector:7802
@@ -188,6 +191,8 @@ services:
     image: ${ARCOORD_REGISTRY:-arcoord}/device:${ARCOORD_TAG:-0.1.0}
     network_mode: host
     user: ${ARCOORD_SIM_USER:-10001:10001}
+    environment:
+      ARCOORD_ADMIN_TOKEN: ${ARCOORD_ADMIN_TOKEN:?set ARCOORD_ADMIN_TOKEN in .env (see .env.example)}  # to register
     command:
       - ${ARCOORD_SIM_SEQUENCE:-/data/walk}
       - --api=http://127.0.0.1:7700

@@ -34,6 +34,9 @@ def generate(out_dir: Path) -> list[Path]:
         written = []
         for path in sorted((Path(tmp) / "arcoord" / "v1").iterdir()):
             text = re.sub(r"^from arcoord\.v1 import ", "from . import ", path.read_text(), flags=re.M)
+            # the messages' __module__ (pickling, reprs): where the module really is
+            text = text.replace("_globals, 'arcoord.v1.", "_globals, 'arcoord.common.pb.").replace(
+                "(DESCRIPTOR, 'arcoord.v1.", "(DESCRIPTOR, 'arcoord.common.pb.")
             if path.suffix == ".py":
                 text = HEADER + text
             if path.name.endswith("_grpc.py") and "class " not in text:

@@ -30,6 +30,19 @@ def add_parser(subparsers) -> None:
     render.add_argument("--json", type=Path, required=True)
     render.set_defaults(func=run_render)
 
+    latency = sub.add_parser("latency", help="the real-time stack with simulated devices: latency per stage, CPU")
+    latency.add_argument("--devices", type=int, default=1)
+    latency.add_argument("--seconds", type=float, default=20.0, help="length of each device's stream")
+    latency.add_argument("--engines", default="orbslam3-mono", help="engines preset of every device")
+    latency.add_argument("--blur", choices=["on", "off"], default="on", help="motion blur in the rendered walks")
+    latency.add_argument("--clock-offset-ms", type=float, default=250.0, help="simulated device clock offset")
+    latency.add_argument("--clock-drift-ppm", type=float, default=40.0, help="simulated device clock drift")
+    latency.add_argument("--vocabulary", type=Path, default=Path("data/orb_vocabulary.txt"))
+    latency.add_argument("--cache", type=Path, default=Path("data/sequences"), help="rendered walks (reused)")
+    latency.add_argument("--json", type=Path, required=True)
+    latency.add_argument("--plot", type=Path, default=None, help="PNG (default: beside the JSON)")
+    latency.set_defaults(func=run_latency)
+
 
 def _photometry(mode: str):
     from arcoord.device.synth.photometric import Photometry
@@ -96,4 +109,32 @@ def run_render(args: argparse.Namespace) -> int:
             f"{row['ms_per_frame']:6.1f} ms/frame  ({len(cores)} core)"
         )
     print(f"wrote {args.json}")
+    return 0
+
+
+def run_latency(args: argparse.Namespace) -> int:
+    """``arcoord bench latency``: JSON with p50/p95/p99 per stage, drops, the 100 ms share, CPU per frame."""
+    from rich.console import Console
+
+    from arcoord.cli.demo import ensure_vocabulary
+    from arcoord.cli.live import DeviceRun, ensure_sequences, plot_report, print_report, run_live, write_report
+
+    console = Console()
+    if args.devices < 1:
+        raise SystemExit("--devices must be at least 1")
+    ensure_vocabulary(args.vocabulary, console)
+    sequences = ensure_sequences(args.devices, args.seconds, args.cache, console, blur=args.blur == "on")
+    devices = [
+        DeviceRun(f"phone{i + 1}", path, args.clock_offset_ms * (i + 1), args.clock_drift_ppm * (-1) ** i)
+        for i, path in enumerate(sequences)
+    ]
+    run_dir = Path(tempfile.mkdtemp(prefix="arcoord-bench-"))
+    report = run_live(devices, args.engines, args.vocabulary, run_dir, console)
+    report["command"] = "arcoord bench latency " + " ".join(
+        f"--{k.replace('_', '-')} {v}" for k, v in sorted(vars(args).items()) if k not in ("func", "bench_command")
+    )
+    write_report(report, args.json)
+    plot = plot_report(report, args.plot or args.json.with_suffix(".png"))
+    print_report(report, console)
+    console.print(f"wrote {args.json} and {plot}; stack logs in {run_dir}")
     return 0

@@ -29,6 +29,7 @@ def zenoh_config(bus: BusSettings) -> zenoh.Config:
     conf.insert_json5("listen/endpoints", json.dumps(bus.listen_endpoints))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(bus.shared_memory))
+    conf.insert_json5("transport/link/tx/queue/size/interactive_high", json.dumps(bus.tx_queue_batches))
     return conf
 
 
@@ -59,11 +60,15 @@ def open_router(listen: str = DEFAULT_ROUTER_ENDPOINT):
     return open_session(router_settings(listen))
 
 
-def realtime_publisher(session: zenoh.Session, key: str) -> zenoh.Publisher:
-    """A publisher for per-frame data: sent at once (express), dropped rather than queued when congested."""
+def realtime_publisher(session: zenoh.Session, key: str, lossless: bool = False) -> zenoh.Publisher:
+    """A publisher for per-frame data: sent at once (express), dropped rather than queued when congested.
+
+    ``lossless`` blocks instead of dropping, for small streams whose every sample counts (IMU: an
+    inertial engine integrates all of them).
+    """
     return session.declare_publisher(
         key,
-        congestion_control=zenoh.CongestionControl.DROP,
+        congestion_control=zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP,
         priority=zenoh.Priority.INTERACTIVE_HIGH,
         express=True,
     )

@@ -25,6 +25,10 @@ class BusSettings(BaseModel):
     listen: str = ""  # comma-separated endpoints (routers and listening peers)
     multicast_scouting: bool = False  # off by default: arcoord's deployments name their routers
     shared_memory: bool = True  # large frames between processes of one host through shared memory
+    # Batches the transmit queue of each link holds at the real-time priority. Zenoh's default of 2 (with
+    # 1 ms of waiting for room before an express sample is dropped) lost 20 of 600 samples with three busy
+    # processes on two cores; 16 lost none.
+    tx_queue_batches: int = 16
 
     @property
     def connect_endpoints(self) -> list[str]:

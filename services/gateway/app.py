@@ -1,4 +1,7 @@
-"""The gateway's HTTP side (FastAPI): the device WebSocket ``/v1/ws``, ``/healthz`` and ``/metrics``.
+"""The gateway's HTTP side (FastAPI): the device WebSocket ``/v1/ws`` and ``/healthz``.
+
+This port faces the devices (the internet, behind the Helm chart's LoadBalancer), so it serves no
+``/metrics``: those are on ARCOORD_METRICS_PORT only (``main`` starts them), inside the cluster.
 
 One WebSocket per device session: the first message is ``hello`` with the token (else close 4401);
 then the device describes its ``stream`` and answers the gateway's clock ``ping``s with ``pong``s;
@@ -16,8 +19,6 @@ import logging
 import time
 
 from fastapi import FastAPI, WebSocket
-from fastapi.responses import Response
-from prometheus_client import CONTENT_TYPE_LATEST, REGISTRY, generate_latest
 
 from arcoord.common.auth import TokenRejected
 from arcoord.common.errors import WireError
@@ -37,15 +38,11 @@ class _Closed(Exception):
 
 
 def create_app(gateway: Gateway) -> FastAPI:
-    app = FastAPI(title="arcoord gateway", summary="Device connections: WebSocket control, health, metrics")
+    app = FastAPI(title="arcoord gateway", summary="Device connections: WebSocket control and health")
 
     @app.get("/healthz")
     def healthz() -> dict:
         return {"status": "ok", "devices": gateway.devices_connected, "udp_port": gateway.udp_port}
-
-    @app.get("/metrics")
-    def metrics() -> Response:
-        return Response(generate_latest(REGISTRY), media_type=CONTENT_TYPE_LATEST)
 
     @app.websocket("/v1/ws")
     async def device_websocket(websocket: WebSocket) -> None:

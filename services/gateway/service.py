@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 
 import uvicorn
 import zenoh
-from prometheus_client import Counter, Gauge
+from prometheus_client import Counter, Gauge, Histogram
 
 from arcoord.common import keys, wire
 from arcoord.common.auth import Claims, TokenRejected, session_key, verify_token
@@ -56,6 +56,12 @@ POSES_DROPPED = Counter(
     "arcoord_gateway_poses_dropped_total",
     "Poses not sent, by reason (no_session: the device is not connected to this gateway)",
     ["reason"],
+)
+POSE_LATENCY = Histogram(
+    "arcoord_gateway_pose_latency_seconds",
+    "Capture of a frame (the device's stamp on the gateway clock, by the clock model) to its pose being sent",
+    _per_device,
+    buckets=(0.005, 0.01, 0.02, 0.03, 0.04, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1.0),
 )
 POSE_TRACES_SHORTENED = Counter(
     "arcoord_gateway_pose_traces_shortened_total", "Poses whose trace was cut to fit a datagram", _per_device
@@ -225,7 +231,7 @@ class Gateway:
         session.attached_at = time.monotonic()
         session.pings = {}
         session.publishers = (
-            realtime_publisher(self.bus, keys.imu(claims.space, claims.device)),
+            realtime_publisher(self.bus, keys.imu(claims.space, claims.device), lossless=True),
             realtime_publisher(self.bus, keys.video(claims.space, claims.device)),
         )
         self._by_device[(claims.space, claims.device)] = session
@@ -433,7 +439,7 @@ class Gateway:
             )
             return
         stamp(pose.header, SERVICE, "pose_received", received_ns)
-        stamp(pose.header, SERVICE, "pose_sent")
+        sent_ns = stamp(pose.header, SERVICE, "pose_sent")
         body = pose.SerializeToString()
         if len(body) > wire.BODY_ROOM:
             body = _shortened(pose)
@@ -447,6 +453,9 @@ class Gateway:
             return
         self._transport.sendto(datagram, session.addr)
         POSES_SENT.labels(space, device).inc()
+        capture_ns = pose.header.capture_server_ns  # 0: the clock model had no estimate yet at the capture
+        if capture_ns and sent_ns >= capture_ns:  # (earlier would be a clock model error: not a latency)
+            POSE_LATENCY.labels(space, device).observe((sent_ns - capture_ns) / 1e9)
 
 
 def _shortened(pose: bus_pb2.SelectedPose) -> bytes:

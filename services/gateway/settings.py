@@ -10,7 +10,7 @@ from arcoord.common.settings import ArcoordSettings
 
 class GatewaySettings(ArcoordSettings):
     udp_port: int = 7600  # device datagrams; 0 = pick a free port
-    http_port: int = 7601  # WebSocket /v1/ws, /healthz, /metrics; 0 = pick a free port
+    http_port: int = 7601  # WebSocket /v1/ws and /healthz (no /metrics: metrics_port); 0 = pick a free port
     token_secret: str  # shared with the orchestrator, which issues the tokens
     public_host: str = ""  # the address devices reach this gateway at, told in the welcome ("" = host)
     max_ws_message_bytes: int = 65536

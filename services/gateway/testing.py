@@ -18,45 +18,26 @@ from websockets.sync.client import connect as ws_connect
 
 from arcoord.common import wire
 from arcoord.common.auth import issue_session
-from arcoord.common.bus import client_settings, router_settings, zenoh_config
+from arcoord.common.bus import client_settings, open_session, router_settings
 from arcoord.common.net import free_port
 from arcoord.common.pb import bus_pb2
-from arcoord.common.settings import BusSettings
 from arcoord.gateway.service import GatewayRunner
 from arcoord.gateway.settings import GatewaySettings
 
 TEST_SECRET = "arcoord-test-secret-0123456789-abcdefghij"  # >= 32 bytes, as HS256 wants
 
 
-# Zenoh's default transmit queue holds 2 batches per priority and drops an express sample after waiting
-# 1 ms for room: on a test machine whose cores are busy, a few per cent of the samples of
-# ``realtime_publisher`` are then dropped on the way (measured: 20 of 600 with three busy processes on two
-# cores, none with 16 batches). The gateway's tests check the gateway, so their sessions get room.
-TEST_TX_QUEUE_BATCHES = 16
-
-
-@contextlib.contextmanager
-def _session(settings: BusSettings) -> Iterator[zenoh.Session]:
-    conf = zenoh_config(settings)
-    conf.insert_json5("transport/link/tx/queue/size/interactive_high", json.dumps(TEST_TX_QUEUE_BATCHES))
-    session = zenoh.open(conf)
-    try:
-        yield session
-    finally:
-        session.close()
-
-
 @contextlib.contextmanager
 def loopback_bus() -> Iterator[str]:
     """A Zenoh router on a free loopback port (multicast scouting off); yields its endpoint."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with _session(router_settings(endpoint)):
+    with open_session(router_settings(endpoint)):
         yield endpoint
 
 
 @contextlib.contextmanager
 def bus_client(endpoint: str) -> Iterator[zenoh.Session]:
-    with _session(client_settings(endpoint)) as session:
+    with open_session(client_settings(endpoint)) as session:
         yield session
 
 

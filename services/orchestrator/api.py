@@ -31,6 +31,7 @@ from arcoord.orchestrator.backends.base import (
     DeviceHandle,
     DeviceId,
     DeviceSpec,
+    NotServedError,
     ServiceNotServingError,
     ServiceStatus,
     StartError,
@@ -124,7 +125,7 @@ class UdpOut(BaseModel):
 class ServiceOut(BaseModel):
     name: str
     grpc: str
-    metrics: int = Field(description="port of its Prometheus /metrics")
+    metrics: int = Field(description="port of its Prometheus /metrics (0: unknown to the backend)")
     state: str
     pid: int | None = None
     exit_code: int | None = None
@@ -169,7 +170,7 @@ class DeviceOut(BaseModel):
     space: str
     device: str
     engines: str = Field(description="engine preset")
-    state: str = Field(description="running | degraded (a service ended) | starting")
+    state: str = Field(description="running | degraded (a service ended or is unhealthy) | starting")
     session_id: int
     registered_at: datetime
     expires_at: datetime
@@ -261,6 +262,7 @@ v1 = APIRouter(
     status_code=status.HTTP_201_CREATED,
     response_model=RegisterOut,
     responses=_errors(
+        e403="this orchestrator does not serve that device, or not with those engines (static backend)",
         e409="the device is already registered",
         e503="no capacity, or its services could not be started (the detail says why; nothing is left running)",
     ),
@@ -309,7 +311,10 @@ def get_device(space: str, device: str, registry: Registry) -> DeviceDetailOut:
 
 @v1.delete("/devices/{space}/{device}", status_code=status.HTTP_204_NO_CONTENT, responses=_errors(e404=_NO_DEVICE))
 def delete_device(space: str, device: str, registry: Registry) -> Response:
-    """Stop every service of the device (SIGTERM, then SIGKILL after ARCOORD_STOP_GRACE_S) and forget it."""
+    """Stop every service of the device (SIGTERM, then SIGKILL after ARCOORD_STOP_GRACE_S) and forget it.
+
+    The static backend only forgets the registration: its services keep running for the next one.
+    """
     registry.unregister(DeviceId(space, device))
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
@@ -344,6 +349,7 @@ def metrics() -> Response:
 # -- errors and app ------------------------------------------------------------------------------------
 
 _STATUS = (
+    (NotServedError, status.HTTP_403_FORBIDDEN),
     (DeviceExistsError, status.HTTP_409_CONFLICT),
     (ServiceNotServingError, status.HTTP_409_CONFLICT),
     (UnknownDeviceError, status.HTTP_404_NOT_FOUND),

@@ -18,7 +18,7 @@ class OrchestratorSettings(ArcoordSettings):
     api_port: int = 7700  # REST admin API (and /metrics, /healthz, /docs); 0 = pick a free port
     token_secret: str = Field(min_length=32)  # HS256 secret shared with the gateway (required, >= 32 bytes)
     token_ttl_s: float = Field(default=24 * 3600.0, gt=0)
-    backend: str = "local"  # where per-device services run: "local" (OS processes); later "kubernetes"
+    backend: str = "local"  # where per-device services run: "local" (OS processes), "static"; later "kubernetes"
     # Bearer token of the admin API. Unset: the API is open, allowed only with the local backend
     # (a developer's machine); any other backend requires it.
     admin_token: str = Field(default="", validate_default=True)
@@ -39,6 +39,12 @@ class OrchestratorSettings(ArcoordSettings):
     run_dir: Path | None = None  # per-service log files; unset = a fresh temporary folder
     start_timeout_s: float = Field(default=60.0, gt=0)  # every service of a device SERVING within this
     stop_grace_s: float = Field(default=5.0, ge=0)  # SIGTERM, then SIGKILL after this
+
+    # Static backend (docker compose): the one device whose services already run, and where their gRPC
+    # control + health servers are: "decoder=decoder:7801,engine:orbslam3-mono-inertial=engine-orbslam3:7810,
+    # selector=selector:7802" (service name as device_plan names it = host:port).
+    static_device: str = ""  # "space/device"
+    static_services: str = ""
 
     @field_validator("admin_token")
     @classmethod

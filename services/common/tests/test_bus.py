@@ -10,10 +10,10 @@ import pytest
 from arcoord.common import keys
 from arcoord.common.bus import open_session, parse, realtime_publisher, reliable_publisher
 from arcoord.common.errors import BusError
+from arcoord.common.net import free_port
 from arcoord.common.pb import bus_pb2
 from arcoord.common.settings import BusSettings
 from arcoord.common.telemetry import hop_stamp, stamp
-from arcoord.common.net import free_port
 
 
 def _collect(session, key, count, timeout_s=5.0):

@@ -30,3 +30,15 @@ def test_generated_modules_import_as_a_package():
     frame = bus_pb2.Frame(width=2, height=1, gray8=b"\x00\xff")
     assert bus_pb2.Frame.FromString(frame.SerializeToString()).gray8 == b"\x00\xff"
     assert control_pb2_grpc.ControlStub and control_pb2.StatsReply
+
+
+def test_messages_pickle_under_their_real_module():
+    """Results holding messages cross process boundaries (the simulated devices of the benchmarks)."""
+    import pickle
+
+    from arcoord.common.pb import bus_pb2
+
+    pose = bus_pb2.SelectedPose(source="orbslam3")
+    pose.header.trace.add(service="gateway", event="pose_sent", stamp_ns=7)
+    assert bus_pb2.SelectedPose.__module__ == "arcoord.common.pb.bus_pb2"
+    assert pickle.loads(pickle.dumps(pose)) == pose

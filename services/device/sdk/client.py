@@ -107,6 +107,13 @@ class Registration:
         return registration
 
 
+# How long ``register`` waits for the orchestrator's reply: it answers once the device's services all report
+# SERVING, which it allows up to its ARCOORD_START_TIMEOUT_S (60 s by default), plus a margin.
+REGISTER_TIMEOUT_S = 90.0
+REGISTER_CONNECT_TIMEOUT_S = 10.0
+VIDEO_FIELDS = ("width", "height", "rate_hz", "codec")  # what the API's ``video`` object takes (no other key)
+
+
 def register(
     api_url: str,
     space: str,
@@ -114,34 +121,66 @@ def register(
     calibration,
     engines: str | None = None,
     video: dict | None = None,
-    timeout_s: float = 60.0,
+    timeout_s: float = REGISTER_TIMEOUT_S,
+    admin_token: str | None = None,
 ) -> dict:
     """Admit a device at the orchestrator (``POST {api_url}/v1/devices``); the reply dict for ``DeviceClient``.
 
     ``calibration``: a ``DeviceCalibration`` or its dict; ``engines``: a preset name (None: the
     orchestrator's default); ``video``: {width, height, rate_hz, codec} (default: the calibration's camera
-    at its rate, H.264). The orchestrator replies once the device's services run, which takes seconds.
+    at its rate, H.264); ``admin_token``: the orchestrator's ARCOORD_ADMIN_TOKEN, sent as a bearer token
+    (None or "": none sent, for an orchestrator whose API is open). The orchestrator replies once the
+    device's services run, which takes seconds (up to its start timeout): ``timeout_s`` waits longer.
     """
     cal = calibration.to_dict() if hasattr(calibration, "to_dict") else dict(calibration)
     if video is None:
         camera = cal["camera"]
-        video = {"width": camera["width"], "height": camera["height"], "rate_hz": camera.get("rate_hz", 30.0),
+        video = {"width": camera["width"], "height": camera["height"], "rate_hz": camera.get("rate_hz") or 30.0,
                  "codec": "h264"}
-    body = {"space": space, "device": device, "calibration": cal, "video": video}
+    unknown = sorted(set(video) - set(VIDEO_FIELDS))
+    if unknown:
+        raise OrchestratorError(
+            f"registration of {space}/{device}: video has {', '.join(map(repr, unknown))}, which the orchestrator "
+            f"does not take (only {', '.join(VIDEO_FIELDS)})"
+        )
+    body = {"space": space, "device": device, "calibration": cal, "video": dict(video)}
     if engines is not None:
         body["engines"] = engines
+    headers = {"Authorization": f"Bearer {admin_token}"} if admin_token else {}
     url = api_url.rstrip("/") + "/v1/devices"
+    timeout = httpx.Timeout(timeout_s, connect=min(timeout_s, REGISTER_CONNECT_TIMEOUT_S))
     try:
-        response = httpx.post(url, json=body, timeout=timeout_s)
+        response = httpx.post(url, json=body, headers=headers, timeout=timeout)
+    except httpx.TimeoutException:
+        raise OrchestratorError(f"the orchestrator at {url} did not answer within {timeout_s:.0f} s") from None
     except httpx.HTTPError as exc:
         raise OrchestratorError(f"cannot reach the orchestrator at {url}: {exc}") from None
     if response.status_code >= 400:
-        try:
-            detail = response.json().get("detail", response.text)
-        except ValueError:
-            detail = response.text
-        raise OrchestratorError(f"registration of {space}/{device} refused ({response.status_code}): {detail}")
+        raise OrchestratorError(
+            f"registration of {space}/{device} refused ({response.status_code}): {_refusal(response, admin_token)}"
+        )
     return response.json()
+
+
+def _refusal(response: httpx.Response, admin_token: str | None) -> str:
+    """The orchestrator's reason for an error reply, readable (FastAPI's 422 detail is a list of errors)."""
+    try:
+        detail = response.json().get("detail", response.text)
+    except (ValueError, AttributeError):
+        detail = response.text
+    if isinstance(detail, list):
+        parts = []
+        for error in detail:
+            if isinstance(error, dict):
+                where = ".".join(str(p) for p in error.get("loc", ()) if p != "body")
+                parts.append(f"{where}: {error.get('msg', error)}" if where else str(error.get("msg", error)))
+            else:
+                parts.append(str(error))
+        detail = "; ".join(parts)
+    if response.status_code == 401:
+        given = "a wrong admin token" if admin_token else "no admin token"
+        detail = f"{detail} (sent {given}: the orchestrator's ARCOORD_ADMIN_TOKEN is needed)"
+    return str(detail)
 
 
 @dataclass(frozen=True)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -22,6 +23,11 @@ def build_parser() -> argparse.ArgumentParser:
     source = parser.add_mutually_exclusive_group(required=True)
     source.add_argument("--api", help="orchestrator URL to register at, e.g. http://127.0.0.1:7700")
     source.add_argument("--registration", type=Path, help="a saved POST /v1/devices reply (JSON)")
+    parser.add_argument(
+        "--admin-token", default=None,
+        help="the orchestrator's admin token, sent as a bearer token (default: $ARCOORD_ADMIN_TOKEN; prefer the "
+             "variable: arguments show in the process list)",
+    )
     parser.add_argument("--space", default="demo")
     parser.add_argument("--device", default="sim0")
     parser.add_argument("--engines", default=None, help="engines preset to ask for (default: the orchestrator's)")
@@ -43,8 +49,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         sequence = read_euroc(args.sequence)
         if args.api:
+            admin_token = args.admin_token if args.admin_token is not None else os.environ.get("ARCOORD_ADMIN_TOKEN")
             reply = register(args.api, args.space, args.device, DeviceCalibration.of_sequence(sequence),
-                             engines=args.engines)
+                             engines=args.engines, admin_token=admin_token)
         else:
             reply = json.loads(args.registration.read_text())
         clock = DeviceClock(round(args.clock_offset_ms * 1e6), args.clock_drift_ppm)

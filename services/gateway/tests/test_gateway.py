@@ -14,6 +14,7 @@ from arcoord.device.sdk import DeviceClient, DeviceClock
 from arcoord.gateway.testing import imu_slice, wait_until
 
 REJECTED = "arcoord_gateway_datagrams_rejected_total"
+LATENCY = "arcoord_gateway_pose_latency_seconds"
 
 
 def events(header) -> list[tuple[str, str]]:
@@ -35,7 +36,7 @@ def publish_pose(probe_bus, space: str, device: str, header=None, source: str = 
     return pose
 
 
-def test_frames_reach_the_bus_and_poses_come_back(gateway, registration, recorder, probe_bus, h264_frames):
+def test_frames_reach_the_bus_and_poses_come_back(gateway, registration, recorder, probe_bus, h264_frames, metric):
     space, device = "e2e", "phone"
     # one subscriber for both keys: Zenoh runs separate subscribers' callbacks on separate threads, so only
     # one subscription shows the order the gateway published in
@@ -99,6 +100,10 @@ def test_frames_reach_the_bus_and_poses_come_back(gateway, registration, recorde
         ]
         assert 0 < received.latency_ns < 5_000_000_000
         assert c.stats.poses_rejected == 0
+        # its capture (on the gateway clock) to its sending is the pose latency
+        observed = metric(f"{LATENCY}_sum", space=space, device=device)
+        assert metric(f"{LATENCY}_count", space=space, device=device) == 1
+        assert 0 < observed * 1e9 < received.latency_ns + 2_000_000  # within the device's view, up to the clock fit
 
 
 def test_every_datagram_rejection_is_counted(gateway, raw_device, registration, metric):
@@ -233,3 +238,26 @@ def test_a_pose_with_a_trace_too_long_for_a_datagram_is_shortened(gateway, regis
         publisher.undeclare()
     assert received is not None
     assert [h.service for h in received.selected_pose.header.trace] == ["gateway", "gateway", "device"]
+
+
+def test_pose_latency_is_capture_to_sent(gateway, registration, probe_bus, metric):
+    """Each pose sent is observed from its frame's capture_server_ns; a pose without one (0) is not."""
+    space, device = "lat", "phone"
+
+    def sample(suffix: str, **labels) -> float:
+        return metric(f"{LATENCY}_{suffix}", space=space, device=device, **labels)
+
+    with DeviceClient(registration(space, device)) as client:
+        assert wait_until(lambda: gateway.gateway.device_session(space, device).addr is not None, 2.0)
+        header = bus_pb2.Header(space=space, device=device, frame_seq=1)
+        header.capture_server_ns = time.monotonic_ns() - 30_000_000  # captured 30 ms ago (gateway clock)
+        publish_pose(probe_bus, space, device, header=header)
+        assert client.get_pose(2.0) is not None
+        assert wait_until(lambda: sample("count") == 1, 1.0)
+        assert 0.030 <= sample("sum") < 0.2
+        assert sample("bucket", le="0.03") == 0 and sample("bucket", le="0.2") == 1
+
+        publish_pose(probe_bus, space, device, header=bus_pb2.Header(space=space, device=device, frame_seq=2))
+        received = client.get_pose(2.0)
+        assert received is not None and received.frame_seq == 2
+        assert sample("count") == 1  # no capture on the gateway clock: no latency

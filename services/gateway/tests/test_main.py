@@ -22,9 +22,9 @@ def gateway_env(bus_endpoint: str, **extra) -> dict:
 
 
 def test_the_process_serves_until_sigterm(bus_endpoint):
-    http_port, udp_port = free_port(), free_port("udp")
+    http_port, udp_port, metrics_port = free_port(), free_port("udp"), free_port()
     env = gateway_env(bus_endpoint, ARCOORD_TOKEN_SECRET=testing.TEST_SECRET, ARCOORD_HTTP_PORT=str(http_port),
-                      ARCOORD_UDP_PORT=str(udp_port))
+                      ARCOORD_UDP_PORT=str(udp_port), ARCOORD_METRICS_PORT=str(metrics_port))
     process = subprocess.Popen([sys.executable, "-m", "arcoord.gateway"], env=env, stdout=subprocess.PIPE,
                                stderr=subprocess.STDOUT, text=True)
     try:
@@ -39,6 +39,10 @@ def test_the_process_serves_until_sigterm(bus_endpoint):
                                            ws_url=f"ws://127.0.0.1:{http_port}/v1/ws")
         with DeviceClient(reply) as client:
             assert client.welcome["udp"]["port"] == udp_port
+            # Metrics on the metrics port only, not on the device-facing HTTP port.
+            metrics = httpx.get(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).text
+            assert "arcoord_gateway_sessions 1.0" in metrics and "arcoord_gateway_pose_latency_seconds" in metrics
+            assert httpx.get(f"http://127.0.0.1:{http_port}/metrics", timeout=5).status_code == 404
         process.send_signal(signal.SIGTERM)
         assert process.wait(10) == 0
     finally:

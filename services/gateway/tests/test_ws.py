@@ -14,6 +14,7 @@ from arcoord.common import keys
 from arcoord.common.auth import issue_token
 from arcoord.common.errors import ArcoordError, AuthError
 from arcoord.common.pb import bus_pb2
+from arcoord.common.telemetry import metric_values
 from arcoord.device.sdk import DeviceClient
 from arcoord.gateway import testing
 from arcoord.gateway.testing import BusRecorder, wait_until
@@ -144,11 +145,11 @@ def test_the_same_device_with_a_new_session_replaces_the_old_one(gateway, regist
         old.close()
 
 
-def test_healthz_and_metrics(gateway, registration):
+def test_healthz_and_no_metrics_on_the_device_port(gateway, registration):
     with DeviceClient(registration("ws", "health")):
         health = httpx.get(f"{gateway.http_url}/healthz", timeout=5).json()
         assert health["status"] == "ok" and health["devices"] >= 1 and health["udp_port"] == gateway.udp_port
-        metrics = httpx.get(f"{gateway.http_url}/metrics", timeout=5)
-        assert metrics.status_code == 200
-        assert "arcoord_gateway_datagrams_received_total" in metrics.text
-        assert 'arcoord_gateway_sessions' in metrics.text
+        # The device-facing port is on the internet: metrics are only on the metrics port (test_main.py).
+        assert httpx.get(f"{gateway.http_url}/metrics", timeout=5).status_code == 404
+        values = metric_values()
+        assert values["arcoord_gateway_sessions"] >= 1 and "arcoord_gateway_datagrams_received_total" in values

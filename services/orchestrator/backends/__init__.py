@@ -1,4 +1,5 @@
-"""Where per-device services run: one ``Backend`` interface, chosen by name (``local``; later ``kubernetes``)."""
+"""Where per-device services run: one ``Backend`` interface, chosen by name (``local``, ``static``; later
+``kubernetes``)."""
 
 from arcoord.orchestrator.backends.base import (
     BACKENDS,

@@ -31,6 +31,10 @@ class DeviceExistsError(OrchestratorError):
     """The device is already registered (or being started)."""
 
 
+class NotServedError(OrchestratorError):
+    """The backend does not serve that device (or not with those engines): the static backend's one device."""
+
+
 class CapacityError(OrchestratorError):
     """The backend admits no more devices now."""
 
@@ -140,6 +144,7 @@ class ServiceState(str, enum.Enum):
     STARTING = "starting"
     SERVING = "serving"
     EXITED = "exited"  # ended on its own (crash or exit): the device is degraded
+    UNHEALTHY = "unhealthy"  # not started by us and not SERVING now (static backend): the device is degraded
     STOPPED = "stopped"  # ended because the device was stopped
 
 
@@ -149,7 +154,7 @@ class ServiceStatus:
 
     name: str
     grpc: str  # host:port of its Control + health server
-    metrics_port: int
+    metrics_port: int  # 0: not known to the backend (static backend: the container's own setting)
     state: ServiceState
     pid: int | None = None
     exit_code: int | None = None
@@ -167,9 +172,9 @@ class DeviceHandle:
 
     @property
     def state(self) -> str:
-        """``running`` (every service serving), ``degraded`` (one ended on its own), or ``starting``."""
+        """``running`` (every service serving), ``degraded`` (one ended or is unhealthy), or ``starting``."""
         states = {s.state for s in self.services}
-        if ServiceState.EXITED in states:
+        if ServiceState.EXITED in states or ServiceState.UNHEALTHY in states:
             return "degraded"
         if states == {ServiceState.SERVING}:
             return "running"
@@ -218,6 +223,7 @@ class Backend(abc.ABC):
 # Backends by name, as "module:Class", imported only when chosen (a local run needs no Kubernetes client).
 BACKENDS: dict[str, str] = {
     "local": "arcoord.orchestrator.backends.local:LocalBackend",
+    "static": "arcoord.orchestrator.backends.static:StaticBackend",
 }
 
 

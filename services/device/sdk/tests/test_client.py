@@ -2,20 +2,24 @@
 
 from __future__ import annotations
 
+import inspect
 import socket
 import threading
 import time
 
+import httpx
 import pytest
-import uvicorn
-from fastapi import FastAPI, HTTPException
 
 from arcoord.common import keys, wire
+from arcoord.common.auth import session_key
 from arcoord.common.errors import OrchestratorError, WireError
 from arcoord.common.pb import bus_pb2
 from arcoord.device.sdk import DeviceClient, DeviceClock, Registration, register
+from arcoord.device.sdk.client import REGISTER_TIMEOUT_S
 from arcoord.gateway import testing
 from arcoord.gateway.testing import wait_until
+from arcoord.orchestrator.settings import OrchestratorSettings
+from arcoord.orchestrator.testing import ADMIN_TOKEN, static_orchestrator
 
 
 def test_device_clock_offset_drift_and_inverse():
@@ -38,38 +42,61 @@ def test_registration_reply_is_checked():
         Registration.from_reply({k: v for k, v in reply.items() if k != "ws_url"})
 
 
-def test_register_posts_to_the_orchestrator():
-    app = FastAPI()
-    bodies = []
+def test_register_at_the_real_api():
+    """register() against the orchestrator's API (static backend over stand-in gRPC services)."""
+    calibration = {
+        "camera": {"width": 640, "height": 480, "fu": 458.0, "fv": 457.0, "cu": 320.0, "cv": 240.0, "rate_hz": 30.0},
+        "imu": {"rate_hz": 200.0},
+    }
+    with static_orchestrator("lab", "phone", token_secret=testing.TEST_SECRET) as (runner, _):
+        url = runner.url
+        reply = register(url, "lab", "phone", calibration, admin_token=ADMIN_TOKEN)  # engines: the default
+        registration = Registration.from_reply(reply)
+        assert (registration.space, registration.device) == ("lab", "phone")
+        assert registration.session_key == session_key(testing.TEST_SECRET, registration.session_id)
+        listed = httpx.get(f"{url}/v1/devices", headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}).json()
+        assert [(d["device"], d["engines"]) for d in listed] == [("phone", "none")]
 
-    @app.post("/v1/devices", status_code=201)
-    def admit(body: dict) -> dict:
-        if body["device"] == "taken":
-            raise HTTPException(409, "device lab/taken is already registered")
-        bodies.append(body)
-        return {"token": "tok", "session_id": 9}
-
-    sock = socket.socket()
-    sock.bind(("127.0.0.1", 0))
-    server = uvicorn.Server(uvicorn.Config(app, log_config=None, lifespan="off"))
-    thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
-    thread.start()
-    try:
-        assert wait_until(lambda: server.started, 5.0)
-        url = f"http://127.0.0.1:{sock.getsockname()[1]}"
-        calibration = {"camera": {"width": 640, "height": 480, "rate_hz": 30.0}, "imu": {}}
-        assert register(url, "lab", "phone", calibration, engines="orbslam3-mono") == {"token": "tok", "session_id": 9}
-        assert bodies == [{"space": "lab", "device": "phone", "calibration": calibration, "engines": "orbslam3-mono",
-                           "video": {"width": 640, "height": 480, "rate_hz": 30.0, "codec": "h264"}}]
-        register(url, "lab", "phone2", calibration)
-        assert "engines" not in bodies[-1]  # the orchestrator's default
         with pytest.raises(OrchestratorError, match="409.*already registered"):
-            register(url, "lab", "taken", calibration)
-    finally:
-        server.should_exit = True
-        thread.join(5)
+            register(url, "lab", "phone", calibration, engines="none", admin_token=ADMIN_TOKEN)
+        with pytest.raises(OrchestratorError, match="401.*sent no admin token"):
+            register(url, "lab", "phone", calibration)
+        with pytest.raises(OrchestratorError, match="401.*sent a wrong admin token"):
+            register(url, "lab", "phone", calibration, admin_token="wrong")
+        with pytest.raises(OrchestratorError, match="403.*serves only the device lab/phone"):
+            register(url, "lab", "other", calibration, admin_token=ADMIN_TOKEN)
+        with pytest.raises(OrchestratorError, match=r"422\): Value error, video 320x240 does not match"):
+            register(url, "lab", "phone", calibration, video={"width": 320, "height": 240, "rate_hz": 30.0},
+                     admin_token=ADMIN_TOKEN)
+        with pytest.raises(OrchestratorError, match=r"422\): video.rate_hz: Input should be greater than 0"):
+            register(url, "lab", "phone", calibration, video={"width": 640, "height": 480, "rate_hz": 0},
+                     admin_token=ADMIN_TOKEN)
+        # A key the API does not take is refused here, with the reason, instead of a 422.
+        with pytest.raises(OrchestratorError, match="'bitrate_bps', which the orchestrator does not take"):
+            register(url, "lab", "phone", calibration, admin_token=ADMIN_TOKEN,
+                     video={"width": 640, "height": 480, "rate_hz": 30.0, "bitrate_bps": 3_500_000})
     with pytest.raises(OrchestratorError, match="cannot reach"):
         register(url, "lab", "phone", calibration, timeout_s=1)
+
+
+def test_register_waits_for_the_orchestrators_start_timeout():
+    """The orchestrator answers once the services serve, up to its start timeout: register waits that long."""
+    assert REGISTER_TIMEOUT_S >= OrchestratorSettings.model_fields["start_timeout_s"].default
+    assert inspect.signature(register).parameters["timeout_s"].default == REGISTER_TIMEOUT_S
+    calibration = {"camera": {"width": 64, "height": 48, "fu": 50.0, "fv": 50.0, "cu": 32.0, "cv": 24.0}}
+    with static_orchestrator("lab", "slow", token_secret=testing.TEST_SECRET, start_timeout_s=3.0) as (
+        runner, pipeline
+    ):
+        pipeline.serve(False)
+        threading.Timer(1.5, pipeline.serve).start()
+        started = time.monotonic()
+        reply = register(runner.url, "lab", "slow", calibration, admin_token=ADMIN_TOKEN, timeout_s=10)
+        assert time.monotonic() - started >= 1.4 and reply["device"] == "slow"
+        # Shorter than the orchestrator takes: a clear error, not a hang.
+        pipeline.serve(False)
+        httpx.delete(f"{runner.url}/v1/devices/lab/slow", headers={"Authorization": f"Bearer {ADMIN_TOKEN}"})
+        with pytest.raises(OrchestratorError, match="did not answer within 1 s"):
+            register(runner.url, "lab", "slow", calibration, admin_token=ADMIN_TOKEN, timeout_s=1)
 
 
 def test_forged_and_replayed_poses_are_dropped(gateway, probe_bus):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import threading
 
+import httpx
 import numpy as np
 import pytest
 
@@ -18,6 +19,7 @@ from arcoord.device.sdk import DeviceClock
 from arcoord.device.simulator import stream_sequence
 from arcoord.device.simulator.__main__ import main as simulator_main
 from arcoord.gateway import testing
+from arcoord.orchestrator.testing import ADMIN_TOKEN, static_orchestrator
 
 
 class EchoPipeline:
@@ -131,3 +133,28 @@ def test_the_command_line_streams_with_a_saved_registration(gateway, echo, short
     assert summary["device_clock"] == {"offset_ns": -40_000_000, "drift_ppm": 20.0}
     assert len(read_tum(tmp_path / "t.txt")) == 8
     assert simulator_main([str(tmp_path / "nowhere"), "--registration", str(registration)]) == 1
+
+
+def test_the_command_line_registers_at_the_api_with_the_admin_token(gateway, echo, short_sequence, tmp_path,
+                                                                     monkeypatch, capsys):
+    """--api registers at the real orchestrator API with the token of $ARCOORD_ADMIN_TOKEN or --admin-token."""
+    echo("sim", "api")
+    with static_orchestrator("sim", "api", token_secret=testing.TEST_SECRET, gateway_udp_port=gateway.udp_port,
+                             gateway_ws_url=gateway.ws_url) as (runner, _):
+        argv = [str(short_sequence), "--api", runner.url, "--space", "sim", "--device", "api", "--frames", "4",
+                "--json", str(tmp_path / "summary.json")]
+        monkeypatch.delenv("ARCOORD_ADMIN_TOKEN", raising=False)
+        assert simulator_main(argv) == 1
+        assert "refused (401)" in capsys.readouterr().err
+
+        monkeypatch.setenv("ARCOORD_ADMIN_TOKEN", ADMIN_TOKEN)
+        assert simulator_main(argv) == 0
+        summary = json.loads((tmp_path / "summary.json").read_text())
+        assert summary["frames_sent"] == 4 and summary["poses_received"] == 4
+
+        headers = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
+        assert httpx.delete(f"{runner.url}/v1/devices/sim/api", headers=headers).status_code == 204
+        assert simulator_main([*argv, "--admin-token", "wrong"]) == 1  # the option wins over the variable
+        assert "sent a wrong admin token" in capsys.readouterr().err
+        monkeypatch.delenv("ARCOORD_ADMIN_TOKEN")
+        assert simulator_main([*argv, "--admin-token", ADMIN_TOKEN]) == 0

@@ -1,0 +1,69 @@
+"""Test helpers: a stand-in for one device's pipeline containers (real gRPC ControlServers), and an orchestrator
+over the static backend that finds them, for tests of what talks to the orchestrator's API (SDK, simulator).
+
+    with static_orchestrator("demo", "phone1", token_secret=secret) as (runner, pipeline):
+        reply = register(runner.url, "demo", "phone1", calibration, engines="none", admin_token=ADMIN_TOKEN)
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+
+from arcoord.common.control import ControlServer
+from arcoord.orchestrator.backends.base import ENGINE_PRESETS
+from arcoord.orchestrator.service import OrchestratorRunner
+from arcoord.orchestrator.settings import OrchestratorSettings
+
+ADMIN_TOKEN = "arcoord-test-admin-token"
+
+
+class StandInPipeline:
+    """One real ControlServer (Control + grpc.health.v1) per service of a device, as its containers run them.
+
+    They start NOT_SERVING, like the services; ``serve()`` makes them report SERVING.
+    """
+
+    def __init__(self, space: str, device: str, preset: str = "none"):
+        engines = ENGINE_PRESETS[preset]
+        self.preset = preset
+        self.servers = {"decoder": ControlServer("decoder", space, device, {"keyframe_request_interval_s": "1.0"})}
+        for engine in engines:
+            self.servers[f"engine:{engine}"] = ControlServer(f"engine:{engine}", space, device, {"engine": engine})
+        self.servers["selector"] = ControlServer("selector", space, device, {"engines": ",".join(engines)})
+
+    @property
+    def setting(self) -> str:
+        """ARCOORD_STATIC_SERVICES naming these servers."""
+        return ",".join(f"{name}={server.address}" for name, server in self.servers.items())
+
+    def serve(self, serving: bool = True) -> StandInPipeline:
+        for server in self.servers.values():
+            server.set_serving(serving)
+        return self
+
+    def stop(self) -> None:
+        for server in self.servers.values():
+            server.stop(0)
+
+    def __enter__(self) -> StandInPipeline:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+@contextlib.contextmanager
+def static_orchestrator(
+    space: str, device: str, preset: str = "none", admin_token: str = ADMIN_TOKEN, **settings
+) -> Iterator[tuple[OrchestratorRunner, StandInPipeline]]:
+    """A served orchestrator (ephemeral port) whose static backend admits ``space/device`` with the engines of
+    ``preset``, at a serving ``StandInPipeline``; ``settings`` (``token_secret`` at least) go to its settings."""
+    with StandInPipeline(space, device, preset) as pipeline:
+        pipeline.serve()
+        values = dict(
+            api_port=0, backend="static", admin_token=admin_token, default_engines=preset,
+            static_device=f"{space}/{device}", static_services=pipeline.setting, start_timeout_s=5.0,
+        )
+        with OrchestratorRunner(OrchestratorSettings(**(values | settings))) as runner:
+            yield runner, pipeline
