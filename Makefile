@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml requirements.txt
 setup: $(STAMP)
 
 demo: setup
-	$(BIN)/arcoord demo --out $(DATA)/demo
+	$(BIN)/arcoord demo --out $(DATA)/demo --vocabulary $(DATA)/orb_vocabulary.txt --cache $(DATA)/sequences
 
 test: setup
 	$(BIN)/python -m pytest -q

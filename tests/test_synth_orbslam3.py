@@ -20,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from arcoord.cli.demo import ensure_vocabulary
+from arcoord.cli.vocab import ensure_vocabulary
 from arcoord.common.datasets.euroc import read_euroc
 from arcoord.common.metrics import evaluate
 from arcoord.device.synth.photometric import Photometry

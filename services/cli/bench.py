@@ -116,8 +116,8 @@ def run_latency(args: argparse.Namespace) -> int:
     """``arcoord bench latency``: JSON with p50/p95/p99 per stage, drops, the 100 ms share, CPU per frame."""
     from rich.console import Console
 
-    from arcoord.cli.demo import ensure_vocabulary
     from arcoord.cli.live import DeviceRun, ensure_sequences, plot_report, print_report, run_live, write_report
+    from arcoord.cli.vocab import ensure_vocabulary
 
     console = Console()
     if args.devices < 1:

@@ -124,6 +124,8 @@ def run_live(
     from arcoord.orchestrator.stack import LocalStack
 
     run_dir.mkdir(parents=True, exist_ok=True)
+    for noisy in ("httpx", "uvicorn.error", "uvicorn.access"):  # one line per request: not for a report
+        logging.getLogger(noisy).setLevel(logging.WARNING)
     sequences = {d.name: read_euroc(d.sequence) for d in devices}
     duration_s = max(len(s) / s.camera.rate_hz for s in sequences.values())
     context = multiprocessing.get_context("spawn")
@@ -199,7 +201,7 @@ def run_live(
             "keyframe_requests": result.keyframe_requests,
             "end_to_end": summarise_ms(lat),
             "end_to_end_samples_ms": np.round(lat, 2).tolist(),
-            "within_100ms_share": float(np.sum(lat <= DISPLAY_BUDGET_MS) / max(result.frames_sent, 1)),
+            "within_100ms_share": float(np.mean(lat <= DISPLAY_BUDGET_MS)) if lat.size else 0.0,
             "accuracy": _evaluate(d.sequence, result.trajectory()),
             "clock": {"offset_ms": d.clock_offset_ms, "drift_ppm": d.clock_drift_ppm},
             "engine_frames_dropped": _engine_drops(service_stats.get(d.name, {})),
@@ -212,7 +214,7 @@ def run_live(
     for name in service_pids:
         if cpu_before.get(name) is not None and cpu_after.get(name) is not None:
             cpu_ms_per_frame[name] = 1e3 * (cpu_after[name] - cpu_before[name]) / max(frames_sent, 1)
-    within = float(np.sum(np.asarray(e2e_ms) <= DISPLAY_BUDGET_MS) / max(frames_sent, 1))
+    within = float(np.mean(np.asarray(e2e_ms) <= DISPLAY_BUDGET_MS)) if e2e_ms else 0.0  # share of the poses back
     dropped = 1.0 - poses_received / max(frames_sent, 1)
     bus_p50 = {hop: stages[hop]["p50_ms"] for hop in BUS_HOPS if hop in stages}
     report = {
@@ -263,7 +265,7 @@ def print_report(report: dict, console) -> None:
     console.print(
         f"end to end (capture to pose on the device): p50 {e2e.get('p50_ms', float('nan')):.1f} ms, "
         f"p95 {e2e.get('p95_ms', float('nan')):.1f} ms, p99 {e2e.get('p99_ms', float('nan')):.1f} ms; "
-        f"{100 * report['within_100ms_share']:.1f} % of frames' poses within 100 ms; "
+        f"{100 * report['within_100ms_share']:.1f} % of poses back within 100 ms; "
         f"{100 * report['frames_dropped_share']:.1f} % of frames without a pose"
     )
     cpu = ", ".join(f"{k} {v:.1f}" for k, v in report["cpu_ms_per_frame"].items())

@@ -177,3 +177,18 @@ def run_build(args: argparse.Namespace) -> int:
         f"extraction {extracted - started:.1f} s, training {trained - extracted:.1f} s"
     )
     return 0
+
+
+VOCAB_TRAINING_VIEWS = 240
+
+
+def ensure_vocabulary(path: Path, console) -> float:
+    """Build the ORB vocabulary at ``path`` from rendered views unless it exists; returns seconds spent."""
+    if path.is_file():
+        return 0.0
+    t0 = time.perf_counter()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".partial.txt")
+    build_vocabulary(image_loaders([], with_skimage=False, rendered=VOCAB_TRAINING_VIEWS), tmp, console)
+    tmp.rename(path)
+    return time.perf_counter() - t0

@@ -27,6 +27,11 @@ def zenoh_config(bus: BusSettings) -> zenoh.Config:
     conf.insert_json5("mode", json.dumps(bus.mode))
     conf.insert_json5("connect/endpoints", json.dumps(bus.connect_endpoints if bus.mode != "router" else []))
     conf.insert_json5("listen/endpoints", json.dumps(bus.listen_endpoints))
+    if bus.mode == "peer" and bus.connect_endpoints:
+        # a peer told where the router is fails at start when it cannot reach it, as a client does,
+        # rather than running alone and never meeting the services it should talk to
+        conf.insert_json5("connect/exit_on_failure", "true")
+        conf.insert_json5("connect/timeout_ms", "10000")
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(bus.shared_memory))
     conf.insert_json5("transport/link/tx/queue/size/interactive_high", json.dumps(bus.tx_queue_batches))

@@ -159,7 +159,8 @@ class LocalStack:
             "ARCOORD_HTTP_PORT": str(self.ws_port),
             "ARCOORD_TOKEN_SECRET": self.token_secret,
             "ARCOORD_PUBLIC_HOST": self.public_host,
-            "ARCOORD_BUS__MODE": "client",
+            "ARCOORD_BUS__MODE": "peer",  # direct links to the per-device services (see the local backend)
+            "ARCOORD_BUS__LISTEN": f"tcp/{self.host}:0",
             "ARCOORD_BUS__CONNECT": self.router,
         }
         self.gateway = ChildProcess("gateway", self.python, "arcoord.gateway", env, self.run_dir / "gateway.log")

@@ -78,3 +78,22 @@ def test_a_session_to_nowhere_is_a_clear_error_or_retries():
     with pytest.raises(BusError, match="cannot open a Zenoh client session"):
         with open_session(settings):
             pass
+
+
+def test_a_peer_that_cannot_reach_its_router_fails_instead_of_running_alone():
+    settings = BusSettings(mode="peer", connect=f"tcp/127.0.0.1:{free_port()}", listen="tcp/127.0.0.1:0")
+    with pytest.raises(BusError, match="cannot open a Zenoh peer session"):
+        with open_session(settings):
+            pass
+
+
+def test_peers_of_one_router_exchange_samples(zenoh_router):
+    peer = BusSettings(mode="peer", connect=zenoh_router, listen="tcp/127.0.0.1:0")
+    with open_session(peer) as a, open_session(peer) as b:
+        sub, received, done = _collect(b, keys.video("lab", "phone1"), 2)
+        time.sleep(0.5)
+        publisher = realtime_publisher(a, keys.video("lab", "phone1"))
+        for _ in range(2):
+            publisher.put(bus_pb2.VideoPacket(access_unit=b"\x00\x00\x01").SerializeToString())
+        assert done.wait(5.0)
+        assert parse(bus_pb2.VideoPacket, received[0]).access_unit == b"\x00\x00\x01"

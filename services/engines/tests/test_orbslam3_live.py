@@ -35,7 +35,7 @@ SPACE, DEVICE, ENGINE = "lab", "walker", "orbslam3-mono"
 def vocabulary(tmp_path_factory):
     from rich.console import Console
 
-    from arcoord.cli.demo import ensure_vocabulary
+    from arcoord.cli.vocab import ensure_vocabulary
 
     path = tmp_path_factory.mktemp("orb") / "vocabulary.txt"
     ensure_vocabulary(path, Console(quiet=True))

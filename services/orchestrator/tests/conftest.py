@@ -179,7 +179,7 @@ def orb_vocabulary(tmp_path_factory) -> Path:
     """An ORB vocabulary for the ORB-SLAM3 engines, built once per session (~25 s)."""
     from rich.console import Console
 
-    from arcoord.cli.demo import ensure_vocabulary
+    from arcoord.cli.vocab import ensure_vocabulary
 
     path = tmp_path_factory.mktemp("vocabulary") / "orb_vocabulary.txt"
     ensure_vocabulary(path, Console(quiet=True))

@@ -58,7 +58,8 @@ def test_children_get_the_env_contract_and_nothing_else(backend_of, calibration,
         process = psutil.Process(service.pid)
         env = process.environ()
         assert env["ARCOORD_SPACE"] == "lab" and env["ARCOORD_DEVICE"] == "phone1"
-        assert env["ARCOORD_BUS__MODE"] == "client" and env["ARCOORD_BUS__CONNECT"] == router_endpoint
+        assert env["ARCOORD_BUS__MODE"] == "peer" and env["ARCOORD_BUS__CONNECT"] == router_endpoint
+        assert env["ARCOORD_BUS__LISTEN"] == "tcp/127.0.0.1:0"
         assert service.grpc == f"127.0.0.1:{env['ARCOORD_GRPC_PORT']}"
         assert int(env["ARCOORD_METRICS_PORT"]) == service.metrics_port
         assert "ARCOORD_TOKEN_SECRET" not in env and "ARCOORD_API_PORT" not in env
