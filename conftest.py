@@ -75,3 +75,15 @@ def bus_client(zenoh_router):
     from arcoord.common.bus import client_settings
 
     return client_settings(zenoh_router)
+
+
+@pytest.fixture(scope="session")
+def orb_vocabulary(tmp_path_factory) -> Path:
+    """An ORB vocabulary for ORB-SLAM3, trained on rendered views once per test session (~25 s)."""
+    from rich.console import Console
+
+    from arcoord.cli.vocab import ensure_vocabulary
+
+    path = tmp_path_factory.mktemp("vocabulary") / "orb_vocabulary.txt"
+    ensure_vocabulary(path, Console(quiet=True))
+    return path

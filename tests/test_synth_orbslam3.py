@@ -20,7 +20,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from arcoord.cli.vocab import ensure_vocabulary
 from arcoord.common.datasets.euroc import read_euroc
 from arcoord.common.metrics import evaluate
 from arcoord.device.synth.photometric import Photometry
@@ -30,11 +29,8 @@ from arcoord.engines.orbslam3.settings import OrbExtractorSettings
 
 
 @pytest.mark.slow
-def test_orbslam3_mono_inertial_recovers_metric_scale(tmp_path):
-    from rich.console import Console
-
-    vocabulary = tmp_path / "vocabulary.txt"
-    ensure_vocabulary(vocabulary, Console(quiet=True))
+def test_orbslam3_mono_inertial_recovers_metric_scale(tmp_path, orb_vocabulary):
+    vocabulary = orb_vocabulary
     config = SynthConfig(
         devices=(DeviceSpec(trajectory="walk", seconds=44.0, seed=7),), photometry=Photometry(motion_blur=False)
     )

@@ -451,11 +451,11 @@ class Gateway:
             POSES_DROPPED.labels("too_large").inc()
             self._bad.warning(f"pose_too_large:{space}/{device}", "%s/%s: pose dropped: %s", space, device, exc)
             return
-        self._transport.sendto(datagram, session.addr)
-        POSES_SENT.labels(space, device).inc()
         capture_ns = pose.header.capture_server_ns  # 0: the clock model had no estimate yet at the capture
         if capture_ns and sent_ns >= capture_ns:  # (earlier would be a clock model error: not a latency)
-            POSE_LATENCY.labels(space, device).observe((sent_ns - capture_ns) / 1e9)
+            POSE_LATENCY.labels(space, device).observe((sent_ns - capture_ns) / 1e9)  # before the device can see it
+        self._transport.sendto(datagram, session.addr)
+        POSES_SENT.labels(space, device).inc()
 
 
 def _shortened(pose: bus_pb2.SelectedPose) -> bytes:

@@ -72,6 +72,7 @@ class LocalStack:
         token_secret: str | None = None,
         admin_token: str = "",
         gateway: bool = True,
+        gateway_metrics_port: int | None = None,
         python: str = sys.executable,
         **settings,
     ):
@@ -83,6 +84,7 @@ class LocalStack:
         self.token_secret = token_secret or secrets.token_urlsafe(32)
         self.admin_token = admin_token
         self.with_gateway = gateway
+        self.gateway_metrics_port = gateway_metrics_port  # None: none; 0: a free port
         self.python = python
         self._settings = {k: v for k, v in settings.items() if v is not None}
         self.gateway: ChildProcess | None = None
@@ -153,12 +155,15 @@ class LocalStack:
         self.api_port = self.orchestrator.port
 
     def _start_gateway(self) -> None:
+        if self.gateway_metrics_port == 0:
+            self.gateway_metrics_port = free_port()
         env = {
             "ARCOORD_HOST": self.host,
             "ARCOORD_UDP_PORT": str(self.udp_port),
             "ARCOORD_HTTP_PORT": str(self.ws_port),
             "ARCOORD_TOKEN_SECRET": self.token_secret,
             "ARCOORD_PUBLIC_HOST": self.public_host,
+            "ARCOORD_METRICS_PORT": str(self.gateway_metrics_port or 0),
             "ARCOORD_BUS__MODE": "peer",  # direct links to the per-device services (see the local backend)
             "ARCOORD_BUS__LISTEN": f"tcp/{self.host}:0",
             "ARCOORD_BUS__CONNECT": self.router,

@@ -32,17 +32,6 @@ SPACE, DEVICE, ENGINE = "lab", "walker", "orbslam3-mono"
 
 
 @pytest.fixture(scope="session")
-def vocabulary(tmp_path_factory):
-    from rich.console import Console
-
-    from arcoord.cli.vocab import ensure_vocabulary
-
-    path = tmp_path_factory.mktemp("orb") / "vocabulary.txt"
-    ensure_vocabulary(path, Console(quiet=True))
-    return path
-
-
-@pytest.fixture(scope="session")
 def walk(tmp_path_factory):
     """A rendered 7 s handheld walk (640x480 at 30 Hz, 200 Hz IMU, no motion blur), as a EuRoC folder."""
     from arcoord.device.synth.photometric import Photometry
@@ -66,13 +55,13 @@ def device_stream(sequence) -> Stream:
 
 
 @pytest.mark.slow
-def test_orbslam3_behind_the_engine_module_tracks_a_walk(bus_client, zenoh_router, vocabulary, walk, tmp_path):
+def test_orbslam3_behind_the_engine_module_tracks_a_walk(bus_client, zenoh_router, orb_vocabulary, walk, tmp_path):
     calibration = DeviceCalibration.of_sequence(walk)
     stream = device_stream(walk)
     grpc_port = free_port()
     env = {
         **os.environ, "ARCOORD_SPACE": SPACE, "ARCOORD_DEVICE": DEVICE, "ARCOORD_ENGINE": ENGINE,
-        "ARCOORD_CALIBRATION": calibration.to_json(), "ARCOORD_VOCABULARY": str(vocabulary),
+        "ARCOORD_CALIBRATION": calibration.to_json(), "ARCOORD_VOCABULARY": str(orb_vocabulary),
         "ARCOORD_BUS__MODE": "client", "ARCOORD_BUS__CONNECT": zenoh_router, "ARCOORD_GRPC_PORT": str(grpc_port),
     }  # fmt: skip
     log_path = tmp_path / "engine.log"

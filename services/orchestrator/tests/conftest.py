@@ -172,15 +172,3 @@ def no_children_left() -> Iterator[None]:
     before = {p.pid for p in children_of_this_process()}
     yield
     assert_no_children_left(before)
-
-
-@pytest.fixture(scope="session")
-def orb_vocabulary(tmp_path_factory) -> Path:
-    """An ORB vocabulary for the ORB-SLAM3 engines, built once per session (~25 s)."""
-    from rich.console import Console
-
-    from arcoord.cli.vocab import ensure_vocabulary
-
-    path = tmp_path_factory.mktemp("vocabulary") / "orb_vocabulary.txt"
-    ensure_vocabulary(path, Console(quiet=True))
-    return path
