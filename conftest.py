@@ -87,3 +87,42 @@ def orb_vocabulary(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("vocabulary") / "orb_vocabulary.txt"
     ensure_vocabulary(path, Console(quiet=True))
     return path
+
+
+# A real gateway on a loopback bus, for the tests of the gateway and of what talks to it (SDK, simulator).
+
+
+@pytest.fixture(scope="module")
+def bus_endpoint():
+    """A Zenoh router on a free loopback port, for one test module."""
+    from arcoord.gateway import testing
+
+    with testing.loopback_bus() as endpoint:
+        yield endpoint
+
+
+@pytest.fixture(scope="module")
+def gateway_bus(bus_endpoint):
+    """The gateway's own bus session."""
+    from arcoord.gateway import testing
+
+    with testing.bus_client(bus_endpoint) as session:
+        yield session
+
+
+@pytest.fixture(scope="module")
+def probe_bus(bus_endpoint):
+    """A second client session: what another service on the bus sees and publishes."""
+    from arcoord.gateway import testing
+
+    with testing.bus_client(bus_endpoint) as session:
+        yield session
+
+
+@pytest.fixture(scope="module")
+def gateway(gateway_bus, bus_endpoint):
+    """A running gateway (ephemeral UDP and HTTP ports) on ``gateway_bus``."""
+    from arcoord.gateway import testing
+
+    with testing.running_gateway(gateway_bus, bus_endpoint) as runner:
+        yield runner

@@ -26,6 +26,7 @@ from arcoord.common.errors import ArcoordError
 
 log = logging.getLogger(__name__)
 
+DEVICE_NICE = -5  # simulated phones run at this priority (where allowed): see _stream_child
 DISPLAY_BUDGET_MS = 100.0  # three frames at 30 FPS: the paper's handheld display budget
 TARGETS = {"end_to_end_p50_ms": 40.0, "within_100ms_share": 0.99, "bus_hop_p50_ms": 1.0, "dropped_share": 0.05}
 
@@ -68,6 +69,10 @@ def ensure_sequences(count: int, seconds: float, cache_dir: Path, console, blur:
 def _stream_child(result_queue, reply: dict, sequence: str, offset_ns: int, drift_ppm: float) -> None:
     """A simulated device in its own process: stream, then hand the result back."""
     try:
+        try:  # a simulated phone stands for a device with a CPU of its own: the server's load must not starve it
+            os.nice(DEVICE_NICE)
+        except OSError:  # not permitted (not root): it shares the CPU as it is
+            pass
         from arcoord.device.sdk.client import DeviceClock
         from arcoord.device.simulator.streamer import stream_sequence
 
@@ -210,10 +215,12 @@ def run_live(
     stages = stage_table(headers)
     e2e = summarise_ms(e2e_ms)
     poses_received = sum(r.poses_received for r in results.values())
-    cpu_ms_per_frame = {}
+    cpu_ms_per_frame = {}  # a device's services per frame of that device; shared services per frame of all
     for name in service_pids:
         if cpu_before.get(name) is not None and cpu_after.get(name) is not None:
-            cpu_ms_per_frame[name] = 1e3 * (cpu_after[name] - cpu_before[name]) / max(frames_sent, 1)
+            device = name.split("/", 1)[0] if "/" in name else None
+            frames = results[device].frames_sent if device in results else frames_sent
+            cpu_ms_per_frame[name] = 1e3 * (cpu_after[name] - cpu_before[name]) / max(frames, 1)
     within = float(np.mean(np.asarray(e2e_ms) <= DISPLAY_BUDGET_MS)) if e2e_ms else 0.0  # share of the poses back
     dropped = 1.0 - poses_received / max(frames_sent, 1)
     bus_p50 = {hop: stages[hop]["p50_ms"] for hop in BUS_HOPS if hop in stages}
@@ -236,6 +243,7 @@ def run_live(
         },
         "timing_s": {"setup": round(setup_s, 2), "stream": round(stream_s, 2)},
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
+        "device_processes_nice": DEVICE_NICE,
     }
     return report
 

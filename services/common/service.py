@@ -69,3 +69,55 @@ class DeviceService:
     def __exit__(self, *exc) -> None:
         self.control.stop()
         log.info("%s for %s/%s stopped", self.name, self.settings.space, self.settings.device)
+
+
+def run_module(
+    name: str,
+    settings: DeviceServiceSettings,
+    params: dict[str, str],
+    start_module: Callable,
+    stop_event: threading.Event | None = None,
+) -> None:
+    """Serve one per-device service: bus session, control + health, the module, until stopped.
+
+    ``start_module(session)`` builds the module wrapper (it subscribes and publishes); it must have
+    ``close()`` and may have ``configure(changes)``, which the gRPC Configure call reaches. Runs until
+    SIGTERM/SIGINT, or until ``stop_event`` is set (in-process runs, which install no signal handlers).
+    """
+    from arcoord.common.bus import open_session
+
+    module = None
+
+    def apply(changes: dict[str, str]) -> None:
+        configure = getattr(module, "configure", None)
+        if module is None:
+            raise ValueError(f"{name} not started yet")
+        if configure is None:
+            raise ValueError(f"{name}: its parameters are fixed at start ({', '.join(sorted(changes))})")
+        configure(changes)
+
+    with (
+        open_session(settings.bus) as session,
+        DeviceService(name, settings, params, apply, handle_signals=stop_event is None) as service,
+    ):
+        module = start_module(session)
+        try:
+            service.ready()
+            (stop_event or service.stop_event).wait()
+        finally:
+            module.close()
+
+
+def entry_point(prog: str, main: Callable, settings_class: type) -> int:
+    """What a service's ``__main__`` runs: settings from the environment, ``main(settings)``, one-line errors."""
+    import sys
+
+    from arcoord.common.errors import ArcoordError
+    from arcoord.common.settings import load_settings
+
+    try:
+        main(load_settings(settings_class))
+    except ArcoordError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 1
+    return 0

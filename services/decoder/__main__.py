@@ -4,20 +4,14 @@ from __future__ import annotations
 
 import sys
 
-from arcoord.common.errors import ArcoordError
-from arcoord.common.settings import load_settings
+from arcoord.common.service import entry_point
 
 
 def run() -> int:
     from arcoord.decoder.service import main
     from arcoord.decoder.settings import DecoderSettings
 
-    try:
-        main(load_settings(DecoderSettings))
-    except ArcoordError as exc:
-        print(f"arcoord.decoder: error: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    return entry_point("arcoord.decoder", main, DecoderSettings)
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ from arcoord.common import keys
 from arcoord.common.bus import parse, realtime_publisher, reliable_publisher
 from arcoord.common.errors import ArcoordError, BusError
 from arcoord.common.pb import bus_pb2
-from arcoord.common.service import DeviceService
+from arcoord.common.service import run_module
 from arcoord.common.telemetry import RateLimitedLog, stamp
 from arcoord.decoder.decode import DecodeError, H264Decoder, ImuSync, blur_laplacian_var
 from arcoord.decoder.settings import DecoderSettings
@@ -301,24 +301,4 @@ class DecoderModule:
 
 def main(settings: DecoderSettings, stop_event: threading.Event | None = None) -> None:
     """Run the decoder until SIGTERM/SIGINT, or until ``stop_event`` is set (in-process runs: no signals)."""
-    from arcoord.common.bus import open_session
-
-    module: DecoderModule | None = None
-
-    def apply(changes: dict[str, str]) -> None:
-        if module is None:
-            raise ValueError("decoder not started yet")
-        module.configure(changes)
-
-    with (
-        open_session(settings.bus) as session,
-        DeviceService(
-            SERVICE, settings, DecoderModule.params(settings), apply, handle_signals=stop_event is None
-        ) as service,
-    ):
-        module = DecoderModule(session, settings)
-        try:
-            service.ready()
-            (stop_event or service.stop_event).wait()
-        finally:
-            module.close()
+    run_module(SERVICE, settings, DecoderModule.params(settings), lambda s: DecoderModule(s, settings), stop_event)

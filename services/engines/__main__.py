@@ -4,20 +4,14 @@ from __future__ import annotations
 
 import sys
 
-from arcoord.common.errors import ArcoordError
-from arcoord.common.settings import load_settings
+from arcoord.common.service import entry_point
 
 
 def run() -> int:
     from arcoord.engines.runtime import main
     from arcoord.engines.settings import EngineSettings
 
-    try:
-        main(load_settings(EngineSettings))
-    except ArcoordError as exc:
-        print(f"arcoord.engines: error: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    return entry_point("arcoord.engines", main, EngineSettings)
 
 
 if __name__ == "__main__":

@@ -24,7 +24,7 @@ from arcoord.common.datasets.euroc import ImuSamples
 from arcoord.common.errors import ArcoordError, BusError
 from arcoord.common.pb import bus_pb2
 from arcoord.common.poses import set_pose
-from arcoord.common.service import DeviceService
+from arcoord.common.service import run_module
 from arcoord.common.settings import DeviceServiceSettings
 from arcoord.common.telemetry import RateLimitedLog, stamp
 from arcoord.engines.base import Engine, EngineInput, EngineOutput
@@ -218,25 +218,12 @@ class EngineModule:
 
 def main(settings, stop_event: threading.Event | None = None) -> None:
     """Build the engine of ``settings.engine`` and run it until SIGTERM/SIGINT (or ``stop_event``)."""
-    from arcoord.common.bus import open_session
     from arcoord.engines.registry import build_engine, preset
 
     preset(settings.engine)  # an unknown preset fails before anything starts
-    params = {"engine": settings.engine}
 
-    def apply(changes: dict[str, str]) -> None:
-        raise ValueError("the engine preset is fixed at start (ARCOORD_ENGINE)")
-
-    with (
-        open_session(settings.bus) as session,
-        DeviceService(
-            f"engine:{settings.engine}", settings, params, apply, handle_signals=stop_event is None
-        ) as service,
-    ):
+    def start(session):
         engine = build_engine(settings.engine, settings.device_calibration, settings.vocabulary)
-        module = EngineModule(session, settings, engine)
-        try:
-            service.ready()
-            (stop_event or service.stop_event).wait()
-        finally:
-            module.close()
+        return EngineModule(session, settings, engine)
+
+    run_module(f"engine:{settings.engine}", settings, {"engine": settings.engine}, start, stop_event)

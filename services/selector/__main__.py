@@ -4,20 +4,14 @@ from __future__ import annotations
 
 import sys
 
-from arcoord.common.errors import ArcoordError
-from arcoord.common.settings import load_settings
+from arcoord.common.service import entry_point
 
 
 def run() -> int:
     from arcoord.selector.service import main
     from arcoord.selector.settings import SelectorSettings
 
-    try:
-        main(load_settings(SelectorSettings))
-    except ArcoordError as exc:
-        print(f"arcoord.selector: error: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    return entry_point("arcoord.selector", main, SelectorSettings)
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ from arcoord.common.bus import parse, realtime_publisher
 from arcoord.common.errors import BusError, KeyExprError
 from arcoord.common.pb import bus_pb2
 from arcoord.common.poses import pose_matrix, set_pose
-from arcoord.common.service import DeviceService
+from arcoord.common.service import run_module
 from arcoord.common.telemetry import RateLimitedLog, stamp
 from arcoord.selector.select import EngineEstimate, ForwardingPolicy, FrameFeatures, Selection, SelectionPolicy
 from arcoord.selector.settings import SelectorSettings, parse_engine_names
@@ -166,24 +166,4 @@ class SelectorModule:
 
 def main(settings: SelectorSettings, stop_event: threading.Event | None = None) -> None:
     """Run the selector until SIGTERM/SIGINT, or until ``stop_event`` is set (in-process runs: no signals)."""
-    from arcoord.common.bus import open_session
-
-    module: SelectorModule | None = None
-
-    def apply(changes: dict[str, str]) -> None:
-        if module is None:
-            raise ValueError("selector not started yet")
-        module.configure(changes)
-
-    with (
-        open_session(settings.bus) as session,
-        DeviceService(
-            SERVICE, settings, SelectorModule.params(settings), apply, handle_signals=stop_event is None
-        ) as service,
-    ):
-        module = SelectorModule(session, settings)
-        try:
-            service.ready()
-            (stop_event or service.stop_event).wait()
-        finally:
-            module.close()
+    run_module(SERVICE, settings, SelectorModule.params(settings), lambda s: SelectorModule(s, settings), stop_event)

@@ -6,7 +6,6 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-import pytest
 import yaml
 
 REPO = Path(__file__).resolve().parents[2]
@@ -18,16 +17,22 @@ def test_compose_config_is_valid(promtool, deploy):
     assert result.returncode == 0, result.stdout + result.stderr
 
 
-def test_kubernetes_config_is_valid(promtool, deploy):
+def test_kubernetes_config_is_valid(promtool, deploy, tmp_path):
     result = deploy.run([promtool, "check", "config", PROMETHEUS / "kubernetes.yml"])
     output = result.stdout + result.stderr
     if result.returncode and "field kubernetes_sd_configs not found" in output:
-        # Debian builds Prometheus without Kubernetes service discovery, so its promtool cannot parse this file.
+        # Debian builds Prometheus without Kubernetes service discovery, so its promtool cannot parse that
+        # block: check everything else (jobs, relabelling, rule files) with static targets in its place.
         config = yaml.safe_load((PROMETHEUS / "kubernetes.yml").read_text())
         for job in config["scrape_configs"]:
-            for rule in job["relabel_configs"]:
-                re.compile(rule.get("regex", "(.*)"))
-        pytest.skip("this promtool has no Kubernetes service discovery (Debian's build): relabel regexes checked only")
+            assert job.pop("kubernetes_sd_configs"), job["job_name"]
+            job["static_configs"] = [{"targets": ["127.0.0.1:9100"]}]
+        for i, rule_file in enumerate(config.get("rule_files", [])):
+            config["rule_files"][i] = str((PROMETHEUS / rule_file).resolve())
+        static = tmp_path / "kubernetes-static.yml"
+        static.write_text(yaml.safe_dump(config))
+        result = deploy.run([promtool, "check", "config", static])
+        output = result.stdout + result.stderr
     assert result.returncode == 0, output
 
 

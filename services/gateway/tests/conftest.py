@@ -14,31 +14,6 @@ from arcoord.gateway import testing
 from arcoord.gateway.testing import BusRecorder, RawDevice
 
 
-@pytest.fixture(scope="module")
-def bus_endpoint():
-    with testing.loopback_bus() as endpoint:
-        yield endpoint
-
-
-@pytest.fixture(scope="module")
-def gateway_bus(bus_endpoint):
-    with testing.bus_client(bus_endpoint) as session:
-        yield session
-
-
-@pytest.fixture(scope="module")
-def probe_bus(bus_endpoint):
-    """A second client session: what another service on the bus sees and publishes."""
-    with testing.bus_client(bus_endpoint) as session:
-        yield session
-
-
-@pytest.fixture(scope="module")
-def gateway(gateway_bus, bus_endpoint):
-    with testing.running_gateway(gateway_bus, bus_endpoint) as runner:
-        yield runner
-
-
 @pytest.fixture
 def registration(gateway) -> Callable[..., dict]:
     def make(space: str, device: str, **kwargs) -> dict:

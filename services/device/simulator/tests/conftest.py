@@ -20,24 +20,6 @@ def short_sequence(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def bus_endpoint():
-    with testing.loopback_bus() as endpoint:
-        yield endpoint
-
-
-@pytest.fixture(scope="module")
-def gateway_bus(bus_endpoint):
-    with testing.bus_client(bus_endpoint) as session:
-        yield session
-
-
-@pytest.fixture(scope="module")
 def pipeline_bus(bus_endpoint):
     with testing.bus_client(bus_endpoint) as session:
         yield session
-
-
-@pytest.fixture(scope="module")
-def gateway(gateway_bus, bus_endpoint):
-    with testing.running_gateway(gateway_bus, bus_endpoint) as runner:
-        yield runner
