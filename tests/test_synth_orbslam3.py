@@ -12,7 +12,7 @@ ORB-SLAM3 extracts 2000 ORB features per frame here, not its EuRoC default of 10
 initialised it drops a map whose frame has fewer than 50 inlier matches, and with 1000 features the
 walk's first seconds sit near that bound (median 117 tracked points; 4-8 map resets, the IMU initialised
 only after 5-11 s, and on the CI machine runs whose late initialisation left the scale off by 40 %).
-With 2000: median 314, no reset, the IMU initialised within 2 s in every run seen.
+With 2000: median 294-314, no reset, the IMU initialised after 3 s in each of the runs seen.
 """
 
 from __future__ import annotations
