@@ -6,12 +6,13 @@ A missing or invalid value fails at start with the variable's name (``SettingsEr
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Literal, TypeVar
 
 from pydantic import BaseModel, ValidationError, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
-from arcoord.common.errors import KeyExprError, SettingsError
+from arcoord.common.errors import ArcoordError, SettingsError
 from arcoord.common.keys import check_id
 
 ENV_PREFIX = "ARCOORD_"
@@ -60,13 +61,21 @@ class DeviceServiceSettings(ArcoordSettings):
     @field_validator("space", "device")
     @classmethod
     def _valid_id(cls, value: str, info) -> str:
-        try:
-            return check_id(value, info.field_name)
-        except KeyExprError as exc:
-            raise ValueError(str(exc)) from None
+        return check_field(lambda v: check_id(v, info.field_name), value)
 
 
 S = TypeVar("S", bound=BaseSettings)
+T = TypeVar("T")
+
+
+def check_field(check: Callable[[T], object], value: T) -> T:
+    """``value`` after ``check(value)`` inside a pydantic validator: an ``ArcoordError`` it raises becomes the
+    ``ValueError`` pydantic reports under the field's name."""
+    try:
+        check(value)
+    except ArcoordError as exc:
+        raise ValueError(str(exc)) from None
+    return value
 
 
 def load_settings(cls: type[S], **overrides) -> S:

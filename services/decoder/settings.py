@@ -5,8 +5,7 @@ from __future__ import annotations
 from pydantic import field_validator
 
 from arcoord.common.calibration import DeviceCalibration
-from arcoord.common.errors import DatasetError
-from arcoord.common.settings import DeviceServiceSettings
+from arcoord.common.settings import DeviceServiceSettings, check_field
 
 
 class DecoderSettings(DeviceServiceSettings):
@@ -26,12 +25,7 @@ class DecoderSettings(DeviceServiceSettings):
     @field_validator("calibration")
     @classmethod
     def _valid_calibration(cls, value: str) -> str:
-        if value.strip():
-            try:
-                DeviceCalibration.from_json(value)
-            except DatasetError as exc:
-                raise ValueError(str(exc)) from None
-        return value
+        return check_field(DeviceCalibration.from_json, value) if value.strip() else value
 
     @property
     def device_calibration(self) -> DeviceCalibration | None:

@@ -7,9 +7,8 @@ from pathlib import Path
 from pydantic import field_validator
 
 from arcoord.common.calibration import DeviceCalibration
-from arcoord.common.errors import DatasetError, KeyExprError
 from arcoord.common.keys import check_id
-from arcoord.common.settings import DeviceServiceSettings
+from arcoord.common.settings import DeviceServiceSettings, check_field
 
 
 class EngineSettings(DeviceServiceSettings):
@@ -27,19 +26,12 @@ class EngineSettings(DeviceServiceSettings):
     @field_validator("engine")
     @classmethod
     def _valid_engine(cls, value: str) -> str:
-        try:
-            return check_id(value, "engine")
-        except KeyExprError as exc:
-            raise ValueError(str(exc)) from None
+        return check_field(lambda v: check_id(v, "engine"), value)
 
     @field_validator("calibration")
     @classmethod
     def _valid_calibration(cls, value: str) -> str:
-        try:
-            DeviceCalibration.from_json(value)
-        except DatasetError as exc:
-            raise ValueError(str(exc)) from None
-        return value
+        return check_field(DeviceCalibration.from_json, value)
 
     @property
     def device_calibration(self) -> DeviceCalibration:

@@ -23,7 +23,8 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.control import ControlError
-from arcoord.common.errors import DatasetError, OrchestratorError
+from arcoord.common.errors import OrchestratorError
+from arcoord.common.settings import check_field
 from arcoord.orchestrator.backends.base import (
     ENGINE_PRESETS,
     CapacityError,
@@ -73,11 +74,7 @@ class RegisterIn(BaseModel):
     @field_validator("calibration")
     @classmethod
     def _calibration(cls, value: dict) -> dict:
-        try:
-            DeviceCalibration.from_dict(value)
-        except DatasetError as exc:
-            raise ValueError(str(exc)) from None
-        return value
+        return check_field(DeviceCalibration.from_dict, value)
 
     @field_validator("engines")
     @classmethod
