@@ -1,4 +1,4 @@
-"""The frame every per-device service runs in: logging, /metrics, gRPC control and health, clean stop.
+"""The frame every per-device (and per-space) service runs in: logging, /metrics, gRPC control and health, clean stop.
 
 ``__main__`` of a service builds its settings, then::
 
@@ -6,6 +6,9 @@
         module = DecoderModule(session, settings)   # subscribes, publishes
         service.ready()
         service.wait()                               # until SIGTERM / SIGINT or stop()
+
+A per-space service (the global map) runs in the same frame: its settings have ``space`` and ``grpc_port``
+but no ``device`` (``ServiceSettings``), and its control server reports an empty device.
 """
 
 from __future__ import annotations
@@ -14,12 +17,31 @@ import logging
 import signal
 import threading
 from collections.abc import Callable
+from typing import Protocol
 
 from arcoord.common.control import ControlServer
-from arcoord.common.settings import DeviceServiceSettings
+from arcoord.common.settings import BusSettings
 from arcoord.common.telemetry import setup_logging, start_metrics
 
 log = logging.getLogger(__name__)
+
+
+class ServiceSettings(Protocol):
+    """What the frame reads of a service's settings: ``DeviceServiceSettings`` or a per-space service's settings
+    (which have no ``device``: it is read as "")."""
+
+    log_level: str
+    metrics_port: int
+    host: str
+    bus: BusSettings
+    space: str
+    grpc_port: int
+
+
+def _served(settings: ServiceSettings) -> str:
+    """``space/device``, or ``space`` for a per-space service (for log lines)."""
+    device = getattr(settings, "device", "")
+    return f"{settings.space}/{device}" if device else settings.space
 
 
 class DeviceService:
@@ -28,7 +50,7 @@ class DeviceService:
     def __init__(
         self,
         name: str,
-        settings: DeviceServiceSettings,
+        settings: ServiceSettings,
         params: dict[str, str] | None = None,
         apply: Callable[[dict[str, str]], None] | None = None,
         handle_signals: bool = True,
@@ -45,15 +67,13 @@ class DeviceService:
         setup_logging(self.settings.log_level) if self._handle_signals else None
         start_metrics(self.settings.metrics_port, self.settings.host)
         self.control = ControlServer(
-            self.name, self.settings.space, self.settings.device, self._params, self._apply,
+            self.name, self.settings.space, getattr(self.settings, "device", ""), self._params, self._apply,
             host=self.settings.host, port=self.settings.grpc_port,
         )
         if self._handle_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGTERM, signal.SIGINT):
                 signal.signal(sig, lambda *_: self.stop_event.set())
-        log.info(
-            "%s for %s/%s: control on %s", self.name, self.settings.space, self.settings.device, self.control.address
-        )
+        log.info("%s for %s: control on %s", self.name, _served(self.settings), self.control.address)
         return self
 
     def ready(self) -> None:
@@ -68,17 +88,17 @@ class DeviceService:
 
     def __exit__(self, *exc) -> None:
         self.control.stop()
-        log.info("%s for %s/%s stopped", self.name, self.settings.space, self.settings.device)
+        log.info("%s for %s stopped", self.name, _served(self.settings))
 
 
 def run_module(
     name: str,
-    settings: DeviceServiceSettings,
+    settings: ServiceSettings,
     params: dict[str, str],
     start_module: Callable,
     stop_event: threading.Event | None = None,
 ) -> None:
-    """Serve one per-device service: bus session, control + health, the module, until stopped.
+    """Serve one per-device (or per-space) service: bus session, control + health, the module, until stopped.
 
     ``start_module(session)`` builds the module wrapper (it subscribes and publishes); it must have
     ``close()`` and may have ``configure(changes)``, which the gRPC Configure call reaches. Runs until

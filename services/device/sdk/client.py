@@ -162,6 +162,20 @@ def register(
     return response.json()
 
 
+def unregister(api_url: str, space: str, device: str, admin_token: str | None = None, timeout_s: float = 30.0) -> None:
+    """``DELETE /v1/devices/{space}/{device}``: the orchestrator stops the device's services."""
+    url = f"{api_url.rstrip('/')}/v1/devices/{space}/{device}"
+    headers = {"Authorization": f"Bearer {admin_token}"} if admin_token else {}
+    try:
+        response = httpx.delete(url, headers=headers, timeout=timeout_s)
+    except httpx.HTTPError as exc:
+        raise OrchestratorError(f"cannot reach the orchestrator at {url}: {exc}") from None
+    if response.status_code >= 400:
+        raise OrchestratorError(
+            f"unregistering {space}/{device} refused ({response.status_code}): {_refusal(response, admin_token)}"
+        )
+
+
 def _refusal(response: httpx.Response, admin_token: str | None) -> str:
     """The orchestrator's reason for an error reply, readable (FastAPI's 422 detail is a list of errors)."""
     try:

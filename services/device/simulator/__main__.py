@@ -13,7 +13,7 @@ from pathlib import Path
 from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.datasets.euroc import read_euroc
 from arcoord.common.errors import ArcoordError
-from arcoord.device.sdk.client import DeviceClock, register
+from arcoord.device.sdk.client import DeviceClock, register, unregister
 from arcoord.device.simulator.streamer import stream_sequence
 
 
@@ -38,6 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--tum", type=Path, help="write the returned trajectory (TUM, sequence stamps)")
     parser.add_argument("--json", type=Path, help="write the summary (JSON)")
     parser.add_argument("--pose-timeout", type=float, default=2.0, help="seconds to wait for the last poses")
+    parser.add_argument("--keep", action="store_true",
+                        help="with --api: leave the device registered afterwards (default: unregister it)")
     parser.add_argument("-v", "--verbose", action="store_true")
     return parser
 
@@ -55,8 +57,12 @@ def main(argv: list[str] | None = None) -> int:
         else:
             reply = json.loads(args.registration.read_text())
         clock = DeviceClock(round(args.clock_offset_ms * 1e6), args.clock_drift_ppm)
-        result = stream_sequence(reply, sequence, clock=clock, max_frames=args.frames, start_frame=args.start,
-                                 pose_timeout_s=args.pose_timeout, tum_path=args.tum)
+        try:
+            result = stream_sequence(reply, sequence, clock=clock, max_frames=args.frames, start_frame=args.start,
+                                     pose_timeout_s=args.pose_timeout, tum_path=args.tum)
+        finally:
+            if args.api and not args.keep:  # it registered itself: its services need not outlive it
+                unregister(args.api, args.space, args.device, admin_token)
     except ArcoordError as exc:
         print(f"arcoord.device.simulator: error: {exc}", file=sys.stderr)
         return 1
