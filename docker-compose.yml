@@ -1,5 +1,6 @@
 # arcoord on one machine: the Zenoh router, the gateway, the orchestrator, ONE static device pipeline
-# (decoder + ORB-SLAM3 engine + selector for the device $ARCOORD_SPACE/$ARCOORD_DEVICE) and Prometheus.
+# (decoder + ORB-SLAM3 engine + selector for the device $ARCOORD_SPACE/$ARCOORD_DEVICE), the global map of
+# $ARCOORD_SPACE and Prometheus.
 #
 #   cp .env.example .env          # then set the two secrets (and the calibration of your device)
 #   docker compose up --build     # first build trains the ORB vocabulary inside the engine image (~25 s)
@@ -16,7 +17,8 @@
 # Ports published on the host: 7600/udp + 7601 (gateway: devices), 7700 (orchestrator: registration, admin API),
 # 9090 (Prometheus), 7447 on 127.0.0.1 only (Zenoh, for services run by hand). Port plan inside the network
 # (also the images' defaults, the same as in the Helm chart): decoder gRPC 7801 / metrics 9101, selector
-# 7802 / 9102, engines 7810+i / 9110+i, gateway metrics 9100, orchestrator metrics on its API port.
+# 7802 / 9102, globalmap 7803 / 9103, engines 7810+i / 9110+i, gateway metrics 9100, orchestrator metrics on its
+# API port.
 
 name: arcoord
 
@@ -124,6 +126,23 @@ services:
       ARCOORD_ENGINES: ${ARCOORD_ENGINE:-orbslam3-mono-inertial}
       ARCOORD_GRPC_PORT: "7802"
       ARCOORD_METRICS_PORT: "9102"
+    depends_on: *after-zenoh
+    healthcheck: *grpc-health
+    restart: unless-stopped
+
+  # The global map of $ARCOORD_SPACE (one per space: a space more means one more block with its ARCOORD_SPACE).
+  # It stores every device's keyframes and the space's anchors; it estimates no alignments yet.
+  globalmap:
+    build:
+      context: .
+      dockerfile: services/globalmap/Dockerfile
+    image: ${ARCOORD_REGISTRY:-arcoord}/globalmap:${ARCOORD_TAG:-0.1.0}
+    environment:
+      <<: *bus
+      ARCOORD_SPACE: ${ARCOORD_SPACE:-demo}
+      ARCOORD_MAX_KEYFRAMES_PER_MAP: "2000"
+      ARCOORD_GRPC_PORT: "7803"
+      ARCOORD_METRICS_PORT: "9103"
     depends_on: *after-zenoh
     healthcheck: *grpc-health
     restart: unless-stopped

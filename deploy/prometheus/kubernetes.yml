@@ -1,6 +1,6 @@
 # Prometheus scrape jobs for the Helm chart's pods (add them to your Prometheus; rules: alerts.yml).
 # The chart annotates every arcoord pod with prometheus.io/scrape: "true". Single-container pods (gateway,
-# orchestrator) also say which port (prometheus.io/port) and path; a device's pipeline pod has one container
+# orchestrator, globalmap) also say which port (prometheus.io/port) and path; a device's pipeline pod has one container
 # per service (decoder, engines, selector), so instead each container names its metrics port "metrics-...".
 global:
   scrape_interval: 5s

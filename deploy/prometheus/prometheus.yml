@@ -37,6 +37,12 @@ scrape_configs:
       - targets: ["selector:9102"]
         labels: {service: selector}
 
+  # The global map of the space (one per space).
+  - job_name: arcoord-globalmap
+    static_configs:
+      - targets: ["globalmap:9103"]
+        labels: {service: globalmap}
+
   - job_name: prometheus
     static_configs:
       - targets: ["localhost:9090"]

@@ -1,8 +1,8 @@
 apiVersion: v2
 name: arcoord
 description: >-
-  arcoord, edge-cloud coordination for multi-user AR: the Zenoh router, the device gateway and the orchestrator,
-  which creates each device's pipeline pod (decoder, SLAM engines, selector) from this chart's template.
+  arcoord, edge-cloud coordination for multi-user AR: the Zenoh router, the device gateway, a global map per space
+  and the orchestrator, which creates each device's pipeline pod (decoder, SLAM engines, selector) from this chart's template.
 type: application
 version: 0.1.0
 appVersion: "0.1.0"

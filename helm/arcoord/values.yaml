@@ -100,6 +100,23 @@ orchestrator:
     requests: {cpu: 100m, memory: 128Mi}
     limits: {cpu: "1", memory: 512Mi}
 
+# The global map: one Deployment per space listed (space ids as devices register them; here they also name
+# Kubernetes objects, so lowercase letters, digits and '-'). It holds every device's keyframes of its space
+# (at most maxKeyframesPerMap per engine map) and the space's anchors; alignment estimation comes later.
+# On the edge tier: the devices of a space are near it, and so are their keyframes.
+globalmap:
+  image:
+    repository: arcoord/globalmap
+    tag: ""
+  tier: edge
+  spaces: [demo]
+  maxKeyframesPerMap: 2000
+  grpcPort: 7803
+  metricsPort: 9103
+  resources:
+    requests: {cpu: 100m, memory: 256Mi}
+    limits: {cpu: "1", memory: 1Gi}
+
 # The per-device pipeline pod template (not deployed by the chart: the orchestrator creates one pod per device).
 pipeline:
   tier: edge

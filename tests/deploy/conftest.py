@@ -103,6 +103,7 @@ IMAGES = {
     "decoder": Path("services/decoder/Dockerfile"),
     "engine-orbslam3": Path("services/engines/orbslam3/Dockerfile"),
     "selector": Path("services/selector/Dockerfile"),
+    "globalmap": Path("services/globalmap/Dockerfile"),
     "orchestrator": Path("services/orchestrator/Dockerfile"),
     "device": Path("services/device/Dockerfile"),
 }

@@ -19,6 +19,7 @@ SETTINGS = {
     "decoder": "arcoord.decoder.settings:DecoderSettings",
     "engine-orbslam3": "arcoord.engines.settings:EngineSettings",
     "selector": "arcoord.selector.settings:SelectorSettings",
+    "globalmap": "arcoord.globalmap.settings:GlobalMapSettings",
 }
 
 
@@ -102,8 +103,9 @@ def test_environment_builds_the_services_settings(service, compose_config, monke
         and key[len("ARCOORD_"):].lower().split("__")[0] not in cls.model_fields
     )
     assert not unknown, f"{service}: {cls_name} has no field for {', '.join(unknown)} (ignored silently)"
-    if hasattr(settings, "space"):
-        assert (settings.space, settings.device) == (env["ARCOORD_SPACE"], env["ARCOORD_DEVICE"])
+    for name in ("space", "device"):  # per-device services have both, the per-space global map a space only
+        if name in cls.model_fields:
+            assert getattr(settings, name) == env[f"ARCOORD_{name.upper()}"], name
 
 
 def test_static_pipeline_addresses_match_the_services(compose_config):
@@ -187,6 +189,7 @@ def test_image_names_match_the_helm_chart(compose_config):
         "orchestrator": chart["orchestrator"]["image"]["repository"],
         "decoder": chart["pipeline"]["decoder"]["image"]["repository"],
         "selector": chart["pipeline"]["selector"]["image"]["repository"],
+        "globalmap": chart["globalmap"]["image"]["repository"],
         "engine-orbslam3": chart["pipeline"]["engines"][0]["image"]["repository"],
     }
     for name, repository in repositories.items():

@@ -23,6 +23,7 @@ SETTINGS = {
     "decoder": "arcoord.decoder.settings:DecoderSettings",
     "engine": "arcoord.engines.settings:EngineSettings",
     "selector": "arcoord.selector.settings:SelectorSettings",
+    "globalmap": "arcoord.globalmap.settings:GlobalMapSettings",
 }
 # Settings of the orchestrator's kubernetes backend, which a later issue implements (ARCOORD_KUBERNETES__*).
 LATER = {"orchestrator": {"kubernetes"}}
@@ -83,7 +84,8 @@ def test_rendered_manifests_validate(chart_render):
     docs = manifests(chart_render)
     kinds = sorted(d["kind"] for d in docs)
     assert kinds == sorted(["ConfigMap", "ConfigMap", "Deployment", "Deployment", "Deployment", "Role",
-                            "RoleBinding", "Secret", "Service", "Service", "Service", "ServiceAccount"])
+                            "RoleBinding", "Secret", "Service", "Service", "Service", "ServiceAccount",
+                            "Deployment", "Service"])  # the last two: the global map of the space demo
     for version in KUBE_VERSIONS:
         for doc in [*docs, pipeline_pod(docs)]:
             kubernetes_validate.validate(doc, version, strict=True)
@@ -169,7 +171,7 @@ def test_orchestrator_may_manage_pods_in_its_namespace(chart_render):
 
 def test_prometheus_annotations(chart_render):
     docs = manifests(chart_render)
-    for name in ("ar-arcoord-gateway", "ar-arcoord-orchestrator"):
+    for name in ("ar-arcoord-gateway", "ar-arcoord-orchestrator", "ar-arcoord-globalmap-demo"):
         template = by_kind(docs, "Deployment")[name]["spec"]["template"]
         annotations = template["metadata"]["annotations"]
         assert annotations["prometheus.io/scrape"] == "true"
@@ -181,6 +183,22 @@ def test_prometheus_annotations(chart_render):
         env = {e["name"]: e.get("value") for e in container["env"]}
         metrics = [p for p in container["ports"] if p["name"].startswith("metrics-")]
         assert [p["containerPort"] for p in metrics] == [int(env["ARCOORD_METRICS_PORT"])], container["name"]
+
+
+def test_a_global_map_per_space(chart_render):
+    """globalmap.spaces: one Deployment (one replica, its own pods) and one gRPC Service per space."""
+    docs = manifests(chart_render, {"globalmap": {"spaces": ["demo", "lab-2"]}})
+    deployments, services = by_kind(docs, "Deployment"), by_kind(docs, "Service")
+    for space in ("demo", "lab-2"):
+        name = f"ar-arcoord-globalmap-{space}"
+        spec = deployments[name]["spec"]
+        assert spec["replicas"] == 1 and spec["selector"]["matchLabels"]["arcoord.io/space"] == space
+        env = {e["name"]: e.get("value") for e in spec["template"]["spec"]["containers"][0]["env"]}
+        assert env["ARCOORD_SPACE"] == space and "ARCOORD_DEVICE" not in env
+        assert services[name]["spec"]["selector"]["arcoord.io/space"] == space
+        kubernetes_validate.validate(deployments[name], KUBE_VERSIONS[-1], strict=True)
+    with pytest.raises(helm.HelmError, match="lowercase"):
+        chart_render(merge(VALUES, {"globalmap": {"spaces": ["Lab_1"]}}))
 
 
 def _image_env(deploy, image: str) -> dict[str, str]:
@@ -199,6 +217,9 @@ def test_ports_match_the_images_defaults(chart_render, deploy):
         env = _image_env(deploy, image)
         assert env["ARCOORD_GRPC_PORT"] == str(values["pipeline"][key]["grpcPort"])
         assert env["ARCOORD_METRICS_PORT"] == str(values["pipeline"][key]["metricsPort"])
+    globalmap_env = _image_env(deploy, "globalmap")
+    assert globalmap_env["ARCOORD_GRPC_PORT"] == str(values["globalmap"]["grpcPort"])
+    assert globalmap_env["ARCOORD_METRICS_PORT"] == str(values["globalmap"]["metricsPort"])
     engine_env = _image_env(deploy, "engine-orbslam3")
     first = values["pipeline"]["engines"][0]
     assert (engine_env["ARCOORD_ENGINE"], engine_env["ARCOORD_GRPC_PORT"]) == (first["name"], str(first["grpcPort"]))
@@ -221,7 +242,8 @@ def _settings_fields(component: str) -> set[str]:
 def test_environment_names_are_settings_fields(chart_render):
     """Every ARCOORD_* variable the chart sets is a field of that service's settings (a typo would be ignored)."""
     specs = pods(manifests(chart_render))
-    containers = {"gateway": specs["gateway"]["containers"][0], "orchestrator": specs["orchestrator"]["containers"][0]}
+    containers = {"gateway": specs["gateway"]["containers"][0], "orchestrator": specs["orchestrator"]["containers"][0],
+                  "globalmap": specs["globalmap-demo"]["containers"][0]}
     for container in specs["pipeline"]["containers"]:
         containers[container["name"].split("-")[0]] = container
     problems = []

@@ -229,7 +229,9 @@ def _entry_module(dockerfile, stage) -> str:
     return entrypoint[2]
 
 
-@pytest.mark.parametrize("image", ["gateway", "decoder", "engine-orbslam3", "selector", "orchestrator", "device"])
+@pytest.mark.parametrize(
+    "image", ["gateway", "decoder", "engine-orbslam3", "selector", "globalmap", "orchestrator", "device"]
+)
 def test_image_installs_what_its_entry_point_imports(image, dockerfiles, requirement_groups):
     dockerfile = dockerfiles[image]
     entry = _entry_module(dockerfile, dockerfile.final)

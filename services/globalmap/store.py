@@ -1,0 +1,313 @@
+"""What the global map of a space holds: every device's engine keyframes, map by map, and the space's anchors.
+
+Pure (numpy only: no bus, no protobuf, no threads; the service wrapper locks around it). A *map* is one engine's
+map of one device in one map epoch, ``MapKey(device, engine, map_epoch)``: an engine that resets starts a new
+epoch, and so a new map, while the maps of its older epochs are kept (their keyframes may still overlap other
+devices' maps). Each map holds at most ``max_keyframes_per_map`` keyframes; beyond it the oldest (in arrival
+order) is dropped and counted. A keyframe id already in its map replaces the held one in place (an engine
+re-publishes a keyframe when it refines its pose).
+
+Keyframes keep what the bus ``Keyframe`` message carries: the pose T_local_cam, keypoints with their
+descriptors and landmark ids, the landmarks (local frame) and the intrinsics. There are no pixels (the message
+has none).
+
+What this does NOT do yet: find overlaps between maps, estimate any map's transform into the space's global
+frame (``Alignment``), or persist anything; maps of old epochs are never dropped (memory grows with the number
+of resets, bounded per map). A later issue estimates alignments from what is stored here.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import numpy as np
+
+from arcoord.common.errors import ArcoordError, KeyExprError
+from arcoord.common.keys import check_id
+
+QUATERNION_TOLERANCE = 1e-3  # |norm(q) - 1| accepted (then normalised)
+
+
+class MapStoreError(ArcoordError):
+    """A keyframe or anchor the global map refuses; ``reason`` is a short label (for metrics)."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+class MapKey(NamedTuple):
+    device: str
+    engine: str
+    map_epoch: int
+
+
+@dataclass(frozen=True, eq=False)
+class StoredKeyframe:
+    """One keyframe as the global map keeps it (arrays are read-only)."""
+
+    keyframe_id: int
+    frame_seq: int
+    capture_stamp_ns: int
+    T_local_cam: np.ndarray  # 4x4
+    keypoints_px: np.ndarray  # (N, 2) float32: x, y
+    octaves: np.ndarray  # (N,) uint32
+    angles_deg: np.ndarray  # (N,) float32
+    landmark_ids: np.ndarray  # (N,) int64, -1 where the keypoint has no landmark
+    descriptors: np.ndarray  # (N, descriptor_bytes) uint8
+    landmark_positions_local_m: Mapping[int, np.ndarray] = field(default_factory=dict)  # id -> (3,)
+    intrinsics_px: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # fx, fy, cx, cy; 0 = unknown
+
+    @property
+    def descriptor_bytes(self) -> int:
+        return int(self.descriptors.shape[1])
+
+    def __len__(self) -> int:
+        return int(self.keypoints_px.shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class StoredAnchor:
+    anchor_id: str
+    T_global_anchor: np.ndarray  # 4x4
+    created_by: str
+    created_stamp_ns: int
+    attributes: Mapping[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class MapSummary:
+    key: MapKey
+    keyframes: int
+    evicted: int
+    newest_keyframe_id: int | None
+
+
+@dataclass(frozen=True)
+class StoreSummary:
+    maps: int
+    keyframes: int
+    evicted: int
+    anchors: int
+
+
+def _readonly(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array
+
+
+def transform_of(position_m: Sequence[float], quat_wxyz: Sequence[float], what: str = "pose") -> np.ndarray:
+    """The 4x4 transform of a position and a unit quaternion (w, x, y, z); ``MapStoreError`` if they are not one."""
+    p = np.asarray(position_m, dtype=float)
+    q = np.asarray(quat_wxyz, dtype=float)
+    if p.shape != (3,) or q.shape != (4,):
+        raise MapStoreError("bad_pose", f"{what}: position needs 3 values and quaternion 4")
+    if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
+        raise MapStoreError("bad_pose", f"{what}: not finite (position {p.tolist()}, quaternion {q.tolist()})")
+    norm = float(np.linalg.norm(q))
+    if abs(norm - 1.0) > QUATERNION_TOLERANCE:
+        raise MapStoreError("bad_quaternion", f"{what}: quaternion norm {norm:.6g} is not 1 (+-{QUATERNION_TOLERANCE})")
+    w, x, y, z = q / norm
+    R = np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, p
+    return _readonly(T)
+
+
+def _check_id(value: str, what: str) -> str:
+    try:
+        return check_id(value, what)
+    except KeyExprError as exc:
+        raise MapStoreError("bad_id", str(exc)) from None
+
+
+def make_keyframe(
+    *,
+    keyframe_id: int,
+    position_m: Sequence[float],
+    quat_wxyz: Sequence[float],
+    keypoints_px: np.ndarray | Sequence,
+    descriptors: bytes,
+    descriptor_bytes: int,
+    octaves: np.ndarray | Sequence | None = None,
+    angles_deg: np.ndarray | Sequence | None = None,
+    landmark_ids: np.ndarray | Sequence | None = None,
+    landmarks: Mapping[int, Sequence[float]] | None = None,
+    intrinsics_px: Sequence[float] = (0.0, 0.0, 0.0, 0.0),
+    frame_seq: int = 0,
+    capture_stamp_ns: int = 0,
+) -> StoredKeyframe:
+    """A validated keyframe: finite pose with a unit quaternion, finite keypoints, ``len(descriptors)`` equal to
+    keypoints x ``descriptor_bytes``, per-keypoint arrays of the keypoints' length, finite landmarks and
+    intrinsics. ``MapStoreError`` (with a ``reason``) names what is wrong."""
+    T = transform_of(position_m, quat_wxyz, f"keyframe {keyframe_id}")
+    xy = np.asarray(keypoints_px, dtype=np.float32)
+    if xy.size == 0:
+        xy = np.zeros((0, 2), np.float32)
+    if xy.ndim != 2 or xy.shape[1] != 2:
+        raise MapStoreError("bad_keypoints", f"keyframe {keyframe_id}: keypoints of shape {xy.shape}, not (N, 2)")
+    n = xy.shape[0]
+    if not np.all(np.isfinite(xy)):
+        raise MapStoreError("bad_keypoints", f"keyframe {keyframe_id}: keypoint coordinates are not finite")
+    descriptor_bytes = int(descriptor_bytes)
+    if descriptor_bytes < 0 or (n and descriptor_bytes == 0):
+        raise MapStoreError("bad_descriptors", f"keyframe {keyframe_id}: descriptor_bytes {descriptor_bytes} "
+                                               f"for {n} keypoints")  # fmt: skip
+    if len(descriptors) != n * descriptor_bytes:
+        raise MapStoreError(
+            "bad_descriptors",
+            f"keyframe {keyframe_id}: {len(descriptors)} descriptor bytes for {n} keypoints of {descriptor_bytes}",
+        )
+    rows = np.frombuffer(bytes(descriptors), dtype=np.uint8).reshape(n, descriptor_bytes).copy()
+
+    def per_keypoint(values, dtype, default, name: str) -> np.ndarray:
+        array = np.full(n, default, dtype=dtype) if values is None else np.asarray(values, dtype=dtype).reshape(-1)
+        if array.shape != (n,):
+            raise MapStoreError("bad_keypoints", f"keyframe {keyframe_id}: {array.size} {name} for {n} keypoints")
+        return _readonly(array)
+
+    angles = per_keypoint(angles_deg, np.float32, 0.0, "angles")
+    if not np.all(np.isfinite(angles)):
+        raise MapStoreError("bad_keypoints", f"keyframe {keyframe_id}: keypoint angles are not finite")
+    positions: dict[int, np.ndarray] = {}
+    for landmark_id, position in (landmarks or {}).items():
+        position = np.asarray(position, dtype=float).reshape(-1)
+        if position.shape != (3,) or not np.all(np.isfinite(position)):
+            raise MapStoreError("bad_landmarks", f"keyframe {keyframe_id}: landmark {landmark_id} not a finite point")
+        positions[int(landmark_id)] = _readonly(position)
+    intrinsics = tuple(float(v) for v in intrinsics_px)
+    if len(intrinsics) != 4 or not all(np.isfinite(intrinsics)) or min(intrinsics[:2]) < 0:
+        raise MapStoreError("bad_intrinsics", f"keyframe {keyframe_id}: intrinsics {intrinsics}")
+    return StoredKeyframe(
+        keyframe_id=int(keyframe_id),
+        frame_seq=int(frame_seq),
+        capture_stamp_ns=int(capture_stamp_ns),
+        T_local_cam=T,
+        keypoints_px=_readonly(xy.copy()),
+        octaves=per_keypoint(octaves, np.uint32, 0, "octaves"),
+        angles_deg=angles,
+        landmark_ids=per_keypoint(landmark_ids, np.int64, -1, "landmark ids"),
+        descriptors=_readonly(rows),
+        landmark_positions_local_m=positions,
+        intrinsics_px=intrinsics,  # type: ignore[arg-type]
+    )
+
+
+class _Map:
+    def __init__(self) -> None:
+        self.keyframes: OrderedDict[int, StoredKeyframe] = OrderedDict()
+        self.evicted = 0
+
+
+class KeyframeStore:
+    """Keyframes per ``MapKey`` (bounded per map) and the anchors of one space. Not thread-safe: lock around it."""
+
+    def __init__(self, max_keyframes_per_map: int = 2000):
+        self._max = self._check_max(max_keyframes_per_map)
+        self._maps: dict[MapKey, _Map] = {}
+        self._latest_epoch: dict[tuple[str, str], int] = {}
+        self._anchors: dict[str, StoredAnchor] = {}
+
+    @staticmethod
+    def _check_max(value: int) -> int:
+        if isinstance(value, bool) or int(value) != value or value < 1:
+            raise MapStoreError("bad_setting", f"max_keyframes_per_map must be >= 1, not {value!r}")
+        return int(value)
+
+    # -- keyframes ---------------------------------------------------------------------------------------
+
+    @property
+    def max_keyframes_per_map(self) -> int:
+        return self._max
+
+    def set_max_keyframes_per_map(self, value: int) -> int:
+        """Change the bound; maps above it drop their oldest keyframes now. Returns how many were dropped."""
+        self._max = self._check_max(value)
+        return sum(self._trim(m) for m in self._maps.values())
+
+    def _trim(self, held: _Map) -> int:
+        dropped = 0
+        while len(held.keyframes) > self._max:
+            held.keyframes.popitem(last=False)
+            held.evicted += 1
+            dropped += 1
+        return dropped
+
+    def add(self, device: str, engine: str, map_epoch: int, keyframe: StoredKeyframe) -> int:
+        """Store ``keyframe`` in the map (device, engine, map_epoch), creating it; returns how many keyframes
+        the map dropped to stay within its bound (0 or 1)."""
+        key = MapKey(_check_id(device, "device"), _check_id(engine, "engine"), int(map_epoch))
+        if key.map_epoch < 0:
+            raise MapStoreError("bad_epoch", f"map epoch {map_epoch} of {device}/{engine} is negative")
+        held = self._maps.get(key)
+        if held is None:
+            held = self._maps[key] = _Map()
+        held.keyframes[keyframe.keyframe_id] = keyframe  # a known id keeps its place in the eviction order
+        previous = self._latest_epoch.get((key.device, key.engine))
+        if previous is None or key.map_epoch > previous:
+            self._latest_epoch[(key.device, key.engine)] = key.map_epoch
+        return self._trim(held)
+
+    def maps(self) -> list[MapKey]:
+        """Every map held, sorted (device, engine, epoch)."""
+        return sorted(self._maps)
+
+    def latest_epoch(self, device: str, engine: str) -> int | None:
+        """The newest map epoch heard of ``engine`` on ``device`` (its current map), None if none."""
+        return self._latest_epoch.get((device, engine))
+
+    def keyframes(self, key: MapKey | tuple[str, str, int]) -> list[StoredKeyframe]:
+        """The keyframes of one map, oldest first ([] for a map not held)."""
+        held = self._maps.get(MapKey(*key))
+        return list(held.keyframes.values()) if held else []
+
+    def map_summary(self, key: MapKey | tuple[str, str, int]) -> MapSummary:
+        key = MapKey(*key)
+        held = self._maps.get(key)
+        if held is None:
+            return MapSummary(key, 0, 0, None)
+        newest = next(reversed(held.keyframes)) if held.keyframes else None
+        return MapSummary(key, len(held.keyframes), held.evicted, newest)
+
+    def summary(self) -> StoreSummary:
+        return StoreSummary(
+            maps=len(self._maps),
+            keyframes=sum(len(m.keyframes) for m in self._maps.values()),
+            evicted=sum(m.evicted for m in self._maps.values()),
+            anchors=len(self._anchors),
+        )
+
+    # -- anchors -----------------------------------------------------------------------------------------
+
+    def put_anchor(
+        self,
+        anchor_id: str,
+        position_m: Sequence[float],
+        quat_wxyz: Sequence[float],
+        created_by: str = "",
+        created_stamp_ns: int = 0,
+        attributes: Mapping[str, str] | None = None,
+    ) -> StoredAnchor:
+        """Store (or replace) an anchor of the space after checking its id and pose (``MapStoreError``)."""
+        anchor_id = _check_id(anchor_id, "anchor")
+        if created_by:
+            _check_id(created_by, "device")
+        anchor = StoredAnchor(
+            anchor_id=anchor_id,
+            T_global_anchor=transform_of(position_m, quat_wxyz, f"anchor {anchor_id}"),
+            created_by=created_by,
+            created_stamp_ns=int(created_stamp_ns),
+            attributes=dict(attributes or {}),
+        )
+        self._anchors[anchor_id] = anchor
+        return anchor
+
+    def anchors(self) -> dict[str, StoredAnchor]:
+        return dict(self._anchors)
