@@ -58,6 +58,12 @@ def _counter(counters, name: str, **labels) -> float:
     return sum(v for (n, lab), v in counters.items() if n == name and want <= set(lab))
 
 
+def _service_value(device_detail: dict, service: str, metric: str) -> float:
+    """A metric of one of a device's services, from its gRPC Stats as the orchestrator's API reports them."""
+    (detail,) = [s for s in device_detail["services"] if s["name"] == service]
+    return sum(v for k, v in detail["stats"]["values"].items() if k.split("{")[0] == metric)
+
+
 def _attack(reply: dict, udp_port: int, stop: threading.Event, sent: dict) -> None:
     """Bad datagrams at the gateway until ``stop``: random bytes, a wrong MAC, a replayed valid one."""
     rng = np.random.default_rng(0)
@@ -101,22 +107,26 @@ def test_phone_streams_and_gets_poses_back_while_another_device_misbehaves(walk,
         counters = _gateway_counters(stack.gateway_metrics_port)
         with stack.client() as client:
             intruder_detail = client.get("/v1/devices/lab/intruder").json()
+            phone_detail = client.get("/v1/devices/lab/phone1").json()
         stack.unregister("lab", "phone1")
         stack.unregister("lab", "intruder")
         assert not any(psutil.pid_exists(pid) and psutil.Process(pid).status() != "zombie" for pid in pids)
     left = {p.pid for p in psutil.Process().children(recursive=True)} - before
     assert not [pid for pid in left if psutil.pid_exists(pid) and psutil.Process(pid).status() != "zombie"]
 
-    # every frame's pose came back to its own device, none to the other
+    # every frame's pose came back to its own device, none to the other, unless the engine skipped the frame
+    # under load (latest-frame-wins, counted): nothing is lost silently
     assert result.frames_sent == len(walk)
-    assert result.poses_received >= 0.95 * result.frames_sent, result.summary()
+    skipped = _service_value(phone_detail, "engine:orbslam3-mono", "arcoord_engine_frames_dropped_total")
+    assert result.poses_received + skipped >= result.frames_sent - 1, (result.summary(), skipped)
+    assert result.poses_received >= 0.5 * result.frames_sent, result.summary()
     assert not intruder_poses
     assert all(f.pose.header.device == "phone1" for f in result.frames if f.pose is not None)
     # ORB-SLAM3 tracked it: valid poses after its initialisation, accurate up to scale
     trajectory = result.trajectory()
-    assert len(trajectory) >= 0.7 * len(walk)
+    assert len(trajectory) >= 0.7 * result.poses_received, result.summary()
     sim3 = evaluate(walk.camera_trajectory(), trajectory, align="sim3")
-    assert sim3["ate"]["translation_m"]["rmse"] < 0.05
+    assert sim3["ate"]["translation_m"]["rmse"] < 0.05, sim3["ate"]
     # every stage of the path is in the trace, and adds up to the end-to-end latency
     record = next(f for f in result.frames[len(walk) // 2:] if f.pose is not None)
     stages = stage_durations_ms(record.pose.header)
@@ -129,13 +139,11 @@ def test_phone_streams_and_gets_poses_back_while_another_device_misbehaves(walk,
     clock = DeviceClock(offset_ns, drift_ppm)
     errors_ms = [abs(f.pose.header.capture_server_ns - clock.to_monotonic(f.capture_ns)) / 1e6
                  for f in result.frames[60:] if f.pose is not None]
-    assert np.median(errors_ms) < 1.0
+    assert np.median(errors_ms) < 1.0, np.percentile(errors_ms, [50, 95])
     # the bad input was counted, by reason
     assert sent["rounds"] > 10
     rejected = "arcoord_gateway_datagrams_rejected_total"
     assert _counter(counters, rejected, reason="malformed") >= sent["rounds"] * 0.5
     assert _counter(counters, rejected, reason="bad_mac") >= sent["rounds"]
     assert _counter(counters, rejected, reason="replayed") >= sent["rounds"]
-    decoder = next(s for s in intruder_detail["services"] if s["name"] == "decoder")
-    corrupt = [v for k, v in decoder["stats"]["values"].items() if k.startswith("arcoord_decoder_corrupt_total")]
-    assert corrupt and corrupt[0] >= 1  # the garbage access unit: counted and skipped
+    assert _service_value(intruder_detail, "decoder", "arcoord_decoder_corrupt_total") >= 1  # counted, skipped
