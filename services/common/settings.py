@@ -57,6 +57,7 @@ class DeviceServiceSettings(ArcoordSettings):
     space: str
     device: str
     grpc_port: int = 0  # gRPC control + health; 0 = pick a free port
+    generation: int = 0  # how many times the orchestrator started this service again after it ended
 
     @field_validator("space", "device")
     @classmethod

@@ -40,6 +40,8 @@ FRAMES_DROPPED = Counter(
 ERRORS = Counter("arcoord_engine_errors_total", "Frames the engine raised on", _LABELS)
 REJECTED = Counter("arcoord_engine_rejected_total", "Frames rejected before tracking", (*_LABELS, "reason"))
 POSES_VALID = Counter("arcoord_engine_poses_valid_total", "Poses published with pose_valid", _LABELS)
+# The map epochs an engine process may count before a restart of it (generation g) starts at g * this.
+EPOCHS_PER_GENERATION = 1 << 16
 MAP_EPOCH = Gauge("arcoord_engine_map_epoch", "The engine's current map epoch", _LABELS)
 TRACK_MS = Histogram(
     "arcoord_engine_track_ms",
@@ -129,6 +131,7 @@ class EngineModule:
         self._m_track_ms = TRACK_MS.labels(**labels)
         self._warn = RateLimitedLog(log)
         self._epoch = 0
+        self._epoch_base = EPOCHS_PER_GENERATION * settings.generation
         self._slot: LatestSlot[bus_pb2.Frame] = LatestSlot(merge_frames)
         self._stop = threading.Event()
         self._publisher = realtime_publisher(session, keys.engine_pose(space, device, self.name))
@@ -185,10 +188,11 @@ class EngineModule:
         self._m_track_ms.observe(processing_ms)
         stamp(frame.header, self.service, "tracked")
         self._epoch = out.map_epoch
-        self._m_epoch.set(out.map_epoch)
+        epoch = self._epoch_base + out.map_epoch  # a restarted engine's maps are new maps
+        self._m_epoch.set(epoch)
         pose = bus_pb2.EnginePose(
             engine=self.name,
-            map_epoch=out.map_epoch,
+            map_epoch=epoch,
             state=bus_pb2.TrackingState.Value(f"TRACKING_STATE_{out.state}"),
             pose_valid=out.pose_valid,
             metric=out.metric,

@@ -127,6 +127,7 @@ class ServiceOut(BaseModel):
     pid: int | None = None
     exit_code: int | None = None
     log: str | None = None
+    restarts: int = Field(default=0, description="times it was started again after ending on its own")
 
     @classmethod
     def of(cls, s: ServiceStatus) -> ServiceOut:
@@ -138,6 +139,7 @@ class ServiceOut(BaseModel):
             pid=s.pid,
             exit_code=s.exit_code,
             log=s.log_path,
+            restarts=s.restarts,
         )
 
 

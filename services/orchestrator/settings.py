@@ -39,6 +39,10 @@ class OrchestratorSettings(ArcoordSettings):
     run_dir: Path | None = None  # per-service log files; unset = a fresh temporary folder
     start_timeout_s: float = Field(default=60.0, gt=0)  # every service of a device SERVING within this
     stop_grace_s: float = Field(default=5.0, ge=0)  # SIGTERM, then SIGKILL after this
+    # A per-device service that ends on its own is started again (same ports and settings, the next
+    # ARCOORD_GENERATION), at most restart_limit times within restart_window_s; beyond that it stays exited.
+    restart_limit: int = Field(default=5, ge=0)
+    restart_window_s: float = Field(default=60.0, gt=0)
 
     # Static backend (docker compose): the one device whose services already run, and where their gRPC
     # control + health servers are: "decoder=decoder:7801,engine:orbslam3-mono-inertial=engine-orbslam3:7810,

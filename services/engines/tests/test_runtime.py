@@ -15,7 +15,7 @@ from arcoord.common.settings import DeviceServiceSettings
 from arcoord.common.telemetry import metric_values
 from arcoord.decoder.testing import Inbox
 from arcoord.engines.base import EngineOutput
-from arcoord.engines.runtime import EngineModule, LatestSlot
+from arcoord.engines.runtime import EPOCHS_PER_GENERATION, EngineModule, LatestSlot
 
 SPACE = "lab"
 
@@ -24,9 +24,9 @@ def metric(name: str, device: str, engine: str) -> float:
     return metric_values().get(f'{name}{{device="{device}",engine="{engine}",space="{SPACE}"}}', 0.0)
 
 
-def run_frames(bus, device, engine, frames, period_s):
+def run_frames(bus, device, engine, frames, period_s, generation=0):
     """Publish ``frames`` to an EngineModule running ``engine``; return the poses once they stop coming."""
-    settings = DeviceServiceSettings(space=SPACE, device=device, bus=bus)
+    settings = DeviceServiceSettings(space=SPACE, device=device, bus=bus, generation=generation)
     with open_session(bus) as decoder, open_session(bus) as node, open_session(bus) as sink:
         poses = Inbox(sink, keys.engine_pose(SPACE, device, engine.name), bus_pb2.EnginePose)
         module = EngineModule(node, settings, engine)
@@ -97,6 +97,16 @@ def test_frames_with_wrong_sizes_are_rejected_not_tracked(bus_client, device_id,
     poses = run_frames(bus_client, device_id, engine, frames, period_s=0.03)
     assert [p.header.frame_seq for p in poses] == [0, 2]
     assert [inp.frame_seq for inp in engine.inputs] == [0, 2]
+
+
+def test_a_restarted_engine_publishes_new_map_epochs(bus_client, device_id, recording_engine, frames_with_imu):
+    """The orchestrator's restart count (ARCOORD_GENERATION) moves the epochs: the new process's maps are new."""
+    frames, _ = frames_with_imu(SPACE, device_id, 5)
+    first = run_frames(bus_client, device_id, recording_engine("phoenix"), frames, period_s=0.05)
+    again = run_frames(bus_client, device_id, recording_engine("phoenix"), frames, period_s=0.05, generation=2)
+    assert first and again
+    assert {p.map_epoch for p in first} == {1}  # the recording engine's own epoch
+    assert {p.map_epoch for p in again} == {2 * EPOCHS_PER_GENERATION + 1}
 
 
 def test_latest_slot_merges_what_it_replaces():

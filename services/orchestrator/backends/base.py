@@ -143,7 +143,8 @@ def device_plan(spec: DeviceSpec, settings: OrchestratorSettings) -> list[Servic
 class ServiceState(str, enum.Enum):
     STARTING = "starting"
     SERVING = "serving"
-    EXITED = "exited"  # ended on its own (crash or exit): the device is degraded
+    EXITED = "exited"  # ended on its own (crash or exit) and not started again: the device is degraded
+    RESTARTING = "restarting"  # ended on its own and started again, not SERVING yet: the device is degraded
     UNHEALTHY = "unhealthy"  # not started by us and not SERVING now (static backend): the device is degraded
     STOPPED = "stopped"  # ended because the device was stopped
 
@@ -159,6 +160,7 @@ class ServiceStatus:
     pid: int | None = None
     exit_code: int | None = None
     log_path: str | None = None
+    restarts: int = 0  # times it was started again after ending on its own
 
 
 @dataclass
@@ -174,7 +176,7 @@ class DeviceHandle:
     def state(self) -> str:
         """``running`` (every service serving), ``degraded`` (one ended or is unhealthy), or ``starting``."""
         states = {s.state for s in self.services}
-        if ServiceState.EXITED in states or ServiceState.UNHEALTHY in states:
+        if states & {ServiceState.EXITED, ServiceState.UNHEALTHY, ServiceState.RESTARTING}:
             return "degraded"
         if states == {ServiceState.SERVING}:
             return "running"

@@ -3,8 +3,11 @@
 For a device it starts the decoder, one engine process per engine of the preset, and the selector,
 each in its own process group with its output in ``<run_dir>/<space>/<device>/<service>.log``, on free
 ports it allocates; it returns once every one reports SERVING on its gRPC health check. A watcher
-notices a service that ends on its own (logged once, counted, shown in ``status``); stopping a device
-sends SIGTERM and SIGKILL after ``stop_grace_s``.
+notices a service that ends on its own (a crash of a native library, say): it is logged once, counted,
+and started again with the same ports and settings and the next ``ARCOORD_GENERATION`` (an engine
+starts a new map epoch from it), at most ``restart_limit`` times within ``restart_window_s``; beyond
+that it stays ``exited`` and the device ``degraded``. Stopping a device sends SIGTERM, and SIGKILL
+after ``stop_grace_s``.
 """
 
 from __future__ import annotations
@@ -49,6 +52,12 @@ DEVICE_START_SECONDS = Histogram(
     buckets=(0.5, 1, 2, 3, 5, 8, 13, 20, 30, 60),
 )
 
+SERVICE_RESTARTS = Counter(
+    "arcoord_orchestrator_service_restarts_total",
+    "Per-device services started again after they ended on their own",
+    ["space", "device", "service"],
+)
+
 WATCH_INTERVAL_S = 0.25
 
 
@@ -59,8 +68,13 @@ class _Service:
     grpc_port: int
     metrics_port: int
     host: str
+    module: str = ""
+    env: dict[str, str] = field(default_factory=dict)
     state: ServiceState = ServiceState.STARTING
     exit_code: int | None = None
+    generation: int = 0  # how many times it was started again
+    restarted_at: list[float] = field(default_factory=list)  # monotonic times of its restarts
+    serving_deadline: float = 0.0  # while restarting: when it must be SERVING again
 
     @property
     def grpc(self) -> str:
@@ -75,6 +89,7 @@ class _Service:
             pid=self.process.pid,
             exit_code=self.exit_code,
             log_path=str(self.process.log_path),
+            restarts=self.generation,
         )
 
 
@@ -186,6 +201,7 @@ class LocalBackend(Backend):
                     "ARCOORD_BUS__LISTEN": f"tcp/{s.host}:0",
                     "ARCOORD_BUS__CONNECT": s.bus.connect,
                     "ARCOORD_BUS__SHARED_MEMORY": str(s.bus.shared_memory).lower(),
+                    "ARCOORD_GENERATION": "0",
                     **plan.env,
                 }
                 log_path = folder / f"{plan.name.replace(':', '-')}.log"
@@ -195,7 +211,7 @@ class LocalBackend(Backend):
                     self._ports.release(grpc_port)
                     self._ports.release(metrics_port)
                     raise StartError(f"{spec.id}: {exc}") from None
-                services.append(_Service(plan.name, process, grpc_port, metrics_port, s.host))
+                services.append(_Service(plan.name, process, grpc_port, metrics_port, s.host, plan.module, env))
         except StartError:
             self._stop(_Device(spec, services))
             raise
@@ -242,22 +258,75 @@ class LocalBackend(Backend):
                 devices = list(self._devices.values())
             for device in devices:
                 for service in device.services:
-                    if service.state is not ServiceState.SERVING:
-                        continue
-                    code = service.process.poll()
-                    if code is None:
-                        continue
-                    with self._lock:
-                        if self._devices.get(device.spec.id) is not device or service.state is not ServiceState.SERVING:
-                            continue  # being stopped on purpose
-                        service.state, service.exit_code = ServiceState.EXITED, code
-                    SERVICE_EXITS.labels(device.spec.space, device.spec.device, service.name).inc()
-                    log.warning(
-                        "%s: %s (pid %d) exited with code %d; its log (%s) ends:\n%s",
-                        device.spec.id,
-                        service.name,
-                        service.process.pid,
-                        code,
-                        service.process.log_path,
-                        service.process.log_tail(),
-                    )
+                    if service.state is ServiceState.SERVING:
+                        self._check_exit(device, service)
+                    elif service.state is ServiceState.RESTARTING:
+                        self._check_restarted(device, service)
+
+    def _check_exit(self, device: _Device, service: _Service) -> None:
+        code = service.process.poll()
+        if code is None:
+            return
+        with self._lock:
+            if self._devices.get(device.spec.id) is not device or service.state is not ServiceState.SERVING:
+                return  # being stopped on purpose
+            service.state, service.exit_code = ServiceState.EXITED, code
+        SERVICE_EXITS.labels(device.spec.space, device.spec.device, service.name).inc()
+        now = time.monotonic()
+        recent = [t for t in service.restarted_at if now - t < self._settings.restart_window_s]
+        restart = len(recent) < self._settings.restart_limit
+        window_s = self._settings.restart_window_s
+        log.warning(
+            "%s: %s (pid %d) exited with code %d (%s); its log (%s) ends:\n%s",
+            device.spec.id,
+            service.name,
+            service.process.pid,
+            code,
+            "starting it again" if restart else f"{len(recent)} restarts within {window_s:.0f} s: left exited",
+            service.process.log_path,
+            service.process.log_tail(),
+        )
+        if restart:
+            self._restart(device, service, now)
+
+    def _restart(self, device: _Device, service: _Service, now: float) -> None:
+        service.generation += 1
+        service.restarted_at.append(now)
+        service.env["ARCOORD_GENERATION"] = str(service.generation)
+        try:
+            process = ChildProcess(
+                service.name, self._settings.python, service.module, service.env, service.process.log_path
+            )
+        except OrchestratorError as exc:
+            log.warning("%s: %s not started again: %s", device.spec.id, service.name, exc)
+            return
+        with self._lock:
+            if self._devices.get(device.spec.id) is not device:  # stopped meanwhile
+                process.stop(self._settings.stop_grace_s)
+                return
+            service.process, service.exit_code = process, None
+            service.state = ServiceState.RESTARTING
+            service.serving_deadline = now + self._settings.start_timeout_s
+        SERVICE_RESTARTS.labels(device.spec.space, device.spec.device, service.name).inc()
+
+    def _check_restarted(self, device: _Device, service: _Service) -> None:
+        code = service.process.poll()
+        serving = False
+        if code is None:
+            try:
+                wait_healthy(service.grpc, timeout_s=0.2)
+                serving = True
+            except ControlError:
+                if time.monotonic() < service.serving_deadline:
+                    return
+        with self._lock:
+            if self._devices.get(device.spec.id) is not device or service.state is not ServiceState.RESTARTING:
+                return
+            if serving:
+                service.state = ServiceState.SERVING
+                log.info("%s: %s serving again (pid %d, generation %d)", device.spec.id, service.name,
+                         service.process.pid, service.generation)
+                return
+            service.state = ServiceState.SERVING  # let _check_exit count it and decide on another restart
+        if code is None:  # alive but not serving in time: end it, the next check restarts it
+            service.process.stop(self._settings.stop_grace_s)

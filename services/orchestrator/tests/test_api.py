@@ -7,6 +7,7 @@ import os
 import signal
 import time
 
+import psutil
 import pytest
 
 from arcoord.common import auth
@@ -128,7 +129,32 @@ def test_admin_token_enforced(serve, registration):
     assert api.http.get("/v1/devices").status_code == 200  # with the right token
 
 
-def test_killed_service_is_reported(api, registration, alive):
+def test_a_killed_service_is_started_again_with_the_next_generation(api, registration, alive):
+    body = api.http.post("/v1/devices", json=registration("phone3")).json()
+    decoder = next(s for s in body["services"] if s["name"] == "decoder")
+    selector = next(s for s in body["services"] if s["name"] == "selector")
+    os.kill(decoder["pid"], signal.SIGKILL)
+
+    def serving_again():
+        detail = api.http.get("/v1/devices/lab/phone3").json()
+        service = next(s for s in detail["services"] if s["name"] == "decoder")
+        return detail if service["state"] == "serving" and service["pid"] != decoder["pid"] else None
+
+    detail = wait_for(serving_again, what="the decoder to serve again")
+    service = next(s for s in detail["services"] if s["name"] == "decoder")
+    assert detail["state"] == "running" and service["restarts"] == 1 and alive(service["pid"])
+    assert psutil.Process(service["pid"]).environ()["ARCOORD_GENERATION"] == "1"
+    assert service["grpc"] == decoder["grpc"] and service["stats"]["uptime_s"] >= 0  # same place, answering
+    assert next(s for s in detail["services"] if s["name"] == "selector")["pid"] == selector["pid"]  # untouched
+    metrics = api.http.get("/metrics").text
+    assert 'arcoord_orchestrator_service_exits_total{device="phone3",service="decoder",space="lab"} 1.0' in metrics
+    assert 'arcoord_orchestrator_service_restarts_total{device="phone3",service="decoder",space="lab"} 1.0' in metrics
+    assert api.http.delete("/v1/devices/lab/phone3").status_code == 204
+    assert not alive(service["pid"])
+
+
+def test_killed_service_beyond_the_restart_limit_is_reported(serve, registration, alive):
+    api = serve(restart_limit=0)
     body = api.http.post("/v1/devices", json=registration("phone2")).json()
     decoder = next(s for s in body["services"] if s["name"] == "decoder")
     os.kill(decoder["pid"], signal.SIGKILL)
