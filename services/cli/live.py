@@ -129,20 +129,27 @@ def run_live(
     from arcoord.orchestrator.stack import LocalStack
 
     run_dir.mkdir(parents=True, exist_ok=True)
-    for noisy in ("httpx", "uvicorn.error", "uvicorn.access"):  # one line per request: not for a report
+    # a report, not a log: the stack's own lines only from warnings up (its services log to run_dir)
+    for noisy in ("arcoord", "httpx", "uvicorn.error", "uvicorn.access"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     sequences = {d.name: read_euroc(d.sequence) for d in devices}
     duration_s = max(len(s) / s.camera.rate_hz for s in sequences.values())
     context = multiprocessing.get_context("spawn")
     result_queue = context.Queue()
     started = time.monotonic()
-    with LocalStack(vocabulary=vocabulary, run_dir=run_dir / "stack") as stack:
+    with LocalStack(vocabulary=vocabulary, run_dir=run_dir / "stack", log_level="WARNING") as stack:
+        console.print(
+            f"stack up: Zenoh router {stack.router}, gateway (pid {stack.gateway.pid}) UDP {stack.udp_port} "
+            f"and {stack.ws_url}, orchestrator API {stack.api_url}"
+        )
         replies, service_pids = {}, {"gateway": stack.gateway.pid, "router+orchestrator": os.getpid()}
         for d in devices:
             reply = stack.register(space, d.name, DeviceCalibration.of_sequence(sequences[d.name]), engines=engines)
             replies[d.name] = reply
             for service in reply["services"]:
                 service_pids[f"{d.name}/{service['name']}"] = service["pid"]
+            names = ", ".join(f"{s['name']} (pid {s['pid']})" for s in reply["services"])
+            console.print(f"registered {space}/{d.name}: {names}")
         setup_s = time.monotonic() - started
         children = []
         for d in devices:
@@ -188,6 +195,7 @@ def run_live(
                     service_stats[d.name] = response.json()
         for d in devices:
             stack.unregister(space, d.name)
+    console.print(f"stack stopped: every service ended (logs in {run_dir})")
     if errors:
         raise ArcoordError(f"simulated device failed: {errors[0]}")
 
