@@ -13,6 +13,7 @@ but no ``device`` (``ServiceSettings``), and its control server reports an empty
 
 from __future__ import annotations
 
+import faulthandler
 import logging
 import signal
 import threading
@@ -24,6 +25,8 @@ from arcoord.common.settings import BusSettings
 from arcoord.common.telemetry import setup_logging, start_metrics
 
 log = logging.getLogger(__name__)
+
+STOP_DEADLINE_S = 4.0  # after SIGTERM/SIGINT; the orchestrator's SIGKILL comes after its stop grace (5 s)
 
 
 class ServiceSettings(Protocol):
@@ -72,9 +75,19 @@ class DeviceService:
         )
         if self._handle_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGTERM, signal.SIGINT):
-                signal.signal(sig, lambda *_: self.stop_event.set())
+                signal.signal(sig, lambda *_: self._stop_requested())
         log.info("%s for %s: control on %s", self.name, _served(self.settings), self.control.address)
         return self
+
+    def _stop_requested(self) -> None:
+        """A signal: stop cleanly, but within ``STOP_DEADLINE_S`` whatever hangs.
+
+        faulthandler's watchdog is a C thread that needs no GIL: if the clean stop blocks (seen once under
+        load: a decoder whose parent orchestrator was killed never finished stopping), it writes every
+        thread's traceback to the log and ends the process.
+        """
+        self.stop_event.set()
+        faulthandler.dump_traceback_later(STOP_DEADLINE_S, exit=True)
 
     def ready(self) -> None:
         """Report SERVING on the health check (call once subscriptions exist)."""
