@@ -26,6 +26,7 @@ from arcoord.common.telemetry import setup_logging, start_metrics
 
 log = logging.getLogger(__name__)
 
+SIGNAL_POLL_S = 0.25
 STOP_DEADLINE_S = 4.0  # after SIGTERM/SIGINT; the orchestrator's SIGKILL comes after its stop grace (5 s)
 
 
@@ -45,6 +46,17 @@ def _served(settings: ServiceSettings) -> str:
     """``space/device``, or ``space`` for a per-space service (for log lines)."""
     device = getattr(settings, "device", "")
     return f"{settings.space}/{device}" if device else settings.space
+
+
+def wait_signalled(event: threading.Event) -> None:
+    """Block until ``event`` is set, waking every ``SIGNAL_POLL_S``.
+
+    CPython runs signal handlers in the main thread only, between bytecodes; a signal the kernel hands
+    to another thread (one of Zenoh's or gRPC's) is handled once the main thread runs again, which the
+    wake-ups guarantee whatever the blocking wait does with it.
+    """
+    while not event.wait(SIGNAL_POLL_S):
+        pass
 
 
 class DeviceService:
@@ -94,7 +106,11 @@ class DeviceService:
         self.control.set_serving(True)
 
     def wait(self, timeout_s: float | None = None) -> bool:
-        return self.stop_event.wait(timeout_s)
+        """Until stopped (a signal or ``stop()``), or ``timeout_s``; whether it was stopped."""
+        if timeout_s is not None:
+            return self.stop_event.wait(timeout_s)
+        wait_signalled(self.stop_event)
+        return True
 
     def stop(self) -> None:
         self.stop_event.set()
@@ -136,7 +152,7 @@ def run_module(
         module = start_module(session)
         try:
             service.ready()
-            (stop_event or service.stop_event).wait()
+            wait_signalled(stop_event or service.stop_event)
         finally:
             module.close()
 

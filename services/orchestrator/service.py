@@ -15,6 +15,7 @@ import time
 import uvicorn
 
 from arcoord.common.errors import OrchestratorError
+from arcoord.common.service import wait_signalled
 from arcoord.common.telemetry import setup_logging
 from arcoord.orchestrator.api import create_app
 from arcoord.orchestrator.backends.base import Backend, create_backend
@@ -103,5 +104,5 @@ def main(settings: OrchestratorSettings) -> None:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     with OrchestratorRunner(settings):
-        stop.wait()
+        wait_signalled(stop)
     log.info("orchestrator stopped")
