@@ -30,6 +30,7 @@ from arcoord.common.auth import Claims, TokenRejected, session_key, verify_token
 from arcoord.common.bus import parse, realtime_publisher
 from arcoord.common.clock import ClockModel
 from arcoord.common.errors import ArcoordError, AuthError, BusError, KeyExprError, WireError
+from arcoord.common.net import bind_socket
 from arcoord.common.pb import bus_pb2
 from arcoord.common.telemetry import RateLimitedLog, setup_logging, stamp, start_metrics
 from arcoord.gateway.settings import GatewaySettings
@@ -486,19 +487,14 @@ class _UdpProtocol(asyncio.DatagramProtocol):
 
 
 def _bind(kind: int, host: str, port: int) -> socket.socket:
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    sock = socket.socket(family, kind)
-    if kind == socket.SOCK_STREAM:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    else:  # a keyframe is a burst of ~100 datagrams per device: room for many devices' bursts
-        with contextlib.suppress(OSError):
-            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RECEIVE_BUFFER_BYTES)
     try:
-        sock.bind((host, port))
+        sock = bind_socket(kind, host, port)
     except OSError as exc:
-        sock.close()
         what = "UDP" if kind == socket.SOCK_DGRAM else "HTTP"
         raise ArcoordError(f"gateway: cannot bind {what} {host}:{port}: {exc}") from None
+    if kind == socket.SOCK_DGRAM:  # a keyframe is a burst of ~100 datagrams per device: room for many devices' bursts
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RECEIVE_BUFFER_BYTES)
     sock.setblocking(False)
     return sock
 

@@ -15,6 +15,7 @@ import time
 import uvicorn
 
 from arcoord.common.errors import OrchestratorError
+from arcoord.common.net import bind_socket
 from arcoord.common.service import wait_signalled
 from arcoord.common.telemetry import setup_logging
 from arcoord.orchestrator.api import create_app
@@ -47,13 +48,9 @@ class OrchestratorRunner:
 
     def start(self, timeout_s: float = 10.0) -> OrchestratorRunner:
         host = self.settings.host
-        family = socket.AF_INET6 if ":" in host else socket.AF_INET
-        sock = socket.socket(family, socket.SOCK_STREAM)
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
-            sock.bind((host, self.settings.api_port))
+            sock = bind_socket(socket.SOCK_STREAM, host, self.settings.api_port)
         except OSError as exc:
-            sock.close()
             self.backend.close()
             raise OrchestratorError(f"cannot bind the orchestrator API to {host}:{self.settings.api_port}: {exc}")
         self.port = sock.getsockname()[1]
