@@ -2,10 +2,14 @@
 
 Each exchange gives a triple: the server sends a ping at ``server_send_ns``, the device stamps it with
 its clock (``device_ns``) and answers, the server receives the answer at ``server_recv_ns``. The device
-stamp belongs to the midpoint of the two server stamps, within half the round trip; the exchange with
-the smallest round trip of each window is the most exact, so only those are fitted:
-``device_ns - server_ns = offset + drift * (server_ns - reference)`` (weighted least squares, one pass of
-outlier rejection). Pure: stamps in, estimates out.
+stamped somewhere between the two server stamps, so every exchange bounds the offset at that time:
+``device_ns - server_recv_ns <= offset <= device_ns - server_send_ns``, a hard bound whatever the delays
+of the two legs (queueing makes a leg long, never negative). The exchange with the smallest round trip
+of each window bounds it tightest, so those are kept, and the line
+``offset(server_ns) = offset0 + drift * (server_ns - reference)`` that stays inside all their bounds
+with the widest margin is taken (a three-variable linear programme; the convex-hull method of clock
+synchronisation). Unlike a least-squares fit of the midpoints it has no outliers to reject: a slow leg
+only widens an interval, and one slow direction does not bias the line. Pure: stamps in, estimates out.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from collections import OrderedDict
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import linprog
 
 
 @dataclass(frozen=True)
@@ -68,14 +73,14 @@ class ClockModel:
             return False
         index = sample.server_send_ns // self.window_ns
         best = self._windows.get(index)
-        if best is None or sample.rtt_ns < best.rtt_ns:
+        self.samples_added += 1
+        self._newest_mid_ns = max(self._newest_mid_ns, sample.server_mid_ns)
+        if best is None or sample.rtt_ns < best.rtt_ns:  # only a tighter bound changes the fit
             self._windows[index] = sample
             self._windows = OrderedDict(sorted(self._windows.items()))
             while len(self._windows) > self.max_windows:
                 self._windows.popitem(last=False)
-        self.samples_added += 1
-        self._newest_mid_ns = max(self._newest_mid_ns, sample.server_mid_ns)
-        self._fit()
+            self._fit()
         return True
 
     def _fit(self) -> None:
@@ -89,18 +94,8 @@ class ClockModel:
             best = int(np.argmin(rtt))
             self._offset0, self._drift = float(y[best]), 0.0
             return
-        w = 1.0 / (rtt + 20_000.0) ** 2  # an exchange's error is at most half its round trip
-        inliers = np.ones(len(kept), bool)
-        for _ in range(2):
-            offset0, drift = _weighted_line(x[inliers], y[inliers], w[inliers])
-            residual = np.abs(y - (offset0 + drift * x))
-            mad = float(np.median(residual[inliers]))
-            bound = max(4.0 * 1.4826 * mad, 20_000.0)
-            if np.count_nonzero(residual <= bound) < 3:
-                break
-            inliers = residual <= bound
-        limit = self.max_drift_ppm * 1e-6
-        self._offset0, self._drift = float(offset0), float(np.clip(drift, -limit, limit))
+        offset0_ns, drift_ppm = _widest_margin_line(x, y, rtt, self.max_drift_ppm)
+        self._offset0, self._drift = offset0_ns, drift_ppm * 1e-6
 
     # -------------------------------------------------------------------------------------- output
 
@@ -135,12 +130,32 @@ class ClockModel:
         return self._ref_ns + int(round(delta / (1.0 + self._drift)))
 
 
-def _weighted_line(x: np.ndarray, y: np.ndarray, w: np.ndarray) -> tuple[float, float]:
-    """(intercept, slope) of the weighted least-squares line through (x, y)."""
-    sw = w.sum()
-    mx, my = (w * x).sum() / sw, (w * y).sum() / sw
-    sxx = (w * (x - mx) ** 2).sum()
-    if sxx <= 0.0:
-        return float(my), 0.0
-    slope = (w * (x - mx) * (y - my)).sum() / sxx
-    return float(my - slope * mx), float(slope)
+def _widest_margin_line(
+    x_ns: np.ndarray, mid_offset_ns: np.ndarray, rtt_ns: np.ndarray, limit_ppm: float
+) -> tuple[float, float]:
+    """(offset at x=0 in ns, drift in ppm) of the line inside every ``mid_offset +- rtt/2`` with the widest margin.
+
+    Solved in seconds and microseconds (so the slope is in ppm) around the median offset, for
+    conditioning. Inconsistent bounds (a device clock that jumped) still give the line that violates
+    them least, since the margin may go negative.
+    """
+    x_s = x_ns / 1e9
+    y0 = float(np.median(mid_offset_ns))
+    y_us = (mid_offset_ns - y0) / 1e3
+    half_us = rtt_ns / 2e3
+    ones = np.ones_like(x_s)
+    # variables (offset0_us, drift_ppm, margin_us); maximise the margin
+    upper = np.column_stack([ones, x_s, ones])  # line + margin <= y + half
+    lower = np.column_stack([-ones, -x_s, ones])  # -(line) + margin <= -(y - half)
+    result = linprog(
+        c=[0.0, 0.0, -1.0],
+        A_ub=np.vstack([upper, lower]),
+        b_ub=np.concatenate([y_us + half_us, -(y_us - half_us)]),
+        bounds=[(None, None), (-limit_ppm, limit_ppm), (None, float(half_us.max()))],
+        method="highs",
+    )
+    if result.status != 0:  # not expected: the programme is always feasible and bounded
+        best = int(np.argmin(rtt_ns))
+        return float(mid_offset_ns[best]), 0.0
+    offset0_us, drift_ppm, _ = result.x
+    return y0 + float(offset0_us) * 1e3, float(drift_ppm)

@@ -20,7 +20,7 @@ CAPTURE_TOLERANCE_NS = 500_000  # capture_server_ns against the true gateway tim
 
 def test_offset_and_drift_recovered_through_real_pings(gateway_bus, bus_endpoint, probe_bus, metric):
     with testing.running_gateway(
-        gateway_bus, bus_endpoint, ping_fast_interval_s=0.02, ping_fast_period_s=60.0, clock_window_s=0.25
+        gateway_bus, bus_endpoint, ping_fast_interval_s=0.02, ping_fast_period_s=60.0, clock_window_s=0.1
     ) as runner:
         space, device = "clock", "phone"
         record = testing.BusRecorder(probe_bus, keys.video(space, device))
