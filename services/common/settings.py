@@ -65,6 +65,27 @@ class DeviceServiceSettings(ArcoordSettings):
         return check_field(lambda v: check_id(v, info.field_name), value)
 
 
+class CalibratedDeviceSettings(DeviceServiceSettings):
+    """A per-device service that reads the device's calibration: ``calibration`` (ARCOORD_CALIBRATION) is the
+    JSON of ``arcoord.common.calibration.DeviceCalibration``, optional here (empty: none), checked at start."""
+
+    calibration: str = ""
+
+    @field_validator("calibration")
+    @classmethod
+    def _valid_calibration(cls, value: str) -> str:
+        from arcoord.common.calibration import DeviceCalibration
+
+        return check_field(DeviceCalibration.from_json, value) if value.strip() else value
+
+    @property
+    def device_calibration(self):
+        """The parsed ``DeviceCalibration``, or None when none was given."""
+        from arcoord.common.calibration import DeviceCalibration
+
+        return DeviceCalibration.from_json(self.calibration) if self.calibration.strip() else None
+
+
 S = TypeVar("S", bound=BaseSettings)
 T = TypeVar("T")
 

@@ -2,13 +2,10 @@
 
 from __future__ import annotations
 
-from pydantic import field_validator
-
-from arcoord.common.calibration import DeviceCalibration
-from arcoord.common.settings import DeviceServiceSettings, check_field
+from arcoord.common.settings import CalibratedDeviceSettings
 
 
-class DecoderSettings(DeviceServiceSettings):
+class DecoderSettings(CalibratedDeviceSettings):
     """A device's decoder. ``width``/``height`` (0 = any) reject frames of another size.
 
     ``calibration`` (ARCOORD_CALIBRATION, optional, the JSON the engines get) gives the camera-IMU
@@ -17,19 +14,9 @@ class DecoderSettings(DeviceServiceSettings):
 
     width: int = 0
     height: int = 0
-    calibration: str = ""
     keyframe_request_interval_s: float = 1.0  # at most one keyframe request per interval
     queue_access_units: int = 30  # access units waiting to be decoded before the decoder resyncs
     imu_wait_ms: float = 10.0  # how long a frame may wait for its IMU batch (callbacks run on several threads)
-
-    @field_validator("calibration")
-    @classmethod
-    def _valid_calibration(cls, value: str) -> str:
-        return check_field(DeviceCalibration.from_json, value) if value.strip() else value
-
-    @property
-    def device_calibration(self) -> DeviceCalibration | None:
-        return DeviceCalibration.from_json(self.calibration) if self.calibration.strip() else None
 
     @property
     def timeshift_cam_imu_ns(self) -> int:

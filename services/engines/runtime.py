@@ -19,7 +19,7 @@ import zenoh
 from prometheus_client import Counter, Gauge, Histogram
 
 from arcoord.common import keys
-from arcoord.common.bus import parse, realtime_publisher
+from arcoord.common.bus import parse, realtime_publisher, reliable_publisher
 from arcoord.common.datasets.euroc import ImuSamples
 from arcoord.common.errors import ArcoordError, BusError
 from arcoord.common.pb import bus_pb2
@@ -27,7 +27,7 @@ from arcoord.common.poses import set_pose
 from arcoord.common.service import run_module
 from arcoord.common.settings import DeviceServiceSettings
 from arcoord.common.telemetry import RateLimitedLog, stamp
-from arcoord.engines.base import Engine, EngineInput, EngineOutput
+from arcoord.engines.base import Engine, EngineInput, EngineKeyframe, EngineOutput
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +40,7 @@ FRAMES_DROPPED = Counter(
 ERRORS = Counter("arcoord_engine_errors_total", "Frames the engine raised on", _LABELS)
 REJECTED = Counter("arcoord_engine_rejected_total", "Frames rejected before tracking", (*_LABELS, "reason"))
 POSES_VALID = Counter("arcoord_engine_poses_valid_total", "Poses published with pose_valid", _LABELS)
+KEYFRAMES = Counter("arcoord_engine_keyframes_published_total", "Keyframes published for the global map", _LABELS)
 # The map epochs an engine process may count before a restart of it (generation g) starts at g * this.
 EPOCHS_PER_GENERATION = 1 << 16
 MAP_EPOCH = Gauge("arcoord_engine_map_epoch", "The engine's current map epoch", _LABELS)
@@ -111,8 +112,43 @@ def frame_imu(frame: bus_pb2.Frame) -> ImuSamples:
     return ImuSamples(stamps, gyro, accel)
 
 
+def keyframe_message(
+    keyframe: EngineKeyframe, header: bus_pb2.Header, engine: str, map_epoch: int, metric: bool, calibration
+) -> bus_pb2.Keyframe:
+    """The bus ``Keyframe`` of an engine's keyframe: its camera's intrinsics and ``T_body_cam`` from ``calibration``."""
+    camera = calibration.camera
+    message = bus_pb2.Keyframe(
+        engine=engine,
+        map_epoch=map_epoch,
+        keyframe_id=int(keyframe.keyframe_id),
+        descriptors=np.ascontiguousarray(keyframe.descriptors, np.uint8).tobytes(),
+        descriptor_bytes=int(keyframe.descriptors.shape[1]) if keyframe.descriptors.ndim == 2 else 0,
+        fx_px=camera.fu,
+        fy_px=camera.fv,
+        cx_px=camera.cu,
+        cy_px=camera.cv,
+        metric=metric,
+    )
+    message.header.CopyFrom(header)
+    del message.header.trace[:]
+    set_pose(message.T_local_cam, keyframe.T_local_cam)
+    set_pose(message.T_body_cam, camera.T_body_cam)
+    for (x, y), octave, angle, landmark in zip(
+        keyframe.keypoints_px, keyframe.octaves, keyframe.angles_deg, keyframe.landmark_ids
+    ):
+        message.keypoints.add(x_px=float(x), y_px=float(y), octave=int(octave), angle_deg=float(angle),
+                              landmark_id=int(landmark))  # fmt: skip
+    for landmark, (x, y, z) in zip(keyframe.landmark_ids_unique, keyframe.landmarks_local_m):
+        point = message.landmarks.add(id=int(landmark))
+        point.position_local_m.x, point.position_local_m.y, point.position_local_m.z = float(x), float(y), float(z)
+    return message
+
+
 class EngineModule:
-    """Runs ``engine`` on one device's frames and publishes its poses; ``close()`` stops it (and the engine)."""
+    """Runs ``engine`` on one device's frames and publishes its poses and keyframes; ``close()`` stops it.
+
+    ``settings.device_calibration`` (an engine's settings carry one) gives the keyframes' intrinsics.
+    """
 
     def __init__(self, session: zenoh.Session, settings: DeviceServiceSettings, engine: Engine):
         self.settings = settings
@@ -127,6 +163,8 @@ class EngineModule:
         self._m_dropped = FRAMES_DROPPED.labels(**labels)
         self._m_errors = ERRORS.labels(**labels)
         self._m_valid = POSES_VALID.labels(**labels)
+        self._m_keyframes = KEYFRAMES.labels(**labels)
+        self._calibration = getattr(settings, "device_calibration", None)
         self._m_epoch = MAP_EPOCH.labels(**labels)
         self._m_track_ms = TRACK_MS.labels(**labels)
         self._warn = RateLimitedLog(log)
@@ -135,6 +173,7 @@ class EngineModule:
         self._slot: LatestSlot[bus_pb2.Frame] = LatestSlot(merge_frames)
         self._stop = threading.Event()
         self._publisher = realtime_publisher(session, keys.engine_pose(space, device, self.name))
+        self._keyframe_publisher = reliable_publisher(session, keys.keyframe(space, device, self.name))
         self._thread = threading.Thread(target=self._run, name=f"{self.service}-{device}", daemon=True)
         self._thread.start()
         self._subscriber = session.declare_subscriber(keys.frame(space, device), self._on_frame)
@@ -174,6 +213,7 @@ class EngineModule:
             gray=np.frombuffer(frame.gray8, np.uint8).reshape(frame.height, frame.width),
             imu=frame_imu(frame),
             frame_seq=int(frame.header.frame_seq),
+            blur=float(frame.blur_laplacian_var),
         )
         self._m_tracked.inc()
         started = time.perf_counter()
@@ -196,16 +236,32 @@ class EngineModule:
             state=bus_pb2.TrackingState.Value(f"TRACKING_STATE_{out.state}"),
             pose_valid=out.pose_valid,
             metric=out.metric,
-            tracked_points=out.tracked_points,
+            health=bus_pb2.EngineHealth(
+                tracked_features=out.health.tracked_features,
+                inliers=out.health.inliers,
+                residual_px=out.health.residual_px,
+                keyframes=out.health.keyframes,
+            ),
             processing_ms=processing_ms,
             frames_dropped=self._slot.dropped,
         )
         pose.header.CopyFrom(frame.header)
         if out.pose_valid:
-            set_pose(pose.T_local_cam, out.T_local_cam)
+            set_pose(pose.T_local_body, out.T_local_body)
             self._m_valid.inc()
         stamp(pose.header, self.service, "published")
         self._publisher.put(pose.SerializeToString())
+        if out.keyframe is not None and self._calibration is not None:
+            self._publish_keyframe(out.keyframe, pose.header, epoch, out.metric)
+
+    def _publish_keyframe(self, keyframe: EngineKeyframe, header: bus_pb2.Header, epoch: int, metric: bool) -> None:
+        try:
+            message = keyframe_message(keyframe, header, self.name, epoch, metric, self._calibration)
+        except Exception as exc:  # a malformed keyframe of the engine: the pose went out, the keyframe does not
+            self._reject("bad_keyframe", f"keyframe {keyframe.keyframe_id}: {type(exc).__name__}: {exc}")
+            return
+        self._keyframe_publisher.put(message.SerializeToString())
+        self._m_keyframes.inc()
 
     def _reject(self, reason: str, message: str) -> None:
         REJECTED.labels(**self._labels, reason=reason).inc()

@@ -4,18 +4,18 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import field_validator
+from pydantic import Field, field_validator
 
 from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.keys import check_id
-from arcoord.common.settings import DeviceServiceSettings, check_field
+from arcoord.common.settings import CalibratedDeviceSettings, check_field
 
 
-class EngineSettings(DeviceServiceSettings):
+class EngineSettings(CalibratedDeviceSettings):
     """One engine of one device: preset (ARCOORD_ENGINE), calibration JSON, vocabulary path."""
 
     engine: str  # registry preset, e.g. orbslam3-mono-inertial; also the engine's name on the bus
-    calibration: str  # JSON of arcoord.common.calibration.DeviceCalibration
+    calibration: str = Field(min_length=1)  # JSON of arcoord.common.calibration.DeviceCalibration, required
     vocabulary: Path | None = None  # ORB vocabulary (text) for the ORB-SLAM3 presets
 
     @field_validator("vocabulary", mode="before")
@@ -28,11 +28,6 @@ class EngineSettings(DeviceServiceSettings):
     def _valid_engine(cls, value: str) -> str:
         return check_field(lambda v: check_id(v, "engine"), value)
 
-    @field_validator("calibration")
-    @classmethod
-    def _valid_calibration(cls, value: str) -> str:
-        return check_field(DeviceCalibration.from_json, value)
-
     @property
     def device_calibration(self) -> DeviceCalibration:
-        return DeviceCalibration.from_json(self.calibration)
+        return DeviceCalibration.from_json(self.calibration)  # required here, so never None

@@ -23,11 +23,13 @@ class EngineEstimate:
     frame_seq: int
     capture_stamp_ns: int
     map_epoch: int
-    state: str  # NOT_INITIALIZED, OK, RECENTLY_LOST, LOST
+    state: str  # INITIALIZING, TRACKING, LOST, RELOCALIZED
     pose_valid: bool
-    T_local_cam: np.ndarray | None  # 4x4 in the engine's local frame of map_epoch
+    T_local_body: np.ndarray | None  # 4x4 in the engine's local frame of map_epoch
     metric: bool = False
-    tracked_points: int = 0
+    tracked_features: int = 0
+    inliers: int = 0
+    residual_px: float = 0.0
     processing_ms: float = 0.0
 
 
@@ -43,14 +45,18 @@ class FrameFeatures:
 
 @dataclass(frozen=True, eq=False)
 class Selection:
-    """The fields of the SelectedPose to send for ``frame_seq`` (the estimate of ``source``'s frame)."""
+    """The fields of the SelectedPose to send for ``frame_seq`` (the estimate of ``source``'s frame).
+
+    Poses are of the body frame, as the engines give them; the module turns them into the camera poses
+    the device gets.
+    """
 
     source: str
     frame_seq: int
     pose_valid: bool
-    T_local_cam: np.ndarray | None
+    T_local_body: np.ndarray | None
     global_valid: bool = False
-    T_global_cam: np.ndarray | None = None
+    T_global_body: np.ndarray | None = None
     predicted_error_m: float = 0.0
     metric: bool = False
 
@@ -69,7 +75,7 @@ class SelectionPolicy(abc.ABC):
 class ForwardingPolicy(SelectionPolicy):
     """Forward the first engine (in preference order) whose latest pose is valid and recent.
 
-    The device's local frame is that engine's, and T_global_cam = T_local_cam with ``global_valid``
+    The device's local frame is that engine's, and T_global_body = T_local_body with ``global_valid``
     False until a global map aligns the device. When no engine tracks, the most preferred engine's
     (invalid) poses are forwarded, so the device still hears the state. Engines not in ``preference``
     come after it, in the order first heard.
@@ -99,9 +105,9 @@ class ForwardingPolicy(SelectionPolicy):
             source=arrived.engine,
             frame_seq=arrived.frame_seq,
             pose_valid=arrived.pose_valid,
-            T_local_cam=arrived.T_local_cam,
+            T_local_body=arrived.T_local_body,
             global_valid=False,
-            T_global_cam=arrived.T_local_cam,
+            T_global_body=arrived.T_local_body,
             predicted_error_m=0.0,
             metric=arrived.metric,
         )

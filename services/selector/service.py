@@ -10,6 +10,7 @@ import logging
 import threading
 from collections import OrderedDict
 
+import numpy as np
 import zenoh
 from prometheus_client import Counter
 
@@ -44,9 +45,11 @@ def estimate_of(pose: bus_pb2.EnginePose, engine: str) -> EngineEstimate:
         map_epoch=int(pose.map_epoch),
         state=bus_pb2.TrackingState.Name(pose.state).removeprefix("TRACKING_STATE_"),
         pose_valid=bool(pose.pose_valid),
-        T_local_cam=pose_matrix(pose.T_local_cam) if pose.pose_valid else None,
+        T_local_body=pose_matrix(pose.T_local_body) if pose.pose_valid else None,
         metric=bool(pose.metric),
-        tracked_points=int(pose.tracked_points),
+        tracked_features=int(pose.health.tracked_features),
+        inliers=int(pose.health.inliers),
+        residual_px=float(pose.health.residual_px),
         processing_ms=float(pose.processing_ms),
     )
 
@@ -60,7 +63,8 @@ def features_of(meta: bus_pb2.FrameMeta) -> FrameFeatures:
     )
 
 
-def selected_pose(selection: Selection, header: bus_pb2.Header) -> bus_pb2.SelectedPose:
+def selected_pose(selection: Selection, header: bus_pb2.Header, T_body_cam: np.ndarray) -> bus_pb2.SelectedPose:
+    """The SelectedPose of ``selection``: its body poses as camera poses (``T_x_cam = T_x_body @ T_body_cam``)."""
     out = bus_pb2.SelectedPose(
         source=selection.source,
         pose_valid=selection.pose_valid,
@@ -69,10 +73,10 @@ def selected_pose(selection: Selection, header: bus_pb2.Header) -> bus_pb2.Selec
         metric=selection.metric,
     )
     out.header.CopyFrom(header)
-    if selection.T_local_cam is not None:
-        set_pose(out.T_local_cam, selection.T_local_cam)
-    if selection.T_global_cam is not None:
-        set_pose(out.T_global_cam, selection.T_global_cam)
+    if selection.T_local_body is not None:
+        set_pose(out.T_local_cam, selection.T_local_body @ T_body_cam)
+    if selection.T_global_body is not None:
+        set_pose(out.T_global_cam, selection.T_global_body @ T_body_cam)
     return out
 
 
@@ -83,6 +87,8 @@ class SelectorModule:
         self.settings = settings
         space, device = settings.space, settings.device
         self._labels = {"space": space, "device": device}
+        calibration = settings.device_calibration
+        self._T_body_cam = np.eye(4) if calibration is None else np.asarray(calibration.camera.T_body_cam, float)
         self._engines = settings.engine_names
         self.policy = policy or ForwardingPolicy(self._engines, settings.max_lag_frames)
         self._m_meta = META_IN.labels(**self._labels)
@@ -150,7 +156,7 @@ class SelectorModule:
                 self._m_switches.inc()
                 log.info("selector: %s -> %s at frame %d", self._source, selection.source, selection.frame_seq)
             self._source = selection.source
-        out = selected_pose(selection, pose.header)
+        out = selected_pose(selection, pose.header, self._T_body_cam)
         stamp(out.header, SERVICE, "published")
         self._publisher.put(out.SerializeToString())
         POSES_OUT.labels(**self._labels, source=selection.source).inc()

@@ -6,7 +6,7 @@ from pydantic import field_validator
 
 from arcoord.common.errors import KeyExprError
 from arcoord.common.keys import check_id
-from arcoord.common.settings import DeviceServiceSettings
+from arcoord.common.settings import CalibratedDeviceSettings
 
 
 def parse_engine_names(value: str) -> tuple[str, ...]:
@@ -14,9 +14,10 @@ def parse_engine_names(value: str) -> tuple[str, ...]:
     return tuple(check_id(name.strip(), "engine") for name in value.split(",") if name.strip())
 
 
-class SelectorSettings(DeviceServiceSettings):
+class SelectorSettings(CalibratedDeviceSettings):
     """A device's selector. ``engines`` (ARCOORD_ENGINES): the engines it reads, in order of preference;
-    empty reads every engine of the device, preferring the first one heard."""
+    empty reads every engine of the device, preferring the first one heard. ``calibration``: the device's, whose
+    ``T_body_cam`` turns the engines' body poses into the camera poses the device gets (none: identity)."""
 
     engines: str = ""
     max_lag_frames: int = 15  # an engine whose latest pose is this many frames behind no longer counts

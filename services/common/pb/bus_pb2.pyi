@@ -15,17 +15,17 @@ class Codec(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
 class TrackingState(int, metaclass=_enum_type_wrapper.EnumTypeWrapper):
     __slots__ = ()
     TRACKING_STATE_UNSPECIFIED: _ClassVar[TrackingState]
-    TRACKING_STATE_NOT_INITIALIZED: _ClassVar[TrackingState]
-    TRACKING_STATE_OK: _ClassVar[TrackingState]
-    TRACKING_STATE_RECENTLY_LOST: _ClassVar[TrackingState]
+    TRACKING_STATE_INITIALIZING: _ClassVar[TrackingState]
+    TRACKING_STATE_TRACKING: _ClassVar[TrackingState]
     TRACKING_STATE_LOST: _ClassVar[TrackingState]
+    TRACKING_STATE_RELOCALIZED: _ClassVar[TrackingState]
 CODEC_UNSPECIFIED: Codec
 CODEC_H264: Codec
 TRACKING_STATE_UNSPECIFIED: TrackingState
-TRACKING_STATE_NOT_INITIALIZED: TrackingState
-TRACKING_STATE_OK: TrackingState
-TRACKING_STATE_RECENTLY_LOST: TrackingState
+TRACKING_STATE_INITIALIZING: TrackingState
+TRACKING_STATE_TRACKING: TrackingState
 TRACKING_STATE_LOST: TrackingState
+TRACKING_STATE_RELOCALIZED: TrackingState
 
 class Hop(_message.Message):
     __slots__ = ("service", "event", "stamp_ns", "host")
@@ -147,16 +147,28 @@ class FrameMeta(_message.Message):
     keyframe: bool
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., width: _Optional[int] = ..., height: _Optional[int] = ..., blur_laplacian_var: _Optional[float] = ..., imu: _Optional[_Iterable[_Union[ImuSample, _Mapping]]] = ..., keyframe: _Optional[bool] = ...) -> None: ...
 
+class EngineHealth(_message.Message):
+    __slots__ = ("tracked_features", "inliers", "residual_px", "keyframes")
+    TRACKED_FEATURES_FIELD_NUMBER: _ClassVar[int]
+    INLIERS_FIELD_NUMBER: _ClassVar[int]
+    RESIDUAL_PX_FIELD_NUMBER: _ClassVar[int]
+    KEYFRAMES_FIELD_NUMBER: _ClassVar[int]
+    tracked_features: int
+    inliers: int
+    residual_px: float
+    keyframes: int
+    def __init__(self, tracked_features: _Optional[int] = ..., inliers: _Optional[int] = ..., residual_px: _Optional[float] = ..., keyframes: _Optional[int] = ...) -> None: ...
+
 class EnginePose(_message.Message):
-    __slots__ = ("header", "engine", "map_epoch", "state", "pose_valid", "T_local_cam", "metric", "tracked_points", "processing_ms", "frames_dropped")
+    __slots__ = ("header", "engine", "map_epoch", "state", "pose_valid", "T_local_body", "metric", "health", "processing_ms", "frames_dropped")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     ENGINE_FIELD_NUMBER: _ClassVar[int]
     MAP_EPOCH_FIELD_NUMBER: _ClassVar[int]
     STATE_FIELD_NUMBER: _ClassVar[int]
     POSE_VALID_FIELD_NUMBER: _ClassVar[int]
-    T_LOCAL_CAM_FIELD_NUMBER: _ClassVar[int]
+    T_LOCAL_BODY_FIELD_NUMBER: _ClassVar[int]
     METRIC_FIELD_NUMBER: _ClassVar[int]
-    TRACKED_POINTS_FIELD_NUMBER: _ClassVar[int]
+    HEALTH_FIELD_NUMBER: _ClassVar[int]
     PROCESSING_MS_FIELD_NUMBER: _ClassVar[int]
     FRAMES_DROPPED_FIELD_NUMBER: _ClassVar[int]
     header: Header
@@ -164,12 +176,12 @@ class EnginePose(_message.Message):
     map_epoch: int
     state: TrackingState
     pose_valid: bool
-    T_local_cam: Pose
+    T_local_body: Pose
     metric: bool
-    tracked_points: int
+    health: EngineHealth
     processing_ms: float
     frames_dropped: int
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., engine: _Optional[str] = ..., map_epoch: _Optional[int] = ..., state: _Optional[_Union[TrackingState, str]] = ..., pose_valid: _Optional[bool] = ..., T_local_cam: _Optional[_Union[Pose, _Mapping]] = ..., metric: _Optional[bool] = ..., tracked_points: _Optional[int] = ..., processing_ms: _Optional[float] = ..., frames_dropped: _Optional[int] = ...) -> None: ...
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., engine: _Optional[str] = ..., map_epoch: _Optional[int] = ..., state: _Optional[_Union[TrackingState, str]] = ..., pose_valid: _Optional[bool] = ..., T_local_body: _Optional[_Union[Pose, _Mapping]] = ..., metric: _Optional[bool] = ..., health: _Optional[_Union[EngineHealth, _Mapping]] = ..., processing_ms: _Optional[float] = ..., frames_dropped: _Optional[int] = ...) -> None: ...
 
 class SelectedPose(_message.Message):
     __slots__ = ("header", "source", "pose_valid", "T_local_cam", "global_valid", "T_global_cam", "predicted_error_m", "metric")
@@ -214,7 +226,7 @@ class Landmark(_message.Message):
     def __init__(self, id: _Optional[int] = ..., position_local_m: _Optional[_Union[Vec3, _Mapping]] = ...) -> None: ...
 
 class Keyframe(_message.Message):
-    __slots__ = ("header", "engine", "map_epoch", "keyframe_id", "T_local_cam", "keypoints", "descriptors", "descriptor_bytes", "landmarks", "fx_px", "fy_px", "cx_px", "cy_px")
+    __slots__ = ("header", "engine", "map_epoch", "keyframe_id", "T_local_cam", "keypoints", "descriptors", "descriptor_bytes", "landmarks", "fx_px", "fy_px", "cx_px", "cy_px", "T_body_cam", "metric")
     HEADER_FIELD_NUMBER: _ClassVar[int]
     ENGINE_FIELD_NUMBER: _ClassVar[int]
     MAP_EPOCH_FIELD_NUMBER: _ClassVar[int]
@@ -228,6 +240,8 @@ class Keyframe(_message.Message):
     FY_PX_FIELD_NUMBER: _ClassVar[int]
     CX_PX_FIELD_NUMBER: _ClassVar[int]
     CY_PX_FIELD_NUMBER: _ClassVar[int]
+    T_BODY_CAM_FIELD_NUMBER: _ClassVar[int]
+    METRIC_FIELD_NUMBER: _ClassVar[int]
     header: Header
     engine: str
     map_epoch: int
@@ -241,7 +255,9 @@ class Keyframe(_message.Message):
     fy_px: float
     cx_px: float
     cy_px: float
-    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., engine: _Optional[str] = ..., map_epoch: _Optional[int] = ..., keyframe_id: _Optional[int] = ..., T_local_cam: _Optional[_Union[Pose, _Mapping]] = ..., keypoints: _Optional[_Iterable[_Union[Keypoint, _Mapping]]] = ..., descriptors: _Optional[bytes] = ..., descriptor_bytes: _Optional[int] = ..., landmarks: _Optional[_Iterable[_Union[Landmark, _Mapping]]] = ..., fx_px: _Optional[float] = ..., fy_px: _Optional[float] = ..., cx_px: _Optional[float] = ..., cy_px: _Optional[float] = ...) -> None: ...
+    T_body_cam: Pose
+    metric: bool
+    def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., engine: _Optional[str] = ..., map_epoch: _Optional[int] = ..., keyframe_id: _Optional[int] = ..., T_local_cam: _Optional[_Union[Pose, _Mapping]] = ..., keypoints: _Optional[_Iterable[_Union[Keypoint, _Mapping]]] = ..., descriptors: _Optional[bytes] = ..., descriptor_bytes: _Optional[int] = ..., landmarks: _Optional[_Iterable[_Union[Landmark, _Mapping]]] = ..., fx_px: _Optional[float] = ..., fy_px: _Optional[float] = ..., cx_px: _Optional[float] = ..., cy_px: _Optional[float] = ..., T_body_cam: _Optional[_Union[Pose, _Mapping]] = ..., metric: _Optional[bool] = ...) -> None: ...
 
 class Alignment(_message.Message):
     __slots__ = ("space", "device", "engine", "map_epoch", "T_global_local", "scale", "residual_m", "version", "stamp_ns")

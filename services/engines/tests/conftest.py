@@ -10,18 +10,45 @@ import numpy as np
 import pytest
 
 from arcoord.decoder.testing import T0_NS, frame_message, imu_at
-from arcoord.engines.base import Engine, EngineInput, EngineOutput
+from arcoord.engines.base import Engine, EngineHealth, EngineInput, EngineKeyframe, EngineOutput
 
 _devices = itertools.count()
 
 
-class RecordingEngine(Engine):
-    """Tracks nothing: returns the identity pose after ``delay_s``, and records every input it got."""
+def toy_keyframe(keyframe_id: int, T_local_cam: np.ndarray, n: int = 6) -> EngineKeyframe:
+    """A keyframe of ``n`` keypoints, every other one on a landmark (ids 100 + i), descriptors of byte i."""
+    ids = np.array([100 + i if i % 2 == 0 else -1 for i in range(n)], np.int64)
+    unique = ids[ids >= 0]
+    return EngineKeyframe(
+        keyframe_id=keyframe_id,
+        T_local_cam=T_local_cam,
+        keypoints_px=np.column_stack([np.arange(n) * 10.0, np.arange(n) * 5.0]).astype(np.float32),
+        octaves=np.arange(n) % 3,
+        angles_deg=np.linspace(0.0, 90.0, n, dtype=np.float32),
+        descriptors=np.repeat(np.arange(n, dtype=np.uint8)[:, None], 32, axis=1),
+        landmark_ids=ids,
+        landmark_ids_unique=unique,
+        landmarks_local_m=np.column_stack([unique * 0.01, np.zeros(len(unique)), np.full(len(unique), 2.0)]),
+    )
 
-    def __init__(self, name: str = "recorder", delay_s: float = 0.0, fail_on: dict[int, Exception] | None = None):
+
+class RecordingEngine(Engine):
+    """Tracks nothing: returns the identity pose after ``delay_s``, and records every input it got.
+
+    Frames whose seq is in ``keyframes_on`` come with a ``toy_keyframe`` (keyframe id = frame seq).
+    """
+
+    def __init__(
+        self,
+        name: str = "recorder",
+        delay_s: float = 0.0,
+        fail_on: dict[int, Exception] | None = None,
+        keyframes_on: tuple[int, ...] = (),
+    ):
         self.name = name
         self.delay_s = delay_s
         self.fail_on = fail_on or {}
+        self.keyframes_on = keyframes_on
         self.inputs: list[EngineInput] = []
         self.closed = threading.Event()
 
@@ -32,7 +59,9 @@ class RecordingEngine(Engine):
             raise self.fail_on[inp.frame_seq]
         T = np.eye(4)
         T[0, 3] = 0.01 * inp.frame_seq
-        return EngineOutput(True, T, "OK", map_epoch=1, metric=True, tracked_points=100 + inp.frame_seq)
+        health = EngineHealth(tracked_features=100 + inp.frame_seq, inliers=90, residual_px=0.7, keyframes=3)
+        keyframe = toy_keyframe(inp.frame_seq, T) if inp.frame_seq in self.keyframes_on else None
+        return EngineOutput(True, T, "TRACKING", map_epoch=1, metric=True, health=health, keyframe=keyframe)
 
     def close(self) -> None:
         self.closed.set()

@@ -11,7 +11,9 @@ from arcoord.common import keys
 from arcoord.common.bus import open_session, realtime_publisher
 from arcoord.common.errors import EngineError
 from arcoord.common.pb import bus_pb2
-from arcoord.common.settings import DeviceServiceSettings
+from arcoord.common.calibration import DeviceCalibration
+from arcoord.common.datasets.euroc import CameraCalibration, ImuCalibration
+from arcoord.common.settings import CalibratedDeviceSettings
 from arcoord.common.telemetry import metric_values
 from arcoord.decoder.testing import Inbox
 from arcoord.engines.base import EngineOutput
@@ -24,11 +26,16 @@ def metric(name: str, device: str, engine: str) -> float:
     return metric_values().get(f'{name}{{device="{device}",engine="{engine}",space="{SPACE}"}}', 0.0)
 
 
-def run_frames(bus, device, engine, frames, period_s, generation=0):
-    """Publish ``frames`` to an EngineModule running ``engine``; return the poses once they stop coming."""
-    settings = DeviceServiceSettings(space=SPACE, device=device, bus=bus, generation=generation)
+def run_frames(bus, device, engine, frames, period_s, generation=0, calibration=None, keyframes=None):
+    """Publish ``frames`` to an EngineModule running ``engine``; return the poses once they stop coming.
+
+    With a list ``keyframes``, the Keyframe messages the module published are appended to it.
+    """
+    settings = CalibratedDeviceSettings(space=SPACE, device=device, bus=bus, generation=generation,
+                                        calibration="" if calibration is None else calibration.to_json())  # fmt: skip
     with open_session(bus) as decoder, open_session(bus) as node, open_session(bus) as sink:
         poses = Inbox(sink, keys.engine_pose(SPACE, device, engine.name), bus_pb2.EnginePose)
+        kf_inbox = Inbox(sink, keys.keyframe(SPACE, device, engine.name), bus_pb2.Keyframe)
         module = EngineModule(node, settings, engine)
         publisher = realtime_publisher(decoder, keys.frame(SPACE, device))
         time.sleep(0.5)
@@ -36,8 +43,35 @@ def run_frames(bus, device, engine, frames, period_s, generation=0):
             publisher.put(frame.SerializeToString())
             time.sleep(period_s)
         got = poses.quiet(quiet_s=0.6)
+        if keyframes is not None:
+            keyframes.extend(kf_inbox.quiet(quiet_s=0.1))
         module.close()
     return got
+
+
+def test_keyframes_go_to_the_global_map_with_intrinsics_and_no_pixels(
+    bus_client, device_id, recording_engine, frames_with_imu
+):
+    T_body_cam = np.eye(4)
+    T_body_cam[:3, 3] = (0.03, 0.0, -0.01)
+    calibration = DeviceCalibration(CameraCalibration(64, 48, 50.0, 51.0, 32.0, 24.0, T_body_cam=T_body_cam),
+                                    ImuCalibration())  # fmt: skip
+    engine = recording_engine("mapper", keyframes_on=(2, 5))
+    frames, _ = frames_with_imu(SPACE, device_id, 8)
+    published: list[bus_pb2.Keyframe] = []
+    poses = run_frames(bus_client, device_id, engine, frames, 0.03, calibration=calibration, keyframes=published)
+    assert len(poses) == 8
+    assert [k.keyframe_id for k in published] == [2, 5]
+    kf = published[1]
+    assert kf.engine == "mapper" and kf.map_epoch == 1 and kf.metric and kf.header.frame_seq == 5
+    assert (kf.fx_px, kf.fy_px, kf.cx_px, kf.cy_px) == (50.0, 51.0, 32.0, 24.0)
+    assert kf.T_body_cam.position_m.x == pytest.approx(0.03) and kf.T_local_cam.position_m.x == pytest.approx(0.05)
+    assert kf.descriptor_bytes == 32 and len(kf.descriptors) == 6 * 32 and kf.descriptors[32 * 3] == 3
+    assert [k.landmark_id for k in kf.keypoints] == [100, -1, 102, -1, 104, -1]
+    assert [m.id for m in kf.landmarks] == [100, 102, 104] and kf.landmarks[2].position_local_m.x == pytest.approx(1.04)
+    assert kf.keypoints[4].x_px == 40.0 and kf.keypoints[4].octave == 1
+    assert not any(f.name in ("gray8", "pixels", "image") for f in kf.DESCRIPTOR.fields)
+    assert metric("arcoord_engine_keyframes_published_total", device_id, "mapper") == 2
 
 
 def test_a_slow_engine_gets_the_latest_frame_and_every_imu_sample(
@@ -61,9 +95,10 @@ def test_a_slow_engine_gets_the_latest_frame_and_every_imu_sample(
     # one pose per tracked frame, with the frame's header and the engine's hops after the decoder's
     assert [p.header.frame_seq for p in poses] == tracked
     pose = poses[-1]
-    assert pose.engine == "slowpoke" and pose.pose_valid and pose.state == bus_pb2.TRACKING_STATE_OK
-    assert pose.map_epoch == 1 and pose.metric and pose.tracked_points == 129
-    assert pose.T_local_cam.position_m.x == pytest.approx(0.29) and pose.T_local_cam.qw == pytest.approx(1.0)
+    assert pose.engine == "slowpoke" and pose.pose_valid and pose.state == bus_pb2.TRACKING_STATE_TRACKING
+    assert pose.map_epoch == 1 and pose.metric and pose.health.tracked_features == 129
+    assert pose.health.inliers == 90 and pose.health.residual_px == pytest.approx(0.7) and pose.health.keyframes == 3
+    assert pose.T_local_body.position_m.x == pytest.approx(0.29) and pose.T_local_body.qw == pytest.approx(1.0)
     assert 70 < pose.processing_ms < 500
     assert pose.header.capture_stamp_ns == frames[29].header.capture_stamp_ns
     events = [(h.service, h.event) for h in pose.header.trace]
@@ -83,7 +118,7 @@ def test_an_engine_that_raises_loses_that_frame_only(bus_client, device_id, reco
     for p in poses:
         failed = p.header.frame_seq in failures
         assert p.pose_valid is not failed
-        assert p.state == (bus_pb2.TRACKING_STATE_LOST if failed else bus_pb2.TRACKING_STATE_OK)
+        assert p.state == (bus_pb2.TRACKING_STATE_LOST if failed else bus_pb2.TRACKING_STATE_TRACKING)
         assert p.map_epoch == 1  # a failed frame keeps the last epoch the engine gave
     assert metric("arcoord_engine_errors_total", device_id, "flaky") == 3
     assert metric("arcoord_engine_poses_valid_total", device_id, "flaky") == 7
@@ -123,5 +158,5 @@ def test_engine_output_checks_its_fields():
     with pytest.raises(ValueError, match="state"):
         EngineOutput(False, None, "CONFUSED")
     with pytest.raises(ValueError, match="4x4"):
-        EngineOutput(True, None, "OK")
+        EngineOutput(True, None, "TRACKING")
     assert EngineOutput.lost(4).state == "LOST" and EngineOutput.lost(4).map_epoch == 4

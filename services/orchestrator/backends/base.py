@@ -136,7 +136,13 @@ def device_plan(spec: DeviceSpec, settings: OrchestratorSettings) -> list[Servic
         if settings.vocabulary is not None:
             env["ARCOORD_VOCABULARY"] = str(settings.vocabulary)
         plans.append(ServicePlan(f"engine:{engine}", "arcoord.engines", env))
-    plans.append(ServicePlan("selector", "arcoord.selector", {"ARCOORD_ENGINES": ",".join(spec.engines)}))
+    plans.append(
+        ServicePlan(
+            "selector",
+            "arcoord.selector",
+            {"ARCOORD_ENGINES": ",".join(spec.engines), "ARCOORD_CALIBRATION": calibration},
+        )
+    )
     return plans
 
 

@@ -10,7 +10,7 @@ from arcoord.selector.select import EngineEstimate, ForwardingPolicy
 def estimate(engine: str, seq: int, valid: bool = True, x: float = 0.0) -> EngineEstimate:
     T = np.eye(4)
     T[0, 3] = x
-    return EngineEstimate(engine, seq, 1_000 * seq, 0, "OK" if valid else "LOST", valid, T if valid else None)
+    return EngineEstimate(engine, seq, 1_000 * seq, 0, "TRACKING" if valid else "LOST", valid, T if valid else None)
 
 
 def test_a_single_engine_is_forwarded_valid_or_not():
@@ -21,8 +21,8 @@ def test_a_single_engine_is_forwarded_valid_or_not():
         assert selection.source == "orbslam3-mono" and selection.frame_seq == seq
         assert selection.pose_valid is valid and not selection.global_valid
         if valid:
-            np.testing.assert_array_equal(selection.T_global_cam, selection.T_local_cam)
-            assert selection.T_local_cam[0, 3] == seq
+            np.testing.assert_array_equal(selection.T_global_body, selection.T_local_body)
+            assert selection.T_local_body[0, 3] == seq
 
 
 def test_the_preferred_engine_wins_while_it_tracks_and_recent():

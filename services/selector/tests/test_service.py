@@ -12,6 +12,8 @@ from arcoord.common import keys
 from arcoord.common.bus import open_session, realtime_publisher
 from arcoord.common.control import configure, stats, wait_healthy
 from arcoord.common.net import free_port
+from arcoord.common.calibration import DeviceCalibration
+from arcoord.common.datasets.euroc import CameraCalibration, ImuCalibration
 from arcoord.common.pb import bus_pb2
 from arcoord.common.poses import pose_matrix, set_pose
 from arcoord.common.telemetry import metric_values, stamp
@@ -24,7 +26,7 @@ SPACE = "lab"
 
 def engine_pose(device: str, engine: str, seq: int, valid: bool = True) -> bus_pb2.EnginePose:
     pose = bus_pb2.EnginePose(engine=engine, map_epoch=2, pose_valid=valid, metric=True, processing_ms=20.0,
-                              state=bus_pb2.TRACKING_STATE_OK if valid else bus_pb2.TRACKING_STATE_LOST)  # fmt: skip
+                              state=bus_pb2.TRACKING_STATE_TRACKING if valid else bus_pb2.TRACKING_STATE_LOST)  # fmt: skip
     pose.header.space, pose.header.device, pose.header.frame_seq = SPACE, device, seq
     pose.header.capture_stamp_ns, pose.header.capture_server_ns = 1_000_000 * seq, 2_000_000 * seq
     for service, event in (("device", "capture"), ("gateway", "published"), ("decoder", "published")):
@@ -34,13 +36,20 @@ def engine_pose(device: str, engine: str, seq: int, valid: bool = True) -> bus_p
         T = np.eye(4)
         T[:3, 3] = (0.1 * seq, -0.2, 1.5)
         T[:3, :3] = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]
-        set_pose(pose.T_local_cam, T)
+        set_pose(pose.T_local_body, T)
     return pose
 
 
 def test_the_engine_pose_is_forwarded_with_header_and_trace(bus_client):
     device = "phone-sel"
-    settings = SelectorSettings(space=SPACE, device=device, bus=bus_client, engines="orbslam3-mono")
+    T_body_cam = np.eye(4)
+    T_body_cam[:3, :3] = [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]
+    T_body_cam[:3, 3] = (0.02, -0.01, 0.005)
+    calibration = DeviceCalibration(CameraCalibration(640, 480, 400.0, 400.0, 320.0, 240.0, T_body_cam=T_body_cam),
+                                    ImuCalibration())  # fmt: skip
+    settings = SelectorSettings(
+        space=SPACE, device=device, bus=bus_client, engines="orbslam3-mono", calibration=calibration.to_json()
+    )
     with open_session(bus_client) as engines, open_session(bus_client) as node, open_session(bus_client) as sink:
         out = Inbox(sink, keys.selected_pose(SPACE, device), bus_pb2.SelectedPose)
         module = SelectorModule(node, settings)
@@ -72,8 +81,9 @@ def test_the_engine_pose_is_forwarded_with_header_and_trace(bus_client):
         assert [(h.service, h.event) for h in selected.header.trace][-2:] == [("selector", "received"),
                                                                              ("selector", "published")]  # fmt: skip
         if pose.pose_valid:
-            np.testing.assert_allclose(pose_matrix(selected.T_local_cam), pose_matrix(pose.T_local_cam), atol=1e-12)
-            np.testing.assert_allclose(pose_matrix(selected.T_global_cam), pose_matrix(pose.T_local_cam), atol=1e-12)
+            T_local_cam = pose_matrix(pose.T_local_body) @ T_body_cam  # the device gets its camera's pose
+            np.testing.assert_allclose(pose_matrix(selected.T_local_cam), T_local_cam, atol=1e-12)
+            np.testing.assert_allclose(pose_matrix(selected.T_global_cam), T_local_cam, atol=1e-12)
     values = metric_values()
     labels = f'device="{device}",engine="orbslam3-mono",space="{SPACE}"'
     assert values[f"arcoord_selector_poses_received_total{{{labels}}}"] == 5
