@@ -43,6 +43,10 @@ def add_parser(subparsers) -> None:
     latency.add_argument("--plot", type=Path, default=None, help="PNG (default: beside the JSON)")
     latency.set_defaults(func=run_latency)
 
+    from arcoord.cli.accuracy import add_parser as add_accuracy
+
+    add_accuracy(sub)
+
 
 def _photometry(mode: str):
     from arcoord.device.synth.photometric import Photometry

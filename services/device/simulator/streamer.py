@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -141,10 +142,13 @@ def stream_sequence(
     pose_timeout_s: float = 2.0,
     tum_path: str | Path | None = None,
     stop: threading.Event | None = None,
+    after_frame: Callable[[int], None] | None = None,
 ) -> StreamResult:
     """Stream ``sequence`` to the gateway of ``registration`` (the orchestrator's reply) and collect the poses.
 
     After the last frame, waits up to ``pose_timeout_s`` for outstanding poses. ``stop`` ends early.
+    ``after_frame(frame_seq)`` is called once each frame is sent, before the next one: a benchmark's
+    lockstep waits there for every engine's pose (frames then go out at the camera rate at most).
     """
     seq = sequence if isinstance(sequence, EurocSequence) else read_euroc(sequence)
     end = len(seq) if max_frames is None else min(len(seq), start_frame + max_frames)
@@ -205,6 +209,8 @@ def stream_sequence(
                                         encoded_ns)
             records[frame_seq].sent_ns = sent_ns
             previous_stamp = stamp_ns
+            if after_frame is not None:
+                after_frame(frame_seq)
             if i + 1 < end:
                 image = seq.image(i + 1)  # read ahead, while waiting for the next capture time
         if not done.is_set():

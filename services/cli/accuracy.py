@@ -1,0 +1,365 @@
+"""``arcoord bench accuracy``: every engine on every sequence through the real path, scored against ground truth.
+
+The path is the live one: the local stack (in-process Zenoh router and orchestrator, the gateway, and
+per device its decoder, engines and selector as processes of their own), a simulated device that
+H.264-encodes each frame at the given bitrate and sends it over UDP with its IMU. The benchmark listens
+to the engines' poses on the bus (``engine_poses``), so every engine is scored, not only the selected one.
+
+* ``lockstep``: after each frame the device waits until every engine answered it (or ``--frame-timeout``
+  passed), so no engine drops a frame; accuracy targets hold here.
+* ``realtime``: frames go out at the camera rate and the engines drop what they cannot keep up with,
+  as in the live stack.
+
+Scores come from ``arcoord.common.accuracy`` (per epoch SE3 alignment of the metric frames, Sim3 beside
+it, and the per-window oracle).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from arcoord.common.errors import ArcoordError
+
+log = logging.getLogger(__name__)
+
+SPACE = "accuracy"
+DEFAULT_ENGINES = "orbslam3-mono,orbslam3-mono-inertial,vio"
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("accuracy", help="each engine on each sequence through the real path: ATE, RPE, jumps, oracle")
+    p.add_argument("--dataset", type=Path, required=True, help="a suite (with suite.yaml) or one EuRoC sequence")
+    p.add_argument("--sequences", default="", help="comma-separated suite entries (default: all)")
+    p.add_argument("--engines", default=DEFAULT_ENGINES, help="comma-separated engine presets")
+    p.add_argument("--bitrate", type=float, nargs="+", default=[3.5], help="H.264 bitrate(s), Mbit/s")
+    p.add_argument("--mode", nargs="+", choices=["lockstep", "realtime"], default=["lockstep"])
+    p.add_argument("--max-frames", type=int, default=0, help="frames per sequence (0: all)")
+    p.add_argument("--frame-timeout", type=float, default=3.0, help="lockstep: seconds to wait for every engine")
+    p.add_argument("--vocabulary", type=Path, default=Path("data/orb_vocabulary.txt"))
+    p.add_argument("--json", type=Path, required=True)
+    p.add_argument("--plots", type=Path, default=None, help="directory for PNG plots (default: beside the JSON)")
+    p.set_defaults(func=run_accuracy)
+
+
+def dataset_sequences(dataset: Path, names: str = "") -> list[tuple[str, Path, str]]:
+    """(name, EuRoC folder, split) of a suite's entries (a multi-device entry: its first device), or of one folder."""
+    import yaml
+
+    manifest = dataset / "suite.yaml"
+    if not manifest.is_file():
+        if not (dataset / "mav0").is_dir():
+            raise ArcoordError(f"{dataset} is neither a suite (suite.yaml) nor a EuRoC sequence (mav0/)")
+        return [(dataset.name, dataset, "")]
+    wanted = [n.strip() for n in names.split(",") if n.strip()]
+    entries = yaml.safe_load(manifest.read_text())["sequences"]
+    known = [e["name"] for e in entries]
+    unknown = [n for n in wanted if n not in known]
+    if unknown:
+        raise ArcoordError(f"{dataset}: no suite entries {', '.join(unknown)} (known: {', '.join(known)})")
+    out = []
+    for entry in entries:
+        if wanted and entry["name"] not in wanted:
+            continue
+        folder = dataset / entry["path"]
+        if not (folder / "mav0").is_dir():
+            folder = folder / "dev0"  # a multi-device scene: its first device
+        out.append((entry["name"], folder, entry.get("split", "")))
+    return out
+
+
+class PoseCollector:
+    """Every engine's EnginePose of one device from the bus, by engine and frame; ``wait_frame`` for lockstep."""
+
+    def __init__(self, session, space: str, device: str, engines: list[str]):
+        from arcoord.common import keys
+
+        self.engines = list(engines)
+        self.poses: dict[str, dict[int, object]] = {e: {} for e in engines}
+        self._cond = threading.Condition()
+        self._subscriber = session.declare_subscriber(keys.engine_poses(space, device), self._on_pose)
+
+    def _on_pose(self, sample) -> None:
+        from arcoord.common.pb import bus_pb2
+
+        pose = bus_pb2.EnginePose.FromString(sample.payload.to_bytes())
+        with self._cond:
+            if pose.engine in self.poses:
+                self.poses[pose.engine][int(pose.header.frame_seq)] = pose
+                self._cond.notify_all()
+
+    def wait_frame(self, frame_seq: int, timeout_s: float) -> bool:
+        """Wait until every engine answered ``frame_seq`` (True) or ``timeout_s`` passed (False)."""
+        with self._cond:
+            return self._cond.wait_for(lambda: all(frame_seq in p for p in self.poses.values()), timeout_s)
+
+    def close(self) -> None:
+        self._subscriber.undeclare()
+
+
+def engine_run(engine: str, poses: dict, stamps_ns: np.ndarray):
+    """The ``EngineRun`` of one engine from its poses by frame_seq (frame i has the sequence stamp ``stamps_ns[i]``)."""
+    from arcoord.common.accuracy import EngineRun
+    from arcoord.common.pb import bus_pb2
+    from arcoord.common.poses import pose_matrix
+
+    n = len(stamps_ns)
+    valid, metric = np.zeros(n, bool), np.zeros(n, bool)
+    T = np.full((n, 4, 4), np.nan)
+    epochs, ms = np.full(n, -1, np.int64), np.full(n, np.nan)
+    states = [""] * n
+    for seq, pose in poses.items():
+        if not 0 <= seq < n:
+            continue
+        valid[seq], metric[seq], epochs[seq] = pose.pose_valid, pose.metric, pose.map_epoch
+        ms[seq] = pose.processing_ms
+        states[seq] = bus_pb2.TrackingState.Name(pose.state).removeprefix("TRACKING_STATE_")
+        if pose.pose_valid:
+            T[seq] = pose_matrix(pose.T_local_body)
+    return EngineRun(engine, np.asarray(stamps_ns, np.int64), valid, T, metric, epochs, tuple(states), ms)
+
+
+def run_accuracy(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from arcoord.cli.vocab import ensure_vocabulary
+    from arcoord.common.accuracy import engine_report, oracle_report
+    from arcoord.common.bus import client_settings, open_session
+    from arcoord.common.calibration import DeviceCalibration
+    from arcoord.common.datasets.euroc import read_euroc
+    from arcoord.device.sdk.encoder import EncoderSettings
+    from arcoord.device.simulator.streamer import stream_sequence
+    from arcoord.engines import registry
+    from arcoord.orchestrator.stack import LocalStack
+
+    console = Console()
+    if not console.is_terminal:  # a log file or a pipe: room for the tables' columns
+        console = Console(width=170)
+    engines = [e.strip() for e in args.engines.split(",") if e.strip()]
+    for e in engines:
+        registry.preset(e)  # an unknown preset fails before anything starts
+    if any(registry.preset(e).needs_vocabulary for e in engines):
+        ensure_vocabulary(args.vocabulary, console)
+    sequences = dataset_sequences(args.dataset, args.sequences)
+    for noisy in ("arcoord", "httpx", "uvicorn.error", "uvicorn.access"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    run_dir = Path(tempfile.mkdtemp(prefix="arcoord-bench-accuracy-"))
+    plots_dir = args.plots or args.json.parent / (args.json.stem + "-plots")
+    report: dict = {
+        "benchmark": "accuracy",
+        "command": "arcoord bench accuracy " + " ".join(
+            f"--{k.replace('_', '-')} {v}" for k, v in sorted(vars(args).items()) if k not in ("func", "bench_command")
+        ),
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
+        "engines": engines,
+        "runs": [],
+    }
+    runs_total = len(args.bitrate) * len(args.mode) * len(sequences)
+    started = time.monotonic()
+    with LocalStack(vocabulary=args.vocabulary, run_dir=run_dir / "stack", log_level="WARNING") as stack:
+        with open_session(client_settings(stack.router)) as session:
+            columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+            with Progress(*columns, console=console, transient=True) as progress:
+                overall = progress.add_task("runs", total=runs_total)
+                k = 0
+                for mbps in args.bitrate:
+                    for mode in args.mode:
+                        for name, folder, split in sequences:
+                            k += 1
+                            seq = read_euroc(folder)
+                            n = len(seq) if not args.max_frames else min(len(seq), args.max_frames)
+                            device = f"run{k}"
+                            task = progress.add_task(f"{name} {mode} {mbps:g} Mbit/s", total=n)
+                            reply = stack.register(SPACE, device, DeviceCalibration.of_sequence(seq),
+                                                   engines=",".join(engines))  # fmt: skip
+                            collector = PoseCollector(session, SPACE, device, engines)
+                            timeouts = [0]
+
+                            def after_frame(frame_seq: int, collector=collector, task=task, timeouts=timeouts):
+                                progress.update(task, completed=frame_seq + 1)
+                                if mode == "lockstep" and not collector.wait_frame(frame_seq, args.frame_timeout):
+                                    timeouts[0] += 1
+
+                            camera = seq.camera
+                            encoder = EncoderSettings(width=camera.width, height=camera.height,
+                                                      rate_hz=camera.rate_hz, bitrate_bps=int(mbps * 1e6),
+                                                      keyint=max(1, min(30, round(camera.rate_hz))))  # fmt: skip
+                            t_run = time.monotonic()
+                            stream = stream_sequence(reply, seq, max_frames=n, encoder=encoder,
+                                                     after_frame=after_frame, pose_timeout_s=3.0)  # fmt: skip
+                            time.sleep(0.5)  # the last poses in flight
+                            collector.close()
+                            stack.unregister(SPACE, device)
+                            stamps = seq.frame_stamps_ns[:n]
+                            gt = seq.groundtruth.trajectory
+                            runs = [engine_run(e, collector.poses[e], stamps) for e in engines]
+                            row = {
+                                "sequence": name, "split": split, "mode": mode, "bitrate_mbps": mbps,
+                                "frames": n, "wall_s": round(time.monotonic() - t_run, 1),
+                                "lockstep_timeouts": timeouts[0],
+                                "access_unit_kbytes_mean": round(
+                                    float(np.mean([f.access_unit_bytes for f in stream.frames])) / 1e3, 2
+                                ),
+                                "engines": {r.engine: engine_report(gt, r) for r in runs},
+                                "oracle": oracle_report(gt, runs) if len(runs) > 1 else None,
+                            }  # fmt: skip
+                            report["runs"].append(row)
+                            _plot_run(gt, runs, row, plots_dir / f"{name}-{mode}-{mbps:g}mbps.png")
+                            progress.remove_task(task)
+                            progress.update(overall, advance=1)
+                            _write(report, args.json)  # after each run, so a long benchmark can be read as it goes
+    report["wall_s"] = round(time.monotonic() - started, 1)
+    report["summary"] = summarise(report)
+    _write(report, args.json)
+    bitrate_plot = _plot_bitrates(report, plots_dir / "bitrate.png") if len(args.bitrate) > 1 else None
+    print_tables(report, console)
+    console.print(f"wrote {args.json} and plots in {plots_dir}" + (f" ({bitrate_plot.name})" if bitrate_plot else ""))
+    return 0
+
+
+def _write(report: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=2, default=float))
+
+
+def summarise(report: dict) -> dict:
+    """Per (bitrate, mode, engine): mean of the per-sequence figures; per (bitrate, mode): the oracle's."""
+    out: dict = {}
+    for row in report["runs"]:
+        key = f"{row['bitrate_mbps']:g}mbps-{row['mode']}"
+        group = out.setdefault(key, {"engines": {}, "oracle_ate_m": [], "best_single_ate_m": []})
+        for engine, r in row["engines"].items():
+            g = group["engines"].setdefault(engine, {})
+            for field in ("ate_se3_metric_m", "ate_sim3_m", "largest_jump_m", "completion_after_init",
+                          "ms_per_frame_p50", "time_to_first_pose_s"):  # fmt: skip
+                g.setdefault(field, []).append(r[field])
+        if row["oracle"] and row["oracle"]["ate_m"] is not None:
+            group["oracle_ate_m"].append(row["oracle"]["ate_m"])
+            group["best_single_ate_m"].append(row["oracle"]["best_single_ate_m"])
+    for group in out.values():
+        for g in group["engines"].values():
+            for field, values in list(g.items()):
+                finite = [v for v in values if v is not None]
+                g[field] = {"mean": float(np.mean(finite)) if finite else None, "n": len(finite), "of": len(values)}
+        o, b = group.pop("oracle_ate_m"), group.pop("best_single_ate_m")
+        group["oracle"] = {"ate_m_mean": float(np.mean(o)) if o else None,
+                           "best_single_ate_m_mean": float(np.mean(b)) if b else None,
+                           "gain_of_means": float(1 - np.mean(o) / np.mean(b)) if o and np.mean(b) > 0 else None}
+    return out
+
+
+def _cm(value) -> str:
+    return "-" if value is None else f"{100 * value:.1f}"
+
+
+def _num(value, digits: int = 1) -> str:
+    return "-" if value is None else f"{value:.{digits}f}"
+
+
+def print_tables(report: dict, console) -> None:
+    from rich.table import Table
+
+    for row in report["runs"]:
+        table = Table(title=f"{row['sequence']} ({row['split']}) {row['mode']} {row['bitrate_mbps']:g} Mbit/s")
+        for col in ("engine", "ATE se3 cm", "ATE sim3 cm", "scale err %", "RPE10 cm/deg", "jump cm", "compl %",
+                    "first s", "metric s", "ms p50/p95", "epochs"):  # fmt: skip
+            table.add_column(col)
+        for engine, r in row["engines"].items():
+            rpe = r["rpe_10_frames"]
+            table.add_row(
+                engine, _cm(r["ate_se3_metric_m"]), _cm(r["ate_sim3_m"]), _cm(r["scale_error"]),
+                f"{_cm(rpe['translation_m_rmse'])}/{_num(rpe['rotation_deg_rmse'], 2)}",
+                _cm(r["largest_jump_m"]),
+                "-" if r["completion_after_init"] is None else f"{100 * r['completion_after_init']:.1f}",
+                _num(r["time_to_first_pose_s"], 2), _num(r["time_to_metric_s"], 2),
+                f"{_num(r['ms_per_frame_p50'])}/{_num(r['ms_per_frame_p95'])}",
+                str(r["epochs"]),
+            )  # fmt: skip
+        oracle = row["oracle"]
+        if oracle and oracle["ate_m"] is not None:
+            gain = f"gain {100 * (oracle['gain'] or 0):.0f}% vs {oracle['best_single']}"
+            share = f"{100 * oracle['scored_share']:.1f}"
+            table.add_row("oracle", _cm(oracle["ate_m"]), "", "", "", "", share, "", "", "", gain)
+        console.print(table)
+
+
+def _plot_run(gt, runs, row: dict, path: Path) -> Path:
+    """Top view of each engine's metric epochs (SE3-aligned per epoch) over the ground truth, and error over time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from arcoord.common.accuracy import aligned_errors
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, (top, err) = plt.subplots(1, 2, figsize=(13, 5.5))
+    t0 = runs[0].stamps_ns[0] if runs else 0
+    if runs:
+        span = (gt.stamps_ns >= runs[0].stamps_ns[0]) & (gt.stamps_ns <= runs[0].stamps_ns[-1])
+        gt = gt.select(span)
+    top.plot(gt.positions_m[:, 0], gt.positions_m[:, 1], "k-", lw=2, alpha=0.4, label="ground truth")
+    for i, run in enumerate(runs):
+        color = f"C{i}"
+        r = row["engines"][run.engine]
+        metric = bool(np.any(run.valid & run.metric))  # a scale-free engine is shown Sim3-aligned, dashed
+        frames, method = (run.valid & run.metric, "se3") if metric else (run.valid, "sim3")
+        errors, details = aligned_errors(gt, run, frames, method)
+        style = "-" if metric else "--"
+        for j, d in enumerate(details.values()):
+            p = d["est"].positions_m
+            top.plot(p[:, 0], p[:, 1], style, color=color, lw=1, label=f"{run.engine} ({method})" if j == 0 else None)
+        ate = r["ate_se3_metric_m"] if metric else r["ate_sim3_m"]
+        err.plot((run.stamps_ns - t0) / 1e9, 100 * errors, style, color=color, lw=1,
+                 label=f"{run.engine}: ATE {method} {_cm(ate)} cm, {r['epochs']} epoch(s)")  # fmt: skip
+    top.set_aspect("equal", adjustable="datalim")
+    top.set_xlabel("x (m)")
+    top.set_ylabel("y (m)")
+    top.legend(fontsize=8)
+    top.set_title(f"{row['sequence']}: poses aligned per epoch (metric: SE3)")
+    err.set_xlabel("time (s)")
+    err.set_ylabel("translation error (cm)")
+    err.set_yscale("log")
+    err.legend(fontsize=8)
+    err.set_title(f"{row['mode']}, {row['bitrate_mbps']:g} Mbit/s H.264")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _plot_bitrates(report: dict, path: Path) -> Path:
+    """Mean metric ATE per engine (and the oracle) against the bitrate, one line per mode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    summary = report["summary"]
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for mode in sorted({row["mode"] for row in report["runs"]}):
+        keys = sorted((k for k in summary if k.endswith(mode)), key=lambda k: float(k.split("mbps")[0]))
+        rates = [float(k.split("mbps")[0]) for k in keys]
+        for i, engine in enumerate(report["engines"]):
+            values = [summary[k]["engines"].get(engine, {}).get("ate_se3_metric_m", {}).get("mean") for k in keys]
+            ax.plot(rates, [np.nan if v is None else 100 * v for v in values], "o-", color=f"C{i}",
+                    label=f"{engine} ({mode})", ls="-" if mode == "lockstep" else "--")  # fmt: skip
+        oracle = [summary[k]["oracle"]["ate_m_mean"] for k in keys]
+        ax.plot(rates, [np.nan if v is None else 100 * v for v in oracle], "k^-", label=f"oracle ({mode})")
+    ax.set_xlabel("H.264 bitrate (Mbit/s)")
+    ax.set_ylabel("mean metric ATE (cm)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -1,0 +1,174 @@
+"""Accuracy of live engine output against ground truth: the per-engine report and the oracle selector.
+
+Pure: per-frame engine outputs in, JSON-ready dicts out. An engine's output is scored the way an AR
+app would live with it:
+
+* its local frame changes with each map epoch, so every epoch is aligned on its own (SE3 on the
+  frames flagged metric: scale is not aligned away; Sim3 on all valid frames beside it); errors are
+  pooled over epochs;
+* completion counts the frames after the first valid pose that have a valid pose;
+* the largest jump is the worst frame-to-frame step error inside an epoch (a new epoch announces
+  its frame change, so its first step is not a jump);
+* the oracle takes, for each window of ``window`` frames, the engine with the lower mean
+  ground-truth error there (an ideal selector), and scores the errors it collects.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from arcoord.common.errors import TrajectoryError
+from arcoord.common.metrics import align, associate, largest_jump, rpe
+from arcoord.common.trajectory import Trajectory
+
+MIN_EPOCH_POSES = 10  # an epoch with fewer valid poses is not aligned (its frames count as missing)
+
+
+@dataclass(frozen=True, eq=False)
+class EngineRun:
+    """One engine's output on one sequence, one row per frame fed (stamps on the sequence's clock)."""
+
+    engine: str
+    stamps_ns: np.ndarray  # (N,) int64, every frame fed, in order
+    valid: np.ndarray  # (N,) bool: a pose came back and was valid
+    T_local_body: np.ndarray  # (N, 4, 4), NaN where not valid
+    metric: np.ndarray  # (N,) bool
+    epochs: np.ndarray  # (N,) int64 (-1 where no pose came back)
+    states: tuple[str, ...]  # per frame ("" where no pose came back)
+    processing_ms: np.ndarray  # (N,) float, NaN where no pose came back
+
+    def __post_init__(self):
+        n = len(self.stamps_ns)
+        shapes = (len(self.valid), len(self.T_local_body), len(self.metric), len(self.epochs), len(self.states),
+                  len(self.processing_ms))  # fmt: skip
+        if any(s != n for s in shapes):
+            raise TrajectoryError(f"engine run {self.engine}: per-frame arrays of lengths {(n, *shapes)}")
+
+
+def _pct(values: np.ndarray, q: float) -> float | None:
+    values = values[np.isfinite(values)]
+    return float(np.percentile(values, q)) if values.size else None
+
+
+def _rmse(errors: np.ndarray) -> float | None:
+    return float(np.sqrt(np.mean(errors**2))) if errors.size else None
+
+
+def aligned_errors(gt: Trajectory, run: EngineRun, frames: np.ndarray, method: str) -> tuple[np.ndarray, dict]:
+    """Per-frame translation error (m; NaN where not scored) with each epoch's ``frames`` aligned on their own.
+
+    Returns the errors and per-epoch details (alignment scale, poses, largest jump, RPE inputs).
+    """
+    errors = np.full(len(run.stamps_ns), np.nan)
+    details: dict[int, dict[str, Any]] = {}
+    for epoch in np.unique(run.epochs[frames]):
+        idx = np.flatnonzero(frames & (run.epochs == epoch))
+        if idx.size < MIN_EPOCH_POSES:
+            continue
+        est = Trajectory.from_poses(run.stamps_ns[idx], run.T_local_body[idx])
+        gt_m, est_m = associate(gt, est, max_diff_s=0.01)
+        if len(est_m) < MIN_EPOCH_POSES:
+            continue
+        alignment = align(gt_m, est_m, method)
+        est_a = alignment.apply(est_m)
+        kept = np.searchsorted(run.stamps_ns, est_m.stamps_ns)
+        errors[kept] = np.linalg.norm(est_a.positions_m - gt_m.positions_m, axis=1)
+        jump = largest_jump(gt_m, est_a)
+        details[int(epoch)] = {"poses": len(est_m), "scale": float(alignment.scale), "gt": gt_m, "est": est_a,
+                               "jump_m": jump.translation_m, "jump_deg": jump.rotation_deg}  # fmt: skip
+    return errors, details
+
+
+def _rpe(details: dict, delta: int) -> dict[str, float | None]:
+    """RPE over ``delta`` frames pooled over the epochs long enough for it (pairs never span two epochs)."""
+    t, r = [], []
+    for d in details.values():
+        if len(d["est"]) > delta:
+            result = rpe(d["gt"], d["est"], delta=delta)
+            t.append(result.translation_m.errors)
+            r.append(result.rotation_deg.errors)
+    if not t:
+        return {"translation_m_rmse": None, "rotation_deg_rmse": None}
+    return {"translation_m_rmse": _rmse(np.concatenate(t)), "rotation_deg_rmse": _rmse(np.concatenate(r))}
+
+
+def engine_report(gt: Trajectory, run: EngineRun, rpe_delta: int = 10) -> dict[str, Any]:
+    """Every figure of one engine on one sequence (see the module docstring), JSON-ready."""
+    n = len(run.stamps_ns)
+    t0 = int(run.stamps_ns[0]) if n else 0
+    valid_idx = np.flatnonzero(run.valid)
+    metric_frames = run.valid & run.metric
+    se3_errors, se3_details = aligned_errors(gt, run, metric_frames, "se3")
+    sim3_errors, sim3_details = aligned_errors(gt, run, run.valid, "sim3")
+    first = int(valid_idx[0]) if valid_idx.size else None
+    first_metric = np.flatnonzero(metric_frames)
+    scored = np.isfinite(se3_errors)
+    metric_scales = [d["scale"] for d in aligned_errors(gt, run, metric_frames, "sim3")[1].values()]
+    jumps = [d["jump_m"] for d in se3_details.values()] or [d["jump_m"] for d in sim3_details.values()]
+    states: dict[str, int] = {}
+    for s in run.states:
+        states[s or "none"] = states.get(s or "none", 0) + 1
+    return {
+        "engine": run.engine,
+        "frames": n,
+        "poses_returned": int(np.count_nonzero(run.epochs >= 0)),
+        "valid": int(valid_idx.size),
+        "metric": int(np.count_nonzero(metric_frames)),
+        "epochs": len(set(run.epochs[run.valid].tolist())),
+        "states": states,
+        "time_to_first_pose_s": None if first is None else (int(run.stamps_ns[first]) - t0) / 1e9,
+        "time_to_metric_s": (int(run.stamps_ns[first_metric[0]]) - t0) / 1e9 if first_metric.size else None,
+        "completion_after_init": None if first is None else float(np.mean(run.valid[first:])),
+        "ate_se3_metric_m": _rmse(se3_errors[scored]),
+        "ate_se3_scored_share": float(np.mean(scored[first:])) if first is not None else 0.0,
+        "ate_sim3_m": _rmse(sim3_errors[np.isfinite(sim3_errors)]),
+        "scale_error": float(max(abs(1.0 - s) for s in metric_scales)) if metric_scales else None,
+        "rpe_10_frames": _rpe(se3_details or sim3_details, rpe_delta),
+        "largest_jump_m": float(max(jumps)) if jumps else None,
+        "ms_per_frame_p50": _pct(run.processing_ms, 50),
+        "ms_per_frame_p95": _pct(run.processing_ms, 95),
+    }
+
+
+def oracle_report(gt: Trajectory, runs: list[EngineRun], window: int = 10) -> dict[str, Any]:
+    """The ideal per-window selector over ``runs`` (same frames): its ATE against each engine's alone.
+
+    Errors are each engine's metric SE3 errors (per epoch). In each window the engine with the lowest
+    mean error over the window's frames it scored wins, if it scored at least half of them; the oracle
+    collects the winner's errors. ``gain`` compares the oracle's RMSE with the best single engine's
+    RMSE over the frames the oracle scored.
+    """
+    if not runs:
+        raise TrajectoryError("the oracle needs at least one engine run")
+    n = len(runs[0].stamps_ns)
+    if any(len(r.stamps_ns) != n or not np.array_equal(r.stamps_ns, runs[0].stamps_ns) for r in runs):
+        raise TrajectoryError("the oracle needs every engine run on the same frames")
+    errors = np.vstack([aligned_errors(gt, r, r.valid & r.metric, "se3")[0] for r in runs])  # (E, N)
+    chosen = np.full(n, -1)
+    for start in range(0, n, window):
+        block = errors[:, start : start + window]
+        scored = np.isfinite(block)
+        enough = scored.sum(axis=1) >= max(1, block.shape[1] // 2)
+        sums = np.where(scored, block, 0.0).sum(axis=1)
+        means = np.where(enough, sums / np.maximum(scored.sum(axis=1), 1), np.inf)
+        if np.isfinite(means).any():
+            chosen[start : start + window] = int(np.argmin(means))
+    picked = np.array([errors[c, k] if c >= 0 else np.nan for k, c in enumerate(chosen)])
+    scored = np.isfinite(picked)
+    oracle = _rmse(picked[scored])
+    singles = {r.engine: _rmse(errors[i][scored & np.isfinite(errors[i])]) for i, r in enumerate(runs)}
+    overall = {r.engine: _rmse(errors[i][np.isfinite(errors[i])]) for i, r in enumerate(runs)}
+    best = min((v, k) for k, v in overall.items() if v is not None) if any(overall.values()) else (None, None)
+    return {
+        "window_frames": window,
+        "ate_m": oracle,
+        "scored_share": float(np.mean(scored)) if n else 0.0,
+        "windows_won": {r.engine: int(np.count_nonzero(chosen[::window] == i)) for i, r in enumerate(runs)},
+        "engines_ate_on_oracle_frames_m": singles,
+        "best_single": best[1],
+        "best_single_ate_m": best[0],
+        "gain": None if oracle is None or not best[0] else float(1.0 - oracle / best[0]),
+    }

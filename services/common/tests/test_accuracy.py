@@ -1,0 +1,92 @@
+"""Engine accuracy reports and the oracle on trajectories with known errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from arcoord.common.accuracy import EngineRun, engine_report, oracle_report
+from arcoord.common.geometry import make_transform, so3_exp
+from arcoord.common.trajectory import Trajectory
+
+N = 300  # 10 s at 30 FPS
+
+
+@pytest.fixture
+def gt() -> Trajectory:
+    t = np.arange(N) / 30.0
+    positions = np.column_stack([np.cos(t), np.sin(t), 0.1 * t])
+    poses = np.stack([make_transform(so3_exp(np.array([0.0, 0.0, ti])), p) for ti, p in zip(t, positions)])
+    return Trajectory.from_poses(np.int64(1e9) + np.round(t * 1e9).astype(np.int64), poses)
+
+
+def run_of(gt: Trajectory, name: str, T_local_world=np.eye(4), scale=1.0, noise_m=None, valid=None, metric=None,
+           epochs=None) -> EngineRun:  # fmt: skip
+    """An engine that sees ``gt`` through ``T_local_world`` (per epoch a different one if a list), scaled."""
+    poses = gt.poses().copy()
+    poses[:, :3, 3] *= scale
+    epochs = np.zeros(N, np.int64) if epochs is None else epochs
+    frames = T_local_world if isinstance(T_local_world, list) else [T_local_world]
+    for i in range(N):
+        poses[i] = frames[min(int(epochs[i]), len(frames) - 1)] @ poses[i]
+    if noise_m is not None:
+        poses[:, :3, 3] += noise_m
+    valid = np.ones(N, bool) if valid is None else valid
+    poses[~valid] = np.nan
+    return EngineRun(name, gt.stamps_ns, valid, poses, np.ones(N, bool) if metric is None else metric, epochs,
+                     tuple("TRACKING" if v else "INITIALIZING" for v in valid), np.full(N, 12.0))  # fmt: skip
+
+
+def test_a_perfect_engine_in_another_frame_scores_zero(gt):
+    T = make_transform(so3_exp(np.array([0.1, -0.2, 0.5])), np.array([3.0, -1.0, 0.2]))
+    report = engine_report(gt, run_of(gt, "perfect", T))
+    assert report["ate_se3_metric_m"] < 1e-9 and report["ate_sim3_m"] < 1e-9 and report["scale_error"] < 1e-9
+    assert report["largest_jump_m"] < 1e-9 and report["epochs"] == 1 and report["completion_after_init"] == 1.0
+    assert report["time_to_first_pose_s"] == 0.0 and report["ms_per_frame_p50"] == 12.0
+    assert report["rpe_10_frames"]["translation_m_rmse"] < 1e-9
+
+
+def test_a_wrong_scale_is_not_aligned_away_by_se3(gt):
+    report = engine_report(gt, run_of(gt, "small", scale=0.8))
+    assert report["ate_sim3_m"] < 1e-9
+    assert report["ate_se3_metric_m"] > 0.1
+    assert report["scale_error"] == pytest.approx(0.25, abs=1e-6)  # 0.8x too small: scale 1.25
+
+
+def test_epochs_are_aligned_on_their_own_and_their_change_is_no_jump(gt):
+    epochs = np.where(np.arange(N) < 150, 0, 1)
+    frames = [np.eye(4), make_transform(so3_exp(np.array([0.0, 0.0, 1.0])), np.array([5.0, 0.0, 0.0]))]
+    report = engine_report(gt, run_of(gt, "two-maps", frames, epochs=epochs))
+    assert report["epochs"] == 2 and report["ate_se3_metric_m"] < 1e-9 and report["largest_jump_m"] < 1e-9
+    # the same jump inside one epoch is a jump, and an error
+    two = run_of(gt, "jumpy", frames, epochs=epochs)
+    one_epoch = EngineRun("jumpy", two.stamps_ns, two.valid, two.T_local_body, two.metric, np.zeros(N, np.int64),
+                          two.states, two.processing_ms)  # fmt: skip
+    inside = engine_report(gt, one_epoch)
+    assert inside["largest_jump_m"] > 1.0 and inside["ate_se3_metric_m"] > 0.5
+
+
+def test_only_metric_frames_count_for_se3_and_completion_starts_at_the_first_pose(gt):
+    valid = np.arange(N) >= 60
+    valid[200:215] = False
+    metric = np.arange(N) >= 90
+    report = engine_report(gt, run_of(gt, "late", scale=0.5, valid=valid, metric=metric))
+    assert report["time_to_first_pose_s"] == pytest.approx(2.0) and report["time_to_metric_s"] == pytest.approx(3.0)
+    assert report["completion_after_init"] == pytest.approx(1 - 15 / 240)
+    assert report["metric"] == np.count_nonzero(valid & metric)
+
+
+def test_the_oracle_takes_the_better_engine_of_each_window(gt):
+    rng = np.random.default_rng(0)
+    bad = np.zeros((N, 3))
+    bad[:, 0] = 0.2 * np.sin(np.arange(N) / 7.0)  # a wobble no rigid alignment removes
+    first_half = (np.arange(N) < 150)[:, None]
+    a = run_of(gt, "a", noise_m=np.where(first_half, 0.002 * rng.standard_normal((N, 3)), bad))
+    b = run_of(gt, "b", noise_m=np.where(first_half, bad, 0.002 * rng.standard_normal((N, 3))))
+    report = oracle_report(gt, [a, b])
+    assert report["windows_won"] == {"a": 15, "b": 15}
+    assert report["gain"] > 0.5 and report["ate_m"] < 0.5 * report["best_single_ate_m"]
+    assert report["scored_share"] == 1.0
+    with pytest.raises(Exception, match="same frames"):
+        oracle_report(gt, [a, EngineRun("c", a.stamps_ns[:-1], a.valid[:-1], a.T_local_body[:-1], a.metric[:-1],
+                                         a.epochs[:-1], a.states[:-1], a.processing_ms[:-1])])  # fmt: skip
