@@ -23,25 +23,12 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from arcoord.common import wire
 from arcoord.common.calibration import DeviceCalibration
-from arcoord.common.datasets.euroc import read_euroc
 from arcoord.common.metrics import evaluate
 from arcoord.common.stages import STAGES, stage_durations_ms
 from arcoord.device.sdk.client import DeviceClient, DeviceClock
 from arcoord.device.sdk.encoder import H264Encoder
 from arcoord.device.simulator.streamer import stream_sequence
-from arcoord.device.synth.photometric import Photometry
-from arcoord.device.synth.sequence import DeviceSpec, SynthConfig, synthesize
 from arcoord.orchestrator.stack import LocalStack
-
-
-@pytest.fixture(scope="module")
-def walk(tmp_path_factory):
-    """A rendered 9 s handheld walk (640x480 at 30 FPS, 200 Hz IMU)."""
-    out = tmp_path_factory.mktemp("walk")
-    config = SynthConfig(devices=(DeviceSpec(trajectory="walk", seconds=9.0, seed=5),),
-                         photometry=Photometry(motion_blur=False))
-    synthesize(config, out)
-    return read_euroc(out)
 
 
 def _gateway_counters(port: int) -> dict[tuple[str, tuple], float]:

@@ -39,6 +39,7 @@ from arcoord.orchestrator.backends.base import (
     UnknownDeviceError,
     UnknownServiceError,
     VideoSpec,
+    engines_of,
 )
 from arcoord.orchestrator.registry import DeviceRegistry, Registration
 from arcoord.orchestrator.settings import OrchestratorSettings
@@ -67,7 +68,9 @@ class RegisterIn(BaseModel):
     device: str = Field(pattern=ID_PATTERN, description="device id, unique within the space")
     calibration: dict = Field(description="camera + IMU calibration (DeviceCalibration JSON)")
     engines: str | None = Field(
-        default=None, description=f"engine preset ({', '.join(ENGINE_PRESETS)}); default: the orchestrator's"
+        default=None,
+        description=f"engine preset ({', '.join(ENGINE_PRESETS)}) or a comma-separated list of engines; "
+        "default: the orchestrator's",
     )
     video: VideoIn
 
@@ -79,8 +82,11 @@ class RegisterIn(BaseModel):
     @field_validator("engines")
     @classmethod
     def _preset(cls, value: str | None) -> str | None:
-        if value is not None and value not in ENGINE_PRESETS:
-            raise ValueError(f"unknown engine preset {value!r} (known: {', '.join(ENGINE_PRESETS)})")
+        if value is not None:
+            try:
+                engines_of(value)
+            except OrchestratorError as exc:
+                raise ValueError(str(exc)) from None
         return value
 
     @model_validator(mode="after")

@@ -52,12 +52,32 @@ class ServiceNotServingError(OrchestratorError):
 
 
 # Presets a registration's ``engines`` field may name, and the engines each starts (one process each):
-# every engine preset of ``arcoord.engines.registry`` alone, and "none" (decoder and selector only: the
-# transport path without SLAM, for tests and for the latency of the hops). Combinations go here too.
+# every engine preset of ``arcoord.engines.registry`` alone, "none" (decoder and selector only: the
+# transport path without SLAM, for tests and for the latency of the hops), and named combinations.
+# A comma-separated list of registry presets is accepted too (``engines_of``).
 ENGINE_PRESETS: dict[str, tuple[str, ...]] = {
     **{name: (name,) for name in engine_registry.presets()},
     "none": (),
+    **(
+        {"orbslam3+vio": ("vio", "orbslam3-mono-inertial")}  # the selector prefers the first that tracks
+        if "vio" in engine_registry.presets()
+        else {}
+    ),
 }
+
+
+def engines_of(preset: str) -> tuple[str, ...]:
+    """The engines a registration's ``engines`` value starts: a named preset, or ``a,b`` of registry presets."""
+    if preset in ENGINE_PRESETS:
+        return ENGINE_PRESETS[preset]
+    names = tuple(n.strip() for n in preset.split(","))
+    known = engine_registry.presets()
+    if len(names) < 2 or any(n not in known for n in names) or len(set(names)) != len(names):
+        raise OrchestratorError(
+            f"unknown engine preset {preset!r} (known: {', '.join(ENGINE_PRESETS)}, or a comma-separated list of "
+            f"distinct engines of {', '.join(known)})"
+        )
+    return names
 
 
 class DeviceId(NamedTuple):
@@ -89,8 +109,7 @@ class DeviceSpec:
     def __post_init__(self):
         check_id(self.space, "space")
         check_id(self.device, "device")
-        if self.preset not in ENGINE_PRESETS:
-            raise OrchestratorError(f"unknown engine preset {self.preset!r} (known: {', '.join(ENGINE_PRESETS)})")
+        engines_of(self.preset)  # OrchestratorError when unknown
 
     @property
     def id(self) -> DeviceId:
@@ -98,7 +117,7 @@ class DeviceSpec:
 
     @property
     def engines(self) -> tuple[str, ...]:
-        return ENGINE_PRESETS[self.preset]
+        return engines_of(self.preset)
 
 
 @dataclass(frozen=True)
