@@ -97,6 +97,11 @@ class PoseCollector:
                 self.poses[pose.engine][int(pose.header.frame_seq)] = pose
                 self._cond.notify_all()
 
+    def valid_poses(self, engine: str) -> int:
+        """How many valid poses ``engine`` published so far."""
+        with self._cond:
+            return sum(1 for p in self.poses[engine].values() if p.pose_valid)
+
     def wait_frame(self, frame_seq: int, timeout_s: float) -> bool:
         """Wait until every engine answered ``frame_seq`` (True) or ``timeout_s`` passed (False)."""
         with self._cond:
@@ -129,9 +134,9 @@ def engine_run(engine: str, poses: dict, stamps_ns: np.ndarray):
 
 
 def run_accuracy(args: argparse.Namespace) -> int:
-    from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from arcoord.cli.output import make_console
     from arcoord.cli.vocab import ensure_vocabulary
     from arcoord.common.accuracy import engine_report, oracle_report
     from arcoord.common.bus import client_settings, open_session
@@ -142,9 +147,7 @@ def run_accuracy(args: argparse.Namespace) -> int:
     from arcoord.engines import registry
     from arcoord.orchestrator.stack import LocalStack
 
-    console = Console()
-    if not console.is_terminal:  # a log file or a pipe: room for the tables' columns
-        console = Console(width=170)
+    console = make_console()
     engines = [e.strip() for e in args.engines.split(",") if e.strip()]
     for e in engines:
         registry.preset(e)  # an unknown preset fails before anything starts

@@ -118,12 +118,11 @@ def run_render(args: argparse.Namespace) -> int:
 
 def run_latency(args: argparse.Namespace) -> int:
     """``arcoord bench latency``: JSON with p50/p95/p99 per stage, drops, the 100 ms share, CPU per frame."""
-    from rich.console import Console
-
     from arcoord.cli.live import DeviceRun, ensure_sequences, plot_report, print_report, run_live, write_report
+    from arcoord.cli.output import make_console
     from arcoord.cli.vocab import ensure_vocabulary
 
-    console = Console()
+    console = make_console()
     if args.devices < 1:
         raise SystemExit("--devices must be at least 1")
     ensure_vocabulary(args.vocabulary, console)

@@ -27,12 +27,11 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from rich.console import Console
-
     from arcoord.cli.live import DeviceRun, ensure_sequences, plot_report, print_report, run_live, write_report
+    from arcoord.cli.output import make_console
     from arcoord.cli.vocab import ensure_vocabulary
 
-    console = Console()
+    console = make_console()
     args.out.mkdir(parents=True, exist_ok=True)
     spent = ensure_vocabulary(args.vocabulary, console)
     if spent:

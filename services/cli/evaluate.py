@@ -10,6 +10,7 @@ from typing import Any
 from rich.console import Console
 from rich.table import Table
 
+from arcoord.cli.output import make_console
 from arcoord.common.datasets import SENSORS, load_trajectory
 from arcoord.common.errors import TrajectoryError
 from arcoord.common.metrics import ALIGN_METHODS, DELTA_UNITS, Alignment, evaluate
@@ -87,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     est = load_trajectory(args.est)
     report = evaluate(gt, est, align=args.align, delta=args.delta, delta_unit=args.delta_unit, max_diff_s=args.max_diff)
     report = {"gt": str(args.gt), "est": str(args.est), **report}
-    console = Console()
+    console = make_console()
     print_report(report, console)
     if args.json is not None:
         try:

@@ -10,6 +10,7 @@ every service's CPU time is its own. Latency stages come from the trace of every
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import multiprocessing
@@ -123,6 +124,8 @@ def run_live(
     """Start the stack, register and stream every device at once, tear everything down; the report."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from arcoord.cli.accuracy import PoseCollector
+    from arcoord.common.bus import client_settings, open_session
     from arcoord.common.calibration import DeviceCalibration
     from arcoord.common.datasets.euroc import read_euroc
     from arcoord.common.stages import BUS_HOPS, stage_table, summarise_ms
@@ -137,17 +140,25 @@ def run_live(
     context = multiprocessing.get_context("spawn")
     result_queue = context.Queue()
     started = time.monotonic()
-    with LocalStack(vocabulary=vocabulary, run_dir=run_dir / "stack", log_level="WARNING") as stack:
+    with (
+        LocalStack(vocabulary=vocabulary, run_dir=run_dir / "stack", log_level="WARNING") as stack,
+        contextlib.ExitStack() as resources,
+    ):
         console.print(
             f"stack up: Zenoh router {stack.router}, gateway (pid {stack.gateway.pid}) UDP {stack.udp_port} "
             f"and {stack.ws_url}, orchestrator API {stack.api_url}"
         )
         replies, service_pids = {}, {"gateway": stack.gateway.pid, "router+orchestrator": os.getpid()}
+        bus = resources.enter_context(open_session(client_settings(stack.router)))  # the engines' own poses
+        collectors = {}
         for d in devices:
             reply = stack.register(space, d.name, DeviceCalibration.of_sequence(sequences[d.name]), engines=engines)
             replies[d.name] = reply
             for service in reply["services"]:
                 service_pids[f"{d.name}/{service['name']}"] = service["pid"]
+            device_engines = [s["name"].removeprefix("engine:") for s in reply["services"]
+                              if s["name"].startswith("engine:")]  # fmt: skip
+            collectors[d.name] = PoseCollector(bus, space, d.name, device_engines)
             names = ", ".join(f"{s['name']} (pid {s['pid']})" for s in reply["services"])
             console.print(f"registered {space}/{d.name}: {names}")
         setup_s = time.monotonic() - started
@@ -193,6 +204,8 @@ def run_live(
                 response = client.get(f"/v1/devices/{space}/{d.name}")
                 if response.status_code == 200:
                     service_stats[d.name] = response.json()
+        for collector in collectors.values():
+            collector.close()
         for d in devices:
             stack.unregister(space, d.name)
     console.print(f"stack stopped: every service ended (logs in {run_dir})")
@@ -218,6 +231,7 @@ def run_live(
             "accuracy": _evaluate(d.sequence, result.trajectory()),
             "clock": {"offset_ms": d.clock_offset_ms, "drift_ppm": d.clock_drift_ppm},
             "engine_frames_dropped": _engine_drops(service_stats.get(d.name, {})),
+            "engines": _engine_reports(sequences[d.name], result, collectors[d.name]),
         }
         result.write_tum(run_dir / f"{d.name}_returned.tum")
     stages = stage_table(headers)
@@ -254,6 +268,18 @@ def run_live(
         "device_processes_nice": DEVICE_NICE,
     }
     return report
+
+
+def _engine_reports(seq, result, collector) -> dict[str, dict]:
+    """Each engine's own live poses (as it published them, frames it dropped included) against ground truth."""
+    from arcoord.cli.accuracy import engine_run
+    from arcoord.common.accuracy import engine_report
+
+    stamps = np.array([f.sequence_stamp_ns for f in result.frames], np.int64)
+    if seq.groundtruth is None or stamps.size < 2:
+        return {}
+    gt = seq.groundtruth.trajectory
+    return {e: engine_report(gt, engine_run(e, collector.poses[e], stamps)) for e in collector.engines}
 
 
 def _engine_drops(device_detail: dict) -> dict[str, float]:
@@ -297,6 +323,22 @@ def print_report(report: dict, console) -> None:
         else:
             accuracy.add_row(name, str(a.get("poses", 0)), a.get("error", ""), "", "", "")
     console.print(accuracy)
+    engines = Table(title="each engine's own live poses against ground truth (per epoch; metric frames SE3-aligned)")
+    for column in ("device", "engine", "valid", "metric", "ATE SE3 (cm)", "ATE Sim3 (cm)", "jump (cm)",
+                   "completion", "first pose (s)", "epochs", "ms p50"):  # fmt: skip
+        engines.add_column(column, justify="left" if column in ("device", "engine") else "right")
+
+    def fmt(value, scale: float = 1.0, digits: int = 1) -> str:
+        return "-" if value is None else f"{scale * value:.{digits}f}"
+
+    for name, d in report["per_device"].items():
+        for engine, r in d.get("engines", {}).items():
+            engines.add_row(
+                name, engine, str(r["valid"]), str(r["metric"]), fmt(r["ate_se3_metric_m"], 100),
+                fmt(r["ate_sim3_m"], 100), fmt(r["largest_jump_m"], 100), fmt(r["completion_after_init"], digits=2),
+                fmt(r["time_to_first_pose_s"], digits=2), str(r["epochs"]), fmt(r["ms_per_frame_p50"]),
+            )  # fmt: skip
+    console.print(engines)
 
 
 def plot_report(report: dict, path: Path) -> Path:
