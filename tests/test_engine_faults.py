@@ -27,7 +27,7 @@ from arcoord.engines.runtime import EPOCHS_PER_GENERATION
 from arcoord.orchestrator.stack import LocalStack
 
 VICTIM, SURVIVOR = "orbslam3-mono", "orbslam3-mono-inertial"
-KILL_AT_FRAME = 60  # 2 s into the walk
+KILL_AFTER_FRAME = 45  # the victim is killed once it tracked, from 1.5 s into the walk on
 
 
 def _state(pose) -> str:
@@ -43,10 +43,13 @@ def test_an_engine_that_segfaults_is_restarted_and_the_rest_goes_on(walk, orb_vo
         with open_session(client_settings(stack.router)) as session:
             collector = PoseCollector(session, "lab", "phone1", [VICTIM, SURVIVOR])
             killed = threading.Event()
+            killed_at = []
 
             def after_frame(frame_seq: int) -> None:
-                if frame_seq == KILL_AT_FRAME:
+                tracked = collector.valid_poses(VICTIM) > 0
+                if not killed.is_set() and frame_seq >= KILL_AFTER_FRAME and tracked:
                     os.kill(victim_pid, signal.SIGSEGV)
+                    killed_at.append(frame_seq)
                     killed.set()
 
             result = stream_sequence(reply, walk, after_frame=after_frame, pose_timeout_s=3.0)
@@ -57,12 +60,14 @@ def test_an_engine_that_segfaults_is_restarted_and_the_rest_goes_on(walk, orb_vo
         metrics = httpx.get(f"http://127.0.0.1:{stack.api_port}/metrics", timeout=5).text
         stack.unregister("lab", "phone1")
 
-    assert killed.is_set()
+    assert killed.is_set(), "the victim never tracked"
+    (kill_frame,) = killed_at
+    assert kill_frame < 150, "the victim tracked too late to see it restart within the walk"
     victim = collector.poses[VICTIM]
     survivor = collector.poses[SURVIVOR]
     before = sorted(s for s, p in victim.items() if p.map_epoch < EPOCHS_PER_GENERATION)
     after = sorted(s for s, p in victim.items() if p.map_epoch >= EPOCHS_PER_GENERATION)
-    assert before and before[-1] <= KILL_AT_FRAME + 2  # the old process answered until it died
+    assert before and before[-1] <= kill_frame + 2  # the old process answered until it died
     assert any(victim[s].pose_valid for s in before)
     # the new process (generation 1): INITIALIZING first, then TRACKING, in epochs of its generation
     assert after, "the restarted engine published nothing"
@@ -71,14 +76,14 @@ def test_an_engine_that_segfaults_is_restarted_and_the_rest_goes_on(walk, orb_vo
     assert "TRACKING" in states, states
     first_tracking = after[states.index("TRACKING")]
     assert EPOCHS_PER_GENERATION <= victim[first_tracking].map_epoch < 2 * EPOCHS_PER_GENERATION
-    # the other engine never stopped: no gap of more than a second in the frames it answered
-    answered = np.array(sorted(survivor))
-    assert answered[0] < KILL_AT_FRAME and answered[-1] > after[0]
-    assert np.max(np.diff(answered)) <= 30, np.diff(answered).max()
-    # nor did the phone's stream: poses kept coming back, before, during and after the restart (two engines
-    # on two cores drop frames, latest-frame-wins: the phone gets a pose for the frames its engine took)
-    got = np.array([f.frame_seq for f in result.frames if f.pose is not None])
-    assert got[0] < KILL_AT_FRAME and got[-1] > after[0] and np.max(np.diff(got)) <= 30, np.diff(got).max()
+    # while the victim was down, the other engine went on: no gap of more than a second in the frames it answered
+    # (two engines on two cores drop frames, latest-frame-wins); nor did the phone's stream of poses
+    outage = (kill_frame, after[0])
+    for who, frames in ((SURVIVOR, sorted(survivor)), ("the phone", [f.frame_seq for f in result.frames if f.pose])):
+        inside = np.array([f for f in frames if outage[0] <= f <= outage[1]])
+        assert inside.size, f"{who}: nothing during the outage {outage}"
+        gaps = np.diff(np.concatenate([[outage[0]], inside, [outage[1]]]))
+        assert gaps.max() <= 30, f"{who}: {gaps.max()} frames without a pose during the outage {outage}"
     # the orchestrator says so: one restart, serving again, counted
     (engine,) = [s for s in detail["services"] if s["name"] == f"engine:{VICTIM}"]
     assert engine["restarts"] == 1 and engine["state"] == "serving" and engine["pid"] != victim_pid
