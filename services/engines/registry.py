@@ -73,3 +73,13 @@ register(
         _orbslam3(True), True, True,
     )
 )  # fmt: skip
+
+
+def _vio(name: str, calibration: DeviceCalibration, vocabulary_path: Path | None) -> Engine:
+    from arcoord.engines.vio.engine import VioEngine
+
+    return VioEngine(name, calibration)
+
+
+register(EnginePreset("vio", "vio (ours, gtsam): KLT + IMU preintegration + iSAM2 fixed-lag smoother, metric",
+                      _vio, inertial=True, needs_vocabulary=False))  # fmt: skip

@@ -102,6 +102,7 @@ IMAGES = {
     "gateway": Path("services/gateway/Dockerfile"),
     "decoder": Path("services/decoder/Dockerfile"),
     "engine-orbslam3": Path("services/engines/orbslam3/Dockerfile"),
+    "engine-vio": Path("services/engines/vio/Dockerfile"),
     "selector": Path("services/selector/Dockerfile"),
     "globalmap": Path("services/globalmap/Dockerfile"),
     "orchestrator": Path("services/orchestrator/Dockerfile"),

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
-IMAGES = ["gateway", "decoder", "engine-orbslam3", "selector", "globalmap", "orchestrator", "device"]
+IMAGES = ["gateway", "decoder", "engine-orbslam3", "engine-vio", "selector", "globalmap", "orchestrator", "device"]
 BASE_IMAGE = "python:3.11-slim-bookworm"  # python:3.11-slim pinned to Debian 12, the release CI runs on
 GPL_IMAGE = "engine-orbslam3"
 

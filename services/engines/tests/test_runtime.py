@@ -9,10 +9,10 @@ import pytest
 
 from arcoord.common import keys
 from arcoord.common.bus import open_session, realtime_publisher
-from arcoord.common.errors import EngineError
-from arcoord.common.pb import bus_pb2
 from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.datasets.euroc import CameraCalibration, ImuCalibration
+from arcoord.common.errors import EngineError
+from arcoord.common.pb import bus_pb2
 from arcoord.common.settings import CalibratedDeviceSettings
 from arcoord.common.telemetry import metric_values
 from arcoord.decoder.testing import Inbox

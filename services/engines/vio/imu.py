@@ -17,6 +17,10 @@ from arcoord.common.errors import EngineError
 
 GRAVITY_M_S2 = 9.81
 INTEGRATION_SIGMA = 1e-4  # velocity-to-position integration noise (m/s/sqrt(Hz)), the usual small value
+# Floors of the noise densities: a calibration of a perfect (simulated) IMU says 0, which makes the
+# preintegrated covariance singular; these are ~1/100 of a consumer IMU's.
+MIN_GYRO_NOISE, MIN_GYRO_WALK = 1e-5, 1e-6
+MIN_ACCEL_NOISE, MIN_ACCEL_WALK = 1e-4, 1e-5
 
 
 def preintegration_params(
@@ -25,11 +29,11 @@ def preintegration_params(
     """gtsam's combined (bias random walk included) preintegration parameters for ``calibration``."""
     params = gtsam.PreintegrationCombinedParams.MakeSharedU(gravity_m_s2)
     eye = np.eye(3)
-    params.setGyroscopeCovariance(eye * calibration.gyroscope_noise_density**2)
-    params.setAccelerometerCovariance(eye * calibration.accelerometer_noise_density**2)
+    params.setGyroscopeCovariance(eye * max(calibration.gyroscope_noise_density, MIN_GYRO_NOISE) ** 2)
+    params.setAccelerometerCovariance(eye * max(calibration.accelerometer_noise_density, MIN_ACCEL_NOISE) ** 2)
     params.setIntegrationCovariance(eye * INTEGRATION_SIGMA**2)
-    params.setBiasOmegaCovariance(eye * calibration.gyroscope_random_walk**2)
-    params.setBiasAccCovariance(eye * calibration.accelerometer_random_walk**2)
+    params.setBiasOmegaCovariance(eye * max(calibration.gyroscope_random_walk, MIN_GYRO_WALK) ** 2)
+    params.setBiasAccCovariance(eye * max(calibration.accelerometer_random_walk, MIN_ACCEL_WALK) ** 2)
     if not np.allclose(calibration.T_body_imu, np.eye(4)):
         params.setBodyPSensor(gtsam.Pose3(np.asarray(calibration.T_body_imu, dtype=float)))
     return params

@@ -1,0 +1,335 @@
+"""The vio back end: gtsam's iSAM2 fixed-lag smoother over keyframes, IMU factors and landmark projections.
+
+Per keyframe k: pose ``X(k)`` (T_nav_body), velocity ``V(k)`` (nav frame, m/s) and bias ``B(k)``, joined to
+k-1 by a CombinedImuFactor; landmarks ``L(id)`` (nav frame, m; ``id`` the front end's track id) with
+Huber-robust projection factors (undistorted pixels, the camera at ``T_body_cam``). Keys older than the lag
+are marginalised by ``IncrementalFixedLagSmoother``; a landmark's timestamp is its latest observation's, so
+it lives as long as it is seen. A track becomes a landmark once seen in ``landmark_min_observations``
+keyframes of the window with enough parallax and a consistent triangulation; each landmark carries a weak
+prior, so rejecting its observations later never leaves it unconstrained. Outliers: an observation whose
+IMU-predicted reprojection is far off is not added and its track is dropped ("dead"); after the update,
+landmarks whose residual in the newest keyframe is large get no more observations.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from arcoord.common.datasets.euroc import CameraCalibration
+from arcoord.common.errors import EngineError
+from arcoord.engines.vio.settings import VioSettings
+
+log = logging.getLogger(__name__)
+
+
+def X(k: int) -> int:
+    return gtsam.symbol("x", k)
+
+
+def V(k: int) -> int:
+    return gtsam.symbol("v", k)
+
+
+def B(k: int) -> int:
+    return gtsam.symbol("b", k)
+
+
+def L(landmark_id: int) -> int:
+    return gtsam.symbol("l", landmark_id)
+
+
+def pose_prior_noise(rotation_rad: float, translation_m: float):
+    return gtsam.noiseModel.Diagonal.Sigmas(np.array([rotation_rad] * 3 + [translation_m] * 3))
+
+
+def bias_prior_noise(settings: VioSettings, accel_m_s2: float | None = None, gyro_rad_s: float | None = None):
+    a = settings.bias_prior_accel_m_s2 if accel_m_s2 is None else accel_m_s2
+    g = settings.bias_prior_gyro_rad_s if gyro_rad_s is None else gyro_rad_s
+    return gtsam.noiseModel.Diagonal.Sigmas(np.array([a] * 3 + [g] * 3))
+
+
+def pixel_noise(settings: VioSettings):
+    base = gtsam.noiseModel.Isotropic.Sigma(2, settings.pixel_sigma_px)
+    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(settings.huber_k), base)
+
+
+class SmootherFailure(EngineError):
+    """The smoother cannot go on (a singular system, a diverged state): the engine starts a new map."""
+
+
+def triangulate(T_nav_cams: list[np.ndarray], rays: np.ndarray) -> np.ndarray | None:
+    """DLT triangulation of one point from cameras T_nav_cam and its normalised rays (n, 2); None if degenerate."""
+    A = np.empty((2 * len(T_nav_cams), 4))
+    for i, (T, f) in enumerate(zip(T_nav_cams, rays)):
+        R_cw = T[:3, :3].T
+        P = np.hstack([R_cw, (-R_cw @ T[:3, 3])[:, None]])
+        A[2 * i] = f[0] * P[2] - P[0]
+        A[2 * i + 1] = f[1] * P[2] - P[1]
+    _, s, vt = np.linalg.svd(A)
+    h = vt[-1]
+    if abs(h[3]) < 1e-9:
+        return None
+    return h[:3] / h[3]
+
+
+@dataclass
+class KeyframeUpdate:
+    """What one keyframe did to the smoother."""
+
+    keyframe: int
+    observations: int  # landmark observations added in this keyframe
+    new_landmarks: int
+    rejected: int  # observations refused by the prediction check
+    residual_px: float  # mean reprojection residual of this keyframe's observations after the update
+
+
+class Smoother:
+    """One map: the fixed-lag smoother and its bookkeeping of keyframes and landmarks."""
+
+    def __init__(self, camera: CameraCalibration, T_body_cam: np.ndarray, settings: VioSettings, origin_ns: int):
+        self.settings = settings
+        self.K = camera.K
+        self.K_inv = np.linalg.inv(self.K)
+        self.calibration = gtsam.Cal3_S2(camera.fu, camera.fv, 0.0, camera.cu, camera.cv)
+        self.T_body_cam = np.asarray(T_body_cam, float)
+        self.body_P_cam = gtsam.Pose3(self.T_body_cam)
+        self.origin_ns = int(origin_ns)
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(settings.relinearize_threshold)
+        params.relinearizeSkip = 1
+        self._smoother = gtsam.IncrementalFixedLagSmoother(settings.smoother_lag_s, params)
+        self._noise = pixel_noise(settings)
+        self._landmark_prior = gtsam.noiseModel.Isotropic.Sigma(3, settings.landmark_prior_sigma_m)
+        self.keyframe_stamps_ns: dict[int, int] = {}  # alive keyframes
+        self.track_observations: dict[int, dict[int, np.ndarray]] = {}  # id -> {keyframe: undistorted px}
+        self.landmarks: set[int] = set()  # ids with a variable in the smoother
+        self.dead: set[int] = set()
+        self.estimate = gtsam.Values()
+        self.latest = -1
+
+    # ------------------------------------------------------------------ state
+
+    def _t(self, stamp_ns: int) -> float:
+        return (int(stamp_ns) - self.origin_ns) * 1e-9
+
+    def pose(self, k: int | None = None) -> np.ndarray:
+        return self.estimate.atPose3(X(self.latest if k is None else k)).matrix()
+
+    def velocity(self, k: int | None = None) -> np.ndarray:
+        return np.asarray(self.estimate.atVector(V(self.latest if k is None else k)), float)
+
+    def bias(self, k: int | None = None) -> gtsam.imuBias.ConstantBias:
+        return self.estimate.atConstantBias(B(self.latest if k is None else k))
+
+    def nav_state(self) -> gtsam.NavState:
+        return gtsam.NavState(self.estimate.atPose3(X(self.latest)), self.velocity())
+
+    @property
+    def window_keyframes(self) -> int:
+        return len(self.keyframe_stamps_ns)
+
+    def landmark_positions(self, ids: np.ndarray) -> dict[int, np.ndarray]:
+        """{id: position_nav_m} of those ``ids`` that are landmarks of the smoother."""
+        out = {}
+        for i in ids.tolist():
+            if i in self.landmarks and i not in self.dead:
+                out[i] = np.asarray(self.estimate.atPoint3(L(i)), float)
+        return out
+
+    # ------------------------------------------------------------------ starts
+
+    def start_static(self, stamp_ns: int, T_nav_body: np.ndarray, bias: gtsam.imuBias.ConstantBias,
+                     ids: np.ndarray, undistorted_px: np.ndarray) -> None:  # fmt: skip
+        """A map from one keyframe at rest: priors on its pose, zero velocity and the bias measured at rest."""
+        s = self.settings
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        k = 0
+        values.insert(X(k), gtsam.Pose3(T_nav_body))
+        values.insert(V(k), np.zeros(3))
+        values.insert(B(k), bias)
+        graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(T_nav_body), pose_prior_noise(0.01, 1e-3)))
+        graph.add(gtsam.PriorFactorVector(V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, 0.01)))
+        graph.add(gtsam.PriorFactorConstantBias(B(k), bias, bias_prior_noise(s, gyro_rad_s=0.002)))
+        t = self._t(stamp_ns)
+        self._update(graph, values, {X(k): t, V(k): t, B(k): t})
+        self.keyframe_stamps_ns[k] = int(stamp_ns)
+        self.latest = k
+        for i, px in zip(ids.tolist(), undistorted_px):
+            self.track_observations.setdefault(i, {})[k] = np.asarray(px, float)
+
+    def start_moving(self, stamps_ns: list[int], pims: list, observations: list[tuple[np.ndarray, np.ndarray]],
+                     result) -> None:  # fmt: skip
+        """A map from the keyframes and solution of a moving start (``initialise.InitResult``)."""
+        s = self.settings
+        graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
+        n = len(stamps_ns)
+        for k in range(n):
+            values.insert(X(k), gtsam.Pose3(result.T_nav_body[k]))
+            values.insert(V(k), np.asarray(result.velocities_m_s[k], float))
+            values.insert(B(k), result.bias)
+            t = self._t(stamps_ns[k])
+            stamps.update({X(k): t, V(k): t, B(k): t})
+            if k > 0:
+                graph.add(gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pims[k]))
+            self.keyframe_stamps_ns[k] = int(stamps_ns[k])
+            ids, pxs = observations[k]
+            for i, px in zip(ids.tolist(), pxs):
+                self.track_observations.setdefault(i, {})[k] = np.asarray(px, float)
+        graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(result.T_nav_body[0]),
+                                         pose_prior_noise(s.first_pose_prior_rad, 1e-3)))
+        graph.add(gtsam.PriorFactorConstantBias(B(0), result.bias, bias_prior_noise(s)))
+        for lid, position in result.landmarks_nav_m.items():
+            obs = self.track_observations.get(lid, {})
+            values.insert(L(lid), gtsam.Point3(np.asarray(position, float)))
+            graph.add(gtsam.PriorFactorPoint3(L(lid), gtsam.Point3(np.asarray(position, float)), self._landmark_prior))
+            for k, px in obs.items():
+                graph.add(self._projection(k, lid, px))
+            stamps[L(lid)] = self._t(stamps_ns[max(obs)]) if obs else self._t(stamps_ns[-1])
+            self.landmarks.add(lid)
+        self.latest = n - 1
+        self._update(graph, values, stamps)
+
+    # ------------------------------------------------------------------ keyframes
+
+    def _projection(self, k: int, lid: int, px) -> gtsam.GenericProjectionFactorCal3_S2:
+        return gtsam.GenericProjectionFactorCal3_S2(np.asarray(px, float), self._noise, X(k), L(lid),
+                                                    self.calibration, self.body_P_cam)  # fmt: skip
+
+    def _project(self, T_nav_body: np.ndarray, point_nav: np.ndarray) -> tuple[np.ndarray, float]:
+        """(undistorted px, depth m) of a nav-frame point seen from body pose ``T_nav_body``."""
+        T_nav_cam = T_nav_body @ self.T_body_cam
+        p = T_nav_cam[:3, :3].T @ (point_nav - T_nav_cam[:3, 3])
+        if p[2] <= 1e-6:
+            return np.array([np.inf, np.inf]), float(p[2])
+        uv = self.K @ (p / p[2])
+        return uv[:2], float(p[2])
+
+    def add_keyframe(self, stamp_ns: int, pim: gtsam.PreintegratedCombinedMeasurements, ids: np.ndarray,
+                     undistorted_px: np.ndarray, still: bool = False) -> KeyframeUpdate:  # fmt: skip
+        """Add keyframe ``latest + 1`` at ``stamp_ns`` (IMU clock) with the IMU since the last and its tracks.
+
+        ``still``: the device rests (zero-velocity update: velocity zero, pose unchanged since the last
+        keyframe), which stops the IMU-only drift while nothing has parallax.
+        """
+        s = self.settings
+        prev = self.latest
+        k = prev + 1
+        predicted = pim.predict(self.nav_state(), self.bias())
+        T_pred = predicted.pose().matrix()
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        values.insert(X(k), predicted.pose())
+        values.insert(V(k), np.asarray(predicted.velocity(), float))
+        values.insert(B(k), self.bias())
+        graph.add(gtsam.CombinedImuFactor(X(prev), V(prev), X(k), V(k), B(prev), B(k), pim))
+        if still:
+            graph.add(gtsam.PriorFactorVector(V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, 0.005)))
+            graph.add(gtsam.BetweenFactorPose3(X(prev), X(k), gtsam.Pose3(), pose_prior_noise(1e-3, 1e-3)))
+        t = self._t(stamp_ns)
+        stamps = {X(k): t, V(k): t, B(k): t}
+        self.keyframe_stamps_ns[k] = int(stamp_ns)
+        observed, rejected, new_landmarks = [], 0, 0
+        candidates = []
+        for i, px in zip(ids.tolist(), np.asarray(undistorted_px, float)):
+            if i in self.dead:
+                continue
+            if i in self.landmarks:
+                uv, depth = self._project(T_pred, np.asarray(self.estimate.atPoint3(L(i)), float))
+                if depth < s.landmark_min_depth_m or np.linalg.norm(uv - px) > s.max_landmark_observation_error_px:
+                    self.dead.add(i)
+                    rejected += 1
+                    continue
+                graph.add(self._projection(k, i, px))
+                stamps[L(i)] = t
+                observed.append((i, px))
+            else:
+                obs = self.track_observations.setdefault(i, {})
+                obs[k] = px
+                if len(obs) >= s.landmark_min_observations:
+                    candidates.append(i)
+        poses = {j: self.pose(j) for j in self.keyframe_stamps_ns if j != k and self.estimate.exists(X(j))}
+        poses[k] = T_pred
+        for i in candidates:
+            obs = {j: px for j, px in self.track_observations[i].items() if j in poses}
+            point = self._triangulate_checked(obs, poses)
+            if point is None:
+                continue
+            values.insert(L(i), gtsam.Point3(point))
+            graph.add(gtsam.PriorFactorPoint3(L(i), gtsam.Point3(point), self._landmark_prior))
+            for j, px in obs.items():
+                graph.add(self._projection(j, i, px))
+            stamps[L(i)] = t
+            self.landmarks.add(i)
+            del self.track_observations[i]
+            observed.append((i, obs[k]))
+            new_landmarks += 1
+        self.latest = k
+        self._update(graph, values, stamps)
+        for _ in range(s.extra_iterations):
+            self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
+        # residuals of this keyframe with the updated estimate; inconsistent landmarks get no more observations
+        T_k = self.pose(k)
+        errors = []
+        for i, px in observed:
+            uv, depth = self._project(T_k, np.asarray(self.estimate.atPoint3(L(i)), float))
+            e = float(np.linalg.norm(uv - px)) if depth > 0 else np.inf
+            if not np.isfinite(e) or e > 2.0 * s.landmark_max_reprojection_px:
+                self.dead.add(i)
+            if np.isfinite(e):
+                errors.append(min(e, 50.0))
+        self._forget_marginalised()
+        return KeyframeUpdate(k, len(observed), new_landmarks, rejected, float(np.mean(errors)) if errors else 0.0)
+
+    def _triangulate_checked(self, obs: dict[int, np.ndarray], poses: dict[int, np.ndarray]) -> np.ndarray | None:
+        """A landmark position from ``obs`` if parallax, depth and reprojection all pass."""
+        s = self.settings
+        if len(obs) < s.landmark_min_observations:
+            return None
+        T_cams = [poses[j] @ self.T_body_cam for j in obs]
+        pxs = np.array(list(obs.values()))
+        rays = (np.column_stack([pxs, np.ones(len(pxs))]) @ self.K_inv.T)[:, :2]
+        bearings_nav = []
+        for T, f in zip(T_cams, rays):
+            b = T[:3, :3] @ np.array([f[0], f[1], 1.0])
+            bearings_nav.append(b / np.linalg.norm(b))
+        bearings_nav = np.array(bearings_nav)
+        cos = np.clip(bearings_nav @ bearings_nav.T, -1.0, 1.0)
+        if np.degrees(np.arccos(cos.min())) < s.landmark_min_parallax_deg:
+            return None
+        point = triangulate(T_cams, rays)
+        if point is None or not np.all(np.isfinite(point)):
+            return None
+        for j, px in obs.items():
+            uv, depth = self._project(poses[j], point)
+            if not (s.landmark_min_depth_m < depth < s.landmark_max_depth_m):
+                return None
+            if np.linalg.norm(uv - px) > s.landmark_max_reprojection_px:
+                return None
+        return point
+
+    def _update(self, graph, values, stamps: dict[int, float]) -> None:
+        try:
+            self._smoother.update(graph, values, stamps)
+            self.estimate = self._smoother.calculateEstimate()
+        except RuntimeError as exc:  # gtsam's IndeterminantLinearSystemException and friends
+            raise SmootherFailure(f"smoother update failed: {exc}") from exc
+
+    def _forget_marginalised(self) -> None:
+        alive = self._smoother.timestamps()
+        for k in [k for k in self.keyframe_stamps_ns if X(k) not in alive]:
+            del self.keyframe_stamps_ns[k]
+        gone = [i for i in self.landmarks if L(i) not in alive]
+        for i in gone:
+            self.landmarks.discard(i)
+            self.dead.add(i)  # a track whose landmark was marginalised is not started again
+        for i in list(self.track_observations):
+            obs = self.track_observations[i]
+            for j in [j for j in obs if j not in self.keyframe_stamps_ns]:
+                del obs[j]
+            if not obs:
+                del self.track_observations[i]
+        if len(self.dead) > 20000:
+            self.dead = {i for i in self.dead if i in self.landmarks}
