@@ -1,8 +1,8 @@
 """A native crash inside one engine takes down only that engine's process; it comes back with a new epoch.
 
 Everything is real: the local stack, the per-device services as processes the orchestrator starts,
-H.264 through PyAV, ORB-SLAM3 through pyorbslam3. While a phone streams a rendered walk to two
-engines, one engine process gets SIGSEGV (what a segfault inside ORB-SLAM3 delivers). The orchestrator
+H.264 through PyAV, ORB-SLAM3 through pyorbslam3 and the vio engine on gtsam. While a phone streams a
+rendered walk to both, the ORB-SLAM3 process gets SIGSEGV (what a segfault inside it delivers). The orchestrator
 must restart it; it must report INITIALIZING and then TRACKING again, under a map epoch of its new
 generation; the other engine and the phone's stream must go on.
 """
@@ -26,7 +26,7 @@ from arcoord.device.simulator.streamer import stream_sequence
 from arcoord.engines.runtime import EPOCHS_PER_GENERATION
 from arcoord.orchestrator.stack import LocalStack
 
-VICTIM, SURVIVOR = "orbslam3-mono", "orbslam3-mono-inertial"
+VICTIM, SURVIVOR = "orbslam3-mono", "vio"
 KILL_AFTER_FRAME = 45  # the victim is killed once it tracked, from 1.5 s into the walk on
 
 
