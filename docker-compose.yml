@@ -1,24 +1,28 @@
 # arcoord on one machine: the Zenoh router, the gateway, the orchestrator, ONE static device pipeline
-# (decoder + ORB-SLAM3 engine + selector for the device $ARCOORD_SPACE/$ARCOORD_DEVICE), the global map of
-# $ARCOORD_SPACE and Prometheus.
+# (decoder + two engines, vio and ORB-SLAM3 + selector for the device $ARCOORD_SPACE/$ARCOORD_DEVICE), the global
+# map of $ARCOORD_SPACE and Prometheus. Both engines get every frame; the selector forwards vio's pose while vio
+# tracks, ORB-SLAM3's otherwise. $ARCOORD_ENGINE picks the ORB-SLAM3 preset (orbslam3-mono-inertial or
+# orbslam3-mono) run beside vio.
 #
 #   cp .env.example .env          # then set the two secrets (and the calibration of your device)
-#   docker compose up --build     # first build trains the ORB vocabulary inside the engine image (~25 s)
+#   docker compose up --build     # first build trains the ORB vocabulary inside the ORB-SLAM3 image (~25 s)
 #   docker compose --profile sim up --build    # ... plus the device simulator streaming $ARCOORD_SIM_SEQUENCE
 #
 # Why a static pipeline: the orchestrator normally starts a device's services when the device registers (OS
 # processes with its local backend, pods on Kubernetes). Inside compose its local backend would have to run
-# them inside its own container, which would then need PyAV and the GPL ORB-SLAM3 bindings, one container
+# them inside its own container, which would then need PyAV, gtsam and the GPL ORB-SLAM3 bindings, one container
 # holding every device's processes: the opposite of one image per service. So compose starts the pipeline of
 # one known device as containers of their own, and the orchestrator runs with the `static` backend: it admits
 # only that device, issues its token, and finds its services (already SERVING) at the addresses below instead
-# of starting them. More devices means more pipeline blocks (or the Helm chart).
+# of starting them. More devices means more pipeline blocks (or the Helm chart). A registration must ask for the
+# engines this pipeline runs (vio,$ARCOORD_ENGINE; one naming none gets exactly those).
 #
 # Ports published on the host: 7600/udp + 7601 (gateway: devices), 7700 (orchestrator: registration, admin API),
 # 9090 (Prometheus), 7447 on 127.0.0.1 only (Zenoh, for services run by hand). Port plan inside the network
 # (also the images' defaults, the same as in the Helm chart): decoder gRPC 7801 / metrics 9101, selector
-# 7802 / 9102, globalmap 7803 / 9103, engines 7810+i / 9110+i, gateway metrics 9100, orchestrator metrics on its
-# API port.
+# 7802 / 9102, globalmap 7803 / 9103, engine i of a pipeline 7810+i / 9110+i (here ORB-SLAM3 7810 / 9110 and vio
+# 7811 / 9111: both images default to 7810 / 9110, so vio is given its own; in the chart's pod vio is engine 2,
+# 7812 / 9112), gateway metrics 9100, orchestrator metrics on its API port.
 
 name: arcoord
 
@@ -116,6 +120,22 @@ services:
     healthcheck: *grpc-health
     restart: unless-stopped
 
+  # Apache-2.0 (gtsam, OpenCV): no vocabulary, no GPL code.
+  engine-vio:
+    build:
+      context: .
+      dockerfile: services/engines/vio/Dockerfile
+    image: ${ARCOORD_REGISTRY:-arcoord}/engine-vio:${ARCOORD_TAG:-0.1.0}
+    environment:
+      <<: [*bus, *device]
+      ARCOORD_ENGINE: vio
+      ARCOORD_CALIBRATION: ${ARCOORD_CALIBRATION:?set ARCOORD_CALIBRATION in .env (see .env.example)}
+      ARCOORD_GRPC_PORT: "7811"
+      ARCOORD_METRICS_PORT: "9111"
+    depends_on: *after-zenoh
+    healthcheck: *grpc-health
+    restart: unless-stopped
+
   selector:
     build:
       context: .
@@ -123,7 +143,10 @@ services:
     image: ${ARCOORD_REGISTRY:-arcoord}/selector:${ARCOORD_TAG:-0.1.0}
     environment:
       <<: [*bus, *device]
-      ARCOORD_ENGINES: ${ARCOORD_ENGINE:-orbslam3-mono-inertial}
+      # In order of preference: vio's pose while it tracks, else ORB-SLAM3's.
+      ARCOORD_ENGINES: vio,${ARCOORD_ENGINE:-orbslam3-mono-inertial}
+      # T_body_cam of the calibration turns the engines' body poses into the camera poses the device gets.
+      ARCOORD_CALIBRATION: ${ARCOORD_CALIBRATION:?set ARCOORD_CALIBRATION in .env (see .env.example)}
       ARCOORD_GRPC_PORT: "7802"
       ARCOORD_METRICS_PORT: "9102"
     depends_on: *after-zenoh
@@ -163,10 +186,11 @@ services:
       # The static backend: admits only ARCOORD_STATIC_DEVICE (space/device), whose services already run in the
       # containers above, at ARCOORD_STATIC_SERVICES (service name = host:gRPC port, as in device_plan's names).
       ARCOORD_BACKEND: static
-      ARCOORD_DEFAULT_ENGINES: ${ARCOORD_ENGINE:-orbslam3-mono-inertial}  # a registration naming none gets these
+      # A registration naming no engines gets these: the engines the static pipeline runs (an engine list).
+      ARCOORD_DEFAULT_ENGINES: vio,${ARCOORD_ENGINE:-orbslam3-mono-inertial}
       ARCOORD_STATIC_DEVICE: ${ARCOORD_SPACE:-demo}/${ARCOORD_DEVICE:-phone1}
       ARCOORD_STATIC_SERVICES: >-
-        decoder=decoder:7801,engine:${ARCOORD_ENGINE:-orbslam3-mono-inertial}=engine-orbslam3:7810,selector=selector:7802
+        decoder=decoder:7801,engine:vio=engine-vio:7811,engine:${ARCOORD_ENGINE:-orbslam3-mono-inertial}=engine-orbslam3:7810,selector=selector:7802
     ports:
       - "7700:7700/tcp"
     depends_on:
@@ -175,6 +199,8 @@ services:
       decoder:
         condition: service_healthy
       engine-orbslam3:
+        condition: service_healthy
+      engine-vio:
         condition: service_healthy
       selector:
         condition: service_healthy
@@ -217,7 +243,7 @@ services:
       - --api=http://127.0.0.1:7700
       - --space=${ARCOORD_SPACE:-demo}
       - --device=${ARCOORD_DEVICE:-phone1}
-      - --engines=${ARCOORD_ENGINE:-orbslam3-mono-inertial}
+      - --engines=vio,${ARCOORD_ENGINE:-orbslam3-mono-inertial}
       - --json=/data/sim_${ARCOORD_DEVICE:-phone1}.json
       - --tum=/data/sim_${ARCOORD_DEVICE:-phone1}.txt
     volumes:

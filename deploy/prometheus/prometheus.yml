@@ -27,10 +27,14 @@ scrape_configs:
       - targets: ["decoder:9101"]
         labels: {service: decoder}
 
+  # Both engines of the pipeline. Their metrics carry the engine's preset (label engine) themselves: a target label
+  # engine here would override it (and say orbslam3-mono-inertial when ARCOORD_ENGINE picks orbslam3-mono).
   - job_name: arcoord-engine
     static_configs:
       - targets: ["engine-orbslam3:9110"]
-        labels: {service: engine, engine: orbslam3-mono-inertial}
+        labels: {service: engine, image: engine-orbslam3}
+      - targets: ["engine-vio:9111"]
+        labels: {service: engine, image: engine-vio}
 
   - job_name: arcoord-selector
     static_configs:

@@ -10,6 +10,7 @@ appVersion: "0.1.0"
 kubeVersion: ">=1.27.0-0"
 keywords: [augmented-reality, slam, edge, zenoh]
 annotations:
-  # The chart and the images it names by default are Apache-2.0, except the ORB-SLAM3 engine image
-  # (arcoord/engine-orbslam3), which contains GPL-3.0 code: see values.yaml, pipeline.engines.
+  # The chart and the images it names by default are Apache-2.0 (the vio engine image arcoord/engine-vio too),
+  # except the ORB-SLAM3 engine image (arcoord/engine-orbslam3), which contains GPL-3.0 code: see values.yaml,
+  # pipeline.engines (each engine's licence).
   artifacthub.io/license: Apache-2.0

@@ -140,13 +140,16 @@ pipeline:
     resources:
       requests: {cpu: 100m, memory: 128Mi}
       limits: {cpu: 500m, memory: 512Mi}
-  # One container per engine; the orchestrator keeps those the device's engine preset names. The ORB-SLAM3
-  # image is GPL-3.0 (it contains ORB-SLAM3); the other arcoord images are Apache-2.0.
+  # One container per engine; the orchestrator keeps those the device's engine preset names (e.g. orbslam3+vio:
+  # vio and orbslam3-mono-inertial). Ports: 7810+i / 9110+i, one pair per engine (the pod shares one network
+  # namespace). licence: the image's (its org.opencontainers.image.licenses), listed by the install notes. The
+  # ORB-SLAM3 image is GPL-3.0 (it contains ORB-SLAM3); the vio image, like every other arcoord image, Apache-2.0.
   engines:
     - name: orbslam3-mono-inertial
       image:
         repository: arcoord/engine-orbslam3
         tag: ""
+      licence: GPL-3.0-only
       grpcPort: 7810
       metricsPort: 9110
       resources:
@@ -156,8 +159,20 @@ pipeline:
       image:
         repository: arcoord/engine-orbslam3
         tag: ""
+      licence: GPL-3.0-only
       grpcPort: 7811
       metricsPort: 9111
       resources:
         requests: {cpu: "1", memory: 1Gi}
         limits: {cpu: "2", memory: 2Gi}
+    # Ours, on gtsam (KLT + IMU preintegration + iSAM2 fixed-lag smoother): metric, no vocabulary.
+    - name: vio
+      image:
+        repository: arcoord/engine-vio
+        tag: ""
+      licence: Apache-2.0
+      grpcPort: 7812
+      metricsPort: 9112
+      resources:
+        requests: {cpu: 500m, memory: 512Mi}
+        limits: {cpu: "1", memory: 1Gi}

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from pydantic import Field, field_validator
 
-from arcoord.common.settings import ArcoordSettings
+from arcoord.common.settings import ArcoordSettings, check_field
 
 DEFAULT_ENGINES = "orbslam3-mono-inertial"
 
@@ -49,6 +49,13 @@ class OrchestratorSettings(ArcoordSettings):
     # selector=selector:7802" (service name as device_plan names it = host:port).
     static_device: str = ""  # "space/device"
     static_services: str = ""
+
+    @field_validator("default_engines")
+    @classmethod
+    def _known_engines(cls, value: str) -> str:
+        from arcoord.orchestrator.backends.base import engines_of
+
+        return check_field(engines_of, value)
 
     @field_validator("admin_token")
     @classmethod

@@ -11,13 +11,15 @@ import pytest
 import yaml
 
 REPO = Path(__file__).resolve().parents[2]
-PIPELINE = ("decoder", "engine-orbslam3", "selector")
+PIPELINE = ("decoder", "engine-orbslam3", "engine-vio", "selector")
+ENGINES = ("engine-vio", "engine-orbslam3")  # the static pipeline's engine services, in the selector's preference
 # Compose service -> the settings class its process reads (every ARCOORD_* variable given must be a field).
 SETTINGS = {
     "gateway": "arcoord.gateway.settings:GatewaySettings",
     "orchestrator": "arcoord.orchestrator.settings:OrchestratorSettings",
     "decoder": "arcoord.decoder.settings:DecoderSettings",
     "engine-orbslam3": "arcoord.engines.settings:EngineSettings",
+    "engine-vio": "arcoord.engines.settings:EngineSettings",
     "selector": "arcoord.selector.settings:SelectorSettings",
     "globalmap": "arcoord.globalmap.settings:GlobalMapSettings",
 }
@@ -116,25 +118,84 @@ def test_static_pipeline_addresses_match_the_services(compose_config):
     assert orchestrator["ARCOORD_STATIC_DEVICE"] == (
         f"{services['decoder']['environment']['ARCOORD_SPACE']}/{services['decoder']['environment']['ARCOORD_DEVICE']}"
     )
-    engine = services["engine-orbslam3"]["environment"]["ARCOORD_ENGINE"]
+    engines = [services[name]["environment"]["ARCOORD_ENGINE"] for name in ENGINES]
+    assert engines == ["vio", "orbslam3-mono-inertial"]
     addresses = dict(item.split("=", 1) for item in orchestrator["ARCOORD_STATIC_SERVICES"].split(","))
     assert addresses == {
         "decoder": f"decoder:{services['decoder']['environment']['ARCOORD_GRPC_PORT']}",
-        f"engine:{engine}": f"engine-orbslam3:{services['engine-orbslam3']['environment']['ARCOORD_GRPC_PORT']}",
+        **{
+            f"engine:{services[name]['environment']['ARCOORD_ENGINE']}":
+                f"{name}:{services[name]['environment']['ARCOORD_GRPC_PORT']}"
+            for name in ENGINES
+        },
         "selector": f"selector:{services['selector']['environment']['ARCOORD_GRPC_PORT']}",
     }
-    assert services["selector"]["environment"]["ARCOORD_ENGINES"] == engine
+    assert services["selector"]["environment"]["ARCOORD_ENGINES"] == ",".join(engines), "vio preferred"
     for name in PIPELINE:
         env = services[name]["environment"]
         assert (env["ARCOORD_SPACE"], env["ARCOORD_DEVICE"]) == tuple(orchestrator["ARCOORD_STATIC_DEVICE"].split("/"))
 
 
+def test_engines_have_their_own_ports(compose_config):
+    """Both engine images default to 7810 / 9110: on the one compose network each engine needs its own."""
+    services = compose_config["services"]
+    ports = [services[name]["environment"][key] for name in ENGINES
+             for key in ("ARCOORD_GRPC_PORT", "ARCOORD_METRICS_PORT")]
+    assert len(ports) == len(set(ports)), ports
+    assert "ARCOORD_VOCABULARY" not in services["engine-vio"]["environment"]  # vio needs none
+
+
+def test_the_static_backend_admits_the_device_with_its_default_engines(compose_config, monkeypatch):
+    """A registration naming no engines (ARCOORD_DEFAULT_ENGINES), and the simulator's --engines, ask for exactly
+    the engines the static pipeline runs: the static backend admits them (it then waits for the services, which
+    do not run here: StartError), where other engines are refused (NotServedError)."""
+    from arcoord.common.calibration import DeviceCalibration
+    from arcoord.common.settings import load_settings
+    from arcoord.orchestrator.backends.base import DeviceSpec, NotServedError, StartError, VideoSpec, engines_of
+    from arcoord.orchestrator.backends.static import StaticBackend
+    from arcoord.orchestrator.settings import OrchestratorSettings
+
+    services = compose_config["services"]
+    for key in [k for k in os.environ if k.startswith("ARCOORD_")]:
+        monkeypatch.delenv(key)
+    for key, value in services["orchestrator"]["environment"].items():
+        monkeypatch.setenv(key, value)
+    settings = load_settings(OrchestratorSettings).model_copy(update={"start_timeout_s": 0.2})
+    default = settings.default_engines
+    assert engines_of(default) == tuple(services["selector"]["environment"]["ARCOORD_ENGINES"].split(","))
+    simulated = [a.split("=", 1)[1] for a in services["device"]["command"] if a.startswith("--engines=")]
+    assert simulated == [default]
+
+    calibration = DeviceCalibration.from_json(services["decoder"]["environment"]["ARCOORD_CALIBRATION"])
+    space, device = settings.static_device.split("/")
+
+    def spec(preset: str) -> DeviceSpec:
+        video = VideoSpec(int(calibration.camera.width), int(calibration.camera.height), calibration.camera.rate_hz)
+        return DeviceSpec(space, device, calibration, video, preset)
+
+    backend = StaticBackend(settings)
+    try:
+        assert sorted(backend.engines) == sorted(engines_of(default))
+        with pytest.raises(StartError):  # admitted: waits for services that do not run here
+            backend.start_device(spec(default))
+        for other in ("orbslam3-mono-inertial", "vio", "none"):
+            with pytest.raises(NotServedError):
+                backend.start_device(spec(other))
+    finally:
+        backend.close()
+
+
 def test_calibration_example_is_a_device_calibration(compose_config):
     from arcoord.common.calibration import DeviceCalibration
 
-    calibration = DeviceCalibration.from_json(compose_config["services"]["engine-orbslam3"]["environment"][
-        "ARCOORD_CALIBRATION"])
+    services = compose_config["services"]
+    calibration = DeviceCalibration.from_json(services["engine-orbslam3"]["environment"]["ARCOORD_CALIBRATION"])
     assert (calibration.camera.width, calibration.camera.height) == (640, 480)
+    # Every service of the pipeline that reads a calibration gets the device's (the selector: its T_body_cam).
+    for name in ("decoder", *ENGINES, "selector"):
+        assert services[name]["environment"].get("ARCOORD_CALIBRATION") == (
+            services["engine-orbslam3"]["environment"]["ARCOORD_CALIBRATION"]
+        ), name
 
 
 def test_prometheus_scrapes_every_service_where_it_serves_metrics(compose_config, repo):
@@ -190,7 +251,15 @@ def test_image_names_match_the_helm_chart(compose_config):
         "decoder": chart["pipeline"]["decoder"]["image"]["repository"],
         "selector": chart["pipeline"]["selector"]["image"]["repository"],
         "globalmap": chart["globalmap"]["image"]["repository"],
-        "engine-orbslam3": chart["pipeline"]["engines"][0]["image"]["repository"],
     }
+    # The chart's engines by image: compose's engine service of that image runs one of the chart's presets of it.
+    chart_engines: dict[str, set[str]] = {}
+    for engine in chart["pipeline"]["engines"]:
+        repository = engine["image"]["repository"]
+        repositories[repository.rpartition("/")[2]] = repository
+        chart_engines.setdefault(repository.rpartition("/")[2], set()).add(engine["name"])
+    assert set(chart_engines) == set(ENGINES), "compose and the chart run the same engine images"
+    for name in ENGINES:
+        assert compose_config["services"][name]["environment"]["ARCOORD_ENGINE"] in chart_engines[name], name
     for name, repository in repositories.items():
         assert compose_config["services"][name]["image"] == f"{repository}:{app_version}", name

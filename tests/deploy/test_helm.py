@@ -226,6 +226,96 @@ def test_ports_match_the_images_defaults(chart_render, deploy):
     assert values["zenoh"]["image"]["tag"] == deploy.pins(REPO / "requirements.txt")["eclipse-zenoh"]
 
 
+def test_engine_ports_follow_the_port_plan():
+    """Engine i of the pod listens on 7810+i (gRPC) and 9110+i (metrics): the images' defaults are engine 0's, and
+    the engines of one pod (one network namespace) need ports of their own."""
+    for i, engine in enumerate(chart_values()["pipeline"]["engines"]):
+        assert (engine["grpcPort"], engine["metricsPort"]) == (7810 + i, 9110 + i), engine["name"]
+
+
+def _engine_images(deploy) -> dict[str, str]:
+    """The chart's engine presets -> the image (compose/IMAGES name) their repository names."""
+    images = {}
+    for engine in chart_values()["pipeline"]["engines"]:
+        image = engine["image"]["repository"].rpartition("/")[2]
+        assert image in deploy.IMAGES, f"{engine['name']}: {engine['image']['repository']} is no arcoord image"
+        images[engine["name"]] = image
+    return images
+
+
+def test_engine_images_run_their_presets(deploy):
+    """Each engine runs in the image of its engine: the image's default ARCOORD_ENGINE is one of the chart's presets
+    of that image, and every engine image arcoord builds (engine-orbslam3, engine-vio) is in the chart."""
+    images = _engine_images(deploy)
+    assert set(images.values()) == {name for name in deploy.IMAGES if name.startswith("engine-")}
+    for image in set(images.values()):
+        default = _image_env(deploy, image)["ARCOORD_ENGINE"]
+        assert images.get(default) == image, f"{image} runs {default} by default, which the chart runs elsewhere"
+    assert images["vio"] == "engine-vio"
+    assert {n for n, i in images.items() if i == "engine-orbslam3"} == {"orbslam3-mono", "orbslam3-mono-inertial"}
+
+
+def test_engine_licences_are_the_images(deploy, chart_render):
+    """pipeline.engines[].licence is the image's org.opencontainers.image.licenses label; the install notes name
+    the non-Apache images (only the ORB-SLAM3 one) and the Apache ones (vio)."""
+    for engine in chart_values()["pipeline"]["engines"]:
+        image = engine["image"]["repository"].rpartition("/")[2]
+        dockerfile = deploy.parse_dockerfile(deploy.IMAGES[image])
+        assert engine["licence"] == dockerfile.labels(dockerfile.final)["org.opencontainers.image.licenses"], image
+    notes = " ".join(chart_render(VALUES)["arcoord/templates/NOTES.txt"].split())
+    assert "Apache-2.0 (engine images: arcoord/engine-vio), except arcoord/engine-orbslam3 (GPL-3.0-only)." in notes
+
+
+def test_pipeline_pod_runs_the_vio_engine(chart_render):
+    docs = manifests(chart_render)
+    containers = {c["name"]: c for c in pipeline_pod(docs)["spec"]["containers"]}
+    assert list(containers) == ["decoder", "engine-orbslam3-mono-inertial", "engine-orbslam3-mono", "engine-vio",
+                                "selector"]
+    vio = containers["engine-vio"]
+    env = {e["name"]: e.get("value") for e in vio["env"]}
+    assert vio["image"] == "arcoord/engine-vio:0.1.0"
+    assert env["ARCOORD_ENGINE"] == "vio" and "ARCOORD_VOCABULARY" not in env
+    assert (env["ARCOORD_GRPC_PORT"], env["ARCOORD_METRICS_PORT"]) == ("7812", "9112")
+    assert {p["containerPort"] for p in vio["ports"]} == {7812, 9112}
+    assert vio["startupProbe"]["grpc"]["port"] == vio["readinessProbe"]["grpc"]["port"] == 7812
+    assert vio["resources"] == {"requests": {"cpu": "500m", "memory": "512Mi"},
+                                "limits": {"cpu": "1", "memory": "1Gi"}}
+    selector = {e["name"]: e.get("value") for e in containers["selector"]["env"]}
+    assert selector["ARCOORD_ENGINES"].split(",") == ["orbslam3-mono-inertial", "orbslam3-mono", "vio"]
+
+
+def test_pipeline_pod_has_what_device_plan_gives(chart_render, deploy, tmp_path):
+    """Every variable the orchestrator's device_plan sets for a service (decoder, each engine, selector: the
+    calibration in all of them) is an entry of that container, for the orchestrator to fill in; the vocabulary
+    is the ORB-SLAM3 image's own (its ENV)."""
+    from arcoord.common.calibration import DeviceCalibration
+    from arcoord.engines import registry
+    from arcoord.orchestrator.backends.base import ENGINE_PRESETS, DeviceSpec, VideoSpec, device_plan
+    from arcoord.orchestrator.settings import OrchestratorSettings
+
+    calibration_json = None
+    for line in (REPO / ".env.example").read_text().splitlines():
+        if line.startswith("ARCOORD_CALIBRATION="):
+            calibration_json = line.split("=", 1)[1].strip("'")
+    calibration = DeviceCalibration.from_json(calibration_json)
+    vocabulary = tmp_path / "vocabulary.txt"
+    vocabulary.write_text("")
+    settings = OrchestratorSettings(token_secret="x" * 32, vocabulary=vocabulary)
+    containers = {c["name"]: c for c in pipeline_pod(manifests(chart_render))["spec"]["containers"]}
+    images = _engine_images(deploy)
+    for preset in ENGINE_PRESETS:
+        video = VideoSpec(int(calibration.camera.width), int(calibration.camera.height), calibration.camera.rate_hz)
+        for plan in device_plan(DeviceSpec("demo", "phone1", calibration, video, preset), settings):
+            container = containers[plan.name.replace(":", "-")]
+            names = {e["name"] for e in container["env"]}
+            wanted = set(plan.env) - {"ARCOORD_VOCABULARY"}
+            assert wanted <= names, f"{preset}: {container['name']} lacks {sorted(wanted - names)}"
+            assert "ARCOORD_CALIBRATION" in names, container["name"]
+            engine = plan.name.removeprefix("engine:")
+            if plan.name.startswith("engine:") and registry.preset(engine).needs_vocabulary:
+                assert _image_env(deploy, images[engine]).get("ARCOORD_VOCABULARY"), images[engine]
+
+
 def test_engines_are_known_presets(chart_render):
     from arcoord.engines import registry
 

@@ -140,7 +140,9 @@ def _source(module: str) -> Path | None:
 
 
 @cache
-def third_party_imports(entry: str, all_lazy: bool = False, own_lazy: bool = True) -> dict[str, set[str]]:
+def third_party_imports(
+    entry: str, all_lazy: bool = False, own_lazy: bool = True, not_lazily: frozenset[str] = frozenset()
+) -> dict[str, set[str]]:
     """Top-level third-party module -> the arcoord modules importing it, when running ``python -m entry``.
 
     Followed: every import executed at import time, transitively (what the process needs to start), and the
@@ -149,6 +151,8 @@ def third_party_imports(entry: str, all_lazy: bool = False, own_lazy: bool = Tru
     paths (the offline ORB-SLAM3 harness's progress bar, the vocabulary trainer's bundled photos) that a service
     may never run; a static check cannot tell which ones it does. ``all_lazy`` counts them all, everywhere;
     ``own_lazy=False`` follows no import inside a function (what a CLI needs to parse its arguments).
+    ``not_lazily``: packages whose function-level imports are not followed (an engine image runs only its own
+    engines: the registry imports the other engines' packages only for their presets, which it never serves).
     The umbrella CLI's sub-command modules (imported by name, ``COMMAND_MODULES``) count as imported.
     """
     own = ".".join(entry.split(".")[:2])
@@ -171,7 +175,10 @@ def third_party_imports(entry: str, all_lazy: bool = False, own_lazy: bool = Tru
         if all_lazy:
             eager = eager | lazy
         elif own_lazy and (module == own or module.startswith(own + ".")):
-            todo += [name for name in lazy if name.split(".")[0] == "arcoord"]
+            todo += [
+                name for name in lazy
+                if name.split(".")[0] == "arcoord" and not any(_within(name, p) for p in not_lazily)
+            ]
         for name in eager:
             top = name.split(".")[0]
             if top == "arcoord":
@@ -179,6 +186,10 @@ def third_party_imports(entry: str, all_lazy: bool = False, own_lazy: bool = Tru
             elif top and top not in sys.stdlib_module_names and top != "__future__":
                 found.setdefault(top, set()).add(module)
     return found
+
+
+def _within(module: str, package: str) -> bool:
+    return module == package or module.startswith(package + ".")
 
 
 def _cli_command_modules(path: Path) -> list[str]:
@@ -236,7 +247,29 @@ def test_image_installs_what_its_entry_point_imports(image, dockerfiles, require
     dockerfile = dockerfiles[image]
     entry = _entry_module(dockerfile, dockerfile.final)
     assert (REPO / "services" / Path(*entry.split(".")[1:]) / "__main__.py").is_file(), f"{entry} has no __main__"
-    _check_covered(entry, dockerfile.requirement_groups(dockerfile.final), requirement_groups, str(dockerfile.path))
+    _check_covered(entry, dockerfile.requirement_groups(dockerfile.final), requirement_groups, str(dockerfile.path),
+                   not_lazily=_other_engines(image, dockerfiles))
+
+
+def _other_engines(image: str, dockerfiles) -> frozenset[str]:
+    """For an engine image (services/engines/<engine>/Dockerfile): the packages arcoord.engines.<other> of the
+    engines with an image of their own. An engine image installs only its own engine's libraries (see
+    arcoord.engines.registry: factories import their engine lazily), so it is checked for those alone."""
+    engines = {
+        name: d.path.parent.name for name, d in dockerfiles.items() if d.path.parts[:2] == ("services", "engines")
+    }
+    if image not in engines:
+        return frozenset()
+    return frozenset(f"arcoord.engines.{e}" for name, e in engines.items() if name != image)
+
+
+def test_engine_images_are_checked_for_their_own_engine(dockerfiles):
+    """The scoping above still follows the image's own engine: its libraries are required (vio: gtsam)."""
+    vio = third_party_imports("arcoord.engines", not_lazily=_other_engines("engine-vio", dockerfiles))
+    orbslam3 = third_party_imports("arcoord.engines", not_lazily=_other_engines("engine-orbslam3", dockerfiles))
+    assert "gtsam" in vio and "gtsam" not in orbslam3
+    assert _other_engines("engine-orbslam3", dockerfiles) == {"arcoord.engines.vio"}
+    assert _other_engines("decoder", dockerfiles) == frozenset()
 
 
 def test_stages_running_the_cli_install_what_it_imports(dockerfiles, requirement_groups):

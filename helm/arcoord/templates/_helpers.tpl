@@ -132,6 +132,7 @@ spec:
         - {name: ARCOORD_DEVICE, value: ""}
         - {name: ARCOORD_WIDTH, value: ""}
         - {name: ARCOORD_HEIGHT, value: ""}
+        - {name: ARCOORD_CALIBRATION, value: ""}
         - name: ARCOORD_GRPC_PORT
           value: {{ $p.decoder.grpcPort | quote }}
         - name: ARCOORD_METRICS_PORT
@@ -168,7 +169,7 @@ spec:
       ports:
         - {name: {{ printf "grpc-e%d" $i }}, containerPort: {{ $e.grpcPort }}, protocol: TCP}
         - {name: {{ printf "metrics-e%d" $i }}, containerPort: {{ $e.metricsPort }}, protocol: TCP}
-      # Loading the vocabulary and starting the engine take a few seconds.
+      # Starting the engine takes a few seconds (ORB-SLAM3 loads its vocabulary).
       startupProbe:
         grpc:
           port: {{ $e.grpcPort }}
@@ -193,6 +194,7 @@ spec:
         {{- include "arcoord.commonEnv" . | nindent 8 }}
         - {name: ARCOORD_SPACE, value: ""}
         - {name: ARCOORD_DEVICE, value: ""}
+        - {name: ARCOORD_CALIBRATION, value: ""}
         - name: ARCOORD_ENGINES
           value: {{ join "," $engineNames | quote }}
         - name: ARCOORD_GRPC_PORT

@@ -29,7 +29,6 @@ from arcoord.common.errors import ArcoordError, OrchestratorError
 from arcoord.common.keys import check_id
 from arcoord.engines import registry as engine_registry
 from arcoord.orchestrator.backends.base import (
-    ENGINE_PRESETS,
     Backend,
     DeviceExistsError,
     DeviceHandle,
@@ -40,6 +39,7 @@ from arcoord.orchestrator.backends.base import (
     ServiceStatus,
     StartError,
     UnknownDeviceError,
+    engines_of,
 )
 from arcoord.orchestrator.backends.local import DEVICE_START_SECONDS
 from arcoord.orchestrator.settings import OrchestratorSettings
@@ -124,8 +124,8 @@ class StaticBackend(Backend):
         self.engines = tuple(
             s.name.removeprefix(ENGINE_PREFIX) for s in self.services if s.name.startswith(ENGINE_PREFIX)
         )
-        default = ENGINE_PRESETS.get(settings.default_engines)
-        if default is not None and sorted(default) != sorted(self.engines):
+        default = engines_of(settings.default_engines)  # checked by the settings
+        if sorted(default) != sorted(self.engines):
             log.warning(
                 "ARCOORD_DEFAULT_ENGINES=%s starts %s, but the static pipeline runs %s: registrations that name "
                 "no engines will be refused", settings.default_engines, ", ".join(default) or "no engine",

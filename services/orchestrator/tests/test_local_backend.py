@@ -39,7 +39,10 @@ def test_device_plan_is_the_env_contract(make_settings, calibration, tmp_path):
     assert engine.module == "arcoord.engines" and engine.env["ARCOORD_ENGINE"] == "orbslam3-mono-inertial"
     assert engine.env["ARCOORD_VOCABULARY"] == str(vocabulary)
     assert DeviceCalibration.from_json(engine.env["ARCOORD_CALIBRATION"]).camera.fu == calibration["camera"]["fu"]
-    assert by_name["selector"].env == {"ARCOORD_ENGINES": "orbslam3-mono-inertial"}
+    selector = by_name["selector"].env
+    assert set(selector) == {"ARCOORD_ENGINES", "ARCOORD_CALIBRATION"}
+    assert selector["ARCOORD_ENGINES"] == "orbslam3-mono-inertial"
+    assert selector["ARCOORD_CALIBRATION"] == engine.env["ARCOORD_CALIBRATION"]  # T_body_cam: body to camera poses
 
     with pytest.raises(StartError, match="ARCOORD_VOCABULARY is unset"):
         device_plan(spec_of(calibration, preset="orbslam3-mono"), make_settings())
