@@ -10,10 +10,10 @@ import pytest
 
 from arcoord.common import keys
 from arcoord.common.bus import open_session, realtime_publisher
-from arcoord.common.control import configure, stats, wait_healthy
-from arcoord.common.net import free_port
 from arcoord.common.calibration import DeviceCalibration
+from arcoord.common.control import configure, stats, wait_healthy
 from arcoord.common.datasets.euroc import CameraCalibration, ImuCalibration
+from arcoord.common.net import free_port
 from arcoord.common.pb import bus_pb2
 from arcoord.common.poses import pose_matrix, set_pose
 from arcoord.common.telemetry import metric_values, stamp
@@ -25,8 +25,8 @@ SPACE = "lab"
 
 
 def engine_pose(device: str, engine: str, seq: int, valid: bool = True) -> bus_pb2.EnginePose:
-    pose = bus_pb2.EnginePose(engine=engine, map_epoch=2, pose_valid=valid, metric=True, processing_ms=20.0,
-                              state=bus_pb2.TRACKING_STATE_TRACKING if valid else bus_pb2.TRACKING_STATE_LOST)  # fmt: skip
+    state = bus_pb2.TRACKING_STATE_TRACKING if valid else bus_pb2.TRACKING_STATE_LOST
+    pose = bus_pb2.EnginePose(engine=engine, map_epoch=2, pose_valid=valid, metric=True, processing_ms=20, state=state)
     pose.header.space, pose.header.device, pose.header.frame_seq = SPACE, device, seq
     pose.header.capture_stamp_ns, pose.header.capture_server_ns = 1_000_000 * seq, 2_000_000 * seq
     for service, event in (("device", "capture"), ("gateway", "published"), ("decoder", "published")):
