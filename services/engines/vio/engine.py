@@ -8,13 +8,17 @@ gathered until ``initialise`` finds a static or a moving start (both metric: the
 
 Failure handling: a frame with too few RANSAC inliers has no vision; the pose is then the IMU's
 prediction and the state LOST. Vision missing longer than ``max_imu_only_s``, a smoother failure, or a
-diverged state (speed, biases) drops the map: the next map starts with ``map_epoch + 1``.
+diverged state (speed, biases) drops the map: the next map starts with ``map_epoch + 1``. After vision
+was lost, the next map starts from the old one's state carried over by the IMU (``Seed``): a moving
+start could not observe the scale at the constant speed a blackout usually ends in. Keyframes carry
+ORB descriptors oriented by the intensity centroid, as ORB's own detector would orient them.
 Times inside are on the IMU clock (frame stamp + ``timeshift_cam_imu_s``).
 """
 
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import cv2
 import gtsam
@@ -25,7 +29,7 @@ from arcoord.common.datasets.euroc import ImuSamples
 from arcoord.common.errors import EngineError
 from arcoord.common.geometry import make_transform
 from arcoord.engines.base import Engine, EngineHealth, EngineInput, EngineKeyframe, EngineOutput
-from arcoord.engines.vio.frontend import KltFrontend, TrackedFeatures
+from arcoord.engines.vio.frontend import KltFrontend, TrackedFeatures, intensity_centroid_angles_deg
 from arcoord.engines.vio.imu import bias_of, preintegrate, preintegration_params
 from arcoord.engines.vio.initialise import InitKeyframe, detect_stillness, moving_start, static_start
 from arcoord.engines.vio.settings import VioSettings
@@ -34,6 +38,27 @@ from arcoord.engines.vio.smoother import Smoother, SmootherFailure
 log = logging.getLogger(__name__)
 
 IMU_KEEP_S = 3.0  # IMU history kept: covers the initialisation window and the stillness check
+
+
+@dataclass
+class Seed:
+    """The last map's state carried over a blackout by the IMU: a new map starts from it (``start_seeded``).
+
+    ``lost_ns``: when vision went missing; the velocity's uncertainty grows with the time since.
+    """
+
+    stamp_ns: int
+    state: gtsam.NavState
+    bias: gtsam.imuBias.ConstantBias
+    lost_ns: int
+
+
+class VisionLost(SmootherFailure):
+    """Vision missing too long: the map is dropped, its IMU-propagated state seeds the next one."""
+
+    def __init__(self, message: str, seed: Seed):
+        super().__init__(message)
+        self.seed = seed
 
 
 class ImuBuffer:
@@ -89,6 +114,7 @@ class VioEngine(Engine):
         self._keyframe_counter = 0
         self._last_vision_ns: int | None = None
         self._last_residual_px = 0.0
+        self._seed: Seed | None = None
         self._reset_map()
 
     # ------------------------------------------------------------------ map life
@@ -99,11 +125,12 @@ class VioEngine(Engine):
         self._recent_raw_px: list[tuple[int, dict[int, np.ndarray]]] = []  # (stamp, {id: raw px}) of keyframes
         self._bias_guess = bias_of(np.zeros(3), np.zeros(3))
 
-    def _drop_map(self, why: str) -> None:
+    def _drop_map(self, why: str, seed: Seed | None = None) -> None:
         log.warning("%s: dropping map epoch %d: %s", self.name, self.map_epoch, why)
         self._reset_map()
         self.map_epoch += 1
         self._had_map = False
+        self._seed = seed
 
     @property
     def initialised(self) -> bool:
@@ -133,7 +160,7 @@ class VioEngine(Engine):
         try:
             return self._tracking(inp, t_ns, feats, keyframe, vision)
         except SmootherFailure as exc:
-            self._drop_map(str(exc))
+            self._drop_map(str(exc), seed=exc.seed if isinstance(exc, VisionLost) else None)
             return self._initialising_output(feats)
 
     def _rotation_prediction(self, bias, t_ns: int) -> np.ndarray | None:
@@ -182,6 +209,7 @@ class VioEngine(Engine):
     def _initialising(self, inp: EngineInput, t_ns: int, feats: TrackedFeatures, keyframe: bool) -> EngineOutput:
         if not keyframe:
             return self._initialising_output(feats)
+        self._advance_seed(t_ns)
         s = self.settings
         self.frontend.detect(inp.gray)
         ids, und = self.frontend.ids.copy(), self.frontend.undistorted_px.copy()
@@ -210,6 +238,21 @@ class VioEngine(Engine):
             self.smoother.start_static(t_ns, make_transform(R_nav_body, np.zeros(3)), bias, ids, und)
             log.info("%s: static start at %.2f s (gyro bias %s rad/s)", self.name, t_ns * 1e-9, np.round(gyro_bias, 4))
             return self._started(inp, t_ns, feats)
+        if self._seed is not None:
+            seed = self._seed
+            age_s = (t_ns - seed.lost_ns) * 1e-9
+            sigma = s.seed_velocity_sigma_m_s + s.seed_velocity_sigma_growth_m_s2 * age_s
+            smoother = Smoother(self.camera, self.T_body_cam, s, t_ns)
+            try:
+                smoother.start_seeded(t_ns, seed.state, seed.bias, sigma, ids, und)
+            except SmootherFailure as exc:
+                log.debug("seeded start refused by the smoother: %s", exc)
+                self._seed = None
+                return self._initialising_output(feats)
+            self.smoother = smoother
+            log.info("%s: seeded start at %.2f s, %.2f s after vision was lost (speed %.2f +- %.2f m/s)", self.name,
+                     t_ns * 1e-9, age_s, np.linalg.norm(seed.state.velocity()), sigma)  # fmt: skip
+            return self._started(inp, t_ns, feats)
         if span_s >= s.init_window_s:
             result = moving_start(self._init_keyframes, self.camera.K, self.T_body_cam, s, self._bias_guess)
             if result is not None:
@@ -231,6 +274,22 @@ class VioEngine(Engine):
                 return self._started(inp, t_ns, feats)
         return self._initialising_output(feats)
 
+    def _advance_seed(self, t_ns: int) -> None:
+        """Carry the seed to ``t_ns`` with the IMU; forget it when too old or the IMU has a gap."""
+        seed = self._seed
+        if seed is None or t_ns <= seed.stamp_ns:
+            return
+        if (t_ns - seed.lost_ns) * 1e-9 > self.settings.seed_max_age_s:
+            log.info("%s: the previous map's state is too old to seed a new map", self.name)
+            self._seed = None
+            return
+        try:
+            pim = self._imu.preintegrate(self.params, seed.bias, seed.stamp_ns, t_ns)
+        except EngineError:
+            self._seed = None
+            return
+        self._seed = Seed(t_ns, pim.predict(seed.state, seed.bias), seed.bias, seed.lost_ns)
+
     def _still(self, t_ns: int, imu: ImuSamples) -> bool:
         """Whether the device rested over the last ``still_window_s``: IMU means steady, tracks not moving."""
         t0_ns = t_ns - int(self.settings.still_window_s * 1e9)
@@ -247,6 +306,7 @@ class VioEngine(Engine):
 
     def _started(self, inp: EngineInput, t_ns: int, feats: TrackedFeatures) -> EngineOutput:
         self._had_map = True
+        self._seed = None
         self._init_keyframes = []
         self._last_vision_ns = t_ns
         T = self.smoother.pose()
@@ -265,7 +325,8 @@ class VioEngine(Engine):
         except EngineError as exc:
             raise SmootherFailure(f"no IMU since the last keyframe: {exc}") from exc
         if (t_ns - self._last_vision_ns) * 1e-9 > s.max_imu_only_s:
-            raise SmootherFailure(f"no vision for {(t_ns - self._last_vision_ns) * 1e-9:.2f} s")
+            seed = Seed(last_kf_ns, sm.nav_state(), sm.bias(), self._last_vision_ns)
+            raise VisionLost(f"no vision for {(t_ns - self._last_vision_ns) * 1e-9:.2f} s", seed)
         kf_out = None
         if keyframe:
             still = self._still(t_ns, self._imu.window(t_ns - int(s.still_window_s * 1e9), t_ns))
@@ -280,6 +341,9 @@ class VioEngine(Engine):
             T = sm.pose()
             kf_out = self._keyframe(inp, T)
         else:
+            if sm.iterate():
+                pim = self._imu.preintegrate(self.params, sm.bias(), last_kf_ns, t_ns)  # the bias was refined
+                self._check_divergence()
             T = pim.predict(sm.nav_state(), sm.bias()).pose().matrix()
         state = "TRACKING" if vision else "LOST"
         return EngineOutput(True, T, state, map_epoch=self.map_epoch, metric=True, health=self._health(feats),
@@ -296,9 +360,11 @@ class VioEngine(Engine):
             raise SmootherFailure(f"state diverged: speed {speed:.2f} m/s, |ba| {ba:.3f} m/s^2, |bg| {bg:.3f} rad/s")
 
     def _keyframe(self, inp: EngineInput, T_local_body: np.ndarray) -> EngineKeyframe:
-        """The keyframe for the global map: tracks with ORB descriptors at their raw pixels, landmark ids."""
+        """The keyframe for the global map: tracks with oriented ORB descriptors at their raw pixels, landmark ids."""
         fe = self.frontend
-        keypoints = [cv2.KeyPoint(float(x), float(y), 31.0, -1.0, 0.0, 0, i) for i, (x, y) in enumerate(fe.raw_px)]
+        angles = intensity_centroid_angles_deg(inp.gray, fe.raw_px).tolist()
+        keypoints = [cv2.KeyPoint(float(x), float(y), 31.0, a, 0.0, 0, i)
+                     for i, ((x, y), a) in enumerate(zip(fe.raw_px.tolist(), angles))]  # fmt: skip
         described, descriptors = self._orb.compute(inp.gray, keypoints)
         if descriptors is None or not described:
             index = np.empty(0, np.int64)

@@ -38,6 +38,38 @@ class TrackedFeatures:
         return int(self.ids.shape[0])
 
 
+ORB_PATCH_RADIUS_PX = 15  # ORB's 31 px patch
+
+
+def _disc_offsets(radius: int) -> tuple[np.ndarray, np.ndarray]:
+    y, x = np.mgrid[-radius : radius + 1, -radius : radius + 1]
+    inside = x * x + y * y <= radius * radius + radius  # the rounded disc, as ORB's umax
+    return x[inside], y[inside]
+
+
+_DISC_X, _DISC_Y = _disc_offsets(ORB_PATCH_RADIUS_PX)
+
+
+def intensity_centroid_angles_deg(gray: np.ndarray, px: np.ndarray) -> np.ndarray:
+    """ORB's orientation of corners at ``px`` (N, 2) of ``gray``: the angle of the disc's intensity centroid.
+
+    Degrees in [0, 360), image axes (x right, y down), as ``cv2.ORB`` sets ``KeyPoint.angle`` when it detects;
+    ORB's ``compute`` on given keypoints keeps their angle instead, so a tracked corner gets it from here.
+    Pixels are rounded; the image is taken as edge-padded, so corners near the border get an angle too.
+    """
+    px = np.asarray(px, float).reshape(-1, 2)
+    if px.size == 0:
+        return np.empty(0, np.float32)
+    h, w = gray.shape
+    cx, cy = np.rint(px[:, 0]).astype(np.int64), np.rint(px[:, 1]).astype(np.int64)
+    rows = np.clip(cy[:, None] + _DISC_Y[None, :], 0, h - 1)  # clipping: the edge-padded image
+    cols = np.clip(cx[:, None] + _DISC_X[None, :], 0, w - 1)
+    patches = gray[rows, cols].astype(np.float32)  # (N, disc)
+    m10 = patches @ _DISC_X.astype(np.float32)
+    m01 = patches @ _DISC_Y.astype(np.float32)
+    return (np.degrees(np.arctan2(m01, m10)) % 360.0).astype(np.float32)
+
+
 class KltFrontend:
     """Tracks corners through a camera's frames; one instance per camera stream."""
 

@@ -56,11 +56,15 @@ class VioSettings:
     bias_prior_gyro_rad_s: float = 0.01
     relinearize_threshold: float = 0.01
     extra_iterations: int = 1  # extra iSAM2 updates per keyframe
+    defer_extra_iterations: bool = False  # on the frame after the keyframe (measured: p95 -20 %, p50 up, ATE worse)
 
     # failure and recovery
     min_inliers: int = 12  # fewer RANSAC inliers: the frame has no vision (IMU only, state LOST)
     max_imu_only_s: float = 1.5  # vision missing longer than this: reinitialise with a new map epoch
     max_speed_m_s: float = 8.0
+    seed_max_age_s: float = 6.0  # after vision is lost, the IMU-carried state seeds a new map for this long
+    seed_velocity_sigma_m_s: float = 0.05  # the seeded map's velocity prior: this ...
+    seed_velocity_sigma_growth_m_s2: float = 0.05  # ... plus this per second since vision was lost
     max_accel_bias_m_s2: float = 0.6
     max_gyro_bias_rad_s: float = 0.3
 

@@ -110,6 +110,8 @@ class Smoother:
         self.dead: set[int] = set()
         self.estimate = gtsam.Values()
         self.latest = -1
+        self.pending_iterations = 0
+        self.skipped_iterations = 0  # extra updates found unneeded (nothing to relinearise)
 
     # ------------------------------------------------------------------ state
 
@@ -161,6 +163,31 @@ class Smoother:
         for i, px in zip(ids.tolist(), undistorted_px):
             self.track_observations.setdefault(i, {})[k] = np.asarray(px, float)
 
+    def start_seeded(self, stamp_ns: int, state: gtsam.NavState, bias: gtsam.imuBias.ConstantBias,
+                     velocity_sigma_m_s: float, ids: np.ndarray, undistorted_px: np.ndarray) -> None:  # fmt: skip
+        """A map from one keyframe whose state the IMU carried over from a previous map (after a blackout).
+
+        Priors: the pose (its position and yaw are the new map's gauge; roll and pitch are the propagated
+        gravity direction), the propagated velocity with ``velocity_sigma_m_s`` (it sets the scale while the
+        device moves at constant speed, which a moving start cannot observe) and the previous map's bias.
+        """
+        s = self.settings
+        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+        k = 0
+        pose, velocity = state.pose(), np.asarray(state.velocity(), float)
+        values.insert(X(k), pose)
+        values.insert(V(k), velocity)
+        values.insert(B(k), bias)
+        graph.add(gtsam.PriorFactorPose3(X(k), pose, pose_prior_noise(0.01, 1e-3)))
+        graph.add(gtsam.PriorFactorVector(V(k), velocity, gtsam.noiseModel.Isotropic.Sigma(3, velocity_sigma_m_s)))
+        graph.add(gtsam.PriorFactorConstantBias(B(k), bias, bias_prior_noise(s, accel_m_s2=0.03, gyro_rad_s=0.002)))
+        t = self._t(stamp_ns)
+        self._update(graph, values, {X(k): t, V(k): t, B(k): t})
+        self.keyframe_stamps_ns[k] = int(stamp_ns)
+        self.latest = k
+        for i, px in zip(ids.tolist(), undistorted_px):
+            self.track_observations.setdefault(i, {})[k] = np.asarray(px, float)
+
     def start_moving(self, stamps_ns: list[int], pims: list, observations: list[tuple[np.ndarray, np.ndarray]],
                      result) -> None:  # fmt: skip
         """A map from the keyframes and solution of a moving start (``initialise.InitResult``)."""
@@ -199,14 +226,19 @@ class Smoother:
         return gtsam.GenericProjectionFactorCal3_S2(np.asarray(px, float), self._noise, X(k), L(lid),
                                                     self.calibration, self.body_P_cam)  # fmt: skip
 
-    def _project(self, T_nav_body: np.ndarray, point_nav: np.ndarray) -> tuple[np.ndarray, float]:
-        """(undistorted px, depth m) of a nav-frame point seen from body pose ``T_nav_body``."""
+    def _project_many(self, T_nav_body: np.ndarray, points_nav: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(undistorted px (N, 2), inf behind the camera; depths (N,)) of nav-frame points seen from ``T_nav_body``."""
         T_nav_cam = T_nav_body @ self.T_body_cam
-        p = T_nav_cam[:3, :3].T @ (point_nav - T_nav_cam[:3, 3])
-        if p[2] <= 1e-6:
-            return np.array([np.inf, np.inf]), float(p[2])
-        uv = self.K @ (p / p[2])
-        return uv[:2], float(p[2])
+        p = (np.asarray(points_nav, float).reshape(-1, 3) - T_nav_cam[:3, 3]) @ T_nav_cam[:3, :3]
+        depth = p[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv = (p[:, :2] / depth[:, None]) * [self.K[0, 0], self.K[1, 1]] + [self.K[0, 2], self.K[1, 2]]
+        uv[depth <= 1e-6] = np.inf
+        return uv, depth
+
+    def _points(self, ids) -> np.ndarray:
+        at = self.estimate.atPoint3
+        return np.array([at(L(i)) for i in ids], float).reshape(-1, 3)
 
     def add_keyframe(self, stamp_ns: int, pim: gtsam.PreintegratedCombinedMeasurements, ids: np.ndarray,
                      undistorted_px: np.ndarray, still: bool = False) -> KeyframeUpdate:  # fmt: skip
@@ -233,18 +265,24 @@ class Smoother:
         self.keyframe_stamps_ns[k] = int(stamp_ns)
         observed, rejected, new_landmarks = [], 0, 0
         candidates = []
-        for i, px in zip(ids.tolist(), np.asarray(undistorted_px, float)):
-            if i in self.dead:
-                continue
-            if i in self.landmarks:
-                uv, depth = self._project(T_pred, np.asarray(self.estimate.atPoint3(L(i)), float))
-                if depth < s.landmark_min_depth_m or np.linalg.norm(uv - px) > s.max_landmark_observation_error_px:
+        undistorted_px = np.asarray(undistorted_px, float)
+        seen = [(i, px) for i, px in zip(ids.tolist(), undistorted_px) if i in self.landmarks and i not in self.dead]
+        if seen:
+            uv, depth = self._project_many(T_pred, self._points([i for i, _ in seen]))
+            with np.errstate(invalid="ignore"):
+                far = np.linalg.norm(uv - np.array([px for _, px in seen]), axis=1)
+            bad = (depth < s.landmark_min_depth_m) | ~(far <= s.max_landmark_observation_error_px)
+            for (i, px), b in zip(seen, bad.tolist()):
+                if b:
                     self.dead.add(i)
                     rejected += 1
                     continue
                 graph.add(self._projection(k, i, px))
                 stamps[L(i)] = t
                 observed.append((i, px))
+        for i, px in zip(ids.tolist(), undistorted_px):
+            if i in self.dead or i in self.landmarks:
+                continue
             else:
                 obs = self.track_observations.setdefault(i, {})
                 obs[k] = px
@@ -268,47 +306,71 @@ class Smoother:
             new_landmarks += 1
         self.latest = k
         self._update(graph, values, stamps)
-        for _ in range(s.extra_iterations):
-            self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
+        self.pending_iterations = s.extra_iterations
+        if not s.defer_extra_iterations:
+            self.iterate()
         # residuals of this keyframe with the updated estimate; inconsistent landmarks get no more observations
-        T_k = self.pose(k)
-        errors = []
-        for i, px in observed:
-            uv, depth = self._project(T_k, np.asarray(self.estimate.atPoint3(L(i)), float))
-            e = float(np.linalg.norm(uv - px)) if depth > 0 else np.inf
-            if not np.isfinite(e) or e > 2.0 * s.landmark_max_reprojection_px:
-                self.dead.add(i)
-            if np.isfinite(e):
-                errors.append(min(e, 50.0))
+        errors = np.empty(0)
+        if observed:
+            uv, depth = self._project_many(self.pose(k), self._points([i for i, _ in observed]))
+            with np.errstate(invalid="ignore"):
+                e = np.where(depth > 0, np.linalg.norm(uv - np.array([px for _, px in observed]), axis=1), np.inf)
+            for (i, _), bad in zip(observed, (~(e <= 2.0 * s.landmark_max_reprojection_px)).tolist()):
+                if bad:
+                    self.dead.add(i)
+            errors = np.minimum(e[np.isfinite(e)], 50.0)
         self._forget_marginalised()
-        return KeyframeUpdate(k, len(observed), new_landmarks, rejected, float(np.mean(errors)) if errors else 0.0)
+        return KeyframeUpdate(k, len(observed), new_landmarks, rejected, float(errors.mean()) if errors.size else 0.0)
 
     def _triangulate_checked(self, obs: dict[int, np.ndarray], poses: dict[int, np.ndarray]) -> np.ndarray | None:
         """A landmark position from ``obs`` if parallax, depth and reprojection all pass."""
         s = self.settings
         if len(obs) < s.landmark_min_observations:
             return None
-        T_cams = [poses[j] @ self.T_body_cam for j in obs]
+        T_cams = np.array([poses[j] @ self.T_body_cam for j in obs])
         pxs = np.array(list(obs.values()))
-        rays = (np.column_stack([pxs, np.ones(len(pxs))]) @ self.K_inv.T)[:, :2]
-        bearings_nav = []
-        for T, f in zip(T_cams, rays):
-            b = T[:3, :3] @ np.array([f[0], f[1], 1.0])
-            bearings_nav.append(b / np.linalg.norm(b))
-        bearings_nav = np.array(bearings_nav)
+        rays = np.column_stack([pxs, np.ones(len(pxs))]) @ self.K_inv.T  # (n, 3), z = 1
+        bearings_nav = np.einsum("nij,nj->ni", T_cams[:, :3, :3], rays)
+        bearings_nav /= np.linalg.norm(bearings_nav, axis=1)[:, None]
         cos = np.clip(bearings_nav @ bearings_nav.T, -1.0, 1.0)
         if np.degrees(np.arccos(cos.min())) < s.landmark_min_parallax_deg:
             return None
-        point = triangulate(T_cams, rays)
+        point = triangulate(list(T_cams), rays[:, :2])
         if point is None or not np.all(np.isfinite(point)):
             return None
-        for j, px in obs.items():
-            uv, depth = self._project(poses[j], point)
-            if not (s.landmark_min_depth_m < depth < s.landmark_max_depth_m):
-                return None
-            if np.linalg.norm(uv - px) > s.landmark_max_reprojection_px:
-                return None
+        p = np.einsum("nji,nj->ni", T_cams[:, :3, :3], point - T_cams[:, :3, 3])  # in each camera
+        depth = p[:, 2]
+        if not np.all((s.landmark_min_depth_m < depth) & (depth < s.landmark_max_depth_m)):
+            return None
+        uv = p[:, :2] / depth[:, None] * [self.K[0, 0], self.K[1, 1]] + [self.K[0, 2], self.K[1, 2]]
+        if np.any(np.linalg.norm(uv - pxs, axis=1) > s.landmark_max_reprojection_px):
+            return None
         return point
+
+    def iterate(self) -> int:
+        """Run the extra iSAM2 updates still owed by the last keyframe (relinearisation); returns how many ran.
+
+        The engine calls it on the frame after a keyframe (``defer_extra_iterations``), which spreads a
+        keyframe's two ~12 ms updates over two frames; the estimate is then the same one frame later.
+        """
+        n, self.pending_iterations = self.pending_iterations, 0
+        done = 0
+        for _ in range(n):
+            if not self._needs_relinearisation():
+                break
+            self._update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {})
+            done += 1
+        self.skipped_iterations += n - done
+        return done
+
+    def _needs_relinearisation(self) -> bool:
+        """Whether an update would relinearise anything: some variable's last step beyond the threshold.
+
+        iSAM2 relinearises at the start of an update a variable whose step exceeds ``relinearize_threshold``
+        in any component; with none, an update without new factors changes nothing and is skipped.
+        """
+        delta = self._smoother.getDelta().vector()
+        return bool(delta.size and np.max(np.abs(delta)) > self.settings.relinearize_threshold)
 
     def _update(self, graph, values, stamps: dict[int, float]) -> None:
         try:
@@ -319,17 +381,19 @@ class Smoother:
 
     def _forget_marginalised(self) -> None:
         alive = self._smoother.timestamps()
-        for k in [k for k in self.keyframe_stamps_ns if X(k) not in alive]:
+        removed = [k for k in self.keyframe_stamps_ns if X(k) not in alive]
+        for k in removed:
             del self.keyframe_stamps_ns[k]
         gone = [i for i in self.landmarks if L(i) not in alive]
         for i in gone:
             self.landmarks.discard(i)
             self.dead.add(i)  # a track whose landmark was marginalised is not started again
-        for i in list(self.track_observations):
-            obs = self.track_observations[i]
-            for j in [j for j in obs if j not in self.keyframe_stamps_ns]:
-                del obs[j]
-            if not obs:
-                del self.track_observations[i]
+        if removed:
+            for i in list(self.track_observations):
+                obs = self.track_observations[i]
+                for j in removed:
+                    obs.pop(j, None)
+                if not obs:
+                    del self.track_observations[i]
         if len(self.dead) > 20000:
             self.dead = {i for i in self.dead if i in self.landmarks}

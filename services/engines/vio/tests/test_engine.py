@@ -1,8 +1,9 @@
 """The whole vio engine on a rendered 8 s walk (blur, noise, IMU noise): metric accuracy, continuity, recovery.
 
-Measured on this render (seed 0): first pose 0.93 s, completion 0.99, SE3 ATE 3.7 cm, Sim3 scale 0.974,
-largest jump 0.9-2.7 cm, median keyframe residual 0.6 px. The bounds leave room for run-to-run timing
-only (the engine is deterministic); a wrong frame, sign or time base fails them by far.
+Measured on this render (seed 0): first pose 0.93 s, completion 0.99, SE3 ATE 0.6 cm, Sim3 scale 1.000,
+largest jump 0.5 cm, median keyframe residual 0.5 px (with the IMU held constant between samples, as
+before the trapezoid preintegration: 3.7 cm and scale 0.974). The bounds leave room for run-to-run
+timing only (the engine is deterministic); a wrong frame, sign or time base fails them by far.
 """
 
 from __future__ import annotations
@@ -28,10 +29,10 @@ def test_the_walk_is_tracked_metric_from_the_start(walk_run):
     gt_after = gt.select(gt.stamps_ns >= run.stamps_ns[i0])
     assert completion(gt_after, run.trajectory).coverage >= 0.95
     se3 = evaluate(gt, run.trajectory, align="se3")
-    assert se3["ate"]["translation_m"]["rmse"] < 0.06
-    assert se3["largest_jump"]["translation_m"] < 0.05
+    assert se3["ate"]["translation_m"]["rmse"] < 0.025
+    assert se3["largest_jump"]["translation_m"] < 0.03
     sim3 = evaluate(gt, run.trajectory, align="sim3")
-    assert abs(sim3["alignment"]["scale"] - 1.0) < 0.05
+    assert abs(sim3["alignment"]["scale"] - 1.0) < 0.015
 
 
 def test_health_and_keyframes_are_filled(walk_run):
@@ -63,10 +64,11 @@ def test_health_and_keyframes_are_filled(walk_run):
 
 
 def test_a_blackout_falls_back_on_the_imu_then_starts_a_new_map(rendered_walk):
-    """2 s of black frames: LOST with IMU poses, then the map is dropped and a new epoch starts INITIALIZING.
+    """2 s of black frames: LOST with IMU poses, the map dropped, then a new epoch TRACKING soon after the images.
 
-    (Not asserted: re-initialising after it. The walk is then at a near-constant 0.8 m/s, where a moving
-    start cannot observe the scale, and the new map waits for an acceleration; see the report.)
+    The walk is then at a near-constant 0.8 m/s, where a moving start cannot observe the scale: the new map
+    starts from the old map's state carried over the blackout by the IMU (measured: tracking again on the
+    first frame back, the new epoch's Sim3 scale 1.02, SE3 ATE 1.6 cm).
     """
     from arcoord.common.datasets.euroc import read_euroc
 
@@ -88,6 +90,17 @@ def test_a_blackout_falls_back_on_the_imu_then_starts_a_new_map(rendered_walk):
     assert any(o.state == "INITIALIZING" and o.map_epoch == 1 for o in outputs[100:150])
     assert all(o.map_epoch == 1 for o in outputs[150:])
     assert all(o.metric for o in outputs[150:] if o.pose_valid)
+    back = [i for i in range(150, len(outputs)) if outputs[i].state == "TRACKING"]
+    assert back and back[0] < 150 + 60  # within 2 s of the images returning
+    assert all(o.pose_valid for o in outputs[back[0] :])
+    # the new epoch is metric: its scale against the truth
+    from arcoord.common.geometry import quat_wxyz_from_rotation
+    from arcoord.common.trajectory import Trajectory
+
+    T = np.array([o.T_local_body for o in outputs[back[0] :]])
+    new_epoch = Trajectory(stamps[back[0] :], T[:, :3, 3], quat_wxyz_from_rotation(T[:, :3, :3]))
+    sim3 = evaluate(sequence.groundtruth.trajectory, new_epoch, align="sim3")
+    assert abs(sim3["alignment"]["scale"] - 1.0) < 0.05
     # the IMU-only poses of the blackout stay near the truth for its first 0.3 s
     gt = sequence.groundtruth.trajectory
     T89, T99 = outputs[89].T_local_body, outputs[99].T_local_body

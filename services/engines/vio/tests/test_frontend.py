@@ -117,3 +117,37 @@ def test_undistortion_round_trips_pixels():
     und = fe.undistort(raw)
     assert np.linalg.norm(und[0] - raw[0]) > 5.0  # a corner moves a lot under k1 = -0.28
     assert np.allclose(fe.distort(und), raw, atol=0.05)
+
+
+def test_orientations_are_orbs_and_make_descriptors_rotation_invariant(texture):
+    """Our intensity-centroid angles equal cv2.ORB's own, and with them a corner's descriptor survives a 50 deg turn."""
+    from arcoord.engines.vio.frontend import intensity_centroid_angles_deg
+
+    orb = cv2.ORB_create(nlevels=1, edgeThreshold=15, patchSize=31)
+    image = view(texture, 0, 0)
+    detected = orb.detect(image, None)
+    px = np.array([k.pt for k in detected])
+    ours = intensity_centroid_angles_deg(image, px)
+    assert np.allclose((ours - [k.angle for k in detected] + 180) % 360 - 180, 0, atol=0.05)
+
+    centre = (W / 2, H / 2)
+    M = cv2.getRotationMatrix2D(centre, 50.0, 1.0)
+    turned = cv2.warpAffine(image, M, (W, H), flags=cv2.INTER_LINEAR)
+    near = np.linalg.norm(px - centre, axis=1) < 120  # stay inside the turned view
+    px, moved = px[near], (np.column_stack([px[near], np.ones(near.sum())]) @ M.T)
+
+    def describe(img, points, angles):
+        kps = [cv2.KeyPoint(float(x), float(y), 31.0, float(a), 0.0, 0, i) for i, ((x, y), a) in
+               enumerate(zip(points, angles))]  # fmt: skip
+        kps, d = orb.compute(img, kps)
+        return {k.class_id: row for k, row in zip(kps, d)}
+
+    def median_distance(angles_a, angles_b):
+        a, b = describe(image, px, angles_a), describe(turned, moved, angles_b)
+        common = sorted(set(a) & set(b))
+        assert len(common) > 20
+        return np.median([cv2.norm(a[i], b[i], cv2.NORM_HAMMING) for i in common])
+
+    oriented = median_distance(intensity_centroid_angles_deg(image, px), intensity_centroid_angles_deg(turned, moved))
+    unoriented = median_distance(-np.ones(len(px)), -np.ones(len(px)))
+    assert oriented < 40 < unoriented  # of 256 bits (measured 17 and 103); unrelated ones differ in ~128

@@ -20,7 +20,8 @@ def test_preintegration_predicts_real_euroc_ground_truth_over_one_second(euroc_e
     """Every 0.5 s of V1_01 (drone flight, 145 s), predict 1 s ahead from the ground-truth state and biases.
 
     Bounds: position p95 under 5 cm and max under 8 cm, rotation p95 under 0.3 deg and max under 0.5 deg
-    (measured: 2.3 / 3.3 / 4.1 cm and 0.09 / 0.20 / 0.31 deg for p50 / p95 / max); they hold the real IMU's
+    (measured with the trapezoid and mid-step force: 2.3 / 3.4 / 4.4 cm and 0.10 / 0.22 / 0.31 deg for p50 / p95 /
+    max; with each sample held until the next: 2.3 / 3.3 / 4.1 cm, 0.09 / 0.20 / 0.31 deg); they hold the real IMU's
     noise and vibration and the 20 Hz ground truth's own error, and fail for a wrong gravity, frame or sign
     (measured: gravity 9.71 instead of 9.81, position p95 6.8 cm; accelerometer x and y swapped, 6.7 m;
     gyroscope sign flipped, 64 deg).
@@ -72,3 +73,28 @@ def test_intervals_without_samples_are_refused():
         preintegrate(params, bias, stamps, zeros, zeros, 20, 20)
     with pytest.raises(EngineError, match="strictly increasing"):
         preintegrate(params, bias, np.array([10, 10, 30]), zeros, zeros, 10, 25)
+
+
+def test_readings_linear_in_time_are_integrated_exactly_between_any_two_stamps():
+    """Rates ramping linearly, interval ends between samples: the trapezoid is exact where holding each sample lags.
+
+    Yaw rate 2 t rad/s and (no gravity) x acceleration 3 t m/s^2 from 1.0012 s to 2.0033 s at 200 Hz: holding
+    each sample until the next would miss 5 mrad of yaw and 7.5 mm/s of velocity (half a period of lag).
+    """
+    stamps = np.arange(0, 3_000_000_001, 5_000_000, dtype=np.int64)
+    t = stamps * 1e-9
+    gyro = np.column_stack([np.zeros_like(t), np.zeros_like(t), 2.0 * t])
+    accel = np.column_stack([3.0 * t, np.zeros_like(t), np.zeros_like(t)])
+    params = preintegration_params(ImuCalibration(), gravity_m_s2=0.0)
+    bias = bias_of(np.zeros(3), np.zeros(3))
+    t0, t1 = 1_001_200_000, 2_003_300_000
+    pim = preintegrate(params, bias, stamps, gyro, accel, t0, t1)
+    a, b = t0 * 1e-9, t1 * 1e-9
+    yaw = float(pim.deltaRij().rpy()[2])
+    assert yaw == pytest.approx(b * b - a * a, abs=1e-6)
+    # the body turns while accelerating along its own x: integrate the turning force in the start frame
+    s = np.linspace(a, b, 200001)
+    heading = s * s - a * a
+    force = 3.0 * s * np.array([np.cos(heading), np.sin(heading)])
+    velocity = np.trapezoid(force, s, axis=1)
+    assert np.allclose(pim.deltaVij()[:2], velocity, atol=2e-4)

@@ -22,9 +22,9 @@ def test_static_start_on_real_euroc_finds_gravity_and_the_gyro_bias(euroc_excerp
 
     Bounds: gravity direction within 1.5 deg of the ground truth's (an accelerometer bias of |b_a| ~0.11
     m/s^2, in the ground truth, tilts a static start by ~0.65 deg and cannot be told apart from tilt at
-    rest; measured 0.88 deg), gyro bias within 0.005 rad/s of the ground truth's (|b_g| = 0.08 rad/s;
+    rest; measured 0.63 deg), gyro bias within 0.005 rad/s of the ground truth's (|b_g| = 0.08 rad/s;
     measured 0.002), first pose within 1 s, and under 2 cm of drift over the rest (zero-velocity updates;
-    measured 3 mm, 27 cm without them).
+    measured 6 mm, 27 cm without them).
     """
     sequence = read_euroc(euroc_excerpt)
     gt = sequence.groundtruth
