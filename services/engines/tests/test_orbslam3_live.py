@@ -75,6 +75,7 @@ def test_orbslam3_behind_the_engine_module_tracks_a_walk(bus_client, zenoh_route
                                            calibration=calibration.to_json())  # fmt: skip
         with open_session(bus_client) as gateway, open_session(bus_client) as node, open_session(bus_client) as sink:
             poses = Inbox(sink, keys.engine_pose(SPACE, DEVICE, ENGINE), bus_pb2.EnginePose)
+            kf_inbox = Inbox(sink, keys.keyframe(SPACE, DEVICE, ENGINE), bus_pb2.Keyframe)
             decoder = DecoderModule(node, decoder_settings)
             time.sleep(0.5)
             play_stream(gateway, SPACE, DEVICE, stream, period_s=1.0 / walk.camera.rate_hz)
@@ -98,19 +99,35 @@ def test_orbslam3_behind_the_engine_module_tracks_a_walk(bus_client, zenoh_route
     first = seqs.index(valid[0].header.frame_seq)
     assert len(valid) >= 0.9 * (len(got) - first), "tracking lost after initialisation"
     assert valid[0].header.frame_seq < n // 3, "initialised late"
-    assert all(p.engine == ENGINE and p.state in (bus_pb2.TRACKING_STATE_OK, bus_pb2.TRACKING_STATE_RECENTLY_LOST)
-               for p in valid)  # fmt: skip
+    tracking = (bus_pb2.TRACKING_STATE_TRACKING, bus_pb2.TRACKING_STATE_RELOCALIZED)
+    assert all(p.engine == ENGINE and p.state in tracking for p in valid)
+    assert all(p.state == bus_pb2.TRACKING_STATE_INITIALIZING for p in got[:first])
     assert not any(p.metric for p in got)  # monocular: no metric scale
-    assert {p.map_epoch for p in valid} == {0}
+    assert all(p.health.tracked_features > 0 and 0 < p.health.inliers <= p.health.tracked_features
+               and 0 < p.health.residual_px < 3.0 for p in valid)  # fmt: skip
     assert np.median([p.processing_ms for p in got]) < 200
     events = {(h.service, h.event) for h in got[-1].header.trace}
     assert {("decoder", "published"), (f"engine:{ENGINE}", "tracked"), (f"engine:{ENGINE}", "published")} <= events
 
-    T = np.stack([pose_matrix(p.T_local_cam) for p in valid])
-    estimate = Trajectory(np.array([p.header.capture_stamp_ns for p in valid], np.int64), T[:, :3, 3],
-                          quat_wxyz_from_rotation(T[:, :3, :3]))  # fmt: skip
-    report = evaluate(walk.camera_trajectory(), estimate, align="sim3")
-    assert report["ate"]["translation_m"]["rmse"] < 0.10, report["ate"]  # measured: 9 mm on the ~5 m walk
+    # Body poses, continuous within an epoch: each epoch is a rigid (arbitrary-scale) copy of the walk.
+    gt = walk.groundtruth.trajectory
+    for epoch in sorted({p.map_epoch for p in valid}):
+        mine = [p for p in valid if p.map_epoch == epoch]
+        if len(mine) < 30:
+            continue
+        T = np.stack([pose_matrix(p.T_local_body) for p in mine])
+        estimate = Trajectory(np.array([p.header.capture_stamp_ns for p in mine], np.int64), T[:, :3, 3],
+                              quat_wxyz_from_rotation(T[:, :3, :3]))  # fmt: skip
+        report = evaluate(gt, estimate, align="sim3")
+        assert report["ate"]["translation_m"]["rmse"] < 0.10, (epoch, report["ate"])
+
+    keyframes = kf_inbox.quiet(quiet_s=0.5)
+    assert keyframes, "no keyframe published"
+    for kf in keyframes:
+        ids = [k.landmark_id for k in kf.keypoints if k.landmark_id >= 0]
+        assert len(kf.descriptors) == 32 * len(kf.keypoints) and len(set(ids)) == len(ids) > 0
+        assert set(ids) <= {lm.id for lm in kf.landmarks}
+    assert len({kf.keyframe_id for kf in keyframes}) == len(keyframes)
 
     labels = f'device="{DEVICE}",engine="{ENGINE}",space="{SPACE}"'
     tracked = reply.values[f"arcoord_engine_frames_tracked_total{{{labels}}}"]
