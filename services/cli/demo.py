@@ -2,11 +2,12 @@
 
 On an embedded default: an ORB vocabulary trained on rendered views (built once, cached), a 20 s
 handheld walk rendered with blur, auto-exposure and noise (cached), then the local stack (in-process
-Zenoh router, gateway, orchestrator API) with one registered device, whose decoder, ORB-SLAM3 engine
-and selector run as processes of their own. A simulated phone (own process, clock offset 250 ms and
+Zenoh router, gateway, orchestrator API) with one registered device, whose decoder, two engines side by
+side (vio and ORB-SLAM3 mono-inertial: ``--engines`` picks others) and selector run as processes of their
+own. A simulated phone (own process, clock offset 250 ms and
 drift 40 ppm) streams H.264 and IMU in real time and receives its poses. Printed: latency per stage
-(p50/p95/p99), end to end, CPU per frame per service, and the returned trajectory's ATE against the
-exact ground truth. Everything started is stopped before it returns.
+(p50/p95/p99), end to end, CPU per frame per service, the returned trajectory's ATE against the exact
+ground truth, and each engine's own live poses scored the same way. Everything started is stopped before it returns.
 """
 
 from __future__ import annotations
@@ -20,7 +21,7 @@ def add_parser(subparsers) -> None:
     parser = subparsers.add_parser("demo", help="the real-time stack end to end with one simulated phone")
     parser.add_argument("--out", type=Path, default=Path("data/demo"), help="report, plot, returned trajectory")
     parser.add_argument("--seconds", type=float, default=20.0, help="length of the streamed walk")
-    parser.add_argument("--engines", default="orbslam3-mono", help="engines preset of the device")
+    parser.add_argument("--engines", default="orbslam3+vio", help="engines of the device: a preset or a,b")
     parser.add_argument("--vocabulary", type=Path, default=Path("data/orb_vocabulary.txt"))
     parser.add_argument("--cache", type=Path, default=Path("data/sequences"), help="rendered walks (reused)")
     parser.set_defaults(func=run)
