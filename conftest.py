@@ -78,6 +78,29 @@ def bus_client(zenoh_router):
 
 
 @pytest.fixture(scope="session")
+def render_walk(tmp_path_factory):
+    """Factory: ``render_walk(seconds, seed, blur=False)`` -> the folder of a rendered handheld walk (640x480
+    at 30 FPS, 200 Hz IMU, exact ground truth, EuRoC layout); each one rendered once per session (~25 frames/s).
+    ``blur=True`` renders the default photometry (motion blur, auto-exposure, sensor noise)."""
+    from arcoord.device.synth.photometric import Photometry
+    from arcoord.device.synth.sequence import DeviceSpec, SynthConfig, synthesize
+
+    rendered: dict[tuple, Path] = {}
+
+    def render(seconds: float, seed: int, blur: bool = False) -> Path:
+        key = (float(seconds), int(seed), bool(blur))
+        if key not in rendered:
+            root = tmp_path_factory.mktemp(f"walk{seconds:g}s-seed{seed}{'-blur' if blur else ''}")
+            photometry = Photometry() if blur else Photometry(motion_blur=False)
+            synthesize(SynthConfig(devices=(DeviceSpec(trajectory="walk", seconds=seconds, seed=seed),),
+                                   photometry=photometry), root)  # fmt: skip
+            rendered[key] = root
+        return rendered[key]
+
+    return render
+
+
+@pytest.fixture(scope="session")
 def orb_vocabulary(tmp_path_factory) -> Path:
     """An ORB vocabulary for ORB-SLAM3, trained on rendered views once per test session (~25 s)."""
     from rich.console import Console

@@ -217,6 +217,7 @@ def run_accuracy(args: argparse.Namespace) -> int:
                                 "oracle": oracle_report(gt, runs) if len(runs) > 1 else None,
                             }  # fmt: skip
                             report["runs"].append(row)
+                            _save_runs(runs, plots_dir / f"{name}-{mode}-{mbps:g}mbps.npz")
                             _plot_run(gt, runs, row, plots_dir / f"{name}-{mode}-{mbps:g}mbps.png")
                             progress.remove_task(task)
                             progress.update(overall, advance=1)
@@ -230,6 +231,17 @@ def run_accuracy(args: argparse.Namespace) -> int:
     return 0
 
 
+def _save_runs(runs, path: Path) -> None:
+    """Every engine's per-frame output of one run (``EngineRun`` fields, prefixed by engine), to score it again."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {}
+    for run in runs:
+        for field in ("stamps_ns", "valid", "T_local_body", "metric", "epochs", "processing_ms"):
+            arrays[f"{run.engine}/{field}"] = getattr(run, field)
+        arrays[f"{run.engine}/states"] = np.array(run.states)
+    np.savez_compressed(path, **arrays)
+
+
 def _write(report: dict, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(report, indent=2, default=float))
@@ -240,24 +252,31 @@ def summarise(report: dict) -> dict:
     out: dict = {}
     for row in report["runs"]:
         key = f"{row['bitrate_mbps']:g}mbps-{row['mode']}"
-        group = out.setdefault(key, {"engines": {}, "oracle_ate_m": [], "best_single_ate_m": []})
+        group = out.setdefault(key, {"engines": {}, "oracle_ate_m": [], "best_single_ate_m": [],
+                                     "oracle_on_best_m": []})  # fmt: skip
         for engine, r in row["engines"].items():
             g = group["engines"].setdefault(engine, {})
             for field in ("ate_se3_metric_m", "ate_sim3_m", "largest_jump_m", "completion_after_init",
                           "ms_per_frame_p50", "time_to_first_pose_s"):  # fmt: skip
                 g.setdefault(field, []).append(r[field])
-        if row["oracle"] and row["oracle"]["ate_m"] is not None:
-            group["oracle_ate_m"].append(row["oracle"]["ate_m"])
-            group["best_single_ate_m"].append(row["oracle"]["best_single_ate_m"])
+        oracle = row["oracle"]
+        if oracle and oracle["ate_m"] is not None and oracle["ate_on_best_frames_m"] is not None:
+            group["oracle_ate_m"].append(oracle["ate_m"])
+            group["best_single_ate_m"].append(oracle["best_single_ate_m"])
+            group["oracle_on_best_m"].append(oracle["ate_on_best_frames_m"])
     for group in out.values():
         for g in group["engines"].values():
             for field, values in list(g.items()):
                 finite = [v for v in values if v is not None]
                 g[field] = {"mean": float(np.mean(finite)) if finite else None, "n": len(finite), "of": len(values)}
-        o, b = group.pop("oracle_ate_m"), group.pop("best_single_ate_m")
-        group["oracle"] = {"ate_m_mean": float(np.mean(o)) if o else None,
-                           "best_single_ate_m_mean": float(np.mean(b)) if b else None,
-                           "gain_of_means": float(1 - np.mean(o) / np.mean(b)) if o and np.mean(b) > 0 else None}
+        o, b, ob = group.pop("oracle_ate_m"), group.pop("best_single_ate_m"), group.pop("oracle_on_best_m")
+        group["oracle"] = {
+            "ate_m_mean": float(np.mean(o)) if o else None,
+            "best_single_ate_m_mean": float(np.mean(b)) if b else None,
+            "ate_on_best_frames_m_mean": float(np.mean(ob)) if ob else None,
+            # the suite's figure: mean over sequences of the oracle on the best engine's frames vs that engine
+            "gain_of_means": float(1 - np.mean(ob) / np.mean(b)) if ob and np.mean(b) > 0 else None,
+        }
     return out
 
 

@@ -138,8 +138,9 @@ def oracle_report(gt: Trajectory, runs: list[EngineRun], window: int = 10) -> di
 
     Errors are each engine's metric SE3 errors (per epoch). In each window the engine with the lowest
     mean error over the window's frames it scored wins, if it scored at least half of them; the oracle
-    collects the winner's errors. ``gain`` compares the oracle's RMSE with the best single engine's
-    RMSE over the frames the oracle scored.
+    collects the winner's errors. The best single engine is the one of lowest ATE over its own scored
+    frames; ``gain`` is 1 - (the oracle's RMSE on those same frames) / (that ATE), so neither side gains
+    from frames the other does not score. ``ate_m`` is the oracle's RMSE over every frame it scored.
     """
     if not runs:
         raise TrajectoryError("the oracle needs at least one engine run")
@@ -159,16 +160,21 @@ def oracle_report(gt: Trajectory, runs: list[EngineRun], window: int = 10) -> di
     picked = np.array([errors[c, k] if c >= 0 else np.nan for k, c in enumerate(chosen)])
     scored = np.isfinite(picked)
     oracle = _rmse(picked[scored])
-    singles = {r.engine: _rmse(errors[i][scored & np.isfinite(errors[i])]) for i, r in enumerate(runs)}
     overall = {r.engine: _rmse(errors[i][np.isfinite(errors[i])]) for i, r in enumerate(runs)}
-    best = min((v, k) for k, v in overall.items() if v is not None) if any(overall.values()) else (None, None)
+    ranked = sorted((v, k) for k, v in overall.items() if v is not None)
+    best_ate, best = ranked[0] if ranked else (None, None)
+    # the fair comparison: on the frames the best engine scored, the oracle's errors against its own
+    on_best = np.isfinite(errors[[r.engine for r in runs].index(best)]) & scored if best is not None else scored
+    oracle_on_best = _rmse(picked[on_best])
     return {
         "window_frames": window,
         "ate_m": oracle,
         "scored_share": float(np.mean(scored)) if n else 0.0,
         "windows_won": {r.engine: int(np.count_nonzero(chosen[::window] == i)) for i, r in enumerate(runs)},
-        "engines_ate_on_oracle_frames_m": singles,
-        "best_single": best[1],
-        "best_single_ate_m": best[0],
-        "gain": None if oracle is None or not best[0] else float(1.0 - oracle / best[0]),
+        "engines_ate_m": overall,
+        "best_single": best,
+        "best_single_ate_m": best_ate,
+        "best_single_scored_share": float(np.mean(on_best)) if n else 0.0,
+        "ate_on_best_frames_m": oracle_on_best,
+        "gain": None if oracle_on_best is None or not best_ate else float(1.0 - oracle_on_best / best_ate),
     }

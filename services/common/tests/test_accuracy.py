@@ -86,7 +86,23 @@ def test_the_oracle_takes_the_better_engine_of_each_window(gt):
     report = oracle_report(gt, [a, b])
     assert report["windows_won"] == {"a": 15, "b": 15}
     assert report["gain"] > 0.5 and report["ate_m"] < 0.5 * report["best_single_ate_m"]
-    assert report["scored_share"] == 1.0
+    assert report["scored_share"] == 1.0 and report["best_single_scored_share"] == 1.0
+
     with pytest.raises(Exception, match="same frames"):
         oracle_report(gt, [a, EngineRun("c", a.stamps_ns[:-1], a.valid[:-1], a.T_local_body[:-1], a.metric[:-1],
                                          a.epochs[:-1], a.states[:-1], a.processing_ms[:-1])])  # fmt: skip
+
+def test_the_oracle_gains_nothing_from_frames_the_best_engine_does_not_score(gt):
+    """An engine metric only late (but exact) against one metric throughout (a constant 1 cm error): the
+    oracle scores every frame, yet is compared with the exact engine on its own frames only."""
+    late = np.arange(N) >= 150
+    exact = run_of(gt, "exact", metric=late)
+    offset = np.zeros((N, 3))
+    offset[:, 2] = 0.01 * np.sign(np.sin(np.arange(N) / 3.0))  # +-1 cm: no rigid alignment removes it
+    rough = run_of(gt, "rough", noise_m=offset)
+    report = oracle_report(gt, [exact, rough])
+    assert report["best_single"] == "exact" and report["best_single_ate_m"] < 1e-9
+    assert report["scored_share"] == 1.0 and report["best_single_scored_share"] == 0.5
+    assert report["ate_on_best_frames_m"] < 1e-9 and report["ate_m"] > 0.005  # the rough half counts only there
+    assert report["gain"] is None or report["gain"] <= 0.0
+

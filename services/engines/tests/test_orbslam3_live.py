@@ -32,16 +32,9 @@ SPACE, DEVICE, ENGINE = "lab", "walker", "orbslam3-mono"
 
 
 @pytest.fixture(scope="session")
-def walk(tmp_path_factory):
+def walk(render_walk):
     """A rendered 7 s handheld walk (640x480 at 30 Hz, 200 Hz IMU, no motion blur), as a EuRoC folder."""
-    from arcoord.device.synth.photometric import Photometry
-    from arcoord.device.synth.sequence import DeviceSpec, SynthConfig, synthesize
-
-    root = tmp_path_factory.mktemp("walk")
-    config = SynthConfig(devices=(DeviceSpec(trajectory="walk", seconds=7.0, seed=1),),
-                         photometry=Photometry(motion_blur=False))  # fmt: skip
-    synthesize(config, root)
-    return read_euroc(root)
+    return read_euroc(render_walk(7.0, seed=1))
 
 
 def device_stream(sequence) -> Stream:

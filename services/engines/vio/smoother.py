@@ -147,21 +147,8 @@ class Smoother:
     def start_static(self, stamp_ns: int, T_nav_body: np.ndarray, bias: gtsam.imuBias.ConstantBias,
                      ids: np.ndarray, undistorted_px: np.ndarray) -> None:  # fmt: skip
         """A map from one keyframe at rest: priors on its pose, zero velocity and the bias measured at rest."""
-        s = self.settings
-        graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        k = 0
-        values.insert(X(k), gtsam.Pose3(T_nav_body))
-        values.insert(V(k), np.zeros(3))
-        values.insert(B(k), bias)
-        graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(T_nav_body), pose_prior_noise(0.01, 1e-3)))
-        graph.add(gtsam.PriorFactorVector(V(k), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, 0.01)))
-        graph.add(gtsam.PriorFactorConstantBias(B(k), bias, bias_prior_noise(s, gyro_rad_s=0.002)))
-        t = self._t(stamp_ns)
-        self._update(graph, values, {X(k): t, V(k): t, B(k): t})
-        self.keyframe_stamps_ns[k] = int(stamp_ns)
-        self.latest = k
-        for i, px in zip(ids.tolist(), undistorted_px):
-            self.track_observations.setdefault(i, {})[k] = np.asarray(px, float)
+        self._start_one(stamp_ns, gtsam.Pose3(T_nav_body), np.zeros(3), 0.01, bias,
+                        bias_prior_noise(self.settings, gyro_rad_s=0.002), ids, undistorted_px)  # fmt: skip
 
     def start_seeded(self, stamp_ns: int, state: gtsam.NavState, bias: gtsam.imuBias.ConstantBias,
                      velocity_sigma_m_s: float, ids: np.ndarray, undistorted_px: np.ndarray) -> None:  # fmt: skip
@@ -171,16 +158,23 @@ class Smoother:
         gravity direction), the propagated velocity with ``velocity_sigma_m_s`` (it sets the scale while the
         device moves at constant speed, which a moving start cannot observe) and the previous map's bias.
         """
-        s = self.settings
+        prior = bias_prior_noise(self.settings, accel_m_s2=0.03, gyro_rad_s=0.002)
+        velocity = np.asarray(state.velocity(), float)
+        self._start_one(stamp_ns, state.pose(), velocity, velocity_sigma_m_s, bias, prior, ids, undistorted_px)
+
+    def _start_one(
+        self, stamp_ns: int, pose: gtsam.Pose3, velocity_m_s: np.ndarray, velocity_sigma_m_s: float,
+        bias: gtsam.imuBias.ConstantBias, bias_noise, ids: np.ndarray, undistorted_px: np.ndarray,
+    ) -> None:  # fmt: skip
+        """A map of one keyframe: priors on its pose (1 cm, 1 mrad), velocity and bias; its tracks' first views."""
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         k = 0
-        pose, velocity = state.pose(), np.asarray(state.velocity(), float)
         values.insert(X(k), pose)
-        values.insert(V(k), velocity)
+        values.insert(V(k), velocity_m_s)
         values.insert(B(k), bias)
         graph.add(gtsam.PriorFactorPose3(X(k), pose, pose_prior_noise(0.01, 1e-3)))
-        graph.add(gtsam.PriorFactorVector(V(k), velocity, gtsam.noiseModel.Isotropic.Sigma(3, velocity_sigma_m_s)))
-        graph.add(gtsam.PriorFactorConstantBias(B(k), bias, bias_prior_noise(s, accel_m_s2=0.03, gyro_rad_s=0.002)))
+        graph.add(gtsam.PriorFactorVector(V(k), velocity_m_s, gtsam.noiseModel.Isotropic.Sigma(3, velocity_sigma_m_s)))
+        graph.add(gtsam.PriorFactorConstantBias(B(k), bias, bias_noise))
         t = self._t(stamp_ns)
         self._update(graph, values, {X(k): t, V(k): t, B(k): t})
         self.keyframe_stamps_ns[k] = int(stamp_ns)

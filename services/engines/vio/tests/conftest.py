@@ -1,4 +1,4 @@
-"""Fixtures of the vio tests: one short rendered walk per session (~10 s to render)."""
+"""Fixtures of the vio tests: a short rendered walk and the engine's run over it, once per session."""
 
 from __future__ import annotations
 
@@ -10,13 +10,9 @@ WALK_SECONDS = 8.0
 
 
 @pytest.fixture(scope="session")
-def rendered_walk(tmp_path_factory) -> Path:
+def rendered_walk(render_walk) -> Path:
     """An 8 s handheld walk (640x480, 30 FPS, motion blur, sensor and IMU noise) with exact ground truth."""
-    from arcoord.device.synth.sequence import DeviceSpec, SynthConfig, synthesize
-
-    root = tmp_path_factory.mktemp("vio") / "walk"
-    synthesize(SynthConfig(devices=(DeviceSpec(trajectory="walk", seconds=WALK_SECONDS, seed=0),)), root)
-    return root
+    return render_walk(WALK_SECONDS, seed=0, blur=True)
 
 
 @pytest.fixture(scope="session")
