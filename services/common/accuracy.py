@@ -72,7 +72,10 @@ def aligned_errors(gt: Trajectory, run: EngineRun, frames: np.ndarray, method: s
         gt_m, est_m = associate(gt, est, max_diff_s=0.01)
         if len(est_m) < MIN_EPOCH_POSES:
             continue
-        alignment = align(gt_m, est_m, method)
+        try:
+            alignment = align(gt_m, est_m, method)
+        except TrajectoryError:  # degenerate (a frozen pose, a straight line): the epoch's frames stay unscored
+            continue
         est_a = alignment.apply(est_m)
         kept = np.searchsorted(run.stamps_ns, est_m.stamps_ns)
         errors[kept] = np.linalg.norm(est_a.positions_m - gt_m.positions_m, axis=1)

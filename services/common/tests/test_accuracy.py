@@ -106,3 +106,11 @@ def test_the_oracle_gains_nothing_from_frames_the_best_engine_does_not_score(gt)
     assert report["ate_on_best_frames_m"] < 1e-9 and report["ate_m"] > 0.005  # the rough half counts only there
     assert report["gain"] is None or report["gain"] <= 0.0
 
+
+
+def test_a_frozen_epoch_is_left_unscored_not_fatal(gt):
+    run = run_of(gt, "frozen", epochs=np.where(np.arange(N) < 100, 0, 1))
+    run.T_local_body[:100] = np.eye(4)  # the same pose for 100 frames: no alignment exists
+    report = engine_report(gt, run)
+    assert report["epochs"] == 2 and report["ate_se3_scored_share"] == pytest.approx(200 / 300)
+    assert report["ate_se3_metric_m"] < 1e-9
