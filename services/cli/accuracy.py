@@ -138,7 +138,7 @@ def run_accuracy(args: argparse.Namespace) -> int:
 
     from arcoord.cli.output import make_console
     from arcoord.cli.vocab import ensure_vocabulary
-    from arcoord.common.accuracy import engine_report, oracle_report
+    from arcoord.common.accuracy import engine_report, oracle_errors, oracle_report, suite_oracle_report
     from arcoord.common.bus import client_settings, open_session
     from arcoord.common.calibration import DeviceCalibration
     from arcoord.common.datasets.euroc import read_euroc
@@ -168,6 +168,7 @@ def run_accuracy(args: argparse.Namespace) -> int:
         "runs": [],
     }
     runs_total = len(args.bitrate) * len(args.mode) * len(sequences)
+    oracles: dict[str, list] = {}  # per bitrate and mode: each sequence's per-frame errors, for the suite oracle
     started = time.monotonic()
     with LocalStack(vocabulary=args.vocabulary, run_dir=run_dir / "stack", log_level="WARNING") as stack:
         with open_session(client_settings(stack.router)) as session:
@@ -218,12 +219,15 @@ def run_accuracy(args: argparse.Namespace) -> int:
                             }  # fmt: skip
                             report["runs"].append(row)
                             _save_runs(runs, plots_dir / f"{name}-{mode}-{mbps:g}mbps.npz")
+                            if len(runs) > 1:
+                                oracles.setdefault(f"{mbps:g}mbps-{mode}", []).append(oracle_errors(gt, runs))
                             _plot_run(gt, runs, row, plots_dir / f"{name}-{mode}-{mbps:g}mbps.png")
                             progress.remove_task(task)
                             progress.update(overall, advance=1)
                             _write(report, args.json)  # after each run, so a long benchmark can be read as it goes
     report["wall_s"] = round(time.monotonic() - started, 1)
     report["summary"] = summarise(report)
+    report["suite_oracle"] = {key: suite_oracle_report(v) for key, v in oracles.items()}
     _write(report, args.json)
     bitrate_plot = _plot_bitrates(report, plots_dir / "bitrate.png") if len(args.bitrate) > 1 else None
     print_tables(report, console)
@@ -290,6 +294,14 @@ def _num(value, digits: int = 1) -> str:
 
 def print_tables(report: dict, console) -> None:
     from rich.table import Table
+
+    for key, o in report.get("suite_oracle", {}).items():
+        gain = _num(100 * o["gain"] if o["gain"] is not None else None, 0)
+        console.print(
+            f"suite oracle, {key}: {o['sequences']} sequences, {o['frames']} frames; the best single engine, "
+            f"{o['best_single']}: ATE {_cm(o['best_single_ate_m'])} cm over its frames; the oracle on the same frames: "
+            f"{_cm(o['ate_on_best_frames_m'])} cm (gain {gain} %)"
+        )
 
     for row in report["runs"]:
         table = Table(title=f"{row['sequence']} ({row['split']}) {row['mode']} {row['bitrate_mbps']:g} Mbit/s")

@@ -136,15 +136,19 @@ def engine_report(gt: Trajectory, run: EngineRun, rpe_delta: int = 10) -> dict[s
     }
 
 
-def oracle_report(gt: Trajectory, runs: list[EngineRun], window: int = 10) -> dict[str, Any]:
-    """The ideal per-window selector over ``runs`` (same frames): its ATE against each engine's alone.
+@dataclass(frozen=True, eq=False)
+class OracleErrors:
+    """Per-frame errors of one sequence: each engine's (metric SE3, per epoch; NaN: not scored) and the oracle's."""
 
-    Errors are each engine's metric SE3 errors (per epoch). In each window the engine with the lowest
-    mean error over the window's frames it scored wins, if it scored at least half of them; the oracle
-    collects the winner's errors. The best single engine is the one of lowest ATE over its own scored
-    frames; ``gain`` is 1 - (the oracle's RMSE on those same frames) / (that ATE), so neither side gains
-    from frames the other does not score. ``ate_m`` is the oracle's RMSE over every frame it scored.
-    """
+    engines: tuple[str, ...]
+    errors_m: np.ndarray  # (E, N)
+    picked_m: np.ndarray  # (N,) the chosen engine's error, NaN where no engine qualified
+    chosen: np.ndarray  # (N,) index of the chosen engine, -1 where none
+
+
+def oracle_errors(gt: Trajectory, runs: list[EngineRun], window: int = 10) -> OracleErrors:
+    """For each window of ``window`` frames, the engine with the lowest mean error over the frames it scored
+    (if it scored at least half of them), and the errors that choice collects."""
     if not runs:
         raise TrajectoryError("the oracle needs at least one engine run")
     n = len(runs[0].stamps_ns)
@@ -161,23 +165,58 @@ def oracle_report(gt: Trajectory, runs: list[EngineRun], window: int = 10) -> di
         if np.isfinite(means).any():
             chosen[start : start + window] = int(np.argmin(means))
     picked = np.array([errors[c, k] if c >= 0 else np.nan for k, c in enumerate(chosen)])
-    scored = np.isfinite(picked)
-    oracle = _rmse(picked[scored])
-    overall = {r.engine: _rmse(errors[i][np.isfinite(errors[i])]) for i, r in enumerate(runs)}
+    return OracleErrors(tuple(r.engine for r in runs), errors, picked, chosen)
+
+
+def _against_best(errors_m: np.ndarray, picked_m: np.ndarray, engines: tuple[str, ...]) -> dict[str, Any]:
+    """The engine of lowest RMSE over its own scored frames, and the oracle's RMSE on those same frames."""
+    overall = {e: _rmse(errors_m[i][np.isfinite(errors_m[i])]) for i, e in enumerate(engines)}
     ranked = sorted((v, k) for k, v in overall.items() if v is not None)
     best_ate, best = ranked[0] if ranked else (None, None)
-    # the fair comparison: on the frames the best engine scored, the oracle's errors against its own
-    on_best = np.isfinite(errors[[r.engine for r in runs].index(best)]) & scored if best is not None else scored
-    oracle_on_best = _rmse(picked[on_best])
+    scored = np.isfinite(picked_m)
+    on_best = np.isfinite(errors_m[engines.index(best)]) & scored if best is not None else scored
+    oracle_on_best = _rmse(picked_m[on_best])
     return {
-        "window_frames": window,
-        "ate_m": oracle,
-        "scored_share": float(np.mean(scored)) if n else 0.0,
-        "windows_won": {r.engine: int(np.count_nonzero(chosen[::window] == i)) for i, r in enumerate(runs)},
         "engines_ate_m": overall,
         "best_single": best,
         "best_single_ate_m": best_ate,
-        "best_single_scored_share": float(np.mean(on_best)) if n else 0.0,
+        "best_single_scored_share": float(np.mean(on_best)) if picked_m.size else 0.0,
         "ate_on_best_frames_m": oracle_on_best,
         "gain": None if oracle_on_best is None or not best_ate else float(1.0 - oracle_on_best / best_ate),
     }
+
+
+def oracle_report(gt: Trajectory, runs: list[EngineRun], window: int = 10) -> dict[str, Any]:
+    """The ideal per-window selector over ``runs`` (same frames): its ATE against each engine's alone.
+
+    The best single engine is the one of lowest ATE over its own scored frames; ``gain`` is
+    1 - (the oracle's RMSE on those same frames) / (that ATE), so neither side gains from frames the
+    other does not score. ``ate_m`` is the oracle's RMSE over every frame it scored.
+    """
+    o = oracle_errors(gt, runs, window)
+    scored = np.isfinite(o.picked_m)
+    return {
+        "window_frames": window,
+        "ate_m": _rmse(o.picked_m[scored]),
+        "scored_share": float(np.mean(scored)) if scored.size else 0.0,
+        "windows_won": {e: int(np.count_nonzero(o.chosen[::window] == i)) for i, e in enumerate(o.engines)},
+        **_against_best(o.errors_m, o.picked_m, o.engines),
+    }
+
+
+def suite_oracle_report(per_sequence: list[OracleErrors]) -> dict[str, Any]:
+    """The oracle over a whole suite: every sequence's frames pooled, against the best engine of the suite.
+
+    The best engine is the one of lowest RMSE over all the frames it scored in every sequence (the same
+    engines must run on each); the oracle's errors are the per-sequence choices.
+    """
+    if not per_sequence:
+        raise TrajectoryError("a suite oracle needs at least one sequence")
+    engines = per_sequence[0].engines
+    if any(o.engines != engines for o in per_sequence):
+        raise TrajectoryError("a suite oracle needs the same engines on every sequence")
+    errors = np.hstack([o.errors_m for o in per_sequence])
+    picked = np.concatenate([o.picked_m for o in per_sequence])
+    scored = np.isfinite(picked)
+    return {"sequences": len(per_sequence), "frames": int(picked.size), "ate_m": _rmse(picked[scored]),
+            "scored_share": float(np.mean(scored)), **_against_best(errors, picked, engines)}  # fmt: skip

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from arcoord.common.accuracy import EngineRun, engine_report, oracle_report
+from arcoord.common.accuracy import EngineRun, engine_report, oracle_errors, oracle_report, suite_oracle_report
 from arcoord.common.geometry import make_transform, so3_exp
 from arcoord.common.trajectory import Trajectory
 
@@ -114,3 +114,17 @@ def test_a_frozen_epoch_is_left_unscored_not_fatal(gt):
     report = engine_report(gt, run)
     assert report["epochs"] == 2 and report["ate_se3_scored_share"] == pytest.approx(200 / 300)
     assert report["ate_se3_metric_m"] < 1e-9
+
+
+def test_the_suite_oracle_pools_sequences_against_the_best_engine_of_the_suite(gt):
+    """a is better on one sequence, b on the other, b overall: the suite compares the oracle with b."""
+    wobble = np.zeros((N, 3))
+    wobble[:, 0] = 0.05 * np.sin(np.arange(N) / 7.0)
+    small = wobble * 0.1
+    seq1 = oracle_errors(gt, [run_of(gt, "a", noise_m=small), run_of(gt, "b", noise_m=wobble * 0.3)])
+    seq2 = oracle_errors(gt, [run_of(gt, "a", noise_m=wobble * 2), run_of(gt, "b", noise_m=small)])
+    report = suite_oracle_report([seq1, seq2])
+    assert report["best_single"] == "b" and report["frames"] == 2 * N
+    assert report["gain"] > 0.5  # on sequence 1 the oracle takes a, ten times better than b there
+    with pytest.raises(Exception, match="same engines"):
+        suite_oracle_report([seq1, oracle_errors(gt, [run_of(gt, "a")])])
