@@ -54,9 +54,17 @@ class OfflineRun:
 
 
 def run_offline(
-    engine: Engine, sequence: EurocSequence, progress: bool = False, frames: int | None = None
+    engine: Engine,
+    sequence: EurocSequence,
+    progress: bool = False,
+    frames: int | None = None,
+    pace: float | None = None,
 ) -> OfflineRun:
-    """Feed ``sequence`` (its first ``frames`` frames, default all) to ``engine``; the engine is not closed."""
+    """Feed ``sequence`` (its first ``frames`` frames, default all) to ``engine``; the engine is not closed.
+
+    ``pace``: frames no faster than ``pace`` x the camera rate (an engine with threads of its own, as
+    ORB-SLAM3's mapping, then has the time it would have live); None: each frame as soon as the last is done.
+    """
     shift_ns = int(round(sequence.imu_calibration.timeshift_cam_imu_s * 1e9))
     stamps = sequence.frame_stamps_ns[: frames if frames is not None else len(sequence)]
     period_ns = int(np.median(np.diff(stamps))) if len(stamps) > 1 else int(1e9 / sequence.camera.rate_hz)
@@ -70,6 +78,10 @@ def run_offline(
         ms.append(1e3 * (time.perf_counter() - started))
         outputs.append(out)
         previous_ns = stamp
+        if pace and i + 1 < len(stamps):
+            wait_s = (int(stamps[i + 1]) - stamp) * 1e-9 / pace - ms[-1] / 1e3
+            if wait_s > 0:
+                time.sleep(wait_s)
         if progress and i % 100 == 0:
             log.info("%s: frame %d/%d, %s, %.1f ms", engine.name, i, len(stamps), out.state, ms[-1])
     valid = [i for i, o in enumerate(outputs) if o.pose_valid]

@@ -80,7 +80,7 @@ _INITIALIZING = ("SYSTEM_NOT_READY", "NO_IMAGES_YET", "NOT_INITIALIZED")
 _TRACKING = ("OK", "OK_KLT")
 _RECENTLY_LOST = "RECENTLY_LOST"
 
-# Extractor settings per mode, measured on the rendered walk, room1 and table1 (tests/measure_live.py):
+# Extractor settings per mode, measured on the rendered walk, room1 and table1 (paced offline runs):
 # monocular 1000 features lost table1 (92 % completion) and 1000 x 6 levels room1 (90 %), each ~20 %
 # faster than 1500 x 8 (98-100 % on all three); mono-inertial below 2000 reset its map before the IMU
 # initialised (metric after 8-10 s instead of 3-4 s).

@@ -253,7 +253,7 @@ def run_orbslam3(
     return live, final
 
 
-def _run_in_child(queue, mav0: str, vocabulary_path: str, kwargs: dict, log_path: str | None) -> None:
+def _run_in_child(queue, function, args: tuple, log_path: str | None) -> None:
     if log_path:  # ORB-SLAM3 prints to the process's stdout/stderr: send both to the log file
         import os
 
@@ -261,29 +261,19 @@ def _run_in_child(queue, mav0: str, vocabulary_path: str, kwargs: dict, log_path
         os.dup2(fd, 1)
         os.dup2(fd, 2)
     try:
-        queue.put(("ok", run_orbslam3(read_euroc(mav0), vocabulary_path, **kwargs)))
+        queue.put(("ok", function(*args)))
     except BaseException as exc:  # report every failure to the parent, which re-raises it
         queue.put(("error", f"{type(exc).__name__}: {exc}"))
 
 
-def run_orbslam3_isolated(
-    sequence: EurocSequence, vocabulary_path: str | Path, log_path: str | Path | None = None, **kwargs
-):
-    """``run_orbslam3`` in a spawned process, so an ORB-SLAM3 crash or ``exit`` cannot kill the caller.
-
-    ``log_path``: a file that receives ORB-SLAM3's own console output (otherwise it goes to ours).
-    """
+def run_isolated(function, *args, log_path: str | Path | None = None):
+    """``function(*args)`` (a module-level function, picklable result) in a spawned process, so an ORB-SLAM3 crash
+    or ``exit`` cannot kill the caller and every run gets a fresh system. ``log_path``: a file that receives
+    ORB-SLAM3's own console output (otherwise it goes to ours)."""
     context = multiprocessing.get_context("spawn")
     queue = context.Queue()
     process = context.Process(
-        target=_run_in_child,
-        args=(
-            queue,
-            str(sequence.mav0),
-            str(vocabulary_path),
-            {"progress": False, **kwargs},
-            None if log_path is None else str(log_path),
-        ),
+        target=_run_in_child, args=(queue, function, args, None if log_path is None else str(log_path))
     )
     process.start()
     try:
@@ -308,3 +298,39 @@ def run_orbslam3_isolated(
     if status == "error":
         raise ArcoordError(f"ORB-SLAM3 run failed: {payload}")
     return payload
+
+
+def _run_orbslam3_on(mav0: str, vocabulary_path: str, kwargs: dict):
+    return run_orbslam3(read_euroc(mav0), vocabulary_path, **kwargs)
+
+
+def run_orbslam3_isolated(
+    sequence: EurocSequence, vocabulary_path: str | Path, log_path: str | Path | None = None, **kwargs
+):
+    """``run_orbslam3`` in a spawned process (``run_isolated``)."""
+    args = (str(sequence.mav0), str(vocabulary_path), {"progress": False, **kwargs})
+    return run_isolated(_run_orbslam3_on, *args, log_path=log_path)
+
+
+def live_engine_outputs(mav0: str, vocabulary_path: str, inertial: bool, pace: float | None = 1.0) -> dict:
+    """The live ``OrbSlam3Engine`` (default settings) over a sequence through ``run_offline`` at ``pace`` x camera
+    rate (its mapping threads run beside tracking, as live): per-frame arrays. For ``run_isolated``."""
+    from arcoord.common.calibration import DeviceCalibration
+    from arcoord.engines.offline import run_offline
+    from arcoord.engines.orbslam3.engine import OrbSlam3Engine
+
+    sequence = read_euroc(mav0)
+    engine = OrbSlam3Engine("offline", DeviceCalibration.of_sequence(sequence), vocabulary_path, inertial=inertial)
+    try:
+        run = run_offline(engine, sequence, pace=pace)
+    finally:
+        engine.close()
+    return {
+        "stamp_ns": run.stamps_ns,
+        "valid": run.valid,
+        "metric": np.array([o.metric for o in run.outputs], bool),
+        "epoch": np.array([o.map_epoch for o in run.outputs], np.int64),
+        "state": np.array([o.state for o in run.outputs]),
+        "T": [o.T_local_body for o in run.outputs],
+        "track_s": np.asarray(run.ms_per_frame) / 1e3,
+    }
