@@ -5,11 +5,13 @@ its clock (``device_ns``) and answers, the server receives the answer at ``serve
 stamped somewhere between the two server stamps, so every exchange bounds the offset at that time:
 ``device_ns - server_recv_ns <= offset <= device_ns - server_send_ns``, a hard bound whatever the delays
 of the two legs (queueing makes a leg long, never negative). The exchange with the smallest round trip
-of each window bounds it tightest, so those are kept, and the line
-``offset(server_ns) = offset0 + drift * (server_ns - reference)`` that stays inside all their bounds
-with the widest margin is taken (a three-variable linear programme; the convex-hull method of clock
-synchronisation). Unlike a least-squares fit of the midpoints it has no outliers to reject: a slow leg
-only widens an interval, and one slow direction does not bias the line. Pure: stamps in, estimates out.
+of each window bounds it tightest, so those are kept. The line
+``offset(server_ns) = offset0 + drift * (server_ns - reference)`` is the least-absolute-deviation fit of
+their midpoints among the lines inside all their bounds (a linear programme): the bounds keep a slow leg
+from pulling the line, the median-like fit keeps the extreme exchanges from setting it. (The line with
+the widest margin inside the bounds, set by the few extreme exchanges alone, was measured worse on real
+WebSocket pings: drift error p95 19.9 against 7.4 ppm after 5 s.) Inconsistent bounds (a device clock
+that jumped) make the oldest windows go until the rest agree. Pure: stamps in, estimates out.
 """
 
 from __future__ import annotations
@@ -59,6 +61,7 @@ class ClockModel:
         self.max_rtt_ns = int(max_rtt_ns)
         self._windows: OrderedDict[int, ClockSample] = OrderedDict()
         self.samples_added = 0
+        self.clock_jumps = 0  # windows forgotten because no line fitted them with the newer ones
         self._ref_ns = 0  # server time the fit is relative to
         self._offset0 = 0.0  # device - server at _ref_ns
         self._drift = 0.0  # d(offset)/d(server time)
@@ -83,19 +86,30 @@ class ClockModel:
             self._fit()
         return True
 
-    def _fit(self) -> None:
+    def _kept(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The kept exchanges: server midpoints (ns, from the newest), midpoint offsets (ns), round trips (ns)."""
         kept = list(self._windows.values())
         mids = np.array([s.server_mid_ns for s in kept], dtype=np.int64)
-        self._ref_ns = int(mids[-1])
-        x = (mids - self._ref_ns).astype(np.float64)
+        x = (mids - mids[-1]).astype(np.float64)
         y = np.array([s.device_ns - s.server_mid_ns for s in kept], dtype=np.float64)
         rtt = np.array([s.rtt_ns for s in kept], dtype=np.float64)
-        if len(kept) < 3 or mids[-1] - mids[0] < self.min_drift_span_ns:
-            best = int(np.argmin(rtt))
-            self._offset0, self._drift = float(y[best]), 0.0
-            return
-        offset0_ns, drift_ppm = _widest_margin_line(x, y, rtt, self.max_drift_ppm)
-        self._offset0, self._drift = offset0_ns, drift_ppm * 1e-6
+        return x, y, rtt
+
+    def _fit(self) -> None:
+        """Refit; if no line fits every kept bound, the device clock jumped: the oldest windows go until one does."""
+        self._ref_ns = next(reversed(self._windows.values())).server_mid_ns
+        while True:
+            x, y, rtt = self._kept()
+            if len(x) < 3 or -x[0] < self.min_drift_span_ns:
+                best = int(np.argmin(rtt))
+                self._offset0, self._drift = float(y[best]), 0.0
+                return
+            line = _bounded_median_line(x, y, rtt, self.max_drift_ppm)
+            if line is not None:
+                self._offset0, self._drift = line[0], line[1] * 1e-6
+                return
+            self._windows.popitem(last=False)
+            self.clock_jumps += 1
 
     # -------------------------------------------------------------------------------------- output
 
@@ -111,6 +125,16 @@ class ClockModel:
     @property
     def drift_ppm(self) -> float:
         return self._drift * 1e6
+
+    def drift_bounds_ppm(self) -> tuple[float, float] | None:
+        """The lowest and highest drift any line inside every kept exchange's bounds has: all the stamps allow.
+
+        None before the drift is fitted.
+        """
+        x, y, rtt = self._kept() if self.ready else (np.empty(0),) * 3
+        if len(x) < 3 or -x[0] < self.min_drift_span_ns:
+            return None
+        return _feasible_drift_ppm(x, y, rtt, self.max_drift_ppm)
 
     @property
     def rtt_ns(self) -> int:
@@ -130,32 +154,53 @@ class ClockModel:
         return self._ref_ns + int(round(delta / (1.0 + self._drift)))
 
 
-def _widest_margin_line(
+def _bounded_median_line(
     x_ns: np.ndarray, mid_offset_ns: np.ndarray, rtt_ns: np.ndarray, limit_ppm: float
-) -> tuple[float, float]:
-    """(offset at x=0 in ns, drift in ppm) of the line inside every ``mid_offset +- rtt/2`` with the widest margin.
+) -> tuple[float, float] | None:
+    """(offset at x=0 in ns, drift in ppm): least absolute deviations from the midpoints, inside every ``+- rtt/2``.
 
-    Solved in seconds and microseconds (so the slope is in ppm) around the median offset, for
-    conditioning. Inconsistent bounds (a device clock that jumped) still give the line that violates
-    them least, since the margin may go negative.
+    None if no line lies inside every bound.
+
+    Solved in seconds and microseconds (so the slope is in ppm) around the median offset, for conditioning.
     """
-    x_s = x_ns / 1e9
-    y0 = float(np.median(mid_offset_ns))
-    y_us = (mid_offset_ns - y0) / 1e3
-    half_us = rtt_ns / 2e3
-    ones = np.ones_like(x_s)
-    # variables (offset0_us, drift_ppm, margin_us); maximise the margin
-    upper = np.column_stack([ones, x_s, ones])  # line + margin <= y + half
-    lower = np.column_stack([-ones, -x_s, ones])  # -(line) + margin <= -(y - half)
+    x_s, y_us, half_us, y0 = _conditioned(x_ns, mid_offset_ns, rtt_ns)
+    n = len(x_s)
+    ones, eye = np.ones(n), np.eye(n)
+    line = np.column_stack([ones, x_s])
+    # variables (offset0_us, drift_ppm, deviation_1..n); minimise the summed deviation
+    deviation = [np.hstack([line, -eye]), np.hstack([-line, -eye])]  # |y - line| <= deviation
+    inside = [np.hstack([line, 0 * eye]), np.hstack([-line, 0 * eye])]  # |y - line| <= half
+    bounds = [(None, None), (-limit_ppm, limit_ppm)] + [(0, None)] * n
+    cost = np.concatenate([[0.0, 0.0], np.ones(n)])
     result = linprog(
-        c=[0.0, 0.0, -1.0],
-        A_ub=np.vstack([upper, lower]),
-        b_ub=np.concatenate([y_us + half_us, -(y_us - half_us)]),
-        bounds=[(None, None), (-limit_ppm, limit_ppm), (None, float(half_us.max()))],
+        cost,
+        A_ub=np.vstack(deviation + inside),
+        b_ub=np.concatenate([y_us, -y_us, y_us + half_us, half_us - y_us]),
+        bounds=bounds,
         method="highs",
     )
-    if result.status != 0:  # not expected: the programme is always feasible and bounded
-        best = int(np.argmin(rtt_ns))
-        return float(mid_offset_ns[best]), 0.0
-    offset0_us, drift_ppm, _ = result.x
-    return y0 + float(offset0_us) * 1e3, float(drift_ppm)
+    if result.status != 0:  # infeasible: the bounds contradict each other
+        return None
+    return y0 + float(result.x[0]) * 1e3, float(result.x[1])
+
+
+def _feasible_drift_ppm(x_ns: np.ndarray, mid_offset_ns: np.ndarray, rtt_ns: np.ndarray, limit_ppm: float):
+    """(lowest, highest) drift in ppm of a line inside every ``mid_offset +- rtt/2``; None if there is none."""
+    x_s, y_us, half_us, _ = _conditioned(x_ns, mid_offset_ns, rtt_ns)
+    line = np.column_stack([np.ones_like(x_s), x_s])
+    a_ub, b_ub = np.vstack([line, -line]), np.concatenate([y_us + half_us, half_us - y_us])
+    ends = []
+    for sign in (1.0, -1.0):
+        result = linprog(
+            [0.0, sign], A_ub=a_ub, b_ub=b_ub, bounds=[(None, None), (-limit_ppm, limit_ppm)], method="highs"
+        )
+        if result.status != 0:
+            return None
+        ends.append(float(result.x[1]))
+    return ends[0], ends[1]
+
+
+def _conditioned(x_ns: np.ndarray, mid_offset_ns: np.ndarray, rtt_ns: np.ndarray):
+    """Seconds, microseconds around the median offset, half round trips in microseconds, and that median."""
+    y0 = float(np.median(mid_offset_ns))
+    return x_ns / 1e9, (mid_offset_ns - y0) / 1e3, rtt_ns / 2e3, y0

@@ -75,3 +75,26 @@ def test_old_windows_are_forgotten_so_a_changed_drift_is_followed():
         model.add(send, int(device_at(send + up)), int(send + up + down))
     assert len(model._windows) == 30
     assert abs(model.drift_ppm - -50.0) < 3.0
+
+
+def test_drift_bounds_hold_the_truth_and_narrow_with_time():
+    short, long = ClockModel(), ClockModel()
+    exchanges(short, 250e6, 50.0, seconds=5.0, interval_s=0.2)
+    exchanges(long, 250e6, 50.0, seconds=60.0, interval_s=0.2)
+    (low5, high5), (low60, high60) = short.drift_bounds_ppm(), long.drift_bounds_ppm()
+    assert low5 <= 50.0 <= high5 and low60 <= 50.0 <= high60
+    assert low5 <= short.drift_ppm <= high5
+    assert high60 - low60 < (high5 - low5) / 5  # twelve times the span: the bounds close in
+    assert ClockModel().drift_bounds_ppm() is None
+
+
+def test_a_jumped_device_clock_is_followed_from_the_jump_on():
+    model = ClockModel(window_ns=1_000_000_000)
+    for i in range(20):  # 10 s, the device clock steps forward by 5 ms at 5 s: no line fits all bounds
+        send = T0 + int(i * 0.5e9)
+        device = send + 100_000 + 1_000_000 + (5_000_000 if i >= 10 else 0)
+        model.add(send, device, send + 200_000)
+    assert model.clock_jumps > 0 and len(model._windows) == 5  # the windows after the jump
+    assert model.offset_ns == 6_000_000 and abs(model.drift_ppm) < 1.0
+    low_ppm, high_ppm = model.drift_bounds_ppm()
+    assert low_ppm <= 0.0 <= high_ppm

@@ -12,9 +12,12 @@ from arcoord.gateway.testing import imu_slice, wait_until
 
 OFFSET_NS = 250_000_000
 DRIFT_PPM = 50.0
-# Stated tolerances after 5 s of pings every 20 ms on loopback (round trips ~0.1-1 ms, a busy machine):
+# Stated tolerances after 5 s of pings every 20 ms on loopback (round trips ~0.1-1 ms, a busy machine).
+# The drift cannot be known better than the two legs' asymmetry holds still: on a shared machine it
+# wandered by up to 84 us within 8 s (measured against the true clock), which no estimator tells from
+# drift; 20 ppm over 5 s is 100 us. (Measured here, 15 runs: errors p95 7.4, max 8.5 ppm.)
 OFFSET_TOLERANCE_NS = 300_000  # 0.3 ms
-DRIFT_TOLERANCE_PPM = 15.0
+DRIFT_TOLERANCE_PPM = 20.0
 CAPTURE_TOLERANCE_NS = 500_000  # capture_server_ns against the true gateway time of the capture
 
 
@@ -36,6 +39,8 @@ def test_offset_and_drift_recovered_through_real_pings(gateway_bus, bus_endpoint
             assert client.stats.pings_answered >= 150
             assert abs(model.offset_ns - true_offset) < OFFSET_TOLERANCE_NS, (model.offset_ns, true_offset)
             assert abs(model.drift_ppm - DRIFT_PPM) < DRIFT_TOLERANCE_PPM, model.drift_ppm
+            low_ppm, high_ppm = model.drift_bounds_ppm()  # the stamps are taken where the bounds assume
+            assert low_ppm <= DRIFT_PPM <= high_ppm and low_ppm <= model.drift_ppm <= high_ppm
             assert 0 < model.rtt_ns < 20_000_000
             device_now = clock.now_ns()
             assert abs(model.to_server(device_now) - time.monotonic_ns()) < CAPTURE_TOLERANCE_NS
