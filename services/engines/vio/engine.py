@@ -30,14 +30,12 @@ from arcoord.common.errors import EngineError
 from arcoord.common.geometry import make_transform
 from arcoord.engines.base import Engine, EngineHealth, EngineInput, EngineKeyframe, EngineOutput
 from arcoord.engines.vio.frontend import KltFrontend, TrackedFeatures, intensity_centroid_angles_deg
-from arcoord.engines.vio.imu import bias_of, preintegrate, preintegration_params
+from arcoord.engines.vio.imu import IMU_KEEP_S, ImuBuffer, bias_of, preintegration_params
 from arcoord.engines.vio.initialise import InitKeyframe, detect_stillness, moving_start, static_start
 from arcoord.engines.vio.settings import VioSettings
 from arcoord.engines.vio.smoother import Smoother, SmootherFailure
 
 log = logging.getLogger(__name__)
-
-IMU_KEEP_S = 3.0  # IMU history kept: covers the initialisation window and the stillness check
 
 
 @dataclass
@@ -59,36 +57,6 @@ class VisionLost(SmootherFailure):
     def __init__(self, message: str, seed: Seed):
         super().__init__(message)
         self.seed = seed
-
-
-class ImuBuffer:
-    """The recent IMU samples (IMU frame, IMU clock), appended per frame and trimmed to ``keep_s``."""
-
-    def __init__(self, keep_s: float = IMU_KEEP_S):
-        self.keep_ns = int(keep_s * 1e9)
-        self.stamps_ns = np.empty(0, np.int64)
-        self.gyro_rad_s = np.empty((0, 3))
-        self.accel_m_s2 = np.empty((0, 3))
-
-    def append(self, imu: ImuSamples) -> None:
-        if len(imu) == 0:
-            return
-        new = imu.stamps_ns > (self.stamps_ns[-1] if self.stamps_ns.size else np.iinfo(np.int64).min)
-        self.stamps_ns = np.concatenate([self.stamps_ns, imu.stamps_ns[new]])
-        self.gyro_rad_s = np.concatenate([self.gyro_rad_s, imu.gyro_rad_s[new]])
-        self.accel_m_s2 = np.concatenate([self.accel_m_s2, imu.accel_m_s2[new]])
-        cut = int(np.searchsorted(self.stamps_ns, self.stamps_ns[-1] - self.keep_ns)) - 1
-        if cut > 0:
-            self.stamps_ns, self.gyro_rad_s, self.accel_m_s2 = (
-                self.stamps_ns[cut:], self.gyro_rad_s[cut:], self.accel_m_s2[cut:])  # fmt: skip
-
-    def window(self, t0_ns: int, t1_ns: int) -> ImuSamples:
-        i0 = int(np.searchsorted(self.stamps_ns, t0_ns, side="left"))
-        i1 = int(np.searchsorted(self.stamps_ns, t1_ns, side="right"))
-        return ImuSamples(self.stamps_ns[i0:i1], self.gyro_rad_s[i0:i1], self.accel_m_s2[i0:i1])
-
-    def preintegrate(self, params, bias, t0_ns: int, t1_ns: int) -> gtsam.PreintegratedCombinedMeasurements:
-        return preintegrate(params, bias, self.stamps_ns, self.gyro_rad_s, self.accel_m_s2, t0_ns, t1_ns)
 
 
 class VioEngine(Engine):

@@ -1,4 +1,4 @@
-"""IMU preintegration on gtsam for the vio engine: parameters from a calibration, one call per interval.
+"""IMU preintegration on gtsam for the vio engine (and the direct engine's scale): parameters from a calibration.
 
 Pure geometry (numpy, gtsam): no bus, no threads. Conventions: the navigation frame has z up and
 gravity ``-gravity_m_s2`` along z (gtsam's ``MakeSharedU``); samples are the IMU's angular velocity
@@ -15,11 +15,12 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 
-from arcoord.common.datasets.euroc import ImuCalibration
+from arcoord.common.datasets.euroc import ImuCalibration, ImuSamples
 from arcoord.common.errors import EngineError
 from arcoord.common.geometry import so3_exp
 
 GRAVITY_M_S2 = 9.81
+IMU_KEEP_S = 3.0  # IMU history an engine keeps by default (vio: its initialisation window, stillness check)
 INTEGRATION_SIGMA = 1e-4  # velocity-to-position integration noise (m/s/sqrt(Hz)), the usual small value
 # Floors of the noise densities: a calibration of a perfect (simulated) IMU says 0, which makes the
 # preintegrated covariance singular; these are ~1/100 of a consumer IMU's.
@@ -107,3 +108,33 @@ def _linear(t_ns: np.ndarray, readings: np.ndarray, at_ns: np.ndarray) -> np.nda
 def nav_state(T_nav_body: np.ndarray, velocity_m_s) -> gtsam.NavState:
     T = np.asarray(T_nav_body, dtype=float)
     return gtsam.NavState(gtsam.Rot3(T[:3, :3]), gtsam.Point3(T[:3, 3]), np.asarray(velocity_m_s, float))
+
+
+class ImuBuffer:
+    """The recent IMU samples (IMU frame, IMU clock), appended per frame and trimmed to ``keep_s``."""
+
+    def __init__(self, keep_s: float = IMU_KEEP_S):
+        self.keep_ns = int(keep_s * 1e9)
+        self.stamps_ns = np.empty(0, np.int64)
+        self.gyro_rad_s = np.empty((0, 3))
+        self.accel_m_s2 = np.empty((0, 3))
+
+    def append(self, imu: ImuSamples) -> None:
+        if len(imu) == 0:
+            return
+        new = imu.stamps_ns > (self.stamps_ns[-1] if self.stamps_ns.size else np.iinfo(np.int64).min)
+        self.stamps_ns = np.concatenate([self.stamps_ns, imu.stamps_ns[new]])
+        self.gyro_rad_s = np.concatenate([self.gyro_rad_s, imu.gyro_rad_s[new]])
+        self.accel_m_s2 = np.concatenate([self.accel_m_s2, imu.accel_m_s2[new]])
+        cut = int(np.searchsorted(self.stamps_ns, self.stamps_ns[-1] - self.keep_ns)) - 1
+        if cut > 0:
+            self.stamps_ns, self.gyro_rad_s, self.accel_m_s2 = (
+                self.stamps_ns[cut:], self.gyro_rad_s[cut:], self.accel_m_s2[cut:])  # fmt: skip
+
+    def window(self, t0_ns: int, t1_ns: int) -> ImuSamples:
+        i0 = int(np.searchsorted(self.stamps_ns, t0_ns, side="left"))
+        i1 = int(np.searchsorted(self.stamps_ns, t1_ns, side="right"))
+        return ImuSamples(self.stamps_ns[i0:i1], self.gyro_rad_s[i0:i1], self.accel_m_s2[i0:i1])
+
+    def preintegrate(self, params, bias, t0_ns: int, t1_ns: int) -> gtsam.PreintegratedCombinedMeasurements:
+        return preintegrate(params, bias, self.stamps_ns, self.gyro_rad_s, self.accel_m_s2, t0_ns, t1_ns)

@@ -36,8 +36,9 @@ def test_preintegration_predicts_real_euroc_ground_truth_over_one_second(euroc_e
     for a in range(0, len(gt.stamps_ns) - window, 10):
         b = a + window
         bias = bias_of(gt.gyro_bias_rad_s[a], gt.accel_bias_m_s2[a])
-        pim = preintegrate(params, bias, imu.stamps_ns, imu.gyro_rad_s, imu.accel_m_s2,
-                           int(gt.stamps_ns[a]), int(gt.stamps_ns[b]))
+        pim = preintegrate(
+            params, bias, imu.stamps_ns, imu.gyro_rad_s, imu.accel_m_s2, int(gt.stamps_ns[a]), int(gt.stamps_ns[b])
+        )
         predicted = pim.predict(nav_state(make_transform(R[a], gt.positions_m[a]), gt.velocities_m_s[a]), bias)
         position_errors.append(np.linalg.norm(predicted.position() - gt.positions_m[b]))
         rotation_errors.append(_rotation_error_deg(predicted.attitude().matrix(), R[b]))

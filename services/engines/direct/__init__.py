@@ -1,0 +1,1 @@
+"""The direct engine: photometric odometry on inverse-depth keyframes (LSD-SLAM / DSO style), scaled by the IMU."""

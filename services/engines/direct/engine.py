@@ -1,0 +1,366 @@
+"""The direct engine: photometric odometry against inverse-depth keyframes, made metric by the IMU.
+
+Every frame: the gyroscope predicts the rotation since the last frame, a constant velocity the
+translation; ``align`` finds the pose and brightness against the current keyframe (coarse to fine);
+``update_depths`` refines the keyframe's inverse depths from the frame; a frame seeing too little of the
+keyframe, or too far from it, becomes the next keyframe (``next_keyframe``). Every few frames the
+camera's path joins the scale window; ``align_scale`` finds the metric scale (and gravity, biases) from
+it and the preintegrated IMU.
+
+Output: until the first scale is accepted the poses are provisional (state INITIALIZING, not metric, the
+map's own scale); from then on a new epoch, metric: rotations are vision's, positions are integrated
+from vision's steps times the current scale (so a refined scale bends the path a little instead of
+making it jump). A frame that fails to track is LOST with the motion model's prediction; after
+``max_lost_frames`` such frames the map is dropped and a new one starts (new epoch, scale unknown again).
+Times inside are on the IMU clock (frame stamp + ``timeshift_cam_imu_s``).
+"""
+
+from __future__ import annotations
+
+import logging
+
+import cv2
+import numpy as np
+
+from arcoord.common.calibration import DeviceCalibration
+from arcoord.common.errors import EngineError
+from arcoord.common.geometry import invert_transform
+from arcoord.engines.base import Engine, EngineHealth, EngineInput, EngineKeyframe, EngineOutput
+from arcoord.engines.direct.depth import Keyframe, next_keyframe, refresh_tracking, seeded_keyframe, update_depths
+from arcoord.engines.direct.initialise import TwoViewBootstrap
+from arcoord.engines.direct.photometric import Alignment, align, level_intrinsics, pyramid
+from arcoord.engines.direct.scale import ScaleSample, align_scale
+from arcoord.engines.direct.settings import DirectSettings
+from arcoord.engines.vio.imu import ImuBuffer, bias_of, preintegration_params
+
+log = logging.getLogger(__name__)
+
+
+class DirectEngine(Engine):
+    """Direct monocular odometry with IMU scale; ``options`` override ``DirectSettings`` fields."""
+
+    def __init__(self, name: str, calibration: DeviceCalibration, **options):
+        self.name = name
+        self.calibration = calibration
+        self.settings = s = DirectSettings().with_options(**options)
+        cam = calibration.camera
+        self.camera = cam
+        self.K = cam.K
+        self.T_body_cam = np.asarray(cam.T_body_cam, float)
+        self.T_cam_body = invert_transform(self.T_body_cam)
+        self.params = preintegration_params(calibration.imu)
+        self.shift_ns = int(round(calibration.imu.timeshift_cam_imu_s * 1e9))
+        self._undistort = None
+        if cam.is_distorted:
+            self._undistort = cv2.initUndistortRectifyMap(
+                self.K, np.array(cam.distortion_coefficients), None, self.K, (cam.width, cam.height), cv2.CV_16SC2
+            )
+        self._levels = max(s.coarsest_level, s.depth_level) + 1
+        self._imu = ImuBuffer(s.scale_window_s + 2.0)
+        self._orb = cv2.ORB_create(nfeatures=400, scaleFactor=1.2, nlevels=4, edgeThreshold=19)
+        self.map_epoch = 0
+        self._point_ids = 0
+        self._keyframe_ids = 0
+        self._prev_t_ns: int | None = None
+        self._gyro_bias = np.zeros(3)
+        self._new_map()
+
+    # ------------------------------------------------------------------ map life
+
+    def _new_map(self) -> None:
+        self.keyframe: Keyframe | None = None
+        self._bootstrap: TwoViewBootstrap | None = None
+        self._boot_levels: list[np.ndarray] | None = None
+        self._boot_t_ns = 0
+        self._T_cur_kf = np.eye(4)  # the last tracked frame's pose, from the keyframe
+        self._motion = np.eye(4)  # T_cur_prev of the last step (constant-velocity model)
+        self._affine = (0.0, 0.0)
+        self._frames_since_keyframe = 0
+        self._keyframes_in_map = 0
+        self._lost = 0
+        self._frame_count = 0
+        self._samples: list[ScaleSample] = []
+        self._scale: float | None = None
+        self._gravity_map: np.ndarray | None = None
+        self._first_scales: list[float] = []
+        self._since_alignment = 0
+        self._p_out: np.ndarray | None = None  # metric output position (local frame) of the last frame
+        self._last_T_map_cam: np.ndarray | None = None
+        self._last_alignment: Alignment | None = None
+
+    def _drop_map(self, why: str) -> None:
+        log.warning("%s: dropping map epoch %d: %s", self.name, self.map_epoch, why)
+        self.map_epoch += 1
+        self._new_map()
+
+    # ------------------------------------------------------------------ per frame
+
+    def track(self, inp: EngineInput) -> EngineOutput:
+        s = self.settings
+        if inp.gray.shape != (self.camera.height, self.camera.width):
+            raise EngineError(f"frame {inp.frame_seq}: {inp.gray.shape} pixels, calibration says "
+                              f"{self.camera.height}x{self.camera.width}")  # fmt: skip
+        t_ns = int(inp.stamp_ns) + self.shift_ns
+        if self._prev_t_ns is not None and t_ns <= self._prev_t_ns:
+            raise EngineError(f"frame {inp.frame_seq}: stamp {inp.stamp_ns} is not after the previous frame's")
+        self._imu.append(inp.imu)
+        gray = inp.gray if self._undistort is None else cv2.remap(inp.gray, *self._undistort, cv2.INTER_LINEAR)
+        levels = pyramid(gray, self._levels)
+        R_cur_prev = self._gyro_rotation(t_ns)
+        self._prev_t_ns = t_ns
+        if self.keyframe is None:
+            if not self._start(gray, levels, t_ns, R_cur_prev):
+                return EngineOutput(False, None, "INITIALIZING", map_epoch=self.map_epoch)
+            return self._output(inp, t_ns, self.keyframe.T_map_cam @ invert_transform(self._T_cur_kf), "INITIALIZING")
+        kf = self.keyframe
+        # prediction: the gyroscope's rotation, the last step's translation
+        step = self._motion.copy()
+        if R_cur_prev is not None:
+            step[:3, :3] = R_cur_prev
+        T_pred = step @ self._T_cur_kf
+        R_prior = None if R_cur_prev is None else R_cur_prev @ self._T_cur_kf[:3, :3]
+        gain = (float(np.log(max(levels[-1].mean(), 1.0) / max(kf.levels[-1].mean(), 1.0))), 0.0)
+        result = align(levels, kf.tracking, kf.x_n, kf.rho, kf.sigma2, self.K, T_pred, gain, R_prior, s)
+        self._last_alignment = result
+        if not self._tracked(result):
+            self._lost += 1
+            self._T_cur_kf = T_pred
+            if self._lost > s.max_lost_frames:
+                self._drop_map(f"{self._lost} frames failed to track")
+                self._start(gray, levels, t_ns, None)
+                return EngineOutput(False, None, "INITIALIZING", map_epoch=self.map_epoch)
+            return self._output(inp, t_ns, kf.T_map_cam @ invert_transform(T_pred), "LOST")
+        self._lost = 0
+        self._motion = result.T_cur_kf @ invert_transform(self._T_cur_kf)
+        self._T_cur_kf = result.T_cur_kf
+        self._affine = result.affine
+        self._frames_since_keyframe += 1
+        self._frame_count += 1
+        update_depths(kf, levels, result.T_cur_kf, result.affine, self.K, s)
+        T_map_cam = kf.T_map_cam @ invert_transform(result.T_cur_kf)
+        made = False
+        if self._needs_keyframe(result):
+            self._switch_keyframe(levels, t_ns)
+            made = True
+        elif self._frame_count % 5 == 0:
+            refresh_tracking(kf, s)
+        if self._frame_count % s.scale_sample_every == 0:
+            self._add_scale_sample(t_ns, T_map_cam)  # may rescale the map
+            T_map_cam = self.keyframe.T_map_cam @ invert_transform(self._T_cur_kf)
+        state = "TRACKING" if self._scale is not None else "INITIALIZING"
+        return self._output(inp, t_ns, T_map_cam, state, keyframe=made)
+
+    def _start(self, gray: np.ndarray, levels, t_ns: int, R_cur_prev: np.ndarray | None) -> bool:
+        """Advance the two-view start; True once the map's first keyframe exists (this frame tracked against it)."""
+        s = self.settings
+        boot = self._bootstrap
+        if boot is None or not boot.usable or boot.frames > s.init_max_frames:
+            self._bootstrap = TwoViewBootstrap(gray, self.K, s)
+            self._boot_levels, self._boot_t_ns = levels, t_ns
+            return False
+        start = boot.add(gray, R_cur_prev)
+        if start is None:
+            return False
+        self.keyframe = kf = seeded_keyframe(self._keyframe_ids, self._boot_t_ns, self._boot_levels, self.K, s,
+                                             self._point_ids, start.corners_px, start.inverse_depths)  # fmt: skip
+        self._bootstrap = self._boot_levels = None
+        self._keyframe_ids += 1
+        self._point_ids += len(kf.u)
+        self._keyframes_in_map = 1
+        gain = (float(np.log(max(levels[-1].mean(), 1.0) / max(kf.levels[-1].mean(), 1.0))), 0.0)
+        for _ in range(2):  # refine the seeded depths with this frame, then its pose with them
+            update_depths(kf, levels, start.T_cur_first, gain, self.K, s)
+        refresh_tracking(kf, s)
+        result = align(levels, kf.tracking, kf.x_n, kf.rho, kf.sigma2, self.K, start.T_cur_first, gain,
+                       start.T_cur_first[:3, :3], s)  # fmt: skip
+        self._last_alignment = result
+        self._T_cur_kf = result.T_cur_kf
+        self._affine = result.affine
+        self._motion = np.eye(4)
+        self._motion[:3, 3] = result.T_cur_kf[:3, 3] / max(boot.frames, 1)
+        log.info("%s: map epoch %d started over %d frames (parallax %.1f px, %d corners, %d points)", self.name,
+                 self.map_epoch, boot.frames, start.parallax_px, start.inliers, len(kf.u))  # fmt: skip
+        self._add_scale_sample(self._boot_t_ns, kf.T_map_cam)
+        self._add_scale_sample(t_ns, kf.T_map_cam @ invert_transform(self._T_cur_kf))
+        return True
+
+    def _tracked(self, result: Alignment) -> bool:
+        s = self.settings
+        if result.points == 0 or result.visible < s.min_visible_ratio * result.points:
+            return False
+        return result.inliers >= s.min_inlier_ratio * max(result.visible, 1)
+
+    def _needs_keyframe(self, result: Alignment) -> bool:
+        s = self.settings
+        if self._frames_since_keyframe < s.keyframe_min_frames:
+            return False
+        kf = self.keyframe
+        alive = kf.alive
+        mean_rho = float(np.mean(kf.rho[alive])) if alive.any() else s.initial_inverse_depth
+        parallax = float(np.linalg.norm(result.T_cur_kf[:3, 3])) * mean_rho
+        visible = result.visible / max(result.points, 1)
+        agreeing = result.inliers / max(result.visible, 1)
+        return (
+            parallax > s.keyframe_flow_ratio or visible < s.keyframe_visible_ratio or agreeing < s.keyframe_inlier_ratio
+        )
+
+    def _switch_keyframe(self, levels, t_ns: int) -> None:
+        old = self.keyframe
+        self.keyframe = next_keyframe(old, self._T_cur_kf, self._keyframe_ids, t_ns, levels, self.K, self.settings,
+                                      self._point_ids)  # fmt: skip
+        self._keyframe_ids += 1
+        self._point_ids += len(self.keyframe.u)
+        self._keyframes_in_map += 1
+        self._frames_since_keyframe = 0
+        self._T_cur_kf = np.eye(4)
+        self._affine = (0.0, 0.0)  # the new keyframe is the brightness reference
+
+    def _gyro_rotation(self, t_ns: int) -> np.ndarray | None:
+        """R_cur_prev of the camera from the gyroscope since the last frame (None without IMU)."""
+        if self._prev_t_ns is None:
+            return None
+        try:
+            pim = self._imu.preintegrate(self.params, bias_of(self._gyro_bias, np.zeros(3)), self._prev_t_ns, t_ns)
+        except EngineError:
+            return None
+        R_prev_cur_body = pim.deltaRij().matrix()
+        R_bc = self.T_body_cam[:3, :3]
+        return (R_bc.T @ R_prev_cur_body @ R_bc).T
+
+    # ------------------------------------------------------------------ scale
+
+    def _add_scale_sample(self, t_ns: int, T_map_cam: np.ndarray) -> None:
+        s = self.settings
+        self._samples.append(ScaleSample(t_ns, T_map_cam[:3, :3].copy(), T_map_cam[:3, 3].copy()))
+        while (t_ns - self._samples[0].stamp_ns) * 1e-9 > s.scale_window_s:
+            self._samples.pop(0)
+        self._since_alignment += 1
+        span_s = (t_ns - self._samples[0].stamp_ns) * 1e-9
+        if span_s < s.scale_min_window_s or self._since_alignment < 5:
+            return
+        self._since_alignment = 0
+        try:
+            pims = [self._imu.preintegrate(self.params, bias_of(np.zeros(3), np.zeros(3)), a.stamp_ns, b.stamp_ns)
+                    for a, b in zip(self._samples[:-1], self._samples[1:])]  # fmt: skip
+            est = align_scale(self._samples, pims, self.T_body_cam, self._gravity_map)
+        except EngineError as exc:
+            log.debug("%s: no scale from this window: %s", self.name, exc)
+            return
+        log.debug("%s: window scale %.3f +- %.3f, |g| free %.2f, rms accel %.2f", self.name, est.scale, est.sigma,
+                  est.gravity_norm_free, est.rms_accel_m_s2)  # fmt: skip
+        if est.scale <= 0 or est.rms_accel_m_s2 < s.min_acceleration_m_s2:
+            return
+        if self._gravity_map is None:
+            # the first scale: |g| must come out right, and successive windows must agree
+            if abs(est.gravity_norm_free - 9.81) > s.scale_gravity_tolerance or est.sigma > 0.3 * est.scale:
+                self._first_scales.clear()
+                return
+            self._first_scales.append(est.scale)
+            recent = np.array(self._first_scales[-s.scale_agreeing_windows :])
+            if len(recent) < s.scale_agreeing_windows or recent.std() > s.scale_agreement * recent.mean():
+                return
+            log.info("%s: metric at %.2f s: scale %.3f +- %.3f, |g| free %.2f m/s^2, gyro bias %s", self.name,
+                     t_ns * 1e-9, est.scale, est.sigma, est.gravity_norm_free,
+                     np.round(est.gyro_bias_rad_s, 4))  # fmt: skip
+            self._rescale_map(float(np.median(recent)))
+            self._scale = 1.0
+            self.map_epoch += 1  # the output frame changes scale: a new epoch
+            self._p_out = None
+        elif est.sigma <= s.scale_max_sigma_ratio * est.scale:
+            self._rescale_map(1.0 + s.scale_smoothing * (est.scale - 1.0))
+        self._gravity_map = est.gravity_map
+        self._gyro_bias = est.gyro_bias_rad_s
+
+    def _rescale_map(self, factor: float) -> None:
+        """Scale the map (keyframe, depths, motion, scale window) by ``factor`` about its origin.
+
+        The IMU's scale is fed back into the map: monocular depth propagation drifts in scale from
+        keyframe to keyframe (by 2.7x over 17 s on the arc sequence), which a scale applied to the
+        output alone would have to chase; rescaled every half second, the map's drift stays small.
+        """
+        kf = self.keyframe
+        kf.T_map_cam[:3, 3] *= factor
+        kf.rho /= factor
+        kf.sigma2 /= factor**2
+        self._T_cur_kf[:3, 3] *= factor
+        self._motion[:3, 3] *= factor
+        self._samples = [ScaleSample(x.stamp_ns, x.R_map_cam, x.c_map * factor) for x in self._samples]
+        if self._last_T_map_cam is not None:
+            self._last_T_map_cam = self._last_T_map_cam.copy()
+            self._last_T_map_cam[:3, 3] *= factor
+
+    # ------------------------------------------------------------------ output
+
+    def _output(self, inp: EngineInput, t_ns: int, T_map_cam: np.ndarray, state: str,
+                keyframe: bool = False) -> EngineOutput:  # fmt: skip
+        metric = self._scale is not None
+        if metric:
+            l_cam = self.T_cam_body[:3, 3]
+            if self._p_out is None or self._last_T_map_cam is None:
+                p = self._scale * T_map_cam[:3, 3] + T_map_cam[:3, :3] @ l_cam
+            else:
+                last = self._last_T_map_cam
+                p = (self._p_out + self._scale * (T_map_cam[:3, 3] - last[:3, 3])
+                     + (T_map_cam[:3, :3] - last[:3, :3]) @ l_cam)  # fmt: skip
+            if state != "LOST":
+                self._p_out, self._last_T_map_cam = p, T_map_cam
+            T_local_body = np.eye(4)
+            T_local_body[:3, :3] = T_map_cam[:3, :3] @ self.T_cam_body[:3, :3]
+            T_local_body[:3, 3] = p
+        else:
+            T_local_body = T_map_cam @ self.T_cam_body
+            self._last_T_map_cam = T_map_cam
+        res = self._last_alignment
+        health = EngineHealth(
+            tracked_features=res.visible if res else 0,
+            inliers=res.inliers if res else 0,
+            residual_px=res.residual_grey if res else 0.0,
+            keyframes=self._keyframes_in_map,
+        )
+        kf_out = self._keyframe_output(inp, T_local_body @ self.T_body_cam) if keyframe and metric else None
+        return EngineOutput(True, T_local_body, state, map_epoch=self.map_epoch, metric=metric, health=health,
+                            keyframe=kf_out)  # fmt: skip
+
+    def _keyframe_output(self, inp: EngineInput, T_local_cam: np.ndarray) -> EngineKeyframe:
+        """ORB keypoints and descriptors of the keyframe's image; landmarks from its converged points."""
+        s = self.settings
+        kf = self.keyframe
+        keypoints, descriptors = self._orb.detectAndCompute(inp.gray, None)
+        if descriptors is None or not keypoints:
+            keypoints, descriptors = [], np.empty((0, 32), np.uint8)
+        raw = np.array([kp.pt for kp in keypoints], np.float32).reshape(-1, 2)
+        if self._undistort is not None and len(raw):
+            cam = self.camera
+            und = cv2.undistortPoints(raw.reshape(-1, 1, 2), self.K, np.array(cam.distortion_coefficients), P=self.K)
+            px = und.reshape(-1, 2)
+        else:
+            px = raw
+        # landmark: the converged point within 1.5 depth-level pixels of the keypoint
+        fx, fy, cx, cy = level_intrinsics(self.K, s.depth_level)
+        conv = np.flatnonzero(kf.converged(0.1))
+        landmark_ids = np.full(len(px), -1, np.int64)
+        if conv.size and len(px):
+            scale_d = 0.5**s.depth_level
+            ku, kv = (px[:, 0] + 0.5) * scale_d - 0.5, (px[:, 1] + 0.5) * scale_d - 0.5
+            du = ku[:, None] - kf.u[conv][None, :]
+            dv = kv[:, None] - kf.v[conv][None, :]
+            dist = du**2 + dv**2
+            nearest = np.argmin(dist, axis=1)
+            close = dist[np.arange(len(px)), nearest] < 1.5**2
+            landmark_ids[close] = kf.point_ids[conv[nearest[close]]]
+            used = np.unique(conv[nearest[close]])
+        else:
+            used = np.empty(0, np.int64)
+        P_cam = kf.x_n[used] / kf.rho[used, None] * self._scale
+        positions = P_cam @ T_local_cam[:3, :3].T + T_local_cam[:3, 3]
+        return EngineKeyframe(
+            keyframe_id=kf.keyframe_id,
+            T_local_cam=T_local_cam,
+            keypoints_px=px.astype(np.float32).reshape(-1, 2),
+            octaves=np.array([kp.octave for kp in keypoints], np.int64),
+            angles_deg=np.array([kp.angle for kp in keypoints], np.float32),
+            descriptors=np.asarray(descriptors, np.uint8).reshape(-1, 32),
+            landmark_ids=landmark_ids,
+            landmark_ids_unique=kf.point_ids[used],
+            landmarks_local_m=positions.reshape(-1, 3),
+        )

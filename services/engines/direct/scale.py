@@ -1,0 +1,172 @@
+"""Metric scale from the IMU: the up-to-scale camera path of a window aligned with preintegrated IMU motion.
+
+Pure numpy + gtsam preintegration. For consecutive samples i, j of the window (camera centres ``c`` and
+rotations ``R_map_cam`` from vision, in the map's scale), the body moves as the IMU says:
+
+    s (c_j - c_i) - v_i dt - g dt^2 / 2 - R_i J_p ba = R_i dP_ij - (R_cam_j - R_cam_i) l
+    v_j - v_i - g dt - R_i J_v ba                   = R_i dV_ij
+
+with ``l`` the body origin in the camera frame, ``R_i`` the body rotation, ``dP, dV`` the preintegrated
+deltas and ``J`` their derivatives by the accelerometer bias ``ba`` (by finite differences of gtsam's
+first-order bias correction): linear in the scale ``s``, gravity ``g`` (map frame), ``ba`` and the
+velocities (the visual-inertial initialisation of VINS-Mono and ORB-SLAM3, in closed form). The gyroscope
+bias is fitted first from the visual rotations. The first alignment leaves |g| free and must find about
+9.81 m/s^2 (the check that vision and IMU agree); later ones, and the refinement, hold |g| and fit its
+direction (two tangent parameters, twice relinearised).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from arcoord.common.errors import EngineError
+from arcoord.common.geometry import so3_log
+from arcoord.engines.vio.imu import GRAVITY_M_S2, bias_of
+
+SIGMA_POSITION_M = 0.01  # per sample pair: the visual path's noise (after scaling) and preintegration's
+SIGMA_VELOCITY_M_S = 0.02
+SIGMA_ACCEL_BIAS_M_S2 = 0.1  # prior on the accelerometer bias (a turn-on bias is ~0.05 m/s^2)
+EPS_BIAS = 1e-3
+
+
+@dataclass(frozen=True)
+class ScaleSample:
+    """One frame of the window: IMU-clock stamp, camera rotation and centre in the map frame (map scale)."""
+
+    stamp_ns: int
+    R_map_cam: np.ndarray
+    c_map: np.ndarray
+
+
+@dataclass(frozen=True)
+class ScaleEstimate:
+    scale: float  # metres per map unit
+    sigma: float  # its standard deviation
+    gravity_map: np.ndarray  # m/s^2, map frame
+    gravity_norm_free: float  # |g| before it was held at 9.81 (the first alignment's check)
+    accel_bias_m_s2: np.ndarray
+    gyro_bias_rad_s: np.ndarray
+    rms_accel_m_s2: float  # of the fitted velocities: how much the window excites the scale
+
+
+def _deltas(pim, bias: gtsam.imuBias.ConstantBias):
+    """(dR, dP, dV) of ``pim`` under ``bias`` (first-order corrected), gravity taken out."""
+    state = pim.predict(gtsam.NavState(), bias)
+    g = np.array([0.0, 0.0, -GRAVITY_M_S2])  # gtsam navigation frame of preintegration_params (z up)
+    dt = pim.deltaTij()
+    return state.attitude().matrix(), state.position() - 0.5 * g * dt**2, state.velocity() - g * dt
+
+
+def align_scale(samples: list[ScaleSample], pims: list, T_body_cam: np.ndarray, gravity_map: np.ndarray | None = None,
+                gyro_bias: np.ndarray | None = None) -> ScaleEstimate:  # fmt: skip
+    """The window's scale, gravity and biases; ``pims[k]`` preintegrates samples k to k+1 (zero bias).
+
+    ``gravity_map``: the gravity found before (its direction is refined, its norm held); None: a first
+    alignment. ``EngineError`` if the programme is degenerate or the result is not physical.
+    """
+    n = len(samples)
+    if n < 4 or len(pims) != n - 1:
+        raise EngineError(f"scale alignment needs >= 4 samples and one preintegration between each ({n}, {len(pims)})")
+    R_cam_body = T_body_cam[:3, :3].T
+    l_cam = -R_cam_body @ T_body_cam[:3, 3]  # body origin in the camera frame
+    R_body = [smp.R_map_cam @ R_cam_body for smp in samples]
+    bg = _gyro_bias(R_body, pims) if gyro_bias is None else np.asarray(gyro_bias, float)
+    b0 = bias_of(bg, np.zeros(3))
+    rows_deltas = []
+    for pim in pims:
+        dR, dP, dV = _deltas(pim, b0)
+        Jp, Jv = np.zeros((3, 3)), np.zeros((3, 3))
+        for k in range(3):
+            e = np.zeros(3)
+            e[k] = EPS_BIAS
+            _, p_k, v_k = _deltas(pim, bias_of(bg, e))
+            Jp[:, k], Jv[:, k] = (p_k - dP) / EPS_BIAS, (v_k - dV) / EPS_BIAS
+        rows_deltas.append((dP, dV, Jp, Jv, pim.deltaTij()))
+    if gravity_map is None:
+        x, cov, rms = _solve(samples, R_body, rows_deltas, l_cam, None, None)
+        g_free = x[1:4]
+        g_norm = float(np.linalg.norm(g_free))
+        gravity = g_free / max(g_norm, 1e-9) * GRAVITY_M_S2
+    else:
+        g_norm = float("nan")
+        gravity = np.asarray(gravity_map, float) / np.linalg.norm(gravity_map) * GRAVITY_M_S2
+    for _ in range(2):  # hold |g|, refine its direction
+        tangent = _tangent_basis(gravity)
+        x, cov, rms = _solve(samples, R_body, rows_deltas, l_cam, gravity, tangent)
+        gravity = gravity + tangent @ x[1:3]
+        gravity = gravity / np.linalg.norm(gravity) * GRAVITY_M_S2
+    scale = float(x[0])
+    ba = x[3:6]
+    return ScaleEstimate(scale, float(np.sqrt(max(cov[0, 0], 0.0))), gravity, g_norm, ba, bg, rms)
+
+
+def _solve(samples, R_body, deltas, l_cam, gravity, tangent):
+    """Weighted least squares; unknowns [s, g (3) or dtheta (2), ba (3), v_0..v_{n-1}]."""
+    n = len(samples)
+    ng = 3 if gravity is None else 2
+    nv0 = 1 + ng + 3
+    A = np.zeros((6 * (n - 1) + 3, nv0 + 3 * n))
+    y = np.zeros(A.shape[0])
+    G = np.eye(3) if gravity is None else tangent
+    for i, (dP, dV, Jp, Jv, dt) in enumerate(deltas):
+        j = i + 1
+        r = 6 * i
+        Ri = R_body[i]
+        wp, wv = 1.0 / SIGMA_POSITION_M, 1.0 / SIGMA_VELOCITY_M_S
+        # position
+        A[r : r + 3, 0] = (samples[j].c_map - samples[i].c_map) * wp
+        A[r : r + 3, 1 : 1 + ng] = -0.5 * dt**2 * G * wp
+        A[r : r + 3, 1 + ng : nv0] = -Ri @ Jp * wp
+        A[r : r + 3, nv0 + 3 * i : nv0 + 3 * i + 3] = -dt * np.eye(3) * wp
+        lever = (samples[j].R_map_cam - samples[i].R_map_cam) @ l_cam
+        y[r : r + 3] = (Ri @ dP - lever + (0.5 * dt**2 * gravity if gravity is not None else 0.0)) * wp
+        # velocity
+        A[r + 3 : r + 6, 1 : 1 + ng] = -dt * G * wv
+        A[r + 3 : r + 6, 1 + ng : nv0] = -Ri @ Jv * wv
+        A[r + 3 : r + 6, nv0 + 3 * i : nv0 + 3 * i + 3] = -np.eye(3) * wv
+        A[r + 3 : r + 6, nv0 + 3 * j : nv0 + 3 * j + 3] = np.eye(3) * wv
+        y[r + 3 : r + 6] = (Ri @ dV + (dt * gravity if gravity is not None else 0.0)) * wv
+    A[-3:, 1 + ng : nv0] = np.eye(3) / SIGMA_ACCEL_BIAS_M_S2  # prior: ba ~ 0
+    try:
+        AtA = A.T @ A
+        x = np.linalg.solve(AtA, A.T @ y)
+        cov = np.linalg.inv(AtA)
+    except np.linalg.LinAlgError as exc:
+        raise EngineError(f"scale alignment is degenerate: {exc}") from exc
+    chi2 = float(np.sum((A @ x - y) ** 2))
+    dof = max(A.shape[0] - A.shape[1], 1)
+    cov = cov * max(chi2 / dof, 1.0)
+    v = x[nv0:].reshape(n, 3)
+    dts = np.array([d[4] for d in deltas])
+    accel = np.diff(v, axis=0) / dts[:, None]
+    return x, cov, float(np.sqrt(np.mean(np.sum(accel**2, axis=1))))
+
+
+def _gyro_bias(R_body: list[np.ndarray], pims: list) -> np.ndarray:
+    """The gyroscope bias that makes the preintegrated rotations agree with the visual ones (linearised once)."""
+    zero = bias_of(np.zeros(3), np.zeros(3))
+    rows, rhs = [], []
+    for i, pim in enumerate(pims):
+        dR0 = _deltas(pim, zero)[0]
+        measured = R_body[i].T @ R_body[i + 1]
+        J = np.zeros((3, 3))
+        for k in range(3):
+            e = np.zeros(3)
+            e[k] = EPS_BIAS
+            J[:, k] = so3_log(dR0.T @ _deltas(pim, bias_of(e, np.zeros(3)))[0]) / EPS_BIAS
+        rows.append(J)
+        rhs.append(so3_log(dR0.T @ measured))
+    bg, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
+    return bg
+
+
+def _tangent_basis(g: np.ndarray) -> np.ndarray:
+    """Two unit vectors orthogonal to ``g`` (3x2)."""
+    a = g / np.linalg.norm(g)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    b1 = np.cross(a, helper)
+    b1 /= np.linalg.norm(b1)
+    return np.column_stack([b1, np.cross(a, b1)])

@@ -1,0 +1,74 @@
+"""Tunables of the direct engine, with the defaults measured on the rendered suite (640x480, 30 FPS).
+
+Pyramid level 0 is the full (undistorted) image, level l is 2^l times smaller. Intensities are grey
+levels of the 8-bit frame; inverse depths are 1/m of the engine's own (up-to-scale) map frame.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+
+@dataclass(frozen=True)
+class DirectSettings:
+    """Every knob of tracking, depth filtering, keyframes and scale (``DirectEngine(**options)`` overrides them)."""
+
+    # points: high-gradient pixels of the keyframe, one per grid cell at most, on the depth level
+    depth_level: int = 1  # points live (and depth is filtered) on this level: 320x240 for VGA
+    grid_px: int = 6  # cell size on the depth level
+    min_gradient: float = 7.0  # grey levels per pixel (Scharr / 32) a point needs at least
+    max_points: int = 1500
+    # tracking: coarse to fine Gauss-Newton / Levenberg-Marquardt on SE3 + affine brightness
+    coarsest_level: int = 3
+    finest_level: int = 1
+    points_per_level: tuple[int, ...] = (1500, 1500, 700, 300)  # at most, per level (by index)
+    iterations: tuple[int, ...] = (4, 6, 8, 10)  # at most, per level
+    huber_grey: float = 9.0  # Huber threshold of the photometric residual
+    sigma_grey: float = 4.0  # image noise, for the depth-weighted residual variance
+    gyro_prior_sigma_deg: float = 0.5  # the gyroscope's rotation since the last frame, as a prior
+    max_log_gain: float = 1.0  # |a| at most (exposure within e^-1..e^1 of the keyframe's) ...
+    max_offset_grey: float = 40.0  # ... and |b|
+    min_inlier_ratio: float = 0.45  # of the visible points with |r| < huber: below -> tracking failed
+    min_visible_ratio: float = 0.25  # of the keyframe's points visible in the frame
+    judge_sigma_ratio: float = 0.15  # tracking is judged on the points with sigma / inverse depth below
+    # start: KLT corners until this median parallax (full-resolution px, rotation taken out), then two views
+    init_parallax_px: float = 12.0
+    init_max_frames: int = 60  # a start not found by then begins again from the current frame
+    seed_sigma_ratio: float = 0.3  # sigma / inverse depth of the points seeded by the two-view start
+    # depth filter: inverse depth per point, Gaussian, fused over frames by epipolar line search
+    initial_inverse_depth: float = 0.5  # 1/m, the first keyframe's flat guess (a room: 2 m)
+    initial_sigma_ratio: float = 0.6  # sigma of a new point's inverse depth / its inverse depth
+    max_search_samples: int = 24  # epipolar search positions at most (>= 1 px apart)
+    min_search_px: float = 1.0  # shorter search segments (too little baseline) are skipped
+    min_epipolar_gradient: float = 5.0  # gradient along the epipolar line a search needs (grey/px)
+    match_ssd_grey: float = 12.0  # RMS grey-level difference of an accepted match, at most
+    pixel_sigma: float = 0.5  # geometric uncertainty of a match along the line (px)
+    outlier_sigmas: float = 2.5  # an observation further from the estimate is an outlier
+    max_outliers: int = 3  # a point with more outlier observations than inliers + this is dropped
+    converged_sigma_ratio: float = 0.02  # sigma / inverse depth below which a point needs no more search
+    # keyframes
+    keyframe_flow_ratio: float = 0.10  # |t| * mean inverse depth (translation parallax) above -> keyframe
+    keyframe_visible_ratio: float = 0.70  # fewer keyframe points visible -> keyframe
+    keyframe_inlier_ratio: float = 0.7  # fewer of the judged points agreeing -> keyframe (before tracking fails)
+    keyframe_min_frames: int = 3
+    propagation_sigma_ratio: float = 0.05  # inverse-depth sigma added (per inverse depth) when carried over
+    # scale from the IMU: windowed visual-inertial alignment
+    scale_sample_every: int = 3  # frames between alignment samples
+    scale_window_s: float = 4.0
+    scale_min_window_s: float = 2.0  # the first alignment needs this much motion history
+    scale_max_sigma_ratio: float = 0.08  # a later scale estimate whose sigma / scale is above is not used
+    scale_gravity_tolerance: float = 0.3  # m/s^2: |g| of the unconstrained first alignment must be this close
+    scale_agreeing_windows: int = 3  # ... and this many successive first alignments must agree ...
+    scale_agreement: float = 0.05  # ... within this relative spread
+    scale_smoothing: float = 0.3  # each accepted estimate moves the scale this far
+    min_acceleration_m_s2: float = 0.25  # RMS acceleration (gravity removed) the window must show
+    # failure and recovery
+    max_lost_frames: int = 10  # consecutive failed frames before the map is dropped (new epoch)
+
+    def with_options(self, **options) -> DirectSettings:
+        """A copy with ``options`` replaced; ``ValueError`` for an unknown one."""
+        known = {f.name for f in fields(self)}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise ValueError(f"unknown direct option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+        return replace(self, **options)

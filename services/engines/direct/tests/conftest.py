@@ -1,0 +1,48 @@
+"""Fixtures of the direct engine tests: the shared rendered walk, its ground-truth camera poses, the engine's run."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+WALK_SECONDS = 8.0
+
+
+@pytest.fixture(scope="session")
+def rendered_walk(render_walk) -> Path:
+    """An 8 s handheld walk (640x480, 30 FPS, motion blur, sensor and IMU noise) with exact ground truth."""
+    return render_walk(WALK_SECONDS, seed=0, blur=True)
+
+
+@pytest.fixture(scope="session")
+def walk(rendered_walk):
+    from arcoord.common.datasets.euroc import read_euroc
+
+    return read_euroc(rendered_walk)
+
+
+@pytest.fixture(scope="session")
+def camera_poses(walk):
+    """T_world_cam (N, 4, 4) of every frame of the walk, from its ground truth."""
+    from arcoord.common.geometry import make_transform, rotation_from_quat_wxyz
+
+    gt = walk.groundtruth.trajectory
+    T_body_cam = walk.camera.T_body_cam
+    poses = []
+    for stamp in walk.frame_stamps_ns:
+        j = int(np.argmin(np.abs(gt.stamps_ns - stamp)))
+        poses.append(make_transform(rotation_from_quat_wxyz(gt.quats_wxyz[j]), gt.positions_m[j]) @ T_body_cam)
+    return np.array(poses)
+
+
+@pytest.fixture(scope="session")
+def walk_run(walk):
+    """The direct engine's offline run over the rendered walk: (sequence, OfflineRun)."""
+    from arcoord.common.calibration import DeviceCalibration
+    from arcoord.engines.direct.engine import DirectEngine
+    from arcoord.engines.offline import run_offline
+
+    engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk))
+    return walk, run_offline(engine, walk)

@@ -1,0 +1,59 @@
+"""The whole direct engine on a rendered 8 s walk (blur, noise, IMU noise): a start, metric poses, keyframes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from arcoord.common.calibration import DeviceCalibration
+from arcoord.common.errors import EngineError
+from arcoord.common.metrics import evaluate
+from arcoord.engines.base import EngineInput
+from arcoord.engines.direct.engine import DirectEngine
+
+
+def test_the_walk_is_tracked_and_becomes_metric(walk_run):
+    """Measured on this render: first pose 1.87 s, metric at 4.17 s, SE3 ATE of the metric part 1.4 cm."""
+    sequence, run = walk_run
+    first = run.time_to_first_pose_s()
+    assert first is not None and first < 2.5  # the two-view start
+    i0 = int(np.argmax(run.valid))
+    assert run.valid[i0:].mean() > 0.95
+    metric_at = run.time_to_metric_s()
+    assert metric_at is not None and metric_at < 6.0
+    metric = [o for o in run.outputs if o.pose_valid and o.metric]
+    assert all(o.state in ("TRACKING", "LOST") for o in metric)
+    # the metric epoch holds metres: SE3-aligned (no scale), it follows the true path
+    keep = np.array([o.metric for o in run.outputs if o.pose_valid])
+    assert len({o.map_epoch for o in metric}) == 1
+    se3 = evaluate(sequence.groundtruth.trajectory, run.trajectory.select(keep), align="se3")
+    assert se3["ate"]["translation_m"]["rmse"] < 0.04
+    assert se3["largest_jump"]["translation_m"] < 0.04
+
+
+def test_health_and_keyframes_are_filled(walk_run):
+    _, run = walk_run
+    tracking = [o for o in run.outputs if o.state == "TRACKING"]
+    assert tracking
+    assert np.median([o.health.inliers / max(o.health.tracked_features, 1) for o in tracking]) > 0.7
+    assert all(0 < o.health.residual_px < 10 for o in tracking)  # grey levels
+    keyframes = [o.keyframe for o in run.outputs if o.keyframe is not None]
+    assert len(keyframes) >= 3
+    for kf in keyframes:
+        assert kf.descriptors.shape == (len(kf.keypoints_px), 32) and len(kf.keypoints_px) > 100
+        assert (kf.landmark_ids >= 0).sum() > 20 and set(kf.landmark_ids[kf.landmark_ids >= 0]) <= set(
+            kf.landmark_ids_unique
+        )
+        assert not hasattr(kf, "image") and not hasattr(kf, "gray")
+
+
+def test_bad_frames_are_refused(walk):
+    engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk))
+    imu = walk.imu_between(int(walk.frame_stamps_ns[0]) - 33_000_000, int(walk.frame_stamps_ns[0]))
+    engine.track(EngineInput(int(walk.frame_stamps_ns[0]), walk.image(0), imu, 0))
+    with pytest.raises(EngineError, match="pixels"):
+        engine.track(EngineInput(int(walk.frame_stamps_ns[1]), walk.image(1)[:100], imu, 1))
+    with pytest.raises(EngineError, match="not after"):
+        engine.track(EngineInput(int(walk.frame_stamps_ns[0]), walk.image(0), imu, 2))
+    with pytest.raises(ValueError, match="unknown direct option"):
+        DirectEngine("direct", DeviceCalibration.of_sequence(walk), no_such_knob=1)

@@ -1,0 +1,60 @@
+"""Direct alignment and the depth filter on a rendered walk, against its exact camera poses."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from arcoord.common.geometry import invert_transform, so3_log
+from arcoord.engines.direct.depth import first_keyframe, refresh_tracking, update_depths
+from arcoord.engines.direct.photometric import align, pyramid, select_points
+from arcoord.engines.direct.settings import DirectSettings
+
+S = DirectSettings()
+
+
+def _levels(walk, i):
+    return pyramid(walk.image(i), S.coarsest_level + 1)
+
+
+def test_points_are_strong_gradients_one_per_cell(walk):
+    image = _levels(walk, 0)[S.depth_level]
+    u, v, strength = select_points(image, S.grid_px, S.min_gradient, S.max_points)
+    assert 300 < len(u) <= S.max_points
+    assert np.all(strength > S.min_gradient) and np.all(np.diff(strength) <= 0)
+    cells = set(zip((u // S.grid_px).astype(int).tolist(), (v // S.grid_px).astype(int).tolist()))
+    assert len(cells) == len(u)
+
+
+def test_a_frame_aligned_to_itself_returns_to_the_identity(walk):
+    levels = _levels(walk, 0)
+    kf = first_keyframe(0, 0, levels, walk.camera.K, S, 0)
+    start = np.eye(4)
+    start[:3, 3] = [0.02, -0.01, 0.01]
+    result = align(levels, kf.tracking, kf.x_n, kf.rho, kf.sigma2, walk.camera.K, start, (0.0, 0.0), np.eye(3), S)
+    assert np.linalg.norm(result.T_cur_kf[:3, 3]) < 1e-3
+    assert result.inliers > 0.95 * result.visible and abs(result.affine[0]) < 0.01
+
+
+def test_depths_filtered_over_true_poses_let_a_later_frame_be_found(walk, camera_poses):
+    """Ten frames of epipolar search (true poses) make the flat first guess a depth map that tracks frame 14."""
+    K = walk.camera.K
+    kf = first_keyframe(0, 0, _levels(walk, 0), K, S, 0)
+    for i in range(1, 11):
+        levels = _levels(walk, i)
+        T_cur_kf = invert_transform(camera_poses[i]) @ camera_poses[0]
+        refresh_tracking(kf, S)
+        brightness = align(levels, kf.tracking, kf.x_n, kf.rho, kf.sigma2, K, T_cur_kf, (0.0, 0.0), T_cur_kf[:3, :3],
+                           S).affine  # fmt: skip
+        update_depths(kf, levels, T_cur_kf, brightness, K, S)
+    alive = kf.alive
+    assert alive.mean() > 0.6
+    converged = np.sqrt(kf.sigma2[alive]) < 0.15 * kf.rho[alive]
+    assert converged.mean() > 0.2  # from 60 % sigma to under 15 % (measured: 29 % of the points in ten frames)
+    refresh_tracking(kf, S)
+    true = invert_transform(camera_poses[14]) @ camera_poses[0]
+    start = np.eye(4)
+    start[:3, :3] = true[:3, :3]  # the gyroscope's rotation; the translation is left to be found
+    result = align(_levels(walk, 14), kf.tracking, kf.x_n, kf.rho, kf.sigma2, K, start, (0.0, 0.0), true[:3, :3], S)
+    assert np.linalg.norm(true[:3, 3]) > 0.01  # the frame did move (1.5 cm)
+    assert np.linalg.norm(result.T_cur_kf[:3, 3] - true[:3, 3]) < 0.25 * np.linalg.norm(true[:3, 3])
+    assert np.degrees(np.linalg.norm(so3_log(result.T_cur_kf[:3, :3] @ true[:3, :3].T))) < 0.3
