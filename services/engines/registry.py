@@ -83,3 +83,13 @@ def _vio(name: str, calibration: DeviceCalibration, vocabulary_path: Path | None
 
 register(EnginePreset("vio", "vio (ours, gtsam): KLT + IMU preintegration + iSAM2 fixed-lag smoother, metric",
                       _vio, inertial=True, needs_vocabulary=False))  # fmt: skip
+
+
+def _direct(name: str, calibration: DeviceCalibration, vocabulary_path: Path | None) -> Engine:
+    from arcoord.engines.direct.engine import DirectEngine
+
+    return DirectEngine(name, calibration)
+
+
+register(EnginePreset("direct", "direct (ours, experimental): photometric odometry on inverse-depth keyframes, "
+                      "metric by the IMU", _direct, inertial=True, needs_vocabulary=False))  # fmt: skip

@@ -136,7 +136,8 @@ class DirectEngine(Engine):
         self._affine = result.affine
         self._frames_since_keyframe += 1
         self._frame_count += 1
-        update_depths(kf, levels, result.T_cur_kf, result.affine, self.K, s)
+        if self._frame_count % s.depth_update_every == 0 or self._frames_since_keyframe <= 2:
+            update_depths(kf, levels, result.T_cur_kf, result.affine, self.K, s)
         T_map_cam = kf.T_map_cam @ invert_transform(result.T_cur_kf)
         made = False
         if self._needs_keyframe(result):
@@ -242,7 +243,7 @@ class DirectEngine(Engine):
         try:
             pims = [self._imu.preintegrate(self.params, bias_of(np.zeros(3), np.zeros(3)), a.stamp_ns, b.stamp_ns)
                     for a, b in zip(self._samples[:-1], self._samples[1:])]  # fmt: skip
-            est = align_scale(self._samples, pims, self.T_body_cam, self._gravity_map)
+            est = align_scale(self._samples, pims, self.T_body_cam, self._gravity_map, self._gyro_bias)
         except EngineError as exc:
             log.debug("%s: no scale from this window: %s", self.name, exc)
             return
@@ -266,10 +267,11 @@ class DirectEngine(Engine):
             self._scale = 1.0
             self.map_epoch += 1  # the output frame changes scale: a new epoch
             self._p_out = None
-        elif est.sigma <= s.scale_max_sigma_ratio * est.scale:
-            self._rescale_map(1.0 + s.scale_smoothing * (est.scale - 1.0))
+        elif est.sigma <= 0.3 * est.scale:  # corrected as far as the estimate is sure
+            gain = s.scale_smoothing * min(1.0, (s.scale_max_sigma_ratio * est.scale / est.sigma) ** 2)
+            self._rescale_map(1.0 + gain * (est.scale - 1.0))
         self._gravity_map = est.gravity_map
-        self._gyro_bias = est.gyro_bias_rad_s
+        self._gyro_bias = self._gyro_bias + s.gyro_bias_gain * (est.gyro_bias_rad_s - self._gyro_bias)
 
     def _rescale_map(self, factor: float) -> None:
         """Scale the map (keyframe, depths, motion, scale window) by ``factor`` about its origin.

@@ -18,8 +18,6 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from arcoord.common.geometry import so3_exp, so3_log
-
 
 def pyramid(gray: np.ndarray, levels: int) -> list[np.ndarray]:
     """Levels 0..levels-1 of the image as float32 (each a ``cv2.pyrDown`` of the one before)."""
@@ -40,6 +38,8 @@ def gradients(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def sample(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Bilinear values of ``image`` at pixels (u, v) (float32 arrays; outside: 0, mask it yourself)."""
     n = u.size
+    if n == 0:
+        return np.empty(0, np.float32)
     cols = 1 if n < 32000 else 1024  # remap's maps must have fewer than 32767 rows
     rows = -(-n // cols)
     map_u = np.zeros(rows * cols, np.float32)
@@ -162,15 +162,15 @@ def align(
             a, b = a_new, b_new
             # priors: rotation toward the gyroscope's, brightness toward the last frame's
             if R_prior_cur_kf is not None:
-                phi = so3_log(T[:3, :3] @ R_prior_cur_kf.T)
+                phi = cv2.Rodrigues(T[:3, :3] @ R_prior_cur_kf.T)[0].reshape(3)
                 H[3:6, 3:6] += np.eye(3) * prior_rot
                 g[3:6] += prior_rot * phi
-            try:
-                delta = -np.linalg.solve(H + np.eye(6) * 1e-9 * np.trace(H), g)
-            except np.linalg.LinAlgError:
+            ok, delta = cv2.solve(H + np.eye(6) * 1e-9 * np.trace(H), -g.reshape(6, 1), flags=cv2.DECOMP_CHOLESKY)
+            if not ok:
                 break
+            delta = delta.reshape(6)
             T = _left_update(T, delta)
-            if np.linalg.norm(delta[:3]) < 1e-6 and np.linalg.norm(delta[3:6]) < 1e-6:
+            if np.linalg.norm(delta[:3]) < s.converged_step and np.linalg.norm(delta[3:6]) < s.converged_step:
                 break
     # the finest level's agreement at the final estimate
     final = keyframe_levels.get(s.finest_level)
@@ -257,7 +257,7 @@ def _agreement(T, a, b, xn, rho, Ikf, image, fx, fy, cx, cy, s) -> tuple[int, in
 
 def _left_update(T: np.ndarray, delta: np.ndarray) -> np.ndarray:
     """exp(delta) T for delta = (translation, rotation) (first order in the translation's coupling)."""
-    R_d = so3_exp(delta[3:6])
+    R_d = cv2.Rodrigues(np.ascontiguousarray(delta[3:6], dtype=np.float64))[0]
     out = np.eye(4)
     out[:3, :3] = R_d @ T[:3, :3]
     out[:3, 3] = R_d @ T[:3, 3] + delta[:3]

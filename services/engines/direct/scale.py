@@ -9,10 +9,11 @@ rotations ``R_map_cam`` from vision, in the map's scale), the body moves as the 
 with ``l`` the body origin in the camera frame, ``R_i`` the body rotation, ``dP, dV`` the preintegrated
 deltas and ``J`` their derivatives by the accelerometer bias ``ba`` (by finite differences of gtsam's
 first-order bias correction): linear in the scale ``s``, gravity ``g`` (map frame), ``ba`` and the
-velocities (the visual-inertial initialisation of VINS-Mono and ORB-SLAM3, in closed form). The gyroscope
-bias is fitted first from the visual rotations. The first alignment leaves |g| free and must find about
-9.81 m/s^2 (the check that vision and IMU agree); later ones, and the refinement, hold |g| and fit its
-direction (two tangent parameters, twice relinearised).
+velocities (the visual-inertial initialisation of VINS-Mono and ORB-SLAM3, in closed form). The
+rotations are the engine's, which follow the gyroscope closely, so a correction of the gyroscope bias
+is fitted with them, from the positions it tilts (see ``_solve``). The first alignment leaves |g|
+free and must find about 9.81 m/s^2 (the check that vision and IMU agree); later ones, and the
+refinement, hold |g| and fit its direction (two tangent parameters, twice relinearised).
 """
 
 from __future__ import annotations
@@ -21,14 +22,16 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
 
 from arcoord.common.errors import EngineError
-from arcoord.common.geometry import so3_log
+from arcoord.common.geometry import skew
 from arcoord.engines.vio.imu import GRAVITY_M_S2, bias_of
 
 SIGMA_POSITION_M = 0.01  # per sample pair: the visual path's noise (after scaling) and preintegration's
 SIGMA_VELOCITY_M_S = 0.02
 SIGMA_ACCEL_BIAS_M_S2 = 0.1  # prior on the accelerometer bias (a turn-on bias is ~0.05 m/s^2)
+SIGMA_GYRO_BIAS_RAD_S = 0.003  # prior on the correction of the gyroscope bias (per window)
 EPS_BIAS = 1e-3
 
 
@@ -73,7 +76,7 @@ def align_scale(samples: list[ScaleSample], pims: list, T_body_cam: np.ndarray, 
     R_cam_body = T_body_cam[:3, :3].T
     l_cam = -R_cam_body @ T_body_cam[:3, 3]  # body origin in the camera frame
     R_body = [smp.R_map_cam @ R_cam_body for smp in samples]
-    bg = _gyro_bias(R_body, pims) if gyro_bias is None else np.asarray(gyro_bias, float)
+    bg = np.zeros(3) if gyro_bias is None else np.asarray(gyro_bias, float)
     b0 = bias_of(bg, np.zeros(3))
     rows_deltas = []
     for pim in pims:
@@ -86,7 +89,7 @@ def align_scale(samples: list[ScaleSample], pims: list, T_body_cam: np.ndarray, 
             Jp[:, k], Jv[:, k] = (p_k - dP) / EPS_BIAS, (v_k - dV) / EPS_BIAS
         rows_deltas.append((dP, dV, Jp, Jv, pim.deltaTij()))
     if gravity_map is None:
-        x, cov, rms = _solve(samples, R_body, rows_deltas, l_cam, None, None)
+        x, var_scale, rms = _solve(samples, R_body, rows_deltas, l_cam, None, None)
         g_free = x[1:4]
         g_norm = float(np.linalg.norm(g_free))
         gravity = g_free / max(g_norm, 1e-9) * GRAVITY_M_S2
@@ -95,72 +98,67 @@ def align_scale(samples: list[ScaleSample], pims: list, T_body_cam: np.ndarray, 
         gravity = np.asarray(gravity_map, float) / np.linalg.norm(gravity_map) * GRAVITY_M_S2
     for _ in range(2):  # hold |g|, refine its direction
         tangent = _tangent_basis(gravity)
-        x, cov, rms = _solve(samples, R_body, rows_deltas, l_cam, gravity, tangent)
+        x, var_scale, rms = _solve(samples, R_body, rows_deltas, l_cam, gravity, tangent)
         gravity = gravity + tangent @ x[1:3]
         gravity = gravity / np.linalg.norm(gravity) * GRAVITY_M_S2
     scale = float(x[0])
-    ba = x[3:6]
-    return ScaleEstimate(scale, float(np.sqrt(max(cov[0, 0], 0.0))), gravity, g_norm, ba, bg, rms)
+    ba, dbg = x[3:6], x[6:9]  # (gravity held: 2 tangent parameters before them)
+    return ScaleEstimate(scale, float(np.sqrt(max(var_scale, 0.0))), gravity, g_norm, ba, bg + dbg, rms)
 
 
 def _solve(samples, R_body, deltas, l_cam, gravity, tangent):
-    """Weighted least squares; unknowns [s, g (3) or dtheta (2), ba (3), v_0..v_{n-1}]."""
+    """Weighted least squares; unknowns [s, g (3) or dtheta (2), ba (3), dbg (3), v_0..v_{n-1}].
+
+    ``dbg`` corrects the gyroscope bias the attitudes were integrated with: attitude i turns by
+    ``J_i dbg`` (body frame; ``J_{i+1} = R_{i,i+1}^T J_i - dt I``), which tilts every preintegrated
+    step, so a wrong bias shows in the positions (gravity leaking into the horizontal) long before
+    vision's own rotations would show it.
+    """
     n = len(samples)
     ng = 3 if gravity is None else 2
-    nv0 = 1 + ng + 3
-    A = np.zeros((6 * (n - 1) + 3, nv0 + 3 * n))
+    ib = 1 + ng  # accelerometer bias columns, then the gyroscope's
+    nv0 = ib + 6
+    A = np.zeros((6 * (n - 1) + 6, nv0 + 3 * n))
     y = np.zeros(A.shape[0])
     G = np.eye(3) if gravity is None else tangent
+    J_att = np.zeros((3, 3))
+    wp, wv = 1.0 / SIGMA_POSITION_M, 1.0 / SIGMA_VELOCITY_M_S
     for i, (dP, dV, Jp, Jv, dt) in enumerate(deltas):
         j = i + 1
         r = 6 * i
         Ri = R_body[i]
-        wp, wv = 1.0 / SIGMA_POSITION_M, 1.0 / SIGMA_VELOCITY_M_S
         # position
         A[r : r + 3, 0] = (samples[j].c_map - samples[i].c_map) * wp
         A[r : r + 3, 1 : 1 + ng] = -0.5 * dt**2 * G * wp
-        A[r : r + 3, 1 + ng : nv0] = -Ri @ Jp * wp
+        A[r : r + 3, ib : ib + 3] = -Ri @ Jp * wp
+        A[r : r + 3, ib + 3 : ib + 6] = Ri @ skew(dP) @ J_att * wp
         A[r : r + 3, nv0 + 3 * i : nv0 + 3 * i + 3] = -dt * np.eye(3) * wp
         lever = (samples[j].R_map_cam - samples[i].R_map_cam) @ l_cam
         y[r : r + 3] = (Ri @ dP - lever + (0.5 * dt**2 * gravity if gravity is not None else 0.0)) * wp
         # velocity
         A[r + 3 : r + 6, 1 : 1 + ng] = -dt * G * wv
-        A[r + 3 : r + 6, 1 + ng : nv0] = -Ri @ Jv * wv
+        A[r + 3 : r + 6, ib : ib + 3] = -Ri @ Jv * wv
+        A[r + 3 : r + 6, ib + 3 : ib + 6] = Ri @ skew(dV) @ J_att * wv
         A[r + 3 : r + 6, nv0 + 3 * i : nv0 + 3 * i + 3] = -np.eye(3) * wv
         A[r + 3 : r + 6, nv0 + 3 * j : nv0 + 3 * j + 3] = np.eye(3) * wv
         y[r + 3 : r + 6] = (Ri @ dV + (dt * gravity if gravity is not None else 0.0)) * wv
-    A[-3:, 1 + ng : nv0] = np.eye(3) / SIGMA_ACCEL_BIAS_M_S2  # prior: ba ~ 0
+        J_att = (Ri.T @ R_body[j]).T @ J_att - dt * np.eye(3)
+    A[-6:-3, ib : ib + 3] = np.eye(3) / SIGMA_ACCEL_BIAS_M_S2  # priors: ba ~ 0, dbg ~ 0
+    A[-3:, ib + 3 : ib + 6] = np.eye(3) / SIGMA_GYRO_BIAS_RAD_S
     try:
-        AtA = A.T @ A
-        x = np.linalg.solve(AtA, A.T @ y)
-        cov = np.linalg.inv(AtA)
+        factor = cho_factor(A.T @ A)
     except np.linalg.LinAlgError as exc:
         raise EngineError(f"scale alignment is degenerate: {exc}") from exc
+    x = cho_solve(factor, A.T @ y)
+    unit = np.zeros(A.shape[1])
+    unit[0] = 1.0
     chi2 = float(np.sum((A @ x - y) ** 2))
     dof = max(A.shape[0] - A.shape[1], 1)
-    cov = cov * max(chi2 / dof, 1.0)
+    var_scale = float(cho_solve(factor, unit)[0]) * max(chi2 / dof, 1.0)  # only the scale's variance is needed
     v = x[nv0:].reshape(n, 3)
     dts = np.array([d[4] for d in deltas])
     accel = np.diff(v, axis=0) / dts[:, None]
-    return x, cov, float(np.sqrt(np.mean(np.sum(accel**2, axis=1))))
-
-
-def _gyro_bias(R_body: list[np.ndarray], pims: list) -> np.ndarray:
-    """The gyroscope bias that makes the preintegrated rotations agree with the visual ones (linearised once)."""
-    zero = bias_of(np.zeros(3), np.zeros(3))
-    rows, rhs = [], []
-    for i, pim in enumerate(pims):
-        dR0 = _deltas(pim, zero)[0]
-        measured = R_body[i].T @ R_body[i + 1]
-        J = np.zeros((3, 3))
-        for k in range(3):
-            e = np.zeros(3)
-            e[k] = EPS_BIAS
-            J[:, k] = so3_log(dR0.T @ _deltas(pim, bias_of(e, np.zeros(3)))[0]) / EPS_BIAS
-        rows.append(J)
-        rhs.append(so3_log(dR0.T @ measured))
-    bg, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
-    return bg
+    return x, var_scale, float(np.sqrt(np.mean(np.sum(accel**2, axis=1))))
 
 
 def _tangent_basis(g: np.ndarray) -> np.ndarray:

@@ -23,9 +23,11 @@ class DirectSettings:
     finest_level: int = 1
     points_per_level: tuple[int, ...] = (1500, 1500, 700, 300)  # at most, per level (by index)
     iterations: tuple[int, ...] = (4, 6, 8, 10)  # at most, per level
+    converged_step: float = 2e-5  # a step smaller than this (map units, radians) ends a level
     huber_grey: float = 9.0  # Huber threshold of the photometric residual
     sigma_grey: float = 4.0  # image noise, for the depth-weighted residual variance
-    gyro_prior_sigma_deg: float = 0.5  # the gyroscope's rotation since the last frame, as a prior
+    gyro_prior_sigma_deg: float = 0.05  # the gyroscope's rotation since the last frame, as a prior (vision alone
+    # mistakes rotation for translation: 3-18 deg error per 2 s on the arc at 0.5 deg, 0.1-1.5 at 0.05)
     max_log_gain: float = 1.0  # |a| at most (exposure within e^-1..e^1 of the keyframe's) ...
     max_offset_grey: float = 40.0  # ... and |b|
     min_inlier_ratio: float = 0.45  # of the visible points with |r| < huber: below -> tracking failed
@@ -38,6 +40,7 @@ class DirectSettings:
     # depth filter: inverse depth per point, Gaussian, fused over frames by epipolar line search
     initial_inverse_depth: float = 0.5  # 1/m, the first keyframe's flat guess (a room: 2 m)
     initial_sigma_ratio: float = 0.6  # sigma of a new point's inverse depth / its inverse depth
+    depth_update_every: int = 2  # frames between epipolar searches
     max_search_samples: int = 24  # epipolar search positions at most (>= 1 px apart)
     min_search_px: float = 1.0  # shorter search segments (too little baseline) are skipped
     min_epipolar_gradient: float = 5.0  # gradient along the epipolar line a search needs (grey/px)
@@ -56,11 +59,12 @@ class DirectSettings:
     scale_sample_every: int = 3  # frames between alignment samples
     scale_window_s: float = 4.0
     scale_min_window_s: float = 2.0  # the first alignment needs this much motion history
-    scale_max_sigma_ratio: float = 0.08  # a later scale estimate whose sigma / scale is above is not used
+    scale_max_sigma_ratio: float = 0.08  # a later estimate less sure (sigma / scale) corrects less (by the square)
     scale_gravity_tolerance: float = 0.3  # m/s^2: |g| of the unconstrained first alignment must be this close
     scale_agreeing_windows: int = 3  # ... and this many successive first alignments must agree ...
     scale_agreement: float = 0.05  # ... within this relative spread
-    scale_smoothing: float = 0.3  # each accepted estimate moves the scale this far
+    scale_smoothing: float = 1.0  # each sure estimate corrects the map scale this far (less: lags the drift)
+    gyro_bias_gain: float = 0.3  # each alignment's gyroscope bias correction is applied this far
     min_acceleration_m_s2: float = 0.25  # RMS acceleration (gravity removed) the window must show
     # failure and recovery
     max_lost_frames: int = 10  # consecutive failed frames before the map is dropped (new epoch)

@@ -10,6 +10,7 @@ from arcoord.common.errors import EngineError
 from arcoord.common.metrics import evaluate
 from arcoord.engines.base import EngineInput
 from arcoord.engines.direct.engine import DirectEngine
+from arcoord.engines.registry import build_engine
 
 
 def test_the_walk_is_tracked_and_becomes_metric(walk_run):
@@ -48,7 +49,8 @@ def test_health_and_keyframes_are_filled(walk_run):
 
 
 def test_bad_frames_are_refused(walk):
-    engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk))
+    engine = build_engine("direct", DeviceCalibration.of_sequence(walk))
+    assert isinstance(engine, DirectEngine)
     imu = walk.imu_between(int(walk.frame_stamps_ns[0]) - 33_000_000, int(walk.frame_stamps_ns[0]))
     engine.track(EngineInput(int(walk.frame_stamps_ns[0]), walk.image(0), imu, 0))
     with pytest.raises(EngineError, match="pixels"):
