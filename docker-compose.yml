@@ -7,6 +7,13 @@
 #   cp .env.example .env          # then set the two secrets (and the calibration of your device)
 #   docker compose up --build     # first build trains the ORB vocabulary inside the ORB-SLAM3 image (~25 s)
 #   docker compose --profile sim up --build    # ... plus the device simulator streaming $ARCOORD_SIM_SEQUENCE
+#   docker compose --profile direct up --build # ... plus the experimental direct engine beside the other two
+#
+# The direct engine (`--profile direct`, the service engine-direct) is experimental and not part of the pipeline:
+# it tracks the device's frames and publishes its poses (engine direct) on the bus, to compare with the others,
+# and its keyframes (the global map keeps them as engine direct's map), but the selector, the orchestrator's
+# static services and the device's registration name vio and ORB-SLAM3 only: its poses never reach the device.
+# Without the profile it is neither built nor started.
 #
 # Why a static pipeline: the orchestrator normally starts a device's services when the device registers (OS
 # processes with its local backend, pods on Kubernetes). Inside compose its local backend would have to run
@@ -21,8 +28,9 @@
 # 9090 (Prometheus), 7447 on 127.0.0.1 only (Zenoh, for services run by hand). Port plan inside the network
 # (also the images' defaults, the same as in the Helm chart): decoder gRPC 7801 / metrics 9101, selector
 # 7802 / 9102, globalmap 7803 / 9103, engine i of a pipeline 7810+i / 9110+i (here ORB-SLAM3 7810 / 9110 and vio
-# 7811 / 9111: both images default to 7810 / 9110, so vio is given its own; in the chart's pod vio is engine 2,
-# 7812 / 9112), gateway metrics 9100, orchestrator metrics on its API port.
+# 7811 / 9111, and with `--profile direct` the direct engine 7812 / 9112: the three images default to 7810 / 9110,
+# so vio and direct are given their own; in the chart's pod vio is engine 2, 7812 / 9112, and direct engine 3,
+# 7813 / 9113), gateway metrics 9100, orchestrator metrics on its API port.
 
 name: arcoord
 
@@ -132,6 +140,25 @@ services:
       ARCOORD_CALIBRATION: ${ARCOORD_CALIBRATION:?set ARCOORD_CALIBRATION in .env (see .env.example)}
       ARCOORD_GRPC_PORT: "7811"
       ARCOORD_METRICS_PORT: "9111"
+    depends_on: *after-zenoh
+    healthcheck: *grpc-health
+    restart: unless-stopped
+
+  # Optional (`--profile direct`): the experimental direct engine (photometric odometry on inverse-depth keyframes,
+  # metric by the IMU), engine 2 of this pipeline. Apache-2.0 (gtsam, OpenCV): no vocabulary, no GPL code. Outside
+  # the selection (see the top of this file): nothing waits for it and nothing uses its poses.
+  engine-direct:
+    profiles: ["direct"]
+    build:
+      context: .
+      dockerfile: services/engines/direct/Dockerfile
+    image: ${ARCOORD_REGISTRY:-arcoord}/engine-direct:${ARCOORD_TAG:-0.1.0}
+    environment:
+      <<: [*bus, *device]
+      ARCOORD_ENGINE: direct
+      ARCOORD_CALIBRATION: ${ARCOORD_CALIBRATION:?set ARCOORD_CALIBRATION in .env (see .env.example)}
+      ARCOORD_GRPC_PORT: "7812"
+      ARCOORD_METRICS_PORT: "9112"
     depends_on: *after-zenoh
     healthcheck: *grpc-health
     restart: unless-stopped

@@ -27,7 +27,7 @@ scrape_configs:
       - targets: ["decoder:9101"]
         labels: {service: decoder}
 
-  # Both engines of the pipeline. Their metrics carry the engine's preset (label engine) themselves: a target label
+  # The engines of the pipeline. Their metrics carry the engine's preset (label engine) themselves: a target label
   # engine here would override it (and say orbslam3-mono-inertial when ARCOORD_ENGINE picks orbslam3-mono).
   - job_name: arcoord-engine
     static_configs:
@@ -35,6 +35,26 @@ scrape_configs:
         labels: {service: engine, image: engine-orbslam3}
       - targets: ["engine-vio:9111"]
         labels: {service: engine, image: engine-vio}
+    # The experimental direct engine runs only with `--profile direct`, so it is found by its name on the compose
+    # network instead of listed: a target (labelled like the others) while its container exists, and none at all
+    # without the profile (a static target would be down there, and ArcoordServiceDown would fire for good).
+    dns_sd_configs:
+      - names: [engine-direct]
+        type: A
+        port: 9112
+    relabel_configs:
+      - source_labels: [__meta_dns_name]
+        regex: engine-direct
+        target_label: instance
+        replacement: engine-direct:9112
+      - source_labels: [__meta_dns_name]
+        regex: engine-direct
+        target_label: service
+        replacement: engine
+      - source_labels: [__meta_dns_name]
+        regex: engine-direct
+        target_label: image
+        replacement: engine-direct
 
   - job_name: arcoord-selector
     static_configs:

@@ -143,7 +143,9 @@ pipeline:
   # One container per engine; the orchestrator keeps those the device's engine preset names (e.g. orbslam3+vio:
   # vio and orbslam3-mono-inertial). Ports: 7810+i / 9110+i, one pair per engine (the pod shares one network
   # namespace). licence: the image's (its org.opencontainers.image.licenses), listed by the install notes. The
-  # ORB-SLAM3 image is GPL-3.0 (it contains ORB-SLAM3); the vio image, like every other arcoord image, Apache-2.0.
+  # ORB-SLAM3 image is GPL-3.0 (it contains ORB-SLAM3); the vio and direct images, like every other arcoord image,
+  # Apache-2.0. Every engine listed is available; a device runs only those its registration names (one naming none
+  # gets the orchestrator's default engines, ARCOORD_DEFAULT_ENGINES: orbslam3-mono-inertial).
   engines:
     - name: orbslam3-mono-inertial
       image:
@@ -173,6 +175,19 @@ pipeline:
       licence: Apache-2.0
       grpcPort: 7812
       metricsPort: 9112
+      resources:
+        requests: {cpu: 500m, memory: 512Mi}
+        limits: {cpu: "1", memory: 1Gi}
+    # Ours, experimental: photometric odometry on inverse-depth keyframes (numpy, OpenCV), metric by the IMU
+    # (gtsam preintegration); no vocabulary. Available, but in no default and no named preset: a device runs it
+    # only when its registration asks for it (engines "direct", or a list such as "vio,direct").
+    - name: direct
+      image:
+        repository: arcoord/engine-direct
+        tag: ""
+      licence: Apache-2.0
+      grpcPort: 7813
+      metricsPort: 9113
       resources:
         requests: {cpu: 500m, memory: 512Mi}
         limits: {cpu: "1", memory: 1Gi}

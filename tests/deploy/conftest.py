@@ -103,6 +103,7 @@ IMAGES = {
     "decoder": Path("services/decoder/Dockerfile"),
     "engine-orbslam3": Path("services/engines/orbslam3/Dockerfile"),
     "engine-vio": Path("services/engines/vio/Dockerfile"),
+    "engine-direct": Path("services/engines/direct/Dockerfile"),
     "selector": Path("services/selector/Dockerfile"),
     "globalmap": Path("services/globalmap/Dockerfile"),
     "orchestrator": Path("services/orchestrator/Dockerfile"),
@@ -162,11 +163,17 @@ def run(command: list, cwd: Path = REPO, env: dict | None = None, timeout: float
     )
 
 
+# docker-compose.yml's profiles: services `docker compose up` leaves out (the simulator, the experimental engine).
+COMPOSE_PROFILES = ("sim", "direct")
+PROFILE_ARGS = [arg for profile in COMPOSE_PROFILES for arg in ("--profile", profile)]
+
+
 @pytest.fixture(scope="session")
 def compose_config(compose_bin: Path) -> dict:
     """The compose file resolved with .env.example and every profile (``docker-compose config``), as JSON."""
-    result = run([compose_bin, "--env-file", ".env.example", "--profile", "sim", "config", "--format", "json"],
-                 env=_clean_env())
+    result = run(
+        [compose_bin, "--env-file", ".env.example", *PROFILE_ARGS, "config", "--format", "json"], env=_clean_env()
+    )
     assert result.returncode == 0, result.stderr
     return json.loads(result.stdout)
 
@@ -220,6 +227,6 @@ def chart_render():
 def deploy() -> SimpleNamespace:
     """The helpers above, for test modules (which cannot import this conftest by name)."""
     return SimpleNamespace(
-        REPO=REPO, IMAGES=IMAGES, pins=pins, normalise=normalise, run=run, parse_dockerfile=parse_dockerfile,
-        find_tool=find_tool,
+        REPO=REPO, IMAGES=IMAGES, COMPOSE_PROFILES=COMPOSE_PROFILES, pins=pins, normalise=normalise, run=run,
+        parse_dockerfile=parse_dockerfile, find_tool=find_tool,
     )

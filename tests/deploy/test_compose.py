@@ -13,6 +13,9 @@ import yaml
 REPO = Path(__file__).resolve().parents[2]
 PIPELINE = ("decoder", "engine-orbslam3", "engine-vio", "selector")
 ENGINES = ("engine-vio", "engine-orbslam3")  # the static pipeline's engine services, in the selector's preference
+# Experimental engine services outside the pipeline, each under a compose profile of its own: `docker compose up`
+# leaves them out, `--profile <profile>` adds them beside the pipeline (nothing selects their poses).
+OPTIONAL_ENGINES = {"engine-direct": "direct"}
 # Compose service -> the settings class its process reads (every ARCOORD_* variable given must be a field).
 SETTINGS = {
     "gateway": "arcoord.gateway.settings:GatewaySettings",
@@ -20,13 +23,14 @@ SETTINGS = {
     "decoder": "arcoord.decoder.settings:DecoderSettings",
     "engine-orbslam3": "arcoord.engines.settings:EngineSettings",
     "engine-vio": "arcoord.engines.settings:EngineSettings",
+    "engine-direct": "arcoord.engines.settings:EngineSettings",
     "selector": "arcoord.selector.settings:SelectorSettings",
     "globalmap": "arcoord.globalmap.settings:GlobalMapSettings",
 }
 
 
 def test_compose_config_is_valid(compose_bin, deploy, clean_env):
-    for profile in ([], ["--profile", "sim"]):
+    for profile in ([], ["--profile", "sim"], ["--profile", "direct"], ["--profile", "sim", "--profile", "direct"]):
         result = deploy.run([compose_bin, "--env-file", ".env.example", *profile, "config", "-q"], env=clean_env)
         assert result.returncode == 0, result.stderr
 
@@ -60,8 +64,10 @@ def test_healthchecks_and_start_order(compose_config):
             assert how["condition"] == "service_healthy", f"{name} -> {dependency}: {how}"
             assert services[dependency].get("healthcheck"), f"{name} waits for {dependency}, which has no check"
     assert set(services["orchestrator"]["depends_on"]) >= {"gateway", *PIPELINE}
-    for name in ("gateway", *PIPELINE):
+    for name in ("gateway", *PIPELINE, *OPTIONAL_ENGINES):
         assert "zenoh" in services[name]["depends_on"]
+    for name, service in services.items():  # `docker compose up` without the profile must not need them
+        assert not set(service.get("depends_on", {})) & set(OPTIONAL_ENGINES), name
 
 
 def test_everything_joins_the_compose_router(compose_config, repo):
@@ -137,12 +143,42 @@ def test_static_pipeline_addresses_match_the_services(compose_config):
 
 
 def test_engines_have_their_own_ports(compose_config):
-    """Both engine images default to 7810 / 9110: on the one compose network each engine needs its own."""
+    """The engine images all default to 7810 / 9110: on the one compose network each engine needs its own (the
+    optional ones too, as they run beside the pipeline's)."""
     services = compose_config["services"]
-    ports = [services[name]["environment"][key] for name in ENGINES
+    ports = [services[name]["environment"][key] for name in (*ENGINES, *OPTIONAL_ENGINES)
              for key in ("ARCOORD_GRPC_PORT", "ARCOORD_METRICS_PORT")]
     assert len(ports) == len(set(ports)), ports
-    assert "ARCOORD_VOCABULARY" not in services["engine-vio"]["environment"]  # vio needs none
+    for name in ("engine-vio", "engine-direct"):  # vio and direct need none
+        assert "ARCOORD_VOCABULARY" not in services[name]["environment"], name
+
+
+def test_the_direct_engine_is_in_its_profile_only(compose_config, compose_bin, deploy, clean_env):
+    """engine-direct runs with `--profile direct` and not with a plain `docker compose up`; it is engine 2 of the
+    compose network's port plan (7810+i / 9110+i) and outside the pipeline: neither the selector, the static
+    backend nor the registration name it."""
+
+    def services_of(*profiles: str) -> set[str]:
+        args = [a for p in profiles for a in ("--profile", p)]
+        result = deploy.run([compose_bin, "--env-file", ".env.example", *args, "config", "--services"], env=clean_env)
+        assert result.returncode == 0, result.stderr
+        return set(result.stdout.split())
+
+    assert set(deploy.COMPOSE_PROFILES) >= set(OPTIONAL_ENGINES.values()), "compose_config resolves every profile"
+    default = services_of()
+    for name, profile in OPTIONAL_ENGINES.items():
+        assert compose_config["services"][name]["profiles"] == [profile], name
+        assert name not in default, f"`docker compose up` starts {name}"
+        assert services_of(profile) == default | {name}, f"--profile {profile} adds exactly {name}"
+    assert services_of("sim", "direct") == default | {"device", *OPTIONAL_ENGINES}
+    services = compose_config["services"]
+    env = services["engine-direct"]["environment"]
+    assert env["ARCOORD_ENGINE"] == "direct"
+    assert (env["ARCOORD_GRPC_PORT"], env["ARCOORD_METRICS_PORT"]) == ("7812", "9112")
+    orchestrator = services["orchestrator"]["environment"]
+    assert "direct" not in services["selector"]["environment"]["ARCOORD_ENGINES"].split(",")
+    assert "direct" not in orchestrator["ARCOORD_DEFAULT_ENGINES"].split(",")
+    assert "engine-direct" not in orchestrator["ARCOORD_STATIC_SERVICES"]
 
 
 def test_the_static_backend_admits_the_device_with_its_default_engines(compose_config, monkeypatch):
@@ -178,7 +214,7 @@ def test_the_static_backend_admits_the_device_with_its_default_engines(compose_c
         assert sorted(backend.engines) == sorted(engines_of(default))
         with pytest.raises(StartError):  # admitted: waits for services that do not run here
             backend.start_device(spec(default))
-        for other in ("orbslam3-mono-inertial", "vio", "none"):
+        for other in ("orbslam3-mono-inertial", "vio", "direct", "vio,direct", "none"):
             with pytest.raises(NotServedError):
                 backend.start_device(spec(other))
     finally:
@@ -192,20 +228,32 @@ def test_calibration_example_is_a_device_calibration(compose_config):
     calibration = DeviceCalibration.from_json(services["engine-orbslam3"]["environment"]["ARCOORD_CALIBRATION"])
     assert (calibration.camera.width, calibration.camera.height) == (640, 480)
     # Every service of the pipeline that reads a calibration gets the device's (the selector: its T_body_cam).
-    for name in ("decoder", *ENGINES, "selector"):
+    for name in ("decoder", *ENGINES, *OPTIONAL_ENGINES, "selector"):
         assert services[name]["environment"].get("ARCOORD_CALIBRATION") == (
             services["engine-orbslam3"]["environment"]["ARCOORD_CALIBRATION"]
         ), name
 
 
 def test_prometheus_scrapes_every_service_where_it_serves_metrics(compose_config, repo):
-    """Each static target is a compose service's metrics port; each service with metrics is a target."""
+    """Each target is a compose service's metrics port; each service with metrics is a target. The services of a
+    profile are found by DNS (a target only while they run), the others listed."""
     config = yaml.safe_load((repo / "deploy/prometheus/prometheus.yml").read_text())
+    jobs = [job for job in config["scrape_configs"] if job["job_name"].startswith("arcoord-")]
     targets = {
         target: job.get("metrics_path", "/metrics")
-        for job in config["scrape_configs"] if job["job_name"].startswith("arcoord-")
-        for static in job["static_configs"] for target in static["targets"]
+        for job in jobs for static in job.get("static_configs", []) for target in static["targets"]
     }
+    discovered = {
+        f"{name}:{dns['port']}": job.get("metrics_path", "/metrics")
+        for job in jobs for dns in job.get("dns_sd_configs", []) for name in dns["names"]
+    }
+    assert not targets.keys() & discovered.keys(), "listed and discovered"
+    services = compose_config["services"]
+    for target in targets:  # listed: always running; found by DNS: in a profile
+        assert "profiles" not in services[target.rpartition(":")[0]], f"{target}: in a profile, find it by DNS"
+    for target in discovered:
+        assert "profiles" in services[target.rpartition(":")[0]], f"{target}: always running, list it"
+    targets |= discovered
     expected = {}
     for name, service in compose_config["services"].items():
         env = service.get("environment", {})
@@ -230,7 +278,8 @@ def test_published_ports(compose_config):
     assert published[("gateway", int(gateway["ARCOORD_UDP_PORT"]), "udp")] == ""
     assert published[("gateway", int(gateway["ARCOORD_HTTP_PORT"]), "tcp")] == ""
     assert published[("zenoh", 7447, "tcp")] == "127.0.0.1"
-    assert not any(name in PIPELINE for name, _, _ in published), "per-device services are not published"
+    per_device = (*PIPELINE, *OPTIONAL_ENGINES)
+    assert not any(name in per_device for name, _, _ in published), "per-device services are not published"
     assert ("gateway", int(gateway["ARCOORD_METRICS_PORT"]), "tcp") not in published
 
 
@@ -258,8 +307,8 @@ def test_image_names_match_the_helm_chart(compose_config):
         repository = engine["image"]["repository"]
         repositories[repository.rpartition("/")[2]] = repository
         chart_engines.setdefault(repository.rpartition("/")[2], set()).add(engine["name"])
-    assert set(chart_engines) == set(ENGINES), "compose and the chart run the same engine images"
-    for name in ENGINES:
+    assert set(chart_engines) == {*ENGINES, *OPTIONAL_ENGINES}, "compose and the chart run the same engine images"
+    for name in (*ENGINES, *OPTIONAL_ENGINES):
         assert compose_config["services"][name]["environment"]["ARCOORD_ENGINE"] in chart_engines[name], name
     for name, repository in repositories.items():
         assert compose_config["services"][name]["image"] == f"{repository}:{app_version}", name

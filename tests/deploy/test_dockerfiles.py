@@ -10,9 +10,16 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
-IMAGES = ["gateway", "decoder", "engine-orbslam3", "engine-vio", "selector", "globalmap", "orchestrator", "device"]
+IMAGES = [
+    "gateway", "decoder", "engine-orbslam3", "engine-vio", "engine-direct", "selector", "globalmap", "orchestrator",
+    "device",
+]
 BASE_IMAGE = "python:3.11-slim-bookworm"  # python:3.11-slim pinned to Debian 12, the release CI runs on
 GPL_IMAGE = "engine-orbslam3"
+
+
+def test_every_image_is_checked(deploy):
+    assert sorted(IMAGES) == sorted(deploy.IMAGES), "the parametrised checks below cover every image arcoord builds"
 
 
 def test_hadolint_passes_every_dockerfile(hadolint, deploy):

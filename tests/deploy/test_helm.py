@@ -245,32 +245,34 @@ def _engine_images(deploy) -> dict[str, str]:
 
 def test_engine_images_run_their_presets(deploy):
     """Each engine runs in the image of its engine: the image's default ARCOORD_ENGINE is one of the chart's presets
-    of that image, and every engine image arcoord builds (engine-orbslam3, engine-vio) is in the chart."""
+    of that image, and every engine image arcoord builds (engine-orbslam3, engine-vio, engine-direct) is in the
+    chart."""
     images = _engine_images(deploy)
     assert set(images.values()) == {name for name in deploy.IMAGES if name.startswith("engine-")}
     for image in set(images.values()):
         default = _image_env(deploy, image)["ARCOORD_ENGINE"]
         assert images.get(default) == image, f"{image} runs {default} by default, which the chart runs elsewhere"
-    assert images["vio"] == "engine-vio"
+    assert images["vio"] == "engine-vio" and images["direct"] == "engine-direct"
     assert {n for n, i in images.items() if i == "engine-orbslam3"} == {"orbslam3-mono", "orbslam3-mono-inertial"}
 
 
 def test_engine_licences_are_the_images(deploy, chart_render):
     """pipeline.engines[].licence is the image's org.opencontainers.image.licenses label; the install notes name
-    the non-Apache images (only the ORB-SLAM3 one) and the Apache ones (vio)."""
+    the non-Apache images (only the ORB-SLAM3 one) and the Apache ones (vio, direct)."""
     for engine in chart_values()["pipeline"]["engines"]:
         image = engine["image"]["repository"].rpartition("/")[2]
         dockerfile = deploy.parse_dockerfile(deploy.IMAGES[image])
         assert engine["licence"] == dockerfile.labels(dockerfile.final)["org.opencontainers.image.licenses"], image
     notes = " ".join(chart_render(VALUES)["arcoord/templates/NOTES.txt"].split())
-    assert "Apache-2.0 (engine images: arcoord/engine-vio), except arcoord/engine-orbslam3 (GPL-3.0-only)." in notes
+    assert ("Apache-2.0 (engine images: arcoord/engine-vio, arcoord/engine-direct), except arcoord/engine-orbslam3 "
+            "(GPL-3.0-only).") in notes
 
 
 def test_pipeline_pod_runs_the_vio_engine(chart_render):
     docs = manifests(chart_render)
     containers = {c["name"]: c for c in pipeline_pod(docs)["spec"]["containers"]}
     assert list(containers) == ["decoder", "engine-orbslam3-mono-inertial", "engine-orbslam3-mono", "engine-vio",
-                                "selector"]
+                                "engine-direct", "selector"]
     vio = containers["engine-vio"]
     env = {e["name"]: e.get("value") for e in vio["env"]}
     assert vio["image"] == "arcoord/engine-vio:0.1.0"
@@ -281,7 +283,35 @@ def test_pipeline_pod_runs_the_vio_engine(chart_render):
     assert vio["resources"] == {"requests": {"cpu": "500m", "memory": "512Mi"},
                                 "limits": {"cpu": "1", "memory": "1Gi"}}
     selector = {e["name"]: e.get("value") for e in containers["selector"]["env"]}
-    assert selector["ARCOORD_ENGINES"].split(",") == ["orbslam3-mono-inertial", "orbslam3-mono", "vio"]
+    assert selector["ARCOORD_ENGINES"].split(",") == ["orbslam3-mono-inertial", "orbslam3-mono", "vio", "direct"]
+
+
+def test_the_direct_engine_is_available_but_no_default(chart_render, deploy):
+    """The experimental direct engine: a container of the pipeline template (engine 3: 7813 / 9113) from its own
+    image, with that image's licence (Apache-2.0) in values and in the install notes; but a device runs it only when
+    its registration names it: the orchestrator's default engines and the named combinations leave it out."""
+    from arcoord.orchestrator.backends.base import ENGINE_PRESETS, engines_of
+    from arcoord.orchestrator.settings import OrchestratorSettings
+
+    entry = {e["name"]: e for e in chart_values()["pipeline"]["engines"]}["direct"]
+    dockerfile = deploy.parse_dockerfile(deploy.IMAGES["engine-direct"])
+    assert entry["licence"] == dockerfile.labels(dockerfile.final)["org.opencontainers.image.licenses"] == "Apache-2.0"
+    rendered = chart_render(VALUES)
+    notes = " ".join(rendered["arcoord/templates/NOTES.txt"].split())
+    apache = re.search(r"Apache-2.0 \(engine images: ([^)]*)\)", notes)
+    assert apache and "arcoord/engine-direct" in apache.group(1).split(", "), notes
+    docs = manifests(chart_render)
+    direct = {c["name"]: c for c in pipeline_pod(docs)["spec"]["containers"]}["engine-direct"]
+    env = {e["name"]: e.get("value") for e in direct["env"]}
+    assert direct["image"] == "arcoord/engine-direct:0.1.0"
+    assert env["ARCOORD_ENGINE"] == "direct" and "ARCOORD_VOCABULARY" not in env
+    assert (env["ARCOORD_GRPC_PORT"], env["ARCOORD_METRICS_PORT"]) == ("7813", "9113")
+    assert {p["containerPort"] for p in direct["ports"]} == {7813, 9113}
+    assert direct["startupProbe"]["grpc"]["port"] == direct["readinessProbe"]["grpc"]["port"] == 7813
+    orchestrator = {e["name"]: e.get("value") for e in pods(docs)["orchestrator"]["containers"][0]["env"]}
+    default = orchestrator.get("ARCOORD_DEFAULT_ENGINES", OrchestratorSettings.model_fields["default_engines"].default)
+    assert "direct" not in engines_of(default), default
+    assert [name for name, engines in ENGINE_PRESETS.items() if "direct" in engines] == ["direct"]
 
 
 def test_pipeline_pod_has_what_device_plan_gives(chart_render, deploy, tmp_path):

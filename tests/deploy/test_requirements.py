@@ -240,9 +240,17 @@ def _entry_module(dockerfile, stage) -> str:
     return entrypoint[2]
 
 
-@pytest.mark.parametrize(
-    "image", ["gateway", "decoder", "engine-orbslam3", "engine-vio", "selector", "globalmap", "orchestrator", "device"]
-)
+IMAGES = [
+    "gateway", "decoder", "engine-orbslam3", "engine-vio", "engine-direct", "selector", "globalmap", "orchestrator",
+    "device",
+]
+
+
+def test_every_image_is_checked(deploy):
+    assert sorted(IMAGES) == sorted(deploy.IMAGES), "the parametrised check below covers every image arcoord builds"
+
+
+@pytest.mark.parametrize("image", IMAGES)
 def test_image_installs_what_its_entry_point_imports(image, dockerfiles, requirement_groups):
     dockerfile = dockerfiles[image]
     entry = _entry_module(dockerfile, dockerfile.final)
@@ -264,11 +272,20 @@ def _other_engines(image: str, dockerfiles) -> frozenset[str]:
 
 
 def test_engine_images_are_checked_for_their_own_engine(dockerfiles):
-    """The scoping above still follows the image's own engine: its libraries are required (vio: gtsam)."""
+    """The scoping above still follows the image's own engine: its libraries are required (vio: gtsam; direct: its
+    OpenCV code, and gtsam, in its own modules and through the vio IMU helpers it imports at import time, which
+    excluding the vio package does not hide), and no other engine's (orbslam3: neither gtsam nor direct's code)."""
     vio = third_party_imports("arcoord.engines", not_lazily=_other_engines("engine-vio", dockerfiles))
+    direct = third_party_imports("arcoord.engines", not_lazily=_other_engines("engine-direct", dockerfiles))
     orbslam3 = third_party_imports("arcoord.engines", not_lazily=_other_engines("engine-orbslam3", dockerfiles))
-    assert "gtsam" in vio and "gtsam" not in orbslam3
-    assert _other_engines("engine-orbslam3", dockerfiles) == {"arcoord.engines.vio"}
+    assert "gtsam" in vio and "gtsam" in direct and "gtsam" not in orbslam3
+    assert {"arcoord.engines.vio.imu", "arcoord.engines.direct.scale"} <= direct["gtsam"]
+    assert "arcoord.engines.direct.photometric" in direct["cv2"]
+    for other in (vio, orbslam3):
+        assert not any(_within(m, "arcoord.engines.direct") for importers in other.values() for m in importers)
+    assert _other_engines("engine-orbslam3", dockerfiles) == {"arcoord.engines.vio", "arcoord.engines.direct"}
+    assert _other_engines("engine-vio", dockerfiles) == {"arcoord.engines.orbslam3", "arcoord.engines.direct"}
+    assert _other_engines("engine-direct", dockerfiles) == {"arcoord.engines.orbslam3", "arcoord.engines.vio"}
     assert _other_engines("decoder", dockerfiles) == frozenset()
 
 

@@ -63,12 +63,14 @@ class DirectEngine(Engine):
         self._keyframe_ids = 0
         self._prev_t_ns: int | None = None
         self._gyro_bias = np.zeros(3)
+        self.reused_keyframes = 0
         self._new_map()
 
     # ------------------------------------------------------------------ map life
 
     def _new_map(self) -> None:
         self.keyframe: Keyframe | None = None
+        self._keyframes: list[Keyframe] = []  # the map's keyframes (the current one too), oldest first
         self._bootstrap: TwoViewBootstrap | None = None
         self._boot_levels: list[np.ndarray] | None = None
         self._boot_t_ns = 0
@@ -141,8 +143,14 @@ class DirectEngine(Engine):
         T_map_cam = kf.T_map_cam @ invert_transform(result.T_cur_kf)
         made = False
         if self._needs_keyframe(result):
-            self._switch_keyframe(levels, t_ns)
-            made = True
+            made = self._switch_keyframe(levels, t_ns)
+            snapped = self.keyframe.T_map_cam @ invert_transform(self._T_cur_kf)
+            if not made and self._last_T_map_cam is not None:
+                # a reused keyframe moves the map's idea of this frame back (its drift): the output's
+                # position continues smoothly instead (what was drifted stays; it grows no further)
+                self._last_T_map_cam = self._last_T_map_cam.copy()
+                self._last_T_map_cam[:3, 3] += snapped[:3, 3] - T_map_cam[:3, 3]
+            T_map_cam = snapped
         elif self._frame_count % 5 == 0:
             refresh_tracking(kf, s)
         if self._frame_count % s.scale_sample_every == 0:
@@ -165,6 +173,7 @@ class DirectEngine(Engine):
         self.keyframe = kf = seeded_keyframe(self._keyframe_ids, self._boot_t_ns, self._boot_levels, self.K, s,
                                              self._point_ids, start.corners_px, start.inverse_depths)  # fmt: skip
         self._bootstrap = self._boot_levels = None
+        self._remember(kf)
         self._keyframe_ids += 1
         self._point_ids += len(kf.u)
         self._keyframes_in_map = 1
@@ -205,16 +214,57 @@ class DirectEngine(Engine):
             parallax > s.keyframe_flow_ratio or visible < s.keyframe_visible_ratio or agreeing < s.keyframe_inlier_ratio
         )
 
-    def _switch_keyframe(self, levels, t_ns: int) -> None:
+    def _switch_keyframe(self, levels, t_ns: int) -> bool:
+        """Move to a known keyframe that sees this frame well (the map's drift snaps back), else make one.
+
+        True if a new keyframe was made.
+        """
         old = self.keyframe
+        if self._reuse_keyframe(levels, old):
+            return False
         self.keyframe = next_keyframe(old, self._T_cur_kf, self._keyframe_ids, t_ns, levels, self.K, self.settings,
                                       self._point_ids)  # fmt: skip
+        self._remember(self.keyframe)
         self._keyframe_ids += 1
         self._point_ids += len(self.keyframe.u)
         self._keyframes_in_map += 1
         self._frames_since_keyframe = 0
         self._T_cur_kf = np.eye(4)
         self._affine = (0.0, 0.0)  # the new keyframe is the brightness reference
+        return True
+
+    def _remember(self, kf: Keyframe) -> None:
+        kf.levels[0] = None  # full resolution is never tracked against: 3/4 of a keyframe's memory
+        self._keyframes.append(kf)
+        if len(self._keyframes) > self.settings.max_keyframes:
+            self._keyframes.pop(0)
+
+    def _reuse_keyframe(self, levels, old: Keyframe) -> bool:
+        """Track against the nearest older keyframe viewing the same way; True if it agrees well enough."""
+        s = self.settings
+        T_map_cur = old.T_map_cam @ invert_transform(self._T_cur_kf)
+        candidates = []
+        for kf in self._keyframes:
+            if kf is old or not kf.alive.any():
+                continue
+            distance = float(np.linalg.norm(kf.T_map_cam[:3, 3] - T_map_cur[:3, 3]))
+            cos = float(kf.T_map_cam[:3, 2] @ T_map_cur[:3, 2])
+            parallax = distance * float(np.median(kf.rho[kf.alive]))
+            if parallax < s.reuse_parallax and cos > np.cos(np.radians(s.reuse_angle_deg)):
+                candidates.append((distance, kf))
+        for _, kf in sorted(candidates, key=lambda c: c[0])[: s.reuse_tries]:
+            T_cur_kf = invert_transform(T_map_cur) @ kf.T_map_cam
+            gain = (float(np.log(max(levels[-1].mean(), 1.0) / max(kf.levels[-1].mean(), 1.0))), 0.0)
+            result = align(levels, kf.tracking, kf.x_n, kf.rho, kf.sigma2, self.K, T_cur_kf, gain, None, s)
+            visible = result.visible / max(result.points, 1)
+            if visible >= s.reuse_visible_ratio and result.inliers >= s.reuse_inlier_ratio * max(result.visible, 1):
+                self.keyframe = kf
+                self._T_cur_kf = result.T_cur_kf
+                self._affine = result.affine
+                self._frames_since_keyframe = 0
+                self.reused_keyframes += 1
+                return True
+        return False
 
     def _gyro_rotation(self, t_ns: int) -> np.ndarray | None:
         """R_cur_prev of the camera from the gyroscope since the last frame (None without IMU)."""
@@ -280,10 +330,10 @@ class DirectEngine(Engine):
         keyframe to keyframe (by 2.7x over 17 s on the arc sequence), which a scale applied to the
         output alone would have to chase; rescaled every half second, the map's drift stays small.
         """
-        kf = self.keyframe
-        kf.T_map_cam[:3, 3] *= factor
-        kf.rho /= factor
-        kf.sigma2 /= factor**2
+        for kf in self._keyframes:
+            kf.T_map_cam[:3, 3] *= factor
+            kf.rho[kf.alive] /= factor
+            kf.sigma2 /= factor**2
         self._T_cur_kf[:3, 3] *= factor
         self._motion[:3, 3] *= factor
         self._samples = [ScaleSample(x.stamp_ns, x.R_map_cam, x.c_map * factor) for x in self._samples]
@@ -337,9 +387,9 @@ class DirectEngine(Engine):
             px = und.reshape(-1, 2)
         else:
             px = raw
-        # landmark: the converged point within 1.5 depth-level pixels of the keypoint
+        # landmark: the nearest point of known depth (sigma under 20 %) within 2 depth-level pixels of the keypoint
         fx, fy, cx, cy = level_intrinsics(self.K, s.depth_level)
-        conv = np.flatnonzero(kf.converged(0.1))
+        conv = np.flatnonzero(kf.converged(0.2))
         landmark_ids = np.full(len(px), -1, np.int64)
         if conv.size and len(px):
             scale_d = 0.5**s.depth_level
@@ -348,7 +398,7 @@ class DirectEngine(Engine):
             dv = kv[:, None] - kf.v[conv][None, :]
             dist = du**2 + dv**2
             nearest = np.argmin(dist, axis=1)
-            close = dist[np.arange(len(px)), nearest] < 1.5**2
+            close = dist[np.arange(len(px)), nearest] < 2.0**2
             landmark_ids[close] = kf.point_ids[conv[nearest[close]]]
             used = np.unique(conv[nearest[close]])
         else:

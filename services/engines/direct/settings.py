@@ -54,6 +54,12 @@ class DirectSettings:
     keyframe_visible_ratio: float = 0.70  # fewer keyframe points visible -> keyframe
     keyframe_inlier_ratio: float = 0.7  # fewer of the judged points agreeing -> keyframe (before tracking fails)
     keyframe_min_frames: int = 3
+    max_keyframes: int = 80  # kept for reuse (about 0.4 MB each)
+    reuse_parallax: float = 0.15  # an older keyframe this close (distance x its inverse depth) ...
+    reuse_angle_deg: float = 25.0  # ... and viewing within this angle is tried before making a new one
+    reuse_tries: int = 2
+    reuse_visible_ratio: float = 0.7  # it is taken if this share of its points is seen ...
+    reuse_inlier_ratio: float = 0.75  # ... and this share of those agree
     propagation_sigma_ratio: float = 0.05  # inverse-depth sigma added (per inverse depth) when carried over
     # scale from the IMU: windowed visual-inertial alignment
     scale_sample_every: int = 3  # frames between alignment samples

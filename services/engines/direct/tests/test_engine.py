@@ -33,18 +33,30 @@ def test_the_walk_is_tracked_and_becomes_metric(walk_run):
 
 
 def test_health_and_keyframes_are_filled(walk_run):
-    _, run = walk_run
+    sequence, run = walk_run
+    K = sequence.camera.K
     tracking = [o for o in run.outputs if o.state == "TRACKING"]
     assert tracking
     assert np.median([o.health.inliers / max(o.health.tracked_features, 1) for o in tracking]) > 0.7
     assert all(0 < o.health.residual_px < 10 for o in tracking)  # grey levels
     keyframes = [o.keyframe for o in run.outputs if o.keyframe is not None]
     assert len(keyframes) >= 3
+    # most ORB keypoints sit on texture the direct points cover: enough landmarks to place a keyframe by PnP
+    assert np.median([(kf.landmark_ids >= 0).sum() for kf in keyframes]) >= 40
     for kf in keyframes:
         assert kf.descriptors.shape == (len(kf.keypoints_px), 32) and len(kf.keypoints_px) > 100
-        assert (kf.landmark_ids >= 0).sum() > 20 and set(kf.landmark_ids[kf.landmark_ids >= 0]) <= set(
-            kf.landmark_ids_unique
-        )
+        observed = kf.landmark_ids[kf.landmark_ids >= 0]
+        assert set(observed.tolist()) <= set(kf.landmark_ids_unique.tolist())
+        assert len(kf.landmarks_local_m) == len(kf.landmark_ids_unique)
+        # each landmark projects back onto its keypoint through the keyframe's camera pose
+        where = {i: k for k, i in enumerate(kf.landmark_ids_unique.tolist())}
+        P_local = np.array([kf.landmarks_local_m[where[i]] for i in observed.tolist()])
+        T_cam_local = np.linalg.inv(kf.T_local_cam)
+        P_cam = P_local @ T_cam_local[:3, :3].T + T_cam_local[:3, 3]
+        uv = P_cam[:, :2] / P_cam[:, 2:] * np.diag(K)[:2] + K[:2, 2]
+        assert np.all(P_cam[:, 2] > 0)
+        offsets_px = np.linalg.norm(uv - kf.keypoints_px[kf.landmark_ids >= 0], axis=1)
+        assert np.all(offsets_px < 4.5)  # a landmark is the direct point within 2 depth-level (4 full) pixels
         assert not hasattr(kf, "image") and not hasattr(kf, "gray")
 
 
