@@ -72,5 +72,6 @@ def test_the_entry_point_turns_an_unknown_preset_into_one_line(calibration):
     done = subprocess.run(command, env=env, capture_output=True, text=True, timeout=60)
     assert done.returncode == 1
     assert done.stderr.strip().splitlines() == [
-        "arcoord.engines: error: unknown engine preset 'nonesuch'; known: direct, orbslam3-mono, orbslam3-mono-inertial, vio"
+        "arcoord.engines: error: unknown engine preset 'nonesuch'; "
+        "known: direct, orbslam3-mono, orbslam3-mono-inertial, vio"
     ]
