@@ -1,18 +1,21 @@
 """The direct engine: photometric odometry against inverse-depth keyframes, made metric by the IMU.
 
-Every frame: the gyroscope predicts the rotation since the last frame, a constant velocity the
-translation; ``align`` finds the pose and brightness against the current keyframe (coarse to fine);
-``update_depths`` refines the keyframe's inverse depths from the frame; a frame seeing too little of the
-keyframe, or too far from it, becomes the next keyframe (``next_keyframe``). Every few frames the
-camera's path joins the scale window; ``align_scale`` finds the metric scale (and gravity, biases) from
-it and the preintegrated IMU.
+Every frame: the gyroscope predicts the rotation since the last frame (and is a tight prior on it:
+direct alignment alone trades rotation for translation), a constant velocity the translation; ``align``
+finds the pose and brightness against the current keyframe (coarse to fine); ``update_depths`` refines
+the keyframe's inverse depths from the frame (every ``depth_update_every`` frames). A frame seeing too
+little of the keyframe, too far from it, or agreeing too little, moves to an older keyframe that sees it
+well (``_reuse_keyframe``: the map's drift snaps back) or becomes the next keyframe (``next_keyframe``).
+Every few frames the camera's path joins the scale window; ``align_scale`` finds the metric scale,
+gravity and bias corrections from it and the preintegrated IMU, and the map is rescaled by it
+(``_rescale_map``), so its scale cannot drift far.
 
 Output: until the first scale is accepted the poses are provisional (state INITIALIZING, not metric, the
-map's own scale); from then on a new epoch, metric: rotations are vision's, positions are integrated
-from vision's steps times the current scale (so a refined scale bends the path a little instead of
-making it jump). A frame that fails to track is LOST with the motion model's prediction; after
-``max_lost_frames`` such frames the map is dropped and a new one starts (new epoch, scale unknown again).
-Times inside are on the IMU clock (frame stamp + ``timeshift_cam_imu_s``).
+map's own scale); from then on a new epoch, metric: rotations are the map's, positions are integrated
+from its steps (a rescaled map bends the path a little instead of making it jump, and a reused
+keyframe's correction is taken at ``snap_rate_m_s``). A frame that fails to track is LOST with the motion
+model's prediction; after ``max_lost_frames`` such frames the map is dropped and a new one starts (new
+epoch, scale unknown again). Times inside are on the IMU clock (frame stamp + ``timeshift_cam_imu_s``).
 """
 
 from __future__ import annotations
@@ -87,6 +90,8 @@ class DirectEngine(Engine):
         self._first_scales: list[float] = []
         self._since_alignment = 0
         self._p_out: np.ndarray | None = None  # metric output position (local frame) of the last frame
+        self._pending_m = np.zeros(3)  # drift corrections (keyframe reuse) the output has still to take
+        self._out_t_ns: int | None = None
         self._last_T_map_cam: np.ndarray | None = None
         self._last_alignment: Alignment | None = None
 
@@ -146,10 +151,13 @@ class DirectEngine(Engine):
             made = self._switch_keyframe(levels, t_ns)
             snapped = self.keyframe.T_map_cam @ invert_transform(self._T_cur_kf)
             if not made and self._last_T_map_cam is not None:
-                # a reused keyframe moves the map's idea of this frame back (its drift): the output's
-                # position continues smoothly instead (what was drifted stays; it grows no further)
+                # a reused keyframe moves the map's idea of this frame back (its drift): the output takes
+                # the correction gradually (``snap_rate_m_s``), so it never jumps
+                shift = snapped[:3, 3] - T_map_cam[:3, 3]
                 self._last_T_map_cam = self._last_T_map_cam.copy()
-                self._last_T_map_cam[:3, 3] += snapped[:3, 3] - T_map_cam[:3, 3]
+                self._last_T_map_cam[:3, 3] += shift
+                if self._scale is not None:
+                    self._pending_m = self._pending_m + self._scale * shift
             T_map_cam = snapped
         elif self._frame_count % 5 == 0:
             refresh_tracking(kf, s)
@@ -354,6 +362,13 @@ class DirectEngine(Engine):
                 last = self._last_T_map_cam
                 p = (self._p_out + self._scale * (T_map_cam[:3, 3] - last[:3, 3])
                      + (T_map_cam[:3, :3] - last[:3, :3]) @ l_cam)  # fmt: skip
+            dt_s = 0.0 if self._out_t_ns is None else (t_ns - self._out_t_ns) * 1e-9
+            norm = float(np.linalg.norm(self._pending_m))
+            if norm > 0.0 and dt_s > 0.0:
+                step = self._pending_m * min(1.0, self.settings.snap_rate_m_s * dt_s / norm)
+                p = p + step
+                self._pending_m = self._pending_m - step
+            self._out_t_ns = t_ns
             if state != "LOST":
                 self._p_out, self._last_T_map_cam = p, T_map_cam
             T_local_body = np.eye(4)

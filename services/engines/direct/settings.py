@@ -57,9 +57,11 @@ class DirectSettings:
     max_keyframes: int = 80  # kept for reuse (about 0.4 MB each)
     reuse_parallax: float = 0.15  # an older keyframe this close (distance x its inverse depth) ...
     reuse_angle_deg: float = 25.0  # ... and viewing within this angle is tried before making a new one
-    reuse_tries: int = 2
+    reuse_tries: int = 0  # older keyframes tried; 0: off (measured, raw frames: walk 20.8 -> 16.6 cm, but table1
+    # 29 -> 75 cm: under its lighting changes some wrong alignments pass the checks below)
     reuse_visible_ratio: float = 0.7  # it is taken if this share of its points is seen ...
     reuse_inlier_ratio: float = 0.75  # ... and this share of those agree
+    snap_rate_m_s: float = 0.1  # the output takes a reused keyframe's drift correction at most this fast
     propagation_sigma_ratio: float = 0.05  # inverse-depth sigma added (per inverse depth) when carried over
     # scale from the IMU: windowed visual-inertial alignment
     scale_sample_every: int = 3  # frames between alignment samples
