@@ -17,11 +17,11 @@ class DirectSettings:
     depth_level: int = 1  # points live (and depth is filtered) on this level: 320x240 for VGA
     grid_px: int = 6  # cell size on the depth level
     min_gradient: float = 7.0  # grey levels per pixel (Scharr / 32) a point needs at least
-    max_points: int = 1500
+    max_points: int = 900  # (1500 was slower and no better: walk 16.6 against 12.0 cm, table1 29 against 20)
     # tracking: coarse to fine Gauss-Newton / Levenberg-Marquardt on SE3 + affine brightness
     coarsest_level: int = 3
     finest_level: int = 1
-    points_per_level: tuple[int, ...] = (1500, 1500, 700, 300)  # at most, per level (by index)
+    points_per_level: tuple[int, ...] = (900, 900, 450, 200)  # at most, per level (by index)
     iterations: tuple[int, ...] = (4, 6, 8, 10)  # at most, per level
     converged_step: float = 2e-5  # a step smaller than this (map units, radians) ends a level
     huber_grey: float = 9.0  # Huber threshold of the photometric residual
@@ -40,7 +40,7 @@ class DirectSettings:
     # depth filter: inverse depth per point, Gaussian, fused over frames by epipolar line search
     initial_inverse_depth: float = 0.5  # 1/m, the first keyframe's flat guess (a room: 2 m)
     initial_sigma_ratio: float = 0.6  # sigma of a new point's inverse depth / its inverse depth
-    depth_update_every: int = 2  # frames between epipolar searches
+    depth_update_every: int = 3  # frames between epipolar searches
     max_search_samples: int = 24  # epipolar search positions at most (>= 1 px apart)
     min_search_px: float = 1.0  # shorter search segments (too little baseline) are skipped
     min_epipolar_gradient: float = 5.0  # gradient along the epipolar line a search needs (grey/px)
