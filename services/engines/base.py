@@ -7,12 +7,13 @@ it frames, one at a time from one thread, and publishes what it returns.
 from __future__ import annotations
 
 import abc
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from typing import Literal
 
 import numpy as np
 
 from arcoord.common.datasets.euroc import ImuSamples
+from arcoord.common.errors import EngineError
 
 # Tracking states an engine reports (the bus's TrackingState without its prefix):
 # INITIALIZING  no local map yet (or a new one being started): no pose, or a provisional one
@@ -123,3 +124,20 @@ class Engine(abc.ABC):
 
     def close(self) -> None:
         """Release the engine's threads and memory (called once, after the last ``track``)."""
+
+
+def check_frame(inp: EngineInput, width: int, height: int, t_ns: int, prev_t_ns: int | None) -> None:
+    """``EngineError`` for a frame of the wrong size or not after the last one (``t_ns`` on the engine's clock)."""
+    if inp.gray.shape != (height, width):
+        raise EngineError(f"frame {inp.frame_seq}: {inp.gray.shape} pixels, calibration says {height}x{width}")
+    if prev_t_ns is not None and t_ns <= prev_t_ns:
+        raise EngineError(f"frame {inp.frame_seq}: stamp {inp.stamp_ns} is not after the previous frame's")
+
+
+def with_options(settings, engine: str, **options):
+    """A copy of an engine's settings dataclass with ``options`` replaced; ``ValueError`` for an unknown one."""
+    known = {f.name for f in fields(settings)}
+    unknown = sorted(set(options) - known)
+    if unknown:
+        raise ValueError(f"unknown {engine} option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    return replace(settings, **options)

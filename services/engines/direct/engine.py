@@ -28,7 +28,7 @@ import numpy as np
 from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.errors import EngineError
 from arcoord.common.geometry import invert_transform
-from arcoord.engines.base import Engine, EngineHealth, EngineInput, EngineKeyframe, EngineOutput
+from arcoord.engines.base import Engine, EngineHealth, EngineInput, EngineKeyframe, EngineOutput, check_frame
 from arcoord.engines.direct.depth import Keyframe, next_keyframe, refresh_tracking, seeded_keyframe, update_depths
 from arcoord.engines.direct.initialise import TwoViewBootstrap
 from arcoord.engines.direct.photometric import Alignment, align, level_intrinsics, pyramid
@@ -79,13 +79,12 @@ class DirectEngine(Engine):
         self._boot_t_ns = 0
         self._T_cur_kf = np.eye(4)  # the last tracked frame's pose, from the keyframe
         self._motion = np.eye(4)  # T_cur_prev of the last step (constant-velocity model)
-        self._affine = (0.0, 0.0)
         self._frames_since_keyframe = 0
         self._keyframes_in_map = 0
         self._lost = 0
         self._frame_count = 0
         self._samples: list[ScaleSample] = []
-        self._scale: float | None = None
+        self._metric = False  # the first scale was found: the map is in metres from then on
         self._gravity_map: np.ndarray | None = None
         self._first_scales: list[float] = []
         self._since_alignment = 0
@@ -104,12 +103,8 @@ class DirectEngine(Engine):
 
     def track(self, inp: EngineInput) -> EngineOutput:
         s = self.settings
-        if inp.gray.shape != (self.camera.height, self.camera.width):
-            raise EngineError(f"frame {inp.frame_seq}: {inp.gray.shape} pixels, calibration says "
-                              f"{self.camera.height}x{self.camera.width}")  # fmt: skip
         t_ns = int(inp.stamp_ns) + self.shift_ns
-        if self._prev_t_ns is not None and t_ns <= self._prev_t_ns:
-            raise EngineError(f"frame {inp.frame_seq}: stamp {inp.stamp_ns} is not after the previous frame's")
+        check_frame(inp, self.camera.width, self.camera.height, t_ns, self._prev_t_ns)
         self._imu.append(inp.imu)
         gray = inp.gray if self._undistort is None else cv2.remap(inp.gray, *self._undistort, cv2.INTER_LINEAR)
         levels = pyramid(gray, self._levels)
@@ -126,7 +121,7 @@ class DirectEngine(Engine):
             step[:3, :3] = R_cur_prev
         T_pred = step @ self._T_cur_kf
         R_prior = None if R_cur_prev is None else R_cur_prev @ self._T_cur_kf[:3, :3]
-        gain = (float(np.log(max(levels[-1].mean(), 1.0) / max(kf.levels[-1].mean(), 1.0))), 0.0)
+        gain = _exposure(levels, kf)
         result = align(levels, kf.tracking, kf.x_n, kf.rho, kf.sigma2, self.K, T_pred, gain, R_prior, s)
         self._last_alignment = result
         if not self._tracked(result):
@@ -140,7 +135,6 @@ class DirectEngine(Engine):
         self._lost = 0
         self._motion = result.T_cur_kf @ invert_transform(self._T_cur_kf)
         self._T_cur_kf = result.T_cur_kf
-        self._affine = result.affine
         self._frames_since_keyframe += 1
         self._frame_count += 1
         if self._frame_count % s.depth_update_every == 0 or self._frames_since_keyframe <= 2:
@@ -156,15 +150,15 @@ class DirectEngine(Engine):
                 shift = snapped[:3, 3] - T_map_cam[:3, 3]
                 self._last_T_map_cam = self._last_T_map_cam.copy()
                 self._last_T_map_cam[:3, 3] += shift
-                if self._scale is not None:
-                    self._pending_m = self._pending_m + self._scale * shift
+                if self._metric:
+                    self._pending_m = self._pending_m + shift
             T_map_cam = snapped
         elif self._frame_count % 5 == 0:
             refresh_tracking(kf, s)
         if self._frame_count % s.scale_sample_every == 0:
             self._add_scale_sample(t_ns, T_map_cam)  # may rescale the map
             T_map_cam = self.keyframe.T_map_cam @ invert_transform(self._T_cur_kf)
-        state = "TRACKING" if self._scale is not None else "INITIALIZING"
+        state = "TRACKING" if self._metric else "INITIALIZING"
         return self._output(inp, t_ns, T_map_cam, state, keyframe=made)
 
     def _start(self, gray: np.ndarray, levels, t_ns: int, R_cur_prev: np.ndarray | None) -> bool:
@@ -185,7 +179,7 @@ class DirectEngine(Engine):
         self._keyframe_ids += 1
         self._point_ids += len(kf.u)
         self._keyframes_in_map = 1
-        gain = (float(np.log(max(levels[-1].mean(), 1.0) / max(kf.levels[-1].mean(), 1.0))), 0.0)
+        gain = _exposure(levels, kf)
         for _ in range(2):  # refine the seeded depths with this frame, then its pose with them
             update_depths(kf, levels, start.T_cur_first, gain, self.K, s)
         refresh_tracking(kf, s)
@@ -193,7 +187,6 @@ class DirectEngine(Engine):
                        start.T_cur_first[:3, :3], s)  # fmt: skip
         self._last_alignment = result
         self._T_cur_kf = result.T_cur_kf
-        self._affine = result.affine
         self._motion = np.eye(4)
         self._motion[:3, 3] = result.T_cur_kf[:3, 3] / max(boot.frames, 1)
         log.info("%s: map epoch %d started over %d frames (parallax %.1f px, %d corners, %d points)", self.name,
@@ -238,7 +231,6 @@ class DirectEngine(Engine):
         self._keyframes_in_map += 1
         self._frames_since_keyframe = 0
         self._T_cur_kf = np.eye(4)
-        self._affine = (0.0, 0.0)  # the new keyframe is the brightness reference
         return True
 
     def _remember(self, kf: Keyframe) -> None:
@@ -262,13 +254,12 @@ class DirectEngine(Engine):
                 candidates.append((distance, kf))
         for _, kf in sorted(candidates, key=lambda c: c[0])[: s.reuse_tries]:
             T_cur_kf = invert_transform(T_map_cur) @ kf.T_map_cam
-            gain = (float(np.log(max(levels[-1].mean(), 1.0) / max(kf.levels[-1].mean(), 1.0))), 0.0)
+            gain = _exposure(levels, kf)
             result = align(levels, kf.tracking, kf.x_n, kf.rho, kf.sigma2, self.K, T_cur_kf, gain, None, s)
             visible = result.visible / max(result.points, 1)
             if visible >= s.reuse_visible_ratio and result.inliers >= s.reuse_inlier_ratio * max(result.visible, 1):
                 self.keyframe = kf
                 self._T_cur_kf = result.T_cur_kf
-                self._affine = result.affine
                 self._frames_since_keyframe = 0
                 self.reused_keyframes += 1
                 return True
@@ -278,13 +269,8 @@ class DirectEngine(Engine):
         """R_cur_prev of the camera from the gyroscope since the last frame (None without IMU)."""
         if self._prev_t_ns is None:
             return None
-        try:
-            pim = self._imu.preintegrate(self.params, bias_of(self._gyro_bias, np.zeros(3)), self._prev_t_ns, t_ns)
-        except EngineError:
-            return None
-        R_prev_cur_body = pim.deltaRij().matrix()
-        R_bc = self.T_body_cam[:3, :3]
-        return (R_bc.T @ R_prev_cur_body @ R_bc).T
+        bias = bias_of(self._gyro_bias, np.zeros(3))
+        return self._imu.camera_rotation(self.params, bias, self._prev_t_ns, t_ns, self.T_body_cam[:3, :3])
 
     # ------------------------------------------------------------------ scale
 
@@ -322,7 +308,7 @@ class DirectEngine(Engine):
                      t_ns * 1e-9, est.scale, est.sigma, est.gravity_norm_free,
                      np.round(est.gyro_bias_rad_s, 4))  # fmt: skip
             self._rescale_map(float(np.median(recent)))
-            self._scale = 1.0
+            self._metric = True
             self.map_epoch += 1  # the output frame changes scale: a new epoch
             self._p_out = None
         elif est.sigma <= 0.3 * est.scale:  # corrected as far as the estimate is sure
@@ -353,14 +339,14 @@ class DirectEngine(Engine):
 
     def _output(self, inp: EngineInput, t_ns: int, T_map_cam: np.ndarray, state: str,
                 keyframe: bool = False) -> EngineOutput:  # fmt: skip
-        metric = self._scale is not None
+        metric = self._metric
         if metric:
             l_cam = self.T_cam_body[:3, 3]
             if self._p_out is None or self._last_T_map_cam is None:
-                p = self._scale * T_map_cam[:3, 3] + T_map_cam[:3, :3] @ l_cam
+                p = T_map_cam[:3, 3] + T_map_cam[:3, :3] @ l_cam
             else:
                 last = self._last_T_map_cam
-                p = (self._p_out + self._scale * (T_map_cam[:3, 3] - last[:3, 3])
+                p = (self._p_out + (T_map_cam[:3, 3] - last[:3, 3])
                      + (T_map_cam[:3, :3] - last[:3, :3]) @ l_cam)  # fmt: skip
             dt_s = 0.0 if self._out_t_ns is None else (t_ns - self._out_t_ns) * 1e-9
             norm = float(np.linalg.norm(self._pending_m))
@@ -418,7 +404,7 @@ class DirectEngine(Engine):
             used = np.unique(conv[nearest[close]])
         else:
             used = np.empty(0, np.int64)
-        P_cam = kf.x_n[used] / kf.rho[used, None] * self._scale
+        P_cam = kf.x_n[used] / kf.rho[used, None]
         positions = P_cam @ T_local_cam[:3, :3].T + T_local_cam[:3, 3]
         return EngineKeyframe(
             keyframe_id=kf.keyframe_id,
@@ -431,3 +417,8 @@ class DirectEngine(Engine):
             landmark_ids_unique=kf.point_ids[used],
             landmarks_local_m=positions.reshape(-1, 3),
         )
+
+
+def _exposure(levels: list[np.ndarray], kf: Keyframe) -> tuple[float, float]:
+    """The brightness (a, b) to start from: the log ratio of the coarsest levels' means, no offset."""
+    return float(np.log(max(levels[-1].mean(), 1.0) / max(kf.levels[-1].mean(), 1.0))), 0.0

@@ -40,13 +40,14 @@ def sample(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     n = u.size
     if n == 0:
         return np.empty(0, np.float32)
-    cols = 1 if n < 32000 else 1024  # remap's maps must have fewer than 32767 rows
-    rows = -(-n // cols)
-    map_u = np.zeros(rows * cols, np.float32)
-    map_v = np.zeros(rows * cols, np.float32)
-    map_u[:n], map_v[:n] = u.reshape(-1), v.reshape(-1)
-    out = cv2.remap(image, map_u.reshape(rows, cols), map_v.reshape(rows, cols), cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)  # fmt: skip
+    if n < 32000:  # remap's maps must have fewer than 32767 rows: longer lists are padded to rows of 1024
+        map_u, map_v = u.astype(np.float32).reshape(-1, 1), v.astype(np.float32).reshape(-1, 1)
+    else:
+        rows = -(-n // 1024)
+        map_u, map_v = np.zeros(rows * 1024, np.float32), np.zeros(rows * 1024, np.float32)
+        map_u[:n], map_v[:n] = u.reshape(-1), v.reshape(-1)
+        map_u, map_v = map_u.reshape(rows, 1024), map_v.reshape(rows, 1024)
+    out = cv2.remap(image, map_u, map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0.0)
     return out.reshape(-1)[:n]
 
 
@@ -137,7 +138,7 @@ def align(
     a, b = float(affine[0]), float(affine[1])
     prior_rot = 1.0 / np.deg2rad(s.gyro_prior_sigma_deg) ** 2
     total_iterations = 0
-    stats = (0, 0, 0.0, 0)  # (visible, inliers, residual, points) on the finest level
+    stats = (0, 0, 0.0, 0)  # (visible, inliers, residual, points) on the finest level, by _agreement
     for level in range(s.coarsest_level, s.finest_level - 1, -1):
         pts = keyframe_levels.get(level)
         if pts is None or pts.index.size < 8:
@@ -154,7 +155,7 @@ def align(
             if terms is None:
                 T, a, b = last
                 break
-            H, g, cost, _, (a_new, b_new) = terms
+            H, g, cost, (a_new, b_new) = terms
             if cost > last_cost:  # the last step made it worse: undo it, this level is done
                 T, a, b = last
                 break
@@ -225,9 +226,7 @@ def _linearise(T, a, b, xn, rho, s2, Ikf, image, gx_img, gy_img, fx, fy, cx, cy,
     H = Jw.T @ J
     g = Jw.T @ r
     cost = float(np.mean(np.where(absr <= s.huber_grey, 0.5 * r**2, s.huber_grey * (absr - 0.5 * s.huber_grey)) / var))
-    inl = absr < s.huber_grey
-    stats = (int(len(r)), int(np.count_nonzero(inl)), float(absr[inl].mean()) if inl.any() else 0.0, 0)
-    return H, g, cost, stats, (a, b)
+    return H, g, cost, (a, b)
 
 
 def _brightness(warped: np.ndarray, Ikf: np.ndarray, a: float, b: float, s) -> tuple[float, float]:

@@ -6,7 +6,9 @@ levels of the 8-bit frame; inverse depths are 1/m of the engine's own (up-to-sca
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
+
+from arcoord.engines.base import with_options
 
 
 @dataclass(frozen=True)
@@ -79,8 +81,4 @@ class DirectSettings:
 
     def with_options(self, **options) -> DirectSettings:
         """A copy with ``options`` replaced; ``ValueError`` for an unknown one."""
-        known = {f.name for f in fields(self)}
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise ValueError(f"unknown direct option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-        return replace(self, **options)
+        return with_options(self, "direct", **options)

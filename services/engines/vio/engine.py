@@ -28,7 +28,7 @@ from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.datasets.euroc import ImuSamples
 from arcoord.common.errors import EngineError
 from arcoord.common.geometry import make_transform
-from arcoord.engines.base import Engine, EngineHealth, EngineInput, EngineKeyframe, EngineOutput
+from arcoord.engines.base import Engine, EngineHealth, EngineInput, EngineKeyframe, EngineOutput, check_frame
 from arcoord.engines.vio.frontend import KltFrontend, TrackedFeatures, intensity_centroid_angles_deg
 from arcoord.engines.vio.imu import IMU_KEEP_S, ImuBuffer, bias_of, preintegration_params
 from arcoord.engines.vio.initialise import InitKeyframe, detect_stillness, moving_start, static_start
@@ -107,12 +107,8 @@ class VioEngine(Engine):
     # ------------------------------------------------------------------ per frame
 
     def track(self, inp: EngineInput) -> EngineOutput:
-        if inp.gray.shape != (self.camera.height, self.camera.width):
-            raise EngineError(f"frame {inp.frame_seq}: {inp.gray.shape} pixels, calibration says "
-                              f"{self.camera.height}x{self.camera.width}")  # fmt: skip
         t_ns = int(inp.stamp_ns) + self.shift_ns
-        if self._prev_t_ns is not None and t_ns <= self._prev_t_ns:
-            raise EngineError(f"frame {inp.frame_seq}: stamp {inp.stamp_ns} is not after the previous frame's")
+        check_frame(inp, self.camera.width, self.camera.height, t_ns, self._prev_t_ns)
         self._imu.append(inp.imu)
         bias = self.smoother.bias() if self.initialised else self._bias_guess
         R_cur_prev_cam = self._rotation_prediction(bias, t_ns)
@@ -134,13 +130,7 @@ class VioEngine(Engine):
     def _rotation_prediction(self, bias, t_ns: int) -> np.ndarray | None:
         if self._prev_t_ns is None:
             return None
-        try:
-            pim = self._imu.preintegrate(self.params, bias, self._prev_t_ns, t_ns)
-        except EngineError:
-            return None
-        R_prev_cur_body = pim.deltaRij().matrix()
-        R_prev_cur_cam = self.R_body_cam.T @ R_prev_cur_body @ self.R_body_cam
-        return R_prev_cur_cam.T
+        return self._imu.camera_rotation(self.params, bias, self._prev_t_ns, t_ns, self.R_body_cam)
 
     def _is_keyframe(self, feats: TrackedFeatures) -> bool:
         s = self.settings

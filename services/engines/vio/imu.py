@@ -138,3 +138,11 @@ class ImuBuffer:
 
     def preintegrate(self, params, bias, t0_ns: int, t1_ns: int) -> gtsam.PreintegratedCombinedMeasurements:
         return preintegrate(params, bias, self.stamps_ns, self.gyro_rad_s, self.accel_m_s2, t0_ns, t1_ns)
+
+    def camera_rotation(self, params, bias, t0_ns: int, t1_ns: int, R_body_cam: np.ndarray) -> np.ndarray | None:
+        """R_cur_prev of the camera from the gyroscope between two frames (None without IMU there)."""
+        try:
+            pim = self.preintegrate(params, bias, t0_ns, t1_ns)
+        except EngineError:
+            return None
+        return (R_body_cam.T @ pim.deltaRij().matrix() @ R_body_cam).T

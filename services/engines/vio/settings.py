@@ -5,7 +5,9 @@ Times are seconds of the camera clock, pixel quantities are undistorted pixels o
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
+
+from arcoord.engines.base import with_options
 
 
 @dataclass(frozen=True)
@@ -70,8 +72,4 @@ class VioSettings:
 
     def with_options(self, **options) -> VioSettings:
         """A copy with ``options`` replaced; ``ValueError`` for an unknown one."""
-        known = {f.name for f in fields(self)}
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise ValueError(f"unknown vio option(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-        return replace(self, **options)
+        return with_options(self, "vio", **options)

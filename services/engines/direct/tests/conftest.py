@@ -1,19 +1,9 @@
-"""Fixtures of the direct engine tests: the shared rendered walk, its ground-truth camera poses, the engine's run."""
+"""Fixtures of the direct engine tests: the shared walk read, its ground-truth camera poses, the engine's run."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
-
-WALK_SECONDS = 8.0
-
-
-@pytest.fixture(scope="session")
-def rendered_walk(render_walk) -> Path:
-    """An 8 s handheld walk (640x480, 30 FPS, motion blur, sensor and IMU noise) with exact ground truth."""
-    return render_walk(WALK_SECONDS, seed=0, blur=True)
 
 
 @pytest.fixture(scope="session")

@@ -71,4 +71,3 @@ def test_bad_frames_are_refused(walk):
         engine.track(EngineInput(int(walk.frame_stamps_ns[0]), walk.image(0), imu, 2))
     with pytest.raises(ValueError, match="unknown direct option"):
         DirectEngine("direct", DeviceCalibration.of_sequence(walk), no_such_knob=1)
-

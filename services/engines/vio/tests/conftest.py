@@ -1,18 +1,8 @@
-"""Fixtures of the vio tests: a short rendered walk and the engine's run over it, once per session."""
+"""Fixtures of the vio tests: the engine's run over the shared rendered walk, once per session."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
-
-WALK_SECONDS = 8.0
-
-
-@pytest.fixture(scope="session")
-def rendered_walk(render_walk) -> Path:
-    """An 8 s handheld walk (640x480, 30 FPS, motion blur, sensor and IMU noise) with exact ground truth."""
-    return render_walk(WALK_SECONDS, seed=0, blur=True)
 
 
 @pytest.fixture(scope="session")
