@@ -1,5 +1,6 @@
 # syntax=docker/dockerfile:1
 # arcoord selector (one per device): picks (later fuses) the engines' poses; reads frame_meta and poses, no pixels.
+# LICENCE: Apache-2.0; torch (BSD-3-Clause, CPU build) runs the learned selector's error model.
 #   docker build -f services/selector/Dockerfile -t arcoord/selector .    (from the repository root)
 
 FROM python:3.11-slim-bookworm AS wheel
@@ -16,8 +17,11 @@ LABEL org.opencontainers.image.title="arcoord-selector" \
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
-COPY deploy/requirements/base.txt /tmp/requirements/
-RUN pip install --no-cache-dir -r /tmp/requirements/base.txt && rm -rf /tmp/requirements
+COPY deploy/requirements/base.txt deploy/requirements/selector.txt /tmp/requirements/
+# torch from PyTorch's CPU index (its +cpu build is preferred over PyPI's CUDA one of the same release)
+RUN pip install --no-cache-dir --extra-index-url https://download.pytorch.org/whl/cpu \
+        -r /tmp/requirements/base.txt -r /tmp/requirements/selector.txt \
+    && rm -rf /tmp/requirements
 COPY --from=wheel /wheels/ /tmp/wheels/
 RUN pip install --no-cache-dir --no-deps /tmp/wheels/arcoord-*.whl && rm -rf /tmp/wheels
 COPY deploy/healthcheck.py /opt/arcoord/healthcheck.py

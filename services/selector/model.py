@@ -1,0 +1,238 @@
+"""The selector's error model: each engine's RPE over the next frames, predicted from a feature row (torch).
+
+The default is the paper's best configuration: an MLP of two hidden layers of 512 ReLU units, dropout
+0.3, L2 regularisation 0.2 (Adam's weight decay), Adam at 1e-4, Huber loss, one output per engine;
+``kind="lstm"`` is the recurrent variant kept for comparison (a two-layer LSTM over the last
+``sequence_frames`` rows). The outputs are ``log(rpe_m + RPE_FLOOR_M)``: errors span two orders of
+magnitude between engines and moments, and the log keeps a lost engine's metres from drowning the
+centimetres that decide between two tracking ones. Targets an engine has no score for (not metric,
+across an epoch change) are NaN and left out of the loss. Features are standardised with the training
+set's mean and spread, stored with the weights and the feature schema; a model only accepts rows of
+its schema.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import pickle
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from arcoord.common.errors import ArcoordError
+from arcoord.selector.features import FeatureSchema
+
+log = logging.getLogger(__name__)
+
+RPE_FLOOR_M = 1e-3  # 1 mm: below it errors are noise, and log(0) is not a target
+MODEL_KINDS = ("mlp", "lstm")
+FORMAT_VERSION = 1
+
+
+class ModelError(ArcoordError):
+    """A model file that cannot be read, or training data that cannot train one."""
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """The model's shape and its training (defaults: the paper's best MLP)."""
+
+    kind: str = "mlp"
+    hidden: int = 512
+    dropout: float = 0.3
+    weight_decay: float = 0.2
+    learning_rate: float = 1e-4
+    huber_delta: float = 1.0  # on the log error
+    batch_size: int = 256
+    max_epochs: int = 300
+    patience: int = 15  # epochs without a better validation loss before training stops
+    sequence_frames: int = 10  # the LSTM's input length
+    seed: int = 0
+
+
+class _Mlp(nn.Module):
+    def __init__(self, inputs: int, outputs: int, s: TrainSettings):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Linear(inputs, s.hidden), nn.ReLU(), nn.Dropout(s.dropout),
+            nn.Linear(s.hidden, s.hidden), nn.ReLU(), nn.Dropout(s.dropout),
+            nn.Linear(s.hidden, outputs),
+        )  # fmt: skip
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, F) -> (B, E)
+        return self.net(x)
+
+
+class _Lstm(nn.Module):
+    def __init__(self, inputs: int, outputs: int, s: TrainSettings):
+        super().__init__()
+        self.lstm = nn.LSTM(inputs, s.hidden, num_layers=2, batch_first=True, dropout=s.dropout)
+        self.head = nn.Linear(s.hidden, outputs)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # (B, T, F) -> (B, E), from the last step
+        out, _ = self.lstm(x)
+        return self.head(out[:, -1])
+
+
+def _network(kind: str, inputs: int, outputs: int, s: TrainSettings) -> nn.Module:
+    if kind == "mlp":
+        return _Mlp(inputs, outputs, s)
+    if kind == "lstm":
+        return _Lstm(inputs, outputs, s)
+    raise ModelError(f"unknown model kind {kind!r} (one of {', '.join(MODEL_KINDS)})")
+
+
+def sequences(rows: np.ndarray, length: int, starts: np.ndarray | None = None) -> np.ndarray:
+    """(N, length, F): each row with the ``length - 1`` before it (the first rows repeat row 0).
+
+    ``starts`` (N,) bool marks the first row of each sequence (a new recording): no window reaches
+    back across one.
+    """
+    n = len(rows)
+    first = np.zeros(n, np.int64)
+    if starts is not None and n:
+        marks = np.flatnonzero(np.asarray(starts, bool))
+        first = marks[np.searchsorted(marks, np.arange(n), side="right") - 1] if marks.size else first
+    idx = np.arange(n)[:, None] - np.arange(length - 1, -1, -1)[None, :]
+    idx = np.maximum(idx, first[:, None])
+    return rows[idx]
+
+
+class ErrorModel:
+    """A trained network with its feature standardisation and schema: rows in, predicted RPE (m) out."""
+
+    def __init__(self, network: nn.Module, schema: FeatureSchema, settings: TrainSettings,
+                 mean: np.ndarray, std: np.ndarray, report: dict | None = None):  # fmt: skip
+        self.network = network.eval()
+        self.schema = schema
+        self.settings = settings
+        self.mean = np.asarray(mean, np.float32)
+        self.std = np.asarray(std, np.float32)
+        self.report = dict(report or {})
+
+    @property
+    def engines(self) -> tuple[str, ...]:
+        return self.schema.engines
+
+    def _inputs(self, rows: np.ndarray) -> torch.Tensor:
+        x = (np.asarray(rows, np.float32) - self.mean) / self.std
+        return torch.from_numpy(np.ascontiguousarray(x))
+
+    @torch.no_grad()
+    def predict_log(self, rows: np.ndarray) -> np.ndarray:
+        """log(rpe_m + floor) per engine: (N, E) for rows (N, F), or (N, T, F) sequences for an LSTM."""
+        return self.network(self._inputs(rows)).numpy()
+
+    def predict_m(self, rows: np.ndarray) -> np.ndarray:
+        return np.maximum(np.exp(self.predict_log(rows)) - RPE_FLOOR_M, 0.0)
+
+    def save(self, path: str | Path) -> None:
+        torch.save(
+            {
+                "format": FORMAT_VERSION,
+                "state_dict": self.network.state_dict(),
+                "settings": asdict(self.settings),
+                "schema": self.schema.to_json(),
+                "mean": torch.from_numpy(self.mean),
+                "std": torch.from_numpy(self.std),
+                "report": self.report,
+            },
+            Path(path),
+        )
+
+    @classmethod
+    def load(cls, path: str | Path, schema: FeatureSchema | None = None) -> ErrorModel:
+        """The model in ``path``; with ``schema``, ``FeatureSchemaError`` unless it is the model's."""
+        try:
+            data = torch.load(Path(path), map_location="cpu", weights_only=True)
+        except (OSError, RuntimeError, EOFError, ValueError, pickle.UnpicklingError) as exc:
+            raise ModelError(f"cannot read the selector model {path}: {exc}") from exc
+        if not isinstance(data, dict) or data.get("format") != FORMAT_VERSION:
+            raise ModelError(f"{path} is not a selector model of format {FORMAT_VERSION}")
+        stored = FeatureSchema.from_json(data["schema"])
+        if schema is not None:
+            schema.check(data["schema"])
+        settings = TrainSettings(**data["settings"])
+        network = _network(settings.kind, stored.size, len(stored.engines), settings)
+        network.load_state_dict(data["state_dict"])
+        return cls(network, stored, settings, data["mean"].numpy(), data["std"].numpy(), data.get("report"))
+
+
+def _masked_huber(pred: torch.Tensor, target: torch.Tensor, delta: float) -> torch.Tensor:
+    known = torch.isfinite(target)
+    if not bool(known.any()):
+        return pred.sum() * 0.0
+    return nn.functional.huber_loss(pred[known], target[known], delta=delta)
+
+
+def _epoch(net, optimiser, xt, yt, xv, yv, s: TrainSettings, generator) -> float:
+    """One pass over the training set in shuffled batches; the validation loss after it."""
+    net.train()
+    order = torch.randperm(len(xt), generator=generator)
+    for start in range(0, len(order), s.batch_size):
+        batch = order[start : start + s.batch_size]
+        optimiser.zero_grad()
+        loss = _masked_huber(net(xt[batch]), yt[batch], s.huber_delta)
+        loss.backward()
+        optimiser.step()
+    net.eval()
+    with torch.no_grad():
+        return float(_masked_huber(net(xv), yv, s.huber_delta))
+
+
+def train_model(
+    schema: FeatureSchema,
+    x_train: np.ndarray,
+    y_train_m: np.ndarray,
+    x_val: np.ndarray,
+    y_val_m: np.ndarray,
+    settings: TrainSettings = TrainSettings(),
+    progress: bool = True,
+) -> ErrorModel:
+    """Train on rows (or LSTM sequences) and per-engine RPE targets (m, NaN: unknown); early stopping on
+    the validation loss (the best epoch's weights are kept)."""
+    from rich.progress import Progress  # the CLI's dependency: the runtime never trains
+
+    s = settings
+    if x_train.shape[-1] != schema.size or y_train_m.shape[-1] != len(schema.engines):
+        raise ModelError(f"rows of {x_train.shape[-1]} features / {y_train_m.shape[-1]} targets for a schema of "
+                         f"{schema.size} / {len(schema.engines)}")  # fmt: skip
+    if not np.isfinite(y_train_m).any() or not np.isfinite(y_val_m).any():
+        raise ModelError("no scored frames to train or validate on")
+    torch.manual_seed(s.seed)
+    flat = x_train.reshape(-1, schema.size)
+    mean = flat.mean(axis=0)
+    std = flat.std(axis=0)
+    std = np.where(std > 1e-6, std, 1.0)
+    model = ErrorModel(_network(s.kind, schema.size, len(schema.engines), s), schema, s, mean, std)
+    net = model.network
+    optimiser = torch.optim.Adam(net.parameters(), lr=s.learning_rate, weight_decay=s.weight_decay)
+    xt, xv = model._inputs(x_train), model._inputs(x_val)
+    yt = torch.from_numpy(np.log(np.asarray(y_train_m, np.float32) + RPE_FLOOR_M))
+    yv = torch.from_numpy(np.log(np.asarray(y_val_m, np.float32) + RPE_FLOOR_M))
+    generator = torch.Generator().manual_seed(s.seed)
+    best, best_state, since_best, history = np.inf, None, 0, []
+    with Progress(disable=not progress, transient=True) as bar:
+        task = bar.add_task(f"training {s.kind}", total=s.max_epochs)
+        for _ in range(s.max_epochs):
+            val = _epoch(net, optimiser, xt, yt, xv, yv, s, generator)
+            history.append(val)
+            if val < best - 1e-5:
+                best, best_state, since_best = val, copy.deepcopy(net.state_dict()), 0
+            else:
+                since_best += 1
+            bar.update(task, advance=1, description=f"training {s.kind}: validation loss {val:.4f} (best {best:.4f})")
+            if since_best >= s.patience:
+                break
+    if best_state is not None:
+        net.load_state_dict(best_state)
+    net.eval()
+    model.report = {"epochs": len(history), "best_epoch": int(np.argmin(history)) + 1, "val_loss": best,
+                    "val_history": [round(v, 5) for v in history]}  # fmt: skip
+    log.info("trained %s: %d epochs, best validation loss %.4f at epoch %d", s.kind, len(history), best,
+             model.report["best_epoch"])  # fmt: skip
+    return model
