@@ -93,6 +93,8 @@ class DirectEngine(Engine):
         self._out_t_ns: int | None = None
         self._last_T_map_cam: np.ndarray | None = None
         self._last_alignment: Alignment | None = None
+        self._path_map = 0.0  # distance the camera travelled in this map (map units)
+        self._path_at: dict[int, float] = {}  # keyframe id -> the path travelled when it was made
 
     def _drop_map(self, why: str) -> None:
         log.warning("%s: dropping map epoch %d: %s", self.name, self.map_epoch, why)
@@ -134,6 +136,7 @@ class DirectEngine(Engine):
             return self._output(inp, t_ns, kf.T_map_cam @ invert_transform(T_pred), "LOST")
         self._lost = 0
         self._motion = result.T_cur_kf @ invert_transform(self._T_cur_kf)
+        self._path_map += float(np.linalg.norm(invert_transform(self._motion)[:3, 3]))
         self._T_cur_kf = result.T_cur_kf
         self._frames_since_keyframe += 1
         self._frame_count += 1
@@ -145,13 +148,7 @@ class DirectEngine(Engine):
             made = self._switch_keyframe(levels, t_ns)
             snapped = self.keyframe.T_map_cam @ invert_transform(self._T_cur_kf)
             if not made and self._last_T_map_cam is not None:
-                # a reused keyframe moves the map's idea of this frame back (its drift): the output takes
-                # the correction gradually (``snap_rate_m_s``), so it never jumps
-                shift = snapped[:3, 3] - T_map_cam[:3, 3]
-                self._last_T_map_cam = self._last_T_map_cam.copy()
-                self._last_T_map_cam[:3, 3] += shift
-                if self._metric:
-                    self._pending_m = self._pending_m + shift
+                self._absorb_snap(T_map_cam, snapped)
             T_map_cam = snapped
         elif self._frame_count % 5 == 0:
             refresh_tracking(kf, s)
@@ -160,6 +157,22 @@ class DirectEngine(Engine):
             T_map_cam = self.keyframe.T_map_cam @ invert_transform(self._T_cur_kf)
         state = "TRACKING" if self._metric else "INITIALIZING"
         return self._output(inp, t_ns, T_map_cam, state, keyframe=made)
+
+    def _absorb_snap(self, T_map_cam: np.ndarray, snapped: np.ndarray) -> None:
+        """A reused keyframe moved the map's idea of this frame from ``T_map_cam`` to ``snapped`` (its drift).
+
+        The output takes the correction gradually (``snap_rate_m_s``), so it never jumps; the scale window's
+        path moves with the frame, or the snap would look like motion to the scale alignment (it did: with
+        the window left behind, reuse drove the scale 15-30 % off on room1, room2 and multi3).
+        """
+        shift = snapped[:3, 3] - T_map_cam[:3, 3]
+        T_fix = snapped @ invert_transform(T_map_cam)
+        self._samples = [ScaleSample(x.stamp_ns, T_fix[:3, :3] @ x.R_map_cam, T_fix[:3, :3] @ x.c_map + T_fix[:3, 3])
+                         for x in self._samples]  # fmt: skip
+        self._last_T_map_cam = self._last_T_map_cam.copy()
+        self._last_T_map_cam[:3, 3] += shift
+        if self._metric:
+            self._pending_m = self._pending_m + shift
 
     def _start(self, gray: np.ndarray, levels, t_ns: int, R_cur_prev: np.ndarray | None) -> bool:
         """Advance the two-view start; True once the map's first keyframe exists (this frame tracked against it)."""
@@ -236,8 +249,9 @@ class DirectEngine(Engine):
     def _remember(self, kf: Keyframe) -> None:
         kf.levels[0] = None  # full resolution is never tracked against: 3/4 of a keyframe's memory
         self._keyframes.append(kf)
+        self._path_at[kf.keyframe_id] = self._path_map
         if len(self._keyframes) > self.settings.max_keyframes:
-            self._keyframes.pop(0)
+            self._path_at.pop(self._keyframes.pop(0).keyframe_id, None)
 
     def _reuse_keyframe(self, levels, old: Keyframe) -> bool:
         """Track against the nearest older keyframe viewing the same way; True if it agrees well enough."""
@@ -257,7 +271,14 @@ class DirectEngine(Engine):
             gain = _exposure(levels, kf)
             result = align(levels, kf.tracking, kf.x_n, kf.rho, kf.sigma2, self.K, T_cur_kf, gain, None, s)
             visible = result.visible / max(result.points, 1)
-            if visible >= s.reuse_visible_ratio and result.inliers >= s.reuse_inlier_ratio * max(result.visible, 1):
+            if visible < s.reuse_visible_ratio or result.inliers < s.reuse_inlier_ratio * max(result.visible, 1):
+                continue
+            # a plausible drift only: what the map travelled since that keyframe bounds the correction
+            T_map_new = kf.T_map_cam @ invert_transform(result.T_cur_kf)
+            correction = float(np.linalg.norm(T_map_new[:3, 3] - T_map_cur[:3, 3]))
+            travelled = self._path_map - self._path_at.get(kf.keyframe_id, self._path_map)
+            turn = np.degrees(np.arccos(np.clip((np.trace(T_map_new[:3, :3].T @ T_map_cur[:3, :3]) - 1) / 2, -1, 1)))
+            if correction <= s.reuse_max_drift_ratio * travelled and turn <= s.reuse_max_rotation_deg:
                 self.keyframe = kf
                 self._T_cur_kf = result.T_cur_kf
                 self._frames_since_keyframe = 0
@@ -331,6 +352,8 @@ class DirectEngine(Engine):
         self._T_cur_kf[:3, 3] *= factor
         self._motion[:3, 3] *= factor
         self._samples = [ScaleSample(x.stamp_ns, x.R_map_cam, x.c_map * factor) for x in self._samples]
+        self._path_map *= factor
+        self._path_at = {k: v * factor for k, v in self._path_at.items()}
         if self._last_T_map_cam is not None:
             self._last_T_map_cam = self._last_T_map_cam.copy()
             self._last_T_map_cam[:3, 3] *= factor

@@ -57,12 +57,15 @@ class DirectSettings:
     keyframe_inlier_ratio: float = 0.7  # fewer of the judged points agreeing -> keyframe (before tracking fails)
     keyframe_min_frames: int = 3
     max_keyframes: int = 80  # kept for reuse (about 0.4 MB each)
-    reuse_parallax: float = 0.15  # an older keyframe this close (distance x its inverse depth) ...
-    reuse_angle_deg: float = 25.0  # ... and viewing within this angle is tried before making a new one
-    reuse_tries: int = 0  # older keyframes tried; 0: off (measured, raw frames: walk 20.8 -> 16.6 cm, but table1
-    # 29 -> 75 cm: under its lighting changes some wrong alignments pass the checks below)
+    reuse_parallax: float = 0.3  # an older keyframe this close (distance x its inverse depth) ...
+    reuse_angle_deg: float = 35.0  # ... and viewing within this angle is tried before making a new one
+    reuse_tries: int = 4  # older keyframes tried, nearest first (0: off); offline on the suite, SE3 ATE cm without
+    # -> with: arc 0.9 -> 0.5, house 5.0 -> 6.5, walk 12.0 -> 8.8, room1 11.3 -> 15.3, table1 20.2 -> 15.8,
+    # room2 27.2 -> 19.8, v101 12.2 -> 11.1, multi2 14.0 -> 13.6, multi3 15.5 -> 17.5 (sum 118 -> 109)
     reuse_visible_ratio: float = 0.7  # it is taken if this share of its points is seen ...
     reuse_inlier_ratio: float = 0.75  # ... and this share of those agree
+    reuse_max_drift_ratio: float = 0.03  # ... and it moves the frame by at most this share of the path since it ...
+    reuse_max_rotation_deg: float = 2.0  # ... and turns it by at most this
     snap_rate_m_s: float = 0.1  # the output takes a reused keyframe's drift correction at most this fast
     propagation_sigma_ratio: float = 0.05  # inverse-depth sigma added (per inverse depth) when carried over
     # scale from the IMU: windowed visual-inertial alignment

@@ -60,6 +60,29 @@ def test_health_and_keyframes_are_filled(walk_run):
         assert not hasattr(kf, "image") and not hasattr(kf, "gray")
 
 
+def test_a_reused_keyframes_correction_reaches_the_output_gradually_and_the_scale_window_with_it(walk):
+    """A snap (a reused keyframe moving the frame back by its drift) is no motion: the scale window's path moves
+    with the frame, and the output takes the shift at ``snap_rate_m_s`` instead of jumping."""
+    from arcoord.common.geometry import make_transform
+    from arcoord.engines.direct.scale import ScaleSample
+
+    engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk))
+    engine._metric = True
+    path = [ScaleSample(i * 100_000_000, np.eye(3), np.array([0.1 * i, 0.0, 0.0])) for i in range(10)]
+    engine._samples = list(path)
+    before = make_transform(np.eye(3), np.array([0.95, 0.0, 0.0]))
+    engine._last_T_map_cam = before.copy()
+    c, s = np.cos(0.02), np.sin(0.02)
+    T_fix = make_transform(np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]), np.array([-0.05, 0.03, 0.0]))
+    snapped = T_fix @ before
+    engine._absorb_snap(before, snapped)
+    for old, new in zip(path, engine._samples):  # the whole window, rigidly: its steps keep their lengths
+        np.testing.assert_allclose(new.c_map, T_fix[:3, :3] @ old.c_map + T_fix[:3, 3], atol=1e-12)
+        np.testing.assert_allclose(new.R_map_cam, T_fix[:3, :3] @ old.R_map_cam, atol=1e-12)
+    np.testing.assert_allclose(engine._pending_m, snapped[:3, 3] - before[:3, 3])
+    np.testing.assert_allclose(engine._last_T_map_cam[:3, 3], snapped[:3, 3])
+
+
 def test_bad_frames_are_refused(walk):
     engine = build_engine("direct", DeviceCalibration.of_sequence(walk))
     assert isinstance(engine, DirectEngine)
