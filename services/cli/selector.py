@@ -1,0 +1,180 @@
+"""``arcoord selector train``: the learned selector's error model from the engines' offline runs.
+
+Each engine runs offline over each sequence (in a process of its own: an ORB-SLAM3 crash costs one run,
+not the command) and its per-frame answers are cached (``--cache``/<sequence>/<engine>.npz, with the
+frames' blur beside), so a second training reuses them. Features and targets come from
+``arcoord.selector.dataset``; sequences are split as the suite says (``split: train`` trains, the
+others are held out and evaluated), one training sequence validates for early stopping. The model goes
+to ``--out`` with its schema, and a JSON report beside it: per held-out sequence and engine, the
+Spearman correlation of predicted and actual RPE, and how often the engine predicted best was best.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from arcoord.common.errors import ArcoordError
+
+log = logging.getLogger(__name__)
+
+DEFAULT_ENGINES = "vio,orbslam3-mono-inertial,direct"
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("selector", help="the learned selector: train its error model")
+    commands = p.add_subparsers(dest="selector_command", required=True)
+    t = commands.add_parser("train", help="run the engines offline, build features and targets, train, evaluate")
+    t.add_argument("--data", type=Path, nargs="+", default=[Path("data/suite")],
+                   help="suites (suite.yaml) or EuRoC sequences; a lone sequence trains")  # fmt: skip
+    t.add_argument("--engines", default=DEFAULT_ENGINES, help="comma-separated engine presets, in output order")
+    t.add_argument("--out", type=Path, required=True, help="the model file to write (.pt); its report beside (.json)")
+    t.add_argument("--cache", type=Path, default=Path("data/selector-cache"))
+    t.add_argument("--kind", choices=("mlp", "lstm"), default="mlp")
+    t.add_argument("--validation", default="", help="training sequence that validates (default: the last)")
+    t.add_argument("--horizon", type=int, default=10, help="frames of the RPE target")
+    t.add_argument("--max-frames", type=int, default=0, help="frames per sequence (0: all)")
+    t.add_argument("--vocabulary", type=Path, default=Path("data/orb_vocabulary.txt"))
+    t.set_defaults(func=run_train)
+
+
+def engine_track(folder: str, engine: str, vocabulary: str | None, max_frames: int):
+    """One engine's offline run over one sequence, as an ``EngineTrack`` (module level: runs in a child)."""
+    from arcoord.common.calibration import DeviceCalibration
+    from arcoord.common.datasets.euroc import read_euroc
+    from arcoord.engines.offline import run_offline
+    from arcoord.engines.registry import build_engine
+    from arcoord.selector.dataset import EngineTrack
+
+    sequence = read_euroc(folder)
+    built = build_engine(engine, DeviceCalibration.of_sequence(sequence), vocabulary)
+    run = run_offline(built, sequence, frames=max_frames or None)
+    return EngineTrack.from_outputs(engine, run.stamps_ns, run.outputs, run.ms_per_frame)
+
+
+def frame_blur(folder: Path, count: int) -> np.ndarray:
+    """The decoder's blur metric of the first ``count`` frames (from the raw images: no H.264 offline)."""
+    from arcoord.common.datasets.euroc import read_euroc
+    from arcoord.decoder.decode import blur_laplacian_var
+
+    sequence = read_euroc(folder)
+    return np.array([blur_laplacian_var(sequence.image(i)) for i in range(count)])
+
+
+def cached_tracks(name: str, folder: Path, engines: list[str], args, progress, task) -> tuple[dict, np.ndarray]:
+    """Every engine's track of one sequence (run now or read from the cache) and the frames' blur."""
+    from arcoord.engines import registry
+    from arcoord.engines.orbslam3.offline import run_isolated
+    from arcoord.selector.dataset import EngineTrack
+
+    where = args.cache / name
+    where.mkdir(parents=True, exist_ok=True)
+    tracks = {}
+    for engine in engines:
+        path = where / f"{engine}-{args.max_frames or 'all'}.npz"
+        if path.is_file():
+            tracks[engine] = EngineTrack.load(path)
+        else:
+            progress.update(task, description=f"{name}: {engine}")
+            vocabulary = str(args.vocabulary) if registry.preset(engine).needs_vocabulary else None
+            track = run_isolated(engine_track, str(folder), engine, vocabulary, args.max_frames,
+                                 log_path=where / f"{engine}.log")  # fmt: skip
+            track.save(path)
+            tracks[engine] = track
+        progress.advance(task)
+    blur_path = where / f"blur-{args.max_frames or 'all'}.npy"
+    if blur_path.is_file():
+        blur = np.load(blur_path)
+    else:
+        blur = frame_blur(folder, len(next(iter(tracks.values())).stamps_ns))
+        np.save(blur_path, blur)
+    return tracks, blur
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from rich.console import Console
+    from rich.progress import Progress
+    from rich.table import Table
+    from scipy.stats import spearmanr
+
+    from arcoord.cli.accuracy import dataset_sequences
+    from arcoord.cli.vocab import ensure_vocabulary
+    from arcoord.common.datasets.euroc import read_euroc
+    from arcoord.engines import registry
+    from arcoord.selector.dataset import sequence_rows, sequence_targets
+    from arcoord.selector.features import FeatureSchema
+    from arcoord.selector.model import TrainSettings, sequences, train_model
+
+    console = Console()
+    engines = [e.strip() for e in args.engines.split(",") if e.strip()]
+    for engine in engines:
+        registry.preset(engine)  # an unknown name fails here, before any run
+    if any(registry.preset(e).needs_vocabulary for e in engines):
+        ensure_vocabulary(args.vocabulary, console)
+    entries = [entry for data in args.data for entry in dataset_sequences(data)]
+    schema = FeatureSchema(tuple(engines))
+    per_sequence = {}
+    with Progress(console=console) as progress:
+        task = progress.add_task("engine runs", total=len(entries) * len(engines))
+        for name, folder, split in entries:
+            tracks, blur = cached_tracks(name, folder, engines, args, progress, task)
+            sequence = read_euroc(folder)
+            imu = sequence.imu
+            stamps = next(iter(tracks.values())).stamps_ns
+            rows = sequence_rows(schema, stamps, blur, imu.stamps_ns, imu.gyro_rad_s, imu.accel_m_s2, tracks)
+            targets = sequence_targets(sequence.groundtruth.trajectory, tracks, schema.engines, args.horizon)
+            per_sequence[name] = (split, rows, targets)
+    train = [n for n, (split, _, _) in per_sequence.items() if split == "train"] or list(per_sequence)[:1]
+    held_out = [n for n in per_sequence if n not in train]
+    validation = args.validation or train[-1]
+    if validation not in train:
+        raise ArcoordError(f"validation sequence {validation!r} is not a training sequence ({', '.join(train)})")
+    fit = [n for n in train if n != validation] or train
+    settings = TrainSettings(kind=args.kind)
+
+    def stack(names):
+        xs, ys = [], []
+        for n in names:
+            _, rows, targets = per_sequence[n]
+            if settings.kind == "lstm":
+                starts = np.zeros(len(rows), bool)
+                starts[0] = True
+                rows = sequences(rows, settings.sequence_frames, starts)
+            xs.append(rows)
+            ys.append(targets)
+        return np.concatenate(xs).astype(np.float32), np.concatenate(ys).astype(np.float32)
+
+    x_fit, y_fit = stack(fit)
+    x_val, y_val = stack([validation])
+    console.print(f"training on {', '.join(fit)} ({len(x_fit)} frames), validating on {validation}; "
+                  f"held out: {', '.join(held_out) or 'none'}")  # fmt: skip
+    model = train_model(schema, x_fit, y_fit, x_val, y_val, settings)
+    evaluation = {}
+    table = Table(title=f"held-out sequences: Spearman of predicted and actual RPE over {args.horizon} frames")
+    for column in ("sequence", *engines, "picked the best"):
+        table.add_column(column)
+    for name in held_out:
+        x, y = stack([name])
+        pred = model.predict_m(x)
+        row = {}
+        for k, engine in enumerate(engines):
+            known = np.isfinite(y[:, k])
+            row[engine] = float(spearmanr(pred[known, k], y[known, k]).statistic) if known.sum() > 10 else None
+        both = np.isfinite(y).all(axis=1)
+        row["picked_best"] = float(np.mean(np.argmin(pred[both], 1) == np.argmin(y[both], 1))) if both.any() else None
+        row["frames_all_scored"] = int(both.sum())
+        evaluation[name] = row
+        table.add_row(name, *(f"{row[e]:.2f}" if row[e] is not None else "-" for e in engines),
+                      f"{row['picked_best']:.0%}" if row["picked_best"] is not None else "-")  # fmt: skip
+    console.print(table)
+    model.report.update({"train": fit, "validation": validation, "held_out": held_out, "horizon": args.horizon,
+                         "evaluation": evaluation})  # fmt: skip
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    model.save(args.out)
+    args.out.with_suffix(".json").write_text(json.dumps({"schema": schema.to_json(), **model.report}, indent=2))
+    console.print(f"model: {args.out} (report {args.out.with_suffix('.json')})")
+    return 0

@@ -1,0 +1,35 @@
+"""``arcoord selector train`` end to end: a real engine run offline in its own process, cached, a model trained."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+import arcoord.cli.__main__ as cli
+from arcoord.selector.features import FeatureSchema
+from arcoord.selector.model import ErrorModel
+
+
+def test_train_runs_the_engine_caches_its_track_and_writes_a_loadable_model(render_walk, tmp_path: Path, capsys):
+    walk = render_walk(8.0, seed=0, blur=True)  # the engines' tests' walk: rendered once per session
+    out, cache = tmp_path / "model.pt", tmp_path / "cache"
+    argv = ["selector", "train", "--data", str(walk), "--engines", "vio", "--max-frames", "150",
+            "--out", str(out), "--cache", str(cache)]  # fmt: skip
+    assert cli.main(argv) == 0
+    track = next((cache / walk.name).glob("vio-150.npz"))
+    model = ErrorModel.load(out, FeatureSchema(("vio",)))
+    report = json.loads(out.with_suffix(".json").read_text())
+    assert report["train"] == [walk.name] and report["held_out"] == [] and report["epochs"] >= 1
+    assert report["schema"]["engines"] == ["vio"]
+    from arcoord.selector.dataset import EngineTrack
+
+    cached = EngineTrack.load(track)
+    assert len(cached.stamps_ns) == 150 and cached.valid[-50:].all()  # vio tracks the walk
+    assert np.isfinite(model.predict_m(np.zeros((1, model.schema.size), np.float32))).all()
+    # a second training reads the cache instead of running the engine again
+    before = track.stat().st_mtime_ns
+    assert cli.main(argv) == 0
+    assert track.stat().st_mtime_ns == before
+    assert "model:" in capsys.readouterr().out
