@@ -95,6 +95,46 @@ def cached_tracks(name: str, folder: Path, engines: list[str], args, progress, t
     return tracks, blur
 
 
+def selected_trajectories(model, held_out: dict, stack, entries, args) -> dict:
+    """Per held-out sequence: ATE / RPE10 / largest jump of the switched output and of each engine alone."""
+    from arcoord.common.accuracy import EngineRun, engine_report
+    from arcoord.common.datasets.euroc import read_euroc
+    from arcoord.selector.dataset import EngineTrack
+    from arcoord.selector.switching import EnginePoseIn, Switcher
+
+    folders = {name: folder for name, folder, _ in entries}
+    out = {}
+    for name in held_out:
+        x, _ = stack([name])
+        predicted = model.predict_m(x)
+        tracks = {e: EngineTrack.load(args.cache / name / f"{e}-{args.max_frames or 'all'}.npz") for e in model.engines}
+        gt = read_euroc(folders[name]).groundtruth.trajectory
+        switcher = Switcher()
+        n = len(predicted)
+        T = np.full((n, 4, 4), np.nan)
+        valid = np.zeros(n, bool)
+        for i in range(n):
+            poses = {e: EnginePoseIn(t.T_local_body[i] if t.valid[i] and t.metric[i] else None, int(t.epochs[i]))
+                     for e, t in tracks.items()}  # fmt: skip
+            step = switcher.step(dict(zip(model.engines, predicted[i])), poses)
+            if step.valid:
+                T[i], valid[i] = step.T_out_body, True
+        stamps = next(iter(tracks.values())).stamps_ns
+        runs = {"selected": EngineRun("selected", stamps, valid, T, valid.copy(), np.zeros(n, np.int64),
+                                      tuple("TRACKING" if v else "" for v in valid), np.zeros(n))}  # fmt: skip
+        for e, t in tracks.items():
+            runs[e] = EngineRun(e, t.stamps_ns, t.valid, t.T_local_body, t.metric, t.epochs, tuple(t.states.tolist()),
+                                t.processing_ms)  # fmt: skip
+        rows = {}
+        for label, run in runs.items():
+            r = engine_report(gt, run)
+            rows[label] = {"ate_m": r["ate_se3_metric_m"], "rpe10_m": r["rpe_10_frames"]["translation_m_rmse"],
+                           "jump_m": r["largest_jump_m"], "scored_share": r["ate_se3_scored_share"]}  # fmt: skip
+        rows["selected"]["switches"] = switcher.switches
+        out[name] = rows
+    return out
+
+
 def run_train(args: argparse.Namespace) -> int:
     from rich.console import Console
     from rich.progress import Progress
@@ -171,6 +211,17 @@ def run_train(args: argparse.Namespace) -> int:
         table.add_row(name, *(f"{row[e]:.2f}" if row[e] is not None else "-" for e in engines),
                       f"{row['picked_best']:.0%}" if row["picked_best"] is not None else "-")  # fmt: skip
     console.print(table)
+    evaluation_traj = selected_trajectories(model, {n: per_sequence[n] for n in held_out}, stack, entries, args)
+    trajectories = Table(title="held-out sequences: the selected output (switching on predicted error) and each engine")
+    for column in ("sequence", "trajectory", "ATE SE3 cm", "RPE10 cm", "largest jump cm", "switches"):
+        trajectories.add_column(column)
+    for name, rows in evaluation_traj.items():
+        for label, r in rows.items():
+            trajectories.add_row(name, label, *(f"{r[k] * 100:.2f}" if r[k] is not None else "-"
+                                                 for k in ("ate_m", "rpe10_m", "jump_m")),
+                                 str(r.get("switches", "")))  # fmt: skip
+        evaluation[name]["trajectories"] = rows
+    console.print(trajectories)
     model.report.update({"train": fit, "validation": validation, "held_out": held_out, "horizon": args.horizon,
                          "evaluation": evaluation})  # fmt: skip
     args.out.parent.mkdir(parents=True, exist_ok=True)
