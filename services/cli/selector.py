@@ -95,9 +95,25 @@ def cached_tracks(name: str, folder: Path, engines: list[str], args, progress, t
     return tracks, blur
 
 
+def calibration_bins(predicted_m: np.ndarray, actual_m: np.ndarray, engines, bins: int = 5) -> dict[str, list]:
+    """Per engine: the held-out frames in ``bins`` quantile bins of predicted error, mean predicted and actual."""
+    out = {}
+    for k, engine in enumerate(engines):
+        known = np.isfinite(actual_m[:, k])
+        p, a = predicted_m[known, k], actual_m[known, k]
+        if p.size < bins:
+            out[engine] = []
+            continue
+        edges = np.quantile(p, np.linspace(0, 1, bins + 1))
+        which = np.clip(np.searchsorted(edges, p, side="right") - 1, 0, bins - 1)
+        out[engine] = [{"predicted_m": float(p[which == b].mean()), "actual_m": float(a[which == b].mean()),
+                        "frames": int(np.sum(which == b))} for b in range(bins) if np.any(which == b)]  # fmt: skip
+    return out
+
+
 def selected_trajectories(model, held_out: dict, stack, entries, args) -> dict:
     """Per held-out sequence: ATE / RPE10 / largest jump of the switched output and of each engine alone."""
-    from arcoord.common.accuracy import EngineRun, engine_report
+    from arcoord.common.accuracy import EngineRun, engine_report, oracle_report
     from arcoord.common.datasets.euroc import read_euroc
     from arcoord.selector.dataset import EngineTrack
     from arcoord.selector.switching import EnginePoseIn, Switcher
@@ -131,6 +147,9 @@ def selected_trajectories(model, held_out: dict, stack, entries, args) -> dict:
             rows[label] = {"ate_m": r["ate_se3_metric_m"], "rpe10_m": r["rpe_10_frames"]["translation_m_rmse"],
                            "jump_m": r["largest_jump_m"], "scored_share": r["ate_se3_scored_share"]}  # fmt: skip
         rows["selected"]["switches"] = switcher.switches
+        oracle = oracle_report(gt, [runs[e] for e in tracks])
+        rows["oracle"] = {"ate_m": oracle["ate_m"], "rpe10_m": None, "jump_m": None,
+                          "scored_share": oracle["scored_share"]}  # fmt: skip
         out[name] = rows
     return out
 
@@ -222,6 +241,14 @@ def run_train(args: argparse.Namespace) -> int:
                                  str(r.get("switches", "")))  # fmt: skip
         evaluation[name]["trajectories"] = rows
     console.print(trajectories)
+    from arcoord.common.plots import plot_selector_report
+
+    if held_out:
+        x_held, y_held = stack(held_out)
+        calibration = calibration_bins(model.predict_m(x_held), y_held, engines)
+        model.report["calibration"] = calibration
+        plot = plot_selector_report(calibration, evaluation_traj, args.out.with_suffix(".png"))
+        console.print(f"plot: {plot}")
     model.report.update({"train": fit, "validation": validation, "held_out": held_out, "horizon": args.horizon,
                          "evaluation": evaluation})  # fmt: skip
     args.out.parent.mkdir(parents=True, exist_ok=True)

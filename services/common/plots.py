@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from matplotlib.ticker import FormatStrFormatter, LogLocator
 
 from arcoord.common.errors import TrajectoryError
 from arcoord.common.metrics import associate
@@ -73,4 +74,47 @@ def plot_evaluation(gt: Trajectory, est_aligned: Trajectory, report: dict[str, A
     except OSError as exc:
         raise TrajectoryError(f"cannot write plot {path_png}: {exc}") from None
     log.debug("wrote %s", path_png)
+    return path_png
+
+
+def plot_selector_report(
+    calibration: dict[str, list[dict]], trajectories: dict[str, dict], path_png: str | Path
+) -> Path:
+    """Write a PNG of a selector evaluation: predicted against actual error per engine (binned, log-log), and
+    each held-out sequence's ATE for the selected output, each engine and the oracle."""
+    path_png = Path(path_png)
+    fig = Figure(figsize=(12, 4.8), dpi=110, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax_cal, ax_ate = fig.subplots(1, 2, width_ratios=[1, 1.4])
+    lo, hi = np.inf, 0.0
+    for engine, bins in calibration.items():
+        pred = np.array([b["predicted_m"] for b in bins]) * 100
+        actual = np.array([b["actual_m"] for b in bins]) * 100
+        if pred.size:
+            ax_cal.plot(pred, actual, "o-", label=engine)
+            lo, hi = min(lo, pred.min(), actual.min()), max(hi, pred.max(), actual.max())
+    if hi > 0:
+        ax_cal.plot([lo, hi], [lo, hi], "k--", lw=0.8, label="calibrated")
+        ax_cal.set_xscale("log")
+        ax_cal.set_yscale("log")
+        for axis in (ax_cal.xaxis, ax_cal.yaxis):
+            axis.set_major_formatter(FormatStrFormatter("%g"))
+            axis.set_minor_locator(LogLocator(subs=(2.0, 5.0)))
+            axis.set_minor_formatter(FormatStrFormatter("%g"))
+    ax_cal.set_xlabel("predicted RPE over 10 frames (cm, bin mean)")
+    ax_cal.set_ylabel("actual (cm, bin mean)")
+    ax_cal.set_title("confidence calibration, held-out frames")
+    ax_cal.legend(fontsize=8)
+    sequences = list(trajectories)
+    labels = list(next(iter(trajectories.values()))) if trajectories else []
+    width = 0.8 / max(len(labels), 1)
+    for k, label in enumerate(labels):
+        values = [(trajectories[s][label].get("ate_m") or np.nan) * 100 for s in sequences]
+        ax_ate.bar(np.arange(len(sequences)) + k * width, values, width, label=label)
+    ax_ate.set_xticks(np.arange(len(sequences)) + 0.4 - width / 2, sequences)
+    ax_ate.set_ylabel("SE3 ATE (cm)")
+    ax_ate.set_yscale("log")
+    ax_ate.set_title("held-out sequences")
+    ax_ate.legend(fontsize=8)
+    fig.savefig(path_png)
     return path_png

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 import arcoord.cli.__main__ as cli
 from arcoord.selector.features import FeatureSchema
@@ -33,3 +34,20 @@ def test_train_runs_the_engine_caches_its_track_and_writes_a_loadable_model(rend
     assert cli.main(argv) == 0
     assert track.stat().st_mtime_ns == before
     assert "model:" in capsys.readouterr().out
+
+
+def test_calibration_bins_follow_the_predictions_quantiles():
+    from arcoord.cli.selector import calibration_bins
+
+    rng = np.random.default_rng(0)
+    predicted = rng.uniform(0.001, 0.02, size=(500, 2))
+    actual = np.column_stack([predicted[:, 0], 2.0 * predicted[:, 1]])  # one calibrated, one under-predicting
+    actual[::7, 1] = np.nan  # unscored frames are left out
+    bins = calibration_bins(predicted, actual, ("a", "b"), bins=5)
+    assert [b["frames"] for b in bins["a"]] == [100] * 5
+    for b in bins["a"]:
+        assert b["actual_m"] == pytest.approx(b["predicted_m"])
+    for b in bins["b"]:
+        assert b["actual_m"] == pytest.approx(2.0 * b["predicted_m"])
+    means = [b["predicted_m"] for b in bins["a"]]
+    assert means == sorted(means)
