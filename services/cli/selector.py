@@ -130,7 +130,7 @@ def selected_trajectories(model, held_out: dict, stack, entries, args) -> dict:
         T = np.full((n, 4, 4), np.nan)
         valid = np.zeros(n, bool)
         for i in range(n):
-            poses = {e: EnginePoseIn(t.T_local_body[i] if t.valid[i] and t.metric[i] else None, int(t.epochs[i]))
+            poses = {e: EnginePoseIn(t.T_local_body[i] if t.valid[i] and t.metric[i] else None, int(t.epochs[i]), i)
                      for e, t in tracks.items()}  # fmt: skip
             step = switcher.step(dict(zip(model.engines, predicted[i])), poses)
             if step.valid:
@@ -166,7 +166,8 @@ def run_train(args: argparse.Namespace) -> int:
     from arcoord.engines import registry
     from arcoord.selector.dataset import sequence_rows, sequence_targets
     from arcoord.selector.features import FeatureSchema
-    from arcoord.selector.model import TrainSettings, sequences, train_model
+    from arcoord.selector.model import TrainSettings, sequences
+    from arcoord.selector.training import train_model
 
     console = Console()
     engines = [e.strip() for e in args.engines.split(",") if e.strip()]

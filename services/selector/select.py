@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import abc
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -33,14 +33,24 @@ class EngineEstimate:
     processing_ms: float = 0.0
 
 
+_NO_SAMPLES = np.empty((0, 3))
+
+
 @dataclass(frozen=True, eq=False)
 class FrameFeatures:
-    """What the selector may know of a frame besides poses (from FrameMeta: never pixels)."""
+    """What the selector may know of a frame besides poses (from FrameMeta: never pixels).
+
+    The IMU samples are those since the previous frame, on the device clock like ``capture_stamp_ns``.
+    """
 
     frame_seq: int
     blur_laplacian_var: float
     imu_samples: int
     keyframe: bool
+    capture_stamp_ns: int = 0
+    imu_stamps_ns: np.ndarray = field(default_factory=lambda: np.empty(0, np.int64))
+    gyro_rad_s: np.ndarray = field(default_factory=lambda: _NO_SAMPLES)
+    accel_m_s2: np.ndarray = field(default_factory=lambda: _NO_SAMPLES)
 
 
 @dataclass(frozen=True, eq=False)

@@ -16,7 +16,7 @@ from prometheus_client import Counter
 
 from arcoord.common import keys
 from arcoord.common.bus import parse, realtime_publisher
-from arcoord.common.errors import BusError, KeyExprError
+from arcoord.common.errors import BusError, KeyExprError, SettingsError
 from arcoord.common.pb import bus_pb2
 from arcoord.common.poses import pose_matrix, set_pose
 from arcoord.common.service import run_module
@@ -60,6 +60,10 @@ def features_of(meta: bus_pb2.FrameMeta) -> FrameFeatures:
         blur_laplacian_var=float(meta.blur_laplacian_var),
         imu_samples=len(meta.imu),
         keyframe=bool(meta.keyframe),
+        capture_stamp_ns=int(meta.header.capture_stamp_ns),
+        imu_stamps_ns=np.array([m.stamp_ns for m in meta.imu], np.int64),
+        gyro_rad_s=np.array([(m.gyro_rad_s.x, m.gyro_rad_s.y, m.gyro_rad_s.z) for m in meta.imu], float).reshape(-1, 3),
+        accel_m_s2=np.array([(m.accel_m_s2.x, m.accel_m_s2.y, m.accel_m_s2.z) for m in meta.imu], float).reshape(-1, 3),
     )
 
 
@@ -80,6 +84,23 @@ def selected_pose(selection: Selection, header: bus_pb2.Header, T_body_cam: np.n
     return out
 
 
+def default_policy(settings: SelectorSettings) -> SelectionPolicy:
+    """The learned policy if ``selector_model`` names a model, else forwarding in ``engines`` order."""
+    if not settings.selector_model:
+        return ForwardingPolicy(settings.engine_names, settings.max_lag_frames)
+    from arcoord.selector.learned import LearnedPolicy
+    from arcoord.selector.model import ErrorModel
+    from arcoord.selector.switching import SwitchSettings
+
+    model = ErrorModel.load(settings.selector_model)
+    if settings.engine_names and settings.engine_names != model.engines:
+        raise SettingsError(f"ARCOORD_ENGINES {','.join(settings.engine_names)} but the selector model reads "
+                            f"{','.join(model.engines)} (set the same, or leave ARCOORD_ENGINES empty)")  # fmt: skip
+    log.info("selector: learned policy, model %s over %s", settings.selector_model, ", ".join(model.engines))
+    return LearnedPolicy(model, SwitchSettings(settings.switch_hysteresis, settings.min_dwell_frames),
+                         settings.max_lag_frames)  # fmt: skip
+
+
 class SelectorModule:
     """Selects one device's pose from its engines' poses; ``close()`` stops it."""
 
@@ -90,7 +111,9 @@ class SelectorModule:
         calibration = settings.device_calibration
         self._T_body_cam = np.eye(4) if calibration is None else np.asarray(calibration.camera.T_body_cam, float)
         self._engines = settings.engine_names
-        self.policy = policy or ForwardingPolicy(self._engines, settings.max_lag_frames)
+        self.policy = policy or default_policy(settings)
+        if getattr(self.policy, "engines", None) and not self._engines:
+            self._engines = tuple(self.policy.engines)
         self._m_meta = META_IN.labels(**self._labels)
         self._m_switches = SWITCHES.labels(**self._labels)
         self._warn = RateLimitedLog(log)

@@ -17,10 +17,15 @@ def parse_engine_names(value: str) -> tuple[str, ...]:
 class SelectorSettings(CalibratedDeviceSettings):
     """A device's selector. ``engines`` (ARCOORD_ENGINES): the engines it reads, in order of preference;
     empty reads every engine of the device, preferring the first one heard. ``calibration``: the device's, whose
-    ``T_body_cam`` turns the engines' body poses into the camera poses the device gets (none: identity)."""
+    ``T_body_cam`` turns the engines' body poses into the camera poses the device gets (none: identity).
+    ``selector_model``: with a model, the learned policy reads the model's engines (``engines`` must then be
+    empty or the same)."""
 
     engines: str = ""
     max_lag_frames: int = 15  # an engine whose latest pose is this many frames behind no longer counts
+    selector_model: str = ""  # ARCOORD_SELECTOR_MODEL: a trained error model (.pt): the learned policy; empty: forward
+    switch_hysteresis: float = 0.8  # learned policy: switch when another engine is predicted under this share
+    min_dwell_frames: int = 10  # learned policy: frames followed before a switch for accuracy alone
 
     @field_validator("engines")
     @classmethod

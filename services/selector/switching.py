@@ -28,11 +28,11 @@ class SwitchSettings:
 
 @dataclass(frozen=True, eq=False)
 class EnginePoseIn:
-    """One engine's answer for this frame, as the switcher reads it."""
+    """One engine's answer for frame ``frame_seq``, as the switcher reads it."""
 
-    T_local_body: np.ndarray | None  # None: no valid pose
+    T_local_body: np.ndarray | None  # None: no valid (metric) pose
     epoch: int
-    metric: bool = True
+    frame_seq: int
 
 
 @dataclass(frozen=True, eq=False)
@@ -42,59 +42,84 @@ class SwitchOutput:
     valid: bool
     predicted_error_m: float  # the followed engine's predicted error (nan when none)
     switched: bool
+    ready: bool = True  # the output stands at a new frame (False: waiting for the followed engine's next answer)
 
 
 class Switcher:
-    """Frame by frame: the engine to follow and the output pose, continuous across switches."""
+    """Frame by frame: the engine to follow and the output pose, continuous across switches.
 
-    def __init__(self, settings: SwitchSettings = SwitchSettings()):
+    Engines answer asynchronously (a slow one lags), so every answer is recorded (``observe``) and the
+    output moves by an engine's motion from the frame the output stands at to the engine's newest frame:
+    exact whichever engine answered when.
+    """
+
+    def __init__(self, settings: SwitchSettings = SwitchSettings(), history_frames: int = 64):
         self.settings = settings
         self.source: str | None = None
         self.dwell = 0
         self.T_out: np.ndarray | None = None
-        self._last: dict[str, EnginePoseIn] = {}
+        self.out_frame = -1  # the frame whose pose the output holds
+        self.history_frames = int(history_frames)
+        self._history: dict[str, dict[int, EnginePoseIn]] = {}
         self.switches = 0
 
-    def _motion(self, engine: str, now: EnginePoseIn) -> np.ndarray | None:
-        """The engine's own motion since the last frame (None: it has no two poses in one epoch)."""
-        before = self._last.get(engine)
-        if before is None or before.T_local_body is None or now.T_local_body is None or before.epoch != now.epoch:
-            return None
-        return invert_transform(before.T_local_body) @ now.T_local_body
+    def observe(self, engine: str, pose: EnginePoseIn) -> None:
+        frames = self._history.setdefault(engine, {})
+        frames[pose.frame_seq] = pose
+        for old in [f for f in frames if f < pose.frame_seq - self.history_frames]:
+            del frames[old]
+
+    def _reachable(self, engine: str, now: EnginePoseIn) -> bool:
+        """Whether the engine can carry the output: a pose at the output's frame in the epoch of its newest."""
+        if now.T_local_body is None or now.frame_seq < self.out_frame:
+            return False
+        before = self._history.get(engine, {}).get(self.out_frame)
+        return before is not None and before.T_local_body is not None and before.epoch == now.epoch
 
     def step(self, predicted_m: Mapping[str, float], poses: Mapping[str, EnginePoseIn]) -> SwitchOutput:
+        """Decide with each engine's newest answer ``poses`` (also recorded) and its predicted error.
+
+        ``ready`` is False when the engine followed (after a switch to a slower one, say) has no answer
+        newer than the output's frame yet: nothing moved, the next answer of that engine decides.
+        """
         s = self.settings
-        motions = {e: self._motion(e, p) for e, p in poses.items()}
-        movable = [e for e, m in motions.items() if m is not None]
+        for engine, pose in poses.items():
+            self.observe(engine, pose)
 
         def error(e: str) -> float:
             value = predicted_m.get(e, np.inf)
             return float(value) if np.isfinite(value) else np.inf
 
-        switched = False
         if self.T_out is None:  # the first pose: the output's frame is the best valid engine's
             valid = [e for e, p in poses.items() if p.T_local_body is not None]
             if valid:
                 self.source = min(valid, key=error)
                 self.T_out = np.array(poses[self.source].T_local_body, float)
+                self.out_frame = poses[self.source].frame_seq
                 self.dwell = 1
-            self._last = dict(poses)
-            return SwitchOutput(self.source, self.T_out, self.T_out is not None,
-                                error(self.source) if self.source else np.nan, False)  # fmt: skip
-        if self.source not in movable:  # fall back at once
-            candidate = min(movable, key=error) if movable else None
-            switched = candidate is not None and candidate != self.source
+            ok = self.T_out is not None
+            return SwitchOutput(self.source, self.T_out, ok, error(self.source) if ok else np.nan, False, ok)
+        reach = [e for e, p in poses.items() if self._reachable(e, p)]
+        switched = False
+        if self.source not in reach:  # lost, gone, a new epoch: leave it at once
+            candidate = min(reach, key=error) if reach else None
+            switched = candidate is not None and self.source is not None and candidate != self.source
+            if candidate is not None or self.source is not None:
+                self.dwell = 0
             self.source = candidate
-            self.dwell = 0
-        elif movable:
-            best = min(movable, key=error)
+        elif reach:
+            best = min(reach, key=error)
             if (best != self.source and self.dwell >= s.min_dwell_frames
                     and error(best) < s.hysteresis * error(self.source)):  # fmt: skip
                 self.source, self.dwell, switched = best, 0, True
-        valid = self.source is not None
-        if valid:
-            self.T_out = self.T_out @ motions[self.source]
-            self.dwell += 1
         self.switches += int(switched)
-        self._last = dict(poses)
-        return SwitchOutput(self.source, self.T_out, valid, error(self.source) if valid else np.nan, switched)
+        if self.source is None:
+            return SwitchOutput(None, self.T_out, False, np.nan, switched, True)
+        now = poses[self.source]
+        if now.frame_seq <= self.out_frame:  # the engine followed has nothing newer yet
+            return SwitchOutput(self.source, self.T_out, True, error(self.source), switched, False)
+        before = self._history[self.source][self.out_frame]
+        self.T_out = self.T_out @ invert_transform(before.T_local_body) @ now.T_local_body
+        self.out_frame = now.frame_seq
+        self.dwell += 1
+        return SwitchOutput(self.source, self.T_out, True, error(self.source), switched, True)

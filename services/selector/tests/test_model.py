@@ -8,7 +8,8 @@ import pytest
 from scipy.stats import spearmanr
 
 from arcoord.selector.features import FeatureSchema, FeatureSchemaError
-from arcoord.selector.model import ErrorModel, ModelError, TrainSettings, sequences, train_model
+from arcoord.selector.model import ErrorModel, ModelError, TrainSettings, sequences
+from arcoord.selector.training import train_model
 
 SCHEMA = FeatureSchema(("a", "b"))
 FAST = TrainSettings(hidden=64, learning_rate=1e-3, weight_decay=1e-4, max_epochs=80, patience=8)

@@ -119,3 +119,50 @@ def test_engine_names_are_checked():
 
     with pytest.raises(SettingsError, match="ARCOORD_ENGINES"):
         load_settings(SelectorSettings, space=SPACE, device="d", engines="ok,not ok")
+
+
+def test_the_learned_policy_runs_on_the_bus_with_the_frames_metadata(bus_client, blur_model):
+    """ARCOORD_SELECTOR_MODEL set: the model's engines are read, blur decides, the output continues across the switch
+    and carries the predicted error."""
+    from arcoord.common.errors import SettingsError
+    from arcoord.selector.learned import LearnedPolicy
+
+    path, _ = blur_model
+    device = "phone-learned"
+    settings = SelectorSettings(space=SPACE, device=device, bus=bus_client, selector_model=str(path),
+                                min_dwell_frames=5)  # fmt: skip
+    with pytest.raises(SettingsError, match="selector model reads a,b"):
+        SelectorModule.__init__(object.__new__(SelectorModule), None,
+                                settings.model_copy(update={"engines": "vio"}))  # fmt: skip
+    origins = {"a": np.eye(4), "b": np.eye(4)}
+    origins["a"][:3, 3] = (3.0, 0.0, 0.0)
+    with open_session(bus_client) as engines, open_session(bus_client) as node, open_session(bus_client) as sink:
+        out = Inbox(sink, keys.selected_pose(SPACE, device), bus_pb2.SelectedPose)
+        module = SelectorModule(node, settings)
+        assert isinstance(module.policy, LearnedPolicy)
+        pub = {e: realtime_publisher(engines, keys.engine_pose(SPACE, device, e)) for e in ("a", "b")}
+        meta = realtime_publisher(engines, keys.frame_meta(SPACE, device))
+        time.sleep(0.5)
+        for seq in range(40):
+            frame_meta = bus_pb2.FrameMeta(blur_laplacian_var=1000.0 if seq < 20 else 100.0)
+            frame_meta.header.frame_seq, frame_meta.header.capture_stamp_ns = seq, 1_000_000 * seq
+            for i in range(5):  # the IMU since the last frame: at rest
+                sample = frame_meta.imu.add(stamp_ns=1_000_000 * seq - 200_000 * (4 - i))
+                sample.accel_m_s2.z = 9.81
+            meta.put(frame_meta.SerializeToString())
+            time.sleep(0.005)
+            for engine in ("a", "b"):
+                pose = engine_pose(device, engine, seq)
+                set_pose(pose.T_local_body, origins[engine] @ pose_matrix(pose.T_local_body))
+                pose.health.tracked_features, pose.health.inliers, pose.health.residual_px = 200, 150, 0.8
+                pose.processing_ms = 5.0  # the health the model was trained on
+                pub[engine].put(pose.SerializeToString())
+            time.sleep(0.02)
+        got = out.quiet()
+        module.close()
+    assert [p.header.frame_seq for p in got] == list(range(40))
+    sources = [p.source for p in got]
+    assert sources[:20] == ["a"] * 20 and sources[-1] == "b" and sources.count("b") >= 15
+    assert all(p.pose_valid and p.predicted_error_m > 0 for p in got[1:])
+    steps = np.diff([pose_matrix(p.T_local_cam)[:3, 3] for p in got], axis=0)
+    np.testing.assert_allclose(steps, np.tile([0.1, 0.0, 0.0], (39, 1)), atol=1e-9)  # 10 cm a frame, no jump

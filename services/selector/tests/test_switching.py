@@ -22,7 +22,7 @@ FRAMES = {"a": make_transform(rot_z(0.4), np.array([1.0, 2.0, 0.0])), "b": make_
 
 
 def pose(engine: str, k: int, epoch: int = 0, valid: bool = True) -> EnginePoseIn:
-    return EnginePoseIn(FRAMES[engine] @ truth(k) if valid else None, epoch)
+    return EnginePoseIn(FRAMES[engine] @ truth(k) if valid else None, epoch, k)
 
 
 def run(switcher, frames, predicted, poses=pose):
