@@ -24,6 +24,8 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--engines", default="orbslam3+vio", help="engines of the device: a preset or a,b")
     parser.add_argument("--vocabulary", type=Path, default=Path("data/orb_vocabulary.txt"))
     parser.add_argument("--cache", type=Path, default=Path("data/sequences"), help="rendered walks (reused)")
+    parser.add_argument("--selector-model", type=Path, default=None,
+                        help="a model from `arcoord selector train`: the learned selector (its engines = --engines)")
     parser.set_defaults(func=run)
 
 
@@ -41,7 +43,8 @@ def run(args: argparse.Namespace) -> int:
     console.print(f"streaming {sequence.name} ({args.seconds:.0f} s, 640x480 at 30 FPS) through the local stack ...")
     run_dir = Path(tempfile.mkdtemp(prefix="arcoord-demo-"))
     device = DeviceRun("phone1", sequence, clock_offset_ms=250.0, clock_drift_ppm=40.0)
-    report = run_live([device], args.engines, args.vocabulary, run_dir, console, space="demo")
+    report = run_live([device], args.engines, args.vocabulary, run_dir, console, space="demo",
+                      selector_model=args.selector_model)
     report["command"] = "arcoord demo"
     write_report(report, args.out / "demo.json")
     plot = plot_report(report, args.out / "demo.png")

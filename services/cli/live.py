@@ -120,6 +120,7 @@ def run_live(
     run_dir: Path,
     console,
     space: str = "bench",
+    selector_model: Path | None = None,
 ) -> dict:
     """Start the stack, register and stream every device at once, tear everything down; the report."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -141,7 +142,8 @@ def run_live(
     result_queue = context.Queue()
     started = time.monotonic()
     with (
-        LocalStack(vocabulary=vocabulary, run_dir=run_dir / "stack", log_level="WARNING") as stack,
+        LocalStack(vocabulary=vocabulary, run_dir=run_dir / "stack", log_level="WARNING",
+                   selector_model=selector_model) as stack,
         contextlib.ExitStack() as resources,
     ):
         console.print(

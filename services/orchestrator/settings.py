@@ -31,6 +31,7 @@ class OrchestratorSettings(ArcoordSettings):
 
     # Handed to the per-device services.
     vocabulary: Path | None = None  # ORB vocabulary for ORB-SLAM3 engines (ARCOORD_VOCABULARY)
+    selector_model: Path | None = None  # the learned selector's model for every device (ARCOORD_SELECTOR_MODEL)
     default_engines: str = DEFAULT_ENGINES  # engine preset of a registration that names none
     child_log_level: str = "INFO"
 

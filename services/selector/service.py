@@ -16,7 +16,7 @@ from prometheus_client import Counter
 
 from arcoord.common import keys
 from arcoord.common.bus import parse, realtime_publisher
-from arcoord.common.errors import BusError, KeyExprError, SettingsError
+from arcoord.common.errors import ArcoordError, BusError, KeyExprError
 from arcoord.common.pb import bus_pb2
 from arcoord.common.poses import pose_matrix, set_pose
 from arcoord.common.service import run_module
@@ -92,10 +92,15 @@ def default_policy(settings: SelectorSettings) -> SelectionPolicy:
     from arcoord.selector.model import ErrorModel
     from arcoord.selector.switching import SwitchSettings
 
-    model = ErrorModel.load(settings.selector_model)
+    try:
+        model = ErrorModel.load(settings.selector_model)
+    except ArcoordError as exc:  # the device keeps a pose: forwarding, with one clear line
+        log.error("selector: %s; forwarding instead", exc)
+        return ForwardingPolicy(settings.engine_names, settings.max_lag_frames)
     if settings.engine_names and settings.engine_names != model.engines:
-        raise SettingsError(f"ARCOORD_ENGINES {','.join(settings.engine_names)} but the selector model reads "
-                            f"{','.join(model.engines)} (set the same, or leave ARCOORD_ENGINES empty)")  # fmt: skip
+        log.error("selector: ARCOORD_ENGINES %s but the selector model %s reads %s; forwarding instead",
+                  ",".join(settings.engine_names), settings.selector_model, ",".join(model.engines))  # fmt: skip
+        return ForwardingPolicy(settings.engine_names, settings.max_lag_frames)
     log.info("selector: learned policy, model %s over %s", settings.selector_model, ", ".join(model.engines))
     return LearnedPolicy(model, SwitchSettings(settings.switch_hysteresis, settings.min_dwell_frames),
                          settings.max_lag_frames)  # fmt: skip

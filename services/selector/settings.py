@@ -18,8 +18,8 @@ class SelectorSettings(CalibratedDeviceSettings):
     """A device's selector. ``engines`` (ARCOORD_ENGINES): the engines it reads, in order of preference;
     empty reads every engine of the device, preferring the first one heard. ``calibration``: the device's, whose
     ``T_body_cam`` turns the engines' body poses into the camera poses the device gets (none: identity).
-    ``selector_model``: with a model, the learned policy reads the model's engines (``engines`` must then be
-    empty or the same)."""
+    ``selector_model``: with a model, the learned policy reads the model's engines (``engines`` empty or the same;
+    otherwise, or if the model cannot be read, it forwards and logs why)."""
 
     engines: str = ""
     max_lag_frames: int = 15  # an engine whose latest pose is this many frames behind no longer counts

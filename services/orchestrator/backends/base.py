@@ -155,13 +155,10 @@ def device_plan(spec: DeviceSpec, settings: OrchestratorSettings) -> list[Servic
         if settings.vocabulary is not None:
             env["ARCOORD_VOCABULARY"] = str(settings.vocabulary)
         plans.append(ServicePlan(f"engine:{engine}", "arcoord.engines", env))
-    plans.append(
-        ServicePlan(
-            "selector",
-            "arcoord.selector",
-            {"ARCOORD_ENGINES": ",".join(spec.engines), "ARCOORD_CALIBRATION": calibration},
-        )
-    )
+    selector = {"ARCOORD_ENGINES": ",".join(spec.engines), "ARCOORD_CALIBRATION": calibration}
+    if getattr(settings, "selector_model", None) is not None:
+        selector["ARCOORD_SELECTOR_MODEL"] = str(settings.selector_model)
+    plans.append(ServicePlan("selector", "arcoord.selector", selector))
     return plans
 
 

@@ -124,16 +124,18 @@ def test_engine_names_are_checked():
 def test_the_learned_policy_runs_on_the_bus_with_the_frames_metadata(bus_client, blur_model):
     """ARCOORD_SELECTOR_MODEL set: the model's engines are read, blur decides, the output continues across the switch
     and carries the predicted error."""
-    from arcoord.common.errors import SettingsError
     from arcoord.selector.learned import LearnedPolicy
+    from arcoord.selector.select import ForwardingPolicy
+    from arcoord.selector.service import default_policy
 
     path, _ = blur_model
     device = "phone-learned"
     settings = SelectorSettings(space=SPACE, device=device, bus=bus_client, selector_model=str(path),
                                 min_dwell_frames=5)  # fmt: skip
-    with pytest.raises(SettingsError, match="selector model reads a,b"):
-        SelectorModule.__init__(object.__new__(SelectorModule), None,
-                                settings.model_copy(update={"engines": "vio"}))  # fmt: skip
+    # a model of other engines, or no model at the path: one clear line, and the device still gets poses
+    assert isinstance(default_policy(settings.model_copy(update={"engines": "vio"})), ForwardingPolicy)
+    assert isinstance(default_policy(settings.model_copy(update={"selector_model": str(path) + ".gone"})),
+                      ForwardingPolicy)  # fmt: skip
     origins = {"a": np.eye(4), "b": np.eye(4)}
     origins["a"][:3, 3] = (3.0, 0.0, 0.0)
     with open_session(bus_client) as engines, open_session(bus_client) as node, open_session(bus_client) as sink:
