@@ -111,19 +111,18 @@ def calibration_bins(predicted_m: np.ndarray, actual_m: np.ndarray, engines, bin
     return out
 
 
-def selected_trajectories(model, held_out: dict, stack, entries, args) -> dict:
-    """Per held-out sequence: ATE / RPE10 / largest jump of the switched output and of each engine alone."""
+def selected_trajectories(model, held_out: dict, stack, entries) -> dict:
+    """Per held-out sequence (``held_out``: its engine tracks by name): ATE / RPE10 / largest jump of the switched
+    output and of each engine alone, and the oracle's ATE."""
     from arcoord.common.accuracy import EngineRun, engine_report, oracle_report
     from arcoord.common.datasets.euroc import read_euroc
-    from arcoord.selector.dataset import EngineTrack
     from arcoord.selector.switching import EnginePoseIn, Switcher
 
     folders = {name: folder for name, folder, _ in entries}
     out = {}
-    for name in held_out:
+    for name, tracks in held_out.items():
         x, _ = stack([name])
         predicted = model.predict_m(x)
-        tracks = {e: EngineTrack.load(args.cache / name / f"{e}-{args.max_frames or 'all'}.npz") for e in model.engines}
         gt = read_euroc(folders[name]).groundtruth.trajectory
         switcher = Switcher()
         n = len(predicted)
@@ -177,7 +176,7 @@ def run_train(args: argparse.Namespace) -> int:
         ensure_vocabulary(args.vocabulary, console)
     entries = [entry for data in args.data for entry in dataset_sequences(data)]
     schema = FeatureSchema(tuple(engines))
-    per_sequence = {}
+    per_sequence, tracks_of = {}, {}
     with Progress(console=console) as progress:
         task = progress.add_task("engine runs", total=len(entries) * len(engines))
         for name, folder, split in entries:
@@ -188,6 +187,7 @@ def run_train(args: argparse.Namespace) -> int:
             rows = sequence_rows(schema, stamps, blur, imu.stamps_ns, imu.gyro_rad_s, imu.accel_m_s2, tracks)
             targets = sequence_targets(sequence.groundtruth.trajectory, tracks, schema.engines, args.horizon)
             per_sequence[name] = (split, rows, targets)
+            tracks_of[name] = tracks
     train = [n for n, (split, _, _) in per_sequence.items() if split == "train"] or list(per_sequence)[:1]
     held_out = [n for n in per_sequence if n not in train]
     validation = args.validation or train[-1]
@@ -231,7 +231,7 @@ def run_train(args: argparse.Namespace) -> int:
         table.add_row(name, *(f"{row[e]:.2f}" if row[e] is not None else "-" for e in engines),
                       f"{row['picked_best']:.0%}" if row["picked_best"] is not None else "-")  # fmt: skip
     console.print(table)
-    evaluation_traj = selected_trajectories(model, {n: per_sequence[n] for n in held_out}, stack, entries, args)
+    evaluation_traj = selected_trajectories(model, {n: tracks_of[n] for n in held_out}, stack, entries)
     trajectories = Table(title="held-out sequences: the selected output (switching on predicted error) and each engine")
     for column in ("sequence", "trajectory", "ATE SE3 cm", "RPE10 cm", "largest jump cm", "switches"):
         trajectories.add_column(column)

@@ -13,7 +13,6 @@ its schema.
 
 from __future__ import annotations
 
-import logging
 import pickle
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -24,8 +23,6 @@ from torch import nn
 
 from arcoord.common.errors import ArcoordError
 from arcoord.selector.features import FeatureSchema
-
-log = logging.getLogger(__name__)
 
 RPE_FLOOR_M = 1e-3  # 1 mm: below it errors are noise, and log(0) is not a target
 MODEL_KINDS = ("mlp", "lstm")

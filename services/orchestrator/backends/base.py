@@ -156,7 +156,7 @@ def device_plan(spec: DeviceSpec, settings: OrchestratorSettings) -> list[Servic
             env["ARCOORD_VOCABULARY"] = str(settings.vocabulary)
         plans.append(ServicePlan(f"engine:{engine}", "arcoord.engines", env))
     selector = {"ARCOORD_ENGINES": ",".join(spec.engines), "ARCOORD_CALIBRATION": calibration}
-    if getattr(settings, "selector_model", None) is not None:
+    if settings.selector_model is not None:
         selector["ARCOORD_SELECTOR_MODEL"] = str(settings.selector_model)
     plans.append(ServicePlan("selector", "arcoord.selector", selector))
     return plans
