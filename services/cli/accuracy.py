@@ -46,6 +46,8 @@ def add_parser(sub) -> None:
     p.add_argument("--max-frames", type=int, default=0, help="frames per sequence (0: all)")
     p.add_argument("--frame-timeout", type=float, default=3.0, help="lockstep: seconds to wait for every engine")
     p.add_argument("--vocabulary", type=Path, default=Path("data/orb_vocabulary.txt"))
+    p.add_argument("--selector-model", type=Path, default=None,
+                   help="the learned selector's model (arcoord selector train); default: forwarding")  # fmt: skip
     p.add_argument("--json", type=Path, required=True)
     p.add_argument("--plots", type=Path, default=None, help="directory for PNG plots (default: beside the JSON)")
     p.set_defaults(func=run_accuracy)
@@ -78,15 +80,22 @@ def dataset_sequences(dataset: Path, names: str = "") -> list[tuple[str, Path, s
 
 
 class PoseCollector:
-    """Every engine's EnginePose of one device from the bus, by engine and frame; ``wait_frame`` for lockstep."""
+    """Every engine's EnginePose and the selector's SelectedPose of one device from the bus, by frame.
+
+    ``wait_frame`` (lockstep) waits for every engine and the selector.
+    """
 
     def __init__(self, session, space: str, device: str, engines: list[str]):
         from arcoord.common import keys
 
         self.engines = list(engines)
         self.poses: dict[str, dict[int, object]] = {e: {} for e in engines}
+        self.selected: dict[int, object] = {}
         self._cond = threading.Condition()
-        self._subscriber = session.declare_subscriber(keys.engine_poses(space, device), self._on_pose)
+        self._subscribers = [
+            session.declare_subscriber(keys.engine_poses(space, device), self._on_pose),
+            session.declare_subscriber(keys.selected_pose(space, device), self._on_selected),
+        ]
 
     def _on_pose(self, sample) -> None:
         from arcoord.common.pb import bus_pb2
@@ -97,6 +106,14 @@ class PoseCollector:
                 self.poses[pose.engine][int(pose.header.frame_seq)] = pose
                 self._cond.notify_all()
 
+    def _on_selected(self, sample) -> None:
+        from arcoord.common.pb import bus_pb2
+
+        pose = bus_pb2.SelectedPose.FromString(sample.payload.to_bytes())
+        with self._cond:
+            self.selected[int(pose.header.frame_seq)] = pose
+            self._cond.notify_all()
+
     def valid_poses(self, engine: str) -> int:
         """How many valid poses ``engine`` published so far."""
         with self._cond:
@@ -105,10 +122,13 @@ class PoseCollector:
     def wait_frame(self, frame_seq: int, timeout_s: float) -> bool:
         """Wait until every engine answered ``frame_seq`` (True) or ``timeout_s`` passed (False)."""
         with self._cond:
-            return self._cond.wait_for(lambda: all(frame_seq in p for p in self.poses.values()), timeout_s)
+            return self._cond.wait_for(
+                lambda: frame_seq in self.selected and all(frame_seq in p for p in self.poses.values()), timeout_s
+            )
 
     def close(self) -> None:
-        self._subscriber.undeclare()
+        for subscriber in self._subscribers:
+            subscriber.undeclare()
 
 
 def engine_run(engine: str, poses: dict, stamps_ns: np.ndarray):
@@ -131,6 +151,52 @@ def engine_run(engine: str, poses: dict, stamps_ns: np.ndarray):
         if pose.pose_valid:
             T[seq] = pose_matrix(pose.T_local_body)
     return EngineRun(engine, np.asarray(stamps_ns, np.int64), valid, T, metric, epochs, tuple(states), ms)
+
+
+def selected_run(poses: dict, stamps_ns: np.ndarray, T_body_cam: np.ndarray):
+    """The selector's output as an ``EngineRun`` named ``selected``: its camera poses in the body frame.
+
+    The output is one continuous local frame across engine switches, so it is scored as one epoch.
+    """
+    from arcoord.common.accuracy import EngineRun
+    from arcoord.common.geometry import invert_transform
+    from arcoord.common.poses import pose_matrix
+
+    n = len(stamps_ns)
+    valid, metric = np.zeros(n, bool), np.zeros(n, bool)
+    T = np.full((n, 4, 4), np.nan)
+    epochs = np.full(n, -1, np.int64)
+    states = [""] * n
+    T_cam_body = invert_transform(np.asarray(T_body_cam, float))
+    for seq, pose in poses.items():
+        if not 0 <= seq < n:
+            continue
+        valid[seq], metric[seq], epochs[seq] = pose.pose_valid, pose.metric, 0
+        states[seq] = "TRACKING" if pose.pose_valid else "LOST"
+        if pose.pose_valid:
+            T[seq] = pose_matrix(pose.T_local_cam) @ T_cam_body
+    return EngineRun("selected", np.asarray(stamps_ns, np.int64), valid, T, metric, epochs, tuple(states),
+                     np.full(n, np.nan))  # fmt: skip
+
+
+def selector_report(engines: dict[str, dict], selected: dict) -> dict:
+    """The selected output against the best single engine of the run (lowest metric SE3 ATE), as the targets ask:
+    ATE at most 0.9 x, RPE over 10 frames and the largest jump no worse."""
+    scored = [(r["ate_se3_metric_m"], e) for e, r in engines.items() if r["ate_se3_metric_m"] is not None]
+    if not scored or selected["ate_se3_metric_m"] is None:
+        return {"best_single": None}
+    best_ate, best = min(scored)
+    b = engines[best]
+
+    def ratio(x, y):
+        return None if x is None or not y else float(x / y)
+
+    return {
+        "best_single": best,
+        "ate_ratio": ratio(selected["ate_se3_metric_m"], best_ate),
+        "rpe10_ratio": ratio(selected["rpe_10_frames"]["translation_m_rmse"], b["rpe_10_frames"]["translation_m_rmse"]),
+        "jump_ratio": ratio(selected["largest_jump_m"], b["largest_jump_m"]),
+    }
 
 
 def run_accuracy(args: argparse.Namespace) -> int:
@@ -160,7 +226,8 @@ def run_accuracy(args: argparse.Namespace) -> int:
     plots_dir = args.plots or args.json.parent / (args.json.stem + "-plots")
     report: dict = {
         "benchmark": "accuracy",
-        "command": "arcoord bench accuracy " + " ".join(
+        "command": "arcoord bench accuracy "
+        + " ".join(
             f"--{k.replace('_', '-')} {v}" for k, v in sorted(vars(args).items()) if k not in ("func", "bench_command")
         ),
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
@@ -170,7 +237,12 @@ def run_accuracy(args: argparse.Namespace) -> int:
     runs_total = len(args.bitrate) * len(args.mode) * len(sequences)
     oracles: dict[str, list] = {}  # per bitrate and mode: each sequence's per-frame errors, for the suite oracle
     started = time.monotonic()
-    with LocalStack(vocabulary=args.vocabulary, run_dir=run_dir / "stack", log_level="WARNING") as stack:
+    report["selector"] = f"learned {args.selector_model}" if args.selector_model else "forwarding"
+    stack_settings = {"selector_model": args.selector_model.resolve()} if args.selector_model else {}
+    if args.selector_model and not args.selector_model.is_file():
+        raise ArcoordError(f"--selector-model: no such model {args.selector_model} (make one: arcoord selector train)")
+    with LocalStack(vocabulary=args.vocabulary, run_dir=run_dir / "stack", log_level="WARNING",
+                    **stack_settings) as stack:  # fmt: skip
         with open_session(client_settings(stack.router)) as session:
             columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
             with Progress(*columns, console=console, transient=True) as progress:
@@ -207,6 +279,9 @@ def run_accuracy(args: argparse.Namespace) -> int:
                             stamps = seq.frame_stamps_ns[:n]
                             gt = seq.groundtruth.trajectory
                             runs = [engine_run(e, collector.poses[e], stamps) for e in engines]
+                            chosen = selected_run(collector.selected, stamps, seq.camera.T_body_cam)
+                            engine_reports = {r.engine: engine_report(gt, r) for r in runs}
+                            selected = engine_report(gt, chosen)
                             row = {
                                 "sequence": name, "split": split, "mode": mode, "bitrate_mbps": mbps,
                                 "frames": n, "wall_s": round(time.monotonic() - t_run, 1),
@@ -214,11 +289,13 @@ def run_accuracy(args: argparse.Namespace) -> int:
                                 "access_unit_kbytes_mean": round(
                                     float(np.mean([f.access_unit_bytes for f in stream.frames])) / 1e3, 2
                                 ),
-                                "engines": {r.engine: engine_report(gt, r) for r in runs},
+                                "engines": engine_reports,
+                                "selected": selected,
+                                "selector": selector_report(engine_reports, selected),
                                 "oracle": oracle_report(gt, runs) if len(runs) > 1 else None,
                             }  # fmt: skip
                             report["runs"].append(row)
-                            _save_runs(runs, plots_dir / f"{name}-{mode}-{mbps:g}mbps.npz")
+                            _save_runs(runs + [chosen], plots_dir / f"{name}-{mode}-{mbps:g}mbps.npz")
                             if len(runs) > 1:
                                 oracles.setdefault(f"{mbps:g}mbps-{mode}", []).append(oracle_errors(gt, runs))
                             _plot_run(gt, runs, row, plots_dir / f"{name}-{mode}-{mbps:g}mbps.png")
@@ -263,12 +340,18 @@ def summarise(report: dict) -> dict:
             for field in ("ate_se3_metric_m", "ate_sim3_m", "largest_jump_m", "completion_after_init",
                           "ms_per_frame_p50", "time_to_first_pose_s"):  # fmt: skip
                 g.setdefault(field, []).append(r[field])
+        sel = group.setdefault("selected", {"held_out": [], "all": []})
+        sel["all"].append(row)
+        if row.get("split") == "test":
+            sel["held_out"].append(row)
         oracle = row["oracle"]
         if oracle and oracle["ate_m"] is not None and oracle["ate_on_best_frames_m"] is not None:
             group["oracle_ate_m"].append(oracle["ate_m"])
             group["best_single_ate_m"].append(oracle["best_single_ate_m"])
             group["oracle_on_best_m"].append(oracle["ate_on_best_frames_m"])
     for group in out.values():
+        rows = group.pop("selected")
+        group["selected"] = {which: _selected_summary(rows[which]) for which in ("held_out", "all")}
         for g in group["engines"].values():
             for field, values in list(g.items()):
                 finite = [v for v in values if v is not None]
@@ -282,6 +365,40 @@ def summarise(report: dict) -> dict:
             "gain_of_means": float(1 - np.mean(ob) / np.mean(b)) if ob and np.mean(b) > 0 else None,
         }
     return out
+
+
+def _selected_summary(rows: list[dict]) -> dict | None:
+    """Mean ATE, RPE10 and largest jump of the selected output and of each engine over ``rows`` (sequences where
+    every one of them scored), and the selected output's ratios against the engine of lowest mean ATE."""
+    if not rows:
+        return None
+    names = ["selected", *rows[0]["engines"]]
+
+    def pick(row, name):
+        return row["selected"] if name == "selected" else row["engines"][name]
+
+    usable = [r for r in rows if all(pick(r, n)["ate_se3_metric_m"] is not None for n in names)]
+    if not usable:
+        return {"sequences": 0}
+    means = {
+        n: {
+            "ate_se3_metric_m": float(np.mean([pick(r, n)["ate_se3_metric_m"] for r in usable])),
+            "rpe10_m": float(np.mean([pick(r, n)["rpe_10_frames"]["translation_m_rmse"] or 0.0 for r in usable])),
+            "largest_jump_m": float(np.max([pick(r, n)["largest_jump_m"] or 0.0 for r in usable])),
+        }
+        for n in names
+    }
+    best = min((means[n]["ate_se3_metric_m"], n) for n in names[1:])[1]
+    sel, b = means["selected"], means[best]
+    return {
+        "sequences": len(usable),
+        "of": len(rows),
+        "means": means,
+        "best_single": best,
+        "ate_ratio": sel["ate_se3_metric_m"] / b["ate_se3_metric_m"] if b["ate_se3_metric_m"] else None,
+        "rpe10_ratio": sel["rpe10_m"] / b["rpe10_m"] if b["rpe10_m"] else None,
+        "jump_ratio": sel["largest_jump_m"] / b["largest_jump_m"] if b["largest_jump_m"] else None,
+    }
 
 
 def _cm(value) -> str:
@@ -303,12 +420,24 @@ def print_tables(report: dict, console) -> None:
             f"{_cm(o['ate_on_best_frames_m'])} cm (gain {gain} %)"
         )
 
+    for key, group in report.get("summary", {}).items():
+        held = (group.get("selected") or {}).get("held_out") or (group.get("selected") or {}).get("all")
+        if held and held.get("sequences"):
+            m = held["means"]
+            console.print(
+                f"selector ({report.get('selector', 'forwarding')}), {key}, {held['sequences']} sequence(s): "
+                f"ATE {_cm(m['selected']['ate_se3_metric_m'])} cm against {held['best_single']}'s "
+                f"{_cm(m[held['best_single']]['ate_se3_metric_m'])} (x{_num(held['ate_ratio'], 2)}), "
+                f"RPE10 x{_num(held['rpe10_ratio'], 2)}, largest jump x{_num(held['jump_ratio'], 2)}"
+            )
+
     for row in report["runs"]:
         table = Table(title=f"{row['sequence']} ({row['split']}) {row['mode']} {row['bitrate_mbps']:g} Mbit/s")
         for col in ("engine", "ATE se3 cm", "ATE sim3 cm", "scale err %", "RPE10 cm/deg", "jump cm", "compl %",
                     "first s", "metric s", "ms p50/p95", "epochs"):  # fmt: skip
             table.add_column(col)
-        for engine, r in row["engines"].items():
+        rows = list(row["engines"].items()) + ([("selected", row["selected"])] if "selected" in row else [])
+        for engine, r in rows:
             rpe = r["rpe_10_frames"]
             table.add_row(
                 engine, _cm(r["ate_se3_metric_m"]), _cm(r["ate_sim3_m"]), _cm(r["scale_error"]),

@@ -1,10 +1,11 @@
 """``arcoord selector train``: the learned selector's error model from the engines' offline runs.
 
 Each engine runs offline over each sequence (in a process of its own: an ORB-SLAM3 crash costs one run,
-not the command) and its per-frame answers are cached (``--cache``/<sequence>/<engine>.npz, with the
-frames' blur beside), so a second training reuses them. Features and targets come from
-``arcoord.selector.dataset``; sequences are split as the suite says (``split: train`` trains, the
-others are held out and evaluated), one training sequence validates for early stopping. The model goes
+not the command) and its per-frame answers are cached (``--cache``/<sequence>/<engine>-<code digest>.npz,
+with the frames' blur beside), so a second training reuses them and a changed engine runs again.
+Features and targets come from ``arcoord.selector.dataset``; sequences are split as the suite says
+(``split: train`` trains, the others are held out and evaluated), one training sequence validates for
+early stopping. The model goes
 to ``--out`` with its schema, and a JSON report beside it: per held-out sequence and engine, the
 Spearman correlation of predicted and actual RPE, and how often the engine predicted best was best.
 """
@@ -75,7 +76,7 @@ def cached_tracks(name: str, folder: Path, engines: list[str], args, progress, t
     where.mkdir(parents=True, exist_ok=True)
     tracks = {}
     for engine in engines:
-        path = where / f"{engine}-{args.max_frames or 'all'}.npz"
+        path = where / f"{engine}-{registry.source_digest(engine)}-{args.max_frames or 'all'}.npz"
         if path.is_file():
             tracks[engine] = EngineTrack.load(path)
         else:

@@ -7,6 +7,7 @@ image of an engine installs its libraries (``pyorbslam3`` for ORB-SLAM3).
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +26,7 @@ class EnginePreset:
     factory: Factory  # (preset name, calibration, vocabulary path) -> Engine
     inertial: bool = False
     needs_vocabulary: bool = False
+    package: str = ""  # the engine's package under arcoord.engines (its code: ``source_digest``)
 
 
 _PRESETS: dict[str, EnginePreset] = {}
@@ -66,13 +68,29 @@ def _orbslam3(inertial: bool) -> Factory:
     return make
 
 
-register(EnginePreset("orbslam3-mono", "ORB-SLAM3, monocular (scale arbitrary)", _orbslam3(False), False, True))
+register(
+    EnginePreset("orbslam3-mono", "ORB-SLAM3, monocular (scale arbitrary)", _orbslam3(False), False, True, "orbslam3")
+)
 register(
     EnginePreset(
         "orbslam3-mono-inertial", "ORB-SLAM3, monocular-inertial (metric once the IMU initialises)",
-        _orbslam3(True), True, True,
+        _orbslam3(True), True, True, "orbslam3",
     )
 )  # fmt: skip
+
+
+def source_digest(name: str) -> str:
+    """A digest of the code preset ``name`` runs (its package and the engine contract, tests left out):
+    what an engine output cached offline is keyed by, so a changed engine is run again."""
+    root = Path(__file__).resolve().parent
+    files = [root / "base.py", root / "offline.py"]
+    package = preset(name).package
+    if package:
+        files += sorted(p for p in (root / package).rglob("*.py") if "tests" not in p.relative_to(root).parts)
+    h = hashlib.sha256(name.encode())
+    for path in files:
+        h.update(path.relative_to(root).as_posix().encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()[:12]
 
 
 def _vio(name: str, calibration: DeviceCalibration, vocabulary_path: Path | None) -> Engine:
@@ -82,7 +100,7 @@ def _vio(name: str, calibration: DeviceCalibration, vocabulary_path: Path | None
 
 
 register(EnginePreset("vio", "vio (ours, gtsam): KLT + IMU preintegration + iSAM2 fixed-lag smoother, metric",
-                      _vio, inertial=True, needs_vocabulary=False))  # fmt: skip
+                      _vio, inertial=True, needs_vocabulary=False, package="vio"))  # fmt: skip
 
 
 def _direct(name: str, calibration: DeviceCalibration, vocabulary_path: Path | None) -> Engine:
@@ -92,4 +110,4 @@ def _direct(name: str, calibration: DeviceCalibration, vocabulary_path: Path | N
 
 
 register(EnginePreset("direct", "direct (ours, experimental): photometric odometry on inverse-depth keyframes, "
-                      "metric by the IMU", _direct, inertial=True, needs_vocabulary=False))  # fmt: skip
+                      "metric by the IMU", _direct, inertial=True, package="direct"))  # fmt: skip

@@ -19,7 +19,7 @@ def test_train_runs_the_engine_caches_its_track_and_writes_a_loadable_model(rend
     argv = ["selector", "train", "--data", str(walk), "--engines", "vio", "--max-frames", "150",
             "--out", str(out), "--cache", str(cache)]  # fmt: skip
     assert cli.main(argv) == 0
-    track = next((cache / walk.name).glob("vio-150.npz"))
+    track = next((cache / walk.name).glob("vio-*-150.npz"))
     model = ErrorModel.load(out, FeatureSchema(("vio",)))
     report = json.loads(out.with_suffix(".json").read_text())
     assert report["train"] == [walk.name] and report["held_out"] == [] and report["epochs"] >= 1

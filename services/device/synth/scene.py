@@ -34,6 +34,8 @@ TEXTURE_LICENCES = {
 TILE_TEXTURES = ("brick", "grass", "gravel")
 PHOTO_TEXTURES = ("astronaut", "camera", "coins", "hubble_deep_field", "rocket", "coffee", "chelsea", "text")
 PAINT = "paint"  # a plain, nearly textureless patch
+CONCRETE = "concrete"  # smooth, low-contrast mottling: gradients for direct methods, few corners
+SCENE_STYLES = ("textured", "plain")
 
 # The largest room extent accepted, metres: beyond it a render would mostly see blurred far walls.
 MAX_ROOM_EXTENT_M = 80.0
@@ -104,6 +106,8 @@ def load_texture(name: str) -> np.ndarray:
         yy, xx = np.mgrid[0:64, 0:64] / 63.0
         tex = 0.72 + 0.03 * xx - 0.02 * yy  # a faint gradient: low texture, not perfectly flat
         return tex.astype(np.float32)
+    if name == CONCRETE:
+        return _concrete()
     import skimage.data
 
     if name not in TEXTURE_LICENCES:
@@ -115,6 +119,21 @@ def load_texture(name: str) -> np.ndarray:
     lo, hi = np.percentile(img, [1, 99])
     img = np.clip((img - lo) / max(hi - lo, 1e-3), 0.0, 1.0)
     return (0.12 + 0.76 * img).astype(np.float32)
+
+
+def _concrete(size: int = 256, seed: int = 7) -> np.ndarray:
+    """Polished-concrete mottling: low-pass noise (features of 1/8 of the tile and up), +-8 % grey.
+
+    Smooth on purpose: a corner detector finds little in it, an intensity gradient is everywhere.
+    """
+    rng = np.random.default_rng(seed)
+    f = np.fft.fftfreq(size)
+    radius = np.hypot(f[:, None], f[None, :])
+    spectrum = np.fft.fft2(rng.standard_normal((size, size)))
+    # Two octaves of low-pass noise, periodic so the tiles meet without a seam.
+    smooth = np.fft.ifft2(spectrum * (np.exp(-((radius * 24.0) ** 2)) + 0.5 * np.exp(-((radius * 10.0) ** 2)))).real
+    smooth /= max(float(np.abs(smooth).max()), 1e-9)
+    return (0.62 + 0.08 * smooth).astype(np.float32)
 
 
 def _rect(origin, u, v, texture, tile_m=None, albedo=1.0) -> Quad:
@@ -150,12 +169,20 @@ def build_room(
     n_boxes: int = 8,
     n_posters: int = 10,
     low_texture_walls: int = 1,
+    style: str = "textured",
 ) -> Scene:
     """A room around the camera positions (N, 3): walls beyond the path, furniture kept clear of it.
 
     ``low_texture_walls`` of the four walls are plain paint (with a poster or two), so some views
-    hold few features; the floor is gravel with a grass rug, the ceiling plain.
+    hold few features; the floor is gravel with a grass rug, the ceiling plain. ``style="plain"``
+    is the low-texture room: every wall painted (a rare photo panel), a concrete floor, painted
+    furniture and two posters, so corners are few and edges and shading carry the views.
     """
+    if style not in SCENE_STYLES:
+        raise SynthesisError(f"unknown scene style {style!r}; known: {', '.join(SCENE_STYLES)}")
+    plain_room = style == "plain"
+    if plain_room:
+        low_texture_walls, n_posters = 4, min(n_posters, 2)
     p = np.asarray(positions_m, float)
     if p.ndim != 2 or p.shape[1] != 3 or len(p) < 2 or not np.all(np.isfinite(p)):
         raise SynthesisError("build_room needs at least two finite camera positions (N, 3)")
@@ -175,7 +202,7 @@ def build_room(
     dx, dy, dz = size
     ex, ey, ez = np.array([dx, 0, 0]), np.array([0, dy, 0]), np.array([0, 0, dz])
     quads: list[Quad] = [
-        _rect(lo, ey, ex, "gravel", tile_m=1.6, albedo=0.9),  # floor, normal +z
+        _rect(lo, ey, ex, CONCRETE if plain_room else "gravel", tile_m=1.6, albedo=0.9),  # floor, normal +z
         _rect(lo + ez, ex, ey, PAINT, albedo=1.0),  # ceiling, normal -z
     ]
     # Walls with inward normals; which ones are plain paint is drawn at random.
@@ -187,17 +214,21 @@ def build_room(
     ]
     plain = set(rng.choice(4, size=min(low_texture_walls, 4), replace=False).tolist())
     for i, (o, up, along) in enumerate(walls):
-        quads += _wall_panels(o, up, along, rng, low_texture=i in plain)
-    # A grass rug on the floor, slightly above it.
-    rug_size = np.minimum(size[:2] * 0.4, 3.0)
-    rug_lo = lo[:2] + rng.uniform(0.1, 0.9, 2) * (size[:2] - rug_size)
-    quads.append(_rect([rug_lo[0], rug_lo[1], floor_z + 0.005], [0, rug_size[1], 0], [rug_size[0], 0, 0], "grass", 0.8))
+        quads += _wall_panels(o, up, along, rng, low_texture=i in plain, plain_room=plain_room)
+    if not plain_room:  # a grass rug on the floor, slightly above it
+        rug_size = np.minimum(size[:2] * 0.4, 3.0)
+        rug_lo = lo[:2] + rng.uniform(0.1, 0.9, 2) * (size[:2] - rug_size)
+        rug = _rect([rug_lo[0], rug_lo[1], floor_z + 0.005], [0, rug_size[1], 0], [rug_size[0], 0, 0], "grass", 0.8)
+        quads.append(rug)
     quads += _posters(walls, plain, rng, n_posters, floor_z)
     boxes = _place_boxes(p, lo, hi, rng, n_boxes, clearance_m)
     for b_lo, b_hi in boxes:
-        tex = [str(rng.choice(PHOTO_TEXTURES)) for _ in range(2)] + [
-            PAINT if rng.random() < 0.3 else str(rng.choice(PHOTO_TEXTURES))
-        ]
+        if plain_room:
+            tex = [PAINT, CONCRETE]
+        else:
+            tex = [str(rng.choice(PHOTO_TEXTURES)) for _ in range(2)] + [
+                PAINT if rng.random() < 0.3 else str(rng.choice(PHOTO_TEXTURES))
+            ]
         quads += box_quads(b_lo, b_hi, tex, albedo=float(rng.uniform(0.7, 1.0)))
     lights = [
         Light(np.array([lo[0] + fx * dx, lo[1] + fy * dy, ceiling_z - 0.2]), 1.0, range_m=max(dx, dy) * 0.6)
@@ -215,16 +246,17 @@ def build_room(
 _PANEL_CHOICES = ("photo", "brick", "gravel", "paint")
 _PANEL_WEIGHTS = (0.55, 0.2, 0.1, 0.15)
 _LOW_TEXTURE_PANEL_WEIGHTS = (0.15, 0.05, 0.0, 0.8)
+_PLAIN_ROOM_PANEL_WEIGHTS = (0.05, 0.0, 0.0, 0.95)
 
 
-def _wall_panels(o, up, along, rng, low_texture: bool) -> list[Quad]:
+def _wall_panels(o, up, along, rng, low_texture: bool, plain_room: bool = False) -> list[Quad]:
     """A wall as full-height vertical panels 0.8-1.8 m wide, each with its own texture."""
     length = float(np.linalg.norm(along))
     a = along / length
     height = float(np.linalg.norm(up))
     quads: list[Quad] = []
     s = 0.0
-    weights = _LOW_TEXTURE_PANEL_WEIGHTS if low_texture else _PANEL_WEIGHTS
+    weights = _PLAIN_ROOM_PANEL_WEIGHTS if plain_room else _LOW_TEXTURE_PANEL_WEIGHTS if low_texture else _PANEL_WEIGHTS
     while s < length - 1e-6:
         w = min(float(rng.uniform(0.8, 1.8)), length - s)
         if length - s - w < 0.4:  # no sliver at the end
@@ -237,6 +269,9 @@ def _wall_panels(o, up, along, rng, low_texture: bool) -> list[Quad]:
             img = load_texture(name)
             repeats_v = height / (w * img.shape[0] / img.shape[1])
             quads.append(Quad(origin + a * w, -a * w, up, name, 1.0, repeats_v, float(rng.uniform(0.8, 1.0))))
+        elif kind == "paint" and plain_room:  # plastered: the concrete mottling, no corners
+            tile_m = float(rng.uniform(0.9, 1.4))
+            quads.append(_rect(origin, up, a * w, CONCRETE, tile_m=tile_m, albedo=float(rng.uniform(0.8, 1.0))))
         elif kind == "paint":
             quads.append(_rect(origin, up, a * w, PAINT, albedo=float(rng.uniform(0.85, 1.0))))
         else:

@@ -63,6 +63,7 @@ class SynthConfig:
     imu_rate_hz: float = 200.0
     imu_noise: ImuNoise = field(default_factory=ImuNoise)
     scene_seed: int = 0
+    scene_style: str = "textured"  # or "plain": the low-texture room (scene.SCENE_STYLES)
 
     def to_dict(self) -> dict:
         return to_plain(asdict(self))
@@ -161,7 +162,7 @@ def synthesize(
             for (m, T_bc), s in zip(motions, config.devices)
         ]
     )
-    scene = build_room(all_positions, seed=config.scene_seed)
+    scene = build_room(all_positions, seed=config.scene_seed, style=config.scene_style)
     total = sum(len(frame_times_s(s.seconds, config.fps)) for s in config.devices)
     done = 0
     results = []

@@ -31,7 +31,7 @@ from arcoord.common.geometry import invert_transform
 from arcoord.engines.base import Engine, EngineHealth, EngineInput, EngineKeyframe, EngineOutput, check_frame
 from arcoord.engines.direct.depth import Keyframe, next_keyframe, refresh_tracking, seeded_keyframe, update_depths
 from arcoord.engines.direct.initialise import TwoViewBootstrap
-from arcoord.engines.direct.photometric import Alignment, align, level_intrinsics, pyramid
+from arcoord.engines.direct.photometric import Alignment, align, level_intrinsics, pyramid, steering_variance
 from arcoord.engines.direct.scale import ScaleSample, align_scale
 from arcoord.engines.direct.settings import DirectSettings
 from arcoord.engines.vio.imu import ImuBuffer, bias_of, preintegration_params
@@ -124,7 +124,8 @@ class DirectEngine(Engine):
         T_pred = step @ self._T_cur_kf
         R_prior = None if R_cur_prev is None else R_cur_prev @ self._T_cur_kf[:3, :3]
         gain = _exposure(levels, kf)
-        result = align(levels, kf.tracking, kf.x_n, kf.rho, kf.sigma2, self.K, T_pred, gain, R_prior, s)
+        s2 = steering_variance(kf.rho, kf.sigma2, s.steer_sigma_ratio, s.min_steering_points)
+        result = align(levels, kf.tracking, kf.x_n, kf.rho, s2, self.K, T_pred, gain, R_prior, s)
         self._last_alignment = result
         if not self._tracked(result):
             self._lost += 1

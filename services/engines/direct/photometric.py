@@ -120,6 +120,23 @@ class Alignment:
     iterations: int
 
 
+def steering_variance(rho: np.ndarray, sigma2: np.ndarray, max_sigma_ratio: float, min_points: int) -> np.ndarray:
+    """The inverse-depth variances ``align`` weighs points by, with the unsure ones (sigma / rho above
+    ``max_sigma_ratio``) made too uncertain to steer the pose, if at least ``min_points`` sure ones remain.
+
+    A translation fitted to noisy inverse depths has the wrong length even with variance weights (errors
+    in the variables), the depths filtered from that pose inherit it, and the loop drifts the map's
+    scale: on the walk without IMU corrections 0.97 -> 0.70 in 30 s; with the unsure points left out of
+    the pose 1.02 -> 0.99-1.05. Those points still get their depth filtered.
+    """
+    if max_sigma_ratio <= 0:
+        return sigma2
+    unsure = np.sqrt(sigma2) > max_sigma_ratio * rho
+    if np.count_nonzero(~unsure) < min_points:
+        return sigma2
+    return np.where(unsure, 1e6 * (1.0 + rho**2), sigma2)
+
+
 def align(
     levels_cur: list[np.ndarray],
     keyframe_levels: dict[int, LevelPoints],

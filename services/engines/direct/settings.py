@@ -26,6 +26,8 @@ class DirectSettings:
     points_per_level: tuple[int, ...] = (900, 900, 450, 200)  # at most, per level (by index)
     iterations: tuple[int, ...] = (4, 6, 8, 10)  # at most, per level
     converged_step: float = 2e-5  # a step smaller than this (map units, radians) ends a level
+    steer_sigma_ratio: float = 0.15  # points with sigma / inverse depth above this do not steer the pose ...
+    min_steering_points: int = 100  # ... if at least this many others do (see photometric.steering_variance)
     huber_grey: float = 9.0  # Huber threshold of the photometric residual
     sigma_grey: float = 4.0  # image noise, for the depth-weighted residual variance
     gyro_prior_sigma_deg: float = 0.05  # the gyroscope's rotation since the last frame, as a prior (vision alone

@@ -75,3 +75,13 @@ def test_the_entry_point_turns_an_unknown_preset_into_one_line(calibration):
         "arcoord.engines: error: unknown engine preset 'nonesuch'; "
         "known: direct, orbslam3-mono, orbslam3-mono-inertial, vio"
     ]
+
+
+def test_source_digest_names_the_code_a_preset_runs():
+    from arcoord.engines.registry import source_digest
+
+    assert source_digest("vio") == source_digest("vio")  # stable
+    digests = {name: source_digest(name) for name in ("vio", "direct", "orbslam3-mono", "orbslam3-mono-inertial")}
+    assert len(set(digests.values())) == 4  # one per preset, also two presets of one package
+    with pytest.raises(EngineError):
+        source_digest("no-such-engine")

@@ -6,7 +6,7 @@ import numpy as np
 
 from arcoord.common.geometry import invert_transform, so3_log
 from arcoord.engines.direct.depth import first_keyframe, refresh_tracking, update_depths
-from arcoord.engines.direct.photometric import align, pyramid, select_points
+from arcoord.engines.direct.photometric import align, pyramid, select_points, steering_variance
 from arcoord.engines.direct.settings import DirectSettings
 
 S = DirectSettings()
@@ -58,3 +58,38 @@ def test_depths_filtered_over_true_poses_let_a_later_frame_be_found(walk, camera
     assert np.linalg.norm(true[:3, 3]) > 0.01  # the frame did move (1.5 cm)
     assert np.linalg.norm(result.T_cur_kf[:3, 3] - true[:3, 3]) < 0.25 * np.linalg.norm(true[:3, 3])
     assert np.degrees(np.linalg.norm(so3_log(result.T_cur_kf[:3, :3] @ true[:3, :3].T))) < 0.3
+
+
+def test_unsure_points_are_kept_from_steering_only_while_enough_sure_ones_remain():
+    rho = np.array([1.0, 1.0, 2.0, 2.0])
+    sigma2 = np.array([0.01, 0.25, 0.04, 1.0])  # sigma / rho: 0.1, 0.5, 0.1, 0.5
+    s2 = steering_variance(rho, sigma2, 0.15, 2)
+    assert np.array_equal(s2[[0, 2]], sigma2[[0, 2]]) and np.all(s2[[1, 3]] > 1e5)
+    assert np.array_equal(steering_variance(rho, sigma2, 0.15, 3), sigma2)  # too few sure points: all steer
+    assert np.array_equal(steering_variance(rho, sigma2, 0.0, 2), sigma2)  # off
+
+
+def test_a_pose_steered_by_sure_depths_has_the_right_length(walk, camera_poses):
+    """Errors in the variables: fitted to unsure inverse depths a translation comes out of the wrong length
+    (here, ten frames of filtering over true poses, frames 11-20: 1.8 % long on average), with only the
+    sure points steering it right on average (0.1 %)."""
+    K = walk.camera.K
+    kf = first_keyframe(0, 0, _levels(walk, 0), K, S, 0)
+    for i in range(1, 11):
+        levels = _levels(walk, i)
+        T_cur_kf = invert_transform(camera_poses[i]) @ camera_poses[0]
+        refresh_tracking(kf, S)
+        brightness = align(levels, kf.tracking, kf.x_n, kf.rho, kf.sigma2, K, T_cur_kf, (0.0, 0.0), T_cur_kf[:3, :3],
+                           S).affine  # fmt: skip
+        update_depths(kf, levels, T_cur_kf, brightness, K, S)
+    refresh_tracking(kf, S)
+    ratios = {"all": [], "sure": []}
+    for i in range(11, 21):
+        true = invert_transform(camera_poses[i]) @ camera_poses[0]
+        start = np.eye(4)
+        start[:3, :3] = true[:3, :3]
+        t = true[:3, 3]
+        for name, s2 in (("all", kf.sigma2), ("sure", steering_variance(kf.rho, kf.sigma2, 0.15, 100))):
+            found = align(_levels(walk, i), kf.tracking, kf.x_n, kf.rho, s2, K, start, (0.0, 0.0), true[:3, :3], S)
+            ratios[name].append(float(found.T_cur_kf[:3, 3] @ t / (t @ t)))
+    assert abs(np.mean(ratios["sure"]) - 1) < abs(np.mean(ratios["all"]) - 1)

@@ -1,0 +1,35 @@
+"""``arcoord bench accuracy`` end to end on a short rendered walk: engines and the selector's output scored."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+import arcoord.cli.__main__ as cli
+
+
+def test_the_selected_output_is_scored_beside_the_engines(render_walk, tmp_path: Path, capsys):
+    """Through the real stack (router, gateway, decoder, vio, selector as processes; H.264 at 3.5 Mbit/s):
+    the forwarding selector's output, turned from camera to body poses, is vio's trajectory."""
+    walk = render_walk(8.0, seed=0, blur=True)
+    out = tmp_path / "accuracy.json"
+    argv = ["bench", "accuracy", "--dataset", str(walk), "--engines", "vio", "--max-frames", "150",
+            "--json", str(out)]  # fmt: skip
+    assert cli.main(argv) == 0
+    report = json.loads(out.read_text())
+    assert report["selector"] == "forwarding"
+    (row,) = report["runs"]
+    vio, selected = row["engines"]["vio"], row["selected"]
+    assert vio["metric"] > 100 and abs(selected["metric"] - vio["metric"]) <= 2
+    # the same poses: the same error, in the body frame the ground truth is given in (a camera/body mix-up:
+    # the lever arm and the camera's rotation would show up as centimetres here)
+    assert abs(selected["ate_se3_metric_m"] - vio["ate_se3_metric_m"]) < 2e-3
+    assert vio["ate_se3_metric_m"] < 0.05
+    assert row["selector"]["best_single"] == "vio" and abs(row["selector"]["ate_ratio"] - 1) < 0.1
+    summary = report["summary"]["3.5mbps-lockstep"]["selected"]["all"]
+    assert summary["sequences"] == 1 and np.isclose(summary["ate_ratio"], row["selector"]["ate_ratio"])
+    printed = capsys.readouterr().out
+    assert "selected" in printed and "selector (forwarding)" in printed
+    assert (tmp_path / "accuracy-plots").is_dir()
