@@ -41,6 +41,8 @@ def add_parser(subparsers) -> None:
         "--time-offset-ms", type=float, default=0.0, help="camera-IMU time shift (t_imu = t_cam + shift)"
     )
     synth.add_argument("--seed", type=int, default=0)
+    synth.add_argument("--scene", choices=("textured", "plain"), default="textured",
+                       help="the room: textured, or plain (low texture: plastered walls, concrete floor)")  # fmt: skip
     synth.add_argument("--out", required=True, type=Path)
     synth.set_defaults(func=run_synth)
 
@@ -112,6 +114,7 @@ def _config_from_args(args):
         photometry=photometry,
         imu_noise=imu_noise,
         scene_seed=args.seed,
+        scene_style=args.scene,
     )
 
 

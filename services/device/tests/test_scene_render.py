@@ -106,3 +106,20 @@ def test_distortion_resampler_maps_each_pixel_to_the_ray_it_sees():
     # Sampled at the rounded pixel: the remaining error is the sub-pixel rounding times the local scale.
     got = np.c_[out_c[ij[:, 1], ij[:, 0]], out_r[ij[:, 1], ij[:, 0]]]
     assert np.median(np.linalg.norm(got - expected, axis=1)) < 0.8
+
+
+def test_plain_room_is_low_texture_everywhere(walk_positions):
+    """The low-texture style: painted or plastered walls, a concrete floor, plain furniture, two posters."""
+    from arcoord.device.synth.scene import CONCRETE, PHOTO_TEXTURES, load_texture
+
+    scene = build_room(walk_positions, seed=1, style="plain")
+    names = [q.texture for q in scene.quads]
+    assert set(names) <= set(TEXTURE_LICENCES) | {PAINT, CONCRETE}
+    assert not {"gravel", "grass", "brick"} & set(names)
+    photos = sum(1 for n in names if n in PHOTO_TEXTURES)
+    assert 2 <= photos <= 4 and photos < 0.1 * len(names)  # the two posters and a rare photo panel
+    concrete = load_texture(CONCRETE)
+    assert concrete.std() < 0.05 and np.abs(np.diff(concrete, axis=1)).mean() < 0.01  # smooth, low contrast
+    assert np.allclose(concrete[:, 0], concrete[:, -1], atol=0.01)  # tiles meet without a seam
+    with pytest.raises(SynthesisError, match="scene style"):
+        build_room(walk_positions, style="marble")

@@ -112,3 +112,17 @@ def test_tum_driven_sequence_keeps_real_motion(tmp_path, trajectory_path):
     k = int(np.searchsorted(t_real, 10.5))
     j = int(np.searchsorted((gt.stamps_ns - gt.stamps_ns[0]) / 1e9, t_real[k] - 10.0))
     assert np.linalg.norm(gt.positions_m[j] - real.positions_m[k]) < 0.01
+
+
+def test_cli_synth_plain_scene_renders_the_low_texture_room(tmp_path):
+    """``--scene plain``: the same motion in the low-texture room gives frames with far weaker gradients."""
+    energy = {}
+    for scene in ("textured", "plain"):
+        out = tmp_path / scene
+        argv = ["dataset", "synth", "--trajectory", "walk", "--seconds", "3", "--fps", "2", "--width", "160",
+                "--height", "120", "--blur", "off", "--noise", "off", "--scene", scene, "--out", str(out)]  # fmt: skip
+        assert arcoord_main(argv) == 0
+        seq = read_euroc(out)
+        images = [seq.image(i).astype(float) for i in range(len(seq))]
+        energy[scene] = np.mean([np.abs(np.diff(im, axis=1)).mean() for im in images])
+    assert energy["plain"] < 0.5 * energy["textured"]
