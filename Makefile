@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 DATA   ?= data
 
-.PHONY: setup demo test proto suite vocab up bench clean
+.PHONY: setup demo test proto suite vocab models up bench clean
 
 $(STAMP): pyproject.toml requirements.txt
 	$(PYTHON) -m venv $(VENV)
@@ -35,6 +35,17 @@ up: setup
 # The standard benchmark suite (rendered once, reused on reruns).
 suite: setup
 	$(BIN)/arcoord dataset suite --out $(DATA)/suite
+
+# The learned selector's shipped models (deploy/selector-models, one per standard engine set), retrained from the
+# suite's training sequences and the training set (both rendered if needed; the engines' runs are cached).
+MODELS := deploy/selector-models
+models: suite
+	$(BIN)/arcoord dataset suite --set training --out $(DATA)/selector-train
+	$(BIN)/arcoord selector train --data $(DATA)/suite $(DATA)/selector-train --engines vio,orbslam3-mono-inertial \
+		--vocabulary $(DATA)/orb_vocabulary.txt --validation table1 --out $(MODELS)/vio+orbslam3-mono-inertial.pt
+	$(BIN)/arcoord selector train --data $(DATA)/suite $(DATA)/selector-train \
+		--engines vio,orbslam3-mono-inertial,direct --vocabulary $(DATA)/orb_vocabulary.txt \
+		--validation table1 --out $(MODELS)/vio+orbslam3-mono-inertial+direct.pt
 
 # An ORB vocabulary for ORB-SLAM3, trained on views the renderer makes (none can be downloaded).
 vocab: setup

@@ -135,6 +135,9 @@ pipeline:
     image:
       repository: arcoord/selector
       tag: ""
+    # The learned selector for every device: /opt/arcoord/selector-models (the image's models, one per engine set;
+    # the one over the device's engines is taken) or a model file in the image; empty forwards (vio first).
+    model: ""
     grpcPort: 7802
     metricsPort: 9102
     resources:

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import yaml
 
+from arcoord.common.errors import ArcoordError
+
 
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser("bench", help="benchmarks; each writes a JSON report")
@@ -38,6 +40,8 @@ def add_parser(subparsers) -> None:
     latency.add_argument("--clock-offset-ms", type=float, default=250.0, help="simulated device clock offset")
     latency.add_argument("--clock-drift-ppm", type=float, default=40.0, help="simulated device clock drift")
     latency.add_argument("--vocabulary", type=Path, default=Path("data/orb_vocabulary.txt"))
+    latency.add_argument("--selector-model", type=Path, default=None,
+                         help="the learned selector's model for every device (default: forwarding)")  # fmt: skip
     latency.add_argument("--cache", type=Path, default=Path("data/sequences"), help="rendered walks (reused)")
     latency.add_argument("--json", type=Path, required=True)
     latency.add_argument("--plot", type=Path, default=None, help="PNG (default: beside the JSON)")
@@ -132,7 +136,11 @@ def run_latency(args: argparse.Namespace) -> int:
         for i, path in enumerate(sequences)
     ]
     run_dir = Path(tempfile.mkdtemp(prefix="arcoord-bench-"))
-    report = run_live(devices, args.engines, args.vocabulary, run_dir, console)
+    if args.selector_model is not None and not args.selector_model.is_file():
+        raise ArcoordError(f"--selector-model: no such model {args.selector_model} (make one: arcoord selector train)")
+    model = args.selector_model.resolve() if args.selector_model else None
+    report = run_live(devices, args.engines, args.vocabulary, run_dir, console, selector_model=model)
+    report["selector"] = f"learned {args.selector_model}" if model else "forwarding"
     report["command"] = "arcoord bench latency " + " ".join(
         f"--{k.replace('_', '-')} {v}" for k, v in sorted(vars(args).items()) if k not in ("func", "bench_command")
     )

@@ -22,7 +22,9 @@ def add_parser(subparsers) -> None:
     synth.add_argument("--stagger", type=float, default=None, help="TUM: offset between devices' windows, s")
     synth.add_argument("--delay", type=float, default=2.0, help="start-time offset between devices, s")
     synth.add_argument(
-        "--spread", type=float, default=0.0,
+        "--spread",
+        type=float,
+        default=0.0,
         help="devices' paths shifted this far apart along x, m (0: the same area; more: less overlap)",
     )
     synth.add_argument("--fps", type=float, default=30.0)
@@ -55,6 +57,8 @@ def add_parser(subparsers) -> None:
         help="folder of the shared real TUM trajectories (default: ../shared/data/trajectories if present)",
     )
     suite.add_argument("--only", nargs="*", default=None, help="render only these entries")
+    suite.add_argument("--set", choices=("standard", "training"), default="standard",
+                       help="standard: the benchmark suite; training: more recordings for the selector")  # fmt: skip
     suite.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     suite.add_argument(
         "--split",
@@ -164,8 +168,9 @@ def run_suite(args: argparse.Namespace) -> int:
             bar.update(tasks[name], completed=done, total=total)
 
         manifest = suite_mod.render_suite(
-            args.out, trajectories, only=args.only, jobs=args.jobs, on_progress=on_progress, held_out=held_out
-        )
+            args.out, trajectories, only=args.only, jobs=args.jobs, on_progress=on_progress, held_out=held_out,
+            suite=suite_mod.SUITES[args.set],
+        )  # fmt: skip
     total = sum(s["frames"] for s in manifest["sequences"])
     for s in manifest["sequences"]:
         state = "cached" if s["cached"] else f"{s['render_s']} s, {s['fps']} frames/s"

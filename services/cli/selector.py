@@ -114,10 +114,10 @@ def calibration_bins(predicted_m: np.ndarray, actual_m: np.ndarray, engines, bin
 
 def selected_trajectories(model, held_out: dict, stack, entries) -> dict:
     """Per held-out sequence (``held_out``: its engine tracks by name): ATE / RPE10 / largest jump of the switched
-    output and of each engine alone, and the oracle's ATE."""
+    output, of the fused one (``SwitchSettings.fuse``) and of each engine alone, and the oracle's ATE."""
     from arcoord.common.accuracy import EngineRun, engine_report, oracle_report
     from arcoord.common.datasets.euroc import read_euroc
-    from arcoord.selector.switching import EnginePoseIn, Switcher
+    from arcoord.selector.switching import EnginePoseIn, Switcher, SwitchSettings
 
     folders = {name: folder for name, folder, _ in entries}
     out = {}
@@ -125,19 +125,22 @@ def selected_trajectories(model, held_out: dict, stack, entries) -> dict:
         x, _ = stack([name])
         predicted = model.predict_m(x)
         gt = read_euroc(folders[name]).groundtruth.trajectory
-        switcher = Switcher()
-        n = len(predicted)
-        T = np.full((n, 4, 4), np.nan)
-        valid = np.zeros(n, bool)
-        for i in range(n):
-            poses = {e: EnginePoseIn(t.T_local_body[i] if t.valid[i] and t.metric[i] else None, int(t.epochs[i]), i)
-                     for e, t in tracks.items()}  # fmt: skip
-            step = switcher.step(dict(zip(model.engines, predicted[i])), poses)
-            if step.valid:
-                T[i], valid[i] = step.T_out_body, True
         stamps = next(iter(tracks.values())).stamps_ns
-        runs = {"selected": EngineRun("selected", stamps, valid, T, valid.copy(), np.zeros(n, np.int64),
-                                      tuple("TRACKING" if v else "" for v in valid), np.zeros(n))}  # fmt: skip
+        runs, switches = {}, {}
+        for label, settings in (("selected", SwitchSettings()), ("fused", SwitchSettings(fuse=True))):
+            switcher = Switcher(settings)
+            n = len(predicted)
+            T = np.full((n, 4, 4), np.nan)
+            valid = np.zeros(n, bool)
+            for i in range(n):
+                poses = {e: EnginePoseIn(t.T_local_body[i] if t.valid[i] and t.metric[i] else None, int(t.epochs[i]),
+                                         i) for e, t in tracks.items()}  # fmt: skip
+                step = switcher.step(dict(zip(model.engines, predicted[i])), poses)
+                if step.valid:
+                    T[i], valid[i] = step.T_out_body, True
+            runs[label] = EngineRun(label, stamps, valid, T, valid.copy(), np.zeros(n, np.int64),
+                                    tuple("TRACKING" if v else "" for v in valid), np.zeros(n))  # fmt: skip
+            switches[label] = switcher.switches
         for e, t in tracks.items():
             runs[e] = EngineRun(e, t.stamps_ns, t.valid, t.T_local_body, t.metric, t.epochs, tuple(t.states.tolist()),
                                 t.processing_ms)  # fmt: skip
@@ -146,7 +149,8 @@ def selected_trajectories(model, held_out: dict, stack, entries) -> dict:
             r = engine_report(gt, run)
             rows[label] = {"ate_m": r["ate_se3_metric_m"], "rpe10_m": r["rpe_10_frames"]["translation_m_rmse"],
                            "jump_m": r["largest_jump_m"], "scored_share": r["ate_se3_scored_share"]}  # fmt: skip
-        rows["selected"]["switches"] = switcher.switches
+        rows["selected"]["switches"] = switches["selected"]
+        rows["fused"]["switches"] = switches["fused"]
         oracle = oracle_report(gt, [runs[e] for e in tracks])
         rows["oracle"] = {"ate_m": oracle["ate_m"], "rpe10_m": None, "jump_m": None,
                           "scored_share": oracle["scored_share"]}  # fmt: skip

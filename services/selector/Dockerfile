@@ -25,6 +25,8 @@ RUN pip install --no-cache-dir --extra-index-url https://download.pytorch.org/wh
 COPY --from=wheel /wheels/ /tmp/wheels/
 RUN pip install --no-cache-dir --no-deps /tmp/wheels/arcoord-*.whl && rm -rf /tmp/wheels
 COPY deploy/healthcheck.py /opt/arcoord/healthcheck.py
+# The trained error models, one per standard engine set (ARCOORD_SELECTOR_MODEL=/opt/arcoord/selector-models).
+COPY deploy/selector-models/ /opt/arcoord/selector-models/
 RUN groupadd --gid 10001 arcoord \
     && useradd --no-log-init --create-home --uid 10001 --gid arcoord --shell /usr/sbin/nologin arcoord
 USER 10001:10001

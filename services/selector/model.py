@@ -156,3 +156,30 @@ class ErrorModel:
         network = _network(settings.kind, stored.size, len(stored.engines), settings)
         network.load_state_dict(data["state_dict"])
         return cls(network, stored, settings, data["mean"].numpy(), data["std"].numpy(), data.get("report"))
+
+
+def find_model(path: str | Path, engines: tuple[str, ...]) -> ErrorModel:
+    """The model at ``path``, or, if ``path`` is a directory, the one of its ``*.pt`` models over ``engines``
+    (in any order).
+
+    A directory holds one model per engine set (the images ship one for each standard set), so one
+    setting serves every device whatever engines it registered with. ``ModelError`` if none fits.
+    """
+    path = Path(path)
+    if not path.is_dir():
+        return ErrorModel.load(path)
+    if not engines:
+        raise ModelError(f"the selector model directory {path} needs the device's engines (ARCOORD_ENGINES)")
+    seen = []
+    for candidate in sorted(path.glob("*.pt")):
+        try:
+            model = ErrorModel.load(candidate)
+        except ModelError:
+            seen.append(f"{candidate.name} (unreadable)")
+            continue
+        if set(model.engines) == set(engines):  # the model's own order is what it reads
+            return model
+        seen.append(f"{candidate.name} ({','.join(model.engines)})")
+    raise ModelError(
+        f"no selector model in {path} reads {','.join(engines)}; there: {'; '.join(seen) or 'no .pt files'}"
+    )

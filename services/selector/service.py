@@ -89,21 +89,21 @@ def default_policy(settings: SelectorSettings) -> SelectionPolicy:
     if not settings.selector_model:
         return ForwardingPolicy(settings.engine_names, settings.max_lag_frames)
     from arcoord.selector.learned import LearnedPolicy
-    from arcoord.selector.model import ErrorModel
+    from arcoord.selector.model import find_model
     from arcoord.selector.switching import SwitchSettings
 
     try:
-        model = ErrorModel.load(settings.selector_model)
+        model = find_model(settings.selector_model, settings.engine_names)
     except ArcoordError as exc:  # the device keeps a pose: forwarding, with one clear line
         log.error("selector: %s; forwarding instead", exc)
         return ForwardingPolicy(settings.engine_names, settings.max_lag_frames)
-    if settings.engine_names and settings.engine_names != model.engines:
+    if settings.engine_names and set(settings.engine_names) != set(model.engines):
         log.error("selector: ARCOORD_ENGINES %s but the selector model %s reads %s; forwarding instead",
                   ",".join(settings.engine_names), settings.selector_model, ",".join(model.engines))  # fmt: skip
         return ForwardingPolicy(settings.engine_names, settings.max_lag_frames)
     log.info("selector: learned policy, model %s over %s", settings.selector_model, ", ".join(model.engines))
-    return LearnedPolicy(model, SwitchSettings(settings.switch_hysteresis, settings.min_dwell_frames),
-                         settings.max_lag_frames)  # fmt: skip
+    switch = SwitchSettings(settings.switch_hysteresis, settings.min_dwell_frames, fuse=settings.fuse)
+    return LearnedPolicy(model, switch, settings.max_lag_frames)
 
 
 class SelectorModule:

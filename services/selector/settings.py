@@ -23,9 +23,12 @@ class SelectorSettings(CalibratedDeviceSettings):
 
     engines: str = ""
     max_lag_frames: int = 15  # an engine whose latest pose is this many frames behind no longer counts
-    selector_model: str = ""  # ARCOORD_SELECTOR_MODEL: a trained error model (.pt): the learned policy; empty: forward
+    selector_model: str = ""  # ARCOORD_SELECTOR_MODEL: a trained error model (.pt) or a directory of them (the one
+    # over ARCOORD_ENGINES is taken): the learned policy; empty: forward
     switch_hysteresis: float = 0.8  # learned policy: switch when another engine is predicted under this share
     min_dwell_frames: int = 10  # learned policy: frames followed before a switch for accuracy alone
+    fuse: bool = False  # learned policy: average the engines' steps by predicted error (off: on the held-out
+    # suite it lost to following one engine, see switching.py)
 
     @field_validator("engines")
     @classmethod

@@ -8,6 +8,13 @@ never where the output is (the paper's SIA jumped at every switch, and lost on R
 needs the other engine predicted better by the ``hysteresis`` factor and the current one followed for
 ``min_dwell_frames``, unless the current one cannot give its motion (lost, gone, a new epoch): then
 the best engine that can is taken at once. With none, the output holds its last pose (invalid).
+
+With ``fuse``, the output's step is the weighted mean of the steps of every engine that answered the
+same frame (weights 1 / (predicted error + 1 mm)^2; rotation averaged in the followed engine's tangent
+space), leaving out a step more than ``fuse_gate_m`` from the followed engine's (a relocalisation or
+loop-closure jump is never averaged in). Offline on the held-out suite, vio with ORB-SLAM3 mono-inertial:
+with ideal weights (the actual errors) the mean ATE was 0.88 x the best single engine's, the most fusion
+gives these engines; with the learned model's weights 1.4 x (room2 better, the others worse): off by default.
 """
 
 from __future__ import annotations
@@ -17,13 +24,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from arcoord.common.geometry import invert_transform
+from arcoord.common.geometry import invert_transform, so3_exp, so3_log
 
 
 @dataclass(frozen=True)
 class SwitchSettings:
     hysteresis: float = 0.8  # another engine must be predicted under this share of the current one's error
     min_dwell_frames: int = 10  # frames followed before a switch for accuracy alone
+    fuse: bool = False  # average the steps of the engines that answered the frame (see the module docstring)
+    fuse_gate_m: float = 0.01  # a step further than this from the followed engine's is left out
 
 
 @dataclass(frozen=True, eq=False)
@@ -118,8 +127,37 @@ class Switcher:
         now = poses[self.source]
         if now.frame_seq <= self.out_frame:  # the engine followed has nothing newer yet
             return SwitchOutput(self.source, self.T_out, True, error(self.source), switched, False)
-        before = self._history[self.source][self.out_frame]
-        self.T_out = self.T_out @ invert_transform(before.T_local_body) @ now.T_local_body
+        step = self._step(self.source, now)
+        source = self.source
+        if s.fuse:
+            step, fused = self._fused(step, now.frame_seq, error)
+            source = "fused" if fused > 1 else self.source
+        self.T_out = self.T_out @ step
         self.out_frame = now.frame_seq
         self.dwell += 1
-        return SwitchOutput(self.source, self.T_out, True, error(self.source), switched, True)
+        return SwitchOutput(source, self.T_out, True, error(self.source), switched, True)
+
+    def _step(self, engine: str, now: EnginePoseIn) -> np.ndarray:
+        """The engine's motion from the output's frame to ``now`` (reachable: checked by the caller)."""
+        before = self._history[engine][self.out_frame]
+        return invert_transform(before.T_local_body) @ now.T_local_body
+
+    def _fused(self, own: np.ndarray, frame: int, error) -> tuple[np.ndarray, int]:
+        """The weighted mean of ``own`` (the followed engine's step) and the others' agreeing steps to ``frame``."""
+        steps, weights = [own], [1.0 / (min(error(self.source), 1.0) + 1e-3) ** 2]
+        for engine, frames in self._history.items():
+            answer = frames.get(frame)
+            if engine == self.source or answer is None or not self._reachable(engine, answer):
+                continue
+            step = self._step(engine, answer)
+            if np.linalg.norm(step[:3, 3] - own[:3, 3]) <= self.settings.fuse_gate_m and np.isfinite(error(engine)):
+                steps.append(step)
+                weights.append(1.0 / (min(error(engine), 1.0) + 1e-3) ** 2)
+        if len(steps) == 1:
+            return own, 1
+        w = np.array(weights) / np.sum(weights)
+        R0 = own[:3, :3]
+        out = np.eye(4)
+        out[:3, :3] = R0 @ so3_exp(sum(wi * so3_log(R0.T @ st[:3, :3]) for wi, st in zip(w, steps)))
+        out[:3, 3] = sum(wi * st[:3, 3] for wi, st in zip(w, steps))
+        return out, len(steps)

@@ -63,8 +63,10 @@ def pipeline_pod(docs: list[dict]) -> dict:
 
 def pods(docs: list[dict]) -> dict[str, dict]:
     """Pod specs: each Deployment's template and the pipeline pod (component name -> spec)."""
-    specs = {name.removeprefix("ar-arcoord-"): d["spec"]["template"]["spec"]
-             for name, d in by_kind(docs, "Deployment").items()}
+    specs = {
+        name.removeprefix("ar-arcoord-"): d["spec"]["template"]["spec"]
+        for name, d in by_kind(docs, "Deployment").items()
+    }
     specs["pipeline"] = pipeline_pod(docs)["spec"]
     return specs
 
@@ -83,9 +85,24 @@ def test_public_host_is_required(chart_render):
 def test_rendered_manifests_validate(chart_render):
     docs = manifests(chart_render)
     kinds = sorted(d["kind"] for d in docs)
-    assert kinds == sorted(["ConfigMap", "ConfigMap", "Deployment", "Deployment", "Deployment", "Role",
-                            "RoleBinding", "Secret", "Service", "Service", "Service", "ServiceAccount",
-                            "Deployment", "Service"])  # the last two: the global map of the space demo
+    assert kinds == sorted(
+        [
+            "ConfigMap",
+            "ConfigMap",
+            "Deployment",
+            "Deployment",
+            "Deployment",
+            "Role",
+            "RoleBinding",
+            "Secret",
+            "Service",
+            "Service",
+            "Service",
+            "ServiceAccount",
+            "Deployment",
+            "Service",
+        ]
+    )  # the last two: the global map of the space demo
     for version in KUBE_VERSIONS:
         for doc in [*docs, pipeline_pod(docs)]:
             kubernetes_validate.validate(doc, version, strict=True)
@@ -94,11 +111,18 @@ def test_rendered_manifests_validate(chart_render):
 def test_variants_validate(chart_render):
     """Tiers with selectors and tolerations, an existing Secret, a registry, two gateways behind a NodePort."""
     values = {
-        "global": {"imageRegistry": "registry.example.com/ar/", "imageTag": "9.9.9", "imagePullSecrets": [
-            {"name": "pull"}]},
-        "tiers": {"edge": {"nodeSelector": {"arcoord.io/tier": "edge"},
-                           "tolerations": [{"key": "edge", "operator": "Exists", "effect": "NoSchedule"}]},
-                  "cloud": {"nodeSelector": {"arcoord.io/tier": "cloud"}, "tolerations": []}},
+        "global": {
+            "imageRegistry": "registry.example.com/ar/",
+            "imageTag": "9.9.9",
+            "imagePullSecrets": [{"name": "pull"}],
+        },
+        "tiers": {
+            "edge": {
+                "nodeSelector": {"arcoord.io/tier": "edge"},
+                "tolerations": [{"key": "edge", "operator": "Exists", "effect": "NoSchedule"}],
+            },
+            "cloud": {"nodeSelector": {"arcoord.io/tier": "cloud"}, "tolerations": []},
+        },
         "secrets": {"existingSecret": "my-arcoord"},
         "gateway": {"replicas": 2, "service": {"type": "NodePort"}},
     }
@@ -113,8 +137,13 @@ def test_variants_validate(chart_render):
     assert specs["orchestrator"]["nodeSelector"] == {"arcoord.io/tier": "cloud"}
     assert specs["gateway"]["containers"][0]["image"] == "registry.example.com/ar/arcoord/gateway:9.9.9"
     assert specs["zenoh"]["containers"][0]["image"].startswith("eclipse/zenoh:")  # not ours: no registry prefix
-    secret_refs = {e["valueFrom"]["secretKeyRef"]["name"] for s in specs.values() for c in s["containers"]
-                   for e in c.get("env", []) if "valueFrom" in e and "secretKeyRef" in e["valueFrom"]}
+    secret_refs = {
+        e["valueFrom"]["secretKeyRef"]["name"]
+        for s in specs.values()
+        for c in s["containers"]
+        for e in c.get("env", [])
+        if "valueFrom" in e and "secretKeyRef" in e["valueFrom"]
+    }
     assert secret_refs == {"my-arcoord"}
     gateway_service = by_kind(docs, "Service")["ar-arcoord-gateway"]["spec"]
     assert gateway_service["sessionAffinity"] == "ClientIP"
@@ -142,8 +171,9 @@ def test_names_ports_and_selectors(chart_render):
     for name, service in by_kind(docs, "Service").items():
         labels = deployments[name]["spec"]["template"]["metadata"]["labels"]
         assert service["spec"]["selector"].items() <= labels.items(), name
-        container_ports = {p["name"] for c in deployments[name]["spec"]["template"]["spec"]["containers"]
-                           for p in c["ports"]}
+        container_ports = {
+            p["name"] for c in deployments[name]["spec"]["template"]["spec"]["containers"] for p in c["ports"]
+        }
         assert {p["targetPort"] for p in service["spec"]["ports"]} <= container_ports
     gateway = by_kind(docs, "Service")["ar-arcoord-gateway"]["spec"]
     assert {(p["port"], p["protocol"]) for p in gateway["ports"]} == {(7600, "UDP"), (7601, "TCP")}
@@ -264,15 +294,23 @@ def test_engine_licences_are_the_images(deploy, chart_render):
         dockerfile = deploy.parse_dockerfile(deploy.IMAGES[image])
         assert engine["licence"] == dockerfile.labels(dockerfile.final)["org.opencontainers.image.licenses"], image
     notes = " ".join(chart_render(VALUES)["arcoord/templates/NOTES.txt"].split())
-    assert ("Apache-2.0 (engine images: arcoord/engine-vio, arcoord/engine-direct), except arcoord/engine-orbslam3 "
-            "(GPL-3.0-only).") in notes
+    assert (
+        "Apache-2.0 (engine images: arcoord/engine-vio, arcoord/engine-direct), except arcoord/engine-orbslam3 "
+        "(GPL-3.0-only)."
+    ) in notes
 
 
 def test_pipeline_pod_runs_the_vio_engine(chart_render):
     docs = manifests(chart_render)
     containers = {c["name"]: c for c in pipeline_pod(docs)["spec"]["containers"]}
-    assert list(containers) == ["decoder", "engine-orbslam3-mono-inertial", "engine-orbslam3-mono", "engine-vio",
-                                "engine-direct", "selector"]
+    assert list(containers) == [
+        "decoder",
+        "engine-orbslam3-mono-inertial",
+        "engine-orbslam3-mono",
+        "engine-vio",
+        "engine-direct",
+        "selector",
+    ]
     vio = containers["engine-vio"]
     env = {e["name"]: e.get("value") for e in vio["env"]}
     assert vio["image"] == "arcoord/engine-vio:0.1.0"
@@ -280,8 +318,7 @@ def test_pipeline_pod_runs_the_vio_engine(chart_render):
     assert (env["ARCOORD_GRPC_PORT"], env["ARCOORD_METRICS_PORT"]) == ("7812", "9112")
     assert {p["containerPort"] for p in vio["ports"]} == {7812, 9112}
     assert vio["startupProbe"]["grpc"]["port"] == vio["readinessProbe"]["grpc"]["port"] == 7812
-    assert vio["resources"] == {"requests": {"cpu": "500m", "memory": "512Mi"},
-                                "limits": {"cpu": "1", "memory": "1Gi"}}
+    assert vio["resources"] == {"requests": {"cpu": "500m", "memory": "512Mi"}, "limits": {"cpu": "1", "memory": "1Gi"}}
     selector = {e["name"]: e.get("value") for e in containers["selector"]["env"]}
     assert selector["ARCOORD_ENGINES"].split(",") == ["orbslam3-mono-inertial", "orbslam3-mono", "vio", "direct"]
 
@@ -362,15 +399,18 @@ def _settings_fields(component: str) -> set[str]:
 def test_environment_names_are_settings_fields(chart_render):
     """Every ARCOORD_* variable the chart sets is a field of that service's settings (a typo would be ignored)."""
     specs = pods(manifests(chart_render))
-    containers = {"gateway": specs["gateway"]["containers"][0], "orchestrator": specs["orchestrator"]["containers"][0],
-                  "globalmap": specs["globalmap-demo"]["containers"][0]}
+    containers = {
+        "gateway": specs["gateway"]["containers"][0],
+        "orchestrator": specs["orchestrator"]["containers"][0],
+        "globalmap": specs["globalmap-demo"]["containers"][0],
+    }
     for container in specs["pipeline"]["containers"]:
         containers[container["name"].split("-")[0]] = container
     problems = []
     for component, container in containers.items():
         fields = _settings_fields(component) | LATER.get(component, set())
         for name in (e["name"] for e in container["env"] if e["name"].startswith("ARCOORD_")):
-            if name[len("ARCOORD_"):].lower().split("__")[0] not in fields:
+            if name[len("ARCOORD_") :].lower().split("__")[0] not in fields:
                 problems.append(f"{component}: {name}")
     assert not problems, "not a settings field: " + ", ".join(problems)
 
@@ -381,8 +421,14 @@ def test_zenoh_router_config_equals_the_compose_one(chart_render, repo):
     docs = manifests(chart_render)
     rendered = zenoh.Config.from_json5(by_kind(docs, "ConfigMap")["ar-arcoord-zenoh"]["data"]["router.json5"])
     reference = zenoh.Config.from_file(str(repo / "deploy/zenoh/router.json5"))
-    for key in ("mode", "listen/endpoints", "scouting/multicast/enabled", "scouting/gossip/enabled", "adminspace",
-                "plugins/rest"):
+    for key in (
+        "mode",
+        "listen/endpoints",
+        "scouting/multicast/enabled",
+        "scouting/gossip/enabled",
+        "adminspace",
+        "plugins/rest",
+    ):
         assert json.loads(rendered.get_json(key)) == json.loads(reference.get_json(key)), key
     service = by_kind(docs, "Service")["ar-arcoord-zenoh"]["spec"]
     assert [p["port"] for p in service["ports"]] == [7447], "only the Zenoh port: the REST plugin stays private"
@@ -394,3 +440,25 @@ def test_chart_app_version_is_the_package_version():
     project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
     with helm.Chart.load(CHART) as chart:
         assert chart.metadata["appVersion"] == project["version"]
+
+
+def test_the_learned_selector_is_a_value_away(chart_render, deploy, repo):
+    """``pipeline.selector.model``: the orchestrator hands it to every device's selector; empty (the default) forwards.
+    The path is one the selector image has: its shipped models, one per standard engine set."""
+    from arcoord.orchestrator.backends.base import ENGINE_PRESETS
+    from arcoord.selector.model import find_model
+
+    def orchestrator_env(values=None):
+        return {
+            e["name"]: e.get("value")
+            for e in pods(manifests(chart_render, values))["orchestrator"]["containers"][0]["env"]
+        }
+
+    assert "ARCOORD_SELECTOR_MODEL" not in orchestrator_env()
+    models = "/opt/arcoord/selector-models"
+    env = orchestrator_env({"pipeline": {"selector": {"model": models}}})
+    assert env["ARCOORD_SELECTOR_MODEL"] == models
+    dockerfile = (repo / "services/selector/Dockerfile").read_text()
+    assert f"COPY deploy/selector-models/ {models}/" in dockerfile
+    for engines in (ENGINE_PRESETS["orbslam3+vio"], ("vio", "orbslam3-mono-inertial", "direct")):
+        assert set(find_model(repo / "deploy/selector-models", tuple(engines)).engines) == set(engines)

@@ -89,6 +89,11 @@ spec:
               value: {{ $o.backend | quote }}
             - name: ARCOORD_MAX_DEVICES
               value: {{ $o.maxDevices | quote }}
+            {{- with .Values.pipeline.selector.model }}
+            # The learned selector's model, a path in the selector image (every device's selector gets it).
+            - name: ARCOORD_SELECTOR_MODEL
+              value: {{ . | quote }}
+            {{- end }}
             - name: ARCOORD_TOKEN_SECRET
               valueFrom:
                 secretKeyRef:

@@ -30,14 +30,6 @@ from .sequence import DeviceSpec, SynthConfig, synthesize, to_plain
 
 log = logging.getLogger(__name__)
 
-# Shared real trajectories the suite needs (TUM files), found in the --trajectories folder.
-REAL_TRAJECTORIES = (
-    "dataset-room1_512_16.txt",
-    "dataset-room2_512_16.txt",
-    "dataset-room3_512_16.txt",
-    "table_01.txt",
-    "V1_01_easy.txt",
-)
 
 _BLUR = Photometry()
 _STRESS = Photometry(
@@ -63,6 +55,7 @@ class SuiteEntry:
     needs_real: bool = False
     camera: PinholeCamera = field(default_factory=PinholeCamera.from_fov)
     fps: float = 30.0
+    scene_style: str = "textured"
 
     def config(self, trajectories_dir: Path | None) -> SynthConfig:
         devices = self.devices
@@ -71,7 +64,12 @@ class SuiteEntry:
                 raise SynthesisError(f"suite entry {self.name} needs the shared real trajectories (--trajectories)")
             devices = tuple(replace(d, trajectory=str(Path(trajectories_dir) / d.trajectory)) for d in devices)
         return SynthConfig(
-            devices=devices, fps=self.fps, camera=self.camera, photometry=self.photometry, scene_seed=self.scene_seed
+            devices=devices,
+            fps=self.fps,
+            camera=self.camera,
+            photometry=self.photometry,
+            scene_seed=self.scene_seed,
+            scene_style=self.scene_style,
         )
 
 
@@ -157,6 +155,34 @@ SUITE: tuple[SuiteEntry, ...] = (
         needs_real=True,
     ),
 )
+
+
+# More recordings for the learned selector only (``arcoord dataset suite --set training``): other windows of
+# the real motions, other rooms and seeds, the low-texture room; every one is ``train``. The benchmark suite
+# above stays the one every figure is quoted on; these never enter it.
+TRAINING: tuple[SuiteEntry, ...] = tuple(
+    SuiteEntry(
+        name,
+        _one(trajectory, 30.0, start_s=start_s, seed=seed),
+        photometry,
+        "train",
+        stress,
+        scene_seed=seed,
+        needs_real=trajectory.endswith(".txt"),
+        scene_style=style,
+    )  # fmt: skip
+    for name, trajectory, start_s, photometry, stress, seed, style in (
+        ("t-room3", "dataset-room3_512_16.txt", 5.0, _BLUR, "real TUM-VI handheld motion, blur", 31, "textured"),
+        ("t-room1b", "dataset-room1_512_16.txt", 75.0, _STRESS, "TUM-VI room1 later, lighting stress", 32, "textured"),
+        ("t-room2b", "dataset-room2_512_16.txt", 70.0, _BLUR, "TUM-VI room2 later, blur", 33, "textured"),
+        ("t-table2", "table_02.txt", 10.0, _STRESS, "real AR-table motion, lighting stress", 34, "textured"),
+        ("t-table3", "table_03.txt", 60.0, _BLUR, "real AR-table motion, blur", 35, "textured"),
+        ("t-v201", "V2_01_easy.txt", 10.0, _STRESS, "real EuRoC drone motion, lighting stress", 36, "textured"),
+        ("t-house2", "house", 0.0, _STRESS, "sharp turns, lighting stress", 37, "textured"),
+        ("t-plain", "walk", 0.0, _BLUR, "handheld walk in the low-texture room, blur", 38, "plain"),
+    )
+)
+SUITES = {"standard": SUITE, "training": TRAINING}
 
 
 def _non_default(obj):
@@ -250,8 +276,9 @@ def render_suite(
             "(the folder of TUM files, e.g. ../shared/data/trajectories)"
         )
     if trajectories_dir is not None:
-        absent = [n for n in REAL_TRAJECTORIES if not (Path(trajectories_dir) / n).is_file()]
-        if absent and any(e.needs_real for e in entries):
+        needed = {Path(d.trajectory).name for e in entries if e.needs_real for d in e.devices}
+        absent = sorted(n for n in needed if not (Path(trajectories_dir) / n).is_file())
+        if absent:
             raise SynthesisError(f"{trajectories_dir} lacks {absent}")
     rows: dict[str, dict] = {}
     todo = []

@@ -73,3 +73,20 @@ def test_config_hash_ignores_fields_left_at_their_defaults():
     assert config_hash(same) == config_hash(config)
     assert config_hash(moved) != config_hash(config)
     assert config_hash(replace(config, fps=3.0)) != config_hash(config)
+
+
+def test_training_set_is_all_training_and_apart_from_the_benchmark_suite(tmp_path):
+    from arcoord.device.synth.suite import SUITES, TRAINING
+
+    assert SUITES == {"standard": SUITE, "training": TRAINING}
+    assert {e.split for e in TRAINING} == {"train"}
+    assert not {e.name for e in TRAINING} & {e.name for e in SUITE}
+    assert any(e.scene_style == "plain" for e in TRAINING)
+    assert TRAINING[-1].config(None).scene_style == "plain"
+    assert {e.scene_style for e in SUITE} == {"textured"}  # the benchmark renders are unchanged
+    # the real trajectories checked are those of the entries asked for
+    folder = tmp_path / "trajectories"
+    folder.mkdir()
+    (folder / "table_02.txt").write_text("# only its presence is checked before rendering\n")
+    with pytest.raises(SynthesisError, match=r"lacks \['table_03.txt'\]"):
+        render_suite(tmp_path / "out", folder, only=["t-table2", "t-table3"], suite=TRAINING)

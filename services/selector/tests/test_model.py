@@ -54,10 +54,25 @@ def test_the_lstm_sees_what_happened_frames_ago_and_the_mlp_cannot():
     np.testing.assert_array_equal(seqs[1500, :-1], np.repeat(x[1500:1501], 5, axis=0))  # no window across a start
     np.testing.assert_array_equal(seqs[10, 2], x[7])
     train, val = slice(0, 2400), slice(2400, n)
-    lstm = train_model(SCHEMA, seqs[train], y[train], seqs[val], y[val],
-                       TrainSettings(kind="lstm", hidden=32, dropout=0.0, learning_rate=3e-3, weight_decay=0.0,
-                                     batch_size=64, max_epochs=150, patience=40, sequence_frames=6),
-                       progress=False)  # fmt: skip (it plateaus for some epochs before it finds the lag)
+    lstm = train_model(
+        SCHEMA,
+        seqs[train],
+        y[train],
+        seqs[val],
+        y[val],
+        TrainSettings(
+            kind="lstm",
+            hidden=32,
+            dropout=0.0,
+            learning_rate=3e-3,
+            weight_decay=0.0,
+            batch_size=64,
+            max_epochs=150,
+            patience=40,
+            sequence_frames=6,
+        ),
+        progress=False,
+    )  # fmt: skip (it plateaus for some epochs before it finds the lag)
     mlp = train_model(SCHEMA, x[train], y[train], x[val], y[val], FAST, progress=False)
     rho_lstm = spearmanr(lstm.predict_m(seqs[val])[:, 0], y[val, 0]).statistic
     rho_mlp = spearmanr(mlp.predict_m(x[val])[:, 0], y[val, 0]).statistic
@@ -86,3 +101,26 @@ def test_training_data_of_the_wrong_shape_is_refused():
         train_model(SCHEMA, x[:, :-1], y, x[:, :-1], y, FAST, progress=False)
     with pytest.raises(ModelError, match="no scored frames"):
         train_model(SCHEMA, x, np.full_like(y, np.nan), x, y, FAST, progress=False)
+
+
+def test_a_model_directory_gives_each_engine_set_its_model(tmp_path, blur_model):
+    """ARCOORD_SELECTOR_MODEL may name a directory (the images ship one model per standard engine set)."""
+    import shutil
+
+    from arcoord.selector.model import find_model
+
+    path, model = blur_model
+    folder = tmp_path / "models"
+    folder.mkdir()
+    shutil.copy(path, folder / "a+b.pt")
+    assert find_model(folder, ("a", "b")).engines == ("a", "b")
+    assert find_model(folder, ("b", "a")).engines == ("a", "b")  # any order: the model reads its own
+    assert find_model(path, ()).engines == ("a", "b")  # a file is the model, whatever the engines
+    with pytest.raises(ModelError, match=r"no selector model in .* reads vio; there: a\+b\.pt \(a,b\)"):
+        find_model(folder, ("vio",))
+    with pytest.raises(ModelError, match="needs the device's engines"):
+        find_model(folder, ())
+    (folder / "0-broken.pt").write_bytes(b"not a model")  # skipped, and named when nothing fits
+    assert find_model(folder, ("a", "b")).engines == ("a", "b")
+    with pytest.raises(ModelError, match="0-broken.pt .unreadable"):
+        find_model(folder, ("vio",))

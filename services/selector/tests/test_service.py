@@ -16,10 +16,12 @@ from arcoord.common.datasets.euroc import CameraCalibration, ImuCalibration
 from arcoord.common.net import free_port
 from arcoord.common.pb import bus_pb2
 from arcoord.common.poses import pose_matrix, set_pose
+from arcoord.common.settings import load_settings
 from arcoord.common.telemetry import metric_values, stamp
 from arcoord.decoder.testing import Inbox
 from arcoord.selector.service import SelectorModule, main
 from arcoord.selector.settings import SelectorSettings
+from arcoord.selector.switching import SwitchSettings
 
 SPACE = "lab"
 
@@ -168,3 +170,21 @@ def test_the_learned_policy_runs_on_the_bus_with_the_frames_metadata(bus_client,
     assert all(p.pose_valid and p.predicted_error_m > 0 for p in got[1:])
     steps = np.diff([pose_matrix(p.T_local_cam)[:3, 3] for p in got], axis=0)
     np.testing.assert_allclose(steps, np.tile([0.1, 0.0, 0.0], (39, 1)), atol=1e-9)  # 10 cm a frame, no jump
+
+
+def test_fusion_and_switching_settings_reach_the_learned_policy(blur_model, tmp_path):
+    """ARCOORD_FUSE, ARCOORD_SWITCH_HYSTERESIS, ARCOORD_MIN_DWELL_FRAMES; a model directory picks the model of the
+    device's engines (in any order)."""
+    import shutil
+
+    from arcoord.selector.service import default_policy
+
+    path, _ = blur_model
+    folder = tmp_path / "models"
+    folder.mkdir()
+    shutil.copy(path, folder / "a+b.pt")
+    settings = load_settings(SelectorSettings, space=SPACE, device="d", engines="b,a", selector_model=str(folder),
+                             fuse=True, switch_hysteresis=0.5, min_dwell_frames=3)  # fmt: skip
+    policy = default_policy(settings)
+    assert policy.engines == ("a", "b")
+    assert policy.switcher.settings == SwitchSettings(0.5, 3, fuse=True)

@@ -67,3 +67,45 @@ def test_a_lost_engine_or_a_new_epoch_is_left_at_once_and_nothing_moves_without_
     assert not any(o.valid for o in outs[20:]) and all(o.source is None for o in outs[20:])  # both gone
     for o in outs[20:]:
         np.testing.assert_array_equal(o.T_out_body, outs[19].T_out_body)  # held, not moved
+
+
+def noisy(sigma_m: float, seed: int, jump_at: int | None = None):
+    """Poses of an engine that tracks the truth with a random walk of ``sigma_m`` per frame (and a 20 cm jump)."""
+    rng = np.random.default_rng(seed)
+    offsets = np.cumsum(rng.normal(0.0, sigma_m, (200, 3)), axis=0)
+    if jump_at is not None:
+        offsets[jump_at:] += [0.2, 0.0, 0.0]
+
+    def at(engine: str, k: int) -> EnginePoseIn:
+        T = truth(k)
+        T[:3, 3] += offsets[k]
+        return EnginePoseIn(FRAMES[engine] @ T, 0, k)
+
+    return at
+
+
+def test_fusing_averages_independent_errors_and_leaves_a_jump_out():
+    """Two engines of equal predicted error and independent drift: the fused output drifts about 1/sqrt(2) as much
+    as either; a 20 cm jump of one engine is left out of the average (the output does not jump)."""
+    a, b = noisy(0.002, 1), noisy(0.002, 2, jump_at=60)
+
+    def poses(engine, k):
+        return (a if engine == "a" else b)(engine, k)
+
+    def drift(outs):
+        T0 = outs[0].T_out_body
+        moved = np.array([(np.linalg.inv(T0) @ o.T_out_body)[:3, 3] for o in outs])
+        true = np.array([(np.linalg.inv(truth(0)) @ truth(k))[:3, 3] for k in range(len(outs))])
+        return float(np.sqrt(np.mean(np.sum((moved - true) ** 2, axis=1))))
+
+    equal = lambda k: {"a": 0.01, "b": 0.01}  # noqa: E731
+    fused = run(Switcher(SwitchSettings(fuse=True)), 200, equal, poses)
+    alone = run(Switcher(SwitchSettings()), 200, equal, poses)  # follows a
+    assert [k for k, o in enumerate(fused[1:], 1) if o.source != "fused"] == [60]  # b's jump: a's step alone
+    assert {o.source for o in alone} == {"a"}
+    steps = np.diff([o.T_out_body[:3, 3] for o in fused], axis=0)
+    assert np.abs(steps).max() < 0.05  # the jump of b (20 cm) is not in the output
+    assert drift(fused) < 0.85 * drift(alone)
+    # unequal predictions weigh the better engine more: with b predicted 10x worse the output is nearly a's
+    skewed = run(Switcher(SwitchSettings(fuse=True)), 200, lambda k: {"a": 0.001, "b": 0.1}, poses)
+    assert abs(drift(skewed) - drift(alone)) < 0.1 * drift(alone)
