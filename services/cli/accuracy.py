@@ -239,7 +239,7 @@ def run_accuracy(args: argparse.Namespace) -> int:
     started = time.monotonic()
     report["selector"] = f"learned {args.selector_model}" if args.selector_model else "forwarding"
     stack_settings = {"selector_model": args.selector_model.resolve()} if args.selector_model else {}
-    if args.selector_model and not args.selector_model.is_file():
+    if args.selector_model and not args.selector_model.exists():
         raise ArcoordError(f"--selector-model: no such model {args.selector_model} (make one: arcoord selector train)")
     with LocalStack(vocabulary=args.vocabulary, run_dir=run_dir / "stack", log_level="WARNING",
                     **stack_settings) as stack:  # fmt: skip

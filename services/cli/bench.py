@@ -136,7 +136,7 @@ def run_latency(args: argparse.Namespace) -> int:
         for i, path in enumerate(sequences)
     ]
     run_dir = Path(tempfile.mkdtemp(prefix="arcoord-bench-"))
-    if args.selector_model is not None and not args.selector_model.is_file():
+    if args.selector_model is not None and not args.selector_model.exists():
         raise ArcoordError(f"--selector-model: no such model {args.selector_model} (make one: arcoord selector train)")
     model = args.selector_model.resolve() if args.selector_model else None
     report = run_live(devices, args.engines, args.vocabulary, run_dir, console, selector_model=model)

@@ -106,8 +106,8 @@ class Switcher:
                 self.T_out = np.array(poses[self.source].T_local_body, float)
                 self.out_frame = poses[self.source].frame_seq
                 self.dwell = 1
-            ok = self.T_out is not None
-            return SwitchOutput(self.source, self.T_out, ok, error(self.source) if ok else np.nan, False, ok)
+            ok = self.T_out is not None  # no engine has a pose yet: the output is invalid at this frame, not waiting
+            return SwitchOutput(self.source, self.T_out, ok, error(self.source) if ok else np.nan, False, True)
         reach = [e for e, p in poses.items() if self._reachable(e, p)]
         switched = False
         if self.source not in reach:  # lost, gone, a new epoch: leave it at once

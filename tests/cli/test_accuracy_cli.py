@@ -33,3 +33,13 @@ def test_the_selected_output_is_scored_beside_the_engines(render_walk, tmp_path:
     printed = capsys.readouterr().out
     assert "selected" in printed and "selector (forwarding)" in printed
     assert (tmp_path / "accuracy-plots").is_dir()
+
+
+def test_a_missing_selector_model_is_one_clear_line(render_walk, tmp_path: Path, capsys):
+    walk = render_walk(8.0, seed=0, blur=True)
+    argv = ["bench", "accuracy", "--dataset", str(walk), "--engines", "vio", "--selector-model",
+            str(tmp_path / "nowhere.pt"), "--json", str(tmp_path / "a.json")]  # fmt: skip
+    assert cli.main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "nowhere.pt" in err[0] and "selector train" in err[0]
+    assert not (tmp_path / "a.json").exists()

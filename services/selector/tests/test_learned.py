@@ -72,3 +72,23 @@ def test_a_silent_followed_engine_is_left_after_the_lag(blur_model):
     assert all(by_frame[k].source == "b" and by_frame[k].pose_valid for k in range(11, 20))
     T0 = by_frame[0].T_local_body
     np.testing.assert_allclose(np.linalg.inv(T0) @ by_frame[19].T_local_body, truth(19), atol=1e-9)
+
+
+def test_every_frame_is_answered_before_any_engine_has_a_metric_pose(blur_model):
+    """While the engines initialise (no metric pose yet) each frame still gets one selection, invalid, so the
+    device (and a lockstep benchmark) hears about every frame; the first metric pose then starts the output."""
+    _, model = blur_model
+    policy = LearnedPolicy(model)
+    selections = []
+    for k in range(20):
+        latest = {}
+        for engine in ("a", "b"):
+            e = estimate(engine, k)
+            if k < 8:  # initialising: poses, but not metric yet
+                e = EngineEstimate(engine, k, k * FRAME_NS, 0, "INITIALIZING", False, None, metric=False)
+            latest[engine] = e
+            selection = policy.select(dict(latest), e, features(k, 1000.0))
+            if selection is not None:
+                selections.append(selection)
+    assert [s.frame_seq for s in selections] == list(range(20))
+    assert not any(s.pose_valid for s in selections[:8]) and all(s.pose_valid for s in selections[8:])
