@@ -16,6 +16,21 @@ def _levels(walk, i):
     return pyramid(walk.image(i), S.coarsest_level + 1)
 
 
+def filtered_keyframe(walk, camera_poses, frames: int = 10):
+    """Frame 0 as a keyframe whose flat first guess was filtered by epipolar search over frames 1..``frames``
+    at their true poses."""
+    K = walk.camera.K
+    kf = first_keyframe(0, 0, _levels(walk, 0), K, S, 0)
+    for i in range(1, frames + 1):
+        levels = _levels(walk, i)
+        T_cur_kf = invert_transform(camera_poses[i]) @ camera_poses[0]
+        refresh_tracking(kf, S)
+        brightness = align(levels, kf.tracking, kf.x_n, kf.rho, kf.sigma2, K, T_cur_kf, (0.0, 0.0), T_cur_kf[:3, :3],
+                           S).affine  # fmt: skip
+        update_depths(kf, levels, T_cur_kf, brightness, K, S)
+    return kf
+
+
 def test_points_are_strong_gradients_one_per_cell(walk):
     image = _levels(walk, 0)[S.depth_level]
     u, v, strength = select_points(image, S.grid_px, S.min_gradient, S.max_points)
@@ -38,14 +53,7 @@ def test_a_frame_aligned_to_itself_returns_to_the_identity(walk):
 def test_depths_filtered_over_true_poses_let_a_later_frame_be_found(walk, camera_poses):
     """Ten frames of epipolar search (true poses) make the flat first guess a depth map that tracks frame 14."""
     K = walk.camera.K
-    kf = first_keyframe(0, 0, _levels(walk, 0), K, S, 0)
-    for i in range(1, 11):
-        levels = _levels(walk, i)
-        T_cur_kf = invert_transform(camera_poses[i]) @ camera_poses[0]
-        refresh_tracking(kf, S)
-        brightness = align(levels, kf.tracking, kf.x_n, kf.rho, kf.sigma2, K, T_cur_kf, (0.0, 0.0), T_cur_kf[:3, :3],
-                           S).affine  # fmt: skip
-        update_depths(kf, levels, T_cur_kf, brightness, K, S)
+    kf = filtered_keyframe(walk, camera_poses)
     alive = kf.alive
     assert alive.mean() > 0.6
     converged = np.sqrt(kf.sigma2[alive]) < 0.15 * kf.rho[alive]
@@ -74,14 +82,7 @@ def test_a_pose_steered_by_sure_depths_has_the_right_length(walk, camera_poses):
     (here, ten frames of filtering over true poses, frames 11-20: 1.8 % long on average), with only the
     sure points steering it right on average (0.1 %)."""
     K = walk.camera.K
-    kf = first_keyframe(0, 0, _levels(walk, 0), K, S, 0)
-    for i in range(1, 11):
-        levels = _levels(walk, i)
-        T_cur_kf = invert_transform(camera_poses[i]) @ camera_poses[0]
-        refresh_tracking(kf, S)
-        brightness = align(levels, kf.tracking, kf.x_n, kf.rho, kf.sigma2, K, T_cur_kf, (0.0, 0.0), T_cur_kf[:3, :3],
-                           S).affine  # fmt: skip
-        update_depths(kf, levels, T_cur_kf, brightness, K, S)
+    kf = filtered_keyframe(walk, camera_poses)
     refresh_tracking(kf, S)
     ratios = {"all": [], "sure": []}
     for i in range(11, 21):
