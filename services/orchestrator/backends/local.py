@@ -103,6 +103,9 @@ class _Device:
         return DeviceHandle(self.spec.id, self.spec, [s.snapshot() for s in self.services], self.started_at)
 
 
+_PORT_CLASH = "Address already in use"  # what a child's log ends with when its port was taken meanwhile
+
+
 class LocalBackend(Backend):
     name = "local"
 
@@ -130,12 +133,18 @@ class LocalBackend(Backend):
             self._starting.add(device_id)
         try:
             started = time.monotonic()
-            device = _Device(spec, self._spawn(spec))
-            try:
-                self._wait_serving(device, started + self._settings.start_timeout_s)
-            except StartError:
-                self._stop(device)
-                raise
+            for attempt in (1, 2):
+                device = _Device(spec, self._spawn(spec))
+                try:
+                    self._wait_serving(device, started + self._settings.start_timeout_s)
+                    break
+                except StartError as exc:
+                    self._stop(device)
+                    # A port handed out free can be taken before the child binds it (another process's
+                    # ephemeral port, a Zenoh peer's listener): once, start again on fresh ports.
+                    if attempt == 2 or _PORT_CLASH not in str(exc):
+                        raise
+                    log.warning("%s: a port was taken before its service bound it; starting again", device_id)
             DEVICE_START_SECONDS.labels(self.name).observe(time.monotonic() - started)
             with self._lock:
                 self._devices[device_id] = device
@@ -324,8 +333,13 @@ class LocalBackend(Backend):
                 return
             if serving:
                 service.state = ServiceState.SERVING
-                log.info("%s: %s serving again (pid %d, generation %d)", device.spec.id, service.name,
-                         service.process.pid, service.generation)
+                log.info(
+                    "%s: %s serving again (pid %d, generation %d)",
+                    device.spec.id,
+                    service.name,
+                    service.process.pid,
+                    service.generation,
+                )
                 return
             service.state = ServiceState.SERVING  # let _check_exit count it and decide on another restart
         if code is None:  # alive but not serving in time: end it, the next check restarts it

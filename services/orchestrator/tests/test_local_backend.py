@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import textwrap
@@ -157,3 +158,27 @@ def test_children_die_with_a_killed_orchestrator(router_endpoint, calibration, t
     while any(alive(pid) for pid in pids) and time.monotonic() < deadline:
         time.sleep(0.1)
     assert not any(alive(pid) for pid in pids)
+
+
+def test_a_port_taken_before_its_service_binds_it_is_retried_on_fresh_ports(backend_of, calibration, caplog):
+    """free_port is racy: another process can take a port between allocation and bind. The device starts again
+    once on fresh ports instead of failing."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        backend = backend_of()
+        real = backend._ports.allocate
+        calls = []
+
+        def allocate(kind="tcp"):
+            calls.append(kind)
+            return port if len(calls) == 2 else real(kind)  # the decoder's metrics port: already taken
+
+        backend._ports.allocate = allocate
+        with caplog.at_level("WARNING", logger="arcoord.orchestrator.backends.local"):
+            handle = backend.start_device(spec_of(calibration))
+    assert [s.name for s in handle.services] == ["decoder", "selector"]
+    assert "a port was taken before its service bound it" in caplog.text
+    assert len(calls) == 8  # two services, two ports each, twice
+    backend.stop_device(handle.id)
