@@ -10,7 +10,6 @@ else NaN): what the selector predicts, and what it is scored on.
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -119,23 +118,26 @@ class FeatureBuilder:
 
     def __init__(self, schema: FeatureSchema):
         self.schema = schema
-        self._imu: deque[tuple[int, np.ndarray, np.ndarray]] = deque()
+        self._imu_ns = np.zeros(0, np.int64)  # the IMU kept for the window, in arrival order
+        self._gyro = np.zeros((0, 3))
+        self._accel = np.zeros((0, 3))
         self._tracking_since: dict[str, tuple[int, int]] = {}  # engine -> (epoch, stamp_ns it began tracking)
 
     def add_imu(self, stamps_ns, gyro_rad_s, accel_m_s2) -> None:
-        for t, w, a in zip(np.asarray(stamps_ns, np.int64), np.asarray(gyro_rad_s, float).reshape(-1, 3),
-                           np.asarray(accel_m_s2, float).reshape(-1, 3)):  # fmt: skip
-            self._imu.append((int(t), w, a))
+        self._imu_ns = np.concatenate([self._imu_ns, np.asarray(stamps_ns, np.int64).reshape(-1)])
+        self._gyro = np.concatenate([self._gyro, np.asarray(gyro_rad_s, float).reshape(-1, 3)])
+        self._accel = np.concatenate([self._accel, np.asarray(accel_m_s2, float).reshape(-1, 3)])
 
     def row(self, stamp_ns: int, blur_laplacian_var: float, engines: Mapping[str, EngineSample | None]) -> np.ndarray:
         """The feature row of the frame at ``stamp_ns``; an engine missing from ``engines`` is absent."""
         horizon_ns = int(self.schema.imu_window_s * 1e9)
-        while self._imu and self._imu[0][0] < stamp_ns - horizon_ns:
-            self._imu.popleft()
-        window = [x for x in self._imu if x[0] <= stamp_ns]
-        if window:
-            stamps = np.array([x[0] for x in window], np.int64)
-            imu = imu_statistics(stamps, np.array([x[1] for x in window]), np.array([x[2] for x in window]))
+        old = self._imu_ns < stamp_ns - horizon_ns
+        if old.any():  # older than any later frame's window: dropped
+            keep = ~old
+            self._imu_ns, self._gyro, self._accel = self._imu_ns[keep], self._gyro[keep], self._accel[keep]
+        window = self._imu_ns <= stamp_ns
+        if window.any():
+            imu = imu_statistics(self._imu_ns[window], self._gyro[window], self._accel[window])
         else:
             imu = np.zeros(5)
         parts = [np.array([np.log1p(max(float(blur_laplacian_var), 0.0))]), imu]
