@@ -202,6 +202,7 @@ def selector_report(engines: dict[str, dict], selected: dict) -> dict:
 def run_accuracy(args: argparse.Namespace) -> int:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from arcoord.cli.live import selector_model_option
     from arcoord.cli.output import make_console
     from arcoord.cli.vocab import ensure_vocabulary
     from arcoord.common.accuracy import engine_report, oracle_errors, oracle_report, suite_oracle_report
@@ -217,6 +218,7 @@ def run_accuracy(args: argparse.Namespace) -> int:
     engines = [e.strip() for e in args.engines.split(",") if e.strip()]
     for e in engines:
         registry.preset(e)  # an unknown preset fails before anything starts
+    model, selector = selector_model_option(args.selector_model)  # so does a missing model
     if any(registry.preset(e).needs_vocabulary for e in engines):
         ensure_vocabulary(args.vocabulary, console)
     sequences = dataset_sequences(args.dataset, args.sequences)
@@ -237,12 +239,9 @@ def run_accuracy(args: argparse.Namespace) -> int:
     runs_total = len(args.bitrate) * len(args.mode) * len(sequences)
     oracles: dict[str, list] = {}  # per bitrate and mode: each sequence's per-frame errors, for the suite oracle
     started = time.monotonic()
-    report["selector"] = f"learned {args.selector_model}" if args.selector_model else "forwarding"
-    stack_settings = {"selector_model": args.selector_model.resolve()} if args.selector_model else {}
-    if args.selector_model and not args.selector_model.exists():
-        raise ArcoordError(f"--selector-model: no such model {args.selector_model} (make one: arcoord selector train)")
+    report["selector"] = selector
     with LocalStack(vocabulary=args.vocabulary, run_dir=run_dir / "stack", log_level="WARNING",
-                    **stack_settings) as stack:  # fmt: skip
+                    selector_model=model) as stack:  # fmt: skip
         with open_session(client_settings(stack.router)) as session:
             columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
             with Progress(*columns, console=console, transient=True) as progress:

@@ -13,8 +13,6 @@ from pathlib import Path
 
 import yaml
 
-from arcoord.common.errors import ArcoordError
-
 
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser("bench", help="benchmarks; each writes a JSON report")
@@ -122,13 +120,22 @@ def run_render(args: argparse.Namespace) -> int:
 
 def run_latency(args: argparse.Namespace) -> int:
     """``arcoord bench latency``: JSON with p50/p95/p99 per stage, drops, the 100 ms share, CPU per frame."""
-    from arcoord.cli.live import DeviceRun, ensure_sequences, plot_report, print_report, run_live, write_report
+    from arcoord.cli.live import (
+        DeviceRun,
+        ensure_sequences,
+        plot_report,
+        print_report,
+        run_live,
+        selector_model_option,
+        write_report,
+    )
     from arcoord.cli.output import make_console
     from arcoord.cli.vocab import ensure_vocabulary
 
     console = make_console()
     if args.devices < 1:
         raise SystemExit("--devices must be at least 1")
+    model, selector = selector_model_option(args.selector_model)  # a missing model fails before any work
     ensure_vocabulary(args.vocabulary, console)
     sequences = ensure_sequences(args.devices, args.seconds, args.cache, console, blur=args.blur == "on")
     devices = [
@@ -136,11 +143,8 @@ def run_latency(args: argparse.Namespace) -> int:
         for i, path in enumerate(sequences)
     ]
     run_dir = Path(tempfile.mkdtemp(prefix="arcoord-bench-"))
-    if args.selector_model is not None and not args.selector_model.exists():
-        raise ArcoordError(f"--selector-model: no such model {args.selector_model} (make one: arcoord selector train)")
-    model = args.selector_model.resolve() if args.selector_model else None
     report = run_live(devices, args.engines, args.vocabulary, run_dir, console, selector_model=model)
-    report["selector"] = f"learned {args.selector_model}" if model else "forwarding"
+    report["selector"] = selector
     report["command"] = "arcoord bench latency " + " ".join(
         f"--{k.replace('_', '-')} {v}" for k, v in sorted(vars(args).items()) if k not in ("func", "bench_command")
     )

@@ -32,6 +32,17 @@ DISPLAY_BUDGET_MS = 100.0  # three frames at 30 FPS: the paper's handheld displa
 TARGETS = {"end_to_end_p50_ms": 40.0, "within_100ms_share": 0.99, "bus_hop_p50_ms": 1.0, "dropped_share": 0.05}
 
 
+def selector_model_option(path: Path | None) -> tuple[Path | None, str]:
+    """A benchmark's ``--selector-model``: (the model file or directory, absolute; its label in the report).
+
+    None is the forwarding selector; a path that does not exist is a clear ``ArcoordError``."""
+    if path is None:
+        return None, "forwarding"
+    if not path.exists():
+        raise ArcoordError(f"--selector-model: no such model {path} (make one: arcoord selector train)")
+    return path.resolve(), f"learned {path}"
+
+
 @dataclass(frozen=True)
 class DeviceRun:
     """One simulated device: its sequence and its clock's simulated error."""
