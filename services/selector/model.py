@@ -109,19 +109,56 @@ class ErrorModel:
         self.mean = np.asarray(mean, np.float32)
         self.std = np.asarray(std, np.float32)
         self.report = dict(report or {})
+        self._layers: list[tuple[np.ndarray, np.ndarray, bool]] | None = None
+        self._layers_version: tuple[int, ...] | None = None
 
     @property
     def engines(self) -> tuple[str, ...]:
         return self.schema.engines
 
     def _inputs(self, rows: np.ndarray) -> torch.Tensor:
-        x = (np.asarray(rows, np.float32) - self.mean) / self.std
-        return torch.from_numpy(np.ascontiguousarray(x))
+        return torch.from_numpy(self._standardised(rows))
 
-    @torch.no_grad()
+    def _standardised(self, rows: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray((np.asarray(rows, np.float32) - self.mean) / self.std)
+
     def predict_log(self, rows: np.ndarray) -> np.ndarray:
-        """log(rpe_m + floor) per engine: (N, E) for rows (N, F), or (N, T, F) sequences for an LSTM."""
-        return self.network(self._inputs(rows)).numpy()
+        """log(rpe_m + floor) per engine: (N, E) for rows (N, F), or (N, T, F) sequences for an LSTM.
+
+        An MLP in eval mode runs in numpy on a copy of its weights (taken again whenever torch changed
+        them): live, on two cores shared with the engines, torch's per-operator dispatch made the
+        network 0.56 ms of CPU per frame p50 of the selector's 1.1 ms; the result is the same to float
+        rounding (tested).
+        """
+        layers = self._numpy_layers()
+        if layers is None:
+            with torch.no_grad():
+                return self.network(self._inputs(rows)).numpy()
+        x = self._standardised(rows)
+        for weight_t, bias, relu in layers:
+            x = x @ weight_t + bias
+            if relu:
+                np.maximum(x, 0.0, out=x)
+        return x
+
+    def _numpy_layers(self) -> list[tuple[np.ndarray, np.ndarray, bool]] | None:
+        """The MLP's (W^T, b, ReLU after) per linear layer, or None (another kind, or training mode)."""
+        net = self.network
+        if not isinstance(net, _Mlp) or net.training:
+            return None
+        version = tuple(p._version for p in net.parameters())
+        if self._layers_version != version:
+            layers: list[tuple[np.ndarray, np.ndarray, bool]] = []
+            for module in net.net:
+                if isinstance(module, nn.Linear):
+                    weight_t = np.ascontiguousarray(module.weight.detach().numpy().T, np.float32)
+                    layers.append((weight_t, module.bias.detach().numpy().astype(np.float32), False))
+                elif isinstance(module, nn.ReLU) and layers:
+                    layers[-1] = (*layers[-1][:2], True)
+                elif not isinstance(module, nn.Dropout):  # identity in eval mode
+                    return None
+            self._layers, self._layers_version = layers, version
+        return self._layers
 
     def predict_m(self, rows: np.ndarray) -> np.ndarray:
         return np.maximum(np.exp(self.predict_log(rows)) - RPE_FLOOR_M, 0.0)

@@ -95,6 +95,28 @@ def test_a_saved_model_predicts_the_same_and_keeps_its_schema(tmp_path):
         ErrorModel.load(path)
 
 
+def test_the_numpy_mlp_answers_as_torch_does_and_follows_changed_weights():
+    import torch
+
+    x, y = synthetic(600, 5)
+    model = train_model(SCHEMA, x[:500], y[:500], x[500:], y[500:],
+                        TrainSettings(hidden=32, max_epochs=3, patience=3), progress=False)  # fmt: skip
+
+    def by_torch():
+        with torch.no_grad():
+            return model.network(model._inputs(x[:50])).numpy()
+
+    assert model._numpy_layers() is not None  # the numpy path is the one taken
+    np.testing.assert_allclose(model.predict_log(x[:50]), by_torch(), rtol=1e-5, atol=1e-5)
+    with torch.no_grad():  # weights changed in place (as an optimiser step or load_state_dict does)
+        for p in model.network.parameters():
+            p.mul_(1.5)
+    np.testing.assert_allclose(model.predict_log(x[:50]), by_torch(), rtol=1e-5, atol=1e-5)
+    model.network.train()  # training mode (dropout active): torch's own forward
+    assert model._numpy_layers() is None
+    model.network.eval()
+
+
 def test_training_data_of_the_wrong_shape_is_refused():
     x, y = synthetic(100, 5)
     with pytest.raises(ModelError, match="features"):
