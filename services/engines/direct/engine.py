@@ -90,6 +90,7 @@ class DirectEngine(Engine):
         self._since_alignment = 0
         self._p_out: np.ndarray | None = None  # metric output position (local frame) of the last frame
         self._pending_m = np.zeros(3)  # drift corrections (keyframe reuse) the output has still to take
+        self._c_at_rescale: np.ndarray | None = None  # camera centre (map frame) at the last scale correction
         self._out_t_ns: int | None = None
         self._last_T_map_cam: np.ndarray | None = None
         self._last_alignment: Alignment | None = None
@@ -174,6 +175,8 @@ class DirectEngine(Engine):
         self._last_T_map_cam[:3, 3] += shift
         if self._metric:
             self._pending_m = self._pending_m + shift
+        if self._c_at_rescale is not None:
+            self._c_at_rescale = T_fix[:3, :3] @ self._c_at_rescale + T_fix[:3, 3]
 
     def _start(self, gray: np.ndarray, levels, t_ns: int, R_cur_prev: np.ndarray | None) -> bool:
         """Advance the two-view start; True once the map's first keyframe exists (this frame tracked against it)."""
@@ -330,14 +333,30 @@ class DirectEngine(Engine):
                      t_ns * 1e-9, est.scale, est.sigma, est.gravity_norm_free,
                      np.round(est.gyro_bias_rad_s, 4))  # fmt: skip
             self._rescale_map(float(np.median(recent)))
+            self._c_at_rescale = T_map_cam[:3, 3] * float(np.median(recent))  # the output's path starts here
             self._metric = True
             self.map_epoch += 1  # the output frame changes scale: a new epoch
             self._p_out = None
         elif est.sigma <= 0.3 * est.scale:  # corrected as far as the estimate is sure
             gain = s.scale_smoothing * min(1.0, (s.scale_max_sigma_ratio * est.scale / est.sigma) ** 2)
-            self._rescale_map(1.0 + gain * (est.scale - 1.0))
+            self._correct_scale(1.0 + gain * (est.scale - 1.0), T_map_cam)
         self._gravity_map = est.gravity_map
         self._gyro_bias = self._gyro_bias + s.gyro_bias_gain * (est.gyro_bias_rad_s - self._gyro_bias)
+
+    def _correct_scale(self, factor: float, T_map_cam: np.ndarray) -> None:
+        """Rescale the map by ``factor`` and let the output's path since the last correction take it too.
+
+        The output is the sum of the frames' steps, so a map rescaled about its origin leaves the output
+        where the old scale put it: the path travelled since the last correction was too long or too
+        short by ``factor``, and that difference (``output_rescale`` of it) joins the corrections the
+        output takes gradually (``_pending_m``, at ``snap_rate_m_s``). Through H.264 at 3.5 Mbit/s the
+        map's scale drifts between corrections (room2: windows of 0.67-0.96 in a row after the start).
+        """
+        if self._metric and self._c_at_rescale is not None:
+            drift = self.settings.output_rescale * (factor - 1.0) * (T_map_cam[:3, 3] - self._c_at_rescale)
+            self._pending_m = self._pending_m + drift
+        self._rescale_map(factor)
+        self._c_at_rescale = T_map_cam[:3, 3] * factor
 
     def _rescale_map(self, factor: float) -> None:
         """Scale the map (keyframe, depths, motion, scale window) by ``factor`` about its origin.

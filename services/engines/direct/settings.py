@@ -79,6 +79,9 @@ class DirectSettings:
     scale_agreeing_windows: int = 3  # ... and this many successive first alignments must agree ...
     scale_agreement: float = 0.05  # ... within this relative spread
     scale_smoothing: float = 1.0  # each sure estimate corrects the map scale this far (less: lags the drift)
+    output_rescale: float = 1.0  # share of each correction the output's path since the last one takes; offline
+    # through H.264 at 3.5 Mbit/s, SE3 ATE cm without -> with: room2 24.0 -> 18.0, walk 19.0 -> 18.2, arc 3.6 -> 3.3,
+    # multi3 7.2 -> 6.8, the others within 0.3 (sum of 9: 88.5 -> 80.8); on the raw frames 80.3 -> 80.0 (2.0: 84.3)
     gyro_bias_gain: float = 0.3  # each alignment's gyroscope bias correction is applied this far
     min_acceleration_m_s2: float = 0.25  # RMS acceleration (gravity removed) the window must show
     # failure and recovery

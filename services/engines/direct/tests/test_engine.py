@@ -83,6 +83,23 @@ def test_a_reused_keyframes_correction_reaches_the_output_gradually_and_the_scal
     np.testing.assert_allclose(engine._last_T_map_cam[:3, 3], snapped[:3, 3])
 
 
+@pytest.mark.parametrize("share", [1.0, 0.0])
+def test_a_scale_correction_reaches_the_path_the_output_travelled_since_the_last_one(walk, share):
+    """The output sums the frames' steps, so the steps taken in the old scale since the last correction were too
+    long by the correction: that much (``output_rescale`` of it) joins what the output takes gradually."""
+    from arcoord.common.geometry import make_transform
+
+    engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk), output_rescale=share)
+    engine._metric = True
+    engine._T_cur_kf, engine._motion = np.eye(4), np.eye(4)
+    engine._c_at_rescale = np.array([0.2, 0.0, 0.0])
+    engine._correct_scale(0.9, make_transform(np.eye(3), np.array([1.2, 0.5, 0.0])))
+    np.testing.assert_allclose(engine._pending_m, share * -0.1 * np.array([1.0, 0.5, 0.0]), atol=1e-12)
+    np.testing.assert_allclose(engine._c_at_rescale, [1.08, 0.45, 0.0])  # where the frame is in the new scale
+    engine._correct_scale(1.1, make_transform(np.eye(3), np.array([1.58, 0.45, 0.0])))  # 0.5 m on, 10 % short
+    np.testing.assert_allclose(engine._pending_m, share * np.array([-0.1 + 0.05, -0.05, 0.0]), atol=1e-12)
+
+
 def test_bad_frames_are_refused(walk):
     engine = build_engine("direct", DeviceCalibration.of_sequence(walk))
     assert isinstance(engine, DirectEngine)
