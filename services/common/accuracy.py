@@ -86,11 +86,17 @@ def aligned_errors(gt: Trajectory, run: EngineRun, frames: np.ndarray, method: s
 
 
 def _rpe(details: dict, delta: int) -> dict[str, float | None]:
-    """RPE over ``delta`` frames pooled over the epochs long enough for it (pairs never span two epochs)."""
+    """RPE over ``delta`` frames pooled over the epochs long enough for it (pairs never span two epochs).
+
+    Every overlapping pair (i, i + delta) counts (evo's ``--all_pairs``), not only evo's default
+    non-overlapping ones, whose sample depends on the frame a run starts at: on room1 through the
+    stack, the selector's output (vio's poses exactly, from one frame later) scored 0.483 cm against
+    vio's 0.461 with those, the same to 0.1 % with all pairs.
+    """
     t, r = [], []
     for d in details.values():
         if len(d["est"]) > delta:
-            result = rpe(d["gt"], d["est"], delta=delta)
+            result = rpe(d["gt"], d["est"], delta=delta, all_pairs=True)
             t.append(result.translation_m.errors)
             r.append(result.rotation_deg.errors)
     if not t:

@@ -53,6 +53,17 @@ def test_a_wrong_scale_is_not_aligned_away_by_se3(gt):
     assert report["scale_error"] == pytest.approx(0.25, abs=1e-6)  # 0.8x too small: scale 1.25
 
 
+def test_the_rpe_of_the_same_poses_does_not_depend_on_the_frame_the_run_starts_at(gt):
+    """All overlapping pairs count: the same noisy poses, scored from the first or the second frame, agree."""
+    noise = np.cumsum(np.random.default_rng(7).normal(0.0, 0.003, (N, 3)), axis=0)
+    late = np.ones(N, bool)
+    late[0] = False
+    a = engine_report(gt, run_of(gt, "a", noise_m=noise))["rpe_10_frames"]["translation_m_rmse"]
+    b = engine_report(gt, run_of(gt, "b", noise_m=noise, valid=late))["rpe_10_frames"]["translation_m_rmse"]
+    assert a > 0.005  # a random walk of 3 mm a frame: about 1 cm over 10 frames
+    assert b == pytest.approx(a, rel=0.01)
+
+
 def test_epochs_are_aligned_on_their_own_and_their_change_is_no_jump(gt):
     epochs = np.where(np.arange(N) < 150, 0, 1)
     frames = [np.eye(4), make_transform(so3_exp(np.array([0.0, 0.0, 1.0])), np.array([5.0, 0.0, 0.0]))]
