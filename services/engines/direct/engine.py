@@ -29,6 +29,7 @@ from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.errors import EngineError
 from arcoord.common.geometry import invert_transform
 from arcoord.engines.base import Engine, EngineHealth, EngineInput, EngineKeyframe, EngineOutput, check_frame
+from arcoord.engines.direct import kernels
 from arcoord.engines.direct.depth import Keyframe, next_keyframe, refresh_tracking, seeded_keyframe, update_depths
 from arcoord.engines.direct.initialise import TwoViewBootstrap
 from arcoord.engines.direct.photometric import Alignment, align, level_intrinsics, pyramid, steering_variance
@@ -46,6 +47,7 @@ class DirectEngine(Engine):
         self.name = name
         self.calibration = calibration
         self.settings = s = DirectSettings().with_options(**options)
+        kernels.warm_up()  # compiled now, not during the first frames
         cam = calibration.camera
         self.camera = cam
         self.K = cam.K

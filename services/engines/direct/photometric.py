@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from arcoord.engines.direct import kernels
+
 
 def pyramid(gray: np.ndarray, levels: int) -> list[np.ndarray]:
     """Levels 0..levels-1 of the image as float32 (each a ``cv2.pyrDown`` of the one before)."""
@@ -214,35 +216,16 @@ def _project(T, xn, rho, fx, fy, cx, cy):
 
 
 def _linearise(T, a, b, xn, rho, s2, Ikf, image, gx_img, gy_img, fx, fy, cx, cy, w, h, s):
-    q, z, u, v = _project(T, xn, rho, fx, fy, cx, cy)
-    ok = (z > 1e-6) & (u >= 1.0) & (u <= w - 2.0) & (v >= 1.0) & (v <= h - 2.0)
-    if np.count_nonzero(ok) < 8:
+    """(H, g, mean robust cost, (a, b)) at T, or None with fewer than 8 points inside (``kernels`` do the loops)."""
+    q, inside, warped, gx, gy = kernels.warp(T, xn, rho, image, gx_img, gy_img, fx, fy, cx, cy)
+    if np.count_nonzero(inside) < 8:
         return None
-    q, z, u, v, rho, s2, Ikf = q[ok], z[ok], u[ok], v[ok], rho[ok], s2[ok], Ikf[ok]
-    warped = sample(image, u, v)
+    q, rho, s2, Ikf = q[inside], rho[inside], s2[inside], Ikf[inside]
+    warped, gx, gy = warped[inside], gx[inside], gy[inside]
     a, b = _brightness(warped, Ikf, a, b, s)
-    gain = np.exp(a)
-    r = warped - (gain * Ikf + b)
-    gx, gy = sample(gx_img, u, v), sample(gy_img, u, v)
-    # derivatives of the pixel by the 3D point P = q / rho
-    iz = 1.0 / z
-    Px, Py = q[:, 0] * iz, q[:, 1] * iz  # P / Pz
-    ru = rho * iz  # 1 / Pz
-    JP = np.column_stack([gx * fx * ru, gy * fy * ru, -(gx * fx * Px + gy * fy * Py) * ru])
-    P = q / rho[:, None]
-    J = np.empty((len(r), 6))
-    J[:, :3] = JP
-    J[:, 3:6] = np.cross(P, JP)
-    t = T[:3, 3]
-    dr_drho = gx * fx * (t[0] * z - q[:, 0] * t[2]) * iz**2 + gy * fy * (t[1] * z - q[:, 1] * t[2]) * iz**2
-    var = 2.0 * s.sigma_grey**2 + dr_drho**2 * s2
-    absr = np.abs(r)
-    huber = np.where(absr <= s.huber_grey, 1.0, s.huber_grey / np.maximum(absr, 1e-9))
-    weight = huber / var
-    Jw = J * weight[:, None]
-    H = Jw.T @ J
-    g = Jw.T @ r
-    cost = float(np.mean(np.where(absr <= s.huber_grey, 0.5 * r**2, s.huber_grey * (absr - 0.5 * s.huber_grey)) / var))
+    r = warped - (np.exp(a) * Ikf + b)
+    t = np.ascontiguousarray(T[:3, 3], dtype=np.float64)
+    H, g, cost = kernels.normal_equations(t, q, rho, s2, r, gx, gy, fx, fy, s.sigma_grey, s.huber_grey)
     return H, g, cost, (a, b)
 
 
