@@ -1,8 +1,8 @@
 """Direct image alignment: a frame's SE3 pose and affine brightness against a keyframe's points with inverse depth.
 
-Pure numpy/OpenCV. A point is a keyframe pixel (on the depth level) with its normalised ray ``x_n`` (z = 1)
-and inverse depth ``rho``; seen from a frame with pose ``T_cur_kf`` it is at ``q = R x_n + t rho`` (the
-3D point times ``rho``, which projects the same). The residual of a point is
+Pure numpy/OpenCV, the linearisation's loops in ``kernels`` (numba). A point is a keyframe pixel (on the depth
+level) with its normalised ray ``x_n`` (z = 1) and inverse depth ``rho``; seen from a frame with pose ``T_cur_kf``
+it is at ``q = R x_n + t rho`` (the 3D point times ``rho``, which projects the same). The residual of a point is
 ``I_cur(pi(q)) - (exp(a) I_kf + b)`` with (a, b) the frame's brightness relative to the keyframe (an
 exposure change or a dimmed light; re-estimated robustly at every iteration), weighted by Huber and by
 its variance ``2 sigma_grey^2 + (dr/drho)^2 sigma_rho^2`` (LSD-SLAM's: a point of uncertain depth counts less where
