@@ -166,11 +166,10 @@ def align(
         gx_img, gy_img = gradients(image)
         fx, fy, cx, cy = level_intrinsics(K, level)
         xn, r_i, s2, Ikf = x_n[pts.index], rho[pts.index], sigma2[pts.index], pts.intensity
-        h, w = image.shape
         last_cost, last = np.inf, (T, a, b)
         for _ in range(s.iterations[level] if level < len(s.iterations) else s.iterations[-1]):
             total_iterations += 1
-            terms = _linearise(T, a, b, xn, r_i, s2, Ikf, image, gx_img, gy_img, fx, fy, cx, cy, w, h, s)
+            terms = _linearise(T, a, b, xn, r_i, s2, Ikf, image, gx_img, gy_img, fx, fy, cx, cy, s)
             if terms is None:
                 T, a, b = last
                 break
@@ -215,7 +214,7 @@ def _project(T, xn, rho, fx, fy, cx, cy):
     return q, z, u, v
 
 
-def _linearise(T, a, b, xn, rho, s2, Ikf, image, gx_img, gy_img, fx, fy, cx, cy, w, h, s):
+def _linearise(T, a, b, xn, rho, s2, Ikf, image, gx_img, gy_img, fx, fy, cx, cy, s):
     """(H, g, mean robust cost, (a, b)) at T, or None with fewer than 8 points inside (``kernels`` do the loops)."""
     q, inside, warped, gx, gy = kernels.warp(T, xn, rho, image, gx_img, gy_img, fx, fy, cx, cy)
     if np.count_nonzero(inside) < 8:
