@@ -8,14 +8,17 @@ little of the keyframe, too far from it, or agreeing too little, moves to an old
 well (``_reuse_keyframe``: the map's drift snaps back) or becomes the next keyframe (``next_keyframe``).
 Every few frames the camera's path joins the scale window; ``align_scale`` finds the metric scale,
 gravity and bias corrections from it and the preintegrated IMU, and the map is rescaled by it
-(``_rescale_map``), so its scale cannot drift far.
+(``_rescale_map``), so its scale cannot drift far. The gyroscope's bias is also followed frame by frame
+from how far the image pulls each tracked rotation off the gyroscope's (``_track_gyro_bias``), which
+lets the prior be tight enough to hold the rotation's drift near the gyroscope's own.
 
-Output: until the first scale is accepted the poses are provisional (state INITIALIZING, not metric, the
-map's own scale); from then on a new epoch, metric: rotations are the map's, positions are integrated
-from its steps (a rescaled map bends the path a little instead of making it jump, and a reused
-keyframe's correction is taken at ``snap_rate_m_s``). A frame that fails to track is LOST with the motion
-model's prediction; after ``max_lost_frames`` such frames the map is dropped and a new one starts (new
-epoch, scale unknown again). Times inside are on the IMU clock (frame stamp + ``timeshift_cam_imu_s``).
+Output: until the scale is found and has settled (``_settle``) the poses are provisional (state
+INITIALIZING, not metric; a new epoch when the map is first rescaled to metres); then metric: rotations
+are the map's, positions are integrated from its steps (a rescaled map bends the path a little instead of
+making it jump, and a reused keyframe's correction is taken at ``snap_rate_m_s``). A frame that fails to
+track is LOST with the motion model's prediction; after ``max_lost_frames`` such frames the map is dropped
+and a new one starts (new epoch, scale unknown again). Times inside are on the IMU clock (frame stamp +
+``timeshift_cam_imu_s``).
 """
 
 from __future__ import annotations
@@ -38,6 +41,8 @@ from arcoord.engines.direct.settings import DirectSettings
 from arcoord.engines.vio.imu import ImuBuffer, bias_of, preintegration_params
 
 log = logging.getLogger(__name__)
+
+MAX_GYRO_BIAS_RAD_S = 0.1  # the tracked bias is held below this (a MEMS gyroscope's is ~0.01; a bound, not a model)
 
 
 class DirectEngine(Engine):
@@ -68,6 +73,8 @@ class DirectEngine(Engine):
         self._keyframe_ids = 0
         self._prev_t_ns: int | None = None
         self._gyro_bias = np.zeros(3)
+        self._bias_updates = 0
+        self._R_imu_cam = np.asarray(calibration.imu.T_body_imu, float)[:3, :3].T @ self.T_body_cam[:3, :3]
         self.reused_keyframes = 0
         self._new_map()
 
@@ -86,7 +93,8 @@ class DirectEngine(Engine):
         self._lost = 0
         self._frame_count = 0
         self._samples: list[ScaleSample] = []
-        self._metric = False  # the first scale was found: the map is in metres from then on
+        self._metric = False  # the output is metric (the map's scale found and settled)
+        self._settled = 0  # scale windows in a row that agreed with the map's scale
         self._gravity_map: np.ndarray | None = None
         self._first_scales: list[float] = []
         self._since_alignment = 0
@@ -114,7 +122,7 @@ class DirectEngine(Engine):
         gray = inp.gray if self._undistort is None else cv2.remap(inp.gray, *self._undistort, cv2.INTER_LINEAR)
         levels = pyramid(gray, self._levels)
         R_cur_prev = self._gyro_rotation(t_ns)
-        self._prev_t_ns = t_ns
+        prev_t_ns, self._prev_t_ns = self._prev_t_ns, t_ns
         if self.keyframe is None:
             if not self._start(gray, levels, t_ns, R_cur_prev):
                 return EngineOutput(False, None, "INITIALIZING", map_epoch=self.map_epoch)
@@ -139,6 +147,8 @@ class DirectEngine(Engine):
                 return EngineOutput(False, None, "INITIALIZING", map_epoch=self.map_epoch)
             return self._output(inp, t_ns, kf.T_map_cam @ invert_transform(T_pred), "LOST")
         self._lost = 0
+        if R_cur_prev is not None and s.gyro_bias_track_gain > 0.0:
+            self._track_gyro_bias(R_cur_prev, result.T_cur_kf[:3, :3] @ self._T_cur_kf[:3, :3].T, t_ns - prev_t_ns)
         self._motion = result.T_cur_kf @ invert_transform(self._T_cur_kf)
         self._path_map += float(np.linalg.norm(invert_transform(self._motion)[:3, 3]))
         self._T_cur_kf = result.T_cur_kf
@@ -299,6 +309,24 @@ class DirectEngine(Engine):
         bias = bias_of(self._gyro_bias, np.zeros(3))
         return self._imu.camera_rotation(self.params, bias, self._prev_t_ns, t_ns, self.T_body_cam[:3, :3])
 
+    def _track_gyro_bias(self, R_cur_prev_gyro: np.ndarray, R_cur_prev_vision: np.ndarray, dt_ns: int) -> None:
+        """Move the gyroscope bias toward what the tracked rotation says (the prior's innovation, integrated).
+
+        The tracked step is the gyroscope's pulled part of the way toward the image's; a bias error shows as
+        a pull in the same direction frame after frame (first order: the step's residual rotation is
+        (b_est - b_true) dt), so each frame takes ``gyro_bias_track_gain`` of it off the bias.
+        """
+        if dt_ns <= 0:
+            return
+        e_cam = cv2.Rodrigues(R_cur_prev_gyro @ R_cur_prev_vision.T)[0].reshape(3)
+        e_imu = self._R_imu_cam @ e_cam
+        bias = self._gyro_bias - self.settings.gyro_bias_track_gain * e_imu / (dt_ns * 1e-9)
+        norm = float(np.linalg.norm(bias))
+        self._gyro_bias = bias if norm <= MAX_GYRO_BIAS_RAD_S else bias * (MAX_GYRO_BIAS_RAD_S / norm)
+        self._bias_updates += 1
+        if self._bias_updates % 150 == 0:
+            log.debug("%s: gyroscope bias %s rad/s", self.name, np.round(self._gyro_bias, 4))
+
     # ------------------------------------------------------------------ scale
 
     def _add_scale_sample(self, t_ns: int, T_map_cam: np.ndarray) -> None:
@@ -331,19 +359,41 @@ class DirectEngine(Engine):
             recent = np.array(self._first_scales[-s.scale_agreeing_windows :])
             if len(recent) < s.scale_agreeing_windows or recent.std() > s.scale_agreement * recent.mean():
                 return
-            log.info("%s: metric at %.2f s: scale %.3f +- %.3f, |g| free %.2f m/s^2, gyro bias %s", self.name,
+            log.info("%s: scale found at %.2f s: %.3f +- %.3f, |g| free %.2f m/s^2, gyro bias %s", self.name,
                      t_ns * 1e-9, est.scale, est.sigma, est.gravity_norm_free,
                      np.round(est.gyro_bias_rad_s, 4))  # fmt: skip
             self._rescale_map(float(np.median(recent)))
             self._c_at_rescale = T_map_cam[:3, 3] * float(np.median(recent))  # the output's path starts here
-            self._metric = True
             self.map_epoch += 1  # the output frame changes scale: a new epoch
             self._p_out = None
+            self._settled = 0
+            self._metric = s.metric_settled_windows == 0
         elif est.sigma <= 0.3 * est.scale:  # corrected as far as the estimate is sure
             gain = s.scale_smoothing * min(1.0, (s.scale_max_sigma_ratio * est.scale / est.sigma) ** 2)
-            self._correct_scale(1.0 + gain * (est.scale - 1.0), T_map_cam)
+            factor = 1.0 + gain * (est.scale - 1.0)
+            self._correct_scale(factor, T_map_cam)
+            if not self._metric:
+                self._settle(est, t_ns)
         self._gravity_map = est.gravity_map
         self._gyro_bias = self._gyro_bias + s.gyro_bias_gain * (est.gyro_bias_rad_s - self._gyro_bias)
+
+    def _settle(self, est, t_ns: int) -> None:
+        """Flag the output metric once ``metric_settled_windows`` windows in a row found the map's scale right.
+
+        A young map's scale moves while its depths converge (through H.264, room2's first windows after the
+        scale was found asked for 0.94, 0.95, 0.72, 0.86, ...): flagged at once, the output's first seconds
+        carried that error (SE3-aligned errors of 17-48 cm in them). Until then the map is rescaled as
+        after, only the output is not called metric.
+        """
+        s = self.settings
+        close = abs(est.scale - 1.0) <= s.metric_settled_tolerance
+        self._settled = self._settled + 1 if close else 0
+        if self._settled >= s.metric_settled_windows:
+            self._metric = True
+            self._p_out = None  # the output's path starts here
+            log.info("%s: metric at %.2f s: %d windows within %.0f %% of the map's scale (last %.3f +- %.3f)",
+                     self.name, t_ns * 1e-9, self._settled, 100 * s.metric_settled_tolerance, est.scale,
+                     est.sigma)  # fmt: skip
 
     def _correct_scale(self, factor: float, T_map_cam: np.ndarray) -> None:
         """Rescale the map by ``factor`` and let the output's path since the last correction take it too.

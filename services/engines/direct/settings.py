@@ -30,8 +30,10 @@ class DirectSettings:
     min_steering_points: int = 100  # ... if at least this many others do (see photometric.steering_variance)
     huber_grey: float = 9.0  # Huber threshold of the photometric residual
     sigma_grey: float = 4.0  # image noise, for the depth-weighted residual variance
-    gyro_prior_sigma_deg: float = 0.05  # the gyroscope's rotation since the last frame, as a prior (vision alone
-    # mistakes rotation for translation: 3-18 deg error per 2 s on the arc at 0.5 deg, 0.1-1.5 at 0.05)
+    gyro_prior_sigma_deg: float = 0.01  # the gyroscope's rotation since the last frame, as a prior (vision alone
+    # mistakes rotation for translation: 3-18 deg error per 2 s on the arc at 0.5 deg, 0.1-1.5 at 0.05); with the
+    # bias tracked (gyro_bias_track_gain), offline through H.264 (3.3/3.5/3.7 Mbit/s), SE3 ATE sum of the 9 suite
+    # sequences, cm: 0.05 63.0/64.6/61.0, 0.01 42.6/37.1/45.1, 0.005 50.4/36.8/46.9
     max_log_gain: float = 1.0  # |a| at most (exposure within e^-1..e^1 of the keyframe's) ...
     max_offset_grey: float = 40.0  # ... and |b|
     min_inlier_ratio: float = 0.45  # of the visible points with |r| < huber: below -> tracking failed
@@ -82,6 +84,11 @@ class DirectSettings:
     output_rescale: float = 1.0  # share of each correction the output's path since the last one takes; offline
     # through H.264 at 3.5 Mbit/s, SE3 ATE cm without -> with: room2 24.0 -> 18.0, walk 19.0 -> 18.2, arc 3.6 -> 3.3,
     # multi3 7.2 -> 6.8, the others within 0.3 (sum of 9: 88.5 -> 80.8); on the raw frames 80.3 -> 80.0 (2.0: 84.3)
+    metric_settled_windows: int = 6  # after the scale is found, windows in a row within the tolerance before the
+    metric_settled_tolerance: float = 0.05  # output is flagged metric (0: at once); offline through H.264, SE3 ATE
+    # sum of the 9, cm: 0 59.5, 3 54.4, 6 37.1 (room2 23.9 -> 8.8: its young map's scale moves for 15 s)
+    gyro_bias_track_gain: float = 0.02  # per frame: share of the rotation prior's innovation taken off the bias
+    # (0.01: 59.1, 0.05: 61.2; the scale window's bias correction below kept: without it 47.4)
     gyro_bias_gain: float = 0.3  # each alignment's gyroscope bias correction is applied this far
     min_acceleration_m_s2: float = 0.25  # RMS acceleration (gravity removed) the window must show
     # failure and recovery

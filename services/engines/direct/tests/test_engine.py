@@ -14,7 +14,8 @@ from arcoord.engines.registry import build_engine
 
 
 def test_the_walk_is_tracked_and_becomes_metric(walk_run):
-    """Measured on this render: first pose 1.87 s, metric at 4.17 s, SE3 ATE of the metric part 1.4 cm."""
+    """Measured on this render: first pose 1.87 s, metric at 5.17 s (two settled windows), SE3 ATE of the metric
+    part 2.1 cm."""
     sequence, run = walk_run
     first = run.time_to_first_pose_s()
     assert first is not None and first < 2.5  # the two-view start
@@ -111,3 +112,47 @@ def test_bad_frames_are_refused(walk):
         engine.track(EngineInput(int(walk.frame_stamps_ns[0]), walk.image(0), imu, 2))
     with pytest.raises(ValueError, match="unknown direct option"):
         DirectEngine("direct", DeviceCalibration.of_sequence(walk), no_such_knob=1)
+
+
+def test_a_gyroscope_bias_shows_in_the_tracked_rotation_and_is_taken_off(walk):
+    """Vision turning the camera by less than the gyroscope said, frame after frame, is a bias error: the
+    residual of one step is (b_est - b_true) dt (first order), taken off at ``gyro_bias_track_gain``."""
+    from arcoord.common.geometry import so3_exp
+
+    engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk), gyro_bias_track_gain=1.0)
+    R_body_cam = np.asarray(walk.camera.T_body_cam, float)[:3, :3]
+    R_imu_body = np.asarray(walk.imu_calibration.T_body_imu, float)[:3, :3].T
+    omega_imu = np.array([0.3, -0.2, 0.5])  # the true rate, rad/s
+    bias_imu = np.array([0.004, -0.006, 0.002])  # what the gyroscope adds to it
+    dt_s = 1 / 30
+
+    def R_cur_prev(rate_imu):  # the camera's R_cur_prev for a body turning at ``rate_imu`` for dt
+        dR_body = so3_exp(R_imu_body.T @ rate_imu * dt_s)
+        return (R_body_cam.T @ dR_body @ R_body_cam).T
+
+    engine._gyro_bias = np.zeros(3)
+    engine._track_gyro_bias(R_cur_prev(omega_imu + bias_imu), R_cur_prev(omega_imu), int(dt_s * 1e9))
+    np.testing.assert_allclose(engine._gyro_bias, bias_imu, rtol=0.02, atol=1e-4)
+    engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk), gyro_bias_track_gain=0.1)
+    engine._track_gyro_bias(R_cur_prev(omega_imu + bias_imu), R_cur_prev(omega_imu), int(dt_s * 1e9))
+    np.testing.assert_allclose(engine._gyro_bias, 0.1 * bias_imu, rtol=0.02, atol=1e-5)
+    engine._track_gyro_bias(R_cur_prev(omega_imu), R_cur_prev(omega_imu), int(dt_s * 1e9))  # agreeing: no change
+    np.testing.assert_allclose(engine._gyro_bias, 0.1 * bias_imu, rtol=0.02, atol=1e-5)
+
+
+def test_the_output_is_called_metric_only_once_the_maps_scale_has_settled(walk):
+    """After the scale is found, ``metric_settled_windows`` windows in a row must find the map within the
+    tolerance of its scale; one outside it starts the count again."""
+    from arcoord.engines.direct.scale import ScaleEstimate
+
+    def window(scale):
+        return ScaleEstimate(scale, 0.03, np.array([0.0, 0.0, -9.81]), np.nan, np.zeros(3), np.zeros(3), 1.0)
+
+    engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk), metric_settled_windows=3,
+                          metric_settled_tolerance=0.05)  # fmt: skip
+    for scale in (0.97, 1.02, 0.90, 1.04, 0.99):
+        engine._settle(window(scale), 0)
+        assert not engine._metric
+    engine._p_out = np.zeros(3)
+    engine._settle(window(1.01), 0)
+    assert engine._metric and engine._p_out is None  # the metric path starts at this frame

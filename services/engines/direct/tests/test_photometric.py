@@ -85,12 +85,13 @@ def test_a_pose_steered_by_sure_depths_has_the_right_length(walk, camera_poses):
     kf = filtered_keyframe(walk, camera_poses)
     refresh_tracking(kf, S)
     ratios = {"all": [], "sure": []}
+    loose = S.with_options(gyro_prior_sigma_deg=0.05)  # a looser rotation prior: the length is the image's
     for i in range(11, 21):
         true = invert_transform(camera_poses[i]) @ camera_poses[0]
         start = np.eye(4)
         start[:3, :3] = true[:3, :3]
         t = true[:3, 3]
         for name, s2 in (("all", kf.sigma2), ("sure", steering_variance(kf.rho, kf.sigma2, 0.15, 100))):
-            found = align(_levels(walk, i), kf.tracking, kf.x_n, kf.rho, s2, K, start, (0.0, 0.0), true[:3, :3], S)
+            found = align(_levels(walk, i), kf.tracking, kf.x_n, kf.rho, s2, K, start, (0.0, 0.0), true[:3, :3], loose)
             ratios[name].append(float(found.T_cur_kf[:3, 3] @ t / (t @ t)))
     assert abs(np.mean(ratios["sure"]) - 1) < abs(np.mean(ratios["all"]) - 1)
