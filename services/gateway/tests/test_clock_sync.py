@@ -12,13 +12,15 @@ from arcoord.gateway.testing import imu_slice, wait_until
 
 OFFSET_NS = 250_000_000
 DRIFT_PPM = 50.0
-# Stated tolerances after 5 s of pings every 20 ms on loopback (round trips ~0.1-1 ms, a busy machine).
+# Stated tolerances after 10 s of pings every 20 ms on loopback (round trips ~0.1-1 ms, a busy machine).
 # The drift cannot be known better than the two legs' asymmetry holds still: on a shared machine it
 # wandered by up to 84 us within 8 s (measured against the true clock), which no estimator tells from
-# drift; 20 ppm over 5 s is 100 us. (Measured here, 15 runs: errors p95 7.4, max 8.5 ppm.)
+# drift; 20 ppm over 10 s is 200 us. (Measured here after 5 s, 15 runs: errors p95 7.4, max 8.5 ppm; one
+# clean-clone CI run under load: 26 ppm after 5 s, hence the 10 s: the error falls as 1 / the span.)
 OFFSET_TOLERANCE_NS = 300_000  # 0.3 ms
 DRIFT_TOLERANCE_PPM = 20.0
 CAPTURE_TOLERANCE_NS = 500_000  # capture_server_ns against the true gateway time of the capture
+PINGING_S = 10.0
 
 
 def test_offset_and_drift_recovered_through_real_pings(gateway_bus, bus_endpoint, probe_bus, metric):
@@ -32,7 +34,7 @@ def test_offset_and_drift_recovered_through_real_pings(gateway_bus, bus_endpoint
         reply = testing.registration_reply(runner, space, device)
         with DeviceClient(reply, clock=clock) as client:
             session = runner.gateway.device_session(space, device)
-            time.sleep(5.0)
+            time.sleep(PINGING_S)
             model = session.clock
             now = time.monotonic_ns()
             true_offset = clock.from_monotonic(now) - now
