@@ -370,8 +370,7 @@ class DirectEngine(Engine):
             self._metric = s.metric_settled_windows == 0
         elif est.sigma <= 0.3 * est.scale:  # corrected as far as the estimate is sure
             gain = s.scale_smoothing * min(1.0, (s.scale_max_sigma_ratio * est.scale / est.sigma) ** 2)
-            factor = 1.0 + gain * (est.scale - 1.0)
-            self._correct_scale(factor, T_map_cam)
+            self._correct_scale(1.0 + gain * (est.scale - 1.0), T_map_cam)
             if not self._metric:
                 self._settle(est, t_ns)
         self._gravity_map = est.gravity_map
