@@ -50,6 +50,13 @@ def add_parser(sub) -> None:
                    help="the learned selector's model (arcoord selector train); default: forwarding")  # fmt: skip
     p.add_argument("--json", type=Path, required=True)
     p.add_argument("--plots", type=Path, default=None, help="directory for PNG plots (default: beside the JSON)")
+    p.add_argument(
+        "--rescore",
+        type=Path,
+        default=None,
+        metavar="REPORT",
+        help="run nothing: score REPORT's saved runs again with this version's scoring, into --json",
+    )
     p.set_defaults(func=run_accuracy)
 
 
@@ -200,12 +207,14 @@ def selector_report(engines: dict[str, dict], selected: dict) -> dict:
 
 
 def run_accuracy(args: argparse.Namespace) -> int:
+    if args.rescore:
+        return rescore(args)
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from arcoord.cli.live import selector_model_option
     from arcoord.cli.output import make_console
     from arcoord.cli.vocab import ensure_vocabulary
-    from arcoord.common.accuracy import engine_report, oracle_errors, oracle_report, suite_oracle_report
+    from arcoord.common.accuracy import suite_oracles
     from arcoord.common.bus import client_settings, open_session
     from arcoord.common.calibration import DeviceCalibration
     from arcoord.common.datasets.euroc import read_euroc
@@ -237,7 +246,7 @@ def run_accuracy(args: argparse.Namespace) -> int:
         "runs": [],
     }
     runs_total = len(args.bitrate) * len(args.mode) * len(sequences)
-    oracles: dict[str, list] = {}  # per bitrate and mode: each sequence's per-frame errors, for the suite oracle
+    scored: dict[str, list] = {}  # per bitrate and mode: each sequence's ground truth and runs, for the suite oracles
     started = time.monotonic()
     report["selector"] = selector
     with LocalStack(vocabulary=args.vocabulary, run_dir=run_dir / "stack", log_level="WARNING",
@@ -279,8 +288,6 @@ def run_accuracy(args: argparse.Namespace) -> int:
                             gt = seq.groundtruth.trajectory
                             runs = [engine_run(e, collector.poses[e], stamps) for e in engines]
                             chosen = selected_run(collector.selected, stamps, seq.camera.T_body_cam)
-                            engine_reports = {r.engine: engine_report(gt, r) for r in runs}
-                            selected = engine_report(gt, chosen)
                             row = {
                                 "sequence": name, "split": split, "mode": mode, "bitrate_mbps": mbps,
                                 "frames": n, "wall_s": round(time.monotonic() - t_run, 1),
@@ -288,27 +295,105 @@ def run_accuracy(args: argparse.Namespace) -> int:
                                 "access_unit_kbytes_mean": round(
                                     float(np.mean([f.access_unit_bytes for f in stream.frames])) / 1e3, 2
                                 ),
-                                "engines": engine_reports,
-                                "selected": selected,
-                                "selector": selector_report(engine_reports, selected),
-                                "oracle": oracle_report(gt, runs) if len(runs) > 1 else None,
+                                **score_run(gt, runs, chosen),
                             }  # fmt: skip
                             report["runs"].append(row)
-                            _save_runs(runs + [chosen], plots_dir / f"{name}-{mode}-{mbps:g}mbps.npz")
+                            _save_runs(runs + [chosen], _runs_path(plots_dir, row))
                             if len(runs) > 1:
-                                oracles.setdefault(f"{mbps:g}mbps-{mode}", []).append(oracle_errors(gt, runs))
+                                scored.setdefault(f"{mbps:g}mbps-{mode}", []).append((gt, runs))
                             _plot_run(gt, runs, row, plots_dir / f"{name}-{mode}-{mbps:g}mbps.png")
                             progress.remove_task(task)
                             progress.update(overall, advance=1)
                             _write(report, args.json)  # after each run, so a long benchmark can be read as it goes
     report["wall_s"] = round(time.monotonic() - started, 1)
     report["summary"] = summarise(report)
-    report["suite_oracle"] = {key: suite_oracle_report(v) for key, v in oracles.items()}
+    report["suite_oracle"] = {key: suite_oracles(v) for key, v in scored.items()}
     _write(report, args.json)
     bitrate_plot = _plot_bitrates(report, plots_dir / "bitrate.png") if len(args.bitrate) > 1 else None
     print_tables(report, console)
     console.print(f"wrote {args.json} and plots in {plots_dir}" + (f" ({bitrate_plot.name})" if bitrate_plot else ""))
     return 0
+
+
+def score_run(gt, runs, chosen) -> dict:
+    """A run's scores: each engine's report, the selected output's and its ratios, the per-window oracle."""
+    from arcoord.common.accuracy import engine_report, oracle_report
+
+    engine_reports = {r.engine: engine_report(gt, r) for r in runs}
+    selected = engine_report(gt, chosen)
+    return {
+        "engines": engine_reports,
+        "selected": selected,
+        "selector": selector_report(engine_reports, selected),
+        "oracle": oracle_report(gt, runs) if len(runs) > 1 else None,
+    }
+
+
+def _runs_path(plots_dir: Path, row: dict) -> Path:
+    return plots_dir / f"{row['sequence']}-{row['mode']}-{row['bitrate_mbps']:g}mbps.npz"
+
+
+def rescore(args: argparse.Namespace) -> int:
+    """Score a finished benchmark's saved runs again with this version's scoring, into ``--json``.
+
+    The runs are the engines' per-frame outputs saved beside the report (``<report>-plots/*.npz``, or in
+    ``--plots``); the ground truth comes from ``--dataset``, which must hold the report's sequences.
+    """
+    from arcoord.cli.output import make_console
+    from arcoord.common.accuracy import suite_oracles
+    from arcoord.common.datasets.euroc import read_euroc
+
+    console = make_console()
+    source = args.rescore
+    try:
+        report = json.loads(source.read_text())
+    except (OSError, ValueError) as exc:
+        raise ArcoordError(f"cannot read the benchmark report {source}: {exc}") from exc
+    if report.get("benchmark") != "accuracy":
+        raise ArcoordError(f"{source} is not an accuracy benchmark report")
+    runs_dir = args.plots or source.parent / (source.stem + "-plots")
+    folders = {name: folder for name, folder, _ in dataset_sequences(args.dataset)}
+    scored: dict[str, list] = {}
+    for row in report["runs"]:
+        if row["sequence"] not in folders:
+            raise ArcoordError(f"{args.dataset} has no sequence {row['sequence']} (the report's)")
+        path = _runs_path(runs_dir, row)
+        if not path.is_file():
+            raise ArcoordError(f"the saved runs {path} are missing: cannot rescore {source}")
+        saved = _load_runs(path)
+        gt = read_euroc(folders[row["sequence"]]).groundtruth.trajectory
+        runs = [saved[e] for e in report["engines"]]
+        row.update(score_run(gt, runs, saved["selected"]))
+        if len(runs) > 1:
+            scored.setdefault(f"{row['bitrate_mbps']:g}mbps-{row['mode']}", []).append((gt, runs))
+    report["rescored_from"] = str(source)
+    report["summary"] = summarise(report)
+    report["suite_oracle"] = {key: suite_oracles(v) for key, v in scored.items()}
+    _write(report, args.json)
+    print_tables(report, console)
+    console.print(f"wrote {args.json} (the runs of {source}, scored again)")
+    return 0
+
+
+def _load_runs(path: Path) -> dict:
+    """The ``EngineRun`` of each engine saved by ``_save_runs``, by engine name."""
+    from arcoord.common.accuracy import EngineRun
+
+    with np.load(path) as saved:
+        names = sorted({key.split("/")[0] for key in saved.files})
+        return {
+            e: EngineRun(
+                e,
+                saved[f"{e}/stamps_ns"],
+                saved[f"{e}/valid"],
+                saved[f"{e}/T_local_body"],
+                saved[f"{e}/metric"],
+                saved[f"{e}/epochs"],
+                tuple(str(v) for v in saved[f"{e}/states"]),
+                saved[f"{e}/processing_ms"],
+            )  # fmt: skip
+            for e in names
+        }
 
 
 def _save_runs(runs, path: Path) -> None:
@@ -404,6 +489,10 @@ def _cm(value) -> str:
     return "-" if value is None else f"{100 * value:.1f}"
 
 
+def _pct(value) -> str:
+    return "-" if value is None else f"{100 * value:.1f}"
+
+
 def _num(value, digits: int = 1) -> str:
     return "-" if value is None else f"{value:.{digits}f}"
 
@@ -411,13 +500,22 @@ def _num(value, digits: int = 1) -> str:
 def print_tables(report: dict, console) -> None:
     from rich.table import Table
 
-    for key, o in report.get("suite_oracle", {}).items():
-        gain = _num(100 * o["gain"] if o["gain"] is not None else None, 0)
-        console.print(
-            f"suite oracle, {key}: {o['sequences']} sequences, {o['frames']} frames; the best single engine, "
-            f"{o['best_single']}: ATE {_cm(o['best_single_ate_m'])} cm over its frames; the oracle on the same frames: "
-            f"{_cm(o['ate_on_best_frames_m'])} cm (gain {gain} %)"
-        )
+    for key, both in report.get("suite_oracle", {}).items():
+        for kind, o in both.items():
+            what = "ATE" if kind == "absolute" else f"error of the motion over {o['window_frames']} frames"
+            unit = "frames" if kind == "absolute" else "windows"
+            console.print(
+                f"suite oracle ({kind}), {key}: {o['sequences']} sequences, {o['frames']} {unit}; the best single "
+                f"engine, {o['best_single']}: {what} {_cm(o['best_single_ate_m'])} cm over its {unit}; the oracle on "
+                f"the same {unit}: {_cm(o['ate_on_best_frames_m'])} cm (gain {_pct(o['gain'])} %)"
+            )
+            for engine, c in (o.get("added_by") or {}).items():
+                console.print(
+                    f"  {engine} adds {_pct(c['gain'])} %: the oracle of all {_cm(c['oracle_m'])} cm, of the others "
+                    f"alone {_cm(c['others_oracle_m'])} cm; it beats the others' oracle in {_pct(c['won_share'])} % "
+                    f"of {c['entries']} {unit}; on the {c['entries_it_scored']} it scored it adds "
+                    f"{_pct(c['gain_where_it_scored'])} %"
+                )
 
     for key, group in report.get("summary", {}).items():
         held = (group.get("selected") or {}).get("held_out") or (group.get("selected") or {}).get("all")

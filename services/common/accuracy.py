@@ -10,7 +10,11 @@ app would live with it:
 * the largest jump is the worst frame-to-frame step error inside an epoch (a new epoch announces
   its frame change, so its first step is not a jump);
 * the oracle takes, for each window of ``window`` frames, the engine with the lower mean
-  ground-truth error there (an ideal selector), and scores the errors it collects.
+  ground-truth error there (an ideal selector), and scores the errors it collects;
+* the relative oracle takes, for each window, the engine whose motion across it is the truest: the
+  ideal selector that chains the chosen engine's motion, as arcoord's selector (and the paper's SIA,
+  which predicts RPE) does; it does not inherit an engine's drift from before the window;
+* an engine's contribution is the oracle of all engines against the oracle of the others alone.
 """
 
 from __future__ import annotations
@@ -174,6 +178,39 @@ def oracle_errors(gt: Trajectory, runs: list[EngineRun], window: int = 10) -> Or
     return OracleErrors(tuple(r.engine for r in runs), errors, picked, chosen)
 
 
+def relative_oracle_errors(gt: Trajectory, runs: list[EngineRun], window: int = 10) -> OracleErrors:
+    """For each non-overlapping window of ``window`` frames, each engine's error in its motion across it, and
+    the engine of the lowest. Entries are windows, not frames.
+
+    The error is the translation of (G_i^-1 G_j)^-1 (T_i^-1 T_j) (m; body frame, so no alignment), scored
+    where both ends are metric poses of one epoch inside the ground truth's span.
+    """
+    if not runs:
+        raise TrajectoryError("the oracle needs at least one engine run")
+    stamps = runs[0].stamps_ns
+    if any(len(r.stamps_ns) != len(stamps) or not np.array_equal(r.stamps_ns, stamps) for r in runs):
+        raise TrajectoryError("the oracle needs every engine run on the same frames")
+    starts = np.arange(0, len(stamps) - window, window)
+    inside = (stamps >= gt.stamps_ns[0]) & (stamps <= gt.stamps_ns[-1])
+    G = np.full((len(stamps), 4, 4), np.nan)
+    if inside.any():
+        G[inside] = gt.interpolate(stamps[inside]).poses()
+    i, j = starts, starts + window
+    errors = np.full((len(runs), len(starts)), np.nan)
+    for k, r in enumerate(runs):
+        ok = r.valid & r.metric
+        usable = ok[i] & ok[j] & (r.epochs[i] == r.epochs[j]) & inside[i] & inside[j]
+        if usable.any():
+            a, b = i[usable], j[usable]
+            G_rel = np.linalg.inv(G[a]) @ G[b]
+            T_rel = np.linalg.inv(r.T_local_body[a]) @ r.T_local_body[b]
+            errors[k, usable] = np.linalg.norm((np.linalg.inv(G_rel) @ T_rel)[:, :3, 3], axis=1)
+    scored = np.isfinite(errors).any(axis=0)
+    chosen = np.where(scored, np.argmin(np.where(np.isfinite(errors), errors, np.inf), axis=0), -1)
+    picked = np.where(scored, errors[np.maximum(chosen, 0), np.arange(len(starts))], np.nan)
+    return OracleErrors(tuple(r.engine for r in runs), errors, picked, chosen)
+
+
 def _against_best(errors_m: np.ndarray, picked_m: np.ndarray, engines: tuple[str, ...]) -> dict[str, Any]:
     """The engine of lowest RMSE over its own scored frames, and the oracle's RMSE on those same frames."""
     overall = {e: _rmse(errors_m[i][np.isfinite(errors_m[i])]) for i, e in enumerate(engines)}
@@ -208,6 +245,55 @@ def oracle_report(gt: Trajectory, runs: list[EngineRun], window: int = 10) -> di
         "windows_won": {e: int(np.count_nonzero(o.chosen[::window] == i)) for i, e in enumerate(o.engines)},
         **_against_best(o.errors_m, o.picked_m, o.engines),
     }
+
+
+def oracle_contributions(full: list[OracleErrors], without: dict[str, list[OracleErrors]]) -> dict[str, Any]:
+    """What each engine adds to an oracle over a suite: the oracle of all engines against that of the others
+    alone (``without[engine]``, the same sequences), pooled, on the entries the others' oracle scored.
+
+    ``gain`` is 1 - RMSE(all) / RMSE(others); ``won_share`` the share of those entries where the engine's
+    error is below the others' oracle (it wins what the others lose); ``gain_where_it_scored`` the gain on
+    the entries the engine itself scored (an engine metric late can win nothing before).
+    """
+    picked = np.concatenate([o.picked_m for o in full])
+    out: dict[str, Any] = {}
+    for engine, rest in without.items():
+        others = np.concatenate([o.picked_m for o in rest])
+        if others.shape != picked.shape:
+            raise TrajectoryError(f"the oracle without {engine} is not on the same entries")
+        k = full[0].engines.index(engine)
+        own = np.concatenate([o.errors_m[k] for o in full])
+        both = np.isfinite(others) & np.isfinite(picked)
+        where = both & np.isfinite(own)
+        r_all, r_others = _rmse(picked[both]), _rmse(others[both])
+        w_all, w_others = _rmse(picked[where]), _rmse(others[where])
+        out[engine] = {
+            "entries": int(np.count_nonzero(both)),
+            "oracle_m": r_all,
+            "others_oracle_m": r_others,
+            "gain": None if r_all is None or not r_others else float(1.0 - r_all / r_others),
+            "won_share": float(np.mean(own[both] < others[both])) if both.any() else None,
+            "entries_it_scored": int(np.count_nonzero(where)),
+            "gain_where_it_scored": None if w_all is None or not w_others else float(1.0 - w_all / w_others),
+        }
+    return out
+
+
+def suite_oracles(sequences: list[tuple[Trajectory, list[EngineRun]]], window: int = 10) -> dict[str, Any]:
+    """Both oracles over a suite (each sequence's ground truth and engine runs, the same engines on each), each
+    with every engine's contribution when there are two or more."""
+    out: dict[str, Any] = {}
+    for kind, errors_of in (("absolute", oracle_errors), ("relative", relative_oracle_errors)):
+        full = [errors_of(gt, runs, window) for gt, runs in sequences]
+        report = suite_oracle_report(full)
+        report["window_frames"] = window
+        engines = full[0].engines
+        if len(engines) > 1:
+            without = {e: [errors_of(gt, [r for r in runs if r.engine != e], window) for gt, runs in sequences]
+                       for e in engines}  # fmt: skip
+            report["added_by"] = oracle_contributions(full, without)
+        out[kind] = report
+    return out
 
 
 def suite_oracle_report(per_sequence: list[OracleErrors]) -> dict[str, Any]:

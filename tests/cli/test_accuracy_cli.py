@@ -34,6 +34,20 @@ def test_the_selected_output_is_scored_beside_the_engines(render_walk, tmp_path:
     assert "selected" in printed and "selector (forwarding)" in printed
     assert (tmp_path / "accuracy-plots").is_dir()
 
+    # the saved runs scored again (as after a change to the scoring) give the same figures, and no run at all
+    again = tmp_path / "again.json"
+    rescore = ["bench", "accuracy", "--dataset", str(walk), "--rescore", str(out), "--json", str(again)]
+    assert cli.main(rescore) == 0
+    rescored = json.loads(again.read_text())
+    assert rescored["rescored_from"] == str(out) and rescored["runs"][0]["wall_s"] == row["wall_s"]
+    assert rescored["runs"][0]["engines"] == row["engines"] and rescored["runs"][0]["selected"] == row["selected"]
+    for saved in (tmp_path / "accuracy-plots").glob("*.npz"):
+        saved.unlink()
+    capsys.readouterr()
+    assert cli.main(rescore) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "saved runs" in err[0] and ".npz" in err[0]
+
 
 def test_a_missing_selector_model_is_one_clear_line(render_walk, tmp_path: Path, capsys):
     walk = render_walk(8.0, seed=0, blur=True)

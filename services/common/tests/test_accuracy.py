@@ -5,7 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from arcoord.common.accuracy import EngineRun, engine_report, oracle_errors, oracle_report, suite_oracle_report
+from arcoord.common.accuracy import (
+    EngineRun,
+    engine_report,
+    oracle_contributions,
+    oracle_errors,
+    oracle_report,
+    relative_oracle_errors,
+    suite_oracle_report,
+    suite_oracles,
+)
 from arcoord.common.geometry import make_transform, so3_exp
 from arcoord.common.trajectory import Trajectory
 
@@ -103,6 +112,7 @@ def test_the_oracle_takes_the_better_engine_of_each_window(gt):
         oracle_report(gt, [a, EngineRun("c", a.stamps_ns[:-1], a.valid[:-1], a.T_local_body[:-1], a.metric[:-1],
                                          a.epochs[:-1], a.states[:-1], a.processing_ms[:-1])])  # fmt: skip
 
+
 def test_the_oracle_gains_nothing_from_frames_the_best_engine_does_not_score(gt):
     """An engine metric only late (but exact) against one metric throughout (a constant 1 cm error): the
     oracle scores every frame, yet is compared with the exact engine on its own frames only."""
@@ -116,7 +126,6 @@ def test_the_oracle_gains_nothing_from_frames_the_best_engine_does_not_score(gt)
     assert report["scored_share"] == 1.0 and report["best_single_scored_share"] == 0.5
     assert report["ate_on_best_frames_m"] < 1e-9 and report["ate_m"] > 0.005  # the rough half counts only there
     assert report["gain"] is None or report["gain"] <= 0.0
-
 
 
 def test_a_frozen_epoch_is_left_unscored_not_fatal(gt):
@@ -139,3 +148,56 @@ def test_the_suite_oracle_pools_sequences_against_the_best_engine_of_the_suite(g
     assert report["gain"] > 0.5  # on sequence 1 the oracle takes a, ten times better than b there
     with pytest.raises(Exception, match="same engines"):
         suite_oracle_report([seq1, oracle_errors(gt, [run_of(gt, "a")])])
+
+
+def drifting(gt: Trajectory, name: str, rate_m_per_frame: float, windows: tuple[int, int], **kw) -> EngineRun:
+    """An engine whose position drifts along x at ``rate_m_per_frame`` in the 10-frame windows
+    ``windows[0]`` to ``windows[1]`` (exclusive; window w runs from frame 10 w to 10 w + 10), exact elsewhere."""
+    step = np.zeros((N, 3))
+    step[10 * windows[0] + 1 : 10 * windows[1] + 1, 0] = rate_m_per_frame
+    return run_of(gt, name, noise_m=np.cumsum(step, axis=0), **kw)
+
+
+def test_the_relative_oracle_scores_each_windows_motion_not_the_drift_before_it(gt):
+    """a drifts in the first half and is exact after; b the other way round. The absolute oracle still charges
+    a, in the second half, the offset it gathered in the first; the relative one sees only each window's
+    motion: exact for whichever engine is exact in that window."""
+    a = drifting(gt, "a", 0.002, (0, 15))
+    b = drifting(gt, "b", 0.002, (15, 29))
+    o = relative_oracle_errors(gt, [a, b])
+    assert o.errors_m.shape == (2, 29)  # non-overlapping windows of 10 frames with a last frame after them
+    assert np.allclose(o.errors_m[0, :15], 0.02) and np.allclose(o.errors_m[0, 15:], 0.0, atol=1e-9)
+    assert list(o.chosen[:15]) == [1] * 15 and list(o.chosen[15:]) == [0] * 14
+    assert np.nanmax(o.picked_m) < 1e-9
+    absolute = oracle_errors(gt, [a, b])
+    assert np.nanmin(absolute.picked_m[150:]) > 0.02  # the absolute oracle charges a its offset, b its drift, there
+    # an epoch change or a frame that is not metric inside a window leaves it unscored for that engine
+    late = run_of(gt, "late", metric=np.arange(N) >= 100, epochs=np.where(np.arange(N) < 205, 0, 1))
+    e = relative_oracle_errors(gt, [late]).errors_m[0]
+    assert np.isnan(e[:10]).all() and np.isnan(e[20]) and np.isfinite(e[10:20]).all() and np.isfinite(e[21:]).all()
+
+
+def test_an_engines_contribution_is_the_oracle_with_it_against_the_others_alone(gt):
+    """c is exact only where a and b both drift: it adds everything there, and nothing the others do not have
+    elsewhere; an engine that is never better adds nothing."""
+    a = drifting(gt, "a", 0.002, (0, 20))
+    b = drifting(gt, "b", 0.003, (10, 29))
+    c = drifting(gt, "c", 0.004, (0, 10))  # exact in windows 10-19, where a and b both drift
+    worse = drifting(gt, "worse", 0.005, (0, 29))
+    runs = [a, b, c, worse]
+    report = suite_oracles([(gt, runs)])
+    rel = report["relative"]["added_by"]
+    assert rel["worse"]["gain"] == pytest.approx(0.0, abs=1e-9) and rel["worse"]["won_share"] == 0.0
+    assert rel["c"]["gain"] == pytest.approx(1.0) and rel["c"]["won_share"] == pytest.approx(10 / 29)
+    assert rel["a"]["gain"] == pytest.approx(0.0, abs=1e-9)  # where a is exact, so is c (100-200) or b (0-100)
+    assert set(report["absolute"]["added_by"]) == {"a", "b", "c", "worse"}
+    assert report["relative"]["window_frames"] == 10 and report["relative"]["frames"] == 29
+    # an engine scoring only late: its gain on the windows it scored is larger than over all of them
+    c_late = drifting(gt, "c", 0.004, (0, 10), metric=np.arange(N) >= 150)
+    full = [relative_oracle_errors(gt, [a, b, c_late])]
+    without = {"c": [relative_oracle_errors(gt, [a, b])]}
+    share = oracle_contributions(full, without)["c"]
+    assert share["entries"] == 29 and share["entries_it_scored"] == 14
+    assert share["gain_where_it_scored"] > share["gain"] > 0.0
+    with pytest.raises(Exception, match="same entries"):
+        oracle_contributions(full, {"c": [relative_oracle_errors(gt, [a, b], window=5)]})
