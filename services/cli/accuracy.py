@@ -309,6 +309,7 @@ def run_accuracy(args: argparse.Namespace) -> int:
     report["summary"] = summarise(report)
     report["suite_oracle"] = {key: suite_oracles(v) for key, v in scored.items()}
     _write(report, args.json)
+    plot_contributions(report, plots_dir / "oracle.png")
     bitrate_plot = _plot_bitrates(report, plots_dir / "bitrate.png") if len(args.bitrate) > 1 else None
     print_tables(report, console)
     console.print(f"wrote {args.json} and plots in {plots_dir}" + (f" ({bitrate_plot.name})" if bitrate_plot else ""))
@@ -317,7 +318,7 @@ def run_accuracy(args: argparse.Namespace) -> int:
 
 def score_run(gt, runs, chosen) -> dict:
     """A run's scores: each engine's report, the selected output's and its ratios, the per-window oracle."""
-    from arcoord.common.accuracy import engine_report, oracle_report
+    from arcoord.common.accuracy import engine_report, oracle_report, relative_oracle_report
 
     engine_reports = {r.engine: engine_report(gt, r) for r in runs}
     selected = engine_report(gt, chosen)
@@ -326,6 +327,7 @@ def score_run(gt, runs, chosen) -> dict:
         "selected": selected,
         "selector": selector_report(engine_reports, selected),
         "oracle": oracle_report(gt, runs) if len(runs) > 1 else None,
+        "relative_oracle": relative_oracle_report(gt, runs) if len(runs) > 1 else None,
     }
 
 
@@ -370,8 +372,9 @@ def rescore(args: argparse.Namespace) -> int:
     report["summary"] = summarise(report)
     report["suite_oracle"] = {key: suite_oracles(v) for key, v in scored.items()}
     _write(report, args.json)
+    plot = plot_contributions(report, args.json.parent / (args.json.stem + "-oracle.png"))
     print_tables(report, console)
-    console.print(f"wrote {args.json} (the runs of {source}, scored again)")
+    console.print(f"wrote {args.json}" + (f" and {plot}" if plot else "") + f" (the runs of {source}, scored again)")
     return 0
 
 
@@ -550,7 +553,46 @@ def print_tables(report: dict, console) -> None:
             gain = f"gain {100 * (oracle['gain'] or 0):.0f}% vs {oracle['best_single']}"
             share = f"{100 * oracle['scored_share']:.1f}"
             table.add_row("oracle", _cm(oracle["ate_m"]), "", "", "", "", share, "", "", "", gain)
+        rel = row.get("relative_oracle")
+        if rel and rel["error_m"] is not None:
+            gain = f"gain {100 * (rel['gain'] or 0):.0f}% vs {rel['best_single']}"
+            share = f"{100 * rel['scored_share']:.1f}"
+            table.add_row("oracle (motion)", "", "", "", _cm(rel["error_m"]), "", share, "", "", "", gain)
         console.print(table)
+
+
+def plot_contributions(report: dict, path: Path) -> Path | None:
+    """Per engine, what it adds to the suite's absolute and relative oracles (gain overall, on the entries it
+    scored, and the share it wins), one row of panels per bitrate and mode."""
+    groups = {k: v for k, v in report.get("suite_oracle", {}).items() if any("added_by" in o for o in v.values())}
+    if not groups:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, axes = plt.subplots(len(groups), 2, figsize=(12, 4.2 * len(groups)), squeeze=False)
+    for (key, both), row in zip(groups.items(), axes):
+        for ax, kind in zip(row, ("absolute", "relative")):
+            added = both[kind].get("added_by", {})
+            engines = list(added)
+            x = np.arange(len(engines))
+            bars = (("gain", "oracle gain"), ("gain_where_it_scored", "where it scored"), ("won_share", "share won"))
+            for k, (field, label) in enumerate(bars):
+                values = [100 * (added[e][field] or 0.0) for e in engines]
+                ax.bar(x + (k - 1) * 0.27, values, 0.27, label=label)
+            ax.axhline(10, color="k", lw=0.8, ls="--")
+            ax.set_xticks(x, engines, fontsize=8)
+            ax.set_ylabel("%")
+            unit = "per frame (ATE)" if kind == "absolute" else f"{both[kind]['window_frames']}-frame motion"
+            ax.set_title(f"{key}: what each engine adds to the {kind} oracle, {unit}", fontsize=9)
+            ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def _plot_run(gt, runs, row: dict, path: Path) -> Path:

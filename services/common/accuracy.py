@@ -296,6 +296,22 @@ def suite_oracles(sequences: list[tuple[Trajectory, list[EngineRun]]], window: i
     return out
 
 
+def relative_oracle_report(gt: Trajectory, runs: list[EngineRun], window: int = 10) -> dict[str, Any]:
+    """The relative oracle over ``runs`` on one sequence (see ``relative_oracle_errors``): its RMSE over the
+    windows it scored, the windows each engine won, and the same comparison with the best single engine as
+    ``oracle_report`` (on the windows that engine scored)."""
+    o = relative_oracle_errors(gt, runs, window)
+    scored = np.isfinite(o.picked_m)
+    return {
+        "window_frames": window,
+        "windows": int(scored.size),
+        "error_m": _rmse(o.picked_m[scored]),
+        "scored_share": float(np.mean(scored)) if scored.size else 0.0,
+        "windows_won": {e: int(np.count_nonzero(o.chosen == i)) for i, e in enumerate(o.engines)},
+        **_against_best(o.errors_m, o.picked_m, o.engines),
+    }
+
+
 def suite_oracle_report(per_sequence: list[OracleErrors]) -> dict[str, Any]:
     """The oracle over a whole suite: every sequence's frames pooled, against the best engine of the suite.
 

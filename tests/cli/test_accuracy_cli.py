@@ -57,3 +57,33 @@ def test_a_missing_selector_model_is_one_clear_line(render_walk, tmp_path: Path,
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "nowhere.pt" in err[0] and "selector train" in err[0]
     assert not (tmp_path / "a.json").exists()
+
+
+def test_the_contributions_plot_has_a_panel_per_oracle(tmp_path: Path):
+    """Two engines each exact in half of a circle: each adds to both oracles; the plot is written."""
+    from arcoord.cli.accuracy import plot_contributions
+    from arcoord.common.accuracy import EngineRun, suite_oracles
+    from arcoord.common.geometry import make_transform, so3_exp
+    from arcoord.common.trajectory import Trajectory
+
+    n = 300
+    t = np.arange(n) / 30.0
+    poses = np.stack([make_transform(so3_exp(np.array([0.0, 0.0, ti])), np.array([np.cos(ti), np.sin(ti), 0.0]))
+                      for ti in t])  # fmt: skip
+    gt = Trajectory.from_poses(np.int64(1e9) + np.round(t * 1e9).astype(np.int64), poses)
+
+    def drifting(name, frames):
+        T = poses.copy()
+        step = np.zeros((n, 3))
+        step[frames, 0] = 0.003
+        T[:, :3, 3] += np.cumsum(step, axis=0)
+        return EngineRun(name, gt.stamps_ns, np.ones(n, bool), T, np.ones(n, bool), np.zeros(n, np.int64),
+                         ("TRACKING",) * n, np.full(n, 5.0))  # fmt: skip
+
+    report = {"suite_oracle": {"3.5mbps-lockstep": suite_oracles([(gt, [drifting("a", slice(1, 151)),
+                                                                        drifting("b", slice(151, n))])])}}  # fmt: skip
+    added = report["suite_oracle"]["3.5mbps-lockstep"]["relative"]["added_by"]
+    assert added["a"]["gain"] > 0.5 and added["b"]["gain"] > 0.5
+    path = plot_contributions(report, tmp_path / "oracle.png")
+    assert path is not None and path.stat().st_size > 10_000
+    assert plot_contributions({"suite_oracle": {}}, tmp_path / "none.png") is None
