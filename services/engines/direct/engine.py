@@ -10,7 +10,10 @@ Every few frames the camera's path joins the scale window; ``align_scale`` finds
 gravity and bias corrections from it and the preintegrated IMU, and the map is rescaled by it
 (``_rescale_map``), so its scale cannot drift far. The gyroscope's bias is also followed frame by frame
 from how far the image pulls each tracked rotation off the gyroscope's (``_track_gyro_bias``), which
-lets the prior be tight enough to hold the rotation's drift near the gyroscope's own.
+lets the prior be tight enough to hold the rotation's drift near the gyroscope's own. Once a sure scale
+window has solved the body's velocity, the preintegrated accelerometer predicts each frame's translation
+too (``_imu_translation``), a weak prior that matters where the keyframe's depths are still guesses
+(after a fast turn, when keyframes follow each other with no baseline).
 
 Output: until the scale is found and has settled (``_settle``) the poses are provisional (state
 INITIALIZING, not metric; a new epoch when the map is first rescaled to metres); then metric: rotations
@@ -36,7 +39,7 @@ from arcoord.engines.direct import kernels
 from arcoord.engines.direct.depth import Keyframe, next_keyframe, refresh_tracking, seeded_keyframe, update_depths
 from arcoord.engines.direct.initialise import TwoViewBootstrap
 from arcoord.engines.direct.photometric import Alignment, align, level_intrinsics, pyramid, steering_variance
-from arcoord.engines.direct.scale import ScaleSample, align_scale
+from arcoord.engines.direct.scale import ScaleSample, align_scale, imu_deltas
 from arcoord.engines.direct.settings import DirectSettings
 from arcoord.engines.vio.imu import ImuBuffer, bias_of, preintegration_params
 
@@ -96,6 +99,9 @@ class DirectEngine(Engine):
         self._metric = False  # the output is metric (the map's scale found and settled)
         self._settled = 0  # scale windows in a row that agreed with the map's scale
         self._gravity_map: np.ndarray | None = None
+        self._v_m_s: np.ndarray | None = None  # body velocity (map frame, metric) at the last frame, from the IMU
+        self._accel_bias = np.zeros(3)
+        self._m_per_unit = 1.0  # metres per map unit, as the last scale window left the map
         self._first_scales: list[float] = []
         self._since_alignment = 0
         self._p_out: np.ndarray | None = None  # metric output position (local frame) of the last frame
@@ -134,9 +140,10 @@ class DirectEngine(Engine):
             step[:3, :3] = R_cur_prev
         T_pred = step @ self._T_cur_kf
         R_prior = None if R_cur_prev is None else R_cur_prev @ self._T_cur_kf[:3, :3]
+        t_prior = self._imu_translation(prev_t_ns, t_ns, R_cur_prev, kf)
         gain = _exposure(levels, kf)
         s2 = steering_variance(kf.rho, kf.sigma2, s.steer_sigma_ratio, s.min_steering_points)
-        result = align(levels, kf.tracking, kf.x_n, kf.rho, s2, self.K, T_pred, gain, R_prior, s)
+        result = align(levels, kf.tracking, kf.x_n, kf.rho, s2, self.K, T_pred, gain, R_prior, s, t_prior)
         self._last_alignment = result
         if not self._tracked(result):
             self._lost += 1
@@ -302,6 +309,35 @@ class DirectEngine(Engine):
                 return True
         return False
 
+    def _imu_translation(self, prev_t_ns, t_ns: int, R_cur_prev, kf: Keyframe) -> np.ndarray | None:
+        """The translation of T_cur_kf the IMU predicts from the last frame (None: off or not known yet).
+
+        The body's velocity comes from the last scale window (which solves it) and is carried from frame to
+        frame by the preintegrated accelerometer; positions are in map units (``_m_per_unit``).
+        """
+        if (self.settings.imu_translation_sigma_m <= 0 or self._v_m_s is None or self._gravity_map is None
+                or self._last_T_map_cam is None or prev_t_ns is None or R_cur_prev is None):  # fmt: skip
+            return None
+        try:
+            pim = self._imu.preintegrate(self.params, bias_of(self._gyro_bias, self._accel_bias), prev_t_ns, t_ns)
+        except EngineError:
+            self._v_m_s = None
+            return None
+        _, dP, dV = imu_deltas(pim, bias_of(self._gyro_bias, self._accel_bias))
+        dt = (t_ns - prev_t_ns) * 1e-9
+        T_prev = self._last_T_map_cam
+        l_cam = self.T_cam_body[:3, 3]
+        R_i = T_prev[:3, :3] @ self.T_cam_body[:3, :3]
+        g = self._gravity_map
+        step_m = self._v_m_s * dt + 0.5 * g * dt**2 + R_i @ dP
+        self._v_m_s = self._v_m_s + g * dt + R_i @ dV
+        R_map_cur = T_prev[:3, :3] @ R_cur_prev.T
+        p_i = T_prev[:3, 3] + T_prev[:3, :3] @ l_cam
+        c_j = p_i + step_m / self._m_per_unit - R_map_cur @ l_cam
+        T_map_cur = np.eye(4)
+        T_map_cur[:3, :3], T_map_cur[:3, 3] = R_map_cur, c_j
+        return (invert_transform(T_map_cur) @ kf.T_map_cam)[:3, 3]
+
     def _gyro_rotation(self, t_ns: int) -> np.ndarray | None:
         """R_cur_prev of the camera from the gyroscope since the last frame (None without IMU)."""
         if self._prev_t_ns is None:
@@ -363,6 +399,7 @@ class DirectEngine(Engine):
                      t_ns * 1e-9, est.scale, est.sigma, est.gravity_norm_free,
                      np.round(est.gyro_bias_rad_s, 4))  # fmt: skip
             self._rescale_map(float(np.median(recent)))
+            self._m_per_unit = est.scale / float(np.median(recent))
             self._c_at_rescale = T_map_cam[:3, 3] * float(np.median(recent))  # the output's path starts here
             self.map_epoch += 1  # the output frame changes scale: a new epoch
             self._p_out = None
@@ -370,11 +407,17 @@ class DirectEngine(Engine):
             self._metric = s.metric_settled_windows == 0
         elif est.sigma <= 0.3 * est.scale:  # corrected as far as the estimate is sure
             gain = s.scale_smoothing * min(1.0, (s.scale_max_sigma_ratio * est.scale / est.sigma) ** 2)
-            self._correct_scale(1.0 + gain * (est.scale - 1.0), T_map_cam)
+            factor = 1.0 + gain * (est.scale - 1.0)
+            self._correct_scale(factor, T_map_cam)
+            self._m_per_unit = est.scale / factor
             if not self._metric:
                 self._settle(est, t_ns)
         self._gravity_map = est.gravity_map
         self._gyro_bias = self._gyro_bias + s.gyro_bias_gain * (est.gyro_bias_rad_s - self._gyro_bias)
+        self._accel_bias = np.asarray(est.accel_bias_m_s2, float)
+        # the velocity is only as good as the window (the walk's, of 12-15 % scale sigma, misled the prior)
+        sure = est.velocity_m_s is not None and est.sigma <= s.scale_max_sigma_ratio * est.scale
+        self._v_m_s = np.asarray(est.velocity_m_s, float) if sure else None
 
     def _settle(self, est, t_ns: int) -> None:
         """Flag the output metric once ``metric_settled_windows`` windows in a row found the map's scale right.

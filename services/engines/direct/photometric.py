@@ -150,12 +150,14 @@ def align(
     affine: tuple[float, float],
     R_prior_cur_kf: np.ndarray | None,
     settings,
+    t_prior_cur_kf: np.ndarray | None = None,
 ) -> Alignment:
     """Coarse-to-fine Gauss-Newton of ``T_cur_kf`` and (a, b) from the given start; see the module docstring."""
     s = settings
     T = np.array(T_cur_kf, float)
     a, b = float(affine[0]), float(affine[1])
     prior_rot = 1.0 / np.deg2rad(s.gyro_prior_sigma_deg) ** 2
+    prior_trans = 1.0 / s.imu_translation_sigma_m**2 if s.imu_translation_sigma_m > 0 else 0.0
     total_iterations = 0
     stats = (0, 0, 0.0, 0)  # (visible, inliers, residual, points) on the finest level, by _agreement
     for level in range(s.coarsest_level, s.finest_level - 1, -1):
@@ -184,6 +186,9 @@ def align(
                 phi = cv2.Rodrigues(T[:3, :3] @ R_prior_cur_kf.T)[0].reshape(3)
                 H[3:6, 3:6] += np.eye(3) * prior_rot
                 g[3:6] += prior_rot * phi
+            if t_prior_cur_kf is not None and prior_trans > 0.0:
+                H[0:3, 0:3] += np.eye(3) * prior_trans
+                g[0:3] += prior_trans * (T[:3, 3] - t_prior_cur_kf)
             ok, delta = cv2.solve(H + np.eye(6) * 1e-9 * np.trace(H), -g.reshape(6, 1), flags=cv2.DECOMP_CHOLESKY)
             if not ok:
                 break

@@ -53,9 +53,10 @@ class ScaleEstimate:
     accel_bias_m_s2: np.ndarray
     gyro_bias_rad_s: np.ndarray
     rms_accel_m_s2: float  # of the fitted velocities: how much the window excites the scale
+    velocity_m_s: np.ndarray | None = None  # the body's at the window's last sample (map frame, metric)
 
 
-def _deltas(pim, bias: gtsam.imuBias.ConstantBias):
+def imu_deltas(pim, bias: gtsam.imuBias.ConstantBias):
     """(dR, dP, dV) of ``pim`` under ``bias`` (first-order corrected), gravity taken out."""
     state = pim.predict(gtsam.NavState(), bias)
     g = np.array([0.0, 0.0, -GRAVITY_M_S2])  # gtsam navigation frame of preintegration_params (z up)
@@ -80,12 +81,12 @@ def align_scale(samples: list[ScaleSample], pims: list, T_body_cam: np.ndarray, 
     b0 = bias_of(bg, np.zeros(3))
     rows_deltas = []
     for pim in pims:
-        dR, dP, dV = _deltas(pim, b0)
+        dR, dP, dV = imu_deltas(pim, b0)
         Jp, Jv = np.zeros((3, 3)), np.zeros((3, 3))
         for k in range(3):
             e = np.zeros(3)
             e[k] = EPS_BIAS
-            _, p_k, v_k = _deltas(pim, bias_of(bg, e))
+            _, p_k, v_k = imu_deltas(pim, bias_of(bg, e))
             Jp[:, k], Jv[:, k] = (p_k - dP) / EPS_BIAS, (v_k - dV) / EPS_BIAS
         rows_deltas.append((dP, dV, Jp, Jv, pim.deltaTij()))
     if gravity_map is None:
@@ -103,7 +104,8 @@ def align_scale(samples: list[ScaleSample], pims: list, T_body_cam: np.ndarray, 
         gravity = gravity / np.linalg.norm(gravity) * GRAVITY_M_S2
     scale = float(x[0])
     ba, dbg = x[3:6], x[6:9]  # (gravity held: 2 tangent parameters before them)
-    return ScaleEstimate(scale, float(np.sqrt(max(var_scale, 0.0))), gravity, g_norm, ba, bg + dbg, rms)
+    velocity = x[9:].reshape(n, 3)[-1].copy()  # after [s, dtheta (2), ba (3), dbg (3)]
+    return ScaleEstimate(scale, float(np.sqrt(max(var_scale, 0.0))), gravity, g_norm, ba, bg + dbg, rms, velocity)
 
 
 def _solve(samples, R_body, deltas, l_cam, gravity, tangent):

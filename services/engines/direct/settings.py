@@ -34,6 +34,10 @@ class DirectSettings:
     # mistakes rotation for translation: 3-18 deg error per 2 s on the arc at 0.5 deg, 0.1-1.5 at 0.05); with the
     # bias tracked (gyro_bias_track_gain), offline through H.264 (3.3/3.5/3.7 Mbit/s), SE3 ATE sum of the 9 suite
     # sequences, cm: 0.05 63.0/64.6/61.0, 0.01 42.6/37.1/45.1, 0.005 50.4/36.8/46.9
+    imu_translation_sigma_m: float = 0.01  # the IMU's translation since the last frame as a prior (0: off), once a
+    # sure scale window gave the velocity (room2's young map lost 3/4 of its scale on a turn without it); offline
+    # through H.264 3.5 Mbit/s, SE3 ATE sum of the 9, cm: off 37.1, 0.01 32.8 (without the sure-window gate 36.3,
+    # walk 7.3 -> 14.2), 0.02 ungated 46.8
     max_log_gain: float = 1.0  # |a| at most (exposure within e^-1..e^1 of the keyframe's) ...
     max_offset_grey: float = 40.0  # ... and |b|
     min_inlier_ratio: float = 0.45  # of the visible points with |r| < huber: below -> tracking failed

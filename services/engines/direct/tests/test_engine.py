@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -156,3 +158,51 @@ def test_the_output_is_called_metric_only_once_the_maps_scale_has_settled(walk):
     engine._p_out = np.zeros(3)
     engine._settle(window(1.01), 0)
     assert engine._metric and engine._p_out is None  # the metric path starts at this frame
+
+
+def test_the_imu_predicts_the_cameras_translation_from_the_last_frame(walk):
+    """With the true velocity, gravity and the previous frame's true pose, the preintegrated accelerometer
+    predicts the next frame's camera translation (in the keyframe's frame) to a fraction of a millimetre,
+    where the constant-velocity guess is off by more; in map units, a map at half scale gets half of it."""
+    from arcoord.common.geometry import invert_transform
+
+    gt = walk.groundtruth
+    cameras = walk.camera_trajectory()  # interpolated at the frame stamps
+    stamps, camera_poses = cameras.stamps_ns, cameras.poses()
+    engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk), imu_translation_sigma_m=0.01)
+    shift = engine.shift_ns  # the IMU clock's
+    engine._gravity_map = np.array([0.0, 0.0, -9.81])
+    errors, guesses = [], []
+    for i in range(30, 200, 10):
+        j, k = i + 1, int(np.argmin(np.abs(gt.stamps_ns - stamps[i])))
+        engine._imu.append(walk.imu_between(int(stamps[i]) - 100_000_000, int(stamps[j]) + 10_000_000))
+        engine._last_T_map_cam = camera_poses[i].copy()
+        engine._v_m_s = gt.velocities_m_s[k].copy()
+        engine._m_per_unit = 1.0
+        R_cur_prev = camera_poses[j][:3, :3].T @ camera_poses[i][:3, :3]
+        kf = SimpleNamespace(T_map_cam=camera_poses[i - 5])
+        t_pred = engine._imu_translation(int(stamps[i]) + shift, int(stamps[j]) + shift, R_cur_prev, kf)
+        t_true = (invert_transform(camera_poses[j]) @ kf.T_map_cam)[:3, 3]
+        errors.append(np.linalg.norm(t_pred - t_true))
+        step_prev = camera_poses[i][:3, 3] - camera_poses[i - 1][:3, 3]
+        T_cv = camera_poses[i].copy()
+        T_cv[:3, :3], T_cv[:3, 3] = camera_poses[j][:3, :3], camera_poses[i][:3, 3] + step_prev
+        guesses.append(np.linalg.norm((invert_transform(T_cv) @ kf.T_map_cam)[:3, 3] - t_true))
+        assert np.allclose(engine._v_m_s, gt.velocities_m_s[np.argmin(np.abs(gt.stamps_ns - stamps[j]))], atol=0.02)
+    assert np.max(errors) < 5e-4 and np.median(errors) < 0.5 * np.median(guesses), (errors, guesses)
+    # the same step in a map of 2 units per metre
+    half = {"T": camera_poses[30].copy(), "kf": camera_poses[25].copy()}
+    half["T"][:3, 3] *= 2.0
+    half["kf"][:3, 3] *= 2.0
+    engine._last_T_map_cam, engine._m_per_unit = half["T"], 0.5
+    engine._v_m_s = gt.velocities_m_s[int(np.argmin(np.abs(gt.stamps_ns - stamps[30])))].copy()
+    engine._imu = type(engine._imu)(10.0)
+    engine._imu.append(walk.imu_between(int(stamps[30]) - 100_000_000, int(stamps[31]) + 10_000_000))
+    R_cur_prev = camera_poses[31][:3, :3].T @ camera_poses[30][:3, :3]
+    kf_half = SimpleNamespace(T_map_cam=half["kf"])
+    t_half = engine._imu_translation(int(stamps[30]) + shift, int(stamps[31]) + shift, R_cur_prev, kf_half)
+    t_true = (invert_transform(camera_poses[31]) @ camera_poses[25])[:3, 3]
+    assert np.linalg.norm(t_half - 2.0 * t_true) < 1e-3
+    # off, or before a velocity is known: no prior
+    engine._v_m_s = None
+    assert engine._imu_translation(int(stamps[30]) + shift, int(stamps[31]) + shift, R_cur_prev, kf) is None

@@ -95,3 +95,29 @@ def test_a_pose_steered_by_sure_depths_has_the_right_length(walk, camera_poses):
             found = align(_levels(walk, i), kf.tracking, kf.x_n, kf.rho, s2, K, start, (0.0, 0.0), true[:3, :3], loose)
             ratios[name].append(float(found.T_cur_kf[:3, 3] @ t / (t @ t)))
     assert abs(np.mean(ratios["sure"]) - 1) < abs(np.mean(ratios["all"]) - 1)
+
+
+def test_a_translation_prior_holds_the_pose_where_the_depths_are_guesses(walk, camera_poses):
+    """On the first keyframe's flat guess of depth (nothing filtered yet, as after a fast turn) frame 14's
+    translation comes out wrong; the IMU's translation as a prior pulls it toward the truth as far as its
+    sigma weighs against the photometric evidence, and not at all when off."""
+    K = walk.camera.K
+    kf = first_keyframe(0, 0, _levels(walk, 0), K, S, 0)
+    refresh_tracking(kf, S)
+    true = invert_transform(camera_poses[14]) @ camera_poses[0]
+    start = np.eye(4)
+    start[:3, :3] = true[:3, :3]
+    levels = _levels(walk, 14)
+
+    def error_m(settings, prior):
+        found = align(levels, kf.tracking, kf.x_n, kf.rho, kf.sigma2, K, start, (0.0, 0.0), true[:3, :3], settings,
+                      prior)  # fmt: skip
+        return float(np.linalg.norm(found.T_cur_kf[:3, 3] - true[:3, 3]))
+
+    free = error_m(S, None)
+    loose = error_m(S.with_options(imu_translation_sigma_m=0.01), true[:3, 3])
+    tight = error_m(S.with_options(imu_translation_sigma_m=0.0005), true[:3, 3])
+    off = error_m(S.with_options(imu_translation_sigma_m=0.0), true[:3, 3])
+    assert off == free
+    # measured: free 3.4 mm of 15 mm, the default 1 cm prior 3.4 (900 points outweigh it), 0.5 mm 1.8
+    assert tight < 0.6 * free and tight < loose <= free
