@@ -41,7 +41,7 @@ from arcoord.engines.direct.initialise import TwoViewBootstrap
 from arcoord.engines.direct.photometric import Alignment, align, level_intrinsics, pyramid, steering_variance
 from arcoord.engines.direct.scale import ScaleSample, align_scale, imu_deltas
 from arcoord.engines.direct.settings import DirectSettings
-from arcoord.engines.vio.imu import ImuBuffer, bias_of, preintegration_params
+from arcoord.engines.vio.imu import ImuBuffer, bias_of, camera_rotation_of, preintegration_params
 
 log = logging.getLogger(__name__)
 
@@ -127,7 +127,8 @@ class DirectEngine(Engine):
         self._imu.append(inp.imu)
         gray = inp.gray if self._undistort is None else cv2.remap(inp.gray, *self._undistort, cv2.INTER_LINEAR)
         levels = pyramid(gray, self._levels)
-        R_cur_prev = self._gyro_rotation(t_ns)
+        pim = self._preintegrate_frame(t_ns)
+        R_cur_prev = None if pim is None else camera_rotation_of(pim, self.T_body_cam[:3, :3])
         prev_t_ns, self._prev_t_ns = self._prev_t_ns, t_ns
         if self.keyframe is None:
             if not self._start(gray, levels, t_ns, R_cur_prev):
@@ -140,7 +141,7 @@ class DirectEngine(Engine):
             step[:3, :3] = R_cur_prev
         T_pred = step @ self._T_cur_kf
         R_prior = None if R_cur_prev is None else R_cur_prev @ self._T_cur_kf[:3, :3]
-        t_prior = self._imu_translation(prev_t_ns, t_ns, R_cur_prev, kf)
+        t_prior = self._imu_translation(pim, prev_t_ns, t_ns, R_cur_prev, kf)
         gain = _exposure(levels, kf)
         s2 = steering_variance(kf.rho, kf.sigma2, s.steer_sigma_ratio, s.min_steering_points)
         result = align(levels, kf.tracking, kf.x_n, kf.rho, s2, self.K, T_pred, gain, R_prior, s, t_prior)
@@ -309,21 +310,20 @@ class DirectEngine(Engine):
                 return True
         return False
 
-    def _imu_translation(self, prev_t_ns, t_ns: int, R_cur_prev, kf: Keyframe) -> np.ndarray | None:
+    def _imu_translation(self, pim, prev_t_ns, t_ns: int, R_cur_prev, kf: Keyframe) -> np.ndarray | None:
         """The translation of T_cur_kf the IMU predicts from the last frame (None: off or not known yet).
 
         The body's velocity comes from the last scale window (which solves it) and is carried from frame to
-        frame by the preintegrated accelerometer; positions are in map units (``_m_per_unit``).
+        frame by the preintegrated accelerometer (``pim``, this frame's; None: no IMU, the velocity is lost);
+        positions are in map units (``_m_per_unit``).
         """
         if (self.settings.imu_translation_sigma_m <= 0 or self._v_m_s is None or self._gravity_map is None
-                or self._last_T_map_cam is None or prev_t_ns is None or R_cur_prev is None):  # fmt: skip
+                or self._last_T_map_cam is None):  # fmt: skip
             return None
-        try:
-            pim = self._imu.preintegrate(self.params, bias_of(self._gyro_bias, self._accel_bias), prev_t_ns, t_ns)
-        except EngineError:
+        if pim is None:
             self._v_m_s = None
             return None
-        _, dP, dV = imu_deltas(pim, bias_of(self._gyro_bias, self._accel_bias))
+        _, dP, dV = imu_deltas(pim, self._imu_bias())
         dt = (t_ns - prev_t_ns) * 1e-9
         T_prev = self._last_T_map_cam
         l_cam = self.T_cam_body[:3, 3]
@@ -338,12 +338,21 @@ class DirectEngine(Engine):
         T_map_cur[:3, :3], T_map_cur[:3, 3] = R_map_cur, c_j
         return (invert_transform(T_map_cur) @ kf.T_map_cam)[:3, 3]
 
-    def _gyro_rotation(self, t_ns: int) -> np.ndarray | None:
-        """R_cur_prev of the camera from the gyroscope since the last frame (None without IMU)."""
+    def _imu_bias(self):
+        return bias_of(self._gyro_bias, self._accel_bias)
+
+    def _preintegrate_frame(self, t_ns: int):
+        """The IMU since the last frame, preintegrated once for both priors (None: first frame, or no IMU there).
+
+        The rotation does not depend on the accelerometer's bias, so one preintegration with both biases
+        serves the gyroscope's rotation and the accelerometer's translation.
+        """
         if self._prev_t_ns is None:
             return None
-        bias = bias_of(self._gyro_bias, np.zeros(3))
-        return self._imu.camera_rotation(self.params, bias, self._prev_t_ns, t_ns, self.T_body_cam[:3, :3])
+        try:
+            return self._imu.preintegrate(self.params, self._imu_bias(), self._prev_t_ns, t_ns)
+        except EngineError:
+            return None
 
     def _track_gyro_bias(self, R_cur_prev_gyro: np.ndarray, R_cur_prev_vision: np.ndarray, dt_ns: int) -> None:
         """Move the gyroscope bias toward what the tracked rotation says (the prior's innovation, integrated).

@@ -110,6 +110,11 @@ def nav_state(T_nav_body: np.ndarray, velocity_m_s) -> gtsam.NavState:
     return gtsam.NavState(gtsam.Rot3(T[:3, :3]), gtsam.Point3(T[:3, 3]), np.asarray(velocity_m_s, float))
 
 
+def camera_rotation_of(pim, R_body_cam: np.ndarray) -> np.ndarray:
+    """R_cur_prev of the camera over a preintegration's interval."""
+    return (R_body_cam.T @ pim.deltaRij().matrix() @ R_body_cam).T
+
+
 class ImuBuffer:
     """The recent IMU samples (IMU frame, IMU clock), appended per frame and trimmed to ``keep_s``."""
 
@@ -145,4 +150,4 @@ class ImuBuffer:
             pim = self.preintegrate(params, bias, t0_ns, t1_ns)
         except EngineError:
             return None
-        return (R_body_cam.T @ pim.deltaRij().matrix() @ R_body_cam).T
+        return camera_rotation_of(pim, R_body_cam)

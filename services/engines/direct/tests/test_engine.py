@@ -171,6 +171,12 @@ def test_the_imu_predicts_the_cameras_translation_from_the_last_frame(walk):
     stamps, camera_poses = cameras.stamps_ns, cameras.poses()
     engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk), imu_translation_sigma_m=0.01)
     shift = engine.shift_ns  # the IMU clock's
+
+    def predict(i, j, R_cur_prev, kf):  # as ``track`` calls it: the frame's preintegration first
+        engine._prev_t_ns = int(stamps[i]) + shift
+        pim = engine._preintegrate_frame(int(stamps[j]) + shift)
+        return engine._imu_translation(pim, int(stamps[i]) + shift, int(stamps[j]) + shift, R_cur_prev, kf)
+
     engine._gravity_map = np.array([0.0, 0.0, -9.81])
     errors, guesses = [], []
     for i in range(30, 200, 10):
@@ -181,7 +187,7 @@ def test_the_imu_predicts_the_cameras_translation_from_the_last_frame(walk):
         engine._m_per_unit = 1.0
         R_cur_prev = camera_poses[j][:3, :3].T @ camera_poses[i][:3, :3]
         kf = SimpleNamespace(T_map_cam=camera_poses[i - 5])
-        t_pred = engine._imu_translation(int(stamps[i]) + shift, int(stamps[j]) + shift, R_cur_prev, kf)
+        t_pred = predict(i, j, R_cur_prev, kf)
         t_true = (invert_transform(camera_poses[j]) @ kf.T_map_cam)[:3, 3]
         errors.append(np.linalg.norm(t_pred - t_true))
         step_prev = camera_poses[i][:3, 3] - camera_poses[i - 1][:3, 3]
@@ -200,9 +206,9 @@ def test_the_imu_predicts_the_cameras_translation_from_the_last_frame(walk):
     engine._imu.append(walk.imu_between(int(stamps[30]) - 100_000_000, int(stamps[31]) + 10_000_000))
     R_cur_prev = camera_poses[31][:3, :3].T @ camera_poses[30][:3, :3]
     kf_half = SimpleNamespace(T_map_cam=half["kf"])
-    t_half = engine._imu_translation(int(stamps[30]) + shift, int(stamps[31]) + shift, R_cur_prev, kf_half)
+    t_half = predict(30, 31, R_cur_prev, kf_half)
     t_true = (invert_transform(camera_poses[31]) @ camera_poses[25])[:3, 3]
     assert np.linalg.norm(t_half - 2.0 * t_true) < 1e-3
     # off, or before a velocity is known: no prior
     engine._v_m_s = None
-    assert engine._imu_translation(int(stamps[30]) + shift, int(stamps[31]) + shift, R_cur_prev, kf) is None
+    assert predict(30, 31, R_cur_prev, kf) is None
