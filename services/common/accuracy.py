@@ -165,6 +165,12 @@ def oracle_errors(gt: Trajectory, runs: list[EngineRun], window: int = 10) -> Or
     if any(len(r.stamps_ns) != n or not np.array_equal(r.stamps_ns, runs[0].stamps_ns) for r in runs):
         raise TrajectoryError("the oracle needs every engine run on the same frames")
     errors = np.vstack([aligned_errors(gt, r, r.valid & r.metric, "se3")[0] for r in runs])  # (E, N)
+    return _window_choice(tuple(r.engine for r in runs), errors, window)
+
+
+def _window_choice(engines: tuple[str, ...], errors: np.ndarray, window: int) -> OracleErrors:
+    """The absolute oracle's choice on per-frame errors (E, N): per window the lowest mean (see ``oracle_errors``)."""
+    n = errors.shape[1]
     chosen = np.full(n, -1)
     for start in range(0, n, window):
         block = errors[:, start : start + window]
@@ -175,7 +181,7 @@ def oracle_errors(gt: Trajectory, runs: list[EngineRun], window: int = 10) -> Or
         if np.isfinite(means).any():
             chosen[start : start + window] = int(np.argmin(means))
     picked = np.array([errors[c, k] if c >= 0 else np.nan for k, c in enumerate(chosen)])
-    return OracleErrors(tuple(r.engine for r in runs), errors, picked, chosen)
+    return OracleErrors(engines, errors, picked, chosen)
 
 
 def relative_oracle_errors(gt: Trajectory, runs: list[EngineRun], window: int = 10) -> OracleErrors:
@@ -205,10 +211,15 @@ def relative_oracle_errors(gt: Trajectory, runs: list[EngineRun], window: int = 
             G_rel = np.linalg.inv(G[a]) @ G[b]
             T_rel = np.linalg.inv(r.T_local_body[a]) @ r.T_local_body[b]
             errors[k, usable] = np.linalg.norm((np.linalg.inv(G_rel) @ T_rel)[:, :3, 3], axis=1)
+    return _lowest_choice(tuple(r.engine for r in runs), errors)
+
+
+def _lowest_choice(engines: tuple[str, ...], errors: np.ndarray) -> OracleErrors:
+    """The relative oracle's choice on per-window errors (E, W): the lowest of each window."""
     scored = np.isfinite(errors).any(axis=0)
     chosen = np.where(scored, np.argmin(np.where(np.isfinite(errors), errors, np.inf), axis=0), -1)
-    picked = np.where(scored, errors[np.maximum(chosen, 0), np.arange(len(starts))], np.nan)
-    return OracleErrors(tuple(r.engine for r in runs), errors, picked, chosen)
+    picked = np.where(scored, errors[np.maximum(chosen, 0), np.arange(errors.shape[1])], np.nan)
+    return OracleErrors(engines, errors, picked, chosen)
 
 
 def _against_best(errors_m: np.ndarray, picked_m: np.ndarray, engines: tuple[str, ...]) -> dict[str, Any]:
@@ -283,14 +294,19 @@ def suite_oracles(sequences: list[tuple[Trajectory, list[EngineRun]]], window: i
     """Both oracles over a suite (each sequence's ground truth and engine runs, the same engines on each), each
     with every engine's contribution when there are two or more."""
     out: dict[str, Any] = {}
-    for kind, errors_of in (("absolute", oracle_errors), ("relative", relative_oracle_errors)):
+    kinds = (("absolute", oracle_errors, lambda e, err: _window_choice(e, err, window)),
+             ("relative", relative_oracle_errors, _lowest_choice))  # fmt: skip
+    for kind, errors_of, choose in kinds:
         full = [errors_of(gt, runs, window) for gt, runs in sequences]
         report = suite_oracle_report(full)
         report["window_frames"] = window
         engines = full[0].engines
         if len(engines) > 1:
-            without = {e: [errors_of(gt, [r for r in runs if r.engine != e], window) for gt, runs in sequences]
-                       for e in engines}  # fmt: skip
+            # each engine's errors do not depend on the others: the oracle without one chooses among the rest
+            without = {}
+            for k, e in enumerate(engines):
+                keep = [i for i in range(len(engines)) if i != k]
+                without[e] = [choose(tuple(engines[i] for i in keep), o.errors_m[keep]) for o in full]
             report["added_by"] = oracle_contributions(full, without)
         out[kind] = report
     return out
