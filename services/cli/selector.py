@@ -113,8 +113,9 @@ def calibration_bins(predicted_m: np.ndarray, actual_m: np.ndarray, engines, bin
 
 
 def selected_trajectories(model, held_out: dict, stack, entries) -> dict:
-    """Per held-out sequence (``held_out``: its engine tracks by name): ATE / RPE10 / largest jump of the switched
-    output, of the fused one (``SwitchSettings.fuse``) and of each engine alone, and the oracle's ATE."""
+    """Per held-out sequence (``held_out``: its engine tracks by name): ATE / RPE10 / largest jump of the selected
+    output as the service makes it (anchored), of the same without the anchor, of the fused one
+    (``SwitchSettings.fuse``) and of each engine alone, and the oracle's ATE."""
     from arcoord.common.accuracy import EngineRun, engine_report, oracle_report
     from arcoord.common.datasets.euroc import read_euroc
     from arcoord.selector.switching import EnginePoseIn, Switcher, SwitchSettings
@@ -127,7 +128,9 @@ def selected_trajectories(model, held_out: dict, stack, entries) -> dict:
         gt = read_euroc(folders[name]).groundtruth.trajectory
         stamps = next(iter(tracks.values())).stamps_ns
         runs, switches = {}, {}
-        for label, settings in (("selected", SwitchSettings()), ("fused", SwitchSettings(fuse=True))):
+        variants = (("selected", SwitchSettings()), ("unanchored", SwitchSettings(anchor=False)),
+                    ("fused", SwitchSettings(fuse=True)))  # fmt: skip
+        for label, settings in variants:
             switcher = Switcher(settings)
             n = len(predicted)
             T = np.full((n, 4, 4), np.nan)
@@ -149,8 +152,8 @@ def selected_trajectories(model, held_out: dict, stack, entries) -> dict:
             r = engine_report(gt, run)
             rows[label] = {"ate_m": r["ate_se3_metric_m"], "rpe10_m": r["rpe_10_frames"]["translation_m_rmse"],
                            "jump_m": r["largest_jump_m"], "scored_share": r["ate_se3_scored_share"]}  # fmt: skip
-        rows["selected"]["switches"] = switches["selected"]
-        rows["fused"]["switches"] = switches["fused"]
+        for label, _ in variants:
+            rows[label]["switches"] = switches[label]
         oracle = oracle_report(gt, [runs[e] for e in tracks])
         rows["oracle"] = {"ate_m": oracle["ate_m"], "rpe10_m": None, "jump_m": None,
                           "scored_share": oracle["scored_share"]}  # fmt: skip

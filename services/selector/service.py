@@ -101,8 +101,10 @@ def default_policy(settings: SelectorSettings) -> SelectionPolicy:
         log.error("selector: ARCOORD_ENGINES %s but the selector model %s reads %s; forwarding instead",
                   ",".join(settings.engine_names), settings.selector_model, ",".join(model.engines))  # fmt: skip
         return ForwardingPolicy(settings.engine_names, settings.max_lag_frames)
-    log.info("selector: learned policy, model %s over %s", settings.selector_model, ", ".join(model.engines))
-    switch = SwitchSettings(settings.switch_hysteresis, settings.min_dwell_frames, fuse=settings.fuse)
+    switch = SwitchSettings(settings.switch_hysteresis, settings.min_dwell_frames, fuse=settings.fuse,
+                            anchor=settings.anchor)  # fmt: skip
+    log.info("selector: learned policy, model %s over %s%s", settings.selector_model, ", ".join(model.engines),
+             ", anchored" if switch.anchor else "")  # fmt: skip
     return LearnedPolicy(model, switch, settings.max_lag_frames)
 
 

@@ -29,6 +29,7 @@ class SelectorSettings(CalibratedDeviceSettings):
     min_dwell_frames: int = 10  # learned policy: frames followed before a switch for accuracy alone
     fuse: bool = False  # learned policy: average the engines' steps by predicted error (off: on the held-out
     # suite it lost to following one engine, see switching.py)
+    anchor: bool = True  # learned policy: pull the output's position toward the engines' consensus (switching.py)
 
     @field_validator("engines")
     @classmethod

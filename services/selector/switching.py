@@ -15,6 +15,14 @@ space), leaving out a step more than ``fuse_gate_m`` from the followed engine's 
 loop-closure jump is never averaged in). Offline on the held-out suite, vio with ORB-SLAM3 mono-inertial:
 with ideal weights (the actual errors) the mean ATE was 0.88 x the best single engine's, the most fusion
 gives these engines; with the learned model's weights 1.4 x (room2 better, the others worse): off by default.
+
+Following one engine's motion keeps that engine's drift. With ``anchor`` (on by default; ``Anchor``) the
+output's position is also pulled, slowly, toward the engines' consensus: each engine aligned onto the
+output, weighed by its error variance as the engines' disagreements estimate it. Offline over the suite
+(the shipped models, which follow vio throughout), mean SE3 ATE against vio's: three engines (vio,
+ORB-SLAM3 mono-inertial, direct) 0.85 x on the five held-out sequences, 0.81 x on all nine; two (vio,
+ORB-SLAM3) 0.97 x and 0.93 x, where equal weights are all the disagreement of two can give; RPE over 10
+frames 0.99-1.00 x, the largest jump the same.
 """
 
 from __future__ import annotations
@@ -33,6 +41,14 @@ class SwitchSettings:
     min_dwell_frames: int = 10  # frames followed before a switch for accuracy alone
     fuse: bool = False  # average the steps of the engines that answered the frame (see the module docstring)
     fuse_gate_m: float = 0.01  # a step further than this from the followed engine's is left out
+    anchor: bool = True  # pull the output's position toward the engines' consensus (see the module docstring)
+    anchor_gain: float = 0.01  # the share of the way to the consensus the output is pulled a frame
+    anchor_rate_m: float = 0.0005  # and at most this far a frame
+    anchor_min_frames: int = 90  # frames of an engine's epoch paired with the output before it pulls
+    anchor_min_spread_m: float = 0.05  # and the spread of its positions (RMS about their mean) that needs
+    anchor_gate_m: float = 0.05  # an engine further than this from the output (its map broke, say) does not pull
+    anchor_memory_frames: float = 100.0  # the time constant of the engines' disagreement averages
+    anchor_floor_m: float = 0.001  # weights 1 / (error variance + this^2)
 
 
 @dataclass(frozen=True, eq=False)
@@ -54,6 +70,123 @@ class SwitchOutput:
     ready: bool = True  # the output stands at a new frame (False: waiting for the followed engine's next answer)
 
 
+class _Alignment:
+    """A least-squares rotation and translation of one engine epoch's positions onto the output's, from running sums.
+
+    Umeyama's solution (no scale: both are metric) from the pairs' sums, so adding a pair and solving cost the
+    same however long the epoch has run.
+    """
+
+    def __init__(self):
+        self.n = 0
+        self.sum_x = np.zeros(3)
+        self.sum_y = np.zeros(3)
+        self.sum_yx = np.zeros((3, 3))
+        self.sum_xx = 0.0
+
+    def add(self, x_m: np.ndarray, y_m: np.ndarray) -> None:
+        self.n += 1
+        self.sum_x += x_m
+        self.sum_y += y_m
+        self.sum_yx += np.outer(y_m, x_m)
+        self.sum_xx += float(x_m @ x_m)
+
+    def solve(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """(R_out_engine, t_out_engine_m, spread_m): the fit, and the RMS of the engine's positions about their mean."""
+        mean_x, mean_y = self.sum_x / self.n, self.sum_y / self.n
+        U, _, Vt = np.linalg.svd(self.sum_yx / self.n - np.outer(mean_y, mean_x))
+        signs = np.array([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+        R = (U * signs) @ Vt
+        var_x = max(self.sum_xx / self.n - float(mean_x @ mean_x), 0.0)
+        return R, mean_y - R @ mean_x, float(np.sqrt(var_x))
+
+
+class Anchor:
+    """The pull of the output's position toward where the engines, aligned onto it, put the body.
+
+    Each engine epoch's positions are aligned onto the output's at the same frames (``_Alignment``, over the
+    whole epoch); each engine's offset is its aligned position minus the output's at its newest paired
+    frame. The output is pulled by ``anchor_gain`` of the weighted mean offset a frame, at most
+    ``anchor_rate_m``: its local motion comes from the followed engine, where it stands, slowly, from all.
+
+    The weights are the inverse error variances of the engines, estimated from how far they disagree (the
+    three-cornered hat of clock metrology): with independent errors the mean squared distance of engines i
+    and j is v_i + v_j, so three engines give each one's variance, v_i = (D_ij + D_ik - D_jk) / 2 (averaged
+    over the pairs of others with more). With fewer than three engines pulling, each keeps its last
+    estimate (an engine never estimated weighs as one of a metre's error). Weighing by how well an engine
+    fits the output instead favours whichever engine the output follows, which then never moves.
+    """
+
+    def __init__(self, settings: SwitchSettings):
+        self.settings = settings
+        self._alignments: dict[str, tuple[int, _Alignment]] = {}  # per engine: its newest epoch's
+        self._paired: dict[str, int] = {}  # per engine: the newest frame paired (or seen without a pose)
+        self._newest: dict[str, tuple[int, np.ndarray]] = {}  # per engine: the frame and position last paired
+        self._disagreement_m2: dict[tuple[str, str], float] = {}  # per pair: mean squared distance (moving)
+        self._variance_m2: dict[str, float] = {}  # per engine: its last estimated error variance
+
+    def pull(self, history: Mapping[str, Mapping[int, EnginePoseIn]], out_m: Mapping[int, np.ndarray]) -> np.ndarray:
+        """The correction (3,) to add to the output's newest position, after pairing the engines' answers in
+        ``history`` with the output's positions ``out_m`` (by frame; both hold only recent frames)."""
+        s = self.settings
+        offsets: dict[str, np.ndarray] = {}
+        for engine, frames in history.items():
+            self._pair(engine, frames, out_m)
+            frame, x_m = self._newest.get(engine, (None, None))
+            if frame not in out_m:  # nothing paired lately: the engine is lost, lagging or gone
+                continue
+            alignment = self._alignments[engine][1]
+            if alignment.n < s.anchor_min_frames:
+                continue
+            R, t, spread_m = alignment.solve()
+            offset = R @ x_m + t - out_m[frame]
+            if np.linalg.norm(offset) > s.anchor_gate_m:  # its map broke, or the output's: aligned afresh
+                self._alignments[engine] = (self._alignments[engine][0], _Alignment())
+            elif spread_m >= s.anchor_min_spread_m:
+                offsets[engine] = offset
+        if not offsets:
+            return np.zeros(3)
+        variances = self._variances(offsets)
+        weights = [1.0 / (variances[e] + s.anchor_floor_m**2) for e in offsets]
+        pull = s.anchor_gain * np.average(np.array(list(offsets.values())), axis=0, weights=weights)
+        size = float(np.linalg.norm(pull))
+        return pull if size <= s.anchor_rate_m else pull * (s.anchor_rate_m / size)
+
+    def _pair(self, engine: str, frames: Mapping[int, EnginePoseIn], out_m: Mapping[int, np.ndarray]) -> None:
+        """Add the engine's answers newer than its last paired frame, at frames the output stood at, to its epoch's
+        alignment (a new epoch: a new map in a new frame, aligned afresh)."""
+        since = self._paired.get(engine, -1)
+        for frame in sorted(f for f in frames if f > since and f in out_m):
+            answer = frames[frame]
+            self._paired[engine] = frame
+            if answer.T_local_body is None:
+                continue
+            epoch, alignment = self._alignments.get(engine, (None, None))
+            if alignment is None or epoch != answer.epoch:
+                alignment = _Alignment()
+                self._alignments[engine] = (answer.epoch, alignment)
+            alignment.add(answer.T_local_body[:3, 3], out_m[frame])
+            self._newest[engine] = (frame, answer.T_local_body[:3, 3])
+
+    def _variances(self, offsets: Mapping[str, np.ndarray]) -> dict[str, float]:
+        """Each pulling engine's error variance (m^2), from the engines' moving mean squared disagreements."""
+        a = 1.0 / self.settings.anchor_memory_frames
+        engines = sorted(offsets)
+        for i, e in enumerate(engines):
+            for f in engines[i + 1 :]:
+                d2 = float(np.sum((offsets[e] - offsets[f]) ** 2))
+                old = self._disagreement_m2.get((e, f))
+                self._disagreement_m2[(e, f)] = d2 if old is None else (1.0 - a) * old + a * d2
+        if len(engines) >= 3:
+            D = self._disagreement_m2
+            for e in engines:
+                others = [f for f in engines if f != e]
+                hats = [D[tuple(sorted((e, j)))] + D[tuple(sorted((e, k)))] - D[tuple(sorted((j, k)))]
+                        for n, j in enumerate(others) for k in others[n + 1:]]  # fmt: skip
+                self._variance_m2[e] = max(float(np.mean(hats)) / 2.0, 0.0)
+        return {e: self._variance_m2.get(e, 1.0) for e in engines}
+
+
 class Switcher:
     """Frame by frame: the engine to follow and the output pose, continuous across switches.
 
@@ -71,6 +204,8 @@ class Switcher:
         self.history_frames = int(history_frames)
         self._history: dict[str, dict[int, EnginePoseIn]] = {}
         self.switches = 0
+        self._anchor = Anchor(settings) if settings.anchor else None
+        self._out_m: dict[int, np.ndarray] = {}  # the output's recent positions by frame (for the anchor)
 
     def observe(self, engine: str, pose: EnginePoseIn) -> None:
         frames = self._history.setdefault(engine, {})
@@ -106,6 +241,7 @@ class Switcher:
                 self.T_out = np.array(poses[self.source].T_local_body, float)
                 self.out_frame = poses[self.source].frame_seq
                 self.dwell = 1
+                self._anchored()
             ok = self.T_out is not None  # no engine has a pose yet: the output is invalid at this frame, not waiting
             return SwitchOutput(self.source, self.T_out, ok, error(self.source) if ok else np.nan, False, True)
         reach = [e for e, p in poses.items() if self._reachable(e, p)]
@@ -134,8 +270,19 @@ class Switcher:
             source = "fused" if fused > 1 else self.source
         self.T_out = self.T_out @ step
         self.out_frame = now.frame_seq
+        self._anchored()
         self.dwell += 1
         return SwitchOutput(source, self.T_out, True, error(self.source), switched, True)
+
+    def _anchored(self) -> None:
+        """With ``anchor``: record the output's position at its new frame and pull it toward the engines' consensus."""
+        if self._anchor is None:
+            return
+        self._out_m[self.out_frame] = self.T_out[:3, 3].copy()
+        for old in [f for f in self._out_m if f < self.out_frame - self.history_frames]:
+            del self._out_m[old]
+        self.T_out[:3, 3] += self._anchor.pull(self._history, self._out_m)
+        self._out_m[self.out_frame] = self.T_out[:3, 3].copy()
 
     def _step(self, engine: str, now: EnginePoseIn) -> np.ndarray:
         """The engine's motion from the output's frame to ``now`` (reachable: checked by the caller)."""

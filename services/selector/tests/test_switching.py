@@ -100,7 +100,7 @@ def test_fusing_averages_independent_errors_and_leaves_a_jump_out():
 
     equal = lambda k: {"a": 0.01, "b": 0.01}  # noqa: E731
     fused = run(Switcher(SwitchSettings(fuse=True)), 200, equal, poses)
-    alone = run(Switcher(SwitchSettings()), 200, equal, poses)  # follows a
+    alone = run(Switcher(SwitchSettings(anchor=False)), 200, equal, poses)  # follows a
     assert [k for k, o in enumerate(fused[1:], 1) if o.source != "fused"] == [60]  # b's jump: a's step alone
     assert {o.source for o in alone} == {"a"}
     steps = np.diff([o.T_out_body[:3, 3] for o in fused], axis=0)
@@ -109,3 +109,92 @@ def test_fusing_averages_independent_errors_and_leaves_a_jump_out():
     # unequal predictions weigh the better engine more: with b predicted 10x worse the output is nearly a's
     skewed = run(Switcher(SwitchSettings(fuse=True)), 200, lambda k: {"a": 0.001, "b": 0.1}, poses)
     assert abs(drift(skewed) - drift(alone)) < 0.1 * drift(alone)
+
+
+def aligned_rmse_m(outs) -> float:
+    """The output's position error after the best rigid fit onto the truth (the SE3 ATE)."""
+    from arcoord.common.metrics import align, ate
+    from arcoord.common.trajectory import Trajectory
+
+    stamps = np.arange(len(outs), dtype=np.int64) * 33_000_000
+    gt = Trajectory.from_poses(stamps, np.array([truth(k) for k in range(len(outs))]))
+    est = Trajectory.from_poses(stamps, np.array([o.T_out_body for o in outs]))
+    return ate(gt, align(gt, est, "se3").apply(est)).rmse
+
+
+ANCHOR = SwitchSettings(anchor=True, anchor_min_frames=20, anchor_rate_m=0.001, anchor_gain=0.1, anchor_gate_m=0.1)
+
+
+def test_the_anchor_pulls_the_output_toward_the_engines_consensus_without_a_jump():
+    """Two engines drifting independently (random walks of 1 mm a frame): following a alone the output carries
+    a's drift; anchored (equal weights: two engines cannot tell which errs) it carries about the mean of both
+    drifts, and no frame moves it by more than the rate beyond a's own step."""
+    a, b = noisy(0.001, 3), noisy(0.001, 4)
+
+    def poses(engine, k):
+        return (a if engine == "a" else b)(engine, k)
+
+    equal = lambda k: {"a": 0.01, "b": 0.01}  # noqa: E731
+    alone = run(Switcher(SwitchSettings(anchor=False)), 200, equal, poses)
+    anchored = run(Switcher(ANCHOR), 200, equal, poses)
+    assert {o.source for o in anchored} == {"a"}  # it follows a's motion all along
+    assert aligned_rmse_m(anchored) < 0.8 * aligned_rmse_m(alone)
+    # every frame: the anchored output's step is a's step plus at most the rate (the output never jumps)
+    for k in range(1, 200):
+        own = np.linalg.inv(a("a", k - 1).T_local_body) @ a("a", k).T_local_body
+        step = np.linalg.inv(anchored[k - 1].T_out_body) @ anchored[k].T_out_body
+        np.testing.assert_allclose(step[:3, :3], own[:3, :3], atol=1e-9)  # the anchor moves positions only
+        assert (
+            np.linalg.norm(anchored[k].T_out_body[:3, 3] - (anchored[k - 1].T_out_body @ own)[:3, 3]) <= 0.001 + 1e-12
+        )
+    # until an engine has anchor_min_frames (20) paired frames nothing pulls: the output is a's exactly
+    for k in range(19):
+        np.testing.assert_allclose(anchored[k].T_out_body, alone[k].T_out_body, atol=1e-12)
+
+
+def test_an_engine_whose_map_broke_or_that_restarted_does_not_pull():
+    """b jumps by 20 cm at frame 60 (past the gate: it pulls no more) and, in a second run, starts a new epoch in
+    another frame at frame 60 (aligned afresh: no pull for anchor_min_frames, then only a consistent one)."""
+    a = noisy(0.0, 5)  # a is exact
+    b_jump = noisy(0.0, 6, jump_at=60)
+    jumped = run(Switcher(ANCHOR), 200, lambda k: {"a": 0.01, "b": 0.01},
+                 lambda e, k: (a if e == "a" else b_jump)(e, k))  # fmt: skip
+    assert aligned_rmse_m(jumped) < 1e-6  # both exact before the jump, b left out (past the gate) after it
+
+    def restarted(engine, k):
+        if engine == "a" or k < 60:
+            return a(engine, k)
+        return EnginePoseIn(make_transform(rot_z(2.0), np.array([5.0, -3.0, 1.0])) @ truth(k), 1, k)
+
+    outs = run(Switcher(ANCHOR), 200, lambda k: {"a": 0.01, "b": 0.01}, restarted)
+    assert aligned_rmse_m(outs) < 1e-6  # b's new frame is learnt, not taken for a 6 m error
+
+
+def test_the_anchor_weighs_three_engines_by_the_error_variances_their_disagreements_give():
+    """a and b drift a little (0.5 mm a frame), c wobbles by 3 cm: from the three engines' disagreements the anchor
+    finds c's variance far above the others' and the output stays about as true as a alone (equal weights would
+    carry a third of c's wobble); c's estimated variance is close to its 9 cm^2."""
+    FRAMES["c"] = make_transform(rot_z(2.5), np.array([0.0, -1.0, 0.5]))
+    a, b = noisy(0.0005, 9), noisy(0.0005, 10)
+    wobble = np.random.default_rng(11).normal(0.0, 0.03 / np.sqrt(3), (200, 3))
+
+    def poses(engine, k):
+        if engine == "c":
+            T = truth(k)
+            T[:3, 3] += wobble[k]
+            return EnginePoseIn(FRAMES["c"] @ T, 0, k)
+        return (a if engine == "a" else b)(engine, k)
+
+    def run3(settings):
+        sw = Switcher(settings)
+        outs = [sw.step({"a": 0.01, "b": 0.02, "c": 0.02}, {e: poses(e, k) for e in "abc"}) for k in range(200)]
+        return sw, outs
+
+    wide = SwitchSettings(anchor=True, anchor_min_frames=20, anchor_rate_m=0.001, anchor_gate_m=0.2)
+    sw, anchored = run3(wide)
+    _, alone = run3(SwitchSettings(anchor=False))
+    variances = sw._anchor._variance_m2
+    assert variances["c"] > 10 * max(variances["a"], variances["b"])
+    assert 0.5 * 0.03**2 < variances["c"] < 2 * 0.03**2
+    assert aligned_rmse_m(anchored) < 1.2 * aligned_rmse_m(alone)
+    del FRAMES["c"]
