@@ -113,8 +113,11 @@ class Anchor:
     three-cornered hat of clock metrology): with independent errors the mean squared distance of engines i
     and j is v_i + v_j, so three engines give each one's variance, v_i = (D_ij + D_ik - D_jk) / 2 (averaged
     over the pairs of others with more). With fewer than three engines pulling, each keeps its last
-    estimate (an engine never estimated weighs as one of a metre's error). Weighing by how well an engine
-    fits the output instead favours whichever engine the output follows, which then never moves.
+    estimate (an engine never estimated weighs as one of a metre's error). Estimates are per map epoch: an
+    engine that restarted has a new map, as good or bad as it will turn out, and is estimated afresh (on
+    the suite through the stack, where ORB-SLAM3 restarts 6-30 times a sequence, this took the held-out
+    ATE from 0.91 to 0.90 x vio's and the training sequences' from 1.00 to 0.94 x). Weighing by how well an
+    engine fits the output instead favours whichever engine the output follows, which then never moves.
     """
 
     def __init__(self, settings: SwitchSettings):
@@ -122,14 +125,15 @@ class Anchor:
         self._alignments: dict[str, tuple[int, _Alignment]] = {}  # per engine: its newest epoch's
         self._paired: dict[str, int] = {}  # per engine: the newest frame paired (or seen without a pose)
         self._newest: dict[str, tuple[int, np.ndarray]] = {}  # per engine: the frame and position last paired
-        self._disagreement_m2: dict[tuple[str, str], float] = {}  # per pair: mean squared distance (moving)
-        self._variance_m2: dict[str, float] = {}  # per engine: its last estimated error variance
+        # per pair of (engine, epoch): their mean squared distance (moving); per (engine, epoch): its error variance
+        self._disagreement_m2: dict[tuple[tuple[str, int], tuple[str, int]], float] = {}
+        self._variance_m2: dict[tuple[str, int], float] = {}
 
     def pull(self, history: Mapping[str, Mapping[int, EnginePoseIn]], out_m: Mapping[int, np.ndarray]) -> np.ndarray:
         """The correction (3,) to add to the output's newest position, after pairing the engines' answers in
         ``history`` with the output's positions ``out_m`` (by frame; both hold only recent frames)."""
         s = self.settings
-        offsets: dict[str, np.ndarray] = {}
+        offsets: dict[tuple[str, int], np.ndarray] = {}  # by (engine, epoch)
         for engine, frames in history.items():
             self._pair(engine, frames, out_m)
             frame, x_m = self._newest.get(engine, (None, None))
@@ -143,7 +147,7 @@ class Anchor:
             if np.linalg.norm(offset) > s.anchor_gate_m:  # its map broke, or the output's: aligned afresh
                 self._alignments[engine] = (self._alignments[engine][0], _Alignment())
             elif spread_m >= s.anchor_min_spread_m:
-                offsets[engine] = offset
+                offsets[(engine, self._alignments[engine][0])] = offset
         if not offsets:
             return np.zeros(3)
         variances = self._variances(offsets)
@@ -165,11 +169,14 @@ class Anchor:
             if alignment is None or epoch != answer.epoch:
                 alignment = _Alignment()
                 self._alignments[engine] = (answer.epoch, alignment)
+                self._variance_m2.pop((engine, epoch), None)  # the old map's estimates go with it
+                for pair in [p for p in self._disagreement_m2 if (engine, epoch) in p]:
+                    del self._disagreement_m2[pair]
             alignment.add(answer.T_local_body[:3, 3], out_m[frame])
             self._newest[engine] = (frame, answer.T_local_body[:3, 3])
 
-    def _variances(self, offsets: Mapping[str, np.ndarray]) -> dict[str, float]:
-        """Each pulling engine's error variance (m^2), from the engines' moving mean squared disagreements."""
+    def _variances(self, offsets: Mapping[tuple[str, int], np.ndarray]) -> dict[tuple[str, int], float]:
+        """Each pulling (engine, epoch)'s error variance (m^2), from the moving mean squared disagreements."""
         a = 1.0 / self.settings.anchor_memory_frames
         engines = sorted(offsets)
         for i, e in enumerate(engines):

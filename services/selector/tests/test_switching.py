@@ -193,8 +193,35 @@ def test_the_anchor_weighs_three_engines_by_the_error_variances_their_disagreeme
     wide = SwitchSettings(anchor=True, anchor_min_frames=20, anchor_rate_m=0.001, anchor_gate_m=0.2)
     sw, anchored = run3(wide)
     _, alone = run3(SwitchSettings(anchor=False))
-    variances = sw._anchor._variance_m2
+    variances = {engine: v for (engine, _), v in sw._anchor._variance_m2.items()}  # by (engine, map epoch)
     assert variances["c"] > 10 * max(variances["a"], variances["b"])
     assert 0.5 * 0.03**2 < variances["c"] < 2 * 0.03**2
     assert aligned_rmse_m(anchored) < 1.2 * aligned_rmse_m(alone)
+    del FRAMES["c"]
+
+
+def test_a_restarted_engine_is_estimated_afresh():
+    """c wobbles by 3 cm in its first map, then restarts (epoch 1, another frame) and tracks exactly: its old
+    map's variance goes with the old map, and the new one's is estimated small once it has run long enough."""
+    FRAMES["c"] = make_transform(rot_z(2.5), np.array([0.0, -1.0, 0.5]))
+    a, b = noisy(0.0005, 12), noisy(0.0005, 13)
+    wobble = np.random.default_rng(14).normal(0.0, 0.03 / np.sqrt(3), (200, 3))
+
+    def poses(engine, k):
+        if engine == "c":
+            T = truth(k)
+            if k < 80:
+                T[:3, 3] += wobble[k]
+                return EnginePoseIn(FRAMES["c"] @ T, 0, k)
+            return EnginePoseIn(make_transform(rot_z(-0.7), np.array([3.0, 0.0, 0.0])) @ T, 1, k)
+        return (a if engine == "a" else b)(engine, k)
+
+    sw = Switcher(SwitchSettings(anchor=True, anchor_min_frames=20, anchor_gate_m=0.2))
+    for k in range(200):
+        sw.step({"a": 0.01, "b": 0.02, "c": 0.02}, {e: poses(e, k) for e in "abc"})
+        if k == 79:
+            assert sw._anchor._variance_m2[("c", 0)] > 0.5 * 0.03**2
+    variances = sw._anchor._variance_m2
+    assert ("c", 0) not in variances and not any(("c", 0) in pair for pair in sw._anchor._disagreement_m2)
+    assert variances[("c", 1)] < 0.1 * 0.03**2
     del FRAMES["c"]
