@@ -170,58 +170,55 @@ def test_an_engine_whose_map_broke_or_that_restarted_does_not_pull():
     assert aligned_rmse_m(outs) < 1e-6  # b's new frame is learnt, not taken for a 6 m error
 
 
-def test_the_anchor_weighs_three_engines_by_the_error_variances_their_disagreements_give():
-    """a and b drift a little (0.5 mm a frame), c wobbles by 3 cm: from the three engines' disagreements the anchor
-    finds c's variance far above the others' and the output stays about as true as a alone (equal weights would
-    carry a third of c's wobble); c's estimated variance is close to its 9 cm^2."""
-    FRAMES["c"] = make_transform(rot_z(2.5), np.array([0.0, -1.0, 0.5]))
-    a, b = noisy(0.0005, 9), noisy(0.0005, 10)
-    wobble = np.random.default_rng(11).normal(0.0, 0.03 / np.sqrt(3), (200, 3))
+C_FRAME = make_transform(rot_z(2.5), np.array([0.0, -1.0, 0.5]))  # engine c's map frame, and after its restart
+C_RESTARTED = make_transform(rot_z(-0.7), np.array([3.0, 0.0, 0.0]))
+
+
+def three_engines(seed: int, wobbly_until: int = 200):
+    """Poses of a and b, drifting a little (0.5 mm a frame), and of c, wobbling by 3 cm in its first map until
+    ``wobbly_until``, then restarted (epoch 1, another frame) and exact."""
+    a, b = noisy(0.0005, seed), noisy(0.0005, seed + 1)
+    wobble = np.random.default_rng(seed + 2).normal(0.0, 0.03 / np.sqrt(3), (200, 3))
 
     def poses(engine, k):
-        if engine == "c":
-            T = truth(k)
-            T[:3, 3] += wobble[k]
-            return EnginePoseIn(FRAMES["c"] @ T, 0, k)
-        return (a if engine == "a" else b)(engine, k)
+        if engine != "c":
+            return (a if engine == "a" else b)(engine, k)
+        T = truth(k)
+        if k >= wobbly_until:
+            return EnginePoseIn(C_RESTARTED @ T, 1, k)
+        T[:3, 3] += wobble[k]
+        return EnginePoseIn(C_FRAME @ T, 0, k)
 
-    def run3(settings):
-        sw = Switcher(settings)
-        outs = [sw.step({"a": 0.01, "b": 0.02, "c": 0.02}, {e: poses(e, k) for e in "abc"}) for k in range(200)]
-        return sw, outs
+    return poses
 
-    wide = SwitchSettings(anchor=True, anchor_min_frames=20, anchor_rate_m=0.001, anchor_gate_m=0.2)
-    sw, anchored = run3(wide)
-    _, alone = run3(SwitchSettings(anchor=False))
+
+def run3(settings: SwitchSettings, poses, frames: int = 200):
+    sw = Switcher(settings)
+    return sw, [sw.step({"a": 0.01, "b": 0.02, "c": 0.02}, {e: poses(e, k) for e in "abc"}) for k in range(frames)]
+
+
+def test_the_anchor_weighs_three_engines_by_the_error_variances_their_disagreements_give():
+    """From the three engines' disagreements the anchor finds c's variance (9 cm^2) far above a's and b's, and the
+    output stays about as true as a alone (equal weights would carry a third of c's wobble)."""
+    poses = three_engines(9)
+    sw, anchored = run3(
+        SwitchSettings(anchor=True, anchor_min_frames=20, anchor_rate_m=0.001, anchor_gate_m=0.2), poses
+    )
+    _, alone = run3(SwitchSettings(anchor=False), poses)
     variances = {engine: v for (engine, _), v in sw._anchor._variance_m2.items()}  # by (engine, map epoch)
     assert variances["c"] > 10 * max(variances["a"], variances["b"])
     assert 0.5 * 0.03**2 < variances["c"] < 2 * 0.03**2
     assert aligned_rmse_m(anchored) < 1.2 * aligned_rmse_m(alone)
-    del FRAMES["c"]
 
 
 def test_a_restarted_engine_is_estimated_afresh():
-    """c wobbles by 3 cm in its first map, then restarts (epoch 1, another frame) and tracks exactly: its old
-    map's variance goes with the old map, and the new one's is estimated small once it has run long enough."""
-    FRAMES["c"] = make_transform(rot_z(2.5), np.array([0.0, -1.0, 0.5]))
-    a, b = noisy(0.0005, 12), noisy(0.0005, 13)
-    wobble = np.random.default_rng(14).normal(0.0, 0.03 / np.sqrt(3), (200, 3))
-
-    def poses(engine, k):
-        if engine == "c":
-            T = truth(k)
-            if k < 80:
-                T[:3, 3] += wobble[k]
-                return EnginePoseIn(FRAMES["c"] @ T, 0, k)
-            return EnginePoseIn(make_transform(rot_z(-0.7), np.array([3.0, 0.0, 0.0])) @ T, 1, k)
-        return (a if engine == "a" else b)(engine, k)
-
-    sw = Switcher(SwitchSettings(anchor=True, anchor_min_frames=20, anchor_gate_m=0.2))
-    for k in range(200):
-        sw.step({"a": 0.01, "b": 0.02, "c": 0.02}, {e: poses(e, k) for e in "abc"})
-        if k == 79:
-            assert sw._anchor._variance_m2[("c", 0)] > 0.5 * 0.03**2
-    variances = sw._anchor._variance_m2
-    assert ("c", 0) not in variances and not any(("c", 0) in pair for pair in sw._anchor._disagreement_m2)
+    """c restarts at frame 80 and tracks exactly after: its old map's variance goes with the old map, and the new
+    one's is estimated small once it has run long enough."""
+    poses = three_engines(12, wobbly_until=80)
+    settings = SwitchSettings(anchor=True, anchor_min_frames=20, anchor_gate_m=0.2)
+    before, _ = run3(settings, poses, frames=80)
+    assert before._anchor._variance_m2[("c", 0)] > 0.5 * 0.03**2
+    after, _ = run3(settings, poses)
+    variances = after._anchor._variance_m2
+    assert ("c", 0) not in variances and not any(("c", 0) in pair for pair in after._anchor._disagreement_m2)
     assert variances[("c", 1)] < 0.1 * 0.03**2
-    del FRAMES["c"]
