@@ -70,15 +70,28 @@ class SwitchOutput:
     ready: bool = True  # the output stands at a new frame (False: waiting for the followed engine's next answer)
 
 
+def _forget_before(by_frame: dict[int, object], frame: int) -> None:
+    """Drop the entries of frames before ``frame`` from a dict filled in increasing frame order (oldest first)."""
+    while by_frame:
+        oldest = next(iter(by_frame))
+        if oldest >= frame:
+            return
+        del by_frame[oldest]
+
+
 class _Alignment:
     """A least-squares rotation and translation of one engine epoch's positions onto the output's, from running sums.
 
     Umeyama's solution (no scale: both are metric) from the pairs' sums, so adding a pair and solving cost the
-    same however long the epoch has run.
+    same however long the epoch has run. One pair among many moves the fit little: it is solved again only
+    every ``RESOLVE_PAIRS`` pairs (the SVD was most of the anchor's cost).
     """
+
+    RESOLVE_PAIRS = 3
 
     def __init__(self):
         self.n = 0
+        self._solved: tuple[int, tuple[np.ndarray, np.ndarray, float]] | None = None
         self.sum_x = np.zeros(3)
         self.sum_y = np.zeros(3)
         self.sum_yx = np.zeros((3, 3))
@@ -93,6 +106,11 @@ class _Alignment:
 
     def solve(self) -> tuple[np.ndarray, np.ndarray, float]:
         """(R_out_engine, t_out_engine_m, spread_m): the fit, and the RMS of the engine's positions about their mean."""
+        if self._solved is None or self.n - self._solved[0] >= self.RESOLVE_PAIRS:
+            self._solved = (self.n, self._solve())
+        return self._solved[1]
+
+    def _solve(self) -> tuple[np.ndarray, np.ndarray, float]:
         mean_x, mean_y = self.sum_x / self.n, self.sum_y / self.n
         U, _, Vt = np.linalg.svd(self.sum_yx / self.n - np.outer(mean_y, mean_x))
         signs = np.array([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
@@ -151,17 +169,19 @@ class Anchor:
         if not offsets:
             return np.zeros(3)
         variances = self._variances(offsets)
-        weights = [1.0 / (variances[e] + s.anchor_floor_m**2) for e in offsets]
-        pull = s.anchor_gain * np.average(np.array(list(offsets.values())), axis=0, weights=weights)
-        size = float(np.linalg.norm(pull))
+        weights = np.array([1.0 / (variances[e] + s.anchor_floor_m**2) for e in offsets])
+        pull = (s.anchor_gain / weights.sum()) * (weights @ np.array(list(offsets.values())))
+        size = float(np.sqrt(pull @ pull))
         return pull if size <= s.anchor_rate_m else pull * (s.anchor_rate_m / size)
 
     def _pair(self, engine: str, frames: Mapping[int, EnginePoseIn], out_m: Mapping[int, np.ndarray]) -> None:
         """Add the engine's answers newer than its last paired frame, at frames the output stood at, to its epoch's
         alignment (a new epoch: a new map in a new frame, aligned afresh)."""
-        since = self._paired.get(engine, -1)
-        for frame in sorted(f for f in frames if f > since and f in out_m):
-            answer = frames[frame]
+        first, last = next(iter(out_m)), next(reversed(out_m))  # out_m holds frames in increasing order
+        for frame in range(max(self._paired.get(engine, -1) + 1, first), last + 1):
+            answer = frames.get(frame)
+            if answer is None or frame not in out_m:
+                continue
             self._paired[engine] = frame
             if answer.T_local_body is None:
                 continue
@@ -179,18 +199,23 @@ class Anchor:
         """Each pulling (engine, epoch)'s error variance (m^2), from the moving mean squared disagreements."""
         a = 1.0 / self.settings.anchor_memory_frames
         engines = sorted(offsets)
+        D = self._disagreement_m2
         for i, e in enumerate(engines):
             for f in engines[i + 1 :]:
-                d2 = float(np.sum((offsets[e] - offsets[f]) ** 2))
-                old = self._disagreement_m2.get((e, f))
-                self._disagreement_m2[(e, f)] = d2 if old is None else (1.0 - a) * old + a * d2
+                d = offsets[e] - offsets[f]
+                d2 = float(d @ d)
+                old = D.get((e, f))
+                D[(e, f)] = d2 if old is None else (1.0 - a) * old + a * d2
         if len(engines) >= 3:
-            D = self._disagreement_m2
+
+            def between(x, y):
+                return D[(x, y) if x < y else (y, x)]
+
             for e in engines:
                 others = [f for f in engines if f != e]
-                hats = [D[tuple(sorted((e, j)))] + D[tuple(sorted((e, k)))] - D[tuple(sorted((j, k)))]
+                hats = [between(e, j) + between(e, k) - between(j, k)
                         for n, j in enumerate(others) for k in others[n + 1:]]  # fmt: skip
-                self._variance_m2[e] = max(float(np.mean(hats)) / 2.0, 0.0)
+                self._variance_m2[e] = max(sum(hats) / (2.0 * len(hats)), 0.0)
         return {e: self._variance_m2.get(e, 1.0) for e in engines}
 
 
@@ -217,8 +242,7 @@ class Switcher:
     def observe(self, engine: str, pose: EnginePoseIn) -> None:
         frames = self._history.setdefault(engine, {})
         frames[pose.frame_seq] = pose
-        for old in [f for f in frames if f < pose.frame_seq - self.history_frames]:
-            del frames[old]
+        _forget_before(frames, pose.frame_seq - self.history_frames)
 
     def _reachable(self, engine: str, now: EnginePoseIn) -> bool:
         """Whether the engine can carry the output: a pose at the output's frame in the epoch of its newest."""
@@ -286,8 +310,7 @@ class Switcher:
         if self._anchor is None:
             return
         self._out_m[self.out_frame] = self.T_out[:3, 3].copy()
-        for old in [f for f in self._out_m if f < self.out_frame - self.history_frames]:
-            del self._out_m[old]
+        _forget_before(self._out_m, self.out_frame - self.history_frames)
         self.T_out[:3, 3] += self._anchor.pull(self._history, self._out_m)
         self._out_m[self.out_frame] = self.T_out[:3, 3].copy()
 
