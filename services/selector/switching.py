@@ -18,11 +18,13 @@ gives these engines; with the learned model's weights 1.4 x (room2 better, the o
 
 Following one engine's motion keeps that engine's drift. With ``anchor`` (on by default; ``Anchor``) the
 output's position is also pulled, slowly, toward the engines' consensus: each engine aligned onto the
-output, weighed by its error variance as the engines' disagreements estimate it. Offline over the suite
-(the shipped models, which follow vio throughout), mean SE3 ATE against vio's: three engines (vio,
-ORB-SLAM3 mono-inertial, direct) 0.85 x on the five held-out sequences, 0.81 x on all nine; two (vio,
-ORB-SLAM3) 0.97 x and 0.93 x, where equal weights are all the disagreement of two can give; RPE over 10
-frames 0.99-1.00 x, the largest jump the same.
+output, weighed by its error variance as the engines' disagreements estimate it. The shipped models
+follow vio throughout the suite; against vio's mean SE3 ATE, RPE over 10 frames 0.99-1.00 x and the
+largest jump the same throughout: offline (raw images), three engines (vio, ORB-SLAM3 mono-inertial,
+direct) 0.84 x on the five held-out sequences and 0.81 x on all nine, two (vio, ORB-SLAM3) 0.97 x and
+0.93 x (equal weights are all the disagreement of two can give); through the stack (H.264 at 3.5
+Mbit/s, where ORB-SLAM3 restarts often and differs from run to run) three engines 0.90-0.98 x held out
+and 0.95-0.96 x on all nine.
 """
 
 from __future__ import annotations
@@ -134,7 +136,7 @@ class Anchor:
     estimate (an engine never estimated weighs as one of a metre's error). Estimates are per map epoch: an
     engine that restarted has a new map, as good or bad as it will turn out, and is estimated afresh (on
     the suite through the stack, where ORB-SLAM3 restarts 6-30 times a sequence, this took the held-out
-    ATE from 0.91 to 0.90 x vio's and the training sequences' from 1.00 to 0.94 x). Weighing by how well an
+    ATE of one run from 0.91 to 0.90 x vio's and its training sequences' from 1.00 to 0.94 x). Weighing by how well an
     engine fits the output instead favours whichever engine the output follows, which then never moves.
     """
 
