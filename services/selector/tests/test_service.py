@@ -173,8 +173,8 @@ def test_the_learned_policy_runs_on_the_bus_with_the_frames_metadata(bus_client,
 
 
 def test_fusion_and_switching_settings_reach_the_learned_policy(blur_model, tmp_path):
-    """ARCOORD_FUSE, ARCOORD_SWITCH_HYSTERESIS, ARCOORD_MIN_DWELL_FRAMES; a model directory picks the model of the
-    device's engines (in any order)."""
+    """ARCOORD_FUSE, ARCOORD_SWITCH_HYSTERESIS, ARCOORD_MIN_DWELL_FRAMES, ARCOORD_ANCHOR (on unless turned off); a
+    model directory picks the model of the device's engines (in any order)."""
     import shutil
 
     from arcoord.selector.service import default_policy
@@ -187,4 +187,6 @@ def test_fusion_and_switching_settings_reach_the_learned_policy(blur_model, tmp_
                              fuse=True, switch_hysteresis=0.5, min_dwell_frames=3)  # fmt: skip
     policy = default_policy(settings)
     assert policy.engines == ("a", "b")
-    assert policy.switcher.settings == SwitchSettings(0.5, 3, fuse=True)
+    assert policy.switcher.settings == SwitchSettings(0.5, 3, fuse=True, anchor=True)
+    unanchored = default_policy(settings.model_copy(update={"anchor": False}))
+    assert unanchored.switcher.settings == SwitchSettings(0.5, 3, fuse=True, anchor=False)
