@@ -68,3 +68,12 @@ def so3_log(R: np.ndarray) -> np.ndarray:
 def rotation_angle_rad(R: np.ndarray) -> np.ndarray:
     """Angle of rotation matrices in radians, robust near 0 and pi."""
     return np.linalg.norm(so3_log(R), axis=-1)
+
+
+def rotation_fitting(cov_yx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rotation R that best maps centred points x onto centred y, from their cross-covariance mean(y x^T)
+    (Kabsch's step of Umeyama's alignment), and the singular values of ``cov_yx`` with the sign of a reflection
+    folded into the smallest (their sum is then tr(R^T cov_yx))."""
+    u, d, vt = np.linalg.svd(cov_yx)
+    signs = np.array([1.0, 1.0, 1.0 if np.linalg.det(u) * np.linalg.det(vt) >= 0.0 else -1.0])
+    return (u * signs) @ vt, d * signs

@@ -21,7 +21,7 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from arcoord.common.errors import TrajectoryError
-from arcoord.common.geometry import make_transform, rotation_angle_rad
+from arcoord.common.geometry import make_transform, rotation_angle_rad, rotation_fitting
 from arcoord.common.trajectory import NS_PER_S, Trajectory
 
 log = logging.getLogger(__name__)
@@ -147,8 +147,7 @@ def associate(
         idx_short, idx_long = idx_est, idx_gt
     if idx_gt.size == 0:
         raise TrajectoryError(
-            f"no matching stamps between ground truth and estimate within {max_diff_s} s "
-            f"(time offset {offset_s} s)"
+            f"no matching stamps between ground truth and estimate within {max_diff_s} s (time offset {offset_s} s)"
         )
     abs_diff = np.abs(gt.stamps_ns[idx_gt] - (est.stamps_ns[idx_est] + offset_ns))
     keep = _keep_closest_per_target(idx_short, idx_long, abs_diff)
@@ -159,9 +158,7 @@ def associate(
 
 def _check_pair(gt: Trajectory, est: Trajectory, min_poses: int = 1) -> None:
     if len(gt) != len(est):
-        raise TrajectoryError(
-            f"trajectories must be associated (same number of poses), got {len(gt)} and {len(est)}"
-        )
+        raise TrajectoryError(f"trajectories must be associated (same number of poses), got {len(gt)} and {len(est)}")
     if len(gt) < min_poses:
         raise TrajectoryError(f"need at least {min_poses} associated poses, got {len(gt)}")
 
@@ -198,14 +195,10 @@ def _umeyama(x: np.ndarray, y: np.ndarray, with_scale: bool) -> tuple[np.ndarray
     xc, yc = x - mean_x, y - mean_y
     sigma_x = float(np.sum(xc * xc)) / n
     cov = (yc.T @ xc) / n
-    u, d, v = np.linalg.svd(cov)
-    if np.count_nonzero(d > np.finfo(d.dtype).eps) < 2:
+    r, d = rotation_fitting(cov)
+    if np.count_nonzero(np.abs(d) > np.finfo(d.dtype).eps) < 2:
         raise TrajectoryError("degenerate positions (all equal or collinear): cannot align by Umeyama")
-    s = np.eye(3)
-    if np.linalg.det(u) * np.linalg.det(v) < 0.0:
-        s[2, 2] = -1.0
-    r = u @ s @ v
-    c = float(np.trace(np.diag(d) @ s)) / sigma_x if with_scale else 1.0
+    c = float(np.sum(d)) / sigma_x if with_scale else 1.0
     return r, mean_y - c * (r @ mean_x), c
 
 
@@ -554,4 +547,3 @@ def evaluate(
         "scale_error": None if scale is None else {"scale": float(scale.scale), "error": float(scale.error)},
         "largest_jump": None if jump is None else jump._asdict(),
     }
-

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from arcoord.common.geometry import invert_transform, so3_exp, so3_log
+from arcoord.common.geometry import invert_transform, rotation_fitting, so3_exp, so3_log
 
 
 @dataclass(frozen=True)
@@ -114,9 +114,7 @@ class _Alignment:
 
     def _solve(self) -> tuple[np.ndarray, np.ndarray, float]:
         mean_x, mean_y = self.sum_x / self.n, self.sum_y / self.n
-        U, _, Vt = np.linalg.svd(self.sum_yx / self.n - np.outer(mean_y, mean_x))
-        signs = np.array([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-        R = (U * signs) @ Vt
+        R, _ = rotation_fitting(self.sum_yx / self.n - np.outer(mean_y, mean_x))
         var_x = max(self.sum_xx / self.n - float(mean_x @ mean_x), 0.0)
         return R, mean_y - R @ mean_x, float(np.sqrt(var_x))
 
@@ -136,8 +134,9 @@ class Anchor:
     estimate (an engine never estimated weighs as one of a metre's error). Estimates are per map epoch: an
     engine that restarted has a new map, as good or bad as it will turn out, and is estimated afresh (on
     the suite through the stack, where ORB-SLAM3 restarts 6-30 times a sequence, this took the held-out
-    ATE of one run from 0.91 to 0.90 x vio's and its training sequences' from 1.00 to 0.94 x). Weighing by how well an
-    engine fits the output instead favours whichever engine the output follows, which then never moves.
+    ATE of one run from 0.91 to 0.90 x vio's and its training sequences' from 1.00 to 0.94 x). Weighing by
+    how well an engine fits the output instead favours whichever engine the output follows, which then
+    never moves.
     """
 
     def __init__(self, settings: SwitchSettings):
