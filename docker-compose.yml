@@ -174,9 +174,9 @@ services:
       ARCOORD_ENGINES: vio,${ARCOORD_ENGINE:-orbslam3-mono-inertial}
       # T_body_cam of the calibration turns the engines' body poses into the camera poses the device gets.
       ARCOORD_CALIBRATION: ${ARCOORD_CALIBRATION:?set ARCOORD_CALIBRATION in .env (see .env.example)}
-      # The learned selector: /opt/arcoord/selector-models (the image's models, one per engine set; the one over
-      # ARCOORD_ENGINES is taken) or a model file; empty (the default) forwards in the order above.
-      ARCOORD_SELECTOR_MODEL: ${ARCOORD_SELECTOR_MODEL:-}
+      # The learned selector: shipped (the default: the image's model over ARCOORD_ENGINES, where one ships; the
+      # models are in /opt/arcoord/selector-models) or a model file; empty forwards in the order above.
+      ARCOORD_SELECTOR_MODEL: ${ARCOORD_SELECTOR_MODEL-shipped}
       ARCOORD_GRPC_PORT: "7802"
       ARCOORD_METRICS_PORT: "9102"
     depends_on: *after-zenoh

@@ -135,9 +135,9 @@ pipeline:
     image:
       repository: arcoord/selector
       tag: ""
-    # The learned selector for every device: /opt/arcoord/selector-models (the image's models, one per engine set;
-    # the one over the device's engines is taken) or a model file in the image; empty forwards (vio first).
-    model: ""
+    # The learned selector for every device: shipped (the selector image's model over the device's engines, where
+    # one ships; forwarding otherwise) or a model file or directory in the image; empty forwards (vio first).
+    model: shipped
     grpcPort: 7802
     metricsPort: 9102
     resources:

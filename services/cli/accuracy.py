@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
+from arcoord.cli.live import SELECTOR_MODEL_HELP
 from arcoord.common.errors import ArcoordError
 
 log = logging.getLogger(__name__)
@@ -46,8 +47,7 @@ def add_parser(sub) -> None:
     p.add_argument("--max-frames", type=int, default=0, help="frames per sequence (0: all)")
     p.add_argument("--frame-timeout", type=float, default=3.0, help="lockstep: seconds to wait for every engine")
     p.add_argument("--vocabulary", type=Path, default=Path("data/orb_vocabulary.txt"))
-    p.add_argument("--selector-model", type=Path, default=None,
-                   help="the learned selector's model (arcoord selector train); default: forwarding")  # fmt: skip
+    p.add_argument("--selector-model", default="shipped", help=SELECTOR_MODEL_HELP)
     p.add_argument("--json", type=Path, required=True)
     p.add_argument("--plots", type=Path, default=None, help="directory for PNG plots (default: beside the JSON)")
     p.add_argument(
@@ -227,7 +227,7 @@ def run_accuracy(args: argparse.Namespace) -> int:
     engines = [e.strip() for e in args.engines.split(",") if e.strip()]
     for e in engines:
         registry.preset(e)  # an unknown preset fails before anything starts
-    model, selector = selector_model_option(args.selector_model)  # so does a missing model
+    model, selector = selector_model_option(args.selector_model, tuple(engines))  # so does a missing model
     if any(registry.preset(e).needs_vocabulary for e in engines):
         ensure_vocabulary(args.vocabulary, console)
     sequences = dataset_sequences(args.dataset, args.sequences)

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import yaml
 
+from arcoord.cli.live import SELECTOR_MODEL_HELP
+
 
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser("bench", help="benchmarks; each writes a JSON report")
@@ -38,8 +40,7 @@ def add_parser(subparsers) -> None:
     latency.add_argument("--clock-offset-ms", type=float, default=250.0, help="simulated device clock offset")
     latency.add_argument("--clock-drift-ppm", type=float, default=40.0, help="simulated device clock drift")
     latency.add_argument("--vocabulary", type=Path, default=Path("data/orb_vocabulary.txt"))
-    latency.add_argument("--selector-model", type=Path, default=None,
-                         help="the learned selector's model for every device (default: forwarding)")  # fmt: skip
+    latency.add_argument("--selector-model", default="shipped", help=SELECTOR_MODEL_HELP)
     latency.add_argument("--cache", type=Path, default=Path("data/sequences"), help="rendered walks (reused)")
     latency.add_argument("--json", type=Path, required=True)
     latency.add_argument("--plot", type=Path, default=None, help="PNG (default: beside the JSON)")
@@ -135,7 +136,10 @@ def run_latency(args: argparse.Namespace) -> int:
     console = make_console()
     if args.devices < 1:
         raise SystemExit("--devices must be at least 1")
-    model, selector = selector_model_option(args.selector_model)  # a missing model fails before any work
+    from arcoord.orchestrator.backends.base import engines_of
+
+    # an unknown preset or a missing model fails before any work
+    model, selector = selector_model_option(args.selector_model, engines_of(args.engines))
     ensure_vocabulary(args.vocabulary, console)
     sequences = ensure_sequences(args.devices, args.seconds, args.cache, console, blur=args.blur == "on")
     devices = [

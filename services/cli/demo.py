@@ -16,6 +16,8 @@ import argparse
 import tempfile
 from pathlib import Path
 
+from arcoord.cli.live import SELECTOR_MODEL_HELP
+
 
 def add_parser(subparsers) -> None:
     parser = subparsers.add_parser("demo", help="the real-time stack end to end with one simulated phone")
@@ -24,17 +26,26 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--engines", default="orbslam3+vio", help="engines of the device: a preset or a,b")
     parser.add_argument("--vocabulary", type=Path, default=Path("data/orb_vocabulary.txt"))
     parser.add_argument("--cache", type=Path, default=Path("data/sequences"), help="rendered walks (reused)")
-    parser.add_argument("--selector-model", type=Path, default=None,
-                        help="a model from `arcoord selector train`: the learned selector (its engines = --engines)")
+    parser.add_argument("--selector-model", default="shipped", help=SELECTOR_MODEL_HELP)
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from arcoord.cli.live import DeviceRun, ensure_sequences, plot_report, print_report, run_live, write_report
+    from arcoord.cli.live import (
+        DeviceRun,
+        ensure_sequences,
+        plot_report,
+        print_report,
+        run_live,
+        selector_model_option,
+        write_report,
+    )
     from arcoord.cli.output import make_console
     from arcoord.cli.vocab import ensure_vocabulary
+    from arcoord.orchestrator.backends.base import engines_of
 
     console = make_console()
+    model, selector = selector_model_option(args.selector_model, engines_of(args.engines))
     args.out.mkdir(parents=True, exist_ok=True)
     spent = ensure_vocabulary(args.vocabulary, console)
     if spent:
@@ -43,8 +54,8 @@ def run(args: argparse.Namespace) -> int:
     console.print(f"streaming {sequence.name} ({args.seconds:.0f} s, 640x480 at 30 FPS) through the local stack ...")
     run_dir = Path(tempfile.mkdtemp(prefix="arcoord-demo-"))
     device = DeviceRun("phone1", sequence, clock_offset_ms=250.0, clock_drift_ppm=40.0)
-    report = run_live([device], args.engines, args.vocabulary, run_dir, console, space="demo",
-                      selector_model=args.selector_model)
+    report = run_live([device], args.engines, args.vocabulary, run_dir, console, space="demo", selector_model=model)
+    report["selector"] = selector
     report["command"] = "arcoord demo"
     write_report(report, args.out / "demo.json")
     plot = plot_report(report, args.out / "demo.png")

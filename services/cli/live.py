@@ -32,15 +32,36 @@ DISPLAY_BUDGET_MS = 100.0  # three frames at 30 FPS: the paper's handheld displa
 TARGETS = {"end_to_end_p50_ms": 40.0, "within_100ms_share": 0.99, "bus_hop_p50_ms": 1.0, "dropped_share": 0.05}
 
 
-def selector_model_option(path: Path | None) -> tuple[Path | None, str]:
-    """A benchmark's ``--selector-model``: (the model file or directory, absolute; its label in the report).
+def selector_model_option(value: str, engines: tuple[str, ...]) -> tuple[str, str]:
+    """A benchmark's ``--selector-model`` over ``engines``: (ARCOORD_SELECTOR_MODEL for the stack, its label).
 
-    None is the forwarding selector; a path that does not exist is a clear ``ArcoordError``."""
-    if path is None:
-        return None, "forwarding"
+    ``shipped``: the shipped model over the engines, forwarding where none reads them; ``none``: forwarding;
+    otherwise a model file or directory, made absolute: one that does not exist is a clear ``ArcoordError``."""
+    from arcoord.selector.settings import SHIPPED_MODELS, shipped_models_dir
+
+    if value in ("", "none"):
+        return "", "forwarding"
+    if value == SHIPPED_MODELS:
+        from arcoord.selector.model import find_model
+
+        shipped = shipped_models_dir()
+        try:
+            if shipped is None:
+                raise ArcoordError("no shipped selector models here")
+            model = find_model(shipped, engines)
+        except ArcoordError:
+            return "", f"forwarding: no shipped model reads {'+'.join(engines)}"
+        return SHIPPED_MODELS, f"learned, shipped model over {'+'.join(model.engines)}"
+    path = Path(value)
     if not path.exists():
         raise ArcoordError(f"--selector-model: no such model {path} (make one: arcoord selector train)")
-    return path.resolve(), f"learned {path}"
+    return str(path.resolve()), f"learned {path}"
+
+
+SELECTOR_MODEL_HELP = (
+    "the learned selector's model: shipped (the default: the shipped one over the engines, forwarding where none "
+    "reads them), a model file or directory, or none (forwarding)"
+)
 
 
 @dataclass(frozen=True)
@@ -131,7 +152,7 @@ def run_live(
     run_dir: Path,
     console,
     space: str = "bench",
-    selector_model: Path | None = None,
+    selector_model: str = "",
 ) -> dict:
     """Start the stack, register and stream every device at once, tear everything down; the report."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -325,7 +346,7 @@ def print_report(report: dict, console) -> None:
     )
     cpu = ", ".join(f"{k} {v:.1f}" for k, v in report["cpu_ms_per_frame"].items())
     console.print(f"CPU ms per frame: {cpu}")
-    accuracy = Table(title="returned trajectories against ground truth")
+    accuracy = Table(title=f"returned trajectories against ground truth (selector: {report.get('selector', '?')})")
     for column in ("device", "poses", "ATE Sim3 (m)", "scale", "ATE SE3 (m)", "coverage"):
         accuracy.add_column(column, justify="left" if column == "device" else "right")
     for name, d in report["per_device"].items():

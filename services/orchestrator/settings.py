@@ -8,6 +8,7 @@ from pathlib import Path
 from pydantic import Field, field_validator
 
 from arcoord.common.settings import ArcoordSettings, check_field
+from arcoord.selector.settings import SHIPPED_MODELS
 
 DEFAULT_ENGINES = "orbslam3-mono-inertial"
 
@@ -31,7 +32,9 @@ class OrchestratorSettings(ArcoordSettings):
 
     # Handed to the per-device services.
     vocabulary: Path | None = None  # ORB vocabulary for ORB-SLAM3 engines (ARCOORD_VOCABULARY)
-    selector_model: Path | None = None  # the learned selector's model for every device (ARCOORD_SELECTOR_MODEL)
+    # the learned selector's model for every device (ARCOORD_SELECTOR_MODEL): "shipped" (the shipped one over the
+    # device's engines where one ships, else forwarding), a model file or directory, or empty (forwarding)
+    selector_model: str = SHIPPED_MODELS
     default_engines: str = DEFAULT_ENGINES  # engine preset of a registration that names none
     child_log_level: str = "INFO"
 

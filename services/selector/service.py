@@ -22,7 +22,7 @@ from arcoord.common.poses import pose_matrix, set_pose
 from arcoord.common.service import run_module
 from arcoord.common.telemetry import RateLimitedLog, stamp
 from arcoord.selector.select import EngineEstimate, ForwardingPolicy, FrameFeatures, Selection, SelectionPolicy
-from arcoord.selector.settings import SelectorSettings, parse_engine_names
+from arcoord.selector.settings import SHIPPED_MODELS, SelectorSettings, parse_engine_names, shipped_models_dir
 
 log = logging.getLogger(__name__)
 
@@ -85,25 +85,42 @@ def selected_pose(selection: Selection, header: bus_pb2.Header, T_body_cam: np.n
 
 
 def default_policy(settings: SelectorSettings) -> SelectionPolicy:
-    """The learned policy if ``selector_model`` names a model, else forwarding in ``engines`` order."""
-    if not settings.selector_model:
-        return ForwardingPolicy(settings.engine_names, settings.max_lag_frames)
+    """The learned policy if ``selector_model`` names a model, else forwarding in ``engines`` order.
+
+    ``shipped`` (the default) takes the shipped model over the device's engines; an engine set none reads (one
+    engine, say) forwards, with an info line: nothing is wrong. A named model that fails is an error line.
+    """
+    forwarding = ForwardingPolicy(settings.engine_names, settings.max_lag_frames)
+    source = settings.selector_model
+    if not source:
+        return forwarding
     from arcoord.selector.learned import LearnedPolicy
     from arcoord.selector.model import find_model
     from arcoord.selector.switching import SwitchSettings
 
-    try:
-        model = find_model(settings.selector_model, settings.engine_names)
-    except ArcoordError as exc:  # the device keeps a pose: forwarding, with one clear line
-        log.error("selector: %s; forwarding instead", exc)
-        return ForwardingPolicy(settings.engine_names, settings.max_lag_frames)
+    if source == SHIPPED_MODELS:
+        shipped = shipped_models_dir()
+        try:
+            if shipped is None:
+                raise ArcoordError("no shipped selector models here")
+            model = find_model(shipped, settings.engine_names)
+        except ArcoordError as exc:
+            log.info("selector: %s; forwarding", exc)
+            return forwarding
+        source = str(shipped)
+    else:
+        try:
+            model = find_model(source, settings.engine_names)
+        except ArcoordError as exc:  # the device keeps a pose: forwarding, with one clear line
+            log.error("selector: %s; forwarding instead", exc)
+            return forwarding
     if settings.engine_names and set(settings.engine_names) != set(model.engines):
         log.error("selector: ARCOORD_ENGINES %s but the selector model %s reads %s; forwarding instead",
-                  ",".join(settings.engine_names), settings.selector_model, ",".join(model.engines))  # fmt: skip
-        return ForwardingPolicy(settings.engine_names, settings.max_lag_frames)
+                  ",".join(settings.engine_names), source, ",".join(model.engines))  # fmt: skip
+        return forwarding
     switch = SwitchSettings(settings.switch_hysteresis, settings.min_dwell_frames, fuse=settings.fuse,
                             anchor=settings.anchor)  # fmt: skip
-    log.info("selector: learned policy, model %s over %s%s", settings.selector_model, ", ".join(model.engines),
+    log.info("selector: learned policy, model %s over %s%s", source, ", ".join(model.engines),
              ", anchored" if switch.anchor else "")  # fmt: skip
     return LearnedPolicy(model, switch, settings.max_lag_frames)
 

@@ -19,7 +19,7 @@ def test_the_selected_output_is_scored_beside_the_engines(render_walk, tmp_path:
             "--json", str(out)]  # fmt: skip
     assert cli.main(argv) == 0
     report = json.loads(out.read_text())
-    assert report["selector"] == "forwarding"
+    assert report["selector"] == "forwarding: no shipped model reads vio"
     (row,) = report["runs"]
     vio, selected = row["engines"]["vio"], row["selected"]
     assert vio["metric"] > 100 and abs(selected["metric"] - vio["metric"]) <= 2
@@ -31,7 +31,7 @@ def test_the_selected_output_is_scored_beside_the_engines(render_walk, tmp_path:
     summary = report["summary"]["3.5mbps-lockstep"]["selected"]["all"]
     assert summary["sequences"] == 1 and np.isclose(summary["ate_ratio"], row["selector"]["ate_ratio"])
     printed = capsys.readouterr().out
-    assert "selected" in printed and "selector (forwarding)" in printed
+    assert "selected" in printed and "selector (forwarding: no shipped model reads vio)" in printed
     assert (tmp_path / "accuracy-plots").is_dir()
 
     # the saved runs scored again (as after a change to the scoring) give the same figures, and no run at all
@@ -57,6 +57,20 @@ def test_a_missing_selector_model_is_one_clear_line(render_walk, tmp_path: Path,
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "nowhere.pt" in err[0] and "selector train" in err[0]
     assert not (tmp_path / "a.json").exists()
+
+
+def test_the_selector_model_option_names_what_runs(tmp_path: Path):
+    """``--selector-model``: shipped (the default) runs the learned policy where a shipped model reads the engines and
+    says so; where none does, or with ``none``, the stack forwards and the label says why."""
+    from arcoord.cli.live import selector_model_option
+
+    assert selector_model_option("shipped", ("orbslam3-mono-inertial", "vio")) == (
+        "shipped", "learned, shipped model over vio+orbslam3-mono-inertial")  # fmt: skip
+    assert selector_model_option("shipped", ("vio",)) == ("", "forwarding: no shipped model reads vio")
+    assert selector_model_option("none", ("vio",)) == ("", "forwarding")
+    model = tmp_path / "m.pt"
+    model.write_bytes(b"")
+    assert selector_model_option(str(model), ("vio",)) == (str(model.resolve()), f"learned {model}")
 
 
 def test_the_contributions_plot_has_a_panel_per_oracle(tmp_path: Path):

@@ -443,10 +443,11 @@ def test_chart_app_version_is_the_package_version():
 
 
 def test_the_learned_selector_is_a_value_away(chart_render, deploy, repo):
-    """``pipeline.selector.model``: the orchestrator hands it to every device's selector; empty (the default) forwards.
-    The path is one the selector image has: its shipped models, one per standard engine set."""
+    """``pipeline.selector.model``: the orchestrator hands it to every device's selector; ``shipped`` (the default)
+    takes the selector image's models, one per standard engine set; empty forwards."""
     from arcoord.orchestrator.backends.base import ENGINE_PRESETS
     from arcoord.selector.model import find_model
+    from arcoord.selector.settings import SHIPPED_MODEL_DIRS
 
     def orchestrator_env(values=None):
         return {
@@ -454,10 +455,12 @@ def test_the_learned_selector_is_a_value_away(chart_render, deploy, repo):
             for e in pods(manifests(chart_render, values))["orchestrator"]["containers"][0]["env"]
         }
 
-    assert "ARCOORD_SELECTOR_MODEL" not in orchestrator_env()
+    assert orchestrator_env()["ARCOORD_SELECTOR_MODEL"] == "shipped"
+    assert orchestrator_env({"pipeline": {"selector": {"model": ""}}})["ARCOORD_SELECTOR_MODEL"] == ""
     models = "/opt/arcoord/selector-models"
     env = orchestrator_env({"pipeline": {"selector": {"model": models}}})
     assert env["ARCOORD_SELECTOR_MODEL"] == models
+    assert models in [str(d) for d in SHIPPED_MODEL_DIRS]  # where "shipped" looks first
     dockerfile = (repo / "services/selector/Dockerfile").read_text()
     assert f"COPY deploy/selector-models/ {models}/" in dockerfile
     for engines in (ENGINE_PRESETS["orbslam3+vio"], ("vio", "orbslam3-mono-inertial", "direct")):

@@ -197,6 +197,8 @@ spec:
         - {name: ARCOORD_CALIBRATION, value: ""}
         - name: ARCOORD_ENGINES
           value: {{ join "," $engineNames | quote }}
+        - name: ARCOORD_SELECTOR_MODEL
+          value: {{ $p.selector.model | quote }}
         - name: ARCOORD_GRPC_PORT
           value: {{ $p.selector.grpcPort | quote }}
         - name: ARCOORD_METRICS_PORT

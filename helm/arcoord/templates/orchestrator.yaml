@@ -89,11 +89,10 @@ spec:
               value: {{ $o.backend | quote }}
             - name: ARCOORD_MAX_DEVICES
               value: {{ $o.maxDevices | quote }}
-            {{- with .Values.pipeline.selector.model }}
-            # The learned selector's model, a path in the selector image (every device's selector gets it).
+            # The learned selector's model (every device's selector gets it): shipped, a path in the selector image,
+            # or empty (forwarding).
             - name: ARCOORD_SELECTOR_MODEL
-              value: {{ . | quote }}
-            {{- end }}
+              value: {{ .Values.pipeline.selector.model | quote }}
             - name: ARCOORD_TOKEN_SECRET
               valueFrom:
                 secretKeyRef:

@@ -155,9 +155,8 @@ def device_plan(spec: DeviceSpec, settings: OrchestratorSettings) -> list[Servic
         if settings.vocabulary is not None:
             env["ARCOORD_VOCABULARY"] = str(settings.vocabulary)
         plans.append(ServicePlan(f"engine:{engine}", "arcoord.engines", env))
-    selector = {"ARCOORD_ENGINES": ",".join(spec.engines), "ARCOORD_CALIBRATION": calibration}
-    if settings.selector_model is not None:
-        selector["ARCOORD_SELECTOR_MODEL"] = str(settings.selector_model)
+    selector = {"ARCOORD_ENGINES": ",".join(spec.engines), "ARCOORD_CALIBRATION": calibration,
+                "ARCOORD_SELECTOR_MODEL": settings.selector_model}  # fmt: skip
     plans.append(ServicePlan("selector", "arcoord.selector", selector))
     return plans
 

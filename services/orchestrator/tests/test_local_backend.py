@@ -41,7 +41,8 @@ def test_device_plan_is_the_env_contract(make_settings, calibration, tmp_path):
     assert engine.env["ARCOORD_VOCABULARY"] == str(vocabulary)
     assert DeviceCalibration.from_json(engine.env["ARCOORD_CALIBRATION"]).camera.fu == calibration["camera"]["fu"]
     selector = by_name["selector"].env
-    assert set(selector) == {"ARCOORD_ENGINES", "ARCOORD_CALIBRATION"}
+    assert set(selector) == {"ARCOORD_ENGINES", "ARCOORD_CALIBRATION", "ARCOORD_SELECTOR_MODEL"}
+    assert selector["ARCOORD_SELECTOR_MODEL"] == "shipped"  # the selector finds whether one reads its engines
     assert selector["ARCOORD_ENGINES"] == "orbslam3-mono-inertial"
     assert selector["ARCOORD_CALIBRATION"] == engine.env["ARCOORD_CALIBRATION"]  # T_body_cam: body to camera poses
 

@@ -190,3 +190,29 @@ def test_fusion_and_switching_settings_reach_the_learned_policy(blur_model, tmp_
     assert policy.switcher.settings == SwitchSettings(0.5, 3, fuse=True, anchor=True)
     unanchored = default_policy(settings.model_copy(update={"anchor": False}))
     assert unanchored.switcher.settings == SwitchSettings(0.5, 3, fuse=True, anchor=False)
+
+
+def test_the_shipped_model_is_the_default_where_one_reads_the_engines(monkeypatch, caplog):
+    """No ARCOORD_SELECTOR_MODEL: the shipped model over the device's engines (in any order) runs the learned policy;
+    an engine set no shipped model reads forwards with an info line, as does an empty setting or a machine with
+    no shipped models."""
+    import logging
+
+    from arcoord.selector import settings as selector_settings
+    from arcoord.selector.learned import LearnedPolicy
+    from arcoord.selector.select import ForwardingPolicy
+    from arcoord.selector.service import default_policy
+
+    settings = load_settings(SelectorSettings, space=SPACE, device="d", engines="orbslam3-mono-inertial,vio")
+    assert settings.selector_model == "shipped"
+    policy = default_policy(settings)
+    assert isinstance(policy, LearnedPolicy) and set(policy.engines) == {"vio", "orbslam3-mono-inertial"}
+    assert policy.switcher.settings.anchor
+    with caplog.at_level(logging.INFO, logger="arcoord.selector.service"):
+        alone = default_policy(settings.model_copy(update={"engines": "orbslam3-mono-inertial"}))
+    assert isinstance(alone, ForwardingPolicy) and alone.preference == ["orbslam3-mono-inertial"]
+    (line,) = [r for r in caplog.records if "forwarding" in r.getMessage()]
+    assert line.levelno == logging.INFO and "reads orbslam3-mono-inertial" in line.getMessage()
+    assert isinstance(default_policy(settings.model_copy(update={"selector_model": ""})), ForwardingPolicy)
+    monkeypatch.setattr(selector_settings, "SHIPPED_MODEL_DIRS", ())
+    assert isinstance(default_policy(settings), ForwardingPolicy)
