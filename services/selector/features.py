@@ -121,12 +121,42 @@ class FeatureBuilder:
         self._imu_ns = np.zeros(0, np.int64)  # the IMU kept for the window, in arrival order
         self._gyro = np.zeros((0, 3))
         self._accel = np.zeros((0, 3))
+        # per sample, computed once when it arrives: |w|, |a| and |da/dt| from the sample before (NaN: none)
+        self._w = self._a = self._jerk = np.zeros(0)
         self._tracking_since: dict[str, tuple[int, int]] = {}  # engine -> (epoch, stamp_ns it began tracking)
 
     def add_imu(self, stamps_ns, gyro_rad_s, accel_m_s2) -> None:
-        self._imu_ns = np.concatenate([self._imu_ns, np.asarray(stamps_ns, np.int64).reshape(-1)])
-        self._gyro = np.concatenate([self._gyro, np.asarray(gyro_rad_s, float).reshape(-1, 3)])
-        self._accel = np.concatenate([self._accel, np.asarray(accel_m_s2, float).reshape(-1, 3)])
+        stamps_ns = np.asarray(stamps_ns, np.int64).reshape(-1)
+        gyro, accel = np.asarray(gyro_rad_s, float).reshape(-1, 3), np.asarray(accel_m_s2, float).reshape(-1, 3)
+        self._imu_ns = np.concatenate([self._imu_ns, stamps_ns])
+        self._gyro = np.concatenate([self._gyro, gyro])
+        self._accel = np.concatenate([self._accel, accel])
+        self._w = np.concatenate([self._w, np.linalg.norm(gyro, axis=1)])
+        self._a = np.concatenate([self._a, np.linalg.norm(accel, axis=1)])
+        self._jerk = np.concatenate([self._jerk, self._jerks(len(stamps_ns))])
+
+    def _jerks(self, n: int) -> np.ndarray:
+        """|da/dt| of the last ``n`` samples kept, each from the sample before it (NaN: none, or no time between)."""
+        start = max(len(self._imu_ns) - n - 1, 0)
+        stamps_ns, accel = self._imu_ns[start:], self._accel[start:]
+        dt_s = np.diff(stamps_ns) * 1e-9
+        jerk = np.full(len(dt_s), np.nan)
+        ok = dt_s > 0
+        jerk[ok] = np.linalg.norm(np.diff(accel, axis=0)[ok], axis=1) / dt_s[ok]
+        return np.concatenate([np.full(n - len(jerk), np.nan), jerk])
+
+    def _window_statistics(self, stamp_ns: int) -> np.ndarray:
+        """``imu_statistics`` of the samples up to ``stamp_ns``, from the per-sample values where they are the
+        window's in arrival order (a run of samples: always, unless the IMU came out of order)."""
+        at = np.flatnonzero(self._imu_ns <= stamp_ns)
+        if len(at) == 0:
+            return np.zeros(5)
+        lo, hi = int(at[0]), int(at[-1]) + 1
+        if hi - lo != len(at):
+            return imu_statistics(self._imu_ns[at], self._gyro[at], self._accel[at])
+        w, a, jerk = self._w[lo:hi], self._a[lo:hi], self._jerk[lo + 1 : hi]
+        jerk = jerk[np.isfinite(jerk)]
+        return np.array([w.mean(), w.std(), a.mean(), a.std(), jerk.mean() if len(jerk) else 0.0])
 
     def row(self, stamp_ns: int, blur_laplacian_var: float, engines: Mapping[str, EngineSample | None]) -> np.ndarray:
         """The feature row of the frame at ``stamp_ns``; an engine missing from ``engines`` is absent."""
@@ -135,11 +165,11 @@ class FeatureBuilder:
         if old.any():  # older than any later frame's window: dropped
             keep = ~old
             self._imu_ns, self._gyro, self._accel = self._imu_ns[keep], self._gyro[keep], self._accel[keep]
-        window = self._imu_ns <= stamp_ns
-        if window.any():
-            imu = imu_statistics(self._imu_ns[window], self._gyro[window], self._accel[window])
-        else:
-            imu = np.zeros(5)
+            self._w, self._a, self._jerk = self._w[keep], self._a[keep], self._jerk[keep]
+            dropped = int(old.sum())
+            if old[dropped:].any():  # not only the oldest: the samples before the kept ones changed
+                self._jerk = self._jerks(len(self._imu_ns))
+        imu = self._window_statistics(stamp_ns)
         parts = [np.array([np.log1p(max(float(blur_laplacian_var), 0.0))]), imu]
         for name in self.schema.engines:
             parts.append(self._engine_block(name, stamp_ns, engines.get(name)))

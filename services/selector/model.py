@@ -111,6 +111,7 @@ class ErrorModel:
         self.report = dict(report or {})
         self._layers: list[tuple[np.ndarray, np.ndarray, bool]] | None = None
         self._layers_version: tuple[int, ...] | None = None
+        self._parameters = list(self.network.parameters())  # the tensors themselves: training changes them in place
 
     @property
     def engines(self) -> tuple[str, ...]:
@@ -146,7 +147,7 @@ class ErrorModel:
         net = self.network
         if not isinstance(net, _Mlp) or net.training:
             return None
-        version = tuple(p._version for p in net.parameters())
+        version = tuple(p._version for p in self._parameters)  # (not net.parameters(): walking the modules cost more)
         if self._layers_version != version:
             layers: list[tuple[np.ndarray, np.ndarray, bool]] = []
             for module in net.net:

@@ -36,6 +36,31 @@ def test_imu_statistics_of_a_known_signal():
     np.testing.assert_array_equal(imu_statistics(np.empty(0, np.int64), np.empty((0, 3)), np.empty((0, 3))), 0.0)
 
 
+def test_the_builders_running_imu_statistics_are_the_windows():
+    """Frame by frame, IMU in slices (one repeated stamp, one slice out of order): the row's IMU statistics, kept
+    per sample as the IMU arrives, are ``imu_statistics`` of the window's samples in arrival order."""
+    rng = np.random.default_rng(3)
+    schema = FeatureSchema(("a",), imu_window_s=0.25)
+    builder = FeatureBuilder(schema)
+    stamps, gyro, accel = np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 3))
+    imu_at = slice(len(FRAME_FEATURES) - 5, len(FRAME_FEATURES))
+    for frame in range(60):
+        t_ns = np.int64(frame) * 33_333_333 + np.arange(-6, 0) * 5_000_000
+        if frame == 20:
+            t_ns[3] = t_ns[2]  # no time between two samples: no jerk between them
+        if frame == 40:
+            t_ns = t_ns - 200_000_000  # a late slice, older than the last one
+        g, a = rng.normal(0, 1, (6, 3)), rng.normal(0, 1, (6, 3)) + [0, 0, 9.81]
+        builder.add_imu(t_ns, g, a)
+        stamps, gyro, accel = np.concatenate([stamps, t_ns]), np.vstack([gyro, g]), np.vstack([accel, a])
+        frame_ns = int(frame * 33_333_333)
+        kept = stamps >= frame_ns - int(0.25e9)
+        stamps, gyro, accel = stamps[kept], gyro[kept], accel[kept]
+        window = stamps <= frame_ns
+        expected = imu_statistics(stamps[window], gyro[window], accel[window])
+        np.testing.assert_allclose(builder.row(frame_ns, 100.0, {})[imu_at], expected, rtol=1e-9, atol=1e-12)
+
+
 def sample(state="TRACKING", epoch=0, tracked=200, inliers=150) -> EngineSample:
     return EngineSample(state, True, epoch, tracked, inliers, 0.8, 6.0)
 
