@@ -1,4 +1,5 @@
-"""``arcoord selector train``: the learned selector's error model from the engines' offline runs.
+"""``arcoord selector train``: the learned selector's error model from the engines' offline runs;
+``arcoord selector evaluate``: a trained model's held-out evaluation again.
 
 Each engine runs offline over each sequence (in a process of its own: an ORB-SLAM3 crash costs one run,
 not the command) and its per-frame answers are cached (``--cache``/<sequence>/<engine>-<code digest>.npz,
@@ -8,6 +9,8 @@ Features and targets come from ``arcoord.selector.dataset``; sequences are split
 early stopping. The model goes
 to ``--out`` with its schema, and a JSON report beside it: per held-out sequence and engine, the
 Spearman correlation of predicted and actual RPE, and how often the engine predicted best was best.
+``evaluate`` scores a model on the sequences it did not train on with this code's switcher and scoring
+(the shipped models' reports, say, after the selector changed) and writes the report and plot again.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ DEFAULT_ENGINES = "vio,orbslam3-mono-inertial,direct"
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("selector", help="the learned selector: train its error model")
+    p = sub.add_parser("selector", help="the learned selector: train its error model, evaluate one")
     commands = p.add_subparsers(dest="selector_command", required=True)
     t = commands.add_parser("train", help="run the engines offline, build features and targets, train, evaluate")
     t.add_argument("--data", type=Path, nargs="+", default=[Path("data/suite")],
@@ -41,6 +44,15 @@ def add_parser(sub) -> None:
     t.add_argument("--max-frames", type=int, default=0, help="frames per sequence (0: all)")
     t.add_argument("--vocabulary", type=Path, default=Path("data/orb_vocabulary.txt"))
     t.set_defaults(func=run_train)
+    e = commands.add_parser("evaluate", help="a trained model's held-out evaluation again, its report written anew")
+    e.add_argument("--model", type=Path, required=True, help="a model from `arcoord selector train` (.pt)")
+    e.add_argument("--data", type=Path, nargs="+", default=[Path("data/suite")],
+                   help="suites or EuRoC sequences: those the model did not train on are evaluated")  # fmt: skip
+    e.add_argument("--report", type=Path, default=None, help="the report to write (default: the model's .json)")
+    e.add_argument("--cache", type=Path, default=Path("data/selector-cache"))
+    e.add_argument("--max-frames", type=int, default=0, help="frames per sequence (0: all)")
+    e.add_argument("--vocabulary", type=Path, default=Path("data/orb_vocabulary.txt"))
+    e.set_defaults(func=run_evaluate)
 
 
 def engine_track(folder: str, engine: str, vocabulary: str | None, max_frames: int):
@@ -161,29 +173,14 @@ def selected_trajectories(model, held_out: dict, stack, entries) -> dict:
     return out
 
 
-def run_train(args: argparse.Namespace) -> int:
-    from rich.console import Console
+def sequence_data(entries, schema, args, console) -> tuple[dict, dict]:
+    """Per sequence: (split, feature rows, targets) and the engines' tracks, the engines run or read from the cache."""
     from rich.progress import Progress
-    from rich.table import Table
-    from scipy.stats import spearmanr
 
-    from arcoord.cli.accuracy import dataset_sequences
-    from arcoord.cli.vocab import ensure_vocabulary
     from arcoord.common.datasets.euroc import read_euroc
-    from arcoord.engines import registry
     from arcoord.selector.dataset import sequence_rows, sequence_targets
-    from arcoord.selector.features import FeatureSchema
-    from arcoord.selector.model import TrainSettings, sequences
-    from arcoord.selector.training import train_model
 
-    console = Console()
-    engines = [e.strip() for e in args.engines.split(",") if e.strip()]
-    for engine in engines:
-        registry.preset(engine)  # an unknown name fails here, before any run
-    if any(registry.preset(e).needs_vocabulary for e in engines):
-        ensure_vocabulary(args.vocabulary, console)
-    entries = [entry for data in args.data for entry in dataset_sequences(data)]
-    schema = FeatureSchema(tuple(engines))
+    engines = list(schema.engines)
     per_sequence, tracks_of = {}, {}
     with Progress(console=console) as progress:
         task = progress.add_task("engine runs", total=len(entries) * len(engines))
@@ -196,33 +193,42 @@ def run_train(args: argparse.Namespace) -> int:
             targets = sequence_targets(sequence.groundtruth.trajectory, tracks, schema.engines, args.horizon)
             per_sequence[name] = (split, rows, targets)
             tracks_of[name] = tracks
-    train = [n for n, (split, _, _) in per_sequence.items() if split == "train"] or list(per_sequence)[:1]
-    held_out = [n for n in per_sequence if n not in train]
-    validation = args.validation or train[-1]
-    if validation not in train:
-        raise ArcoordError(f"validation sequence {validation!r} is not a training sequence ({', '.join(train)})")
-    fit = [n for n in train if n != validation] or train
-    settings = TrainSettings(kind=args.kind)
+    return per_sequence, tracks_of
+
+
+def stacked(per_sequence: dict, names, settings) -> tuple[np.ndarray, np.ndarray]:
+    """The rows (an LSTM's: sequences of them) and targets of ``names``, one after the other."""
+    from arcoord.selector.model import sequences
+
+    xs, ys = [], []
+    for n in names:
+        _, rows, targets = per_sequence[n]
+        if settings.kind == "lstm":
+            starts = np.zeros(len(rows), bool)
+            starts[0] = True
+            rows = sequences(rows, settings.sequence_frames, starts)
+        xs.append(rows)
+        ys.append(targets)
+    return np.concatenate(xs).astype(np.float32), np.concatenate(ys).astype(np.float32)
+
+
+def evaluate(model, held_out: list[str], per_sequence: dict, tracks_of: dict, entries, horizon: int, plot_path: Path,
+             console) -> dict:  # fmt: skip
+    """The held-out evaluation, printed, plotted (``plot_path``) and put into ``model.report``: per sequence the
+    Spearman correlation per engine, how often the predicted best was best, and the trajectories (the selected
+    output, unanchored, fused, each engine, the oracle); the predictions' calibration over them all."""
+    from rich.table import Table
+    from scipy.stats import spearmanr
+
+    from arcoord.common.plots import plot_selector_report
+
+    engines = list(model.engines)
 
     def stack(names):
-        xs, ys = [], []
-        for n in names:
-            _, rows, targets = per_sequence[n]
-            if settings.kind == "lstm":
-                starts = np.zeros(len(rows), bool)
-                starts[0] = True
-                rows = sequences(rows, settings.sequence_frames, starts)
-            xs.append(rows)
-            ys.append(targets)
-        return np.concatenate(xs).astype(np.float32), np.concatenate(ys).astype(np.float32)
+        return stacked(per_sequence, names, model.settings)
 
-    x_fit, y_fit = stack(fit)
-    x_val, y_val = stack([validation])
-    console.print(f"training on {', '.join(fit)} ({len(x_fit)} frames), validating on {validation}; "
-                  f"held out: {', '.join(held_out) or 'none'}")  # fmt: skip
-    model = train_model(schema, x_fit, y_fit, x_val, y_val, settings)
     evaluation = {}
-    table = Table(title=f"held-out sequences: Spearman of predicted and actual RPE over {args.horizon} frames")
+    table = Table(title=f"held-out sequences: Spearman of predicted and actual RPE over {horizon} frames")
     for column in ("sequence", *engines, "picked the best"):
         table.add_column(column)
     for name in held_out:
@@ -250,18 +256,86 @@ def run_train(args: argparse.Namespace) -> int:
                                  str(r.get("switches", "")))  # fmt: skip
         evaluation[name]["trajectories"] = rows
     console.print(trajectories)
-    from arcoord.common.plots import plot_selector_report
-
     if held_out:
         x_held, y_held = stack(held_out)
         calibration = calibration_bins(model.predict_m(x_held), y_held, engines)
         model.report["calibration"] = calibration
-        plot = plot_selector_report(calibration, evaluation_traj, args.out.with_suffix(".png"))
+        plot = plot_selector_report(calibration, evaluation_traj, plot_path)
         console.print(f"plot: {plot}")
-    model.report.update({"train": fit, "validation": validation, "held_out": held_out, "horizon": args.horizon,
-                         "evaluation": evaluation})  # fmt: skip
+    model.report.update({"held_out": held_out, "horizon": horizon, "evaluation": evaluation})
+    return evaluation
+
+
+def _check_engines(engines, args, console) -> None:
+    from arcoord.cli.vocab import ensure_vocabulary
+    from arcoord.engines import registry
+
+    for engine in engines:
+        registry.preset(engine)  # an unknown name fails here, before any run
+    if any(registry.preset(e).needs_vocabulary for e in engines):
+        ensure_vocabulary(args.vocabulary, console)
+
+
+def _write_report(model, schema, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"schema": schema.to_json(), **model.report}, indent=2))
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from arcoord.cli.accuracy import dataset_sequences
+    from arcoord.selector.features import FeatureSchema
+    from arcoord.selector.model import TrainSettings
+    from arcoord.selector.training import train_model
+
+    console = Console()
+    engines = [e.strip() for e in args.engines.split(",") if e.strip()]
+    _check_engines(engines, args, console)
+    entries = [entry for data in args.data for entry in dataset_sequences(data)]
+    schema = FeatureSchema(tuple(engines))
+    per_sequence, tracks_of = sequence_data(entries, schema, args, console)
+    train = [n for n, (split, _, _) in per_sequence.items() if split == "train"] or list(per_sequence)[:1]
+    held_out = [n for n in per_sequence if n not in train]
+    validation = args.validation or train[-1]
+    if validation not in train:
+        raise ArcoordError(f"validation sequence {validation!r} is not a training sequence ({', '.join(train)})")
+    fit = [n for n in train if n != validation] or train
+    settings = TrainSettings(kind=args.kind)
+    x_fit, y_fit = stacked(per_sequence, fit, settings)
+    x_val, y_val = stacked(per_sequence, [validation], settings)
+    console.print(f"training on {', '.join(fit)} ({len(x_fit)} frames), validating on {validation}; "
+                  f"held out: {', '.join(held_out) or 'none'}")  # fmt: skip
+    model = train_model(schema, x_fit, y_fit, x_val, y_val, settings)
+    evaluate(model, held_out, per_sequence, tracks_of, entries, args.horizon, args.out.with_suffix(".png"), console)
+    model.report.update({"train": fit, "validation": validation})
     args.out.parent.mkdir(parents=True, exist_ok=True)
     model.save(args.out)
-    args.out.with_suffix(".json").write_text(json.dumps({"schema": schema.to_json(), **model.report}, indent=2))
+    _write_report(model, schema, args.out.with_suffix(".json"))
     console.print(f"model: {args.out} (report {args.out.with_suffix('.json')})")
+    return 0
+
+
+def run_evaluate(args: argparse.Namespace) -> int:
+    """``arcoord selector evaluate``: a trained model's held-out evaluation again (this code's switcher and
+    scoring), its report and plot written anew; the model file itself is not touched."""
+    from rich.console import Console
+
+    from arcoord.cli.accuracy import dataset_sequences
+    from arcoord.selector.model import ErrorModel
+
+    console = Console()
+    model = ErrorModel.load(args.model)
+    _check_engines(model.engines, args, console)
+    trained_on = set(model.report.get("train", [])) | {model.report.get("validation")}
+    entries = [entry for data in args.data for entry in dataset_sequences(data) if entry[0] not in trained_on]
+    if not entries:
+        raise ArcoordError(f"every sequence of {', '.join(map(str, args.data))} trained {args.model}: none to evaluate")
+    args.horizon = int(model.report.get("horizon", 10))
+    per_sequence, tracks_of = sequence_data(entries, model.schema, args, console)
+    report = args.report or args.model.with_suffix(".json")
+    evaluate(model, list(per_sequence), per_sequence, tracks_of, entries, args.horizon, report.with_suffix(".png"),
+             console)  # fmt: skip
+    _write_report(model, model.schema, report)
+    console.print(f"report: {report} (model {args.model}, unchanged)")
     return 0

@@ -1,7 +1,8 @@
 """The selector's module wrapper: engine poses and frame metadata in, the device's SelectedPose out.
 
-It reads ``engine_poses`` and ``frame_meta`` only, never frames. Selection is microseconds of work, so
-it runs in the Zenoh callback: each engine pose that arrives is offered to the policy at once.
+It reads ``engine_poses`` and ``frame_meta`` only, never frames. Selection is under a millisecond of work
+(forwarding: microseconds; the learned policy: about 0.7 ms a frame on a shared 2-core machine), so it runs
+in the Zenoh callback: each engine pose that arrives is offered to the policy at once.
 """
 
 from __future__ import annotations

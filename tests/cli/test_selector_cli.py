@@ -36,6 +36,31 @@ def test_train_runs_the_engine_caches_its_track_and_writes_a_loadable_model(rend
     assert "model:" in capsys.readouterr().out
 
 
+def test_evaluate_scores_a_trained_model_on_what_it_did_not_train_on(render_walk, tmp_path: Path, capsys):
+    """``selector evaluate``: the sequences the model trained on are left out (none left: one clear line); another
+    walk is evaluated (the engine run offline, cached), the report and plot written anew with the training's
+    metadata kept, and the model file untouched."""
+    trained, other = render_walk(8.0, seed=0, blur=True), render_walk(7.0, seed=1)
+    out, cache = tmp_path / "model.pt", tmp_path / "cache"
+    common = ["--max-frames", "150", "--cache", str(cache)]
+    assert cli.main(["selector", "train", "--data", str(trained), "--engines", "vio", "--out", str(out), *common]) == 0
+    weights = out.read_bytes()
+    assert cli.main(["selector", "evaluate", "--model", str(out), "--data", str(trained), *common]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "none to evaluate" in err[0]
+    report_path = tmp_path / "again.json"
+    argv = ["selector", "evaluate", "--model", str(out), "--data", str(trained), str(other), "--report",
+            str(report_path), *common]  # fmt: skip
+    assert cli.main(argv) == 0
+    report = json.loads(report_path.read_text())
+    assert report["train"] == [trained.name] and report["held_out"] == [other.name]
+    rows = report["evaluation"][other.name]["trajectories"]
+    assert {"selected", "unanchored", "fused", "vio", "oracle"} <= set(rows)
+    assert 0 < rows["vio"]["ate_m"] < 0.2 and rows["selected"]["ate_m"] == pytest.approx(rows["vio"]["ate_m"], rel=0.5)
+    assert report_path.with_suffix(".png").stat().st_size > 0
+    assert out.read_bytes() == weights and next((cache / other.name).glob("vio-*-150.npz"))
+
+
 def test_calibration_bins_follow_the_predictions_quantiles():
     from arcoord.cli.selector import calibration_bins
 
