@@ -31,35 +31,29 @@ def add_parser(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from arcoord.cli.live import (
-        DeviceRun,
-        ensure_sequences,
-        plot_report,
-        print_report,
-        run_live,
-        selector_model_option,
-        write_report,
-    )
+    from arcoord.cli import live
     from arcoord.cli.output import make_console
     from arcoord.cli.vocab import ensure_vocabulary
     from arcoord.orchestrator.backends.base import engines_of
 
     console = make_console()
-    model, selector = selector_model_option(args.selector_model, engines_of(args.engines))
+    model, selector = live.selector_model_option(args.selector_model, engines_of(args.engines))
     args.out.mkdir(parents=True, exist_ok=True)
     spent = ensure_vocabulary(args.vocabulary, console)
     if spent:
         console.print(f"ORB vocabulary trained on rendered views in {spent:.1f} s: {args.vocabulary}")
-    (sequence,) = ensure_sequences(1, args.seconds, args.cache, console)
+    (sequence,) = live.ensure_sequences(1, args.seconds, args.cache, console)
     console.print(f"streaming {sequence.name} ({args.seconds:.0f} s, 640x480 at 30 FPS) through the local stack ...")
     run_dir = Path(tempfile.mkdtemp(prefix="arcoord-demo-"))
-    device = DeviceRun("phone1", sequence, clock_offset_ms=250.0, clock_drift_ppm=40.0)
-    report = run_live([device], args.engines, args.vocabulary, run_dir, console, space="demo", selector_model=model)
+    device = live.DeviceRun("phone1", sequence, clock_offset_ms=250.0, clock_drift_ppm=40.0)
+    report = live.run_live(
+        [device], args.engines, args.vocabulary, run_dir, console, space="demo", selector_model=model
+    )
     report["selector"] = selector
     report["command"] = "arcoord demo"
-    write_report(report, args.out / "demo.json")
-    plot = plot_report(report, args.out / "demo.png")
-    print_report(report, console)
+    live.write_report(report, args.out / "demo.json")
+    plot = live.plot_report(report, args.out / "demo.png")
+    live.print_report(report, console)
     (run_dir / "phone1_returned.tum").replace(args.out / "returned.tum")
     console.print(f"wrote {args.out / 'demo.json'}, {plot} and {args.out / 'returned.tum'}; service logs in {run_dir}")
     return 0
