@@ -37,18 +37,15 @@ def selector_model_option(value: str, engines: tuple[str, ...]) -> tuple[str, st
 
     ``shipped``: the shipped model over the engines, forwarding where none reads them; ``none``: forwarding;
     otherwise a model file or directory, made absolute: one that does not exist is a clear ``ArcoordError``."""
-    from arcoord.selector.settings import SHIPPED_MODELS, shipped_models_dir
+    from arcoord.selector.settings import SHIPPED_MODELS
 
     if value in ("", "none"):
         return "", "forwarding"
     if value == SHIPPED_MODELS:
-        from arcoord.selector.model import find_model
+        from arcoord.selector.model import find_shipped_model
 
-        shipped = shipped_models_dir()
         try:
-            if shipped is None:
-                raise ArcoordError("no shipped selector models here")
-            model = find_model(shipped, engines)
+            model, _ = find_shipped_model(engines)
         except ArcoordError:
             return "", f"forwarding: no shipped model reads {'+'.join(engines)}"
         return SHIPPED_MODELS, f"learned, shipped model over {'+'.join(model.engines)}"

@@ -173,7 +173,7 @@ def selected_trajectories(model, held_out: dict, stack, entries) -> dict:
     return out
 
 
-def sequence_data(entries, schema, args, console) -> tuple[dict, dict]:
+def sequence_data(entries, schema, horizon: int, args, console) -> tuple[dict, dict]:
     """Per sequence: (split, feature rows, targets) and the engines' tracks, the engines run or read from the cache."""
     from rich.progress import Progress
 
@@ -190,7 +190,7 @@ def sequence_data(entries, schema, args, console) -> tuple[dict, dict]:
             imu = sequence.imu
             stamps = next(iter(tracks.values())).stamps_ns
             rows = sequence_rows(schema, stamps, blur, imu.stamps_ns, imu.gyro_rad_s, imu.accel_m_s2, tracks)
-            targets = sequence_targets(sequence.groundtruth.trajectory, tracks, schema.engines, args.horizon)
+            targets = sequence_targets(sequence.groundtruth.trajectory, tracks, schema.engines, horizon)
             per_sequence[name] = (split, rows, targets)
             tracks_of[name] = tracks
     return per_sequence, tracks_of
@@ -276,9 +276,9 @@ def _check_engines(engines, args, console) -> None:
         ensure_vocabulary(args.vocabulary, console)
 
 
-def _write_report(model, schema, path: Path) -> None:
+def _write_report(model, path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"schema": schema.to_json(), **model.report}, indent=2))
+    path.write_text(json.dumps({"schema": model.schema.to_json(), **model.report}, indent=2))
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -294,7 +294,7 @@ def run_train(args: argparse.Namespace) -> int:
     _check_engines(engines, args, console)
     entries = [entry for data in args.data for entry in dataset_sequences(data)]
     schema = FeatureSchema(tuple(engines))
-    per_sequence, tracks_of = sequence_data(entries, schema, args, console)
+    per_sequence, tracks_of = sequence_data(entries, schema, args.horizon, args, console)
     train = [n for n, (split, _, _) in per_sequence.items() if split == "train"] or list(per_sequence)[:1]
     held_out = [n for n in per_sequence if n not in train]
     validation = args.validation or train[-1]
@@ -311,7 +311,7 @@ def run_train(args: argparse.Namespace) -> int:
     model.report.update({"train": fit, "validation": validation})
     args.out.parent.mkdir(parents=True, exist_ok=True)
     model.save(args.out)
-    _write_report(model, schema, args.out.with_suffix(".json"))
+    _write_report(model, args.out.with_suffix(".json"))
     console.print(f"model: {args.out} (report {args.out.with_suffix('.json')})")
     return 0
 
@@ -331,11 +331,10 @@ def run_evaluate(args: argparse.Namespace) -> int:
     entries = [entry for data in args.data for entry in dataset_sequences(data) if entry[0] not in trained_on]
     if not entries:
         raise ArcoordError(f"every sequence of {', '.join(map(str, args.data))} trained {args.model}: none to evaluate")
-    args.horizon = int(model.report.get("horizon", 10))
-    per_sequence, tracks_of = sequence_data(entries, model.schema, args, console)
+    horizon = int(model.report.get("horizon", 10))
+    per_sequence, tracks_of = sequence_data(entries, model.schema, horizon, args, console)
     report = args.report or args.model.with_suffix(".json")
-    evaluate(model, list(per_sequence), per_sequence, tracks_of, entries, args.horizon, report.with_suffix(".png"),
-             console)  # fmt: skip
-    _write_report(model, model.schema, report)
+    evaluate(model, list(per_sequence), per_sequence, tracks_of, entries, horizon, report.with_suffix(".png"), console)
+    _write_report(model, report)
     console.print(f"report: {report} (model {args.model}, unchanged)")
     return 0

@@ -23,6 +23,7 @@ from torch import nn
 
 from arcoord.common.errors import ArcoordError
 from arcoord.selector.features import FeatureSchema
+from arcoord.selector.settings import shipped_models_dir
 
 RPE_FLOOR_M = 1e-3  # 1 mm: below it errors are noise, and log(0) is not a target
 MODEL_KINDS = ("mlp", "lstm")
@@ -221,3 +222,11 @@ def find_model(path: str | Path, engines: tuple[str, ...]) -> ErrorModel:
     raise ModelError(
         f"no selector model in {path} reads {','.join(engines)}; there: {'; '.join(seen) or 'no .pt files'}"
     )
+
+
+def find_shipped_model(engines: tuple[str, ...]) -> tuple[ErrorModel, Path]:
+    """The shipped model over ``engines`` and the directory it ships in; ``ModelError`` where none does."""
+    shipped = shipped_models_dir()
+    if shipped is None:
+        raise ModelError("no shipped selector models here")
+    return find_model(shipped, engines), shipped

@@ -23,7 +23,7 @@ from arcoord.common.poses import pose_matrix, set_pose
 from arcoord.common.service import run_module
 from arcoord.common.telemetry import RateLimitedLog, stamp
 from arcoord.selector.select import EngineEstimate, ForwardingPolicy, FrameFeatures, Selection, SelectionPolicy
-from arcoord.selector.settings import SHIPPED_MODELS, SelectorSettings, parse_engine_names, shipped_models_dir
+from arcoord.selector.settings import SHIPPED_MODELS, SelectorSettings, parse_engine_names
 
 log = logging.getLogger(__name__)
 
@@ -96,15 +96,12 @@ def default_policy(settings: SelectorSettings) -> SelectionPolicy:
     if not source:
         return forwarding
     from arcoord.selector.learned import LearnedPolicy
-    from arcoord.selector.model import find_model
+    from arcoord.selector.model import find_model, find_shipped_model
     from arcoord.selector.switching import SwitchSettings
 
     if source == SHIPPED_MODELS:
-        shipped = shipped_models_dir()
         try:
-            if shipped is None:
-                raise ArcoordError("no shipped selector models here")
-            model = find_model(shipped, settings.engine_names)
+            model, shipped = find_shipped_model(settings.engine_names)
         except ArcoordError as exc:
             log.info("selector: %s; forwarding", exc)
             return forwarding
