@@ -160,6 +160,18 @@ class FeatureBuilder:
 
     def row(self, stamp_ns: int, blur_laplacian_var: float, engines: Mapping[str, EngineSample | None]) -> np.ndarray:
         """The feature row of the frame at ``stamp_ns``; an engine missing from ``engines`` is absent."""
+        return self.complete(self.frame_part(stamp_ns, blur_laplacian_var), stamp_ns, engines)
+
+    def complete(self, frame_part: np.ndarray, stamp_ns: int, engines: Mapping[str, EngineSample | None]) -> np.ndarray:
+        """The row of the frame at ``stamp_ns`` from its ``frame_part`` and the engines' estimates of it."""
+        parts = [frame_part]
+        for name in self.schema.engines:
+            parts.append(self._engine_block(name, stamp_ns, engines.get(name)))
+        return np.concatenate(parts)
+
+    def frame_part(self, stamp_ns: int, blur_laplacian_var: float) -> np.ndarray:
+        """The row's columns that no engine gives (blur, IMU window): known once the frame's IMU is added, so a
+        live selector computes them when the frame's metadata arrives, before any engine's pose of it."""
         horizon_ns = int(self.schema.imu_window_s * 1e9)
         old = self._imu_ns < stamp_ns - horizon_ns
         if old.any():  # older than any later frame's window: dropped
@@ -170,10 +182,7 @@ class FeatureBuilder:
             if old[dropped:].any():  # not only the oldest: the samples before the kept ones changed
                 self._jerk = self._jerks(len(self._imu_ns))
         imu = self._window_statistics(stamp_ns)
-        parts = [np.array([np.log1p(max(float(blur_laplacian_var), 0.0))]), imu]
-        for name in self.schema.engines:
-            parts.append(self._engine_block(name, stamp_ns, engines.get(name)))
-        return np.concatenate(parts)
+        return np.concatenate([[np.log1p(max(float(blur_laplacian_var), 0.0))], imu])
 
     def _engine_block(self, name: str, stamp_ns: int, e: EngineSample | None) -> np.ndarray:
         block = np.zeros(len(ENGINE_FEATURES))

@@ -11,7 +11,7 @@ output's local frame is the switcher's (the first followed engine's), continuous
 
 from __future__ import annotations
 
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Mapping
 
 import numpy as np
@@ -20,6 +20,8 @@ from arcoord.selector.features import EngineSample, FeatureBuilder
 from arcoord.selector.model import ErrorModel
 from arcoord.selector.select import EngineEstimate, FrameFeatures, Selection, SelectionPolicy
 from arcoord.selector.switching import EnginePoseIn, Switcher, SwitchSettings
+
+_FRAMES_KEPT = 64  # frame parts computed ahead of their poses
 
 
 def engine_sample(e: EngineEstimate) -> EngineSample:
@@ -43,7 +45,24 @@ class LearnedPolicy(SelectionPolicy):
         self._decided = -1
         self._imu_until_ns = -1
         self._rows: deque[np.ndarray] = deque(maxlen=max(model.settings.sequence_frames, 1))
+        self._frame_parts: OrderedDict[int, tuple[int, np.ndarray]] = OrderedDict()  # seq -> (stamp_ns, part)
         self.last_predicted_m: dict[str, float] = {}
+
+    def observe_frame(self, features: FrameFeatures) -> None:
+        """Add the frame's IMU and compute its row's frame part (blur, IMU window) before its poses come."""
+        if features.frame_seq in self._frame_parts:
+            return
+        fresh = features.imu_stamps_ns > self._imu_until_ns
+        if np.any(fresh):
+            self.builder.add_imu(features.imu_stamps_ns[fresh], features.gyro_rad_s[fresh], features.accel_m_s2[fresh])
+            self._imu_until_ns = int(features.imu_stamps_ns[fresh].max())
+        if features.capture_stamp_ns <= 0:  # no stamp of its own: the part waits for a pose's
+            return
+        stamp_ns = int(features.capture_stamp_ns)
+        part = self.builder.frame_part(stamp_ns, features.blur_laplacian_var)
+        self._frame_parts[features.frame_seq] = (stamp_ns, part)
+        while len(self._frame_parts) > _FRAMES_KEPT:
+            self._frame_parts.popitem(last=False)
 
     def _deciding(self, latest: Mapping[str, EngineEstimate], arrived: EngineEstimate) -> bool:
         if arrived.frame_seq <= self._decided:
@@ -62,17 +81,14 @@ class LearnedPolicy(SelectionPolicy):
             return None
         recent = {e: est for e, est in latest.items()
                   if e in self.engines and est.frame_seq + self.max_lag_frames >= arrived.frame_seq}  # fmt: skip
-        stamp_ns = arrived.capture_stamp_ns
-        blur = 0.0
         if features is not None:
-            stamp_ns = features.capture_stamp_ns or stamp_ns
-            blur = features.blur_laplacian_var
-            fresh = features.imu_stamps_ns > self._imu_until_ns
-            if np.any(fresh):
-                imu = (features.imu_stamps_ns[fresh], features.gyro_rad_s[fresh], features.accel_m_s2[fresh])
-                self.builder.add_imu(*imu)
-                self._imu_until_ns = int(features.imu_stamps_ns[fresh].max())
-        row = self.builder.row(int(stamp_ns), blur, {e: engine_sample(est) for e, est in recent.items()})
+            self.observe_frame(features)  # nothing to do if the metadata came first, as it usually does
+        frame = self._frame_parts.get(arrived.frame_seq)
+        if frame is None:  # no metadata of the frame (yet: no blur) or none with a stamp: the pose's stamp
+            blur = 0.0 if features is None else features.blur_laplacian_var
+            frame = (int(arrived.capture_stamp_ns), self.builder.frame_part(int(arrived.capture_stamp_ns), blur))
+        stamp_ns, frame_part = frame
+        row = self.builder.complete(frame_part, stamp_ns, {e: engine_sample(est) for e, est in recent.items()})
         self._rows.append(row)
         if self.model.settings.kind == "lstm":
             window = list(self._rows)

@@ -81,6 +81,10 @@ class SelectionPolicy(abc.ABC):
     ) -> Selection | None:
         """On ``arrived`` (also in ``latest``, the newest estimate of each engine): what to send, or None."""
 
+    def observe_frame(self, features: FrameFeatures) -> None:  # noqa: B027 (optional hook, default: nothing)
+        """A frame's metadata as it arrives, usually before its poses: work that needs no pose is done here,
+        off the path from a pose to its selection (``select`` still gets the features)."""
+
 
 class ForwardingPolicy(SelectionPolicy):
     """Forward the first engine (in preference order) whose latest pose is valid and recent.

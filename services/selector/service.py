@@ -172,8 +172,10 @@ class SelectorModule:
             self._reject("bad_frame_meta", str(exc))
             return
         self._m_meta.inc()
+        features = features_of(meta)
         with self._lock:
-            self._features[int(meta.header.frame_seq)] = features_of(meta)
+            self._features[int(meta.header.frame_seq)] = features
+            self.policy.observe_frame(features)
             while len(self._features) > _FEATURES_KEPT:
                 self._features.popitem(last=False)
 

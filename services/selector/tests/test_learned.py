@@ -92,3 +92,34 @@ def test_every_frame_is_answered_before_any_engine_has_a_metric_pose(blur_model)
                 selections.append(selection)
     assert [s.frame_seq for s in selections] == list(range(20))
     assert not any(s.pose_valid for s in selections[:8]) and all(s.pose_valid for s in selections[8:])
+
+
+def test_metadata_observed_ahead_of_the_poses_gives_the_same_decisions(blur_model):
+    """The service hands each frame's metadata to ``observe_frame`` when it arrives, often frames ahead of the
+    poses: the decisions and predicted errors are those of features passed with the poses, and a pose whose
+    frame had no metadata still gets one (no blur)."""
+    _, model = blur_model
+
+    def run(ahead: int | None) -> list:
+        policy = LearnedPolicy(model, SwitchSettings(hysteresis=0.8, min_dwell_frames=5))
+        blur = [1000.0 if k < 30 else 100.0 for k in range(60)]
+        latest, out = {}, []
+        for k in range(60):
+            seen = [] if ahead is None else range(ahead + 1) if k == 0 else [k + ahead]
+            for j in seen:
+                if j < 60 and j != 45:  # frame 45's metadata never comes
+                    policy.observe_frame(features(j, blur[j]))
+            for engine in ("a", "b"):
+                latest[engine] = estimate(engine, k)
+                frame = features(k, blur[k]) if ahead is None or k != 45 else None
+                selection = policy.select(dict(latest), latest[engine], frame)
+                if selection is not None:
+                    out.append((selection.frame_seq, selection.source, round(selection.predicted_error_m, 12)))
+        return out
+
+    with_poses = run(None)
+    assert len(with_poses) == 60 and {s for _, s, _ in with_poses} == {"a", "b"}
+    for ahead in (0, 1, 4):
+        got = run(ahead)
+        assert [g for g in got if g[0] != 45] == [w for w in with_poses if w[0] != 45], ahead
+        assert [g[0] for g in got] == list(range(60))
