@@ -1,7 +1,8 @@
 # arcoord on one machine: the Zenoh router, the gateway, the orchestrator, ONE static device pipeline
 # (decoder + two engines, vio and ORB-SLAM3 + selector for the device $ARCOORD_SPACE/$ARCOORD_DEVICE), the global
-# map of $ARCOORD_SPACE and Prometheus. Both engines get every frame; the selector forwards vio's pose while vio
-# tracks, ORB-SLAM3's otherwise. $ARCOORD_ENGINE picks the ORB-SLAM3 preset (orbslam3-mono-inertial or
+# map of $ARCOORD_SPACE and Prometheus. Both engines get every frame; the selector runs the learned policy with the
+# shipped model over both ($ARCOORD_SELECTOR_MODEL; empty, or a preset no shipped model reads: it forwards vio's
+# pose while vio tracks, ORB-SLAM3's otherwise). $ARCOORD_ENGINE picks the ORB-SLAM3 preset (orbslam3-mono-inertial or
 # orbslam3-mono) run beside vio.
 #
 #   cp .env.example .env          # then set the two secrets (and the calibration of your device)
