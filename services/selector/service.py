@@ -1,8 +1,9 @@
 """The selector's module wrapper: engine poses and frame metadata in, the device's SelectedPose out.
 
 It reads ``engine_poses`` and ``frame_meta`` only, never frames. Selection is under a millisecond of work
-(forwarding: microseconds; the learned policy: about 0.7 ms a frame on a shared 2-core machine), so it runs
-in the Zenoh callback: each engine pose that arrives is offered to the policy at once.
+(forwarding: microseconds; the learned policy: about 0.3 ms a frame after a pose arrives, and 0.2 ms for the
+frame's own features when its metadata does, before its poses), so it runs in the Zenoh callbacks: each
+engine pose that arrives is offered to the policy at once.
 """
 
 from __future__ import annotations
