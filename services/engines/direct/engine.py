@@ -39,7 +39,7 @@ from arcoord.engines.direct import kernels
 from arcoord.engines.direct.depth import Keyframe, next_keyframe, refresh_tracking, seeded_keyframe, update_depths
 from arcoord.engines.direct.initialise import TwoViewBootstrap
 from arcoord.engines.direct.photometric import Alignment, align, level_intrinsics, pyramid, steering_variance
-from arcoord.engines.direct.scale import ScaleSample, align_scale, imu_deltas
+from arcoord.engines.direct.scale import ScaleEstimate, ScaleSample, align_scale, imu_deltas
 from arcoord.engines.direct.settings import DirectSettings
 from arcoord.engines.vio.imu import ImuBuffer, bias_of, camera_rotation_of, preintegration_params
 
@@ -97,7 +97,8 @@ class DirectEngine(Engine):
         self._frame_count = 0
         self._samples: list[ScaleSample] = []
         self._metric = False  # the output is metric (the map's scale found and settled)
-        self._settled = 0  # scale windows in a row that agreed with the map's scale
+        self._settled = 0  # scale windows in a row that agreed with the map's scale ...
+        self._settled_from_ns = 0  # ... since this one
         self._gravity_map: np.ndarray | None = None
         self._v_m_s: np.ndarray | None = None  # body velocity (map frame, metric) at the last frame, from the IMU
         self._accel_bias = np.zeros(3)
@@ -391,8 +392,13 @@ class DirectEngine(Engine):
         except EngineError as exc:
             log.debug("%s: no scale from this window: %s", self.name, exc)
             return
-        log.debug("%s: window scale %.3f +- %.3f, |g| free %.2f, rms accel %.2f", self.name, est.scale, est.sigma,
-                  est.gravity_norm_free, est.rms_accel_m_s2)  # fmt: skip
+        self._take_window(est, t_ns, T_map_cam)
+
+    def _take_window(self, est: ScaleEstimate, t_ns: int, T_map_cam: np.ndarray) -> None:
+        """Use one window's alignment: find the scale, or correct the map's by it; settle or unsettle the output."""
+        s = self.settings
+        log.debug("%s: window scale %.3f +- %.3f, |g| free %.2f, rms accel %.2f, fit %.2f at %.2f s", self.name,
+                  est.scale, est.sigma, est.gravity_norm_free, est.rms_accel_m_s2, est.fit_rms, t_ns * 1e-9)  # fmt: skip
         if est.scale <= 0 or est.rms_accel_m_s2 < s.min_acceleration_m_s2:
             return
         if self._gravity_map is None:
@@ -413,7 +419,7 @@ class DirectEngine(Engine):
             self.map_epoch += 1  # the output frame changes scale: a new epoch
             self._p_out = None
             self._settled = 0
-            self._metric = s.metric_settled_windows == 0
+            self._metric = False  # (flagged by the windows that follow, see _settle)
         elif est.sigma <= 0.3 * est.scale:  # corrected as far as the estimate is sure
             gain = s.scale_smoothing * min(1.0, (s.scale_max_sigma_ratio * est.scale / est.sigma) ** 2)
             factor = 1.0 + gain * (est.scale - 1.0)
@@ -421,6 +427,8 @@ class DirectEngine(Engine):
             self._m_per_unit = est.scale / factor
             if not self._metric:
                 self._settle(est, t_ns)
+            elif s.metric_drop_fit > 0 and est.fit_rms > s.metric_drop_fit:
+                self._unsettle(est, t_ns)
         self._gravity_map = est.gravity_map
         self._gyro_bias = self._gyro_bias + s.gyro_bias_gain * (est.gyro_bias_rad_s - self._gyro_bias)
         self._accel_bias = np.asarray(est.accel_bias_m_s2, float)
@@ -429,22 +437,42 @@ class DirectEngine(Engine):
         self._v_m_s = np.asarray(est.velocity_m_s, float) if sure else None
 
     def _settle(self, est, t_ns: int) -> None:
-        """Flag the output metric once ``metric_settled_windows`` windows in a row found the map's scale right.
+        """Flag the output metric once the windows since the scale was found agree and fit for ``metric_settled_s``.
 
-        A young map's scale moves while its depths converge (through H.264, room2's first windows after the
-        scale was found asked for 0.94, 0.95, 0.72, 0.86, ...): flagged at once, the output's first seconds
-        carried that error (SE3-aligned errors of 17-48 cm in them). Until then the map is rescaled as
-        after, only the output is not called metric.
+        A window agrees when it finds the map within ``metric_settled_tolerance`` of its scale and fits: the
+        alignment's whitened residual is at most ``metric_max_fit``. A young map's scale moves while its
+        depths converge (through H.264, room2's first windows after the scale was found asked for 0.94, 0.95,
+        0.72, 0.86, ...) and its path then fits the IMU's badly (0.4-1.2 on room2's fast turns, against 0.05-0.25
+        elsewhere): flagged then, the output's first seconds carried that error. Until then the map is rescaled
+        as after, only the output is not called metric; one window that does not agree starts again.
         """
         s = self.settings
-        close = abs(est.scale - 1.0) <= s.metric_settled_tolerance
+        close = abs(est.scale - 1.0) <= s.metric_settled_tolerance and est.fit_rms <= s.metric_max_fit
         self._settled = self._settled + 1 if close else 0
-        if self._settled >= s.metric_settled_windows:
+        if self._settled == 1:
+            self._settled_from_ns = t_ns
+        if self._settled and (t_ns - self._settled_from_ns) * 1e-9 >= s.metric_settled_s:
             self._metric = True
             self._p_out = None  # the output's path starts here
-            log.info("%s: metric at %.2f s: %d windows within %.0f %% of the map's scale (last %.3f +- %.3f)",
-                     self.name, t_ns * 1e-9, self._settled, 100 * s.metric_settled_tolerance, est.scale,
-                     est.sigma)  # fmt: skip
+            log.info("%s: metric at %.2f s: %d windows over %.1f s within %.0f %% of the map's scale, fit at most "
+                     "%.2f (last %.3f +- %.3f, fit %.2f)", self.name, t_ns * 1e-9, self._settled,
+                     (t_ns - self._settled_from_ns) * 1e-9, 100 * s.metric_settled_tolerance, s.metric_max_fit,
+                     est.scale, est.sigma, est.fit_rms)  # fmt: skip
+
+    def _unsettle(self, est, t_ns: int) -> None:
+        """Stop flagging the output metric: vision's path and the IMU's no longer agree (a window fits badly).
+
+        The output goes back to the map's poses in a new epoch (its frame changes) until ``_settle`` flags it
+        again. room2 flagged at 3 s, then turned fast for 12 s: its windows' fit rose to 0.6-1.2 and its map's
+        scale moved by up to 30 %% a window; kept metric through it, its SE3 ATE was 22.9 cm, unflagged 7.3.
+        """
+        log.info("%s: not metric from %.2f s: the scale window fits at %.2f (limit %.2f)", self.name, t_ns * 1e-9,
+                 est.fit_rms, self.settings.metric_drop_fit)  # fmt: skip
+        self.map_epoch += 1  # the output leaves the integrated path for the map's poses
+        self._metric = False
+        self._settled = 0
+        self._p_out = None
+        self._pending_m = np.zeros(3)
 
     def _correct_scale(self, factor: float, T_map_cam: np.ndarray) -> None:
         """Rescale the map by ``factor`` and let the output's path since the last correction take it too.

@@ -201,11 +201,16 @@ def align(
     if final is not None and final.index.size:
         image = levels_cur[s.finest_level]
         fx, fy, cx, cy = level_intrinsics(K, s.finest_level)
-        # judged on the points of known depth (a new keyframe's fresh points disagree until filtered)
+        # judged on the points of known depth (a new keyframe's fresh points disagree until filtered), or on all
+        # of them where they agree better (a young keyframe's few known points can be the worst of it)
         known = np.sqrt(sigma2[final.index]) < s.judge_sigma_ratio * rho[final.index]
-        pick = known if np.count_nonzero(known) >= 50 else np.ones(final.index.size, bool)
-        index = final.index[pick]
-        stats = _agreement(T, a, b, x_n[index], rho[index], final.intensity[pick], image, fx, fy, cx, cy, s)
+        every = _agreement(T, a, b, x_n[final.index], rho[final.index], final.intensity, image, fx, fy, cx, cy, s)
+        stats = every
+        if np.count_nonzero(known) >= 50:
+            index = final.index[known]
+            stats = _agreement(T, a, b, x_n[index], rho[index], final.intensity[known], image, fx, fy, cx, cy, s)
+            if every[1] * max(stats[0], 1) > stats[1] * max(every[0], 1):
+                stats = every
     visible, inliers, residual, points = stats
     return Alignment(T, (a, b), visible, inliers, residual, points, total_iterations)
 

@@ -54,6 +54,7 @@ class ScaleEstimate:
     gyro_bias_rad_s: np.ndarray
     rms_accel_m_s2: float  # of the fitted velocities: how much the window excites the scale
     velocity_m_s: np.ndarray | None = None  # the body's at the window's last sample (map frame, metric)
+    fit_rms: float = 0.0  # whitened residual of the fit (1: vision and IMU agree as well as their noise allows)
 
 
 def imu_deltas(pim, bias: gtsam.imuBias.ConstantBias):
@@ -90,7 +91,7 @@ def align_scale(samples: list[ScaleSample], pims: list, T_body_cam: np.ndarray, 
             Jp[:, k], Jv[:, k] = (p_k - dP) / EPS_BIAS, (v_k - dV) / EPS_BIAS
         rows_deltas.append((dP, dV, Jp, Jv, pim.deltaTij()))
     if gravity_map is None:
-        x, var_scale, rms = _solve(samples, R_body, rows_deltas, l_cam, None, None)
+        x, var_scale, rms, fit = _solve(samples, R_body, rows_deltas, l_cam, None, None)
         g_free = x[1:4]
         g_norm = float(np.linalg.norm(g_free))
         gravity = g_free / max(g_norm, 1e-9) * GRAVITY_M_S2
@@ -99,13 +100,13 @@ def align_scale(samples: list[ScaleSample], pims: list, T_body_cam: np.ndarray, 
         gravity = np.asarray(gravity_map, float) / np.linalg.norm(gravity_map) * GRAVITY_M_S2
     for _ in range(2):  # hold |g|, refine its direction
         tangent = _tangent_basis(gravity)
-        x, var_scale, rms = _solve(samples, R_body, rows_deltas, l_cam, gravity, tangent)
+        x, var_scale, rms, fit = _solve(samples, R_body, rows_deltas, l_cam, gravity, tangent)
         gravity = gravity + tangent @ x[1:3]
         gravity = gravity / np.linalg.norm(gravity) * GRAVITY_M_S2
     scale = float(x[0])
     ba, dbg = x[3:6], x[6:9]  # (gravity held: 2 tangent parameters before them)
     velocity = x[9:].reshape(n, 3)[-1].copy()  # after [s, dtheta (2), ba (3), dbg (3)]
-    return ScaleEstimate(scale, float(np.sqrt(max(var_scale, 0.0))), gravity, g_norm, ba, bg + dbg, rms, velocity)
+    return ScaleEstimate(scale, float(np.sqrt(max(var_scale, 0.0))), gravity, g_norm, ba, bg + dbg, rms, velocity, fit)
 
 
 def _solve(samples, R_body, deltas, l_cam, gravity, tangent):
@@ -160,7 +161,7 @@ def _solve(samples, R_body, deltas, l_cam, gravity, tangent):
     v = x[nv0:].reshape(n, 3)
     dts = np.array([d[4] for d in deltas])
     accel = np.diff(v, axis=0) / dts[:, None]
-    return x, var_scale, float(np.sqrt(np.mean(np.sum(accel**2, axis=1))))
+    return x, var_scale, float(np.sqrt(np.mean(np.sum(accel**2, axis=1)))), float(np.sqrt(chi2 / dof))
 
 
 def _tangent_basis(g: np.ndarray) -> np.ndarray:

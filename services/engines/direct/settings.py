@@ -43,6 +43,8 @@ class DirectSettings:
     min_inlier_ratio: float = 0.45  # of the visible points with |r| < huber: below -> tracking failed
     min_visible_ratio: float = 0.25  # of the keyframe's points visible in the frame
     judge_sigma_ratio: float = 0.15  # tracking is judged on the points with sigma / inverse depth below
+    # ... or on all of them where those agree better (room2's fast turns: a keyframe 2 frames old had 61 known
+    # points, 27 agreeing, and 900 in all, 476 agreeing; judged on the known ones it was lost 4 times in 12 s)
     # start: KLT corners until this median parallax (full-resolution px, rotation taken out), then two views
     init_parallax_px: float = 12.0
     init_max_frames: int = 60  # a start not found by then begins again from the current frame
@@ -79,18 +81,28 @@ class DirectSettings:
     # scale from the IMU: windowed visual-inertial alignment
     scale_sample_every: int = 3  # frames between alignment samples
     scale_window_s: float = 4.0
-    scale_min_window_s: float = 2.0  # the first alignment needs this much motion history
+    scale_min_window_s: float = 1.5  # the first alignment needs this much motion history
     scale_max_sigma_ratio: float = 0.08  # a later estimate less sure (sigma / scale) corrects less (by the square)
     scale_gravity_tolerance: float = 0.3  # m/s^2: |g| of the unconstrained first alignment must be this close
-    scale_agreeing_windows: int = 3  # ... and this many successive first alignments must agree ...
+    scale_agreeing_windows: int = 2  # ... and this many successive first alignments must agree ...
     scale_agreement: float = 0.05  # ... within this relative spread
     scale_smoothing: float = 1.0  # each sure estimate corrects the map scale this far (less: lags the drift)
     output_rescale: float = 1.0  # share of each correction the output's path since the last one takes; offline
     # through H.264 at 3.5 Mbit/s, SE3 ATE cm without -> with: room2 24.0 -> 18.0, walk 19.0 -> 18.2, arc 3.6 -> 3.3,
     # multi3 7.2 -> 6.8, the others within 0.3 (sum of 9: 88.5 -> 80.8); on the raw frames 80.3 -> 80.0 (2.0: 84.3)
-    metric_settled_windows: int = 6  # after the scale is found, windows in a row within the tolerance before the
-    metric_settled_tolerance: float = 0.05  # output is flagged metric (0: at once); offline through H.264, SE3 ATE
-    # sum of the 9, cm: 0 59.5, 3 54.4, 6 37.1 (room2 23.9 -> 8.8: its young map's scale moves for 15 s)
+    # the output is flagged metric once the scale windows after the scale was found agree with the map's scale
+    # (within metric_settled_tolerance) and fit well (the alignment's whitened residual at most metric_max_fit:
+    # vision's path and the IMU's agree) for metric_settled_s (0: the first such window); it is unflagged (a new
+    # epoch) when a window fits worse than metric_drop_fit (0: never). Offline through H.264 at 3.5 Mbit/s, SE3 ATE
+    # of the 9, cm (sum / room2), and what direct adds to the relative oracle: 6 windows in a row without the fit
+    # (the earlier rule) 51.6 / 15.8, 6.2 %; fit 0.3 over 2.5 s 45.5 / 9.7, 6.1 %; over 0.5 s 49.0 / 10.1, 9.0 %;
+    # with the first scale from 1.5 s and 2 windows (above) 62.6 / 22.9, 9.8 % (room2 flagged at 3.0 s, before
+    # 12 s of fast turns in which its fit rose to 0.4-1.2 while the others' stayed under 0.3), and with the drop
+    # at 0.5 47.0 / 7.3, 9.8 %
+    metric_settled_tolerance: float = 0.05
+    metric_max_fit: float = 0.3
+    metric_settled_s: float = 0.5
+    metric_drop_fit: float = 0.5
     gyro_bias_track_gain: float = 0.02  # per frame: share of the rotation prior's innovation taken off the bias
     # (0.01: 59.1, 0.05: 61.2; the scale window's bias correction below kept: without it 47.4)
     gyro_bias_gain: float = 0.3  # each alignment's gyroscope bias correction is applied this far

@@ -29,15 +29,10 @@ def camera_poses(walk):
 
 @pytest.fixture(scope="session")
 def walk_run(walk):
-    """The direct engine's offline run over the rendered walk: (sequence, OfflineRun).
-
-    The walk is 8 s and its scale is found at about 4 s: the default three seconds of settling
-    (``metric_settled_windows``) would leave it almost nothing metric, so two windows here (the
-    settling itself is tested on its own).
-    """
+    """The direct engine's offline run over the rendered walk (default settings): (sequence, OfflineRun)."""
     from arcoord.common.calibration import DeviceCalibration
     from arcoord.engines.direct.engine import DirectEngine
     from arcoord.engines.offline import run_offline
 
-    engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk), metric_settled_windows=2)
+    engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk))
     return walk, run_offline(engine, walk)

@@ -142,22 +142,46 @@ def test_a_gyroscope_bias_shows_in_the_tracked_rotation_and_is_taken_off(walk):
     np.testing.assert_allclose(engine._gyro_bias, 0.1 * bias_imu, rtol=0.02, atol=1e-5)
 
 
-def test_the_output_is_called_metric_only_once_the_maps_scale_has_settled(walk):
-    """After the scale is found, ``metric_settled_windows`` windows in a row must find the map within the
-    tolerance of its scale; one outside it starts the count again."""
+def _window(scale: float, fit: float = 0.1):
     from arcoord.engines.direct.scale import ScaleEstimate
 
-    def window(scale):
-        return ScaleEstimate(scale, 0.03, np.array([0.0, 0.0, -9.81]), np.nan, np.zeros(3), np.zeros(3), 1.0)
+    return ScaleEstimate(scale, 0.03, np.array([0.0, 0.0, -9.81]), np.nan, np.zeros(3), np.zeros(3), 1.0, None, fit)
 
-    engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk), metric_settled_windows=3,
-                          metric_settled_tolerance=0.05)  # fmt: skip
-    for scale in (0.97, 1.02, 0.90, 1.04, 0.99):
-        engine._settle(window(scale), 0)
-        assert not engine._metric
+
+def test_the_output_is_called_metric_only_once_the_maps_scale_has_settled(walk):
+    """After the scale is found, the windows must find the map within the tolerance of its scale and fit well
+    for ``metric_settled_s``; one that does not (off in scale, or fitting badly) starts again."""
+    engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk), metric_settled_s=1.0,
+                          metric_settled_tolerance=0.05, metric_max_fit=0.3)  # fmt: skip
+    half_s = 500_000_000
+    windows = [(0.97, 0.1), (1.02, 0.1), (0.90, 0.1), (1.04, 0.1), (0.99, 0.1), (1.0, 0.6), (1.01, 0.1),
+               (0.99, 0.2)]  # fmt: skip
+    for k, (scale, fit) in enumerate(windows):  # never 1 s of agreeing windows: 0.5 s, then a scale, then a fit
+        engine._settle(_window(scale, fit), k * half_s)
+        assert not engine._metric, k
     engine._p_out = np.zeros(3)
-    engine._settle(window(1.01), 0)
+    engine._settle(_window(1.01), len(windows) * half_s)  # 1 s after the window at 6 (1.01, fit 0.1)
     assert engine._metric and engine._p_out is None  # the metric path starts at this frame
+
+
+def test_a_window_that_fits_badly_unflags_the_metric_output_in_a_new_epoch(walk):
+    """Vision's path no longer agreeing with the IMU's (room2's fast turns) ends the metric output: a new epoch
+    of the map's poses until the windows settle again; a window that fits only a little worse does not."""
+    engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk), metric_settled_s=0.0, metric_drop_fit=0.5)
+    engine._gravity_map = np.array([0.0, 0.0, -9.81])
+    engine._settle(_window(1.0), 0)
+    assert engine._metric
+    epoch = engine.map_epoch
+
+    def align_to(window):
+        engine._take_window(window, 0, np.eye(4))
+
+    align_to(_window(1.0, fit=0.45))
+    assert engine._metric and engine.map_epoch == epoch
+    align_to(_window(1.0, fit=0.8))
+    assert not engine._metric and engine.map_epoch == epoch + 1 and engine._p_out is None
+    align_to(_window(1.0, fit=0.1))  # settles again (metric_settled_s 0: at once), in the same new epoch
+    assert engine._metric and engine.map_epoch == epoch + 1
 
 
 def test_the_imu_predicts_the_cameras_translation_from_the_last_frame(walk):

@@ -121,3 +121,28 @@ def test_a_translation_prior_holds_the_pose_where_the_depths_are_guesses(walk, c
     assert off == free
     # measured: free 3.4 mm of 15 mm, the default 1 cm prior 3.4 (900 points outweigh it), 0.5 mm 1.8
     assert tight < 0.6 * free and tight < loose <= free
+
+
+def test_tracking_is_judged_on_the_points_of_known_depth_or_on_all_where_those_agree_better(walk):
+    """A frame at the keyframe's own pose, where some points' intensities are made wrong: judged on the 60 known
+    points when the wrong ones are among the rest, on all of them when the known ones are the wrong ones (a young
+    keyframe's few known points were room2's losses)."""
+    levels = _levels(walk, 0)
+    finest = S.finest_level
+
+    def judged(corrupt_known: bool):
+        kf = first_keyframe(0, 0, levels, walk.camera.K, S, 0)
+        pts = kf.tracking[finest]
+        known = np.arange(0, 120, 2)  # 60 of the finest level's points get a sure depth
+        kf.sigma2[pts.index[known]] = (0.01 * kf.rho[pts.index[known]]) ** 2
+        fresh = np.setdiff1d(np.arange(pts.index.size), known)
+        wrong = known if corrupt_known else fresh[: int(0.6 * fresh.size)]
+        pts.intensity[wrong] += 60.0  # far beyond the Huber threshold: these points disagree
+        result = align(levels, kf.tracking, kf.x_n, kf.rho, kf.sigma2, walk.camera.K, np.eye(4), (0.0, 0.0),
+                       np.eye(3), S)  # fmt: skip
+        return result, pts.index.size
+
+    result, n = judged(corrupt_known=False)
+    assert result.points == 60 and result.inliers >= 0.95 * result.visible
+    result, n = judged(corrupt_known=True)
+    assert result.points == n and result.inliers > 0.85 * result.visible
