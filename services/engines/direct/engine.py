@@ -398,7 +398,8 @@ class DirectEngine(Engine):
         """Use one window's alignment: find the scale, or correct the map's by it; settle or unsettle the output."""
         s = self.settings
         log.debug("%s: window scale %.3f +- %.3f, |g| free %.2f, rms accel %.2f, fit %.2f at %.2f s", self.name,
-                  est.scale, est.sigma, est.gravity_norm_free, est.rms_accel_m_s2, est.fit_rms, t_ns * 1e-9)  # fmt: skip
+                  est.scale, est.sigma, est.gravity_norm_free, est.rms_accel_m_s2, est.fit_rms,
+                  t_ns * 1e-9)  # fmt: skip
         if est.scale <= 0 or est.rms_accel_m_s2 < s.min_acceleration_m_s2:
             return
         if self._gravity_map is None:
