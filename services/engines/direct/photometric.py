@@ -204,11 +204,10 @@ def align(
         # judged on the points of known depth (a new keyframe's fresh points disagree until filtered), or on all
         # of them where they agree better (a young keyframe's few known points can be the worst of it)
         known = np.sqrt(sigma2[final.index]) < s.judge_sigma_ratio * rho[final.index]
-        every = _agreement(T, a, b, x_n[final.index], rho[final.index], final.intensity, image, fx, fy, cx, cy, s)
-        stats = every
+        r = _residuals(T, a, b, x_n[final.index], rho[final.index], final.intensity, image, fx, fy, cx, cy)
+        stats = every = _agreement(r, s.huber_grey)
         if np.count_nonzero(known) >= 50:
-            index = final.index[known]
-            stats = _agreement(T, a, b, x_n[index], rho[index], final.intensity[known], image, fx, fy, cx, cy, s)
+            stats = _agreement(r[known], s.huber_grey)
             if every[1] * max(stats[0], 1) > stats[1] * max(every[0], 1):
                 stats = every
     visible, inliers, residual, points = stats
@@ -254,13 +253,21 @@ def _brightness(warped: np.ndarray, Ikf: np.ndarray, a: float, b: float, s) -> t
     return a_new, b_new
 
 
-def _agreement(T, a, b, xn, rho, Ikf, image, fx, fy, cx, cy, s) -> tuple[int, int, float, int]:
+def _residuals(T, a, b, xn, rho, Ikf, image, fx, fy, cx, cy) -> np.ndarray:
+    """|photometric residual| of each point at ``T`` (grey levels; NaN where it falls outside the image)."""
     h, w = image.shape
     _, z, u, v = _project(T, xn, rho, fx, fy, cx, cy)
     ok = (z > 1e-6) & (u >= 1.0) & (u <= w - 2.0) & (v >= 1.0) & (v <= h - 2.0)
-    r = np.abs(sample(image, u[ok], v[ok]) - (np.exp(a) * Ikf[ok] + b))
-    inl = r < s.huber_grey
-    return int(np.count_nonzero(ok)), int(np.count_nonzero(inl)), float(r[inl].mean()) if inl.any() else 0.0, len(xn)
+    r = np.full(len(xn), np.nan)
+    r[ok] = np.abs(sample(image, u[ok], v[ok]) - (np.exp(a) * Ikf[ok] + b))
+    return r
+
+
+def _agreement(r: np.ndarray, huber: float) -> tuple[int, int, float, int]:
+    """(visible, inliers, their mean residual, points) of per-point residuals ``r`` (NaN: not visible)."""
+    seen = np.isfinite(r)
+    inl = seen & (np.where(seen, r, np.inf) < huber)
+    return int(np.count_nonzero(seen)), int(np.count_nonzero(inl)), float(r[inl].mean()) if inl.any() else 0.0, len(r)
 
 
 def _left_update(T: np.ndarray, delta: np.ndarray) -> np.ndarray:

@@ -97,11 +97,12 @@ class DirectSettings:
     # of the 9, cm (sum / room2), and what direct adds to the relative oracle: 6 windows in a row without the fit
     # (the earlier rule) 51.6 / 15.8, 6.2 %; fit 0.3 over 2.5 s 45.5 / 9.7, 6.1 %; over 0.5 s 49.0 / 10.1, 9.0 %;
     # with the first scale from 1.5 s and 2 windows (above) 62.6 / 22.9, 9.8 % (room2 flagged at 3.0 s, before
-    # 12 s of fast turns in which its fit rose to 0.4-1.2 while the others' stayed under 0.3), and with the drop
-    # at 0.5 47.0 / 7.3, 9.8 %
+    # 12 s of fast turns in which its fit rose to 0.4-1.2 while the others' stayed under 0.3), with the drop at
+    # 0.5 47.0 / 7.3, 9.8 % (but table1 8.6 and multi2 8.4: flagged at 3-4 s, their scale 5 % short), over 1.5 s
+    # 42.8 / 7.4, 8.6 % (at most 8.8, walk)
     metric_settled_tolerance: float = 0.05
     metric_max_fit: float = 0.3
-    metric_settled_s: float = 0.5
+    metric_settled_s: float = 1.5
     metric_drop_fit: float = 0.5
     gyro_bias_track_gain: float = 0.02  # per frame: share of the rotation prior's innovation taken off the bias
     # (0.01: 59.1, 0.05: 61.2; the scale window's bias correction below kept: without it 47.4)
