@@ -29,10 +29,14 @@ def camera_poses(walk):
 
 @pytest.fixture(scope="session")
 def walk_run(walk):
-    """The direct engine's offline run over the rendered walk (default settings): (sequence, OfflineRun)."""
+    """The direct engine's offline run over the rendered walk: (sequence, OfflineRun).
+
+    The walk is 8 s and its scale is found at about 3 s: the default 1.5 s of settling (``metric_settled_s``)
+    would leave it under 2 s metric, so 0.5 s here (the settling itself is tested on its own).
+    """
     from arcoord.common.calibration import DeviceCalibration
     from arcoord.engines.direct.engine import DirectEngine
     from arcoord.engines.offline import run_offline
 
-    engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk))
+    engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk), metric_settled_s=0.5)
     return walk, run_offline(engine, walk)

@@ -16,7 +16,7 @@ from arcoord.engines.registry import build_engine
 
 
 def test_the_walk_is_tracked_and_becomes_metric(walk_run):
-    """Measured on this render: first pose 1.87 s, metric at 5.17 s (two settled windows), SE3 ATE of the metric
+    """Measured on this render: first pose 1.87 s, metric at 5.17 s (0.5 s of settled windows), SE3 ATE of the metric
     part 2.1 cm."""
     sequence, run = walk_run
     first = run.time_to_first_pose_s()
