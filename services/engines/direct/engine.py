@@ -465,7 +465,7 @@ class DirectEngine(Engine):
 
         The output goes back to the map's poses in a new epoch (its frame changes) until ``_settle`` flags it
         again. room2 flagged at 3 s, then turned fast for 12 s: its windows' fit rose to 0.6-1.2 and its map's
-        scale moved by up to 30 %% a window; kept metric through it, its SE3 ATE was 22.9 cm, unflagged 7.3.
+        scale moved by up to 30 % a window; kept metric through it, its SE3 ATE was 22.9 cm, unflagged 7.3.
         """
         log.info("%s: not metric from %.2f s: the scale window fits at %.2f (limit %.2f)", self.name, t_ns * 1e-9,
                  est.fit_rms, self.settings.metric_drop_fit)  # fmt: skip

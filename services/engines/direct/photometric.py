@@ -266,7 +266,7 @@ def _residuals(T, a, b, xn, rho, Ikf, image, fx, fy, cx, cy) -> np.ndarray:
 def _agreement(r: np.ndarray, huber: float) -> tuple[int, int, float, int]:
     """(visible, inliers, their mean residual, points) of per-point residuals ``r`` (NaN: not visible)."""
     seen = np.isfinite(r)
-    inl = seen & (np.where(seen, r, np.inf) < huber)
+    inl = r < huber  # (False where NaN)
     return int(np.count_nonzero(seen)), int(np.count_nonzero(inl)), float(r[inl].mean()) if inl.any() else 0.0, len(r)
 
 
