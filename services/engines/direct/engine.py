@@ -108,6 +108,7 @@ class DirectEngine(Engine):
         self._p_out: np.ndarray | None = None  # metric output position (local frame) of the last frame
         self._pending_m = np.zeros(3)  # drift corrections (keyframe reuse) the output has still to take
         self._c_at_rescale: np.ndarray | None = None  # camera centre (map frame) at the last scale correction
+        self._rescaled_at_id = 0  # the keyframe counter then: older keyframes keep their place (rescale_old_keyframes)
         self._out_t_ns: int | None = None
         self._last_T_map_cam: np.ndarray | None = None
         self._last_alignment: Alignment | None = None
@@ -483,32 +484,49 @@ class DirectEngine(Engine):
         short by ``factor``, and that difference (``output_rescale`` of it) joins the corrections the
         output takes gradually (``_pending_m``, at ``snap_rate_m_s``). Through H.264 at 3.5 Mbit/s the
         map's scale drifts between corrections (room2: windows of 0.67-0.96 in a row after the start).
+
+        The map is rescaled the same way (``rescale_old_keyframes`` False): about the camera centre at the
+        last correction, the keyframes made since and the current one; older keyframes stay where the output
+        left them. Rescaled about the origin, a keyframe 2 m from it moved by 2 cm per 1 % of correction,
+        and reusing it later pulled the output by that: table1's laps around the table were offset from each
+        other by 10 cm, each reuse of the first lap's keyframes snapping to where rescaling had moved them.
         """
         if self._metric and self._c_at_rescale is not None:
             drift = self.settings.output_rescale * (factor - 1.0) * (T_map_cam[:3, 3] - self._c_at_rescale)
             self._pending_m = self._pending_m + drift
-        self._rescale_map(factor)
-        self._c_at_rescale = T_map_cam[:3, 3] * factor
+        if self.settings.rescale_old_keyframes or self._c_at_rescale is None:
+            self._rescale_map(factor)
+            self._c_at_rescale = T_map_cam[:3, 3] * factor
+        else:
+            about = self._c_at_rescale
+            self._rescale_map(factor, about, self._rescaled_at_id)
+            self._c_at_rescale = about + factor * (T_map_cam[:3, 3] - about)
+        self._rescaled_at_id = self._keyframe_ids
 
-    def _rescale_map(self, factor: float) -> None:
-        """Scale the map (keyframe, depths, motion, scale window) by ``factor`` about its origin.
+    def _rescale_map(self, factor: float, about: np.ndarray | None = None, since_id: int = 0) -> None:
+        """Scale the map (keyframes, depths, motion, scale window) by ``factor`` about ``about`` (None: its origin).
 
         The IMU's scale is fed back into the map: monocular depth propagation drifts in scale from
         keyframe to keyframe (by 2.7x over 17 s on the arc sequence), which a scale applied to the
         output alone would have to chase; rescaled every half second, the map's drift stays small.
+        Keyframes made before ``since_id`` (but the current one) keep their pose and depths: the scale they
+        were made at was the one corrected then, and only the path since has drifted.
         """
+        o = np.zeros(3) if about is None else np.asarray(about, float)
         for kf in self._keyframes:
-            kf.T_map_cam[:3, 3] *= factor
+            if kf.keyframe_id < since_id and kf is not self.keyframe:
+                continue
+            kf.T_map_cam[:3, 3] = o + factor * (kf.T_map_cam[:3, 3] - o)
             kf.rho[kf.alive] /= factor
             kf.sigma2 /= factor**2
         self._T_cur_kf[:3, 3] *= factor
         self._motion[:3, 3] *= factor
-        self._samples = [ScaleSample(x.stamp_ns, x.R_map_cam, x.c_map * factor) for x in self._samples]
+        self._samples = [ScaleSample(x.stamp_ns, x.R_map_cam, o + factor * (x.c_map - o)) for x in self._samples]
         self._path_map *= factor
         self._path_at = {k: v * factor for k, v in self._path_at.items()}
         if self._last_T_map_cam is not None:
             self._last_T_map_cam = self._last_T_map_cam.copy()
-            self._last_T_map_cam[:3, 3] *= factor
+            self._last_T_map_cam[:3, 3] = o + factor * (self._last_T_map_cam[:3, 3] - o)
 
     # ------------------------------------------------------------------ output
 

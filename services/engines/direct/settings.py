@@ -90,6 +90,10 @@ class DirectSettings:
     output_rescale: float = 1.0  # share of each correction the output's path since the last one takes; offline
     # through H.264 at 3.5 Mbit/s, SE3 ATE cm without -> with: room2 24.0 -> 18.0, walk 19.0 -> 18.2, arc 3.6 -> 3.3,
     # multi3 7.2 -> 6.8, the others within 0.3 (sum of 9: 88.5 -> 80.8); on the raw frames 80.3 -> 80.0 (2.0: 84.3)
+    rescale_old_keyframes: bool = False  # a scale correction moves (and rescales) the keyframes made before the
+    # last one too, about the map's origin (True), or only the path since it (False, see DirectEngine._correct_scale);
+    # offline through H.264 at 3.3/3.5/3.7 Mbit/s, SE3 ATE sum of the 9 suite sequences (largest), cm: True
+    # 39.0 (8.5)/42.8 (8.8)/48.2 (10.4), False 29.2 (7.6)/26.0 (6.3)/23.8 (6.5); table1 8.5 -> 1.8 at 3.5
     # the output is flagged metric once the scale windows after the scale was found agree with the map's scale
     # (within metric_settled_tolerance) and fit well (the alignment's whitened residual at most metric_max_fit:
     # vision's path and the IMU's agree) for metric_settled_s (0: the first such window); it is unflagged (a new
