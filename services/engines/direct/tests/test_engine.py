@@ -98,9 +98,38 @@ def test_a_scale_correction_reaches_the_path_the_output_travelled_since_the_last
     engine._c_at_rescale = np.array([0.2, 0.0, 0.0])
     engine._correct_scale(0.9, make_transform(np.eye(3), np.array([1.2, 0.5, 0.0])))
     np.testing.assert_allclose(engine._pending_m, share * -0.1 * np.array([1.0, 0.5, 0.0]), atol=1e-12)
-    np.testing.assert_allclose(engine._c_at_rescale, [1.08, 0.45, 0.0])  # where the frame is in the new scale
-    engine._correct_scale(1.1, make_transform(np.eye(3), np.array([1.58, 0.45, 0.0])))  # 0.5 m on, 10 % short
+    # where the frame is in the new scale: the path since the last correction shrunk about where that one was
+    np.testing.assert_allclose(engine._c_at_rescale, [1.1, 0.45, 0.0])
+    engine._correct_scale(1.1, make_transform(np.eye(3), np.array([1.6, 0.45, 0.0])))  # 0.5 m on, 10 % short
     np.testing.assert_allclose(engine._pending_m, share * np.array([-0.1 + 0.05, -0.05, 0.0]), atol=1e-12)
+
+
+@pytest.mark.parametrize("old_too", [False, True])
+def test_a_scale_correction_leaves_the_keyframes_made_before_the_last_one_where_they_are(walk, old_too):
+    """Only the path since the last correction was travelled in the wrong scale: the keyframes made since (and the
+    current one) are rescaled about the camera centre of then; older ones keep their pose and depths, so reusing
+    one later does not pull the output to where rescaling would have moved it (``rescale_old_keyframes`` True:
+    every keyframe, about the map's origin)."""
+    from arcoord.common.geometry import make_transform
+    from arcoord.engines.direct.depth import first_keyframe
+    from arcoord.engines.direct.photometric import pyramid
+
+    engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk), rescale_old_keyframes=old_too)
+    levels = pyramid(walk.image(0), engine._levels)
+    keyframes = [first_keyframe(i, 0, levels, engine.K, engine.settings, 0) for i in range(3)]
+    for x, kf in enumerate(keyframes):
+        kf.T_map_cam = make_transform(np.eye(3), np.array([float(x), 0.0, 0.0]))
+    rho_before = [kf.rho.copy() for kf in keyframes]
+    engine._keyframes, engine.keyframe, engine._keyframe_ids = keyframes, keyframes[0], 3  # the first is current
+    engine._T_cur_kf, engine._motion = np.eye(4), np.eye(4)
+    engine._c_at_rescale, engine._rescaled_at_id = np.array([1.5, 0.0, 0.0]), 2  # the third was made since then
+    engine._correct_scale(1.1, make_transform(np.eye(3), np.array([2.5, 0.0, 0.0])))
+    x_after = [kf.T_map_cam[0, 3] for kf in keyframes]
+    np.testing.assert_allclose(x_after, [0.0, 1.1, 2.2] if old_too else [1.5 - 1.1 * 1.5, 1.0, 1.5 + 1.1 * 0.5])
+    for kf, rho, rescaled in zip(keyframes, rho_before, [True, old_too, True]):
+        np.testing.assert_allclose(kf.rho, rho / 1.1 if rescaled else rho)
+    np.testing.assert_allclose(engine._c_at_rescale, [2.75, 0.0, 0.0] if old_too else [2.6, 0.0, 0.0])
+    assert engine._rescaled_at_id == 3
 
 
 def test_bad_frames_are_refused(walk):
