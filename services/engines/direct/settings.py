@@ -103,7 +103,9 @@ class DirectSettings:
     # with the first scale from 1.5 s and 2 windows (above) 62.6 / 22.9, 9.8 % (room2 flagged at 3.0 s, before
     # 12 s of fast turns in which its fit rose to 0.4-1.2 while the others' stayed under 0.3), with the drop at
     # 0.5 47.0 / 7.3, 9.8 % (but table1 8.6 and multi2 8.4: flagged at 3-4 s, their scale 5 % short), over 1.5 s
-    # 42.8 / 7.4, 8.6 % (at most 8.8, walk)
+    # 42.8 / 7.4, 8.6 % (at most 8.8, walk). With rescale_old_keyframes False, the relative oracle paired with the
+    # other engines of one run through the stack (ATE sum, largest, cm; gain relative / absolute): over 1.5 s 26.0,
+    # 6.3; 6.6 / 7.3 %; over 0.5 s 29.2, 8.4 (multi2); 7.7 / 9.0 %; the first window 29.9, 8.9; 8.7 / 9.5 %
     metric_settled_tolerance: float = 0.05
     metric_max_fit: float = 0.3
     metric_settled_s: float = 1.5
