@@ -494,13 +494,10 @@ class DirectEngine(Engine):
         if self._metric and self._c_at_rescale is not None:
             drift = self.settings.output_rescale * (factor - 1.0) * (T_map_cam[:3, 3] - self._c_at_rescale)
             self._pending_m = self._pending_m + drift
-        if self.settings.rescale_old_keyframes or self._c_at_rescale is None:
-            self._rescale_map(factor)
-            self._c_at_rescale = T_map_cam[:3, 3] * factor
-        else:
-            about = self._c_at_rescale
-            self._rescale_map(factor, about, self._rescaled_at_id)
-            self._c_at_rescale = about + factor * (T_map_cam[:3, 3] - about)
+        about = None if self.settings.rescale_old_keyframes else self._c_at_rescale
+        self._rescale_map(factor, about, 0 if about is None else self._rescaled_at_id)
+        o = np.zeros(3) if about is None else about
+        self._c_at_rescale = o + factor * (T_map_cam[:3, 3] - o)
         self._rescaled_at_id = self._keyframe_ids
 
     def _rescale_map(self, factor: float, about: np.ndarray | None = None, since_id: int = 0) -> None:
