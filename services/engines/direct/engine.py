@@ -383,7 +383,7 @@ class DirectEngine(Engine):
             self._samples.pop(0)
         self._since_alignment += 1
         span_s = (t_ns - self._samples[0].stamp_ns) * 1e-9
-        if span_s < s.scale_min_window_s or self._since_alignment < 5:
+        if span_s < s.scale_min_window_s or self._since_alignment < s.scale_align_every:
             return
         self._since_alignment = 0
         try:
@@ -442,14 +442,16 @@ class DirectEngine(Engine):
         """Flag the output metric once the windows since the scale was found agree and fit for ``metric_settled_s``.
 
         A window agrees when it finds the map within ``metric_settled_tolerance`` of its scale and fits: the
-        alignment's whitened residual is at most ``metric_max_fit``. A young map's scale moves while its
+        alignment's whitened residual is at most ``metric_max_fit`` (and its scale's sigma is within
+        ``metric_max_sigma_ratio`` of it). A young map's scale moves while its
         depths converge (through H.264, room2's first windows after the scale was found asked for 0.94, 0.95,
         0.72, 0.86, ...) and its path then fits the IMU's badly (0.4-1.2 on room2's fast turns, against 0.05-0.25
         elsewhere): flagged then, the output's first seconds carried that error. Until then the map is rescaled
         as after, only the output is not called metric; one window that does not agree starts again.
         """
         s = self.settings
-        close = abs(est.scale - 1.0) <= s.metric_settled_tolerance and est.fit_rms <= s.metric_max_fit
+        close = (abs(est.scale - 1.0) <= s.metric_settled_tolerance and est.fit_rms <= s.metric_max_fit
+                 and est.sigma <= s.metric_max_sigma_ratio * est.scale)  # fmt: skip
         self._settled = self._settled + 1 if close else 0
         if self._settled == 1:
             self._settled_from_ns = t_ns

@@ -80,6 +80,10 @@ class DirectSettings:
     propagation_sigma_ratio: float = 0.05  # inverse-depth sigma added (per inverse depth) when carried over
     # scale from the IMU: windowed visual-inertial alignment
     scale_sample_every: int = 3  # frames between alignment samples
+    scale_align_every: int = 5  # samples between alignments; 3 (every 0.3 s), offline through H.264 at 3.3/3.5/3.7
+    # Mbit/s, paired with one stack run's vio and ORB-SLAM3: SE3 ATE sum of the 9 (largest) 29.4 (5.6)/27.3 (6.5)/
+    # 26.4 (9.6, walk) cm against 29.2 (7.6)/26.0 (6.3)/23.8 (6.5); what direct adds to the relative oracle 4.8/7.2/
+    # 4.1 % against 4.6/6.6/3.9, to the absolute 4.7/5.1/5.1 against 3.4/7.3/3.4
     scale_window_s: float = 4.0
     scale_min_window_s: float = 1.5  # the first alignment needs this much motion history
     scale_max_sigma_ratio: float = 0.08  # a later estimate less sure (sigma / scale) corrects less (by the square)
@@ -108,6 +112,13 @@ class DirectSettings:
     # 6.3; 6.6 / 7.3 %; over 0.5 s 29.2, 8.4 (multi2); 7.7 / 9.0 %; the first window 29.9, 8.9; 8.7 / 9.5 %
     metric_settled_tolerance: float = 0.05
     metric_max_fit: float = 0.3
+    metric_max_sigma_ratio: float = 1.0  # ... and the window's scale is this sure (sigma / scale at most; 1: any)
+    # Flagged at the first agreeing window (tolerance 0.03, settled 0 s, the first alignment from 1.0 s, alignments
+    # every 3 samples, snap 0.3 m/s), offline as above: relative 6.3/12.9/6.5 %, absolute 5.4/8.8/4.9 %, but the largest
+    # ATE 6.4/8.0/11.9 cm (walk at 3.7: flagged at 2 s on a scale that put its first 8 s 20 cm off); the same with
+    # sigma at most 0.12: ATE 5.7/6.2/3.8 but relative 2.9/7.6/4.6 % (walk metric at 23 s, multi2 at 15 s: their
+    # windows stay 14 % unsure); 0.6 s settled instead: 5.6/11.7/5.8 %, walk 11.7 cm at 3.7. So the gain of an
+    # early flag comes from windows whose scale is unsure and right by chance: none of these is the default
     metric_settled_s: float = 1.5
     metric_drop_fit: float = 0.5
     gyro_bias_track_gain: float = 0.02  # per frame: share of the rotation prior's innovation taken off the bias

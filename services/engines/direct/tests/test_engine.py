@@ -132,6 +132,32 @@ def test_a_scale_correction_leaves_the_keyframes_made_before_the_last_one_where_
     assert engine._rescaled_at_id == 3
 
 
+@pytest.mark.parametrize("every", [3, 5])
+def test_the_scale_window_is_aligned_every_few_samples_once_it_spans_enough(walk, monkeypatch, every):
+    """One alignment per ``scale_align_every`` samples, from the first with ``scale_min_window_s`` of history on."""
+    import arcoord.engines.direct.engine as direct_engine
+    from arcoord.common.geometry import make_transform
+
+    engine = DirectEngine(
+        "direct", DeviceCalibration.of_sequence(walk), scale_align_every=every, scale_min_window_s=1.0
+    )
+    stamps = walk.frame_stamps_ns[::3][:40]  # a sample every third frame (0.1 s): 4 s
+    engine._imu.append(walk.imu_between(int(stamps[0]) - 1, int(stamps[-1])))
+    aligned_at = []
+
+    def counted(samples, *args, **kwargs):
+        aligned_at.append(samples[-1].stamp_ns)
+        raise direct_engine.EngineError("counted only")
+
+    monkeypatch.setattr(direct_engine, "align_scale", counted)
+    for k, stamp in enumerate(stamps):
+        engine._add_scale_sample(int(stamp), make_transform(np.eye(3), np.array([0.01 * k, 0.0, 0.0])))
+    spans_s = (np.array(aligned_at) - stamps[0]) * 1e-9
+    assert spans_s[0] >= 1.0 and np.all(np.diff(aligned_at) == aligned_at[1] - aligned_at[0])
+    assert np.isclose((aligned_at[1] - aligned_at[0]) * 1e-9, every * 0.1, atol=0.01)
+    assert len(aligned_at) == 1 + (len(stamps) - 1 - np.searchsorted(stamps, int(aligned_at[0]))) // every
+
+
 def test_bad_frames_are_refused(walk):
     engine = build_engine("direct", DeviceCalibration.of_sequence(walk))
     assert isinstance(engine, DirectEngine)
@@ -171,25 +197,28 @@ def test_a_gyroscope_bias_shows_in_the_tracked_rotation_and_is_taken_off(walk):
     np.testing.assert_allclose(engine._gyro_bias, 0.1 * bias_imu, rtol=0.02, atol=1e-5)
 
 
-def _window(scale: float, fit: float = 0.1):
+def _window(scale: float, fit: float = 0.1, sigma: float = 0.03):
     from arcoord.engines.direct.scale import ScaleEstimate
 
-    return ScaleEstimate(scale, 0.03, np.array([0.0, 0.0, -9.81]), np.nan, np.zeros(3), np.zeros(3), 1.0, None, fit)
+    return ScaleEstimate(scale, sigma, np.array([0.0, 0.0, -9.81]), np.nan, np.zeros(3), np.zeros(3), 1.0, None, fit)
 
 
 def test_the_output_is_called_metric_only_once_the_maps_scale_has_settled(walk):
-    """After the scale is found, the windows must find the map within the tolerance of its scale and fit well
-    for ``metric_settled_s``; one that does not (off in scale, or fitting badly) starts again."""
+    """After the scale is found, the windows must find the map within the tolerance of its scale, fit well and be
+    sure of their scale for ``metric_settled_s``; one that does not (off in scale, fitting badly, or unsure)
+    starts again."""
     engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk), metric_settled_s=1.0,
-                          metric_settled_tolerance=0.05, metric_max_fit=0.3)  # fmt: skip
+                          metric_settled_tolerance=0.05, metric_max_fit=0.3, metric_max_sigma_ratio=0.1)  # fmt: skip
     half_s = 500_000_000
-    windows = [(0.97, 0.1), (1.02, 0.1), (0.90, 0.1), (1.04, 0.1), (0.99, 0.1), (1.0, 0.6), (1.01, 0.1),
-               (0.99, 0.2)]  # fmt: skip
-    for k, (scale, fit) in enumerate(windows):  # never 1 s of agreeing windows: 0.5 s, then a scale, then a fit
-        engine._settle(_window(scale, fit), k * half_s)
+    windows = [(0.97, 0.1, 0.03), (1.02, 0.1, 0.03), (0.90, 0.1, 0.03), (1.04, 0.1, 0.03), (0.99, 0.1, 0.03),
+               (1.0, 0.6, 0.03), (1.01, 0.1, 0.03), (0.99, 0.2, 0.03), (1.0, 0.1, 0.12), (1.0, 0.1, 0.09),
+               (1.01, 0.1, 0.05)]  # fmt: skip
+    # never 1 s of agreeing windows: 0.5 s, then a scale, then a fit, then a sigma
+    for k, (scale, fit, sigma) in enumerate(windows):
+        engine._settle(_window(scale, fit, sigma), k * half_s)
         assert not engine._metric, k
     engine._p_out = np.zeros(3)
-    engine._settle(_window(1.01), len(windows) * half_s)  # 1 s after the window at 6 (1.01, fit 0.1)
+    engine._settle(_window(1.01), len(windows) * half_s)  # 1 s after the window at 9 (1.0, fit 0.1, sigma 0.09)
     assert engine._metric and engine._p_out is None  # the metric path starts at this frame
 
 
