@@ -517,7 +517,8 @@ def print_tables(report: dict, console) -> None:
                     f"  {engine} adds {_pct(c['gain'])} %: the oracle of all {_cm(c['oracle_m'])} cm, of the others "
                     f"alone {_cm(c['others_oracle_m'])} cm; it beats the others' oracle in {_pct(c['won_share'])} % "
                     f"of {c['entries']} {unit}; on the {c['entries_it_scored']} it scored it adds "
-                    f"{_pct(c['gain_where_it_scored'])} %"
+                    f"{_pct(c['gain_where_it_scored'])} %; {_pct(c.get('others_unscored_share'))} % of the others' "
+                    f"squared error lies in the {c['entries'] - c['entries_it_scored']} it did not score"
                 )
 
     for key, group in report.get("summary", {}).items():

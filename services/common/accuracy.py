@@ -57,6 +57,12 @@ def _pct(values: np.ndarray, q: float) -> float | None:
     return float(np.percentile(values, q)) if values.size else None
 
 
+def _share(part: np.ndarray, whole: np.ndarray) -> float | None:
+    """``part``'s share of ``whole``'s squared error (None where ``whole`` has none)."""
+    total = float(np.sum(whole**2))
+    return float(np.sum(part**2)) / total if total > 0.0 else None
+
+
 def _rmse(errors: np.ndarray) -> float | None:
     return float(np.sqrt(np.mean(errors**2))) if errors.size else None
 
@@ -264,7 +270,9 @@ def oracle_contributions(full: list[OracleErrors], without: dict[str, list[Oracl
 
     ``gain`` is 1 - RMSE(all) / RMSE(others); ``won_share`` the share of those entries where the engine's
     error is below the others' oracle (it wins what the others lose); ``gain_where_it_scored`` the gain on
-    the entries the engine itself scored (an engine metric late can win nothing before).
+    the entries the engine itself scored (an engine metric late can win nothing before);
+    ``others_unscored_share`` the share of the others' oracle's squared error on the entries the engine did not
+    score (what no accuracy of its own could win back, unless it scored earlier).
     """
     picked = np.concatenate([o.picked_m for o in full])
     out: dict[str, Any] = {}
@@ -286,6 +294,7 @@ def oracle_contributions(full: list[OracleErrors], without: dict[str, list[Oracl
             "won_share": float(np.mean(own[both] < others[both])) if both.any() else None,
             "entries_it_scored": int(np.count_nonzero(where)),
             "gain_where_it_scored": None if w_all is None or not w_others else float(1.0 - w_all / w_others),
+            "others_unscored_share": _share(others[both & ~np.isfinite(own)], others[both]),
         }
     return out
 

@@ -199,5 +199,13 @@ def test_an_engines_contribution_is_the_oracle_with_it_against_the_others_alone(
     share = oracle_contributions(full, without)["c"]
     assert share["entries"] == 29 and share["entries_it_scored"] == 14
     assert share["gain_where_it_scored"] > share["gain"] > 0.0
+    # the others' error c could not win: a drifts until window 20, b from window 10; c scored from window 15 on
+    others = without["c"][0].picked_m
+    assert share["others_unscored_share"] == pytest.approx(np.sum(others[:15] ** 2) / np.sum(others**2))
+    assert 0.0 < share["others_unscored_share"] < 1.0
+    assert rel["c"]["others_unscored_share"] == 0.0  # c scored every window
+    never = drifting(gt, "c", 0.004, (0, 10), metric=np.zeros(N, bool))
+    unscored = oracle_contributions([relative_oracle_errors(gt, [a, b, never])], without)["c"]
+    assert unscored["others_unscored_share"] == 1.0 and unscored["gain"] == 0.0
     with pytest.raises(Exception, match="same entries"):
         oracle_contributions(full, {"c": [relative_oracle_errors(gt, [a, b], window=5)]})
