@@ -37,7 +37,9 @@ class DirectSettings:
     imu_translation_sigma_m: float = 0.01  # the IMU's translation since the last frame as a prior (0: off), once a
     # sure scale window gave the velocity (room2's young map lost 3/4 of its scale on a turn without it); offline
     # through H.264 3.5 Mbit/s, SE3 ATE sum of the 9, cm: off 37.1, 0.01 32.8 (without the sure-window gate 36.3,
-    # walk 7.3 -> 14.2), 0.02 ungated 46.8
+    # walk 7.3 -> 14.2), 0.02 ungated 46.8; with the keyframes left in place, at 3.3/3.5/3.7 Mbit/s: 0.01 29.2/26.0/
+    # 23.8, 0.005 32.9/21.2/23.9 (what direct adds to the relative oracle 5.2/6.9/3.3 % against 4.6/6.6/3.9), 0.003
+    # at 3.5 23.1; the carried velocity corrected by 5-20 % of each frame's miss: no gain (3.5: 24.3-29.0)
     max_log_gain: float = 1.0  # |a| at most (exposure within e^-1..e^1 of the keyframe's) ...
     max_offset_grey: float = 40.0  # ... and |b|
     min_inlier_ratio: float = 0.45  # of the visible points with |r| < huber: below -> tracking failed
@@ -76,7 +78,10 @@ class DirectSettings:
     reuse_inlier_ratio: float = 0.75  # ... and this share of those agree
     reuse_max_drift_ratio: float = 0.03  # ... and it moves the frame by at most this share of the path since it ...
     reuse_max_rotation_deg: float = 2.0  # ... and turns it by at most this
-    snap_rate_m_s: float = 0.1  # the output takes a reused keyframe's drift correction at most this fast
+    snap_rate_m_s: float = 0.1  # the output takes a reused keyframe's drift correction at most this fast; offline
+    # through H.264 at 3.5 Mbit/s, SE3 ATE sum of the 9 (largest) and what direct adds to the relative oracle: 0 (never)
+    # 72.4 cm (25.2)/7.0 %, 0.03 30.6 (11.4)/6.4 %, 0.1 26.0 (6.3)/6.6 %, 0.3 27.9 (6.4)/7.0 %: the windows a
+    # correction crosses (336 of 810) are lost to the drift it corrects, not to how fast it is taken
     propagation_sigma_ratio: float = 0.05  # inverse-depth sigma added (per inverse depth) when carried over
     # scale from the IMU: windowed visual-inertial alignment
     scale_sample_every: int = 3  # frames between alignment samples
