@@ -564,7 +564,8 @@ def print_tables(report: dict, console) -> None:
 
 def plot_contributions(report: dict, path: Path) -> Path | None:
     """Per engine, what it adds to the suite's absolute and relative oracles (gain overall, on the entries it
-    scored, and the share it wins), one row of panels per bitrate and mode."""
+    scored, the share it wins, and the share of the others' error in entries it did not score), one row of panels
+    per bitrate and mode."""
     groups = {k: v for k, v in report.get("suite_oracle", {}).items() if any("added_by" in o for o in v.values())}
     if not groups:
         return None
@@ -580,10 +581,11 @@ def plot_contributions(report: dict, path: Path) -> Path | None:
             added = both[kind].get("added_by", {})
             engines = list(added)
             x = np.arange(len(engines))
-            bars = (("gain", "oracle gain"), ("gain_where_it_scored", "where it scored"), ("won_share", "share won"))
+            bars = (("gain", "oracle gain"), ("gain_where_it_scored", "where it scored"), ("won_share", "share won"),
+                    ("others_unscored_share", "others' error it did not score"))  # fmt: skip
             for k, (field, label) in enumerate(bars):
-                values = [100 * (added[e][field] or 0.0) for e in engines]
-                ax.bar(x + (k - 1) * 0.27, values, 0.27, label=label)
+                values = [100 * (added[e].get(field) or 0.0) for e in engines]
+                ax.bar(x + (k - 1.5) * 0.2, values, 0.2, label=label)
             ax.axhline(10, color="k", lw=0.8, ls="--")
             ax.set_xticks(x, engines, fontsize=8)
             ax.set_ylabel("%")
