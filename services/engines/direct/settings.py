@@ -54,10 +54,11 @@ class DirectSettings:
     # depth filter: inverse depth per point, Gaussian, fused over frames by epipolar line search
     initial_inverse_depth: float = 0.5  # 1/m, the first keyframe's flat guess (a room: 2 m)
     initial_sigma_ratio: float = 0.6  # sigma of a new point's inverse depth / its inverse depth
-    depth_update_every: int = 3  # frames between epipolar searches; none below a translation parallax (|t| x mean
-    # inverse depth) of 0.01, offline through H.264 at 3.3/3.5/3.7 Mbit/s: SE3 ATE sum of the 9 (largest) 26.9 (5.5)/
-    # 21.2 (4.4)/28.5 (7.7) cm against 29.2 (7.6)/26.0 (6.3)/23.8 (6.5), what direct adds to the relative oracle
-    # 5.5/6.0/4.8 % against 4.6/6.6/3.9: within the bitrate's noise (0.005 and 0.02 at 3.5: 25.8 and 28.3 cm)
+    depth_update_every: int = 3  # frames between epipolar searches; tried, not kept: skipping them below a translation
+    # parallax (|t| x mean inverse depth) of 0.01, offline through H.264 at 3.3/3.5/3.7 Mbit/s: SE3 ATE sum of the 9
+    # (largest) 26.9 (5.5)/21.2 (4.4)/28.5 (7.7) cm against 29.2 (7.6)/26.0 (6.3)/23.8 (6.5), what direct adds to the
+    # relative oracle 5.5/6.0/4.8 % against 4.6/6.6/3.9: within the bitrate's noise (0.005 and 0.02 at 3.5: 25.8 and
+    # 28.3 cm)
     max_search_samples: int = 24  # epipolar search positions at most (>= 1 px apart)
     min_search_px: float = 1.0  # shorter search segments (too little baseline) are skipped
     min_epipolar_gradient: float = 5.0  # gradient along the epipolar line a search needs (grey/px)
