@@ -422,6 +422,10 @@ class DirectEngine(Engine):
             self._p_out = None
             self._settled = 0
             self._metric = False  # (flagged by the windows that follow, see _settle)
+            if s.metric_sure_at_found and self._sure(est):
+                self._metric = True
+                log.info("%s: metric at %.2f s: the scale found is sure (%.3f +- %.3f, fit %.2f)", self.name,
+                         t_ns * 1e-9, est.scale, est.sigma, est.fit_rms)  # fmt: skip
         elif est.sigma <= 0.3 * est.scale:  # corrected as far as the estimate is sure
             gain = s.scale_smoothing * min(1.0, (s.scale_max_sigma_ratio * est.scale / est.sigma) ** 2)
             factor = 1.0 + gain * (est.scale - 1.0)
@@ -447,7 +451,8 @@ class DirectEngine(Engine):
         depths converge (through H.264, room2's first windows after the scale was found asked for 0.94, 0.95,
         0.72, 0.86, ...) and its path then fits the IMU's badly (0.4-1.2 on room2's fast turns, against 0.05-0.25
         elsewhere): flagged then, the output's first seconds carried that error. Until then the map is rescaled
-        as after, only the output is not called metric; one window that does not agree starts again.
+        as after, only the output is not called metric; one window that does not agree starts again. One that
+        agrees and is sure (``_sure``) flags it at once.
         """
         s = self.settings
         close = (abs(est.scale - 1.0) <= s.metric_settled_tolerance and est.fit_rms <= s.metric_max_fit
@@ -455,13 +460,18 @@ class DirectEngine(Engine):
         self._settled = self._settled + 1 if close else 0
         if self._settled == 1:
             self._settled_from_ns = t_ns
-        if self._settled and (t_ns - self._settled_from_ns) * 1e-9 >= s.metric_settled_s:
+        if self._settled and (self._sure(est) or (t_ns - self._settled_from_ns) * 1e-9 >= s.metric_settled_s):
             self._metric = True
             self._p_out = None  # the output's path starts here
             log.info("%s: metric at %.2f s: %d windows over %.1f s within %.0f %% of the map's scale, fit at most "
                      "%.2f (last %.3f +- %.3f, fit %.2f)", self.name, t_ns * 1e-9, self._settled,
                      (t_ns - self._settled_from_ns) * 1e-9, 100 * s.metric_settled_tolerance, s.metric_max_fit,
                      est.scale, est.sigma, est.fit_rms)  # fmt: skip
+
+    def _sure(self, est) -> bool:
+        """Whether one window's scale is sure enough to flag the output metric without waiting for others."""
+        s = self.settings
+        return est.sigma <= s.metric_sure_sigma_ratio * est.scale and est.fit_rms <= s.metric_sure_fit
 
     def _unsettle(self, est, t_ns: int) -> None:
         """Stop flagging the output metric: vision's path and the IMU's no longer agree (a window fits badly).

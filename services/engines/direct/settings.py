@@ -130,6 +130,20 @@ class DirectSettings:
     # early flag comes from windows whose scale is unsure and right by chance: none of these is the default
     metric_settled_s: float = 1.5
     metric_drop_fit: float = 0.5
+    # ... but a window that agrees and is sure (sigma / scale at most metric_sure_sigma_ratio, fit at most
+    # metric_sure_fit; 0: none is) flags it at once, and so does the first scale when metric_sure_at_found and it is
+    # that sure. Offline through H.264 at 3.3/3.5/3.7 Mbit/s, paired with one stack run's vio and ORB-SLAM3, what
+    # direct adds to the relative / absolute oracle, %, and SE3 ATE sum of the 9 (largest), cm: without (above)
+    # 4.6/6.6/3.9, 3.4/7.3/3.4, 29.2 (7.6)/26.0 (6.3)/23.8 (6.5); sigma 6 % 5.3/8.1/4.4, 3.5/9.5/3.6, 29.6 (7.6)/
+    # 26.2 (6.2)/24.6 (6.5) (8 %: the same); and at the scale found (these) 5.3/9.1/4.5, 3.5/10.4/3.5, 29.6 (7.6)/
+    # 26.1 (6.1)/24.7 (6.5): table1 metric at 2.1 s at 3.5, at 4.5 s at 3.3 and 3.7, where its first windows fit at
+    # 0.34-0.52 (the map's first 0.5 s of path fits the IMU at 1.0-1.4 against 0.1-0.4 after; it leaves the window).
+    # A robust scale and fit (Huber 0.15 on the sample pairs) for all of it (sure at 8 %, fit 0.25): 6.1/7.9/7.4,
+    # 6.6/7.1/8.5, but the largest ATE 18.0/23.9/10.6 (room2, room2, room1: the disagreement of room2's fast turns
+    # was hidden, the drop did not fire)
+    metric_sure_sigma_ratio: float = 0.06
+    metric_sure_fit: float = 0.2
+    metric_sure_at_found: bool = True
     gyro_bias_track_gain: float = 0.02  # per frame: share of the rotation prior's innovation taken off the bias
     # (0.01: 59.1, 0.05: 61.2; the scale window's bias correction below kept: without it 47.4)
     gyro_bias_gain: float = 0.3  # each alignment's gyroscope bias correction is applied this far

@@ -197,18 +197,20 @@ def test_a_gyroscope_bias_shows_in_the_tracked_rotation_and_is_taken_off(walk):
     np.testing.assert_allclose(engine._gyro_bias, 0.1 * bias_imu, rtol=0.02, atol=1e-5)
 
 
-def _window(scale: float, fit: float = 0.1, sigma: float = 0.03):
+def _window(scale: float, fit: float = 0.1, sigma: float = 0.03, gravity_norm_free: float = np.nan):
     from arcoord.engines.direct.scale import ScaleEstimate
 
-    return ScaleEstimate(scale, sigma, np.array([0.0, 0.0, -9.81]), np.nan, np.zeros(3), np.zeros(3), 1.0, None, fit)
+    return ScaleEstimate(scale, sigma, np.array([0.0, 0.0, -9.81]), gravity_norm_free, np.zeros(3), np.zeros(3), 1.0,
+                         None, fit)  # fmt: skip
 
 
 def test_the_output_is_called_metric_only_once_the_maps_scale_has_settled(walk):
     """After the scale is found, the windows must find the map within the tolerance of its scale, fit well and be
     sure of their scale for ``metric_settled_s``; one that does not (off in scale, fitting badly, or unsure)
-    starts again."""
+    starts again (no window is sure enough to flag it alone: see the next test)."""
     engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk), metric_settled_s=1.0,
-                          metric_settled_tolerance=0.05, metric_max_fit=0.3, metric_max_sigma_ratio=0.1)  # fmt: skip
+                          metric_settled_tolerance=0.05, metric_max_fit=0.3, metric_max_sigma_ratio=0.1,
+                          metric_sure_sigma_ratio=0.0)  # fmt: skip
     half_s = 500_000_000
     windows = [(0.97, 0.1, 0.03), (1.02, 0.1, 0.03), (0.90, 0.1, 0.03), (1.04, 0.1, 0.03), (0.99, 0.1, 0.03),
                (1.0, 0.6, 0.03), (1.01, 0.1, 0.03), (0.99, 0.2, 0.03), (1.0, 0.1, 0.12), (1.0, 0.1, 0.09),
@@ -220,6 +222,35 @@ def test_the_output_is_called_metric_only_once_the_maps_scale_has_settled(walk):
     engine._p_out = np.zeros(3)
     engine._settle(_window(1.01), len(windows) * half_s)  # 1 s after the window at 9 (1.0, fit 0.1, sigma 0.09)
     assert engine._metric and engine._p_out is None  # the metric path starts at this frame
+
+
+def test_a_sure_window_flags_the_output_metric_at_once(walk):
+    """A window that agrees and is sure of its scale (sigma and fit within ``metric_sure_*``) needs no others;
+    one that agrees but is less sure, or fits less well, waits ``metric_settled_s`` as before."""
+    engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk), metric_settled_s=1.0,
+                          metric_settled_tolerance=0.05, metric_max_fit=0.3, metric_sure_sigma_ratio=0.06,
+                          metric_sure_fit=0.2)  # fmt: skip
+    tenth_s = 100_000_000
+    engine._settle(_window(1.02, fit=0.1, sigma=0.07), 0)  # agrees, 7 % unsure
+    engine._settle(_window(0.99, fit=0.25, sigma=0.03), tenth_s)  # agrees, fits less well
+    engine._settle(_window(1.10, fit=0.1, sigma=0.03), 2 * tenth_s)  # sure, but 10 % off the map's scale
+    assert not engine._metric
+    engine._settle(_window(1.01, fit=0.15, sigma=0.05), 3 * tenth_s)
+    assert engine._metric
+
+
+@pytest.mark.parametrize("sigma_ratio, at_found, metric", [(0.05, True, True), (0.08, True, False),
+                                                           (0.05, False, False)])  # fmt: skip
+def test_a_sure_first_scale_flags_the_output_metric_as_it_is_found(walk, sigma_ratio, at_found, metric):
+    """With ``metric_sure_at_found``, the windows that find the scale flag the output metric when the last is
+    sure (table1 at 3.5 Mbit/s: metric at 2.1 s rather than 4.5 s); otherwise, or less sure, the next ones do."""
+    engine = DirectEngine("direct", DeviceCalibration.of_sequence(walk), scale_agreeing_windows=2,
+                          metric_sure_sigma_ratio=0.06, metric_sure_fit=0.2, metric_sure_at_found=at_found)  # fmt: skip
+    epoch = engine.map_epoch
+    for k in range(2):
+        engine._take_window(_window(2.0, fit=0.1, sigma=sigma_ratio * 2.0, gravity_norm_free=9.8), k, np.eye(4))
+    assert engine._gravity_map is not None and engine.map_epoch == epoch + 1  # the scale was found
+    assert engine._metric == metric
 
 
 def test_a_window_that_fits_badly_unflags_the_metric_output_in_a_new_epoch(walk):
