@@ -9,6 +9,8 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import threading
+import time
 from collections.abc import Iterator
 
 import zenoh
@@ -19,6 +21,7 @@ from arcoord.common.settings import BusSettings
 log = logging.getLogger(__name__)
 
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
+CALLBACK_THREAD_JOIN_S = 2.0  # after close, at most this long for the session's callback threads to end
 
 
 def zenoh_config(bus: BusSettings) -> zenoh.Config:
@@ -40,7 +43,8 @@ def zenoh_config(bus: BusSettings) -> zenoh.Config:
 
 @contextlib.contextmanager
 def open_session(bus: BusSettings) -> Iterator[zenoh.Session]:
-    """An open Zenoh session for ``bus``, closed on exit."""
+    """An open Zenoh session for ``bus``, closed on exit (and its callback threads ended, see below)."""
+    before = {t.ident for t in threading.enumerate()}
     try:
         session = zenoh.open(zenoh_config(bus))
     except zenoh.ZError as exc:
@@ -49,6 +53,22 @@ def open_session(bus: BusSettings) -> Iterator[zenoh.Session]:
         yield session
     finally:
         session.close()
+        _join_callback_threads(before)
+
+
+def _join_callback_threads(before: set, timeout_s: float = CALLBACK_THREAD_JOIN_S) -> None:
+    """Wait for the daemon threads zenoh started for Python callbacks since ``before`` to end.
+
+    A callback passed to ``declare_subscriber`` runs on a Python thread of zenoh's ("... (pyo3-closure)"),
+    a daemon when the subscriber was declared on a daemon thread (the gateway's event loop). Closing the
+    session ends them, but not at once: one still running when the interpreter finalizes aborts the
+    whole process ("FATAL: exception not rethrown", exit -6, seen on SIGTERM under load). The interpreter
+    joins the others itself.
+    """
+    deadline = time.monotonic() + timeout_s
+    for thread in threading.enumerate():
+        if thread.daemon and thread.ident not in before and "pyo3-closure" in thread.name:
+            thread.join(max(0.0, deadline - time.monotonic()))
 
 
 def router_settings(listen: str = DEFAULT_ROUTER_ENDPOINT) -> BusSettings:

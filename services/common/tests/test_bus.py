@@ -97,3 +97,29 @@ def test_peers_of_one_router_exchange_samples(zenoh_router):
             publisher.put(bus_pb2.VideoPacket(access_unit=b"\x00\x00\x01").SerializeToString())
         assert done.wait(5.0)
         assert parse(bus_pb2.VideoPacket, received[0]).access_unit == b"\x00\x00\x01"
+
+
+def test_closing_a_session_ends_the_callback_threads_of_subscribers_declared_on_a_daemon_thread(bus_client):
+    """zenoh runs a Python callback on a thread of its own, a daemon when declared on a daemon thread (the
+    gateway's event loop); one still running when the interpreter finalizes aborts the process (exit -6), so
+    ``open_session`` waits for them on close. Here the callback is busy as the session closes."""
+    busy, declared = threading.Event(), threading.Event()
+
+    def on_sample(sample):
+        busy.set()
+        time.sleep(0.5)
+
+    with open_session(bus_client) as session:
+
+        def declare():
+            session.declare_subscriber("arcoord/test/slow", on_sample)
+            declared.set()
+
+        threading.Thread(target=declare, daemon=True).start()
+        assert declared.wait(5.0)
+        time.sleep(0.3)  # the subscription reaches the router
+        session.put("arcoord/test/slow", b"x")
+        assert busy.wait(5.0)
+        callback_threads = [t for t in threading.enumerate() if "pyo3-closure" in t.name and t.daemon]
+        assert callback_threads  # (what zenoh does: if it changes, this test says so)
+    assert not any(t.is_alive() for t in callback_threads)

@@ -140,7 +140,8 @@ class DirectSettings:
     # 0.34-0.52 (the map's first 0.5 s of path fits the IMU at 1.0-1.4 against 0.1-0.4 after; it leaves the window).
     # A robust scale and fit (Huber 0.15 on the sample pairs) for all of it (sure at 8 %, fit 0.25): 6.1/7.9/7.4,
     # 6.6/7.1/8.5, but the largest ATE 18.0/23.9/10.6 (room2, room2, room1: the disagreement of room2's fast turns
-    # was hidden, the drop did not fire)
+    # was hidden, the drop did not fire); for the settling only (the drop on the plain fit), at 3.5 against these
+    # paired alike: 9.9 against 12.3, 10.9 against 13.8, 24.0 (5.4) against 26.1 (6.1): not kept
     metric_sure_sigma_ratio: float = 0.06
     metric_sure_fit: float = 0.2
     metric_sure_at_found: bool = True

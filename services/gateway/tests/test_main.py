@@ -44,7 +44,7 @@ def test_the_process_serves_until_sigterm(bus_endpoint):
             assert "arcoord_gateway_sessions 1.0" in metrics and "arcoord_gateway_pose_latency_seconds" in metrics
             assert httpx.get(f"http://127.0.0.1:{http_port}/metrics", timeout=5).status_code == 404
         process.send_signal(signal.SIGTERM)
-        assert process.wait(10) == 0
+        assert process.wait(10) == 0, process.stdout.read()[-3000:]
     finally:
         if process.poll() is None:
             process.kill()
