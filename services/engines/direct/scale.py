@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve
+from threadpoolctl import ThreadpoolController
 
 from arcoord.common.errors import EngineError
 from arcoord.common.geometry import skew
@@ -33,6 +34,10 @@ SIGMA_VELOCITY_M_S = 0.02
 SIGMA_ACCEL_BIAS_M_S2 = 0.1  # prior on the accelerometer bias (a turn-on bias is ~0.05 m/s^2)
 SIGMA_GYRO_BIAS_RAD_S = 0.003  # prior on the correction of the gyroscope bias (per window)
 EPS_BIAS = 1e-3
+# One BLAS thread for the solve (a few hundred unknowns): beside the engine's numba threads, OpenBLAS's own made
+# each Cholesky take 24 ms instead of 0.2 (cProfile, direct on room1: 4.1 s of 174 solves -> 0.03 s, the mean
+# per frame 15.4 -> 13.2 ms). Made after scipy.linalg is loaded, so that its OpenBLAS is among those it limits.
+_BLAS = ThreadpoolController()
 
 
 @dataclass(frozen=True)
@@ -109,6 +114,7 @@ def align_scale(samples: list[ScaleSample], pims: list, T_body_cam: np.ndarray, 
     return ScaleEstimate(scale, float(np.sqrt(max(var_scale, 0.0))), gravity, g_norm, ba, bg + dbg, rms, velocity, fit)
 
 
+@_BLAS.wrap(limits=1, user_api="blas")
 def _solve(samples, R_body, deltas, l_cam, gravity, tangent):
     """Weighted least squares; unknowns [s, g (3) or dtheta (2), ba (3), dbg (3), v_0..v_{n-1}].
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -43,3 +45,26 @@ def test_too_short_a_window_is_an_error(walk, camera_poses):
     samples, pims = _window(walk, camera_poses, 30, 39)
     with pytest.raises(EngineError, match="needs >= 4 samples"):
         align_scale(samples, pims, walk.camera.T_body_cam)
+
+
+def test_the_solve_runs_on_one_blas_thread(walk, camera_poses, monkeypatch):
+    """OpenBLAS's threads beside the engine's numba ones made each Cholesky 100x slower: the solve takes one."""
+    from threadpoolctl import threadpool_info
+
+    from arcoord.engines.direct import scale
+
+    threads = []
+    ours = {i["filepath"] for i in scale._BLAS.info()}  # numpy's and scipy's (OpenCV brings one of its own)
+    assert len(ours) >= 1
+
+    def recording(*args, **kwargs):
+        threads.extend(i["num_threads"] for i in threadpool_info() if i["filepath"] in ours)
+        return cho_factor(*args, **kwargs)
+
+    cho_factor = scale.cho_factor
+    monkeypatch.setattr(scale, "cho_factor", recording)
+    est = align_scale(*_window(walk, camera_poses, 30, 150), walk.camera.T_body_cam)
+    assert abs(est.scale * MAP_PER_METRE - 1.0) < 0.02
+    assert threads and set(threads) == {1}
+    after = [i["num_threads"] for i in threadpool_info() if i["filepath"] in ours]  # and only the solve
+    assert max(after) > 1 or len(os.sched_getaffinity(0)) == 1
