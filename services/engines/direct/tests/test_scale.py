@@ -54,7 +54,8 @@ def test_the_solve_runs_on_one_blas_thread(walk, camera_poses, monkeypatch):
     from arcoord.engines.direct import scale
 
     threads = []
-    ours = {i["filepath"] for i in scale._BLAS.info()}  # numpy's and scipy's (OpenCV brings one of its own)
+    # numpy's and scipy's BLAS (OpenCV's, when loaded first, too; torch's OpenMP is not limited, nor asked to be)
+    ours = {i["filepath"] for i in scale._BLAS.info() if i["user_api"] == "blas"}
     assert len(ours) >= 1
 
     def recording(*args, **kwargs):
