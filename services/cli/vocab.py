@@ -14,7 +14,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from arcoord.common.datasets.euroc import read_euroc
 from arcoord.common.errors import VocabularyError
-from arcoord.engines.orbslam3.vocabulary import (
+from arcoord.common.vocabulary import (
     ORB_N_FEATURES,
     bundled_training_images,
     extract_descriptors,

@@ -12,6 +12,8 @@ from arcoord.common.errors import KeyExprError
 
 ROOT = "arcoord"
 _ID = re.compile(r"[A-Za-z0-9_-]{1,64}")
+# The chunk after a space's id that its global map's keys use: no device may be called so.
+MAP = "map"
 
 
 def check_id(value: str, what: str = "id") -> str:
@@ -21,8 +23,20 @@ def check_id(value: str, what: str = "id") -> str:
     return value
 
 
+def check_device_id(value: str) -> str:
+    """``check_id`` for a device, which also may not be ``map`` (the chunk of the global map's keys)."""
+    check_id(value, "device")
+    if value == MAP:
+        raise KeyExprError(f"device {value!r} is reserved (the global map's keys are arcoord/<space>/{MAP}/...)")
+    return value
+
+
 def _device(space: str, device: str) -> str:
-    return f"{ROOT}/{check_id(space, 'space')}/{check_id(device, 'device')}"
+    return f"{ROOT}/{check_id(space, 'space')}/{check_device_id(device)}"
+
+
+def _map(space: str) -> str:
+    return f"{ROOT}/{check_id(space, 'space')}/{MAP}"
 
 
 def imu(space: str, device: str) -> str:
@@ -59,6 +73,11 @@ def keyframes_of_space(space: str) -> str:
     return f"{ROOT}/{check_id(space, 'space')}/*/keyframe/*"
 
 
+def engine_poses_of_space(space: str) -> str:
+    """Every engine's poses of every device of a space (the global map ties a device's engines by them)."""
+    return f"{ROOT}/{check_id(space, 'space')}/*/pose/*"
+
+
 def selected_pose(space: str, device: str) -> str:
     return f"{_device(space, device)}/pose"
 
@@ -69,24 +88,60 @@ def keyframe_request(space: str, device: str) -> str:
 
 
 def alignment(space: str, device: str, engine: str, epoch: int) -> str:
-    return (
-        f"{ROOT}/{check_id(space, 'space')}/map/alignment/{check_id(device, 'device')}/"
-        f"{check_id(engine, 'engine')}/{int(epoch)}"
-    )
+    if int(epoch) < 0:
+        raise KeyExprError(f"map epoch {epoch} is negative")
+    return f"{_map(space)}/alignment/{check_device_id(device)}/{check_id(engine, 'engine')}/{int(epoch)}"
+
+
+def alignments_of_device(space: str, device: str) -> str:
+    """Every alignment of one device's maps (what its selector reads, and queries when it starts)."""
+    return f"{_map(space)}/alignment/{check_device_id(device)}/*/*"
+
+
+def alignments_of_space(space: str) -> str:
+    """Every alignment of a space (what the global map publishes and answers queries on)."""
+    return f"{_map(space)}/alignment/*/*/*"
+
+
+def parse_alignment_key(key: str) -> tuple[str, str, str, int]:
+    """(space, device, engine, epoch) of an alignment key."""
+    parts = str(key).split("/")
+    if len(parts) != 7 or parts[0] != ROOT or parts[2] != MAP or parts[3] != "alignment" or not parts[6].isdigit():
+        raise KeyExprError(f"{key!r} is not an alignment key")
+    return parts[1], parts[4], parts[5], int(parts[6])
 
 
 def anchor(space: str, anchor_id: str) -> str:
-    return f"{ROOT}/{check_id(space, 'space')}/map/anchors/{check_id(anchor_id, 'anchor')}"
+    return f"{_map(space)}/anchors/{check_id(anchor_id, 'anchor')}"
 
 
 def anchors(space: str) -> str:
     """Every anchor of a space."""
-    return f"{ROOT}/{check_id(space, 'space')}/map/anchors/*"
+    return f"{_map(space)}/anchors/*"
+
+
+def anchor_request(space: str, device: str) -> str:
+    """Where a device's anchor requests go (a query the space's global map answers); the key names the device."""
+    return f"{_map(space)}/anchor_request/{check_device_id(device)}"
+
+
+def anchor_requests(space: str) -> str:
+    """Every device's anchor requests of a space (the global map's queryable)."""
+    return f"{_map(space)}/anchor_request/*"
+
+
+def parse_map_key(key: str) -> tuple[str, str, str]:
+    """(space, topic, rest) of a global-map key such as ``arcoord/s/map/anchors/cup`` (topic ``anchors``)."""
+    parts = str(key).split("/", 4)
+    if len(parts) < 5 or parts[0] != ROOT or parts[2] != MAP:
+        raise KeyExprError(f"{key!r} is not a global-map key")
+    return parts[1], parts[3], parts[4]
 
 
 # Wildcards the shared gateway subscribes to (one subscription for all devices it serves).
 ALL_SELECTED_POSES = f"{ROOT}/*/*/pose"
 ALL_KEYFRAME_REQUESTS = f"{ROOT}/*/*/control/keyframe_request"
+ALL_ANCHORS = f"{ROOT}/*/{MAP}/anchors/*"
 
 
 def parse_device_key(key: str) -> tuple[str, str, str]:

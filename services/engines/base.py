@@ -61,7 +61,9 @@ class EngineKeyframe:
     """A keyframe for the global map: camera pose, keypoints, binary descriptors and landmarks; never pixels.
 
     ``T_local_cam`` is the camera (not body) pose, in the same local frame as the poses of its epoch;
-    keypoints are undistorted pixels. ``landmark_ids[i]`` is the landmark keypoint i observes (-1: none);
+    keypoints are undistorted pixels (the ideal pinhole camera of the calibration's intrinsics: the bus
+    ``Keypoint``'s convention) with descriptors computed on the raw image. ``octaves`` are pyramid levels of
+    ``scale_factor`` each. ``landmark_ids[i]`` is the landmark keypoint i observes (-1: none);
     ``landmarks_local_m`` holds one row per id of ``landmark_ids_unique`` (local frame, metres if metric).
     """
 
@@ -74,6 +76,7 @@ class EngineKeyframe:
     landmark_ids: np.ndarray  # (N,) int64, -1 where none
     landmark_ids_unique: np.ndarray  # (M,) int64
     landmarks_local_m: np.ndarray  # (M, 3) float64
+    scale_factor: float = 1.0  # between pyramid levels (1.2 for ORB); 1: one scale
 
     def __post_init__(self):
         n = len(self.keypoints_px)
@@ -84,13 +87,27 @@ class EngineKeyframe:
 
 
 @dataclass(frozen=True, eq=False)
+class EpochLink:
+    """How an epoch's local frame relates to the previous epoch's, where the engine knows it (it re-anchored its
+    output rather than lost it): ``T_previous_current`` = T_local(previous)_local(current), with its 1-sigma
+    uncertainty. What lets a new epoch inherit the old one's place in the space at once."""
+
+    previous_epoch: int
+    T_previous_current: np.ndarray  # 4x4
+    sigma_m: float = 0.0
+    sigma_deg: float = 0.0
+
+
+@dataclass(frozen=True, eq=False)
 class EngineOutput:
     """An engine's answer for one frame, in its own local frame (which changes when ``map_epoch`` does).
 
     ``T_local_body`` is the pose of the calibration's body frame (EuRoC's: the frame ground truth is
     given in; an engine that tracks the camera converts with ``T_body_cam``). Within one epoch the
     poses are continuous: an engine whose map jumps (loop closure, rescaling) starts a new epoch
-    instead. ``metric``: the scale is metres. ``keyframe``: set on the frames the engine made a keyframe.
+    instead. ``metric``: the scale is metres. ``gravity_aligned``: the local frame's z axis points up.
+    ``epoch_link``: on the first output of an epoch whose relation to the previous one the engine knows.
+    ``keyframe``: set on the frames the engine made a keyframe.
     """
 
     pose_valid: bool
@@ -100,6 +117,8 @@ class EngineOutput:
     metric: bool = False
     health: EngineHealth = EngineHealth()
     keyframe: EngineKeyframe | None = None
+    gravity_aligned: bool = False
+    epoch_link: EpochLink | None = None
 
     def __post_init__(self):
         if self.state not in TRACKING_STATES:

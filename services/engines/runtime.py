@@ -27,7 +27,7 @@ from arcoord.common.poses import set_pose
 from arcoord.common.service import run_module
 from arcoord.common.settings import DeviceServiceSettings
 from arcoord.common.telemetry import RateLimitedLog, stamp
-from arcoord.engines.base import Engine, EngineInput, EngineKeyframe, EngineOutput
+from arcoord.engines.base import Engine, EngineInput, EngineKeyframe, EngineOutput, EpochLink
 
 log = logging.getLogger(__name__)
 
@@ -113,7 +113,8 @@ def frame_imu(frame: bus_pb2.Frame) -> ImuSamples:
 
 
 def keyframe_message(
-    keyframe: EngineKeyframe, header: bus_pb2.Header, engine: str, map_epoch: int, metric: bool, calibration
+    keyframe: EngineKeyframe, header: bus_pb2.Header, engine: str, map_epoch: int, metric: bool, calibration,
+    gravity_aligned: bool = False,
 ) -> bus_pb2.Keyframe:
     """The bus ``Keyframe`` of an engine's keyframe: its camera's intrinsics and ``T_body_cam`` from ``calibration``."""
     camera = calibration.camera
@@ -128,6 +129,8 @@ def keyframe_message(
         cx_px=camera.cu,
         cy_px=camera.cv,
         metric=metric,
+        gravity_aligned=gravity_aligned,
+        keypoint_scale_factor=float(keyframe.scale_factor),
     )
     message.header.CopyFrom(header)
     del message.header.trace[:]
@@ -141,6 +144,16 @@ def keyframe_message(
     for landmark, (x, y, z) in zip(keyframe.landmark_ids_unique, keyframe.landmarks_local_m):
         point = message.landmarks.add(id=int(landmark))
         point.position_local_m.x, point.position_local_m.y, point.position_local_m.z = float(x), float(y), float(z)
+    return message
+
+
+def epoch_link_message(link: EpochLink, epoch_base: int = 0) -> bus_pb2.EpochLink:
+    """The bus ``EpochLink`` of an engine's (its previous epoch counted from ``epoch_base``, as the pose's)."""
+    message = bus_pb2.EpochLink(
+        previous_epoch=epoch_base + int(link.previous_epoch), sigma_m=float(link.sigma_m),
+        sigma_deg=float(link.sigma_deg),
+    )
+    set_pose(message.T_previous_current, link.T_previous_current)
     return message
 
 
@@ -170,6 +183,7 @@ class EngineModule:
         self._warn = RateLimitedLog(log)
         self._epoch = 0
         self._epoch_base = EPOCHS_PER_GENERATION * settings.generation
+        self._link: tuple[int, bus_pb2.EpochLink] | None = None  # (bus epoch, its link): on each of its poses
         self._slot: LatestSlot[bus_pb2.Frame] = LatestSlot(merge_frames)
         self._stop = threading.Event()
         self._publisher = realtime_publisher(session, keys.engine_pose(space, device, self.name))
@@ -230,6 +244,8 @@ class EngineModule:
         self._epoch = out.map_epoch
         epoch = self._epoch_base + out.map_epoch  # a restarted engine's maps are new maps
         self._m_epoch.set(epoch)
+        if out.epoch_link is not None:
+            self._link = (epoch, epoch_link_message(out.epoch_link, self._epoch_base))
         pose = bus_pb2.EnginePose(
             engine=self.name,
             map_epoch=epoch,
@@ -244,7 +260,10 @@ class EngineModule:
             ),
             processing_ms=processing_ms,
             frames_dropped=self._slot.dropped,
+            gravity_aligned=out.gravity_aligned,
         )
+        if self._link is not None and self._link[0] == epoch:
+            pose.epoch_link.CopyFrom(self._link[1])
         pose.header.CopyFrom(frame.header)
         if out.pose_valid:
             set_pose(pose.T_local_body, out.T_local_body)
@@ -252,11 +271,12 @@ class EngineModule:
         stamp(pose.header, self.service, "published")
         self._publisher.put(pose.SerializeToString())
         if out.keyframe is not None and self._calibration is not None:
-            self._publish_keyframe(out.keyframe, pose.header, epoch, out.metric)
+            self._publish_keyframe(out.keyframe, pose.header, epoch, out.metric, out.gravity_aligned)
 
-    def _publish_keyframe(self, keyframe: EngineKeyframe, header: bus_pb2.Header, epoch: int, metric: bool) -> None:
+    def _publish_keyframe(self, keyframe: EngineKeyframe, header: bus_pb2.Header, epoch: int, metric: bool,
+                          gravity_aligned: bool) -> None:  # fmt: skip
         try:
-            message = keyframe_message(keyframe, header, self.name, epoch, metric, self._calibration)
+            message = keyframe_message(keyframe, header, self.name, epoch, metric, self._calibration, gravity_aligned)
         except Exception as exc:  # a malformed keyframe of the engine: the pose went out, the keyframe does not
             self._reject("bad_keyframe", f"keyframe {keyframe.keyframe_id}: {type(exc).__name__}: {exc}")
             return

@@ -24,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.control import ControlError
 from arcoord.common.errors import OrchestratorError
+from arcoord.common.keys import check_device_id
 from arcoord.common.settings import check_field
 from arcoord.orchestrator.backends.base import (
     ENGINE_PRESETS,
@@ -73,6 +74,11 @@ class RegisterIn(BaseModel):
         "default: the orchestrator's",
     )
     video: VideoIn
+
+    @field_validator("device")
+    @classmethod
+    def _not_reserved(cls, value: str) -> str:
+        return check_field(check_device_id, value)
 
     @field_validator("calibration")
     @classmethod

@@ -1,8 +1,9 @@
+from . import bus_pb2 as _bus_pb2
 from google.protobuf.internal import containers as _containers
 from google.protobuf import descriptor as _descriptor
 from google.protobuf import message as _message
-from collections.abc import Mapping as _Mapping
-from typing import ClassVar as _ClassVar, Optional as _Optional
+from collections.abc import Iterable as _Iterable, Mapping as _Mapping
+from typing import ClassVar as _ClassVar, Optional as _Optional, Union as _Union
 
 DESCRIPTOR: _descriptor.FileDescriptor
 
@@ -60,3 +61,73 @@ class StatsReply(_message.Message):
     uptime_s: float
     values: _containers.ScalarMap[str, float]
     def __init__(self, service: _Optional[str] = ..., space: _Optional[str] = ..., device: _Optional[str] = ..., uptime_s: _Optional[float] = ..., values: _Optional[_Mapping[str, float]] = ...) -> None: ...
+
+class SpaceStatusRequest(_message.Message):
+    __slots__ = ()
+    def __init__(self) -> None: ...
+
+class MapStatus(_message.Message):
+    __slots__ = ("device", "engine", "map_epoch", "keyframes", "metric", "gravity_aligned", "aligned", "via", "sigma_m", "version")
+    DEVICE_FIELD_NUMBER: _ClassVar[int]
+    ENGINE_FIELD_NUMBER: _ClassVar[int]
+    MAP_EPOCH_FIELD_NUMBER: _ClassVar[int]
+    KEYFRAMES_FIELD_NUMBER: _ClassVar[int]
+    METRIC_FIELD_NUMBER: _ClassVar[int]
+    GRAVITY_ALIGNED_FIELD_NUMBER: _ClassVar[int]
+    ALIGNED_FIELD_NUMBER: _ClassVar[int]
+    VIA_FIELD_NUMBER: _ClassVar[int]
+    SIGMA_M_FIELD_NUMBER: _ClassVar[int]
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    device: str
+    engine: str
+    map_epoch: int
+    keyframes: int
+    metric: bool
+    gravity_aligned: bool
+    aligned: bool
+    via: str
+    sigma_m: float
+    version: int
+    def __init__(self, device: _Optional[str] = ..., engine: _Optional[str] = ..., map_epoch: _Optional[int] = ..., keyframes: _Optional[int] = ..., metric: _Optional[bool] = ..., gravity_aligned: _Optional[bool] = ..., aligned: _Optional[bool] = ..., via: _Optional[str] = ..., sigma_m: _Optional[float] = ..., version: _Optional[int] = ...) -> None: ...
+
+class SpaceStatus(_message.Message):
+    __slots__ = ("space", "frame_fixed", "frame_device", "frame_fixed_unix_ms", "keyframes", "landmarks", "constraints", "anchors", "maps", "keyframes_culled", "matches_refused")
+    SPACE_FIELD_NUMBER: _ClassVar[int]
+    FRAME_FIXED_FIELD_NUMBER: _ClassVar[int]
+    FRAME_DEVICE_FIELD_NUMBER: _ClassVar[int]
+    FRAME_FIXED_UNIX_MS_FIELD_NUMBER: _ClassVar[int]
+    KEYFRAMES_FIELD_NUMBER: _ClassVar[int]
+    LANDMARKS_FIELD_NUMBER: _ClassVar[int]
+    CONSTRAINTS_FIELD_NUMBER: _ClassVar[int]
+    ANCHORS_FIELD_NUMBER: _ClassVar[int]
+    MAPS_FIELD_NUMBER: _ClassVar[int]
+    KEYFRAMES_CULLED_FIELD_NUMBER: _ClassVar[int]
+    MATCHES_REFUSED_FIELD_NUMBER: _ClassVar[int]
+    space: str
+    frame_fixed: bool
+    frame_device: str
+    frame_fixed_unix_ms: int
+    keyframes: int
+    landmarks: int
+    constraints: int
+    anchors: int
+    maps: _containers.RepeatedCompositeFieldContainer[MapStatus]
+    keyframes_culled: int
+    matches_refused: int
+    def __init__(self, space: _Optional[str] = ..., frame_fixed: _Optional[bool] = ..., frame_device: _Optional[str] = ..., frame_fixed_unix_ms: _Optional[int] = ..., keyframes: _Optional[int] = ..., landmarks: _Optional[int] = ..., constraints: _Optional[int] = ..., anchors: _Optional[int] = ..., maps: _Optional[_Iterable[_Union[MapStatus, _Mapping]]] = ..., keyframes_culled: _Optional[int] = ..., matches_refused: _Optional[int] = ...) -> None: ...
+
+class ForgetDeviceRequest(_message.Message):
+    __slots__ = ("device",)
+    DEVICE_FIELD_NUMBER: _ClassVar[int]
+    device: str
+    def __init__(self, device: _Optional[str] = ...) -> None: ...
+
+class ForgetDeviceReply(_message.Message):
+    __slots__ = ("keyframes_removed", "constraints_removed", "maps_unaligned")
+    KEYFRAMES_REMOVED_FIELD_NUMBER: _ClassVar[int]
+    CONSTRAINTS_REMOVED_FIELD_NUMBER: _ClassVar[int]
+    MAPS_UNALIGNED_FIELD_NUMBER: _ClassVar[int]
+    keyframes_removed: int
+    constraints_removed: int
+    maps_unaligned: int
+    def __init__(self, keyframes_removed: _Optional[int] = ..., constraints_removed: _Optional[int] = ..., maps_unaligned: _Optional[int] = ...) -> None: ...

@@ -4,6 +4,7 @@
 import grpc
 import warnings
 
+from . import bus_pb2 as arcoord_dot_v1_dot_bus__pb2
 from . import control_pb2 as arcoord_dot_v1_dot_control__pb2
 
 GRPC_GENERATED_VERSION = '1.86.0'
@@ -132,6 +133,170 @@ class Control:
             '/arcoord.v1.Control/Stats',
             arcoord_dot_v1_dot_control__pb2.StatsRequest.SerializeToString,
             arcoord_dot_v1_dot_control__pb2.StatsReply.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+
+class GlobalMapStub:
+    """The global map of one space (beside Control): what the orchestrator's REST API asks of it.
+    """
+
+    def __init__(self, channel):
+        """Constructor.
+
+        Args:
+            channel: A grpc.Channel.
+        """
+        self.Status = channel.unary_unary(
+                '/arcoord.v1.GlobalMap/Status',
+                request_serializer=arcoord_dot_v1_dot_control__pb2.SpaceStatusRequest.SerializeToString,
+                response_deserializer=arcoord_dot_v1_dot_control__pb2.SpaceStatus.FromString,
+                _registered_method=True)
+        self.Anchors = channel.unary_unary(
+                '/arcoord.v1.GlobalMap/Anchors',
+                request_serializer=arcoord_dot_v1_dot_bus__pb2.AnchorRequest.SerializeToString,
+                response_deserializer=arcoord_dot_v1_dot_bus__pb2.AnchorReply.FromString,
+                _registered_method=True)
+        self.ForgetDevice = channel.unary_unary(
+                '/arcoord.v1.GlobalMap/ForgetDevice',
+                request_serializer=arcoord_dot_v1_dot_control__pb2.ForgetDeviceRequest.SerializeToString,
+                response_deserializer=arcoord_dot_v1_dot_control__pb2.ForgetDeviceReply.FromString,
+                _registered_method=True)
+
+
+class GlobalMapServicer:
+    """The global map of one space (beside Control): what the orchestrator's REST API asks of it.
+    """
+
+    def Status(self, request, context):
+        """The space's state: its frame, maps and their alignment, keyframes, constraints, anchors.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def Anchors(self, request, context):
+        """The anchor requests devices make through the gateway, for the admin API (device empty).
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def ForgetDevice(self, request, context):
+        """Remove a device's keyframes and constraints and optimise again; its anchors stay where they are.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+
+def add_GlobalMapServicer_to_server(servicer, server):
+    rpc_method_handlers = {
+            'Status': grpc.unary_unary_rpc_method_handler(
+                    servicer.Status,
+                    request_deserializer=arcoord_dot_v1_dot_control__pb2.SpaceStatusRequest.FromString,
+                    response_serializer=arcoord_dot_v1_dot_control__pb2.SpaceStatus.SerializeToString,
+            ),
+            'Anchors': grpc.unary_unary_rpc_method_handler(
+                    servicer.Anchors,
+                    request_deserializer=arcoord_dot_v1_dot_bus__pb2.AnchorRequest.FromString,
+                    response_serializer=arcoord_dot_v1_dot_bus__pb2.AnchorReply.SerializeToString,
+            ),
+            'ForgetDevice': grpc.unary_unary_rpc_method_handler(
+                    servicer.ForgetDevice,
+                    request_deserializer=arcoord_dot_v1_dot_control__pb2.ForgetDeviceRequest.FromString,
+                    response_serializer=arcoord_dot_v1_dot_control__pb2.ForgetDeviceReply.SerializeToString,
+            ),
+    }
+    generic_handler = grpc.method_handlers_generic_handler(
+            'arcoord.v1.GlobalMap', rpc_method_handlers)
+    server.add_generic_rpc_handlers((generic_handler,))
+    server.add_registered_method_handlers('arcoord.v1.GlobalMap', rpc_method_handlers)
+
+
+ # This class is part of an EXPERIMENTAL API.
+class GlobalMap:
+    """The global map of one space (beside Control): what the orchestrator's REST API asks of it.
+    """
+
+    @staticmethod
+    def Status(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/arcoord.v1.GlobalMap/Status',
+            arcoord_dot_v1_dot_control__pb2.SpaceStatusRequest.SerializeToString,
+            arcoord_dot_v1_dot_control__pb2.SpaceStatus.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Anchors(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/arcoord.v1.GlobalMap/Anchors',
+            arcoord_dot_v1_dot_bus__pb2.AnchorRequest.SerializeToString,
+            arcoord_dot_v1_dot_bus__pb2.AnchorReply.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def ForgetDevice(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/arcoord.v1.GlobalMap/ForgetDevice',
+            arcoord_dot_v1_dot_control__pb2.ForgetDeviceRequest.SerializeToString,
+            arcoord_dot_v1_dot_control__pb2.ForgetDeviceReply.FromString,
             options,
             channel_credentials,
             insecure,

@@ -31,7 +31,7 @@ import logging
 import cv2
 import numpy as np
 
-from arcoord.common.calibration import DeviceCalibration
+from arcoord.common.calibration import DeviceCalibration, undistort_pixels
 from arcoord.common.errors import EngineError
 from arcoord.common.geometry import invert_transform
 from arcoord.engines.base import Engine, EngineHealth, EngineInput, EngineKeyframe, EngineOutput, check_frame
@@ -583,13 +583,7 @@ class DirectEngine(Engine):
         keypoints, descriptors = self._orb.detectAndCompute(inp.gray, None)
         if descriptors is None or not keypoints:
             keypoints, descriptors = [], np.empty((0, 32), np.uint8)
-        raw = np.array([kp.pt for kp in keypoints], np.float32).reshape(-1, 2)
-        if self._undistort is not None and len(raw):
-            cam = self.camera
-            und = cv2.undistortPoints(raw.reshape(-1, 1, 2), self.K, np.array(cam.distortion_coefficients), P=self.K)
-            px = und.reshape(-1, 2)
-        else:
-            px = raw
+        px = undistort_pixels(self.camera, np.array([kp.pt for kp in keypoints], np.float32))
         # landmark: the nearest point of known depth (sigma under 20 %) within 2 depth-level pixels of the keypoint
         fx, fy, cx, cy = level_intrinsics(self.K, s.depth_level)
         conv = np.flatnonzero(kf.converged(0.2))

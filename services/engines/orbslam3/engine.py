@@ -41,12 +41,18 @@ jump back onto the map, in the same epoch, as the contract's RELOCALIZED allows.
   ORB-SLAM3's current map (ORB-SLAM3's own count is not exposed).
 * Keyframes (``KeyframeMaker``): chosen here when tracking and fewer than ``keyframe_overlap`` of the
   map points tracked now were tracked at the last keyframe, or ``keyframe_period_s`` passed (never
-  within ``min_interval_s`` of the last one). cv2's ORB re-detects the frame (same pyramid as
+  within ``min_interval_s`` of the last one). cv2's ORB re-detects the raw frame (same pyramid as
   ORB-SLAM3; the binding gives keypoint positions only, and cv2's ``compute`` at given keypoints
   takes their octave and angle as given), so keypoints, octaves, angles and descriptors are
-  consistent; each tracked map point is projected with the frame pose and attached to the nearest
+  consistent; the keypoints are undistorted (the bus convention), and each tracked map point is
+  projected with the frame pose through the ideal pinhole camera and attached to the nearest
   keypoint within ``attach_px`` x its scale (one landmark per keypoint, nearest first). About 10 ms
   per keyframe on an idle core, ~2 keyframes a second.
+* Epoch links: a re-anchoring between two metric epochs (a map change or a jump, not a new map after a
+  loss) puts this frame's output on the old epoch's prediction, so the old frame and the new one differ
+  by ``T_previous_current = predicted @ inv(output)`` (near the identity; a yaw-only anchor leaves the
+  roll and pitch ORB-SLAM3's new map gives): the engine publishes it, and the new epoch inherits the
+  old one's place in the space.
   Landmark ids: a map point keeps its id while it stays within ``same_point_depth_fraction`` of its
   depth from where it was at the previous keyframes (ORB-SLAM3's local BA moves points a little); the
   registry is cleared at every epoch, so ids never span a re-anchoring.
@@ -66,10 +72,11 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from arcoord.common.calibration import DeviceCalibration
+from arcoord.common.calibration import DeviceCalibration, undistort_pixels
+from arcoord.common.datasets.euroc import CameraCalibration
 from arcoord.common.errors import EngineError
 from arcoord.common.geometry import invert_transform
-from arcoord.engines.base import Engine, EngineHealth, EngineInput, EngineKeyframe, EngineOutput
+from arcoord.engines.base import Engine, EngineHealth, EngineInput, EngineKeyframe, EngineOutput, EpochLink
 from arcoord.engines.orbslam3.offline import check_vocabulary_file, claim_system
 from arcoord.engines.orbslam3.settings import OrbExtractorSettings, write_settings
 
@@ -144,6 +151,8 @@ class OutputFrame:
         self._history: list[tuple[int, np.ndarray]] = []  # last two (stamp_ns, T_out_body)
         self._reanchored = False  # reanchor() ran for the pose about to be published
         self._streak = 0  # consecutive frames re-anchored
+        self._predicted: np.ndarray | None = None  # the prediction the last re-anchoring put its pose on
+        self.link: np.ndarray | None = None  # T_previous_current of the last re-anchoring, once its pose is out
 
     def predict(self, stamp_ns: int) -> np.ndarray | None:
         """T_out_body at ``stamp_ns`` by constant velocity from the last two outputs (None before any)."""
@@ -180,6 +189,7 @@ class OutputFrame:
     def reanchor(self, T_orb_body: np.ndarray, stamp_ns: int, gravity_aligned: bool) -> None:
         """New epoch whose ``T_out_orb`` puts this pose on the prediction (yaw only if ``gravity_aligned``)."""
         predicted = self.predict(stamp_ns)
+        self._predicted = predicted if self.started else None
         if predicted is None:  # nothing to continue from: the ORB-SLAM3 world is the local frame
             self.T_out_orb = np.eye(4)
         else:
@@ -205,6 +215,10 @@ class OutputFrame:
     def publish(self, T_orb_body: np.ndarray, stamp_ns: int) -> np.ndarray:
         """T_local_body of this pose in the current epoch (and remember it for the prediction)."""
         T = self.T_out_orb @ T_orb_body
+        self.link = None
+        if self._reanchored and self._predicted is not None:
+            self.link = self._predicted @ invert_transform(T)  # where the old frame put this pose, in the new one
+        self._predicted = None
         self._history = [*self._history[-1:], (stamp_ns, T)]
         self.started = True
         if not self._reanchored:
@@ -269,8 +283,11 @@ class KeyframeSettings:
 class KeyframeMaker:
     """Picks keyframes and builds them: cv2 ORB features, landmarks attached by projection."""
 
-    def __init__(self, K: np.ndarray, orb: OrbExtractorSettings, settings: KeyframeSettings = KeyframeSettings()):
-        self.K = np.asarray(K, float)
+    def __init__(
+        self, camera: CameraCalibration, orb: OrbExtractorSettings, settings: KeyframeSettings = KeyframeSettings()
+    ):
+        self.camera = camera
+        self.K = np.asarray(camera.K, float)
         self.settings = settings
         self.scale_factor = float(orb.scale_factor)
         self._orb = cv2.ORB_create(settings.n_features, orb.scale_factor, orb.n_levels, 31, 0, 2,
@@ -308,7 +325,7 @@ class KeyframeMaker:
         n = len(keypoints)
         if descriptors is None:
             descriptors = np.zeros((0, 32), np.uint8)
-        xy = np.array([k.pt for k in keypoints], np.float32).reshape(n, 2)
+        xy = undistort_pixels(self.camera, np.array([k.pt for k in keypoints], np.float32).reshape(n, 2))
         octaves = np.array([k.octave for k in keypoints], np.int64)
         angles = np.array([k.angle for k in keypoints], np.float32)
         ids = self.ids.assign(points_orb, depths)
@@ -333,6 +350,7 @@ class KeyframeMaker:
             landmark_ids=landmark_ids,
             landmark_ids_unique=ids[used],
             landmarks_local_m=points_out,
+            scale_factor=self.scale_factor,
         )
         self._next_keyframe_id += 1
         self._last_stamp_ns, self._last_points = stamp_ns, cKDTree(points_orb)
@@ -363,14 +381,18 @@ class OrbSlam3Engine(Engine):
         keyframes: KeyframeSettings = KeyframeSettings(),
         inlier_px: float = 3.0,
         system=None,
+        link_sigma_m: float = 0.005,
+        link_sigma_deg: float = 0.2,
     ):
-        """``system``: an already built ``pyorbslam3.Slam``-like object to drive instead (tests)."""
+        """``system``: an already built ``pyorbslam3.Slam``-like object to drive instead (tests).
+        ``link_sigma_*``: the uncertainty its epoch links are published with (a frame's prediction error)."""
         if orb is None:
             orb = MONO_INERTIAL_ORB if inertial else MONO_ORB
         self.name = name
         self.inertial = inertial
         self.metric_after_s = metric_after_s
         self.inlier_px = inlier_px
+        self.link_sigma_m, self.link_sigma_deg = link_sigma_m, link_sigma_deg
         camera = calibration.camera
         self._size = (int(camera.width), int(camera.height))
         self._K = np.asarray(camera.K, float)
@@ -379,7 +401,7 @@ class OrbSlam3Engine(Engine):
         self.load_time_s = 0.0
         self._slam = system if system is not None else self._build(calibration, vocabulary_path, orb)
         self._output = OutputFrame(continuity)
-        self._keyframes = KeyframeMaker(self._K, orb, keyframes)
+        self._keyframes = KeyframeMaker(camera, orb, keyframes)
         self._last_stamp_ns: int | None = None
         self._metric = False
         self._imu_ready_ns: int | None = None  # first frame stamp with the current map's IMU initialised
@@ -473,10 +495,11 @@ class OrbSlam3Engine(Engine):
         depths = (points_orb - T_orb_cam[:3, 3]) @ T_orb_cam[:3, 2]
         depth = float(np.median(depths)) if len(depths) else np.nan
         reason = None
+        linkable = False  # the new epoch can say where it sits in the old one (see the module docstring)
         if self._new_map:
             reason = "a new ORB-SLAM3 map"
         elif self._map_changed:
-            reason = "ORB-SLAM3's map changed (loop closure, merge or global BA)"
+            reason, linkable = "ORB-SLAM3's map changed (loop closure, merge or global BA)", True
         elif metric and not self._metric:
             reason = "the IMU initialised (gravity and metric scale)"
         elif self._metric and not metric:
@@ -485,6 +508,9 @@ class OrbSlam3Engine(Engine):
             off = self._output.jump(T_orb_body, inp.stamp_ns, depth)
             if off is not None:
                 reason = f"a jump of {off[0]:.3f} (map units) and {off[1]:.1f} deg off the prediction"
+                linkable = True
+        linkable = linkable and metric and self._metric
+        previous_epoch = self._output.epoch
         if reason is not None:
             self._output.reanchor(T_orb_body, inp.stamp_ns, gravity_aligned=metric)
             self._keyframes.new_epoch()
@@ -496,23 +522,30 @@ class OrbSlam3Engine(Engine):
         self._lost = not tracking
         self._metric = metric
         T_local_body = self._output.publish(T_orb_body, inp.stamp_ns)
+        link = None
+        if reason is not None and linkable and self._output.link is not None:
+            link = EpochLink(previous_epoch, self._output.link, self.link_sigma_m, self.link_sigma_deg)
         keyframe = None
         if tracking and self._keyframes.wanted(inp.stamp_ns, points_orb, depths):
             keyframe = self._keyframes.make(inp.gray, inp.stamp_ns, T_orb_cam, self._output.T_out_orb,
                                             points_orb, depths)  # fmt: skip
             self._keyframes_in_map += 1
-        return self._output_of(True, T_local_body, state, result, T_orb_cam, points_orb, keyframe)
+        return self._output_of(True, T_local_body, state, result, T_orb_cam, points_orb, keyframe, link)
 
-    def _output_of(self, valid, T_local_body, state, result, T_orb_cam=None, points_orb=None, keyframe=None):
-        """The contract's output of this frame (metric only with a valid pose)."""
+    def _output_of(self, valid, T_local_body, state, result, T_orb_cam=None, points_orb=None, keyframe=None,
+                   link=None):  # fmt: skip
+        """The contract's output of this frame (metric only with a valid pose; gravity-aligned once metric)."""
+        metric = bool(valid and self._metric)
         return EngineOutput(
             pose_valid=valid,
             T_local_body=T_local_body,
             state=state,
             map_epoch=self._output.epoch,
-            metric=bool(valid and self._metric),
+            metric=metric,
             health=self._health(result, T_orb_cam, points_orb),
             keyframe=keyframe,
+            gravity_aligned=metric and self.inertial,
+            epoch_link=link,
         )
 
     def _health(self, result, T_orb_cam, points_orb) -> EngineHealth:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from arcoord.decoder.testing import T0_NS, frame_message, imu_at
-from arcoord.engines.base import Engine, EngineHealth, EngineInput, EngineKeyframe, EngineOutput
+from arcoord.engines.base import Engine, EngineHealth, EngineInput, EngineKeyframe, EngineOutput, EpochLink
 
 _devices = itertools.count()
 
@@ -29,13 +29,16 @@ def toy_keyframe(keyframe_id: int, T_local_cam: np.ndarray, n: int = 6) -> Engin
         landmark_ids=ids,
         landmark_ids_unique=unique,
         landmarks_local_m=np.column_stack([unique * 0.01, np.zeros(len(unique)), np.full(len(unique), 2.0)]),
+        scale_factor=1.2,
     )
 
 
 class RecordingEngine(Engine):
     """Tracks nothing: returns the identity pose after ``delay_s``, and records every input it got.
 
-    Frames whose seq is in ``keyframes_on`` come with a ``toy_keyframe`` (keyframe id = frame seq).
+    Frames whose seq is in ``keyframes_on`` come with a ``toy_keyframe`` (keyframe id = frame seq). With
+    ``link_on``, map epoch 1 becomes 2 at that frame, linked to epoch 1 by a shift of 5 cm along x; the local
+    frame is gravity-aligned throughout.
     """
 
     def __init__(
@@ -44,8 +47,10 @@ class RecordingEngine(Engine):
         delay_s: float = 0.0,
         fail_on: dict[int, Exception] | None = None,
         keyframes_on: tuple[int, ...] = (),
+        link_on: int | None = None,
     ):
         self.name = name
+        self.link_on = link_on
         self.delay_s = delay_s
         self.fail_on = fail_on or {}
         self.keyframes_on = keyframes_on
@@ -61,7 +66,15 @@ class RecordingEngine(Engine):
         T[0, 3] = 0.01 * inp.frame_seq
         health = EngineHealth(tracked_features=100 + inp.frame_seq, inliers=90, residual_px=0.7, keyframes=3)
         keyframe = toy_keyframe(inp.frame_seq, T) if inp.frame_seq in self.keyframes_on else None
-        return EngineOutput(True, T, "TRACKING", map_epoch=1, metric=True, health=health, keyframe=keyframe)
+        epoch, link = 1, None
+        if self.link_on is not None and inp.frame_seq >= self.link_on:
+            epoch = 2
+            if inp.frame_seq == self.link_on:
+                shift = np.eye(4)
+                shift[0, 3] = 0.05
+                link = EpochLink(1, shift, sigma_m=0.004, sigma_deg=0.1)
+        return EngineOutput(True, T, "TRACKING", map_epoch=epoch, metric=True, health=health, keyframe=keyframe,
+                            gravity_aligned=True, epoch_link=link)  # fmt: skip
 
     def close(self) -> None:
         self.closed.set()

@@ -70,8 +70,25 @@ def test_keyframes_go_to_the_global_map_with_intrinsics_and_no_pixels(
     assert [k.landmark_id for k in kf.keypoints] == [100, -1, 102, -1, 104, -1]
     assert [m.id for m in kf.landmarks] == [100, 102, 104] and kf.landmarks[2].position_local_m.x == pytest.approx(1.04)
     assert kf.keypoints[4].x_px == 40.0 and kf.keypoints[4].octave == 1
+    assert kf.gravity_aligned and kf.keypoint_scale_factor == pytest.approx(1.2)
     assert not any(f.name in ("gray8", "pixels", "image") for f in kf.DESCRIPTOR.fields)
     assert metric("arcoord_engine_keyframes_published_total", device_id, "mapper") == 2
+
+
+def test_every_pose_of_a_linked_epoch_carries_its_link_to_the_previous_one(
+    bus_client, device_id, recording_engine, frames_with_imu
+):
+    engine = recording_engine("linker", link_on=4)
+    frames, _ = frames_with_imu(SPACE, device_id, 8)
+    poses = sorted(run_frames(bus_client, device_id, engine, frames, 0.03, generation=2), key=lambda p: p.header.frame_seq)
+    base = 2 * EPOCHS_PER_GENERATION
+    assert [p.map_epoch for p in poses] == [base + 1] * 4 + [base + 2] * 4
+    assert all(p.gravity_aligned for p in poses)
+    assert not any(p.HasField("epoch_link") for p in poses[:4])
+    for pose in poses[4:]:  # every pose of the new epoch: a late listener learns the link from any of them
+        link = pose.epoch_link
+        assert link.previous_epoch == base + 1 and link.sigma_m == pytest.approx(0.004)
+        assert link.T_previous_current.position_m.x == pytest.approx(0.05) and link.T_previous_current.qw == 1.0
 
 
 def test_a_slow_engine_gets_the_latest_frame_and_every_imu_sample(

@@ -269,7 +269,7 @@ class VioEngine(Engine):
         self._last_vision_ns = t_ns
         T = self.smoother.pose()
         return EngineOutput(True, T, "TRACKING", map_epoch=self.map_epoch, metric=True, health=self._health(feats),
-                            keyframe=self._keyframe(inp, T))  # fmt: skip
+                            keyframe=self._keyframe(inp, T), gravity_aligned=True)  # fmt: skip
 
     # ------------------------------------------------------------------ tracking
 
@@ -305,7 +305,7 @@ class VioEngine(Engine):
             T = pim.predict(sm.nav_state(), sm.bias()).pose().matrix()
         state = "TRACKING" if vision else "LOST"
         return EngineOutput(True, T, state, map_epoch=self.map_epoch, metric=True, health=self._health(feats),
-                            keyframe=kf_out)  # fmt: skip
+                            keyframe=kf_out, gravity_aligned=True)  # fmt: skip
 
     def _check_divergence(self) -> None:
         s = self.settings

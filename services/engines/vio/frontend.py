@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from arcoord.common.calibration import undistort_pixels
 from arcoord.common.datasets.euroc import CameraCalibration
 from arcoord.engines.vio.settings import VioSettings
 
@@ -102,13 +103,7 @@ class KltFrontend:
 
     def undistort(self, raw_px: np.ndarray) -> np.ndarray:
         """Undistorted pixels of raw ones (the identity when the calibration has no distortion)."""
-        raw_px = np.asarray(raw_px, np.float32).reshape(-1, 2)
-        if not self.camera.is_distorted or raw_px.size == 0:
-            return raw_px.copy()
-        # the iterative form with more iterations: the default 5 leave ~0.2 px at the corners of EuRoC's lens
-        out = cv2.undistortPoints(raw_px.reshape(-1, 1, 2), self.K, self.distortion, R=None, P=self.K,
-                                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-7))  # fmt: skip
-        return out.reshape(-1, 2).astype(np.float32)
+        return undistort_pixels(self.camera, raw_px)
 
     def distort(self, undistorted_px: np.ndarray) -> np.ndarray:
         """Raw pixels of undistorted ones."""

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, NamedTuple
 
 from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.errors import OrchestratorError
-from arcoord.common.keys import check_id
+from arcoord.common.keys import check_device_id, check_id
 from arcoord.engines import registry as engine_registry
 
 if TYPE_CHECKING:
@@ -108,7 +108,7 @@ class DeviceSpec:
 
     def __post_init__(self):
         check_id(self.space, "space")
-        check_id(self.device, "device")
+        check_device_id(self.device)
         engines_of(self.preset)  # OrchestratorError when unknown
 
     @property

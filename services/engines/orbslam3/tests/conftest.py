@@ -10,7 +10,7 @@ import pytest
 
 from arcoord.common.datasets.euroc import CameraCalibration, EurocWriter, ImuCalibration, ImuSamples
 from arcoord.common.geometry import so3_exp
-from arcoord.engines.orbslam3.vocabulary import (
+from arcoord.common.vocabulary import (
     bundled_training_images,
     extract_descriptors,
     train_vocabulary,

@@ -271,7 +271,7 @@ def test_a_keyframe_has_orb_features_and_the_tracked_map_points_on_them(planar_t
     seq = read_euroc(planar_texture_sequence)
     gray = seq.image(0)
     K = seq.camera.K
-    maker = KeyframeMaker(K, OrbExtractorSettings(n_features=1500))
+    maker = KeyframeMaker(seq.camera, OrbExtractorSettings(n_features=1500))
     keypoints = cv2.ORB_create(1000).detect(gray)
     px = np.array([k.pt for k in keypoints])[::3]  # map points behind a third of the corners, at 2 m
     points_cam = np.column_stack([(px - K[:2, 2]) / [K[0, 0], K[1, 1]], np.ones(len(px))]) * 2.0
@@ -349,3 +349,68 @@ def test_a_one_frame_glitch_is_re_anchored_back():
     assert frame.epoch == 2
     errors = [np.linalg.norm(o[:3, 3] - body_pose(i / RATE_HZ)[:3, 3]) for i, o in enumerate(outs)]
     assert max(errors) < 2e-3  # the glitch never reached the output
+
+
+def test_a_metric_map_change_links_the_new_epoch_to_the_old_one():
+    """ORB-SLAM3 changes its gravity-aligned metric map under the pose (a loop closure's correction): the new epoch
+    says where it sits in the old one, so the old frame's view of the body carries on through the link."""
+    S_metric = similarity(1.0, so3_exp(np.array([0.0, 0.0, 0.7])), [1.0, -2.0, 0.0])
+    # the corrected map: turned by 3 degrees of yaw and shifted by 4 cm, as a loop closure moves it
+    S_corrected = similarity(1.0, so3_exp(np.array([0.0, 0.0, np.radians(3.0)])), [0.04, 0.0, 0.0]) @ S_metric
+
+    def script(i):
+        if i < 5:
+            return "NOT_INITIALIZED", None, {}
+        if i < 70:
+            return "OK", S_metric, {"imu": True}
+        return "OK", S_corrected, {"imu": True, "map_changed": i == 70}
+
+    outs, truth = run(script, 110, inertial=True, metric_after_s=0.5)
+    metric_from = next(i for i, o in enumerate(outs) if o.metric)
+    assert outs[metric_from].epoch_link is None  # from a map of arbitrary scale: nothing to link
+    assert all(o.gravity_aligned == o.metric for o in outs)
+    old, new = outs[69].map_epoch, outs[70].map_epoch
+    assert new == old + 1
+    linked = [i for i, o in enumerate(outs) if o.epoch_link is not None]
+    assert linked == [70]
+    link = outs[70].epoch_link
+    assert link.previous_epoch == old and link.sigma_m > 0 and link.sigma_deg > 0
+    # The old epoch's local frame against the truth (metric, gravity-aligned: a rigid transform).
+    T_old_world = outs[69].T_local_body @ invert_transform(truth[69])
+    for i in range(70, 110):
+        through_link = link.T_previous_current @ outs[i].T_local_body
+        expected = T_old_world @ truth[i]
+        assert np.linalg.norm(through_link[:3, 3] - expected[:3, 3]) < 5e-3
+        assert angle_deg(through_link[:3, :3].T @ expected[:3, :3]) < 0.5
+
+
+def test_keyframe_keypoints_are_undistorted_and_landmarks_sit_on_them(planar_texture_sequence):
+    """With a distorted lens the published keypoints are the ideal pinhole camera's (the bus convention), and a
+    map point attaches to the keypoint its pinhole projection lands on."""
+    from dataclasses import replace
+
+    from arcoord.common.calibration import undistort_pixels
+    from arcoord.common.datasets.euroc import read_euroc
+
+    seq = read_euroc(planar_texture_sequence)
+    camera = replace(seq.camera, distortion_coefficients=(-0.28, 0.07, 2e-4, 2e-5))  # EuRoC's cam0, about
+    gray = seq.image(0)
+    K = camera.K
+    maker = KeyframeMaker(camera, OrbExtractorSettings(n_features=1500))
+    raw = np.array([k.pt for k in cv2.ORB_create(1000).detect(gray)])[::3]
+    undistorted = undistort_pixels(camera, raw).astype(float)
+    assert np.percentile(np.linalg.norm(undistorted - raw, axis=1), 90) > 3.0  # the lens matters here
+    points_cam = np.column_stack([(undistorted - K[:2, 2]) / [K[0, 0], K[1, 1]], np.ones(len(raw))]) * 2.0
+    kf = maker.make(gray, T0_NS, np.eye(4), np.eye(4), points_cam, np.full(len(raw), 2.0))
+    detected = np.array([k.pt for k in maker._orb.detect(gray, None)], np.float32)
+    assert len(kf.keypoints_px) == len(detected)
+    np.testing.assert_allclose(np.sort(kf.keypoints_px, axis=0), np.sort(undistort_pixels(camera, detected), axis=0),
+                               atol=1e-3)  # fmt: skip
+    attached = kf.landmark_ids >= 0
+    assert attached.sum() >= 0.8 * len(raw)
+    position = dict(zip(kf.landmark_ids_unique.tolist(), kf.landmarks_local_m))
+    for xy, octave, lid in zip(kf.keypoints_px[attached], kf.octaves[attached], kf.landmark_ids[attached]):
+        p = position[int(lid)]
+        uv = K[:2, :2] @ (p[:2] / p[2]) + K[:2, 2]
+        assert np.linalg.norm(uv - xy) <= 2.5 * 1.2**octave + 1e-6
+    assert kf.scale_factor == pytest.approx(1.2)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from arcoord.common.errors import VocabularyError
-from arcoord.engines.orbslam3.vocabulary import (
+from arcoord.common.vocabulary import (
     Vocabulary,
     _majority,
     extract_descriptors,
@@ -30,7 +30,7 @@ def hamming(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def test_module_does_not_need_pyorbslam3():
-    code = "import sys, arcoord.engines.orbslam3.vocabulary; assert 'pyorbslam3' not in sys.modules"
+    code = "import sys, arcoord.common.vocabulary; assert 'pyorbslam3' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
 
 

@@ -1,4 +1,5 @@
-"""Train, read and write DBoW2 vocabularies of ORB descriptors in the text format ORB-SLAM3 loads.
+"""Train, read and write DBoW2 vocabularies of ORB descriptors in the text format ORB-SLAM3 loads (and the
+global map's place recognition reads).
 
 Text format (DBoW2 ``TemplatedVocabulary::saveToTextFile`` / ``loadFromTextFile`` as modified for
 ORB-SLAM2/3)::
