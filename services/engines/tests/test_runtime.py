@@ -80,7 +80,8 @@ def test_every_pose_of_a_linked_epoch_carries_its_link_to_the_previous_one(
 ):
     engine = recording_engine("linker", link_on=4)
     frames, _ = frames_with_imu(SPACE, device_id, 8)
-    poses = sorted(run_frames(bus_client, device_id, engine, frames, 0.03, generation=2), key=lambda p: p.header.frame_seq)
+    poses = run_frames(bus_client, device_id, engine, frames, 0.03, generation=2)
+    poses = sorted(poses, key=lambda p: p.header.frame_seq)
     base = 2 * EPOCHS_PER_GENERATION
     assert [p.map_epoch for p in poses] == [base + 1] * 4 + [base + 2] * 4
     assert all(p.gravity_aligned for p in poses)
