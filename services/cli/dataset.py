@@ -1,4 +1,5 @@
-"""``arcoord dataset``: render synthetic EuRoC sequences (``synth``) and the standard suite (``suite``)."""
+"""``arcoord dataset``: render synthetic EuRoC sequences (``synth``), the suites (``suite``), and record which
+surfaces an existing render's frames see (``surfaces``)."""
 
 from __future__ import annotations
 
@@ -57,8 +58,9 @@ def add_parser(subparsers) -> None:
         help="folder of the shared real TUM trajectories (default: ../shared/data/trajectories if present)",
     )
     suite.add_argument("--only", nargs="*", default=None, help="render only these entries")
-    suite.add_argument("--set", choices=("standard", "training"), default="standard",
-                       help="standard: the benchmark suite; training: more recordings for the selector")  # fmt: skip
+    suite.add_argument("--set", choices=("standard", "training", "coordination"), default="standard",
+                       help="standard: the benchmark suite; training: more recordings for the selector; "
+                       "coordination: multi-device scenes for the global map")  # fmt: skip
     suite.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     suite.add_argument(
         "--split",
@@ -66,6 +68,12 @@ def add_parser(subparsers) -> None:
         help="held-out sequences as a comma list (default: the suite's own split); the rest are for training",
     )
     suite.set_defaults(func=run_suite)
+
+    surfaces = sub.add_parser(
+        "surfaces", help="write mav0/cam0/surfaces.npz (the surface patches each frame sees) where a render lacks it"
+    )
+    surfaces.add_argument("scene_dir", type=Path, help="a scene (scene.yaml), one device folder (mav0/) or a suite")
+    surfaces.set_defaults(func=run_surfaces)
 
 
 def _config_from_args(args):
@@ -176,4 +184,36 @@ def run_suite(args: argparse.Namespace) -> int:
         state = "cached" if s["cached"] else f"{s['render_s']} s, {s['fps']} frames/s"
         print(f"{s['name']:8s} {s['split']:5s} {s['devices']} dev {s['frames']:5d} frames  {state}  ({s['stress']})")
     print(f"suite: {len(manifest['sequences'])} entries, {total} frames, {manifest['wall_s']} s wall, in {args.out}")
+    return 0
+
+
+def run_surfaces(args: argparse.Namespace) -> int:
+    import yaml
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+
+    from arcoord.device.synth.visibility import ensure_surfaces
+
+    root = args.scene_dir
+    if (root / "suite.yaml").is_file():
+        scenes = [root / s["path"] for s in yaml.safe_load((root / "suite.yaml").read_text())["sequences"]]
+    else:
+        scenes = [root]
+    t0 = time.perf_counter()
+    written = []
+    with Progress(
+        "[progress.description]{task.description}", BarColumn(), MofNCompleteColumn(), TimeRemainingColumn()
+    ) as bar:
+        for scene in scenes:
+            task = bar.add_task(f"surfaces of {scene.name}", total=None)
+
+            def progress(done, total, task=task):
+                bar.update(task, completed=done, total=total)
+
+            written += ensure_surfaces(scene, progress=progress)
+    seconds = time.perf_counter() - t0
+    where = f"{len(scenes)} scenes of {root}" if len(scenes) > 1 else str(root)
+    if written:
+        print(f"wrote {len(written)} surfaces record(s) in {where} in {seconds:.1f} s; other devices had theirs")
+    else:
+        print(f"every device in {where} already has its surfaces record")
     return 0

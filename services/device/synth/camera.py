@@ -84,9 +84,17 @@ class DistortionResampler:
         map_x = (norm[..., 0] * camera.fx + self.render_camera.cx).astype(np.float32)
         map_y = (norm[..., 1] * camera.fy + self.render_camera.cy).astype(np.float32)
         self._maps = cv2.convertMaps(map_x, map_y, cv2.CV_16SC2)
+        # Fixed-point maps floor the coordinate for nearest sampling: keep the float ones for it.
+        self._float_maps = (map_x, map_y)
 
-    def apply(self, image: np.ndarray) -> np.ndarray:
-        """The distorted camera image from a render of ``render_camera`` (float32 or uint8)."""
+    def apply(self, image: np.ndarray, nearest: bool = False) -> np.ndarray:
+        """The distorted camera image from a render of ``render_camera`` (float32 or uint8).
+
+        ``nearest`` samples the nearest render pixel instead of interpolating (for images of ids).
+        """
         if self._maps is None:
             return image
+        if nearest:
+            map_x, map_y = self._float_maps
+            return cv2.remap(image, map_x, map_y, cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
         return cv2.remap(image, self._maps[0], self._maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)

@@ -57,6 +57,11 @@ class FrameSynthesizer:
         self._z_ref_m = 1.0
         self._last_t_s: float | None = None
 
+    @property
+    def context(self):
+        """The renderer's moderngl context, for other renders along the same frames to share."""
+        return self._renderer.context
+
     def T_world_cam(self, t_s: np.ndarray) -> np.ndarray:
         """Camera poses (N, 4, 4) at motion times (N,)."""
         R, p = self.motion.pose(np.atleast_1d(np.asarray(t_s, float)))

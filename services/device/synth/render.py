@@ -5,6 +5,9 @@ false corners; multisampling (off by default: it costs 2-3x on llvmpipe, and the
 camera's lens blur already softens edges) smooths geometric edges. A render returns scene radiance
 (texture x albedo x lighting, linear, about 0..1.5) and, on request, metric depth along the
 camera's z axis. Photometry (exposure, noise, blur integration) is not done here.
+
+``IdRenderer`` draws flat ids instead (no texture, lighting or filtering), on its own context or on
+a ``Renderer``'s, for what a camera sees rather than how it looks.
 """
 
 from __future__ import annotations
@@ -74,6 +77,44 @@ void main() {
 """
 
 
+_ID_VERTEX_SHADER = """
+#version 330
+uniform mat4 proj_cam;
+uniform mat4 T_cam_world;
+in vec3 in_pos;
+in float in_id;
+flat out float v_id;
+void main() {
+    gl_Position = proj_cam * (T_cam_world * vec4(in_pos, 1.0));
+    v_id = in_id;
+}
+"""
+
+_ID_FRAGMENT_SHADER = """
+#version 330
+flat in float v_id;
+layout(location = 0) out float out_id;
+void main() {
+    out_id = v_id;
+}
+"""
+
+# Ids travel as float32, exact for integers up to 2^24.
+MAX_ID = 1 << 24
+
+
+def open_context():
+    """A headless moderngl context on EGL (Mesa's llvmpipe when there is no GPU)."""
+    import moderngl
+
+    try:
+        return moderngl.create_standalone_context(backend="egl")
+    except Exception as exc:  # moderngl raises plain Exceptions for a missing EGL
+        raise SynthesisError(
+            f"cannot open a headless OpenGL context (EGL): {exc}; install libegl1 libegl-mesa0 libgl1-mesa-dri"
+        ) from exc
+
+
 def projection_matrix(camera: PinholeCamera, near_m: float, far_m: float) -> np.ndarray:
     """Clip-space projection of camera-frame points (x right, y down, z forward).
 
@@ -103,14 +144,7 @@ class Renderer:
         msaa: int = 0,
         anisotropy: float = 4.0,
     ):
-        import moderngl
-
-        try:
-            self._ctx = moderngl.create_standalone_context(backend="egl")
-        except Exception as exc:  # moderngl raises plain Exceptions for a missing EGL
-            raise SynthesisError(
-                f"cannot open a headless OpenGL context (EGL): {exc}; install libegl1 libegl-mesa0 libgl1-mesa-dri"
-            ) from exc
+        self._ctx = open_context()
         ctx = self._ctx
         self.camera = camera
         self.scene = scene
@@ -170,6 +204,11 @@ class Renderer:
         return groups
 
     @property
+    def context(self):
+        """The moderngl context, for other renders of the same process to share."""
+        return self._ctx
+
+    @property
     def anisotropy(self) -> float:
         return self._anisotropy
 
@@ -212,6 +251,73 @@ class Renderer:
         self._ctx.release()
 
     def __enter__(self) -> "Renderer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.release()
+
+
+class IdRenderer:
+    """Flat ids of triangles as one camera sees them: an (H, W) integer image, 0 where nothing is.
+
+    Nearest surface wins (depth test); no texture, lighting, blending or multisampling, so every pixel
+    holds exactly the id of the triangle covering its centre. Shares ``context`` when one is given
+    (it then leaves the context to its owner).
+    """
+
+    def __init__(
+        self,
+        triangles_m: np.ndarray,
+        ids: np.ndarray,
+        camera: PinholeCamera,
+        context=None,
+        near_m: float = 0.05,
+        far_m: float = 300.0,
+    ):
+        triangles_m = np.asarray(triangles_m, float).reshape(-1, 3, 3)
+        ids = np.asarray(ids, np.int64).reshape(-1)
+        if len(ids) != len(triangles_m):
+            raise SynthesisError(f"{len(triangles_m)} triangles but {len(ids)} ids")
+        if len(ids) and (ids.min() < 1 or ids.max() >= MAX_ID):
+            raise SynthesisError(f"triangle ids must lie in 1..{MAX_ID - 1}, got {ids.min()}..{ids.max()}")
+        self._owns_context = context is None
+        self._ctx = open_context() if context is None else context
+        ctx = self._ctx
+        self.camera = camera
+        self._program = ctx.program(vertex_shader=_ID_VERTEX_SHADER, fragment_shader=_ID_FRAGMENT_SHADER)
+        self._program["proj_cam"].write(projection_matrix(camera, near_m, far_m).T.astype(np.float32).tobytes())
+        size = (camera.width, camera.height)
+        self._fbo = ctx.framebuffer(
+            color_attachments=[ctx.renderbuffer(size, 1, dtype="f4")], depth_attachment=ctx.depth_renderbuffer(size)
+        )
+        vertices = np.concatenate([triangles_m, np.repeat(ids[:, None, None], 3, axis=1)], axis=2)
+        self._vbo = ctx.buffer(vertices.astype(np.float32).tobytes()) if len(ids) else None
+        self._vao = ctx.vertex_array(self._program, [(self._vbo, "3f 1f", "in_pos", "in_id")]) if self._vbo else None
+
+    def render(self, T_world_cam: np.ndarray) -> np.ndarray:
+        """The id image (H, W) int64 from one camera pose."""
+        import moderngl
+
+        T_cam_world = np.linalg.inv(np.asarray(T_world_cam, float))
+        self._program["T_cam_world"].write(T_cam_world.T.astype(np.float32).tobytes())
+        self._fbo.use()
+        self._fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        self._ctx.enable(moderngl.DEPTH_TEST)
+        self._ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)
+        if self._vao is not None:
+            self._vao.render(moderngl.TRIANGLES)
+        w, h = self.camera.width, self.camera.height
+        buffer = np.frombuffer(self._fbo.read(components=1, attachment=0, dtype="f4"), np.float32).reshape(h, w)
+        return np.rint(buffer).astype(np.int64)
+
+    def release(self) -> None:
+        for obj in (self._vao, self._vbo, self._fbo, self._program):
+            if obj is not None:
+                obj.release()
+        if self._owns_context:
+            self._ctx.release()
+
+    def __enter__(self) -> "IdRenderer":
         return self
 
     def __exit__(self, *exc) -> None:

@@ -5,13 +5,18 @@ EuRoC folder per device (``OUT/<device>/mav0/...``) and ``OUT/scene.yaml`` with,
 device, the ground-truth pose of its first frame in the shared world frame
 (``T_world_start``: the body pose at its first image stamp), which is what the global map's
 alignment is scored against. Every folder also holds ``arcoord.yaml``: how it was made.
+
+Devices of one ``room`` id share one room built around their paths; each room id gets its own room
+around its own devices only, and each device is rendered in its own room. Rooms must lie apart in
+the world frame (``DeviceSpec.offset_m`` places them). Every device folder also gets
+``mav0/cam0/surfaces.npz``: which surface patches each frame sees (``visibility``).
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -22,51 +27,40 @@ from arcoord.common.datasets.euroc import CameraCalibration, EurocWriter, Ground
 from arcoord.common.errors import SynthesisError
 from arcoord.common.geometry import make_transform
 
-from .camera import PinholeCamera
 from .frames import FrameSynthesizer
-from .imu import DEFAULT_BASE_STAMP_NS, ImuNoise, synthesize_imu
-from .photometric import Photometry
-from .scene import TEXTURE_LICENCES, build_room
-from .trajectories import load_motion
+from .imu import synthesize_imu
+from .scene import TEXTURE_LICENCES
+from .visibility import SURFACES_FILE, RoomPatches, SurfaceObserver, patch_layout
+from .world import (  # re-exported: callers take the config from here
+    CAMERA_LEVER_ARM_M,
+    LEAD_IN_S,
+    DeviceSpec,
+    SynthConfig,
+    World,
+    build_world,
+    config_from_dict,
+    device_base_stamp_ns,
+    frame_stamps_ns,
+    frame_times_s,
+    to_plain,
+)
+
+__all__ = [
+    "CAMERA_LEVER_ARM_M",
+    "LEAD_IN_S",
+    "DeviceResult",
+    "DeviceSpec",
+    "SynthConfig",
+    "build_world",
+    "config_from_dict",
+    "frame_times_s",
+    "read_scene",
+    "synthesize",
+    "to_plain",
+    "with_devices",
+]
 
 log = logging.getLogger(__name__)
-
-# Frames start this long after the motion starts, so the first exposure window lies inside it.
-LEAD_IN_S = 0.05
-# Camera centre in the IMU (body) frame, metres: a phone's main camera sits a few cm from its IMU.
-CAMERA_LEVER_ARM_M = (0.02, -0.05, 0.01)
-
-
-@dataclass(frozen=True)
-class DeviceSpec:
-    """One device of a scene: its path, its window of it and when it starts in the shared clock."""
-
-    name: str = "dev0"
-    trajectory: str = "walk"  # a built-in name (arc, house, walk) or a TUM file
-    seconds: float = 30.0
-    start_s: float = 0.0  # where in the trajectory to start (TUM files)
-    delay_s: float = 0.0  # start time in the shared clock, relative to the scene's first device
-    seed: int = 0
-    timeshift_cam_imu_s: float = 0.0  # Kalibr convention: t_imu = t_cam + shift
-    offset_m: tuple[float, float, float] = (0.0, 0.0, 0.0)  # where the path is placed in the world
-    yaw_deg: float = 0.0  # and turned about the world z axis (sets how much devices' paths overlap)
-
-
-@dataclass(frozen=True)
-class SynthConfig:
-    """Everything that defines a rendered scene; equal configs render equal data."""
-
-    devices: tuple[DeviceSpec, ...] = (DeviceSpec(),)
-    fps: float = 30.0
-    camera: PinholeCamera = field(default_factory=PinholeCamera.from_fov)
-    photometry: Photometry = field(default_factory=Photometry)
-    imu_rate_hz: float = 200.0
-    imu_noise: ImuNoise = field(default_factory=ImuNoise)
-    scene_seed: int = 0
-    scene_style: str = "textured"  # or "plain": the low-texture room (scene.SCENE_STYLES)
-
-    def to_dict(self) -> dict:
-        return to_plain(asdict(self))
 
 
 @dataclass
@@ -78,19 +72,6 @@ class DeviceResult:
     frames: int
     T_world_start: np.ndarray
     render_s: float
-
-
-def to_plain(obj):
-    """A YAML-safe copy: tuples to lists, numpy to Python."""
-    if isinstance(obj, dict):
-        return {k: to_plain(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [to_plain(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    return obj
 
 
 def _calibrations(
@@ -122,14 +103,6 @@ def _calibrations(
     return camera, imu
 
 
-def frame_times_s(seconds: float, fps: float) -> np.ndarray:
-    """Mid-exposure motion times of the frames of a device's window."""
-    n = int(np.floor((seconds - 2 * LEAD_IN_S) * fps)) + 1
-    if n < 2:
-        raise SynthesisError(f"{seconds} s at {fps} FPS gives fewer than two frames")
-    return LEAD_IN_S + np.arange(n) / fps
-
-
 def synthesize(
     config: SynthConfig,
     out_dir: Path,
@@ -137,39 +110,14 @@ def synthesize(
 ) -> list[DeviceResult]:
     """Render every device of ``config`` into ``out_dir``; ``progress(done, total)`` is called per frame."""
     out_dir = Path(out_dir)
-    if not config.devices:
-        raise SynthesisError("a scene needs at least one device")
-    names = [d.name for d in config.devices]
-    if len(set(names)) != len(names):
-        raise SynthesisError(f"device names must be unique: {names}")
-    motions = []
-    for spec in config.devices:
-        motion, R_body_cam = load_motion(spec.trajectory, seconds=spec.seconds, start_s=spec.start_s, seed=spec.seed)
-        if spec.yaw_deg or any(spec.offset_m):
-            yaw = np.radians(spec.yaw_deg)
-            R_z = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
-            motion = motion.transformed(make_transform(R_z, np.asarray(spec.offset_m, float)))
-        if motion.duration_s + 1e-9 < spec.seconds:
-            raise SynthesisError(
-                f"device {spec.name}: trajectory {spec.trajectory} has {motion.duration_s:.1f} s "
-                f"from {spec.start_s} s, {spec.seconds} s asked"
-            )
-        motions.append((motion, make_transform(R_body_cam, np.asarray(CAMERA_LEVER_ARM_M))))
-    # One room around every device's camera path.
-    all_positions = np.concatenate(
-        [
-            (m.transforms(np.linspace(0, s.seconds, max(int(s.seconds * 20), 2))) @ T_bc)[:, :3, 3]
-            for (m, T_bc), s in zip(motions, config.devices)
-        ]
-    )
-    scene = build_room(all_positions, seed=config.scene_seed, style=config.scene_style)
+    world = build_world(config)
+    patches = patch_layout(world.rooms)
     total = sum(len(frame_times_s(s.seconds, config.fps)) for s in config.devices)
     done = 0
     results = []
     multi = len(config.devices) > 1
-    for spec, (motion, T_body_cam) in zip(config.devices, motions):
+    for index, spec in enumerate(config.devices):
         root = out_dir / spec.name if multi else out_dir
-        base_ns = DEFAULT_BASE_STAMP_NS + int(round(spec.delay_s * 1e9))
         t0 = time.perf_counter()
 
         def tick(_i, _n):
@@ -178,30 +126,35 @@ def synthesize(
             if progress:
                 progress(done, total)
 
-        n_frames, T_world_start = _write_device(config, spec, scene, motion, T_body_cam, root, base_ns, tick)
+        n_frames, T_world_start = _write_device(config, world, patches[spec.room], index, root, tick)
         results.append(DeviceResult(spec.name, root, n_frames, T_world_start, time.perf_counter() - t0))
     if multi:
-        _write_scene_yaml(out_dir, config, results, scene)
+        _write_scene_yaml(out_dir, config, results, world)
     return results
 
 
-def _write_device(config, spec, scene, motion, T_body_cam, root: Path, base_ns: int, tick) -> tuple[int, np.ndarray]:
+def _write_device(
+    config: SynthConfig, world: World, patches: RoomPatches, index: int, root: Path, tick
+) -> tuple[int, np.ndarray]:
+    spec = config.devices[index]
+    motion, T_body_cam, scene = world.motions[index], world.T_body_cams[index], world.rooms[spec.room]
     camera_cal, imu_cal = _calibrations(config, T_body_cam, spec)
+    base_ns = device_base_stamp_ns(spec)
     imu = synthesize_imu(
         motion, rate_hz=config.imu_rate_hz, noise=config.imu_noise, seed=spec.seed + 1000, base_stamp_ns=base_ns
     )
     times = frame_times_s(spec.seconds, config.fps)
-    shift_ns = int(round(spec.timeshift_cam_imu_s * 1e9))
+    stamps_ns = frame_stamps_ns(spec, times)
     stats = {"samples": [], "exposure_s": [], "gain": []}
     with (
         EurocWriter(root, camera_cal, imu_cal) as writer,
         FrameSynthesizer(scene, config.camera, config.photometry, motion, T_body_cam, seed=spec.seed) as synth,
+        SurfaceObserver(patches, config.camera, context=synth.context) as observer,
     ):
         for i, t in enumerate(times):
             frame = synth.render(float(t))
-            # The image shows the world at IMU time stamp + shift: stamp it shift earlier.
-            stamp_ns = base_ns + int(round(t * 1e9)) - shift_ns
-            writer.write_frame(stamp_ns, frame.image)
+            writer.write_frame(int(stamps_ns[i]), frame.image)
+            observer.observe(synth.T_world_cam(float(t))[0])
             stats["samples"].append(frame.samples)
             stats["exposure_s"].append(frame.exposure_s)
             stats["gain"].append(frame.gain)
@@ -217,6 +170,7 @@ def _write_device(config, spec, scene, motion, T_body_cam, root: Path, base_ns: 
                 accel_bias_m_s2=imu.accel_bias_m_s2,
             )
         )
+        observer.record(stamps_ns).write(root / SURFACES_FILE)
     R0, p0 = motion.pose(np.array([times[0]]))
     T_world_start = make_transform(R0[0], p0[0])
     meta = {
@@ -226,6 +180,7 @@ def _write_device(config, spec, scene, motion, T_body_cam, root: Path, base_ns: 
         "frames": len(times),
         "T_world_start": T_world_start.tolist(),
         "room_bounds_m": [scene.bounds_min_m.tolist(), scene.bounds_max_m.tolist()],
+        "surfaces": observer.describe(),
         "textures": TEXTURE_LICENCES,
         "exposure_samples": {
             "mean": float(np.mean(stats["samples"])),
@@ -238,11 +193,25 @@ def _write_device(config, spec, scene, motion, T_body_cam, root: Path, base_ns: 
     return len(times), T_world_start
 
 
-def _write_scene_yaml(out_dir: Path, config: SynthConfig, results: list[DeviceResult], scene) -> None:
+def _write_scene_yaml(out_dir: Path, config: SynthConfig, results: list[DeviceResult], world: World) -> None:
+    rooms = world.rooms
     doc = {
         "generator": "arcoord dataset synth",
         "world_frame": "z up, gravity (0, 0, -9.81) m/s^2; every device's ground truth is in it",
-        "room_bounds_m": [scene.bounds_min_m.tolist(), scene.bounds_max_m.tolist()],
+        # The box enclosing every room (the one room's bounds when all devices share it).
+        "room_bounds_m": [
+            np.min([r.bounds_min_m for r in rooms.values()], axis=0).tolist(),
+            np.max([r.bounds_max_m for r in rooms.values()], axis=0).tolist(),
+        ],
+        "rooms": [
+            {
+                "room": room,
+                "seed": config.room_seed(room),
+                "bounds_m": [scene.bounds_min_m.tolist(), scene.bounds_max_m.tolist()],
+                "devices": [d.name for d in config.devices if d.room == room],
+            }
+            for room, scene in rooms.items()
+        ],
         "devices": [
             {
                 "name": r.name,
@@ -250,6 +219,7 @@ def _write_scene_yaml(out_dir: Path, config: SynthConfig, results: list[DeviceRe
                 "frames": r.frames,
                 "delay_s": spec.delay_s,
                 "trajectory": spec.trajectory,
+                "room": spec.room,
                 "T_world_start": r.T_world_start.tolist(),
             }
             for r, spec in zip(results, config.devices)

@@ -5,6 +5,10 @@ recorded motion (TUM-VI room, RPNG AR table, EuRoC Vicon room), a 2-device and a
 Some carry blur and lighting stress. Each entry is marked ``train`` or ``test`` as a whole
 sequence (never split by frames: neighbouring frames leak). A finished entry holds a ``.complete``
 file with the hash of its configuration; a rerun skips entries whose hash still matches.
+
+Two more sets stand beside it (``SUITES``): ``training`` (more recordings for the learned selector)
+and ``coordination`` (multi-device scenes whose devices do or never see the same surfaces, for the
+global map's benchmark).
 """
 
 from __future__ import annotations
@@ -27,6 +31,7 @@ from arcoord.common.errors import SynthesisError
 from .camera import PinholeCamera
 from .photometric import LightingChange, Photometry
 from .sequence import DeviceSpec, SynthConfig, synthesize, to_plain
+from .trajectories import TRAJECTORIES
 
 log = logging.getLogger(__name__)
 
@@ -56,13 +61,17 @@ class SuiteEntry:
     camera: PinholeCamera = field(default_factory=PinholeCamera.from_fov)
     fps: float = 30.0
     scene_style: str = "textured"
+    shared_textures: bool = False
 
     def config(self, trajectories_dir: Path | None) -> SynthConfig:
         devices = self.devices
         if self.needs_real:
             if trajectories_dir is None:
                 raise SynthesisError(f"suite entry {self.name} needs the shared real trajectories (--trajectories)")
-            devices = tuple(replace(d, trajectory=str(Path(trajectories_dir) / d.trajectory)) for d in devices)
+            devices = tuple(
+                d if d.trajectory in TRAJECTORIES else replace(d, trajectory=str(Path(trajectories_dir) / d.trajectory))
+                for d in devices
+            )
         return SynthConfig(
             devices=devices,
             fps=self.fps,
@@ -70,7 +79,15 @@ class SuiteEntry:
             photometry=self.photometry,
             scene_seed=self.scene_seed,
             scene_style=self.scene_style,
+            shared_textures=self.shared_textures,
         )
+
+    @property
+    def real_trajectories(self) -> set[str]:
+        """File names of the shared real trajectories the entry reads (built-in paths need none)."""
+        if not self.needs_real:
+            return set()
+        return {Path(d.trajectory).name for d in self.devices if d.trajectory not in TRAJECTORIES}
 
 
 def _one(trajectory: str, seconds: float, start_s: float = 0.0, seed: int = 0) -> tuple[DeviceSpec, ...]:
@@ -182,7 +199,98 @@ TRAINING: tuple[SuiteEntry, ...] = tuple(
         ("t-plain", "walk", 0.0, _BLUR, "handheld walk in the low-texture room, blur", 38, "plain"),
     )
 )
-SUITES = {"standard": SUITE, "training": TRAINING}
+
+
+# Scenes for the global map's coordination benchmark (``--set coordination``), every one ``test``: two
+# where every pair of devices comes to see the same surfaces (one room), three where they never do (a
+# room each, placed apart), the last with both rooms papered alike. Which surfaces each frame sees is in
+# each device's ``mav0/cam0/surfaces.npz`` (``visibility``); the first-overlap times below are measured
+# from it at 30 FPS (0.2 of the patches shared, ``visibility.first_overlap``), on the shared clock.
+COORDINATION: tuple[SuiteEntry, ...] = (
+    SuiteEntry(
+        "coord-table",
+        (
+            DeviceSpec(name="dev0", trajectory="table_02.txt", seconds=30.0, start_s=5.0, seed=51),
+            DeviceSpec(name="dev1", trajectory="table_03.txt", seconds=30.0, start_s=5.0, seed=52, delay_s=2.0),
+            DeviceSpec(name="dev2", trajectory="table_04.txt", seconds=30.0, start_s=5.0, seed=53, delay_s=4.0),
+        ),
+        _BLUR,
+        "test",
+        "three real AR-table motions around one table, staggered by 2 s; each overlaps the others as it starts",
+        scene_seed=50,
+        needs_real=True,
+    ),
+    SuiteEntry(
+        "coord-vicon",
+        (
+            DeviceSpec(name="dev0", trajectory="V1_01_easy.txt", seconds=30.0, start_s=40.0, seed=61),
+            DeviceSpec(name="dev1", trajectory="V2_01_easy.txt", seconds=30.0, start_s=55.0, seed=62, delay_s=2.0),
+        ),
+        _BLUR,
+        "test",
+        "two real EuRoC drone flights of one Vicon room; they first see the same surfaces ~9 s in",
+        scene_seed=60,
+        needs_real=True,
+    ),
+    SuiteEntry(
+        "apart-walk",
+        (
+            DeviceSpec(name="dev0", trajectory="walk", seconds=30.0, seed=71),
+            DeviceSpec(
+                name="dev1", trajectory="walk", seconds=30.0, seed=72, delay_s=2.0, room=1, offset_m=(12.0, 0.0, 0.0)
+            ),
+        ),
+        _BLUR,
+        "test",
+        "two handheld walks in two rooms 12 m apart: never the same surfaces",
+        scene_seed=70,
+    ),
+    SuiteEntry(
+        "apart-table",
+        (
+            DeviceSpec(name="dev0", trajectory="table_01.txt", seconds=30.0, start_s=40.0, seed=91),
+            DeviceSpec(
+                name="dev1",
+                trajectory="table_04.txt",
+                seconds=30.0,
+                start_s=60.0,
+                seed=92,
+                delay_s=2.0,
+                room=1,
+                offset_m=(15.0, 0.0, 0.0),
+            ),
+        ),
+        _BLUR,
+        "test",
+        "two real AR-table motions in two rooms 15 m apart: never the same surfaces",
+        scene_seed=90,
+        needs_real=True,
+    ),
+    SuiteEntry(
+        "alias",
+        (
+            DeviceSpec(name="dev0", trajectory="walk", seconds=30.0, seed=81),
+            DeviceSpec(
+                name="dev1",
+                trajectory="table_01.txt",
+                seconds=30.0,
+                start_s=20.0,
+                seed=82,
+                delay_s=2.0,
+                room=1,
+                offset_m=(15.0, 0.0, 0.0),
+            ),
+        ),
+        _BLUR,
+        "test",
+        "two rooms papered with the same photographs in the same order, of other sizes and furniture: "
+        "never the same surfaces, yet look-alike views",
+        scene_seed=81,
+        needs_real=True,
+        shared_textures=True,
+    ),
+)
+SUITES = {"standard": SUITE, "training": TRAINING, "coordination": COORDINATION}
 
 
 def _non_default(obj):
@@ -276,7 +384,7 @@ def render_suite(
             "(the folder of TUM files, e.g. ../shared/data/trajectories)"
         )
     if trajectories_dir is not None:
-        needed = {Path(d.trajectory).name for e in entries if e.needs_real for d in e.devices}
+        needed = set().union(*(e.real_trajectories for e in entries))
         absent = sorted(n for n in needed if not (Path(trajectories_dir) / n).is_file())
         if absent:
             raise SynthesisError(f"{trajectories_dir} lacks {absent}")

@@ -11,9 +11,17 @@ from arcoord.common.datasets.euroc import read_euroc
 from arcoord.common.geometry import make_transform, rotation_from_quat_wxyz
 from arcoord.device.synth.camera import PinholeCamera
 from arcoord.device.synth.imu import DEFAULT_BASE_STAMP_NS, ImuNoise
-from arcoord.device.synth.photometric import Photometry
-from arcoord.device.synth.sequence import CAMERA_LEVER_ARM_M, DeviceSpec, SynthConfig, read_scene, synthesize
+from arcoord.device.synth.photometric import LightingChange, Photometry
+from arcoord.device.synth.sequence import (
+    CAMERA_LEVER_ARM_M,
+    DeviceSpec,
+    SynthConfig,
+    config_from_dict,
+    read_scene,
+    synthesize,
+)
 from arcoord.device.synth.trajectories import load_motion
+from arcoord.device.synth.visibility import read_surfaces
 
 SMALL_CAMERA = PinholeCamera.from_fov(160, 120, 70.0)
 
@@ -40,6 +48,9 @@ def test_single_device_sequence_round_trips_through_euroc(tmp_path):
     assert seq.image(10).std() > 10
     meta = yaml.safe_load((tmp_path / "seq" / "arcoord.yaml").read_text())
     assert meta["frames"] == n and meta["device"]["trajectory"] == "walk"
+    surfaces = read_surfaces(tmp_path / "seq")
+    np.testing.assert_array_equal(surfaces.stamps_ns, seq.frame_stamps_ns)
+    assert np.diff(surfaces.indptr).min() >= 5, "every frame of a walk sees some patches"
 
 
 def test_multi_device_scene_shares_a_world_and_states_each_start(tmp_path):
@@ -126,3 +137,25 @@ def test_cli_synth_plain_scene_renders_the_low_texture_room(tmp_path):
         images = [seq.image(i).astype(float) for i in range(len(seq))]
         energy[scene] = np.mean([np.abs(np.diff(im, axis=1)).mean() for im in images])
     assert energy["plain"] < 0.5 * energy["textured"]
+
+
+def test_config_round_trips_through_what_arcoord_yaml_records():
+    config = SynthConfig(
+        devices=(
+            DeviceSpec(name="a", trajectory="arc", offset_m=(12.0, 1.0, 0.0), yaw_deg=30.0, room=1),
+            DeviceSpec(name="b", seconds=12.0, delay_s=1.5, timeshift_cam_imu_s=0.004),
+        ),
+        fps=20.0,
+        camera=PinholeCamera.from_fov(320, 240, 80.0, distortion=(-0.1, 0.01, 1e-4, 0.0)),
+        photometry=Photometry(lighting=(LightingChange(start_s=1.0, duration_s=2.0, gain=0.5, flicker_hz=3.0),)),
+        imu_noise=ImuNoise.none(),
+        scene_seed=7,
+        scene_style="plain",
+        shared_textures=True,
+    )
+    doc = yaml.safe_load(yaml.safe_dump(config.to_dict()))
+    assert config_from_dict(doc) == config
+    # A record from before rooms existed reads with the defaults it was rendered with.
+    del doc["shared_textures"], doc["devices"][0]["room"]
+    older = config_from_dict(doc)
+    assert older.shared_textures is False and older.devices[0].room == 0
