@@ -51,3 +51,7 @@ class EngineError(ArcoordError):
 
 class OrchestratorError(ArcoordError):
     """A device cannot be admitted, placed, started or stopped."""
+
+
+class StoreError(ArcoordError):
+    """A SQLite store cannot be opened, read with its key, or migrated to its schema's version."""
