@@ -28,12 +28,14 @@ tiers:
     tolerations: []
 
 # Device tokens are signed with the token secret (gateway and orchestrator share it); the admin token guards
-# the orchestrator's admin API. Give an existing Secret (keys token-secret, admin-token), or values, or leave
-# both empty: the chart then generates random ones once and keeps them across upgrades.
+# the orchestrator's admin API; the store key encrypts the global maps' SQLite files at rest. Give an existing
+# Secret (keys token-secret, admin-token, store-key), or values, or leave them empty: the chart then generates
+# random ones once and keeps them across upgrades (a lost store key makes the saved maps unreadable).
 secrets:
   existingSecret: ""
   tokenSecret: ""
   adminToken: ""
+  storeKey: ""
 
 # Security context of every arcoord container (the images run as uid 10001).
 podSecurityContext:
@@ -100,9 +102,10 @@ orchestrator:
     requests: {cpu: 100m, memory: 128Mi}
     limits: {cpu: "1", memory: 512Mi}
 
-# The global map: one Deployment per space listed (space ids as devices register them; here they also name
-# Kubernetes objects, so lowercase letters, digits and '-'). It holds every device's keyframes of its space
-# (at most maxKeyframesPerMap per engine map) and the space's anchors; alignment estimation comes later.
+# The global map: one StatefulSet per space listed (space ids as devices register them; here they also name
+# Kubernetes objects, so lowercase letters, digits and '-'). It places every device of its space in one frame and
+# keeps the space's anchors (at most maxAnchors live, 10000 at most; anchorTtlS the lifetime of one hosted without
+# one), its state in an SQLite file on a PersistentVolumeClaim of storage.size, encrypted with the store key.
 # On the edge tier: the devices of a space are near it, and so are their keyframes.
 globalmap:
   image:
@@ -111,6 +114,11 @@ globalmap:
   tier: edge
   spaces: [demo]
   maxKeyframesPerMap: 2000
+  maxAnchors: 10000
+  anchorTtlS: 604800
+  storage:
+    size: 2Gi
+    storageClassName: ""
   grpcPort: 7803
   metricsPort: 9103
   resources:

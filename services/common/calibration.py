@@ -9,25 +9,28 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from arcoord.common.datasets.euroc import CameraCalibration, EurocSequence, ImuCalibration
 from arcoord.common.errors import DatasetError
 
-# cv2.undistortPoints' iterations: its default 5 leave ~0.2 px at the corners of EuRoC's lens
-_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-7)
+# cv2.undistortPoints' iterations (TERM_CRITERIA_COUNT | EPS): its default 5 leave ~0.2 px at the corners of
+# EuRoC's lens
+_UNDISTORT_ITERATIONS, _UNDISTORT_EPS = 30, 1e-7
 
 
 def undistort_pixels(camera: CameraCalibration, raw_px: np.ndarray) -> np.ndarray:
     """(N, 2) float32 pixels of the ideal pinhole camera ``camera.K`` of raw (distorted) image pixels: the
     keypoint convention of the bus ``Keyframe`` (a copy when the calibration has no distortion)."""
+    import cv2  # only where pixels are undistorted: the services that read calibrations alone need no OpenCV
+
     raw_px = np.asarray(raw_px, np.float32).reshape(-1, 2)
     if not camera.is_distorted or raw_px.size == 0:
         return raw_px.copy()
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, _UNDISTORT_ITERATIONS, _UNDISTORT_EPS)
     distortion = np.asarray(camera.distortion_coefficients, np.float64)
     out = cv2.undistortPoints(raw_px.reshape(-1, 1, 2), camera.K, distortion, R=None, P=camera.K,
-                              criteria=_UNDISTORT_CRITERIA)  # fmt: skip
+                              criteria=criteria)  # fmt: skip
     return out.reshape(-1, 2).astype(np.float32)
 
 

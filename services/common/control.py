@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent import futures
 
 import grpc
@@ -56,7 +56,9 @@ class ControlServer:
         apply: Callable[[dict[str, str]], None] | None = None,
         host: str = "127.0.0.1",
         port: int = 0,
+        servicers: Sequence[Callable[[grpc.Server], None]] = (),
     ):
+        """``servicers``: more gRPC services beside Control and Health, each added by its ``add_*_to_server``."""
         self.service, self.space, self.device = service, space, device
         self.params = dict(params or {})
         self._apply = apply
@@ -66,6 +68,8 @@ class ControlServer:
         control_pb2_grpc.add_ControlServicer_to_server(_Servicer(self), self._grpc)
         self.health = health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self._grpc)
+        for add in servicers:
+            add(self._grpc)
         self.port = self._grpc.add_insecure_port(f"{host}:{port}")
         if self.port == 0:
             raise ControlError(f"{service}: cannot bind gRPC control to {host}:{port}")

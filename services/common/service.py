@@ -17,7 +17,7 @@ import faulthandler
 import logging
 import signal
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Protocol
 
 from arcoord.common.control import ControlServer
@@ -69,8 +69,10 @@ class DeviceService:
         params: dict[str, str] | None = None,
         apply: Callable[[dict[str, str]], None] | None = None,
         handle_signals: bool = True,
+        servicers: Sequence[Callable] = (),
     ):
         self.name = name
+        self._servicers = tuple(servicers)
         self.settings = settings
         self._params = params
         self._apply = apply
@@ -83,7 +85,7 @@ class DeviceService:
         start_metrics(self.settings.metrics_port, self.settings.host)
         self.control = ControlServer(
             self.name, self.settings.space, getattr(self.settings, "device", ""), self._params, self._apply,
-            host=self.settings.host, port=self.settings.grpc_port,
+            host=self.settings.host, port=self.settings.grpc_port, servicers=self._servicers,
         )
         if self._handle_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGTERM, signal.SIGINT):
@@ -126,12 +128,14 @@ def run_module(
     params: dict[str, str],
     start_module: Callable,
     stop_event: threading.Event | None = None,
+    servicers: Sequence[Callable] = (),
 ) -> None:
     """Serve one per-device (or per-space) service: bus session, control + health, the module, until stopped.
 
     ``start_module(session)`` builds the module wrapper (it subscribes and publishes); it must have
     ``close()`` and may have ``configure(changes)``, which the gRPC Configure call reaches. Runs until
     SIGTERM/SIGINT, or until ``stop_event`` is set (in-process runs, which install no signal handlers).
+    ``servicers``: more gRPC services on the control server (``add_*_to_server`` callables).
     """
     from arcoord.common.bus import open_session
 
@@ -147,7 +151,7 @@ def run_module(
 
     with (
         open_session(settings.bus) as session,
-        DeviceService(name, settings, params, apply, handle_signals=stop_event is None) as service,
+        DeviceService(name, settings, params, apply, handle_signals=stop_event is None, servicers=servicers) as service,
     ):
         module = start_module(session)
         try:

@@ -1,6 +1,10 @@
 # syntax=docker/dockerfile:1
-# arcoord globalmap (one per space): holds every device's keyframes and the space's anchors (alignment: later).
+# arcoord globalmap (one per space): places every device of the space in one frame, keeps the space's anchors.
 #   docker build -f services/globalmap/Dockerfile -t arcoord/globalmap .    (from the repository root)
+#
+# ORB vocabulary (place recognition's bag of words): none can be downloaded, so the `vocabulary` stage trains one
+# at build time from views the project's renderer makes, as the orbslam3 image's does; the runtime stage keeps
+# just the file, at /opt/arcoord/orb_vocabulary.txt (ARCOORD_VOCABULARY). State: ARCOORD_STORE_PATH on a volume.
 
 FROM python:3.11-slim-bookworm AS wheel
 WORKDIR /src
@@ -8,18 +12,37 @@ COPY pyproject.toml README.md ./
 COPY services/ services/
 RUN pip wheel --no-cache-dir --no-deps --wheel-dir /wheels .
 
-FROM python:3.11-slim-bookworm
-LABEL org.opencontainers.image.title="arcoord-globalmap" \
-      org.opencontainers.image.description="arcoord global map: the keyframes of every device of a space and its anchors" \
-      org.opencontainers.image.licenses="Apache-2.0" \
-      org.opencontainers.image.vendor="arcoord"
+FROM python:3.11-slim-bookworm AS runtime-deps
 ENV PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1
-COPY deploy/requirements/base.txt /tmp/requirements/
-RUN pip install --no-cache-dir -r /tmp/requirements/base.txt && rm -rf /tmp/requirements
+COPY deploy/requirements/base.txt deploy/requirements/video.txt deploy/requirements/vio.txt \
+     deploy/requirements/globalmap.txt /tmp/requirements/
+RUN pip install --no-cache-dir -r /tmp/requirements/base.txt -r /tmp/requirements/video.txt \
+        -r /tmp/requirements/vio.txt -r /tmp/requirements/globalmap.txt \
+    && rm -rf /tmp/requirements
+
+# Build stage only: train the ORB vocabulary (EGL + Mesa llvmpipe for the renderer, the CLI's packages).
+FROM runtime-deps AS vocabulary
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 \
+    && rm -rf /var/lib/apt/lists/*
+COPY deploy/requirements/synth.txt /tmp/requirements/
+RUN pip install --no-cache-dir -r /tmp/requirements/synth.txt && rm -rf /tmp/requirements
 COPY --from=wheel /wheels/ /tmp/wheels/
 RUN pip install --no-cache-dir --no-deps /tmp/wheels/arcoord-*.whl && rm -rf /tmp/wheels
+ARG VOCAB_VIEWS=240
+RUN mkdir -p /opt/arcoord \
+    && arcoord vocab build --rendered "${VOCAB_VIEWS}" --out /opt/arcoord/orb_vocabulary.txt
+
+FROM runtime-deps
+LABEL org.opencontainers.image.title="arcoord-globalmap" \
+      org.opencontainers.image.description="arcoord global map: every device of a space in one frame, and its anchors" \
+      org.opencontainers.image.licenses="Apache-2.0" \
+      org.opencontainers.image.vendor="arcoord"
+COPY --from=wheel /wheels/ /tmp/wheels/
+RUN pip install --no-cache-dir --no-deps /tmp/wheels/arcoord-*.whl && rm -rf /tmp/wheels
+COPY --from=vocabulary /opt/arcoord/orb_vocabulary.txt /opt/arcoord/orb_vocabulary.txt
 COPY deploy/healthcheck.py /opt/arcoord/healthcheck.py
 RUN groupadd --gid 10001 arcoord \
     && useradd --no-log-init --create-home --uid 10001 --gid arcoord --shell /usr/sbin/nologin arcoord
@@ -27,6 +50,7 @@ USER 10001:10001
 WORKDIR /home/arcoord
 # ARCOORD_SPACE is set per space (one global map each); ARCOORD_MAX_KEYFRAMES_PER_MAP bounds each map (2000).
 ENV ARCOORD_HOST=0.0.0.0 \
+    ARCOORD_VOCABULARY=/opt/arcoord/orb_vocabulary.txt \
     ARCOORD_GRPC_PORT=7803 \
     ARCOORD_METRICS_PORT=9103 \
     ARCOORD_BUS__MODE=client

@@ -1,1 +1,1 @@
-"""The per-space global map: every device's keyframes and the space's anchors (alignment comes in a later issue)."""
+"""The per-space global map: every device's keyframes placed in one frame, alignments and anchors published."""

@@ -1,4 +1,4 @@
-"""What the global map of a space holds: every device's engine keyframes, map by map, and the space's anchors.
+"""The keyframes the global map of a space keeps, map by map.
 
 Pure (numpy only: no bus, no protobuf, no threads; the service wrapper locks around it). A *map* is one engine's
 map of one device in one map epoch, ``MapKey(device, engine, map_epoch)``: an engine that resets starts a new
@@ -7,13 +7,9 @@ devices' maps). Each map holds at most ``max_keyframes_per_map`` keyframes; beyo
 order) is dropped and counted. A keyframe id already in its map replaces the held one in place (an engine
 re-publishes a keyframe when it refines its pose).
 
-Keyframes keep what the bus ``Keyframe`` message carries: the pose T_local_cam, keypoints with their
-descriptors and landmark ids, the landmarks (local frame) and the intrinsics. There are no pixels (the message
-has none).
-
-What this does NOT do yet: find overlaps between maps, estimate any map's transform into the space's global
-frame (``Alignment``), or persist anything; maps of old epochs are never dropped (memory grows with the number
-of resets, bounded per map). A later issue estimates alignments from what is stored here.
+Keyframes keep what the bus ``Keyframe`` message carries: the pose T_local_cam, keypoints (undistorted) with
+their descriptors and landmark ids, the landmarks (local frame), the intrinsics, ``T_body_cam``, and whether the
+map is metric and gravity-aligned. There are no pixels (the message has none).
 """
 
 from __future__ import annotations
@@ -60,6 +56,10 @@ class StoredKeyframe:
     descriptors: np.ndarray  # (N, descriptor_bytes) uint8
     landmark_positions_local_m: Mapping[int, np.ndarray] = field(default_factory=dict)  # id -> (3,)
     intrinsics_px: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)  # fx, fy, cx, cy; 0 = unknown
+    T_body_cam: np.ndarray = field(default_factory=lambda: _readonly(np.eye(4)))
+    metric: bool = False
+    gravity_aligned: bool = False
+    scale_factor: float = 1.0  # between keypoint pyramid levels
 
     @property
     def descriptor_bytes(self) -> int:
@@ -68,14 +68,12 @@ class StoredKeyframe:
     def __len__(self) -> int:
         return int(self.keypoints_px.shape[0])
 
-
-@dataclass(frozen=True, eq=False)
-class StoredAnchor:
-    anchor_id: str
-    T_global_anchor: np.ndarray  # 4x4
-    created_by: str
-    created_stamp_ns: int
-    attributes: Mapping[str, str] = field(default_factory=dict)
+    def landmark_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(positions (M, 3) local frame, descriptors (M, D), landmark ids (M,)) of the keypoints on a landmark."""
+        rows = [i for i, lid in enumerate(self.landmark_ids.tolist()) if lid in self.landmark_positions_local_m]
+        ids = self.landmark_ids[rows]
+        positions = np.array([self.landmark_positions_local_m[int(i)] for i in ids.tolist()], float).reshape(-1, 3)
+        return positions, self.descriptors[rows], ids
 
 
 @dataclass(frozen=True)
@@ -91,7 +89,6 @@ class StoreSummary:
     maps: int
     keyframes: int
     evicted: int
-    anchors: int
 
 
 def _readonly(array: np.ndarray) -> np.ndarray:
@@ -143,6 +140,11 @@ def make_keyframe(
     intrinsics_px: Sequence[float] = (0.0, 0.0, 0.0, 0.0),
     frame_seq: int = 0,
     capture_stamp_ns: int = 0,
+    body_position_m: Sequence[float] = (0.0, 0.0, 0.0),
+    body_quat_wxyz: Sequence[float] = (1.0, 0.0, 0.0, 0.0),
+    metric: bool = False,
+    gravity_aligned: bool = False,
+    scale_factor: float = 1.0,
 ) -> StoredKeyframe:
     """A validated keyframe: finite pose with a unit quaternion, finite keypoints, ``len(descriptors)`` equal to
     keypoints x ``descriptor_bytes``, per-keypoint arrays of the keypoints' length, finite landmarks and
@@ -185,6 +187,10 @@ def make_keyframe(
     intrinsics = tuple(float(v) for v in intrinsics_px)
     if len(intrinsics) != 4 or not all(np.isfinite(intrinsics)) or min(intrinsics[:2]) < 0:
         raise MapStoreError("bad_intrinsics", f"keyframe {keyframe_id}: intrinsics {intrinsics}")
+    T_body_cam = transform_of(body_position_m, body_quat_wxyz, f"keyframe {keyframe_id}'s T_body_cam")
+    scale_factor = float(scale_factor) if scale_factor else 1.0
+    if not np.isfinite(scale_factor) or scale_factor < 1.0:
+        raise MapStoreError("bad_keypoints", f"keyframe {keyframe_id}: keypoint scale factor {scale_factor}")
     return StoredKeyframe(
         keyframe_id=int(keyframe_id),
         frame_seq=int(frame_seq),
@@ -197,6 +203,10 @@ def make_keyframe(
         descriptors=_readonly(rows),
         landmark_positions_local_m=positions,
         intrinsics_px=intrinsics,  # type: ignore[arg-type]
+        T_body_cam=T_body_cam,
+        metric=bool(metric),
+        gravity_aligned=bool(gravity_aligned),
+        scale_factor=scale_factor,
     )
 
 
@@ -204,16 +214,16 @@ class _Map:
     def __init__(self) -> None:
         self.keyframes: OrderedDict[int, StoredKeyframe] = OrderedDict()
         self.evicted = 0
+        self.evicted_ids: list[int] = []
 
 
 class KeyframeStore:
-    """Keyframes per ``MapKey`` (bounded per map) and the anchors of one space. Not thread-safe: lock around it."""
+    """Keyframes per ``MapKey`` (bounded per map) of one space. Not thread-safe: lock around it."""
 
     def __init__(self, max_keyframes_per_map: int = 2000):
         self._max = self._check_max(max_keyframes_per_map)
         self._maps: dict[MapKey, _Map] = {}
         self._latest_epoch: dict[tuple[str, str], int] = {}
-        self._anchors: dict[str, StoredAnchor] = {}
 
     @staticmethod
     def _check_max(value: int) -> int:
@@ -235,14 +245,43 @@ class KeyframeStore:
     def _trim(self, held: _Map) -> int:
         dropped = 0
         while len(held.keyframes) > self._max:
-            held.keyframes.popitem(last=False)
+            keyframe_id, _ = held.keyframes.popitem(last=False)
             held.evicted += 1
+            held.evicted_ids.append(keyframe_id)
             dropped += 1
         return dropped
 
+    def take_evicted(self, key: MapKey | tuple[str, str, int]) -> list[int]:
+        """The ids of the keyframes ``key``'s map dropped since the last call (so callers can forget them too)."""
+        held = self._maps.get(MapKey(*key))
+        if held is None:
+            return []
+        out, held.evicted_ids = held.evicted_ids, []
+        return out
+
+    def get(self, key: MapKey | tuple[str, str, int], keyframe_id: int) -> StoredKeyframe | None:
+        held = self._maps.get(MapKey(*key))
+        return None if held is None else held.keyframes.get(int(keyframe_id))
+
+    def rename_map(self, old: MapKey, new: MapKey) -> None:
+        """Keep ``old``'s keyframes under ``new``."""
+        held = self._maps.pop(MapKey(*old), None)
+        if held is not None:
+            self._maps[MapKey(*new)] = held
+
+    def remove_device(self, device: str) -> int:
+        """Forget every map of ``device``; how many keyframes went."""
+        keys = [k for k in self._maps if k.device == device]
+        removed = sum(len(self._maps[k].keyframes) for k in keys)
+        for key in keys:
+            del self._maps[key]
+        for pair in [p for p in self._latest_epoch if p[0] == device]:
+            del self._latest_epoch[pair]
+        return removed
+
     def add(self, device: str, engine: str, map_epoch: int, keyframe: StoredKeyframe) -> int:
         """Store ``keyframe`` in the map (device, engine, map_epoch), creating it; returns how many keyframes
-        the map dropped to stay within its bound (0 or 1)."""
+        the map dropped to stay within its bound (0 or 1). ``evicted_ids`` says which."""
         key = MapKey(_check_id(device, "device"), _check_id(engine, "engine"), int(map_epoch))
         if key.map_epoch < 0:
             raise MapStoreError("bad_epoch", f"map epoch {map_epoch} of {device}/{engine} is negative")
@@ -281,33 +320,4 @@ class KeyframeStore:
             maps=len(self._maps),
             keyframes=sum(len(m.keyframes) for m in self._maps.values()),
             evicted=sum(m.evicted for m in self._maps.values()),
-            anchors=len(self._anchors),
         )
-
-    # -- anchors -----------------------------------------------------------------------------------------
-
-    def put_anchor(
-        self,
-        anchor_id: str,
-        position_m: Sequence[float],
-        quat_wxyz: Sequence[float],
-        created_by: str = "",
-        created_stamp_ns: int = 0,
-        attributes: Mapping[str, str] | None = None,
-    ) -> StoredAnchor:
-        """Store (or replace) an anchor of the space after checking its id and pose (``MapStoreError``)."""
-        anchor_id = _check_id(anchor_id, "anchor")
-        if created_by:
-            _check_id(created_by, "device")
-        anchor = StoredAnchor(
-            anchor_id=anchor_id,
-            T_global_anchor=transform_of(position_m, quat_wxyz, f"anchor {anchor_id}"),
-            created_by=created_by,
-            created_stamp_ns=int(created_stamp_ns),
-            attributes=dict(attributes or {}),
-        )
-        self._anchors[anchor_id] = anchor
-        return anchor
-
-    def anchors(self) -> dict[str, StoredAnchor]:
-        return dict(self._anchors)

@@ -3,6 +3,7 @@ Kubernetes (kubernetes-validate's offline schemas, strict) and consistent with t
 
 from __future__ import annotations
 
+import base64
 import importlib
 import json
 import re
@@ -65,7 +66,7 @@ def pods(docs: list[dict]) -> dict[str, dict]:
     """Pod specs: each Deployment's template and the pipeline pod (component name -> spec)."""
     specs = {
         name.removeprefix("ar-arcoord-"): d["spec"]["template"]["spec"]
-        for name, d in by_kind(docs, "Deployment").items()
+        for name, d in {**by_kind(docs, "Deployment"), **by_kind(docs, "StatefulSet")}.items()
     }
     specs["pipeline"] = pipeline_pod(docs)["spec"]
     return specs
@@ -99,7 +100,7 @@ def test_rendered_manifests_validate(chart_render):
             "Service",
             "Service",
             "ServiceAccount",
-            "Deployment",
+            "StatefulSet",
             "Service",
         ]
     )  # the last two: the global map of the space demo
@@ -167,7 +168,7 @@ def test_names_ports_and_selectors(chart_render):
         assert all(re.fullmatch(r"[a-z0-9]([-a-z0-9]*[a-z0-9])?", n) and len(n) <= 15 for n in names), names
         numbers = [p["containerPort"] for c in spec["containers"] for p in c.get("ports", [])]
         assert len(numbers) == len(set(numbers)), f"{component}: containers of one pod share ports: {numbers}"
-    deployments = by_kind(docs, "Deployment")
+    deployments = {**by_kind(docs, "Deployment"), **by_kind(docs, "StatefulSet")}
     for name, service in by_kind(docs, "Service").items():
         labels = deployments[name]["spec"]["template"]["metadata"]["labels"]
         assert service["spec"]["selector"].items() <= labels.items(), name
@@ -201,8 +202,9 @@ def test_orchestrator_may_manage_pods_in_its_namespace(chart_render):
 
 def test_prometheus_annotations(chart_render):
     docs = manifests(chart_render)
+    workloads = {**by_kind(docs, "Deployment"), **by_kind(docs, "StatefulSet")}
     for name in ("ar-arcoord-gateway", "ar-arcoord-orchestrator", "ar-arcoord-globalmap-demo"):
-        template = by_kind(docs, "Deployment")[name]["spec"]["template"]
+        template = workloads[name]["spec"]["template"]
         annotations = template["metadata"]["annotations"]
         assert annotations["prometheus.io/scrape"] == "true"
         ports = {p["containerPort"] for c in template["spec"]["containers"] for p in c["ports"]}
@@ -216,17 +218,27 @@ def test_prometheus_annotations(chart_render):
 
 
 def test_a_global_map_per_space(chart_render):
-    """globalmap.spaces: one Deployment (one replica, its own pods) and one gRPC Service per space."""
+    """globalmap.spaces: one StatefulSet (one replica, its state on a claim of its own) and one gRPC Service per
+    space; its store is encrypted with the Secret's store key and its vocabulary is the image's."""
     docs = manifests(chart_render, {"globalmap": {"spaces": ["demo", "lab-2"]}})
-    deployments, services = by_kind(docs, "Deployment"), by_kind(docs, "Service")
+    sets, services = by_kind(docs, "StatefulSet"), by_kind(docs, "Service")
     for space in ("demo", "lab-2"):
         name = f"ar-arcoord-globalmap-{space}"
-        spec = deployments[name]["spec"]
+        spec = sets[name]["spec"]
         assert spec["replicas"] == 1 and spec["selector"]["matchLabels"]["arcoord.io/space"] == space
-        env = {e["name"]: e.get("value") for e in spec["template"]["spec"]["containers"][0]["env"]}
-        assert env["ARCOORD_SPACE"] == space and "ARCOORD_DEVICE" not in env
+        container = spec["template"]["spec"]["containers"][0]
+        env = {e["name"]: e for e in container["env"]}
+        assert env["ARCOORD_SPACE"]["value"] == space and "ARCOORD_DEVICE" not in env
+        assert env["ARCOORD_STORE_KEY"]["valueFrom"]["secretKeyRef"]["key"] == "store-key"
+        assert env["ARCOORD_VOCABULARY"]["value"] == "/opt/arcoord/orb_vocabulary.txt"
+        claim = spec["volumeClaimTemplates"][0]
+        mounts = {m["name"]: m["mountPath"] for m in container["volumeMounts"]}
+        assert str(Path(env["ARCOORD_STORE_PATH"]["value"]).parent) == mounts[claim["metadata"]["name"]]
+        assert claim["spec"]["resources"]["requests"]["storage"] == "2Gi"
         assert services[name]["spec"]["selector"]["arcoord.io/space"] == space
-        kubernetes_validate.validate(deployments[name], KUBE_VERSIONS[-1], strict=True)
+        kubernetes_validate.validate(sets[name], KUBE_VERSIONS[-1], strict=True)
+    secret = by_kind(docs, "Secret")["ar-arcoord-secrets"]["data"]
+    assert len(base64.b64decode(secret["store-key"])) >= 32
     with pytest.raises(helm.HelmError, match="lowercase"):
         chart_render(merge(VALUES, {"globalmap": {"spaces": ["Lab_1"]}}))
 

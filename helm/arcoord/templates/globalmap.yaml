@@ -1,5 +1,6 @@
-{{- /* The global map: one Deployment (one replica) and one gRPC Service per space of globalmap.spaces. It stores
-the keyframes of every device of its space and the space's anchors; it estimates no alignments yet. */ -}}
+{{- /* The global map: one StatefulSet (one replica, its state on a PersistentVolumeClaim) and one gRPC Service per
+space of globalmap.spaces. It places every device of its space in the space's frame (keyframes, the pose graph,
+alignments) and keeps the space's anchors, in an SQLite file on its volume, encrypted with the store key. */ -}}
 {{- $m := .Values.globalmap }}
 {{- range $i, $space := $m.spaces }}
 {{- if not (regexMatch "^[a-z0-9]([-a-z0-9]{0,38}[a-z0-9])?$" $space) }}
@@ -8,7 +9,7 @@ the keyframes of every device of its space and the space's anchors; it estimates
 {{- $name := include "arcoord.component" (dict "root" $ "component" (printf "globalmap-%s" $space)) | trunc 63 | trimSuffix "-" }}
 ---
 apiVersion: apps/v1
-kind: Deployment
+kind: StatefulSet
 metadata:
   name: {{ $name }}
   labels:
@@ -17,8 +18,8 @@ metadata:
 spec:
   # One global map per space: a second replica would hold a second, diverging map.
   replicas: 1
-  strategy:
-    type: Recreate
+  serviceName: {{ $name }}
+  podManagementPolicy: OrderedReady
   selector:
     matchLabels:
       {{- include "arcoord.selectorLabels" (dict "root" $ "component" "globalmap") | nindent 6 }}
@@ -53,6 +54,19 @@ spec:
               value: {{ $space | quote }}
             - name: ARCOORD_MAX_KEYFRAMES_PER_MAP
               value: {{ $m.maxKeyframesPerMap | quote }}
+            - name: ARCOORD_STORE_PATH
+              value: /var/lib/arcoord/globalmap.sqlite
+            - name: ARCOORD_STORE_KEY
+              valueFrom:
+                secretKeyRef:
+                  name: {{ include "arcoord.secretName" $ }}
+                  key: store-key
+            - name: ARCOORD_VOCABULARY
+              value: /opt/arcoord/orb_vocabulary.txt
+            - name: ARCOORD_MAX_ANCHORS
+              value: {{ $m.maxAnchors | quote }}
+            - name: ARCOORD_ANCHOR_TTL_S
+              value: {{ $m.anchorTtlS | quote }}
             - name: ARCOORD_GRPC_PORT
               value: {{ $m.grpcPort | quote }}
             - name: ARCOORD_METRICS_PORT
@@ -79,9 +93,25 @@ spec:
             {{- toYaml $m.resources | nindent 12 }}
           volumeMounts:
             {{- include "arcoord.tmpVolumeMount" $ | nindent 12 }}
+            - name: state
+              mountPath: /var/lib/arcoord
       volumes:
         - name: tmp
           emptyDir: {}
+  volumeClaimTemplates:
+    - metadata:
+        name: state
+        labels:
+          {{- include "arcoord.selectorLabels" (dict "root" $ "component" "globalmap") | nindent 10 }}
+          arcoord.io/space: {{ $space | quote }}
+      spec:
+        accessModes: [ReadWriteOnce]
+        {{- with $m.storage.storageClassName }}
+        storageClassName: {{ . | quote }}
+        {{- end }}
+        resources:
+          requests:
+            storage: {{ $m.storage.size | quote }}
 ---
 # gRPC control (Configure, Stats, health) of the space's global map, for the orchestrator; /metrics stays on the pod.
 apiVersion: v1

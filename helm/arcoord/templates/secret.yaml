@@ -1,9 +1,14 @@
-{{- /* The token secret (gateway + orchestrator) and the admin API token, unless an existing Secret is named. */ -}}
+{{- /* The token secret (gateway + orchestrator), the admin API token and the global maps' store key, unless an
+existing Secret is named. */ -}}
 {{- if not .Values.secrets.existingSecret }}
 {{- $name := include "arcoord.secretName" . }}
 {{- $previous := (lookup "v1" "Secret" .Release.Namespace $name).data | default dict }}
 {{- $token := .Values.secrets.tokenSecret | default (index $previous "token-secret" | default "" | b64dec) | default (randAlphaNum 64) }}
 {{- $admin := .Values.secrets.adminToken | default (index $previous "admin-token" | default "" | b64dec) | default (randAlphaNum 48) }}
+{{- $store := .Values.secrets.storeKey | default (index $previous "store-key" | default "" | b64dec) | default (randAlphaNum 64) }}
+{{- if lt (len $store) 32 }}
+{{- fail "secrets.storeKey must be at least 32 characters (the global maps' SQLite encryption key)" }}
+{{- end }}
 {{- if lt (len $token) 32 }}
 {{- fail "secrets.tokenSecret must be at least 32 bytes (HS256 key)" }}
 {{- end }}
@@ -20,4 +25,5 @@ type: Opaque
 data:
   token-secret: {{ $token | b64enc | quote }}
   admin-token: {{ $admin | b64enc | quote }}
+  store-key: {{ $store | b64enc | quote }}
 {{- end }}

@@ -131,3 +131,45 @@ class ForgetDeviceReply(_message.Message):
     constraints_removed: int
     maps_unaligned: int
     def __init__(self, keyframes_removed: _Optional[int] = ..., constraints_removed: _Optional[int] = ..., maps_unaligned: _Optional[int] = ...) -> None: ...
+
+class ConstraintsRequest(_message.Message):
+    __slots__ = ("after_id",)
+    AFTER_ID_FIELD_NUMBER: _ClassVar[int]
+    after_id: int
+    def __init__(self, after_id: _Optional[int] = ...) -> None: ...
+
+class Constraint(_message.Message):
+    __slots__ = ("constraint_id", "kind", "device_a", "engine_a", "map_epoch_a", "frame_seq_a", "device_b", "engine_b", "map_epoch_b", "frame_seq_b", "T_a_b", "inliers", "accepted_unix_ms")
+    CONSTRAINT_ID_FIELD_NUMBER: _ClassVar[int]
+    KIND_FIELD_NUMBER: _ClassVar[int]
+    DEVICE_A_FIELD_NUMBER: _ClassVar[int]
+    ENGINE_A_FIELD_NUMBER: _ClassVar[int]
+    MAP_EPOCH_A_FIELD_NUMBER: _ClassVar[int]
+    FRAME_SEQ_A_FIELD_NUMBER: _ClassVar[int]
+    DEVICE_B_FIELD_NUMBER: _ClassVar[int]
+    ENGINE_B_FIELD_NUMBER: _ClassVar[int]
+    MAP_EPOCH_B_FIELD_NUMBER: _ClassVar[int]
+    FRAME_SEQ_B_FIELD_NUMBER: _ClassVar[int]
+    T_A_B_FIELD_NUMBER: _ClassVar[int]
+    INLIERS_FIELD_NUMBER: _ClassVar[int]
+    ACCEPTED_UNIX_MS_FIELD_NUMBER: _ClassVar[int]
+    constraint_id: int
+    kind: str
+    device_a: str
+    engine_a: str
+    map_epoch_a: int
+    frame_seq_a: int
+    device_b: str
+    engine_b: str
+    map_epoch_b: int
+    frame_seq_b: int
+    T_a_b: _bus_pb2.Pose
+    inliers: int
+    accepted_unix_ms: int
+    def __init__(self, constraint_id: _Optional[int] = ..., kind: _Optional[str] = ..., device_a: _Optional[str] = ..., engine_a: _Optional[str] = ..., map_epoch_a: _Optional[int] = ..., frame_seq_a: _Optional[int] = ..., device_b: _Optional[str] = ..., engine_b: _Optional[str] = ..., map_epoch_b: _Optional[int] = ..., frame_seq_b: _Optional[int] = ..., T_a_b: _Optional[_Union[_bus_pb2.Pose, _Mapping]] = ..., inliers: _Optional[int] = ..., accepted_unix_ms: _Optional[int] = ...) -> None: ...
+
+class ConstraintsReply(_message.Message):
+    __slots__ = ("constraints",)
+    CONSTRAINTS_FIELD_NUMBER: _ClassVar[int]
+    constraints: _containers.RepeatedCompositeFieldContainer[Constraint]
+    def __init__(self, constraints: _Optional[_Iterable[_Union[Constraint, _Mapping]]] = ...) -> None: ...

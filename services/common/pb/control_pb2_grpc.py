@@ -169,6 +169,11 @@ class GlobalMapStub:
                 request_serializer=arcoord_dot_v1_dot_control__pb2.ForgetDeviceRequest.SerializeToString,
                 response_deserializer=arcoord_dot_v1_dot_control__pb2.ForgetDeviceReply.FromString,
                 _registered_method=True)
+        self.Constraints = channel.unary_unary(
+                '/arcoord.v1.GlobalMap/Constraints',
+                request_serializer=arcoord_dot_v1_dot_control__pb2.ConstraintsRequest.SerializeToString,
+                response_deserializer=arcoord_dot_v1_dot_control__pb2.ConstraintsReply.FromString,
+                _registered_method=True)
 
 
 class GlobalMapServicer:
@@ -196,6 +201,14 @@ class GlobalMapServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def Constraints(self, request, context):
+        """The cross-map constraints the graph accepted (geometry only: frames and relative poses), for audits and for
+        benchmarks that score them against ground truth.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_GlobalMapServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -213,6 +226,11 @@ def add_GlobalMapServicer_to_server(servicer, server):
                     servicer.ForgetDevice,
                     request_deserializer=arcoord_dot_v1_dot_control__pb2.ForgetDeviceRequest.FromString,
                     response_serializer=arcoord_dot_v1_dot_control__pb2.ForgetDeviceReply.SerializeToString,
+            ),
+            'Constraints': grpc.unary_unary_rpc_method_handler(
+                    servicer.Constraints,
+                    request_deserializer=arcoord_dot_v1_dot_control__pb2.ConstraintsRequest.FromString,
+                    response_serializer=arcoord_dot_v1_dot_control__pb2.ConstraintsReply.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -297,6 +315,33 @@ class GlobalMap:
             '/arcoord.v1.GlobalMap/ForgetDevice',
             arcoord_dot_v1_dot_control__pb2.ForgetDeviceRequest.SerializeToString,
             arcoord_dot_v1_dot_control__pb2.ForgetDeviceReply.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Constraints(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/arcoord.v1.GlobalMap/Constraints',
+            arcoord_dot_v1_dot_control__pb2.ConstraintsRequest.SerializeToString,
+            arcoord_dot_v1_dot_control__pb2.ConstraintsReply.FromString,
             options,
             channel_credentials,
             insecure,

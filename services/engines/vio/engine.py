@@ -23,12 +23,14 @@ from dataclasses import dataclass
 import cv2
 import gtsam
 import numpy as np
+from scipy.spatial import cKDTree
 
 from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.datasets.euroc import ImuSamples
 from arcoord.common.errors import EngineError
 from arcoord.common.geometry import make_transform
 from arcoord.engines.base import Engine, EngineHealth, EngineInput, EngineKeyframe, EngineOutput, check_frame
+from arcoord.engines import keyframes as keyframe_features
 from arcoord.engines.vio.frontend import KltFrontend, TrackedFeatures, intensity_centroid_angles_deg
 from arcoord.engines.vio.imu import IMU_KEEP_S, ImuBuffer, bias_of, preintegration_params
 from arcoord.engines.vio.initialise import InitKeyframe, detect_stillness, moving_start, static_start
@@ -73,6 +75,9 @@ class VioEngine(Engine):
         self.shift_ns = int(round(calibration.imu.timeshift_cam_imu_s * 1e9))
         self.frontend = KltFrontend(calibration.camera, self.settings)
         self._orb = cv2.ORB_create(nlevels=1, edgeThreshold=15, patchSize=31)
+        orb = keyframe_features.OrbFeatures(n_features=self.settings.keyframe_orb_features)
+        self._keyframe_orb = orb.make() if self.settings.keyframe_orb_features > 0 else None
+        self._keyframe_orb_scale = orb.scale_factor
         self._imu = ImuBuffer(max(IMU_KEEP_S, self.settings.init_max_window_s + 1.0))
         self.map_epoch = 0
         self._had_map = False
@@ -92,6 +97,7 @@ class VioEngine(Engine):
         self._init_keyframes: list[InitKeyframe] = []
         self._recent_raw_px: list[tuple[int, dict[int, np.ndarray]]] = []  # (stamp, {id: raw px}) of keyframes
         self._bias_guess = bias_of(np.zeros(3), np.zeros(3))
+        self._published: tuple[int, np.ndarray] | None = None  # (stamp, T_local_cam) of the last one published
 
     def _drop_map(self, why: str, seed: Seed | None = None) -> None:
         log.warning("%s: dropping map epoch %d: %s", self.name, self.map_epoch, why)
@@ -317,8 +323,21 @@ class VioEngine(Engine):
         if speed > s.max_speed_m_s or ba > s.max_accel_bias_m_s2 or bg > s.max_gyro_bias_rad_s:
             raise SmootherFailure(f"state diverged: speed {speed:.2f} m/s, |ba| {ba:.3f} m/s^2, |bg| {bg:.3f} rad/s")
 
-    def _keyframe(self, inp: EngineInput, T_local_body: np.ndarray) -> EngineKeyframe:
-        """The keyframe for the global map: tracks with oriented ORB descriptors at their raw pixels, landmark ids."""
+    def _keyframe(self, inp: EngineInput, T_local_body: np.ndarray) -> EngineKeyframe | None:
+        """The keyframe for the global map (None when the last one published shows nearly the same view: the
+        global map keeps one keyframe per ``keyframe_publish_spacing_*``): the tracks (oriented ORB descriptors at their raw pixels, on their
+        landmarks), then, with ``keyframe_orb_features``, multi-scale ORB keypoints of the image away from the
+        tracks, on the smoother's landmarks their projection lands on (more of the view to recognise it by)."""
+        s = self.settings
+        T_local_cam = T_local_body @ self.T_body_cam
+        if self._published is not None:
+            stamp_ns, T_last = self._published
+            moved_m = float(np.linalg.norm(T_local_cam[:3, 3] - T_last[:3, 3]))
+            cos = np.clip((np.trace(T_last[:3, :3].T @ T_local_cam[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+            if (moved_m < s.keyframe_publish_spacing_m and np.degrees(np.arccos(cos)) < s.keyframe_publish_spacing_deg
+                    and (inp.stamp_ns - stamp_ns) * 1e-9 < s.keyframe_publish_interval_s):  # fmt: skip
+                return None
+        self._published = (inp.stamp_ns, T_local_cam)
         fe = self.frontend
         angles = intensity_centroid_angles_deg(inp.gray, fe.raw_px).tolist()
         keypoints = [cv2.KeyPoint(float(x), float(y), 31.0, a, 0.0, 0, i)
@@ -330,17 +349,39 @@ class VioEngine(Engine):
         else:
             index = np.array([kp.class_id for kp in described], np.int64)
         ids = fe.ids[index]
-        positions = self.smoother.landmark_positions(ids) if self.smoother is not None else {}
+        positions = self.smoother.landmark_positions(fe.ids) if self.smoother is not None else {}
+        track_px = fe.undistorted_px[index].astype(np.float32).reshape(-1, 2)
+        px, octaves = track_px, np.zeros(len(index), np.int64)
+        track_angles = np.array([kp.angle for kp in described], np.float32) if len(index) else np.empty(0, np.float32)
+        angles_out, descriptors = track_angles, np.asarray(descriptors, np.uint8).reshape(-1, 32)
         landmark_ids = np.array([i if i in positions else -1 for i in ids.tolist()], np.int64)
-        unique = np.array(sorted(positions), np.int64)
+        if self._keyframe_orb is not None:
+            extra = keyframe_features.detect(self._keyframe_orb, inp.gray, self.camera)
+            if len(extra.keypoints_px) and len(track_px):
+                far = cKDTree(track_px).query(extra.keypoints_px)[0] > s.keyframe_orb_min_gap_px
+            else:
+                far = np.ones(len(extra.keypoints_px), bool)
+            free = sorted(set(positions) - set(landmark_ids[landmark_ids >= 0].tolist()))
+            extra_ids = keyframe_features.attach(
+                extra.keypoints_px[far], extra.octaves[far], self._keyframe_orb_scale, self.camera.K, T_local_cam,
+                np.array(free, np.int64), np.array([positions[i] for i in free], float).reshape(-1, 3),
+            )  # fmt: skip
+            px = np.concatenate([px, extra.keypoints_px[far]])
+            octaves = np.concatenate([octaves, extra.octaves[far]])
+            angles_out = np.concatenate([angles_out, extra.angles_deg[far]])
+            descriptors = np.concatenate([descriptors, extra.descriptors[far]])
+            landmark_ids = np.concatenate([landmark_ids, extra_ids])
+        used = sorted(set(landmark_ids[landmark_ids >= 0].tolist()))
+        unique = np.array(used, np.int64)
         return EngineKeyframe(
             keyframe_id=self._keyframe_counter,
-            T_local_cam=T_local_body @ self.T_body_cam,
-            keypoints_px=fe.undistorted_px[index].astype(np.float32).reshape(-1, 2),
-            octaves=np.zeros(len(index), np.int64),
-            angles_deg=np.array([kp.angle for kp in described], np.float32) if len(index) else np.empty(0, np.float32),
-            descriptors=np.asarray(descriptors, np.uint8).reshape(-1, 32),
+            T_local_cam=T_local_cam,
+            keypoints_px=px,
+            octaves=octaves,
+            angles_deg=angles_out,
+            descriptors=descriptors,
             landmark_ids=landmark_ids,
             landmark_ids_unique=unique,
-            landmarks_local_m=np.array([positions[i] for i in unique.tolist()], float).reshape(-1, 3),
+            landmarks_local_m=np.array([positions[i] for i in used], float).reshape(-1, 3),
+            scale_factor=self._keyframe_orb_scale,
         )

@@ -29,6 +29,14 @@ class VioSettings:
     keyframe_interval_frames: int = 4
     keyframe_min_frames: int = 2
     keyframe_track_ratio: float = 0.65  # tracks kept since the last keyframe below this share -> keyframe
+    # the global map's keyframes: besides the tracks, this many multi-scale ORB keypoints of the image (0: none),
+    # kept this far from any track
+    keyframe_orb_features: int = 1000
+    keyframe_orb_min_gap_px: float = 3.0
+    # a keyframe is published for the global map only this far (or this long) from the last one published
+    keyframe_publish_spacing_m: float = 0.1
+    keyframe_publish_spacing_deg: float = 8.0
+    keyframe_publish_interval_s: float = 2.0
 
     # initialisation
     init_window_s: float = 0.9  # keyframes spanning at least this long before a moving start is tried

@@ -1,60 +1,34 @@
-"""The global map on a real Zenoh router: keyframes of two devices and anchors in, held map by map; a malformed
-payload and invalid messages counted (also over gRPC Stats) while the service carries on."""
+"""The global map on a real Zenoh router: keyframes and engine poses of two devices in, alignments, anchors and
+late-join answers out, the GlobalMap gRPC service, bad input counted, and a restart from its SQLite file."""
 
 from __future__ import annotations
 
 import threading
 import time
 
+import grpc
 import numpy as np
 import pytest
+import zenoh
 
 from arcoord.common import keys
-from arcoord.common.bus import open_session, reliable_publisher
-from arcoord.common.control import configure, stats, wait_healthy
+from arcoord.common.bus import open_session
+from arcoord.common.control import stats, wait_healthy
 from arcoord.common.errors import SettingsError
 from arcoord.common.net import free_port
-from arcoord.common.pb import bus_pb2
-from arcoord.common.poses import set_pose
+from arcoord.common.pb import bus_pb2, control_pb2, control_pb2_grpc
+from arcoord.common.poses import pose_matrix, set_pose
 from arcoord.common.settings import load_settings
+from arcoord.globalmap.graph import pose_difference
 from arcoord.globalmap.service import main
 from arcoord.globalmap.settings import GlobalMapSettings
-from arcoord.globalmap.store import KeyframeStore, MapKey
+from arcoord.globalmap.testing import WalkingDevice, engine_pose_message, keyframe_message, yaw_shift
 
 SPACE = "lab-gm"
-DESCRIPTOR_BYTES = 32
+DT = 0.25
 
 
-def keyframe_message(device: str, engine: str, epoch: int, keyframe_id: int, n: int = 4) -> bus_pb2.Keyframe:
-    rng = np.random.default_rng(keyframe_id)
-    descriptors = rng.integers(0, 256, n * DESCRIPTOR_BYTES, dtype=np.uint8).tobytes()
-    message = bus_pb2.Keyframe(
-        engine=engine, map_epoch=epoch, keyframe_id=keyframe_id, descriptors=descriptors,
-        descriptor_bytes=DESCRIPTOR_BYTES, fx_px=458.0, fy_px=457.0, cx_px=367.0, cy_px=248.0,
-    )
-    message.header.space, message.header.device, message.header.frame_seq = SPACE, device, 10 * keyframe_id
-    message.header.capture_stamp_ns = 1_000_000 * keyframe_id
-    T = np.eye(4)
-    T[:3, 3] = (0.1 * keyframe_id, 0.0, 1.0)
-    set_pose(message.T_local_cam, T)
-    for i, (x, y) in enumerate(rng.uniform(0, 640, (n, 2))):
-        message.keypoints.add(x_px=x, y_px=y, octave=i % 3, angle_deg=10.0 * i, landmark_id=100 + i if i < 2 else -1)
-    for i in range(2):
-        landmark = message.landmarks.add(id=100 + i)
-        landmark.position_local_m.x, landmark.position_local_m.z = float(i), 3.0
-    return message
-
-
-def anchor_message(anchor_id: str, x: float) -> bus_pb2.Anchor:
-    anchor = bus_pb2.Anchor(space=SPACE, anchor_id=anchor_id, created_by="phone-a", created_stamp_ns=7)
-    anchor.attributes["model"] = "cube"
-    T = np.eye(4)
-    T[:3, 3] = (x, 0.0, 0.0)
-    set_pose(anchor.T_global_anchor, T)
-    return anchor
-
-
-def wait_for(condition, timeout_s: float = 10.0) -> bool:
+def wait_for(condition, timeout_s: float = 20.0) -> bool:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if condition():
@@ -68,100 +42,184 @@ def value(values, name: str, **labels) -> float:
     return values.get(f"{name}{{{text}}}", 0.0)
 
 
-def test_keyframes_and_anchors_of_two_devices_over_the_bus(bus_client):
-    settings = GlobalMapSettings(space=SPACE, bus=bus_client, grpc_port=free_port(), max_keyframes_per_map=3)
-    store = KeyframeStore()
-    stop = threading.Event()
-    runner = threading.Thread(target=main, args=(settings, stop), kwargs={"store": store})
-    runner.start()
-    address = f"127.0.0.1:{settings.grpc_port}"
-    try:
-        wait_healthy(address, timeout_s=10)  # SERVING once subscribed
-        with open_session(bus_client) as devices:
-            a_orb = reliable_publisher(devices, keys.keyframe(SPACE, "phone-a", "orbslam3-mono"))
-            b_orb = reliable_publisher(devices, keys.keyframe(SPACE, "phone-b", "orbslam3-mono"))
-            other_space = reliable_publisher(devices, keys.keyframe("elsewhere", "phone-c", "orbslam3-mono"))
-            time.sleep(0.5)
-            for i in range(5):  # phone-a, epoch 0: five keyframes, two of them evicted
-                a_orb.put(keyframe_message("phone-a", "orbslam3-mono", 0, i).SerializeToString())
-            a_orb.put(keyframe_message("phone-a", "orbslam3-mono", 1, 0).SerializeToString())  # reset: epoch 1
-            for i in range(2):
-                b_orb.put(keyframe_message("phone-b", "orbslam3-mono", 0, 50 + i).SerializeToString())
-            other_space.put(keyframe_message("phone-c", "orbslam3-mono", 0, 1).SerializeToString())  # not ours
-            b_orb.put(b"\xff\xff\xffnot a protobuf")  # malformed
-            wrong = keyframe_message("phone-a", "orbslam3-mono", 0, 9)  # phone-a's keyframe on phone-b's key
-            b_orb.put(wrong.SerializeToString())
-            broken = keyframe_message("phone-b", "orbslam3-mono", 0, 60)
-            broken.descriptors = broken.descriptors[:-1]
-            b_orb.put(broken.SerializeToString())
-            b_orb.put(keyframe_message("phone-b", "orbslam3-mono", 0, 52).SerializeToString())  # still heard
-            for key_id, anchor_id in (("table", "table"), ("lamp", "chair")):  # the second one's key disagrees
-                anchor = anchor_message(anchor_id, 1.5).SerializeToString()
-                reliable_publisher(devices, keys.anchor(SPACE, key_id)).put(anchor)
+class Running:
+    """The service's ``main`` in a thread (no signals), stopped on exit."""
 
-            def settled() -> bool:
-                return store.summary().keyframes == 3 + 1 + 3 and store.summary().anchors == 1 and value(
-                    stats(address).values, "arcoord_globalmap_rejected_total", space=SPACE, reason="anchor_mismatch")
+    def __init__(self, settings: GlobalMapSettings):
+        self.settings, self.stop = settings, threading.Event()
+        self.thread = threading.Thread(target=main, args=(settings, self.stop))
+        self.address = f"127.0.0.1:{settings.grpc_port}"
 
-            assert wait_for(settled), store.summary()
+    def __enter__(self):
+        self.thread.start()
+        wait_healthy(self.address, timeout_s=20)
+        self.channel = grpc.insecure_channel(self.address)
+        self.stub = control_pb2_grpc.GlobalMapStub(self.channel)
+        return self
 
-        assert store.maps() == [MapKey("phone-a", "orbslam3-mono", 0), MapKey("phone-a", "orbslam3-mono", 1),
-                                MapKey("phone-b", "orbslam3-mono", 0)]  # fmt: skip
-        assert [k.keyframe_id for k in store.keyframes(("phone-a", "orbslam3-mono", 0))] == [2, 3, 4]
-        assert [k.keyframe_id for k in store.keyframes(("phone-b", "orbslam3-mono", 0))] == [50, 51, 52]
-        kf = store.keyframes(("phone-b", "orbslam3-mono", 0))[0]
-        assert len(kf) == 4 and kf.descriptors.shape == (4, DESCRIPTOR_BYTES) and kf.frame_seq == 500
-        assert kf.landmark_ids.tolist() == [100, 101, -1, -1] and sorted(kf.landmark_positions_local_m) == [100, 101]
-        np.testing.assert_allclose(kf.T_local_cam[:3, 3], (5.0, 0.0, 1.0), atol=1e-12)
-        assert store.latest_epoch("phone-a", "orbslam3-mono") == 1
-        anchor = store.anchors()["table"]
-        assert anchor.created_by == "phone-a" and anchor.attributes == {"model": "cube"}
-        np.testing.assert_allclose(anchor.T_global_anchor[:3, 3], (1.5, 0.0, 0.0))
+    def __exit__(self, *exc):
+        self.channel.close()
+        self.stop.set()
+        self.thread.join(timeout=20)
+        assert not self.thread.is_alive()
 
-        reply = stats(address)
-        assert (reply.service, reply.space, reply.device) == ("globalmap", SPACE, "")
-        values = reply.values
-        for reason in ("bad_keyframe", "device_mismatch", "bad_descriptors", "anchor_mismatch"):
-            assert value(values, "arcoord_globalmap_rejected_total", space=SPACE, reason=reason) == 1, reason
-        orb = {"space": SPACE, "engine": "orbslam3-mono"}
-        assert value(values, "arcoord_globalmap_keyframes_total", device="phone-a", **orb) == 6
-        assert value(values, "arcoord_globalmap_keyframes_total", device="phone-b", **orb) == 3
-        assert value(values, "arcoord_globalmap_keyframes_evicted_total", device="phone-a", **orb) == 2
-        assert value(values, "arcoord_globalmap_maps", space=SPACE) == 3
-        assert value(values, "arcoord_globalmap_keyframes_held", space=SPACE) == 7
-        assert value(values, "arcoord_globalmap_anchors", space=SPACE) == 1
 
-        # Configure: the bound only (checked); lowering it trims the maps now.
-        assert not configure(address, {"max_keyframes_per_map": "0"}).applied
-        assert not configure(address, {"max_keyframes_per_map": "many"}).applied
-        assert not configure(address, {"engines": "x"}).applied
-        reply = configure(address, {"max_keyframes_per_map": "2"})
-        assert reply.applied and reply.params["max_keyframes_per_map"] == "2"
-        assert store.summary().keyframes == 2 + 1 + 2
-        values = stats(address).values
-        assert value(values, "arcoord_globalmap_keyframes_evicted_total", device="phone-b", **orb) == 1
-        assert value(values, "arcoord_globalmap_keyframes_held", space=SPACE) == 5
-        wait_healthy(address, timeout_s=2)  # still SERVING after all of it
-    finally:
-        stop.set()
-        runner.join(timeout=10)
-    assert not runner.is_alive()
+def stream(session, devices, seconds, start_s=0.0, speed=4.0):
+    for i in range(int(seconds / DT)):
+        t = start_s + i * DT
+        frame = int(round(t / DT))
+        for d in devices:
+            session.put(keys.engine_pose(SPACE, d.name, d.engine),
+                        engine_pose_message(SPACE, d.name, d.engine, d.epoch, frame, d.T_local_body(t)).SerializeToString())
+            kf = d.keyframe(t, frame_seq=frame, stamp_ns=int(t * 1e9))
+            session.put(keys.keyframe(SPACE, d.name, d.engine),
+                        keyframe_message(kf, SPACE, d.name, d.engine, d.epoch).SerializeToString())  # fmt: skip
+        time.sleep(DT / speed)
+
+
+def request(session, device: str, **fields) -> bus_pb2.AnchorReply:
+    message = bus_pb2.AnchorRequest(space=SPACE, device=device, **fields)
+    replies = list(session.get(keys.anchor_request(SPACE, device), payload=message.SerializeToString(), timeout=10))
+    assert len(replies) == 1
+    return bus_pb2.AnchorReply.FromString(replies[0].ok.payload.to_bytes())
+
+
+@pytest.fixture
+def settings(bus_client, tmp_path, world_vocabulary_path):
+    return GlobalMapSettings(space=SPACE, bus=bus_client, grpc_port=free_port(), vocabulary=world_vocabulary_path,
+                             store_path=tmp_path / "globalmap.sqlite", store_key="s" * 32)  # fmt: skip
+
+
+def test_the_space_is_aligned_and_its_anchors_served_over_the_bus_and_grpc(settings, bus_client, world):
+    a = WalkingDevice("phone-a", world, np.eye(4), seed=1)
+    b = WalkingDevice("phone-b", world, yaw_shift(0.7, [1.0, -0.5, 0.0]), phase=0.3, seed=2)
+    alignments: list[bus_pb2.Alignment] = []
+    anchor_samples: list = []
+    with Running(settings) as gm, open_session(bus_client) as bus:
+        bus.declare_subscriber(keys.alignments_of_space(SPACE),
+                               lambda s: alignments.append(bus_pb2.Alignment.FromString(s.payload.to_bytes())))
+        bus.declare_subscriber(keys.anchors(SPACE), lambda s: anchor_samples.append(
+            (s.kind, str(s.key_expr), s.payload.to_bytes(), s.attachment.to_bytes() if s.attachment else b"")))  # fmt: skip
+        time.sleep(0.5)
+        stream(bus, [a, b], 8.0)
+        assert wait_for(lambda: any(x.device == "phone-b" and x.valid for x in alignments))
+        last = [x for x in alignments if x.device == "phone-b"][-1]
+        off_m, off_deg = pose_difference(pose_matrix(last.T_global_local), b.T_world_local)
+        assert off_m < 0.03 and off_deg < 1.0 and last.via == "match" and last.engine == "vio" and last.scale == 1.0
+        # a late joiner asks: one reply per map of that device
+        replies = [bus_pb2.Alignment.FromString(r.ok.payload.to_bytes())
+                   for r in bus.get(keys.alignments_of_device(SPACE, "phone-b"), timeout=5)]  # fmt: skip
+        assert [(x.device, x.valid) for x in replies] == [("phone-b", True)]
+        # anchors through the device side of the bus: hosted at b's camera, seen, resolved, deleted
+        T = np.eye(4)
+        T[:3, 3] = (0.0, 0.0, 1.5)
+        T_cam_anchor = bus_pb2.Pose()
+        set_pose(T_cam_anchor, T)
+        reply = request(bus, "phone-b", op=bus_pb2.ANCHOR_OP_HOST, anchor_id="cup", frame_seq=30,
+                        T_cam_anchor=T_cam_anchor, payload=b"{}")  # fmt: skip
+        assert reply.status == bus_pb2.ANCHOR_STATUS_OK and reply.anchors[0].created_by == "phone-b"
+        true = b.T_world_cam(30 * DT) @ T
+        assert pose_difference(pose_matrix(reply.anchors[0].T_global_anchor), true)[0] < 0.03
+        assert wait_for(lambda: any(kind == zenoh.SampleKind.PUT and key == keys.anchor(SPACE, "cup")
+                                    for kind, key, *_ in anchor_samples))  # fmt: skip
+        snapshot = list(bus.get(keys.anchors(SPACE), timeout=5))
+        assert [str(r.ok.key_expr) for r in snapshot] == [keys.anchor(SPACE, "cup")]
+        assert request(bus, "phone-a", op=bus_pb2.ANCHOR_OP_RESOLVE, anchor_id="cup").anchors[0].anchor_id == "cup"
+        assert request(bus, "phone-a", op=bus_pb2.ANCHOR_OP_RESOLVE, anchor_id="lamp").status == \
+            bus_pb2.ANCHOR_STATUS_NOT_FOUND
+        # the admin API's side: gRPC
+        status = gm.stub.Status(control_pb2.SpaceStatusRequest(), timeout=10)
+        assert status.frame_fixed and status.frame_device == "phone-a" and status.anchors == 1
+        assert {(m.device, m.aligned) for m in status.maps} == {("phone-a", True), ("phone-b", True)}
+        assert status.constraints > 0 and status.keyframes > 0
+        constraints = gm.stub.Constraints(control_pb2.ConstraintsRequest(), timeout=10).constraints
+        assert constraints and all(c.kind in ("match", "tie", "link") for c in constraints)
+        admin = bus_pb2.AnchorRequest(op=bus_pb2.ANCHOR_OP_DELETE, anchor_id="cup")
+        assert gm.stub.Anchors(admin, timeout=10).status == bus_pb2.ANCHOR_STATUS_OK
+        assert wait_for(lambda: any(kind == zenoh.SampleKind.DELETE and att == b"deleted"
+                                    for kind, _, _, att in anchor_samples))  # fmt: skip
+        # bad input: counted, the service carries on
+        bus.put(keys.keyframe(SPACE, "phone-b", "vio"), b"\xff\xffnot a keyframe")
+        wrong = keyframe_message(a.keyframe(1.0), SPACE, "phone-a", "vio", 0)
+        bus.put(keys.keyframe(SPACE, "phone-b", "vio"), wrong.SerializeToString())  # a's keyframe on b's key
+        bad = keyframe_message(a.keyframe(1.0), SPACE, "phone-a", "vio", 0)
+        bad.descriptors = bad.descriptors[:-1]
+        bus.put(keys.keyframe(SPACE, "phone-a", "vio"), bad.SerializeToString())
+        assert request(bus, "phone-a", op=bus_pb2.ANCHOR_OP_HOST, frame_seq=1).status == bus_pb2.ANCHOR_STATUS_INVALID
+
+        def counted():
+            values = stats(gm.address).values
+            return all(value(values, "arcoord_globalmap_rejected_total", space=SPACE, reason=r) == 1
+                       for r in ("bad_keyframe", "device_mismatch", "bad_descriptors"))  # fmt: skip
+
+        assert wait_for(counted)
+        forgot = gm.stub.ForgetDevice(control_pb2.ForgetDeviceRequest(device="phone-a"), timeout=30)
+        assert forgot.keyframes_removed > 0 and forgot.constraints_removed > 0
+        assert not any(m.device == "phone-a" for m in gm.stub.Status(control_pb2.SpaceStatusRequest()).maps)
+        wait_healthy(gm.address, timeout_s=2)
+
+
+def test_a_restarted_global_map_keeps_its_space(settings, bus_client, world):
+    a = WalkingDevice("phone-a", world, np.eye(4), seed=1)
+    b = WalkingDevice("phone-b", world, yaw_shift(0.7, [1.0, -0.5, 0.0]), phase=0.3, seed=2)
+    with Running(settings) as gm, open_session(bus_client) as bus:
+        time.sleep(0.5)
+        stream(bus, [a, b], 8.0)
+        assert wait_for(lambda: {m.device for m in gm.stub.Status(control_pb2.SpaceStatusRequest()).maps
+                                 if m.aligned} == {"phone-a", "phone-b"})  # fmt: skip
+        T = np.eye(4)
+        admin = bus_pb2.AnchorRequest(op=bus_pb2.ANCHOR_OP_HOST, anchor_id="table", ttl_s=600)
+        T[:3, 3] = (1.0, 0.5, 0.8)
+        set_pose(admin.T_global_anchor, T)
+        assert gm.stub.Anchors(admin, timeout=10).status == bus_pb2.ANCHOR_STATUS_OK
+        before = gm.stub.Status(control_pb2.SpaceStatusRequest())
+    with Running(settings) as gm, open_session(bus_client) as bus:
+        after = gm.stub.Status(control_pb2.SpaceStatusRequest())
+        assert (after.keyframes, after.constraints, after.anchors) == (before.keyframes, before.constraints, 1)
+        assert {m.device for m in after.maps if m.aligned} == {"phone-a", "phone-b"}
+        replies = list(bus.get(keys.anchors(SPACE), timeout=5))
+        anchor = bus_pb2.Anchor.FromString(replies[0].ok.payload.to_bytes())
+        assert anchor.anchor_id == "table" and pose_difference(pose_matrix(anchor.T_global_anchor), T)[0] < 5e-3
+        assert wait_for(lambda: list(bus.get(keys.alignments_of_device(SPACE, "phone-b"), timeout=2)))
 
 
 def test_settings_are_checked(monkeypatch):
     monkeypatch.setenv("ARCOORD_SPACE", "demo")
     settings = load_settings(GlobalMapSettings)
     assert (settings.space, settings.max_keyframes_per_map, settings.grpc_port) == ("demo", 2000, 0)
+    assert settings.store_path is None and settings.retrieval == "auto" and settings.max_anchors == 10_000
     assert not hasattr(settings, "device")
-    with pytest.raises(SettingsError, match="ARCOORD_SPACE"):
-        load_settings(GlobalMapSettings, space="a/b")
-    with pytest.raises(SettingsError, match="ARCOORD_MAX_KEYFRAMES_PER_MAP"):
-        load_settings(GlobalMapSettings, space="demo", max_keyframes_per_map=0)
+    for field, bad in (("space", "a/b"), ("max_keyframes_per_map", 0), ("store_key", "short"),
+                       ("max_anchors", 10_001), ("retrieval", "nope"), ("anchor_ttl_s", 0)):  # fmt: skip
+        with pytest.raises(SettingsError, match=f"ARCOORD_{field.upper()}"):
+            load_settings(GlobalMapSettings, **{"space": "demo", field: bad})
 
 
-def test_the_space_wide_keyframe_key():
+def test_the_map_keys():
     from arcoord.common.errors import KeyExprError
 
     assert keys.keyframes_of_space("demo") == "arcoord/demo/*/keyframe/*"
+    assert keys.alignments_of_device("demo", "p1") == "arcoord/demo/map/alignment/p1/*/*"
+    assert keys.parse_alignment_key(keys.alignment("demo", "p1", "vio", 3)) == ("demo", "p1", "vio", 3)
+    assert keys.anchor_request("demo", "p1") == "arcoord/demo/map/anchor_request/p1"
     with pytest.raises(KeyExprError):
         keys.keyframes_of_space("de*mo")
+    with pytest.raises(KeyExprError):
+        keys.engine_pose("demo", "map", "vio")  # "map" is the global map's chunk, never a device
+
+
+def test_no_image_bytes_can_reach_the_global_map(settings, bus_client):
+    """Whatever the global map listens to is pixel-free: none of its key expressions meets a device's frames,
+    video or IMU, whatever the device's name."""
+    from arcoord.globalmap.service import GlobalMapModule
+
+    with open_session(bus_client) as session:
+        module = GlobalMapModule(session, settings)
+        try:
+            declared = [zenoh.KeyExpr(str(d.key_expr)) for d in module._declared]
+            for device in ("phone-a", "x", "keyframe"):
+                for private in (keys.frame(SPACE, device), keys.video(SPACE, device), keys.imu(SPACE, device)):
+                    assert not any(k.intersects(zenoh.KeyExpr(private)) for k in declared), (private, declared)
+            assert any(k.intersects(zenoh.KeyExpr(keys.keyframe(SPACE, "phone-a", "vio"))) for k in declared)
+        finally:
+            module.close()

@@ -1,4 +1,4 @@
-"""The global map's store: maps per (device, engine, epoch), the bound per map, validation, anchors."""
+"""The global map's keyframe store: maps per (device, engine, epoch), the bound per map, validation."""
 
 from __future__ import annotations
 
@@ -35,6 +35,10 @@ def test_keyframe_fields_are_kept():
     assert kf.landmark_ids.tolist() == [7, -1, -1, -1, -1] and kf.octaves.tolist() == [0] * 5
     np.testing.assert_allclose(kf.landmark_positions_local_m[7], (0.5, -0.2, 3.0))
     assert (kf.frame_seq, kf.capture_stamp_ns, kf.intrinsics_px) == (40, 123, (458.0, 457.0, 367.0, 248.0))
+    assert not kf.metric and not kf.gravity_aligned and kf.scale_factor == 1.0
+    np.testing.assert_allclose(kf.T_body_cam, np.eye(4))
+    positions, descriptors, ids = kf.landmark_points()
+    assert ids.tolist() == [7] and np.allclose(positions, [(0.5, -0.2, 3.0)]) and descriptors.shape == (1, 32)
     with pytest.raises(ValueError):
         kf.descriptors[0, 0] = 1  # read-only
 
@@ -76,7 +80,7 @@ def test_a_new_epoch_starts_a_new_map_and_keeps_the_old_ones():
     assert store.latest_epoch("phone1", "orb") == 1 and store.latest_epoch("phone2", "vio") is None
     assert store.keyframes(("nobody", "orb", 0)) == []
     summary = store.summary()
-    assert (summary.maps, summary.keyframes, summary.evicted, summary.anchors) == (4, 5, 2, 0)
+    assert (summary.maps, summary.keyframes, summary.evicted) == (4, 5, 2)
 
 
 @pytest.mark.parametrize(
@@ -117,17 +121,19 @@ def test_ids_and_epochs_are_checked():
     assert store.maps() == []
 
 
-def test_anchors_are_validated_and_replaced():
-    store = KeyframeStore()
-    anchor = store.put_anchor("table", (1.0, 2.0, 0.5), (1.0, 0.0, 0.0, 0.0), created_by="phone1",
-                              created_stamp_ns=5, attributes={"model": "cube"})  # fmt: skip
-    np.testing.assert_allclose(anchor.T_global_anchor[:3, 3], (1.0, 2.0, 0.5))
-    store.put_anchor("table", (3.0, 2.0, 0.5), (0.0, 1.0, 0.0, 0.0), created_by="phone2")
-    assert list(store.anchors()) == ["table"] and store.anchors()["table"].created_by == "phone2"
-    np.testing.assert_allclose(store.anchors()["table"].T_global_anchor[:3, :3], np.diag([1.0, -1.0, -1.0]))
-    for args, reason in ((("x/y", (0, 0, 0), (1, 0, 0, 0)), "bad_id"), (("ok", (0, 0, 0), (2, 0, 0, 0)),
-                         "bad_quaternion"), (("ok", (0, float("nan"), 0), (1, 0, 0, 0)), "bad_pose")):  # fmt: skip
-        with pytest.raises(MapStoreError) as raised:
-            store.put_anchor(*args)
-        assert raised.value.reason == reason
-    assert store.summary().anchors == 1
+def test_body_pose_metric_and_gravity_are_kept_and_a_device_can_be_removed():
+    kf = keyframe(2, body_position_m=(0.02, -0.05, 0.01), body_quat_wxyz=(0.0, 1.0, 0.0, 0.0), metric=True,
+                  gravity_aligned=True, scale_factor=1.2)  # fmt: skip
+    np.testing.assert_allclose(kf.T_body_cam[:3, 3], (0.02, -0.05, 0.01))
+    np.testing.assert_allclose(kf.T_body_cam[:3, :3], np.diag([1.0, -1.0, -1.0]))
+    assert kf.metric and kf.gravity_aligned and kf.scale_factor == pytest.approx(1.2)
+    with pytest.raises(MapStoreError):
+        keyframe(3, scale_factor=0.5)
+    store = KeyframeStore(max_keyframes_per_map=2)
+    for i in range(3):
+        store.add("phone1", "vio", 0, keyframe(i))
+    store.add("phone2", "vio", 0, keyframe(9))
+    assert store.take_evicted(("phone1", "vio", 0)) == [0] and store.take_evicted(("phone1", "vio", 0)) == []
+    assert store.get(("phone1", "vio", 0), 2).keyframe_id == 2 and store.get(("phone1", "vio", 0), 0) is None
+    assert store.remove_device("phone1") == 2
+    assert store.maps() == [("phone2", "vio", 0)] and store.latest_epoch("phone1", "vio") is None

@@ -1,0 +1,454 @@
+"""The space's pose graph: every placed keyframe a node, the space frame fixed once, drift followed by iSAM2.
+
+Pure (numpy, gtsam): no bus, no threads. A *map* is one engine's map of one device in one epoch (``MapKey``); a
+node is one of its keyframes' camera, ``T_global_cam``. Edges (``Edge``) say how two nodes sit relative to each
+other, ``T_a_b`` with a 1-sigma uncertainty:
+
+* ``odometry``: consecutive nodes of one map, from the map's own poses (its drift grows with distance);
+* ``match``: a verified place recognition between two maps (robust: Huber);
+* ``tie``: two engines of one device, from their poses of shared frames;
+* ``link``: an engine's new epoch and its previous one (``EpochLink``).
+
+Gravity-aligned maps (z up) also get an attitude factor per node, so a graph of them is four-DoF in effect.
+The space frame is fixed once, at the first node of the first metric, gravity-aligned map (the *frame node*:
+its global pose is its local one). Only maps joined to the frame's component are in the iSAM2 graph: a map
+starts *floating* (its nodes are kept, not optimised) and joins when an edge ties it to a placed map; its nodes
+then start at the pose that edge implies. Removing a device rebuilds the graph from the edges left: the frame
+stays where it was (if its node went, the oldest placed node left is fixed at its current pose), and maps no
+longer connected to the frame float again.
+
+Each placed map's ``T_global_local`` is the correction at its newest node (the last keyframe it placed), with
+the node's marginal uncertainty: it follows the map's drift as the graph learns more.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from arcoord.common.geometry import invert_transform, make_transform
+from arcoord.globalmap.store import MapKey
+
+log = logging.getLogger(__name__)
+
+_UP = np.array([0.0, 0.0, 1.0])
+
+
+class EdgeKind(str, enum.Enum):
+    ODOMETRY = "odometry"
+    MATCH = "match"
+    TIE = "tie"
+    LINK = "link"
+
+
+@dataclass(frozen=True)
+class GraphSettings:
+    frame_sigma_m: float = 1e-4  # the frame node's prior: fixed
+    frame_sigma_deg: float = 1e-3
+    odometry_sigma_m: float = 0.002  # between consecutive nodes of a map: this ...
+    odometry_sigma_per_m: float = 0.01  # ... plus this share of the distance between them
+    odometry_sigma_deg: float = 0.05
+    odometry_sigma_deg_per_m: float = 0.3
+    attitude_sigma_deg: float = 0.5  # a gravity-aligned node's tilt
+    huber_k: float = 1.345  # of whitened residuals, for match edges
+    relinearize_threshold: float = 0.01
+    settle_iterations: int = 3  # iSAM2 updates after an edge that closes a loop
+
+
+@dataclass
+class Node:
+    node_id: int
+    map_key: MapKey
+    keyframe_id: int
+    T_local_cam: np.ndarray
+    gravity_aligned: bool
+    frame_seq: int = 0
+    stamp_ns: int = 0
+
+
+@dataclass(frozen=True)
+class Edge:
+    edge_id: int
+    kind: EdgeKind
+    a: int  # node ids
+    b: int
+    T_a_b: np.ndarray
+    sigma_m: float
+    sigma_deg: float
+
+    @property
+    def robust(self) -> bool:
+        return self.kind is EdgeKind.MATCH
+
+
+@dataclass
+class MapState:
+    """One map's nodes (in order) and whether it is placed in the space frame."""
+
+    key: MapKey
+    nodes: list[int] = field(default_factory=list)
+    placed: bool = False
+    gravity_aligned: bool = False
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where a placed map sits: ``T_global_local`` at its newest node, with that node's uncertainty."""
+
+    T_global_local: np.ndarray
+    sigma_m: float
+    sigma_deg: float
+    node_id: int
+
+
+def _pose3(T: np.ndarray) -> gtsam.Pose3:
+    return gtsam.Pose3(np.asarray(T, float))
+
+
+def _sigmas(sigma_m: float, sigma_deg: float) -> np.ndarray:
+    r = np.radians(sigma_deg)
+    return np.array([r, r, r, sigma_m, sigma_m, sigma_m])  # gtsam's Pose3 tangent: rotation first
+
+
+def yaw_only(R: np.ndarray) -> np.ndarray:
+    """The rotation about z closest to ``R``."""
+    yaw = np.arctan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1])
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def relative(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
+    """T_a^-1 T_b."""
+    return invert_transform(T_a) @ T_b
+
+
+def pose_difference(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """(translation m, rotation deg) between two poses."""
+    D = relative(T_a, T_b)
+    angle = np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+    return float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3])), float(angle)
+
+
+class SpaceGraph:
+    """Nodes, edges and the iSAM2 estimate of one space (see the module docstring). Not thread-safe."""
+
+    def __init__(self, settings: GraphSettings = GraphSettings()):
+        self.settings = settings
+        self.nodes: dict[int, Node] = {}
+        self.edges: dict[int, Edge] = {}
+        self.maps: dict[MapKey, MapState] = {}
+        self.frame_node: int | None = None
+        self.T_global_frame_cam: np.ndarray | None = None  # the frame node's fixed global pose
+        self._next_node = 0
+        self._next_edge = 0
+        self._estimate: dict[int, np.ndarray] = {}  # node -> T_global_cam of placed nodes
+        self._isam: gtsam.ISAM2 | None = None
+        self._pending_factors = gtsam.NonlinearFactorGraph()
+        self._pending_values = gtsam.Values()
+        self._in_isam: set[int] = set()
+        self._dirty = False
+        self._new_edges: list[int] = []
+        self._adjacent: dict[int, list[int]] = {}  # node -> its edges' ids
+
+    # -- building ------------------------------------------------------------------------------------
+
+    def add_node(
+        self, map_key: MapKey, keyframe_id: int, T_local_cam: np.ndarray, gravity_aligned: bool, metric: bool = True,
+        frame_seq: int = 0, stamp_ns: int = 0,
+    ) -> Node:  # fmt: skip
+        """A new node of ``map_key`` after its previous one (an odometry edge between them). The first node of the
+        first metric, gravity-aligned map fixes the space frame."""
+        node = Node(self._next_node, map_key, int(keyframe_id), np.array(T_local_cam, float), bool(gravity_aligned),
+                    int(frame_seq), int(stamp_ns))  # fmt: skip
+        self._next_node += 1
+        self.nodes[node.node_id] = node
+        state = self.maps.get(map_key)
+        if state is None:
+            state = self.maps[map_key] = MapState(map_key, gravity_aligned=bool(gravity_aligned))
+        previous = state.nodes[-1] if state.nodes else None
+        state.nodes.append(node.node_id)
+        if previous is not None:
+            self._add_edge(EdgeKind.ODOMETRY, previous, node.node_id, relative(self.nodes[previous].T_local_cam,
+                                                                                  node.T_local_cam))  # fmt: skip
+        if self.frame_node is None and metric and gravity_aligned:
+            self._fix_frame(node.node_id, node.T_local_cam)
+        elif state.placed and previous is not None:
+            self._place_node(node.node_id, self._estimate[previous] @ relative(self.nodes[previous].T_local_cam,
+                                                                               node.T_local_cam))  # fmt: skip
+        return node
+
+    def _odometry_sigmas(self, T_a_b: np.ndarray) -> tuple[float, float]:
+        s = self.settings
+        d = float(np.linalg.norm(T_a_b[:3, 3]))
+        return s.odometry_sigma_m + s.odometry_sigma_per_m * d, s.odometry_sigma_deg + s.odometry_sigma_deg_per_m * d
+
+    def _add_edge(self, kind: EdgeKind, a: int, b: int, T_a_b: np.ndarray, sigma_m: float | None = None,
+                  sigma_deg: float | None = None) -> Edge:  # fmt: skip
+        if sigma_m is None or sigma_deg is None:
+            sigma_m, sigma_deg = self._odometry_sigmas(T_a_b)
+        edge = Edge(self._next_edge, kind, a, b, np.array(T_a_b, float), float(sigma_m), float(sigma_deg))
+        self._next_edge += 1
+        self.edges[edge.edge_id] = edge
+        self._new_edges.append(edge.edge_id)
+        self._adjacent.setdefault(a, []).append(edge.edge_id)
+        self._adjacent.setdefault(b, []).append(edge.edge_id)
+        if a in self._estimate and b in self._estimate:
+            self._queue_edge(edge)
+        return edge
+
+    def add_edge(self, kind: EdgeKind, a: int, b: int, T_a_b: np.ndarray, sigma_m: float, sigma_deg: float) -> Edge:
+        """A match, tie or link between nodes ``a`` and ``b``. If it joins a floating map to a placed one, the
+        floating map is placed at the pose the edge implies (with every other floating map that then connects)."""
+        if kind is EdgeKind.ODOMETRY:
+            raise ValueError("odometry edges come with add_node")
+        edge = self._add_edge(kind, a, b, T_a_b, sigma_m, sigma_deg)
+        placed_a, placed_b = a in self._estimate, b in self._estimate
+        if placed_a != placed_b:
+            self._place_from(b if placed_a else a)
+        if kind is EdgeKind.MATCH and placed_a and placed_b:
+            self._dirty = True
+        return edge
+
+    def _fix_frame(self, node_id: int, T_global_cam: np.ndarray) -> None:
+        s = self.settings
+        self.frame_node = node_id
+        self.T_global_frame_cam = np.array(T_global_cam, float)
+        noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(s.frame_sigma_m, s.frame_sigma_deg))
+        self._pending_factors.add(gtsam.PriorFactorPose3(node_id, _pose3(T_global_cam), noise))
+        self.maps[self.nodes[node_id].map_key].placed = True
+        self._place_node(node_id, T_global_cam)
+        self._place_from(node_id)
+
+    def _place_node(self, node_id: int, T_global_cam: np.ndarray) -> None:
+        self._estimate[node_id] = np.array(T_global_cam, float)
+        self._pending_values.insert(node_id, _pose3(T_global_cam))
+        node = self.nodes[node_id]
+        if node.gravity_aligned:
+            s = self.settings
+            noise = gtsam.noiseModel.Isotropic.Sigma(2, np.radians(s.attitude_sigma_deg))
+            up_in_cam = node.T_local_cam[:3, :3].T @ _UP  # the local frame's z is up: so is the global frame's
+            self._pending_factors.add(gtsam.AttitudeFactorPose3(node_id, gtsam.Unit3(_UP), noise, gtsam.Unit3(up_in_cam)))
+        for edge in self._edges_of(node_id):
+            other = edge.b if edge.a == node_id else edge.a
+            if other in self._estimate and other != node_id:
+                self._queue_edge(edge)
+
+    def _queue_edge(self, edge: Edge) -> None:
+        if edge.edge_id in self._in_isam:
+            return
+        self._in_isam.add(edge.edge_id)
+        noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(edge.sigma_m, edge.sigma_deg))
+        if edge.robust:
+            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.settings.huber_k), noise)
+        self._pending_factors.add(gtsam.BetweenFactorPose3(edge.a, edge.b, _pose3(edge.T_a_b), noise))
+
+    def _edges_of(self, node_id: int) -> Iterable[Edge]:
+        return (self.edges[e] for e in self._adjacent.get(node_id, ()))
+
+    def _index_edges(self) -> None:
+        self._adjacent = {}
+        for edge in self.edges.values():
+            self._adjacent.setdefault(edge.a, []).append(edge.edge_id)
+            self._adjacent.setdefault(edge.b, []).append(edge.edge_id)
+
+    def _place_from(self, start: int) -> None:
+        """Place every floating node reachable from placed ones through edges, breadth first from ``start``'s
+        placed neighbours (each at the pose its first placed neighbour's edge implies)."""
+        frontier = [start] if start in self._estimate else []
+        if not frontier:  # ``start`` floats: seed from its placed neighbours
+            for edge in self._edges_of(start):
+                other = edge.b if edge.a == start else edge.a
+                if other in self._estimate:
+                    frontier.append(other)
+        while frontier:
+            current = frontier.pop()
+            for edge in self._edges_of(current):
+                other, T = (edge.b, edge.T_a_b) if edge.a == current else (edge.a, invert_transform(edge.T_a_b))
+                if other in self._estimate:
+                    continue
+                self.maps[self.nodes[other].map_key].placed = True
+                self._place_node(other, self._estimate[current] @ T)
+                frontier.append(other)
+
+    # -- solving -------------------------------------------------------------------------------------
+
+    def update(self) -> bool:
+        """Fold what was added into the estimate; True if anything changed."""
+        if self._pending_factors.size() == 0 and self._pending_values.size() == 0:
+            return False
+        if self._isam is None:
+            params = gtsam.ISAM2Params()
+            params.setRelinearizeThreshold(self.settings.relinearize_threshold)
+            params.relinearizeSkip = 1
+            self._isam = gtsam.ISAM2(params)
+        self._isam.update(self._pending_factors, self._pending_values)
+        if self._dirty:  # a loop closed: let the relinearisation settle
+            for _ in range(self.settings.settle_iterations):
+                self._isam.update()
+            self._dirty = False
+        self._pending_factors = gtsam.NonlinearFactorGraph()
+        self._pending_values = gtsam.Values()
+        result = self._isam.calculateEstimate()
+        for key in list(self._estimate):
+            if result.exists(key):
+                self._estimate[key] = result.atPose3(key).matrix()
+        return True
+
+    # -- reading -------------------------------------------------------------------------------------
+
+    def placed(self, node_id: int) -> bool:
+        return node_id in self._estimate
+
+    def estimate(self, node_id: int) -> np.ndarray | None:
+        """T_global_cam of a placed node (None if it floats)."""
+        T = self._estimate.get(node_id)
+        return None if T is None else T.copy()
+
+    def placement(self, map_key: MapKey, with_uncertainty: bool = True) -> Placement | None:
+        """The map's T_global_local at its newest node (yaw and shift only for a gravity-aligned map)."""
+        state = self.maps.get(map_key)
+        if state is None or not state.placed or not state.nodes:
+            return None
+        node_id = state.nodes[-1]
+        T_global_cam = self._estimate.get(node_id)
+        if T_global_cam is None:
+            return None
+        node = self.nodes[node_id]
+        T = T_global_cam @ invert_transform(node.T_local_cam)
+        if state.gravity_aligned:
+            R = yaw_only(T[:3, :3])
+            T = make_transform(R, T_global_cam[:3, 3] - R @ node.T_local_cam[:3, 3])
+        sigma_m = sigma_deg = 0.0
+        if with_uncertainty and self._isam is not None and node_id in self._in_isam_nodes():
+            cov = self._isam.marginalCovariance(node_id)
+            sigma_deg = float(np.degrees(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))))
+            sigma_m = float(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0)))
+        return Placement(T, sigma_m, sigma_deg, node_id)
+
+    def _in_isam_nodes(self) -> set[int]:
+        if self._isam is None:
+            return set()
+        return {k for k in self._estimate if self._isam.valueExists(k)}
+
+    def edge_residual(self, edge: Edge) -> tuple[float, float] | None:
+        """(m, deg) between an edge's measurement and the current estimate (None unless both ends are placed)."""
+        Ta, Tb = self._estimate.get(edge.a), self._estimate.get(edge.b)
+        if Ta is None or Tb is None:
+            return None
+        return pose_difference(relative(Ta, Tb), edge.T_a_b)
+
+    def map_of(self, node_id: int) -> MapKey:
+        return self.nodes[node_id].map_key
+
+    # -- removing ------------------------------------------------------------------------------------
+
+    def remove_device(self, device: str) -> tuple[int, int, list[MapKey]]:
+        """Remove every node and edge of ``device`` and rebuild; (nodes removed, edges removed, maps of other
+        devices that were placed and float now)."""
+        gone = {n for n, node in self.nodes.items() if node.map_key.device == device}
+        if not gone:
+            return 0, 0, []
+        edges_gone = [e for e, edge in self.edges.items() if edge.a in gone or edge.b in gone]
+        was_placed = {k for k, m in self.maps.items() if m.placed and k.device != device}
+        current = {n: T for n, T in self._estimate.items() if n not in gone}
+        for n in gone:
+            del self.nodes[n]
+        for e in edges_gone:
+            del self.edges[e]
+        self._index_edges()
+        for key in [k for k in self.maps if k.device == device]:
+            del self.maps[key]
+        frame_keeps = self.frame_node is not None and self.frame_node not in gone
+        new_frame = self.frame_node if frame_keeps else (min(current) if current else None)
+        self._rebuild(new_frame, current)
+        floating = sorted(k for k in was_placed if not self.maps[k].placed)
+        return len(gone), len(edges_gone), floating
+
+    def _rebuild(self, frame_node: int | None, current: dict[int, np.ndarray]) -> None:
+        """A fresh iSAM2 from the edges left, the frame fixed at ``frame_node``'s current pose, every node reachable
+        from it started at its current pose (so nothing moves unless the removal changed what constrains it)."""
+        self._isam = None
+        self._pending_factors = gtsam.NonlinearFactorGraph()
+        self._pending_values = gtsam.Values()
+        self._in_isam = set()
+        self._estimate = {}
+        for state in self.maps.values():
+            state.placed = False
+        self.frame_node = None
+        if frame_node is None:
+            return
+        s = self.settings
+        T_frame = current.get(frame_node, self.T_global_frame_cam)
+        self.frame_node = frame_node
+        noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(s.frame_sigma_m, s.frame_sigma_deg))
+        self._pending_factors.add(gtsam.PriorFactorPose3(frame_node, _pose3(T_frame), noise))
+        self.T_global_frame_cam = np.array(T_frame, float)
+        reachable = self._reachable(frame_node)
+        for n in sorted(reachable):
+            self.maps[self.nodes[n].map_key].placed = True
+            T = current.get(n)
+            if T is None:  # placed only through the rebuild: start from a neighbour's estimate
+                continue
+            self._place_node(n, T)
+        missing = [n for n in reachable if n not in self._estimate]
+        for n in missing:
+            if n not in self._estimate:
+                self._place_from(n)
+        self._dirty = True
+        self.update()
+
+    def _reachable(self, start: int) -> set[int]:
+        seen, frontier = {start}, [start]
+        while frontier:
+            current = frontier.pop()
+            for edge in self._edges_of(current):
+                other = edge.b if edge.a == current else edge.a
+                if other not in seen:
+                    seen.add(other)
+                    frontier.append(other)
+        return seen
+
+    # -- persistence ---------------------------------------------------------------------------------
+
+    def restore(self, nodes: list[Node], edges: list[Edge], frame_node: int | None,
+                T_global_frame_cam: np.ndarray | None, estimates: dict[int, np.ndarray]) -> None:  # fmt: skip
+        """Load a saved graph: its nodes and edges, its frame node and pose, and the saved estimates to start from."""
+        self.nodes = {n.node_id: n for n in nodes}
+        self.edges = {e.edge_id: e for e in edges}
+        self._index_edges()
+        self.maps = {}
+        for node in sorted(nodes, key=lambda n: n.node_id):
+            state = self.maps.setdefault(node.map_key, MapState(node.map_key, gravity_aligned=node.gravity_aligned))
+            state.nodes.append(node.node_id)
+        self._next_node = max(self.nodes, default=-1) + 1
+        self._next_edge = max(self.edges, default=-1) + 1
+        self.T_global_frame_cam = None if T_global_frame_cam is None else np.array(T_global_frame_cam, float)
+        if frame_node is not None and T_global_frame_cam is not None:
+            current = dict(estimates)
+            current[frame_node] = np.array(T_global_frame_cam, float)
+            self._rebuild(frame_node, current)
+        else:
+            self._rebuild(None, {})
+
+    def rename_map(self, old: MapKey, new: MapKey) -> None:
+        """Give a map another key (its nodes and state move with it)."""
+        state = self.maps.pop(old, None)
+        if state is None:
+            return
+        state.key = new
+        self.maps[new] = state
+        for n in state.nodes:
+            self.nodes[n].map_key = new
+
+    def take_new_edges(self) -> list[int]:
+        """The edges added since the last call (what persistence writes)."""
+        out, self._new_edges = self._new_edges, []
+        return out
+
+    def estimates(self) -> dict[int, np.ndarray]:
+        return {n: T.copy() for n, T in self._estimate.items()}

@@ -1,0 +1,263 @@
+"""The global map without the bus, on synthetic keyframes of known geometry: merging, aliasing, ties, links,
+alignments, anchors, restarts of an engine and deletion of a device."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from arcoord.common.geometry import invert_transform, make_transform, so3_exp
+from arcoord.globalmap.graph import pose_difference
+from arcoord.globalmap.retrieval import BowRetrieval
+from arcoord.globalmap.space import RETIRED_EPOCH_BASE, AnchorRequestIn, SpaceMap, SpaceSettings
+from arcoord.globalmap.store import MapKey
+from arcoord.globalmap.testing import T_BODY_CAM, WalkingDevice, moved_panels, yaw_shift
+
+DT = 0.25  # s between keyframes
+
+
+def space(vocabulary, **settings) -> SpaceMap:
+    return SpaceMap("lab", BowRetrieval(vocabulary), SpaceSettings(**settings))
+
+
+def run(sm: SpaceMap, devices, seconds: float, start_s: float = 0.0, poses: bool = True):
+    """Keyframes (and each frame's engine pose) of ``devices`` for ``seconds``; the alignments published."""
+    published = []
+    for i in range(int(round(seconds / DT))):
+        t = start_s + i * DT
+        frame = int(round(t / DT))
+        for d in devices:
+            if poses:
+                sm.add_engine_pose(d.name, d.engine, d.epoch, frame, d.T_local_body(t), True, True, t)
+            sm.add_keyframe(d.name, d.engine, d.epoch, d.keyframe(t, frame_seq=frame, stamp_ns=int(t * 1e9)), t,
+                            int(t * 1e3))  # fmt: skip
+        published += sm.alignments_due(t)
+    return published
+
+
+def placed(sm: SpaceMap, name: str, engine: str = "vio", epoch: int = 0) -> bool:
+    state = sm.graph.maps.get(MapKey(name, engine, epoch))
+    return state is not None and state.placed
+
+
+def false_constraints(sm: SpaceMap, devices: dict) -> int:
+    """Accepted cross-device constraints more than 10 cm or 5 degrees off the truth."""
+    bad = 0
+    for c in sm.constraints:
+        if c.map_a.device == c.map_b.device:
+            continue
+        da, db = devices[c.map_a.device], devices[c.map_b.device]
+        true = invert_transform(da.T_world_cam(c.frame_seq_a * DT)) @ db.T_world_cam(c.frame_seq_b * DT)
+        off_m, off_deg = pose_difference(true, c.T_a_b)
+        bad += off_m > 0.10 or off_deg > 5.0
+    return bad
+
+
+@pytest.fixture
+def two_devices(world):
+    a = WalkingDevice("a", world, np.eye(4), seed=1)
+    b = WalkingDevice("b", world, yaw_shift(0.7, [1.0, -0.5, 0.0]), phase=0.3, seed=2)
+    return a, b
+
+
+def test_a_second_device_is_placed_after_two_agreeing_matches_and_where_it_truly_is(world_vocabulary, two_devices):
+    a, b = two_devices
+    sm = space(world_vocabulary)
+    published = run(sm, [a, b], 8.0)
+    assert sm.graph.frame_node is not None and sm.graph.nodes[sm.graph.frame_node].map_key.device == "a"
+    assert placed(sm, "b") and sm.counts["merges"] == 1 and sm.counts["merge_evidence"] >= 1
+    # the global frame is a's local frame, which here is the world: b's alignment against its true frame
+    p = sm.graph.placement(MapKey("b", "vio", 0))
+    off_m, off_deg = pose_difference(p.T_global_local, b.T_world_local)
+    assert off_m < 0.03 and off_deg < 1.0
+    assert false_constraints(sm, {"a": a, "b": b}) == 0
+    b_alignments = [x for x in published if x.key.device == "b"]
+    assert b_alignments and all(x.valid and x.via == "match" for x in b_alignments)
+    assert [x.version for x in b_alignments] == sorted(x.version for x in b_alignments)
+    assert b_alignments[-1].constraints > 0 and b_alignments[-1].sigma_m > 0
+    assert {x.key.device for x in sm.current_alignments()} == {"a", "b"}
+    assert [x.key.device for x in sm.current_alignments("b")] == ["b"]
+
+
+def test_one_match_alone_does_not_merge(world_vocabulary, two_devices):
+    a, b = two_devices
+    sm = space(world_vocabulary, merge_agreement_m=-1.0)  # no second match can ever agree
+    run(sm, [a, b], 6.0)
+    assert not placed(sm, "b") and sm.counts["merge_evidence"] > 1 and sm.counts["merges"] == 0
+    assert all(x.key.device != "b" for x in sm.alignments_due(100.0))
+
+
+def test_rooms_papered_with_the_same_pictures_are_never_merged(world_vocabulary, world):
+    """The second room holds every landmark (descriptor) of the first, its wall panels moved: any one view
+    matches, the room as a whole does not. Nothing may merge (and the two rooms are 50 m apart in truth)."""
+    other = moved_panels(world, seed=3)
+    other = type(other)(other.positions_m + [50.0, 0.0, 0.0], other.descriptors)
+    a = WalkingDevice("a", world, np.eye(4), seed=1)
+    b = WalkingDevice("b", other, yaw_shift(0.4, [50.0, 0.0, 0.0]), phase=1.0, centre_m=(50.0, 0.0), seed=2)
+    sm = space(world_vocabulary)
+    run(sm, [a, b], 15.0)
+    assert not placed(sm, "b") and sm.counts["merges"] == 0 and sm.counts["verify_ok"] > 10  # views did match
+    assert not [c for c in sm.constraints if c.map_a.device != c.map_b.device]
+    # without the two-way check and the second match from another place, the same stream merges falsely
+    naive = space(world_vocabulary, two_way_m=10.0, two_way_deg=180.0, merge_distinct_m=0.0)
+    run(naive, [a, b], 15.0)
+    assert placed(naive, "b") and false_constraints(naive, {"a": a, "b": b}) > 0
+
+
+def test_engines_of_a_device_are_tied_and_an_epoch_link_places_the_new_epoch_at_once(world_vocabulary, two_devices):
+    a, _ = two_devices
+    sm = space(world_vocabulary)
+    run(sm, [a], 3.0)
+    # a second engine of a: its own local frame, placed through the poses both give of the same frames
+    orb = WalkingDevice("a", a.world, yaw_shift(-1.1, [0.3, 0.2, 0.0]), seed=7, engine="orb", epoch=4)
+    run(sm, [a, orb], 2.0, start_s=3.0)
+    key = MapKey("a", "orb", 4)
+    assert placed(sm, "a", "orb", 4) and sm.meta[key].via == "engine_tie" and sm.counts["ties"] >= 1
+    off_m, off_deg = pose_difference(sm.placement_of(key)[0], orb.T_world_local)
+    assert off_m < 0.02 and off_deg < 0.5
+    # orb re-anchors: epoch 5's frame is epoch 4's moved by a known link; it is placed before its first keyframe
+    T_prev_curr = yaw_shift(0.05, [0.02, -0.01, 0.0])
+    t = 5.0
+    T_local_body = invert_transform(T_prev_curr) @ orb.T_local_cam(t) @ invert_transform(T_BODY_CAM)
+    sm.add_engine_pose("a", "orb", 5, 20, T_local_body, True, True, t, link=(4, T_prev_curr, 0.005, 0.2))
+    placement = sm.placement_of(MapKey("a", "orb", 5))
+    assert placement is not None and placement[3] == "epoch_link"
+    off_m, off_deg = pose_difference(placement[0], orb.T_world_local @ T_prev_curr)
+    assert off_m < 0.02 and off_deg < 0.5
+    out = {x.key: x for x in sm.alignments_due(t)}
+    assert out[MapKey("a", "orb", 5)].valid and out[MapKey("a", "orb", 5)].via == "epoch_link"
+    # its first keyframe then hangs from the old epoch by a link edge
+    new = WalkingDevice("a", a.world, orb.T_world_local @ T_prev_curr, seed=8, engine="orb", epoch=5)
+    sm.add_keyframe("a", "orb", 5, new.keyframe(t, frame_seq=20, stamp_ns=int(t * 1e9)), t, int(t * 1e3))
+    assert placed(sm, "a", "orb", 5) and sm.meta[MapKey("a", "orb", 5)].via == "epoch_link"
+
+
+def anchor_request(op, **fields) -> AnchorRequestIn:
+    return AnchorRequestIn(op=op, **fields)
+
+
+def test_anchors_hosted_by_one_device_are_where_it_put_them_for_every_other(world_vocabulary, two_devices):
+    a, b = two_devices
+    sm = space(world_vocabulary, )
+    run(sm, [a, b], 8.0)
+    frame = int(round(7.75 / DT))
+    T_cam_anchor = make_transform(so3_exp(np.array([0.0, 0.3, 0.0])), [0.1, 0.2, 1.5])  # 1.5 m in front of b
+    hosted = sm.anchor_request(anchor_request("HOST", device="b", anchor_id="cup", frame_seq=frame,
+                                              T_cam_anchor=T_cam_anchor, payload=b"{}", ttl_s=60.0), 1000)  # fmt: skip
+    assert hosted.status == "OK"
+    anchor = hosted.anchors[0]
+    true = b.T_world_cam(7.75) @ T_cam_anchor  # global = world here
+    off_m, off_deg = pose_difference(anchor.T_global_anchor, true)
+    assert off_m < 0.03 and off_deg < 1.0 and anchor.version == 1 and anchor.created_by == "b"
+    puts, deletes = sm.take_anchor_changes()
+    assert [x.anchor_id for x in puts] == ["cup"] and deletes == {}
+    # resolve; update with the wrong etag, then the right one; list
+    assert sm.anchor_request(anchor_request("RESOLVE", device="a", anchor_id="cup"), 1001).anchors[0].etag == anchor.etag
+    assert sm.anchor_request(anchor_request("UPDATE", anchor_id="cup", if_match="nope", payload=b"x"), 1002).status == "CONFLICT"
+    updated = sm.anchor_request(anchor_request("UPDATE", anchor_id="cup", if_match=anchor.etag, payload=b"x",
+                                               attributes={"k": "v"}), 1003).anchors[0]  # fmt: skip
+    assert updated.payload == b"x" and updated.etag != anchor.etag and updated.version == 2 and updated.attributes == {"k": "v"}
+    assert sm.anchor_request(anchor_request("HOST", device="a", anchor_id="cup", frame_seq=frame,
+                                            T_cam_anchor=np.eye(4)), 1004).status == "CONFLICT"  # fmt: skip
+    # the admin API hosts in the space's frame
+    T = make_transform(np.eye(3), [1.0, 1.0, 1.0])
+    admin = sm.anchor_request(anchor_request("HOST", T_global_anchor=T), 1005)
+    assert admin.status == "OK" and admin.anchors[0].anchor_id.startswith("a-")
+    assert pose_difference(admin.anchors[0].T_global_anchor, T)[0] < 1e-9
+    assert {x.anchor_id for x in sm.anchor_request(anchor_request("LIST"), 1006).anchors} == {"cup", admin.anchors[0].anchor_id}
+    # not placeable: a frame nobody posed, a payload too big, an id that is not one
+    assert sm.anchor_request(anchor_request("HOST", device="b", frame_seq=99999, T_cam_anchor=np.eye(4)), 1007).status == "NOT_PLACED"
+    assert sm.anchor_request(anchor_request("HOST", device="b", frame_seq=frame, T_cam_anchor=np.eye(4),
+                                            payload=bytes(5000)), 1008).status == "INVALID"  # fmt: skip
+    assert sm.anchor_request(anchor_request("RESOLVE", anchor_id="no/such"), 1009).status == "INVALID"
+    assert sm.anchor_request(anchor_request("RESOLVE", anchor_id="gone"), 1010).status == "NOT_FOUND"
+    # delete, and expire
+    assert sm.anchor_request(anchor_request("DELETE", anchor_id=admin.anchors[0].anchor_id), 1011).status == "OK"
+    sm.expire_anchors(1000 + 61_000)
+    _, deletes = sm.take_anchor_changes()
+    assert deletes == {admin.anchors[0].anchor_id: "deleted", "cup": "expired"} and len(sm.anchors) == 0
+
+
+def test_an_unplaced_device_cannot_host_and_a_full_space_refuses(world_vocabulary, two_devices):
+    a, b = two_devices
+    sm = SpaceMap("lab", BowRetrieval(world_vocabulary), SpaceSettings(), max_anchors=1)
+    run(sm, [a], 2.0)
+    lone = WalkingDevice("c", a.world, yaw_shift(2.0, [0.0, 0.0, 0.0]), phase=3.0, seed=5)
+    run(sm, [lone], 0.5, start_s=2.0)
+    assert sm.anchor_request(anchor_request("HOST", device="c", frame_seq=8, T_cam_anchor=np.eye(4)), 0).status == "NOT_PLACED"
+    assert sm.anchor_request(anchor_request("HOST", device="a", frame_seq=7, T_cam_anchor=np.eye(4)), 0).status == "OK"
+    assert sm.anchor_request(anchor_request("HOST", device="a", frame_seq=7, T_cam_anchor=np.eye(4)), 0).status == "QUOTA"
+
+
+def test_forgetting_a_device_keeps_the_frame_and_the_anchors_and_unplaces_what_hung_from_it(world_vocabulary, world):
+    a = WalkingDevice("a", world, np.eye(4), seed=1)
+    b = WalkingDevice("b", world, yaw_shift(0.7, [1.0, -0.5, 0.0]), phase=0.3, seed=2)
+    sm = space(world_vocabulary)
+    run(sm, [a, b], 8.0)
+    assert placed(sm, "b")
+    hosted = sm.anchor_request(anchor_request("HOST", device="a", frame_seq=30, T_cam_anchor=np.eye(4)), 0).anchors[0]
+    before = hosted.T_global_anchor.copy()
+    T_frame = sm.graph.estimate(sm.graph.frame_node)
+    keyframes, constraints, floating = sm.forget_device("a")
+    assert keyframes > 0 and constraints > 0 and floating == []  # b now holds the frame itself
+    assert not any(n.map_key.device == "a" for n in sm.graph.nodes.values()) and "a" not in sm.poses
+    assert all(c.map_a.device != "a" and c.map_b.device != "a" for c in sm.constraints)
+    after = sm.anchors.get(hosted.anchor_id)
+    assert pose_difference(after.T_global_anchor, before)[0] < 1e-6
+    assert sm.graph.nodes[after.node_id].map_key.device == "b"
+    assert sm.graph.frame_node is not None and T_frame is not None
+
+
+def test_an_engine_that_restarts_on_the_same_key_gets_a_new_map_and_the_old_one_is_kept(world_vocabulary, two_devices):
+    a, _ = two_devices
+    sm = space(world_vocabulary)
+    run(sm, [a], 10.0)
+    nodes = len(sm.graph.maps[MapKey("a", "vio", 0)].nodes)
+    again = WalkingDevice("a", a.world, yaw_shift(1.0, [0.5, 0.0, 0.0]), seed=9)
+    sm.add_keyframe("a", "vio", 0, again.keyframe(12.0, keyframe_id=1, frame_seq=2, stamp_ns=int(12e9)), 12.0, 12_000)
+    retired = MapKey("a", "vio", RETIRED_EPOCH_BASE)
+    assert sm.counts["maps_retired"] == 1 and len(sm.graph.maps[retired].nodes) == nodes
+    assert len(sm.graph.maps[MapKey("a", "vio", 0)].nodes) == 1 and sm.take_changes().retired == {MapKey("a", "vio", 0): retired}
+
+
+def test_a_device_walking_the_same_path_again_keeps_what_the_map_holds_bounded(world_vocabulary, world):
+    """A second lap of the same ellipse: its keyframes show views the map holds; they make a few pose-only nodes
+    (the map's newest correction stays fresh) and no keyframe is stored or indexed again."""
+    a = WalkingDevice("a", world, np.eye(4), seed=1)
+    sm = space(world_vocabulary)
+    step = 0.5
+    for i in range(int(30 / step)):  # one lap (the ellipse's period is 30 s)
+        t = i * step
+        sm.add_keyframe("a", "vio", 0, a.keyframe(t, frame_seq=i, stamp_ns=int(t * 1e9)), t, 0)
+    held, indexed, nodes = sm.store.summary().keyframes, len(sm.retrieval), len(sm.graph.nodes)
+    for i in range(int(30 / step), int(60 / step)):  # the same lap again
+        t = i * step
+        sm.add_keyframe("a", "vio", 0, a.keyframe(t, frame_seq=i, stamp_ns=int(t * 1e9)), t, 0)
+    assert sm.store.summary().keyframes <= held + 2 and len(sm.retrieval) <= indexed + 2
+    revisits = sm.counts["revisit_nodes"]
+    assert 0 < revisits <= 30 / sm.settings.revisit_node_interval_s + 1
+    assert len(sm.graph.nodes) - nodes <= revisits + 2
+    newest = sm.graph.nodes[sm.graph.maps[MapKey("a", "vio", 0)].nodes[-1]]
+    assert newest.stamp_ns >= int((60 - step - sm.settings.revisit_node_interval_s) * 1e9)
+
+
+def test_nothing_the_global_map_answers_carries_descriptors_landmarks_or_pixels():
+    """Descriptors and landmarks can be inverted into images (Pittaluga et al., CVPR 2019): no message the global
+    map publishes or answers with has a field for them, nor for pixels."""
+    from arcoord.common.pb import bus_pb2, control_pb2
+
+    def fields(descriptor, seen=()):
+        for f in descriptor.fields:
+            yield f
+            if f.message_type is not None and f.message_type.full_name not in seen:
+                yield from fields(f.message_type, (*seen, f.message_type.full_name))
+
+    out = [bus_pb2.Alignment, bus_pb2.Anchor, bus_pb2.AnchorReply, control_pb2.SpaceStatus,
+           control_pb2.ConstraintsReply, control_pb2.ForgetDeviceReply]  # fmt: skip
+    private = {"arcoord.v1.Keypoint", "arcoord.v1.Landmark", "arcoord.v1.Keyframe", "arcoord.v1.Frame",
+               "arcoord.v1.VideoPacket"}  # fmt: skip
+    for message in out:
+        for f in fields(message.DESCRIPTOR):
+            assert f.message_type is None or f.message_type.full_name not in private, (message, f.name)
+            # bytes only for the application's own anchor payload
+            assert f.type != f.TYPE_BYTES or f.name == "payload", (message, f.name)
