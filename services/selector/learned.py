@@ -22,6 +22,7 @@ from arcoord.selector.select import EngineEstimate, FrameFeatures, Selection, Se
 from arcoord.selector.switching import EnginePoseIn, Switcher, SwitchSettings
 
 _FRAMES_KEPT = 64  # frame parts computed ahead of their poses
+OUT_FRAME = "switcher"  # the switcher's output frame: one for the policy's life, continuous across switches
 
 
 def engine_sample(e: EngineEstimate) -> EngineSample:
@@ -108,8 +109,7 @@ class LearnedPolicy(SelectionPolicy):
             frame_seq=out_frame,
             pose_valid=out.valid,
             T_local_body=out.T_out_body,
-            global_valid=False,
-            T_global_body=out.T_out_body,
             predicted_error_m=float(error),
             metric=out.valid,
+            out_frame=OUT_FRAME,
         )

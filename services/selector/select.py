@@ -58,17 +58,17 @@ class Selection:
     """The fields of the SelectedPose to send for ``frame_seq`` (the estimate of ``source``'s frame).
 
     Poses are of the body frame, as the engines give them; the module turns them into the camera poses
-    the device gets.
+    the device gets, and places them in the space's frame (``globalpose``). ``T_local_body`` is the output's
+    pose in the output's own frame, named ``out_frame``: poses of different names are in different frames.
     """
 
     source: str
     frame_seq: int
     pose_valid: bool
     T_local_body: np.ndarray | None
-    global_valid: bool = False
-    T_global_body: np.ndarray | None = None
     predicted_error_m: float = 0.0
     metric: bool = False
+    out_frame: str = ""
 
 
 class SelectionPolicy(abc.ABC):
@@ -89,10 +89,10 @@ class SelectionPolicy(abc.ABC):
 class ForwardingPolicy(SelectionPolicy):
     """Forward the first engine (in preference order) whose latest pose is valid and recent.
 
-    The device's local frame is that engine's, and T_global_body = T_local_body with ``global_valid``
-    False until a global map aligns the device. When no engine tracks, the most preferred engine's
-    (invalid) poses are forwarded, so the device still hears the state. Engines not in ``preference``
-    come after it, in the order first heard.
+    The device's local frame is that engine's map (``out_frame`` "<engine>/<epoch>": a switch or a new
+    epoch changes it). When no engine tracks, the most preferred engine's (invalid) poses are forwarded,
+    so the device still hears the state. Engines not in ``preference`` come after it, in the order first
+    heard.
     """
 
     def __init__(self, preference: Sequence[str] = (), max_lag_frames: int = 15):
@@ -120,8 +120,7 @@ class ForwardingPolicy(SelectionPolicy):
             frame_seq=arrived.frame_seq,
             pose_valid=arrived.pose_valid,
             T_local_body=arrived.T_local_body,
-            global_valid=False,
-            T_global_body=arrived.T_local_body,
             predicted_error_m=0.0,
             metric=arrived.metric,
+            out_frame=f"{arrived.engine}/{arrived.map_epoch}",
         )

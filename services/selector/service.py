@@ -1,15 +1,20 @@
-"""The selector's module wrapper: engine poses and frame metadata in, the device's SelectedPose out.
+"""The selector's module wrapper: engine poses, frame metadata and alignments in, the device's SelectedPose out.
 
-It reads ``engine_poses`` and ``frame_meta`` only, never frames. Selection is under a millisecond of work
-(forwarding: microseconds; the learned policy: about 0.3 ms a frame after a pose arrives, and 0.2 ms for the
-frame's own features when its metadata does, before its poses), so it runs in the Zenoh callbacks: each
-engine pose that arrives is offered to the policy at once.
+It reads ``engine_poses``, ``frame_meta`` and the global map's alignments of the device's maps, never frames.
+Selection is under a millisecond of work (forwarding: microseconds; the learned policy: about 0.3 ms a frame
+after a pose arrives, and 0.2 ms for the frame's own features when its metadata does, before its poses), so it
+runs in the Zenoh callbacks: each engine pose that arrives is offered to the policy at once. Each selection is
+placed in the space's frame (``globalpose``) from the alignments held: the subscription's, and the global map's
+answers to one query at start (a selector that starts late gets the current ones; answers after the first
+poses are fine).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import threading
+import time
 from collections import OrderedDict
 
 import numpy as np
@@ -23,6 +28,7 @@ from arcoord.common.pb import bus_pb2
 from arcoord.common.poses import pose_matrix, set_pose
 from arcoord.common.service import run_module
 from arcoord.common.telemetry import RateLimitedLog, stamp
+from arcoord.selector.globalpose import GlobalOutput, GlobalPose, GlobalPoseSettings
 from arcoord.selector.select import EngineEstimate, ForwardingPolicy, FrameFeatures, Selection, SelectionPolicy
 from arcoord.selector.settings import SHIPPED_MODELS, SelectorSettings, parse_engine_names
 
@@ -34,6 +40,9 @@ POSES_IN = Counter("arcoord_selector_poses_received_total", "Engine poses receiv
 POSES_OUT = Counter("arcoord_selector_poses_published_total", "Selected poses published", (*_LABELS, "source"))
 SWITCHES = Counter("arcoord_selector_switches_total", "Changes of the engine forwarded", _LABELS)
 META_IN = Counter("arcoord_selector_frame_meta_received_total", "Frame metadata received", _LABELS)
+ALIGNMENTS_IN = Counter("arcoord_selector_alignments_received_total",
+                        "Alignments of the device's maps received (live or answering the start-up query)",
+                        (*_LABELS, "engine"))  # fmt: skip
 REJECTED = Counter("arcoord_selector_rejected_total", "Messages ignored", (*_LABELS, "reason"))
 
 _FEATURES_KEPT = 64  # frames of metadata kept for poses still to come
@@ -69,21 +78,71 @@ def features_of(meta: bus_pb2.FrameMeta) -> FrameFeatures:
     )
 
 
-def selected_pose(selection: Selection, header: bus_pb2.Header, T_body_cam: np.ndarray) -> bus_pb2.SelectedPose:
-    """The SelectedPose of ``selection``: its body poses as camera poses (``T_x_cam = T_x_body @ T_body_cam``)."""
+def selected_pose(
+    selection: Selection,
+    header: bus_pb2.Header,
+    T_body_cam: np.ndarray,
+    placed: GlobalOutput | None = None,
+    alignment_version: int = 0,
+) -> bus_pb2.SelectedPose:
+    """The SelectedPose of ``selection``: its body pose as the camera's (``T_out_cam = T_out_body @ T_body_cam``)
+    and, where ``placed`` is valid, in the space's frame (``T_global_cam = T_global_out T_out_body T_body_cam``).
+    Without a placement ``T_global_cam`` stays unset: nothing meaningless to misuse."""
     out = bus_pb2.SelectedPose(
         source=selection.source,
         pose_valid=selection.pose_valid,
-        global_valid=selection.global_valid,
         predicted_error_m=selection.predicted_error_m,
         metric=selection.metric,
+        alignment_version=alignment_version,
     )
     out.header.CopyFrom(header)
     if selection.T_local_body is not None:
         set_pose(out.T_local_cam, selection.T_local_body @ T_body_cam)
-    if selection.T_global_body is not None:
-        set_pose(out.T_global_cam, selection.T_global_body @ T_body_cam)
+    if placed is not None and placed.valid and selection.T_local_body is not None:
+        out.global_valid = True
+        set_pose(out.T_global_cam, placed.T_global_out @ selection.T_local_body @ T_body_cam)
+        out.global_error_m = placed.error_m
     return out
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+def _pose_problem(pose: bus_pb2.Pose) -> str | None:
+    p, q = pose.position_m, (pose.qw, pose.qx, pose.qy, pose.qz)
+    if not _finite(p.x, p.y, p.z, *q):
+        return "a non-finite pose"
+    if abs(math.sqrt(sum(v * v for v in q)) - 1.0) > 1e-3:
+        return "a quaternion that is not a unit one"
+    return None
+
+
+def alignment_problem(alignment: bus_pb2.Alignment, space: str, device: str, engine: str, epoch: int):
+    """(reason, message) if ``alignment``, received on the key of (space, device, engine, epoch), must be ignored."""
+    if (alignment.space, alignment.device) != (space, device):
+        return "alignment_of_another_device", (f"alignment of {alignment.space}/{alignment.device} on the key of "
+                                               f"{space}/{device}/{engine}/{epoch}")  # fmt: skip
+    if (alignment.engine, alignment.map_epoch) != (engine, epoch):
+        return "bad_alignment", (f"alignment of {alignment.engine} epoch {alignment.map_epoch} on the key of "
+                                 f"{engine}/{epoch}")  # fmt: skip
+    if not alignment.valid:
+        return None  # the rest is stale by the contract: nothing else to check
+    problem = _pose_problem(alignment.T_global_local)
+    if problem is None and not (_finite(alignment.sigma_m, alignment.sigma_deg)
+                                and alignment.sigma_m >= 0 and alignment.sigma_deg >= 0):  # fmt: skip
+        problem = f"sigmas {alignment.sigma_m} m, {alignment.sigma_deg} deg"
+    if problem is None and alignment.scale not in (0.0, 1.0):  # 0: unset; only metric maps are placed, rigidly
+        problem = f"scale {alignment.scale} (a rigid placement needs 1)"
+    return None if problem is None else ("bad_alignment", f"alignment of {device}/{engine}/{epoch}: {problem}")
+
+
+def _link_problem(link: bus_pb2.EpochLink, epoch: int) -> str | None:
+    if link.previous_epoch == epoch:
+        return "it names its own epoch"
+    if not _finite(link.sigma_m, link.sigma_deg) or link.sigma_m < 0 or link.sigma_deg < 0:
+        return f"sigmas {link.sigma_m} m, {link.sigma_deg} deg"
+    return _pose_problem(link.T_previous_current)
 
 
 def default_policy(settings: SelectorSettings) -> SelectionPolicy:
@@ -144,11 +203,17 @@ class SelectorModule:
         self._latest: dict[str, EngineEstimate] = {}
         self._features: OrderedDict[int, FrameFeatures] = OrderedDict()
         self._source: str | None = None
+        self.global_pose = GlobalPose(GlobalPoseSettings(max_lag_frames=settings.max_lag_frames))
+        self._placed = False
         self._publisher = realtime_publisher(session, keys.selected_pose(space, device))
         self._subscribers = [
             session.declare_subscriber(keys.frame_meta(space, device), self._on_meta),
             session.declare_subscriber(keys.engine_poses(space, device), self._on_pose),
+            session.declare_subscriber(keys.alignments_of_device(space, device), self._on_alignment),
         ]
+        # after the subscription, so nothing published in between is missed; a late answer loses to a newer
+        # version already held (GlobalPose.observe_alignment)
+        session.get(keys.alignments_of_device(space, device), self._on_alignment_reply)
 
     @staticmethod
     def params(settings: SelectorSettings) -> dict[str, str]:
@@ -162,7 +227,9 @@ class SelectorModule:
                 raise ValueError(str(exc)) from None
             with self._lock:
                 self._engines = engines
-                self._latest = {k: v for k, v in self._latest.items() if not engines or k in engines}
+                for engine in [k for k in self._latest if engines and k not in engines]:
+                    del self._latest[engine]
+                    self.global_pose.forget(engine)
                 if isinstance(self.policy, ForwardingPolicy):
                     self.policy.preference = list(engines)
 
@@ -191,12 +258,21 @@ class SelectorModule:
             self._reject("engine_mismatch", f"pose of {pose.engine!r} published on {sample.key_expr}")
             return
         stamp(pose.header, SERVICE, "received")
+        link = pose.epoch_link if pose.HasField("epoch_link") else None
+        if link is not None and (problem := _link_problem(link, pose.map_epoch)):
+            self._reject("bad_epoch_link", f"epoch link of {engine} epoch {pose.map_epoch}: {problem}")
+            link = None
         with self._lock:
             if self._engines and engine not in self._engines:
                 return
             POSES_IN.labels(**self._labels, engine=engine).inc()
             estimate = estimate_of(pose, engine)
             self._latest[engine] = estimate
+            if link is not None:
+                T_previous_current = pose_matrix(link.T_previous_current)
+                self.global_pose.observe_link(engine, estimate.map_epoch, link.previous_epoch, T_previous_current,
+                                              link.sigma_m, link.sigma_deg)  # fmt: skip
+            self.global_pose.observe_estimate(estimate)
             selection = self.policy.select(dict(self._latest), estimate, self._features.get(estimate.frame_seq))
             if selection is None:
                 return
@@ -204,10 +280,57 @@ class SelectorModule:
                 self._m_switches.inc()
                 log.info("selector: %s -> %s at frame %d", self._source, selection.source, selection.frame_seq)
             self._source = selection.source
-        out = selected_pose(selection, pose.header, self._T_body_cam)
+            placed = None  # a non-metric output moves at a scale of its own: no placement follows it
+            if selection.pose_valid and selection.metric and selection.T_local_body is not None:
+                placed = self.global_pose.update(selection.frame_seq, selection.T_local_body, time.monotonic_ns(),
+                                                 selection.out_frame)  # fmt: skip
+                self._log_placement(placed)
+            version = self.global_pose.version
+        out = selected_pose(selection, pose.header, self._T_body_cam, placed, version)
         stamp(out.header, SERVICE, "published")
         self._publisher.put(out.SerializeToString())
         POSES_OUT.labels(**self._labels, source=selection.source).inc()
+
+    def _on_alignment_reply(self, reply: zenoh.Reply) -> None:
+        if reply.ok is None:
+            self._warn.warning("alignment_query", "selector: the alignment query got an error reply: %s",
+                               reply.err.payload.to_string() if reply.err is not None else "?")  # fmt: skip
+            return
+        self._on_alignment(reply.ok)
+
+    def _on_alignment(self, sample: zenoh.Sample) -> None:
+        try:
+            space, device, engine, epoch = keys.parse_alignment_key(str(sample.key_expr))
+            alignment = parse(bus_pb2.Alignment, sample)
+        except (BusError, KeyExprError) as exc:
+            self._reject("bad_alignment", str(exc))
+            return
+        if (space, device) != (self.settings.space, self.settings.device):  # a reply may name any key
+            self._reject("alignment_of_another_device", f"alignment on {sample.key_expr}")
+            return
+        problem = alignment_problem(alignment, space, device, engine, epoch)
+        if problem is not None:
+            self._reject(*problem)
+            return
+        T_global_local = pose_matrix(alignment.T_global_local) if alignment.valid else np.eye(4)
+        with self._lock:
+            taken = self.global_pose.observe_alignment(engine, epoch, T_global_local, alignment.valid,
+                                                       alignment.version, alignment.sigma_m, alignment.sigma_deg,
+                                                       time.monotonic_ns())  # fmt: skip
+        ALIGNMENTS_IN.labels(**self._labels, engine=engine).inc()
+        if not taken:  # a late answer to the start-up query: not wrong, only older than what is held
+            REJECTED.labels(**self._labels, reason="outdated_alignment").inc()
+
+    def _log_placement(self, placed: GlobalOutput) -> None:
+        """One line when the device becomes placed in its space or stops being (alignments change far more often)."""
+        if placed.valid != self._placed:
+            self._placed = placed.valid
+            if placed.valid:
+                log.info("selector: placed in space %s by %s (alignment version %d, expected error %.3f m)",
+                         self.settings.space, ", ".join(placed.engines), placed.version, placed.error_m)  # fmt: skip
+            else:
+                log.info("selector: no longer placed in space %s (alignment version %d)", self.settings.space,
+                         placed.version)  # fmt: skip
 
     def _reject(self, reason: str, message: str) -> None:
         REJECTED.labels(**self._labels, reason=reason).inc()

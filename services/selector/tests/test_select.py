@@ -19,9 +19,8 @@ def test_a_single_engine_is_forwarded_valid_or_not():
         arrived = estimate("orbslam3-mono", seq, valid, x=seq)
         selection = policy.select({"orbslam3-mono": arrived}, arrived)
         assert selection.source == "orbslam3-mono" and selection.frame_seq == seq
-        assert selection.pose_valid is valid and not selection.global_valid
+        assert selection.pose_valid is valid and selection.out_frame == "orbslam3-mono/0"  # its map is the output's
         if valid:
-            np.testing.assert_array_equal(selection.T_global_body, selection.T_local_body)
             assert selection.T_local_body[0, 3] == seq
 
 
