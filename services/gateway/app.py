@@ -3,11 +3,12 @@
 This port faces the devices (the internet, behind the Helm chart's LoadBalancer), so it serves no
 ``/metrics``: those are on ARCOORD_METRICS_PORT only (``main`` starts them), inside the cluster.
 
-One WebSocket per device session: the first message is ``hello`` with the token (else close 4401);
-then the device describes its ``stream`` and answers the gateway's clock ``ping``s with ``pong``s;
-the gateway sends ``welcome``, pings and ``keyframe_request``s. Every outgoing message goes through the
-session's outbox and one writer task, so a ping's ``server_ns`` is stamped right before it is sent.
-The message format is in PROTOCOL.md.
+One WebSocket per device session: the first message is ``hello`` with the token (else close 4401) and the
+protocol versions the device speaks (none in common: close 4406); then the device describes its ``stream``
+and answers the gateway's clock ``ping``s with ``pong``s; the gateway sends ``welcome``, pings and
+``keyframe_request``s. Version 2 adds the device's ``alignment``, its space's anchors and anchor requests.
+Every outgoing message goes through the session's outbox and one writer task, so a ping's ``server_ns`` is
+stamped right before it is sent. The message format is in PROTOCOL.md.
 """
 
 from __future__ import annotations
@@ -23,12 +24,23 @@ from fastapi import FastAPI, WebSocket
 from arcoord.common.auth import TokenRejected
 from arcoord.common.errors import WireError
 from arcoord.common.telemetry import RateLimitedLog
-from arcoord.gateway.service import TOKENS_REJECTED, WS_REJECTED, DeviceSession, Gateway
+from arcoord.gateway.anchors import REQUEST_OPS
+from arcoord.gateway.outbox import Outbox
+from arcoord.gateway.protocol import ANCHOR_PROTOCOL, ProtocolMismatch, negotiate
+from arcoord.gateway.service import (
+    ANCHORS_FORWARDED,
+    TOKENS_REJECTED,
+    WS_MESSAGES_DROPPED,
+    WS_REJECTED,
+    DeviceSession,
+    Gateway,
+)
 
 log = logging.getLogger(__name__)
 
 CLOSE_UNAUTHORIZED = 4401  # no hello, or its token does not verify (or expired)
 CLOSE_REPLACED = 4409  # a newer connection of the same device took over
+CLOSE_NO_COMMON_PROTOCOL = 4406  # the hello's protocols and the gateway's share no version
 CLOSE_TOO_LARGE = 1009
 CLOSE_UNSUPPORTED = 1003  # binary messages
 
@@ -65,19 +77,23 @@ class _Connection:
     async def run(self) -> None:
         await self.ws.accept()
         try:
-            claims = await self._hello()
+            claims, protocol = await self._hello()
         except _Closed:
             return
-        session, connection = self.gateway.attach(claims)
+        session, connection = self.gateway.attach(claims, protocol)
         outbox = session.outbox
-        outbox.put_nowait(
-            {
-                "type": "welcome", "session_id": session.sid, "space": session.space, "device": session.device,
-                "udp": {"host": self.gateway.public_host, "port": self.gateway.udp_port},
-                "expires_at": claims.expires_at,
-                "next_uplink_seq": session.replay.top + 1, "next_downlink_seq": session.down_seq + 1,
-            }
-        )
+        welcome = {
+            "type": "welcome", "session_id": session.sid, "space": session.space, "device": session.device,
+            "udp": {"host": self.gateway.public_host, "port": self.gateway.udp_port},
+            "expires_at": claims.expires_at,
+            "next_uplink_seq": session.replay.top + 1, "next_downlink_seq": session.down_seq + 1,
+        }
+        if protocol >= ANCHOR_PROTOCOL:  # a version 1 welcome stays as it always was
+            welcome["protocol"] = protocol
+        outbox.put_nowait(welcome)
+        if protocol >= ANCHOR_PROTOCOL:
+            outbox.put_nowait(session.alignment.message())
+            self.gateway.sync_anchors(session)
         tasks = [
             asyncio.create_task(self._write(session, outbox)),
             asyncio.create_task(self._ping(session, outbox)),
@@ -102,11 +118,15 @@ class _Connection:
         if message is None or message.get("type") != "hello":
             await self._reject("no_hello", CLOSE_UNAUTHORIZED, "the first message must be a hello with a token")
         try:
-            return self.gateway.authenticate(message.get("token"))
+            claims = self.gateway.authenticate(message.get("token"))
         except TokenRejected as exc:
             self._bad.warning(f"token:{exc.reason}", "WebSocket %s: %s", self.peer, exc)
             await self._close(CLOSE_UNAUTHORIZED, str(exc))
             raise _Closed from None
+        try:  # before attaching: a hello that fails here leaves the device's live connection alone
+            return claims, negotiate(message.get("protocols"))
+        except ProtocolMismatch as exc:
+            await self._reject("protocol", CLOSE_NO_COMMON_PROTOCOL, str(exc))
 
     async def _receive(self) -> tuple[dict | None, int]:
         """The next message as a dict (None if it was rejected but the connection lives on), and its arrival."""
@@ -139,12 +159,14 @@ class _Connection:
                 self.gateway.on_stream(session, message)
             elif kind == "hello":
                 self._count("unexpected", "hello after the session started")
+            elif kind in REQUEST_OPS and session.protocol >= ANCHOR_PROTOCOL:
+                self.gateway.on_anchor_request(session, message)
             else:
                 self._count("unknown_type", f"unknown message type {kind!r}")
         except WireError as exc:
             self._count("invalid", f"{kind}: {exc}")
 
-    async def _write(self, session: DeviceSession, outbox: asyncio.Queue) -> None:
+    async def _write(self, session: DeviceSession, outbox: Outbox) -> None:
         try:
             while True:
                 message = await outbox.get()
@@ -154,13 +176,34 @@ class _Connection:
                 if message["type"] == "ping":
                     message = {"type": "ping", "server_ns": time.monotonic_ns()}
                     self.gateway.ping_sent(session, message["server_ns"])
-                await self.ws.send_text(json.dumps(message))
+                text = self._text(message)
+                if text is None:
+                    continue
+                await self.ws.send_text(text)
+                if message["type"] in ("anchor", "anchor_removed"):
+                    ANCHORS_FORWARDED.labels(session.space, message["type"]).inc()
         except asyncio.CancelledError:
             raise
         except Exception as exc:  # the connection went away under us: the reader ends it
             log.debug("WebSocket %s: send failed: %s", self.peer, exc)
 
-    async def _ping(self, session: DeviceSession, outbox: asyncio.Queue) -> None:
+    def _text(self, message: dict) -> str | None:
+        """The message as JSON a device can read (no NaN, within the size limit), else None (counted)."""
+        try:
+            text = json.dumps(message, allow_nan=False)
+        except ValueError:
+            reason = "not_json"
+        else:
+            if len(text.encode()) <= self.max_bytes:
+                return text
+            reason = "too_large"
+        WS_MESSAGES_DROPPED.labels(reason).inc()
+        self._bad.warning(
+            f"ws_out:{reason}", "WebSocket %s: %s message not sent (%s)", self.peer, message["type"], reason
+        )
+        return None
+
+    async def _ping(self, session: DeviceSession, outbox: Outbox) -> None:
         while True:
             if time.time() >= session.claims.expires_at:
                 TOKENS_REJECTED.labels("expired").inc()

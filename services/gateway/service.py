@@ -6,6 +6,11 @@ state); Zenoh callbacks arrive on Zenoh's threads and are handed to the loop wit
 ``ImuBatch`` (new samples) before ``VideoPacket`` on that device's keys. Poses and keyframe requests
 from the bus go to their own device only (looked up by the space and device of their key).
 
+Protocol version 2 adds the space's anchors and the device's alignment: every anchor PUT and DELETE of a
+space (one subscription for all) goes to that space's version 2 devices only; a device's anchor requests
+become Zenoh queries to its space's global map, on a key naming the session's space and device, whose
+answers Zenoh's callback threads hand back to the loop (nothing waits on the loop).
+
 ``main(settings, session)`` runs it until SIGTERM/SIGINT; ``GatewayRunner`` runs it in a thread of
 another process (tests, ``arcoord up``).
 """
@@ -14,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import logging
 import signal
 import socket
@@ -33,6 +39,9 @@ from arcoord.common.errors import ArcoordError, AuthError, BusError, KeyExprErro
 from arcoord.common.net import bind_socket
 from arcoord.common.pb import bus_pb2
 from arcoord.common.telemetry import RateLimitedLog, setup_logging, stamp, start_metrics
+from arcoord.gateway import anchors
+from arcoord.gateway.outbox import Outbox
+from arcoord.gateway.protocol import ANCHOR_PROTOCOL, AlignmentState
 from arcoord.gateway.settings import GatewaySettings
 
 log = logging.getLogger(__name__)
@@ -40,6 +49,7 @@ log = logging.getLogger(__name__)
 SERVICE = "gateway"
 DEVICE_SERVICE = "device"
 OUTBOX_SIZE = 64  # control messages queued for one device's WebSocket; more are dropped (and counted)
+REQUEST_GRACE_S = 1.0  # after its timeout, a query Zenoh never reported the end of is answered "unavailable"
 UDP_RECEIVE_BUFFER_BYTES = 8 << 20  # asked for; the kernel caps it at net.core.rmem_max
 KEYFRAME_REQUEST_INTERVAL_NS = 500_000_000  # after a lost frame, ask for an IDR at most this often
 
@@ -71,6 +81,11 @@ KEYFRAME_REQUESTS = Counter(
     "arcoord_gateway_keyframe_requests_sent_total", "Keyframe requests sent to devices", _per_device
 )
 WS_REJECTED = Counter("arcoord_gateway_ws_messages_rejected_total", "WebSocket messages rejected", ["reason"])
+WS_MESSAGES_DROPPED = Counter(
+    "arcoord_gateway_ws_messages_dropped_total",
+    "Messages to devices not sent, by reason (too_large: over the message limit; not_json: NaN or infinity)",
+    ["reason"],
+)
 TOKENS_REJECTED = Counter("arcoord_gateway_tokens_rejected_total", "Tokens rejected, by reason", ["reason"])
 CONTROL_DROPPED = Counter(
     "arcoord_gateway_control_messages_dropped_total", "Control messages dropped (device outbox full)", _per_device
@@ -80,6 +95,25 @@ CLOCK_OFFSET = Gauge("arcoord_gateway_clock_offset_ns", "Device minus gateway cl
 CLOCK_DRIFT = Gauge("arcoord_gateway_clock_drift_ppm", "Device clock drift against the gateway's", _per_device)
 CLOCK_RTT = Gauge("arcoord_gateway_clock_rtt_ns", "Smallest ping round trip kept", _per_device)
 _CLOCK_GAUGES = (CLOCK_OFFSET, CLOCK_DRIFT, CLOCK_RTT)
+ANCHORS_FORWARDED = Counter(
+    "arcoord_gateway_anchors_forwarded_total",
+    "Anchor messages sent to devices, by kind (anchor: hosted, updated or moved; anchor_removed)", ["space", "kind"],
+)
+ANCHORS_DROPPED = Counter(
+    "arcoord_gateway_anchors_dropped_total", "Anchors from the bus not shown to devices, by reason", ["reason"]
+)
+ANCHOR_REQUESTS = Counter(
+    "arcoord_gateway_anchor_requests_total", "Devices' anchor requests answered, by op and status", ["op", "status"]
+)
+ANCHOR_REQUESTS_REFUSED = Counter(
+    "arcoord_gateway_anchor_requests_refused_total",
+    "Anchor requests answered without asking the global map, by reason (invalid, busy) and the field at fault",
+    ["reason", "field"],
+)
+ANCHOR_REQUEST_LATENCY = Histogram(
+    "arcoord_gateway_anchor_request_seconds", "An anchor request's query to the global map, sent to answered", ["op"],
+    buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0),
+)
 
 
 class UnknownSession(AuthError):
@@ -98,12 +132,19 @@ class DeviceSession:
     addr: tuple | None = None  # the device's UDP address: where the last authenticated datagram came from
     down_seq: int = 0
     stream: dict = field(default_factory=dict)  # width, height, rate_hz of the device's "stream" message
-    outbox: asyncio.Queue | None = None  # control messages to the device's WebSocket, None while detached
+    outbox: Outbox | None = None  # messages to the device's WebSocket, None while detached
+    protocol: int = 1  # the version the connection's hello negotiated
     connection: int = 0  # which WebSocket connection owns it (a newer one replaces an older)
     attached_at: float = 0.0
     pings: dict[int, None] = field(default_factory=dict)  # server_ns of recent pings (ordered)
     last_keyframe_request_ns: int = 0
     publishers: tuple = ()
+    alignment: AlignmentState = field(default_factory=AlignmentState)  # as the device's newest pose says
+    newest_frame_seq: int = -1  # of the poses of this connection (a new connection may restart its frame numbers)
+    requests: dict[str, PendingRequest] = field(default_factory=dict)  # outstanding anchor requests by request_id
+    # While the late-join snapshot of anchors runs: ids the live stream told of since, which the snapshot
+    # (possibly older) must not overwrite; None otherwise.
+    live_anchor_ids: set[str] | None = None
 
     @property
     def space(self) -> str:
@@ -132,6 +173,38 @@ class DeviceSession:
             CONTROL_DROPPED.labels(self.space, self.device).inc()
             return False
 
+    def send_state(self, key: str, message: dict) -> bool:
+        """Queue the newest state of ``key`` (an anchor, the alignment); False if detached."""
+        if self.outbox is None:
+            return False
+        self.outbox.put_state(key, message)
+        return True
+
+    def send_result(self, message: dict) -> bool:
+        if self.outbox is None:
+            return False
+        self.outbox.put_result(message)
+        return True
+
+
+@dataclass
+class _Snapshot:
+    """The late-join snapshot of a space's anchors one query gathers: filled on its Zenoh thread, then read."""
+
+    space: str
+    anchors: dict[str, tuple[int, dict]] = field(default_factory=dict)  # id -> (version, its anchor message)
+    answered: bool = True  # False: no global map on the bus, a timeout or an error reply (Zenoh's thread sets it)
+
+
+@dataclass
+class PendingRequest:
+    """An anchor request sent to the global map and not answered yet."""
+
+    request_id: str
+    op: int
+    connection: int  # the WebSocket connection it came on: a later one does not get its answer
+    sent_at: float  # time.monotonic()
+
 
 class Gateway:
     """Sessions, UDP and the bus; ``app.create_app(gateway)`` adds the WebSocket and HTTP side."""
@@ -141,6 +214,7 @@ class Gateway:
         self.bus = session
         self._sessions: dict[int, DeviceSession] = {}
         self._by_device: dict[tuple[str, str], DeviceSession] = {}
+        self._by_space: dict[str, dict[str, DeviceSession]] = {}  # the attached sessions of each space, by device
         self._connections = 0
         self._bad = RateLimitedLog(log)
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -159,6 +233,7 @@ class Gateway:
         self._subscribers = [
             self.bus.declare_subscriber(keys.ALL_SELECTED_POSES, self._on_pose_sample),
             self.bus.declare_subscriber(keys.ALL_KEYFRAME_REQUESTS, self._on_keyframe_request_sample),
+            self.bus.declare_subscriber(keys.ALL_ANCHORS, self._on_anchor_sample),
         ]
         log.info("gateway: UDP on %s:%d", self.settings.host, self.udp_port)
 
@@ -200,8 +275,8 @@ class Gateway:
             TOKENS_REJECTED.labels(exc.reason).inc()
             raise
 
-    def attach(self, claims: Claims) -> tuple[DeviceSession, int]:
-        """Make ``claims``' session live for a new WebSocket connection; (session, connection id).
+    def attach(self, claims: Claims, protocol: int = 1) -> tuple[DeviceSession, int]:
+        """Make ``claims``' session live for a new WebSocket connection speaking ``protocol``; (session, connection id).
 
         An older connection of the same session or device is told to close (4409).
         """
@@ -218,6 +293,8 @@ class Gateway:
                 claims, session_key(self.settings.token_secret, claims.sid),
                 ClockModel(window_ns=int(self.settings.clock_window_s * 1e9)),
             )
+            if old is not None:  # the same device's pipeline goes on: its placement in the space too
+                session.alignment = old.alignment
             self._sessions[claims.sid] = session
         else:
             if session.attached:
@@ -227,7 +304,11 @@ class Gateway:
             # next_uplink_seq, so the replay window (kept) still refuses everything sent before.
             session.reassembler = wire.Reassembler()
         session.claims = claims
-        session.outbox = asyncio.Queue(OUTBOX_SIZE)
+        session.outbox = Outbox(OUTBOX_SIZE)
+        session.protocol = protocol
+        session.requests = {}
+        session.live_anchor_ids = None
+        session.newest_frame_seq = -1
         session.connection = connection
         session.attached_at = time.monotonic()
         session.pings = {}
@@ -236,8 +317,9 @@ class Gateway:
             realtime_publisher(self.bus, keys.video(claims.space, claims.device)),
         )
         self._by_device[(claims.space, claims.device)] = session
+        self._by_space.setdefault(claims.space, {})[claims.device] = session
         SESSIONS.set(len(self._by_device))
-        log.info("device %s/%s connected (session %d)", claims.space, claims.device, claims.sid)
+        log.info("device %s/%s connected (session %d, protocol %d)", claims.space, claims.device, claims.sid, protocol)
         return session, connection
 
     def detach(self, session: DeviceSession, connection: int) -> None:
@@ -248,6 +330,8 @@ class Gateway:
 
     def _release(self, session: DeviceSession) -> None:
         session.outbox = None
+        session.requests = {}
+        session.live_anchor_ids = None
         for publisher in session.publishers:
             try:
                 publisher.undeclare()
@@ -256,6 +340,10 @@ class Gateway:
         session.publishers = ()
         if self._by_device.get((session.space, session.device)) is session:
             del self._by_device[(session.space, session.device)]
+            devices = self._by_space.get(session.space, {})
+            devices.pop(session.device, None)
+            if not devices:
+                self._by_space.pop(session.space, None)
             for gauge in _CLOCK_GAUGES:
                 try:
                     gauge.remove(session.space, session.device)
@@ -272,7 +360,7 @@ class Gateway:
         try:
             width, height = int(message["width"]), int(message["height"])
             rate_hz = float(message.get("rate_hz", 0.0))
-        except (KeyError, TypeError, ValueError):
+        except (KeyError, TypeError, ValueError, OverflowError):  # OverflowError: a JSON integer beyond a double
             raise WireError("stream message needs integer width and height (and a number rate_hz)") from None
         if not (0 < width <= 8192 and 0 < height <= 8192 and 0 <= rate_hz <= 1000):
             raise WireError(f"stream {width}x{height} at {rate_hz} Hz is out of range")
@@ -299,6 +387,167 @@ class Gateway:
     def ping_interval_s(self, session: DeviceSession) -> float:
         fast = time.monotonic() - session.attached_at < self.settings.ping_fast_period_s
         return self.settings.ping_fast_interval_s if fast else self.settings.ping_interval_s
+
+    # ------------------------------------------------------------------------------------------ anchors (v2)
+
+    def sync_anchors(self, session: DeviceSession) -> None:
+        """Send a version 2 device every live anchor of its space, then ``anchors_synced`` (the late-join snapshot)."""
+        session.live_anchor_ids = set()
+        snapshot = _Snapshot(session.space)
+        querier = self.bus.declare_querier(
+            keys.anchors(session.space), consolidation=zenoh.ConsolidationMode.NONE,
+            timeout=self.settings.anchor_request_timeout_s,
+        )
+        end = functools.partial(self._snapshot_end, session, session.connection, snapshot, querier)
+        try:
+            querier.get(zenoh.handlers.Callback(functools.partial(self._snapshot_reply, snapshot), end))
+        except zenoh.ZError as exc:
+            self._bad.warning(f"anchors_query:{session.space}", "space %s: anchor snapshot query failed: %s",
+                              session.space, exc)
+            snapshot.answered = False
+            self._snapshot_done(session, session.connection, snapshot, querier)
+
+    def _snapshot_end(self, session: DeviceSession, connection: int, snapshot: _Snapshot, querier) -> None:
+        # Whether a global map is on the bus tells an empty space from no map; it is known by the query's end
+        # (right after declaring the querier, the router may not have said yet).
+        if not snapshot.anchors and not querier.matching_status.matching:
+            snapshot.answered = False
+        self._call_soon(self._snapshot_done, session, connection, snapshot, querier)
+
+    def _snapshot_reply(self, snapshot: _Snapshot, reply: zenoh.Reply) -> None:  # one Zenoh thread per query
+        if reply.ok is None:
+            snapshot.answered = False  # Zenoh's timeout, or the global map's error
+            return
+        try:
+            anchor_id, anchor = self._anchor_of(reply.ok, snapshot.space)
+        except (KeyExprError, BusError) as exc:
+            ANCHORS_DROPPED.labels("malformed").inc()
+            self._bad.warning("anchor:malformed", "anchor snapshot reply on %s dropped: %s", reply.ok.key_expr, exc)
+            return
+        held = snapshot.anchors.get(anchor_id)
+        if held is None or anchor.version > held[0]:  # more than one global map answered
+            snapshot.anchors[anchor_id] = (anchor.version, anchors.anchor_message(anchor, anchor_id))
+
+    def _snapshot_done(self, session: DeviceSession, connection: int, snapshot: _Snapshot, querier) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            querier.undeclare()
+        if session.connection != connection or not session.attached:
+            return
+        for anchor_id, (_, message) in snapshot.anchors.items():
+            if anchor_id not in session.live_anchor_ids:
+                session.send_state(f"anchor/{anchor_id}", message)
+        session.live_anchor_ids = None
+        session.send_state("anchors_synced", anchors.synced_message(len(snapshot.anchors), snapshot.answered))
+        if not snapshot.answered:
+            self._bad.warning(f"anchors_unanswered:{session.space}", "space %s: no global map answered the anchor "
+                              "snapshot query (none running, or none within %g s)", session.space,
+                              self.settings.anchor_request_timeout_s)
+
+    def _anchor_of(self, sample: zenoh.Sample, space: str) -> tuple[str, bus_pb2.Anchor]:
+        key_space, topic, anchor_id = keys.parse_map_key(str(sample.key_expr))
+        if key_space != space or topic != "anchors":
+            raise KeyExprError(f"{sample.key_expr} is not an anchor key of space {space!r}")
+        anchor = parse(bus_pb2.Anchor, sample)
+        return anchors.checked_anchor(anchor, space, anchor_id), anchor
+
+    def _on_anchor_sample(self, sample: zenoh.Sample) -> None:  # a Zenoh thread
+        try:
+            space, _, anchor_id = keys.parse_map_key(str(sample.key_expr))
+            if sample.kind == zenoh.SampleKind.DELETE:
+                keys.check_id(anchor_id, "anchor")
+                attachment = sample.attachment.to_bytes() if sample.attachment is not None else None
+                message = anchors.removed_message(anchor_id, anchors.removal_reason(attachment))
+            else:
+                anchor_id, anchor = self._anchor_of(sample, space)
+                message = anchors.anchor_message(anchor, anchor_id)
+        except (KeyExprError, BusError) as exc:
+            ANCHORS_DROPPED.labels("malformed").inc()
+            self._bad.warning("anchor:malformed", "anchor on %s dropped: %s", sample.key_expr, exc)
+            return
+        self._call_soon(self._forward_anchor, space, anchor_id, message)
+
+    def _forward_anchor(self, space: str, anchor_id: str, message: dict) -> None:
+        """To every version 2 device of ``space``: the anchor's newest state (the key's space, nobody else's)."""
+        for session in self._by_space.get(space, {}).values():
+            if session.protocol < ANCHOR_PROTOCOL:
+                continue
+            if session.live_anchor_ids is not None:
+                session.live_anchor_ids.add(anchor_id)
+            session.send_state(f"anchor/{anchor_id}", message)
+
+    def on_anchor_request(self, session: DeviceSession, message: dict) -> None:
+        """Check a version 2 device's ``anchor_*`` message and query the global map; the answer comes back later.
+
+        An invalid one is answered at once and raises ``InvalidAnchorRequest`` (the caller counts it).
+        """
+        op = anchors.REQUEST_OPS.get(message.get("type"), bus_pb2.ANCHOR_OP_UNSPECIFIED)
+        try:
+            request_id, request = anchors.parse_request(message, session.space, session.device)
+            if request_id in session.requests:  # answered with no id: the outstanding one's answer is still to come
+                raise anchors.InvalidAnchorRequest("request_id", f"{request_id!r} is already outstanding")
+        except anchors.InvalidAnchorRequest as exc:
+            ANCHOR_REQUESTS_REFUSED.labels("invalid", exc.field.split(".")[0]).inc()
+            self._answer(session, op, [anchors.result_message(exc.request_id, anchors.INVALID, str(exc))])
+            raise
+        if len(session.requests) >= self.settings.max_outstanding_anchor_requests:
+            ANCHOR_REQUESTS_REFUSED.labels(anchors.BUSY, "").inc()
+            busy = f"{self.settings.max_outstanding_anchor_requests} requests outstanding"
+            self._answer(session, op, [anchors.result_message(request_id, anchors.BUSY, busy)])
+            return
+        pending = PendingRequest(request_id, op, session.connection, time.monotonic())
+        session.requests[request_id] = pending
+        replies: list = []  # as in sync_anchors
+        done = functools.partial(self._call_soon, self._request_done, session, pending, replies)
+        timeout_s = self.settings.anchor_request_timeout_s
+        try:
+            self.bus.get(
+                keys.anchor_request(session.space, session.device), zenoh.handlers.Callback(replies.append, done),
+                payload=request.SerializeToString(), timeout=timeout_s,
+            )
+        except zenoh.ZError as exc:
+            del session.requests[request_id]
+            self._bad.warning("anchor_request:bus", "anchor request of %s/%s not sent: %s", session.space,
+                              session.device, exc)
+            self._answer(session, op, [anchors.result_message(request_id, anchors.UNAVAILABLE, f"bus: {exc}")])
+            return
+        self._loop.call_later(timeout_s + REQUEST_GRACE_S, self._request_done, session, pending, None)
+
+    def _request_done(self, session: DeviceSession, pending: PendingRequest, replies: list | None) -> None:
+        if session.requests.get(pending.request_id) is not pending:
+            return  # answered already (the grace timer after Zenoh's end, or the end after the timer)
+        del session.requests[pending.request_id]
+        ANCHOR_REQUEST_LATENCY.labels(anchors.OP_NAMES[pending.op]).observe(time.monotonic() - pending.sent_at)
+        results = self._results_of(session, pending, replies or [])
+        self._answer(session, pending.op, results, deliver=session.connection == pending.connection)
+
+    def _results_of(self, session: DeviceSession, pending: PendingRequest, replies: list) -> list[dict]:
+        request_id = pending.request_id
+        answer = next((r.ok for r in replies if r.ok is not None), None)
+        if answer is None:
+            error = next((r.err for r in replies if r.err is not None), None)
+            text = error.payload.to_bytes()[:100].decode("utf-8", "replace") if error is not None else ""
+            timeout_s = self.settings.anchor_request_timeout_s
+            if error is not None and text != "Timeout":  # Zenoh's own error reply on a timeout says just that
+                why = f"the space's global map failed: {text}"
+            elif error is None and time.monotonic() - pending.sent_at < timeout_s:
+                why = f"no global map of space {session.space!r} is running"
+            else:
+                why = f"the space's global map did not answer within {timeout_s:g} s"
+            return [anchors.result_message(request_id, anchors.UNAVAILABLE, why)]
+        try:
+            reply = parse(bus_pb2.AnchorReply, answer)
+            _, results = anchors.reply_results(
+                request_id, pending.op, reply, session.space, self.settings.max_ws_message_bytes
+            )
+        except BusError as exc:
+            self._bad.warning(f"anchor_reply:{session.space}", "anchor reply on %s unusable: %s", answer.key_expr, exc)
+            return [anchors.result_message(request_id, anchors.UNAVAILABLE, "the global map's answer was unusable")]
+        return results
+
+    def _answer(self, session: DeviceSession, op: int, results: list[dict], deliver: bool = True) -> None:
+        ANCHOR_REQUESTS.labels(anchors.OP_NAMES.get(op, "unknown"), results[0]["status"]).inc()
+        for result in results if deliver else ():
+            session.send_result(result)
 
     # ------------------------------------------------------------------------------------------ UDP uplink
 
@@ -429,8 +678,8 @@ class Gateway:
 
     def _send_pose(self, space: str, device: str, pose: bus_pb2.SelectedPose, received_ns: int) -> None:
         session = self._by_device.get((space, device))
-        if session is None or session.addr is None or self._transport is None:
-            POSES_DROPPED.labels("no_session" if session is None else "no_address").inc()
+        if session is None:
+            POSES_DROPPED.labels("no_session").inc()
             return
         if pose.header.device and (pose.header.space, pose.header.device) != (space, device):
             POSES_DROPPED.labels("mismatch").inc()
@@ -438,6 +687,12 @@ class Gateway:
                 f"pose_mismatch:{space}/{device}", "pose for %s/%s on %s/%s's key dropped",
                 pose.header.space, pose.header.device, space, device,
             )
+            return
+        if pose.header.frame_seq >= session.newest_frame_seq:  # the newest frame's pose, as the SDK shows anchors by
+            session.newest_frame_seq = pose.header.frame_seq
+            self._note_alignment(session, AlignmentState.of_pose(pose))
+        if session.addr is None or self._transport is None:
+            POSES_DROPPED.labels("no_address").inc()
             return
         stamp(pose.header, SERVICE, "pose_received", received_ns)
         sent_ns = stamp(pose.header, SERVICE, "pose_sent")
@@ -457,6 +712,13 @@ class Gateway:
             POSE_LATENCY.labels(space, device).observe((sent_ns - capture_ns) / 1e9)  # before the device can see it
         self._transport.sendto(datagram, session.addr)
         POSES_SENT.labels(space, device).inc()
+
+    def _note_alignment(self, session: DeviceSession, state: AlignmentState) -> None:
+        """Keep the device's alignment as its poses say; tell a version 2 device when it changes."""
+        changed = state.differs(session.alignment)
+        session.alignment = state
+        if changed and session.protocol >= ANCHOR_PROTOCOL:
+            session.send_state("alignment", state.message())
 
 
 def _shortened(pose: bus_pb2.SelectedPose) -> bytes:
@@ -495,6 +757,9 @@ def _bind(kind: int, host: str, port: int) -> socket.socket:
     if kind == socket.SOCK_DGRAM:  # a keyframe is a burst of ~100 datagrams per device: room for many devices' bursts
         with contextlib.suppress(OSError):
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RECEIVE_BUFFER_BYTES)
+    else:  # accepted connections inherit it: a clock ping behind two small messages is not held for a delayed ACK
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     sock.setblocking(False)
     return sock
 

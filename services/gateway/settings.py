@@ -19,6 +19,15 @@ class GatewaySettings(ArcoordSettings):
     ping_fast_period_s: float = 5.0
     ping_interval_s: float = 1.0  # ... then this often
     clock_window_s: float = 1.0  # one minimum-round-trip exchange kept per window
+    anchor_request_timeout_s: float = 3.0  # a query to the space's global map unanswered this long: "unavailable"
+    max_outstanding_anchor_requests: int = 8  # per session; more at once are answered "busy"
+
+    @field_validator("anchor_request_timeout_s", "max_outstanding_anchor_requests")
+    @classmethod
+    def _positive(cls, value):
+        if not value > 0:
+            raise ValueError("must be greater than 0")
+        return value
 
     @field_validator("token_secret")
     @classmethod

@@ -1,5 +1,6 @@
 """Real parts for tests of the gateway and of what talks to it: a loopback bus, a running gateway, a
-registration reply as the orchestrator gives it. Imported by the conftests of the gateway, SDK and simulator.
+registration reply as the orchestrator gives it, a device written from PROTOCOL.md alone, and a stand-in for a
+space's global map on the bus. Imported by the conftests and tests of the gateway, SDK and simulator.
 """
 
 from __future__ import annotations
@@ -16,11 +17,12 @@ import numpy as np
 import zenoh
 from websockets.sync.client import connect as ws_connect
 
-from arcoord.common import wire
+from arcoord.common import keys, wire
 from arcoord.common.auth import issue_session
 from arcoord.common.bus import client_settings, open_session, router_settings
 from arcoord.common.net import free_port
 from arcoord.common.pb import bus_pb2
+from arcoord.common.poses import pose_matrix, set_pose
 from arcoord.gateway.service import GatewayRunner
 from arcoord.gateway.settings import GatewaySettings
 
@@ -106,17 +108,22 @@ class BusRecorder:
 class RawDevice:
     """A device written from PROTOCOL.md alone: a WebSocket hello, then datagrams built by hand on a UDP socket.
 
-    It never answers pings; ``control_messages`` reads what else the gateway sends on the WebSocket.
+    It never answers pings; ``control_messages`` and ``next_message`` read what else the gateway sends on the
+    WebSocket. ``protocols``: the hello's (None: none, as a client before version 2).
     """
 
-    def __init__(self, reply: dict):
+    def __init__(self, reply: dict, protocols: list | None = None):
         self.reply = reply
         self.sid = reply["session_id"]
         self.key = base64.b64decode(reply["session_key"])
         self.addr = (reply["udp"]["host"], reply["udp"]["port"])
         self.ws = ws_connect(reply["ws_url"], max_size=None).__enter__()
-        self.ws.send(json.dumps({"type": "hello", "token": reply["token"]}))
+        hello = {"type": "hello", "token": reply["token"]}
+        if protocols is not None:
+            hello["protocols"] = protocols
+        self.ws.send(json.dumps(hello))
         self.welcome = json.loads(self.ws.recv(timeout=5))
+        self.skipped: list[dict] = []  # messages next_message read past
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.settimeout(0.05)
@@ -173,9 +180,226 @@ class RawDevice:
                 messages.append(message)
         return messages
 
+    def next_message(self, type_: str, timeout_s: float = 3.0, **match) -> dict:
+        """The next WebSocket message of ``type_`` (with the given field values), looking first among those read
+        past before (``skipped``); others go to ``skipped``."""
+        for i, message in enumerate(self.skipped):
+            if message["type"] == type_ and all(message.get(k) == v for k, v in match.items()):
+                return self.skipped.pop(i)
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                message = json.loads(self.ws.recv(timeout=max(0.01, deadline - time.monotonic())))
+            except TimeoutError:
+                break
+            if message["type"] == type_ and all(message.get(k) == v for k, v in match.items()):
+                return message
+            if message["type"] != "ping":
+                self.skipped.append(message)
+        raise AssertionError(f"no {type_} message {match or ''} within {timeout_s} s (skipped {self.skipped!r:.300})")
+
+    def send_json(self, message: dict) -> None:
+        self.ws.send(json.dumps(message))
+
     def close(self) -> None:
         self.ws.close()
         self.sock.close()
+
+
+class StandInGlobalMap:
+    """Stands for one space's global map on the bus, following its documented bus contract (PROTOCOL.md,
+    section 8.7); the real global map is tested against the same contract in its own tests.
+
+    * every live anchor is PUT on ``keys.anchor(space, id)`` when hosted, updated or moved, and its key DELETEd
+      (attachment ``b"deleted"`` or ``b"expired"``) when it goes;
+    * a query on ``keys.anchors(space)`` gets one reply per live anchor;
+    * a query on ``keys.anchor_request(space, device)`` with an ``AnchorRequest`` gets one ``AnchorReply``.
+
+    A device's frame is placed in the space by ``place(device, frame_seq, T_global_cam)``; HOST at a frame not
+    placed is NOT_PLACED. ``hold = True`` keeps queries unanswered until ``release()`` (a busy or absent map).
+    ``requests`` records each request with the device its key named.
+    """
+
+    def __init__(self, session: zenoh.Session, space: str, max_anchors: int = 100, max_ttl_s: float = 3600.0):
+        self.session, self.space = session, space
+        self.max_anchors, self.max_ttl_s = max_anchors, max_ttl_s
+        self.anchors: dict[str, bus_pb2.Anchor] = {}
+        self.placements: dict[tuple[str, int], np.ndarray] = {}
+        self.requests: list[tuple[str, bus_pb2.AnchorRequest]] = []
+        self.hold = False
+        self.held: list = []
+        self._made = 0
+        self._lock = threading.RLock()
+        self._queryables = [
+            session.declare_queryable(keys.anchors(space), self._on_snapshot_query),
+            session.declare_queryable(keys.anchor_requests(space), self._on_request_query),
+        ]
+        time.sleep(0.2)  # let the declarations reach the router
+
+    def close(self) -> None:
+        self.release(answer=False)
+        for queryable in self._queryables:
+            queryable.undeclare()
+
+    def __enter__(self) -> StandInGlobalMap:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # what the map does by itself (the admin API, an optimisation, time)
+
+    def place(self, device: str, frame_seq: int, T_global_cam: np.ndarray) -> None:
+        with self._lock:
+            self.placements[(device, int(frame_seq))] = np.asarray(T_global_cam, dtype=float)
+
+    def host(self, anchor_id: str, T_global_anchor: np.ndarray, payload: bytes = b"", attributes=None,
+             created_by: str = "") -> bus_pb2.Anchor:
+        with self._lock:
+            anchor = bus_pb2.Anchor(space=self.space, anchor_id=anchor_id, created_by=created_by, payload=payload,
+                                    version=1, etag=f"{anchor_id}-1", updated_unix_ms=int(time.time() * 1000))
+            anchor.attributes.update(attributes or {})
+            set_pose(anchor.T_global_anchor, T_global_anchor)
+            self.anchors[anchor_id] = anchor
+        self._publish(anchor)
+        return anchor
+
+    def move(self, anchor_id: str, T_global_anchor: np.ndarray) -> bus_pb2.Anchor:
+        with self._lock:
+            anchor = self.anchors[anchor_id]
+            set_pose(anchor.T_global_anchor, T_global_anchor)
+            self._bump(anchor)
+        self._publish(anchor)
+        return anchor
+
+    def remove(self, anchor_id: str, reason: str = "deleted") -> None:
+        with self._lock:
+            del self.anchors[anchor_id]
+        self.session.delete(keys.anchor(self.space, anchor_id), attachment=reason.encode())
+
+    def release(self, answer: bool = True) -> None:
+        """Answer (or, ``answer=False``, drop unanswered) every query held so far."""
+        with self._lock:
+            held, self.held = self.held, []
+        for query, handle in held:
+            if answer:
+                handle(query)
+            query.drop()
+
+    # the bus side
+
+    def _publish(self, anchor: bus_pb2.Anchor) -> None:
+        self.session.put(keys.anchor(self.space, anchor.anchor_id), anchor.SerializeToString())
+
+    def _bump(self, anchor: bus_pb2.Anchor) -> None:
+        anchor.version += 1
+        anchor.etag = f"{anchor.anchor_id}-{anchor.version}"
+        anchor.updated_unix_ms = int(time.time() * 1000)
+
+    def _on_snapshot_query(self, query: zenoh.Query) -> None:
+        self._maybe_hold(query, self._answer_snapshot)
+
+    def _on_request_query(self, query: zenoh.Query) -> None:
+        self._maybe_hold(query, self._answer_request)
+
+    def _maybe_hold(self, query, handle) -> None:
+        with self._lock:
+            if self.hold:
+                self.held.append((query, handle))
+                return
+        handle(query)
+
+    def _answer_snapshot(self, query: zenoh.Query) -> None:
+        with self._lock:
+            live = list(self.anchors.values())
+        for anchor in live:
+            query.reply(keys.anchor(self.space, anchor.anchor_id), anchor.SerializeToString())
+
+    def _answer_request(self, query: zenoh.Query) -> None:
+        request = bus_pb2.AnchorRequest.FromString(query.payload.to_bytes() if query.payload is not None else b"")
+        device = str(query.key_expr).rsplit("/", 1)[1]
+        with self._lock:
+            self.requests.append((device, request))
+            reply, published, deleted = self._handle(device, request)
+        for anchor in published:
+            self._publish(anchor)
+        for anchor_id in deleted:
+            self.session.delete(keys.anchor(self.space, anchor_id), attachment=b"deleted")
+        query.reply(query.key_expr, reply.SerializeToString())
+
+    def _handle(self, device: str, request: bus_pb2.AnchorRequest):
+        """(reply, anchors to PUT, ids to DELETE) of one request, under the lock."""
+        if (request.space, request.device) != (self.space, device):
+            return _refused(bus_pb2.ANCHOR_STATUS_INVALID, "the request names another space or device than its key")
+        if request.ttl_s > self.max_ttl_s:
+            return _refused(bus_pb2.ANCHOR_STATUS_INVALID, f"ttl_s over this space's maximum of {self.max_ttl_s:g} s")
+        anchor = self.anchors.get(request.anchor_id)
+        op = request.op
+        if op == bus_pb2.ANCHOR_OP_LIST:
+            return bus_pb2.AnchorReply(anchors=list(self.anchors.values())), [], []
+        if op == bus_pb2.ANCHOR_OP_HOST:
+            if anchor is not None:
+                return _refused(bus_pb2.ANCHOR_STATUS_CONFLICT, f"anchor {request.anchor_id!r} exists")
+            if len(self.anchors) >= self.max_anchors:
+                return _refused(bus_pb2.ANCHOR_STATUS_QUOTA, f"the space holds {self.max_anchors} anchors")
+            T_global_cam = self.placements.get((device, request.frame_seq))
+            if T_global_cam is None:
+                return _refused(bus_pb2.ANCHOR_STATUS_NOT_PLACED, f"frame {request.frame_seq} of {device} not placed")
+            if not request.anchor_id:
+                self._made += 1
+            anchor = bus_pb2.Anchor(space=self.space, anchor_id=request.anchor_id or f"made-{self._made}",
+                                    created_by=device, payload=request.payload, version=0)
+            anchor.attributes.update(request.attributes)
+            set_pose(anchor.T_global_anchor, T_global_cam @ pose_matrix(request.T_cam_anchor))
+            self._bump(anchor)
+            if request.ttl_s:
+                anchor.expires_unix_ms = anchor.updated_unix_ms + int(request.ttl_s * 1000)
+            self.anchors[anchor.anchor_id] = anchor
+            return bus_pb2.AnchorReply(anchors=[anchor]), [anchor], []
+        if anchor is None:
+            return _refused(bus_pb2.ANCHOR_STATUS_NOT_FOUND, f"no anchor {request.anchor_id!r}")
+        if request.if_match and request.if_match != anchor.etag:
+            return _refused(bus_pb2.ANCHOR_STATUS_CONFLICT, f"etag is {anchor.etag!r}, not {request.if_match!r}")
+        if op == bus_pb2.ANCHOR_OP_RESOLVE:
+            return bus_pb2.AnchorReply(anchors=[anchor]), [], []
+        if op == bus_pb2.ANCHOR_OP_DELETE:
+            del self.anchors[anchor.anchor_id]
+            return bus_pb2.AnchorReply(), [], [anchor.anchor_id]
+        if request.HasField("T_cam_anchor"):
+            T_global_cam = self.placements.get((device, request.frame_seq))
+            if T_global_cam is None:
+                return _refused(bus_pb2.ANCHOR_STATUS_NOT_PLACED, f"frame {request.frame_seq} of {device} not placed")
+            set_pose(anchor.T_global_anchor, T_global_cam @ pose_matrix(request.T_cam_anchor))
+        if request.HasField("payload"):
+            anchor.payload = request.payload
+        if request.replace_attributes:
+            anchor.attributes.clear()
+        anchor.attributes.update(request.attributes)
+        self._bump(anchor)
+        if request.ttl_s:
+            anchor.expires_unix_ms = anchor.updated_unix_ms + int(request.ttl_s * 1000)
+        return bus_pb2.AnchorReply(anchors=[anchor]), [anchor], []
+
+
+def _refused(status: int, message: str):
+    return bus_pb2.AnchorReply(status=status, message=message), [], []
+
+
+def publish_selected_pose(session: zenoh.Session, space: str, device: str, frame_seq: int,
+                          T_local_cam: np.ndarray | None = None, T_global_cam: np.ndarray | None = None,
+                          alignment_version: int = 0, global_error_m: float = 0.0) -> bus_pb2.SelectedPose:
+    """Publish a selector's pose of a device's frame (valid when ``T_local_cam`` is given, aligned with
+    ``T_global_cam``), as the selector does on ``keys.selected_pose``."""
+    pose = bus_pb2.SelectedPose(source="test", pose_valid=T_local_cam is not None,
+                                global_valid=T_global_cam is not None, alignment_version=alignment_version,
+                                global_error_m=global_error_m)
+    pose.header.space, pose.header.device, pose.header.frame_seq = space, device, frame_seq
+    if T_local_cam is not None:
+        set_pose(pose.T_local_cam, T_local_cam)
+    if T_global_cam is not None:
+        set_pose(pose.T_global_cam, T_global_cam)
+    session.put(keys.selected_pose(space, device), pose.SerializeToString())
+    return pose
 
 
 def imu_slice(t0_ns: int, n: int = 7, step_ns: int = 5_000_000) -> np.ndarray:

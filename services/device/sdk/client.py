@@ -1,9 +1,10 @@
 """The device side of the gateway protocol (PROTOCOL.md): registration, WebSocket control, UDP frames and poses.
 
 ``DeviceClient`` is blocking and thread-based: ``connect()`` returns once the gateway welcomed the
-session; a WebSocket thread answers clock pings (with the device clock) and forwards keyframe requests;
-a UDP thread receives POSE datagrams (MAC and replay checked) and sends the HELLO keepalive.
-``send_frame`` may be called from any one thread.
+session; a WebSocket thread answers clock pings (with the device clock), forwards keyframe requests and
+keeps the space's anchors and the device's alignment (protocol version 2); a UDP thread receives POSE
+datagrams (MAC and replay checked) and sends the HELLO keepalive. ``send_frame`` may be called from any
+one thread; the anchor requests (``host_anchor`` ...) block their caller, from any thread, until answered.
 
 The device clock is injectable (``DeviceClock``: an offset and a drift over ``time.monotonic_ns``), so a
 simulator can show the gateway estimating it.
@@ -12,6 +13,7 @@ simulator can show the gateway estimating it.
 from __future__ import annotations
 
 import base64
+import itertools
 import json
 import logging
 import queue
@@ -20,15 +22,27 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import httpx
+import numpy as np
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 from websockets.sync.client import connect as ws_connect
 
 from arcoord.common import wire
 from arcoord.common.errors import ArcoordError, AuthError, OrchestratorError, WireError
 from arcoord.common.pb import bus_pb2
+from arcoord.common.poses import pose_matrix
+from arcoord.device.sdk.anchors import (
+    TIMEOUT,
+    UNSUPPORTED,
+    Alignment,
+    Anchor,
+    AnchorError,
+    cam_from_local,
+    local_from_global,
+    pose_json,
+)
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +50,9 @@ DEVICE_SERVICE = "device"
 KEEPALIVE_S = 2.0
 MAX_WS_MESSAGE_BYTES = 65536
 FRAME_TIMES_KEPT = 1024
+PROTOCOLS = (2, 1)  # the versions this SDK speaks, preferred first
+ANCHOR_PROTOCOL = 2
+ANCHOR_REQUEST_TIMEOUT_S = 5.0  # the gateway gives the global map 3 s by default, then answers "unavailable"
 
 
 class ConnectionFailed(ArcoordError):
@@ -222,6 +239,36 @@ class ReceivedPose:
         """Capture to arrival on the device clock: the end-to-end latency."""
         return self.arrival_device_ns - int(self.selected_pose.header.capture_stamp_ns)
 
+    @property
+    def pose_valid(self) -> bool:
+        return bool(self.selected_pose.pose_valid)
+
+    @property
+    def global_valid(self) -> bool:
+        """Whether the device is placed in its space: ``T_global_cam`` is meaningful."""
+        return bool(self.selected_pose.pose_valid and self.selected_pose.global_valid)
+
+    @property
+    def T_local_cam(self) -> np.ndarray | None:
+        """The camera in the device's own local frame (4x4), None if the pose is not valid."""
+        return pose_matrix(self.selected_pose.T_local_cam) if self.pose_valid else None
+
+    @property
+    def T_global_cam(self) -> np.ndarray | None:
+        """The camera in the space's frame (4x4), None until the device is aligned."""
+        return pose_matrix(self.selected_pose.T_global_cam) if self.global_valid else None
+
+
+@dataclass
+class _AnchorWaiter:
+    """One anchor request waiting for its ``anchor_result`` (the anchors of a LIST come in one or more)."""
+
+    kind: str
+    anchor_id: str = ""
+    done: threading.Event = field(default_factory=threading.Event)
+    result: dict | None = None
+    anchors: list = field(default_factory=list)
+
 
 @dataclass
 class ClientStats:
@@ -239,6 +286,11 @@ class DeviceClient:
     Poses go to ``on_pose(ReceivedPose)`` if given, else to a queue read by ``get_pose``;
     ``on_keyframe_request(reason)`` is called from the WebSocket thread (call the encoder's
     ``force_keyframe`` there); other gateway messages go to ``on_message(dict)``.
+
+    ``protocols``: the versions offered in the hello, preferred first (None: none, as clients before version 2);
+    ``protocol`` is the one the gateway chose. With version 2, ``anchors`` holds the space's live anchors
+    (``on_anchor(Anchor)`` and ``on_anchor_removed(anchor_id, reason)`` are called from the WebSocket thread
+    as they change) and ``alignment`` whether the device is placed in the space.
     """
 
     def __init__(
@@ -250,8 +302,14 @@ class DeviceClient:
         on_message: Callable[[dict], None] | None = None,
         stream: dict | None = None,
         keepalive_s: float = KEEPALIVE_S,
+        protocols: tuple[int, ...] | None = PROTOCOLS,
+        on_anchor: Callable[[Anchor], None] | None = None,
+        on_anchor_removed: Callable[[str, str], None] | None = None,
     ):
         self.registration = Registration.from_reply(registration)
+        self.protocols = tuple(protocols) if protocols is not None else None
+        self.protocol = 0  # the welcome's, once connected (1 when it says none: a gateway before version 2)
+        self.on_anchor, self.on_anchor_removed = on_anchor, on_anchor_removed
         self.clock = clock or DeviceClock()
         self.on_pose, self.on_keyframe_request, self.on_message = on_pose, on_keyframe_request, on_message
         self.stream = stream
@@ -273,6 +331,16 @@ class DeviceClient:
         self._ws = None
         self._sock: socket.socket | None = None
         self._gateway_addr = None
+        # the space's anchors, the alignment and the newest poses: written by the WebSocket and UDP threads
+        self._state_lock = threading.Lock()
+        self._anchors: dict[str, Anchor] = {}
+        self._alignment = Alignment()
+        self._newest_pose: ReceivedPose | None = None
+        self._newest_valid_pose: ReceivedPose | None = None
+        self._anchors_synced = threading.Event()
+        self.anchors_sync: dict | None = None  # the gateway's anchors_synced message (count, answered)
+        self._waiters: dict[str, _AnchorWaiter] = {}
+        self._request_ids = itertools.count(1)
 
     # ------------------------------------------------------------------------------------------ lifecycle
 
@@ -286,20 +354,29 @@ class DeviceClient:
             ).__enter__()
         except (OSError, InvalidHandshake, InvalidURI, TimeoutError) as exc:
             raise ConnectionFailed(f"cannot open the gateway WebSocket {r.ws_url}: {exc}") from None
+        hello = {"type": "hello", "token": r.token}
+        if self.protocols is not None:
+            hello["protocols"] = list(self.protocols)
         try:
-            self._ws_send({"type": "hello", "token": r.token})
+            self._ws_send(hello)
             welcome = json.loads(self._ws.recv(timeout=timeout_s))
         except ConnectionClosed as exc:
             self._ws = None
             code, reason = _close_info(exc)
-            error = AuthError if code == 4401 else ConnectionFailed
-            raise error(f"gateway closed the session ({code}): {reason}") from None
+            if code == 4401:
+                raise AuthError(f"gateway closed the session ({code}): {reason}") from None
+            raise ConnectionFailed(f"gateway closed the session ({code}): {reason}", code, reason) from None
         except TimeoutError:
             self._ws.close()
             raise ConnectionFailed(f"no welcome from {r.ws_url} within {timeout_s} s") from None
         if welcome.get("type") != "welcome" or welcome.get("session_id") != r.session_id:
             self._ws.close()
             raise WireError(f"expected a welcome for session {r.session_id}, got {welcome!r:.200}")
+        protocol = welcome.get("protocol", 1)
+        if protocol not in (self.protocols or (1,)):
+            self._ws.close()
+            raise WireError(f"the gateway chose protocol {protocol!r}, which this client did not offer")
+        self.protocol = protocol
         self.welcome = welcome
         self.host = self.registration.device or str(welcome.get("device") or self.host)
         # a session reconnecting continues its datagram numbers where the gateway says
@@ -374,9 +451,11 @@ class DeviceClient:
         """
         current = wire.as_imu_array(imu)
         bodies = wire.video_bodies(frame_seq, capture_stamp_ns, keyframe, access_unit, current, self._previous_imu)
-        for body in bodies:
+        for body in bodies[:-1]:
             self._send_datagram(wire.VIDEO, body)
+        # stamped as the last fragment goes: its pose can come back before this thread runs again
         sent_ns = self.clock.now_ns()
+        self._send_datagram(wire.VIDEO, bodies[-1])
         self._previous_imu = current
         self._frame_times[frame_seq] = FrameTimes(int(capture_stamp_ns), encoded_ns, sent_ns)
         while len(self._frame_times) > FRAME_TIMES_KEPT:
@@ -405,6 +484,198 @@ class DeviceClient:
         with self._ws_lock:
             self._ws.send(json.dumps(message))
 
+    # ------------------------------------------------------------------------------------------ anchors (v2)
+
+    @property
+    def alignment(self) -> Alignment:
+        with self._state_lock:
+            return self._alignment
+
+    @property
+    def anchors(self) -> dict[str, Anchor]:
+        """The space's live anchors by id (a copy)."""
+        with self._state_lock:
+            return dict(self._anchors)
+
+    @property
+    def newest_pose(self) -> ReceivedPose | None:
+        """The received pose of the highest frame number (poses may arrive out of order)."""
+        with self._state_lock:
+            return self._newest_pose
+
+    def wait_anchors_synced(self, timeout_s: float | None = None) -> bool:
+        """Whether the gateway sent every anchor live when the session started (within ``timeout_s``)."""
+        if self.protocol < ANCHOR_PROTOCOL:
+            return False
+        return self._anchors_synced.wait(timeout_s)
+
+    def anchor_in_local(self, anchor_id: str) -> np.ndarray | None:
+        """T_local_anchor (4x4) of a live anchor, through the newest pose: where to draw it beside that pose.
+
+        None when the newest pose is not placed in the space (the device is not aligned): no pose rather than a
+        wrong one. ``AnchorError`` ``not_found`` if the anchor is not live.
+        """
+        with self._state_lock:
+            anchor, pose = self._anchors.get(anchor_id), self._newest_pose
+        if anchor is None:
+            raise AnchorError("not_found", f"anchor {anchor_id!r} is not live in this space")
+        if pose is None or not pose.global_valid:
+            return None
+        return local_from_global(pose.T_local_cam, pose.T_global_cam, anchor.T_global_anchor)
+
+    def host_anchor(self, T_local_anchor: np.ndarray, payload: bytes = b"", ttl_s: float = 0.0,
+                    anchor_id: str | None = None, attributes: dict[str, str] | None = None,
+                    timeout_s: float = ANCHOR_REQUEST_TIMEOUT_S) -> Anchor:
+        """Host an anchor at a pose in the device's local frame, placed by the newest valid pose received.
+
+        ``ttl_s`` 0: the space's default lifetime; ``anchor_id`` None: the global map makes one.
+        ``AnchorError`` ``not_placed`` (nothing sent) before any valid pose arrived.
+        """
+        frame_seq, T_cam_anchor = self._in_newest_camera(T_local_anchor)
+        return self.host_anchor_at(frame_seq, T_cam_anchor, payload, ttl_s, anchor_id, attributes, timeout_s)
+
+    def host_anchor_at(self, frame_seq: int, T_cam_anchor: np.ndarray, payload: bytes = b"", ttl_s: float = 0.0,
+                       anchor_id: str | None = None, attributes: dict[str, str] | None = None,
+                       timeout_s: float = ANCHOR_REQUEST_TIMEOUT_S) -> Anchor:
+        """Host an anchor relative to the camera of frame ``frame_seq`` (a frame this device sent)."""
+        fields = {"frame_seq": int(frame_seq), "T_cam_anchor": pose_json(T_cam_anchor),
+                  "payload_b64": base64.b64encode(bytes(payload)).decode(), "ttl_s": float(ttl_s)}
+        if anchor_id is not None:
+            fields["anchor_id"] = anchor_id
+        if attributes is not None:
+            fields["attributes"] = dict(attributes)
+        return self._anchor_of(self._request("anchor_host", fields, timeout_s))
+
+    def resolve_anchor(self, anchor_id: str, timeout_s: float = ANCHOR_REQUEST_TIMEOUT_S) -> Anchor:
+        return self._anchor_of(self._request("anchor_resolve", {"anchor_id": anchor_id}, timeout_s))
+
+    def update_anchor(self, anchor_id: str, if_match: str | None = None, T_local_anchor: np.ndarray | None = None,
+                      payload: bytes | None = None, ttl_s: float | None = None,
+                      attributes: dict[str, str] | None = None, replace_attributes: bool = False,
+                      timeout_s: float = ANCHOR_REQUEST_TIMEOUT_S) -> Anchor:
+        """Change what is given (None: unchanged); ``if_match``: the etag the anchor must still have.
+
+        ``attributes`` are merged into the anchor's unless ``replace_attributes``.
+        """
+        fields: dict = {"anchor_id": anchor_id}
+        if if_match is not None:
+            fields["if_match"] = if_match
+        if T_local_anchor is not None:
+            frame_seq, T_cam_anchor = self._in_newest_camera(T_local_anchor)
+            fields.update(frame_seq=frame_seq, T_cam_anchor=pose_json(T_cam_anchor))
+        if payload is not None:
+            fields["payload_b64"] = base64.b64encode(bytes(payload)).decode()
+        if ttl_s is not None:
+            fields["ttl_s"] = float(ttl_s)
+        if attributes is not None:
+            fields.update(attributes=dict(attributes), replace_attributes=bool(replace_attributes))
+        return self._anchor_of(self._request("anchor_update", fields, timeout_s))
+
+    def delete_anchor(self, anchor_id: str, if_match: str | None = None,
+                      timeout_s: float = ANCHOR_REQUEST_TIMEOUT_S) -> None:
+        fields = {"anchor_id": anchor_id} if if_match is None else {"anchor_id": anchor_id, "if_match": if_match}
+        self._request("anchor_delete", fields, timeout_s)
+
+    def list_anchors(self, timeout_s: float = ANCHOR_REQUEST_TIMEOUT_S) -> list[Anchor]:
+        """Every live anchor of the space, as the global map holds them now."""
+        result = self._request("anchor_list", {}, timeout_s)
+        return [Anchor.from_json(a) for a in result["anchors"]]
+
+    def _in_newest_camera(self, T_local_anchor: np.ndarray) -> tuple[int, np.ndarray]:
+        with self._state_lock:
+            pose = self._newest_valid_pose
+        if pose is None:
+            raise AnchorError("not_placed", "no valid pose received yet: nothing to place the anchor by")
+        return pose.frame_seq, cam_from_local(pose.T_local_cam, T_local_anchor)
+
+    @staticmethod
+    def _anchor_of(result: dict) -> Anchor:
+        if not isinstance(result.get("anchor"), dict):
+            raise WireError(f"the gateway's {result.get('status')} answer holds no anchor")
+        return Anchor.from_json(result["anchor"])
+
+    def _request(self, kind: str, fields: dict, timeout_s: float) -> dict:
+        """Send an anchor request and wait for its result; the result if ``ok``, else ``AnchorError``."""
+        if self.protocol < ANCHOR_PROTOCOL:
+            raise AnchorError(UNSUPPORTED, f"the gateway speaks protocol {self.protocol}: no anchors")
+        request_id = f"r{next(self._request_ids)}"
+        waiter = _AnchorWaiter(kind, str(fields.get("anchor_id", "")))
+        with self._state_lock:
+            self._waiters[request_id] = waiter
+        try:
+            try:
+                self._ws_send({"type": kind, "request_id": request_id, **fields})
+            except ConnectionClosed:
+                raise ConnectionFailed(
+                    f"the gateway closed the session ({self.close_code}): {self.close_reason}", self.close_code,
+                    self.close_reason,
+                ) from None
+            if not waiter.done.wait(timeout_s):
+                raise AnchorError(TIMEOUT, f"no answer to {kind} within {timeout_s:g} s")
+        finally:
+            with self._state_lock:
+                self._waiters.pop(request_id, None)
+        result = waiter.result
+        if result is None:
+            raise ConnectionFailed(
+                f"the gateway closed the session ({self.close_code}) before answering {kind}: {self.close_reason}",
+                self.close_code, self.close_reason,
+            )
+        if result["status"] != "ok":
+            raise AnchorError(str(result["status"]), str(result.get("message", "")))
+        return {**result, "anchors": waiter.anchors}
+
+    def _on_anchor_message(self, kind: str, message: dict) -> None:
+        """An alignment or anchor message of the gateway (the WebSocket thread)."""
+        if kind == "alignment":
+            alignment = Alignment(bool(message["aligned"]), int(message["version"]), float(message["error_m"]))
+            with self._state_lock:
+                self._alignment = alignment
+        elif kind == "anchor":
+            self._apply_anchor(Anchor.from_json(message["anchor"]))
+        elif kind == "anchor_removed":
+            self._remove_anchor(str(message["anchor_id"]), str(message.get("reason", "deleted")))
+        elif kind == "anchors_synced":
+            self.anchors_sync = message
+            self._anchors_synced.set()
+        elif kind == "anchor_result":
+            self._on_result(message)
+
+    def _on_result(self, message: dict) -> None:
+        with self._state_lock:
+            waiter = self._waiters.get(message.get("request_id"))
+        if waiter is None:
+            log.debug("%s: anchor result for no waiting request: %.100r", self.host, message)
+            return
+        waiter.anchors.extend(message.get("anchors") or [])
+        if message.get("more"):
+            return
+        try:
+            if message.get("status") == "ok":  # the anchors as the caller will see them, before the stream says so
+                if waiter.kind == "anchor_delete":
+                    self._remove_anchor(waiter.anchor_id, "deleted")
+                elif isinstance(message.get("anchor"), dict):
+                    self._apply_anchor(Anchor.from_json(message["anchor"]))
+        finally:  # a malformed anchor is the caller's error to see (from _anchor_of), not a hang
+            waiter.result = message
+            waiter.done.set()
+
+    def _apply_anchor(self, anchor: Anchor) -> None:
+        with self._state_lock:
+            held = self._anchors.get(anchor.anchor_id)
+            if held is not None and (anchor.version < held.version or
+                                     (anchor.version, anchor.etag) == (held.version, held.etag)):
+                return  # older than what is held (a result may overtake the stream), or the same
+            self._anchors[anchor.anchor_id] = anchor
+        if self.on_anchor is not None:
+            self.on_anchor(anchor)
+
+    def _remove_anchor(self, anchor_id: str, reason: str) -> None:
+        with self._state_lock:
+            held = self._anchors.pop(anchor_id, None)
+        if held is not None and self.on_anchor_removed is not None:
+            self.on_anchor_removed(anchor_id, reason)
+
     # ------------------------------------------------------------------------------------------ receiving
 
     def get_pose(self, timeout_s: float | None = None) -> ReceivedPose | None:
@@ -424,6 +695,10 @@ class DeviceClient:
                 self.close_code, self.close_reason = _close_info(exc)
                 if not self._stop.is_set():
                     log.warning("%s: gateway closed the session (%s): %s", self.host, *_close_info(exc))
+                with self._state_lock:  # no answer can come now: wake the requests waiting (result None)
+                    waiting = list(self._waiters.values())
+                for waiter in waiting:
+                    waiter.done.set()
                 return
             device_ns = self.clock.now_ns()
             try:
@@ -440,6 +715,8 @@ class DeviceClient:
                     self.stats.keyframe_requests += 1
                     if self.on_keyframe_request is not None:
                         self.on_keyframe_request(str(message.get("reason", "")))
+                elif kind in _ANCHOR_MESSAGES and self.protocol >= ANCHOR_PROTOCOL:
+                    self._on_anchor_message(kind, message)
                 elif self.on_message is not None:
                     self.on_message(message)
             except ConnectionClosed:
@@ -493,6 +770,15 @@ class DeviceClient:
         pose.header.trace.add(service=DEVICE_SERVICE, event="pose_arrived", stamp_ns=arrival_ns, host=self.host)
         self.stats.poses_received += 1
         received = ReceivedPose(pose, arrival_ns)
+        with self._state_lock:
+            newest = self._newest_pose
+            if newest is None or received.frame_seq >= newest.frame_seq:
+                self._newest_pose = received
+                self._alignment = Alignment(bool(pose.global_valid), int(pose.alignment_version),
+                                            float(pose.global_error_m))
+            valid = self._newest_valid_pose
+            if received.pose_valid and (valid is None or received.frame_seq >= valid.frame_seq):
+                self._newest_valid_pose = received
         if self.on_pose is not None:
             try:
                 self.on_pose(received)
@@ -500,6 +786,9 @@ class DeviceClient:
                 log.exception("%s: on_pose failed", self.host)
         else:
             self._poses.put(received)
+
+
+_ANCHOR_MESSAGES = ("alignment", "anchor", "anchor_removed", "anchors_synced", "anchor_result")
 
 
 def _close_info(exc: ConnectionClosed) -> tuple[int, str]:

@@ -93,13 +93,14 @@ def test_bad_messages_after_the_hello_are_counted_and_the_session_lives_on(gatew
         assert welcome["type"] == "welcome" and welcome["session_id"] == reply["session_id"]
         assert welcome["udp"]["port"] == gateway.udp_port
         for message in ("{", "[1, 2]", json.dumps({"type": "dance"}), json.dumps({"type": "stream", "width": "wide"}),
+                        json.dumps({"type": "stream", "width": 1, "height": 1, "rate_hz": 10**400}),
                         json.dumps({"type": "pong", "server_ns": 12345, "device_ns": 1}),
                         json.dumps({"type": "hello", "token": reply["token"]})):
             ws.send(message)
         ws.send(json.dumps({"type": "stream", "width": 320, "height": 240, "rate_hz": 15}))
         assert json.loads(ws.recv(timeout=3))["type"] == "ping"  # still served
         assert wait_until(lambda: gateway.gateway.device_session("ws", "sloppy").stream.get("width") == 320, 2.0)
-    expected = {"malformed": 2, "unknown_type": 1, "invalid": 2, "unexpected": 1}
+    expected = {"malformed": 2, "unknown_type": 1, "invalid": 3, "unexpected": 1}
     assert {r: metric(WS_REJECTED, reason=r) - before[r] for r in expected} == expected
 
 
