@@ -23,7 +23,10 @@
 # one known device as containers of their own, and the orchestrator runs with the `static` backend: it admits
 # only that device, issues its token, and finds its services (already SERVING) at the addresses below instead
 # of starting them. More devices means more pipeline blocks (or the Helm chart). A registration must ask for the
-# engines this pipeline runs (vio,$ARCOORD_ENGINE; one naming none gets exactly those).
+# engines this pipeline runs (vio,$ARCOORD_ENGINE; one naming none gets exactly those). Likewise the global map of
+# each space is a container of its own (where the local backend starts one per space on demand), found at
+# ARCOORD_STATIC_GLOBALMAPS; the orchestrator serves only the spaces named there. The orchestrator's and the global
+# map's stores live on named volumes: `docker compose down` keeps them, `down -v` deletes them.
 #
 # Ports published on the host: 7600/udp + 7601 (gateway: devices), 7700 (orchestrator: registration, admin API),
 # 9090 (Prometheus), 7447 on 127.0.0.1 only (Zenoh, for services run by hand). Port plan inside the network
@@ -184,8 +187,9 @@ services:
     healthcheck: *grpc-health
     restart: unless-stopped
 
-  # The global map of $ARCOORD_SPACE (one per space: a space more means one more block with its ARCOORD_SPACE).
-  # It stores every device's keyframes and the space's anchors; it estimates no alignments yet.
+  # The global map of $ARCOORD_SPACE (one per space: a space more means one more block with its ARCOORD_SPACE, its
+  # own volume, and its entry in the orchestrator's ARCOORD_STATIC_GLOBALMAPS). It aligns every device of the space
+  # and keeps its anchors, in its store on the volume globalmap-data (encrypted with $ARCOORD_STORE_KEY when set).
   globalmap:
     build:
       context: .
@@ -195,8 +199,15 @@ services:
       <<: *bus
       ARCOORD_SPACE: ${ARCOORD_SPACE:-demo}
       ARCOORD_MAX_KEYFRAMES_PER_MAP: "2000"
+      ARCOORD_STORE_PATH: /home/arcoord/globalmap.sqlite
+      ARCOORD_STORE_KEY: ${ARCOORD_STORE_KEY:-}
+      ARCOORD_MAX_ANCHORS: ${ARCOORD_MAX_ANCHORS:-10000}
+      ARCOORD_ANCHOR_TTL_S: ${ARCOORD_ANCHOR_TTL_S:-604800}
       ARCOORD_GRPC_PORT: "7803"
       ARCOORD_METRICS_PORT: "9103"
+    # The image's home (owned by its user, which a new volume inherits) holds the store.
+    volumes:
+      - globalmap-data:/home/arcoord
     depends_on: *after-zenoh
     healthcheck: *grpc-health
     restart: unless-stopped
@@ -222,10 +233,22 @@ services:
       ARCOORD_STATIC_DEVICE: ${ARCOORD_SPACE:-demo}/${ARCOORD_DEVICE:-phone1}
       ARCOORD_STATIC_SERVICES: >-
         decoder=decoder:7801,engine:vio=engine-vio:7811,engine:${ARCOORD_ENGINE:-orbslam3-mono-inertial}=engine-orbslam3:7810,selector=selector:7802
+      # The global map of each space (space = host:gRPC port): spaces other than these are refused.
+      ARCOORD_STATIC_GLOBALMAPS: ${ARCOORD_SPACE:-demo}=globalmap:7803
+      # Its own state (the spaces and their quotas) on the volume orchestrator-data; a space created by a
+      # registration gets these quotas of anchors (the global map containers apply their own, the same here).
+      ARCOORD_DATA_DIR: /home/arcoord/data
+      ARCOORD_STORE_KEY: ${ARCOORD_STORE_KEY:-}
+      ARCOORD_SPACE_MAX_ANCHORS: ${ARCOORD_MAX_ANCHORS:-10000}
+      ARCOORD_ANCHOR_TTL_S: ${ARCOORD_ANCHOR_TTL_S:-604800}
+    volumes:
+      - orchestrator-data:/home/arcoord
     ports:
       - "7700:7700/tcp"
     depends_on:
       gateway:
+        condition: service_healthy
+      globalmap:
         condition: service_healthy
       decoder:
         condition: service_healthy
@@ -282,3 +305,7 @@ services:
     depends_on:
       orchestrator:
         condition: service_healthy
+
+volumes:
+  orchestrator-data:
+  globalmap-data:

@@ -1,4 +1,5 @@
-"""The REST admin API (FastAPI): thin routes over the injected ``DeviceRegistry`` and settings.
+"""The REST admin API (FastAPI): thin routes over the injected ``DeviceRegistry`` and settings: devices, spaces
+and their quotas, and the anchors of a space (forwarded to its global map over gRPC).
 
 ``/v1/*`` requires ``Authorization: Bearer <ARCOORD_ADMIN_TOKEN>``; when no admin token is set (allowed
 only with the local backend, on a developer's machine) the API is open. ``/healthz``, ``/metrics``,
@@ -9,13 +10,16 @@ from __future__ import annotations
 
 import base64
 import hmac
+import math
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from datetime import datetime, timezone
 from typing import Annotated, Literal
 
 import anyio
-from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request, Response, status
+from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Path, Request, Response, status
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
@@ -23,9 +27,19 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.control import ControlError
-from arcoord.common.errors import OrchestratorError
+from arcoord.common.errors import OrchestratorError, StoreError
 from arcoord.common.keys import check_device_id
+from arcoord.common.pb import bus_pb2, control_pb2
 from arcoord.common.settings import check_field
+from arcoord.globalmap.settings import MAX_ANCHORS_LIMIT
+from arcoord.orchestrator.anchors import (
+    ID_PATTERN,
+    AnchorIn,
+    AnchorOut,
+    AnchorUpdateIn,
+    etag_header,
+    if_match_etag,
+)
 from arcoord.orchestrator.backends.base import (
     ENGINE_PRESETS,
     CapacityError,
@@ -34,18 +48,21 @@ from arcoord.orchestrator.backends.base import (
     DeviceId,
     DeviceSpec,
     NotServedError,
+    QuotaError,
     ServiceNotServingError,
     ServiceStatus,
+    SpaceExistsError,
     StartError,
     UnknownDeviceError,
     UnknownServiceError,
+    UnknownSpaceError,
     VideoSpec,
     engines_of,
 )
-from arcoord.orchestrator.registry import DeviceRegistry, Registration
+from arcoord.orchestrator.mapclient import AnchorRefusedError, GlobalMapUnavailableError
+from arcoord.orchestrator.registry import DeviceRegistry, Registration, SpaceView
 from arcoord.orchestrator.settings import OrchestratorSettings
-
-ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
+from arcoord.orchestrator.spaces import Space
 
 
 # -- bodies --------------------------------------------------------------------------------------------
@@ -121,6 +138,27 @@ class ConfigureIn(BaseModel):
 
     service: str = Field(description='service of the device: "decoder", "engine:<name>" or "selector"')
     params: dict[str, str]
+
+
+class SpaceIn(BaseModel):
+    """A space to create; quotas omitted are the orchestrator's defaults."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    space: str = Field(pattern=ID_PATTERN)
+    max_devices: int | None = Field(default=None, ge=1, description="devices it admits at once")
+    max_anchors: int | None = Field(default=None, ge=1, le=MAX_ANCHORS_LIMIT, description="live anchors it holds")
+    anchor_ttl_s: float | None = Field(
+        default=None, gt=0, allow_inf_nan=False, description="lifetime of an anchor hosted without one"
+    )
+
+    def record(self, settings: OrchestratorSettings) -> Space:
+        return Space.new(
+            self.space,
+            self.max_devices or settings.space_max_devices,
+            self.max_anchors or settings.space_max_anchors,
+            self.anchor_ttl_s or settings.anchor_ttl_s,
+        )
 
 
 # -- replies -------------------------------------------------------------------------------------------
@@ -199,6 +237,74 @@ class ConfigureOut(BaseModel):
     params: dict[str, str]
 
 
+class MapStatusOut(BaseModel):
+    device: str
+    engine: str
+    map_epoch: int
+    keyframes: int
+    metric: bool
+    gravity_aligned: bool
+    aligned: bool = Field(description="connected to the space's frame")
+    via: str = Field(description="how it is aligned")
+    sigma_m: float
+    version: int
+
+
+class SpaceStatusOut(BaseModel):
+    """The global map's ``GlobalMap.Status``."""
+
+    frame_fixed: bool = Field(description="the space's frame is fixed (at a first metric, gravity-aligned keyframe)")
+    frame_device: str
+    frame_fixed_at: datetime | None
+    keyframes: int
+    landmarks: int
+    constraints: int = Field(description="accepted cross-map constraints")
+    anchors: int
+    maps: list[MapStatusOut]
+    keyframes_culled: int
+    matches_refused: int
+
+    @classmethod
+    def of(cls, s: control_pb2.SpaceStatus) -> SpaceStatusOut:
+        maps = [
+            MapStatusOut(
+                device=m.device, engine=m.engine, map_epoch=m.map_epoch, keyframes=m.keyframes, metric=m.metric,
+                gravity_aligned=m.gravity_aligned, aligned=m.aligned, via=m.via, sigma_m=m.sigma_m, version=m.version,
+            )
+            for m in s.maps
+        ]  # fmt: skip
+        return cls(
+            frame_fixed=s.frame_fixed, frame_device=s.frame_device,
+            frame_fixed_at=_time(s.frame_fixed_unix_ms / 1000.0) if s.frame_fixed_unix_ms > 0 else None,
+            keyframes=s.keyframes, landmarks=s.landmarks, constraints=s.constraints, anchors=s.anchors, maps=maps,
+            keyframes_culled=s.keyframes_culled, matches_refused=s.matches_refused,
+        )  # fmt: skip
+
+
+class SpaceOut(BaseModel):
+    space: str
+    max_devices: int
+    max_anchors: int
+    anchor_ttl_s: float
+    created_at: datetime
+    state: str = Field(description="of its global map: running | degraded | starting | not running (see error)")
+    devices: list[str] = Field(description="ids of its registered devices")
+    globalmap: ServiceOut | None = Field(description="its global map service (null: not running)")
+    store: str | None = Field(default=None, description="its global map's store file, where the backend knows it")
+    error: str | None = Field(default=None, description="why its global map is not running")
+
+
+class SpaceDetailOut(SpaceOut):
+    devices: list[DeviceOut]
+    globalmap: ServiceDetailOut | None
+    status: SpaceStatusOut | None = None
+    status_error: str | None = None
+
+
+class AnchorListOut(BaseModel):
+    anchors: list[AnchorOut]
+
+
 class ErrorOut(BaseModel):
     detail: str
 
@@ -210,6 +316,10 @@ def _errors(**codes: str) -> dict:
 
 _UNAUTHORIZED = "admin bearer token missing or wrong (when ARCOORD_ADMIN_TOKEN is set)"
 _NO_DEVICE = "no such device (or service)"
+_NO_SPACE = "no such space"
+_NO_ANCHOR = "no such space, or no such anchor in it"
+_UNAVAILABLE = "the space's global map is not serving, or did not answer"
+_FORGET_HEADER = "X-Arcoord-Forget-Device"
 
 
 def _time(unix_s: float) -> datetime:
@@ -228,6 +338,38 @@ def _device_out(registration: Registration, handle: DeviceHandle) -> dict:
         expires_at=_time(registration.expires_at),
         services=[ServiceOut.of(s) for s in handle.services],
     )
+
+
+def _space_out(view: SpaceView) -> dict:
+    space, handle = view.space, view.handle
+    return dict(
+        space=space.space,
+        max_devices=space.max_devices,
+        max_anchors=space.max_anchors,
+        anchor_ttl_s=space.anchor_ttl_s,
+        created_at=_time(space.created_at),
+        state=handle.state if handle is not None else "not running",
+        devices=[r.spec.device for r, _ in view.devices],
+        globalmap=ServiceOut.of(handle.globalmap) if handle is not None else None,
+        store=handle.store_path if handle is not None else None,
+        error=view.error,
+    )
+
+
+def _with_stats(service: ServiceOut, stats: dict) -> ServiceDetailOut:
+    s = stats.get(service.name)
+    detail = ServiceDetailOut(**service.model_dump())
+    if isinstance(s, str):
+        detail.stats_error = s
+    elif s is not None:
+        detail.stats = StatsOut(uptime_s=s.uptime_s, values=dict(s.values))
+    return detail
+
+
+def _header_text(text: str) -> str:
+    """``text`` as one line of a header value (Latin-1, no control characters)."""
+    line = " ".join(text.split())
+    return line.encode("latin-1", "replace").decode("latin-1")[:512]
 
 
 # -- dependencies --------------------------------------------------------------------------------------
@@ -273,13 +415,17 @@ v1 = APIRouter(
     status_code=status.HTTP_201_CREATED,
     response_model=RegisterOut,
     responses=_errors(
-        e403="this orchestrator does not serve that device, or not with those engines (static backend)",
+        e403="its space holds its quota of devices, or this orchestrator does not serve that device, its space, or "
+        "not with those engines (static backend)",
+        e404="its space was deleted while the device was being started",
         e409="the device is already registered",
-        e503="no capacity, or its services could not be started (the detail says why; nothing is left running)",
+        e503="no capacity, or its services (or its space's global map) could not be started (the detail says why; "
+        "nothing of the device is left running)",
     ),
 )
 def register_device(body: RegisterIn, registry: Registry, settings: Settings) -> RegisterOut:
-    """Admit a device: start its decoder, engines and selector, and issue its gateway session.
+    """Admit a device: start its decoder, engines and selector, and issue its gateway session. A space that does
+    not exist is created first, with the default quotas (and its global map started).
 
     Returns once every service reports SERVING (up to ARCOORD_START_TIMEOUT_S).
     """
@@ -306,28 +452,38 @@ def list_devices(registry: Registry) -> list[DeviceOut]:
 def get_device(space: str, device: str, registry: Registry) -> DeviceDetailOut:
     """The device's state and each serving service's Stats (over gRPC)."""
     registration, handle = registry.get(DeviceId(space, device))
-    stats = registry.stats(handle)
+    stats = registry.stats(handle.services)
     out = _device_out(registration, handle)
-    services = []
-    for service in out.pop("services"):
-        s = stats.get(service.name)
-        detail = ServiceDetailOut(**service.model_dump())
-        if isinstance(s, str):
-            detail.stats_error = s
-        elif s is not None:
-            detail.stats = StatsOut(uptime_s=s.uptime_s, values=dict(s.values))
-        services.append(detail)
+    services = [_with_stats(service, stats) for service in out.pop("services")]
     return DeviceDetailOut(**out, services=services)
 
 
-@v1.delete("/devices/{space}/{device}", status_code=status.HTTP_204_NO_CONTENT, responses=_errors(e404=_NO_DEVICE))
+_FORGOTTEN = {
+    "description": "stopped and forgotten",
+    "headers": {
+        _FORGET_HEADER: {
+            "description": "whether the space's global map forgot the device's keyframes: `ok; <what it removed>` "
+            "or `failed; <why>` (a failure is not an error of the DELETE)",
+            "schema": {"type": "string"},
+        }
+    },
+}
+
+
+@v1.delete(
+    "/devices/{space}/{device}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    responses={204: _FORGOTTEN, **_errors(e404=_NO_DEVICE)},
+)
 def delete_device(space: str, device: str, registry: Registry) -> Response:
-    """Stop every service of the device (SIGTERM, then SIGKILL after ARCOORD_STOP_GRACE_S) and forget it.
+    """Stop every service of the device (SIGTERM, then SIGKILL after ARCOORD_STOP_GRACE_S) and forget it; then ask
+    its space's global map to forget its keyframes (GlobalMap.ForgetDevice; its anchors stay).
 
     The static backend only forgets the registration: its services keep running for the next one.
     """
-    registry.unregister(DeviceId(space, device))
-    return Response(status_code=status.HTTP_204_NO_CONTENT)
+    forgotten = registry.unregister(DeviceId(space, device))
+    outcome = f"{'ok' if forgotten.ok else 'failed'}; {forgotten.detail}"
+    return Response(status_code=status.HTTP_204_NO_CONTENT, headers={_FORGET_HEADER: _header_text(outcome)})
 
 
 @v1.post(
@@ -341,6 +497,162 @@ def configure_device(space: str, device: str, body: ConfigureIn, registry: Regis
     """Forward run-time parameters to one service over gRPC Configure (``applied`` false if it refused)."""
     reply = registry.configure(DeviceId(space, device), body.service, body.params)
     return ConfigureOut(service=body.service, applied=reply.applied, message=reply.message, params=dict(reply.params))
+
+
+# -- spaces --------------------------------------------------------------------------------------------
+
+spaces = APIRouter(
+    prefix="/v1/spaces", dependencies=[Depends(require_admin)], tags=["spaces"], responses=_errors(e401=_UNAUTHORIZED)
+)
+
+
+@spaces.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=SpaceOut,
+    responses=_errors(
+        e403="this orchestrator runs no global map for that space (static backend)",
+        e409="the space exists",
+        e503="its global map could not be started (the detail says why; nothing is kept)",
+    ),
+)
+def create_space(body: SpaceIn, registry: Registry, settings: Settings) -> SpaceOut:
+    """Create a space with its quotas and start its global map; returns once it reports SERVING.
+
+    A device registering into a space that does not exist creates it with the default quotas.
+    """
+    return SpaceOut(**_space_out(registry.create_space(body.record(settings))))
+
+
+@spaces.get("", response_model=list[SpaceOut])
+def list_spaces(registry: Registry) -> list[SpaceOut]:
+    return [SpaceOut(**_space_out(view)) for view in registry.list_spaces()]
+
+
+@spaces.get("/{space}", response_model=SpaceDetailOut, responses=_errors(e404=_NO_SPACE))
+def get_space(space: str, registry: Registry) -> SpaceDetailOut:
+    """The space's quotas, its devices, its global map (with its Stats) and the global map's GlobalMap.Status."""
+    view = registry.get_space(space)
+    out = _space_out(view)
+    out["devices"] = [DeviceOut(**_device_out(r, h)) for r, h in view.devices]
+    detail = SpaceDetailOut(**{**out, "globalmap": None})
+    if view.handle is not None:
+        detail.globalmap = _with_stats(out["globalmap"], registry.stats([view.handle.globalmap]))
+        status_reply = registry.space_status(view.handle)
+        if isinstance(status_reply, str):
+            detail.status_error = status_reply
+        else:
+            detail.status = SpaceStatusOut.of(status_reply)
+    else:
+        detail.status_error = view.error
+    return detail
+
+
+@spaces.delete("/{space}", status_code=status.HTTP_204_NO_CONTENT, responses=_errors(e404=_NO_SPACE))
+def delete_space(space: str, registry: Registry) -> Response:
+    """Stop and forget every device of the space, stop its global map and delete its store (file and folder).
+
+    The static backend forgets the space only: its global map's container keeps running, with its store.
+    """
+    registry.delete_space(space)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+# -- anchors -------------------------------------------------------------------------------------------
+
+anchors = APIRouter(
+    prefix="/v1/spaces/{space}/anchors",
+    dependencies=[Depends(require_admin)],
+    tags=["anchors"],
+    responses=_errors(
+        e401=_UNAUTHORIZED, e404=_NO_ANCHOR, e502="the global map's answer is not one of the protocol's",
+        e503=_UNAVAILABLE,
+    ),
+)
+AnchorId = Annotated[str, Path(pattern=ID_PATTERN, description="the anchor's id")]
+IfMatch = Annotated[str | None, Header(alias="If-Match", description="the anchor's ETag (quoted), or *")]
+_ETAG = {"ETag": {"description": "the anchor's etag (If-Match of PUT and DELETE)", "schema": {"type": "string"}}}
+
+
+def _the_anchor(reply: bus_pb2.AnchorReply) -> bus_pb2.Anchor:
+    if len(reply.anchors) != 1:
+        raise ControlError(f"the global map answered with {len(reply.anchors)} anchors where one was asked")
+    return reply.anchors[0]
+
+
+def _anchor_reply(anchor: bus_pb2.Anchor, response: Response) -> AnchorOut:
+    response.headers["ETag"] = etag_header(anchor.etag)
+    return AnchorOut.of(anchor)
+
+
+@anchors.get("", response_model=AnchorListOut)
+def list_anchors(space: str, registry: Registry) -> AnchorListOut:
+    """Every live anchor of the space."""
+    reply = registry.anchors(space, bus_pb2.AnchorRequest(op=bus_pb2.ANCHOR_OP_LIST))
+    return AnchorListOut(anchors=[AnchorOut.of(a) for a in reply.anchors])
+
+
+@anchors.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=AnchorOut,
+    responses={
+        201: {"description": "hosted", "headers": {**_ETAG, "Location": {"description": "the anchor's URL",
+                                                                          "schema": {"type": "string"}}}},
+        **_errors(
+            e403="the space holds its quota of live anchors",
+            e409="an anchor of that id exists, or the pose cannot be placed in the space's frame",
+            e422="a bad body (checked here), or an anchor the global map refuses",
+        ),
+    },
+)  # fmt: skip
+def host_anchor(space: str, body: AnchorIn, registry: Registry, response: Response) -> AnchorOut:
+    """Host an anchor at ``T_global_anchor`` in the space's frame (its global map keeps it and publishes it)."""
+    anchor = _the_anchor(registry.anchors(space, body.request()))
+    response.headers["Location"] = f"{anchors.prefix.format(space=space)}/{anchor.anchor_id}"
+    return _anchor_reply(anchor, response)
+
+
+@anchors.get("/{anchor_id}", response_model=AnchorOut, responses={200: {"description": "the anchor", "headers": _ETAG}})
+def get_anchor(space: str, anchor_id: AnchorId, registry: Registry, response: Response) -> AnchorOut:
+    reply = registry.anchors(space, bus_pb2.AnchorRequest(op=bus_pb2.ANCHOR_OP_RESOLVE, anchor_id=anchor_id))
+    return _anchor_reply(_the_anchor(reply), response)
+
+
+@anchors.put(
+    "/{anchor_id}",
+    response_model=AnchorOut,
+    responses={
+        200: {"description": "updated (a new etag)", "headers": _ETAG},
+        **_errors(
+            e409="the new pose cannot be placed in the space's frame",
+            e412="If-Match is not the anchor's current etag",
+            e422="a bad body (checked here), or a change the global map refuses",
+            e428="If-Match is missing",
+        ),
+    },
+)
+def update_anchor(
+    space: str, anchor_id: AnchorId, body: AnchorUpdateIn, registry: Registry, response: Response,
+    if_match: IfMatch = None,
+) -> AnchorOut:
+    """Change the fields the body names; ``If-Match`` (the etag read last) is required, so no update is lost."""
+    if if_match is None:
+        raise HTTPException(status.HTTP_428_PRECONDITION_REQUIRED, "If-Match (the anchor's ETag, or *) is required")
+    reply = registry.anchors(space, body.request(anchor_id, if_match_etag(if_match)))
+    return _anchor_reply(_the_anchor(reply), response)
+
+
+@anchors.delete(
+    "/{anchor_id}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    responses=_errors(e412="If-Match is not the anchor's current etag"),
+)
+def delete_anchor(space: str, anchor_id: AnchorId, registry: Registry, if_match: IfMatch = None) -> Response:
+    """Delete the anchor (only if its etag is ``If-Match``, when given)."""
+    request = bus_pb2.AnchorRequest(op=bus_pb2.ANCHOR_OP_DELETE, anchor_id=anchor_id, if_match=if_match_etag(if_match))
+    registry.anchors(space, request)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
 ops = APIRouter(tags=["operations"])
@@ -361,18 +673,35 @@ def metrics() -> Response:
 
 _STATUS = (
     (NotServedError, status.HTTP_403_FORBIDDEN),
+    (QuotaError, status.HTTP_403_FORBIDDEN),
     (DeviceExistsError, status.HTTP_409_CONFLICT),
+    (SpaceExistsError, status.HTTP_409_CONFLICT),
     (ServiceNotServingError, status.HTTP_409_CONFLICT),
     (UnknownDeviceError, status.HTTP_404_NOT_FOUND),
     (UnknownServiceError, status.HTTP_404_NOT_FOUND),
+    (UnknownSpaceError, status.HTTP_404_NOT_FOUND),
     (CapacityError, status.HTTP_503_SERVICE_UNAVAILABLE),
     (StartError, status.HTTP_503_SERVICE_UNAVAILABLE),
+    (GlobalMapUnavailableError, status.HTTP_503_SERVICE_UNAVAILABLE),
     (ControlError, status.HTTP_502_BAD_GATEWAY),
     (OrchestratorError, status.HTTP_500_INTERNAL_SERVER_ERROR),
 )
 
+# A global map's refusal of an anchor request; CONFLICT is an existing id when hosting, else an etag mismatch.
+_ANCHOR_STATUS = {
+    bus_pb2.ANCHOR_STATUS_NOT_FOUND: status.HTTP_404_NOT_FOUND,
+    bus_pb2.ANCHOR_STATUS_CONFLICT: status.HTTP_412_PRECONDITION_FAILED,
+    bus_pb2.ANCHOR_STATUS_INVALID: status.HTTP_422_UNPROCESSABLE_CONTENT,
+    bus_pb2.ANCHOR_STATUS_QUOTA: status.HTTP_403_FORBIDDEN,
+    bus_pb2.ANCHOR_STATUS_NOT_PLACED: status.HTTP_409_CONFLICT,
+}
+
 
 def _error_status(exc: Exception) -> int:
+    if isinstance(exc, AnchorRefusedError):
+        if exc.status == bus_pb2.ANCHOR_STATUS_CONFLICT and exc.op == bus_pb2.ANCHOR_OP_HOST:
+            return status.HTTP_409_CONFLICT
+        return _ANCHOR_STATUS.get(exc.status, status.HTTP_502_BAD_GATEWAY)
     for cls, code in _STATUS:
         if isinstance(exc, cls):
             return code
@@ -381,6 +710,23 @@ def _error_status(exc: Exception) -> int:
 
 async def _arcoord_error(request: Request, exc: Exception) -> JSONResponse:
     return JSONResponse({"detail": str(exc)}, status_code=_error_status(exc))
+
+
+def _json_safe(value):
+    """``value`` with its non-finite floats as text: a body may carry NaN (Python's JSON reads it), and its 422
+    echoes the input, which strict JSON cannot write."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return repr(value)
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    content = {"detail": _json_safe(jsonable_encoder(exc.errors()))}
+    return JSONResponse(content, status_code=status.HTTP_422_UNPROCESSABLE_CONTENT)
 
 
 def create_app(settings: OrchestratorSettings, registry: DeviceRegistry) -> FastAPI:
@@ -396,13 +742,18 @@ def create_app(settings: OrchestratorSettings, registry: DeviceRegistry) -> Fast
     app = FastAPI(
         title="arcoord orchestrator",
         version="1",
-        description="Admits AR devices and runs their per-device services (decoder, engines, selector).",
+        description="Admits AR devices and runs their per-device services (decoder, engines, selector), and the "
+        "global map of each space they share, with its quotas and anchors.",
         lifespan=lifespan,
     )
     app.state.settings = settings
     app.state.registry = registry
     app.include_router(v1)
+    app.include_router(spaces)
+    app.include_router(anchors)
     app.include_router(ops)
     app.add_exception_handler(OrchestratorError, _arcoord_error)
     app.add_exception_handler(ControlError, _arcoord_error)
+    app.add_exception_handler(StoreError, _arcoord_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
     return app

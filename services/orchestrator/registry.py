@@ -1,8 +1,14 @@
-"""Admission of devices: the registrations the orchestrator holds, in front of a backend.
+"""Admission of devices into spaces: the spaces and registrations the orchestrator holds, in front of a backend.
+
+A space has quotas (devices, live anchors, the anchors' lifetime) and a global map the backend runs. Spaces are
+kept in the orchestrator's SQLite store (``<data_dir>/orchestrator.sqlite``): ``restore_spaces()`` starts the
+global maps of the recorded ones again after a restart. A device's registration creates its space with the
+default quotas when it does not exist, and is refused (``QuotaError``) when the space holds its quota of devices.
 
 A registration reserves the device id, starts its services on the backend, and issues the session
 (id, token, key) the device presents to the gateway. The token is a JWT the gateway verifies with the
-shared secret; the session key is derived from the secret and the session id, never stored.
+shared secret; the session key is derived from the secret and the session id, never stored. Registrations
+are not stored: a device registers again after an orchestrator restart (its services ended with it).
 """
 
 from __future__ import annotations
@@ -10,6 +16,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import grpc
@@ -17,7 +24,9 @@ from prometheus_client import Counter, Gauge
 
 from arcoord.common import auth
 from arcoord.common.control import ControlError, configure, stats
-from arcoord.common.pb import control_pb2
+from arcoord.common.errors import OrchestratorError
+from arcoord.common.pb import bus_pb2, control_pb2
+from arcoord.orchestrator import mapclient
 from arcoord.orchestrator.backends.base import (
     Backend,
     CapacityError,
@@ -25,21 +34,34 @@ from arcoord.orchestrator.backends.base import (
     DeviceHandle,
     DeviceId,
     DeviceSpec,
+    QuotaError,
     ServiceNotServingError,
     ServiceState,
+    ServiceStatus,
+    SpaceExistsError,
+    SpaceHandle,
     UnknownDeviceError,
+    UnknownSpaceError,
 )
+from arcoord.orchestrator.mapclient import AnchorRefusedError, GlobalMapUnavailableError
 from arcoord.orchestrator.settings import OrchestratorSettings
+from arcoord.orchestrator.spaces import STORE_FILE, Space, SpaceRecords
 
 log = logging.getLogger(__name__)
 
 REGISTRATIONS = Counter(
     "arcoord_orchestrator_registrations_total",
-    "Device registrations by result (admitted, conflict, full, failed)",
+    "Device registrations by result (admitted, conflict, full, quota, failed)",
     ["result"],
 )
 DEVICES = Gauge("arcoord_orchestrator_devices", "Devices registered now")
 UNREGISTRATIONS = Counter("arcoord_orchestrator_unregistrations_total", "Devices stopped through the API")
+SPACES = Gauge("arcoord_orchestrator_spaces", "Spaces served now")
+FORGET_FAILURES = Counter(
+    "arcoord_orchestrator_forget_device_failures_total",
+    "Unregistered devices their space's global map could not be asked to forget",
+)
+RESTORE_WORKERS = 4  # global maps started side by side when the orchestrator starts again
 
 
 @dataclass(frozen=True)
@@ -60,16 +82,205 @@ class Admission:
     session_key: bytes
 
 
+@dataclass(frozen=True)
+class SpaceView:
+    """A space as the API shows it: its quotas, its global map (None: not running, ``error`` says why) and its
+    devices."""
+
+    space: Space
+    handle: SpaceHandle | None
+    error: str | None
+    devices: list[tuple[Registration, DeviceHandle]]
+
+
+@dataclass(frozen=True)
+class Forgotten:
+    """Whether the space's global map forgot an unregistered device, and what it said (or why not)."""
+
+    ok: bool
+    detail: str
+
+
 class DeviceRegistry:
-    """Registrations by device id; thread-safe. ``close()`` stops every device."""
+    """Spaces and registrations; thread-safe. ``close()`` stops every device and global map."""
 
     def __init__(self, backend: Backend, settings: OrchestratorSettings):
         self.backend = backend
         self._settings = settings
+        data_dir = backend.data_dir
+        self._records = SpaceRecords(data_dir / STORE_FILE if data_dir is not None else None, settings.store_key)
         self._registrations: dict[DeviceId, Registration] = {}
         self._reserved: set[DeviceId] = set()
+        self._admitting: set[DeviceId] = set()  # reserved and within their space's quota, being started
+        self._spaces: dict[str, Space] = {}
+        self._space_errors: dict[str, str] = {}  # why a recorded space's global map is not running
         self._lock = threading.Lock()
+        # Held while a space is created or deleted (its global map started or stopped): a registration into that
+        # space waits for it rather than finding it half made.
+        self._space_lock = threading.Lock()
         DEVICES.set_function(lambda: len(self._registrations))
+        SPACES.set_function(lambda: len(self._spaces))
+
+    # -- spaces --------------------------------------------------------------------------------------
+
+    def restore_spaces(self) -> None:
+        """Serve the spaces of the store again (their global maps reopen their stores); one whose global map does
+        not start is kept, shown with the error, and started again by the next registration into it."""
+        spaces = self._records.load()
+        with self._lock:
+            self._spaces.update({s.space: s for s in spaces})
+        if not spaces:
+            return
+        with ThreadPoolExecutor(min(RESTORE_WORKERS, len(spaces)), thread_name_prefix="arcoord-restore") as pool:
+            for space, error in zip(spaces, pool.map(self._start_globalmap, spaces)):
+                if error is not None:
+                    log.error("space %s: its global map did not start again: %s", space.space, error)
+        log.info("restored %d spaces from %s", len(spaces), self._records.path or "memory")
+
+    def _start_globalmap(self, space: Space) -> str | None:
+        """Start the space's global map; the error, if it did not start (also kept for the API)."""
+        try:
+            self.backend.start_space(space.spec)
+        except SpaceExistsError:
+            pass
+        except OrchestratorError as exc:
+            with self._lock:
+                self._space_errors[space.space] = str(exc)
+            return str(exc)
+        with self._lock:
+            self._space_errors.pop(space.space, None)
+        return None
+
+    def create_space(self, space: Space) -> SpaceView:
+        """Record ``space`` and start its global map (nothing is kept if it does not start)."""
+        with self._space_lock:
+            self._create_space(space)
+        return self.get_space(space.space)
+
+    def _create_space(self, space: Space) -> None:
+        with self._lock:
+            if space.space in self._spaces:
+                raise SpaceExistsError(f"space {space.space} exists")
+        self.backend.start_space(space.spec)
+        try:
+            self._records.add(space)
+        except BaseException:
+            self.backend.stop_space(space.space)
+            raise
+        with self._lock:
+            self._spaces[space.space] = space
+        log.info(
+            "space %s created (at most %d devices, %d anchors; anchors live %.0f s)",
+            space.space, space.max_devices, space.max_anchors, space.anchor_ttl_s,
+        )  # fmt: skip
+
+    def _ensure_space(self, name: str) -> Space:
+        """The space of a registration: created with the default quotas if missing, its global map started again
+        if it is not running."""
+        with self._space_lock:
+            with self._lock:
+                space = self._spaces.get(name)
+            if space is None:
+                s = self._settings
+                space = Space.new(name, s.space_max_devices, s.space_max_anchors, s.anchor_ttl_s)
+                self._create_space(space)
+                return space
+            try:
+                self.backend.space_status(name)
+            except UnknownSpaceError:
+                error = self._start_globalmap(space)
+                if error is not None:
+                    raise GlobalMapUnavailableError(f"space {name}: its global map does not start: {error}") from None
+            return space
+
+    def delete_space(self, name: str) -> None:
+        """Stop and forget every device of the space, stop its global map and delete what it stored."""
+        with self._space_lock:
+            with self._lock:
+                space = self._spaces.pop(name, None)
+                if space is None:
+                    raise UnknownSpaceError(f"no space {name}")
+                devices = [d for d in self._registrations if d.space == name]
+                for device_id in devices:
+                    del self._registrations[device_id]
+            for device_id in devices:
+                try:
+                    self.backend.stop_device(device_id)
+                except UnknownDeviceError:
+                    pass
+                UNREGISTRATIONS.inc()
+                log.info("unregistered %s (its space is deleted)", device_id)
+            try:
+                self.backend.stop_space(name)
+            except UnknownSpaceError:
+                pass
+            # Erased before the record goes: an orchestrator that dies in between serves an empty space again
+            # rather than leaving a deleted space's map behind.
+            self.backend.erase_space(name)
+            self._records.remove(name)
+            with self._lock:
+                self._space_errors.pop(name, None)
+        log.info("space %s deleted (%d devices stopped)", name, len(devices))
+
+    def get_space(self, name: str) -> SpaceView:
+        with self._lock:
+            space = self._spaces.get(name)
+        if space is None:
+            raise UnknownSpaceError(f"no space {name}")
+        return self._view(space)
+
+    def list_spaces(self) -> list[SpaceView]:
+        with self._lock:
+            spaces = sorted(self._spaces.values(), key=lambda s: s.space)
+        return [self._view(space) for space in spaces]
+
+    def _view(self, space: Space) -> SpaceView:
+        try:
+            handle, error = self.backend.space_status(space.space), None
+        except UnknownSpaceError:
+            with self._lock:
+                handle, error = None, self._space_errors.get(space.space, "its global map is not running")
+        devices = [(r, h) for r, h in self.list() if r.spec.space == space.space]
+        return SpaceView(space, handle, error, devices)
+
+    def space_status(self, handle: SpaceHandle) -> control_pb2.SpaceStatus | str:
+        """The global map's ``GlobalMap.Status`` over gRPC (or why there is none)."""
+        if handle.globalmap.state is not ServiceState.SERVING:
+            return f"not serving ({handle.globalmap.state.value})"
+        try:
+            return mapclient.space_status(handle.globalmap.grpc)
+        except grpc.RpcError as exc:
+            return f"status failed: {mapclient.rpc_failure(exc)}"
+
+    def anchors(self, space: str, request: bus_pb2.AnchorRequest) -> bus_pb2.AnchorReply:
+        """``request`` (from the admin API: no device) answered by the space's global map; a refusal raises
+        ``AnchorRefusedError``, a global map that does not serve or answer ``GlobalMapUnavailableError``."""
+        with self._lock:
+            if space not in self._spaces:
+                raise UnknownSpaceError(f"no space {space}")
+        address = self._serving_globalmap(space)
+        request.space, request.device = space, ""
+        try:
+            reply = mapclient.anchors(address, request)
+        except grpc.RpcError as exc:
+            raise GlobalMapUnavailableError(
+                f"space {space}: its global map ({address}) did not answer Anchors: {mapclient.rpc_failure(exc)}"
+            ) from None
+        if reply.status != bus_pb2.ANCHOR_STATUS_OK:
+            name = bus_pb2.AnchorStatus.Name(reply.status).removeprefix("ANCHOR_STATUS_")
+            raise AnchorRefusedError(reply.status, request.op, f"space {space}: {reply.message or name.lower()}")
+        return reply
+
+    def _serving_globalmap(self, space: str) -> str:
+        try:
+            globalmap: ServiceStatus = self.backend.space_status(space).globalmap
+        except UnknownSpaceError:
+            raise GlobalMapUnavailableError(f"space {space}: its global map is not running") from None
+        if globalmap.state is not ServiceState.SERVING:
+            raise GlobalMapUnavailableError(f"space {space}: its global map is {globalmap.state.value}, not serving")
+        return globalmap.grpc
+
+    # -- devices -------------------------------------------------------------------------------------
 
     def register(self, spec: DeviceSpec) -> Admission:
         device_id = spec.id
@@ -82,6 +293,21 @@ class DeviceRegistry:
                 raise CapacityError(f"this orchestrator serves at most {self._settings.max_devices} devices")
             self._reserved.add(device_id)
         try:
+            try:
+                self.backend.check_device(spec)
+                space = self._ensure_space(spec.space)
+            except Exception:
+                REGISTRATIONS.labels("failed").inc()
+                raise
+            with self._lock:
+                held = [d for d in (*self._registrations, *self._admitting) if d.space == spec.space]
+                if len(held) >= space.max_devices:
+                    REGISTRATIONS.labels("quota").inc()
+                    raise QuotaError(
+                        f"space {spec.space} holds its quota of {space.max_devices} devices "
+                        f"({', '.join(sorted(d.device for d in held))}): unregister one first"
+                    )
+                self._admitting.add(device_id)
             grant = auth.issue_session(
                 self._settings.token_secret, spec.space, spec.device, ttl_s=self._settings.token_ttl_s
             )
@@ -92,15 +318,24 @@ class DeviceRegistry:
                 raise
             registration = Registration(spec, grant.session_id, time.time(), float(grant.expires_at))
             with self._lock:
-                self._registrations[device_id] = registration
+                deleted = self._spaces.get(spec.space) is not space
+                if not deleted:
+                    self._registrations[device_id] = registration
+            if deleted:
+                self.backend.stop_device(device_id)
+                REGISTRATIONS.labels("failed").inc()
+                raise UnknownSpaceError(f"space {spec.space} was deleted while {device_id} started")
             REGISTRATIONS.labels("admitted").inc()
             log.info("registered %s (preset %s, session %d)", device_id, spec.preset, grant.session_id)
             return Admission(registration, handle, grant.token, grant.session_key)
         finally:
             with self._lock:
                 self._reserved.discard(device_id)
+                self._admitting.discard(device_id)
 
-    def unregister(self, device_id: DeviceId) -> None:
+    def unregister(self, device_id: DeviceId) -> Forgotten:
+        """Stop the device's services, then ask its space's global map to forget it (a failure of that is logged
+        and returned, not raised)."""
         with self._lock:
             registration = self._registrations.pop(device_id, None)
         if registration is None:
@@ -108,6 +343,25 @@ class DeviceRegistry:
         self.backend.stop_device(device_id)
         UNREGISTRATIONS.inc()
         log.info("unregistered %s", device_id)
+        return self._forget(device_id)
+
+    def _forget(self, device_id: DeviceId) -> Forgotten:
+        try:
+            address = self._serving_globalmap(device_id.space)
+            reply = mapclient.forget_device(address, device_id.device)
+        except GlobalMapUnavailableError as exc:
+            failure = str(exc)
+        except grpc.RpcError as exc:
+            failure = f"space {device_id.space}: ForgetDevice failed: {mapclient.rpc_failure(exc)}"
+        else:
+            return Forgotten(
+                True,
+                f"{reply.keyframes_removed} keyframes and {reply.constraints_removed} constraints removed, "
+                f"{reply.maps_unaligned} maps unaligned",
+            )
+        FORGET_FAILURES.inc()
+        log.warning("%s: its global map was not asked to forget it: %s", device_id, failure)
+        return Forgotten(False, failure)
 
     def get(self, device_id: DeviceId) -> tuple[Registration, DeviceHandle]:
         with self._lock:
@@ -122,10 +376,10 @@ class DeviceRegistry:
         handles = {handle.id: handle for handle in self.backend.list()}
         return [(r, handles[i]) for i, r in registrations.items() if i in handles]
 
-    def stats(self, handle: DeviceHandle) -> dict[str, control_pb2.StatsReply | str]:
+    def stats(self, services: list[ServiceStatus]) -> dict[str, control_pb2.StatsReply | str]:
         """Each serving service's Stats over gRPC (or why there are none)."""
         out: dict[str, control_pb2.StatsReply | str] = {}
-        for service in handle.services:
+        for service in services:
             if service.state is not ServiceState.SERVING:
                 out[service.name] = f"not serving ({service.state.value})"
                 continue
@@ -150,3 +404,4 @@ class DeviceRegistry:
         with self._lock:
             self._registrations.clear()
         self.backend.close()
+        self._records.close()

@@ -1,7 +1,8 @@
 """What ``python -m arcoord.orchestrator`` runs: the REST API on uvicorn over a backend.
 
 ``OrchestratorRunner`` serves the API from a background thread, so another process (``arcoord up``,
-tests, the demo) can embed it; port 0 binds an ephemeral port (``runner.port``).
+tests, the demo) can embed it; port 0 binds an ephemeral port (``runner.port``). Starting it serves the spaces
+of its store again (their global maps started) before the API answers.
 """
 
 from __future__ import annotations
@@ -35,7 +36,11 @@ class OrchestratorRunner:
     def __init__(self, settings: OrchestratorSettings, backend: Backend | None = None):
         self.settings = settings
         self.backend = backend or create_backend(settings)
-        self.registry = DeviceRegistry(self.backend, settings)
+        try:
+            self.registry = DeviceRegistry(self.backend, settings)
+        except BaseException:
+            self.backend.close()
+            raise
         self.app = create_app(settings, self.registry)
         self._server: uvicorn.Server | None = None
         self._thread: threading.Thread | None = None
@@ -51,8 +56,14 @@ class OrchestratorRunner:
         try:
             sock = bind_socket(socket.SOCK_STREAM, host, self.settings.api_port)
         except OSError as exc:
-            self.backend.close()
+            self.registry.close()
             raise OrchestratorError(f"cannot bind the orchestrator API to {host}:{self.settings.api_port}: {exc}")
+        try:
+            self.registry.restore_spaces()
+        except BaseException:
+            sock.close()
+            self.registry.close()
+            raise
         self.port = sock.getsockname()[1]
         config = uvicorn.Config(
             self.app,

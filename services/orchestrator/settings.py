@@ -8,6 +8,7 @@ from pathlib import Path
 from pydantic import Field, field_validator
 
 from arcoord.common.settings import ArcoordSettings, check_field
+from arcoord.globalmap.settings import MAX_ANCHORS_LIMIT, MIN_STORE_KEY_CHARS
 from arcoord.selector.settings import SHIPPED_MODELS
 
 DEFAULT_ENGINES = "orbslam3-mono-inertial"
@@ -25,13 +26,24 @@ class OrchestratorSettings(ArcoordSettings):
     admin_token: str = Field(default="", validate_default=True)
     max_devices: int = Field(default=16, ge=1)  # admission: further registrations get 503
 
+    # Where state lives: <data_dir>/orchestrator.sqlite (the spaces and their quotas) and
+    # <data_dir>/spaces/<space>/globalmap.sqlite (each space's global map). Unset: under run_dir with the
+    # local backend; in memory only with the static backend (whose global maps keep their own stores).
+    data_dir: Path | None = None
+    store_key: str = ""  # ARCOORD_STORE_KEY: encrypt those files at rest (>= 32 characters); empty: not encrypted
+    # Quotas of a space created by a device's registration (POST /v1/spaces may set others).
+    space_max_devices: int = Field(default=16, ge=1)
+    space_max_anchors: int = Field(default=MAX_ANCHORS_LIMIT, ge=1, le=MAX_ANCHORS_LIMIT)
+    anchor_ttl_s: float = Field(default=7 * 24 * 3600.0, gt=0, allow_inf_nan=False)  # an anchor hosted without one
+
     # What a registered device is told to connect to (the shared gateway).
     gateway_udp_host: str = "127.0.0.1"
     gateway_udp_port: int = 7600
     gateway_ws_url: str = "ws://127.0.0.1:7601/v1/ws"
 
-    # Handed to the per-device services.
-    vocabulary: Path | None = None  # ORB vocabulary for ORB-SLAM3 engines (ARCOORD_VOCABULARY)
+    # Handed to the services it starts.
+    # ORB vocabulary of ORB-SLAM3 engines and of the global maps' place recognition (ARCOORD_VOCABULARY)
+    vocabulary: Path | None = None
     # the learned selector's model for every device (ARCOORD_SELECTOR_MODEL): "shipped" (the shipped one over the
     # device's engines where one ships, else forwarding), a model file or directory, or empty (forwarding)
     selector_model: str = SHIPPED_MODELS
@@ -53,6 +65,8 @@ class OrchestratorSettings(ArcoordSettings):
     # selector=selector:7802" (service name as device_plan names it = host:port).
     static_device: str = ""  # "space/device"
     static_services: str = ""
+    # The global map of each space compose runs: "demo=globalmap:7803,lab=globalmap-lab:7803" (space = host:port).
+    static_globalmaps: str = ""
 
     @field_validator("default_engines")
     @classmethod
@@ -60,6 +74,18 @@ class OrchestratorSettings(ArcoordSettings):
         from arcoord.orchestrator.backends.base import engines_of
 
         return check_field(engines_of, value)
+
+    @field_validator("data_dir", mode="before")
+    @classmethod
+    def _empty_is_none(cls, value):
+        return None if isinstance(value, str) and not value.strip() else value
+
+    @field_validator("store_key")
+    @classmethod
+    def _long_enough(cls, value: str) -> str:
+        if value and len(value) < MIN_STORE_KEY_CHARS:
+            raise ValueError(f"must be at least {MIN_STORE_KEY_CHARS} characters (e.g. openssl rand -hex 32)")
+        return value
 
     @field_validator("admin_token")
     @classmethod

@@ -7,7 +7,7 @@ devices through the REST API::
         reply = stack.register("lab", "phone1", calibration, engines="orbslam3-mono-inertial")
         ...  # a device (SDK / simulator) uses reply["token"], reply["udp"], reply["ws_url"]
         stack.unregister("lab", "phone1")
-    # router, gateway and every per-device service are gone here
+    # router, gateway, every per-device service and global map are gone here (the spaces' stores stay in run_dir)
 """
 
 from __future__ import annotations
@@ -146,7 +146,8 @@ class LocalStack:
                 "gateway_udp_port": self.udp_port,
                 "gateway_ws_url": self.ws_url,
                 "python": self.python,
-                "run_dir": self.run_dir / "devices",
+                "run_dir": self.run_dir / "devices",  # logs of devices and global maps
+                "data_dir": self.run_dir / "data",  # the spaces, and their global maps' stores
                 **self._settings,
             }
         )

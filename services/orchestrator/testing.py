@@ -1,5 +1,6 @@
-"""Test helpers: a stand-in for one device's pipeline containers (real gRPC ControlServers), and an orchestrator
-over the static backend that finds them, for tests of what talks to the orchestrator's API (SDK, simulator).
+"""Test helpers: a stand-in for one device's pipeline containers and for its space's global map container (real
+gRPC ControlServers), and an orchestrator over the static backend that finds them, for tests of what talks to the
+orchestrator's API (SDK, simulator).
 
     with static_orchestrator("demo", "phone1", token_secret=secret) as (runner, pipeline):
         reply = register(runner.url, "demo", "phone1", calibration, engines="none", admin_token=ADMIN_TOKEN)
@@ -53,17 +54,43 @@ class StandInPipeline:
         self.stop()
 
 
+class StandInGlobalMap:
+    """A real ControlServer (Control + grpc.health.v1) where compose runs a space's global map, SERVING from the
+    start (its container runs whether a device is registered or not). It serves no GlobalMap service."""
+
+    def __init__(self, space: str):
+        self.space = space
+        self.server = ControlServer("globalmap", space, "", {"max_keyframes_per_map": "2000"})
+        self.server.set_serving(True)
+
+    @property
+    def setting(self) -> str:
+        """ARCOORD_STATIC_GLOBALMAPS naming this server."""
+        return f"{self.space}={self.server.address}"
+
+    def stop(self) -> None:
+        self.server.stop(0)
+
+    def __enter__(self) -> StandInGlobalMap:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
 @contextlib.contextmanager
 def static_orchestrator(
     space: str, device: str, preset: str = "none", admin_token: str = ADMIN_TOKEN, **settings
 ) -> Iterator[tuple[OrchestratorRunner, StandInPipeline]]:
     """A served orchestrator (ephemeral port) whose static backend admits ``space/device`` with the engines of
-    ``preset``, at a serving ``StandInPipeline``; ``settings`` (``token_secret`` at least) go to its settings."""
-    with StandInPipeline(space, device, preset) as pipeline:
+    ``preset``, at a serving ``StandInPipeline`` (and the space's ``StandInGlobalMap``); ``settings``
+    (``token_secret`` at least) go to its settings."""
+    with StandInPipeline(space, device, preset) as pipeline, StandInGlobalMap(space) as globalmap:
         pipeline.serve()
         values = dict(
             api_port=0, backend="static", admin_token=admin_token, default_engines=preset,
-            static_device=f"{space}/{device}", static_services=pipeline.setting, start_timeout_s=5.0,
+            static_device=f"{space}/{device}", static_services=pipeline.setting,
+            static_globalmaps=globalmap.setting, start_timeout_s=5.0,
         )
         with OrchestratorRunner(OrchestratorSettings(**(values | settings))) as runner:
             yield runner, pipeline

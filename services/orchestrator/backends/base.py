@@ -1,8 +1,10 @@
-"""The backend contract: what a device needs (``DeviceSpec``), what runs for it (``device_plan``), and the
-``Backend`` interface every placement target implements, chosen by name from ``BACKENDS``.
+"""The backend contract: what a device needs (``DeviceSpec``), what runs for it (``device_plan``), what a space
+needs (``SpaceSpec``) and its global map (``space_plan``), and the ``Backend`` interface every placement target
+implements, chosen by name from ``BACKENDS``.
 
-``device_plan`` is the one place that turns a device into its services and their environment (the
-process/env contract of the per-device services); backends add only ports, the bus and where it runs.
+``device_plan`` and ``space_plan`` are the one place that turns a device into its services, and a space into its
+global map, with their environment (the process/env contract of those services); backends add only ports, the
+bus, where it runs and where a global map keeps its store.
 """
 
 from __future__ import annotations
@@ -10,14 +12,17 @@ from __future__ import annotations
 import abc
 import enum
 import importlib
+import math
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 
 from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.errors import OrchestratorError
 from arcoord.common.keys import check_device_id, check_id
 from arcoord.engines import registry as engine_registry
+from arcoord.globalmap.settings import MAX_ANCHORS_LIMIT
 
 if TYPE_CHECKING:
     from arcoord.orchestrator.settings import OrchestratorSettings
@@ -49,6 +54,18 @@ class UnknownServiceError(OrchestratorError):
 
 class ServiceNotServingError(OrchestratorError):
     """The service exists but is not serving (it ended, or is starting)."""
+
+
+class UnknownSpaceError(OrchestratorError):
+    """No space of that id exists (or its global map does not run here)."""
+
+
+class SpaceExistsError(OrchestratorError):
+    """The space exists already (or is being created)."""
+
+
+class QuotaError(OrchestratorError):
+    """The space holds as many devices as its quota allows."""
 
 
 # Presets a registration's ``engines`` field may name, and the engines each starts (one process each):
@@ -161,6 +178,42 @@ def device_plan(spec: DeviceSpec, settings: OrchestratorSettings) -> list[Servic
     return plans
 
 
+GLOBALMAP = "globalmap"  # the service name of a space's global map (its logs, its Stats' service)
+
+
+@dataclass(frozen=True)
+class SpaceSpec:
+    """A space to serve: its id and what its global map is told (the live anchors it may hold, their lifetime)."""
+
+    space: str
+    max_anchors: int
+    anchor_ttl_s: float
+
+    def __post_init__(self):
+        check_id(self.space, "space")
+        if isinstance(self.max_anchors, bool) or not 0 < int(self.max_anchors) <= MAX_ANCHORS_LIMIT:
+            raise OrchestratorError(f"space {self.space}: max_anchors must be in 1..{MAX_ANCHORS_LIMIT}")
+        if not (math.isfinite(self.anchor_ttl_s) and self.anchor_ttl_s > 0):
+            raise OrchestratorError(f"space {self.space}: anchor_ttl_s must be a positive number of seconds")
+
+
+def space_plan(spec: SpaceSpec, settings: OrchestratorSettings, store_path: Path | None) -> ServicePlan:
+    """The global map of ``spec`` with the environment it needs beyond the common per-space variables.
+
+    ``store_path``: the SQLite file it keeps its map in (None: in memory only, lost when it ends).
+    """
+    env = {
+        "ARCOORD_STORE_PATH": str(store_path) if store_path is not None else "",
+        "ARCOORD_MAX_ANCHORS": str(spec.max_anchors),
+        "ARCOORD_ANCHOR_TTL_S": repr(float(spec.anchor_ttl_s)),
+    }
+    if settings.store_key:
+        env["ARCOORD_STORE_KEY"] = settings.store_key
+    if settings.vocabulary is not None:
+        env["ARCOORD_VOCABULARY"] = str(settings.vocabulary)
+    return ServicePlan(GLOBALMAP, "arcoord.globalmap", env)
+
+
 class ServiceState(str, enum.Enum):
     STARTING = "starting"
     SERVING = "serving"
@@ -184,6 +237,18 @@ class ServiceStatus:
     restarts: int = 0  # times it was started again after ending on its own
 
 
+def state_of(services: list[ServiceStatus]) -> str:
+    """``running`` (every service serving), ``degraded`` (one ended or is unhealthy), ``stopped`` or ``starting``."""
+    states = {s.state for s in services}
+    if states & {ServiceState.EXITED, ServiceState.UNHEALTHY, ServiceState.RESTARTING}:
+        return "degraded"
+    if states == {ServiceState.SERVING}:
+        return "running"
+    if states == {ServiceState.STOPPED}:
+        return "stopped"
+    return "starting"
+
+
 @dataclass
 class DeviceHandle:
     """A snapshot of a device placed on a backend."""
@@ -195,15 +260,7 @@ class DeviceHandle:
 
     @property
     def state(self) -> str:
-        """``running`` (every service serving), ``degraded`` (one ended or is unhealthy), or ``starting``."""
-        states = {s.state for s in self.services}
-        if states & {ServiceState.EXITED, ServiceState.UNHEALTHY, ServiceState.RESTARTING}:
-            return "degraded"
-        if states == {ServiceState.SERVING}:
-            return "running"
-        if states == {ServiceState.STOPPED}:
-            return "stopped"
-        return "starting"
+        return state_of(self.services)
 
     def service(self, name: str) -> ServiceStatus:
         for status in self.services:
@@ -214,10 +271,35 @@ class DeviceHandle:
         )
 
 
+@dataclass
+class SpaceHandle:
+    """A snapshot of a space's global map placed on a backend."""
+
+    spec: SpaceSpec
+    globalmap: ServiceStatus
+    store_path: str | None = None  # where its global map keeps its state, when this backend knows it
+    started_at: float = field(default_factory=time.time)  # Unix seconds
+
+    @property
+    def space(self) -> str:
+        return self.spec.space
+
+    @property
+    def state(self) -> str:
+        return state_of([self.globalmap])
+
+
 class Backend(abc.ABC):
-    """Runs the services of devices. Thread-safe: the API calls it from several threads."""
+    """Runs the services of devices and the global maps of spaces. Thread-safe: the API calls it from several
+    threads."""
 
     name: str
+    # Where the orchestrator's own state lives (``<data_dir>/orchestrator.sqlite``); None: nowhere on disk.
+    data_dir: Path | None = None
+
+    def check_device(self, spec: DeviceSpec) -> None:
+        """Raise now what ``start_device(spec)`` would refuse before starting anything (``NotServedError``,
+        ``StartError``), so a registration refused so is refused before its space is created."""
 
     @abc.abstractmethod
     def start_device(self, spec: DeviceSpec) -> DeviceHandle:
@@ -239,8 +321,30 @@ class Backend(abc.ABC):
         """Every device placed here."""
 
     @abc.abstractmethod
+    def start_space(self, spec: SpaceSpec) -> SpaceHandle:
+        """Start the global map of ``spec`` (on the store it left, if any) and return once it reports SERVING;
+        watch it from then on as a device's services are watched.
+
+        Raises ``SpaceExistsError``, ``NotServedError`` (a space this backend runs no global map for), or
+        ``StartError`` (having stopped whatever it started).
+        """
+
+    @abc.abstractmethod
+    def stop_space(self, space: str) -> None:
+        """Stop the space's global map and forget it (its store stays); ``UnknownSpaceError`` if it is not there."""
+
+    @abc.abstractmethod
+    def erase_space(self, space: str) -> None:
+        """Delete what the space's global map stored (its store file and folder), if this backend keeps it; the
+        global map must not run (``stop_space`` first)."""
+
+    @abc.abstractmethod
+    def space_status(self, space: str) -> SpaceHandle:
+        """The state of the space's global map; ``UnknownSpaceError`` if it is not there."""
+
+    @abc.abstractmethod
     def close(self) -> None:
-        """Stop every device; the backend is unusable afterwards."""
+        """Stop every device and every global map; the backend is unusable afterwards."""
 
 
 # Backends by name, as "module:Class", imported only when chosen (a local run needs no Kubernetes client).

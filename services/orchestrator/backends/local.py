@@ -1,23 +1,27 @@
-"""The local backend: each per-device service is an OS process on this host.
+"""The local backend: each per-device service, and each space's global map, is an OS process on this host.
 
 For a device it starts the decoder, one engine process per engine of the preset, and the selector,
 each in its own process group with its output in ``<run_dir>/<space>/<device>/<service>.log``, on free
-ports it allocates; it returns once every one reports SERVING on its gRPC health check. A watcher
-notices a service that ends on its own (a crash of a native library, say): it is logged once, counted,
-and started again with the same ports and settings and the next ``ARCOORD_GENERATION`` (an engine
-starts a new map epoch from it), at most ``restart_limit`` times within ``restart_window_s``; beyond
-that it stays ``exited`` and the device ``degraded``. Stopping a device sends SIGTERM, and SIGKILL
-after ``stop_grace_s``.
+ports it allocates; it returns once every one reports SERVING on its gRPC health check. A space's global
+map is one more such process (``<run_dir>/<space>/globalmap.log``), keeping its map in
+``<data_dir>/spaces/<space>/globalmap.sqlite``. A watcher notices a process that ends on its own (a crash of
+a native library, say): it is logged once, counted, and started again with the same ports and settings and
+the next ``ARCOORD_GENERATION`` (an engine starts a new map epoch from it; a global map reopens its store),
+at most ``restart_limit`` times within ``restart_window_s``; beyond that it stays ``exited`` and the device
+(or space) ``degraded``. Stopping sends SIGTERM, and SIGKILL after ``stop_grace_s``.
 """
 
 from __future__ import annotations
 
 import logging
+import shutil
 import tempfile
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypeVar
 
 from prometheus_client import Counter, Histogram
 
@@ -29,11 +33,17 @@ from arcoord.orchestrator.backends.base import (
     DeviceHandle,
     DeviceId,
     DeviceSpec,
+    ServicePlan,
     ServiceState,
     ServiceStatus,
+    SpaceExistsError,
+    SpaceHandle,
+    SpaceSpec,
     StartError,
     UnknownDeviceError,
+    UnknownSpaceError,
     device_plan,
+    space_plan,
 )
 from arcoord.orchestrator.processes import ChildProcess, PortAllocator, stop_all
 from arcoord.orchestrator.settings import OrchestratorSettings
@@ -42,7 +52,7 @@ log = logging.getLogger(__name__)
 
 SERVICE_EXITS = Counter(
     "arcoord_orchestrator_service_exits_total",
-    "Per-device services that ended on their own (not stopped by the orchestrator)",
+    "Per-device services and global maps that ended on their own (not stopped by the orchestrator)",
     ["space", "device", "service"],
 )
 DEVICE_START_SECONDS = Histogram(
@@ -51,14 +61,25 @@ DEVICE_START_SECONDS = Histogram(
     ["backend"],
     buckets=(0.5, 1, 2, 3, 5, 8, 13, 20, 30, 60),
 )
+GLOBALMAP_START_SECONDS = Histogram(
+    "arcoord_orchestrator_globalmap_start_seconds",
+    "Time from starting a space's global map until it reports SERVING",
+    ["backend"],
+    buckets=(0.5, 1, 2, 3, 5, 8, 13, 20, 30, 60),
+)
 
 SERVICE_RESTARTS = Counter(
     "arcoord_orchestrator_service_restarts_total",
-    "Per-device services started again after they ended on their own",
+    "Per-device services and global maps started again after they ended on their own",
     ["space", "device", "service"],
 )
 
 WATCH_INTERVAL_S = 0.25
+# Under run_dir when ARCOORD_DATA_DIR is unset: a name no space id can take (ids have no dot), so the state
+# never mixes with the logs' <run_dir>/<space>/ folders.
+DEFAULT_DATA_DIR = "orchestrator.data"
+SPACES_DIR = "spaces"
+GLOBALMAP_STORE = "globalmap.sqlite"
 
 
 @dataclass
@@ -93,15 +114,45 @@ class _Service:
         )
 
 
-@dataclass
-class _Device:
-    spec: DeviceSpec
-    services: list[_Service]
-    started_at: float = field(default_factory=time.time)
+class _Group:
+    """Processes started, watched and stopped together: the services of a device, or the global map of a space."""
+
+    key: DeviceId | str
+    space: str
+    device: str = ""  # the metrics' device label ("" for a space's global map)
+
+    def __init__(self, services: list[_Service]):
+        self.services = services
+        self.started_at = time.time()
+
+    def __str__(self) -> str:
+        return str(self.key)
+
+
+class _Device(_Group):
+    def __init__(self, spec: DeviceSpec, services: list[_Service]):
+        super().__init__(services)
+        self.spec = spec
+        self.key, self.space, self.device = spec.id, spec.space, spec.device
 
     def snapshot(self) -> DeviceHandle:
         return DeviceHandle(self.spec.id, self.spec, [s.snapshot() for s in self.services], self.started_at)
 
+
+class _Space(_Group):
+    def __init__(self, spec: SpaceSpec, store_path: Path, services: list[_Service]):
+        super().__init__(services)
+        self.spec, self.store_path = spec, store_path
+        self.key = self.space = spec.space
+
+    def __str__(self) -> str:
+        return f"space {self.space}"
+
+    def snapshot(self) -> SpaceHandle:
+        return SpaceHandle(self.spec, self.services[0].snapshot(), str(self.store_path), self.started_at)
+
+
+G = TypeVar("G", bound=_Group)
 
 _PORT_CLASH = "Address already in use"  # what a child's log ends with when its port was taken meanwhile
 
@@ -113,38 +164,31 @@ class LocalBackend(Backend):
         self._settings = settings
         self.run_dir = Path(settings.run_dir or tempfile.mkdtemp(prefix="arcoord-run-"))
         self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.data_dir = Path(settings.data_dir or self.run_dir / DEFAULT_DATA_DIR)
+        self.data_dir.mkdir(parents=True, exist_ok=True)
         self._ports = PortAllocator(settings.host)
         self._devices: dict[DeviceId, _Device] = {}
-        self._starting: set[DeviceId] = set()
+        self._spaces: dict[str, _Space] = {}
+        self._starting: set[DeviceId | str] = set()
         self._lock = threading.Lock()
         self._closed = threading.Event()
         self._watcher = threading.Thread(target=self._watch, name="arcoord-local-watcher", daemon=True)
         self._watcher.start()
 
-    # -- Backend -------------------------------------------------------------------------------------
+    # -- Backend: devices ----------------------------------------------------------------------------
+
+    def check_device(self, spec: DeviceSpec) -> None:
+        device_plan(spec, self._settings)
 
     def start_device(self, spec: DeviceSpec) -> DeviceHandle:
         device_id = spec.id
-        with self._lock:
-            if self._closed.is_set():
-                raise OrchestratorError("the local backend is closed")
-            if device_id in self._devices or device_id in self._starting:
-                raise DeviceExistsError(f"device {device_id} is already running")
-            self._starting.add(device_id)
+        self._reserve(device_id, self._devices, DeviceExistsError(f"device {device_id} is already running"))
         try:
             started = time.monotonic()
-            for attempt in (1, 2):
-                device = _Device(spec, self._spawn(spec))
-                try:
-                    self._wait_serving(device, started + self._settings.start_timeout_s)
-                    break
-                except StartError as exc:
-                    self._stop(device)
-                    # A port handed out free can be taken before the child binds it (another process's
-                    # ephemeral port, a Zenoh peer's listener): once, start again on fresh ports.
-                    if attempt == 2 or _PORT_CLASH not in str(exc):
-                        raise
-                    log.warning("%s: a port was taken before its service bound it; starting again", device_id)
+            env = {"ARCOORD_SPACE": spec.space, "ARCOORD_DEVICE": spec.device}
+            folder = self.run_dir / spec.space / spec.device
+            plans = device_plan(spec, self._settings)
+            device = self._start_group(str(device_id), plans, env, folder, lambda services: _Device(spec, services))
             DEVICE_START_SECONDS.labels(self.name).observe(time.monotonic() - started)
             with self._lock:
                 self._devices[device_id] = device
@@ -178,27 +222,121 @@ class LocalBackend(Backend):
         with self._lock:
             return [device.snapshot() for device in self._devices.values()]
 
+    # -- Backend: spaces -----------------------------------------------------------------------------
+
+    def _store_path(self, space: str) -> Path:
+        """The SQLite file of the space's global map."""
+        return self.data_dir / SPACES_DIR / space / GLOBALMAP_STORE
+
+    def start_space(self, spec: SpaceSpec) -> SpaceHandle:
+        space = spec.space
+        self._reserve(space, self._spaces, SpaceExistsError(f"the global map of space {space} is already running"))
+        try:
+            started = time.monotonic()
+            store_path = self._store_path(space)
+            try:
+                store_path.parent.mkdir(parents=True, exist_ok=True)
+            except OSError as exc:
+                raise StartError(f"space {space}: cannot create the folder of its store: {exc}") from None
+            plan = space_plan(spec, self._settings, store_path)
+            group = self._start_group(
+                f"space {space}", [plan], {"ARCOORD_SPACE": space}, self.run_dir / space,
+                lambda services: _Space(spec, store_path, services),
+            )  # fmt: skip
+            GLOBALMAP_START_SECONDS.labels(self.name).observe(time.monotonic() - started)
+            with self._lock:
+                self._spaces[space] = group
+            service = group.services[0]
+            log.info(
+                "space %s: global map started in %.1f s (pid %d, grpc %s, store %s)",
+                space, time.monotonic() - started, service.process.pid, service.grpc, store_path,
+            )  # fmt: skip
+            return group.snapshot()
+        finally:
+            with self._lock:
+                self._starting.discard(space)
+
+    def stop_space(self, space: str) -> None:
+        with self._lock:
+            group = self._spaces.pop(space, None)
+        if group is None:
+            raise UnknownSpaceError(f"no global map of space {space} runs here")
+        self._stop(group)
+        log.info("space %s: global map stopped", space)
+
+    def erase_space(self, space: str) -> None:
+        with self._lock:
+            if space in self._spaces or space in self._starting:
+                raise OrchestratorError(f"space {space}: its global map runs; stop it before erasing its store")
+        folder = self._store_path(space).parent
+        try:
+            if folder.exists():
+                shutil.rmtree(folder)
+        except OSError as exc:
+            raise OrchestratorError(f"space {space}: cannot delete its store folder {folder}: {exc}") from None
+        log.info("space %s: store folder %s deleted", space, folder)
+
+    def space_status(self, space: str) -> SpaceHandle:
+        with self._lock:
+            group = self._spaces.get(space)
+            if group is None:
+                raise UnknownSpaceError(f"no global map of space {space} runs here")
+            return group.snapshot()
+
     def close(self) -> None:
         with self._lock:
             self._closed.set()
-            devices = list(self._devices.values())
+            groups: list[_Group] = [*self._devices.values(), *self._spaces.values()]
             self._devices.clear()
-        for device in devices:
-            self._stop(device)
+            self._spaces.clear()
+        for group in groups:  # devices first: they stop publishing to their space's global map
+            self._stop(group)
         self._watcher.join(timeout=2.0)
 
     # -- processes -----------------------------------------------------------------------------------
 
-    def _spawn(self, spec: DeviceSpec) -> list[_Service]:
+    def _reserve(self, key: DeviceId | str, running: dict, exists: OrchestratorError) -> None:
+        with self._lock:
+            if self._closed.is_set():
+                raise OrchestratorError("the local backend is closed")
+            if key in running or key in self._starting:
+                raise exists
+            self._starting.add(key)
+
+    def _current(self, group: _Group) -> bool:
+        """Whether ``group`` is still the one running under its key (not stopped meanwhile)."""
+        running = self._devices if isinstance(group, _Device) else self._spaces
+        return running.get(group.key) is group
+
+    def _start_group(
+        self, label: str, plans: list[ServicePlan], env: dict[str, str], folder: Path,
+        make: Callable[[list[_Service]], G],
+    ) -> G:  # fmt: skip
+        """The processes of ``plans`` started and SERVING (``make`` wraps them), else ``StartError`` with none left."""
+        deadline = time.monotonic() + self._settings.start_timeout_s
+        retried = False
+        while True:
+            group = make(self._spawn(label, plans, env, folder))
+            try:
+                self._wait_serving(group, deadline)
+                return group
+            except StartError as exc:
+                self._stop(group)
+                # A port handed out free can be taken before the child binds it (another process's
+                # ephemeral port, a Zenoh peer's listener): once, start again on fresh ports.
+                if retried or _PORT_CLASH not in str(exc):
+                    raise
+                retried = True
+                log.warning("%s: a port was taken before its service bound it; starting again", label)
+
+    def _spawn(self, label: str, plans: list[ServicePlan], common: dict[str, str], folder: Path) -> list[_Service]:
         s = self._settings
-        folder = self.run_dir / spec.space / spec.device
         services: list[_Service] = []
         try:
-            for plan in device_plan(spec, s):
+            for plan in plans:
                 grpc_port, metrics_port = self._ports.allocate(), self._ports.allocate()
                 env = {
-                    "ARCOORD_SPACE": spec.space,
-                    "ARCOORD_DEVICE": spec.device,
+                    **common,
                     "ARCOORD_HOST": s.host,
                     "ARCOORD_GRPC_PORT": str(grpc_port),
                     "ARCOORD_METRICS_PORT": str(metrics_port),
@@ -219,28 +357,28 @@ class LocalBackend(Backend):
                 except OrchestratorError as exc:
                     self._ports.release(grpc_port)
                     self._ports.release(metrics_port)
-                    raise StartError(f"{spec.id}: {exc}") from None
+                    raise StartError(f"{label}: {exc}") from None
                 services.append(_Service(plan.name, process, grpc_port, metrics_port, s.host, plan.module, env))
         except StartError:
-            self._stop(_Device(spec, services))
+            self._stop_services(services)
             raise
         return services
 
-    def _wait_serving(self, device: _Device, deadline: float) -> None:
+    def _wait_serving(self, group: _Group, deadline: float) -> None:
         """Every service SERVING before ``deadline``, else ``StartError`` naming the first one that is not."""
-        for service in device.services:
+        for service in group.services:
             while True:
                 code = service.process.poll()
                 if code is not None:
                     service.state, service.exit_code = ServiceState.EXITED, code
                     raise StartError(
-                        f"{device.spec.id}: {service.name} exited with code {code} before serving; "
+                        f"{group}: {service.name} exited with code {code} before serving; "
                         f"its log ({service.process.log_path}) ends:\n{service.process.log_tail()}"
                     )
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     raise StartError(
-                        f"{device.spec.id}: {service.name} not SERVING after {self._settings.start_timeout_s:.0f} s; "
+                        f"{group}: {service.name} not SERVING after {self._settings.start_timeout_s:.0f} s; "
                         f"its log ({service.process.log_path}) ends:\n{service.process.log_tail()}"
                     )
                 try:
@@ -250,12 +388,15 @@ class LocalBackend(Backend):
                 service.state = ServiceState.SERVING
                 break
 
-    def _stop(self, device: _Device) -> None:
-        for service in device.services:
+    def _stop(self, group: _Group) -> None:
+        self._stop_services(group.services)
+
+    def _stop_services(self, services: list[_Service]) -> None:
+        for service in services:
             if service.state in (ServiceState.STARTING, ServiceState.SERVING):
                 service.state = ServiceState.STOPPED
-        stop_all([s.process for s in device.services], self._settings.stop_grace_s)
-        for service in device.services:
+        stop_all([s.process for s in services], self._settings.stop_grace_s)
+        for service in services:
             if service.exit_code is None:
                 service.exit_code = service.process.poll()
             self._ports.release(service.grpc_port)
@@ -264,30 +405,30 @@ class LocalBackend(Backend):
     def _watch(self) -> None:
         while not self._closed.wait(WATCH_INTERVAL_S):
             with self._lock:
-                devices = list(self._devices.values())
-            for device in devices:
-                for service in device.services:
+                groups: list[_Group] = [*self._devices.values(), *self._spaces.values()]
+            for group in groups:
+                for service in group.services:
                     if service.state is ServiceState.SERVING:
-                        self._check_exit(device, service)
+                        self._check_exit(group, service)
                     elif service.state is ServiceState.RESTARTING:
-                        self._check_restarted(device, service)
+                        self._check_restarted(group, service)
 
-    def _check_exit(self, device: _Device, service: _Service) -> None:
+    def _check_exit(self, group: _Group, service: _Service) -> None:
         code = service.process.poll()
         if code is None:
             return
         with self._lock:
-            if self._devices.get(device.spec.id) is not device or service.state is not ServiceState.SERVING:
+            if not self._current(group) or service.state is not ServiceState.SERVING:
                 return  # being stopped on purpose
             service.state, service.exit_code = ServiceState.EXITED, code
-        SERVICE_EXITS.labels(device.spec.space, device.spec.device, service.name).inc()
+        SERVICE_EXITS.labels(group.space, group.device, service.name).inc()
         now = time.monotonic()
         recent = [t for t in service.restarted_at if now - t < self._settings.restart_window_s]
         restart = len(recent) < self._settings.restart_limit
         window_s = self._settings.restart_window_s
         log.warning(
             "%s: %s (pid %d) exited with code %d (%s); its log (%s) ends:\n%s",
-            device.spec.id,
+            group,
             service.name,
             service.process.pid,
             code,
@@ -296,9 +437,9 @@ class LocalBackend(Backend):
             service.process.log_tail(),
         )
         if restart:
-            self._restart(device, service, now)
+            self._restart(group, service, now)
 
-    def _restart(self, device: _Device, service: _Service, now: float) -> None:
+    def _restart(self, group: _Group, service: _Service, now: float) -> None:
         service.generation += 1
         service.restarted_at.append(now)
         service.env["ARCOORD_GENERATION"] = str(service.generation)
@@ -307,18 +448,18 @@ class LocalBackend(Backend):
                 service.name, self._settings.python, service.module, service.env, service.process.log_path
             )
         except OrchestratorError as exc:
-            log.warning("%s: %s not started again: %s", device.spec.id, service.name, exc)
+            log.warning("%s: %s not started again: %s", group, service.name, exc)
             return
         with self._lock:
-            if self._devices.get(device.spec.id) is not device:  # stopped meanwhile
+            if not self._current(group):  # stopped meanwhile
                 process.stop(self._settings.stop_grace_s)
                 return
             service.process, service.exit_code = process, None
             service.state = ServiceState.RESTARTING
             service.serving_deadline = now + self._settings.start_timeout_s
-        SERVICE_RESTARTS.labels(device.spec.space, device.spec.device, service.name).inc()
+        SERVICE_RESTARTS.labels(group.space, group.device, service.name).inc()
 
-    def _check_restarted(self, device: _Device, service: _Service) -> None:
+    def _check_restarted(self, group: _Group, service: _Service) -> None:
         code = service.process.poll()
         serving = False
         if code is None:
@@ -329,13 +470,13 @@ class LocalBackend(Backend):
                 if time.monotonic() < service.serving_deadline:
                     return
         with self._lock:
-            if self._devices.get(device.spec.id) is not device or service.state is not ServiceState.RESTARTING:
+            if not self._current(group) or service.state is not ServiceState.RESTARTING:
                 return
             if serving:
                 service.state = ServiceState.SERVING
                 log.info(
                     "%s: %s serving again (pid %d, generation %d)",
-                    device.spec.id,
+                    group,
                     service.name,
                     service.process.pid,
                     service.generation,

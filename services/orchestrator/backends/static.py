@@ -12,6 +12,12 @@ running, ready for the device's next registration.
 What a registration carries that only a service's start-up environment sets (its calibration, the video
 size) is not applied: the containers use their own ``ARCOORD_CALIBRATION``. Run-time parameters still pass
 through ``configure`` (gRPC Configure), as with any backend.
+
+Spaces: compose runs one global map per space, found at ``ARCOORD_STATIC_GLOBALMAPS`` (``space=host:port,...``;
+it must name the static device's space). Starting a space waits until its global map reports SERVING and its
+``Stats`` say it is the global map of that space; other spaces are refused (``NotServedError``). Its health is
+watched as the device's services are. A space's quotas of anchors are the container's own settings
+(``ARCOORD_MAX_ANCHORS``, ``ARCOORD_ANCHOR_TTL_S``), and erasing a space leaves the container's store alone.
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ from arcoord.common.errors import ArcoordError, OrchestratorError
 from arcoord.common.keys import check_id
 from arcoord.engines import registry as engine_registry
 from arcoord.orchestrator.backends.base import (
+    GLOBALMAP,
     Backend,
     DeviceExistsError,
     DeviceHandle,
@@ -37,11 +44,15 @@ from arcoord.orchestrator.backends.base import (
     NotServedError,
     ServiceState,
     ServiceStatus,
+    SpaceExistsError,
+    SpaceHandle,
+    SpaceSpec,
     StartError,
     UnknownDeviceError,
+    UnknownSpaceError,
     engines_of,
 )
-from arcoord.orchestrator.backends.local import DEVICE_START_SECONDS
+from arcoord.orchestrator.backends.local import DEVICE_START_SECONDS, GLOBALMAP_START_SECONDS
 from arcoord.orchestrator.settings import OrchestratorSettings
 
 log = logging.getLogger(__name__)
@@ -74,6 +85,14 @@ def parse_device(text: str) -> DeviceId:
     return DeviceId(space, device)
 
 
+def _address(text: str) -> str | None:
+    """``host:port`` if ``text`` is one, else None."""
+    host, colon, port = text.rpartition(":")
+    if not colon or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        return None
+    return text
+
+
 def parse_services(text: str) -> list[StaticService]:
     """``name=host:port,...`` of ARCOORD_STATIC_SERVICES: a decoder, a selector and any engines, each once."""
     if not text.strip():
@@ -86,8 +105,7 @@ def parse_services(text: str) -> list[StaticService]:
         if not item:
             continue
         name, equals, address = (s.strip() for s in item.partition("="))
-        host, colon, port = address.rpartition(":")
-        if not equals or not name or not colon or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        if not equals or not name or _address(address) is None:
             raise OrchestratorError(
                 f"ARCOORD_STATIC_SERVICES: {item!r} is not name=host:port (e.g. decoder=decoder:7801)"
             )
@@ -107,6 +125,43 @@ def parse_services(text: str) -> list[StaticService]:
     return services
 
 
+def parse_globalmaps(text: str, device_id: DeviceId) -> dict[str, str]:
+    """``space=host:port,...`` of ARCOORD_STATIC_GLOBALMAPS: the global map of each space compose runs, the static
+    device's space among them."""
+    example = f"{device_id.space}=globalmap:7803"
+    maps: dict[str, str] = {}
+    for item in (part.strip() for part in text.split(",")):
+        if not item:
+            continue
+        space, equals, address = (s.strip() for s in item.partition("="))
+        if not equals or _address(address) is None:
+            raise OrchestratorError(f"ARCOORD_STATIC_GLOBALMAPS: {item!r} is not space=host:port (e.g. {example})")
+        try:
+            check_id(space, "space")
+        except ArcoordError as exc:
+            raise OrchestratorError(f"ARCOORD_STATIC_GLOBALMAPS: {exc}") from None
+        if space in maps:
+            raise OrchestratorError(f"ARCOORD_STATIC_GLOBALMAPS names space {space!r} twice")
+        maps[space] = address
+    if device_id.space not in maps:
+        raise OrchestratorError(
+            f"ARCOORD_STATIC_GLOBALMAPS (space=host:port,..., e.g. {example}) must name the global map of "
+            f"{device_id.space}, the space of ARCOORD_STATIC_DEVICE"
+        )
+    return maps
+
+
+class _Space:
+    def __init__(self, spec: SpaceSpec, address: str):
+        self.spec = spec
+        self.address = address
+        self.state = ServiceState.SERVING
+        self.started_at = time.time()
+
+    def snapshot(self) -> SpaceHandle:
+        return SpaceHandle(self.spec, ServiceStatus(GLOBALMAP, self.address, 0, self.state), None, self.started_at)
+
+
 class _Device:
     def __init__(self, spec: DeviceSpec, services: list[StaticService]):
         self.spec = spec
@@ -124,6 +179,8 @@ class StaticBackend(Backend):
         self.engines = tuple(
             s.name.removeprefix(ENGINE_PREFIX) for s in self.services if s.name.startswith(ENGINE_PREFIX)
         )
+        self.globalmaps = parse_globalmaps(settings.static_globalmaps, self.device_id)
+        self.data_dir = settings.data_dir
         default = engines_of(settings.default_engines)  # checked by the settings
         if sorted(default) != sorted(self.engines):
             log.warning(
@@ -133,17 +190,24 @@ class StaticBackend(Backend):
             )
         self._device: _Device | None = None
         self._starting = False
+        self._spaces: dict[str, _Space] = {}
+        self._spaces_starting: set[str] = set()
         self._lock = threading.Lock()
         self._closed = threading.Event()
         self._channels = {s.name: grpc.insecure_channel(s.address) for s in self.services}
+        self._map_channels = {space: grpc.insecure_channel(address) for space, address in self.globalmaps.items()}
         self._watcher = threading.Thread(target=self._watch, name="arcoord-static-watcher", daemon=True)
         self._watcher.start()
         log.info(
-            "static backend: serves only %s, at %s", self.device_id,
+            "static backend: serves only %s, at %s; global maps: %s", self.device_id,
             ", ".join(f"{s.name} {s.address}" for s in self.services),
+            ", ".join(f"{space} {address}" for space, address in self.globalmaps.items()),
         )
 
     # -- Backend -------------------------------------------------------------------------------------
+
+    def check_device(self, spec: DeviceSpec) -> None:
+        self._check_served(spec)
 
     def start_device(self, spec: DeviceSpec) -> DeviceHandle:
         self._check_served(spec)
@@ -187,12 +251,62 @@ class StaticBackend(Backend):
         with self._lock:
             return [] if self._device is None else [self._snapshot(self._device)]
 
+    def start_space(self, spec: SpaceSpec) -> SpaceHandle:
+        space = spec.space
+        address = self.globalmaps.get(space)
+        if address is None:
+            raise NotServedError(
+                f"this orchestrator (static backend) runs no global map for space {space} (ARCOORD_STATIC_GLOBALMAPS "
+                f"names {', '.join(self.globalmaps)}): add a globalmap block for it to the compose file"
+            )
+        with self._lock:
+            if self._closed.is_set():
+                raise OrchestratorError("the static backend is closed")
+            if space in self._spaces or space in self._spaces_starting:
+                raise SpaceExistsError(f"space {space} is already served")
+            self._spaces_starting.add(space)
+        try:
+            started = time.monotonic()
+            self._wait_identified(
+                f"space {space}", GLOBALMAP, address, (GLOBALMAP, space, ""), started + self._settings.start_timeout_s
+            )
+            GLOBALMAP_START_SECONDS.labels(self.name).observe(time.monotonic() - started)
+            entry = _Space(spec, address)
+            with self._lock:
+                self._spaces[space] = entry
+                handle = entry.snapshot()
+            log.info(
+                "space %s: its global map serves at %s (its quotas of anchors are the container's settings)",
+                space, address,
+            )  # fmt: skip
+            return handle
+        finally:
+            with self._lock:
+                self._spaces_starting.discard(space)
+
+    def stop_space(self, space: str) -> None:
+        with self._lock:
+            if self._spaces.pop(space, None) is None:
+                raise UnknownSpaceError(f"no space {space} is served")
+        log.info("space %s forgotten (its global map keeps running)", space)
+
+    def erase_space(self, space: str) -> None:
+        log.info("space %s: its global map's store belongs to its container (not erased)", space)
+
+    def space_status(self, space: str) -> SpaceHandle:
+        with self._lock:
+            entry = self._spaces.get(space)
+            if entry is None:
+                raise UnknownSpaceError(f"no space {space} is served")
+            return entry.snapshot()
+
     def close(self) -> None:
         with self._lock:
             self._closed.set()
             self._device = None
-        self._watcher.join(timeout=CHECK_TIMEOUT_S * len(self.services) + 2.0)
-        for channel in self._channels.values():
+            self._spaces.clear()
+        self._watcher.join(timeout=CHECK_TIMEOUT_S * (len(self.services) + len(self.globalmaps)) + 2.0)
+        for channel in (*self._channels.values(), *self._map_channels.values()):
             channel.close()
 
     # -- checks --------------------------------------------------------------------------------------
@@ -211,31 +325,40 @@ class StaticBackend(Backend):
     def _wait_serving(self, deadline: float) -> None:
         """Every service SERVING and being what it is said to be before ``deadline``, else ``StartError``."""
         for service in self.services:
-            remaining = deadline - time.monotonic()
-            try:
-                wait_healthy(service.address, timeout_s=max(remaining, 0.1))
-                reply = stats(service.address, timeout_s=max(min(deadline - time.monotonic(), 5.0), 1.0))
-            except ControlError as exc:
-                raise StartError(f"{self.device_id}: {service.name} at {service.address}: {exc}") from None
-            except grpc.RpcError as exc:
-                raise StartError(
-                    f"{self.device_id}: {service.name} at {service.address}: Stats failed: {exc.code().name}"
-                ) from None
-            found = (reply.service, reply.space, reply.device)
-            if found != (service.name, *self.device_id):
-                raise StartError(
-                    f"{self.device_id}: {service.address} is {reply.service or '?'} of "
-                    f"{reply.space or '?'}/{reply.device or '?'}, not {service.name} of {self.device_id} "
-                    "(ARCOORD_STATIC_SERVICES or the containers' ARCOORD_SPACE/ARCOORD_DEVICE are wrong)"
-                )
+            self._wait_identified(str(self.device_id), service.name, service.address, (service.name, *self.device_id),
+                                  deadline)  # fmt: skip
+
+    @staticmethod
+    def _wait_identified(label: str, name: str, address: str, expected: tuple[str, str, str], deadline: float) -> None:
+        """``address`` SERVING before ``deadline`` and its Stats naming ``expected`` (service, space, device), else
+        ``StartError``."""
+        remaining = deadline - time.monotonic()
+        try:
+            wait_healthy(address, timeout_s=max(remaining, 0.1))
+            reply = stats(address, timeout_s=max(min(deadline - time.monotonic(), 5.0), 1.0))
+        except ControlError as exc:
+            raise StartError(f"{label}: {name} at {address}: {exc}") from None
+        except grpc.RpcError as exc:
+            raise StartError(f"{label}: {name} at {address}: Stats failed: {exc.code().name}") from None
+        found = (reply.service, reply.space, reply.device)
+        if found != expected:
+            def who(service: str, space: str, device: str) -> str:
+                return f"{service or '?'} of {space or '?'}" + (f"/{device or '?'}" if device or expected[2] else "")
+
+            setting = "ARCOORD_STATIC_SERVICES" if expected[2] else "ARCOORD_STATIC_GLOBALMAPS"
+            raise StartError(
+                f"{label}: {address} is {who(*found)}, not {who(*expected)} ({setting} or the containers' "
+                f"ARCOORD_SPACE{'/ARCOORD_DEVICE' if expected[2] else ''} are wrong)"
+            )
 
     def _snapshot(self, device: _Device) -> DeviceHandle:
         services = [ServiceStatus(s.name, s.address, 0, device.states[s.name]) for s in self.services]
         return DeviceHandle(device.spec.id, device.spec, services, device.started_at)
 
-    def _check(self, service: StaticService) -> tuple[bool, str]:
-        """Whether ``service`` reports SERVING now, and what it reported."""
-        stub = health_pb2_grpc.HealthStub(self._channels[service.name])
+    @staticmethod
+    def _check(channel: grpc.Channel) -> tuple[bool, str]:
+        """Whether the server on ``channel`` reports SERVING now, and what it reported."""
+        stub = health_pb2_grpc.HealthStub(channel)
         try:
             reply = stub.Check(health_pb2.HealthCheckRequest(service=CONTROL_SERVICE), timeout=CHECK_TIMEOUT_S)
         except grpc.RpcError as exc:
@@ -247,12 +370,13 @@ class StaticBackend(Backend):
 
     def _watch(self) -> None:
         while not self._closed.wait(WATCH_INTERVAL_S):
+            self._watch_spaces()
             with self._lock:
                 device = self._device
             if device is None:
                 continue
             for service in self.services:
-                serving, reported = self._check(service)
+                serving, reported = self._check(self._channels[service.name])
                 state = ServiceState.SERVING if serving else ServiceState.UNHEALTHY
                 with self._lock:
                     if self._device is not device or device.states[service.name] is state:
@@ -265,3 +389,21 @@ class StaticBackend(Backend):
                         "%s: %s at %s is not serving (%s): the device is degraded", device.spec.id, service.name,
                         service.address, reported,
                     )
+
+    def _watch_spaces(self) -> None:
+        with self._lock:
+            spaces = list(self._spaces.values())
+        for entry in spaces:
+            serving, reported = self._check(self._map_channels[entry.spec.space])
+            state = ServiceState.SERVING if serving else ServiceState.UNHEALTHY
+            with self._lock:
+                if self._spaces.get(entry.spec.space) is not entry or entry.state is state:
+                    continue
+                entry.state = state
+            if serving:
+                log.info("space %s: its global map at %s serves again", entry.spec.space, entry.address)
+            else:
+                log.warning(
+                    "space %s: its global map at %s is not serving (%s): the space is degraded", entry.spec.space,
+                    entry.address, reported,
+                )

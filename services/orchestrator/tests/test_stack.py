@@ -77,7 +77,7 @@ def test_arcoord_up_runs_and_stops_everything(stop_signal, registration, tmp_pat
         reply = httpx.post(f"{api_url}/v1/devices", json=registration("phone1"), timeout=60)
         assert reply.status_code == 201, reply.text
         descendants = psutil.Process(up.pid).children(recursive=True)
-        assert len(descendants) == 3  # gateway, decoder, selector
+        assert len(descendants) == 4  # gateway, the space's global map, decoder, selector
         up.send_signal(stop_signal)
         rest, _ = up.communicate(timeout=30)
         output.append(rest)

@@ -10,7 +10,7 @@ import pytest
 from arcoord.common.errors import OrchestratorError
 from arcoord.orchestrator.backends import create_backend
 from arcoord.orchestrator.backends import static as static_backend
-from arcoord.orchestrator.testing import StandInPipeline
+from arcoord.orchestrator.testing import StandInGlobalMap, StandInPipeline
 
 ADMIN = "static-admin-token"
 ENGINE = "orbslam3-mono-inertial"
@@ -34,16 +34,22 @@ def pipeline() -> Iterator[StandInPipeline]:
 
 
 @pytest.fixture
+def globalmap() -> Iterator[StandInGlobalMap]:
+    with StandInGlobalMap("demo") as stand_in:
+        yield stand_in
+
+
+@pytest.fixture
 def fast_watch(monkeypatch):
     monkeypatch.setattr(static_backend, "WATCH_INTERVAL_S", 0.1)
 
 
 @pytest.fixture
-def static_api(serve, pipeline, fast_watch) -> Callable:
+def static_api(serve, pipeline, globalmap, fast_watch) -> Callable:
     def start(**overrides):
         values = dict(
             backend="static", admin_token=ADMIN, static_device="demo/phone1", static_services=pipeline.setting,
-            start_timeout_s=5.0,
+            static_globalmaps=globalmap.setting, start_timeout_s=5.0,
         )
         return serve(**(values | overrides))
 
@@ -130,12 +136,13 @@ def test_services_not_serving_in_time_are_503(static_api, pipeline, registration
     assert api.http.post("/v1/devices", json=body(registration)).status_code == 201
 
 
-def test_a_service_of_another_device_at_the_address_is_503(serve, pipeline, registration, fast_watch):
+def test_a_service_of_another_device_at_the_address_is_503(serve, pipeline, globalmap, registration, fast_watch):
     other = StandInPipeline("demo", "phone9", ENGINE).serve()
     try:
         pipeline.serve()
         services = pipeline.setting.replace(pipeline.servers["selector"].address, other.servers["selector"].address)
-        api = serve(backend="static", admin_token=ADMIN, static_device="demo/phone1", static_services=services)
+        api = serve(backend="static", admin_token=ADMIN, static_device="demo/phone1", static_services=services,
+                    static_globalmaps=globalmap.setting)
         reply = api.http.post("/v1/devices", json=body(registration))
         assert reply.status_code == 503, reply.text
         assert "is selector of demo/phone9, not selector of demo/phone1" in reply.json()["detail"]
@@ -179,12 +186,17 @@ def test_a_service_that_stops_serving_degrades_the_device(static_api, pipeline, 
         ({"static_services": "decoder=d:1,selector=s:2,engine:nope=e:3"}, "'engine:nope' is not a service"),
         ({"static_services": "decoder=d:1,selector=s:2,decoder=d:3"}, "names 'decoder' twice"),
         ({"static_services": "decoder=d:1,selector=s:99999"}, "not name=host:port"),
+        ({"static_globalmaps": ""}, "ARCOORD_STATIC_GLOBALMAPS .* must name the global map of demo"),
+        ({"static_globalmaps": "lab=globalmap:7803"}, "must name the global map of demo"),
+        ({"static_globalmaps": "demo=globalmap"}, "'demo=globalmap' is not space=host:port"),
+        ({"static_globalmaps": "demo=g:1,a/b=g:2"}, "ARCOORD_STATIC_GLOBALMAPS: space 'a/b'"),
+        ({"static_globalmaps": "demo=g:1,demo=g:2"}, "names space 'demo' twice"),
     ],
 )
 def test_bad_static_settings_fail_at_start(make_settings, overrides, needle):
     values = dict(
         backend="static", admin_token=ADMIN, static_device="demo/phone1",
-        static_services="decoder=decoder:7801,selector=selector:7802",
+        static_services="decoder=decoder:7801,selector=selector:7802", static_globalmaps="demo=globalmap:7803",
     )
     with pytest.raises(OrchestratorError, match=needle):
         create_backend(make_settings(**(values | overrides)))
@@ -199,6 +211,7 @@ def test_compose_style_settings_build_the_backend(make_settings):
     backend = create_backend(make_settings(
         backend="static", admin_token=ADMIN, static_device="demo/phone1",
         static_services=f"decoder=decoder:7801, engine:{ENGINE}=engine-orbslam3:7810 ,selector=selector:7802",
+        static_globalmaps="demo=globalmap:7803, lab=globalmap-lab:7803",
     ))
     try:
         assert backend.name == "static" and tuple(backend.device_id) == ("demo", "phone1")
@@ -206,5 +219,55 @@ def test_compose_style_settings_build_the_backend(make_settings):
             ("decoder", "decoder:7801"), (f"engine:{ENGINE}", "engine-orbslam3:7810"), ("selector", "selector:7802")
         ]
         assert backend.engines == (ENGINE,) and backend.list() == []
+        assert backend.globalmaps == {"demo": "globalmap:7803", "lab": "globalmap-lab:7803"}
     finally:
         backend.close()
+
+
+def test_spaces_are_served_by_the_configured_global_maps(static_api, pipeline, globalmap, registration):
+    api = static_api()
+    pipeline.serve()
+    reply = api.http.post("/v1/spaces", json={"space": "demo", "max_devices": 1})
+    assert reply.status_code == 201, reply.text
+    space = reply.json()
+    assert space["globalmap"]["grpc"] == globalmap.server.address and space["globalmap"]["state"] == "serving"
+    assert space["globalmap"]["pid"] is None and space["globalmap"]["metrics"] == 0 and space["store"] is None
+
+    refused = api.http.post("/v1/spaces", json={"space": "lab"})
+    assert refused.status_code == 403
+    assert "runs no global map for space lab (ARCOORD_STATIC_GLOBALMAPS names demo)" in refused.json()["detail"]
+
+    detail = api.http.get("/v1/spaces/demo").json()
+    assert detail["state"] == "running" and detail["globalmap"]["stats"]["uptime_s"] > 0
+    assert detail["status"] is None and detail["status_error"].startswith("status failed: UNIMPLEMENTED")
+
+    assert api.http.post("/v1/devices", json=body(registration)).status_code == 201
+    assert [d["device"] for d in api.http.get("/v1/spaces/demo").json()["devices"]] == ["phone1"]
+    # The stand-in serves no GlobalMap: the device is deleted all the same, the header says what failed.
+    deleted = api.http.delete("/v1/devices/demo/phone1")
+    assert deleted.status_code == 204
+    forgotten = deleted.headers["X-Arcoord-Forget-Device"]
+    assert forgotten.startswith("failed; space demo: ForgetDevice failed: UNIMPLEMENTED")
+
+    globalmap.server.set_serving(False)
+    wait_for(lambda: api.http.get("/v1/spaces/demo").json()["state"] == "degraded", what="the space to be degraded")
+    assert api.http.get("/v1/spaces/demo").json()["globalmap"]["state"] == "unhealthy"
+    anchors = api.http.get("/v1/spaces/demo/anchors")
+    assert anchors.status_code == 503 and "unhealthy, not serving" in anchors.json()["detail"]
+    globalmap.server.set_serving(True)
+    wait_for(lambda: api.http.get("/v1/spaces/demo").json()["state"] == "running", what="the space to run again")
+
+    # Deleting the space forgets it; compose's global map keeps running.
+    assert api.http.delete("/v1/spaces/demo").status_code == 204
+    assert api.http.get("/v1/spaces").json() == []
+    assert api.http.post("/v1/spaces", json={"space": "demo"}).status_code == 201
+
+
+def test_a_global_map_of_another_space_at_the_address_is_503(serve, pipeline, fast_watch):
+    with StandInGlobalMap("lab") as other:
+        api = serve(backend="static", admin_token=ADMIN, static_device="demo/phone1", static_services=pipeline.setting,
+                    static_globalmaps=f"demo={other.server.address}", start_timeout_s=2.0)
+        reply = api.http.post("/v1/spaces", json={"space": "demo"})
+        assert reply.status_code == 503, reply.text
+        assert "is globalmap of lab, not globalmap of demo (ARCOORD_STATIC_GLOBALMAPS" in reply.json()["detail"]
+        assert api.http.get("/v1/spaces").json() == []
