@@ -47,8 +47,10 @@ def add_parser(subparsers) -> None:
     latency.set_defaults(func=run_latency)
 
     from arcoord.cli.accuracy import add_parser as add_accuracy
+    from arcoord.cli.coordination import add_parser as add_coordination
 
     add_accuracy(sub)
+    add_coordination(sub)
 
 
 def _photometry(mode: str):

@@ -192,6 +192,10 @@ def run_live(
             collectors[d.name] = PoseCollector(bus, space, d.name, device_engines)
             names = ", ".join(f"{s['name']} (pid {s['pid']})" for s in reply["services"])
             console.print(f"registered {space}/{d.name}: {names}")
+        with stack.client() as client:
+            space_out = client.get(f"/v1/spaces/{space}").json()
+        if (space_out.get("globalmap") or {}).get("pid"):
+            service_pids[f"{space}/globalmap"] = space_out["globalmap"]["pid"]
         setup_s = time.monotonic() - started
         children = []
         for d in devices:
@@ -271,7 +275,7 @@ def run_live(
     cpu_ms_per_frame = {}  # a device's services per frame of that device; shared services per frame of all
     for name in service_pids:
         if cpu_before.get(name) is not None and cpu_after.get(name) is not None:
-            device = name.split("/", 1)[0] if "/" in name else None
+            device = name.split("/", 1)[0] if "/" in name and name.split("/", 1)[0] in results else None
             frames = results[device].frames_sent if device in results else frames_sent
             cpu_ms_per_frame[name] = 1e3 * (cpu_after[name] - cpu_before[name]) / max(frames, 1)
     within = float(np.mean(np.asarray(e2e_ms) <= DISPLAY_BUDGET_MS)) if e2e_ms else 0.0  # share of the poses back

@@ -132,6 +132,103 @@ class StreamResult:
         }
 
 
+class DeviceStreamer:
+    """One simulated device's session, a frame at a time: ``send(i)`` encodes frame ``i`` and sends it with its IMU
+    at its capture time on the device clock (``pace``) or at once; the poses that come back are recorded.
+
+    A context manager (the device's ``DeviceClient``). ``stream_sequence`` paces it through a whole sequence; a
+    benchmark can step several at once in one shared clock (``start_ns``: when the sequence's first frame is
+    captured, on the device clock).
+    """
+
+    def __init__(self, registration, sequence: EurocSequence | str | Path, clock: DeviceClock | None = None,
+                 encoder: EncoderSettings | None = None, on_pose: Callable[[ReceivedPose], None] | None = None,
+                 start_frame: int = 0, **client_options):  # fmt: skip
+        self.sequence = sequence if isinstance(sequence, EurocSequence) else read_euroc(sequence)
+        self.clock = clock or DeviceClock()
+        camera = self.sequence.camera
+        self.settings = encoder or EncoderSettings(width=camera.width, height=camera.height, rate_hz=camera.rate_hz,
+                                                   keyint=max(1, min(30, round(camera.rate_hz))))  # fmt: skip
+        self.h264 = H264Encoder(self.settings)
+        stamps = self.sequence.frame_stamps_ns
+        self.frame_period_ns = int(np.median(np.diff(stamps))) if len(stamps) > 1 else int(1e9 / camera.rate_hz)
+        self.start_frame = start_frame
+        self.records: dict[int, FrameRecord] = {}
+        self.lock = threading.Lock()
+        self.arrived = threading.Condition(self.lock)
+        self._on_pose = on_pose
+        self._previous_stamp: int | None = None
+        self.start_ns: int | None = None
+        stream = {"width": self.settings.width, "height": self.settings.height, "rate_hz": self.settings.rate_hz}
+        self.client = DeviceClient(registration, clock=self.clock, on_pose=self._pose,
+                                   on_keyframe_request=lambda _reason: self.h264.force_keyframe(), stream=stream,
+                                   **client_options)  # fmt: skip
+
+    def __enter__(self) -> DeviceStreamer:
+        self.client.connect()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.client.close()
+        self.h264.close()
+
+    def _pose(self, received: ReceivedPose) -> None:
+        with self.arrived:
+            record = self.records.get(received.frame_seq)
+            if record is not None and record.pose is None:
+                record.pose, record.pose_arrival_ns = received.selected_pose, received.arrival_device_ns
+            self.arrived.notify_all()
+        if self._on_pose is not None:
+            self._on_pose(received)
+
+    def capture_ns(self, i: int) -> int:
+        """Frame ``i``'s capture time on the device clock."""
+        if self.start_ns is None:
+            self.start_ns = self.clock.now_ns() + LEAD_IN_NS
+        return int(self.start_ns + (int(self.sequence.frame_stamps_ns[i]) - int(self.sequence.frame_stamps_ns[
+            self.start_frame])))  # fmt: skip
+
+    def send(self, i: int, pace: bool = True) -> int:
+        """Encode and send frame ``i`` (after waiting for its capture time with ``pace``); its frame_seq."""
+        seq = self.sequence
+        stamps = seq.frame_stamps_ns
+        stamp_ns = int(stamps[i])
+        capture_ns = self.capture_ns(i)
+        previous = self._previous_stamp if self._previous_stamp is not None else stamp_ns - self.frame_period_ns
+        imu = seq.imu_between(previous, stamp_ns)
+        offset = capture_ns - stamp_ns
+        samples = wire.imu_array(np.asarray(imu.stamps_ns, np.int64) + offset, imu.gyro_rad_s, imu.accel_m_s2)
+        image = seq.image(i)
+        if pace:
+            self.clock.sleep_until(capture_ns)
+        encoded = self.h264.encode(image)
+        encoded_ns = self.clock.now_ns()
+        frame_seq = i - self.start_frame
+        with self.lock:
+            self.records[frame_seq] = FrameRecord(frame_seq, stamp_ns, capture_ns, encoded_ns, 0,
+                                                  len(encoded.access_unit), encoded.keyframe, len(samples))  # fmt: skip
+        sent_ns = self.client.send_frame(frame_seq, capture_ns, encoded.access_unit, encoded.keyframe, samples,
+                                         encoded_ns)  # fmt: skip
+        self.records[frame_seq].sent_ns = sent_ns
+        self._previous_stamp = stamp_ns
+        return frame_seq
+
+    def wait_pose(self, frame_seq: int, timeout_s: float) -> bool:
+        """Wait until frame ``frame_seq``'s pose came back (False after ``timeout_s``)."""
+        with self.arrived:
+            return self.arrived.wait_for(lambda: (r := self.records.get(frame_seq)) is not None and r.pose is not None,
+                                         timeout_s)  # fmt: skip
+
+    def result(self, duration_s: float = 0.0) -> StreamResult:
+        with self.lock:
+            frames = [self.records[k] for k in sorted(self.records)]
+        return StreamResult(
+            device=self.client.host, frames=frames, clock_offset_ns=self.clock.offset_ns,
+            clock_drift_ppm=self.clock.drift_ppm, keyframe_requests=self.client.stats.keyframe_requests,
+            duration_s=duration_s, gateway_welcome=dict(self.client.welcome or {}),
+        )  # fmt: skip
+
+
 def stream_sequence(
     registration,
     sequence: EurocSequence | str | Path,
@@ -154,76 +251,19 @@ def stream_sequence(
     end = len(seq) if max_frames is None else min(len(seq), start_frame + max_frames)
     if not 0 <= start_frame < end:
         raise DatasetError(f"{seq.root}: no frames to stream from {start_frame} (of {len(seq)})")
-    clock = clock or DeviceClock()
-    camera = seq.camera
-    settings = encoder or EncoderSettings(width=camera.width, height=camera.height, rate_hz=camera.rate_hz,
-                                          keyint=max(1, min(30, round(camera.rate_hz))))
-    h264 = H264Encoder(settings)
-    stamps = seq.frame_stamps_ns
-    frame_period_ns = int(np.median(np.diff(stamps))) if len(stamps) > 1 else int(1e9 / camera.rate_hz)
-    records: dict[int, FrameRecord] = {}
-    done = threading.Event()
-    lock = threading.Lock()
-
-    def on_pose(received: ReceivedPose) -> None:
-        with lock:
-            record = records.get(received.frame_seq)
-            if record is None or record.pose is not None:
-                return
-            record.pose, record.pose_arrival_ns = received.selected_pose, received.arrival_device_ns
-            if len(records) == end - start_frame and all(r.pose is not None for r in records.values()):
-                done.set()
-
-    stream = {"width": settings.width, "height": settings.height, "rate_hz": settings.rate_hz}
-    client = DeviceClient(
-        registration, clock=clock, on_pose=on_pose, on_keyframe_request=lambda _reason: h264.force_keyframe(),
-        stream=stream,
-    )
     started = time.monotonic()
-    with client:
-        t0_dev = clock.now_ns() + LEAD_IN_NS
-        first = int(stamps[start_frame])
-
-        def to_device(stamp_ns):
-            return t0_dev + (np.asarray(stamp_ns, dtype=np.int64) - first)
-
-        previous_stamp = first - frame_period_ns
-        image = seq.image(start_frame)
+    with DeviceStreamer(registration, seq, clock, encoder, start_frame=start_frame) as streamer:
         for i in range(start_frame, end):
             if stop is not None and stop.is_set():
                 break
-            stamp_ns = int(stamps[i])
-            capture_ns = int(to_device(stamp_ns))
-            imu = seq.imu_between(previous_stamp, stamp_ns)
-            samples = wire.imu_array(to_device(imu.stamps_ns), imu.gyro_rad_s, imu.accel_m_s2)
-            clock.sleep_until(capture_ns)
-            encoded = h264.encode(image)
-            encoded_ns = clock.now_ns()
-            frame_seq = i - start_frame
-            with lock:
-                records[frame_seq] = FrameRecord(
-                    frame_seq, stamp_ns, capture_ns, encoded_ns, 0, len(encoded.access_unit), encoded.keyframe,
-                    len(samples),
-                )
-            sent_ns = client.send_frame(frame_seq, capture_ns, encoded.access_unit, encoded.keyframe, samples,
-                                        encoded_ns)
-            records[frame_seq].sent_ns = sent_ns
-            previous_stamp = stamp_ns
+            frame_seq = streamer.send(i)
             if after_frame is not None:
                 after_frame(frame_seq)
-            if i + 1 < end:
-                image = seq.image(i + 1)  # read ahead, while waiting for the next capture time
-        if not done.is_set():
-            done.wait(pose_timeout_s)
-        keyframe_requests = client.stats.keyframe_requests
-        welcome = dict(client.welcome or {})
-    h264.close()
-    with lock:
-        frames = [records[k] for k in sorted(records)]
-    result = StreamResult(
-        device=client.host, frames=frames, clock_offset_ns=clock.offset_ns, clock_drift_ppm=clock.drift_ppm,
-        keyframe_requests=keyframe_requests, duration_s=time.monotonic() - started, gateway_welcome=welcome,
-    )
+        streamer.wait_pose(end - 1 - start_frame, pose_timeout_s)
+        with streamer.arrived:
+            streamer.arrived.wait_for(lambda: all(r.pose is not None for r in streamer.records.values()),
+                                      pose_timeout_s)  # fmt: skip
+        result = streamer.result(time.monotonic() - started)
     if tum_path is not None:
         result.write_tum(tum_path)
     log.info("%s: %d frames sent, %d poses back", result.device, result.frames_sent, result.poses_received)

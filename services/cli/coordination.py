@@ -1,0 +1,502 @@
+"""``arcoord bench coordination``: several devices of one scene through the real stack at once, scored as a space.
+
+A scene is a folder with one EuRoC folder per device whose ground truths all lie in the scene's shared world
+frame (what ``arcoord dataset synth --devices`` writes; ``scene.yaml`` optional). Every device streams through the
+local stack (gateway, its decoder, engines and selector, and the space's global map) on the scene's shared clock:
+a device that starts later in the scene starts later here.
+
+* ``lockstep``: one frame at a time in shared-clock order, each waited for until its engines and selector answered
+  (or ``--frame-timeout``): deterministic engines, nothing dropped;
+* ``realtime``: every device at its camera rate on its own thread, as phones would.
+
+Each device hosts one anchor 1.5 m in front of its camera a second after it is first placed; every device shows
+every anchor it receives. Overlap comes from the renderer's record of the surfaces each frame sees (two devices
+overlap from the first frame pair sharing 20 % of them); a scene without it is scored from its first frame. With
+``--rejoin-seconds``, the stack is then stopped and started again on the same data, and each device joins the
+saved space anew (another device id): the time to relocalise, and the anchors it receives, are scored as well.
+Scores: ``arcoord.evaluation.coordination``. JSON, and a PNG of every device's global trajectory over its truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from arcoord.cli.live import SELECTOR_MODEL_HELP
+from arcoord.common.errors import ArcoordError
+
+log = logging.getLogger(__name__)
+
+SPACE = "coord"
+T_CAM_ANCHOR = np.array([[1.0, 0, 0, 0.0], [0, 1.0, 0, 0.0], [0, 0, 1.0, 1.5], [0, 0, 0, 1.0]])  # 1.5 m ahead
+HOST_AFTER_S = 1.0
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("coordination", help="devices of one scene through the stack at once: alignment, anchors")
+    p.add_argument("--scene", type=Path, required=True, help="a folder of EuRoC folders in one world frame")
+    p.add_argument("--mode", nargs="+", choices=["lockstep", "realtime"], default=["lockstep"])
+    p.add_argument("--engines", default="vio", help="engines of every device: a preset or a,b")
+    p.add_argument("--seconds", type=float, default=0.0, help="stream at most this much of each device (0: all)")
+    p.add_argument("--rejoin-seconds", type=float, default=10.0,
+                   help="then join the saved space again with every device for this long (0: not)")  # fmt: skip
+    p.add_argument("--frame-timeout", type=float, default=3.0, help="lockstep: seconds to wait for each frame")
+    p.add_argument("--vocabulary", type=Path, default=Path("data/orb_vocabulary.txt"))
+    p.add_argument("--selector-model", default="shipped", help=SELECTOR_MODEL_HELP)
+    p.add_argument("--json", type=Path, required=True)
+    p.add_argument("--plot", type=Path, default=None, help="PNG (default: beside the JSON)")
+    p.set_defaults(func=run_coordination)
+
+
+@dataclass
+class SceneDevice:
+    name: str
+    folder: Path
+    sequence: object
+    start_s: float  # on the scene clock
+    first_overlap_s: float | None = None
+
+
+def read_scene(scene: Path, seconds: float = 0.0) -> list[SceneDevice]:
+    """The scene's devices (folders holding ``mav0``), their start on the scene clock and first overlaps."""
+    from arcoord.common.datasets.euroc import read_euroc
+
+    folders = sorted(p for p in Path(scene).iterdir() if (p / "mav0").is_dir())
+    if not folders:
+        raise ArcoordError(f"{scene} holds no EuRoC folders (device/mav0): not a scene")
+    sequences = {f.name: read_euroc(f) for f in folders}
+    t0 = min(int(s.frame_stamps_ns[0]) for s in sequences.values())
+    devices = [SceneDevice(f.name, f, sequences[f.name], (int(sequences[f.name].frame_stamps_ns[0]) - t0) * 1e-9)
+               for f in folders]  # fmt: skip
+    overlaps = first_overlaps(scene, [d.name for d in devices], t0, seconds)
+    for d in devices:
+        d.first_overlap_s = overlaps.get(d.name)
+    return devices
+
+
+def first_overlaps(scene: Path, names: list[str], t0_ns: int, seconds: float) -> dict[str, float | None]:
+    """Each device's first overlap with any other (scene clock), from the surfaces record; {} without one."""
+    try:
+        from arcoord.device.synth.visibility import ensure_surfaces, first_overlap, read_surfaces
+
+        ensure_surfaces(scene)
+        records = {n: read_surfaces(Path(scene) / n) for n in names}
+    except Exception as exc:  # not a rendered scene: scored from each device's first frame
+        log.warning("%s: no surfaces record (%s): overlap counted from each device's first frame", scene, exc)
+        return {}
+    out: dict[str, float | None] = {n: None for n in names}
+    for a in names:
+        for b in names:
+            if a >= b:
+                continue
+            o = first_overlap(records[a], records[b])
+            if o is None:
+                continue
+            t = (o.stamp_ns - t0_ns) * 1e-9
+            if seconds and t > seconds:
+                continue
+            for n in (a, b):
+                out[n] = t if out[n] is None else min(out[n], t)
+    return out
+
+
+@dataclass
+class MapRecorder:
+    """The space's alignments and each map's keyframe poses, heard on the bus (the benchmark's own listener)."""
+
+    session: object
+    keyframes: dict = field(default_factory=dict)  # (device, engine, epoch) -> {keyframe_id: (frame_seq, T)}
+    alignments: list = field(default_factory=list)  # (device, engine, epoch, keyframe_id, T_global_local, valid)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def __post_init__(self):
+        from arcoord.common import keys
+
+        self._subscribers = [
+            self.session.declare_subscriber(keys.keyframes_of_space(SPACE), self._on_keyframe),
+            self.session.declare_subscriber(keys.alignments_of_space(SPACE), self._on_alignment),
+        ]
+
+    def _on_keyframe(self, sample) -> None:
+        from arcoord.common.pb import bus_pb2
+        from arcoord.common.poses import pose_matrix
+
+        kf = bus_pb2.Keyframe.FromString(sample.payload.to_bytes())
+        with self.lock:
+            self.keyframes.setdefault((kf.header.device, kf.engine, kf.map_epoch), {})[kf.keyframe_id] = (
+                int(kf.header.frame_seq), pose_matrix(kf.T_local_cam))
+
+    def _on_alignment(self, sample) -> None:
+        from arcoord.common.pb import bus_pb2
+        from arcoord.common.poses import pose_matrix
+
+        a = bus_pb2.Alignment.FromString(sample.payload.to_bytes())
+        with self.lock:
+            self.alignments.append((a.device, a.engine, a.map_epoch, int(a.keyframe_id), pose_matrix(a.T_global_local),
+                                    a.valid, a.via))  # fmt: skip
+
+    def of_device(self, device: str) -> list[tuple]:
+        """(T_global_local, T_local_cam of its keyframe, frame index) of the device's valid alignments."""
+        out = []
+        with self.lock:
+            for d, e, ep, kf_id, T, valid, _ in self.alignments:
+                kf = self.keyframes.get((d, e, ep), {}).get(kf_id)
+                if d == device and valid and kf is not None:
+                    out.append((T, kf[1], kf[0]))
+        return out
+
+    def close(self) -> None:
+        for s in self._subscribers:
+            s.undeclare()
+
+
+class Driver:
+    """The scene's devices on one stack: streamers, their poses and anchors, lockstep or real time."""
+
+    def __init__(self, stack, bus, devices: list[SceneDevice], engines: str, suffix: str = "", seconds: float = 0.0,
+                 starts: bool = True):  # fmt: skip
+        from arcoord.cli.accuracy import PoseCollector
+        from arcoord.common.calibration import DeviceCalibration
+        from arcoord.device.simulator.streamer import DeviceStreamer
+
+        self.devices = devices
+        self.names = {d.name: d.name + suffix for d in devices}
+        self.frames = {}
+        self.start_s = {d.name: d.start_s if starts else 0.0 for d in devices}
+        self.anchor_events: list = []  # (device, frame index, anchor)
+        self.hosted: dict = {}  # device -> (anchor id, frame index)
+        self.collectors, self.streamers = {}, {}
+        for d in devices:
+            name = self.names[d.name]
+            n = len(d.sequence)
+            if seconds:
+                n = min(n, int(seconds * d.sequence.camera.rate_hz))
+            self.frames[d.name] = n
+            reply = stack.register(SPACE, name, DeviceCalibration.of_sequence(d.sequence), engines=engines)
+            engine_names = [s["name"].removeprefix("engine:") for s in reply["services"]
+                            if s["name"].startswith("engine:")]  # fmt: skip
+            self.collectors[d.name] = PoseCollector(bus, SPACE, name, engine_names)
+            self.streamers[d.name] = DeviceStreamer(reply, d.sequence, on_anchor=self._anchor_handler(d.name))
+        for s in self.streamers.values():
+            s.__enter__()
+        self._pool = threading.Semaphore(4)
+
+    def _anchor_handler(self, name: str):
+        def on_anchor(anchor) -> None:
+            streamer = self.streamers.get(name)
+            index = len(streamer.records) if streamer is not None else 0
+            self.anchor_events.append((name, index, anchor))
+
+        return on_anchor
+
+    def lockstep(self, frame_timeout_s: float, progress=None) -> None:
+        events = sorted((self.start_s[d.name] + (int(d.sequence.frame_stamps_ns[i]) - int(d.sequence.frame_stamps_ns[0]))
+                         * 1e-9, d.name, i) for d in self.devices for i in range(self.frames[d.name]))  # fmt: skip
+        for k, (_, name, i) in enumerate(events):
+            frame_seq = self.streamers[name].send(i, pace=False)
+            self.collectors[name].wait_frame(frame_seq, frame_timeout_s)
+            self.streamers[name].wait_pose(frame_seq, frame_timeout_s)
+            self._maybe_host(name)
+            if progress is not None:
+                progress(k + 1, len(events))
+
+    def realtime(self, progress=None) -> None:
+        t0 = time.monotonic_ns() + 300_000_000
+        for d in self.devices:
+            streamer = self.streamers[d.name]
+            streamer.start_ns = streamer.clock.from_monotonic(t0 + int(self.start_s[d.name] * 1e9))
+
+        def run(d: SceneDevice) -> None:
+            for i in range(self.frames[d.name]):
+                self.streamers[d.name].send(i, pace=True)
+                self._maybe_host(d.name, block=False)
+
+        threads = [threading.Thread(target=run, args=(d,), name=f"stream-{d.name}") for d in self.devices]
+        for t in threads:
+            t.start()
+        total = max(self.start_s[d.name] + self.frames[d.name] / d.sequence.camera.rate_hz for d in self.devices)
+        while any(t.is_alive() for t in threads):
+            time.sleep(0.2)
+            if progress is not None:
+                progress(min(total, (time.monotonic_ns() - t0) * 1e-9), total)
+        time.sleep(1.5)  # the last poses in flight
+
+    def _maybe_host(self, name: str, block: bool = True) -> None:
+        """Host this device's anchor a second after its first global pose, at its newest globally valid frame."""
+        if name in self.hosted:
+            return
+        streamer = self.streamers[name]
+        with streamer.lock:
+            valid = [(k, r.sequence_stamp_ns) for k, r in sorted(streamer.records.items())
+                     if r.pose is not None and r.pose.global_valid]  # fmt: skip
+        if not valid or (valid[-1][1] - valid[0][1]) * 1e-9 < HOST_AFTER_S:
+            return
+        frame = valid[-1][0]
+        self.hosted[name] = (f"{self.names[name]}-anchor", frame)
+
+        def host() -> None:
+            with self._pool:
+                try:
+                    streamer.client.host_anchor_at(frame, T_CAM_ANCHOR, payload=b"{}", ttl_s=3600.0,
+                                                   anchor_id=self.hosted[name][0])  # fmt: skip
+                except ArcoordError as exc:
+                    log.warning("%s: hosting its anchor failed: %s", name, exc)
+                    self.hosted[name] = (self.hosted[name][0], None)
+
+        if block:
+            host()
+        else:
+            threading.Thread(target=host, daemon=True).start()
+
+    def close(self) -> None:
+        for s in self.streamers.values():
+            s.__exit__(None, None, None)
+        for c in self.collectors.values():
+            c.close()
+
+
+def device_records(driver: Driver, recorder: MapRecorder, scene_devices: list[SceneDevice]):
+    """``DeviceRecord``s of what the driver's devices got back (keyed by their scene names)."""
+    from arcoord.common.poses import pose_matrix
+    from arcoord.evaluation.coordination import DeviceRecord
+
+    out = {}
+    for d in scene_devices:
+        streamer = driver.streamers[d.name]
+        n = driver.frames[d.name]
+        T_world_cam = d.sequence.camera_trajectory().poses()[:n]
+        t0 = int(d.sequence.frame_stamps_ns[0])
+        times = driver.start_s[d.name] + (d.sequence.frame_stamps_ns[:n].astype(np.int64) - t0) * 1e-9
+        local, glob = [None] * n, [None] * n
+        with streamer.lock:
+            for k, r in streamer.records.items():
+                if k < n and r.pose is not None and r.pose.pose_valid:
+                    local[k] = pose_matrix(r.pose.T_local_cam)
+                    if r.pose.global_valid:
+                        glob[k] = pose_matrix(r.pose.T_global_cam)
+        collector = driver.collectors[d.name]
+        epochs = {(e, p.map_epoch) for e, poses in collector.poses.items() for p in poses.values()}
+        alignments = [(T, Tk, i) for T, Tk, i in recorder.of_device(driver.names[d.name]) if i < n]
+        out[d.name] = DeviceRecord(d.name, times, T_world_cam, local, glob, d.first_overlap_s, alignments, len(epochs))
+    return out
+
+
+def anchor_records(drivers: list[Driver], records: dict[str, dict]):
+    """``AnchorRecord``s of every hosted anchor, with what each device of each driver held of it."""
+    from arcoord.evaluation.coordination import AnchorRecord
+
+    out = {}
+    for driver in drivers:
+        for name, (anchor_id, frame) in driver.hosted.items():
+            if frame is None:
+                continue
+            T_world = records[id(driver)][name].T_world_cam[frame] @ T_CAM_ANCHOR
+            out[anchor_id] = AnchorRecord(anchor_id, name if driver is drivers[0] else f"{name}*", T_world)
+    for driver in drivers:
+        for name, index, anchor in list(driver.anchor_events):
+            a = out.get(anchor.anchor_id)
+            if a is not None:
+                key = name if driver is drivers[0] else f"{name}{' (rejoined)'}"
+                a.seen.setdefault(key, []).append((index, np.asarray(anchor.T_global_anchor, float)))
+    return out
+
+
+def constraints_of(stack) -> list[dict]:
+    """Every constraint the space's global map accepted (over gRPC, as the admin API reaches it)."""
+    import grpc
+
+    from arcoord.common.pb import control_pb2, control_pb2_grpc
+    from arcoord.common.poses import pose_matrix
+
+    with stack.client() as client:
+        space = client.get(f"/v1/spaces/{SPACE}").json()
+    address = (space.get("globalmap") or {}).get("grpc")
+    if not address:
+        return []
+    with grpc.insecure_channel(address) as channel:
+        reply = control_pb2_grpc.GlobalMapStub(channel).Constraints(control_pb2.ConstraintsRequest(), timeout=30)
+    return [{"kind": c.kind, "device_a": c.device_a, "frame_seq_a": c.frame_seq_a, "device_b": c.device_b,
+             "frame_seq_b": c.frame_seq_b, "T_a_b": pose_matrix(c.T_a_b), "inliers": c.inliers}
+            for c in reply.constraints if c.kind == "match"]  # fmt: skip
+
+
+def run_mode(mode: str, devices: list[SceneDevice], args, console, model: str, run_dir: Path) -> dict:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from arcoord.common.bus import client_settings, open_session
+    from arcoord.evaluation import coordination as score
+    from arcoord.orchestrator.stack import LocalStack
+
+    data_dir = run_dir / "data"
+    started = time.monotonic()
+    drivers, records, constraints = [], {}, []
+    columns = (TextColumn("{task.description}"), BarColumn(), TimeElapsedColumn())
+    runs = [("", 0.0, True)] + ([("-again", args.rejoin_seconds, False)] if args.rejoin_seconds > 0 else [])
+    for suffix, seconds, starts in runs:
+        with (
+            LocalStack(vocabulary=args.vocabulary, run_dir=run_dir / f"stack{suffix}", log_level="WARNING",
+                       selector_model=model, data_dir=data_dir) as stack,
+            open_session(client_settings(stack.router)) as bus,
+        ):  # fmt: skip
+            recorder = MapRecorder(bus)
+            driver = Driver(stack, bus, devices, args.engines, suffix, seconds or args.seconds, starts)
+            what = "rejoining the saved space" if suffix else f"{len(devices)} devices"
+            with Progress(*columns, console=console, transient=True) as progress:
+                task = progress.add_task(f"{mode}: {what}", total=None)
+
+                def tick(done, total):
+                    progress.update(task, completed=done, total=total)
+
+                if mode == "lockstep":
+                    driver.lockstep(args.frame_timeout, tick)
+                else:
+                    driver.realtime(tick)
+            time.sleep(1.0)
+            constraints += constraints_of(stack)
+            records[id(driver)] = device_records(driver, recorder, devices)
+            driver.close()
+            recorder.close()
+            drivers.append(driver)
+            # the devices are not unregistered: that would forget their maps, which the rejoin relies on
+    first = records[id(drivers[0])]
+    all_records = {driver.names[n]: r for driver in drivers for n, r in records[id(driver)].items()}
+    T_world_global = score.fit_world_global(list(first.values()))
+    report: dict = {"wall_s": round(time.monotonic() - started, 1), "devices": {}, "rejoined": {}}
+    if T_world_global is None:
+        T_world_global = np.eye(4)
+        report["note"] = "fewer than three global poses: no world alignment of the space"
+    report["T_world_global"] = T_world_global.tolist()
+    for name, r in first.items():
+        report["devices"][name] = score.score_device(r, T_world_global)
+    if len(drivers) > 1:
+        for name, r in records[id(drivers[1])].items():
+            r.first_overlap_s = 0.0  # the saved space holds what it sees from its first frame
+            report["rejoined"][drivers[1].names[name]] = score.score_device(r, T_world_global)
+    anchors = anchor_records(drivers, records)
+    by_key = dict(first)
+    if len(drivers) > 1:
+        by_key.update({f"{n} (rejoined)": r for n, r in records[id(drivers[1])].items()})
+    report["anchors"] = {a: score.score_anchor(rec, by_key) for a, rec in anchors.items()}
+
+    def frame_index(device: str, frame_seq: int):
+        r = all_records.get(device)
+        return frame_seq if r is not None and 0 <= frame_seq < len(r.frame_times_s) else None
+
+    report["constraints"] = score.false_merges(constraints, all_records, frame_index)
+    overlapping = any(d.first_overlap_s is not None for d in devices)
+    report["overlapping"] = overlapping
+    report["targets"] = score.targets(report, overlapping)
+    report["_records"] = (first, anchors, T_world_global)
+    return report
+
+
+def run_coordination(args: argparse.Namespace) -> int:
+    from arcoord.cli.live import selector_model_option
+    from arcoord.cli.output import make_console
+    from arcoord.cli.vocab import ensure_vocabulary
+    from arcoord.orchestrator.backends.base import engines_of
+
+    console = make_console()
+    model, selector = selector_model_option(args.selector_model, engines_of(args.engines))
+    ensure_vocabulary(args.vocabulary, console)
+    devices = read_scene(args.scene, args.seconds)
+    for noisy in ("arcoord", "httpx", "uvicorn.error", "uvicorn.access"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    console.print(f"scene {args.scene}: " + ", ".join(
+        f"{d.name} (from {d.start_s:.1f} s, first overlap " + ("none" if d.first_overlap_s is None else
+                                                              f"{d.first_overlap_s:.2f} s") + ")" for d in devices))  # fmt: skip
+    report: dict = {
+        "benchmark": "coordination", "scene": str(args.scene), "engines": args.engines, "selector": selector,
+        "command": "arcoord bench coordination " + " ".join(
+            f"--{k.replace('_', '-')} {v}" for k, v in sorted(vars(args).items()) if k not in ("func", "bench_command")),
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
+        "modes": {},
+    }  # fmt: skip
+    plot_path = args.plot or args.json.with_suffix(".png")
+    figures = {}
+    for mode in args.mode:
+        run_dir = Path(tempfile.mkdtemp(prefix=f"arcoord-bench-coordination-{mode}-"))
+        result = run_mode(mode, devices, args, console, model, run_dir)
+        figures[mode] = result.pop("_records")
+        report["modes"][mode] = result
+        print_mode(mode, result, console)
+        write(report, args.json)
+    plot(figures, plot_path, args.scene.name)
+    console.print(f"wrote {args.json} and {plot_path}")
+    return 0
+
+
+def write(report: dict, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(report, indent=2, default=float) + "\n")
+
+
+def _cm(summary: dict, key: str = "p90") -> str:
+    return "-" if not summary.get("n") else f"{100 * summary[key]:.1f}"
+
+
+def print_mode(mode: str, r: dict, console) -> None:
+    from rich.table import Table
+
+    table = Table(title=f"coordination, {mode}")
+    for c in ("device", "overlap (s)", "aligned (s)", "to align (s)", "align err p90 (cm/deg)", "ATE (cm)",
+              "valid after +2 s", "jump max (cm)", "epochs"):  # fmt: skip
+        table.add_column(c, justify="left" if c == "device" else "right")
+    for group in ("devices", "rejoined"):
+        for name, d in r[group].items():
+            def f(v, fmt="{:.2f}"):
+                return "-" if v is None else fmt.format(v)
+
+            err = "-" if not d["alignment_error_m"].get("n") else (
+                f"{100 * d['alignment_error_m']['p90']:.1f} / {d['alignment_error_deg']['p90']:.2f}")  # fmt: skip
+            table.add_row(name, f(d["first_overlap_s"]), f(d["first_aligned_s"]), f(d["time_to_alignment_s"]), err,
+                          f(d["ate_m"] and 100 * d["ate_m"], "{:.1f}"), f(d["valid_share_from_overlap_2s"]),
+                          _cm(d["jump_m"], "max"), str(d["epochs"]))  # fmt: skip
+    console.print(table)
+    for anchor_id, seen in r["anchors"].items():
+        parts = ", ".join(f"{dev} {_cm(v['error_m'])} cm" for dev, v in seen.items())
+        console.print(f"anchor {anchor_id}: world error p90 by device: {parts}")
+    c = r["constraints"]
+    console.print(f"cross-device constraints: {c['checked']} accepted, {c['false']} false (> 10 cm or 5 deg); "
+                  f"targets: {', '.join(k for k, v in r['targets'].items() if v) or 'none'} met; "
+                  f"missed: {', '.join(k for k, v in r['targets'].items() if not v) or 'none'}")  # fmt: skip
+
+
+def plot(figures: dict, path: Path, title: str) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(figures), figsize=(7 * len(figures), 6.5), squeeze=False)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for ax, (mode, (records, anchors, T_world_global)) in zip(axes[0], figures.items()):
+        for k, (name, r) in enumerate(records.items()):
+            colour = colours[k % len(colours)]
+            ax.plot(r.T_world_cam[:, 0, 3], r.T_world_cam[:, 1, 3], color="0.75", linewidth=1)
+            g = np.array([(T_world_global @ T)[:3, 3] for T in r.T_global_cam if T is not None]).reshape(-1, 3)
+            ax.plot(g[:, 0], g[:, 1], color=colour, linewidth=1.2, label=f"{name} (global)")
+        for a in anchors.values():
+            ax.plot(*a.T_world_anchor[:2, 3], "kx", markersize=9)
+            ax.annotate(a.anchor_id, a.T_world_anchor[:2, 3], fontsize=7)
+        ax.set_title(f"{title}: {mode} (grey: truth; x: anchors where hosted)")
+        ax.set_xlabel("world x (m)")
+        ax.set_ylabel("world y (m)")
+        ax.axis("equal")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

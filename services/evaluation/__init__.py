@@ -1,0 +1,1 @@
+"""Scoring what the benchmarks record against ground truth (pure: numpy only, no bus, no processes)."""
