@@ -30,6 +30,7 @@ nodes, giving larger words; the file format does not change.
 from __future__ import annotations
 
 import logging
+import os
 import time
 from dataclasses import dataclass
 from functools import cached_property
@@ -332,6 +333,31 @@ class Vocabulary:
         with path.open("w") as f:
             f.write(header + "\n" + "\n".join(lines))  # no newline at the end: see module docstring
         return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Vocabulary":
+        """``read_text``, through a binary copy beside the file (``<name>.npz``, made on the first load where the
+        folder is writable): parsing the text of a 10^6-word vocabulary takes seconds, the copy a tenth of one."""
+        path = Path(path)
+        cache = path.with_name(path.name + ".npz")
+        try:
+            if cache.is_file() and cache.stat().st_mtime >= path.stat().st_mtime:
+                with np.load(cache, allow_pickle=False) as z:
+                    return cls(int(z["k"]), int(z["depth"]), z["parents"], z["is_leaf"], z["descriptors"],
+                               z["weights"], int(z["scoring"]), int(z["weighting"]))  # fmt: skip
+        except (OSError, ValueError, KeyError) as exc:  # a broken copy: the text is the truth
+            log.warning("%s: ignoring its binary copy (%s)", path, exc)
+        vocabulary = cls.read_text(path)
+        try:
+            partial = cache.with_name(f"{cache.name}.{os.getpid()}.partial")
+            with partial.open("wb") as f:
+                np.savez(f, k=vocabulary.k, depth=vocabulary.depth, parents=vocabulary.parents,
+                         is_leaf=vocabulary.is_leaf, descriptors=vocabulary.descriptors, weights=vocabulary.weights,
+                         scoring=vocabulary.scoring, weighting=vocabulary.weighting)  # fmt: skip
+            partial.replace(cache)  # atomic: a concurrent reader sees the old copy or the whole new one
+        except OSError:  # a read-only folder (an image's): parse the text every time
+            pass
+        return vocabulary
 
     @classmethod
     def read_text(cls, path: str | Path) -> "Vocabulary":

@@ -302,7 +302,7 @@ def build_retrieval(name: str, vocabulary_path: str | Path | None = None, **opti
     if name == "bow":
         if vocabulary_path is None:
             raise RetrievalError("the bow retrieval needs an ORB vocabulary (ARCOORD_VOCABULARY)")
-        return BowRetrieval(Vocabulary.read_text(vocabulary_path), **options)
+        return BowRetrieval(Vocabulary.load(vocabulary_path), **options)
     if name == "faiss":
         return FaissRetrieval(**options)
     raise RetrievalError(f"unknown retrieval {name!r}; known: {', '.join(RETRIEVALS)}")

@@ -252,3 +252,24 @@ def test_cli_builds_a_loadable_vocabulary(tmp_path, capsys):
     voc = Vocabulary.read_text(rendered)
     assert voc.depth == 3 and voc.n_words > 500
     assert np.log(6) == pytest.approx(voc.weights.max())
+
+
+def test_load_keeps_a_binary_copy_beside_the_text_and_remakes_a_stale_one(small_vocabulary, tmp_path):
+    import os
+
+    path = small_vocabulary.write_text(tmp_path / "voc.txt")
+    first = Vocabulary.load(path)
+    copy = tmp_path / "voc.txt.npz"
+    assert copy.is_file()
+    again = Vocabulary.load(path)
+    for field in ("parents", "is_leaf", "descriptors", "weights"):
+        assert np.array_equal(getattr(again, field), getattr(first, field))
+    # the text changed after the copy was made: the copy is stale and made again from the text
+    other = train_vocabulary(np.random.default_rng(3).integers(0, 256, (300, 32), dtype=np.uint8),
+                             np.arange(300) // 10, k=4, depth=2, seed=0)  # fmt: skip
+    other.write_text(path)
+    os.utime(copy, (1, 1))
+    assert Vocabulary.load(path).n_nodes == other.n_nodes
+    copy.write_bytes(b"broken")  # a broken copy is ignored, not trusted
+    os.utime(copy, None)
+    assert Vocabulary.load(path).n_nodes == other.n_nodes
