@@ -72,10 +72,11 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from arcoord.common.calibration import DeviceCalibration, undistort_pixels
+from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.datasets.euroc import CameraCalibration
 from arcoord.common.errors import EngineError
 from arcoord.common.geometry import invert_transform
+from arcoord.engines import keyframes as keyframe_features
 from arcoord.engines.base import Engine, EngineHealth, EngineInput, EngineKeyframe, EngineOutput, EpochLink
 from arcoord.engines.orbslam3.offline import check_vocabulary_file, claim_system
 from arcoord.engines.orbslam3.settings import OrbExtractorSettings, write_settings
@@ -321,32 +322,19 @@ class KeyframeMaker:
              points_orb: np.ndarray, depths: np.ndarray) -> EngineKeyframe:  # fmt: skip
         """The keyframe of this frame; ``points_orb`` are its tracked map points in ORB-SLAM3's world."""
         started = time.perf_counter()
-        keypoints, descriptors = self._orb.detectAndCompute(gray, None)
-        n = len(keypoints)
-        if descriptors is None:
-            descriptors = np.zeros((0, 32), np.uint8)
-        xy = undistort_pixels(self.camera, np.array([k.pt for k in keypoints], np.float32).reshape(n, 2))
-        octaves = np.array([k.octave for k in keypoints], np.int64)
-        angles = np.array([k.angle for k in keypoints], np.float32)
+        features = keyframe_features.detect(self._orb, gray, self.camera)
         ids = self.ids.assign(points_orb, depths)
-        landmark_ids = np.full(n, -1, np.int64)
-        if n and len(points_orb):
-            uv = project(self.K, invert_transform(T_orb_cam), points_orb)
-            dist, index = cKDTree(xy).query(uv)
-            radius = self.settings.attach_px * self.scale_factor ** octaves[np.minimum(index, n - 1)]
-            hit = np.flatnonzero(np.isfinite(dist) & (dist <= radius))
-            for i in hit[np.argsort(dist[hit])]:  # one landmark per keypoint, nearest first
-                if landmark_ids[index[i]] < 0:
-                    landmark_ids[index[i]] = ids[i]
+        landmark_ids = keyframe_features.attach(features.keypoints_px, features.octaves, self.scale_factor, self.K,
+                                                T_orb_cam, ids, points_orb, self.settings.attach_px)  # fmt: skip
         used = np.isin(ids, landmark_ids)
         points_out = points_orb[used] @ T_out_orb[:3, :3].T + T_out_orb[:3, 3]
         keyframe = EngineKeyframe(
             keyframe_id=self._next_keyframe_id,
             T_local_cam=T_out_orb @ T_orb_cam,
-            keypoints_px=xy,
-            octaves=octaves,
-            angles_deg=angles,
-            descriptors=descriptors,
+            keypoints_px=features.keypoints_px,
+            octaves=features.octaves,
+            angles_deg=features.angles_deg,
+            descriptors=features.descriptors,
             landmark_ids=landmark_ids,
             landmark_ids_unique=ids[used],
             landmarks_local_m=points_out,
@@ -356,14 +344,6 @@ class KeyframeMaker:
         self._last_stamp_ns, self._last_points = stamp_ns, cKDTree(points_orb)
         self.extract_s.append(time.perf_counter() - started)
         return keyframe
-
-
-def project(K: np.ndarray, T_cam_world: np.ndarray, points_world: np.ndarray) -> np.ndarray:
-    """(N, 2) pixels of world points (rows behind the camera come out far away, never near a keypoint)."""
-    p = points_world @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
-    z = np.where(p[:, 2] > 1e-9, p[:, 2], np.nan)
-    uv = (p[:, :2] / z[:, None]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
-    return np.nan_to_num(uv, nan=-1e9)
 
 
 class OrbSlam3Engine(Engine):
@@ -555,7 +535,7 @@ class OrbSlam3Engine(Engine):
         if T_orb_cam is not None and points_orb is not None and len(points_orb):
             keypoints = np.asarray(self._slam.tracked_keypoints(), np.float64).reshape(-1, 2)
             if len(keypoints):
-                uv = project(self._K, invert_transform(T_orb_cam), points_orb)
+                uv = keyframe_features.project(self._K, invert_transform(T_orb_cam), points_orb)
                 dist, _ = cKDTree(keypoints).query(uv, distance_upper_bound=self.inlier_px)
                 near = dist[np.isfinite(dist)]
                 inliers, residual_px = int(near.size), float(near.mean()) if near.size else 0.0

@@ -40,8 +40,8 @@ import numpy as np
 from arcoord.common.datasets.euroc import EurocSequence, read_euroc
 from arcoord.common.errors import ArcoordError, VocabularyError
 from arcoord.common.geometry import make_transform, quat_wxyz_from_rotation, rotation_from_quat_wxyz
-from arcoord.engines.orbslam3.settings import OrbExtractorSettings, write_settings
 from arcoord.common.vocabulary import MAX_DEPTH, MAX_K
+from arcoord.engines.orbslam3.settings import OrbExtractorSettings, write_settings
 
 log = logging.getLogger(__name__)
 
