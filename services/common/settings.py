@@ -100,6 +100,20 @@ def check_field(check: Callable[[T], object], value: T) -> T:
     return value
 
 
+def empty_is_none(value):
+    """For a ``mode="before"`` validator of an optional path: an empty variable means none."""
+    return None if isinstance(value, str) and not value.strip() else value
+
+
+def check_store_key(value: str) -> str:
+    """An ``ARCOORD_STORE_KEY`` (empty: the store is not encrypted), long enough to be one (``ValueError``)."""
+    from arcoord.common.sqlstore import MIN_KEY_CHARS
+
+    if value and len(value) < MIN_KEY_CHARS:
+        raise ValueError(f"must be at least {MIN_KEY_CHARS} characters (e.g. openssl rand -hex 32)")
+    return value
+
+
 def load_settings(cls: type[S], **overrides) -> S:
     """``cls`` built from the environment (and ``overrides``), with one readable error if it cannot be."""
     try:

@@ -15,12 +15,12 @@ import math
 
 from arcoord.common import keys
 from arcoord.common.errors import BusError, KeyExprError, WireError
+from arcoord.common.limits import MAX_ANCHOR_ATTRIBUTE_CHARS as MAX_ATTRIBUTE_CHARS
+from arcoord.common.limits import MAX_ANCHOR_ATTRIBUTES as MAX_ATTRIBUTES
+from arcoord.common.limits import MAX_ANCHOR_PAYLOAD_BYTES as MAX_PAYLOAD_BYTES
 from arcoord.common.pb import bus_pb2
 
-MAX_PAYLOAD_BYTES = 4096
 MAX_PAYLOAD_B64_CHARS = 4 * math.ceil(MAX_PAYLOAD_BYTES / 3)
-MAX_ATTRIBUTES = 32
-MAX_ATTRIBUTE_CHARS = 256
 MAX_REQUEST_ID_CHARS = 64
 MAX_ETAG_CHARS = 256
 UNIT_QUATERNION_TOLERANCE = 1e-3  # |q| within this of 1: float32 clients are far closer, a wrong q far off

@@ -17,10 +17,9 @@ import numpy as np
 
 from arcoord.common.errors import ArcoordError, KeyExprError
 from arcoord.common.keys import check_id
-
-MAX_PAYLOAD_BYTES = 4096
-MAX_ATTRIBUTES = 32
-MAX_ATTRIBUTE_CHARS = 256
+from arcoord.common.limits import MAX_ANCHOR_ATTRIBUTE_CHARS as MAX_ATTRIBUTE_CHARS
+from arcoord.common.limits import MAX_ANCHOR_ATTRIBUTES as MAX_ATTRIBUTES
+from arcoord.common.limits import MAX_ANCHOR_PAYLOAD_BYTES as MAX_PAYLOAD_BYTES
 
 
 class AnchorError(ArcoordError):

@@ -7,11 +7,10 @@ from pathlib import Path
 from pydantic import field_validator
 
 from arcoord.common.keys import check_id
-from arcoord.common.settings import ArcoordSettings, check_field
-from arcoord.common.sqlstore import MIN_KEY_CHARS as MIN_STORE_KEY_CHARS
+from arcoord.common.limits import MAX_ANCHORS_PER_SPACE as MAX_ANCHORS_LIMIT
+from arcoord.common.settings import ArcoordSettings, check_field, check_store_key, empty_is_none
 
 DEFAULT_MAX_KEYFRAMES_PER_MAP = 2000
-MAX_ANCHORS_LIMIT = 10_000  # live anchors a space may hold at most, whatever its quota says
 
 
 def check_max_keyframes(value: int) -> int:
@@ -57,17 +56,8 @@ class GlobalMapSettings(ArcoordSettings):
     def _valid_max(cls, value: int) -> int:
         return check_max_keyframes(value)
 
-    @field_validator("store_path", "vocabulary", mode="before")
-    @classmethod
-    def _empty_is_none(cls, value):
-        return None if isinstance(value, str) and not value.strip() else value
-
-    @field_validator("store_key")
-    @classmethod
-    def _long_enough(cls, value: str) -> str:
-        if value and len(value) < MIN_STORE_KEY_CHARS:
-            raise ValueError(f"must be at least {MIN_STORE_KEY_CHARS} characters (e.g. openssl rand -hex 32)")
-        return value
+    _empty_is_none = field_validator("store_path", "vocabulary", mode="before")(empty_is_none)
+    _store_key = field_validator("store_key")(check_store_key)
 
     @field_validator("retrieval")
     @classmethod

@@ -10,10 +10,10 @@ from datetime import datetime, timezone
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
+from arcoord.common.limits import MAX_ANCHOR_PAYLOAD_BYTES as MAX_PAYLOAD_BYTES
 from arcoord.common.pb import bus_pb2
 
 ID_PATTERN = r"^[A-Za-z0-9_-]{1,64}$"
-MAX_PAYLOAD_BYTES = 4096  # bus.proto's bound on an anchor's payload
 MAX_ATTRIBUTES = 32
 MAX_ATTRIBUTE_KEY_CHARS = 64
 MAX_ATTRIBUTE_VALUE_CHARS = 1024

@@ -29,9 +29,9 @@ from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.control import ControlError
 from arcoord.common.errors import OrchestratorError, StoreError
 from arcoord.common.keys import check_device_id
+from arcoord.common.limits import MAX_ANCHORS_PER_SPACE as MAX_ANCHORS_LIMIT
 from arcoord.common.pb import bus_pb2, control_pb2
 from arcoord.common.settings import check_field
-from arcoord.globalmap.settings import MAX_ANCHORS_LIMIT
 from arcoord.orchestrator.anchors import (
     ID_PATTERN,
     AnchorIn,
@@ -63,7 +63,6 @@ from arcoord.orchestrator.mapclient import AnchorRefusedError, GlobalMapUnavaila
 from arcoord.orchestrator.registry import DeviceRegistry, Registration, SpaceView
 from arcoord.orchestrator.settings import OrchestratorSettings
 from arcoord.orchestrator.spaces import Space
-
 
 # -- bodies --------------------------------------------------------------------------------------------
 

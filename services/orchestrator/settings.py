@@ -7,8 +7,8 @@ from pathlib import Path
 
 from pydantic import Field, field_validator
 
-from arcoord.common.settings import ArcoordSettings, check_field
-from arcoord.globalmap.settings import MAX_ANCHORS_LIMIT, MIN_STORE_KEY_CHARS
+from arcoord.common.limits import MAX_ANCHORS_PER_SPACE as MAX_ANCHORS_LIMIT
+from arcoord.common.settings import ArcoordSettings, check_field, check_store_key, empty_is_none
 from arcoord.selector.settings import SHIPPED_MODELS
 
 DEFAULT_ENGINES = "orbslam3-mono-inertial"
@@ -75,17 +75,8 @@ class OrchestratorSettings(ArcoordSettings):
 
         return check_field(engines_of, value)
 
-    @field_validator("data_dir", mode="before")
-    @classmethod
-    def _empty_is_none(cls, value):
-        return None if isinstance(value, str) and not value.strip() else value
-
-    @field_validator("store_key")
-    @classmethod
-    def _long_enough(cls, value: str) -> str:
-        if value and len(value) < MIN_STORE_KEY_CHARS:
-            raise ValueError(f"must be at least {MIN_STORE_KEY_CHARS} characters (e.g. openssl rand -hex 32)")
-        return value
+    _empty_is_none = field_validator("data_dir", mode="before")(empty_is_none)
+    _store_key = field_validator("store_key")(check_store_key)
 
     @field_validator("admin_token")
     @classmethod

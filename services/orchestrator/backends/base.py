@@ -21,8 +21,8 @@ from typing import TYPE_CHECKING, NamedTuple
 from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.errors import OrchestratorError
 from arcoord.common.keys import check_device_id, check_id
+from arcoord.common.limits import MAX_ANCHORS_PER_SPACE as MAX_ANCHORS_LIMIT
 from arcoord.engines import registry as engine_registry
-from arcoord.globalmap.settings import MAX_ANCHORS_LIMIT
 
 if TYPE_CHECKING:
     from arcoord.orchestrator.settings import OrchestratorSettings
