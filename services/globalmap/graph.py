@@ -232,7 +232,8 @@ class SpaceGraph:
             s = self.settings
             noise = gtsam.noiseModel.Isotropic.Sigma(2, np.radians(s.attitude_sigma_deg))
             up_in_cam = node.T_local_cam[:3, :3].T @ _UP  # the local frame's z is up: so is the global frame's
-            self._pending_factors.add(gtsam.AttitudeFactorPose3(node_id, gtsam.Unit3(_UP), noise, gtsam.Unit3(up_in_cam)))
+            factor = gtsam.AttitudeFactorPose3(node_id, gtsam.Unit3(_UP), noise, gtsam.Unit3(up_in_cam))
+            self._pending_factors.add(factor)
         for edge in self._edges_of(node_id):
             other = edge.b if edge.a == node_id else edge.a
             if other in self._estimate and other != node_id:
@@ -244,7 +245,8 @@ class SpaceGraph:
         self._in_isam.add(edge.edge_id)
         noise = gtsam.noiseModel.Diagonal.Sigmas(_sigmas(edge.sigma_m, edge.sigma_deg))
         if edge.robust:
-            noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(self.settings.huber_k), noise)
+            huber = gtsam.noiseModel.mEstimator.Huber.Create(self.settings.huber_k)
+            noise = gtsam.noiseModel.Robust.Create(huber, noise)
         self._pending_factors.add(gtsam.BetweenFactorPose3(edge.a, edge.b, _pose3(edge.T_a_b), noise))
 
     def _edges_of(self, node_id: int) -> Iterable[Edge]:

@@ -175,7 +175,8 @@ def save(space: SpaceMap, store: Store, changes: Changes) -> None:
         )  # fmt: skip
         frame = {
             "frame_node": graph.frame_node,
-            "T_global_frame_cam": None if graph.T_global_frame_cam is None else graph.T_global_frame_cam.ravel().tolist(),
+            "T_global_frame_cam": (None if graph.T_global_frame_cam is None
+                                   else graph.T_global_frame_cam.ravel().tolist()),
             "frame_fixed_unix_ms": space.frame_fixed_unix_ms,
         }
         db.execute("INSERT OR REPLACE INTO space VALUES ('frame', ?)", (json.dumps(frame),))
@@ -237,7 +238,8 @@ def load(space: SpaceMap, store: Store) -> int:
         if node_id is not None and node_id not in space.graph.nodes:
             node_id, T_node = None, None
         space.anchors.replace(Anchor(anchor_id, node_id, _matrix(T_node), _matrix(T_global), created_by, created,
-                                     updated, expires, etag, version, bytes(payload or b""), json.loads(attributes)))  # fmt: skip
+                                     updated, expires, etag, version, bytes(payload or b""),
+                                     json.loads(attributes)))  # fmt: skip
     for cid, kind, a, frame_a, b, frame_b, T, inliers, accepted in constraints:
         space.constraints.append(ConstraintRecord(cid, kind, _map_of(a), frame_a, _map_of(b), frame_b, _matrix(T),
                                                   inliers, accepted))  # fmt: skip

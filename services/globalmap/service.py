@@ -58,6 +58,10 @@ KEYFRAME_SECONDS = Histogram(
     "arcoord_globalmap_keyframe_seconds", "Work per keyframe (node, retrieval, verification, graph)", _S,
     buckets=(0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0),
 )  # fmt: skip
+RETRIEVAL_SECONDS = Histogram(
+    "arcoord_globalmap_retrieval_seconds", "Place recognition's retrieval per query (the bag of words' lookup)", _S,
+    buckets=(0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.1),
+)  # fmt: skip
 QUEUE = Gauge("arcoord_globalmap_keyframe_queue", "Keyframes waiting", _S)
 NODES = Gauge("arcoord_globalmap_nodes", "Graph nodes (placed or not)", _S)
 MAPS_PLACED = Gauge("arcoord_globalmap_maps_placed", "Maps placed in the space frame", _S)
@@ -179,6 +183,7 @@ class GlobalMapModule:
         self._counted = dict(self.map.counts)
         self._m = {g: g.labels(space=self.space) for g in (QUEUE, NODES, MAPS_PLACED, ANCHORS, KEYFRAMES_HELD)}
         self._keyframe_seconds = KEYFRAME_SECONDS.labels(space=self.space)
+        self._retrieval_seconds = RETRIEVAL_SECONDS.labels(space=self.space)
         self._worker = threading.Thread(target=self._run, name=f"globalmap-{self.space}", daemon=True)
         self._worker.start()
         self._declared = [
@@ -242,7 +247,8 @@ class GlobalMapModule:
             link = (int(link_msg.previous_epoch), pose_matrix(link_msg.T_previous_current), float(link_msg.sigma_m),
                     float(link_msg.sigma_deg))  # fmt: skip
         self._poses.append((device, engine, int(pose.map_epoch), int(pose.header.frame_seq),
-                            pose_matrix(pose.T_local_body), bool(pose.metric), bool(pose.gravity_aligned), link))  # fmt: skip
+                            pose_matrix(pose.T_local_body), bool(pose.metric), bool(pose.gravity_aligned),
+                            link))  # fmt: skip
 
     def _on_anchor_request(self, query: zenoh.Query) -> None:
         try:
@@ -360,6 +366,9 @@ class GlobalMapModule:
                              priority=zenoh.Priority.DATA_HIGH)  # fmt: skip
             ALIGNMENTS.labels(space=self.space, valid=str(a.valid).lower()).inc()
         self._publish_anchors()
+        taken, self.map.retrieval_seconds = self.map.retrieval_seconds, []
+        for seconds in taken:
+            self._retrieval_seconds.observe(seconds)
         for event, count in self.map.counts.items():
             delta = count - self._counted.get(event, 0)
             if delta:
@@ -374,8 +383,9 @@ class GlobalMapModule:
     def _publish_anchors(self) -> None:
         puts, deletes = self.map.take_anchor_changes()
         for anchor in puts:
-            self.session.put(keys.anchor(self.space, anchor.anchor_id), anchor_message(self.space, anchor).SerializeToString(),
-                             congestion_control=zenoh.CongestionControl.BLOCK)  # fmt: skip
+            payload = anchor_message(self.space, anchor).SerializeToString()
+            self.session.put(keys.anchor(self.space, anchor.anchor_id), payload,
+                             congestion_control=zenoh.CongestionControl.BLOCK)
         for anchor_id, reason in deletes.items():
             self.session.delete(keys.anchor(self.space, anchor_id), attachment=reason.encode())
 
@@ -482,4 +492,4 @@ def main(settings: GlobalMapSettings, stop_event: threading.Event | None = None)
         return servicer.module
 
     run_module(SERVICE, settings, GlobalMapModule.params(settings), start, stop_event,
-               servicers=[lambda server: control_pb2_grpc.add_GlobalMapServicer_to_server(servicer, server)])  # fmt: skip
+               servicers=[lambda server: control_pb2_grpc.add_GlobalMapServicer_to_server(servicer, server)])

@@ -24,6 +24,7 @@ of ``alignments_due``, ``take_anchor_changes`` and ``changes``.
 from __future__ import annotations
 
 import logging
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -220,6 +221,7 @@ class SpaceMap:
         self._next_constraint = 1
         self._retired = 0
         self._views: dict[MapKey, dict[tuple[int, int, int], list[int]]] = {}  # nodes with descriptors, by cell
+        self.retrieval_seconds: list[float] = []  # each query's, until a caller takes them (metrics)
 
     # -- keyframes -----------------------------------------------------------------------------------
 
@@ -353,7 +355,10 @@ class SpaceMap:
         view = _view(keyframe)
         self.counts["queries"] += 1
         query_points = None
-        for candidate in self.retrieval.query(keyframe.descriptors, s.candidates, allowed):
+        started = time.perf_counter()
+        candidates = self.retrieval.query(keyframe.descriptors, s.candidates, allowed)
+        self.retrieval_seconds.append(time.perf_counter() - started)
+        for candidate in candidates:
             c_node = self.graph.nodes[candidate.ref]
             c_kf = self.store.get(c_node.map_key, c_node.keyframe_id)
             if c_kf is None:
@@ -479,8 +484,9 @@ class SpaceMap:
                     meta.via = {"match": "match", "tie": "engine_tie", "link": "epoch_link"}[kind.value]
                 self.evidence.pop(k, None)
         na, nb = self.graph.nodes[a], self.graph.nodes[b]
-        self.constraints.append(ConstraintRecord(self._next_constraint, kind.value, na.map_key, na.frame_seq,
-                                                 nb.map_key, nb.frame_seq, np.array(T_a_b), inliers, now_unix_ms))  # fmt: skip
+        record = ConstraintRecord(self._next_constraint, kind.value, na.map_key, na.frame_seq, nb.map_key,
+                                  nb.frame_seq, np.array(T_a_b), inliers, now_unix_ms)
+        self.constraints.append(record)
         self._next_constraint += 1
 
     # -- ties and links ------------------------------------------------------------------------------

@@ -110,7 +110,9 @@ class WalkingDevice:
         """What the device's engine publishes as its pose."""
         return self.T_local_cam(t_s) @ invert_transform(T_BODY_CAM)
 
-    def keyframe(self, t_s: float, keyframe_id: int | None = None, frame_seq: int = 0, stamp_ns: int = 0) -> StoredKeyframe:
+    def keyframe(
+        self, t_s: float, keyframe_id: int | None = None, frame_seq: int = 0, stamp_ns: int = 0
+    ) -> StoredKeyframe:
         rng = self._rng
         T_world_cam = self.T_world_cam(t_s)
         T_cam_world = invert_transform(T_world_cam)

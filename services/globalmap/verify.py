@@ -114,7 +114,8 @@ class PoselibSolver(PnpSolver):
     def solve(self, points_px, points_m, camera, settings):
         import poselib
 
-        cam = {"model": "PINHOLE", "width": int(camera.width or 2 * camera.cx), "height": int(camera.height or 2 * camera.cy),
+        cam = {"model": "PINHOLE", "width": int(camera.width or 2 * camera.cx),
+               "height": int(camera.height or 2 * camera.cy),
                "params": [camera.fx, camera.fy, camera.cx, camera.cy]}  # fmt: skip
         options = {"max_reproj_error": settings.max_error_px, "max_iterations": settings.ransac_iterations}
         pose, info = poselib.estimate_absolute_pose(points_px, points_m, cam, options, {})
@@ -186,7 +187,9 @@ def match_descriptors(query: np.ndarray, train: np.ndarray, settings: VerifySett
         return np.empty((0, 2), np.int64)
     matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
     forward = matcher.knnMatch(query, train, k=2)
-    backward = {m[0].queryIdx: m[0].trainIdx for m in matcher.knnMatch(train, query, k=1) if m} if settings.mutual else {}
+    backward = {}
+    if settings.mutual:
+        backward = {m[0].queryIdx: m[0].trainIdx for m in matcher.knnMatch(train, query, k=1) if m}
     pairs = [
         (a.queryIdx, a.trainIdx)
         for a, b in (m for m in forward if len(m) == 2)

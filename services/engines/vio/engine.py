@@ -29,8 +29,8 @@ from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.datasets.euroc import ImuSamples
 from arcoord.common.errors import EngineError
 from arcoord.common.geometry import make_transform
-from arcoord.engines.base import Engine, EngineHealth, EngineInput, EngineKeyframe, EngineOutput, check_frame
 from arcoord.engines import keyframes as keyframe_features
+from arcoord.engines.base import Engine, EngineHealth, EngineInput, EngineKeyframe, EngineOutput, check_frame
 from arcoord.engines.vio.frontend import KltFrontend, TrackedFeatures, intensity_centroid_angles_deg
 from arcoord.engines.vio.imu import IMU_KEEP_S, ImuBuffer, bias_of, preintegration_params
 from arcoord.engines.vio.initialise import InitKeyframe, detect_stillness, moving_start, static_start
@@ -325,9 +325,10 @@ class VioEngine(Engine):
 
     def _keyframe(self, inp: EngineInput, T_local_body: np.ndarray) -> EngineKeyframe | None:
         """The keyframe for the global map (None when the last one published shows nearly the same view: the
-        global map keeps one keyframe per ``keyframe_publish_spacing_*``): the tracks (oriented ORB descriptors at their raw pixels, on their
-        landmarks), then, with ``keyframe_orb_features``, multi-scale ORB keypoints of the image away from the
-        tracks, on the smoother's landmarks their projection lands on (more of the view to recognise it by)."""
+        global map keeps one keyframe per ``keyframe_publish_spacing_*``): the tracks (oriented ORB descriptors at
+        their raw pixels, on their landmarks), then, with ``keyframe_orb_features``, multi-scale ORB keypoints of the
+        image away from the tracks, on the smoother's landmarks their projection lands on (more of the view to
+        recognise it by)."""
         s = self.settings
         T_local_cam = T_local_body @ self.T_body_cam
         if self._published is not None:

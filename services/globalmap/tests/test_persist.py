@@ -92,7 +92,8 @@ def test_a_forgotten_device_is_gone_from_the_file(saved, world_vocabulary):
                 assert db.execute(f"SELECT COUNT(*) FROM {table} WHERE device = 'a'").fetchone()[0] == 0
             ids = {r[0] for r in db.execute("SELECT node_id FROM nodes")}
             assert all(a in ids and b in ids for a, b in db.execute("SELECT a, b FROM edges"))
-            assert db.execute("SELECT COUNT(*) FROM constraints WHERE a LIKE '[\"a\"%' OR b LIKE '[\"a\"%'").fetchone()[0] == 0
+            of_a = "SELECT COUNT(*) FROM constraints WHERE a LIKE '[\"a\"%' OR b LIKE '[\"a\"%'"
+            assert db.execute(of_a).fetchone()[0] == 0
         again = SpaceMap("lab", BowRetrieval(world_vocabulary))
         persist.load(again, store)
     assert not any(n.map_key.device == "a" for n in again.graph.nodes.values())

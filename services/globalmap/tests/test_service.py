@@ -69,8 +69,8 @@ def stream(session, devices, seconds, start_s=0.0, speed=4.0):
         t = start_s + i * DT
         frame = int(round(t / DT))
         for d in devices:
-            session.put(keys.engine_pose(SPACE, d.name, d.engine),
-                        engine_pose_message(SPACE, d.name, d.engine, d.epoch, frame, d.T_local_body(t)).SerializeToString())
+            pose = engine_pose_message(SPACE, d.name, d.engine, d.epoch, frame, d.T_local_body(t))
+            session.put(keys.engine_pose(SPACE, d.name, d.engine), pose.SerializeToString())
             kf = d.keyframe(t, frame_seq=frame, stamp_ns=int(t * 1e9))
             session.put(keys.keyframe(SPACE, d.name, d.engine),
                         keyframe_message(kf, SPACE, d.name, d.engine, d.epoch).SerializeToString())  # fmt: skip
@@ -98,8 +98,11 @@ def test_the_space_is_aligned_and_its_anchors_served_over_the_bus_and_grpc(setti
     with Running(settings) as gm, open_session(bus_client) as bus:
         bus.declare_subscriber(keys.alignments_of_space(SPACE),
                                lambda s: alignments.append(bus_pb2.Alignment.FromString(s.payload.to_bytes())))
-        bus.declare_subscriber(keys.anchors(SPACE), lambda s: anchor_samples.append(
-            (s.kind, str(s.key_expr), s.payload.to_bytes(), s.attachment.to_bytes() if s.attachment else b"")))  # fmt: skip
+        def on_anchor(s) -> None:
+            attachment = s.attachment.to_bytes() if s.attachment else b""
+            anchor_samples.append((s.kind, str(s.key_expr), s.payload.to_bytes(), attachment))
+
+        bus.declare_subscriber(keys.anchors(SPACE), on_anchor)
         time.sleep(0.5)
         stream(bus, [a, b], 8.0)
         assert wait_for(lambda: any(x.device == "phone-b" and x.valid for x in alignments))

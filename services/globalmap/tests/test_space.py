@@ -152,11 +152,14 @@ def test_anchors_hosted_by_one_device_are_where_it_put_them_for_every_other(worl
     puts, deletes = sm.take_anchor_changes()
     assert [x.anchor_id for x in puts] == ["cup"] and deletes == {}
     # resolve; update with the wrong etag, then the right one; list
-    assert sm.anchor_request(anchor_request("RESOLVE", device="a", anchor_id="cup"), 1001).anchors[0].etag == anchor.etag
-    assert sm.anchor_request(anchor_request("UPDATE", anchor_id="cup", if_match="nope", payload=b"x"), 1002).status == "CONFLICT"
+    resolved = sm.anchor_request(anchor_request("RESOLVE", device="a", anchor_id="cup"), 1001).anchors[0]
+    assert resolved.etag == anchor.etag
+    stale = sm.anchor_request(anchor_request("UPDATE", anchor_id="cup", if_match="nope", payload=b"x"), 1002)
+    assert stale.status == "CONFLICT"
     updated = sm.anchor_request(anchor_request("UPDATE", anchor_id="cup", if_match=anchor.etag, payload=b"x",
                                                attributes={"k": "v"}), 1003).anchors[0]  # fmt: skip
-    assert updated.payload == b"x" and updated.etag != anchor.etag and updated.version == 2 and updated.attributes == {"k": "v"}
+    assert updated.payload == b"x" and updated.etag != anchor.etag
+    assert updated.version == 2 and updated.attributes == {"k": "v"}
     assert sm.anchor_request(anchor_request("HOST", device="a", anchor_id="cup", frame_seq=frame,
                                             T_cam_anchor=np.eye(4)), 1004).status == "CONFLICT"  # fmt: skip
     # the admin API hosts in the space's frame
@@ -164,9 +167,11 @@ def test_anchors_hosted_by_one_device_are_where_it_put_them_for_every_other(worl
     admin = sm.anchor_request(anchor_request("HOST", T_global_anchor=T), 1005)
     assert admin.status == "OK" and admin.anchors[0].anchor_id.startswith("a-")
     assert pose_difference(admin.anchors[0].T_global_anchor, T)[0] < 1e-9
-    assert {x.anchor_id for x in sm.anchor_request(anchor_request("LIST"), 1006).anchors} == {"cup", admin.anchors[0].anchor_id}
+    listed = sm.anchor_request(anchor_request("LIST"), 1006).anchors
+    assert {x.anchor_id for x in listed} == {"cup", admin.anchors[0].anchor_id}
     # not placeable: a frame nobody posed, a payload too big, an id that is not one
-    assert sm.anchor_request(anchor_request("HOST", device="b", frame_seq=99999, T_cam_anchor=np.eye(4)), 1007).status == "NOT_PLACED"
+    unposed = anchor_request("HOST", device="b", frame_seq=99999, T_cam_anchor=np.eye(4))
+    assert sm.anchor_request(unposed, 1007).status == "NOT_PLACED"
     assert sm.anchor_request(anchor_request("HOST", device="b", frame_seq=frame, T_cam_anchor=np.eye(4),
                                             payload=bytes(5000)), 1008).status == "INVALID"  # fmt: skip
     assert sm.anchor_request(anchor_request("RESOLVE", anchor_id="no/such"), 1009).status == "INVALID"
@@ -184,9 +189,13 @@ def test_an_unplaced_device_cannot_host_and_a_full_space_refuses(world_vocabular
     run(sm, [a], 2.0)
     lone = WalkingDevice("c", a.world, yaw_shift(2.0, [0.0, 0.0, 0.0]), phase=3.0, seed=5)
     run(sm, [lone], 0.5, start_s=2.0)
-    assert sm.anchor_request(anchor_request("HOST", device="c", frame_seq=8, T_cam_anchor=np.eye(4)), 0).status == "NOT_PLACED"
-    assert sm.anchor_request(anchor_request("HOST", device="a", frame_seq=7, T_cam_anchor=np.eye(4)), 0).status == "OK"
-    assert sm.anchor_request(anchor_request("HOST", device="a", frame_seq=7, T_cam_anchor=np.eye(4)), 0).status == "QUOTA"
+    def host(device: str, frame_seq: int) -> str:
+        return sm.anchor_request(anchor_request("HOST", device=device, frame_seq=frame_seq, T_cam_anchor=np.eye(4)),
+                                 0).status
+
+    assert host("c", 8) == "NOT_PLACED"
+    assert host("a", 7) == "OK"
+    assert host("a", 7) == "QUOTA"
 
 
 def test_forgetting_a_device_keeps_the_frame_and_the_anchors_and_unplaces_what_hung_from_it(world_vocabulary, world):
@@ -217,7 +226,8 @@ def test_an_engine_that_restarts_on_the_same_key_gets_a_new_map_and_the_old_one_
     sm.add_keyframe("a", "vio", 0, again.keyframe(12.0, keyframe_id=1, frame_seq=2, stamp_ns=int(12e9)), 12.0, 12_000)
     retired = MapKey("a", "vio", RETIRED_EPOCH_BASE)
     assert sm.counts["maps_retired"] == 1 and len(sm.graph.maps[retired].nodes) == nodes
-    assert len(sm.graph.maps[MapKey("a", "vio", 0)].nodes) == 1 and sm.take_changes().retired == {MapKey("a", "vio", 0): retired}
+    assert len(sm.graph.maps[MapKey("a", "vio", 0)].nodes) == 1
+    assert sm.take_changes().retired == {MapKey("a", "vio", 0): retired}
 
 
 def test_a_device_walking_the_same_path_again_keeps_what_the_map_holds_bounded(world_vocabulary, world):

@@ -8,7 +8,17 @@ import pytest
 from arcoord.common.geometry import invert_transform, make_transform, so3_exp
 from arcoord.globalmap.testing import CX, CY, FX, FY
 from arcoord.globalmap.verify import (
-    SOLVERS, Camera, Points, VerifyError, VerifySettings, View, pose_sigmas, quadrants, solver, tilt_deg, verify,
+    SOLVERS,
+    Camera,
+    Points,
+    VerifyError,
+    VerifySettings,
+    View,
+    pose_sigmas,
+    quadrants,
+    solver,
+    tilt_deg,
+    verify,
 )  # fmt: skip
 
 CAMERA = Camera(FX, FY, CX, CY, 640, 480)
