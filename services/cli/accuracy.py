@@ -19,8 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import platform
 import tempfile
 import threading
 import time
@@ -28,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from arcoord.cli import reporting
 from arcoord.cli.live import SELECTOR_MODEL_HELP
 from arcoord.common.errors import ArcoordError
 
@@ -237,11 +236,8 @@ def run_accuracy(args: argparse.Namespace) -> int:
     plots_dir = args.plots or args.json.parent / (args.json.stem + "-plots")
     report: dict = {
         "benchmark": "accuracy",
-        "command": "arcoord bench accuracy "
-        + " ".join(
-            f"--{k.replace('_', '-')} {v}" for k, v in sorted(vars(args).items()) if k not in ("func", "bench_command")
-        ),
-        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
+        "command": reporting.command_line("accuracy", args),
+        "machine": reporting.machine(),
         "engines": engines,
         "runs": [],
     }
@@ -249,7 +245,9 @@ def run_accuracy(args: argparse.Namespace) -> int:
     scored: dict[str, list] = {}  # per bitrate and mode: each sequence's ground truth and runs, for the suite oracles
     started = time.monotonic()
     report["selector"] = selector
-    with LocalStack(vocabulary=args.vocabulary, run_dir=run_dir / "stack", log_level="WARNING",
+    # Where no engine needs the vocabulary it may not exist: the space's global map then retrieves without one.
+    vocabulary = args.vocabulary if args.vocabulary.is_file() else None
+    with LocalStack(vocabulary=vocabulary, run_dir=run_dir / "stack", log_level="WARNING",
                     selector_model=model) as stack:  # fmt: skip
         with open_session(client_settings(stack.router)) as session:
             columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())

@@ -22,8 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import platform
 import tempfile
 import threading
 import time
@@ -32,7 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from arcoord.cli.live import SELECTOR_MODEL_HELP
+from arcoord.cli import reporting
+from arcoord.cli.live import SELECTOR_MODEL_HELP, cpu_s
 from arcoord.common.errors import ArcoordError
 
 log = logging.getLogger(__name__)
@@ -55,6 +54,11 @@ def add_parser(sub) -> None:
     p.add_argument("--selector-model", default="shipped", help=SELECTOR_MODEL_HELP)
     p.add_argument("--json", type=Path, required=True)
     p.add_argument("--plot", type=Path, default=None, help="PNG (default: beside the JSON)")
+    p.add_argument("--rescore", action="store_true",
+                   help="run nothing: score the runs recorded beside --json again with this version's scoring")
+    p.add_argument("--record", type=Path, default=None,
+                   help="write the space's keyframes and engine poses of the first run to this file (for "
+                        "`arcoord bench globalmap`)")  # fmt: skip
     p.set_defaults(func=run_coordination)
 
 
@@ -112,9 +116,11 @@ def first_overlaps(scene: Path, names: list[str], t0_ns: int, seconds: float) ->
 
 @dataclass
 class MapRecorder:
-    """The space's alignments and each map's keyframe poses, heard on the bus (the benchmark's own listener)."""
+    """The space's alignments and each map's keyframe poses, heard on the bus (the benchmark's own listener); with
+    ``record``, every keyframe and engine pose also goes to that file (``recording``)."""
 
     session: object
+    record: Path | None = None
     keyframes: dict = field(default_factory=dict)  # (device, engine, epoch) -> {keyframe_id: (frame_seq, T)}
     alignments: list = field(default_factory=list)  # (device, engine, epoch, keyframe_id, T_global_local, valid)
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -122,16 +128,29 @@ class MapRecorder:
     def __post_init__(self):
         from arcoord.common import keys
 
+        self._writer = None
+        if self.record is not None:
+            from arcoord.cli.recording import RecordingWriter
+
+            self._writer = RecordingWriter(self.record)
         self._subscribers = [
             self.session.declare_subscriber(keys.keyframes_of_space(SPACE), self._on_keyframe),
             self.session.declare_subscriber(keys.alignments_of_space(SPACE), self._on_alignment),
         ]
+        if self._writer is not None:
+            self._subscribers.append(self.session.declare_subscriber(keys.engine_poses_of_space(SPACE), self._on_pose))
+
+    def _on_pose(self, sample) -> None:
+        self._writer.write(str(sample.key_expr), sample.payload.to_bytes())
 
     def _on_keyframe(self, sample) -> None:
         from arcoord.common.pb import bus_pb2
         from arcoord.common.poses import pose_matrix
 
-        kf = bus_pb2.Keyframe.FromString(sample.payload.to_bytes())
+        payload = sample.payload.to_bytes()
+        if self._writer is not None:
+            self._writer.write(str(sample.key_expr), payload)
+        kf = bus_pb2.Keyframe.FromString(payload)
         with self.lock:
             self.keyframes.setdefault((kf.header.device, kf.engine, kf.map_epoch), {})[kf.keyframe_id] = (
                 int(kf.header.frame_seq), pose_matrix(kf.T_local_cam))
@@ -158,15 +177,18 @@ class MapRecorder:
     def close(self) -> None:
         for s in self._subscribers:
             s.undeclare()
+        if self._writer is not None:
+            self._writer.close()
 
 
 class Driver:
     """The scene's devices on one stack: streamers, their poses and anchors, lockstep or real time."""
 
     def __init__(self, stack, bus, devices: list[SceneDevice], engines: str, suffix: str = "", seconds: float = 0.0,
-                 starts: bool = True):  # fmt: skip
+                 starts: bool = True, host_anchors: bool = True, clocks: dict | None = None):  # fmt: skip
         from arcoord.cli.accuracy import PoseCollector
         from arcoord.common.calibration import DeviceCalibration
+        from arcoord.device.sdk.client import DeviceClock
         from arcoord.device.simulator.streamer import DeviceStreamer
 
         self.devices = devices
@@ -175,6 +197,7 @@ class Driver:
         self.start_s = {d.name: d.start_s if starts else 0.0 for d in devices}
         self.anchor_events: list = []  # (device, frame index, anchor)
         self.hosted: dict = {}  # device -> (anchor id, frame index)
+        self.host_anchors = host_anchors
         self.collectors, self.streamers = {}, {}
         for d in devices:
             name = self.names[d.name]
@@ -186,7 +209,9 @@ class Driver:
             engine_names = [s["name"].removeprefix("engine:") for s in reply["services"]
                             if s["name"].startswith("engine:")]  # fmt: skip
             self.collectors[d.name] = PoseCollector(bus, SPACE, name, engine_names)
-            self.streamers[d.name] = DeviceStreamer(reply, d.sequence, on_anchor=self._anchor_handler(d.name))
+            offset_ms, drift_ppm = (clocks or {}).get(d.name, (0.0, 0.0))
+            self.streamers[d.name] = DeviceStreamer(reply, d.sequence, DeviceClock(round(offset_ms * 1e6), drift_ppm),
+                                                    on_anchor=self._anchor_handler(d.name))  # fmt: skip
         for s in self.streamers.values():
             s.__enter__()
         self._pool = threading.Semaphore(4)
@@ -200,8 +225,11 @@ class Driver:
         return on_anchor
 
     def lockstep(self, frame_timeout_s: float, progress=None) -> None:
-        events = sorted((self.start_s[d.name] + (int(d.sequence.frame_stamps_ns[i]) - int(d.sequence.frame_stamps_ns[0]))
-                         * 1e-9, d.name, i) for d in self.devices for i in range(self.frames[d.name]))  # fmt: skip
+        def scene_s(d, i: int) -> float:
+            stamps_ns = d.sequence.frame_stamps_ns
+            return self.start_s[d.name] + (int(stamps_ns[i]) - int(stamps_ns[0])) * 1e-9
+
+        events = sorted((scene_s(d, i), d.name, i) for d in self.devices for i in range(self.frames[d.name]))
         for k, (_, name, i) in enumerate(events):
             frame_seq = self.streamers[name].send(i, pace=False)
             self.collectors[name].wait_frame(frame_seq, frame_timeout_s)
@@ -233,7 +261,7 @@ class Driver:
 
     def _maybe_host(self, name: str, block: bool = True) -> None:
         """Host this device's anchor a second after its first global pose, at its newest globally valid frame."""
-        if name in self.hosted:
+        if name in self.hosted or not self.host_anchors:
             return
         streamer = self.streamers[name]
         with streamer.lock:
@@ -334,7 +362,6 @@ def run_mode(mode: str, devices: list[SceneDevice], args, console, model: str, r
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from arcoord.common.bus import client_settings, open_session
-    from arcoord.evaluation import coordination as score
     from arcoord.orchestrator.stack import LocalStack
 
     data_dir = run_dir / "data"
@@ -348,8 +375,11 @@ def run_mode(mode: str, devices: list[SceneDevice], args, console, model: str, r
                        selector_model=model, data_dir=data_dir) as stack,
             open_session(client_settings(stack.router)) as bus,
         ):  # fmt: skip
-            recorder = MapRecorder(bus)
-            driver = Driver(stack, bus, devices, args.engines, suffix, seconds or args.seconds, starts)
+            recorder = MapRecorder(bus, None if suffix else getattr(args, "record", None))
+            driver = Driver(stack, bus, devices, args.engines, suffix, seconds or args.seconds, starts,
+                            host_anchors=not suffix, clocks=getattr(args, "clocks", None))  # rejoining: shows only
+            pids = service_pids(stack, driver)
+            cpu_before = {name: cpu_s(pid) for name, pid in pids.items()}
             what = "rejoining the saved space" if suffix else f"{len(devices)} devices"
             with Progress(*columns, console=console, transient=True) as progress:
                 task = progress.add_task(f"{mode}: {what}", total=None)
@@ -362,6 +392,12 @@ def run_mode(mode: str, devices: list[SceneDevice], args, console, model: str, r
                 else:
                     driver.realtime(tick)
             time.sleep(1.0)
+            if not suffix:
+                frames = sum(len(s.records) for s in driver.streamers.values())
+                cpu = {name: cpu_s(pid) for name, pid in pids.items()}
+                cpu_ms_per_frame = {name: 1e3 * (cpu[name] - cpu_before[name]) / max(frames, 1)
+                                    for name in pids if cpu[name] is not None and cpu_before[name] is not None}
+                streams = {d.name: driver.streamers[d.name].result() for d in devices}
             constraints += constraints_of(stack)
             records[id(driver)] = device_records(driver, recorder, devices)
             driver.close()
@@ -369,35 +405,63 @@ def run_mode(mode: str, devices: list[SceneDevice], args, console, model: str, r
             drivers.append(driver)
             # the devices are not unregistered: that would forget their maps, which the rejoin relies on
     first = records[id(drivers[0])]
-    all_records = {driver.names[n]: r for driver in drivers for n, r in records[id(driver)].items()}
+    rejoined = {drivers[1].names[n]: r for n, r in records[id(drivers[1])].items()} if len(drivers) > 1 else {}
+    for r in rejoined.values():
+        r.first_overlap_s = 0.0  # the saved space holds what it sees from its first frame
+    raw = {"first": first, "rejoined": rejoined, "anchors": anchor_records(drivers, records),
+           "constraints": constraints, "overlapping": any(d.first_overlap_s is not None for d in devices)}
+    report = {"wall_s": round(time.monotonic() - started, 1), "cpu_ms_per_frame": cpu_ms_per_frame,
+              **score_run(**raw)}  # fmt: skip
+    T_world_global = np.array(report["T_world_global"])
+    anchors = raw["anchors"]
+    report["_raw"] = raw
+    report["_records"] = (first, anchors, T_world_global)
+    report["_streams"] = streams
+    return report
+
+
+def score_run(first: dict, rejoined: dict, anchors: dict, constraints: list, overlapping: bool) -> dict:
+    """The report of one mode's run from what it recorded (also what ``--rescore`` runs again)."""
+    from arcoord.evaluation import coordination as score
+
+    report: dict = {"devices": {}, "rejoined": {}}
     T_world_global = score.fit_world_global(list(first.values()))
-    report: dict = {"wall_s": round(time.monotonic() - started, 1), "devices": {}, "rejoined": {}}
     if T_world_global is None:
         T_world_global = np.eye(4)
         report["note"] = "fewer than three global poses: no world alignment of the space"
     report["T_world_global"] = T_world_global.tolist()
     for name, r in first.items():
         report["devices"][name] = score.score_device(r, T_world_global)
-    if len(drivers) > 1:
-        for name, r in records[id(drivers[1])].items():
-            r.first_overlap_s = 0.0  # the saved space holds what it sees from its first frame
-            report["rejoined"][drivers[1].names[name]] = score.score_device(r, T_world_global)
-    anchors = anchor_records(drivers, records)
+    for name, r in rejoined.items():
+        report["rejoined"][name] = score.score_device(r, T_world_global)
     by_key = dict(first)
-    if len(drivers) > 1:
-        by_key.update({f"{n} (rejoined)": r for n, r in records[id(drivers[1])].items()})
+    by_key.update({f"{n.removesuffix('-again')} (rejoined)": r for n, r in rejoined.items()})
     report["anchors"] = {a: score.score_anchor(rec, by_key) for a, rec in anchors.items()}
+    by_device = {**first, **rejoined}
 
     def frame_index(device: str, frame_seq: int):
-        r = all_records.get(device)
+        r = by_device.get(device)
         return frame_seq if r is not None and 0 <= frame_seq < len(r.frame_times_s) else None
 
-    report["constraints"] = score.false_merges(constraints, all_records, frame_index)
-    overlapping = any(d.first_overlap_s is not None for d in devices)
+    report["constraints"] = score.false_merges(constraints, by_device, frame_index)
     report["overlapping"] = overlapping
     report["targets"] = score.targets(report, overlapping)
-    report["_records"] = (first, anchors, T_world_global)
     return report
+
+
+def service_pids(stack, driver: Driver) -> dict[str, int]:
+    """The pids of the gateway, the space's global map and every device service (for their CPU time)."""
+    pids = {"gateway": stack.gateway.pid}
+    with stack.client() as client:
+        for name in driver.names.values():
+            for service in client.get(f"/v1/devices/{SPACE}/{name}").json().get("services", []):
+                if service.get("pid"):
+                    pids[f"{name}/{service['name']}"] = service["pid"]
+        globalmap = client.get(f"/v1/spaces/{SPACE}").json().get("globalmap") or {}
+    if globalmap.get("pid"):
+        pids["globalmap"] = globalmap["pid"]
+    return pids
+
 
 
 def run_coordination(args: argparse.Namespace) -> int:
@@ -407,32 +471,73 @@ def run_coordination(args: argparse.Namespace) -> int:
     from arcoord.orchestrator.backends.base import engines_of
 
     console = make_console()
+    if args.rescore:
+        return rescore(args, console)
     model, selector = selector_model_option(args.selector_model, engines_of(args.engines))
     ensure_vocabulary(args.vocabulary, console)
     devices = read_scene(args.scene, args.seconds)
     for noisy in ("arcoord", "httpx", "uvicorn.error", "uvicorn.access"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
+    def overlap(d: SceneDevice) -> str:
+        return "none" if d.first_overlap_s is None else f"{d.first_overlap_s:.2f} s"
+
     console.print(f"scene {args.scene}: " + ", ".join(
-        f"{d.name} (from {d.start_s:.1f} s, first overlap " + ("none" if d.first_overlap_s is None else
-                                                              f"{d.first_overlap_s:.2f} s") + ")" for d in devices))  # fmt: skip
+        f"{d.name} (from {d.start_s:.1f} s, first overlap {overlap(d)})" for d in devices))
     report: dict = {
         "benchmark": "coordination", "scene": str(args.scene), "engines": args.engines, "selector": selector,
-        "command": "arcoord bench coordination " + " ".join(
-            f"--{k.replace('_', '-')} {v}" for k, v in sorted(vars(args).items()) if k not in ("func", "bench_command")),
-        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
+        "command": reporting.command_line("coordination", args),
+        "machine": reporting.machine(),
         "modes": {},
     }  # fmt: skip
     plot_path = args.plot or args.json.with_suffix(".png")
-    figures = {}
+    figures, raws = {}, {}
     for mode in args.mode:
         run_dir = Path(tempfile.mkdtemp(prefix=f"arcoord-bench-coordination-{mode}-"))
         result = run_mode(mode, devices, args, console, model, run_dir)
         figures[mode] = result.pop("_records")
+        result.pop("_streams")
+        raws[mode] = result.pop("_raw")
         report["modes"][mode] = result
+        save_raw(raws, args.json)
         print_mode(mode, result, console)
         write(report, args.json)
     plot(figures, plot_path, args.scene.name)
     console.print(f"wrote {args.json} and {plot_path}")
+    return 0
+
+
+def _raw_path(json_path: Path) -> Path:
+    return json_path.with_suffix(".runs.pkl")
+
+
+def save_raw(raws: dict, json_path: Path) -> None:
+    """What each mode recorded (poses, alignments, anchors, constraints), beside the report, for ``--rescore``."""
+    import pickle
+
+    with _raw_path(json_path).open("wb") as f:
+        pickle.dump(raws, f)
+
+
+def rescore(args: argparse.Namespace, console) -> int:
+    """Score the runs saved beside ``--json`` again (a report this project wrote: pickle is trusted here)."""
+    import pickle
+
+    path = _raw_path(args.json)
+    if not path.is_file() or not args.json.is_file():
+        raise ArcoordError(f"no saved runs beside {args.json} ({path}): run the benchmark first")
+    report = json.loads(args.json.read_text())
+    with path.open("rb") as f:
+        raws = pickle.load(f)
+    figures = {}
+    for mode, raw in raws.items():
+        kept = {k: report["modes"][mode][k] for k in ("wall_s", "cpu_ms_per_frame")}
+        report["modes"][mode] = {**kept, **score_run(**raw)}
+        figures[mode] = (raw["first"], raw["anchors"], np.array(report["modes"][mode]["T_world_global"]))
+        print_mode(mode, report["modes"][mode], console)
+    report["rescored"] = True
+    write(report, args.json)
+    plot(figures, args.plot or args.json.with_suffix(".png"), args.scene.name)
+    console.print(f"rescored {args.json}")
     return 0
 
 

@@ -15,7 +15,6 @@ import json
 import logging
 import multiprocessing
 import os
-import platform
 import queue as queue_module
 import time
 from dataclasses import dataclass
@@ -23,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from arcoord.cli import reporting
 from arcoord.common.errors import ArcoordError
 
 log = logging.getLogger(__name__)
@@ -96,6 +96,30 @@ def ensure_sequences(count: int, seconds: float, cache_dir: Path, console, blur:
     return paths
 
 
+def ensure_scene(devices: int, seconds: float, cache_dir: Path, console, blur: bool = True) -> Path:
+    """A scene of ``devices`` handheld walks in one room (each starting 2 s after the one before), rendered once
+    into ``cache_dir``: a folder per device and ``scene.yaml``, with the surfaces record."""
+    from arcoord.device.synth.photometric import Photometry
+    from arcoord.device.synth.sequence import DeviceSpec, SynthConfig, synthesize
+    from arcoord.device.synth.suite import config_hash
+
+    config = SynthConfig(
+        devices=tuple(DeviceSpec(name=f"dev{i}", trajectory="walk", seconds=seconds, seed=11 + i, delay_s=2.0 * i)
+                      for i in range(devices)),  # fmt: skip
+        photometry=Photometry(motion_blur=blur),
+        scene_seed=8,
+    )
+    out = cache_dir / f"scene{devices}-{config_hash(config)}"
+    if not (out / ".complete").is_file():
+        from rich.progress import Progress
+
+        with Progress(console=console, transient=True) as progress:
+            task = progress.add_task(f"rendering {devices} walks in one room ({seconds:.0f} s each)", total=None)
+            synthesize(config, out, progress=lambda done, total: progress.update(task, completed=done, total=total))
+        (out / ".complete").write_text("ok\n")
+    return out
+
+
 def _stream_child(result_queue, reply: dict, sequence: str, offset_ns: int, drift_ppm: float) -> None:
     """A simulated device in its own process: stream, then hand the result back."""
     try:
@@ -112,7 +136,7 @@ def _stream_child(result_queue, reply: dict, sequence: str, offset_ns: int, drif
         result_queue.put(("error", os.getpid(), f"{type(exc).__name__}: {exc}"))
 
 
-def _cpu_s(pid: int) -> float | None:
+def cpu_s(pid: int) -> float | None:
     import psutil
 
     try:
@@ -207,7 +231,7 @@ def run_live(
                 name=f"device-{d.name}",
             )
             children.append(process)
-        cpu_before = {name: _cpu_s(pid) for name, pid in service_pids.items()}
+        cpu_before = {name: cpu_s(pid) for name, pid in service_pids.items()}
         t_stream = time.monotonic()
         for process in children:
             process.start()
@@ -230,7 +254,7 @@ def run_live(
                 else:
                     errors.append(payload)
         stream_s = time.monotonic() - t_stream
-        cpu_after = {name: _cpu_s(pid) for name, pid in service_pids.items()}
+        cpu_after = {name: cpu_s(pid) for name, pid in service_pids.items()}
         for process in children:
             process.join(timeout=10)
         service_stats = {}
@@ -299,7 +323,7 @@ def run_live(
             "dropped_under_5pct": dropped < TARGETS["dropped_share"],
         },
         "timing_s": {"setup": round(setup_s, 2), "stream": round(stream_s, 2)},
-        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(), "platform": platform.platform()},
+        "machine": reporting.machine(),
         "device_processes_nice": DEVICE_NICE,
     }
     return report

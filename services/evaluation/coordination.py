@@ -116,7 +116,10 @@ def score_device(d: DeviceRecord, T_world_global: np.ndarray) -> dict:
         out["ate_m"] = out["ate_max_m"] = None
     from_s = (d.first_overlap_s if d.first_overlap_s is not None else float(d.frame_times_s[0])) + 2.0
     after = d.frame_times_s >= from_s
+    posed = np.array([T is not None for T in d.T_local_cam], bool)
     out["valid_share_from_overlap_2s"] = float(valid[after].mean()) if after.any() else None
+    # of the frames that got a pose back at all (in real time an overloaded engine drops frames: no pose)
+    out["valid_share_of_posed_from_overlap_2s"] = float(valid[after & posed].mean()) if (after & posed).any() else None
     # jumps of the shown global pose from alignment changes
     jumps = []
     for j in range(1, len(valid)):
@@ -124,8 +127,8 @@ def score_device(d: DeviceRecord, T_world_global: np.ndarray) -> dict:
             T_global_out = d.T_global_cam[j - 1] @ invert_transform(d.T_local_cam[j - 1])
             jumps.append(float(np.linalg.norm(d.T_global_cam[j][:3, 3] - (T_global_out @ d.T_local_cam[j])[:3, 3])))
     out["jump_m"] = _summary(jumps) if jumps else {"n": 0}
-    # global-valid frames lost after the first alignment (a new epoch that did not keep its placement, say)
-    out["global_lost_frames"] = int((~valid[first_valid:]).sum()) if first_valid is not None else None
+    # frames posed but not placed after the first alignment (a new epoch that did not keep its placement, say)
+    out["global_lost_frames"] = int((posed & ~valid)[first_valid:].sum()) if first_valid is not None else None
     return out
 
 
@@ -190,7 +193,9 @@ def targets(report: dict, overlapping: bool) -> dict:
         d["valid_share_from_overlap_2s"] is not None and d["valid_share_from_overlap_2s"] >= TARGETS["valid_share"]
         for d in devices
     )  # fmt: skip
-    out["jumps_under_1cm"] = all(d["jump_m"].get("max", 0.0) <= TARGETS["jump_m"] for d in report["devices"].values())
+    # the selector moves the shown pose by at most 1 cm a frame: a jump of exactly that is the bound held
+    out["jumps_under_1cm"] = all(d["jump_m"].get("max", 0.0) <= TARGETS["jump_m"] + 1e-4
+                                 for d in report["devices"].values())  # fmt: skip
     cross = [v["error_m"].get("p90", np.inf) for a in report["anchors"].values() for k, v in a.items() if not v["host"]]
     out["anchors_under_3cm"] = bool(cross) and all(x < TARGETS["anchor_error_m"] for x in cross)
     return out
