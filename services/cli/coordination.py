@@ -22,11 +22,13 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import tempfile
 import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -181,11 +183,97 @@ class MapRecorder:
             self._writer.close()
 
 
+def host_due(streamer) -> int | None:
+    """The frame a device hosts its anchor at: its newest globally valid one, once it has been placed for
+    ``HOST_AFTER_S`` (None before)."""
+    with streamer.lock:
+        valid = [(k, r.sequence_stamp_ns) for k, r in sorted(streamer.records.items())
+                 if r.pose is not None and r.pose.global_valid]  # fmt: skip
+    if not valid or (valid[-1][1] - valid[0][1]) * 1e-9 < HOST_AFTER_S:
+        return None
+    return valid[-1][0]
+
+
+def host_anchor(streamer, frame: int, anchor_id: str) -> bool:
+    """Host the device's anchor ``T_CAM_ANCHOR`` ahead of its camera at ``frame``, through its session."""
+    try:
+        streamer.client.host_anchor_at(frame, T_CAM_ANCHOR, payload=b"{}", ttl_s=3600.0, anchor_id=anchor_id)
+        return True
+    except ArcoordError as exc:
+        log.warning("%s: hosting its anchor failed: %s", anchor_id, exc)
+        return False
+
+
+def _realtime_device(conn, reply: dict, folder: str, frames: int, offset_ns: int, drift_ppm: float,
+                     anchor_id: str) -> None:  # fmt: skip
+    """One device of a real-time run in a process of its own (a phone has a CPU of its own; as threads beside the
+    router, the phones' Python work would wait on each other): connect, stream at the camera rate from the start
+    the parent sends, host its anchor, and hand back what it got."""
+    from arcoord.cli.live import DEVICE_NICE
+    from arcoord.device.sdk.client import DeviceClock
+    from arcoord.device.simulator.streamer import DeviceStreamer
+
+    try:
+        try:
+            os.nice(DEVICE_NICE)
+        except OSError:  # not permitted: it shares the CPU as it is
+            pass
+        events: list = []  # (frame index, anchor id, T_global_anchor)
+        hosted: list = []
+
+        def on_anchor(anchor) -> None:
+            events.append((len(streamer.records), anchor.anchor_id, np.asarray(anchor.T_global_anchor, float)))
+
+        def host(frame: int) -> None:
+            if not host_anchor(streamer, frame, anchor_id):
+                hosted[:] = [(anchor_id, None)]
+
+        streamer = DeviceStreamer(reply, folder, DeviceClock(offset_ns, drift_ppm), on_anchor=on_anchor)
+        with streamer:
+            conn.send("ready")
+            streamer.start_ns = streamer.clock.from_monotonic(conn.recv())
+            cpu_start_s = sum(os.times()[:2])
+            hosting = None
+            for i in range(frames):
+                streamer.send(i, pace=True)
+                if anchor_id and not hosted and (frame := host_due(streamer)) is not None:
+                    hosted.append((anchor_id, frame))
+                    hosting = threading.Thread(target=host, args=(frame,), daemon=True)
+                    hosting.start()
+            time.sleep(1.5)  # the last poses in flight
+            if hosting is not None:
+                hosting.join(10.0)
+            with streamer.lock:
+                records = dict(streamer.records)
+            result = streamer.result()
+            cpu_s = sum(os.times()[:2]) - cpu_start_s
+        conn.send(("ok", records, result, hosted[0] if hosted else None, list(events), cpu_s))
+    except BaseException as exc:  # the parent reports it
+        conn.send(("error", f"{type(exc).__name__}: {exc}"))
+
+
+class StreamedDevice:
+    """What a device process streamed, read as a live streamer's (``records``, ``lock``, ``result()``)."""
+
+    def __init__(self, records: dict, result):
+        self.records, self.lock, self._result = records, threading.Lock(), result
+
+    def result(self):
+        return self._result
+
+    def __exit__(self, *exc) -> None:
+        pass
+
+
 class Driver:
-    """The scene's devices on one stack: streamers, their poses and anchors, lockstep or real time."""
+    """The scene's devices on one stack: streamers, their poses and anchors, lockstep or real time.
+
+    ``remote`` (real time): each device streams from a process of its own, started by ``realtime``; otherwise
+    every device's streamer lives here, connected at once."""
 
     def __init__(self, stack, bus, devices: list[SceneDevice], engines: str, suffix: str = "", seconds: float = 0.0,
-                 starts: bool = True, host_anchors: bool = True, clocks: dict | None = None):  # fmt: skip
+                 starts: bool = True, host_anchors: bool = True, clocks: dict | None = None,
+                 remote: bool = False):  # fmt: skip
         from arcoord.cli.accuracy import PoseCollector
         from arcoord.common.calibration import DeviceCalibration
         from arcoord.device.sdk.client import DeviceClock
@@ -198,7 +286,10 @@ class Driver:
         self.anchor_events: list = []  # (device, frame index, anchor)
         self.hosted: dict = {}  # device -> (anchor id, frame index)
         self.host_anchors = host_anchors
-        self.collectors, self.streamers = {}, {}
+        self.collectors, self.streamers, self.replies = {}, {}, {}
+        self.clocks = clocks or {}
+        self.stream_s = 0.0  # how long the devices streamed
+        self.phone_cpu_s: dict[str, float] = {}  # remote: each simulated phone's own CPU time while it streamed
         for d in devices:
             name = self.names[d.name]
             n = len(d.sequence)
@@ -209,12 +300,14 @@ class Driver:
             engine_names = [s["name"].removeprefix("engine:") for s in reply["services"]
                             if s["name"].startswith("engine:")]  # fmt: skip
             self.collectors[d.name] = PoseCollector(bus, SPACE, name, engine_names)
-            offset_ms, drift_ppm = (clocks or {}).get(d.name, (0.0, 0.0))
+            self.replies[d.name] = reply
+            if remote:
+                continue
+            offset_ms, drift_ppm = self.clocks.get(d.name, (0.0, 0.0))
             self.streamers[d.name] = DeviceStreamer(reply, d.sequence, DeviceClock(round(offset_ms * 1e6), drift_ppm),
                                                     on_anchor=self._anchor_handler(d.name))  # fmt: skip
         for s in self.streamers.values():
             s.__enter__()
-        self._pool = threading.Semaphore(4)
 
     def _anchor_handler(self, name: str):
         def on_anchor(anchor) -> None:
@@ -230,6 +323,7 @@ class Driver:
             return self.start_s[d.name] + (int(stamps_ns[i]) - int(stamps_ns[0])) * 1e-9
 
         events = sorted((scene_s(d, i), d.name, i) for d in self.devices for i in range(self.frames[d.name]))
+        started = time.monotonic()
         for k, (_, name, i) in enumerate(events):
             frame_seq = self.streamers[name].send(i, pace=False)
             self.collectors[name].wait_frame(frame_seq, frame_timeout_s)
@@ -237,54 +331,71 @@ class Driver:
             self._maybe_host(name)
             if progress is not None:
                 progress(k + 1, len(events))
+        self.stream_s = time.monotonic() - started
 
     def realtime(self, progress=None) -> None:
-        t0 = time.monotonic_ns() + 300_000_000
+        """Every device at its camera rate, each from a process of its own, on the scene's shared clock."""
+        import multiprocessing
+
+        context = multiprocessing.get_context("spawn")
+        pipes, processes = {}, {}
         for d in self.devices:
-            streamer = self.streamers[d.name]
-            streamer.start_ns = streamer.clock.from_monotonic(t0 + int(self.start_s[d.name] * 1e9))
+            ours, theirs = context.Pipe()
+            offset_ms, drift_ppm = self.clocks.get(d.name, (0.0, 0.0))
+            anchor_id = f"{self.names[d.name]}-anchor" if self.host_anchors else ""
+            processes[d.name] = context.Process(
+                target=_realtime_device, name=f"device-{d.name}", daemon=True,
+                args=(theirs, self.replies[d.name], str(d.folder), self.frames[d.name], round(offset_ms * 1e6),
+                      drift_ppm, anchor_id),
+            )  # fmt: skip
+            processes[d.name].start()
+            pipes[d.name] = ours
+        try:
+            for name, conn in pipes.items():
+                ready = conn.recv() if conn.poll(120.0) else ("error", "not connected within 120 s")
+                if ready != "ready":
+                    raise ArcoordError(f"device {name}: its process failed: {ready[1]}")
+            t0 = time.monotonic_ns() + 300_000_000
+            for d in self.devices:
+                pipes[d.name].send(t0 + int(self.start_s[d.name] * 1e9))
+            total = max(self.start_s[d.name] + self.frames[d.name] / d.sequence.camera.rate_hz for d in self.devices)
+            done: dict = {}
+            while len(done) < len(pipes):
+                for name, conn in pipes.items():
+                    if name not in done and conn.poll(0.1):
+                        done[name] = conn.recv()
+                    elif name not in done and not processes[name].is_alive() and not conn.poll():
+                        done[name] = ("error", f"exited with code {processes[name].exitcode}")
+                if progress is not None:
+                    progress(min(total, (time.monotonic_ns() - t0) * 1e-9), total)
+            self.stream_s = (time.monotonic_ns() - t0) * 1e-9
+        finally:
+            for p in processes.values():
+                p.join(10.0)
+                if p.is_alive():
+                    p.kill()
+        for name, message in done.items():
+            if message[0] != "ok":
+                raise ArcoordError(f"device {name}: its process failed: {message[1]}")
+            _, records, result, hosted, events, self.phone_cpu_s[name] = message
+            self.streamers[name] = StreamedDevice(records, result)
+            if hosted is not None:
+                self.hosted[name] = hosted
+            self.anchor_events += [(name, index, SimpleNamespace(anchor_id=a, T_global_anchor=T))
+                                   for index, a, T in events]  # fmt: skip
 
-        def run(d: SceneDevice) -> None:
-            for i in range(self.frames[d.name]):
-                self.streamers[d.name].send(i, pace=True)
-                self._maybe_host(d.name, block=False)
-
-        threads = [threading.Thread(target=run, args=(d,), name=f"stream-{d.name}") for d in self.devices]
-        for t in threads:
-            t.start()
-        total = max(self.start_s[d.name] + self.frames[d.name] / d.sequence.camera.rate_hz for d in self.devices)
-        while any(t.is_alive() for t in threads):
-            time.sleep(0.2)
-            if progress is not None:
-                progress(min(total, (time.monotonic_ns() - t0) * 1e-9), total)
-        time.sleep(1.5)  # the last poses in flight
-
-    def _maybe_host(self, name: str, block: bool = True) -> None:
+    def _maybe_host(self, name: str) -> None:
         """Host this device's anchor a second after its first global pose, at its newest globally valid frame."""
         if name in self.hosted or not self.host_anchors:
             return
         streamer = self.streamers[name]
-        with streamer.lock:
-            valid = [(k, r.sequence_stamp_ns) for k, r in sorted(streamer.records.items())
-                     if r.pose is not None and r.pose.global_valid]  # fmt: skip
-        if not valid or (valid[-1][1] - valid[0][1]) * 1e-9 < HOST_AFTER_S:
+        frame = host_due(streamer)
+        if frame is None:
             return
-        frame = valid[-1][0]
-        self.hosted[name] = (f"{self.names[name]}-anchor", frame)
-
-        def host() -> None:
-            with self._pool:
-                try:
-                    streamer.client.host_anchor_at(frame, T_CAM_ANCHOR, payload=b"{}", ttl_s=3600.0,
-                                                   anchor_id=self.hosted[name][0])  # fmt: skip
-                except ArcoordError as exc:
-                    log.warning("%s: hosting its anchor failed: %s", name, exc)
-                    self.hosted[name] = (self.hosted[name][0], None)
-
-        if block:
-            host()
-        else:
-            threading.Thread(target=host, daemon=True).start()
+        anchor_id = f"{self.names[name]}-anchor"
+        self.hosted[name] = (anchor_id, frame)
+        if not host_anchor(streamer, frame, anchor_id):
+            self.hosted[name] = (anchor_id, None)
 
     def close(self) -> None:
         for s in self.streamers.values():
@@ -361,6 +472,7 @@ def constraints_of(stack) -> list[dict]:
 def run_mode(mode: str, devices: list[SceneDevice], args, console, model: str, run_dir: Path) -> dict:
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from arcoord.cli.live import engine_reports
     from arcoord.common.bus import client_settings, open_session
     from arcoord.orchestrator.stack import LocalStack
 
@@ -377,7 +489,8 @@ def run_mode(mode: str, devices: list[SceneDevice], args, console, model: str, r
         ):  # fmt: skip
             recorder = MapRecorder(bus, None if suffix else getattr(args, "record", None))
             driver = Driver(stack, bus, devices, args.engines, suffix, seconds or args.seconds, starts,
-                            host_anchors=not suffix, clocks=getattr(args, "clocks", None))  # rejoining: shows only
+                            host_anchors=not suffix, clocks=getattr(args, "clocks", None),
+                            remote=mode == "realtime")  # rejoining: shows only
             pids = service_pids(stack, driver)
             cpu_before = {name: cpu_s(pid) for name, pid in pids.items()}
             what = "rejoining the saved space" if suffix else f"{len(devices)} devices"
@@ -397,7 +510,12 @@ def run_mode(mode: str, devices: list[SceneDevice], args, console, model: str, r
                 cpu = {name: cpu_s(pid) for name, pid in pids.items()}
                 cpu_ms_per_frame = {name: 1e3 * (cpu[name] - cpu_before[name]) / max(frames, 1)
                                     for name in pids if cpu[name] is not None and cpu_before[name] is not None}
+                cpu_ms_per_frame.update({f"{driver.names[n]}/phone": 1e3 * c / max(frames, 1)
+                                         for n, c in driver.phone_cpu_s.items()})  # fmt: skip
                 streams = {d.name: driver.streamers[d.name].result() for d in devices}
+                driver_s = driver.stream_s
+                engines = {d.name: engine_reports(d.sequence, streams[d.name], driver.collectors[d.name])
+                           for d in devices}  # fmt: skip
             constraints += constraints_of(stack)
             records[id(driver)] = device_records(driver, recorder, devices)
             driver.close()
@@ -411,13 +529,25 @@ def run_mode(mode: str, devices: list[SceneDevice], args, console, model: str, r
     raw = {"first": first, "rejoined": rejoined, "anchors": anchor_records(drivers, records),
            "constraints": constraints, "overlapping": any(d.first_overlap_s is not None for d in devices)}
     report = {"wall_s": round(time.monotonic() - started, 1), "cpu_ms_per_frame": cpu_ms_per_frame,
-              **score_run(**raw)}  # fmt: skip
+              **score_run(**raw), "engines": engines,
+              "cores_used": load_cores(cpu_ms_per_frame, frames, driver_s)}  # fmt: skip
     T_world_global = np.array(report["T_world_global"])
     anchors = raw["anchors"]
     report["_raw"] = raw
     report["_records"] = (first, anchors, T_world_global)
     report["_streams"] = streams
     return report
+
+
+def load_cores(cpu_ms_per_frame: dict[str, float], frames: int, stream_s: float) -> dict:
+    """Cores the services and the simulated phones kept busy while the devices streamed (``stream_s``), beside
+    the machine's."""
+    if stream_s <= 0:
+        return {}
+    phones = sum(v for k, v in cpu_ms_per_frame.items() if k.endswith("/phone"))
+    services = sum(cpu_ms_per_frame.values()) - phones
+    return {"services": services * frames / stream_s / 1e3, "phones": phones * frames / stream_s / 1e3,
+            "machine": os.cpu_count()}  # fmt: skip
 
 
 def score_run(first: dict, rejoined: dict, anchors: dict, constraints: list, overlapping: bool) -> dict:
@@ -450,8 +580,9 @@ def score_run(first: dict, rejoined: dict, anchors: dict, constraints: list, ove
 
 
 def service_pids(stack, driver: Driver) -> dict[str, int]:
-    """The pids of the gateway, the space's global map and every device service (for their CPU time)."""
-    pids = {"gateway": stack.gateway.pid}
+    """The pids of this process, the gateway, the space's global map and every device service (their CPU time)."""
+    # this process: the Zenoh router, the orchestrator, the benchmark's listeners (and the phones in lockstep)
+    pids = {"gateway": stack.gateway.pid, "router+orchestrator": os.getpid()}
     with stack.client() as client:
         for name in driver.names.values():
             for service in client.get(f"/v1/devices/{SPACE}/{name}").json().get("services", []):
@@ -555,7 +686,7 @@ def print_mode(mode: str, r: dict, console) -> None:
 
     table = Table(title=f"coordination, {mode}")
     for c in ("device", "overlap (s)", "aligned (s)", "to align (s)", "align err p90 (cm/deg)", "ATE (cm)",
-              "valid after +2 s", "jump max (cm)", "epochs"):  # fmt: skip
+              "valid after +2 s", "of posed", "jump max (cm)", "epochs"):  # fmt: skip
         table.add_column(c, justify="left" if c == "device" else "right")
     for group in ("devices", "rejoined"):
         for name, d in r[group].items():
@@ -566,8 +697,16 @@ def print_mode(mode: str, r: dict, console) -> None:
                 f"{100 * d['alignment_error_m']['p90']:.1f} / {d['alignment_error_deg']['p90']:.2f}")  # fmt: skip
             table.add_row(name, f(d["first_overlap_s"]), f(d["first_aligned_s"]), f(d["time_to_alignment_s"]), err,
                           f(d["ate_m"] and 100 * d["ate_m"], "{:.1f}"), f(d["valid_share_from_overlap_2s"]),
-                          _cm(d["jump_m"], "max"), str(d["epochs"]))  # fmt: skip
+                          f(d.get("valid_share_of_posed_from_overlap_2s")), _cm(d["jump_m"], "max"),
+                          str(d["epochs"]))  # fmt: skip
     console.print(table)
+    load = r.get("cores_used") or {}
+    if load:
+        busy = load["services"] + load["phones"]
+        console.print(f"while streaming, the services kept {load['services']:.2f} cores busy and the simulated phones "
+                      f"{load['phones']:.2f}, on a {load['machine']}-core machine"
+                      + (": over its capacity, so frames wait and engines skip them (no pose)"
+                         if busy > 0.9 * load["machine"] else ""))  # fmt: skip
     for anchor_id, seen in r["anchors"].items():
         parts = ", ".join(f"{dev} {_cm(v['error_m'])} cm" for dev, v in seen.items())
         console.print(f"anchor {anchor_id}: world error p90 by device: {parts}")

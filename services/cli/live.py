@@ -290,7 +290,7 @@ def run_live(
             "accuracy": _evaluate(d.sequence, result.trajectory()),
             "clock": {"offset_ms": d.clock_offset_ms, "drift_ppm": d.clock_drift_ppm},
             "engine_frames_dropped": _engine_drops(service_stats.get(d.name, {})),
-            "engines": _engine_reports(sequences[d.name], result, collectors[d.name]),
+            "engines": engine_reports(sequences[d.name], result, collectors[d.name]),
         }
         result.write_tum(run_dir / f"{d.name}_returned.tum")
     stages = stage_table(headers)
@@ -329,7 +329,7 @@ def run_live(
     return report
 
 
-def _engine_reports(seq, result, collector) -> dict[str, dict]:
+def engine_reports(seq, result, collector) -> dict[str, dict]:
     """Each engine's own live poses (as it published them, frames it dropped included) against ground truth."""
     from arcoord.cli.accuracy import engine_run
     from arcoord.common.accuracy import engine_report

@@ -36,6 +36,7 @@ def test_expired_token():
     assert info.value.reason == "expired"
 
 
+# Made at collection, run minutes later in a long session: a day to live, so "expired" never masks the reason.
 @pytest.mark.parametrize(
     "token",
     [
@@ -43,10 +44,10 @@ def test_expired_token():
         None,
         "not-a-jwt",
         "a.b.c",
-        jwt.encode({"space": "lab", "device": "d", "exp": int(time.time()) + 60}, SECRET, algorithm="HS256"),
-        jwt.encode({"space": "lab", "device": "d", "sid": "7", "exp": int(time.time()) + 60}, SECRET, "HS256"),
-        jwt.encode({"space": "l/x", "device": "d", "sid": 7, "exp": int(time.time()) + 60}, SECRET, "HS256"),
-        jwt.encode({"space": "lab", "device": "d", "sid": 7, "exp": int(time.time()) + 60}, None, "none"),
+        jwt.encode({"space": "lab", "device": "d", "exp": int(time.time()) + 86400}, SECRET, algorithm="HS256"),
+        jwt.encode({"space": "lab", "device": "d", "sid": "7", "exp": int(time.time()) + 86400}, SECRET, "HS256"),
+        jwt.encode({"space": "l/x", "device": "d", "sid": 7, "exp": int(time.time()) + 86400}, SECRET, "HS256"),
+        jwt.encode({"space": "lab", "device": "d", "sid": 7, "exp": int(time.time()) + 86400}, None, "none"),
     ],
 )
 def test_malformed_tokens(token):
