@@ -417,3 +417,19 @@ def wait_until(condition: Callable[[], bool], timeout_s: float = 5.0) -> bool:
             return True
         time.sleep(0.01)
     return condition()
+
+
+@contextlib.contextmanager
+def global_maps(bus) -> Iterator[Callable[..., StandInGlobalMap]]:
+    """A maker of ``StandInGlobalMap(bus, space, ...)`` stand-ins; every one made is closed on exit."""
+    made: list[StandInGlobalMap] = []
+
+    def make(space: str, **kwargs) -> StandInGlobalMap:
+        made.append(StandInGlobalMap(bus, space, **kwargs))
+        return made[-1]
+
+    try:
+        yield make
+    finally:
+        for m in made:
+            m.close()

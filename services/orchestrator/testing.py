@@ -9,6 +9,7 @@ orchestrator's API (SDK, simulator).
 from __future__ import annotations
 
 import contextlib
+import time
 from collections.abc import Iterator
 
 from arcoord.common.control import ControlServer
@@ -17,6 +18,17 @@ from arcoord.orchestrator.service import OrchestratorRunner
 from arcoord.orchestrator.settings import OrchestratorSettings
 
 ADMIN_TOKEN = "arcoord-test-admin-token"
+
+
+def wait_for(predicate, timeout_s: float = 20.0, what: str = "condition"):
+    """``predicate()``'s first truthy value, polled every 0.1 s (AssertionError after ``timeout_s``)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.1)
+    raise AssertionError(f"timed out waiting for {what}")
 
 
 class StandInPipeline:

@@ -23,7 +23,7 @@ from arcoord.common.pb import bus_pb2
 from arcoord.common.poses import pose_matrix
 from arcoord.device.sdk import AnchorError, ConnectionFailed, DeviceClient
 from arcoord.gateway import testing
-from arcoord.gateway.testing import RawDevice, StandInGlobalMap, publish_selected_pose, wait_until
+from arcoord.gateway.testing import RawDevice, StandInGlobalMap, global_maps, publish_selected_pose, wait_until
 
 WS_REJECTED = "arcoord_gateway_ws_messages_rejected_total"
 REQUESTS = "arcoord_gateway_anchor_requests_total"
@@ -56,15 +56,8 @@ def device(registration):
 
 @pytest.fixture
 def global_map(probe_bus):
-    made: list[StandInGlobalMap] = []
-
-    def make(space: str, **kwargs) -> StandInGlobalMap:
-        made.append(StandInGlobalMap(probe_bus, space, **kwargs))
-        return made[-1]
-
-    yield make
-    for m in made:
-        m.close()
+    with global_maps(probe_bus) as make:
+        yield make
 
 
 def synced(d: RawDevice) -> dict:

@@ -7,7 +7,6 @@ import base64
 import json
 import os
 import signal
-import time
 
 import numpy as np
 import pytest
@@ -18,20 +17,11 @@ from arcoord.common.pb import bus_pb2
 from arcoord.common.settings import BusSettings
 from arcoord.orchestrator import api as api_module
 from arcoord.orchestrator.mapclient import AnchorRefusedError
-from arcoord.orchestrator.testing import StandInGlobalMap, StandInPipeline
+from arcoord.orchestrator.testing import StandInGlobalMap, StandInPipeline, wait_for
 
 ADMIN = "anchors-admin-token"
 POSE = {"position_m": [0.5, -0.25, 2.0], "quat_wxyz": [1.0, 0.0, 0.0, 0.0]}
 
-
-def wait_for(predicate, timeout_s: float = 20.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def frame_keyframe(space: str, device: str, engine: str = "vio", keypoints: int = 40) -> bus_pb2.Keyframe:

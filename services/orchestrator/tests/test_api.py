@@ -11,16 +11,7 @@ import psutil
 import pytest
 
 from arcoord.common import auth
-
-
-def wait_for(predicate, timeout_s: float = 10.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
+from arcoord.orchestrator.testing import wait_for
 
 
 def test_register_get_configure_delete(api, registration, token_secret, alive):

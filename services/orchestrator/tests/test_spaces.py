@@ -7,24 +7,15 @@ import contextlib
 import os
 import signal
 import sqlite3
-import time
 
 import psutil
 import pytest
 
 from arcoord.common.control import wait_healthy
+from arcoord.orchestrator.testing import wait_for
 
 STORE_KEY = "k" * 40
 
-
-def wait_for(predicate, timeout_s: float = 20.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.1)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def data_dir(api) -> str:

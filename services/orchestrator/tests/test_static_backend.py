@@ -10,21 +10,12 @@ import pytest
 from arcoord.common.errors import OrchestratorError
 from arcoord.orchestrator.backends import create_backend
 from arcoord.orchestrator.backends import static as static_backend
-from arcoord.orchestrator.testing import StandInGlobalMap, StandInPipeline
+from arcoord.orchestrator.testing import StandInGlobalMap, StandInPipeline, wait_for
 
 ADMIN = "static-admin-token"
 ENGINE = "orbslam3-mono-inertial"
 NAMES = ("decoder", f"engine:{ENGINE}", "selector")
 
-
-def wait_for(predicate, timeout_s: float = 10.0, what: str = "condition"):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 @pytest.fixture

@@ -21,7 +21,7 @@ from arcoord.common.poses import pose_matrix
 from arcoord.device.sdk import Alignment, Anchor, AnchorError, ConnectionFailed, DeviceClient
 from arcoord.device.sdk.anchors import pose_json
 from arcoord.gateway import testing
-from arcoord.gateway.testing import StandInGlobalMap, publish_selected_pose, wait_until
+from arcoord.gateway.testing import global_maps, publish_selected_pose, wait_until
 
 
 def T(position, quat_wxyz=(1.0, 0.0, 0.0, 0.0)) -> np.ndarray:
@@ -47,15 +47,8 @@ def send_poses(probe_bus, client: DeviceClient, space: str, frames: list, device
 
 @pytest.fixture
 def global_map(probe_bus):
-    made: list[StandInGlobalMap] = []
-
-    def make(space: str, **kwargs) -> StandInGlobalMap:
-        made.append(StandInGlobalMap(probe_bus, space, **kwargs))
-        return made[-1]
-
-    yield make
-    for m in made:
-        m.close()
+    with global_maps(probe_bus) as make:
+        yield make
 
 
 def test_host_anchor_places_a_local_pose_through_the_newest_valid_pose(gateway, probe_bus, global_map):
