@@ -13,10 +13,10 @@ placement ``T_global_out`` is estimated per frame from the engines that are plac
 * An epoch with no alignment of its own but an epoch link to a placed previous epoch inherits ``T_global_local(prev)
   T_previous_current`` at once (its sigmas grown by the link's, root-sum-square); links chain. An epoch's own
   alignment, valid or not, overrides what it would inherit: the global map knows the links too, so its word wins.
-* The first target (and the first after a loss of placement) is taken as it is; afterwards the displayed body pose
-  ``T_global_out T_out_body`` moves toward the target's by at most ``max_step_m`` and turns by at most
-  ``max_step_deg`` a frame (rotated about the body, so a turn moves the displayed body by nothing), so an alignment
-  change never makes the device's global pose jump.
+* The first target (and the first after a loss of placement) is taken as it is; afterwards the displayed pose
+  ``T_global_out T_out_body T_body_display`` (the camera, with the selector's ``T_body_cam``) moves toward the
+  target's by at most ``max_step_m`` and turns by at most ``max_step_deg`` a frame (rotated about the camera, so a
+  turn moves what is displayed by nothing), so an alignment change never makes the device's global pose jump.
 * A change of the output's frame (forwarding: a switch of engine or a new epoch) keeps the displayed pose's offset
   from the target, ``T_global_out T_global_target^-1`` (no output frame enters it), so that does not jump either.
 
@@ -142,8 +142,9 @@ class GlobalPose:
     (``observe_estimate``) as they come; ``update`` once per output frame says what to publish.
     """
 
-    def __init__(self, settings: GlobalPoseSettings = GlobalPoseSettings()):
+    def __init__(self, settings: GlobalPoseSettings = GlobalPoseSettings(), T_body_display: np.ndarray | None = None):
         self.settings = settings
+        self._T_body_display = np.eye(4) if T_body_display is None else np.asarray(T_body_display, float)
         self.version = 0
         self.T_global_out: np.ndarray | None = None
         self._alignments: dict[tuple[str, int], _Alignment] = {}
@@ -276,7 +277,8 @@ class GlobalPose:
             T_global_out = self.T_global_out
             if frame_changed:  # keep the displayed pose's offset from the target: T_global'_global, frame-free
                 T_global_out = T_global_out @ _inverse(self._T_global_target) @ T_global_target
-            self.T_global_out, remaining_m = self._toward(T_global_out, T_global_target, T_out_body)
+            T_out_display = T_out_body @ self._T_body_display
+            self.T_global_out, remaining_m = self._toward(T_global_out, T_global_target, T_out_display)
         self._T_global_target = T_global_target
         return GlobalOutput(True, self.T_global_out, self.version, sigma_m + remaining_m, engines)
 
@@ -335,7 +337,8 @@ class GlobalPose:
         return T_global_body @ _inverse(T_out_body), sigma_m, tuple(basis), engines
 
     def _toward(self, T_global_out: np.ndarray, T_global_target: np.ndarray, T_out_body: np.ndarray):
-        """One frame's step of the displayed body pose toward the target's: (new T_global_out, distance left)."""
+        """One frame's step of the displayed pose (``T_out_body``: the output frame's body, or its camera) toward
+        the target's: (new T_global_out, distance left)."""
         s = self.settings
         T_global_body, T_target_body = T_global_out @ T_out_body, T_global_target @ T_out_body
         dp = T_target_body[:3, 3] - T_global_body[:3, 3]

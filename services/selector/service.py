@@ -203,7 +203,8 @@ class SelectorModule:
         self._latest: dict[str, EngineEstimate] = {}
         self._features: OrderedDict[int, FrameFeatures] = OrderedDict()
         self._source: str | None = None
-        self.global_pose = GlobalPose(GlobalPoseSettings(max_lag_frames=settings.max_lag_frames))
+        self.global_pose = GlobalPose(GlobalPoseSettings(max_lag_frames=settings.max_lag_frames),
+                                      T_body_display=self._T_body_cam)
         self._placed = False
         self._publisher = realtime_publisher(session, keys.selected_pose(space, device))
         self._subscribers = [

@@ -211,6 +211,25 @@ def test_a_big_alignment_change_moves_the_displayed_pose_at_most_1_cm_and_02_deg
                                    atol=1e-9)  # fmt: skip
 
 
+def test_the_step_bound_holds_for_the_camera_where_it_sits_off_the_body():
+    """What the device shows is its camera: turning about the body would move a camera 37 cm off it up to 0.6 mm
+    beyond the bound a frame while the alignment turns."""
+    settings = GlobalPoseSettings()
+    T_body_cam = make_transform(rot_z(np.pi / 2), [-0.3, 0.2, -0.1])
+    gp = GlobalPose(settings, T_body_display=T_body_cam)
+    align(gp, "a", version=1, sigma_m=0.02)
+    outs = [step(gp, k, estimate("a", k)) for k in range(5)]
+    correction = make_transform(rot_z(np.deg2rad(5.0)), [0.3, -0.4, 0.0])
+    align(gp, "a", T_global_local=correction @ T_GLOBAL_LOCAL["a"], version=2, sigma_m=0.02)
+    for k in range(5, 80):
+        outs.append(step(gp, k, estimate("a", k)))
+        held = outs[k - 1].T_global_out @ T_out_body(k) @ T_body_cam
+        moved = outs[k].T_global_out @ T_out_body(k) @ T_body_cam
+        assert np.linalg.norm(moved[:3, 3] - held[:3, 3]) <= settings.max_step_m + 1e-9
+        assert np.rad2deg(rotation_angle_rad(moved[:3, :3] @ held[:3, :3].T)) <= settings.max_step_deg + 1e-9
+    np.testing.assert_allclose(displayed(outs[-1], 79), correction @ T_global_body(79), atol=1e-9)
+
+
 def test_a_loss_of_placement_invalidates_the_output_and_a_new_one_is_taken_at_once():
     gp = GlobalPose()
     align(gp, "a", version=1)
