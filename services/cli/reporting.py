@@ -9,7 +9,7 @@ import platform
 
 def command_line(name: str, args: argparse.Namespace) -> str:
     """``arcoord bench <name>`` with every option it ran with (defaults included), for the report."""
-    skip = ("func", "bench_command")
+    skip = ("func", "command", "bench_command", "verbose")  # the parser's own, not the benchmark's
     options = (f"--{k.replace('_', '-')} {v}" for k, v in sorted(vars(args).items()) if k not in skip)
     return f"arcoord bench {name} " + " ".join(options)
 

@@ -60,7 +60,7 @@ KEYFRAME_SECONDS = Histogram(
 )  # fmt: skip
 RETRIEVAL_SECONDS = Histogram(
     "arcoord_globalmap_retrieval_seconds", "Place recognition's retrieval per query (the bag of words' lookup)", _S,
-    buckets=(0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.1),
+    buckets=(0.0005, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.1, 0.2, 0.5, 1.0),
 )  # fmt: skip
 QUEUE = Gauge("arcoord_globalmap_keyframe_queue", "Keyframes waiting", _S)
 NODES = Gauge("arcoord_globalmap_nodes", "Graph nodes (placed or not)", _S)
