@@ -453,11 +453,11 @@ class DeviceClient:
         bodies = wire.video_bodies(frame_seq, capture_stamp_ns, keyframe, access_unit, current, self._previous_imu)
         for body in bodies[:-1]:
             self._send_datagram(wire.VIDEO, body)
-        # stamped as the last fragment goes: its pose can come back before this thread runs again
+        # stamped and kept as the last fragment goes: its pose can come back before this thread runs again
         sent_ns = self.clock.now_ns()
+        self._frame_times[frame_seq] = FrameTimes(int(capture_stamp_ns), encoded_ns, sent_ns)
         self._send_datagram(wire.VIDEO, bodies[-1])
         self._previous_imu = current
-        self._frame_times[frame_seq] = FrameTimes(int(capture_stamp_ns), encoded_ns, sent_ns)
         while len(self._frame_times) > FRAME_TIMES_KEPT:
             self._frame_times.popitem(last=False)
         self.stats.frames_sent += 1
