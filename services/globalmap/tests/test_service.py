@@ -37,6 +37,20 @@ def wait_for(condition, timeout_s: float = 20.0) -> bool:
     return condition()
 
 
+def settled(stub, timeout_s: float = 20.0):
+    """The map's Status once it has taken in everything sent: two readings 0.5 s apart agree."""
+    previous = stub.Status(control_pb2.SpaceStatusRequest())
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        time.sleep(0.5)
+        status = stub.Status(control_pb2.SpaceStatusRequest())
+        if (status.keyframes, status.constraints, status.anchors) == (previous.keyframes, previous.constraints,
+                                                                      previous.anchors):  # fmt: skip
+            return status
+        previous = status
+    raise AssertionError("the global map did not settle")
+
+
 def value(values, name: str, **labels) -> float:
     text = ",".join(f'{k}="{v}"' for k, v in sorted(labels.items()))
     return values.get(f"{name}{{{text}}}", 0.0)
@@ -175,7 +189,7 @@ def test_a_restarted_global_map_keeps_its_space(settings, bus_client, world):
         T[:3, 3] = (1.0, 0.5, 0.8)
         set_pose(admin.T_global_anchor, T)
         assert gm.stub.Anchors(admin, timeout=10).status == bus_pb2.ANCHOR_STATUS_OK
-        before = gm.stub.Status(control_pb2.SpaceStatusRequest())
+        before = settled(gm.stub)  # a keyframe still queued would be saved after this reading
     with Running(settings) as gm, open_session(bus_client) as bus:
         after = gm.stub.Status(control_pb2.SpaceStatusRequest())
         assert (after.keyframes, after.constraints, after.anchors) == (before.keyframes, before.constraints, 1)
