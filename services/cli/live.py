@@ -74,7 +74,7 @@ class DeviceRun:
 def ensure_sequences(count: int, seconds: float, cache_dir: Path, console, blur: bool = True) -> list[Path]:
     """``count`` handheld walks of ``seconds`` (different paths and rooms), rendered once into ``cache_dir``."""
     from arcoord.device.synth.photometric import Photometry
-    from arcoord.device.synth.sequence import DeviceSpec, SynthConfig, synthesize
+    from arcoord.device.synth.sequence import DeviceSpec, SynthConfig
     from arcoord.device.synth.suite import config_hash
 
     paths = []
@@ -85,13 +85,7 @@ def ensure_sequences(count: int, seconds: float, cache_dir: Path, console, blur:
             scene_seed=i,
         )
         out = cache_dir / f"walk{i}-{config_hash(config)}"
-        if not (out / ".complete").is_file():
-            from rich.progress import Progress
-
-            with Progress(console=console, transient=True) as progress:
-                task = progress.add_task(f"rendering walk {i + 1}/{count} ({seconds:.0f} s)", total=None)
-                synthesize(config, out, progress=lambda done, total: progress.update(task, completed=done, total=total))
-            (out / ".complete").write_text("ok\n")
+        render_once(config, out, f"rendering walk {i + 1}/{count} ({seconds:.0f} s)", console)
         paths.append(out)
     return paths
 
@@ -100,7 +94,7 @@ def ensure_scene(devices: int, seconds: float, cache_dir: Path, console, blur: b
     """A scene of ``devices`` handheld walks in one room (each starting 2 s after the one before), rendered once
     into ``cache_dir``: a folder per device and ``scene.yaml``, with the surfaces record."""
     from arcoord.device.synth.photometric import Photometry
-    from arcoord.device.synth.sequence import DeviceSpec, SynthConfig, synthesize
+    from arcoord.device.synth.sequence import DeviceSpec, SynthConfig
     from arcoord.device.synth.suite import config_hash
 
     config = SynthConfig(
@@ -110,14 +104,22 @@ def ensure_scene(devices: int, seconds: float, cache_dir: Path, console, blur: b
         scene_seed=8,
     )
     out = cache_dir / f"scene{devices}-{config_hash(config)}"
-    if not (out / ".complete").is_file():
-        from rich.progress import Progress
-
-        with Progress(console=console, transient=True) as progress:
-            task = progress.add_task(f"rendering {devices} walks in one room ({seconds:.0f} s each)", total=None)
-            synthesize(config, out, progress=lambda done, total: progress.update(task, completed=done, total=total))
-        (out / ".complete").write_text("ok\n")
+    render_once(config, out, f"rendering {devices} walks in one room ({seconds:.0f} s each)", console)
     return out
+
+
+def render_once(config, out: Path, what: str, console) -> None:
+    """Render ``config`` into ``out`` with a progress bar, unless a finished render is there (``.complete``)."""
+    if (out / ".complete").is_file():
+        return
+    from rich.progress import Progress
+
+    from arcoord.device.synth.sequence import synthesize
+
+    with Progress(console=console, transient=True) as progress:
+        task = progress.add_task(what, total=None)
+        synthesize(config, out, progress=lambda done, total: progress.update(task, completed=done, total=total))
+    (out / ".complete").write_text("ok\n")
 
 
 def _stream_child(result_queue, reply: dict, sequence: str, offset_ns: int, drift_ppm: float) -> None:
