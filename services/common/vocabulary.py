@@ -77,7 +77,9 @@ def _words64(descriptors: np.ndarray) -> np.ndarray:
 
 def _hamming_to_candidates(x64: np.ndarray, cand64: np.ndarray) -> np.ndarray:
     """Distances (n, C) uint16 from each row of x64 (n, 4) to its own candidates cand64 (n, C, 4)."""
-    return np.bitwise_count(x64[:, None, :] ^ cand64).sum(axis=2, dtype=np.uint16)
+    counts = np.bitwise_count(x64[:, None, :] ^ cand64)  # (n, C, 4) uint8
+    # two sums of two words each (each fits uint8): about twice as fast as a reduce over the last axis
+    return (counts[..., 0] + counts[..., 1]).astype(np.uint16) + (counts[..., 2] + counts[..., 3])
 
 
 def _nearest(

@@ -296,9 +296,12 @@ class SpaceGraph:
         self._pending_factors = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
         result = self._isam.calculateEstimate()
-        for key in list(self._estimate):
-            if result.exists(key):
-                self._estimate[key] = result.atPose3(key).matrix()
+        rows = gtsam.utilities.extractPose3(result)  # one row per key, in key order: R (row-major), t
+        T = np.tile(np.eye(4), (len(rows), 1, 1))
+        T[:, :3, :3], T[:, :3, 3] = rows[:, :9].reshape(-1, 3, 3), rows[:, 9:]
+        for key, T_global_cam in zip(result.keys(), T):
+            if key in self._estimate:
+                self._estimate[key] = T_global_cam
         return True
 
     # -- reading -------------------------------------------------------------------------------------
@@ -326,16 +329,21 @@ class SpaceGraph:
             R = yaw_only(T[:3, :3])
             T = make_transform(R, T_global_cam[:3, 3] - R @ node.T_local_cam[:3, 3])
         sigma_m = sigma_deg = 0.0
-        if with_uncertainty and self._isam is not None and node_id in self._in_isam_nodes():
+        if with_uncertainty and self._isam is not None and self._isam.valueExists(node_id):
             cov = self._isam.marginalCovariance(node_id)
             sigma_deg = float(np.degrees(np.sqrt(max(np.trace(cov[:3, :3]), 0.0))))
             sigma_m = float(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0)))
         return Placement(T, sigma_m, sigma_deg, node_id)
 
-    def _in_isam_nodes(self) -> set[int]:
-        if self._isam is None:
-            return set()
-        return {k for k in self._estimate if self._isam.valueExists(k)}
+    def edges_touching(self, node_ids: Iterable[int], kind: EdgeKind | None = None) -> list[Edge]:
+        """The edges (of ``kind``, or all) with an end among ``node_ids``, each once."""
+        found: dict[int, Edge] = {}
+        for n in node_ids:
+            for e in self._adjacent.get(n, ()):
+                edge = self.edges[e]
+                if kind is None or edge.kind is kind:
+                    found[e] = edge
+        return list(found.values())
 
     def edge_residual(self, edge: Edge) -> tuple[float, float] | None:
         """(m, deg) between an edge's measurement and the current estimate (None unless both ends are placed)."""

@@ -17,6 +17,7 @@ default is the one that measured better (``DEFAULT_RETRIEVAL``).
 from __future__ import annotations
 
 import abc
+from array import array
 from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,52 +48,59 @@ def _check(descriptors: np.ndarray) -> np.ndarray:
 
 
 class Retrieval(abc.ABC):
-    """Keyframes' descriptors under refs; ``query`` gives the best candidates for new descriptors."""
+    """Keyframes' descriptors under refs; ``query`` gives the best candidates for new descriptors.
+
+    ``encode`` turns descriptors into what the retrieval indexes (a bag of words, say); a caller that both adds and
+    queries one keyframe encodes it once and uses ``add_code`` and ``query_code``."""
 
     name: str
 
     @abc.abstractmethod
-    def add(self, ref: Hashable, descriptors: np.ndarray) -> None:
-        """Hold ``descriptors`` (N, 32) uint8 under ``ref`` (a ref added again replaces its descriptors)."""
+    def encode(self, descriptors: np.ndarray) -> object:
+        """What ``add_code`` and ``query_code`` take for ``descriptors`` (N, 32) uint8 (``RetrievalError`` if not)."""
+
+    @abc.abstractmethod
+    def add_code(self, ref: Hashable, code: object) -> None:
+        """Hold an encoded keyframe under ``ref`` (a ref added again replaces what it held)."""
+
+    @abc.abstractmethod
+    def query_code(self, code: object, k: int, allow: Callable[[Hashable], bool] | None = None) -> list[Candidate]:
+        """The ``k`` best refs for an encoded keyframe among those ``allow`` accepts (all when None), best first."""
 
     @abc.abstractmethod
     def remove(self, ref: Hashable) -> None:
         """Forget ``ref`` (nothing if it is not held)."""
 
     @abc.abstractmethod
-    def query(
-        self, descriptors: np.ndarray, k: int, allow: Callable[[Hashable], bool] | None = None
-    ) -> list[Candidate]:
-        """The ``k`` best refs for ``descriptors`` among those ``allow`` accepts (all when None), best first."""
-
-    @abc.abstractmethod
     def __len__(self) -> int:
         """Refs held."""
-
-    def __contains__(self, ref: Hashable) -> bool:
-        return ref in self.refs()
 
     @abc.abstractmethod
     def refs(self) -> set:
         """Every ref held."""
 
+    def add(self, ref: Hashable, descriptors: np.ndarray) -> None:
+        """Hold ``descriptors`` (N, 32) uint8 under ``ref``."""
+        self.add_code(ref, self.encode(descriptors))
+
+    def query(
+        self, descriptors: np.ndarray, k: int, allow: Callable[[Hashable], bool] | None = None
+    ) -> list[Candidate]:
+        """The ``k`` best refs for ``descriptors`` among those ``allow`` accepts (all when None), best first."""
+        return self.query_code(self.encode(descriptors), k, allow)
+
+    def __contains__(self, ref: Hashable) -> bool:
+        return ref in self.refs()
+
 
 class _Posting:
-    """One word's keyframes (slots) and values, in arrays that grow by doubling (queries read them as slices)."""
+    """One word's keyframes (slots) and values; ``array`` appends cost little and queries copy them in one go."""
 
-    __slots__ = ("slots", "values", "n")
+    __slots__ = ("slots", "values")
 
     def __init__(self) -> None:
-        self.slots = np.empty(8, np.int64)
-        self.values = np.empty(8)
-        self.n = 0
-
-    def append(self, slot: int, value: float) -> None:
-        if self.n == len(self.slots):
-            self.slots = np.concatenate([self.slots, np.empty_like(self.slots)])
-            self.values = np.concatenate([self.values, np.empty_like(self.values)])
-        self.slots[self.n], self.values[self.n] = slot, value
-        self.n += 1
+        self.slots = array("q")
+        self.values = array("d")
 
 
 class BowRetrieval(Retrieval):
@@ -103,13 +111,12 @@ class BowRetrieval(Retrieval):
     def __init__(self, vocabulary: Vocabulary):
         self.vocabulary = vocabulary
         self._vectors: dict[Hashable, BowVector] = {}
-        self._slots: dict[Hashable, int] = {}  # ref -> its row in the index
+        self._slots: dict[Hashable, int] = {}  # ref -> its slot in the postings
+        # slot -> ref, None once removed: slots are not reused, so a posting's entry is never another ref's; the
+        # removed refs' entries are dropped when they outnumber half the live refs (``_compact``)
         self._refs: list[Hashable | None] = []
-        self._free: list[int] = []
-        # word -> its posting: appended to, compacted once removed refs' entries outnumber half the live ones
         self._postings: dict[int, _Posting] = {}
-        self._dead_postings = 0
-        self._live_postings = 0
+        self._dead = 0
 
     def __len__(self) -> int:
         return len(self._vectors)
@@ -117,93 +124,68 @@ class BowRetrieval(Retrieval):
     def refs(self) -> set:
         return set(self._vectors)
 
-    def vector(self, descriptors: np.ndarray) -> BowVector:
+    def encode(self, descriptors: np.ndarray) -> BowVector:
         return self.vocabulary.transform(_check(descriptors))
 
-    def add(self, ref, descriptors) -> None:
-        self.add_vector(ref, self.vector(descriptors))
-
-    def add_vector(self, ref: Hashable, bow: BowVector) -> None:
-        """Hold an already computed bag of words (what ``vector`` gives) under ``ref``."""
+    def add_code(self, ref: Hashable, code: object) -> None:
+        bow: BowVector = code  # type: ignore[assignment]
         self.remove(ref)
-        slot = self._free.pop() if self._free else len(self._refs)
-        if slot == len(self._refs):
-            self._refs.append(ref)
-        else:
-            self._refs[slot] = ref
+        slot = len(self._refs)
+        self._refs.append(ref)
         self._slots[ref] = slot
         self._vectors[ref] = bow
         for word, value in zip(bow.word_ids.tolist(), bow.values.tolist()):
             posting = self._postings.get(word)
             if posting is None:
                 posting = self._postings[word] = _Posting()
-            posting.append(slot, value)
-        self._live_postings += len(bow)
+            posting.slots.append(slot)
+            posting.values.append(value)
 
     def remove(self, ref) -> None:
-        bow = self._vectors.pop(ref, None)
-        if bow is None:
+        if self._vectors.pop(ref, None) is None:
             return
-        slot = self._slots.pop(ref)
-        self._refs[slot] = None
-        self._free.append(slot)
-        self._live_postings -= len(bow)
-        self._dead_postings += len(bow)
-        if self._dead_postings > self._live_postings // 2 + 1024:
+        self._refs[self._slots.pop(ref)] = None
+        self._dead += 1
+        if self._dead > len(self._vectors) // 2 + 256:
             self._compact()
 
     def _compact(self) -> None:
-        """Drop the postings of removed refs (a slot reused since then is told apart by its vector's words)."""
-        self._postings = {}
-        for ref, bow in self._vectors.items():
-            slot = self._slots[ref]
-            for word, value in zip(bow.word_ids.tolist(), bow.values.tolist()):
-                posting = self._postings.get(word)
-                if posting is None:
-                    posting = self._postings[word] = _Posting()
-                posting.append(slot, value)
-        self._dead_postings = 0
+        """The index again from the live refs only (slots renumbered)."""
+        vectors = self._vectors
+        self._vectors, self._slots, self._refs, self._postings, self._dead = {}, {}, [], {}, 0
+        for ref, bow in vectors.items():
+            self.add_code(ref, bow)
 
-    def query(self, descriptors, k, allow=None) -> list[Candidate]:
-        return self.query_vector(self.vector(descriptors), k, allow)
-
-    def query_vector(self, bow: BowVector, k: int, allow=None) -> list[Candidate]:
-        """``query`` with the query's bag of words already computed."""
+    def query_code(self, code: object, k: int, allow=None) -> list[Candidate]:
+        bow: BowVector = code  # type: ignore[assignment]
         if not len(bow) or not self._vectors:
             return []
-        # DBoW2's L1 score of L1-normalised vectors: sum over shared words of |a| + |b| - |a - b|, halved
-        scores = np.zeros(len(self._refs))
+        slots, values, query_values, lengths = array("q"), array("d"), [], []
         for word, value in zip(bow.word_ids.tolist(), bow.values.tolist()):
             posting = self._postings.get(word)
-            if posting is None:
-                continue
-            slots, values = posting.slots[: posting.n], posting.values[: posting.n]
-            scores[slots] += value + values - np.abs(value - values)  # a word is once in a vector: slots unique
-        scores *= 0.5
+            if posting is not None:
+                slots.extend(posting.slots)
+                values.extend(posting.values)
+                query_values.append(value)
+                lengths.append(len(posting.slots))
+        if not lengths:
+            return []
+        # DBoW2's L1 score of L1-normalised vectors: sum over shared words of |a| + |b| - |a - b|, halved (a word
+        # is once in a vector, so each slot's entries are distinct words)
+        a = np.repeat(np.asarray(query_values), lengths)
+        b = np.frombuffer(values, np.float64)
+        scores = 0.5 * np.bincount(np.frombuffer(slots, np.int64), weights=np.abs(a) + np.abs(b) - np.abs(a - b),
+                                   minlength=len(self._refs))  # fmt: skip
         live = np.flatnonzero(scores > 0)
-        order = live[np.argsort(-scores[live], kind="stable")]
         out: list[Candidate] = []
-        for slot in order.tolist():
+        for slot in live[np.argsort(-scores[live], kind="stable")].tolist():
             ref = self._refs[slot]
-            # a slot reused after a removal may hold postings of its old ref until the next compaction
-            if ref is None or not self._shares_word(ref, bow):
+            if ref is None or (allow is not None and not allow(ref)):
                 continue
-            if allow is not None and not allow(ref):
-                continue
-            out.append(Candidate(ref, float(self._exact_score(ref, bow))))
+            out.append(Candidate(ref, float(scores[slot])))
             if len(out) >= k:
                 break
-        out.sort(key=lambda c: -c.score)
         return out
-
-    def _shares_word(self, ref: Hashable, bow: BowVector) -> bool:
-        return bool(np.intersect1d(self._vectors[ref].word_ids, bow.word_ids, assume_unique=True).size)
-
-    def _exact_score(self, ref: Hashable, bow: BowVector) -> float:
-        a = self._vectors[ref]
-        _, ia, ib = np.intersect1d(a.word_ids, bow.word_ids, assume_unique=True, return_indices=True)
-        va, vb = a.values[ia], bow.values[ib]
-        return float(0.5 * np.sum(np.abs(va) + np.abs(vb) - np.abs(va - vb)))
 
 
 class FaissRetrieval(Retrieval):
@@ -231,8 +213,11 @@ class FaissRetrieval(Retrieval):
     def refs(self) -> set:
         return set(self._descriptors)
 
-    def add(self, ref, descriptors) -> None:
-        d = _check(descriptors)
+    def encode(self, descriptors: np.ndarray) -> np.ndarray:
+        return _check(descriptors)
+
+    def add_code(self, ref, code) -> None:
+        d = code
         if ref in self._descriptors:
             self.remove(ref)
         self._descriptors[ref] = d.copy()
@@ -260,8 +245,8 @@ class FaissRetrieval(Retrieval):
             self._append(ref, d)
         self._dirty = False
 
-    def query(self, descriptors, k, allow=None) -> list[Candidate]:
-        d = _check(descriptors)
+    def query_code(self, code, k, allow=None) -> list[Candidate]:
+        d = code
         if self._dirty or self._index is None:
             self._rebuild()
         if not len(d) or self._index.ntotal == 0:

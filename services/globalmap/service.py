@@ -41,7 +41,7 @@ from arcoord.globalmap import persist
 from arcoord.globalmap.retrieval import build_retrieval
 from arcoord.globalmap.settings import GlobalMapSettings
 from arcoord.globalmap.space import AlignmentOut, AnchorRequestIn, SpaceMap, SpaceSettings
-from arcoord.globalmap.store import MapStoreError, StoredKeyframe, make_keyframe
+from arcoord.globalmap.store import MapStoreError, PendingKeyframe, StoredKeyframe, make_keyframe, transform_of
 
 log = logging.getLogger(__name__)
 
@@ -75,18 +75,20 @@ _OPS = {bus_pb2.ANCHOR_OP_HOST: "HOST", bus_pb2.ANCHOR_OP_RESOLVE: "RESOLVE", bu
 def keyframe_of(message: bus_pb2.Keyframe) -> StoredKeyframe:
     """The store's keyframe of a bus ``Keyframe`` (``MapStoreError`` if it is not a valid one)."""
     pose, body = message.T_local_cam, message.T_body_cam
-    points = message.keypoints
+    # one pass over the keypoints (each field read is a call into protobuf): x, y, angle; octave, landmark id
+    floats = np.array([(k.x_px, k.y_px, k.angle_deg) for k in message.keypoints], float).reshape(-1, 3)
+    ints = np.array([(k.octave, k.landmark_id) for k in message.keypoints], np.int64).reshape(-1, 2)
     has_body = message.HasField("T_body_cam")
     return make_keyframe(
         keyframe_id=message.keyframe_id,
         position_m=(pose.position_m.x, pose.position_m.y, pose.position_m.z),
         quat_wxyz=(pose.qw, pose.qx, pose.qy, pose.qz),
-        keypoints_px=[(k.x_px, k.y_px) for k in points],
+        keypoints_px=floats[:, :2],
         descriptors=message.descriptors,
         descriptor_bytes=message.descriptor_bytes,
-        octaves=[k.octave for k in points],
-        angles_deg=[k.angle_deg for k in points],
-        landmark_ids=[k.landmark_id for k in points],
+        octaves=ints[:, 0],
+        angles_deg=floats[:, 2],
+        landmark_ids=ints[:, 1],
         landmarks={
             m.id: (m.position_local_m.x, m.position_local_m.y, m.position_local_m.z) for m in message.landmarks
         },
@@ -99,6 +101,29 @@ def keyframe_of(message: bus_pb2.Keyframe) -> StoredKeyframe:
         gravity_aligned=message.gravity_aligned,
         scale_factor=message.keypoint_scale_factor,
     )
+
+
+def pending_keyframe_of(message: bus_pb2.Keyframe) -> PendingKeyframe:
+    """A bus ``Keyframe``'s pose, stamps and flags now, its keypoints and descriptors (``keyframe_of``) when the
+    global map asks for them. What can be checked without converting them is checked now (``MapStoreError``): the
+    poses, and as many descriptor bytes as keypoints need."""
+    pose, body = message.T_local_cam, message.T_body_cam
+    what = f"keyframe {message.keyframe_id}"
+    n, size = len(message.keypoints), int(message.descriptor_bytes)
+    if size < 0 or len(message.descriptors) != n * size:
+        raise MapStoreError("bad_descriptors", f"{what}: {len(message.descriptors)} descriptor bytes for {n} "
+                                               f"keypoints of {size}")  # fmt: skip
+    return PendingKeyframe(
+        keyframe_id=int(message.keyframe_id), frame_seq=int(message.header.frame_seq),
+        capture_stamp_ns=int(message.header.capture_stamp_ns),
+        T_local_cam=transform_of((pose.position_m.x, pose.position_m.y, pose.position_m.z),
+                                 (pose.qw, pose.qx, pose.qy, pose.qz), what),
+        T_body_cam=transform_of((body.position_m.x, body.position_m.y, body.position_m.z),
+                                (body.qw, body.qx, body.qy, body.qz), f"{what}'s T_body_cam")
+        if message.HasField("T_body_cam") else transform_of((0, 0, 0), (1, 0, 0, 0)),
+        metric=bool(message.metric), gravity_aligned=bool(message.gravity_aligned),
+        load=lambda: keyframe_of(message),
+    )  # fmt: skip
 
 
 def alignment_message(space: str, a: AlignmentOut, stamp_ns: int) -> bus_pb2.Alignment:
@@ -217,15 +242,11 @@ class GlobalMapModule:
             if said and said != keyed:
                 self._reject(f"{what}_mismatch", f"keyframe of {what} {said!r} published on {sample.key_expr}")
                 return
-        try:
-            keyframe = keyframe_of(message)
-        except MapStoreError as exc:
-            self._reject(exc.reason, f"{sample.key_expr}: {exc}")
-            return
         KEYFRAMES.labels(space=self.space, device=device, engine=engine).inc()
         if len(self._keyframes) == self._keyframes.maxlen:
             KEYFRAMES_DROPPED.labels(space=self.space).inc()
-        self._keyframes.append((device, engine, int(message.map_epoch), keyframe))
+        # converted by the worker, and only as far as the map needs: a keyframe dropped here costs nothing more
+        self._keyframes.append((device, engine, message))
         self._wake.set()
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
@@ -349,12 +370,17 @@ class GlobalMapModule:
             self.map.add_engine_pose(device, engine, epoch, frame_seq, T, metric, gravity, now_s, link)
 
     def _take_keyframe(self) -> None:
-        device, engine, epoch, keyframe = self._keyframes.popleft()
+        device, engine, message = self._keyframes.popleft()
         started = time.perf_counter()
+        what = f"{device}/{engine}/{message.map_epoch} keyframe {message.keyframe_id}"
         try:
-            self.map.add_keyframe(device, engine, epoch, keyframe, time.monotonic(), int(time.time() * 1e3))
+            keyframe = pending_keyframe_of(message)
+            self.map.add_keyframe(device, engine, int(message.map_epoch), keyframe, time.monotonic(),
+                                  int(time.time() * 1e3))  # fmt: skip
+        except MapStoreError as exc:
+            self._reject(exc.reason, f"{what}: {exc}")
         except ArcoordError as exc:
-            self._reject("keyframe_refused", f"{device}/{engine}/{epoch} keyframe {keyframe.keyframe_id}: {exc}")
+            self._reject("keyframe_refused", f"{what}: {exc}")
         self._keyframe_seconds.observe(time.perf_counter() - started)
 
     def _publish(self, now_s: float) -> None:

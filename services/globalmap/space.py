@@ -6,10 +6,12 @@ so every behaviour is testable from recorded keyframes. ``SpaceMap`` strings the
 * a metric keyframe of a map becomes a graph *node* when it is far enough from the map's last node
   (``node_spacing_*``): nodes are what is indexed for place recognition, kept with their descriptors and
   placed by the graph; the others only move the map's newest pose;
+* a keyframe is converted (keypoints, descriptors: ``PendingKeyframe``) only if it becomes a node or is looked up;
 * every node (and, while its map floats, every keyframe) is looked up in the retrieval among the other maps'
   nodes (not its own map's, nor its device's of the last ``same_device_gap_s``: ties relate those), and the best
   candidates verified (``verify``);
-* a verified match between two placed maps is accepted when it agrees with the graph (``consistency_*``); one
+* a verified match between two placed maps is accepted when it agrees with the graph (``consistency_*``), one
+  a pair every ``pair_match_interval_s`` at most (candidates of a pair matched more recently are not verified); one
   that would place a floating map is kept as evidence until a second match agrees with it (``merge_agreement_*``)
   from another place (``merge_distinct_m`` between the two matches' inlier landmarks), and then both are
   accepted; matches between two floating maps wait;
@@ -34,7 +36,7 @@ from arcoord.common.geometry import invert_transform
 from arcoord.globalmap.anchors import Anchor, AnchorBook, AnchorError, check_anchor_id, check_pose
 from arcoord.globalmap.graph import EdgeKind, GraphSettings, SpaceGraph, pose_difference, relative
 from arcoord.globalmap.retrieval import Retrieval
-from arcoord.globalmap.store import KeyframeStore, MapKey, StoredKeyframe
+from arcoord.globalmap.store import KeyframeStore, MapKey, PendingKeyframe, StoredKeyframe
 from arcoord.globalmap.ties import DevicePoses
 from arcoord.globalmap.verify import Camera, Points, VerifySettings, View, solver, verify
 
@@ -42,6 +44,10 @@ log = logging.getLogger(__name__)
 
 RESTART_FRAMES = 30  # a map's keyframe this many frames older than its newest, with a smaller id: a new process
 RETIRED_EPOCH_BASE = 1 << 31  # ended maps kept under epochs from here (engine epochs stay far below)
+
+
+def _pair(a: MapKey, b: MapKey) -> tuple[MapKey, MapKey]:
+    return (a, b) if a < b else (b, a)
 
 
 def _view(keyframe: StoredKeyframe) -> View:
@@ -66,6 +72,9 @@ class SpaceSettings:
     two_way: VerifySettings = VerifySettings(min_inliers=15, min_quadrants=2, max_sigma_m=0.05)
     floating_query_interval_s: float = 0.0  # a floating map queries every keyframe (at most this often)
     placed_query_interval_s: float = 0.5  # a placed map queries its nodes at most this often
+    # two placed maps take a new match at most this often: more add little to follow drift, and the graph (and
+    # each of its updates) would grow with every minute two devices share a room
+    pair_match_interval_s: float = 2.0
     same_device_gap_s: float = 2.0
     match_sigma_floor_m: float = 0.01  # a match edge's uncertainty: its PnP's, at least this
     match_sigma_floor_deg: float = 0.2
@@ -222,12 +231,16 @@ class SpaceMap:
         self._retired = 0
         self._views: dict[MapKey, dict[tuple[int, int, int], list[int]]] = {}  # nodes with descriptors, by cell
         self.retrieval_seconds: list[float] = []  # each query's, until a caller takes them (metrics)
+        self._last_match_ms: dict[tuple[MapKey, MapKey], int] = {}  # per pair of maps: the last match accepted
+        self._last_code: tuple[StoredKeyframe | None, object, float] = (None, None, 0.0)
 
     # -- keyframes -----------------------------------------------------------------------------------
 
-    def add_keyframe(self, device: str, engine: str, map_epoch: int, keyframe: StoredKeyframe, now_s: float,
-                     now_unix_ms: int) -> None:  # fmt: skip
-        """A keyframe from the bus: a node if far enough from its map's last, looked up, placed, followed."""
+    def add_keyframe(self, device: str, engine: str, map_epoch: int, keyframe: StoredKeyframe | PendingKeyframe,
+                     now_s: float, now_unix_ms: int) -> None:  # fmt: skip
+        """A keyframe from the bus: a node if far enough from its map's last, looked up, placed, followed. A
+        ``PendingKeyframe`` is converted only if it becomes a node or is looked up (``MapStoreError`` if it is not
+        valid then)."""
         key = MapKey(device, engine, int(map_epoch))
         if not keyframe.metric:
             self.counts["keyframes_not_metric"] += 1  # only metric maps are placed (PnP gives their own scale)
@@ -246,13 +259,13 @@ class SpaceMap:
         meta.keyframes += 1
         self.T_body_cam[device] = np.asarray(keyframe.T_body_cam, float)
         self.counts["keyframes"] += 1
-        node_id = self._maybe_node(key, keyframe, now_s, now_unix_ms)
+        node_id, keyframe = self._maybe_node(key, keyframe, now_s, now_unix_ms)
         state = self.graph.maps.get(key)
         floating = state is None or not state.placed
         interval = self.settings.floating_query_interval_s if floating else self.settings.placed_query_interval_s
         if (node_id is not None or floating) and now_s - meta.last_query_s >= interval:
             meta.last_query_s = now_s
-            self._recognise(key, keyframe, node_id, now_s, now_unix_ms)
+            self._recognise(key, keyframe.full(), node_id, now_s, now_unix_ms)
         self._settle()
 
     def _retire(self, key: MapKey) -> None:
@@ -275,7 +288,9 @@ class SpaceMap:
         self.counts["maps_retired"] += 1
         log.info("space %s: %s restarted; its old map is kept as %s", self.space, key, retired)
 
-    def _maybe_node(self, key: MapKey, keyframe: StoredKeyframe, now_s: float, now_unix_ms: int) -> int | None:
+    def _maybe_node(self, key: MapKey, keyframe: StoredKeyframe | PendingKeyframe, now_s: float,
+                    now_unix_ms: int) -> tuple[int | None, StoredKeyframe | PendingKeyframe]:  # fmt: skip
+        """(the keyframe's node, or None if it is culled; the keyframe, converted if it became a node)."""
         s = self.settings
         state = self.graph.maps.get(key)
         revisit = False
@@ -284,11 +299,12 @@ class SpaceMap:
             moved_m, turned_deg = pose_difference(last.T_local_cam, keyframe.T_local_cam)
             if moved_m < s.node_spacing_m and turned_deg < s.node_spacing_deg:
                 self.counts["keyframes_culled"] += 1
-                return None
+                return None, keyframe
             revisit = self._held_view(key, keyframe.T_local_cam)
             if revisit and (keyframe.capture_stamp_ns - last.stamp_ns) * 1e-9 < s.revisit_node_interval_s:
                 self.counts["keyframes_culled"] += 1
-                return None
+                return None, keyframe
+        keyframe = keyframe.full()
         first = state is None or not state.nodes
         had_frame = self.graph.frame_node is not None
         node = self.graph.add_node(key, keyframe.keyframe_id, keyframe.T_local_cam, keyframe.gravity_aligned, True,
@@ -311,13 +327,22 @@ class SpaceMap:
                     if gone in cell:
                         cell.remove(gone)
                 self._changes.removed_keyframes.add((key, evicted))
-            self.retrieval.add(node.node_id, keyframe.descriptors)
+            self.retrieval.add_code(node.node_id, self._code(keyframe)[0])
             self._changes.keyframes.add((key, keyframe.keyframe_id))
             self._views.setdefault(key, {}).setdefault(self._cell(keyframe.T_local_cam), []).append(node.node_id)
         if first:
             self._link_first_node(key, node.node_id, now_unix_ms)
         self._tie(key, node.node_id, now_s, now_unix_ms)
-        return node.node_id
+        return node.node_id, keyframe
+
+    def _code(self, keyframe: StoredKeyframe) -> tuple[object, float]:
+        """(the retrieval's code of a keyframe, seconds it took): worked out once for both its node's indexing and
+        its query."""
+        if self._last_code[0] is not keyframe:
+            started = time.perf_counter()
+            code = self.retrieval.encode(keyframe.descriptors)
+            self._last_code = (keyframe, code, time.perf_counter() - started)
+        return self._last_code[1], self._last_code[2]
 
     def _cell(self, T_local_cam: np.ndarray) -> tuple[int, int, int]:
         return tuple(np.floor(T_local_cam[:3, 3] / self.settings.node_spacing_m).astype(int).tolist())
@@ -355,13 +380,21 @@ class SpaceMap:
         view = _view(keyframe)
         self.counts["queries"] += 1
         query_points = None
+        code, encode_s = self._code(keyframe)
         started = time.perf_counter()
-        candidates = self.retrieval.query(keyframe.descriptors, s.candidates, allowed)
-        self.retrieval_seconds.append(time.perf_counter() - started)
+        candidates = self.retrieval.query_code(code, s.candidates, allowed)
+        self.retrieval_seconds.append(encode_s + time.perf_counter() - started)  # the lookup with its encoding
+        query_placed = key in self.graph.maps and self.graph.maps[key].placed
         for candidate in candidates:
             c_node = self.graph.nodes[candidate.ref]
             c_kf = self.store.get(c_node.map_key, c_node.keyframe_id)
             if c_kf is None:
+                continue
+            if query_placed and self.graph.maps[c_node.map_key].placed and (
+                now_unix_ms - self._last_match_ms.get(_pair(key, c_node.map_key), -(1 << 62))
+                < s.pair_match_interval_s * 1e3
+            ):
+                self.counts["matches_not_needed"] += 1
                 continue
             both_aligned = keyframe.gravity_aligned and c_kf.gravity_aligned
             result = verify(view, Points(*self._local_map(c_node)), s.verify, keyframe.T_local_cam, both_aligned,
@@ -470,6 +503,7 @@ class SpaceMap:
     def _accept_match(self, a: int, b: int, T_a_b: np.ndarray, inliers: int, sigma_m: float, sigma_deg: float,
                       now_unix_ms: int) -> None:  # fmt: skip
         self._add_edge(EdgeKind.MATCH, a, b, T_a_b, sigma_m, sigma_deg, now_unix_ms, inliers)
+        self._last_match_ms[_pair(self.graph.nodes[a].map_key, self.graph.nodes[b].map_key)] = now_unix_ms
         self.counts["matches_accepted"] += 1
 
     def _add_edge(self, kind: EdgeKind, a: int, b: int, T_a_b: np.ndarray, sigma_m: float, sigma_deg: float,
@@ -540,7 +574,7 @@ class SpaceMap:
             other_node = self.graph.nodes[state.nodes[-1]]
             if abs(other_node.stamp_ns - node.stamp_ns) > s.tie_max_age_s * 1e9:
                 continue
-            pair = (key, other) if key < other else (other, key)
+            pair = _pair(key, other)
             placing = self.graph.placed(node_id) != self.graph.placed(other_node.node_id)
             if not placing and now_s - self._last_tie_s.get(pair, -np.inf) < s.tie_interval_s:
                 continue
@@ -623,13 +657,11 @@ class SpaceMap:
         state = self.graph.maps.get(key)
         if state is None:
             return 0, 0.0
-        nodes = set(state.nodes)
         residuals = []
-        for edge in self.graph.edges.values():
-            if edge.kind is EdgeKind.MATCH and (edge.a in nodes or edge.b in nodes):
-                r = self.graph.edge_residual(edge)
-                if r is not None:
-                    residuals.append(r[0])
+        for edge in self.graph.edges_touching(state.nodes, EdgeKind.MATCH):
+            r = self.graph.edge_residual(edge)
+            if r is not None:
+                residuals.append(r[0])
         return len(residuals), float(np.sqrt(np.mean(np.square(residuals)))) if residuals else 0.0
 
     # -- anchors -------------------------------------------------------------------------------------
@@ -755,6 +787,7 @@ class SpaceMap:
                 del table[k]
         self.poses.pop(device, None)
         self.T_body_cam.pop(device, None)
+        self._last_match_ms = {p: t for p, t in self._last_match_ms.items() if device not in (p[0].device, p[1].device)}
         self._views = {k: v for k, v in self._views.items() if k.device != device}
         self.evidence = {k: [e for e in v if e.kind_args[0] not in nodes_before and e.kind_args[1] not in nodes_before]
                          for k, v in self.evidence.items() if k.device != device}  # fmt: skip

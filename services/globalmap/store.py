@@ -15,8 +15,9 @@ map is metric and gravity-aligned. There are no pixels (the message has none).
 from __future__ import annotations
 
 from collections import OrderedDict
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
@@ -70,10 +71,38 @@ class StoredKeyframe:
 
     def landmark_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(positions (M, 3) local frame, descriptors (M, D), landmark ids (M,)) of the keypoints on a landmark."""
-        rows = [i for i, lid in enumerate(self.landmark_ids.tolist()) if lid in self.landmark_positions_local_m]
+        return self._landmark_points
+
+    @cached_property
+    def _landmark_points(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        # verification reads a keyframe's landmarks again for every match it takes part in: worked out once
+        held = self.landmark_positions_local_m
+        rows = np.flatnonzero(np.isin(self.landmark_ids, np.fromiter(held, np.int64, len(held))))
         ids = self.landmark_ids[rows]
-        positions = np.array([self.landmark_positions_local_m[int(i)] for i in ids.tolist()], float).reshape(-1, 3)
-        return positions, self.descriptors[rows], ids
+        positions = np.array([held[i] for i in ids.tolist()], float).reshape(-1, 3)
+        return tuple(_readonly(a) for a in (positions, self.descriptors[rows], ids))  # type: ignore[return-value]
+
+    def full(self) -> StoredKeyframe:
+        return self
+
+
+@dataclass(frozen=True, eq=False)
+class PendingKeyframe:
+    """A keyframe's pose, stamps and flags, with the rest converted only by ``full()`` (``MapStoreError`` if it is
+    not valid): most keyframes are culled on their pose alone, and converting a thousand keypoints takes
+    milliseconds. ``StoredKeyframe`` has the same fields and a ``full()`` giving itself."""
+
+    keyframe_id: int
+    frame_seq: int
+    capture_stamp_ns: int
+    T_local_cam: np.ndarray
+    T_body_cam: np.ndarray
+    metric: bool
+    gravity_aligned: bool
+    load: Callable[[], StoredKeyframe]
+
+    def full(self) -> StoredKeyframe:
+        return self.load()
 
 
 @dataclass(frozen=True)
@@ -178,12 +207,16 @@ def make_keyframe(
     angles = per_keypoint(angles_deg, np.float32, 0.0, "angles")
     if not np.all(np.isfinite(angles)):
         raise MapStoreError("bad_keypoints", f"keyframe {keyframe_id}: keypoint angles are not finite")
-    positions: dict[int, np.ndarray] = {}
-    for landmark_id, position in (landmarks or {}).items():
-        position = np.asarray(position, dtype=float).reshape(-1)
-        if position.shape != (3,) or not np.all(np.isfinite(position)):
-            raise MapStoreError("bad_landmarks", f"keyframe {keyframe_id}: landmark {landmark_id} not a finite point")
-        positions[int(landmark_id)] = _readonly(position)
+    landmarks = landmarks or {}
+    try:
+        points = np.array(list(landmarks.values()), dtype=float).reshape(len(landmarks), 3)
+    except ValueError:
+        points = np.full((len(landmarks), 3), np.nan)
+    bad = ~np.all(np.isfinite(points), axis=1)
+    if bad.any():
+        landmark_id = list(landmarks)[int(np.argmax(bad))]
+        raise MapStoreError("bad_landmarks", f"keyframe {keyframe_id}: landmark {landmark_id} not a finite point")
+    positions = dict(zip(map(int, landmarks), _readonly(points)))  # rows of one read-only array
     intrinsics = tuple(float(v) for v in intrinsics_px)
     if len(intrinsics) != 4 or not all(np.isfinite(intrinsics)) or min(intrinsics[:2]) < 0:
         raise MapStoreError("bad_intrinsics", f"keyframe {keyframe_id}: intrinsics {intrinsics}")

@@ -49,21 +49,30 @@ def test_the_same_place_comes_first_and_removal_and_filters_hold(kind, places, w
 
 
 def test_bow_scores_are_dbow2_l1_scores_after_many_removals(places, world_vocabulary):
+    rng = np.random.default_rng(2)
     retrieval = BowRetrieval(world_vocabulary)
     for i, d in enumerate(places):
         retrieval.add(i, d)
-    for i in range(0, 20, 2):  # enough removals to compact the index, slots reused after
-        retrieval.remove(i)
+    fillers = [1000 + j for j in range(600)]
+    for ref in fillers:  # other keyframes: random parts of the room
+        retrieval.add(ref, places[int(rng.integers(20))][rng.permutation(200)[:80]])
+    for ref in fillers + list(range(0, 20, 2)):  # enough removals to compact the index (slots renumbered)
+        retrieval.remove(ref)
+    assert len(retrieval._refs) < 20 + len(fillers)
     for i in range(0, 10, 2):
         retrieval.add(100 + i, places[i])
     query = places[4][:150]
     got = {c.ref: c.score for c in retrieval.query(query, 50)}
     v = world_vocabulary.transform(query)
     expected = {ref: score_l1(v, retrieval._vectors[ref]) for ref in retrieval.refs()}
+    assert set(got) == {ref for ref, score in expected.items() if score > 0}
     for ref, score in got.items():
         assert score == pytest.approx(expected[ref], abs=1e-12)
     best = max(expected, key=expected.get)
     assert best == 104 and next(iter(got)) == 104
+    code = retrieval.encode(query)  # encoded once, added and queried: the same as from descriptors
+    retrieval.add_code("again", code)
+    assert retrieval.query_code(code, 1)[0].ref in ("again", 104)
 
 
 def test_building_by_name(world_vocabulary_path):

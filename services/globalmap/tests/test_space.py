@@ -10,7 +10,7 @@ from arcoord.common.geometry import invert_transform, make_transform, so3_exp
 from arcoord.globalmap.graph import pose_difference
 from arcoord.globalmap.retrieval import BowRetrieval
 from arcoord.globalmap.space import RETIRED_EPOCH_BASE, AnchorRequestIn, SpaceMap, SpaceSettings
-from arcoord.globalmap.store import MapKey
+from arcoord.globalmap.store import MapKey, PendingKeyframe
 from arcoord.globalmap.testing import T_BODY_CAM, WalkingDevice, moved_panels, yaw_shift
 
 DT = 0.25  # s between keyframes
@@ -249,6 +249,39 @@ def test_a_device_walking_the_same_path_again_keeps_what_the_map_holds_bounded(w
     assert len(sm.graph.nodes) - nodes <= revisits + 2
     newest = sm.graph.nodes[sm.graph.maps[MapKey("a", "vio", 0)].nodes[-1]]
     assert newest.stamp_ns >= int((60 - step - sm.settings.revisit_node_interval_s) * 1e9)
+
+
+def test_keyframes_are_converted_only_when_used_and_two_placed_maps_take_few_matches(world_vocabulary, two_devices):
+    """Keyframes come as ``PendingKeyframe``s (what the service gives): one culled on its pose is never converted;
+    once both maps are placed, their pair takes a match at most every ``pair_match_interval_s``."""
+    a, b = two_devices
+    sm = space(world_vocabulary)
+    loads, offered = [], 0
+    for i in range(int(round(20.0 / DT))):
+        t, frame = i * DT, i
+        for d in (a, b):
+            sm.add_engine_pose(d.name, d.engine, d.epoch, frame, d.T_local_body(t), True, True, t)
+            kf = d.keyframe(t, frame_seq=frame, stamp_ns=int(t * 1e9))
+            held = kf.keyframe_id
+
+            def load(kf=kf, held=held):
+                loads.append(held)
+                return kf
+
+            pending = PendingKeyframe(kf.keyframe_id, kf.frame_seq, kf.capture_stamp_ns, kf.T_local_cam,
+                                      kf.T_body_cam, kf.metric, kf.gravity_aligned, load)  # fmt: skip
+            sm.add_keyframe(d.name, d.engine, d.epoch, pending, t, int(t * 1e3))
+            offered += 1
+    assert placed(sm, "b") and sm.counts["keyframes_culled"] > 0
+    assert len(loads) <= offered - sm.counts["keyframes_culled"] + sm.counts["queries"]
+    assert len(loads) < offered
+    assert false_constraints(sm, {"a": a, "b": b}) == 0
+    stamps = sorted(c.accepted_unix_ms for c in sm.constraints if c.kind == "match"
+                    and {c.map_a.device, c.map_b.device} == {"a", "b"})  # fmt: skip
+    merge = stamps[1]  # the merge accepts its two agreeing matches at once
+    after = [t for t in stamps if t > merge]
+    assert after and sm.counts["matches_not_needed"] > 0
+    assert all(t2 - t1 >= 1e3 * sm.settings.pair_match_interval_s for t1, t2 in zip([merge] + after, after))
 
 
 def test_nothing_the_global_map_answers_carries_descriptors_landmarks_or_pixels():
