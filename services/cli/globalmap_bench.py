@@ -197,6 +197,7 @@ def summarise(args, values: dict[str, float], samples: list[dict], behind: list[
         "keyframes_received": keyframes,
         "keyframes_dropped": total("arcoord_globalmap_keyframes_dropped_total"),
         "keyframes_culled": events("keyframes_culled"), "revisit_nodes": events("revisit_nodes"),
+        "nodes_folded": events("nodes_folded"),
         "nodes": total("arcoord_globalmap_nodes"), "keyframes_held": total("arcoord_globalmap_keyframes_held"),
         "matches_accepted": events("matches_accepted"), "merges": events("merges"),
         "retrieval_s": {q: histogram_quantile(values, "arcoord_globalmap_retrieval_seconds", v)

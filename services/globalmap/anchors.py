@@ -195,6 +195,19 @@ class AnchorBook:
             moved.append(updated)
         return moved
 
+    def rehome(self, folded: Mapping[int, tuple[int, np.ndarray]]) -> list[Anchor]:
+        """Anchors on folded nodes go to their keepers (``folded``: node -> (keeper, T_keeper_node)), where they
+        are; the anchors moved."""
+        out = []
+        for anchor in list(self._anchors.values()):
+            if anchor.node_id not in folded:
+                continue
+            keeper, T_keeper_node = folded[anchor.node_id]
+            updated = replace(anchor, node_id=keeper, T_node_anchor=T_keeper_node @ anchor.T_node_anchor)
+            self._anchors[anchor.anchor_id] = updated
+            out.append(updated)
+        return out
+
     def reattach(self, lost_nodes: set[int], nearest: Callable[[np.ndarray], tuple[int, np.ndarray] | None]
                  ) -> list[Anchor]:  # fmt: skip
         """Anchors on ``lost_nodes`` move to the node ``nearest(T_global_anchor)`` gives ((node, T_global_node) or

@@ -17,6 +17,9 @@ then start at the pose that edge implies. Removing a device rebuilds the graph f
 stays where it was (if its node went, the oldest placed node left is fixed at its current pose), and maps no
 longer connected to the frame float again.
 
+The graph keeps its size while devices walk where they have been: ``fold_nodes`` folds nodes into the ones kept
+before them in their maps (their edges move along, composed with the maps' own relative poses) and solves again.
+
 Each placed map's ``T_global_local`` is the correction at its newest node (the last keyframe it placed), with
 the node's marginal uncertainty: it follows the map's drift as the graph learns more.
 """
@@ -335,6 +338,14 @@ class SpaceGraph:
             sigma_m = float(np.sqrt(max(np.trace(cov[3:, 3:]), 0.0)))
         return Placement(T, sigma_m, sigma_deg, node_id)
 
+    def has_match(self, node_id: int, map_key: MapKey) -> bool:
+        """Whether the node has a match edge to a node of ``map_key``."""
+        for edge in self._edges_of(node_id):
+            other = edge.b if edge.a == node_id else edge.a
+            if edge.kind is EdgeKind.MATCH and self.nodes[other].map_key == map_key:
+                return True
+        return False
+
     def edges_touching(self, node_ids: Iterable[int], kind: EdgeKind | None = None) -> list[Edge]:
         """The edges (of ``kind``, or all) with an end among ``node_ids``, each once."""
         found: dict[int, Edge] = {}
@@ -378,6 +389,59 @@ class SpaceGraph:
         self._rebuild(new_frame, current)
         floating = sorted(k for k in was_placed if not self.maps[k].placed)
         return len(gone), len(edges_gone), floating
+
+    def fold_nodes(self, drop: set[int]) -> tuple[dict[int, tuple[int, np.ndarray]], list[int]]:
+        """Fold the nodes ``drop`` into the node kept before each in its map, and rebuild the solver: a map's first
+        and newest nodes and the frame node are always kept. A folded node's match, tie and link edges move to its
+        keeper (composed with the map's own relative pose, their uncertainty grown as odometry's over it), but a
+        match with a map the keeper already has one with; the kept nodes of a map are chained by odometry again.
+        ({folded: (keeper, T_keeper_folded)}, edges removed)."""
+        keeper: dict[int, int] = {}
+        for state in self.maps.values():
+            kept: list[int] = []
+            for i, n in enumerate(state.nodes):
+                if n in drop and kept and i < len(state.nodes) - 1 and n != self.frame_node:
+                    keeper[n] = kept[-1]
+                else:
+                    kept.append(n)
+            if len(kept) < len(state.nodes):
+                state.nodes = kept
+        if not keeper:
+            return {}, []
+        offsets = {n: relative(self.nodes[k].T_local_cam, self.nodes[n].T_local_cam) for n, k in keeper.items()}
+        current = {n: T for n, T in self._estimate.items() if n not in keeper}
+        removed: list[int] = []
+        moved_edges = []
+        for edge in list(self.edges.values()):
+            if edge.a not in keeper and edge.b not in keeper:
+                continue
+            del self.edges[edge.edge_id]
+            removed.append(edge.edge_id)
+            if edge.kind is EdgeKind.ODOMETRY:
+                continue  # the kept nodes are chained again below
+            a, b = keeper.get(edge.a, edge.a), keeper.get(edge.b, edge.b)
+            if a == b:
+                continue
+            T_ka_a, T_kb_b = offsets.get(edge.a, np.eye(4)), offsets.get(edge.b, np.eye(4))
+            grown_m, grown_deg = self._odometry_sigmas(T_ka_a)
+            more_m, more_deg = self._odometry_sigmas(T_kb_b)
+            moved_edges.append((edge.kind, a, b, T_ka_a @ edge.T_a_b @ invert_transform(T_kb_b),
+                                edge.sigma_m + grown_m + more_m, edge.sigma_deg + grown_deg + more_deg))  # fmt: skip
+        for n in keeper:
+            del self.nodes[n]
+        self._index_edges()
+        for kind, a, b, T, sigma_m, sigma_deg in moved_edges:
+            if kind is EdgeKind.MATCH and (self.has_match(a, self.nodes[b].map_key)
+                                           or self.has_match(b, self.nodes[a].map_key)):  # fmt: skip
+                continue  # a node keeps one match a map: more of the same place add little and grow the graph
+            self._add_edge(kind, a, b, T, sigma_m, sigma_deg)
+        for state in self.maps.values():
+            for previous, n in zip(state.nodes, state.nodes[1:]):
+                if not any(e.kind is EdgeKind.ODOMETRY and {e.a, e.b} == {previous, n} for e in self._edges_of(n)):
+                    self._add_edge(EdgeKind.ODOMETRY, previous, n, relative(self.nodes[previous].T_local_cam,
+                                                                            self.nodes[n].T_local_cam))  # fmt: skip
+        self._rebuild(self.frame_node, current)
+        return {n: (k, offsets[n]) for n, k in keeper.items()}, removed
 
     def _rebuild(self, frame_node: int | None, current: dict[int, np.ndarray]) -> None:
         """A fresh iSAM2 from the edges left, the frame fixed at ``frame_node``'s current pose, every node reachable

@@ -119,6 +119,8 @@ def save(space: SpaceMap, store: Store, changes: Changes) -> None:
             for table in ("maps", "keyframes", "nodes"):
                 db.execute(f"UPDATE {table} SET epoch = ? WHERE device = ? AND engine = ? AND epoch = ?",
                            (new.map_epoch, old.device, old.engine, old.map_epoch))  # fmt: skip
+        db.executemany("DELETE FROM edges WHERE edge_id = ?", [(e,) for e in changes.removed_edges])
+        db.executemany("DELETE FROM nodes WHERE node_id = ?", [(n,) for n in changes.removed_nodes])
         for node_id in changes.nodes:
             node = graph.nodes.get(node_id)
             if node is None:

@@ -11,13 +11,14 @@ so every behaviour is testable from recorded keyframes. ``SpaceMap`` strings the
   nodes (not its own map's, nor its device's of the last ``same_device_gap_s``: ties relate those), and the best
   candidates verified (``verify``);
 * a verified match between two placed maps is accepted when it agrees with the graph (``consistency_*``), one
-  a pair every ``pair_match_interval_s`` at most (candidates of a pair matched more recently are not verified); one
+  per node and other map at most (candidates of a map the node already matched are not verified); one
   that would place a floating map is kept as evidence until a second match agrees with it (``merge_agreement_*``)
   from another place (``merge_distinct_m`` between the two matches' inlier landmarks), and then both are
   accepted; matches between two floating maps wait;
 * the engines of a device are tied by their poses of shared frames (``ties``); an epoch's ``EpochLink`` links it to
   the previous one, which also places it at once, before it has a node;
-* anchors are kept relative to nodes (``anchors``) and follow the graph.
+* anchors are kept relative to nodes (``anchors``) and follow the graph;
+* nodes without descriptors beyond ``max_bare_nodes`` are folded into the nodes before them (``fold_nodes``).
 
 What changed since the caller last asked (alignments to publish, anchors put or removed, what to persist) comes out
 of ``alignments_due``, ``take_anchor_changes`` and ``changes``.
@@ -62,6 +63,10 @@ class SpaceSettings:
     # a keyframe of a view its map already holds (a revisit) becomes a node without descriptors, at most this
     # often: the map's newest correction stays fresh while what it keeps stays bounded
     revisit_node_interval_s: float = 2.0
+    # nodes without descriptors (revisits, evicted keyframes) are kept up to this many; beyond it, all but each
+    # map's newest few are folded into the nodes before them, so a room walked for hours keeps a graph of its size
+    max_bare_nodes: int = 500
+    bare_nodes_kept_per_map: int = 3
     candidates: int = 3  # retrieved keyframes verified per query
     local_map_nodes: int = 4  # a candidate's landmarks with those of this many nodes of its map on each side
     # a match is verified both ways (the query's keypoints on the candidate's landmarks, and back): the two
@@ -72,9 +77,6 @@ class SpaceSettings:
     two_way: VerifySettings = VerifySettings(min_inliers=15, min_quadrants=2, max_sigma_m=0.05)
     floating_query_interval_s: float = 0.0  # a floating map queries every keyframe (at most this often)
     placed_query_interval_s: float = 0.5  # a placed map queries its nodes at most this often
-    # two placed maps take a new match at most this often: more add little to follow drift, and the graph (and
-    # each of its updates) would grow with every minute two devices share a room
-    pair_match_interval_s: float = 2.0
     same_device_gap_s: float = 2.0
     match_sigma_floor_m: float = 0.01  # a match edge's uncertainty: its PnP's, at least this
     match_sigma_floor_deg: float = 0.2
@@ -189,6 +191,8 @@ class Changes:
     edges: set[int] = field(default_factory=set)
     keyframes: set[tuple[MapKey, int]] = field(default_factory=set)
     removed_keyframes: set[tuple[MapKey, int]] = field(default_factory=set)
+    removed_nodes: set[int] = field(default_factory=set)
+    removed_edges: set[int] = field(default_factory=set)
     anchors: set[str] = field(default_factory=set)
     removed_anchors: set[str] = field(default_factory=set)
     removed_devices: set[str] = field(default_factory=set)
@@ -197,7 +201,8 @@ class Changes:
     maps: set[MapKey] = field(default_factory=set)
 
     def __bool__(self) -> bool:
-        return bool(self.nodes or self.edges or self.keyframes or self.removed_keyframes or self.anchors
+        return bool(self.nodes or self.edges or self.keyframes or self.removed_keyframes or self.removed_nodes
+                    or self.removed_edges or self.anchors
                     or self.removed_anchors or self.removed_devices or self.retired or self.estimates
                     or self.maps)  # fmt: skip
 
@@ -231,7 +236,6 @@ class SpaceMap:
         self._retired = 0
         self._views: dict[MapKey, dict[tuple[int, int, int], list[int]]] = {}  # nodes with descriptors, by cell
         self.retrieval_seconds: list[float] = []  # each query's, until a caller takes them (metrics)
-        self._last_match_ms: dict[tuple[MapKey, MapKey], int] = {}  # per pair of maps: the last match accepted
         self._last_code: tuple[StoredKeyframe | None, object, float] = (None, None, 0.0)
 
     # -- keyframes -----------------------------------------------------------------------------------
@@ -266,7 +270,31 @@ class SpaceMap:
         if (node_id is not None or floating) and now_s - meta.last_query_s >= interval:
             meta.last_query_s = now_s
             self._recognise(key, keyframe.full(), node_id, now_s, now_unix_ms)
+        if len(self.graph.nodes) - len(self.retrieval) > self.settings.max_bare_nodes:
+            self._fold_bare_nodes()
         self._settle()
+
+    def _fold_bare_nodes(self) -> None:
+        """Fold the nodes without descriptors, but each map's newest few, into the nodes before them (the graph
+        keeps its size while devices walk where they have been): their edges and anchors move to those nodes."""
+        kept = self.settings.bare_nodes_kept_per_map
+        indexed = self.retrieval.refs()
+        drop = {n for state in self.graph.maps.values() for n in state.nodes[1:-kept or None] if n not in indexed}
+        keys = {n: (self.graph.nodes[n].map_key, self.graph.nodes[n].keyframe_id) for n in drop}
+        folded, edges_removed = self.graph.fold_nodes(drop)
+        for n in folded:
+            self.node_of.pop(keys[n], None)
+        for anchor in self.anchors.rehome(folded):
+            self._anchor_puts[anchor.anchor_id] = anchor
+            self._changes.anchors.add(anchor.anchor_id)
+        self.evidence = {k: [e for e in v if e.kind_args[0] not in folded and e.kind_args[1] not in folded]
+                         for k, v in self.evidence.items()}  # fmt: skip
+        self._changes.removed_nodes.update(folded)
+        self._changes.removed_edges.update(edges_removed)
+        self._changes.estimates = True
+        self.counts["nodes_folded"] += len(folded)
+        log.info("space %s: %d nodes without descriptors folded; %d nodes left", self.space, len(folded),
+                 len(self.graph.nodes))  # fmt: skip
 
     def _retire(self, key: MapKey) -> None:
         """Keep an ended map of an engine under an epoch of its own (``RETIRED_EPOCH_BASE`` up), so the key it had
@@ -384,16 +412,18 @@ class SpaceMap:
         started = time.perf_counter()
         candidates = self.retrieval.query_code(code, s.candidates, allowed)
         self.retrieval_seconds.append(encode_s + time.perf_counter() - started)  # the lookup with its encoding
-        query_placed = key in self.graph.maps and self.graph.maps[key].placed
+        state = self.graph.maps.get(key)
+        q_node = node_id if node_id is not None else (state.nodes[-1] if state is not None and state.nodes else None)
         for candidate in candidates:
             c_node = self.graph.nodes[candidate.ref]
             c_kf = self.store.get(c_node.map_key, c_node.keyframe_id)
             if c_kf is None:
                 continue
-            if query_placed and self.graph.maps[c_node.map_key].placed and (
-                now_unix_ms - self._last_match_ms.get(_pair(key, c_node.map_key), -(1 << 62))
-                < s.pair_match_interval_s * 1e3
+            if q_node is not None and state.placed and self.graph.maps[c_node.map_key].placed and (
+                self.graph.has_match(q_node, c_node.map_key)
             ):
+                # a placed node keeps one match a placed map: more of the same place add little, and the graph (and
+                # each of its updates) would grow with every minute two devices share a room
                 self.counts["matches_not_needed"] += 1
                 continue
             both_aligned = keyframe.gravity_aligned and c_kf.gravity_aligned
@@ -503,7 +533,6 @@ class SpaceMap:
     def _accept_match(self, a: int, b: int, T_a_b: np.ndarray, inliers: int, sigma_m: float, sigma_deg: float,
                       now_unix_ms: int) -> None:  # fmt: skip
         self._add_edge(EdgeKind.MATCH, a, b, T_a_b, sigma_m, sigma_deg, now_unix_ms, inliers)
-        self._last_match_ms[_pair(self.graph.nodes[a].map_key, self.graph.nodes[b].map_key)] = now_unix_ms
         self.counts["matches_accepted"] += 1
 
     def _add_edge(self, kind: EdgeKind, a: int, b: int, T_a_b: np.ndarray, sigma_m: float, sigma_deg: float,
@@ -787,7 +816,6 @@ class SpaceMap:
                 del table[k]
         self.poses.pop(device, None)
         self.T_body_cam.pop(device, None)
-        self._last_match_ms = {p: t for p, t in self._last_match_ms.items() if device not in (p[0].device, p[1].device)}
         self._views = {k: v for k, v in self._views.items() if k.device != device}
         self.evidence = {k: [e for e in v if e.kind_args[0] not in nodes_before and e.kind_args[1] not in nodes_before]
                          for k, v in self.evidence.items() if k.device != device}  # fmt: skip
@@ -809,7 +837,8 @@ class SpaceMap:
                 self._views.setdefault(key, {}).setdefault(cell, []).append(node_id)
         self._retired = max((k.map_epoch - RETIRED_EPOCH_BASE + 1 for k in self.graph.maps
                              if k.map_epoch >= RETIRED_EPOCH_BASE), default=0)  # fmt: skip
-        for anchor in self.anchors.follow(self.graph.estimate):
+        self.anchors.follow(self.graph.estimate)
+        for anchor in self.anchors.all():  # published again, moved or not: the bus keeps no history
             self._anchor_puts[anchor.anchor_id] = anchor
         self.graph.take_new_edges()
         self._changes = Changes(anchors={a.anchor_id for a in self.anchors.all()})

@@ -11,7 +11,7 @@ from arcoord.common.sqlstore import open_store
 from arcoord.globalmap import persist
 from arcoord.globalmap.graph import pose_difference
 from arcoord.globalmap.retrieval import BowRetrieval
-from arcoord.globalmap.space import AnchorRequestIn, SpaceMap
+from arcoord.globalmap.space import AnchorRequestIn, SpaceMap, SpaceSettings
 from arcoord.globalmap.store import MapKey
 from arcoord.globalmap.testing import WalkingDevice, yaw_shift
 
@@ -107,3 +107,33 @@ def test_keyframes_round_trip_exactly(world):
         np.testing.assert_allclose(getattr(back, field), getattr(kf, field), atol=1e-9)
     assert back.landmark_positions_local_m.keys() == kf.landmark_positions_local_m.keys()
     assert (back.frame_seq, back.capture_stamp_ns, back.metric, back.gravity_aligned) == (4, 123, True, True)
+
+
+def test_a_room_walked_again_and_again_keeps_a_graph_of_its_size_and_comes_back(tmp_path, world, world_vocabulary):
+    """Laps of the same room: nodes without descriptors beyond ``max_bare_nodes`` are folded into the nodes
+    before them; the second device stays where it truly is, the anchor where it was put, and the folded graph is
+    what comes back from the file."""
+    a = WalkingDevice("a", world, np.eye(4), seed=1)
+    b = WalkingDevice("b", world, yaw_shift(0.7, [1.0, -0.5, 0.0]), phase=0.3, seed=2)
+    store = open_store(tmp_path / "globalmap.sqlite", persist.SCHEMA)
+    sm = SpaceMap("lab", BowRetrieval(world_vocabulary), SpaceSettings(max_bare_nodes=20))
+    feed(sm, store, [a, b], 8.0)
+    hosted = sm.anchor_request(AnchorRequestIn("HOST", device="b", anchor_id="cup", frame_seq=30,
+                                               T_cam_anchor=np.eye(4)), 5)  # fmt: skip
+    assert hosted.status == "OK"
+    true_anchor = b.T_world_cam(30 * DT)
+    feed(sm, store, [a, b], 62.0, start_s=8.0)  # two more laps of the 30 s ellipse
+    assert sm.counts["nodes_folded"] > 0
+    assert len(sm.graph.nodes) - len(sm.retrieval) <= 21
+    off_m, off_deg = pose_difference(sm.graph.placement(MapKey("b", "vio", 0)).T_global_local, b.T_world_local)
+    assert off_m < 0.03 and off_deg < 1.0
+    anchor = sm.anchors.get("cup")
+    assert anchor.node_id in sm.graph.nodes and pose_difference(anchor.T_global_anchor, true_anchor)[0] < 0.03
+    store.close()
+    after = SpaceMap("lab", BowRetrieval(world_vocabulary))
+    with open_store(tmp_path / "globalmap.sqlite", persist.SCHEMA) as again:
+        assert persist.load(after, again) == len(sm.graph.nodes)
+    assert set(after.graph.edges) == set(sm.graph.edges)
+    assert after.anchors.get("cup").node_id == anchor.node_id
+    off_m, _ = pose_difference(after.graph.placement(MapKey("b", "vio", 0)).T_global_local, b.T_world_local)
+    assert off_m < 0.03

@@ -3,6 +3,8 @@ alignments, anchors, restarts of an engine and deletion of a device."""
 
 from __future__ import annotations
 
+from collections import Counter
+
 import numpy as np
 import pytest
 
@@ -253,7 +255,7 @@ def test_a_device_walking_the_same_path_again_keeps_what_the_map_holds_bounded(w
 
 def test_keyframes_are_converted_only_when_used_and_two_placed_maps_take_few_matches(world_vocabulary, two_devices):
     """Keyframes come as ``PendingKeyframe``s (what the service gives): one culled on its pose is never converted;
-    once both maps are placed, their pair takes a match at most every ``pair_match_interval_s``."""
+    once both maps are placed, a node takes one match from the other map at most."""
     a, b = two_devices
     sm = space(world_vocabulary)
     loads, offered = [], 0
@@ -262,10 +264,9 @@ def test_keyframes_are_converted_only_when_used_and_two_placed_maps_take_few_mat
         for d in (a, b):
             sm.add_engine_pose(d.name, d.engine, d.epoch, frame, d.T_local_body(t), True, True, t)
             kf = d.keyframe(t, frame_seq=frame, stamp_ns=int(t * 1e9))
-            held = kf.keyframe_id
 
-            def load(kf=kf, held=held):
-                loads.append(held)
+            def load(kf=kf):
+                loads.append(kf.keyframe_id)
                 return kf
 
             pending = PendingKeyframe(kf.keyframe_id, kf.frame_seq, kf.capture_stamp_ns, kf.T_local_cam,
@@ -276,12 +277,9 @@ def test_keyframes_are_converted_only_when_used_and_two_placed_maps_take_few_mat
     assert len(loads) <= offered - sm.counts["keyframes_culled"] + sm.counts["queries"]
     assert len(loads) < offered
     assert false_constraints(sm, {"a": a, "b": b}) == 0
-    stamps = sorted(c.accepted_unix_ms for c in sm.constraints if c.kind == "match"
-                    and {c.map_a.device, c.map_b.device} == {"a", "b"})  # fmt: skip
-    merge = stamps[1]  # the merge accepts its two agreeing matches at once
-    after = [t for t in stamps if t > merge]
-    assert after and sm.counts["matches_not_needed"] > 0
-    assert all(t2 - t1 >= 1e3 * sm.settings.pair_match_interval_s for t1, t2 in zip([merge] + after, after))
+    matches = [e for e in sm.graph.edges.values() if e.kind.value == "match"]
+    per_query_node = Counter((e.b, sm.graph.nodes[e.a].map_key) for e in matches)  # a match edge: candidate, query
+    assert len(matches) > 2 and sm.counts["matches_not_needed"] > 0 and max(per_query_node.values()) == 1
 
 
 def test_nothing_the_global_map_answers_carries_descriptors_landmarks_or_pixels():
