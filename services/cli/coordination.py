@@ -562,8 +562,13 @@ def score_run(first: dict, rejoined: dict, anchors: dict, constraints: list, ove
     report["T_world_global"] = T_world_global.tolist()
     for name, r in first.items():
         report["devices"][name] = score.score_device(r, T_world_global)
+        report["devices"][name]["shared_view_share"] = score.shared_view_share(
+            r, [o for n, o in first.items() if n != name])
     for name, r in rejoined.items():
         report["rejoined"][name] = score.score_device(r, T_world_global)
+        # the saved space holds what every device saw before, its own first run too
+        report["rejoined"][name]["shared_view_share"] = score.shared_view_share(
+            r, list(first.values()) + [o for n, o in rejoined.items() if n != name])
     by_key = dict(first)
     by_key.update({f"{n.removesuffix('-again')} (rejoined)": r for n, r in rejoined.items()})
     report["anchors"] = {a: score.score_anchor(rec, by_key) for a, rec in anchors.items()}
@@ -707,6 +712,11 @@ def print_mode(mode: str, r: dict, console) -> None:
                       f"{load['phones']:.2f}, on a {load['machine']}-core machine"
                       + (": over its capacity, so frames wait and engines skip them (no pose)"
                          if busy > 0.9 * load["machine"] else ""))  # fmt: skip
+    shared = [f"{name} {100 * d['shared_view_share']:.0f} %" for group in ("devices", "rejoined")
+              for name, d in r[group].items() if d.get("shared_view_share") is not None]  # fmt: skip
+    if shared:
+        console.print("frames from overlap with another device's camera within 1 m and 30 deg (truth): "
+                      + ", ".join(shared))  # fmt: skip
     for anchor_id, seen in r["anchors"].items():
         parts = ", ".join(f"{dev} {_cm(v['error_m'])} cm" for dev, v in seen.items())
         console.print(f"anchor {anchor_id}: world error p90 by device: {parts}")

@@ -13,7 +13,10 @@ device's global poses at once, never per device) maps it onto the world.
 * ``ATE``: each device's global camera positions after ``T_world_global``, over its ``global_valid`` frames;
 * ``jump``: how far an alignment change moved the shown global pose in one frame, beyond what the device's own
   local motion explains;
-* ``false merge``: an accepted cross-device constraint more than 10 cm or 5 degrees off the truth.
+* ``false merge``: an accepted cross-device constraint more than 10 cm or 5 degrees off the truth;
+* ``shared view share``: how much of what a device sees another has seen from nearly where it stands (cameras
+  within 1 m and 30 degrees, from the ground truth): place recognition by appearance needs such views, and two
+  devices that see the same surfaces only from far apart may never be merged.
 """
 
 from __future__ import annotations
@@ -24,6 +27,8 @@ import numpy as np
 
 from arcoord.common.geometry import invert_transform, make_transform, rotation_fitting
 
+SHARED_VIEW_M = 1.0
+SHARED_VIEW_DEG = 30.0
 FALSE_MERGE_M = 0.10
 FALSE_MERGE_DEG = 5.0
 TARGETS = {
@@ -130,6 +135,25 @@ def score_device(d: DeviceRecord, T_world_global: np.ndarray) -> dict:
     # frames posed but not placed after the first alignment (a new epoch that did not keep its placement, say)
     out["global_lost_frames"] = int((posed & ~valid)[first_valid:].sum()) if first_valid is not None else None
     return out
+
+
+def shared_view_share(d: DeviceRecord, others: list[DeviceRecord]) -> float | None:
+    """The share of ``d``'s frames from its first overlap at which a camera of ``others``, at any time of their
+    runs, stood within ``SHARED_VIEW_M`` of its own and looked within ``SHARED_VIEW_DEG`` of its way (None: no
+    frames or no others)."""
+    start = d.first_overlap_s if d.first_overlap_s is not None else float(d.frame_times_s[0])
+    mine = d.T_world_cam[d.frame_times_s >= start]
+    if not len(mine) or not others:
+        return None
+    theirs = np.concatenate([o.T_world_cam for o in others])
+    cos_max = np.cos(np.radians(SHARED_VIEW_DEG))
+    shared = np.zeros(len(mine), bool)
+    for s in range(0, len(mine), 256):  # blocks bound the pairwise arrays' memory
+        block = mine[s : s + 256]
+        near = np.linalg.norm(block[:, None, :3, 3] - theirs[None, :, :3, 3], axis=2) <= SHARED_VIEW_M
+        alike = block[:, :3, 2] @ theirs[:, :3, 2].T >= cos_max  # optical axes (the cameras' z)
+        shared[s : s + 256] = (near & alike).any(axis=1)
+    return float(shared.mean())
 
 
 def score_anchor(a: AnchorRecord, devices: dict[str, DeviceRecord]) -> dict:

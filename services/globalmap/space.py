@@ -76,7 +76,8 @@ class SpaceSettings:
     # the way back confirms rather than decides: it needs fewer inliers and may be pinned down less well
     two_way: VerifySettings = VerifySettings(min_inliers=15, min_quadrants=2, max_sigma_m=0.05)
     floating_query_interval_s: float = 0.0  # a floating map queries every keyframe (at most this often)
-    placed_query_interval_s: float = 0.5  # a placed map queries its nodes at most this often
+    placed_query_interval_s: float = 0.5  # a placed map queries its nodes at most this often ...
+    placed_queries_per_s: float = 6.0  # ... and a space's active placed maps together at most this often
     same_device_gap_s: float = 2.0
     match_sigma_floor_m: float = 0.01  # a match edge's uncertainty: its PnP's, at least this
     match_sigma_floor_deg: float = 0.2
@@ -266,13 +267,21 @@ class SpaceMap:
         node_id, keyframe = self._maybe_node(key, keyframe, now_s, now_unix_ms)
         state = self.graph.maps.get(key)
         floating = state is None or not state.placed
-        interval = self.settings.floating_query_interval_s if floating else self.settings.placed_query_interval_s
+        interval = self.settings.floating_query_interval_s if floating else self._placed_query_interval(now_s)
         if (node_id is not None or floating) and now_s - meta.last_query_s >= interval:
             meta.last_query_s = now_s
             self._recognise(key, keyframe.full(), node_id, now_s, now_unix_ms)
         if len(self.graph.nodes) - len(self.retrieval) > self.settings.max_bare_nodes:
             self._fold_bare_nodes()
         self._settle()
+
+    def _placed_query_interval(self, now_s: float) -> float:
+        """How often a placed map may query now: its own bound, or the space's budget shared by its active placed
+        maps (a keyframe or pose in the last few seconds)."""
+        s = self.settings
+        active = sum(1 for k, m in self.meta.items() if now_s - m.last_activity_s < 5.0
+                     and k in self.graph.maps and self.graph.maps[k].placed)  # fmt: skip
+        return max(s.placed_query_interval_s, active / s.placed_queries_per_s)
 
     def _fold_bare_nodes(self) -> None:
         """Fold the nodes without descriptors, but each map's newest few, into the nodes before them (the graph

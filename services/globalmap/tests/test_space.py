@@ -282,6 +282,21 @@ def test_keyframes_are_converted_only_when_used_and_two_placed_maps_take_few_mat
     assert len(matches) > 2 and sm.counts["matches_not_needed"] > 0 and max(per_query_node.values()) == 1
 
 
+def test_placed_maps_share_the_space_query_budget(world_vocabulary, world):
+    """Once placed, maps refine their placement at most ``placed_queries_per_s`` a space (together)."""
+    deltas = []
+    for budget in (1.0, 6.0):
+        a = WalkingDevice("a", world, np.eye(4), seed=1)
+        b = WalkingDevice("b", world, yaw_shift(0.7, [1.0, -0.5, 0.0]), phase=0.3, seed=2)
+        sm = space(world_vocabulary, placed_queries_per_s=budget)
+        run(sm, [a, b], 8.0)
+        assert placed(sm, "b")
+        before = sm.counts["queries"]
+        run(sm, [a, b], 12.0, start_s=8.0)
+        deltas.append(sm.counts["queries"] - before)
+    assert deltas[0] <= 12.0 * 1.0 + 2 < deltas[1]
+
+
 def test_nothing_the_global_map_answers_carries_descriptors_landmarks_or_pixels():
     """Descriptors and landmarks can be inverted into images (Pittaluga et al., CVPR 2019): no message the global
     map publishes or answers with has a field for them, nor for pixels."""
