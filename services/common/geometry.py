@@ -11,32 +11,31 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 
+def _rotation_entries(w, x, y, z) -> list:
+    """The nine entries (row-major) of the rotation of a unit quaternion, for scalars or arrays alike."""
+    return [
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ]  # fmt: skip
+
+
 def rotation_from_quat_wxyz(quat_wxyz: np.ndarray) -> np.ndarray:
     """Rotation matrices (…, 3, 3) from unit quaternions (…, 4) in w, x, y, z order (normalised first)."""
     # written out: scipy's Rotation costs about 100 us for one quaternion, and the bus converts one per pose
     q = np.asarray(quat_wxyz, dtype=float)
-    if q.shape == (4,):
+    if q.shape == (4,):  # one quaternion: Python floats beat numpy's per-call overhead
         w, x, y, z = q.tolist()
         norm2 = w * w + x * x + y * y + z * z
         if not norm2 > 0.0:
             raise ValueError(f"not a rotation quaternion: {q.tolist()}")
         n = norm2**-0.5
-        w, x, y, z = w * n, x * n, y * n, z * n
-        return np.array([
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ])  # fmt: skip
+        return np.array(_rotation_entries(w * n, x * n, y * n, z * n)).reshape(3, 3)
     norm = np.linalg.norm(q, axis=-1, keepdims=True)
     if not np.all(norm > 0.0):
         raise ValueError("not rotation quaternions: a zero norm")
     q = q / norm
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    R = np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ], axis=-1)  # fmt: skip
+    R = np.stack(_rotation_entries(*np.moveaxis(q, -1, 0)), axis=-1)
     return R.reshape(q.shape[:-1] + (3, 3))
 
 

@@ -41,7 +41,14 @@ from arcoord.globalmap import persist
 from arcoord.globalmap.retrieval import build_retrieval
 from arcoord.globalmap.settings import GlobalMapSettings
 from arcoord.globalmap.space import AlignmentOut, AnchorRequestIn, SpaceMap, SpaceSettings
-from arcoord.globalmap.store import MapStoreError, PendingKeyframe, StoredKeyframe, make_keyframe, transform_of
+from arcoord.globalmap.store import (
+    MapStoreError,
+    PendingKeyframe,
+    StoredKeyframe,
+    check_descriptor_bytes,
+    make_keyframe,
+    transform_of,
+)
 
 log = logging.getLogger(__name__)
 
@@ -72,17 +79,24 @@ _OPS = {bus_pb2.ANCHOR_OP_HOST: "HOST", bus_pb2.ANCHOR_OP_RESOLVE: "RESOLVE", bu
         bus_pb2.ANCHOR_OP_DELETE: "DELETE", bus_pb2.ANCHOR_OP_LIST: "LIST"}  # fmt: skip
 
 
+_NO_POSE = ((0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0))
+
+
+def _position_quat(pose: bus_pb2.Pose) -> tuple[tuple[float, float, float], tuple[float, float, float, float]]:
+    return (pose.position_m.x, pose.position_m.y, pose.position_m.z), (pose.qw, pose.qx, pose.qy, pose.qz)
+
+
 def keyframe_of(message: bus_pb2.Keyframe) -> StoredKeyframe:
     """The store's keyframe of a bus ``Keyframe`` (``MapStoreError`` if it is not a valid one)."""
-    pose, body = message.T_local_cam, message.T_body_cam
+    position, quat = _position_quat(message.T_local_cam)
+    body_position, body_quat = _position_quat(message.T_body_cam) if message.HasField("T_body_cam") else _NO_POSE
     # one pass over the keypoints (each field read is a call into protobuf): x, y, angle; octave, landmark id
     floats = np.array([(k.x_px, k.y_px, k.angle_deg) for k in message.keypoints], float).reshape(-1, 3)
     ints = np.array([(k.octave, k.landmark_id) for k in message.keypoints], np.int64).reshape(-1, 2)
-    has_body = message.HasField("T_body_cam")
     return make_keyframe(
         keyframe_id=message.keyframe_id,
-        position_m=(pose.position_m.x, pose.position_m.y, pose.position_m.z),
-        quat_wxyz=(pose.qw, pose.qx, pose.qy, pose.qz),
+        position_m=position,
+        quat_wxyz=quat,
         keypoints_px=floats[:, :2],
         descriptors=message.descriptors,
         descriptor_bytes=message.descriptor_bytes,
@@ -95,8 +109,8 @@ def keyframe_of(message: bus_pb2.Keyframe) -> StoredKeyframe:
         intrinsics_px=(message.fx_px, message.fy_px, message.cx_px, message.cy_px),
         frame_seq=message.header.frame_seq,
         capture_stamp_ns=message.header.capture_stamp_ns,
-        body_position_m=(body.position_m.x, body.position_m.y, body.position_m.z) if has_body else (0, 0, 0),
-        body_quat_wxyz=(body.qw, body.qx, body.qy, body.qz) if has_body else (1, 0, 0, 0),
+        body_position_m=body_position,
+        body_quat_wxyz=body_quat,
         metric=message.metric,
         gravity_aligned=message.gravity_aligned,
         scale_factor=message.keypoint_scale_factor,
@@ -107,20 +121,15 @@ def pending_keyframe_of(message: bus_pb2.Keyframe) -> PendingKeyframe:
     """A bus ``Keyframe``'s pose, stamps and flags now, its keypoints and descriptors (``keyframe_of``) when the
     global map asks for them. What can be checked without converting them is checked now (``MapStoreError``): the
     poses, and as many descriptor bytes as keypoints need."""
-    pose, body = message.T_local_cam, message.T_body_cam
     what = f"keyframe {message.keyframe_id}"
-    n, size = len(message.keypoints), int(message.descriptor_bytes)
-    if size < 0 or len(message.descriptors) != n * size:
-        raise MapStoreError("bad_descriptors", f"{what}: {len(message.descriptors)} descriptor bytes for {n} "
-                                               f"keypoints of {size}")  # fmt: skip
+    check_descriptor_bytes(message.keyframe_id, len(message.keypoints), len(message.descriptors),
+                           message.descriptor_bytes)  # fmt: skip
+    body = _position_quat(message.T_body_cam) if message.HasField("T_body_cam") else _NO_POSE
     return PendingKeyframe(
         keyframe_id=int(message.keyframe_id), frame_seq=int(message.header.frame_seq),
         capture_stamp_ns=int(message.header.capture_stamp_ns),
-        T_local_cam=transform_of((pose.position_m.x, pose.position_m.y, pose.position_m.z),
-                                 (pose.qw, pose.qx, pose.qy, pose.qz), what),
-        T_body_cam=transform_of((body.position_m.x, body.position_m.y, body.position_m.z),
-                                (body.qw, body.qx, body.qy, body.qz), f"{what}'s T_body_cam")
-        if message.HasField("T_body_cam") else transform_of((0, 0, 0), (1, 0, 0, 0)),
+        T_local_cam=transform_of(*_position_quat(message.T_local_cam), what),
+        T_body_cam=transform_of(*body, f"{what}'s T_body_cam"),
         metric=bool(message.metric), gravity_aligned=bool(message.gravity_aligned),
         load=lambda: keyframe_of(message),
     )  # fmt: skip

@@ -267,8 +267,9 @@ class SpaceMap:
         node_id, keyframe = self._maybe_node(key, keyframe, now_s, now_unix_ms)
         state = self.graph.maps.get(key)
         floating = state is None or not state.placed
-        interval = self.settings.floating_query_interval_s if floating else self._placed_query_interval(now_s)
-        if (node_id is not None or floating) and now_s - meta.last_query_s >= interval:
+        if (node_id is not None or floating) and now_s - meta.last_query_s >= (
+            self.settings.floating_query_interval_s if floating else self._placed_query_interval(now_s)
+        ):
             meta.last_query_s = now_s
             self._recognise(key, keyframe.full(), node_id, now_s, now_unix_ms)
         if len(self.graph.nodes) - len(self.retrieval) > self.settings.max_bare_nodes:

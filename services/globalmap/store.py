@@ -1,11 +1,11 @@
 """The keyframes the global map of a space keeps, map by map.
 
-Pure (numpy only: no bus, no protobuf, no threads; the service wrapper locks around it). A *map* is one engine's
-map of one device in one map epoch, ``MapKey(device, engine, map_epoch)``: an engine that resets starts a new
-epoch, and so a new map, while the maps of its older epochs are kept (their keyframes may still overlap other
-devices' maps). Each map holds at most ``max_keyframes_per_map`` keyframes; beyond it the oldest (in arrival
-order) is dropped and counted. A keyframe id already in its map replaces the held one in place (an engine
-re-publishes a keyframe when it refines its pose).
+Pure (numpy and arcoord.common: no bus, no protobuf, no threads; the service wrapper locks around it). A *map*
+is one engine's map of one device in one map epoch, ``MapKey(device, engine, map_epoch)``: an engine that resets
+starts a new epoch, and so a new map, while the maps of its older epochs are kept (their keyframes may still
+overlap other devices' maps). Each map holds at most ``max_keyframes_per_map`` keyframes; beyond it the oldest
+(in arrival order) is dropped and counted. A keyframe id already in its map replaces the held one in place (an
+engine re-publishes a keyframe when it refines its pose).
 
 Keyframes keep what the bus ``Keyframe`` message carries: the pose T_local_cam, keypoints (undistorted) with
 their descriptors and landmark ids, the landmarks (local frame), the intrinsics, ``T_body_cam``, and whether the
@@ -23,6 +23,7 @@ from typing import NamedTuple
 import numpy as np
 
 from arcoord.common.errors import ArcoordError, KeyExprError
+from arcoord.common.geometry import rotation_from_quat_wxyz
 from arcoord.common.keys import check_id
 
 QUATERNION_TOLERANCE = 1e-3  # |norm(q) - 1| accepted (then normalised)
@@ -136,15 +137,22 @@ def transform_of(position_m: Sequence[float], quat_wxyz: Sequence[float], what: 
     norm = float(np.linalg.norm(q))
     if abs(norm - 1.0) > QUATERNION_TOLERANCE:
         raise MapStoreError("bad_quaternion", f"{what}: quaternion norm {norm:.6g} is not 1 (+-{QUATERNION_TOLERANCE})")
-    w, x, y, z = q / norm
-    R = np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])  # fmt: skip
     T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, p
+    T[:3, :3], T[:3, 3] = rotation_from_quat_wxyz(q), p
     return _readonly(T)
+
+
+def check_descriptor_bytes(keyframe_id: int, keypoints: int, total_bytes: int, descriptor_bytes: int) -> int:
+    """``descriptor_bytes`` as an int if ``total_bytes`` is that many for each of ``keypoints`` (else
+    ``MapStoreError``)."""
+    descriptor_bytes = int(descriptor_bytes)
+    if descriptor_bytes < 0 or (keypoints and descriptor_bytes == 0):
+        raise MapStoreError("bad_descriptors", f"keyframe {keyframe_id}: descriptor_bytes {descriptor_bytes} "
+                                               f"for {keypoints} keypoints")  # fmt: skip
+    if total_bytes != keypoints * descriptor_bytes:
+        raise MapStoreError("bad_descriptors", f"keyframe {keyframe_id}: {total_bytes} descriptor bytes for "
+                                               f"{keypoints} keypoints of {descriptor_bytes}")  # fmt: skip
+    return descriptor_bytes
 
 
 def _check_id(value: str, what: str) -> str:
@@ -187,15 +195,7 @@ def make_keyframe(
     n = xy.shape[0]
     if not np.all(np.isfinite(xy)):
         raise MapStoreError("bad_keypoints", f"keyframe {keyframe_id}: keypoint coordinates are not finite")
-    descriptor_bytes = int(descriptor_bytes)
-    if descriptor_bytes < 0 or (n and descriptor_bytes == 0):
-        raise MapStoreError("bad_descriptors", f"keyframe {keyframe_id}: descriptor_bytes {descriptor_bytes} "
-                                               f"for {n} keypoints")  # fmt: skip
-    if len(descriptors) != n * descriptor_bytes:
-        raise MapStoreError(
-            "bad_descriptors",
-            f"keyframe {keyframe_id}: {len(descriptors)} descriptor bytes for {n} keypoints of {descriptor_bytes}",
-        )
+    descriptor_bytes = check_descriptor_bytes(keyframe_id, n, len(descriptors), descriptor_bytes)
     rows = np.frombuffer(bytes(descriptors), dtype=np.uint8).reshape(n, descriptor_bytes).copy()
 
     def per_keypoint(values, dtype, default, name: str) -> np.ndarray:
