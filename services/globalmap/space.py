@@ -14,7 +14,7 @@ so every behaviour is testable from recorded keyframes. ``SpaceMap`` strings the
   per node and other map at most (candidates of a map the node already matched are not verified); one
   that would place a floating map is kept as evidence until a second match agrees with it (``merge_agreement_*``)
   from another place (``merge_distinct_m`` between the two matches' inlier landmarks), and then both are
-  accepted; matches between two floating maps wait;
+  accepted; matches between two floating maps wait, and become such evidence once one of the two is placed;
 * the engines of a device are tied by their poses of shared frames (``ties``); an epoch's ``EpochLink`` links it to
   the previous one, which also places it at once, before it has a node;
 * anchors are kept relative to nodes (``anchors``) and follow the graph;
@@ -68,7 +68,7 @@ class SpaceSettings:
     max_bare_nodes: int = 500
     bare_nodes_kept_per_map: int = 3
     candidates: int = 3  # retrieved keyframes verified per query
-    local_map_nodes: int = 4  # a candidate's landmarks with those of this many nodes of its map on each side
+    local_map_nodes: int = 8  # a candidate's landmarks with those of this many nodes of its map on each side
     # a match is verified both ways (the query's keypoints on the candidate's landmarks, and back): the two
     # relative poses must agree this well
     two_way_m: float = 0.05
@@ -236,6 +236,7 @@ class SpaceMap:
         self._next_constraint = 1
         self._retired = 0
         self._views: dict[MapKey, dict[tuple[int, int, int], list[int]]] = {}  # nodes with descriptors, by cell
+        self._floating_matches: list[tuple[tuple, np.ndarray, float]] = []  # (edge args, inlier points, stamp s)
         self.retrieval_seconds: list[float] = []  # each query's, until a caller takes them (metrics)
         self._last_code: tuple[StoredKeyframe | None, object, float] = (None, None, 0.0)
 
@@ -272,6 +273,8 @@ class SpaceMap:
         ):
             meta.last_query_s = now_s
             self._recognise(key, keyframe.full(), node_id, now_s, now_unix_ms)
+        if self._floating_matches:
+            self._replay_floating(now_s, now_unix_ms)
         if len(self.graph.nodes) - len(self.retrieval) > self.settings.max_bare_nodes:
             self._fold_bare_nodes()
         self._settle()
@@ -501,6 +504,15 @@ class SpaceMap:
         sigma_m = max(result.sigma_m, s.match_sigma_floor_m)
         sigma_deg = max(result.sigma_deg, s.match_sigma_floor_deg)
         edge_args = (c_node_id, q_id, T_c_q, result.inliers, sigma_m, sigma_deg)
+        self._place_or_accept(edge_args, result.inlier_points_local_m, now_s, now_unix_ms)
+
+    def _place_or_accept(self, edge_args: tuple, c_points: np.ndarray, now_s: float, now_unix_ms: int) -> None:
+        """A verified match between a candidate's node and a query's (``edge_args``; ``c_points``: its inlier
+        landmarks in the candidate map's frame): accepted between placed maps, evidence where it would place a
+        floating one, kept for later between two floating maps."""
+        s = self.settings
+        c_node_id, q_id, T_c_q = edge_args[:3]
+        c_node = self.graph.nodes[c_node_id]
         placed_c, placed_q = self.graph.placed(c_node_id), self.graph.placed(q_id)
         if placed_c and placed_q:
             predicted = relative(self.graph.estimate(c_node_id), self.graph.estimate(q_id))
@@ -511,7 +523,10 @@ class SpaceMap:
             self._accept_match(*edge_args, now_unix_ms)
             return
         if not placed_c and not placed_q:
+            # when one of the two is placed, this match is evidence for the other (``_replay_floating``)
             self.counts["matches_between_floating"] += 1
+            self._floating_matches.append((edge_args, c_points, now_s))
+            del self._floating_matches[:-64]
             return
         # one side floats: where would this put it?
         placed_id, floating_id = (c_node_id, q_id) if placed_c else (q_id, c_node_id)
@@ -519,7 +534,6 @@ class SpaceMap:
         T_global_fnode = self.graph.estimate(placed_id) @ T_placed_floating
         f_node = self.graph.nodes[floating_id]
         T_global_flocal = T_global_fnode @ invert_transform(f_node.T_local_cam)
-        c_points = result.inlier_points_local_m  # in the candidate map's frame
         if placed_c:
             centroid = (self.graph.estimate(c_node_id) @ invert_transform(c_node.T_local_cam)
                         @ np.r_[c_points.mean(axis=0), 1.0])[:3]  # fmt: skip
@@ -539,6 +553,22 @@ class SpaceMap:
         kept.append(evidence)
         self.evidence[f_node.map_key] = kept[-16:]
         self.counts["merge_evidence"] += 1
+
+    def _replay_floating(self, now_s: float, now_unix_ms: int) -> None:
+        """The matches kept between two floating maps of which one is placed now: evidence for the other (two maps
+        that matched each other before either was placed are placed together)."""
+        s = self.settings
+        kept = []
+        for edge_args, c_points, stamp_s in self._floating_matches:
+            a, b = edge_args[:2]
+            if a not in self.graph.nodes or b not in self.graph.nodes or now_s - stamp_s > s.evidence_kept_s:
+                continue
+            if not self.graph.placed(a) and not self.graph.placed(b):
+                kept.append((edge_args, c_points, stamp_s))
+            elif not (self.graph.placed(a) and self.graph.placed(b)):
+                self.counts["floating_matches_replayed"] += 1
+                self._place_or_accept(edge_args, c_points, stamp_s, now_unix_ms)
+        self._floating_matches = kept
 
     def _accept_match(self, a: int, b: int, T_a_b: np.ndarray, inliers: int, sigma_m: float, sigma_deg: float,
                       now_unix_ms: int) -> None:  # fmt: skip

@@ -13,7 +13,7 @@ from arcoord.globalmap.graph import pose_difference
 from arcoord.globalmap.retrieval import BowRetrieval
 from arcoord.globalmap.space import RETIRED_EPOCH_BASE, AnchorRequestIn, SpaceMap, SpaceSettings
 from arcoord.globalmap.store import MapKey, PendingKeyframe
-from arcoord.globalmap.testing import T_BODY_CAM, WalkingDevice, moved_panels, yaw_shift
+from arcoord.globalmap.testing import T_BODY_CAM, WalkingDevice, moved_panels, room_world, yaw_shift
 
 DT = 0.25  # s between keyframes
 
@@ -87,6 +87,32 @@ def test_one_match_alone_does_not_merge(world_vocabulary, two_devices):
     run(sm, [a, b], 6.0)
     assert not placed(sm, "b") and sm.counts["merge_evidence"] > 1 and sm.counts["merges"] == 0
     assert all(x.key.device != "b" for x in sm.alignments_due(100.0))
+
+
+def test_two_maps_that_matched_while_both_floated_are_placed_together(world_vocabulary, world):
+    """b and c meet in a room a, which fixed the frame, never enters; c leaves; b walks into a's room and meets a.
+    c is placed at once, through the matches it had with b."""
+    rooms = [world, room_world(seed=11, offset_m=(20.0, 0.0, 0.0)), room_world(seed=12, offset_m=(-20.0, 0.0, 0.0))]
+    house = type(world)(np.concatenate([r.positions_m for r in rooms]), np.concatenate([r.descriptors for r in rooms]))
+    a = WalkingDevice("a", house, np.eye(4), centre_m=(20.0, 0.0), seed=1)
+    b = WalkingDevice("b", house, yaw_shift(0.7, [1.0, -0.5, 0.0]), phase=0.3, centre_m=(-20.0, 0.0), seed=2)
+    c = WalkingDevice("c", house, yaw_shift(-0.4, [-0.5, 0.8, 0.0]), phase=0.5, centre_m=(-20.0, 0.0), seed=3)
+    sm = space(world_vocabulary)
+    run(sm, [a, b, c], 5.0)
+    assert sm.counts["matches_between_floating"] > 0 and not placed(sm, "b") and not placed(sm, "c")
+    a.centre_m = b.centre_m = (0.0, 0.0)
+    t = 5.0
+    while not placed(sm, "b") and t < 10.0:
+        run(sm, [a, b], DT, start_s=t)
+        t += DT
+    assert placed(sm, "b") and placed(sm, "c") and sm.counts["floating_matches_replayed"] > 0
+    assert not [k for k in sm.constraints if {k.map_a.device, k.map_b.device} == {"a", "c"}]
+    # c hangs from b's first room, which b's 20 m jump (an odometry edge that loose) holds less tightly than its
+    # second room is held to a
+    for device, within_m in ((b, 0.02), (c, 0.05)):
+        off_m, off_deg = pose_difference(sm.graph.placement(MapKey(device.name, "vio", 0)).T_global_local,
+                                         device.T_world_local)  # fmt: skip
+        assert off_m < within_m and off_deg < 1.0
 
 
 def test_rooms_papered_with_the_same_pictures_are_never_merged(world_vocabulary, world):
