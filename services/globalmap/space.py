@@ -68,7 +68,10 @@ class SpaceSettings:
     max_bare_nodes: int = 500
     bare_nodes_kept_per_map: int = 3
     candidates: int = 3  # retrieved keyframes verified per query
-    local_map_nodes: int = 8  # a candidate's landmarks with those of this many nodes of its map on each side
+    local_map_nodes: int = 4  # a candidate's landmarks with those of this many nodes of its map on each side ...
+    # ... and this many for a floating map's queries: its placement is what its user waits for, and more of the
+    # candidate's surroundings matched places it sooner (refining placed maps at this width costs twice the CPU)
+    local_map_nodes_floating: int = 8
     # a match is verified both ways (the query's keypoints on the candidate's landmarks, and back): the two
     # relative poses must agree this well
     two_way_m: float = 0.05
@@ -427,6 +430,7 @@ class SpaceMap:
         self.retrieval_seconds.append(encode_s + time.perf_counter() - started)  # the lookup with its encoding
         state = self.graph.maps.get(key)
         q_node = node_id if node_id is not None else (state.nodes[-1] if state is not None and state.nodes else None)
+        width = s.local_map_nodes if state is not None and state.placed else s.local_map_nodes_floating
         for candidate in candidates:
             c_node = self.graph.nodes[candidate.ref]
             c_kf = self.store.get(c_node.map_key, c_node.keyframe_id)
@@ -440,13 +444,13 @@ class SpaceMap:
                 self.counts["matches_not_needed"] += 1
                 continue
             both_aligned = keyframe.gravity_aligned and c_kf.gravity_aligned
-            result = verify(view, Points(*self._local_map(c_node)), s.verify, keyframe.T_local_cam, both_aligned,
-                            pnp=self._pnp)  # fmt: skip
+            result = verify(view, Points(*self._local_map(c_node, width)), s.verify, keyframe.T_local_cam,
+                            both_aligned, pnp=self._pnp)  # fmt: skip
             self.counts[f"verify_{result.reason}"] += 1
             if not result.accepted:
                 continue
             if query_points is None:
-                query_points = self._query_points(key, keyframe, node_id)
+                query_points = self._query_points(key, keyframe, node_id, width)
             back = verify(_view(c_kf), query_points, s.two_way, c_kf.T_local_cam, both_aligned, pnp=self._pnp)
             if not back.accepted:
                 self.counts[f"two_way_{back.reason}"] += 1
@@ -459,12 +463,12 @@ class SpaceMap:
                 continue
             self._matched(key, keyframe, node_id, c_node.node_id, result, now_s, now_unix_ms)
 
-    def _query_points(self, key: MapKey, keyframe: StoredKeyframe, node_id: int | None) -> Points:
+    def _query_points(self, key: MapKey, keyframe: StoredKeyframe, node_id: int | None, width: int) -> Points:
         """The query's side for verifying back: its keyframe's landmarks and its map's local map around its node (or
         around the map's last node when it is none)."""
         state = self.graph.maps[key]
         anchor = self.graph.nodes[node_id if node_id is not None else state.nodes[-1]]
-        positions, descriptors, ids = self._local_map(anchor)
+        positions, descriptors, ids = self._local_map(anchor, width)
         if node_id is None:
             own = keyframe.landmark_points()
             fresh = ~np.isin(own[2], ids)
@@ -472,12 +476,12 @@ class SpaceMap:
                                                                                           own))  # fmt: skip
         return Points(positions, descriptors, ids)
 
-    def _local_map(self, node) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _local_map(self, node, width: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The landmarks (positions, descriptors, ids) of a node's keyframe and its map's neighbouring nodes' (the
         same place seen a little before and after: more points to match), each landmark once."""
         nodes = self.graph.maps[node.map_key].nodes
         i = nodes.index(node.node_id)
-        k = self.settings.local_map_nodes
+        k = width
         parts, seen = [], set()
         for n in [node.node_id] + nodes[max(0, i - k) : i] + nodes[i + 1 : i + 1 + k]:
             kf = self.store.get(node.map_key, self.graph.nodes[n].keyframe_id)
