@@ -1,10 +1,11 @@
 """A space's anchors: virtual objects with a pose, kept relative to the keyframe nearest their host.
 
 Pure (numpy): no bus, no threads. An anchor is stored as ``T_node_anchor``: its pose in the camera frame of a
-graph node (the keyframe of its host nearest to it), so it moves with the map when the graph is optimised again;
-``T_global_anchor`` is what the last placement gave. An anchor on no node (every node it could sit on went with
-a deleted device and none was left to move it to) keeps its global pose. Lifetimes are absolute (Unix ms), the
-etag changes with every update an application makes (not with a move of the map), the version with both.
+graph node (the host's keyframe nearest the camera that placed it), so it moves with the map when the graph is
+optimised again; ``T_global_anchor`` is what the last placement gave. An anchor on no node (every node it could
+sit on went with a deleted device and none was left to move it to) keeps its global pose. Lifetimes are absolute
+(Unix ms), the etag changes with every update an application makes (not with a move of the map), the version with
+both.
 """
 
 from __future__ import annotations

@@ -798,9 +798,11 @@ class SpaceMap:
                                                 f"{r.frame_seq} (not aligned yet)")  # fmt: skip
             _, key, T_local_cam = min(choices, key=lambda c: c[0])
             T_local_anchor = T_local_cam @ T_cam_anchor
+            # on the node nearest the camera that placed it, not the anchor: the engine's pose between the two is
+            # then the shortest, and that node's placement the host's own at the time (a map's early nodes bend)
             nodes = self.graph.maps[key].nodes
             node_id = min(nodes, key=lambda n: np.linalg.norm(self.graph.nodes[n].T_local_cam[:3, 3]
-                                                              - T_local_anchor[:3, 3]))  # fmt: skip
+                                                              - T_local_cam[:3, 3]))  # fmt: skip
             T_node_anchor = invert_transform(self.graph.nodes[node_id].T_local_cam) @ T_local_anchor
             return node_id, T_node_anchor, self.graph.estimate(node_id) @ T_node_anchor
         if r.T_global_anchor is not None:

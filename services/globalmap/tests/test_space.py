@@ -211,6 +211,26 @@ def test_anchors_hosted_by_one_device_are_where_it_put_them_for_every_other(worl
     assert deletes == {admin.anchors[0].anchor_id: "deleted", "cup": "expired"} and len(sm.anchors) == 0
 
 
+def test_an_anchor_sits_on_the_node_nearest_the_camera_that_placed_it(world_vocabulary, two_devices):
+    """Not on the node nearest the anchor: one across the room was seen from elsewhere on the walk, and the engine's
+    pose from there to the placing camera, and that node's placement, would carry the anchor."""
+    a, b = two_devices
+    sm = space(world_vocabulary)
+    run(sm, [a, b], 8.0)
+    frame = int(round(7.75 / DT))
+    across = make_transform(np.eye(3), [0.0, 0.0, -2.0])  # behind the outward-looking camera: across the room
+    anchor = sm.anchor_request(anchor_request("HOST", device="b", anchor_id="lamp", frame_seq=frame,
+                                              T_cam_anchor=across), 1000).anchors[0]  # fmt: skip
+    camera_m = b.T_world_cam(7.75)[:3, 3]  # global = world here
+    node = sm.graph.nodes[anchor.node_id]
+    b_nodes = [sm.graph.estimate(n)[:3, 3] for n in sm.graph.maps[node.map_key].nodes]
+    assert node.map_key.device == "b"
+    assert np.linalg.norm(sm.graph.estimate(anchor.node_id)[:3, 3] - camera_m) == pytest.approx(
+        min(np.linalg.norm(p - camera_m) for p in b_nodes), abs=1e-9)
+    assert np.linalg.norm(sm.graph.estimate(anchor.node_id)[:3, 3] - camera_m) < 0.2
+    assert pose_difference(anchor.T_global_anchor, b.T_world_cam(7.75) @ across)[0] < 0.03
+
+
 def test_an_unplaced_device_cannot_host_and_a_full_space_refuses(world_vocabulary, two_devices):
     a, b = two_devices
     sm = SpaceMap("lab", BowRetrieval(world_vocabulary), SpaceSettings(), max_anchors=1)
