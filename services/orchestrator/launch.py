@@ -2,7 +2,8 @@
 dies with its parent.
 
 Sets Linux's parent-death signal (SIGTERM) before running the module, so a crashed or SIGKILLed
-orchestrator leaves no per-device service behind; elsewhere it only runs the module.
+orchestrator leaves no per-device service behind; elsewhere it only runs the module. A thread backs the signal
+up: ``ORPHAN_GRACE_S`` after the parent is gone, it kills the process, whatever its clean stop is doing.
 """
 
 from __future__ import annotations
@@ -13,8 +14,21 @@ import os
 import runpy
 import signal
 import sys
+import threading
+import time
 
 PR_SET_PDEATHSIG = 1
+# longer than a service's own deadline after SIGTERM (common.service.STOP_DEADLINE_S): the clean stop goes first
+ORPHAN_GRACE_S = 6.0
+
+
+def _end_when_orphaned(parent_pid: int) -> None:
+    """Kill this process ``ORPHAN_GRACE_S`` after its parent is gone. About once in 40 runs under load, a service
+    was still alive 10 s after its orchestrator was killed, though its SIGTERM handler arms a 4 s watchdog."""
+    while os.getppid() == parent_pid:
+        time.sleep(0.5)
+    time.sleep(ORPHAN_GRACE_S)
+    os.kill(os.getpid(), signal.SIGKILL)
 
 
 def main(argv: list[str]) -> None:
@@ -23,6 +37,7 @@ def main(argv: list[str]) -> None:
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, int(signal.SIGTERM))
         if os.getppid() != parent_pid:  # the parent died before prctl took effect
             sys.exit(1)
+        threading.Thread(target=_end_when_orphaned, args=(parent_pid,), name="orphan-watch", daemon=True).start()
     if importlib.util.find_spec(module) is None:
         print(f"arcoord.orchestrator.launch: error: no module named {module}", file=sys.stderr)
         sys.exit(1)
