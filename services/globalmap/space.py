@@ -481,9 +481,8 @@ class SpaceMap:
         same place seen a little before and after: more points to match), each landmark once."""
         nodes = self.graph.maps[node.map_key].nodes
         i = nodes.index(node.node_id)
-        k = width
         parts, seen = [], set()
-        for n in [node.node_id] + nodes[max(0, i - k) : i] + nodes[i + 1 : i + 1 + k]:
+        for n in [node.node_id] + nodes[max(0, i - width) : i] + nodes[i + 1 : i + 1 + width]:
             kf = self.store.get(node.map_key, self.graph.nodes[n].keyframe_id)
             if kf is None:
                 continue

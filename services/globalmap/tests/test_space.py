@@ -224,10 +224,10 @@ def test_an_anchor_sits_on_the_node_nearest_the_camera_that_placed_it(world_voca
     camera_m = b.T_world_cam(7.75)[:3, 3]  # global = world here
     node = sm.graph.nodes[anchor.node_id]
     b_nodes = [sm.graph.estimate(n)[:3, 3] for n in sm.graph.maps[node.map_key].nodes]
+    from_camera_m = np.linalg.norm(sm.graph.estimate(anchor.node_id)[:3, 3] - camera_m)
     assert node.map_key.device == "b"
-    assert np.linalg.norm(sm.graph.estimate(anchor.node_id)[:3, 3] - camera_m) == pytest.approx(
-        min(np.linalg.norm(p - camera_m) for p in b_nodes), abs=1e-9)
-    assert np.linalg.norm(sm.graph.estimate(anchor.node_id)[:3, 3] - camera_m) < 0.2
+    assert from_camera_m == pytest.approx(min(np.linalg.norm(p - camera_m) for p in b_nodes), abs=1e-9)
+    assert from_camera_m < 0.2
     assert pose_difference(anchor.T_global_anchor, b.T_world_cam(7.75) @ across)[0] < 0.03
 
 
