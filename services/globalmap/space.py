@@ -7,6 +7,8 @@ so every behaviour is testable from recorded keyframes. ``SpaceMap`` strings the
   (``node_spacing_*``): nodes are what is indexed for place recognition, kept with their descriptors and
   placed by the graph; the others only move the map's newest pose;
 * a keyframe is converted (keypoints, descriptors: ``PendingKeyframe``) only if it becomes a node or is looked up;
+* a new node's keypoints without a landmark are matched to those of the few nodes before it and triangulated
+  (``triangulate``): an engine's own landmarks are often too few for verification to count on;
 * every node (and, while its map floats, every keyframe) is looked up in the retrieval among the other maps'
   nodes (not its own map's, nor its device's of the last ``same_device_gap_s``: ties relate those), and the best
   candidates verified (``verify``);
@@ -14,7 +16,8 @@ so every behaviour is testable from recorded keyframes. ``SpaceMap`` strings the
   per node and other map at most (candidates of a map the node already matched are not verified); one
   that would place a floating map is kept as evidence until a second match agrees with it (``merge_agreement_*``)
   from another place (``merge_distinct_m`` between the two matches' inlier landmarks), and then both are
-  accepted; matches between two floating maps wait, and become such evidence once one of the two is placed;
+  accepted; so is one between placed maps that would move them more than ``correction_alone_*``; matches
+  between two floating maps wait, and become such evidence once one of the two is placed;
 * the engines of a device are tied by their poses of shared frames (``ties``); an epoch's ``EpochLink`` links it to
   the previous one, which also places it at once, before it has a node;
 * anchors are kept relative to nodes (``anchors``) and follow the graph;
@@ -39,6 +42,14 @@ from arcoord.globalmap.graph import EdgeKind, GraphSettings, SpaceGraph, pose_di
 from arcoord.globalmap.retrieval import Retrieval
 from arcoord.globalmap.store import KeyframeStore, MapKey, PendingKeyframe, StoredKeyframe
 from arcoord.globalmap.ties import DevicePoses
+from arcoord.globalmap.triangulate import (
+    IDS_PER_NODE,
+    TriangulateSettings,
+    baseline_m,
+    extend,
+    first_id,
+    is_triangulated,
+)
 from arcoord.globalmap.verify import Camera, Points, VerifySettings, View, solver, verify
 
 log = logging.getLogger(__name__)
@@ -72,6 +83,9 @@ class SpaceSettings:
     # ... and this many for a floating map's queries: its placement is what its user waits for, and more of the
     # candidate's surroundings matched places it sooner (refining placed maps at this width costs twice the CPU)
     local_map_nodes_floating: int = 8
+    # a new node's free keypoints are matched and triangulated with those of this many nodes before it (0: off)
+    triangulate_with: int = 2
+    triangulate: TriangulateSettings = TriangulateSettings()
     # a match is verified both ways (the query's keypoints on the candidate's landmarks, and back): the two
     # relative poses must agree this well
     two_way_m: float = 0.05
@@ -86,9 +100,14 @@ class SpaceSettings:
     match_sigma_floor_deg: float = 0.2
     consistency_m: float = 0.3
     consistency_deg: float = 5.0
+    # a match between placed maps that disagrees with the graph by more than this needs a second that agrees with
+    # it, as a first merge does: one alone that is this far off is more often a near-alias than drift
+    correction_alone_m: float = 0.06
+    correction_alone_deg: float = 1.5
     merge_agreement_m: float = 0.10
     merge_agreement_deg: float = 2.0
     merge_distinct_m: float = 0.3
+    merge_distinct_engine_points: int = 15  # a match's place: its inliers on engine landmarks when it has this many
     evidence_kept_s: float = 20.0
     tie_interval_s: float = 1.0
     tie_sigma_m: float = 0.005
@@ -142,7 +161,7 @@ class Evidence:
     """A verified match that would place a floating map, waiting for a second that agrees."""
 
     floating: MapKey
-    T_global_local: np.ndarray  # where it would put the floating map
+    T_global_local: np.ndarray  # where it would put the floating map (between placed maps: the later in key order)
     kind_args: tuple  # (a, b, T_a_b, inliers, sigma_m, sigma_deg): the edge it stands for
     points_global_m: np.ndarray  # centroid of its inlier landmarks, in the global frame
     stamp_s: float
@@ -227,7 +246,8 @@ class SpaceMap:
         self.node_of: dict[tuple[MapKey, int], int] = {}  # (map, keyframe id) -> node
         self.poses: dict[str, DevicePoses] = {}
         self.T_body_cam: dict[str, np.ndarray] = {}
-        self.evidence: dict[MapKey, list[Evidence]] = {}
+        # matches waiting for a second that agrees: by the floating map, or by the two placed maps they would correct
+        self.evidence: dict[tuple[MapKey, ...], list[Evidence]] = {}
         self.constraints: list[ConstraintRecord] = []
         self.counts: Counter[str] = Counter()
         self.frame_fixed_unix_ms = 0
@@ -325,7 +345,7 @@ class SpaceMap:
         meta = self.meta.pop(key)
         meta.key, meta.published, meta.link = retired, None, None
         self.meta[retired] = meta
-        self.evidence.pop(key, None)
+        self.evidence = {k: v for k, v in self.evidence.items() if key not in k}
         self._changes.nodes.update(self.graph.maps[retired].nodes if retired in self.graph.maps else ())
         self._changes.maps.update((key, retired))
         self._changes.retired[key] = retired
@@ -364,6 +384,7 @@ class SpaceMap:
             self.counts["revisit_nodes"] += 1
         else:  # a view the map did not hold: kept with its descriptors, and indexed
             self.store.add(key.device, key.engine, key.map_epoch, keyframe)
+            keyframe = self._triangulate(key, node.node_id, keyframe)
             for evicted in self.store.take_evicted(key):
                 gone = self.node_of.get((key, evicted), -1)
                 self.retrieval.remove(gone)
@@ -378,6 +399,28 @@ class SpaceMap:
             self._link_first_node(key, node.node_id, now_unix_ms)
         self._tie(key, node.node_id, now_s, now_unix_ms)
         return node.node_id, keyframe
+
+    def _triangulate(self, key: MapKey, node_id: int, keyframe: StoredKeyframe) -> StoredKeyframe:
+        """The new node's keyframe, and those of the few nodes before it, with the landmarks triangulated between
+        them (``triangulate``): the engine's own are too few to verify matches on."""
+        s = self.settings
+        if not s.triangulate_with or not keyframe.metric or len(keyframe) >= IDS_PER_NODE:
+            return keyframe
+        next_id, paired = first_id(node_id), 0
+        for n in reversed(self.graph.maps[key].nodes[:-1][-4 * s.triangulate_with :]):
+            old = self.store.get(key, self.graph.nodes[n].keyframe_id)
+            if old is None or baseline_m(keyframe, old) < s.triangulate.min_baseline_m:
+                continue
+            keyframe, extended, next_id = extend(keyframe, old, next_id, s.triangulate)
+            if extended is not old:
+                self.store.add(key.device, key.engine, key.map_epoch, extended)
+                self._changes.keyframes.add((key, extended.keyframe_id))
+            paired += 1
+            if paired >= s.triangulate_with:
+                break
+        self.counts["landmarks_triangulated"] += next_id - first_id(node_id)
+        self.store.add(key.device, key.engine, key.map_epoch, keyframe)
+        return keyframe
 
     def _code(self, keyframe: StoredKeyframe) -> tuple[object, float]:
         """(the retrieval's code of a keyframe, seconds it took): worked out once for both its node's indexing and
@@ -507,7 +550,13 @@ class SpaceMap:
         sigma_m = max(result.sigma_m, s.match_sigma_floor_m)
         sigma_deg = max(result.sigma_deg, s.match_sigma_floor_deg)
         edge_args = (c_node_id, q_id, T_c_q, result.inliers, sigma_m, sigma_deg)
-        self._place_or_accept(edge_args, result.inlier_points_local_m, now_s, now_unix_ms)
+        # where the match is, for telling two apart: its inliers on the engine's landmarks when it has enough (those
+        # on the global map's own triangulations cover the whole view, and so move little with the camera)
+        points = result.inlier_points_local_m
+        engine = ~is_triangulated(result.inlier_landmark_ids)
+        if engine.sum() >= s.merge_distinct_engine_points:
+            points = points[engine]
+        self._place_or_accept(edge_args, points, now_s, now_unix_ms)
 
     def _place_or_accept(self, edge_args: tuple, c_points: np.ndarray, now_s: float, now_unix_ms: int) -> None:
         """A verified match between a candidate's node and a query's (``edge_args``; ``c_points``: its inlier
@@ -522,8 +571,23 @@ class SpaceMap:
             off_m, off_deg = pose_difference(predicted, T_c_q)
             if off_m > s.consistency_m or off_deg > s.consistency_deg:
                 self.counts["matches_inconsistent"] += 1
-                return
-            self._accept_match(*edge_args, now_unix_ms)
+            elif off_m <= s.correction_alone_m and off_deg <= s.correction_alone_deg:
+                self._accept_match(*edge_args, now_unix_ms)
+            else:
+                # kept as where it would put the later of the two maps (in key order), whichever side queried
+                book = tuple(sorted((c_node.map_key, self.graph.nodes[q_id].map_key)))
+                fixed_id, moved_id, T_fixed_moved = c_node_id, q_id, T_c_q
+                if c_node.map_key == book[1]:
+                    fixed_id, moved_id, T_fixed_moved = q_id, c_node_id, invert_transform(T_c_q)
+                T_global_mlocal = (self.graph.estimate(fixed_id) @ T_fixed_moved
+                                   @ invert_transform(self.graph.nodes[moved_id].T_local_cam))  # fmt: skip
+                centroid = (self.graph.estimate(c_node_id) @ invert_transform(c_node.T_local_cam)
+                            @ np.r_[c_points.mean(axis=0), 1.0])[:3]  # fmt: skip
+                evidence = Evidence(book[1], T_global_mlocal, edge_args, centroid, now_s)
+                if self._corroborated(book, evidence, now_unix_ms):
+                    self.counts["corrections_corroborated"] += 1
+                else:
+                    self.counts["corrections_waiting"] += 1
             return
         if not placed_c and not placed_q:
             # when one of the two is placed, this match is evidence for the other (``_replay_floating``)
@@ -543,19 +607,28 @@ class SpaceMap:
         else:
             centroid = (T_global_flocal @ np.r_[c_points.mean(axis=0), 1.0])[:3]
         evidence = Evidence(f_node.map_key, T_global_flocal, edge_args, centroid, now_s)
-        kept = [e for e in self.evidence.get(f_node.map_key, []) if now_s - e.stamp_s <= s.evidence_kept_s]
+        if self._corroborated((f_node.map_key,), evidence, now_unix_ms):
+            self.counts["merges"] += 1
+        else:
+            self.counts["merge_evidence"] += 1
+
+    def _corroborated(self, book: tuple[MapKey, ...], evidence: Evidence, now_unix_ms: int) -> bool:
+        """Whether a match kept under ``book`` (a floating map, or a pair of placed maps) agrees with ``evidence``
+        (where they would put ``evidence.floating``) from another place; if one does, both are accepted and the
+        book closed, else ``evidence`` is kept in it."""
+        s = self.settings
+        kept = [e for e in self.evidence.get(book, []) if evidence.stamp_s - e.stamp_s <= s.evidence_kept_s]
         for earlier in kept:
-            off_m, off_deg = pose_difference(earlier.T_global_local, T_global_flocal)
-            distinct = np.linalg.norm(earlier.points_global_m - centroid) >= s.merge_distinct_m
+            off_m, off_deg = pose_difference(earlier.T_global_local, evidence.T_global_local)
+            distinct = np.linalg.norm(earlier.points_global_m - evidence.points_global_m) >= s.merge_distinct_m
             if off_m <= s.merge_agreement_m and off_deg <= s.merge_agreement_deg and distinct:
-                self.evidence.pop(f_node.map_key, None)
+                self.evidence.pop(book, None)
                 self._accept_match(*earlier.kind_args, now_unix_ms)
-                self._accept_match(*edge_args, now_unix_ms)
-                self.counts["merges"] += 1
-                return
+                self._accept_match(*evidence.kind_args, now_unix_ms)
+                return True
         kept.append(evidence)
-        self.evidence[f_node.map_key] = kept[-16:]
-        self.counts["merge_evidence"] += 1
+        self.evidence[book] = kept[-16:]
+        return False
 
     def _replay_floating(self, now_s: float, now_unix_ms: int) -> None:
         """The matches kept between two floating maps of which one is placed now: evidence for the other (two maps
@@ -588,7 +661,7 @@ class SpaceMap:
                 meta = self.meta.get(k)
                 if meta is not None:
                     meta.via = {"match": "match", "tie": "engine_tie", "link": "epoch_link"}[kind.value]
-                self.evidence.pop(k, None)
+                self.evidence.pop((k,), None)
         na, nb = self.graph.nodes[a], self.graph.nodes[b]
         record = ConstraintRecord(self._next_constraint, kind.value, na.map_key, na.frame_seq, nb.map_key,
                                   nb.frame_seq, np.array(T_a_b), inliers, now_unix_ms)
@@ -863,7 +936,7 @@ class SpaceMap:
         self.T_body_cam.pop(device, None)
         self._views = {k: v for k, v in self._views.items() if k.device != device}
         self.evidence = {k: [e for e in v if e.kind_args[0] not in nodes_before and e.kind_args[1] not in nodes_before]
-                         for k, v in self.evidence.items() if k.device != device}  # fmt: skip
+                         for k, v in self.evidence.items() if all(m.device != device for m in k)}  # fmt: skip
         self.constraints = [c for c in self.constraints if c.map_a.device != device and c.map_b.device != device]
         self._changes.removed_devices.add(device)
         self._changes.estimates = True

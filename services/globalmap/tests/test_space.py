@@ -3,6 +3,7 @@ alignments, anchors, restarts of an engine and deletion of a device."""
 
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
 
 import numpy as np
@@ -87,6 +88,60 @@ def test_one_match_alone_does_not_merge(world_vocabulary, two_devices):
     run(sm, [a, b], 6.0)
     assert not placed(sm, "b") and sm.counts["merge_evidence"] > 1 and sm.counts["merges"] == 0
     assert all(x.key.device != "b" for x in sm.alignments_due(100.0))
+
+
+class BareDevice(WalkingDevice):
+    """A device whose engine attaches no landmarks to its keyframes' keypoints (only the global map can)."""
+
+    def keyframe(self, *args, **kwargs):
+        kf = super().keyframe(*args, **kwargs)
+        ids = np.full(len(kf), -1, np.int64)
+        ids.setflags(write=False)
+        return dataclasses.replace(kf, landmark_ids=ids, landmark_positions_local_m={})
+
+
+def test_a_placed_map_is_moved_far_only_by_two_matches_that_agree(world_vocabulary, two_devices):
+    """b's engine jumps 8 cm (its local frame moves under it) once both are placed: the graph's prediction from
+    b's odometry is then 8 cm off, more than one match alone may correct (a near-alias is often that far off);
+    a second from another place that agrees with it does."""
+    off_after = {}
+    for name, overrides in (("two agree", {}), ("never agree", {"merge_agreement_m": -1.0})):
+        a, b = (dataclasses.replace(d) for d in two_devices)
+        sm = space(world_vocabulary)
+        run(sm, [a, b], 8.0)
+        assert placed(sm, "b") and sm.counts["corrections_waiting"] == 0
+        sm.settings = dataclasses.replace(sm.settings, **overrides)
+        accepted_before = sm.counts["matches_accepted"]
+        b.T_world_local = b.T_world_local @ make_transform(np.eye(3), [0.08, 0.0, 0.0])
+        run(sm, [a, b], 10.0, start_s=8.0)
+        assert sm.counts["corrections_waiting"] > 0
+        p = sm.graph.placement(MapKey("b", "vio", 0))
+        off_after[name] = pose_difference(p.T_global_local, b.T_world_local)[0]
+        if name == "two agree":
+            assert sm.counts["corrections_corroborated"] >= 1 and sm.counts["matches_accepted"] > accepted_before
+            assert false_constraints(sm, {"a": a, "b": b}) == 0
+        else:
+            assert sm.counts["corrections_corroborated"] == 0
+    # the graph's stiff odometry keeps part of the jump, and single matches alone moved it none
+    assert off_after["two agree"] < 0.05 < 0.07 < off_after["never agree"]
+
+
+def test_maps_whose_engines_give_no_landmarks_are_placed_on_the_landmarks_the_map_triangulates(world_vocabulary, world):
+    a = BareDevice("a", world, np.eye(4), seed=1)
+    b = BareDevice("b", world, yaw_shift(0.7, [1.0, -0.5, 0.0]), phase=0.3, seed=2)
+    sm = space(world_vocabulary)
+    run(sm, [a, b], 8.0)
+    assert sm.counts["landmarks_triangulated"] > 500 and placed(sm, "b")
+    off_m, off_deg = pose_difference(sm.graph.placement(MapKey("b", "vio", 0)).T_global_local, b.T_world_local)
+    assert off_m < 0.03 and off_deg < 1.0 and false_constraints(sm, {"a": a, "b": b}) == 0
+    # the node keyframes the store (and so persistence) holds carry those landmarks
+    held = sm.store.keyframes(MapKey("b", "vio", 0))
+    assert sum(len(kf.landmark_positions_local_m) for kf in held) > 200
+    assert sm.take_changes().keyframes >= {(MapKey("b", "vio", 0), kf.keyframe_id) for kf in held}
+    without = space(world_vocabulary, triangulate_with=0)
+    run(without, [BareDevice("a", world, np.eye(4), seed=1), BareDevice("b", world, b.T_world_local, phase=0.3,
+                                                                         seed=2)], 8.0)  # fmt: skip
+    assert not placed(without, "b") and without.counts["verify_few_correspondences"] > 0
 
 
 def test_two_maps_that_matched_while_both_floated_are_placed_together(world_vocabulary, world):
