@@ -2,7 +2,9 @@
 
 ``H264Decoder`` wraps FFmpeg's decoder (PyAV) single-threaded with ``low_delay``, so one access unit in
 gives its picture out at once (the device's encoder makes no B-frames). A corrupt access unit raises
-``DecodeError``; the decoder then skips every access unit up to the next IDR, where it starts afresh.
+``DecodeError``; the decoder then skips every access unit up to the next IDR, where it starts afresh. An access
+unit whose SPS declares a picture over the limits raises ``RefusedError`` before FFmpeg sees it (FFmpeg
+allocates the declared picture before it reads a slice).
 """
 
 from __future__ import annotations
@@ -16,12 +18,42 @@ import numpy as np
 
 from arcoord.common.datasets.euroc import ImuSamples
 from arcoord.common.errors import ArcoordError
+from arcoord.decoder.sps import MAX_DIMENSION_PX, MAX_FRAME_PIXELS, SpsError, SpsSize, declared_sizes
 
 NAL_IDR_SLICE = 5
 
 
 class DecodeError(ArcoordError):
     """An access unit that does not decode to a clean picture (garbage, truncated, or missing references)."""
+
+
+class RefusedError(DecodeError):
+    """An access unit refused before decoding; ``reason`` is ``declared_size`` (its SPS declares a picture over
+    the limits) or ``bad_sps`` (its SPS does not parse)."""
+
+    def __init__(self, message: str, reason: str):
+        super().__init__(message)
+        self.reason = reason
+
+
+def declared_size_problem(
+    size: SpsSize, frame_size: tuple[int, int] | None, max_pixels: int = MAX_FRAME_PIXELS
+) -> str | None:
+    """Why a stream declaring ``size`` may not be decoded (None: it may), given the device's registered
+    (width, height) ``frame_size`` (None: any size up to ``max_pixels`` coded pixels)."""
+    coded = f"{size.coded_width}x{size.coded_height}"
+    if max(size.coded_width, size.coded_height) > MAX_DIMENSION_PX:
+        return f"declares {coded} coded pixels, over {MAX_DIMENSION_PX} a side"
+    if size.coded_width * size.coded_height > max_pixels:
+        return f"declares {coded} coded pixels, over the {max_pixels} allowed"
+    if frame_size is not None:
+        width, height = frame_size
+        if (size.width, size.height) != (width, height):
+            return f"declares {size.width}x{size.height}, the device registered {width}x{height}"
+        # whole macroblocks, and pairs of them in height for field coding: no more may be coded
+        if size.coded_width > -(-width // 16) * 16 or size.coded_height > -(-height // 32) * 32:
+            return f"declares {coded} coded pixels for a {width}x{height} picture"
+    return None
 
 
 def nal_unit_types(access_unit: bytes) -> list[int]:
@@ -42,11 +74,18 @@ def is_idr(access_unit: bytes) -> bool:
 
 
 class H264Decoder:
-    """Annex B access units in, gray8 pictures out, one for one; waits for an IDR at start and after errors."""
+    """Annex B access units in, gray8 pictures out, one for one; waits for an IDR at start and after errors.
 
-    def __init__(self) -> None:
+    ``frame_size`` (width, height), when given, is the only size a stream may declare; ``max_pixels`` bounds
+    the coded size of any stream.
+    """
+
+    def __init__(self, frame_size: tuple[int, int] | None = None, max_pixels: int = MAX_FRAME_PIXELS) -> None:
         self._codec: av.CodecContext | None = None
+        self.frame_size = frame_size
+        self.max_pixels = int(max_pixels)
         self.awaiting_idr = True  # nothing decodable until an IDR comes
+        self.refused = 0  # access units refused before FFmpeg saw them
 
     def _open(self) -> av.CodecContext:
         codec = av.CodecContext.create("h264", "r")
@@ -61,9 +100,10 @@ class H264Decoder:
 
         Raises ``DecodeError`` when the access unit is corrupt; the decoder then waits for the next IDR.
         """
+        if self.awaiting_idr and not is_idr(access_unit):
+            return None
+        self._check_declared_size(access_unit)
         if self.awaiting_idr:
-            if not is_idr(access_unit):
-                return None
             self._codec = self._open()  # a fresh decoder: nothing of the broken stream survives
             self.awaiting_idr = False
         try:
@@ -79,6 +119,23 @@ class H264Decoder:
             self._fail()
             raise DecodeError(f"access unit of {len(access_unit)} bytes decoded to a corrupt picture")
         return _luma(frame)
+
+    def _check_declared_size(self, access_unit: bytes) -> None:
+        """Raise ``RefusedError`` when an SPS of ``access_unit`` declares a picture over the limits (every SPS
+        FFmpeg may use went through here, so no later slice can make it allocate more)."""
+        try:
+            problems = [declared_size_problem(s, self.frame_size, self.max_pixels) for s in declared_sizes(access_unit)]
+        except SpsError as exc:
+            self._refuse()
+            raise RefusedError(f"access unit of {len(access_unit)} bytes: {exc}", "bad_sps") from None
+        problem = next((p for p in problems if p is not None), None)
+        if problem is not None:
+            self._refuse()
+            raise RefusedError(f"access unit of {len(access_unit)} bytes {problem}", "declared_size")
+
+    def _refuse(self) -> None:
+        self.refused += 1
+        self._fail()
 
     def _fail(self) -> None:
         self.awaiting_idr = True

@@ -26,7 +26,7 @@ from arcoord.common.errors import ArcoordError, BusError
 from arcoord.common.pb import bus_pb2
 from arcoord.common.service import run_module
 from arcoord.common.telemetry import RateLimitedLog, stamp
-from arcoord.decoder.decode import DecodeError, H264Decoder, ImuSync, blur_laplacian_var
+from arcoord.decoder.decode import DecodeError, H264Decoder, ImuSync, RefusedError, blur_laplacian_var
 from arcoord.decoder.settings import DecoderSettings
 
 log = logging.getLogger(__name__)
@@ -37,7 +37,11 @@ ACCESS_UNITS = Counter("arcoord_decoder_access_units_total", "Access units recei
 CORRUPT = Counter("arcoord_decoder_corrupt_total", "Access units that did not decode (corrupt)", _LABELS)
 SKIPPED = Counter("arcoord_decoder_skipped_total", "Access units skipped while waiting for an IDR", _LABELS)
 OVERFLOW = Counter("arcoord_decoder_queue_overflow_total", "Access units dropped because decoding fell behind", _LABELS)
-REJECTED = Counter("arcoord_decoder_rejected_total", "Messages or frames rejected", (*_LABELS, "reason"))
+REJECTED = Counter(
+    "arcoord_decoder_rejected_total",
+    "Messages or frames rejected (declared_size, bad_sps: refused before decoding)",
+    (*_LABELS, "reason"),
+)
 FRAMES = Counter("arcoord_decoder_frames_total", "Frames published", _LABELS)
 KEYFRAME_REQUESTS = Counter("arcoord_decoder_keyframe_requests_total", "Keyframe requests published", _LABELS)
 IMU_SAMPLES = Counter("arcoord_decoder_imu_samples_total", "IMU samples buffered", _LABELS)
@@ -114,7 +118,8 @@ class DecoderModule:
 
         self.keyframe_request_interval_s = float(settings.keyframe_request_interval_s)
         self._frame_size = settings.frame_size
-        self._decoder = H264Decoder()
+        self._max_frame_pixels = settings.max_frame_pixels
+        self._decoder = self._new_decoder()
         self._imu = ImuSync(settings.timeshift_cam_imu_ns)
         self._late_reported = 0
         self._imu_wait_s = max(float(settings.imu_wait_ms), 0.0) * 1e-3
@@ -201,6 +206,9 @@ class DecoderModule:
             self._queue.put_nowait(packet)  # decodable only if it is an IDR: the decoder checks
         self._m_queue.set(self._queue.qsize())
 
+    def _new_decoder(self) -> H264Decoder:
+        return H264Decoder(self._frame_size, self._max_frame_pixels)
+
     # -- decoding thread ------------------------------------------------------------------------
 
     def _run(self) -> None:
@@ -213,7 +221,7 @@ class DecoderModule:
             try:
                 if item is _RESYNC:
                     self._decoder.close()
-                    self._decoder = H264Decoder()
+                    self._decoder = self._new_decoder()
                     self._request_keyframe(None, "decoder fell behind", force=True)
                 else:
                     self._handle(item)
@@ -229,6 +237,10 @@ class DecoderModule:
         started = time.perf_counter()
         try:
             gray = self._decoder.decode(packet.access_unit)
+        except RefusedError as exc:  # FFmpeg never saw it; a hostile or broken device waits for its next IDR
+            self._reject(exc.reason, "frame %d refused before decoding: %s", packet.header.frame_seq, exc)
+            self._request_keyframe(packet.header, "access unit refused")
+            return
         except DecodeError as exc:
             self._m_corrupt.inc()
             self._warn.warning("corrupt", "frame %d: %s; waiting for the next IDR", packet.header.frame_seq, exc)

@@ -163,3 +163,48 @@ class Inbox:
 
     def close(self) -> None:
         self._subscriber.undeclare()
+
+
+def _exp_golomb(value: int) -> str:
+    code = bin(value + 1)[2:]
+    return "0" * (len(code) - 1) + code
+
+
+def with_emulation_prevention(payload: bytes) -> bytes:
+    """``payload`` with an 03 after every two zero bytes that a byte 00-03 follows (7.4.1), as encoders write it."""
+    out, zeros = bytearray(), 0
+    for byte in payload:
+        if zeros >= 2 and byte <= 3:
+            out.append(3)
+            zeros = 0
+        out.append(byte)
+        zeros = zeros + 1 if byte == 0 else 0
+    return bytes(out)
+
+
+def sps_nal(width: int, height: int, crop=(0, 0, 0, 0), frame_mbs_only: bool = True, sps_id: int = 0) -> bytes:
+    """A baseline-profile SPS NAL unit (header byte first) declaring ``width`` x ``height`` coded pixels (whole
+    macroblocks; field pairs when not ``frame_mbs_only``) and the cropping window ``crop`` (left, right, top,
+    bottom, in crop units): what an attacker writes to make a decoder allocate a picture of that size."""
+    height_map_units = height // (16 if frame_mbs_only else 32)
+    bits = "{:08b}{:08b}{:08b}".format(66, 0xC0, 30)  # profile, constraint flags, level 3.0
+    bits += _exp_golomb(sps_id) + _exp_golomb(0) + _exp_golomb(2)  # id, log2_max_frame_num - 4, poc type 2
+    bits += _exp_golomb(1) + "0"  # one reference frame, no gaps (as libx264 writes it for a zero-latency stream)
+    bits += _exp_golomb(width // 16 - 1) + _exp_golomb(height_map_units - 1)
+    bits += "1" if frame_mbs_only else "00"  # (mb_adaptive_frame_field_flag 0 when fields)
+    bits += "1"  # direct_8x8_inference_flag
+    bits += ("1" + "".join(_exp_golomb(c) for c in crop)) if any(crop) else "0"
+    bits += "0" + "1"  # no VUI; the rbsp stop bit
+    bits += "0" * (-len(bits) % 8)
+    payload = int(bits, 2).to_bytes(len(bits) // 8, "big")
+    return b"\x67" + with_emulation_prevention(payload)
+
+
+def bomb_access_unit(idr_access_unit: bytes, width: int = 16000, height: int = 16000, slice_bytes: int = 8) -> bytes:
+    """A real IDR access unit cut to its SPS, PPS and ``slice_bytes`` of its slice, the SPS replaced by one
+    declaring ``width`` x ``height``: a few dozen bytes that make FFmpeg allocate that picture."""
+    from arcoord.decoder.sps import nal_units
+
+    units = {nal[0] & 0x1F: nal for nal in nal_units(idr_access_unit)}
+    start = b"\x00\x00\x00\x01"
+    return start + sps_nal(width, height) + start + units[8] + start + units[5][:slice_bytes]

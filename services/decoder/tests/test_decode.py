@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import resource
+
 import cv2
 import numpy as np
 import pytest
 
-from arcoord.decoder.decode import DecodeError, H264Decoder, ImuSync, blur_laplacian_var, is_idr
+from arcoord.decoder.decode import DecodeError, H264Decoder, ImuSync, RefusedError, blur_laplacian_var, is_idr
+from arcoord.decoder.testing import bomb_access_unit, panning_frames, record_stream, sps_nal
 
 
 def psnr_db(a: np.ndarray, b: np.ndarray) -> float:
@@ -48,6 +51,57 @@ def test_a_corrupt_access_unit_raises_then_the_decoder_waits_for_the_next_idr(st
     assert all(decoder.decode(au) is None for au in stream.access_units[6:10])
     gray = decoder.decode(stream.access_units[10])
     assert gray is not None and psnr_db(gray, stream.frames[10]) > 30.0
+
+
+def peak_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def test_a_bomb_idr_is_refused_before_ffmpeg_sees_it_and_the_stream_goes_on(stream):
+    bomb = bomb_access_unit(stream.access_units[0], 16000, 16000)  # 35 bytes: FFmpeg allocated ~670 MiB for it
+    decoder = H264Decoder()
+    peak_before = peak_rss_mib()
+    for _ in range(3):
+        with pytest.raises(RefusedError, match="16000x16000") as refused:
+            decoder.decode(bomb)
+        assert refused.value.reason == "declared_size"
+    assert decoder.refused == 3 and decoder._codec is None  # never opened: FFmpeg saw nothing
+    assert peak_rss_mib() - peak_before < 64.0
+    # a bomb's SPS inside a P frame's access unit, mid-stream, is refused as well
+    for au in stream.access_units[:3]:
+        assert decoder.decode(au) is not None
+    with pytest.raises(RefusedError):
+        decoder.decode(b"\x00\x00\x00\x01" + sps_nal(8192, 8192) + stream.access_units[3])
+    assert decoder.awaiting_idr and decoder.refused == 4
+    assert all(decoder.decode(au) is None for au in stream.access_units[4:10])
+    gray = decoder.decode(stream.access_units[10])
+    assert gray is not None and psnr_db(gray, stream.frames[10]) > 30.0
+
+
+def test_a_stream_may_declare_only_the_registered_size():
+    vga = record_stream(panning_frames(2, 640, 480), keyint=10)
+    hd = record_stream(panning_frames(2, 1920, 1080), keyint=10)
+    decoder = H264Decoder(frame_size=(640, 480))
+    with pytest.raises(RefusedError, match="1920x1080, the device registered 640x480"):
+        decoder.decode(hd.access_units[0])
+    # the registered size once cropped, but a huge coded picture: refused by its coded size
+    cropped = bomb_access_unit(vga.access_units[0], 2048, 2048).replace(
+        sps_nal(2048, 2048), sps_nal(2048, 2048, crop=(0, (2048 - 640) // 2, 0, (2048 - 480) // 2))
+    )
+    with pytest.raises(RefusedError, match="2048x2048 coded pixels for a 640x480 picture"):
+        decoder.decode(cropped)
+    assert decoder.decode(vga.access_units[0]).shape == (480, 640)
+    assert H264Decoder(frame_size=(1920, 1080)).decode(hd.access_units[0]).shape == (1080, 1920)  # coded 1088
+    with pytest.raises(RefusedError, match="over the 307200 allowed"):
+        H264Decoder(max_pixels=640 * 480).decode(hd.access_units[0])
+
+
+def test_an_sps_that_does_not_parse_is_refused(stream):
+    au = b"\x00\x00\x00\x01" + sps_nal(640, 480)[:5] + stream.access_units[0]
+    decoder = H264Decoder()
+    with pytest.raises(RefusedError) as refused:
+        decoder.decode(au)
+    assert refused.value.reason == "bad_sps" and decoder._codec is None
 
 
 def test_blur_metric_is_the_variance_of_the_laplacian(stream):

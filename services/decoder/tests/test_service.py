@@ -17,7 +17,7 @@ from arcoord.common.telemetry import hop_stamp, metric_values
 from arcoord.decoder.decode import blur_laplacian_var
 from arcoord.decoder.service import DecoderModule, main
 from arcoord.decoder.settings import DecoderSettings
-from arcoord.decoder.testing import Inbox, Stream, play_stream
+from arcoord.decoder.testing import Inbox, Stream, bomb_access_unit, play_stream
 
 SPACE = "lab"
 
@@ -99,6 +99,33 @@ def test_a_garbage_access_unit_is_counted_skipped_and_asks_for_a_keyframe(bus_cl
     flat = np.concatenate([np.array([s.stamp_ns for s in m.imu], np.int64) for m in got])
     want = stream.imu.stamps_ns[stream.imu.stamps_ns <= stream.stamps_ns[-1]]
     np.testing.assert_array_equal(flat, want)
+
+
+def test_a_bomb_idr_is_refused_counted_and_the_stream_resumes_at_the_next_idr(bus_client, stream):
+    device, other = "phone-bomb", "phone-honest"
+    bomb = bomb_access_unit(stream.access_units[0], 16000, 16000)
+    with open_session(bus_client) as gateway, open_session(bus_client) as node, open_session(bus_client) as sink:
+        metas = Inbox(sink, keys.frame_meta(SPACE, device), bus_pb2.FrameMeta)
+        honest = Inbox(sink, keys.frame_meta(SPACE, other), bus_pb2.FrameMeta)
+        modules = [DecoderModule(node, settings_for(bus_client, d, width=640, height=480)) for d in (device, other)]
+        time.sleep(0.5)
+        players = [
+            threading.Thread(target=play_stream, args=(gateway, SPACE, device, stream, 0.012), kwargs={"replace": {
+                13: bomb, 17: bomb}}),
+            threading.Thread(target=play_stream, args=(gateway, SPACE, other, stream, 0.012)),
+        ]  # fmt: skip
+        for player in players:
+            player.start()
+        for player in players:
+            player.join()
+        got, got_honest = metas.quiet(), honest.quiet()
+        for module in modules:
+            module.close()
+    assert [m.header.frame_seq for m in got] == [*range(13), *range(20, len(stream.frames))]
+    assert metric("arcoord_decoder_corrupt_total", device) == 0  # refused before decoding, not corrupt
+    refused = f'arcoord_decoder_rejected_total{{device="{device}",reason="declared_size",space="{SPACE}"}}'
+    assert metric_values().get(refused) == 2
+    assert len(got_honest) == len(stream.frames)  # the other device's decoder served every frame
 
 
 def test_service_reports_health_and_takes_only_its_parameters(bus_client):
