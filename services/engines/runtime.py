@@ -2,8 +2,10 @@
 
 The engine never sees a queue. When it is slower than the camera, the slot keeps only the newest
 frame; a replaced frame's IMU samples are merged into its successor, so an inertial engine still
-integrates every sample. An engine that raises on a frame gets that frame reported as LOST and the
-next one as usual; a crash inside a native library ends the process (the orchestrator restarts it).
+integrates every sample (up to ``MAX_MERGED_IMU_SAMPLES``, the newest: an engine stuck for long, or a
+device flooding IMU, loses the oldest, counted, rather than growing the slot). An engine that raises on a
+frame gets that frame reported as LOST and the next one as usual; a crash inside a native library ends the
+process (the orchestrator restarts it).
 """
 
 from __future__ import annotations
@@ -40,6 +42,9 @@ FRAMES_DROPPED = Counter(
 ERRORS = Counter("arcoord_engine_errors_total", "Frames the engine raised on", _LABELS)
 REJECTED = Counter("arcoord_engine_rejected_total", "Frames rejected before tracking", (*_LABELS, "reason"))
 POSES_VALID = Counter("arcoord_engine_poses_valid_total", "Poses published with pose_valid", _LABELS)
+IMU_DROPPED = Counter(
+    "arcoord_engine_imu_dropped_total", "IMU samples of skipped frames dropped: over the merge bound", _LABELS
+)
 KEYFRAMES = Counter("arcoord_engine_keyframes_published_total", "Keyframes published for the global map", _LABELS)
 # The map epochs an engine process may count before a restart of it (generation g) starts at g * this.
 EPOCHS_PER_GENERATION = 1 << 16
@@ -50,6 +55,9 @@ TRACK_MS = Histogram(
     _LABELS,
     buckets=(2, 5, 10, 15, 20, 25, 30, 40, 50, 75, 100, 150, 250, 500),
 )
+
+# 10 s of IMU at 400 Hz: more than any engine integrates across a gap, and the merge is linear in it per frame
+MAX_MERGED_IMU_SAMPLES = 4000
 
 T = TypeVar("T")
 
@@ -94,14 +102,27 @@ class LatestSlot(Generic[T]):
             self._cond.notify_all()
 
 
-def merge_frames(older: bus_pb2.Frame, newer: bus_pb2.Frame) -> bus_pb2.Frame:
-    """``newer`` with ``older``'s IMU samples before its own (a sample's stamp kept once)."""
-    own = {s.stamp_ns for s in newer.imu}
-    samples = [s for s in older.imu if s.stamp_ns not in own] + list(newer.imu)
-    samples.sort(key=lambda s: s.stamp_ns)
-    del newer.imu[:]
-    newer.imu.extend(samples)
-    return newer
+class FrameMerge:
+    """The slot's merge: ``newer`` with ``older``'s IMU samples before its own (a stamp kept once), at most
+    ``max_imu_samples`` of them; the oldest go first, counted in ``imu_dropped`` and passed to ``on_drop``."""
+
+    def __init__(self, max_imu_samples: int = MAX_MERGED_IMU_SAMPLES, on_drop: Callable[[int], None] | None = None):
+        self.max_imu_samples = int(max_imu_samples)
+        self.imu_dropped = 0
+        self._on_drop = on_drop or (lambda n: None)
+
+    def __call__(self, older: bus_pb2.Frame, newer: bus_pb2.Frame) -> bus_pb2.Frame:
+        own = {s.stamp_ns for s in newer.imu}
+        samples = [s for s in older.imu if s.stamp_ns not in own] + list(newer.imu)
+        samples.sort(key=lambda s: s.stamp_ns)
+        excess = len(samples) - self.max_imu_samples
+        if excess > 0:
+            samples = samples[excess:]
+            self.imu_dropped += excess
+            self._on_drop(excess)
+        del newer.imu[:]
+        newer.imu.extend(samples)
+        return newer
 
 
 def frame_imu(frame: bus_pb2.Frame) -> ImuSamples:
@@ -184,7 +205,8 @@ class EngineModule:
         self._epoch = 0
         self._epoch_base = EPOCHS_PER_GENERATION * settings.generation
         self._link: tuple[int, bus_pb2.EpochLink] | None = None  # (bus epoch, its link): on each of its poses
-        self._slot: LatestSlot[bus_pb2.Frame] = LatestSlot(merge_frames)
+        self._m_imu_dropped = IMU_DROPPED.labels(**labels)
+        self._slot: LatestSlot[bus_pb2.Frame] = LatestSlot(FrameMerge(on_drop=self._imu_dropped))
         self._stop = threading.Event()
         self._publisher = realtime_publisher(session, keys.engine_pose(space, device, self.name))
         self._keyframe_publisher = reliable_publisher(session, keys.keyframe(space, device, self.name))
@@ -206,6 +228,11 @@ class EngineModule:
         self._m_in.inc()
         if self._slot.put(frame):
             self._m_dropped.inc()
+
+    def _imu_dropped(self, count: int) -> None:
+        self._m_imu_dropped.inc(count)
+        self._warn.warning("imu_dropped", "%s: %d IMU samples of skipped frames dropped (over %d while the engine "
+                           "was busy)", self.service, count, MAX_MERGED_IMU_SAMPLES)  # fmt: skip
 
     def _run(self) -> None:
         while not self._stop.is_set():

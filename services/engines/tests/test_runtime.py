@@ -15,9 +15,15 @@ from arcoord.common.errors import EngineError
 from arcoord.common.pb import bus_pb2
 from arcoord.common.settings import CalibratedDeviceSettings
 from arcoord.common.telemetry import metric_values
-from arcoord.decoder.testing import Inbox
+from arcoord.decoder.testing import T0_NS, Inbox, frame_message, imu_at
 from arcoord.engines.base import EngineOutput
-from arcoord.engines.runtime import EPOCHS_PER_GENERATION, EngineModule, LatestSlot
+from arcoord.engines.runtime import (
+    EPOCHS_PER_GENERATION,
+    MAX_MERGED_IMU_SAMPLES,
+    EngineModule,
+    FrameMerge,
+    LatestSlot,
+)
 
 SPACE = "lab"
 
@@ -160,6 +166,44 @@ def test_a_restarted_engine_publishes_new_map_epochs(bus_client, device_id, reco
     assert first and again
     assert {p.map_epoch for p in first} == {1}  # the recording engine's own epoch
     assert {p.map_epoch for p in again} == {2 * EPOCHS_PER_GENERATION + 1}
+
+
+def imu_flood_frames(space: str, device: str, n: int, samples_per_frame: int) -> tuple[list, np.ndarray]:
+    """``n`` frames 10 ms apart, each with ``samples_per_frame`` IMU samples of its own (a device flooding IMU)."""
+    frames, stamps = [], []
+    gray = np.zeros((48, 64), np.uint8)
+    for i in range(n):
+        stamp_ns = T0_NS + i * 10_000_000
+        own = stamp_ns - 10_000_000 + 1 + np.arange(samples_per_frame, dtype=np.int64)
+        frames.append(frame_message(space, device, i, stamp_ns, gray, imu_at(own)))
+        stamps.append(own)
+    return frames, np.concatenate(stamps)
+
+
+def test_the_slot_keeps_a_bounded_window_of_the_skipped_frames_imu(device_id):
+    frames, stamps = imu_flood_frames(SPACE, device_id, 30, 400)
+    merge = FrameMerge()
+    slot = LatestSlot(merge)
+    for frame in frames:  # the engine takes none: stuck on a frame for long
+        slot.put(frame)
+    merged = slot.take(0.1)
+    assert len(merged.imu) == MAX_MERGED_IMU_SAMPLES  # not 12,000
+    np.testing.assert_array_equal([s.stamp_ns for s in merged.imu], stamps[-MAX_MERGED_IMU_SAMPLES:])  # the newest
+    assert merge.imu_dropped == len(stamps) - MAX_MERGED_IMU_SAMPLES
+
+
+def test_a_stuck_engine_gets_the_newest_imu_and_the_drop_is_counted(bus_client, device_id, recording_engine):
+    engine = recording_engine("stuck", delay_s=0.4)
+    frames, stamps = imu_flood_frames(SPACE, device_id, 30, 400)
+    run_frames(bus_client, device_id, engine, frames, period_s=0.01)
+    # frames came 10 ms apart while each one took 400 ms: the slot merged their IMU up to the bound
+    assert 2 <= len(engine.inputs) <= 3 and engine.inputs[-1].frame_seq == 29
+    assert all(len(inp.imu) <= MAX_MERGED_IMU_SAMPLES for inp in engine.inputs)
+    np.testing.assert_array_equal(engine.inputs[-1].imu.stamps_ns, stamps[-len(engine.inputs[-1].imu) :])
+    seen = np.concatenate([inp.imu.stamps_ns for inp in engine.inputs])
+    dropped = metric("arcoord_engine_imu_dropped_total", device_id, "stuck")
+    assert dropped > 0 and dropped + len(seen) == len(stamps)  # every sample went to the engine or was counted
+    assert np.all(np.diff(seen) > 0)  # the oldest went, never a sample in the middle
 
 
 def test_latest_slot_merges_what_it_replaces():
