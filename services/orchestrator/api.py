@@ -1,9 +1,10 @@
 """The REST admin API (FastAPI): thin routes over the injected ``DeviceRegistry`` and settings: devices, spaces
 and their quotas, and the anchors of a space (forwarded to its global map over gRPC).
 
-``/v1/*`` requires ``Authorization: Bearer <ARCOORD_ADMIN_TOKEN>``; when no admin token is set (allowed
-only with the local backend, on a developer's machine) the API is open. ``/healthz``, ``/metrics``,
-``/docs`` and ``/openapi.json`` are always open.
+``/v1/*`` requires ``Authorization: Bearer <ARCOORD_ADMIN_TOKEN>``, checked by ``AdminGate`` before the body is
+read; when no admin token is set (allowed only with the local backend bound to a loopback address, on a
+developer's machine) the API is open. ``/healthz``, ``/metrics``, ``/docs`` and ``/openapi.json`` are always
+open. Bodies over ARCOORD_API_MAX_BODY_BYTES get 413 before they are parsed.
 """
 
 from __future__ import annotations
@@ -59,6 +60,7 @@ from arcoord.orchestrator.backends.base import (
     VideoSpec,
     engines_of,
 )
+from arcoord.orchestrator.gate import AdminGate
 from arcoord.orchestrator.mapclient import AnchorRefusedError, GlobalMapUnavailableError
 from arcoord.orchestrator.registry import DeviceRegistry, Registration, SpaceView
 from arcoord.orchestrator.settings import OrchestratorSettings
@@ -313,7 +315,7 @@ def _errors(**codes: str) -> dict:
     return {int(code[1:]): {"model": ErrorOut, "description": text} for code, text in codes.items()}
 
 
-_UNAUTHORIZED = "admin bearer token missing or wrong (when ARCOORD_ADMIN_TOKEN is set)"
+_UNAUTHORIZED = "admin bearer token missing or wrong (when ARCOORD_ADMIN_TOKEN is set), checked before the body"
 _NO_DEVICE = "no such device (or service)"
 _NO_SPACE = "no such space"
 _NO_ANCHOR = "no such space, or no such anchor in it"
@@ -747,6 +749,7 @@ def create_app(settings: OrchestratorSettings, registry: DeviceRegistry) -> Fast
     )
     app.state.settings = settings
     app.state.registry = registry
+    app.add_middleware(AdminGate, admin_token=settings.admin_token, max_body_bytes=settings.api_max_body_bytes)
     app.include_router(v1)
     app.include_router(spaces)
     app.include_router(anchors)

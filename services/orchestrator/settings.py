@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ipaddress
 import sys
 from pathlib import Path
 
@@ -21,9 +22,10 @@ class OrchestratorSettings(ArcoordSettings):
     token_secret: str = Field(min_length=32)  # HS256 secret shared with the gateway (required, >= 32 bytes)
     token_ttl_s: float = Field(default=24 * 3600.0, gt=0)
     backend: str = "local"  # where per-device services run: "local" (OS processes), "static"; later "kubernetes"
-    # Bearer token of the admin API. Unset: the API is open, allowed only with the local backend
-    # (a developer's machine); any other backend requires it.
+    # Bearer token of the admin API. Unset: the API is open, allowed only with the local backend bound to a
+    # loopback address (a developer's machine); any other backend, or any other address, requires it.
     admin_token: str = Field(default="", validate_default=True)
+    api_max_body_bytes: int = Field(default=1 << 20, gt=0)  # larger request bodies get 413, unparsed
     max_devices: int = Field(default=16, ge=1)  # admission: further registrations get 503
 
     # Where state lives: <data_dir>/orchestrator.sqlite (the spaces and their quotas) and
@@ -84,4 +86,20 @@ class OrchestratorSettings(ArcoordSettings):
         backend = info.data.get("backend", "local")
         if not value and backend != "local":
             raise ValueError(f"required with the {backend!r} backend (only local runs may leave the API open)")
+        host = info.data.get("host", "127.0.0.1")
+        if not value and not is_loopback(host):
+            raise ValueError(
+                f"required when the admin API binds {host!r} (ARCOORD_HOST): only a loopback address (127.0.0.1, "
+                "::1, localhost) may serve it open"
+            )
         return value
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` names only this machine (an empty host or 0.0.0.0 binds every address: not loopback)."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False  # another name: it may resolve anywhere

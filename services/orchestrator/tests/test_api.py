@@ -5,12 +5,16 @@ from __future__ import annotations
 import base64
 import os
 import signal
+import socket
 import time
 
+import httpx
 import psutil
 import pytest
+from pydantic import ValidationError
 
 from arcoord.common import auth
+from arcoord.common.telemetry import metric_values
 from arcoord.orchestrator.testing import wait_for
 
 
@@ -198,3 +202,74 @@ def test_stopping_the_orchestrator_stops_every_device(serve, registration, alive
     assert "arcoord_orchestrator_devices 2.0" in api.http.get("/metrics").text
     api.close()
     assert not any(alive(pid) for pid in pids)
+
+
+def raw_exchange(url: str, request: bytes, timeout_s: float = 3.0) -> bytes:
+    """Send ``request`` as it is on a fresh connection; what the server answered within ``timeout_s``."""
+    host, port = url.removeprefix("http://").split(":")
+    with socket.create_connection((host, int(port)), timeout=timeout_s) as sock:
+        sock.sendall(request)
+        answer = b""
+        try:
+            while b"\r\n\r\n" not in answer:
+                chunk = sock.recv(65536)
+                if not chunk:
+                    break
+                answer += chunk
+        except TimeoutError:
+            pass
+    return answer
+
+
+def post_head(path: str, length: int, token: str | None = None, chunked: bool = False) -> bytes:
+    auth_line = f"Authorization: Bearer {token}\r\n" if token else ""
+    framing = "Transfer-Encoding: chunked\r\n" if chunked else f"Content-Length: {length}\r\n"
+    return (f"POST {path} HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n{auth_line}{framing}\r\n").encode()
+
+
+def refused(reason: str) -> float:
+    return metric_values().get(f'arcoord_orchestrator_api_refused_total{{reason="{reason}"}}', 0.0)
+
+
+def test_an_anonymous_body_is_refused_before_it_is_read(serve):
+    api = serve(admin_token="admin-secret")
+    before = refused("unauthorized")
+    # 64 MiB declared, 1 KiB sent: the 401 must come now, not after the server waited for the rest to parse it
+    answer = raw_exchange(api.runner.url, post_head("/v1/devices", 64 << 20) + b"{" + b" " * 1023)
+    assert answer.startswith(b"HTTP/1.1 401"), answer[:200]
+    assert b"www-authenticate: Bearer" in answer
+    anonymous = httpx.Client(base_url=api.runner.url)
+    with anonymous:
+        malformed = anonymous.post("/v1/devices", content=b'{"space": ', headers={"Content-Type": "application/json"})
+        assert malformed.status_code == 401  # not 422: nothing of the body is looked at without the token
+        assert anonymous.post("/v1/spaces/lab/anchors", content=b"[[[[").status_code == 401
+        assert anonymous.get("/V1/devices").status_code == 401  # every path but the open ones
+    assert refused("unauthorized") == before + 3 + 1
+    with_token = api.http.post("/v1/devices", content=b'{"space": ', headers={"Content-Type": "application/json"})
+    assert with_token.status_code == 422  # the admin's malformed JSON is still the validation error it was
+    assert api.http.get("/v1/devices").json() == []
+
+
+def test_a_body_over_the_limit_is_413_whether_declared_or_streamed(serve, registration):
+    api = serve(admin_token="admin-secret", api_max_body_bytes=64 << 10)
+    before = refused("body_too_large")
+    declared = raw_exchange(api.runner.url, post_head("/v1/devices", 64 << 20, "admin-secret") + b"{")
+    assert declared.startswith(b"HTTP/1.1 413"), declared[:200]
+    chunk = b" " * (16 << 10)
+    streamed_body = b"".join(b"%x\r\n%s\r\n" % (len(chunk), chunk) for _ in range(6))  # 96 KiB, no length given
+    streamed = raw_exchange(api.runner.url, post_head("/v1/devices", 0, "admin-secret", chunked=True) + streamed_body)
+    assert streamed.startswith(b"HTTP/1.1 413"), streamed[:200]
+    reply = api.http.post("/v1/devices", content=b"x" * (65 << 10), headers={"Content-Type": "application/json"})
+    assert reply.status_code == 413 and "ARCOORD_API_MAX_BODY_BYTES" in reply.json()["detail"]
+    assert refused("body_too_large") == before + 3
+    assert api.http.post("/v1/devices", json=registration("small")).status_code == 201  # a real body passes
+    assert api.http.delete("/v1/devices/lab/small").status_code == 204
+
+
+def test_an_open_api_may_bind_only_a_loopback_address(make_settings):
+    for host in ("0.0.0.0", "", "::", "192.0.2.7", "orchestrator"):
+        with pytest.raises(ValidationError, match="ARCOORD_HOST.*loopback"):
+            make_settings(host=host)
+    for host in ("127.0.0.1", "127.0.0.2", "::1", "localhost"):
+        assert make_settings(host=host).admin_token == ""
+    assert make_settings(host="0.0.0.0", admin_token="admin-secret").host == "0.0.0.0"

@@ -1,0 +1,115 @@
+"""The admin API's gate, an ASGI middleware in front of FastAPI: the bearer token is checked before a byte of
+the body is read, and the body is read, bounded, before FastAPI parses it.
+
+FastAPI parses and validates a body before it runs a route's dependencies, so without the gate an anonymous
+client had a 64 MiB body parsed before its 401, and malformed JSON without a token got 422.
+"""
+
+from __future__ import annotations
+
+import hmac
+import json
+import logging
+
+from prometheus_client import Counter
+
+from arcoord.common.telemetry import RateLimitedLog
+
+log = logging.getLogger(__name__)
+
+REFUSED = Counter(
+    "arcoord_orchestrator_api_refused_total",
+    "Admin API requests refused before their body was parsed (unauthorized, body_too_large, bad_length)",
+    ("reason",),
+)
+# Paths open without the admin token: operations and the API's description.
+OPEN_PATHS = frozenset({"/healthz", "/metrics", "/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json"})
+
+
+def bearer_token(headers: list[tuple[bytes, bytes]]) -> bytes | None:
+    """The token of an ``Authorization: Bearer <token>`` header, or None."""
+    for name, value in headers:
+        if name.lower() == b"authorization":
+            scheme, _, token = value.strip().partition(b" ")
+            return token.strip() if scheme.lower() == b"bearer" else None
+    return None
+
+
+def content_length(headers: list[tuple[bytes, bytes]]) -> int | None:
+    """The declared Content-Length; -1 when it is not a number, None when there is none."""
+    for name, value in headers:
+        if name.lower() == b"content-length":
+            text = value.strip()
+            return int(text) if text.isdigit() and len(text) < 20 else -1
+    return None
+
+
+class AdminGate:
+    """Refuses, before the app sees them: requests to any path but ``OPEN_PATHS`` without ``admin_token`` (401,
+    when one is set) and bodies over ``max_body_bytes`` (413, by Content-Length or by the bytes that came)."""
+
+    def __init__(self, app, admin_token: str, max_body_bytes: int):
+        self.app = app
+        self._token = admin_token.encode()
+        self._max = int(max_body_bytes)
+        self._warn = RateLimitedLog(log)
+
+    async def __call__(self, scope, receive, send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        headers = scope.get("headers", [])
+        if self._token and scope["path"] not in OPEN_PATHS:
+            given = bearer_token(headers) or b""
+            if not hmac.compare_digest(given, self._token):
+                await self._refuse(send, 401, "unauthorized", "admin bearer token required",
+                                   [(b"www-authenticate", b"Bearer")])  # fmt: skip
+                return
+        declared = content_length(headers)
+        if declared is not None and declared < 0:
+            await self._refuse(send, 400, "bad_length", "Content-Length is not a number")
+            return
+        if declared is not None and declared > self._max:
+            await self._refuse(send, 413, "body_too_large", self._too_large(f"declared {declared} bytes"))
+            return
+        body = bytearray()
+        while True:  # the body as it streams in (chunked, or longer than declared), never more than the limit
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                return
+            body += message.get("body", b"")
+            if len(body) > self._max:
+                await self._refuse(send, 413, "body_too_large", self._too_large(f"over {self._max} bytes sent"))
+                return
+            if not message.get("more_body", False):
+                break
+        await self.app(scope, _replay(bytes(body), receive), send)
+
+    def _too_large(self, what: str) -> str:
+        return f"request body too large ({what}; at most {self._max} bytes, ARCOORD_API_MAX_BODY_BYTES)"
+
+    async def _refuse(self, send, status: int, reason: str, detail: str, headers=()) -> None:
+        REFUSED.labels(reason=reason).inc()
+        self._warn.warning(reason, "admin API: %d %s", status, detail)
+        payload = json.dumps({"detail": detail}).encode()
+        response_headers = [
+            (b"content-type", b"application/json"), (b"content-length", str(len(payload)).encode()),
+            (b"connection", b"close"),  # the body (or its rest) is not read: the connection is not reused
+            *headers,
+        ]  # fmt: skip
+        await send({"type": "http.response.start", "status": status, "headers": response_headers})
+        await send({"type": "http.response.body", "body": payload})
+
+
+def _replay(body: bytes, receive):
+    """An ASGI ``receive`` that gives ``body`` whole, then what the client's connection says next."""
+    given = False
+
+    async def replay():
+        nonlocal given
+        if not given:
+            given = True
+            return {"type": "http.request", "body": body, "more_body": False}
+        return await receive()
+
+    return replay
