@@ -164,7 +164,8 @@ class ImuSync:
     ``stamp - timeshift`` lies in (t of the last frame handed out, t]: every sample goes to exactly one
     frame, and when frames are lost the next one reaches back to the last frame handed out. Stamps
     stay on the IMU's clock, as the device sent them. Samples that come after their frame was handed
-    out are dropped and counted (``late``); repeated stamps are dropped. Thread-safe.
+    out are dropped and counted (``late``), and so are samples with a non-finite value (``nonfinite``: a NaN
+    would poison every engine's integration); repeated stamps are dropped. Thread-safe.
     """
 
     def __init__(self, timeshift_cam_imu_ns: int = 0, max_samples: int = 20_000):
@@ -175,13 +176,18 @@ class ImuSync:
         self._last_frame_ns: int | None = None
         self._lock = threading.Lock()
         self.late = 0  # samples dropped because their frame was already handed out
+        self.nonfinite = 0  # samples dropped because a value of theirs was NaN or infinite
         self.overflow = 0  # samples dropped because no frame came for max_samples samples
 
     def add(self, stamps_ns: np.ndarray, gyro_rad_s: np.ndarray, accel_m_s2: np.ndarray) -> int:
         """Buffer samples (any order; known stamps are ignored); return how many were kept."""
         stamps = np.asarray(stamps_ns, np.int64).reshape(-1)
         values = np.column_stack([np.asarray(gyro_rad_s, float).reshape(-1, 3), np.asarray(accel_m_s2, float)])
+        finite = np.isfinite(values).all(axis=1)
         with self._lock:
+            if not finite.all():
+                self.nonfinite += int((~finite).sum())
+                stamps, values = stamps[finite], values[finite]
             if self._last_frame_ns is not None:
                 fresh = stamps - self._shift_ns > self._last_frame_ns
                 self.late += int((~fresh).sum())

@@ -122,6 +122,7 @@ class DecoderModule:
         self._decoder = self._new_decoder()
         self._imu = ImuSync(settings.timeshift_cam_imu_ns)
         self._late_reported = 0
+        self._nonfinite_reported = 0
         self._imu_wait_s = max(float(settings.imu_wait_ms), 0.0) * 1e-3
         self._imu_cond = threading.Condition()
         self._imu_frame_seq: int | None = None  # frame_seq of the last IMU batch received
@@ -173,6 +174,12 @@ class DecoderModule:
         gyro = np.array([(s.gyro_rad_s.x, s.gyro_rad_s.y, s.gyro_rad_s.z) for s in batch.samples])
         accel = np.array([(s.accel_m_s2.x, s.accel_m_s2.y, s.accel_m_s2.z) for s in batch.samples])
         self._m_imu.inc(self._imu.add(stamps, gyro, accel))
+        if self._imu.nonfinite > self._nonfinite_reported:
+            dropped = self._imu.nonfinite - self._nonfinite_reported
+            self._nonfinite_reported = self._imu.nonfinite
+            REJECTED.labels(**self._labels, reason="imu_nonfinite").inc(dropped)
+            self._warn.warning("imu_nonfinite", "frame %d: %d IMU samples with a non-finite value dropped",
+                               batch.header.frame_seq, dropped)  # fmt: skip
         with self._imu_cond:
             self._imu_frame_seq = int(batch.header.frame_seq)
             self._imu_arrival_s = time.monotonic()

@@ -118,6 +118,12 @@ def _pose_problem(pose: bus_pb2.Pose) -> str | None:
     return None
 
 
+def _engine_pose_problem(pose: bus_pb2.EnginePose) -> str | None:
+    if not _finite(pose.health.residual_px, pose.processing_ms):
+        return f"residual {pose.health.residual_px} px, processing {pose.processing_ms} ms"
+    return _pose_problem(pose.T_local_body) if pose.pose_valid else None
+
+
 def alignment_problem(alignment: bus_pb2.Alignment, space: str, device: str, engine: str, epoch: int):
     """(reason, message) if ``alignment``, received on the key of (space, device, engine, epoch), must be ignored."""
     if (alignment.space, alignment.device) != (space, device):
@@ -240,6 +246,11 @@ class SelectorModule:
         except BusError as exc:
             self._reject("bad_frame_meta", str(exc))
             return
+        imu = [(m.gyro_rad_s.x, m.gyro_rad_s.y, m.gyro_rad_s.z, m.accel_m_s2.x, m.accel_m_s2.y, m.accel_m_s2.z)
+               for m in meta.imu]  # fmt: skip
+        if not _finite(meta.blur_laplacian_var, *(v for sample in imu for v in sample)):
+            self._reject("bad_frame_meta", f"frame {meta.header.frame_seq}: a non-finite blur or IMU value")
+            return
         self._m_meta.inc()
         features = features_of(meta)
         with self._lock:
@@ -257,6 +268,9 @@ class SelectorModule:
             return
         if pose.engine and pose.engine != engine:
             self._reject("engine_mismatch", f"pose of {pose.engine!r} published on {sample.key_expr}")
+            return
+        if problem := _engine_pose_problem(pose):  # an engine's NaN must not reach the policy, nor the device
+            self._reject("bad_engine_pose", f"pose of {engine} for frame {pose.header.frame_seq}: {problem}")
             return
         stamp(pose.header, SERVICE, "received")
         link = pose.epoch_link if pose.HasField("epoch_link") else None

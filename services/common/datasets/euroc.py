@@ -40,6 +40,8 @@ GROUNDTRUTH_HEADER = (
     "b_a_RS_S_x [m s^-2], b_a_RS_S_y [m s^-2], b_a_RS_S_z [m s^-2]"
 )
 GROUNDTRUTH_DIR = "state_groundtruth_estimate0"
+# camera-IMU time shifts of real devices are milliseconds (Kalibr); one of seconds is a broken calibration
+MAX_TIMESHIFT_S = 1.0
 TIMESHIFT_KEY = "timeshift_cam_imu"  # extra cam0/sensor.yaml key, seconds, t_imu = t_cam + shift
 PNG_COMPRESSION = 1  # 0-9; 1 writes ~5x faster than OpenCV's default 3 for ~10 % larger files
 
@@ -69,6 +71,10 @@ class CameraCalibration:
     def __post_init__(self):
         object.__setattr__(self, "T_body_cam", _as_transform(self.T_body_cam, "T_body_cam"))
         object.__setattr__(self, "distortion_coefficients", tuple(float(c) for c in self.distortion_coefficients))
+        numbers = (self.width, self.height, self.fu, self.fv, self.cu, self.cv, self.rate_hz,
+                   *self.distortion_coefficients)  # fmt: skip
+        if not all(math.isfinite(v) for v in numbers):  # NaN passes every "<= 0" check below
+            raise DatasetError(f"invalid camera calibration: every number must be finite, got {numbers}")
         if self.width <= 0 or self.height <= 0 or self.fu <= 0 or self.fv <= 0 or self.rate_hz <= 0:
             raise DatasetError(
                 f"invalid camera calibration: {self.width}x{self.height} px, "
@@ -112,6 +118,11 @@ class ImuCalibration:
         )
         if not all(math.isfinite(v) and v >= 0 for v in values) or self.rate_hz <= 0:
             raise DatasetError(f"invalid IMU calibration: rate and noise values must be positive, got {values}")
+        if not abs(self.timeshift_cam_imu_s) <= MAX_TIMESHIFT_S:  # (false for NaN too)
+            raise DatasetError(
+                f"invalid IMU calibration: timeshift_cam_imu_s {self.timeshift_cam_imu_s} must be finite, within "
+                f"+-{MAX_TIMESHIFT_S} s"
+            )
 
 
 @dataclass(frozen=True, eq=False)

@@ -335,3 +335,23 @@ def test_camera_trajectory_is_the_body_ground_truth_moved_by_T_BS(tmp_path):
     np.testing.assert_allclose(tum.positions_m, cam.positions_m, atol=1e-9)
     with pytest.raises(Exception, match="EuRoC sequence folder"):
         load_trajectory(tmp_path / "cam.txt", sensor="cam0")
+
+
+@pytest.mark.parametrize(
+    "camera, imu",
+    [
+        ({"fu": float("nan")}, {}),
+        ({"width": float("nan")}, {}),
+        ({"cv": float("inf")}, {}),
+        ({"rate_hz": float("nan")}, {}),
+        ({"distortion_coefficients": (0.0, float("nan"), 0.0, 0.0)}, {}),
+        ({}, {"timeshift_cam_imu_s": float("nan")}),
+        ({}, {"timeshift_cam_imu_s": 1e300}),  # finite, but no device's: int(round(1e300 * 1e9)) ns overflows
+    ],
+    ids=["nan-fu", "nan-width", "inf-cv", "nan-rate", "nan-distortion", "nan-timeshift", "huge-timeshift"],
+)
+def test_calibration_numbers_must_be_finite(camera, imu):
+    with pytest.raises(DatasetError, match="finite"):
+        CameraCalibration(**{"width": 640, "height": 480, "fu": 400.0, "fv": 400.0, "cu": 320.0, "cv": 240.0,
+                             **camera})  # fmt: skip
+        ImuCalibration(**imu)

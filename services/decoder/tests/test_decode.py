@@ -150,3 +150,14 @@ def test_imu_slices_follow_the_camera_clock_and_count_late_samples(stream):
     assert second.stamps_ns.max() - shift_ns <= stream.stamps_ns[1]
     assert sync.add(first.stamps_ns, first.gyro_rad_s, first.accel_m_s2) == 0 and sync.late == len(first)
     assert len(sync.take(int(stream.stamps_ns[1]))) == 0  # not newer than the last frame: nothing
+
+
+def test_imu_samples_with_a_non_finite_value_are_dropped_and_counted(stream):
+    imu = stream.imu
+    gyro, accel = imu.gyro_rad_s.copy(), imu.accel_m_s2.copy()
+    gyro[3, 1], accel[7, 2], accel[8, 0] = np.nan, np.inf, -np.inf
+    sync = ImuSync()
+    assert sync.add(imu.stamps_ns, gyro, accel) == len(imu) - 3 and sync.nonfinite == 3
+    got = sync.take(int(stream.stamps_ns[-1]))
+    assert np.isfinite(got.gyro_rad_s).all() and np.isfinite(got.accel_m_s2).all()
+    assert set(imu.stamps_ns[[3, 7, 8]]).isdisjoint(got.stamps_ns)

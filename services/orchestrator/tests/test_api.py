@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import json
 import os
 import signal
 import socket
@@ -97,6 +98,33 @@ def test_bad_body_is_422(api, registration, change, needle):
     reply = api.http.post("/v1/devices", json=registration(**change))
     assert reply.status_code == 422, reply.text
     assert needle in reply.text
+    assert api.http.get("/v1/devices").json() == []
+
+
+NAN, INF = float("nan"), float("inf")
+
+
+@pytest.mark.parametrize(
+    "spoil, needle",
+    [
+        (lambda b: b["calibration"]["camera"].update(fu=NAN), "every number must be finite"),
+        (lambda b: b["calibration"]["camera"].update(cu=INF), "every number must be finite"),
+        (lambda b: b["calibration"]["imu"].update(timeshift_cam_imu_s=NAN), "timeshift_cam_imu_s nan must be finite"),
+        (lambda b: b["calibration"]["camera"].update(T_body_cam=[NAN] + [0.0] * 15), "T_body_cam must be a finite"),
+        (lambda b: b["calibration"]["imu"].update(T_body_imu=[1.0, 0, 0, INF] + [0.0] * 12), "T_body_imu"),
+        (lambda b: b["video"].update(rate_hz=NAN), "rate_hz"),
+    ],
+    ids=["nan-fu", "inf-cu", "nan-timeshift", "nan-T_body_cam", "inf-T_body_imu", "nan-rate"],
+)
+def test_a_non_finite_number_in_a_registration_is_422(api, registration, spoil, needle):
+    body = registration("nan-phone")
+    spoil(body)
+    reply = api.http.post("/v1/devices", content=json.dumps(body), headers={"Content-Type": "application/json"})
+    assert reply.status_code == 422, reply.text
+    assert needle in reply.text
+    configure = api.http.post("/v1/devices/lab/nan-phone/configure", content=b'{"service": "decoder", '
+                              b'"params": {"keyframe_request_interval_s": NaN}}')  # fmt: skip
+    assert configure.status_code == 422  # parameters are text, each service parses (and refuses NaN) its own
     assert api.http.get("/v1/devices").json() == []
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import threading
 import time
 
@@ -348,3 +349,45 @@ def test_the_shipped_model_is_the_default_where_one_reads_the_engines(monkeypatc
     assert isinstance(default_policy(settings.model_copy(update={"selector_model": ""})), ForwardingPolicy)
     monkeypatch.setattr(selector_settings, "SHIPPED_MODEL_DIRS", ())
     assert isinstance(default_policy(settings), ForwardingPolicy)
+
+
+_nan_devices = itertools.count()
+
+
+@pytest.mark.parametrize(
+    "spoil",
+    [
+        lambda pose: setattr(pose.T_local_body.position_m, "x", float("nan")),
+        lambda pose: setattr(pose.T_local_body, "qw", float("inf")),
+        lambda pose: setattr(pose.health, "residual_px", float("nan")),
+    ],
+    ids=["nan-position", "inf-quaternion", "nan-health"],
+)
+def test_a_non_finite_engine_pose_is_dropped_and_counted_and_the_next_one_served(bus_client, spoil, caplog):
+    device = f"phone-nan-{next(_nan_devices)}"
+    settings = SelectorSettings(space=SPACE, device=device, bus=bus_client, engines="vio", selector_model="")
+    with open_session(bus_client) as engines, open_session(bus_client) as node, open_session(bus_client) as sink:
+        out = Inbox(sink, keys.selected_pose(SPACE, device), bus_pb2.SelectedPose)
+        module = SelectorModule(node, settings)
+        vio = realtime_publisher(engines, keys.engine_pose(SPACE, device, "vio"))
+        meta = realtime_publisher(engines, keys.frame_meta(SPACE, device))
+        time.sleep(0.5)
+        for seq in range(8):
+            pose = engine_pose(device, "vio", seq)
+            frame_meta = bus_pb2.FrameMeta(header=bus_pb2.Header(frame_seq=seq), blur_laplacian_var=50.0)
+            if seq in (2, 3, 4):  # a burst of bad ones: one log line for all
+                spoil(pose)
+                frame_meta.blur_laplacian_var = float("nan")
+            meta.put(frame_meta.SerializeToString())
+            vio.put(pose.SerializeToString())
+            time.sleep(0.02)
+        got = out.quiet()
+        module.close()
+    assert [p.header.frame_seq for p in got] == [0, 1, 5, 6, 7]
+    assert all(np.isfinite(pose_matrix(p.T_local_cam)).all() for p in got)
+    assert counted("rejected", device, reason="bad_engine_pose") == 3
+    assert counted("rejected", device, reason="bad_frame_meta") == 3
+    assert not [r for r in caplog.records if r.exc_info]  # no traceback, for none of them
+    warned = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
+    assert len([m for m in warned if "pose of vio for frame 2" in m]) == 1  # one line for the burst
+    assert not [m for m in warned if "frame 3" in m or "frame 4" in m]
