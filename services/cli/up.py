@@ -24,7 +24,7 @@ def add_parser(subparsers) -> None:
         "orchestrator REST API in this process, the gateway as a child process. Devices register at "
         "POST /v1/devices; their services run as child processes with logs under --run-dir. "
         "Port 0 picks a free port. ARCOORD_TOKEN_SECRET (else a random one) and ARCOORD_ADMIN_TOKEN "
-        "(else the admin API is open) are read from the environment.",
+        "(else the admin API is open, which only a loopback --host may be) are read from the environment.",
     )
     parser.add_argument("--api-port", type=int, default=7700, help="orchestrator REST API (default 7700)")
     parser.add_argument("--udp-port", type=int, default=7600, help="gateway UDP media port (default 7600)")

@@ -26,6 +26,7 @@ from arcoord.common.bus import open_router
 from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.errors import OrchestratorError
 from arcoord.common.net import free_port
+from arcoord.common.settings import load_settings
 from arcoord.orchestrator.processes import ChildProcess
 from arcoord.orchestrator.service import OrchestratorRunner
 from arcoord.orchestrator.settings import OrchestratorSettings
@@ -134,7 +135,8 @@ class LocalStack:
         self.ws_port = self.ws_port or free_port("tcp", self.host)
         if self.with_gateway:
             self._start_gateway()
-        settings = OrchestratorSettings(
+        settings = load_settings(  # a refused setting (an open API off loopback, say) is one line, not a traceback
+            OrchestratorSettings,
             **{
                 "host": self.host,
                 "api_port": self.api_port,
@@ -149,7 +151,7 @@ class LocalStack:
                 "run_dir": self.run_dir / "devices",  # logs of devices and global maps
                 "data_dir": self.run_dir / "data",  # the spaces, and their global maps' stores
                 **self._settings,
-            }
+            },
         )
         self.orchestrator = OrchestratorRunner(settings).start()
         self._exit.callback(self.orchestrator.stop)
