@@ -383,9 +383,15 @@ class Reassembler:
         horizon = self.LOSS_HORIZON
         if seq > self._seq_top:
             shift = seq - self._seq_top
-            shifted = (self._seq_bits << shift) | 1
-            self.stats.fragments_lost += shift - bin(shifted >> horizon).count("1")
-            self._seq_bits = shifted & ((1 << horizon) - 1)
+            # A jump beyond the horizon empties it: every bit leaves, so no int wider than the horizon is built
+            # (shifting by an authenticated jump of 2**31 took seconds and GiB on the shared event loop).
+            if shift < horizon:
+                shifted = (self._seq_bits << shift) | 1
+                self.stats.fragments_lost += shift - (shifted >> horizon).bit_count()
+                self._seq_bits = shifted & ((1 << horizon) - 1)
+            else:
+                self.stats.fragments_lost += shift - self._seq_bits.bit_count()
+                self._seq_bits = 1
             self._seq_top = seq
         elif self._seq_top - seq < horizon:
             self._seq_bits |= 1 << (self._seq_top - seq)
@@ -393,7 +399,7 @@ class Reassembler:
     @property
     def fragments_missing(self) -> int:
         """Sequence numbers within the loss horizon not (yet) received: lost unless they still come."""
-        return self.LOSS_HORIZON - bin(self._seq_bits).count("1")
+        return self.LOSS_HORIZON - self._seq_bits.bit_count()
 
     def add(self, seq: int, fragment: VideoFragment, arrival_ns: int) -> list[ReassemblyEvent]:
         """Events caused by one fragment, in the order to act on them (IMU before its frame)."""

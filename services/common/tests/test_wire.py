@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
@@ -310,6 +312,25 @@ def test_fragment_loss_counts_sequence_gaps_once_beyond_the_horizon():
     assert r.stats.fragments_lost == 2 and r.fragments_missing == horizon - 1
     r.note_seq(10_000)  # a jump: everything up to the new horizon that never came is lost
     assert r.stats.fragments_lost == (10_000 - horizon) - 6 and r.fragments_missing == horizon - 1
+
+
+def test_a_huge_sequence_jump_costs_no_more_than_the_horizon():
+    # One authenticated datagram may jump seq by 2**31 or more: the loss bitmap must stay horizon-wide
+    # (it used to become a 2**31-bit int: seconds and GiB on the gateway's event loop).
+    r = wire.Reassembler()
+    horizon = wire.Reassembler.LOSS_HORIZON
+    for seq in (1, 2, 4):
+        r.note_seq(seq)
+    started = time.perf_counter()
+    r.note_seq(4 + (1 << 31))
+    assert time.perf_counter() - started < 0.5  # a generous bound: the unbounded shift took 6-11 s
+    assert r._seq_bits.bit_length() <= horizon
+    # lost: seq 3 and the 2**31 - 1 skipped ones, but for the horizon - 1 that may still come
+    assert r.stats.fragments_lost == 1 + ((1 << 31) - 1) - (horizon - 1)
+    assert r.fragments_missing == horizon - 1
+    r.note_seq(5 + (1 << 31))
+    r.note_seq((1 << 64) - 1)  # the largest seq the wire carries
+    assert r._seq_bits.bit_length() <= horizon and r.fragments_missing == horizon - 1
 
 
 def test_a_window_started_after_a_seq_refuses_everything_up_to_it():
