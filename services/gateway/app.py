@@ -26,7 +26,7 @@ from arcoord.common.errors import WireError
 from arcoord.common.telemetry import RateLimitedLog
 from arcoord.gateway.anchors import REQUEST_OPS
 from arcoord.gateway.outbox import Outbox
-from arcoord.gateway.protocol import ANCHOR_PROTOCOL, ProtocolMismatch, negotiate
+from arcoord.gateway.protocol import ANCHOR_PROTOCOL, MessageTooDeep, ProtocolMismatch, negotiate, parse_message
 from arcoord.gateway.service import (
     ANCHORS_FORWARDED,
     TOKENS_REJECTED,
@@ -43,6 +43,7 @@ CLOSE_REPLACED = 4409  # a newer connection of the same device took over
 CLOSE_NO_COMMON_PROTOCOL = 4406  # the hello's protocols and the gateway's share no version
 CLOSE_TOO_LARGE = 1009
 CLOSE_UNSUPPORTED = 1003  # binary messages
+CLOSE_POLICY = 1008  # JSON nested deeper than any control message
 
 
 class _Closed(Exception):
@@ -142,7 +143,9 @@ class _Connection:
         if len(text) > self.max_bytes or len(text.encode()) > self.max_bytes:
             await self._reject("too_large", CLOSE_TOO_LARGE, f"message over {self.max_bytes} bytes")
         try:
-            message = json.loads(text)
+            message = parse_message(text)
+        except MessageTooDeep as exc:
+            await self._reject(exc.reason, CLOSE_POLICY, str(exc))
         except ValueError:
             message = None
         if not isinstance(message, dict) or not isinstance(message.get("type"), str):

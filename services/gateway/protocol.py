@@ -4,6 +4,7 @@ state a version 2 device is told about. No asyncio and no Zenoh here: the servic
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 
@@ -13,12 +14,47 @@ SUPPORTED_PROTOCOLS = (2, 1)  # what this gateway speaks, preferred first
 LEGACY_PROTOCOLS = (1,)  # what a hello without "protocols" offers: the clients that predate version 2
 MAX_OFFERED_PROTOCOLS = 16
 ANCHOR_PROTOCOL = 2  # the first version with alignment and anchor messages
+# Control messages nest 4 levels at most; far deeper JSON is an attack on the parser (json.loads recurses:
+# 60,000 brackets raise RecursionError), refused before anything reads it.
+MAX_JSON_DEPTH = 32
 
 
 class ProtocolMismatch(WireError):
     """The hello's ``protocols`` is malformed or shares no version with the gateway (close 4406)."""
 
     reason = "protocol"
+
+
+class MessageTooDeep(WireError):
+    """A control message nested deeper than ``MAX_JSON_DEPTH`` (close 1008)."""
+
+    reason = "too_deep"
+
+
+def json_depth(value, limit: int = MAX_JSON_DEPTH) -> int:
+    """How deeply lists and objects nest in ``value`` (a scalar is 0), counted no further than ``limit + 1``."""
+    deepest, todo = 0, [(value, 0)]
+    while todo:
+        item, depth = todo.pop()
+        if isinstance(item, dict | list):
+            depth += 1
+            deepest = max(deepest, depth)
+            if deepest > limit:
+                break
+            todo.extend((child, depth) for child in (item.values() if isinstance(item, dict) else item))
+    return deepest
+
+
+def parse_message(text: str):
+    """The JSON value of one control message: ``ValueError`` if it is not JSON, ``MessageTooDeep`` if it nests
+    deeper than ``MAX_JSON_DEPTH``."""
+    try:
+        value = json.loads(text)
+    except RecursionError:
+        raise MessageTooDeep(f"JSON nested deeper than {MAX_JSON_DEPTH} levels") from None
+    if json_depth(value) > MAX_JSON_DEPTH:
+        raise MessageTooDeep(f"JSON nested deeper than {MAX_JSON_DEPTH} levels")
+    return value
 
 
 def negotiate(offered, supported: tuple[int, ...] = SUPPORTED_PROTOCOLS) -> int:

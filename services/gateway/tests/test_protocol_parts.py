@@ -15,7 +15,15 @@ from arcoord.common.pb import bus_pb2
 from arcoord.gateway import anchors
 from arcoord.gateway.anchors import InvalidAnchorRequest, parse_request
 from arcoord.gateway.outbox import Outbox
-from arcoord.gateway.protocol import AlignmentState, ProtocolMismatch, negotiate
+from arcoord.gateway.protocol import (
+    MAX_JSON_DEPTH,
+    AlignmentState,
+    MessageTooDeep,
+    ProtocolMismatch,
+    json_depth,
+    negotiate,
+    parse_message,
+)
 
 POSE = {"position_m": [0.0, 0.0, 1.0], "quat_wxyz": [1.0, 0.0, 0.0, 0.0]}
 HOST = {"type": "anchor_host", "request_id": "r1", "frame_seq": 3, "T_cam_anchor": POSE}
@@ -206,3 +214,16 @@ def test_the_outbox_drains_control_then_results_then_the_newest_state():
         ("welcome", None), ("ping", None), ("anchor_result", None), ("anchor", 2), ("anchor", 1),
         ("anchors_synced", None),
     ]
+
+
+def test_control_messages_nest_within_the_limit_and_deeper_json_is_refused():
+    answer = {"type": "anchor_result", "anchor": {"T_global_anchor": [[1.0, 0.0], [0.0, 1.0]]}}
+    assert json_depth(answer) == 4 and parse_message(json.dumps(answer)) == answer
+    assert json_depth(7) == 0 and json_depth([]) == 1 and json_depth({"a": [{}]}) == 3
+    at_limit = "[" * MAX_JSON_DEPTH + "]" * MAX_JSON_DEPTH
+    assert json_depth(parse_message(at_limit)) == MAX_JSON_DEPTH
+    for text in ("[" * (MAX_JSON_DEPTH + 1) + "]" * (MAX_JSON_DEPTH + 1), "[" * 100_000, '{"a":' * 50_000):
+        with pytest.raises(MessageTooDeep, match="nested deeper"):
+            parse_message(text)
+    with pytest.raises(ValueError):
+        parse_message("{")

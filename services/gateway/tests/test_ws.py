@@ -104,6 +104,24 @@ def test_bad_messages_after_the_hello_are_counted_and_the_session_lives_on(gatew
     assert {r: metric(WS_REJECTED, reason=r) - before[r] for r in expected} == expected
 
 
+@pytest.mark.parametrize(
+    "message",
+    [
+        "[" * 60_000,  # deeper than the JSON parser's recursion limit
+        '{"type": "hello", "token": ' + "[" * 40 + "]" * 40 + "}",  # parses, but deeper than any control message
+    ],
+)
+def test_deeply_nested_json_is_closed_1008_and_the_gateway_serves_on(gateway, registration, metric, message):
+    before = metric(WS_REJECTED, reason="too_deep")
+    with connect(gateway.ws_url) as ws:  # before any hello: nobody authenticated
+        ws.send(message)
+        code, reason = closed_with(ws)
+        assert code == 1008 and "nested" in reason
+    assert metric(WS_REJECTED, reason="too_deep") - before == 1
+    with DeviceClient(registration("ws", "after-nesting")) as client:
+        assert client.connected
+
+
 def test_binary_messages_are_refused(gateway, registration):
     reply = registration("ws", "binary")
     with connect(gateway.ws_url) as ws:
