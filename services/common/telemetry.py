@@ -11,10 +11,15 @@ import logging
 import socket
 import threading
 import time
+from collections import OrderedDict
 
-from prometheus_client import REGISTRY, start_http_server
+from prometheus_client import REGISTRY, Counter, start_http_server
 
 HOST = socket.gethostname()
+LOG_KEYS_OVERFLOWED = Counter(
+    "arcoord_log_keys_overflowed_total",
+    "Rate-limited log lines whose key found the key table full (they share one aggregated line)",
+)
 
 
 def setup_logging(level: str = "INFO") -> None:
@@ -51,30 +56,58 @@ def hop_stamp(header, service: str, event: str) -> int | None:
 class RateLimitedLog:
     """Log one line per key at most every ``interval_s``; the next line says how many were suppressed.
 
-    For bad input from outside (a malformed datagram, a wrong token): one clear line, not a flood.
+    For bad input from outside (a malformed datagram, a wrong token): one clear line, not a flood. At most
+    ``max_keys`` keys are kept (the least recently logged one is forgotten once its interval passed): keys
+    beyond them, as from a flood of spoofed source addresses, share one aggregated line per interval.
     """
 
-    def __init__(self, logger: logging.Logger, interval_s: float = 5.0):
+    MAX_KEYS = 256
+
+    def __init__(self, logger: logging.Logger, interval_s: float = 5.0, max_keys: int = MAX_KEYS):
         self._logger = logger
         self._interval_s = interval_s
-        self._last: dict[str, float] = {}
-        self._suppressed: dict[str, int] = {}
+        self._max_keys = max_keys
+        self._keys: OrderedDict[str, list] = OrderedDict()  # key -> [last logged, suppressed], oldest logged first
+        self._overflow = [float("-inf"), 0]  # the aggregated line of keys beyond them: last logged, suppressed
         self._lock = threading.Lock()
+
+    def __len__(self) -> int:
+        return len(self._keys)
 
     def warning(self, key: str, message: str, *args) -> bool:
         """Log ``message`` unless ``key`` was logged within the interval; return whether it was logged."""
         now = time.monotonic()
         with self._lock:
-            last = self._last.get(key)
-            if last is not None and now - last < self._interval_s:
-                self._suppressed[key] = self._suppressed.get(key, 0) + 1
+            entry = self._keys.get(key)
+            if entry is None and len(self._keys) >= self._max_keys:
+                self._forget_expired(now)
+            if entry is None and len(self._keys) >= self._max_keys:
+                LOG_KEYS_OVERFLOWED.inc()
+                last, suppressed = self._overflow
+                if now - last < self._interval_s:
+                    self._overflow[1] += 1
+                    return False
+                self._overflow = [now, 0]
+                message = f"{message} ({suppressed} more lines of other keys suppressed: over {self._max_keys} keys)"
+                suppressed = 0
+            elif entry is not None and now - entry[0] < self._interval_s:
+                entry[1] += 1
                 return False
-            self._last[key] = now
-            suppressed = self._suppressed.pop(key, 0)
+            else:
+                suppressed = entry[1] if entry is not None else 0
+                self._keys[key] = [now, 0]
+                self._keys.move_to_end(key)
         if suppressed:
             message = f"{message} ({suppressed} more like this suppressed)"
         self._logger.warning(message, *args)
         return True
+
+    def _forget_expired(self, now: float) -> None:
+        while self._keys:
+            oldest = next(iter(self._keys))
+            if now - self._keys[oldest][0] < self._interval_s:
+                return
+            del self._keys[oldest]
 
 
 def metric_values(registry=REGISTRY, prefix: str = "arcoord_") -> dict[str, float]:

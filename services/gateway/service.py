@@ -25,6 +25,7 @@ import signal
 import socket
 import threading
 import time
+from collections import OrderedDict
 from dataclasses import dataclass, field
 
 import uvicorn
@@ -91,6 +92,13 @@ CONTROL_DROPPED = Counter(
     "arcoord_gateway_control_messages_dropped_total", "Control messages dropped (device outbox full)", _per_device
 )
 SESSIONS = Gauge("arcoord_gateway_sessions", "Devices connected")
+DETACHED_SESSIONS = Gauge(
+    "arcoord_gateway_detached_sessions", "Sessions kept without a connection (replay state, until the token expires)"
+)
+SESSIONS_EVICTED = Counter(
+    "arcoord_gateway_detached_sessions_evicted_total",
+    "Detached sessions forgotten before their token expired: the oldest, beyond ARCOORD_MAX_DETACHED_SESSIONS",
+)
 CLOCK_OFFSET = Gauge("arcoord_gateway_clock_offset_ns", "Device minus gateway clock", _per_device)
 CLOCK_DRIFT = Gauge("arcoord_gateway_clock_drift_ppm", "Device clock drift against the gateway's", _per_device)
 CLOCK_RTT = Gauge("arcoord_gateway_clock_rtt_ns", "Smallest ping round trip kept", _per_device)
@@ -213,6 +221,7 @@ class Gateway:
         self.settings = settings
         self.bus = session
         self._sessions: dict[int, DeviceSession] = {}
+        self._detached: OrderedDict[int, None] = OrderedDict()  # sids of the detached sessions, oldest first
         self._by_device: dict[tuple[str, str], DeviceSession] = {}
         self._by_space: dict[str, dict[str, DeviceSession]] = {}  # the attached sessions of each space, by device
         self._connections = 0
@@ -303,6 +312,8 @@ class Gateway:
             # A new connection may restart its frame numbers; its datagrams continue after the welcome's
             # next_uplink_seq, so the replay window (kept) still refuses everything sent before.
             session.reassembler = wire.Reassembler()
+        self._detached.pop(claims.sid, None)
+        DETACHED_SESSIONS.set(len(self._detached))
         session.claims = claims
         session.outbox = Outbox(OUTBOX_SIZE)
         session.protocol = protocol
@@ -332,6 +343,13 @@ class Gateway:
         session.outbox = None
         session.requests = {}
         session.live_anchor_ids = None
+        # A detached session takes no datagrams and a new connection starts reassembly afresh: its partial
+        # frames (up to ~15 MB) go now, its replay state stays for the token's lifetime.
+        session.reassembler = wire.Reassembler()
+        if self._sessions.get(session.sid) is session:
+            self._detached[session.sid] = None
+            self._detached.move_to_end(session.sid)
+            self._evict_detached()
         for publisher in session.publishers:
             try:
                 publisher.undeclare()
@@ -355,6 +373,20 @@ class Gateway:
         now = time.time()
         for sid in [s for s, v in self._sessions.items() if not v.attached and v.claims.expires_at < now]:
             del self._sessions[sid]
+            self._detached.pop(sid, None)
+        DETACHED_SESSIONS.set(len(self._detached))
+
+    def _evict_detached(self) -> None:
+        """Forget the oldest detached sessions beyond the cap (a reconnect of one starts a fresh session)."""
+        while len(self._detached) > self.settings.max_detached_sessions:
+            sid, _ = self._detached.popitem(last=False)
+            evicted = self._sessions.pop(sid)
+            SESSIONS_EVICTED.inc()
+            self._bad.warning(
+                "session_evicted", "session %d of %s/%s forgotten: over %d detached sessions", sid, evicted.space,
+                evicted.device, self.settings.max_detached_sessions,
+            )
+        DETACHED_SESSIONS.set(len(self._detached))
 
     def on_stream(self, session: DeviceSession, message: dict) -> None:
         try:

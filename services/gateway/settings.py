@@ -21,8 +21,11 @@ class GatewaySettings(ArcoordSettings):
     clock_window_s: float = 1.0  # one minimum-round-trip exchange kept per window
     anchor_request_timeout_s: float = 3.0  # a query to the space's global map unanswered this long: "unavailable"
     max_outstanding_anchor_requests: int = 8  # per session; more at once are answered "busy"
+    # Sessions kept without a connection (replay state for a reconnect, a few KB each); beyond this the oldest
+    # is forgotten, so a churn of tokens cannot grow the gateway without bound.
+    max_detached_sessions: int = 1024
 
-    @field_validator("anchor_request_timeout_s", "max_outstanding_anchor_requests")
+    @field_validator("anchor_request_timeout_s", "max_outstanding_anchor_requests", "max_detached_sessions")
     @classmethod
     def _positive(cls, value):
         if not value > 0:

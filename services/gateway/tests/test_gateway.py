@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+import socket
 import time
 
 import av
@@ -9,9 +11,10 @@ import numpy as np
 
 from arcoord.common import keys, wire
 from arcoord.common.pb import bus_pb2
-from arcoord.common.telemetry import stamp
+from arcoord.common.telemetry import RateLimitedLog, stamp
 from arcoord.device.sdk import DeviceClient, DeviceClock
-from arcoord.gateway.testing import imu_slice, wait_until
+from arcoord.gateway import testing
+from arcoord.gateway.testing import RawDevice, imu_slice, wait_until
 
 REJECTED = "arcoord_gateway_datagrams_rejected_total"
 LATENCY = "arcoord_gateway_pose_latency_seconds"
@@ -261,3 +264,49 @@ def test_pose_latency_is_capture_to_sent(gateway, registration, probe_bus, metri
         received = client.get_pose(2.0)
         assert received is not None and received.frame_seq == 2
         assert sample("count") == 1  # no capture on the gateway clock: no latency
+
+
+def test_a_flood_from_many_source_addresses_logs_a_bounded_number_of_lines(gateway, raw_device, metric, caplog):
+    # Spoofed sources: the rate-limited log kept a key and wrote a line for every source address.
+    honest = raw_device("flood", "phone")
+    before = metric(REJECTED, reason="malformed")
+    sources: set[int] = set()
+    with caplog.at_level(logging.WARNING, "arcoord.gateway.service"):
+        for _ in range(2):
+            socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(300)]
+            for sock in socks:
+                sock.bind(("127.0.0.1", 0))
+                sources.add(sock.getsockname()[1])
+                sock.sendto(b"garbage from a spoofed source", ("127.0.0.1", gateway.udp_port))
+            for sock in socks:
+                sock.close()
+        assert wait_until(lambda: metric(REJECTED, reason="malformed") - before == 600, 5.0)
+    lines = [r for r in caplog.records if "rejected (malformed)" in r.getMessage()]
+    assert len(lines) < len(sources) / 2  # not a line per source
+    assert len(lines) <= RateLimitedLog.MAX_KEYS + 1 and len(gateway.gateway._bad) <= RateLimitedLog.MAX_KEYS
+    honest.send(wire.HELLO)  # still served
+    assert wait_until(lambda: gateway.gateway.device_session("flood", "phone").addr is not None, 2.0)
+
+
+def test_detached_sessions_free_their_frames_and_the_oldest_are_evicted(bus_endpoint, metric):
+    evicted_before = metric("arcoord_gateway_detached_sessions_evicted_total")
+    with testing.bus_client(bus_endpoint) as session, testing.running_gateway(
+        session, bus_endpoint, max_detached_sessions=2
+    ) as runner:
+        gateway = runner.gateway
+        sids = []
+        for i in range(4):
+            device = RawDevice(testing.registration_reply(runner, "detach", f"d{i}"))
+            sids.append(device.sid)
+            held = gateway.session(device.sid).reassembler
+            for k in range(3):  # three frames, each one fragment short of complete: held for reassembly
+                count = device.frame(k, 1_000_000_000 + k, bytes(100 * wire.VIDEO_ROOM), skip={0})
+                assert wait_until(lambda: sum(len(p.payloads) for p in held._pending.values()) == (count - 1) * (k + 1),
+                                  3.0)
+            device.close()
+            assert wait_until(lambda: not gateway.session(device.sid).attached, 2.0)
+            # its partial frames (350 kB here, up to ~15 MB) freed at once, not kept until the token expires
+            assert gateway.session(device.sid).reassembler._pending == {}
+        assert [sid for sid in sids if gateway.session(sid) is not None] == sids[2:]
+        assert metric("arcoord_gateway_detached_sessions_evicted_total") - evicted_before == 2
+        assert metric("arcoord_gateway_detached_sessions") == 2
