@@ -114,6 +114,28 @@ def check_store_key(value: str) -> str:
     return value
 
 
+MIN_SECRET_CHARS = 32  # the HS256 key length (RFC 7518 3.2); admin tokens too: `openssl rand -hex 32` gives 64
+MIN_SECRET_DISTINCT_CHARS = 8  # 64 random hex digits hold about 16; "x" * 32 holds 1
+# Every secret value published in this repository (.env.example; the chart and `make demo` generate theirs):
+# a deployment that kept one accepts tokens anyone can forge. Words such placeholders are made of, too.
+PUBLISHED_SECRETS = frozenset({"replace-me-with-openssl-rand-hex-32"})
+PLACEHOLDER_WORDS = ("replace-me", "replaceme", "change-me", "changeme", "placeholder", "openssl-rand")
+
+
+def check_secret(value: str) -> str:
+    """A signing secret or bearer token strong enough to be one (``ValueError`` with what to do otherwise):
+    at least ``MIN_SECRET_CHARS`` long, not a published placeholder, not one character repeated."""
+    advice = "set one of your own, e.g. `openssl rand -hex 32`"
+    lowered = value.strip().lower()
+    if lowered in PUBLISHED_SECRETS or any(word in lowered for word in PLACEHOLDER_WORDS):
+        raise ValueError(f"is a published placeholder (.env.example), which anyone can use to forge tokens: {advice}")
+    if len(value.encode()) < MIN_SECRET_CHARS:
+        raise ValueError(f"must be at least {MIN_SECRET_CHARS} bytes: {advice}")
+    if len(set(value)) < MIN_SECRET_DISTINCT_CHARS:
+        raise ValueError(f"has under {MIN_SECRET_DISTINCT_CHARS} distinct characters, not a random secret: {advice}")
+    return value
+
+
 def load_settings(cls: type[S], **overrides) -> S:
     """``cls`` built from the environment (and ``overrides``), with one readable error if it cannot be."""
     try:

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 from pydantic import field_validator
 
-from arcoord.common.auth import MIN_SECRET_BYTES
-from arcoord.common.settings import ArcoordSettings
+from arcoord.common.settings import ArcoordSettings, check_secret
 
 
 class GatewaySettings(ArcoordSettings):
     udp_port: int = 7600  # device datagrams; 0 = pick a free port
     http_port: int = 7601  # WebSocket /v1/ws and /healthz (no /metrics: metrics_port); 0 = pick a free port
-    token_secret: str  # shared with the orchestrator, which issues the tokens
+    token_secret: str  # shared with the orchestrator, which issues the tokens (checked: check_secret)
     public_host: str = ""  # the address devices reach this gateway at, told in the welcome ("" = host)
     max_ws_message_bytes: int = 65536
     hello_timeout_s: float = 10.0  # a WebSocket that sends no hello within this is closed (4401)
@@ -32,9 +31,4 @@ class GatewaySettings(ArcoordSettings):
             raise ValueError("must be greater than 0")
         return value
 
-    @field_validator("token_secret")
-    @classmethod
-    def _long_enough(cls, value: str) -> str:
-        if len(value.encode()) < MIN_SECRET_BYTES:
-            raise ValueError(f"must be at least {MIN_SECRET_BYTES} bytes (HS256 key)")
-        return value
+    _strong_secret = field_validator("token_secret")(check_secret)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import base64
 import contextlib
 import json
+import secrets
 import socket
 import threading
 import time
@@ -26,7 +27,7 @@ from arcoord.common.poses import pose_matrix, set_pose
 from arcoord.gateway.service import GatewayRunner
 from arcoord.gateway.settings import GatewaySettings
 
-TEST_SECRET = "arcoord-test-secret-0123456789-abcdefghij"  # >= 32 bytes, as HS256 wants
+TEST_SECRET = secrets.token_hex(32)  # random per test run, as the settings want a strong secret
 
 
 @contextlib.contextmanager

@@ -9,7 +9,7 @@ from pathlib import Path
 from pydantic import Field, field_validator
 
 from arcoord.common.limits import MAX_ANCHORS_PER_SPACE as MAX_ANCHORS_LIMIT
-from arcoord.common.settings import ArcoordSettings, check_field, check_store_key, empty_is_none
+from arcoord.common.settings import ArcoordSettings, check_field, check_secret, check_store_key, empty_is_none
 from arcoord.selector.settings import SHIPPED_MODELS
 
 DEFAULT_ENGINES = "orbslam3-mono-inertial"
@@ -19,11 +19,11 @@ class OrchestratorSettings(ArcoordSettings):
     """What the orchestrator needs; ``bus.connect`` is what it hands to the services it starts."""
 
     api_port: int = 7700  # REST admin API (and /metrics, /healthz, /docs); 0 = pick a free port
-    token_secret: str = Field(min_length=32)  # HS256 secret shared with the gateway (required, >= 32 bytes)
+    token_secret: str  # HS256 secret shared with the gateway (required; strong: check_secret)
     token_ttl_s: float = Field(default=24 * 3600.0, gt=0)
     backend: str = "local"  # where per-device services run: "local" (OS processes), "static"; later "kubernetes"
-    # Bearer token of the admin API. Unset: the API is open, allowed only with the local backend bound to a
-    # loopback address (a developer's machine); any other backend, or any other address, requires it.
+    # Bearer token of the admin API (strong, as check_secret says). Unset: the API is open, allowed only with the
+    # local backend bound to a loopback address (a developer's machine); any other backend, or address, requires it.
     admin_token: str = Field(default="", validate_default=True)
     api_max_body_bytes: int = Field(default=1 << 20, gt=0)  # larger request bodies get 413, unparsed
     max_devices: int = Field(default=16, ge=1)  # admission: further registrations get 503
@@ -79,6 +79,7 @@ class OrchestratorSettings(ArcoordSettings):
 
     _empty_is_none = field_validator("data_dir", mode="before")(empty_is_none)
     _store_key = field_validator("store_key")(check_store_key)
+    _strong_secret = field_validator("token_secret")(check_secret)
 
     @field_validator("admin_token")
     @classmethod
@@ -92,7 +93,7 @@ class OrchestratorSettings(ArcoordSettings):
                 f"required when the admin API binds {host!r} (ARCOORD_HOST): only a loopback address (127.0.0.1, "
                 "::1, localhost) may serve it open"
             )
-        return value
+        return check_secret(value) if value else value
 
 
 def is_loopback(host: str) -> bool:

@@ -9,6 +9,7 @@ orchestrator's API (SDK, simulator).
 from __future__ import annotations
 
 import contextlib
+import secrets
 import time
 from collections.abc import Iterator
 
@@ -17,7 +18,7 @@ from arcoord.orchestrator.backends.base import ENGINE_PRESETS
 from arcoord.orchestrator.service import OrchestratorRunner
 from arcoord.orchestrator.settings import OrchestratorSettings
 
-ADMIN_TOKEN = "arcoord-test-admin-token"
+ADMIN_TOKEN = secrets.token_hex(32)  # random per test run: the orchestrator refuses weak or published tokens
 
 
 def wait_for(predicate, timeout_s: float = 20.0, what: str = "condition"):

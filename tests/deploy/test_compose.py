@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 from pathlib import Path
 
 import pytest
@@ -87,9 +88,11 @@ def test_zenoh_router_image_matches_the_python_binding(compose_config, deploy):
     assert image == f"eclipse/zenoh:{deploy.pins(REPO / 'requirements.txt')['eclipse-zenoh']}"
 
 
-@pytest.mark.parametrize("service", sorted(SETTINGS))
-def test_environment_builds_the_services_settings(service, compose_config, monkeypatch):
-    """The service's settings class accepts the compose environment (plus the image's ENV) and uses all of it."""
+SECRETS = ("ARCOORD_TOKEN_SECRET", "ARCOORD_ADMIN_TOKEN")  # .env.example's placeholders, to replace
+
+
+def _service_environment(service: str, compose_config: dict, monkeypatch) -> tuple[type, dict]:
+    """The service's settings class, and its compose environment set as the only ARCOORD_* variables."""
     import importlib
 
     module, cls_name = SETTINGS[service].split(":")
@@ -97,14 +100,26 @@ def test_environment_builds_the_services_settings(service, compose_config, monke
         cls = getattr(importlib.import_module(module), cls_name)
     except ModuleNotFoundError as exc:
         pytest.fail(f"{service}: {module} does not exist (yet): {exc}")
-    from arcoord.common.settings import load_settings
-
     env = compose_config["services"][service]["environment"]
     for key in list(os.environ):
         if key.startswith("ARCOORD_"):
             monkeypatch.delenv(key)
     for key, value in env.items():
         monkeypatch.setenv(key, value)
+    return cls, env
+
+
+@pytest.mark.parametrize("service", sorted(SETTINGS))
+def test_environment_builds_the_services_settings(service, compose_config, monkeypatch):
+    """The service's settings class accepts the compose environment (plus the image's ENV) and uses all of it,
+    once the secrets are replaced as .env.example says."""
+    from arcoord.common.settings import load_settings
+
+    cls, env = _service_environment(service, compose_config, monkeypatch)
+    cls_name = cls.__name__
+    for key in SECRETS:
+        if key in env:
+            monkeypatch.setenv(key, secrets.token_hex(32))
     settings = load_settings(cls)
     unknown = sorted(
         key for key in env if key.startswith("ARCOORD_")
@@ -114,6 +129,21 @@ def test_environment_builds_the_services_settings(service, compose_config, monke
     for name in ("space", "device"):  # per-device services have both, the per-space global map a space only
         if name in cls.model_fields:
             assert getattr(settings, name) == env[f"ARCOORD_{name.upper()}"], name
+
+
+@pytest.mark.parametrize("service, variables", [("gateway", SECRETS[:1]), ("orchestrator", SECRETS)])
+def test_the_published_placeholder_secrets_refuse_to_start(service, variables, compose_config, monkeypatch):
+    """With .env.example's secrets left as they ship (anyone could forge tokens), each service that reads one
+    refuses to start and names the variable."""
+    from arcoord.common.errors import SettingsError
+    from arcoord.common.settings import load_settings
+
+    cls, env = _service_environment(service, compose_config, monkeypatch)
+    with pytest.raises(SettingsError) as refused:
+        load_settings(cls)
+    for variable in variables:
+        assert env[variable] == "replace-me-with-openssl-rand-hex-32"  # still the placeholder .env.example ships
+        assert f"{variable}: Value error, is a published placeholder" in str(refused.value)
 
 
 def test_static_pipeline_addresses_match_the_services(compose_config):
@@ -192,10 +222,9 @@ def test_the_static_backend_admits_the_device_with_its_default_engines(compose_c
     from arcoord.orchestrator.settings import OrchestratorSettings
 
     services = compose_config["services"]
-    for key in [k for k in os.environ if k.startswith("ARCOORD_")]:
-        monkeypatch.delenv(key)
-    for key, value in services["orchestrator"]["environment"].items():
-        monkeypatch.setenv(key, value)
+    _service_environment("orchestrator", compose_config, monkeypatch)
+    for key in SECRETS:
+        monkeypatch.setenv(key, secrets.token_hex(32))
     settings = load_settings(OrchestratorSettings).model_copy(update={"start_timeout_s": 0.2})
     default = settings.default_engines
     assert engines_of(default) == tuple(services["selector"]["environment"]["ARCOORD_ENGINES"].split(","))

@@ -7,6 +7,7 @@ import base64
 import importlib
 import json
 import re
+import secrets
 from pathlib import Path
 
 import helm_python as helm
@@ -155,6 +156,19 @@ def test_variants_validate(chart_render):
 def test_short_token_secret_is_refused(chart_render):
     with pytest.raises(helm.HelmError, match="at least 32 bytes"):
         chart_render(merge(VALUES, {"secrets": {"tokenSecret": "short"}}))
+
+
+@pytest.mark.parametrize(
+    "given, refusal",
+    [
+        ({"adminToken": "admin"}, "adminToken must be at least 32"),
+        ({"tokenSecret": "replace-me-with-openssl-rand-hex-32"}, "tokenSecret is a published placeholder"),
+        ({"adminToken": "replace-me-with-openssl-rand-hex-32"}, "adminToken is a published placeholder"),
+    ],
+)
+def test_weak_or_placeholder_secrets_are_refused(chart_render, given, refusal):
+    with pytest.raises(helm.HelmError, match=refusal):
+        chart_render(merge(VALUES, {"secrets": given}))
 
 
 def test_names_ports_and_selectors(chart_render):
@@ -379,7 +393,7 @@ def test_pipeline_pod_has_what_device_plan_gives(chart_render, deploy, tmp_path)
     calibration = DeviceCalibration.from_json(calibration_json)
     vocabulary = tmp_path / "vocabulary.txt"
     vocabulary.write_text("")
-    settings = OrchestratorSettings(token_secret="x" * 32, vocabulary=vocabulary)
+    settings = OrchestratorSettings(token_secret=secrets.token_hex(32), vocabulary=vocabulary)
     containers = {c["name"]: c for c in pipeline_pod(manifests(chart_render))["spec"]["containers"]}
     images = _engine_images(deploy)
     for preset in ENGINE_PRESETS:

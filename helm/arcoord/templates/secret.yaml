@@ -12,6 +12,15 @@ existing Secret is named. */ -}}
 {{- if lt (len $token) 32 }}
 {{- fail "secrets.tokenSecret must be at least 32 bytes (HS256 key)" }}
 {{- end }}
+{{- if lt (len $admin) 32 }}
+{{- fail "secrets.adminToken must be at least 32 characters (e.g. openssl rand -hex 32)" }}
+{{- end }}
+{{- /* The services refuse these at start too (common.settings.check_secret): fail here, not in a crash loop. */ -}}
+{{- range $what, $value := dict "tokenSecret" $token "adminToken" $admin }}
+{{- if regexMatch "(?i)replace-?me|change-?me|placeholder|openssl-rand" $value }}
+{{- fail (printf "secrets.%s is a published placeholder: set one of your own (openssl rand -hex 32) or leave it empty" $what) }}
+{{- end }}
+{{- end }}
 apiVersion: v1
 kind: Secret
 metadata:

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import secrets
+
 import pytest
 
 from arcoord.common import keys
 from arcoord.common.errors import KeyExprError, SettingsError
-from arcoord.common.settings import DeviceServiceSettings, load_settings
+from arcoord.common.settings import DeviceServiceSettings, check_secret, load_settings
 
 
 def test_keys_follow_the_bus_contract():
@@ -52,3 +54,23 @@ def test_missing_and_invalid_settings_name_their_variables(monkeypatch):
         load_settings(DeviceServiceSettings)
     message = str(info.value)
     assert "ARCOORD_SPACE" in message and "ARCOORD_DEVICE" in message and "ARCOORD_GRPC_PORT" in message
+
+
+@pytest.mark.parametrize(
+    "weak, why",
+    [
+        ("replace-me-with-openssl-rand-hex-32", "published placeholder"),  # .env.example's, 35 bytes
+        ("Replace-Me-with-a-real-secret-0123456789", "published placeholder"),
+        ("changeme-changeme-changeme-changeme", "published placeholder"),
+        ("too-short-0123456789", "at least 32 bytes"),
+        ("x" * 64, "distinct characters"),
+    ],
+)
+def test_weak_and_published_secrets_are_refused(weak, why):
+    with pytest.raises(ValueError, match=why):
+        check_secret(weak)
+
+
+def test_random_secrets_pass_the_strength_check():
+    for _ in range(100):
+        assert check_secret(secrets.token_hex(32)) and check_secret(secrets.token_urlsafe(32))

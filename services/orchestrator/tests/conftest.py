@@ -3,6 +3,7 @@ backend (real child processes), a registration body, process checks, and an ORB 
 
 from __future__ import annotations
 
+import secrets
 from collections.abc import Callable, Iterator
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from arcoord.orchestrator.backends import Backend, create_backend
 from arcoord.orchestrator.service import OrchestratorRunner
 from arcoord.orchestrator.settings import OrchestratorSettings
 
-TOKEN_SECRET = "test-secret-of-at-least-32-bytes!!"
+TOKEN_SECRET = secrets.token_hex(32)
 
 
 @pytest.fixture

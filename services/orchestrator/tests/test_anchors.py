@@ -6,6 +6,7 @@ from __future__ import annotations
 import base64
 import json
 import os
+import secrets
 import signal
 
 import numpy as np
@@ -19,7 +20,7 @@ from arcoord.orchestrator import api as api_module
 from arcoord.orchestrator.mapclient import AnchorRefusedError
 from arcoord.orchestrator.testing import StandInGlobalMap, StandInPipeline, wait_for
 
-ADMIN = "anchors-admin-token"
+ADMIN = secrets.token_hex(32)
 POSE = {"position_m": [0.5, -0.25, 2.0], "quat_wxyz": [1.0, 0.0, 0.0, 0.0]}
 
 

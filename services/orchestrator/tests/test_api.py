@@ -16,7 +16,7 @@ from pydantic import ValidationError
 
 from arcoord.common import auth
 from arcoord.common.telemetry import metric_values
-from arcoord.orchestrator.testing import wait_for
+from arcoord.orchestrator.testing import ADMIN_TOKEN, wait_for
 
 
 def test_register_get_configure_delete(api, registration, token_secret, alive):
@@ -136,7 +136,7 @@ def test_missing_field_is_422(api, registration):
 
 
 def test_admin_token_enforced(serve, registration):
-    api = serve(admin_token="admin-secret")
+    api = serve(admin_token=ADMIN_TOKEN)
     anonymous = api.http.__class__(base_url=api.runner.url)
     wrong = api.http.__class__(base_url=api.runner.url, headers={"Authorization": "Bearer nope"})
     with anonymous, wrong:
@@ -260,7 +260,7 @@ def refused(reason: str) -> float:
 
 
 def test_an_anonymous_body_is_refused_before_it_is_read(serve):
-    api = serve(admin_token="admin-secret")
+    api = serve(admin_token=ADMIN_TOKEN)
     before = refused("unauthorized")
     # 64 MiB declared, 1 KiB sent: the 401 must come now, not after the server waited for the rest to parse it
     answer = raw_exchange(api.runner.url, post_head("/v1/devices", 64 << 20) + b"{" + b" " * 1023)
@@ -279,13 +279,13 @@ def test_an_anonymous_body_is_refused_before_it_is_read(serve):
 
 
 def test_a_body_over_the_limit_is_413_whether_declared_or_streamed(serve, registration):
-    api = serve(admin_token="admin-secret", api_max_body_bytes=64 << 10)
+    api = serve(admin_token=ADMIN_TOKEN, api_max_body_bytes=64 << 10)
     before = refused("body_too_large")
-    declared = raw_exchange(api.runner.url, post_head("/v1/devices", 64 << 20, "admin-secret") + b"{")
+    declared = raw_exchange(api.runner.url, post_head("/v1/devices", 64 << 20, ADMIN_TOKEN) + b"{")
     assert declared.startswith(b"HTTP/1.1 413"), declared[:200]
     chunk = b" " * (16 << 10)
     streamed_body = b"".join(b"%x\r\n%s\r\n" % (len(chunk), chunk) for _ in range(6))  # 96 KiB, no length given
-    streamed = raw_exchange(api.runner.url, post_head("/v1/devices", 0, "admin-secret", chunked=True) + streamed_body)
+    streamed = raw_exchange(api.runner.url, post_head("/v1/devices", 0, ADMIN_TOKEN, chunked=True) + streamed_body)
     assert streamed.startswith(b"HTTP/1.1 413"), streamed[:200]
     reply = api.http.post("/v1/devices", content=b"x" * (65 << 10), headers={"Content-Type": "application/json"})
     assert reply.status_code == 413 and "ARCOORD_API_MAX_BODY_BYTES" in reply.json()["detail"]
@@ -300,4 +300,4 @@ def test_an_open_api_may_bind_only_a_loopback_address(make_settings):
             make_settings(host=host)
     for host in ("127.0.0.1", "127.0.0.2", "::1", "localhost"):
         assert make_settings(host=host).admin_token == ""
-    assert make_settings(host="0.0.0.0", admin_token="admin-secret").host == "0.0.0.0"
+    assert make_settings(host="0.0.0.0", admin_token=ADMIN_TOKEN).host == "0.0.0.0"

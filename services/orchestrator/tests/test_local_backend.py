@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import secrets
 import signal
 import socket
 import subprocess
@@ -118,12 +119,12 @@ def test_settings_errors_name_the_variable(monkeypatch):
     monkeypatch.delenv("ARCOORD_TOKEN_SECRET", raising=False)
     with pytest.raises(SettingsError, match="ARCOORD_TOKEN_SECRET"):
         load_settings(OrchestratorSettings)
-    monkeypatch.setenv("ARCOORD_TOKEN_SECRET", "x" * 32)
+    monkeypatch.setenv("ARCOORD_TOKEN_SECRET", secrets.token_hex(32))
     monkeypatch.setenv("ARCOORD_BACKEND", "kubernetes")
     with pytest.raises(SettingsError, match="ARCOORD_ADMIN_TOKEN: .*required with the 'kubernetes' backend"):
         load_settings(OrchestratorSettings)
     monkeypatch.setenv("ARCOORD_BACKEND", "nowhere")
-    monkeypatch.setenv("ARCOORD_ADMIN_TOKEN", "admin")
+    monkeypatch.setenv("ARCOORD_ADMIN_TOKEN", secrets.token_hex(32))
     with pytest.raises(OrchestratorError, match="not a backend"):
         create_backend(load_settings(OrchestratorSettings))
 
@@ -138,7 +139,7 @@ def test_children_die_with_a_killed_orchestrator(router_endpoint, calibration, t
         from arcoord.orchestrator.settings import OrchestratorSettings
 
         settings = OrchestratorSettings(
-            token_secret="x" * 32, bus={{"mode": "client", "connect": {router_endpoint!r}}},
+            token_secret={secrets.token_hex(32)!r}, bus={{"mode": "client", "connect": {router_endpoint!r}}},
             run_dir={str(tmp_path / "run")!r},
         )
         backend = create_backend(settings)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import re
+import secrets
 import signal
 import subprocess
 import sys
@@ -45,7 +46,7 @@ def test_local_stack_registers_a_device_the_gateway_accepts(calibration, tmp_pat
 
 
 def test_local_stack_admin_token(calibration, no_children_left):
-    with LocalStack(gateway=False, admin_token="admin-secret") as stack:
+    with LocalStack(gateway=False, admin_token=secrets.token_hex(32)) as stack:
         assert httpx.get(f"{stack.api_url}/v1/devices", timeout=5).status_code == 401
         with stack.client() as client:
             assert client.get("/v1/devices").json() == []

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import secrets
 import time
 from collections.abc import Callable, Iterator
 
@@ -12,7 +13,7 @@ from arcoord.orchestrator.backends import create_backend
 from arcoord.orchestrator.backends import static as static_backend
 from arcoord.orchestrator.testing import StandInGlobalMap, StandInPipeline, wait_for
 
-ADMIN = "static-admin-token"
+ADMIN = secrets.token_hex(32)
 ENGINE = "orbslam3-mono-inertial"
 NAMES = ("decoder", f"engine:{ENGINE}", "selector")
 
