@@ -87,6 +87,11 @@ def keyframe_request(space: str, device: str) -> str:
     return f"{_device(space, device)}/control/keyframe_request"
 
 
+def admission(space: str, device: str) -> str:
+    """The device's current registration (the orchestrator puts it and answers queries on it; gateways read it)."""
+    return f"{_device(space, device)}/admission"
+
+
 def alignment(space: str, device: str, engine: str, epoch: int) -> str:
     if int(epoch) < 0:
         raise KeyExprError(f"map epoch {epoch} is negative")
@@ -142,6 +147,7 @@ def parse_map_key(key: str) -> tuple[str, str, str]:
 ALL_SELECTED_POSES = f"{ROOT}/*/*/pose"
 ALL_KEYFRAME_REQUESTS = f"{ROOT}/*/*/control/keyframe_request"
 ALL_ANCHORS = f"{ROOT}/*/{MAP}/anchors/*"
+ALL_ADMISSIONS = f"{ROOT}/*/*/admission"
 
 
 def parse_device_key(key: str) -> tuple[str, str, str]:

@@ -32,6 +32,7 @@ from arcoord.gateway.service import (
     TOKENS_REJECTED,
     WS_MESSAGES_DROPPED,
     WS_REJECTED,
+    AdmissionUnavailable,
     DeviceSession,
     Gateway,
 )
@@ -44,6 +45,7 @@ CLOSE_NO_COMMON_PROTOCOL = 4406  # the hello's protocols and the gateway's share
 CLOSE_TOO_LARGE = 1009
 CLOSE_UNSUPPORTED = 1003  # binary messages
 CLOSE_POLICY = 1008  # JSON nested deeper than any control message
+CLOSE_TRY_AGAIN = 1013  # no orchestrator answered whether the token is admitted
 
 
 class _Closed(Exception):
@@ -120,6 +122,9 @@ class _Connection:
             await self._reject("no_hello", CLOSE_UNAUTHORIZED, "the first message must be a hello with a token")
         try:
             claims = self.gateway.authenticate(message.get("token"))
+            await self.gateway.check_admission(claims)
+        except AdmissionUnavailable as exc:
+            await self._reject(exc.reason, CLOSE_TRY_AGAIN, str(exc))
         except TokenRejected as exc:
             self._bad.warning(f"token:{exc.reason}", "WebSocket %s: %s", self.peer, exc)
             await self._close(CLOSE_UNAUTHORIZED, str(exc))

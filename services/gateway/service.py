@@ -11,6 +11,10 @@ space (one subscription for all) goes to that space's version 2 devices only; a 
 become Zenoh queries to its space's global map, on a key naming the session's space and device, whose
 answers Zenoh's callback threads hand back to the loop (nothing waits on the loop).
 
+A token is admitted only while it is its device's current registration: each hello asks the orchestrator
+(a Zenoh query of the device's admission key), and the orchestrator's announcements on those keys close, at
+once, every session of a device unregistered or registered again (``arcoord.common.admission``).
+
 ``main(settings, session)`` runs it until SIGTERM/SIGINT; ``GatewayRunner`` runs it in a thread of
 another process (tests, ``arcoord up``).
 """
@@ -32,7 +36,7 @@ import uvicorn
 import zenoh
 from prometheus_client import Counter, Gauge, Histogram
 
-from arcoord.common import keys, wire
+from arcoord.common import admission, keys, wire
 from arcoord.common.auth import Claims, TokenRejected, session_key, verify_token
 from arcoord.common.bus import parse, realtime_publisher
 from arcoord.common.clock import ClockModel
@@ -95,6 +99,13 @@ SESSIONS = Gauge("arcoord_gateway_sessions", "Devices connected")
 DETACHED_SESSIONS = Gauge(
     "arcoord_gateway_detached_sessions", "Sessions kept without a connection (replay state, until the token expires)"
 )
+SESSIONS_REVOKED = Counter(
+    "arcoord_gateway_sessions_revoked_total",
+    "Sessions closed or forgotten because their device was unregistered or registered again",
+)
+ADMISSIONS_DROPPED = Counter(
+    "arcoord_gateway_admissions_dropped_total", "Admission records from the bus not usable (malformed)"
+)
 SESSIONS_EVICTED = Counter(
     "arcoord_gateway_detached_sessions_evicted_total",
     "Detached sessions forgotten before their token expired: the oldest, beyond ARCOORD_MAX_DETACHED_SESSIONS",
@@ -126,6 +137,16 @@ ANCHOR_REQUEST_LATENCY = Histogram(
 
 class UnknownSession(AuthError):
     reason = "unknown_session"
+
+
+class AdmissionUnavailable(AuthError):
+    """No orchestrator answered whether a token's session is its device's current one (close 1013)."""
+
+    reason = "admission_unavailable"
+
+
+# Announced sessions remembered: needed only between a hello's query and its attach, so the oldest may go.
+MAX_ADMISSIONS_KEPT = 65536
 
 
 @dataclass
@@ -222,6 +243,8 @@ class Gateway:
         self.bus = session
         self._sessions: dict[int, DeviceSession] = {}
         self._detached: OrderedDict[int, None] = OrderedDict()  # sids of the detached sessions, oldest first
+        # (space, device) -> the session id the orchestrator last announced (0: not registered), newest last
+        self._announced: OrderedDict[tuple[str, str], int] = OrderedDict()
         self._by_device: dict[tuple[str, str], DeviceSession] = {}
         self._by_space: dict[str, dict[str, DeviceSession]] = {}  # the attached sessions of each space, by device
         self._connections = 0
@@ -243,6 +266,7 @@ class Gateway:
             self.bus.declare_subscriber(keys.ALL_SELECTED_POSES, self._on_pose_sample),
             self.bus.declare_subscriber(keys.ALL_KEYFRAME_REQUESTS, self._on_keyframe_request_sample),
             self.bus.declare_subscriber(keys.ALL_ANCHORS, self._on_anchor_sample),
+            self.bus.declare_subscriber(keys.ALL_ADMISSIONS, self._on_admission_sample),
         ]
         log.info("gateway: UDP on %s:%d", self.settings.host, self.udp_port)
 
@@ -283,6 +307,68 @@ class Gateway:
         except TokenRejected as exc:
             TOKENS_REJECTED.labels(exc.reason).inc()
             raise
+
+    async def check_admission(self, claims: Claims) -> None:
+        """Return if ``claims`` are of their device's current registration, as the orchestrator answers;
+        ``TokenRejected("revoked")`` if not, ``AdmissionUnavailable`` if no orchestrator answers."""
+        space, device = claims.space, claims.device
+        answered = asyncio.get_running_loop().create_future()
+        replies: list = []
+
+        def end() -> None:  # a Zenoh thread, once the query is over
+            self._call_soon(lambda: answered.done() or answered.set_result(None))
+
+        timeout_s = self.settings.admission_timeout_s
+        try:
+            self.bus.get(  # every answer (by default Zenoh keeps one reply per key)
+                keys.admission(space, device), zenoh.handlers.Callback(replies.append, end), timeout=timeout_s,
+                consolidation=zenoh.ConsolidationMode.NONE,
+            )
+            await asyncio.wait_for(answered, timeout_s + REQUEST_GRACE_S)
+        except (zenoh.ZError, TimeoutError) as exc:
+            raise AdmissionUnavailable(f"the admission query of {space}/{device} failed: {exc}") from None
+        current = set()
+        for reply in replies:
+            if reply.ok is not None:
+                try:
+                    current.add(admission.decode(reply.ok).session_id)
+                except BusError as exc:
+                    ADMISSIONS_DROPPED.inc()
+                    self._bad.warning("admission:malformed", "admission reply dropped: %s", exc)
+        if not current:
+            raise AdmissionUnavailable(f"no orchestrator answered whether {space}/{device} is registered")
+        # An announcement newer than the answer may have come meanwhile (the attach follows without a wait).
+        announced = self._announced.get((space, device), claims.sid)
+        if claims.sid not in current or announced != claims.sid:
+            TOKENS_REJECTED.labels("revoked").inc()
+            raise TokenRejected("revoked", "token revoked: its device was unregistered or registered again")
+
+    def _on_admission_sample(self, sample: zenoh.Sample) -> None:  # a Zenoh thread
+        try:
+            record = admission.decode(sample)
+        except BusError as exc:
+            ADMISSIONS_DROPPED.inc()
+            self._bad.warning("admission:malformed", "admission on %s dropped: %s", sample.key_expr, exc)
+            return
+        self._call_soon(self._admission_changed, record.space, record.device, record.session_id)
+
+    def _admission_changed(self, space: str, device: str, session_id: int) -> None:
+        """The orchestrator announced the device's current session (0: none): every other one of it goes."""
+        self._announced[(space, device)] = session_id
+        self._announced.move_to_end((space, device))
+        while len(self._announced) > MAX_ADMISSIONS_KEPT:
+            self._announced.popitem(last=False)
+        stale = [s for s in self._sessions.values() if (s.space, s.device) == (space, device) and s.sid != session_id]
+        for session in stale:
+            if session.attached:
+                session.send({"type": "_close", "code": 4401, "reason": "token revoked: the device was "
+                              "unregistered or registered again"})
+                self._release(session)
+            del self._sessions[session.sid]
+            self._detached.pop(session.sid, None)
+            SESSIONS_REVOKED.inc()
+            log.info("device %s/%s: session %d revoked by the orchestrator", space, device, session.sid)
+        DETACHED_SESSIONS.set(len(self._detached))
 
     def attach(self, claims: Claims, protocol: int = 1) -> tuple[DeviceSession, int]:
         """Make ``claims``' session live for a new WebSocket connection speaking ``protocol``; (session, connection id).

@@ -23,8 +23,11 @@ class GatewaySettings(ArcoordSettings):
     # Sessions kept without a connection (replay state for a reconnect, a few KB each); beyond this the oldest
     # is forgotten, so a churn of tokens cannot grow the gateway without bound.
     max_detached_sessions: int = 1024
+    admission_timeout_s: float = 2.0  # a hello's query to the orchestrator unanswered this long: close 1013
 
-    @field_validator("anchor_request_timeout_s", "max_outstanding_anchor_requests", "max_detached_sessions")
+    @field_validator(
+        "anchor_request_timeout_s", "max_outstanding_anchor_requests", "max_detached_sessions", "admission_timeout_s"
+    )
     @classmethod
     def _positive(cls, value):
         if not value > 0:

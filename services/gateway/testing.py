@@ -12,6 +12,7 @@ import secrets
 import socket
 import threading
 import time
+import weakref
 from collections.abc import Callable, Iterator
 
 import numpy as np
@@ -19,6 +20,7 @@ import zenoh
 from websockets.sync.client import connect as ws_connect
 
 from arcoord.common import keys, wire
+from arcoord.common.admission import AdmissionBoard
 from arcoord.common.auth import issue_session
 from arcoord.common.bus import client_settings, open_session, router_settings
 from arcoord.common.net import free_port
@@ -53,21 +55,38 @@ def gateway_settings(endpoint: str, **overrides) -> GatewaySettings:
     return GatewaySettings(**values)
 
 
+_BOARDS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()  # running gateway -> its stand-in admissions
+
+
 @contextlib.contextmanager
-def running_gateway(session: zenoh.Session, endpoint: str, **overrides) -> Iterator[GatewayRunner]:
+def running_gateway(
+    session: zenoh.Session, endpoint: str, admissions: bool = True, **overrides
+) -> Iterator[GatewayRunner]:
+    """A gateway, and (``admissions``) the orchestrator's ``AdmissionBoard`` on the same bus, which
+    ``registration_reply`` admits its devices to (a test with a real orchestrator passes False)."""
+    board = AdmissionBoard(session) if admissions else None
     runner = GatewayRunner(gateway_settings(endpoint, **overrides), session).start()
+    if board is not None:
+        _BOARDS[runner] = board
     try:
         yield runner
     finally:
         runner.stop()
+        if board is not None:
+            board.close()
 
 
 def registration_reply(
     runner: GatewayRunner | None, space: str, device: str, ttl_s: float = 3600, secret: str = TEST_SECRET,
-    udp_port: int = 0, ws_url: str = "",
+    udp_port: int = 0, ws_url: str = "", admissions: AdmissionBoard | None = None,
 ) -> dict:
-    """The orchestrator's ``POST /v1/devices`` reply for a device at ``runner``'s gateway (or the given ports)."""
+    """The orchestrator's ``POST /v1/devices`` reply for a device at ``runner``'s gateway (or the given ports),
+    admitted as the orchestrator does to ``admissions`` (by default the board ``running_gateway`` runs beside
+    ``runner``): the device's other sessions are revoked."""
     grant = issue_session(secret, space, device, ttl_s)
+    board = admissions or (_BOARDS.get(runner) if runner is not None else None)
+    if board is not None:
+        board.admit(space, device, grant.session_id, grant.expires_at)
     return {
         "space": space, "device": device, "token": grant.token, "session_id": grant.session_id,
         "session_key": grant.session_key_b64,

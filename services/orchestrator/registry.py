@@ -7,8 +7,11 @@ default quotas when it does not exist, and is refused (``QuotaError``) when the 
 
 A registration reserves the device id, starts its services on the backend, and issues the session
 (id, token, key) the device presents to the gateway. The token is a JWT the gateway verifies with the
-shared secret; the session key is derived from the secret and the session id, never stored. Registrations
-are not stored: a device registers again after an orchestrator restart (its services ended with it).
+shared secret; the session key is derived from the secret and the session id, never stored. The session id
+of each device's current registration is announced on the bus (``AdmissionBoard``): gateways admit no other
+token of the device, so a token stops working when its device is unregistered or registered again.
+Registrations are not stored: a device registers again after an orchestrator restart (its services ended
+with it, and the restarted orchestrator admits none of the old tokens).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ import grpc
 from prometheus_client import Counter, Gauge
 
 from arcoord.common import auth
+from arcoord.common.admission import AdmissionBoard
 from arcoord.common.control import ControlError, configure, stats
 from arcoord.common.errors import OrchestratorError
 from arcoord.common.pb import bus_pb2, control_pb2
@@ -104,9 +108,10 @@ class Forgotten:
 class DeviceRegistry:
     """Spaces and registrations; thread-safe. ``close()`` stops every device and global map."""
 
-    def __init__(self, backend: Backend, settings: OrchestratorSettings):
+    def __init__(self, backend: Backend, settings: OrchestratorSettings, admissions: AdmissionBoard | None = None):
         self.backend = backend
         self._settings = settings
+        self._admissions = admissions  # None: nothing announced (tests of the registry alone)
         data_dir = backend.data_dir
         self._records = SpaceRecords(data_dir / STORE_FILE if data_dir is not None else None, settings.store_key)
         self._registrations: dict[DeviceId, Registration] = {}
@@ -203,6 +208,7 @@ class DeviceRegistry:
                 devices = [d for d in self._registrations if d.space == name]
                 for device_id in devices:
                     del self._registrations[device_id]
+                    self._revoke(device_id)
             for device_id in devices:
                 try:
                     self.backend.stop_device(device_id)
@@ -321,6 +327,7 @@ class DeviceRegistry:
                 deleted = self._spaces.get(spec.space) is not space
                 if not deleted:
                     self._registrations[device_id] = registration
+                    self._admit(registration)  # under the lock: an unregistration cannot announce in between
             if deleted:
                 self.backend.stop_device(device_id)
                 REGISTRATIONS.labels("failed").inc()
@@ -338,6 +345,8 @@ class DeviceRegistry:
         and returned, not raised)."""
         with self._lock:
             registration = self._registrations.pop(device_id, None)
+            if registration is not None:
+                self._revoke(device_id)  # first: the gateways close its session while its services stop
         if registration is None:
             raise UnknownDeviceError(f"no device {device_id}")
         self.backend.stop_device(device_id)
@@ -400,8 +409,19 @@ class DeviceRegistry:
         except grpc.RpcError as exc:
             raise ControlError(f"{device_id}: {service} ({target.grpc}) Configure failed: {exc.code().name}") from None
 
+    def _admit(self, registration: Registration) -> None:
+        if self._admissions is not None:
+            spec = registration.spec
+            self._admissions.admit(spec.space, spec.device, registration.session_id, int(registration.expires_at))
+
+    def _revoke(self, device_id: DeviceId) -> None:
+        if self._admissions is not None:
+            self._admissions.revoke(device_id.space, device_id.device)
+
     def close(self) -> None:
         with self._lock:
+            for device_id in self._registrations:
+                self._revoke(device_id)
             self._registrations.clear()
         self.backend.close()
         self._records.close()

@@ -2,11 +2,13 @@
 
 ``OrchestratorRunner`` serves the API from a background thread, so another process (``arcoord up``,
 tests, the demo) can embed it; port 0 binds an ephemeral port (``runner.port``). Starting it serves the spaces
-of its store again (their global maps started) before the API answers.
+of its store again (their global maps started) before the API answers. It joins the bus (``settings.bus``) to
+announce which session of each device is admitted (``arcoord.common.admission``), what the gateways check.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import signal
 import socket
@@ -15,7 +17,9 @@ import time
 
 import uvicorn
 
-from arcoord.common.errors import OrchestratorError
+from arcoord.common.admission import AdmissionBoard
+from arcoord.common.bus import open_session
+from arcoord.common.errors import BusError, OrchestratorError
 from arcoord.common.net import bind_socket
 from arcoord.common.service import wait_signalled
 from arcoord.common.telemetry import setup_logging
@@ -36,9 +40,17 @@ class OrchestratorRunner:
     def __init__(self, settings: OrchestratorSettings, backend: Backend | None = None):
         self.settings = settings
         self.backend = backend or create_backend(settings)
+        self._bus = contextlib.ExitStack()
         try:
-            self.registry = DeviceRegistry(self.backend, settings)
+            try:
+                session = self._bus.enter_context(open_session(settings.bus))
+            except BusError as exc:
+                raise OrchestratorError(f"orchestrator: {exc} (gateways learn the devices' admissions there)") from None
+            self.admissions = AdmissionBoard(session)
+            self._bus.callback(self.admissions.close)
+            self.registry = DeviceRegistry(self.backend, settings, self.admissions)
         except BaseException:
+            self._bus.close()
             self.backend.close()
             raise
         self.app = create_app(settings, self.registry)
@@ -57,12 +69,14 @@ class OrchestratorRunner:
             sock = bind_socket(socket.SOCK_STREAM, host, self.settings.api_port)
         except OSError as exc:
             self.registry.close()
+            self._bus.close()
             raise OrchestratorError(f"cannot bind the orchestrator API to {host}:{self.settings.api_port}: {exc}")
         try:
             self.registry.restore_spaces()
         except BaseException:
             sock.close()
             self.registry.close()
+            self._bus.close()
             raise
         self.port = sock.getsockname()[1]
         config = uvicorn.Config(
@@ -97,6 +111,7 @@ class OrchestratorRunner:
             self._thread.join(timeout=self.settings.stop_grace_s + 15.0)
         # Normally done by the app's lifespan already; idempotent, and covers a server that never started.
         self.registry.close()
+        self._bus.close()
 
     def __enter__(self) -> OrchestratorRunner:
         return self.start()

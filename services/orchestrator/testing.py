@@ -13,7 +13,9 @@ import secrets
 import time
 from collections.abc import Iterator
 
+from arcoord.common.bus import client_settings, open_router
 from arcoord.common.control import ControlServer
+from arcoord.common.net import free_port
 from arcoord.orchestrator.backends.base import ENGINE_PRESETS
 from arcoord.orchestrator.service import OrchestratorRunner
 from arcoord.orchestrator.settings import OrchestratorSettings
@@ -97,13 +99,20 @@ def static_orchestrator(
 ) -> Iterator[tuple[OrchestratorRunner, StandInPipeline]]:
     """A served orchestrator (ephemeral port) whose static backend admits ``space/device`` with the engines of
     ``preset``, at a serving ``StandInPipeline`` (and the space's ``StandInGlobalMap``); ``settings``
-    (``token_secret`` at least) go to its settings."""
-    with StandInPipeline(space, device, preset) as pipeline, StandInGlobalMap(space) as globalmap:
+    (``token_secret`` at least) go to its settings. It announces admissions on ``settings["bus"]`` (the bus of the
+    gateway the device connects to), else on a loopback router of its own."""
+    with contextlib.ExitStack() as stack:
+        pipeline = stack.enter_context(StandInPipeline(space, device, preset))
+        globalmap = stack.enter_context(StandInGlobalMap(space))
+        if "bus" not in settings:
+            endpoint = f"tcp/127.0.0.1:{free_port()}"
+            stack.enter_context(open_router(endpoint))
+            settings["bus"] = client_settings(endpoint)
         pipeline.serve()
         values = dict(
             api_port=0, backend="static", admin_token=admin_token, default_engines=preset,
             static_device=f"{space}/{device}", static_services=pipeline.setting,
             static_globalmaps=globalmap.setting, start_timeout_s=5.0,
         )
-        with OrchestratorRunner(OrchestratorSettings(**(values | settings))) as runner:
-            yield runner, pipeline
+        runner = stack.enter_context(OrchestratorRunner(OrchestratorSettings(**(values | settings))))
+        yield runner, pipeline

@@ -432,3 +432,15 @@ class KeyframeRequest(_message.Message):
     header: Header
     reason: str
     def __init__(self, header: _Optional[_Union[Header, _Mapping]] = ..., reason: _Optional[str] = ...) -> None: ...
+
+class Admission(_message.Message):
+    __slots__ = ("space", "device", "session_id", "expires_at")
+    SPACE_FIELD_NUMBER: _ClassVar[int]
+    DEVICE_FIELD_NUMBER: _ClassVar[int]
+    SESSION_ID_FIELD_NUMBER: _ClassVar[int]
+    EXPIRES_AT_FIELD_NUMBER: _ClassVar[int]
+    space: str
+    device: str
+    session_id: int
+    expires_at: int
+    def __init__(self, space: _Optional[str] = ..., device: _Optional[str] = ..., session_id: _Optional[int] = ..., expires_at: _Optional[int] = ...) -> None: ...

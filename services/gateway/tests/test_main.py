@@ -9,6 +9,7 @@ import sys
 
 import httpx
 
+from arcoord.common.admission import AdmissionBoard
 from arcoord.common.net import free_port
 from arcoord.device.sdk import DeviceClient
 from arcoord.gateway import testing
@@ -35,14 +36,17 @@ def test_the_process_serves_until_sigterm(bus_endpoint):
                 return False
 
         assert wait_until(healthy, 10.0), process.stdout.read() if process.poll() is not None else "no answer"
-        reply = testing.registration_reply(None, "proc", "phone", udp_port=udp_port,
-                                           ws_url=f"ws://127.0.0.1:{http_port}/v1/ws")
-        with DeviceClient(reply) as client:
-            assert client.welcome["udp"]["port"] == udp_port
-            # Metrics on the metrics port only, not on the device-facing HTTP port.
-            metrics = httpx.get(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).text
-            assert "arcoord_gateway_sessions 1.0" in metrics and "arcoord_gateway_pose_latency_seconds" in metrics
-            assert httpx.get(f"http://127.0.0.1:{http_port}/metrics", timeout=5).status_code == 404
+        with testing.bus_client(bus_endpoint) as bus:
+            board = AdmissionBoard(bus)  # the orchestrator's part: the gateway admits only what it announces
+            reply = testing.registration_reply(None, "proc", "phone", udp_port=udp_port,
+                                               ws_url=f"ws://127.0.0.1:{http_port}/v1/ws", admissions=board)
+            with DeviceClient(reply) as client:
+                assert client.welcome["udp"]["port"] == udp_port
+                # Metrics on the metrics port only, not on the device-facing HTTP port.
+                metrics = httpx.get(f"http://127.0.0.1:{metrics_port}/metrics", timeout=5).text
+                assert "arcoord_gateway_sessions 1.0" in metrics and "arcoord_gateway_pose_latency_seconds" in metrics
+                assert httpx.get(f"http://127.0.0.1:{http_port}/metrics", timeout=5).status_code == 404
+            board.close()
         process.send_signal(signal.SIGTERM)
         assert process.wait(10) == 0, process.stdout.read()[-3000:]
     finally:

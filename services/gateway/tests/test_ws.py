@@ -153,12 +153,12 @@ def test_a_newer_connection_of_the_device_replaces_the_older(gateway, registrati
     assert wait_until(lambda: gateway.gateway.device_session("ws", "twice") is None, 2.0)
 
 
-def test_the_same_device_with_a_new_session_replaces_the_old_one(gateway, registration):
+def test_the_same_device_registered_again_revokes_the_old_session(gateway, registration):
     old = DeviceClient(registration("ws", "renewed")).connect()
     try:
-        reply = registration("ws", "renewed")
+        reply = registration("ws", "renewed")  # its registration is announced: the old session goes at once
+        assert wait_until(lambda: old.close_code == 4401, 3.0)
         with DeviceClient(reply):
-            assert wait_until(lambda: old.close_code == 4409, 3.0)
             assert gateway.gateway.device_session("ws", "renewed").sid == reply["session_id"]
     finally:
         old.close()
@@ -172,3 +172,17 @@ def test_healthz_and_no_metrics_on_the_device_port(gateway, registration):
         assert httpx.get(f"{gateway.http_url}/metrics", timeout=5).status_code == 404
         values = metric_values()
         assert values["arcoord_gateway_sessions"] >= 1 and "arcoord_gateway_datagrams_received_total" in values
+
+
+def test_a_hello_no_orchestrator_can_vouch_for_is_closed_1013_and_counted(metric):
+    before = metric(WS_REJECTED, reason="admission_unavailable")
+    with testing.loopback_bus() as endpoint, testing.bus_client(endpoint) as session, testing.running_gateway(
+        session, endpoint, admissions=False, admission_timeout_s=0.3
+    ) as runner:
+        reply = testing.registration_reply(runner, "ws", "alone")  # a valid signature, but nobody admitted it
+        with connect(runner.ws_url) as ws:
+            ws.send(json.dumps({"type": "hello", "token": reply["token"]}))
+            code, reason = closed_with(ws)
+            assert code == 1013 and "registered" in reason
+        assert runner.gateway.device_session("ws", "alone") is None
+    assert metric(WS_REJECTED, reason="admission_unavailable") - before == 1

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from arcoord.common import keys
+from arcoord.common.bus import client_settings
 from arcoord.common.datasets.euroc import read_euroc
 from arcoord.common.pb import bus_pb2
 from arcoord.common.telemetry import stamp
@@ -135,12 +136,12 @@ def test_the_command_line_streams_with_a_saved_registration(gateway, echo, short
     assert simulator_main([str(tmp_path / "nowhere"), "--registration", str(registration)]) == 1
 
 
-def test_the_command_line_registers_at_the_api_with_the_admin_token(gateway, echo, short_sequence, tmp_path,
-                                                                     monkeypatch, capsys):
+def test_the_command_line_registers_at_the_api_with_the_admin_token(gateway, bus_endpoint, echo, short_sequence,
+                                                                     tmp_path, monkeypatch, capsys):
     """--api registers at the real orchestrator API with the token of $ARCOORD_ADMIN_TOKEN or --admin-token."""
     echo("sim", "api")
     with static_orchestrator("sim", "api", token_secret=testing.TEST_SECRET, gateway_udp_port=gateway.udp_port,
-                             gateway_ws_url=gateway.ws_url) as (runner, _):
+                             gateway_ws_url=gateway.ws_url, bus=client_settings(bus_endpoint)) as (runner, _):
         argv = [str(short_sequence), "--api", runner.url, "--space", "sim", "--device", "api", "--frames", "4",
                 "--json", str(tmp_path / "summary.json")]
         monkeypatch.delenv("ARCOORD_ADMIN_TOKEN", raising=False)
