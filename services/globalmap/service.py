@@ -42,6 +42,7 @@ from arcoord.globalmap.retrieval import build_retrieval
 from arcoord.globalmap.settings import GlobalMapSettings
 from arcoord.globalmap.space import AlignmentOut, AnchorRequestIn, SpaceMap, SpaceSettings
 from arcoord.globalmap.store import (
+    MAX_COORDINATE_M,
     MapStoreError,
     PendingKeyframe,
     StoredKeyframe,
@@ -183,7 +184,8 @@ def reply_of(result, space: str) -> bus_pb2.AnchorReply:
 def _unit_quaternion_ok(pose: bus_pb2.Pose) -> bool:
     q = np.array([pose.qw, pose.qx, pose.qy, pose.qz])
     p = np.array([pose.position_m.x, pose.position_m.y, pose.position_m.z])
-    return bool(np.all(np.isfinite(q)) and np.all(np.isfinite(p)) and abs(np.linalg.norm(q) - 1.0) < 1e-3)
+    return bool(np.all(np.isfinite(q)) and np.all(np.isfinite(p)) and np.abs(p).max() <= MAX_COORDINATE_M
+                and np.abs(q).max() < 1.001 and abs(np.linalg.norm(q) - 1.0) < 1e-3)  # fmt: skip
 
 
 class GlobalMapModule:

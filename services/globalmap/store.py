@@ -27,6 +27,8 @@ from arcoord.common.geometry import rotation_from_quat_wxyz
 from arcoord.common.keys import check_id
 
 QUATERNION_TOLERANCE = 1e-3  # |norm(q) - 1| accepted (then normalised)
+# no coordinate of a local map is farther out (finite ones beyond overflow the graph's and the matcher's sums)
+MAX_COORDINATE_M = 1e5
 
 
 class MapStoreError(ArcoordError):
@@ -134,7 +136,9 @@ def transform_of(position_m: Sequence[float], quat_wxyz: Sequence[float], what: 
         raise MapStoreError("bad_pose", f"{what}: position needs 3 values and quaternion 4")
     if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
         raise MapStoreError("bad_pose", f"{what}: not finite (position {p.tolist()}, quaternion {q.tolist()})")
-    norm = float(np.linalg.norm(q))
+    if np.abs(p).max() > MAX_COORDINATE_M:
+        raise MapStoreError("bad_pose", f"{what}: position {p.tolist()} beyond {MAX_COORDINATE_M:g} m")
+    norm = float(np.linalg.norm(q)) if np.abs(q).max() <= 1.0 + QUATERNION_TOLERANCE else np.inf  # no overflow
     if abs(norm - 1.0) > QUATERNION_TOLERANCE:
         raise MapStoreError("bad_quaternion", f"{what}: quaternion norm {norm:.6g} is not 1 (+-{QUATERNION_TOLERANCE})")
     T = np.eye(4)
@@ -212,10 +216,12 @@ def make_keyframe(
         points = np.array(list(landmarks.values()), dtype=float).reshape(len(landmarks), 3)
     except ValueError:
         points = np.full((len(landmarks), 3), np.nan)
-    bad = ~np.all(np.isfinite(points), axis=1)
+    with np.errstate(invalid="ignore"):
+        bad = ~np.all(np.isfinite(points) & (np.abs(points) <= MAX_COORDINATE_M), axis=1)
     if bad.any():
         landmark_id = list(landmarks)[int(np.argmax(bad))]
-        raise MapStoreError("bad_landmarks", f"keyframe {keyframe_id}: landmark {landmark_id} not a finite point")
+        raise MapStoreError("bad_landmarks", f"keyframe {keyframe_id}: landmark {landmark_id} not a finite point "
+                                             f"within {MAX_COORDINATE_M:g} m")  # fmt: skip
     positions = dict(zip(map(int, landmarks), _readonly(points)))  # rows of one read-only array
     intrinsics = tuple(float(v) for v in intrinsics_px)
     if len(intrinsics) != 4 or not all(np.isfinite(intrinsics)) or min(intrinsics[:2]) < 0:

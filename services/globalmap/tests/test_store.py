@@ -90,6 +90,10 @@ def test_a_new_epoch_starts_a_new_map_and_keeps_the_old_ones():
         ({"quat_wxyz": (1.0, 0.0, 0.0, float("inf"))}, "bad_pose"),
         ({"quat_wxyz": (0.0, 0.0, 0.0, 0.0)}, "bad_quaternion"),  # an unset Pose message
         ({"quat_wxyz": (1.0, 0.1, 0.0, 0.0)}, "bad_quaternion"),
+        # finite but far beyond any room: their squares overflow the graph's and the matcher's sums
+        ({"position_m": (0.0, 3e5, 0.0)}, "bad_pose"),
+        ({"quat_wxyz": (1e300, 0.0, 0.0, 0.0)}, "bad_quaternion"),
+        ({"landmarks": {7: (0.0, 1e200, 1.0)}}, "bad_landmarks"),
         ({"descriptors": b"\x00" * 95}, "bad_descriptors"),
         ({"descriptor_bytes": 0, "descriptors": b""}, "bad_descriptors"),
         ({"keypoints_px": [(1.0, float("nan"))] * 3}, "bad_keypoints"),
@@ -100,7 +104,7 @@ def test_a_new_epoch_starts_a_new_map_and_keeps_the_old_ones():
     ],
 )
 def test_invalid_keyframes_are_refused_with_a_reason(overrides, reason):
-    with pytest.raises(MapStoreError) as raised:
+    with np.errstate(all="raise"), pytest.raises(MapStoreError) as raised:  # refused, not computed with first
         keyframe(1, **overrides)
     assert raised.value.reason == reason and isinstance(raised.value, ArcoordError)
 
