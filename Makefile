@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 DATA   ?= data
 
-.PHONY: setup demo test proto suite vocab models up bench clean
+.PHONY: setup demo test proto suite vocab models up bench fuzz clean
 
 $(STAMP): pyproject.toml requirements.txt
 	$(PYTHON) -m venv $(VENV)
@@ -23,6 +23,11 @@ demo: setup
 
 test: setup
 	$(BIN)/python -m pytest -q
+
+# Coverage-guided fuzzing of every parser an outsider reaches, the full run (results/fuzz.json; `make test`
+# runs a short one).
+fuzz: setup
+	$(BIN)/arcoord fuzz --preset full --json results/fuzz.json
 
 # Protobuf + gRPC code from proto/arcoord/v1 into services/common/pb (a test fails when it is stale).
 proto: setup

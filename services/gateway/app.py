@@ -24,9 +24,15 @@ from fastapi import FastAPI, WebSocket
 from arcoord.common.auth import TokenRejected
 from arcoord.common.errors import WireError
 from arcoord.common.telemetry import RateLimitedLog
-from arcoord.gateway.anchors import REQUEST_OPS
 from arcoord.gateway.outbox import Outbox
-from arcoord.gateway.protocol import ANCHOR_PROTOCOL, MessageTooDeep, ProtocolMismatch, negotiate, parse_message
+from arcoord.gateway.protocol import (
+    ANCHOR_PROTOCOL,
+    ControlRefused,
+    MessageTooDeep,
+    ProtocolMismatch,
+    negotiate,
+    parse_message,
+)
 from arcoord.gateway.service import (
     ANCHORS_FORWARDED,
     TOKENS_REJECTED,
@@ -159,20 +165,10 @@ class _Connection:
         return message, received_ns
 
     def _handle(self, session: DeviceSession, message: dict, received_ns: int) -> None:
-        kind = message["type"]
         try:
-            if kind == "pong":
-                self.gateway.on_pong(session, message, received_ns)
-            elif kind == "stream":
-                self.gateway.on_stream(session, message)
-            elif kind == "hello":
-                self._count("unexpected", "hello after the session started")
-            elif kind in REQUEST_OPS and session.protocol >= ANCHOR_PROTOCOL:
-                self.gateway.on_anchor_request(session, message)
-            else:
-                self._count("unknown_type", f"unknown message type {kind!r}")
+            self.gateway.on_control(session, message, received_ns)
         except WireError as exc:
-            self._count("invalid", f"{kind}: {exc}")
+            self._count(exc.reason if isinstance(exc, ControlRefused) else "invalid", f"{message['type']}: {exc}")
 
     async def _write(self, session: DeviceSession, outbox: Outbox) -> None:
         try:

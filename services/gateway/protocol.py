@@ -25,6 +25,14 @@ class ProtocolMismatch(WireError):
     reason = "protocol"
 
 
+class ControlRefused(WireError):
+    """A control message the gateway does not take (counted by ``reason``; the connection lives on)."""
+
+    def __init__(self, reason: str, message: str):
+        super().__init__(message)
+        self.reason = reason
+
+
 class MessageTooDeep(WireError):
     """A control message nested deeper than ``MAX_JSON_DEPTH`` (close 1008)."""
 

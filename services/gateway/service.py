@@ -46,7 +46,7 @@ from arcoord.common.pb import bus_pb2
 from arcoord.common.telemetry import RateLimitedLog, setup_logging, stamp, start_metrics
 from arcoord.gateway import anchors
 from arcoord.gateway.outbox import Outbox
-from arcoord.gateway.protocol import ANCHOR_PROTOCOL, AlignmentState
+from arcoord.gateway.protocol import ANCHOR_PROTOCOL, AlignmentState, ControlRefused
 from arcoord.gateway.settings import GatewaySettings
 
 log = logging.getLogger(__name__)
@@ -473,6 +473,21 @@ class Gateway:
                 evicted.device, self.settings.max_detached_sessions,
             )
         DETACHED_SESSIONS.set(len(self._detached))
+
+    def on_control(self, session: DeviceSession, message: dict, received_ns: int) -> None:
+        """A control message of a live session (a JSON object with a string ``type``); ``WireError`` when it is
+        refused (``ControlRefused`` says why; any other is an invalid message)."""
+        kind = message["type"]
+        if kind == "pong":
+            self.on_pong(session, message, received_ns)
+        elif kind == "stream":
+            self.on_stream(session, message)
+        elif kind == "hello":
+            raise ControlRefused("unexpected", "hello after the session started")
+        elif kind in anchors.REQUEST_OPS and session.protocol >= ANCHOR_PROTOCOL:
+            self.on_anchor_request(session, message)
+        else:
+            raise ControlRefused("unknown_type", f"unknown message type {kind!r}")
 
     def on_stream(self, session: DeviceSession, message: dict) -> None:
         try:

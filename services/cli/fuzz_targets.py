@@ -1,0 +1,290 @@
+"""What ``arcoord fuzz`` feeds hostile bytes to: each parser an outsider reaches, behind the entry point its service
+calls, built from real parts (a real Zenoh session, the real gateway, the global map's real space).
+
+A target is called with one input at a time. It either takes the input or rejects it the way its service does
+(an error of the documented kind, counted by reason in ``counts``); anything else is a bug and propagates, and
+the fuzzer keeps the input that raised it. ``seeds`` are valid inputs to start from, so that mutations reach past
+the first check. Targets are named in ``TARGETS``; ``PRESETS`` says how many inputs each gets.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+from collections import Counter
+from collections.abc import Callable
+
+import numpy as np
+
+SPACE, DEVICE = "fuzz", "phone"
+
+
+class Target:
+    """One fuzz target: ``__call__(data)`` takes or rejects an input; ``counts`` says how each went."""
+
+    name = ""
+    max_len = 4096  # bytes a generated input may reach
+
+    def __init__(self):
+        self.counts: Counter = Counter()
+        self._exit = contextlib.ExitStack()
+
+    def seeds(self) -> list[bytes]:
+        return []
+
+    def __call__(self, data: bytes) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        self._exit.close()
+
+    def rejected(self, reason: str) -> None:
+        self.counts[f"rejected:{reason}"] += 1
+
+
+def _counter_values(counter) -> dict[str, float]:
+    """A labelled Prometheus counter's values by its first label."""
+    return {s.labels[next(iter(s.labels))]: s.value for m in counter.collect() for s in m.samples
+            if s.name.endswith("_total")}  # fmt: skip
+
+
+def _started_gateway(exit: contextlib.ExitStack, **settings):
+    """(a started gateway on a real Zenoh session with nobody else on it, a function that runs a call on its event
+    loop's thread and returns its result, as the gateway's own endpoints do), one device attached to it at
+    protocol 2, and that device's session key."""
+    import asyncio
+    import threading
+
+    from arcoord.common.auth import issue_session
+    from arcoord.common.bus import open_session
+    from arcoord.common.settings import BusSettings
+    from arcoord.gateway.service import Gateway
+    from arcoord.gateway.testing import TEST_SECRET, gateway_settings
+
+    bus = BusSettings(mode="peer", connect="", listen="")
+    session = exit.enter_context(open_session(bus))
+    gateway = Gateway(gateway_settings("", bus=bus, **settings), session)
+    loop = asyncio.new_event_loop()
+    thread = threading.Thread(target=loop.run_forever, name="fuzz-gateway-loop", daemon=True)
+    thread.start()
+
+    async def call(fn, args):
+        result = fn(*args)
+        return await result if asyncio.iscoroutine(result) else result
+
+    def on_loop(fn, *args):
+        return asyncio.run_coroutine_threadsafe(call(fn, args), loop).result()
+
+    asyncio.run_coroutine_threadsafe(gateway.start(), loop).result()
+    exit.callback(thread.join, 5.0)
+    exit.callback(loop.call_soon_threadsafe, loop.stop)
+    exit.callback(on_loop, gateway.close)
+    grant = issue_session(TEST_SECRET, SPACE, DEVICE, 3600)
+    device_session, _ = on_loop(gateway.attach, gateway.authenticate(grant.token), 2)
+    logging.getLogger("arcoord.gateway").setLevel(logging.ERROR)  # every rejection logs; counted here instead
+    return gateway, on_loop, device_session, grant.session_key
+
+
+class DatagramTarget(Target):
+    """UDP datagrams into the gateway (``Gateway.datagram_received``) with one device attached. An input's first
+    byte picks how it is sent: as it is (anyone on the network), or as the type, seq (or an offset from the newest)
+    and body of a datagram of the attached session, sealed with its key (the device itself turned hostile, past
+    the MAC)."""
+
+    name = "datagram"
+    max_len = 1400
+
+    def __init__(self):
+        super().__init__()
+        from arcoord.common import wire
+        from arcoord.gateway.service import DATAGRAMS_REJECTED
+
+        self.wire, self.rejections = wire, DATAGRAMS_REJECTED
+        self.gateway, self.on_loop, self.device_session, self.key = _started_gateway(self._exit)
+        self.sid = self.device_session.sid
+        self.addr = ("127.0.0.1", 40000)
+
+    def seeds(self) -> list[bytes]:
+        wire = self.wire
+        stamps = np.arange(10, dtype=np.int64) * 1_000_000
+        imu = wire.imu_array(stamps, np.zeros((10, 3)), np.tile([0.0, 0.0, 9.81], (10, 1)))
+        out = [b"\x00" + wire.encode(wire.HELLO, self.sid, 1, b"", self.key), b"\x01" + bytes([wire.HELLO, 0, 0])]
+        for seq, body in enumerate(wire.video_bodies(3, 1_000_000, bytes(range(256)) * 9, True, imu, imu[:0]), 2):
+            out.append(b"\x00" + wire.encode(wire.VIDEO, self.sid, seq, body, self.key))
+            out.append(b"\x01" + bytes([wire.VIDEO, 0, 0]) + body)
+            out.append(b"\x03" + bytes([wire.VIDEO]) + seq.to_bytes(8, "big") + body)
+        return out
+
+    def __call__(self, data: bytes) -> None:
+        if data and data[0] & 1 and len(data) >= 10:  # sealed with the session's key: the parsers behind the MAC
+            wire = self.wire
+            if data[0] & 2:  # any sequence number
+                seq, body = int.from_bytes(data[2:10], "big"), data[10:]
+            else:  # near the newest, where the replay window lets the body through
+                offset = int.from_bytes(data[2:4], "big", signed=True)
+                seq, body = max(0, self.device_session.replay.top + 1 + offset), data[4:]
+            sealed = wire.HEADER.pack(wire.MAGIC, wire.VERSION, data[1], self.sid, min(seq, (1 << 64) - 1)) + body
+            datagram = sealed + wire.mac(self.key, sealed)
+        else:
+            datagram = data[1:]
+        before = _counter_values(self.rejections)
+        self.on_loop(self.gateway.datagram_received, datagram, self.addr)
+        after = _counter_values(self.rejections)
+        changed = {reason: after[reason] - before.get(reason, 0.0) for reason in after
+                   if after[reason] != before.get(reason, 0.0)}  # fmt: skip
+        if "internal" in changed:
+            raise AssertionError(f"the gateway failed on a datagram ({len(datagram)} bytes): see its log")
+        for reason in changed:
+            self.rejected(reason)
+        if not changed:
+            self.counts["accepted"] += 1
+
+
+class ControlTarget(Target):
+    """WebSocket control messages of a device after its hello (protocol 2, anchors included), as the gateway's
+    connection reads them (``parse_message``, a JSON object with a type) and hands them on (``on_control``)."""
+
+    name = "ws-control"
+    max_len = 8192
+
+    def __init__(self):
+        super().__init__()
+        self.gateway, self.on_loop, self.device_session, _ = _started_gateway(self._exit, anchor_request_timeout_s=0.01)
+
+    def seeds(self) -> list[bytes]:
+        import json
+
+        host = {"frame_seq": 3, "T_cam_anchor": {"position_m": [0.0, 0.0, 1.0], "quat_wxyz": [1.0, 0.0, 0.0, 0.0]}}
+        messages = [
+            {"type": "stream", "width": 640, "height": 480, "rate_hz": 30},
+            {"type": "pong", "server_ns": 12345, "device_ns": 67890},
+            {"type": "anchor_host", "request_id": "h1", "anchor_id": "cup", "payload_b64": "AAEC", "ttl_s": 60, **host},
+            {"type": "anchor_resolve", "request_id": "r1", "anchor_id": "cup"},
+            {"type": "anchor_update", "request_id": "u1", "anchor_id": "cup", "etag": "e1", **host},
+            {"type": "anchor_delete", "request_id": "d1", "anchor_id": "cup", "etag": "e1"},
+            {"type": "anchor_list", "request_id": "l1"},
+        ]
+        return [json.dumps(m).encode() for m in messages]
+
+    def __call__(self, data: bytes) -> None:
+        from arcoord.common.errors import WireError
+        from arcoord.gateway.protocol import ControlRefused, MessageTooDeep, parse_message
+
+        text = data.decode("utf-8", "replace")  # a WebSocket text message is UTF-8
+        try:
+            message = parse_message(text)
+        except MessageTooDeep:
+            self.rejected("too_deep")
+            return
+        except ValueError:
+            message = None
+        if not isinstance(message, dict) or not isinstance(message.get("type"), str):
+            self.rejected("malformed")
+            return
+        try:
+            self.on_loop(self.gateway.on_control, self.device_session, message, 0)
+        except WireError as exc:
+            self.rejected(exc.reason if isinstance(exc, ControlRefused) else "invalid")
+        else:
+            self.counts["accepted"] += 1
+        self.on_loop(self._drain)
+
+    async def _drain(self) -> None:
+        """What the gateway queued for the device's WebSocket, dropped (no device reads it here)."""
+        while len(self.device_session.outbox):
+            await self.device_session.outbox.get()
+
+
+class KeyframeTarget(Target):
+    """Keyframe payloads from the bus into a space's global map: parsed, checked (``pending_keyframe_of``) and
+    added to the map as its worker does (a rejection is an ``ArcoordError``)."""
+
+    name = "keyframe"
+    max_len = 65536
+
+    def __init__(self):
+        super().__init__()
+        from arcoord.common.vocabulary import train_vocabulary
+        from arcoord.globalmap.retrieval import BowRetrieval
+        from arcoord.globalmap.space import SpaceMap
+        from arcoord.globalmap.testing import WalkingDevice, room_world
+
+        self.world = room_world()
+        vocabulary = train_vocabulary(self.world.descriptors, np.arange(len(self.world.descriptors)) // 50, k=10,
+                                      depth=4, seed=0)  # fmt: skip
+        self.map = SpaceMap(SPACE, BowRetrieval(vocabulary))
+        self.device = WalkingDevice(DEVICE, self.world, np.eye(4), seed=1)
+        self.now_s = 0.0
+
+    def seeds(self) -> list[bytes]:
+        from arcoord.globalmap.testing import keyframe_message
+
+        return [keyframe_message(self.device.keyframe(t, frame_seq=k), SPACE, DEVICE, "vio", 0).SerializeToString()
+                for k, t in enumerate(np.arange(0.0, 2.0, 0.25))]  # fmt: skip
+
+    def __call__(self, data: bytes) -> None:
+        from arcoord.common.errors import ArcoordError, BusError
+        from arcoord.common.pb import bus_pb2
+        from arcoord.globalmap.service import pending_keyframe_of
+
+        self.now_s += 0.05
+        try:
+            try:
+                message = bus_pb2.Keyframe.FromString(data)
+            except Exception as exc:  # as ``bus.parse`` turns it into a BusError
+                raise BusError(type(exc).__name__) from None
+            keyframe = pending_keyframe_of(message)
+            self.map.add_keyframe(DEVICE, "vio", int(message.map_epoch), keyframe, self.now_s, int(self.now_s * 1e3))
+        except ArcoordError as exc:
+            self.rejected(getattr(exc, "reason", type(exc).__name__))
+        else:
+            self.counts["accepted"] += 1
+
+
+class H264Target(Target):
+    """H.264 access units into the decoder of a device registered at 160x120 (``H264Decoder.decode``), one decoder
+    for the whole run as a device's stream has; a rejection is a ``DecodeError`` (``RefusedError`` included)."""
+
+    name = "h264"
+    max_len = 16384
+
+    def __init__(self):
+        super().__init__()
+        from arcoord.decoder.decode import H264Decoder
+
+        self.decoder = H264Decoder((160, 120))
+        self._exit.callback(self.decoder.close)
+
+    def seeds(self) -> list[bytes]:
+        from arcoord.device.sdk.encoder import EncoderSettings, H264Encoder
+
+        encoder = H264Encoder(EncoderSettings(width=160, height=120, rate_hz=30.0, keyint=5))
+        y, x = np.mgrid[0:120, 0:160]
+        try:
+            return [encoder.encode(((x * 2 + y + 7 * i) % 256).astype(np.uint8)).access_unit for i in range(8)]
+        finally:
+            encoder.close()
+
+    def __call__(self, data: bytes) -> None:
+        from arcoord.decoder.decode import DecodeError
+
+        try:
+            picture = self.decoder.decode(data)
+        except DecodeError as exc:
+            self.rejected(getattr(exc, "reason", "") or "decode_error")
+            return
+        if picture is not None and picture.shape != (120, 160):
+            raise AssertionError(f"a {picture.shape} picture from a stream registered at 160x120")
+        self.counts["accepted" if picture is not None else "no_picture"] += 1
+
+
+TARGETS: dict[str, Callable[[], Target]] = {
+    t.name: t for t in (DatagramTarget, ControlTarget, KeyframeTarget, H264Target)
+}
+
+# Inputs per target: ``quick`` for the test suite, ``full`` for ``make fuzz`` (the issue's targets: 10^6 for the
+# datagram parser and each protobuf payload, 10^5 for REST, WebSocket control and H.264 access units).
+PRESETS: dict[str, dict[str, int]] = {
+    "quick": {"datagram": 20_000, "ws-control": 5_000, "keyframe": 5_000, "h264": 1_000},
+    "full": {"datagram": 1_000_000, "ws-control": 100_000, "keyframe": 1_000_000, "h264": 100_000},
+}
