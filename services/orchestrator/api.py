@@ -23,7 +23,7 @@ from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
-from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from prometheus_client import CONTENT_TYPE_LATEST, Counter, generate_latest
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from arcoord.common.calibration import DeviceCalibration
@@ -41,6 +41,7 @@ from arcoord.orchestrator.anchors import (
     etag_header,
     if_match_etag,
 )
+from arcoord.orchestrator.appkeys import AppKey, RateLimit
 from arcoord.orchestrator.backends.base import (
     ENGINE_PRESETS,
     CapacityError,
@@ -62,9 +63,13 @@ from arcoord.orchestrator.backends.base import (
 )
 from arcoord.orchestrator.gate import AdminGate
 from arcoord.orchestrator.mapclient import AnchorRefusedError, GlobalMapUnavailableError
-from arcoord.orchestrator.registry import DeviceRegistry, Registration, SpaceView
+from arcoord.orchestrator.registry import DeviceRegistry, Registration, SpaceView, UnknownAppKeyError
 from arcoord.orchestrator.settings import OrchestratorSettings
 from arcoord.orchestrator.spaces import Space
+
+APP_KEY_REFUSED = Counter(
+    "arcoord_orchestrator_app_key_refused_total", "Registrations refused: an application key of another space"
+)
 
 # -- bodies --------------------------------------------------------------------------------------------
 
@@ -162,7 +167,28 @@ class SpaceIn(BaseModel):
         )
 
 
+class AppKeyIn(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1, max_length=64, pattern=r"^[ -~]+$", description="what the key is for")
+
+
 # -- replies -------------------------------------------------------------------------------------------
+
+
+class AppKeyOut(BaseModel):
+    key_id: str
+    space: str
+    name: str
+    created_at: datetime
+
+    @classmethod
+    def of(cls, key: AppKey) -> AppKeyOut:
+        return cls(key_id=key.key_id, space=key.space, name=key.name, created_at=_time(key.created_at))
+
+
+class AppKeyIssuedOut(AppKeyOut):
+    key: str = Field(description="the key, shown once: the application sends it as its bearer token")
 
 
 class UdpOut(BaseModel):
@@ -388,11 +414,12 @@ _bearer = HTTPBearer(auto_error=False, description="ARCOORD_ADMIN_TOKEN (not req
 
 
 def require_admin(
+    request: Request,
     settings: Annotated[OrchestratorSettings, Depends(get_settings)],
     credentials: Annotated[HTTPAuthorizationCredentials | None, Depends(_bearer)],
 ) -> None:
-    if not settings.admin_token:
-        return
+    if not settings.admin_token or getattr(request.state, "app_key", None) is not None:
+        return  # open, or an application key the gate admitted for the one request it may make
     given = credentials.credentials if credentials is not None else ""
     if not hmac.compare_digest(given.encode(), settings.admin_token.encode()):
         raise HTTPException(
@@ -424,12 +451,18 @@ v1 = APIRouter(
         "nothing of the device is left running)",
     ),
 )
-def register_device(body: RegisterIn, registry: Registry, settings: Settings) -> RegisterOut:
+def register_device(body: RegisterIn, registry: Registry, settings: Settings, request: Request) -> RegisterOut:
     """Admit a device: start its decoder, engines and selector, and issue its gateway session. A space that does
     not exist is created first, with the default quotas (and its global map started).
 
+    With an application key instead of the admin token, only a device of the key's space (which exists).
     Returns once every service reports SERVING (up to ARCOORD_START_TIMEOUT_S).
     """
+    key = getattr(request.state, "app_key", None)
+    if key is not None and body.space != key.space:
+        APP_KEY_REFUSED.inc()
+        raise HTTPException(status.HTTP_403_FORBIDDEN, f"application key {key.key_id} registers devices of space "
+                                                       f"{key.space} only")  # fmt: skip
     admission = registry.register(body.spec(settings.default_engines))
     return RegisterOut(
         space=body.space,
@@ -559,6 +592,29 @@ def delete_space(space: str, registry: Registry) -> Response:
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
+@spaces.post("/{space}/keys", status_code=status.HTTP_201_CREATED, response_model=AppKeyIssuedOut,
+             responses=_errors(e404=_NO_SPACE))  # fmt: skip
+def issue_app_key(space: str, body: AppKeyIn, registry: Registry) -> AppKeyIssuedOut:
+    """A new application key of the space: it registers devices of this space (POST /v1/devices) and does
+    nothing else. ``key`` is shown here only; the orchestrator keeps its digest."""
+    key, text = registry.issue_app_key(space, body.name)
+    return AppKeyIssuedOut(**AppKeyOut.of(key).model_dump(), key=text)
+
+
+@spaces.get("/{space}/keys", response_model=list[AppKeyOut], responses=_errors(e404=_NO_SPACE))
+def list_app_keys(space: str, registry: Registry) -> list[AppKeyOut]:
+    return [AppKeyOut.of(k) for k in registry.app_keys(space)]
+
+
+@spaces.delete("/{space}/keys/{key_id}", status_code=status.HTTP_204_NO_CONTENT,
+               responses=_errors(e404="no such key of that space"))  # fmt: skip
+def revoke_app_key(space: str, key_id: str, registry: Registry) -> Response:
+    """Revoke a key at once: it registers nothing more. The devices it registered stay (DELETE them to end
+    their sessions)."""
+    registry.revoke_app_key(space, key_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
 # -- anchors -------------------------------------------------------------------------------------------
 
 anchors = APIRouter(
@@ -681,6 +737,7 @@ _STATUS = (
     (UnknownDeviceError, status.HTTP_404_NOT_FOUND),
     (UnknownServiceError, status.HTTP_404_NOT_FOUND),
     (UnknownSpaceError, status.HTTP_404_NOT_FOUND),
+    (UnknownAppKeyError, status.HTTP_404_NOT_FOUND),
     (CapacityError, status.HTTP_503_SERVICE_UNAVAILABLE),
     (StartError, status.HTTP_503_SERVICE_UNAVAILABLE),
     (GlobalMapUnavailableError, status.HTTP_503_SERVICE_UNAVAILABLE),
@@ -749,7 +806,9 @@ def create_app(settings: OrchestratorSettings, registry: DeviceRegistry) -> Fast
     )
     app.state.settings = settings
     app.state.registry = registry
-    app.add_middleware(AdminGate, admin_token=settings.admin_token, max_body_bytes=settings.api_max_body_bytes)
+    app.add_middleware(AdminGate, admin_token=settings.admin_token, max_body_bytes=settings.api_max_body_bytes,
+                       app_key=registry.app_key, rate=RateLimit(settings.app_key_registrations_per_minute,
+                                                                settings.app_key_burst))  # fmt: skip
     app.include_router(v1)
     app.include_router(spaces)
     app.include_router(anchors)

@@ -1,5 +1,6 @@
-"""The admin API's gate, an ASGI middleware in front of FastAPI: the bearer token is checked before a byte of
-the body is read, and the body is read, bounded, before FastAPI parses it.
+"""The admin API's gate, an ASGI middleware in front of FastAPI: the bearer token (the admin's, or an application
+key's for the one request it may make) is checked before a byte of the body is read, and the body is read,
+bounded, before FastAPI parses it.
 
 FastAPI parses and validates a body before it runs a route's dependencies, so without the gate an anonymous
 client had a 64 MiB body parsed before its 401, and malformed JSON without a token got 422.
@@ -14,12 +15,14 @@ import logging
 from prometheus_client import Counter
 
 from arcoord.common.telemetry import RateLimitedLog
+from arcoord.orchestrator.appkeys import RateLimit
 
 log = logging.getLogger(__name__)
 
 REFUSED = Counter(
     "arcoord_orchestrator_api_refused_total",
-    "Admin API requests refused before their body was parsed (unauthorized, body_too_large, bad_length)",
+    "Admin API requests refused before their body was parsed (unauthorized, rate_limited, body_too_large, "
+    "bad_length)",
     ("reason",),
 )
 # Paths open without the admin token: operations and the API's description.
@@ -44,14 +47,24 @@ def content_length(headers: list[tuple[bytes, bytes]]) -> int | None:
     return None
 
 
+# The one request an application key may make: register a device (of its space: the route checks).
+APP_KEY_REQUEST = ("POST", "/v1/devices")
+
+
 class AdminGate:
     """Refuses, before the app sees them: requests to any path but ``OPEN_PATHS`` without ``admin_token`` (401,
-    when one is set) and bodies over ``max_body_bytes`` (413, by Content-Length or by the bytes that came)."""
+    when one is set) and bodies over ``max_body_bytes`` (413, by Content-Length or by the bytes that came).
 
-    def __init__(self, app, admin_token: str, max_body_bytes: int):
+    ``app_key`` (the text of a bearer token: the live application key it is, or None) admits ``APP_KEY_REQUEST``
+    with a key instead of the admin token, at most as often as ``rate`` lets that key (429); the key is handed to
+    the route as ``request.state.app_key``."""
+
+    def __init__(self, app, admin_token: str, max_body_bytes: int, app_key=None, rate: RateLimit | None = None):
         self.app = app
         self._token = admin_token.encode()
         self._max = int(max_body_bytes)
+        self._app_key = app_key
+        self._rate = rate
         self._warn = RateLimitedLog(log)
 
     async def __call__(self, scope, receive, send) -> None:
@@ -62,9 +75,19 @@ class AdminGate:
         if self._token and scope["path"] not in OPEN_PATHS:
             given = bearer_token(headers) or b""
             if not hmac.compare_digest(given, self._token):
-                await self._refuse(send, 401, "unauthorized", "admin bearer token required",
-                                   [(b"www-authenticate", b"Bearer")])  # fmt: skip
-                return
+                key = None
+                if self._app_key is not None and (scope["method"], scope["path"]) == APP_KEY_REQUEST:
+                    key = self._app_key(given.decode("ascii", "replace"))
+                if key is None:
+                    await self._refuse(send, 401, "unauthorized", "admin bearer token (or, to register a device, an "
+                                       "application key of its space) required",
+                                       [(b"www-authenticate", b"Bearer")])  # fmt: skip
+                    return
+                if self._rate is not None and not self._rate.take(key.key_id):
+                    await self._refuse(send, 429, "rate_limited", f"application key {key.key_id}: too many "
+                                       "registrations (ARCOORD_APP_KEY_REGISTRATIONS_PER_MINUTE)")  # fmt: skip
+                    return
+                scope.setdefault("state", {})["app_key"] = key
         declared = content_length(headers)
         if declared is not None and declared < 0:
             await self._refuse(send, 400, "bad_length", "Content-Length is not a number")

@@ -30,7 +30,8 @@ from arcoord.common.admission import AdmissionBoard
 from arcoord.common.control import ControlError, configure, stats
 from arcoord.common.errors import OrchestratorError
 from arcoord.common.pb import bus_pb2, control_pb2
-from arcoord.orchestrator import mapclient
+from arcoord.orchestrator import appkeys, mapclient
+from arcoord.orchestrator.appkeys import AppKey
 from arcoord.orchestrator.backends.base import (
     Backend,
     CapacityError,
@@ -97,6 +98,10 @@ class SpaceView:
     devices: list[tuple[Registration, DeviceHandle]]
 
 
+class UnknownAppKeyError(OrchestratorError):
+    """No such application key of that space."""
+
+
 @dataclass(frozen=True)
 class Forgotten:
     """Whether the space's global map forgot an unregistered device, and what it said (or why not)."""
@@ -119,6 +124,7 @@ class DeviceRegistry:
         self._admitting: set[DeviceId] = set()  # reserved and within their space's quota, being started
         self._spaces: dict[str, Space] = {}
         self._space_errors: dict[str, str] = {}  # why a recorded space's global map is not running
+        self._app_keys: dict[str, AppKey] = {k.key_id: k for k in self._records.app_keys()}
         self._lock = threading.Lock()
         # Held while a space is created or deleted (its global map started or stopped): a registration into that
         # space waits for it rather than finding it half made.
@@ -223,10 +229,52 @@ class DeviceRegistry:
             # Erased before the record goes: an orchestrator that dies in between serves an empty space again
             # rather than leaving a deleted space's map behind.
             self.backend.erase_space(name)
-            self._records.remove(name)
+            self._records.remove(name)  # and its application keys
             with self._lock:
                 self._space_errors.pop(name, None)
+                self._app_keys = {k: v for k, v in self._app_keys.items() if v.space != name}
         log.info("space %s deleted (%d devices stopped)", name, len(devices))
+
+    # -- application keys ---------------------------------------------------------------------------
+
+    def issue_app_key(self, space: str, name: str) -> tuple[AppKey, str]:
+        """A new application key of ``space`` (which must exist): (what is kept, the key's text, shown once)."""
+        with self._lock:
+            if space not in self._spaces:
+                raise UnknownSpaceError(f"no space {space}")
+        key, text = appkeys.new_app_key(space, name)
+        self._records.add_app_key(key)
+        with self._lock:
+            self._app_keys[key.key_id] = key
+        log.info("space %s: application key %s (%s) issued", space, key.key_id, name)
+        return key, text
+
+    def app_keys(self, space: str) -> list[AppKey]:
+        with self._lock:
+            if space not in self._spaces:
+                raise UnknownSpaceError(f"no space {space}")
+            return sorted((k for k in self._app_keys.values() if k.space == space), key=lambda k: k.created_at)
+
+    def revoke_app_key(self, space: str, key_id: str) -> None:
+        """Forget a key: it registers nothing more (the devices it registered stay)."""
+        with self._lock:
+            key = self._app_keys.get(key_id)
+            if key is None or key.space != space:
+                raise UnknownAppKeyError(f"space {space} has no application key {key_id}")
+        self._records.remove_app_keys(space, key_id)
+        with self._lock:
+            self._app_keys.pop(key_id, None)
+        log.info("space %s: application key %s (%s) revoked", space, key_id, key.name)
+
+    def app_key(self, text: str) -> AppKey | None:
+        """The live key ``text`` is, or None (malformed, unknown, revoked, or its secret wrong)."""
+        try:
+            key_id, secret = appkeys.parse(text)
+        except appkeys.AppKeyError:
+            return None
+        with self._lock:
+            key = self._app_keys.get(key_id)
+        return key if key is not None and appkeys.matches(key, secret) else None
 
     def get_space(self, name: str) -> SpaceView:
         with self._lock:

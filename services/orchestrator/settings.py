@@ -27,6 +27,9 @@ class OrchestratorSettings(ArcoordSettings):
     admin_token: str = Field(default="", validate_default=True)
     api_max_body_bytes: int = Field(default=1 << 20, gt=0)  # larger request bodies get 413, unparsed
     max_devices: int = Field(default=16, ge=1)  # admission: further registrations get 503
+    # registrations one application key may make: a burst, then this many a minute (more get 429)
+    app_key_registrations_per_minute: float = Field(default=30.0, gt=0, allow_inf_nan=False)
+    app_key_burst: int = Field(default=10, ge=1)
 
     # Where state lives: <data_dir>/orchestrator.sqlite (the spaces and their quotas) and
     # <data_dir>/spaces/<space>/globalmap.sqlite (each space's global map). Unset: under run_dir with the

@@ -140,13 +140,15 @@ def register(
     video: dict | None = None,
     timeout_s: float = REGISTER_TIMEOUT_S,
     admin_token: str | None = None,
+    app_key: str | None = None,
 ) -> dict:
     """Admit a device at the orchestrator (``POST {api_url}/v1/devices``); the reply dict for ``DeviceClient``.
 
     ``calibration``: a ``DeviceCalibration`` or its dict; ``engines``: a preset name (None: the
     orchestrator's default); ``video``: {width, height, rate_hz, codec} (default: the calibration's camera
-    at its rate, H.264); ``admin_token``: the orchestrator's ARCOORD_ADMIN_TOKEN, sent as a bearer token
-    (None or "": none sent, for an orchestrator whose API is open). The orchestrator replies once the
+    at its rate, H.264); ``app_key``: the space's application key (``POST /v1/spaces/{space}/keys``), what an
+    app should hold, or ``admin_token``: the orchestrator's ARCOORD_ADMIN_TOKEN, sent as a bearer token
+    (neither: none sent, for an orchestrator whose API is open). The orchestrator replies once the
     device's services run, which takes seconds (up to its start timeout): ``timeout_s`` waits longer.
     """
     cal = calibration.to_dict() if hasattr(calibration, "to_dict") else dict(calibration)
@@ -163,7 +165,8 @@ def register(
     body = {"space": space, "device": device, "calibration": cal, "video": dict(video)}
     if engines is not None:
         body["engines"] = engines
-    headers = {"Authorization": f"Bearer {admin_token}"} if admin_token else {}
+    bearer = app_key or admin_token
+    headers = {"Authorization": f"Bearer {bearer}"} if bearer else {}
     url = api_url.rstrip("/") + "/v1/devices"
     timeout = httpx.Timeout(timeout_s, connect=min(timeout_s, REGISTER_CONNECT_TIMEOUT_S))
     try:
@@ -174,7 +177,7 @@ def register(
         raise OrchestratorError(f"cannot reach the orchestrator at {url}: {exc}") from None
     if response.status_code >= 400:
         raise OrchestratorError(
-            f"registration of {space}/{device} refused ({response.status_code}): {_refusal(response, admin_token)}"
+            f"registration of {space}/{device} refused ({response.status_code}): {_refusal(response, bearer)}"
         )
     return response.json()
 
@@ -193,7 +196,7 @@ def unregister(api_url: str, space: str, device: str, admin_token: str | None = 
         )
 
 
-def _refusal(response: httpx.Response, admin_token: str | None) -> str:
+def _refusal(response: httpx.Response, bearer: str | None) -> str:
     """The orchestrator's reason for an error reply, readable (FastAPI's 422 detail is a list of errors)."""
     try:
         detail = response.json().get("detail", response.text)
@@ -209,8 +212,9 @@ def _refusal(response: httpx.Response, admin_token: str | None) -> str:
                 parts.append(str(error))
         detail = "; ".join(parts)
     if response.status_code == 401:
-        given = "a wrong admin token" if admin_token else "no admin token"
-        detail = f"{detail} (sent {given}: the orchestrator's ARCOORD_ADMIN_TOKEN is needed)"
+        given = "a wrong or revoked key" if bearer else "no key"
+        detail = f"{detail} (sent {given}: the space's application key, or the orchestrator's ARCOORD_ADMIN_TOKEN, " \
+                 "is needed)"
     return str(detail)
 
 

@@ -28,6 +28,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="the orchestrator's admin token, sent as a bearer token (default: $ARCOORD_ADMIN_TOKEN; prefer the "
              "variable: arguments show in the process list)",
     )
+    parser.add_argument(
+        "--app-key", default=None,
+        help="register with the space's application key instead (default: $ARCOORD_APP_KEY); the device then stays "
+             "registered (only the admin unregisters)",
+    )
     parser.add_argument("--space", default="demo")
     parser.add_argument("--device", default="sim0")
     parser.add_argument("--engines", default=None, help="engines preset to ask for (default: the orchestrator's)")
@@ -52,8 +57,9 @@ def main(argv: list[str] | None = None) -> int:
         sequence = read_euroc(args.sequence)
         if args.api:
             admin_token = args.admin_token if args.admin_token is not None else os.environ.get("ARCOORD_ADMIN_TOKEN")
+            app_key = args.app_key if args.app_key is not None else os.environ.get("ARCOORD_APP_KEY")
             reply = register(args.api, args.space, args.device, DeviceCalibration.of_sequence(sequence),
-                             engines=args.engines, admin_token=admin_token)
+                             engines=args.engines, admin_token=admin_token, app_key=app_key)
         else:
             reply = json.loads(args.registration.read_text())
         clock = DeviceClock(round(args.clock_offset_ms * 1e6), args.clock_drift_ppm)
@@ -61,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
             result = stream_sequence(reply, sequence, clock=clock, max_frames=args.frames, start_frame=args.start,
                                      pose_timeout_s=args.pose_timeout, tum_path=args.tum)
         finally:
-            if args.api and not args.keep:  # it registered itself: its services need not outlive it
+            if args.api and not args.keep and not app_key:  # it registered itself: its services need not outlive it
                 unregister(args.api, args.space, args.device, admin_token)
     except ArcoordError as exc:
         print(f"arcoord.device.simulator: error: {exc}", file=sys.stderr)

@@ -59,10 +59,15 @@ def test_register_at_the_real_api():
 
         with pytest.raises(OrchestratorError, match="409.*already registered"):
             register(url, "lab", "phone", calibration, engines="none", admin_token=ADMIN_TOKEN)
-        with pytest.raises(OrchestratorError, match="401.*sent no admin token"):
+        with pytest.raises(OrchestratorError, match="401.*sent no key"):
             register(url, "lab", "phone", calibration)
-        with pytest.raises(OrchestratorError, match="401.*sent a wrong admin token"):
+        with pytest.raises(OrchestratorError, match="401.*sent a wrong or revoked key"):
             register(url, "lab", "phone", calibration, admin_token="wrong")
+        # the space's application key passes where the admin token did (the device exists: 409, not 401)
+        key = httpx.post(f"{url}/v1/spaces/lab/keys", json={"name": "sdk"},
+                         headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}).json()["key"]  # fmt: skip
+        with pytest.raises(OrchestratorError, match="409.*already registered"):
+            register(url, "lab", "phone", calibration, app_key=key)
         with pytest.raises(OrchestratorError, match="403.*serves only the device lab/phone"):
             register(url, "lab", "other", calibration, admin_token=ADMIN_TOKEN)
         with pytest.raises(OrchestratorError, match=r"422\): Value error, video 320x240 does not match"):
