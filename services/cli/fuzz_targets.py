@@ -195,6 +195,70 @@ class ControlTarget(Target):
             await self.device_session.outbox.get()
 
 
+class RestTarget(Target):
+    """Requests to the orchestrator's admin API (its ASGI app, in process) over the static backend with real gRPC
+    stand-ins for its containers: schemathesis makes each request from the OpenAPI schema, driven by the
+    fuzzer's bytes (Hypothesis' ``fuzz_one_input``), with the admin token, a wrong one, or none. A server error
+    (5xx but the documented 502/503 of a dependency) is a crash."""
+
+    name = "rest"
+    max_len = 4096
+
+    def __init__(self):
+        super().__init__()
+        import secrets
+
+        import schemathesis
+        from hypothesis import HealthCheck, given, settings
+        from hypothesis import strategies as st
+
+        from arcoord.orchestrator.service import OrchestratorRunner
+        from arcoord.orchestrator.settings import OrchestratorSettings
+        from arcoord.orchestrator.testing import StandInGlobalMap, StandInPipeline
+
+        pipeline = self._exit.enter_context(StandInPipeline(SPACE, DEVICE, "none")).serve()
+        globalmap = self._exit.enter_context(StandInGlobalMap(SPACE))
+        admin = secrets.token_hex(32)
+        runner = OrchestratorRunner(OrchestratorSettings(
+            api_port=0, backend="static", admin_token=admin, token_secret=secrets.token_hex(32),
+            default_engines="none", static_device=f"{SPACE}/{DEVICE}", static_services=pipeline.setting,
+            static_globalmaps=globalmap.setting, start_timeout_s=2.0, bus={"mode": "peer", "connect": ""},
+        ))  # fmt: skip
+        self._exit.callback(runner.registry.close)
+        self._exit.callback(runner.backend.close)
+        schema = schemathesis.openapi.from_asgi("/openapi.json", runner.app)
+        operations = [r.ok() for r in schema.get_all_operations()]
+        bearers = st.sampled_from([admin, admin, admin, "", "wrong-" + admin, "ak_" + "0" * 16 + "_" + "x" * 43])
+
+        @given(st.tuples(st.one_of(*[op.as_strategy() for op in operations]), bearers))
+        @settings(database=None, deadline=None, suppress_health_check=list(HealthCheck))
+        def one(drawn):
+            case, bearer = drawn
+            response = case.call(headers={"Authorization": f"Bearer {bearer}"} if bearer else {})
+            code = response.status_code
+            if code >= 500 and code not in (502, 503):
+                raise AssertionError(f"{case.method} {case.formatted_path}: {code} {response.text[:300]}")
+            self.last_status = code
+
+        self._one = one
+        logging.getLogger("arcoord").setLevel(logging.ERROR)
+
+    def seeds(self) -> list[bytes]:
+        # Hypothesis reads its choices from these bytes: long random ones make varied requests to start from
+        rng = np.random.default_rng(0)
+        return [rng.integers(0, 256, int(n), dtype=np.uint8).tobytes() for n in rng.integers(64, 2048, 64)]
+
+    def __call__(self, data: bytes) -> None:
+        self.last_status = None
+        self._one.hypothesis.fuzz_one_input(data)
+        if self.last_status is None:
+            self.counts["not_a_request"] += 1  # bytes Hypothesis could not make a request of
+        elif self.last_status < 400:
+            self.counts["accepted"] += 1
+        else:
+            self.rejected(str(self.last_status))
+
+
 class KeyframeTarget(Target):
     """Keyframe payloads from the bus into a space's global map: parsed, checked (``pending_keyframe_of``) and
     added to the map as its worker does (a rejection is an ``ArcoordError``)."""
@@ -279,12 +343,12 @@ class H264Target(Target):
 
 
 TARGETS: dict[str, Callable[[], Target]] = {
-    t.name: t for t in (DatagramTarget, ControlTarget, KeyframeTarget, H264Target)
+    t.name: t for t in (DatagramTarget, ControlTarget, RestTarget, KeyframeTarget, H264Target)
 }
 
 # Inputs per target: ``quick`` for the test suite, ``full`` for ``make fuzz`` (the issue's targets: 10^6 for the
 # datagram parser and each protobuf payload, 10^5 for REST, WebSocket control and H.264 access units).
 PRESETS: dict[str, dict[str, int]] = {
-    "quick": {"datagram": 20_000, "ws-control": 5_000, "keyframe": 5_000, "h264": 1_000},
-    "full": {"datagram": 1_000_000, "ws-control": 100_000, "keyframe": 1_000_000, "h264": 100_000},
+    "quick": {"datagram": 20_000, "ws-control": 5_000, "rest": 500, "keyframe": 5_000, "h264": 1_000},
+    "full": {"datagram": 1_000_000, "ws-control": 100_000, "rest": 100_000, "keyframe": 1_000_000, "h264": 100_000},
 }
