@@ -62,7 +62,9 @@ def fuzz_target(name: str, runs: int, work: Path, artifacts: Path, progress=prin
     if report["crashed"]:
         lines = log_path.read_text(errors="replace").splitlines()
         report["output"] = [line for line in lines if not line.startswith(("#", "INFO:"))][-40:]
-        report["crash_inputs"] = sorted(str(p) for p in artifacts.glob("crash-*"))
+        # libFuzzer names an input by what it did: raised (crash-), ran past -timeout (timeout-), or took memory
+        kept = [p for kind in ("crash", "timeout", "oom") for p in artifacts.glob(f"{kind}-*")]
+        report["crash_inputs"] = sorted(map(str, kept))
     return report
 
 

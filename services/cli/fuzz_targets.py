@@ -42,10 +42,22 @@ class Target:
         self.counts[f"rejected:{reason}"] += 1
 
 
-def _counter_values(counter) -> dict[str, float]:
-    """A labelled Prometheus counter's values by its first label."""
-    return {s.labels[next(iter(s.labels))]: s.value for m in counter.collect() for s in m.samples
+def _counter_values(counter, label: str | None = None) -> dict[str, float]:
+    """A labelled Prometheus counter's values by ``label`` (default: its first)."""
+    return {s.labels[label or next(iter(s.labels))]: s.value for m in counter.collect() for s in m.samples
             if s.name.endswith("_total")}  # fmt: skip
+
+
+def _changed(before: dict[str, float], after: dict[str, float]) -> list[str]:
+    return [k for k, v in after.items() if v != before.get(k, 0.0)]
+
+
+def _isolated_session(exit: contextlib.ExitStack):
+    """A real Zenoh session with nobody else on it (peer, no endpoints, no scouting)."""
+    from arcoord.common.bus import open_session
+    from arcoord.common.settings import BusSettings
+
+    return exit.enter_context(open_session(BusSettings(mode="peer", connect="", listen="")))
 
 
 def _started_gateway(exit: contextlib.ExitStack, **settings):
@@ -65,6 +77,8 @@ def _started_gateway(exit: contextlib.ExitStack, **settings):
     session = exit.enter_context(open_session(bus))
     gateway = Gateway(gateway_settings("", bus=bus, **settings), session)
     loop = asyncio.new_event_loop()
+    gateway.fuzz_loop_errors = []  # what the loop's callbacks raised (asyncio would only log it)
+    loop.set_exception_handler(lambda _loop, context: gateway.fuzz_loop_errors.append(context))
     thread = threading.Thread(target=loop.run_forever, name="fuzz-gateway-loop", daemon=True)
     thread.start()
 
@@ -259,6 +273,240 @@ class RestTarget(Target):
             self.rejected(str(self.last_status))
 
 
+class BusTarget(Target):
+    """A protobuf payload on the bus into the subscriber callback of the service that reads it, as a real Zenoh
+    sample (published on a session of its own and taken from a subscriber there, so the service, on another,
+    sees each input once, in this thread). The service rejects by counting a reason in ``counter``; an exception
+    out of the callback is a crash."""
+
+    max_len = 16384
+    key = ""
+
+    def __init__(self):
+        super().__init__()
+        self._samples = _isolated_session(self._exit)
+        self._fifo = self._samples.declare_subscriber(self.key, _fifo())
+        logging.getLogger("arcoord").setLevel(logging.ERROR)
+
+    def sample(self, data: bytes):
+        self._samples.put(self.key, data)
+        return self._fifo.recv()
+
+    def deliver(self, callback, counter, data: bytes, label: str = "reason") -> None:
+        """``callback`` of one input's sample; counted by the reasons ``counter`` (by ``label``) gained."""
+        before = _counter_values(counter, label)
+        callback(self.sample(data))
+        reasons = _changed(before, _counter_values(counter, label))
+        for reason in reasons:
+            self.rejected(reason)
+        if not reasons:
+            self.counts["accepted"] += 1
+
+
+def _fifo():
+    import zenoh
+
+    return zenoh.handlers.FifoChannel(16)
+
+
+def _T(x_m: float = 0.0):
+    T = np.eye(4)
+    T[0, 3] = x_m
+    return T
+
+
+class _SelectorTarget(BusTarget):
+    """Payloads the selector of a device reads (``SelectorModule``, forwarding over its engine ``vio``)."""
+
+    def __init__(self):
+        super().__init__()
+        from arcoord.selector.service import REJECTED, SelectorModule
+        from arcoord.selector.settings import SelectorSettings
+
+        settings = SelectorSettings(space=SPACE, device=DEVICE, engines="vio", selector_model="")
+        self.module = SelectorModule(_isolated_session(self._exit), settings)
+        self._exit.callback(self.module.close)
+        self.rejections = REJECTED
+
+
+class SelectorPoseTarget(_SelectorTarget):
+    name = "selector-pose"
+
+    @property
+    def key(self) -> str:
+        from arcoord.common import keys
+
+        return keys.engine_pose(SPACE, DEVICE, "vio")
+
+    def seeds(self) -> list[bytes]:
+        from arcoord.globalmap.testing import engine_pose_message
+
+        return [engine_pose_message(SPACE, DEVICE, "vio", 0, k, _T(0.01 * k), link=(0, _T(), 0.01, 0.1) if k == 3
+                                    else None).SerializeToString() for k in range(6)]  # fmt: skip
+
+    def __call__(self, data: bytes) -> None:
+        self.deliver(self.module._on_pose, self.rejections, data)
+
+
+class SelectorMetaTarget(_SelectorTarget):
+    name = "selector-meta"
+
+    @property
+    def key(self) -> str:
+        from arcoord.common import keys
+
+        return keys.frame_meta(SPACE, DEVICE)
+
+    def seeds(self) -> list[bytes]:
+        from arcoord.common.pb import bus_pb2
+
+        out = []
+        for k in range(4):
+            meta = bus_pb2.FrameMeta(blur_laplacian_var=120.0 + k)
+            meta.header.space, meta.header.device, meta.header.frame_seq = SPACE, DEVICE, k
+            for i in range(5):
+                m = meta.imu.add(stamp_ns=k * 33_000_000 + i * 5_000_000)
+                m.accel_m_s2.z, m.gyro_rad_s.x = 9.81, 0.01 * i
+            out.append(meta.SerializeToString())
+        return out
+
+    def __call__(self, data: bytes) -> None:
+        self.deliver(self.module._on_meta, self.rejections, data)
+
+
+class SelectorAlignmentTarget(_SelectorTarget):
+    name = "selector-alignment"
+
+    @property
+    def key(self) -> str:
+        from arcoord.common import keys
+
+        return keys.alignment(SPACE, DEVICE, "vio", 0)
+
+    def seeds(self) -> list[bytes]:
+        from arcoord.common.pb import bus_pb2
+        from arcoord.common.poses import set_pose
+
+        out = []
+        for version in (1, 2, 3):
+            a = bus_pb2.Alignment(space=SPACE, device=DEVICE, engine="vio", map_epoch=0, scale=1.0, version=version,
+                                  valid=version != 2, sigma_m=0.01, sigma_deg=0.2, constraints=3,
+                                  via="match")  # fmt: skip
+            set_pose(a.T_global_local, _T(0.5))
+            out.append(a.SerializeToString())
+        return out
+
+    def __call__(self, data: bytes) -> None:
+        self.deliver(self.module._on_alignment, self.rejections, data)
+
+
+class DecoderImuTarget(BusTarget):
+    """IMU batches (the gateway's) into a device's decoder (``DecoderModule``), which keeps them for its frames."""
+
+    name = "decoder-imu"
+
+    def __init__(self):
+        super().__init__()
+        from arcoord.decoder.service import REJECTED, DecoderModule
+        from arcoord.decoder.settings import DecoderSettings
+
+        self.module = DecoderModule(_isolated_session(self._exit), DecoderSettings(space=SPACE, device=DEVICE))
+        self._exit.callback(self.module.close)
+        self.rejections = REJECTED
+
+    @property
+    def key(self) -> str:
+        from arcoord.common import keys
+
+        return keys.imu(SPACE, DEVICE)
+
+    def seeds(self) -> list[bytes]:
+        from arcoord.common.pb import bus_pb2
+
+        out = []
+        for k in range(4):
+            batch = bus_pb2.ImuBatch()
+            batch.header.space, batch.header.device, batch.header.frame_seq = SPACE, DEVICE, k
+            for i in range(7):
+                m = batch.samples.add(stamp_ns=k * 33_000_000 + i * 5_000_000)
+                m.accel_m_s2.z, m.gyro_rad_s.y = 9.81, 0.02
+            out.append(batch.SerializeToString())
+        return out
+
+    def __call__(self, data: bytes) -> None:
+        self.deliver(self.module._on_imu, self.rejections, data)
+
+
+class _GatewayTarget(BusTarget):
+    """Payloads the gateway reads from the bus, for the device attached to it; what its callbacks hand to its
+    event loop runs there, and anything a loop callback raised is a crash."""
+
+    def __init__(self):
+        super().__init__()
+        self.gateway, self.on_loop, self.device_session, _ = _started_gateway(self._exit)
+
+    def deliver_to_gateway(self, callback, counter, data: bytes, label: str) -> None:
+        self.deliver(callback, counter, data, label)
+        self.on_loop(lambda: None)  # what the callback queued on the loop has run
+        if self.gateway.fuzz_loop_errors:
+            raise AssertionError(f"the gateway's loop failed: {self.gateway.fuzz_loop_errors[-1]}")
+
+
+class GatewayPoseTarget(_GatewayTarget):
+    name = "gateway-pose"
+
+    @property
+    def key(self) -> str:
+        from arcoord.common import keys
+
+        return keys.selected_pose(SPACE, DEVICE)
+
+    def seeds(self) -> list[bytes]:
+        from arcoord.common.pb import bus_pb2
+        from arcoord.common.poses import set_pose
+
+        out = []
+        for k in range(4):
+            pose = bus_pb2.SelectedPose(source="vio", pose_valid=True, metric=True, global_valid=k > 1)
+            pose.header.space, pose.header.device, pose.header.frame_seq = SPACE, DEVICE, k
+            set_pose(pose.T_local_cam, _T(0.01 * k))
+            set_pose(pose.T_global_cam, _T(0.5 + 0.01 * k))
+            out.append(pose.SerializeToString())
+        return out
+
+    def __call__(self, data: bytes) -> None:
+        from arcoord.gateway.service import POSES_DROPPED
+
+        self.deliver_to_gateway(self.gateway._on_pose_sample, POSES_DROPPED, data, "reason")
+
+
+class GatewayAnchorTarget(_GatewayTarget):
+    name = "gateway-anchor"
+
+    @property
+    def key(self) -> str:
+        from arcoord.common import keys
+
+        return keys.anchor(SPACE, "cup")
+
+    def seeds(self) -> list[bytes]:
+        from arcoord.common.pb import bus_pb2
+        from arcoord.common.poses import set_pose
+
+        out = []
+        for version in (1, 2):
+            anchor = bus_pb2.Anchor(space=SPACE, anchor_id="cup", created_by=DEVICE, payload=b"\x01\x02",
+                                    version=version, etag=f"e{version}")  # fmt: skip
+            set_pose(anchor.T_global_anchor, _T(1.0))
+            out.append(anchor.SerializeToString())
+        return out
+
+    def __call__(self, data: bytes) -> None:
+        from arcoord.gateway.service import ANCHORS_DROPPED
+
+        self.deliver_to_gateway(self.gateway._on_anchor_sample, ANCHORS_DROPPED, data, "reason")
+
+
 class KeyframeTarget(Target):
     """Keyframe payloads from the bus into a space's global map: parsed, checked (``pending_keyframe_of``) and
     added to the map as its worker does (a rejection is an ``ArcoordError``)."""
@@ -343,12 +591,18 @@ class H264Target(Target):
 
 
 TARGETS: dict[str, Callable[[], Target]] = {
-    t.name: t for t in (DatagramTarget, ControlTarget, RestTarget, KeyframeTarget, H264Target)
+    t.name: t for t in (DatagramTarget, ControlTarget, RestTarget, KeyframeTarget, H264Target, SelectorPoseTarget,
+                        SelectorMetaTarget, SelectorAlignmentTarget, DecoderImuTarget, GatewayPoseTarget,
+                        GatewayAnchorTarget)
 }
 
 # Inputs per target: ``quick`` for the test suite, ``full`` for ``make fuzz`` (the issue's targets: 10^6 for the
 # datagram parser and each protobuf payload, 10^5 for REST, WebSocket control and H.264 access units).
+_BUS_PAYLOADS = ("keyframe", "selector-pose", "selector-meta", "selector-alignment", "decoder-imu", "gateway-pose",
+                 "gateway-anchor")  # fmt: skip
 PRESETS: dict[str, dict[str, int]] = {
-    "quick": {"datagram": 20_000, "ws-control": 5_000, "rest": 500, "keyframe": 5_000, "h264": 1_000},
-    "full": {"datagram": 1_000_000, "ws-control": 100_000, "rest": 100_000, "keyframe": 1_000_000, "h264": 100_000},
+    "quick": {"datagram": 20_000, "ws-control": 5_000, "rest": 500, "h264": 1_000}
+    | dict.fromkeys(_BUS_PAYLOADS, 3_000),
+    "full": {"datagram": 1_000_000, "ws-control": 100_000, "rest": 100_000, "h264": 100_000}
+    | dict.fromkeys(_BUS_PAYLOADS, 1_000_000),
 }

@@ -119,6 +119,8 @@ def _pose_problem(pose: bus_pb2.Pose) -> str | None:
 
 
 def _engine_pose_problem(pose: bus_pb2.EnginePose) -> str | None:
+    if pose.state not in bus_pb2.TrackingState.values():  # proto3 parses any number into an enum field
+        return f"tracking state {pose.state} is not one of the contract's"
     if not _finite(pose.health.residual_px, pose.processing_ms):
         return f"residual {pose.health.residual_px} px, processing {pose.processing_ms} ms"
     return _pose_problem(pose.T_local_body) if pose.pose_valid else None

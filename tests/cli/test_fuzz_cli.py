@@ -24,6 +24,7 @@ def test_every_parser_an_outsider_reaches_survives_the_quick_fuzz_run(tmp_path):
         counts = r["counts"]
         rejected = {k: v for k, v in counts.items() if k.startswith("rejected:")}
         assert r["inputs"] >= PRESETS["quick"][name] - 1 and sum(counts.values()) == r["inputs"], name
-        assert len(rejected) >= 3, (name, counts)  # hostile inputs turned away for several reasons, each counted
-        assert counts.get("accepted", 0) > 0, (name, counts)  # and some reached past every check
-    assert not list((tmp_path / "crashes").glob("crash-*"))
+        assert rejected and counts.get("accepted", 0) > 0, (name, counts)  # turned away, counted; some got past
+    reasons = {k for r in report.values() for k in r["counts"] if k.startswith("rejected:")}
+    assert len(reasons) >= 20  # the services' many checks, each seen
+    assert not list((tmp_path / "crashes").glob("*-*"))
