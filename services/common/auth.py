@@ -5,7 +5,9 @@ The orchestrator admits a device and issues a JWT (HS256, secret ``ARCOORD_TOKEN
 
     session_key = HMAC-SHA256(secret, b"arcoord-session-key" + sid as 8 bytes big-endian)
 
-so any gateway holding the secret derives it from the token's ``sid``.
+so any gateway holding the secret derives it from the token's ``sid``. From protocol version 3 on, each
+WebSocket connection keys its datagrams afresh (``connection_key``) with a nonce the gateway's welcome carries,
+so no datagram of an earlier connection (or of a gateway since restarted) verifies on a later one.
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ from arcoord.common.keys import check_id
 ALGORITHM = "HS256"
 MIN_SECRET_BYTES = 32  # RFC 7518 3.2: an HS256 key at least as long as the hash
 SESSION_KEY_LABEL = b"arcoord-session-key"
+CONNECTION_KEY_LABEL = b"arcoord-connection-key"
+CONNECTION_NONCE_BYTES = 16
 SESSION_ID_BITS = 53  # exact in every JSON number parser (JavaScript's included); the wire field is u64
 
 
@@ -75,6 +79,18 @@ def session_key(secret: str | bytes, sid: int) -> bytes:
     if not 0 <= int(sid) < 1 << 64:
         raise AuthError(f"session id {sid} is not a u64")
     return hmac.new(_secret_bytes(secret), SESSION_KEY_LABEL + int(sid).to_bytes(8, "big"), hashlib.sha256).digest()
+
+
+def new_connection_nonce() -> bytes:
+    return secrets.token_bytes(CONNECTION_NONCE_BYTES)
+
+
+def connection_key(session_key_: bytes, nonce: bytes) -> bytes:
+    """The 32-byte datagram key of one connection of a session: both sides derive it from the session key
+    and the welcome's nonce, so the device needs nothing beyond its registration."""
+    if len(session_key_) != 32 or len(nonce) != CONNECTION_NONCE_BYTES:
+        raise AuthError(f"a connection key needs a 32-byte session key and a {CONNECTION_NONCE_BYTES}-byte nonce")
+    return hmac.new(bytes(session_key_), CONNECTION_KEY_LABEL + bytes(nonce), hashlib.sha256).digest()
 
 
 def issue_token(secret: str | bytes, space: str, device: str, sid: int, ttl_s: float) -> str:

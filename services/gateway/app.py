@@ -14,6 +14,7 @@ stamped right before it is sent. The message format is in PROTOCOL.md.
 from __future__ import annotations
 
 import asyncio
+import base64
 import contextlib
 import json
 import logging
@@ -27,6 +28,7 @@ from arcoord.common.telemetry import RateLimitedLog
 from arcoord.gateway.outbox import Outbox
 from arcoord.gateway.protocol import (
     ANCHOR_PROTOCOL,
+    CONNECTION_KEY_PROTOCOL,
     ControlRefused,
     MessageTooDeep,
     ProtocolMismatch,
@@ -99,6 +101,8 @@ class _Connection:
         }
         if protocol >= ANCHOR_PROTOCOL:  # a version 1 welcome stays as it always was
             welcome["protocol"] = protocol
+        if protocol >= CONNECTION_KEY_PROTOCOL:
+            welcome["connection_nonce"] = base64.b64encode(session.nonce).decode()
         outbox.put_nowait(welcome)
         if protocol >= ANCHOR_PROTOCOL:
             outbox.put_nowait(session.alignment.message())

@@ -10,10 +10,11 @@ from dataclasses import dataclass
 
 from arcoord.common.errors import WireError
 
-SUPPORTED_PROTOCOLS = (2, 1)  # what this gateway speaks, preferred first
+SUPPORTED_PROTOCOLS = (3, 2, 1)  # what this gateway speaks, preferred first
 LEGACY_PROTOCOLS = (1,)  # what a hello without "protocols" offers: the clients that predate version 2
 MAX_OFFERED_PROTOCOLS = 16
 ANCHOR_PROTOCOL = 2  # the first version with alignment and anchor messages
+CONNECTION_KEY_PROTOCOL = 3  # the first version whose datagrams are keyed per connection (the welcome's nonce)
 # Control messages nest 4 levels at most; far deeper JSON is an attack on the parser (json.loads recurses:
 # 60,000 brackets raise RecursionError), refused before anything reads it.
 MAX_JSON_DEPTH = 32

@@ -37,7 +37,7 @@ import zenoh
 from prometheus_client import Counter, Gauge, Histogram
 
 from arcoord.common import admission, keys, wire
-from arcoord.common.auth import Claims, TokenRejected, session_key, verify_token
+from arcoord.common.auth import Claims, TokenRejected, connection_key, new_connection_nonce, session_key, verify_token
 from arcoord.common.bus import parse, realtime_publisher
 from arcoord.common.clock import ClockModel
 from arcoord.common.errors import ArcoordError, AuthError, BusError, KeyExprError, WireError
@@ -46,7 +46,7 @@ from arcoord.common.pb import bus_pb2
 from arcoord.common.telemetry import RateLimitedLog, setup_logging, stamp, start_metrics
 from arcoord.gateway import anchors
 from arcoord.gateway.outbox import Outbox
-from arcoord.gateway.protocol import ANCHOR_PROTOCOL, AlignmentState, ControlRefused
+from arcoord.gateway.protocol import ANCHOR_PROTOCOL, CONNECTION_KEY_PROTOCOL, AlignmentState, ControlRefused
 from arcoord.gateway.settings import GatewaySettings
 
 log = logging.getLogger(__name__)
@@ -151,11 +151,17 @@ MAX_ADMISSIONS_KEPT = 65536
 
 @dataclass
 class DeviceSession:
-    """One device's state, kept per session id for the token's lifetime (so reconnects keep replay state)."""
+    """One device's state, kept per session id for the token's lifetime (so reconnects keep replay state).
+
+    ``key``, ``replay`` and ``down_seq`` are the live connection's datagram state: the session key's, which
+    a version 1 or 2 connection continues, or a version 3 connection's own, fresh with every connection.
+    """
 
     claims: Claims
-    key: bytes
+    session_key: bytes
     clock: ClockModel
+    key: bytes = b""
+    nonce: bytes = b""  # the version 3 connection's (told in its welcome); b"" for older versions
     replay: wire.ReplayWindow = field(default_factory=wire.ReplayWindow)
     reassembler: wire.Reassembler = field(default_factory=wire.Reassembler)
     addr: tuple | None = None  # the device's UDP address: where the last authenticated datagram came from
@@ -167,6 +173,7 @@ class DeviceSession:
     attached_at: float = 0.0
     pings: dict[int, None] = field(default_factory=dict)  # server_ns of recent pings (ordered)
     last_keyframe_request_ns: int = 0
+    legacy: tuple | None = None  # (replay, down_seq) of the session key while a version 3 connection is live
     publishers: tuple = ()
     alignment: AlignmentState = field(default_factory=AlignmentState)  # as the device's newest pose says
     newest_frame_seq: int = -1  # of the poses of this connection (a new connection may restart its frame numbers)
@@ -400,6 +407,7 @@ class Gateway:
             session.reassembler = wire.Reassembler()
         self._detached.pop(claims.sid, None)
         DETACHED_SESSIONS.set(len(self._detached))
+        _key_connection(session, protocol)
         session.claims = claims
         session.outbox = Outbox(OUTBOX_SIZE)
         session.protocol = protocol
@@ -852,6 +860,24 @@ class Gateway:
         session.alignment = state
         if changed and session.protocol >= ANCHOR_PROTOCOL:
             session.send_state("alignment", state.message())
+
+
+def _key_connection(session: DeviceSession, protocol: int) -> None:
+    """The datagram state of a new connection speaking ``protocol`` (``session.protocol``: the previous one's).
+
+    Version 3 numbers its datagrams from 1 under a key of its own, so nothing sent on an earlier connection, or to
+    a gateway since restarted (which knew none of its counters), verifies. Older versions continue the session
+    key's counters, kept aside meanwhile.
+    """
+    if session.legacy is None or session.protocol < CONNECTION_KEY_PROTOCOL:
+        session.legacy = (session.replay, session.down_seq)
+    if protocol >= CONNECTION_KEY_PROTOCOL:
+        session.nonce = new_connection_nonce()
+        session.key = connection_key(session.session_key, session.nonce)
+        session.replay, session.down_seq = wire.ReplayWindow(), 0
+    else:
+        session.nonce, session.key = b"", session.session_key
+        session.replay, session.down_seq = session.legacy
 
 
 def _shortened(pose: bus_pb2.SelectedPose) -> bytes:

@@ -76,6 +76,42 @@ def running_gateway(
             board.close()
 
 
+class RestartableGateway:
+    """Gateways one after another on the same ports and bus (``stop()``, ``start()``: a restart), admitting the
+    devices of ``reply`` through one stand-in orchestrator; ``runner`` is the running one."""
+
+    def __init__(self, session: zenoh.Session, endpoint: str):
+        self.session, self.endpoint = session, endpoint
+        self.udp_port, self.http_port = free_port("udp"), free_port()
+        self.board = AdmissionBoard(session)
+        self.runner: GatewayRunner | None = None
+        self._running = None
+
+    def start(self) -> GatewayRunner:
+        self._running = running_gateway(self.session, self.endpoint, admissions=False, udp_port=self.udp_port,
+                                        http_port=self.http_port)  # fmt: skip
+        self.runner = self._running.__enter__()
+        return self.runner
+
+    def stop(self) -> None:
+        """A clean stop: the WebSockets are closed with 1012."""
+        running, self.runner, self._running = self._running, None, None
+        if running is not None:
+            running.__exit__(None, None, None)
+
+    def reply(self, space: str, device: str) -> dict:
+        return registration_reply(None, space, device, udp_port=self.udp_port, admissions=self.board,
+                                  ws_url=f"ws://127.0.0.1:{self.http_port}/v1/ws")  # fmt: skip
+
+    def __enter__(self) -> RestartableGateway:
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+        self.board.close()
+
+
 def registration_reply(
     runner: GatewayRunner | None, space: str, device: str, ttl_s: float = 3600, secret: str = TEST_SECRET,
     udp_port: int = 0, ws_url: str = "", admissions: AdmissionBoard | None = None,
@@ -174,15 +210,15 @@ class RawDevice:
                 self.send_raw(data)
         return len(bodies)
 
-    def poses(self, timeout_s: float = 1.0) -> list:
-        """POSE datagrams received within ``timeout_s`` that verify with this device's key."""
+    def poses(self, timeout_s: float = 1.0, key: bytes | None = None) -> list:
+        """POSE datagrams received within ``timeout_s`` that verify with ``key`` (default: the session key)."""
         deadline, poses = time.monotonic() + timeout_s, []
         while time.monotonic() < deadline:
             try:
                 data = self.sock.recv(2048)
             except TimeoutError:
                 continue
-            datagram = wire.decode(data, self.key, wire.DOWNLINK_TYPES)
+            datagram = wire.decode(data, key or self.key, wire.DOWNLINK_TYPES)
             pose = bus_pb2.SelectedPose()
             pose.ParseFromString(datagram.body)
             poses.append(pose)
@@ -224,6 +260,59 @@ class RawDevice:
     def close(self) -> None:
         self.ws.close()
         self.sock.close()
+
+
+class UdpTap:
+    """A UDP hop between one device and the gateway keeping a copy of every uplink datagram: what anyone on the
+    path captures. The device sends to ``port``; poses come back through it."""
+
+    def __init__(self, gateway_addr: tuple[str, int]):
+        self.gateway_addr = gateway_addr
+        self.captured: list[bytes] = []
+        self._device_addr = None
+        self._near = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the device's side
+        self._near.bind(("127.0.0.1", 0))
+        self._far = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the gateway's side
+        self._far.bind(("127.0.0.1", 0))
+        self.port = self._near.getsockname()[1]
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._run, name="udp-tap", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        import selectors
+
+        with selectors.DefaultSelector() as selector:
+            selector.register(self._near, selectors.EVENT_READ)
+            selector.register(self._far, selectors.EVENT_READ)
+            while not self._stop.is_set():
+                for event, _ in selector.select(0.1):
+                    try:
+                        data, addr = event.fileobj.recvfrom(2048)
+                        if event.fileobj is self._near:
+                            with self._lock:
+                                self.captured.append(data)
+                            self._device_addr = addr
+                            self._far.sendto(data, self.gateway_addr)
+                        elif self._device_addr is not None:
+                            self._near.sendto(data, self._device_addr)
+                    except OSError:  # ICMP unreachable of a gateway that is down, or the tap closing
+                        continue
+
+    def uplink(self) -> list[bytes]:
+        with self._lock:
+            return list(self.captured)
+
+    def registration(self, reply: dict) -> dict:
+        """``reply`` with the device sending its datagrams through the tap."""
+        return {**reply, "udp": {"host": "127.0.0.1", "port": self.port}}
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self._near.close()
+        self._far.close()
 
 
 class StandInGlobalMap:

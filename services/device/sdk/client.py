@@ -6,6 +6,12 @@ keeps the space's anchors and the device's alignment (protocol version 2); a UDP
 datagrams (MAC and replay checked) and sends the HELLO keepalive. ``send_frame`` may be called from any
 one thread; the anchor requests (``host_anchor`` ...) block their caller, from any thread, until answered.
 
+The WebSocket thread also keeps the session alive (``reconnect.py``): when the gateway closes for a reason that
+is not final (1012, its restart), the connection is lost, the gateway falls silent or the local address
+changes, it reconnects with backoff under the same registration; frames sent meanwhile are dropped (counted),
+and the first one after the new welcome is an IDR (``on_keyframe_request("reconnected")``). With protocol
+version 3 every connection has datagram keys and counters of its own (``connection_key``).
+
 The device clock is injectable (``DeviceClock``: an offset and a drift over ``time.monotonic_ns``), so a
 simulator can show the gateway estimating it.
 """
@@ -13,10 +19,13 @@ simulator can show the gateway estimating it.
 from __future__ import annotations
 
 import base64
+import binascii
+import contextlib
 import itertools
 import json
 import logging
 import queue
+import random
 import socket
 import threading
 import time
@@ -30,6 +39,7 @@ from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidURI
 from websockets.sync.client import connect as ws_connect
 
 from arcoord.common import wire
+from arcoord.common.auth import CONNECTION_NONCE_BYTES, connection_key
 from arcoord.common.errors import ArcoordError, AuthError, OrchestratorError, WireError
 from arcoord.common.pb import bus_pb2
 from arcoord.common.poses import pose_matrix
@@ -43,6 +53,7 @@ from arcoord.device.sdk.anchors import (
     local_from_global,
     pose_json,
 )
+from arcoord.device.sdk.reconnect import FINAL_CLOSES, Backoff, is_final, route_address
 
 log = logging.getLogger(__name__)
 
@@ -50,8 +61,14 @@ DEVICE_SERVICE = "device"
 KEEPALIVE_S = 2.0
 MAX_WS_MESSAGE_BYTES = 65536
 FRAME_TIMES_KEPT = 1024
-PROTOCOLS = (2, 1)  # the versions this SDK speaks, preferred first
+PROTOCOLS = (3, 2, 1)  # the versions this SDK speaks, preferred first
 ANCHOR_PROTOCOL = 2
+CONNECTION_KEY_PROTOCOL = 3
+# No message from the gateway this long (it pings every second) and the connection is taken as dead.
+SILENCE_S = 3.0
+RECONNECT_OPEN_TIMEOUT_S = 3.0
+WS_CLOSE_TIMEOUT_S = 1.0  # a silent gateway never answers the close handshake: give it up soon
+WATCH_INTERVAL_S = 0.25  # how often the WebSocket thread checks for silence and a changed local address
 ANCHOR_REQUEST_TIMEOUT_S = 5.0  # the gateway gives the global map 3 s by default, then answers "unavailable"
 
 
@@ -61,6 +78,10 @@ class ConnectionFailed(ArcoordError):
     def __init__(self, message: str, code: int | None = None, reason: str = ""):
         super().__init__(message)
         self.code, self.reason = code, reason
+
+
+class _Reconnecting(ConnectionFailed):
+    """A datagram was to go out while the session is between connections (dropped, not an error)."""
 
 
 class DeviceClock:
@@ -282,6 +303,8 @@ class ClientStats:
     poses_rejected: int = 0
     pings_answered: int = 0
     keyframe_requests: int = 0
+    reconnects: int = 0
+    frames_dropped: int = 0  # frames not sent: the session was between connections
 
 
 class DeviceClient:
@@ -295,6 +318,11 @@ class DeviceClient:
     ``protocol`` is the one the gateway chose. With version 2, ``anchors`` holds the space's live anchors
     (``on_anchor(Anchor)`` and ``on_anchor_removed(anchor_id, reason)`` are called from the WebSocket thread
     as they change) and ``alignment`` whether the device is placed in the space.
+
+    ``reconnect``: keep the session alive across gateway restarts and network changes (see the module); ``backoff``
+    paces the attempts; ``silence_s``: no message from the gateway this long ends the connection;
+    ``local_address``: where this device's traffic leaves from (default: the route to the gateway), checked
+    every ``WATCH_INTERVAL_S``; the UDP socket is bound to it.
     """
 
     def __init__(
@@ -309,8 +337,14 @@ class DeviceClient:
         protocols: tuple[int, ...] | None = PROTOCOLS,
         on_anchor: Callable[[Anchor], None] | None = None,
         on_anchor_removed: Callable[[str, str], None] | None = None,
+        reconnect: bool = True,
+        backoff: Backoff = Backoff(),
+        silence_s: float = SILENCE_S,
+        local_address: Callable[[], str] | None = None,
     ):
         self.registration = Registration.from_reply(registration)
+        self.reconnect, self.backoff, self.silence_s = reconnect, backoff, silence_s
+        self._local_address = local_address
         self.protocols = tuple(protocols) if protocols is not None else None
         self.protocol = 0  # the welcome's, once connected (1 when it says none: a gateway before version 2)
         self.on_anchor, self.on_anchor_removed = on_anchor, on_anchor_removed
@@ -326,8 +360,12 @@ class DeviceClient:
         self._poses: queue.Queue[ReceivedPose] = queue.Queue()
         self._frame_times: OrderedDict[int, FrameTimes] = OrderedDict()
         self._previous_imu = wire.as_imu_array(None)
-        self._replay = wire.ReplayWindow()
+        self._key = self.registration.session_key  # of this connection's datagrams (protocol 3: its own)
+        self._downlink = (self._key, wire.ReplayWindow())  # swapped whole: the UDP thread reads it unlocked
         self._seq = 0
+        self._live = threading.Event()  # a connection is welcomed and not yet ended
+        self._heard_at = time.monotonic()  # the last message from the gateway (WebSocket or an accepted pose)
+        self._bound_host: str | None = None
         self._send_lock = threading.Lock()
         self._ws_lock = threading.Lock()
         self._stop = threading.Event()
@@ -352,9 +390,31 @@ class DeviceClient:
         """Open the WebSocket (hello -> welcome), the UDP socket, and start the threads."""
         r = self.registration
         try:
+            info = socket.getaddrinfo(r.udp_host, r.udp_port, type=socket.SOCK_DGRAM)[0]
+        except OSError as exc:
+            raise ConnectionFailed(f"cannot resolve the gateway's UDP address {r.udp_host}: {exc}") from None
+        self._gateway_addr = info[4]
+        self._handshake(timeout_s)
+        try:
+            self._bind_udp()
+            self._send_datagram(wire.HELLO, b"")
+        except OSError as exc:
+            self._ws.close()
+            raise ConnectionFailed(f"cannot open a UDP socket to the gateway: {exc}") from None
+        for name, target in (("ws", self._ws_loop), ("udp", self._udp_loop)):
+            thread = threading.Thread(target=target, name=f"device-{name}-{self.host}", daemon=True)
+            thread.start()
+            self._threads.append(thread)
+        return self
+
+    def _handshake(self, timeout_s: float) -> None:
+        """Open a WebSocket, hello, welcome: the connection is live, its datagram state set from the welcome."""
+        r = self.registration
+        try:
             # entered as a context manager (what websockets asks for); left in close()
-            self._ws = ws_connect(
-                r.ws_url, open_timeout=timeout_s, max_size=MAX_WS_MESSAGE_BYTES, compression=None
+            ws = ws_connect(
+                r.ws_url, open_timeout=timeout_s, close_timeout=WS_CLOSE_TIMEOUT_S, max_size=MAX_WS_MESSAGE_BYTES,
+                compression=None,
             ).__enter__()
         except (OSError, InvalidHandshake, InvalidURI, TimeoutError) as exc:
             raise ConnectionFailed(f"cannot open the gateway WebSocket {r.ws_url}: {exc}") from None
@@ -362,62 +422,91 @@ class DeviceClient:
         if self.protocols is not None:
             hello["protocols"] = list(self.protocols)
         try:
-            self._ws_send(hello)
-            welcome = json.loads(self._ws.recv(timeout=timeout_s))
+            ws.send(json.dumps(hello))
+            welcome = json.loads(ws.recv(timeout=timeout_s))
         except ConnectionClosed as exc:
-            self._ws = None
             code, reason = _close_info(exc)
             if code == 4401:
                 raise AuthError(f"gateway closed the session ({code}): {reason}") from None
             raise ConnectionFailed(f"gateway closed the session ({code}): {reason}", code, reason) from None
-        except TimeoutError:
-            self._ws.close()
-            raise ConnectionFailed(f"no welcome from {r.ws_url} within {timeout_s} s") from None
-        if welcome.get("type") != "welcome" or welcome.get("session_id") != r.session_id:
-            self._ws.close()
-            raise WireError(f"expected a welcome for session {r.session_id}, got {welcome!r:.200}")
-        protocol = welcome.get("protocol", 1)
-        if protocol not in (self.protocols or (1,)):
-            self._ws.close()
-            raise WireError(f"the gateway chose protocol {protocol!r}, which this client did not offer")
+        except (TimeoutError, ValueError) as exc:
+            ws.close()
+            raise ConnectionFailed(f"no welcome from {r.ws_url} within {timeout_s} s ({exc})") from None
+        try:
+            if not isinstance(welcome, dict) or welcome.get("type") != "welcome" or welcome.get("session_id") != \
+                    r.session_id:
+                raise WireError(f"expected a welcome for session {r.session_id}, got {welcome!r:.200}")
+            protocol = welcome.get("protocol", 1)
+            if protocol not in (self.protocols or (1,)):
+                raise WireError(f"the gateway chose protocol {protocol!r}, which this client did not offer")
+            key = self._connection_key(welcome, protocol)
+        except WireError:
+            ws.close()
+            raise
         self.protocol = protocol
         self.welcome = welcome
         self.host = self.registration.device or str(welcome.get("device") or self.host)
-        # a session reconnecting continues its datagram numbers where the gateway says
+        next_down = int(welcome.get("next_downlink_seq", 1)) - 1
         with self._send_lock:
-            self._seq = max(self._seq, int(welcome.get("next_uplink_seq", 1)) - 1)
-        self._replay.start_after(int(welcome.get("next_downlink_seq", 1)) - 1)
+            if protocol >= CONNECTION_KEY_PROTOCOL:  # new key, new counters: nothing of before verifies now
+                self._seq, replay = int(welcome.get("next_uplink_seq", 1)) - 1, wire.ReplayWindow()
+            else:  # a session reconnecting continues its datagram numbers where the gateway says
+                self._seq, replay = max(self._seq, int(welcome.get("next_uplink_seq", 1)) - 1), self._downlink[1]
+            replay.start_after(next_down)
+            self._key, self._downlink = key, (key, replay)
+            self._ws = ws
+        self._anchors_synced.clear()
+        self._heard_at = time.monotonic()
+        self._live.set()
         if self.stream:
             self.send_stream(**self.stream)
+
+    def _connection_key(self, welcome: dict, protocol: int) -> bytes:
+        if protocol < CONNECTION_KEY_PROTOCOL:
+            return self.registration.session_key
         try:
-            info = socket.getaddrinfo(r.udp_host, r.udp_port, type=socket.SOCK_DGRAM)[0]
-        except OSError as exc:
-            self._ws.close()
-            raise ConnectionFailed(f"cannot resolve the gateway's UDP address {r.udp_host}: {exc}") from None
-        self._gateway_addr = info[4]
-        self._sock = socket.socket(info[0], socket.SOCK_DGRAM)
-        self._sock.bind(("::", 0) if info[0] == socket.AF_INET6 else ("0.0.0.0", 0))
-        self._sock.settimeout(0.2)
-        self._send_datagram(wire.HELLO, b"")
-        for name, target in (("ws", self._ws_loop), ("udp", self._udp_loop)):
-            thread = threading.Thread(target=target, name=f"device-{name}-{self.host}", daemon=True)
-            thread.start()
-            self._threads.append(thread)
-        return self
+            nonce = base64.b64decode(welcome["connection_nonce"], validate=True)
+        except (KeyError, TypeError, ValueError, binascii.Error):
+            raise WireError("a version 3 welcome needs connection_nonce, base64") from None
+        if len(nonce) != CONNECTION_NONCE_BYTES:
+            raise WireError(f"connection_nonce has {len(nonce)} bytes, expected {CONNECTION_NONCE_BYTES}")
+        return connection_key(self.registration.session_key, nonce)
+
+    def _current_local_address(self) -> str:
+        return self._local_address() if self._local_address is not None else route_address(self._gateway_addr)
+
+    def _bind_udp(self) -> None:
+        """A UDP socket on the current local address (replacing the old one: its address is gone)."""
+        host = self._current_local_address()
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.bind((host, 0))
+        except OSError:
+            sock.close()
+            raise
+        sock.settimeout(0.2)
+        with self._send_lock:
+            old, self._sock, self._bound_host = self._sock, sock, host
+        if old is not None:
+            old.close()
 
     def close(self) -> None:
         self._stop.set()
-        if self._ws is not None:
+        self._live.clear()
+        ws = self._ws
+        if ws is not None:
             try:
-                self._ws.close()
+                ws.close()
             except Exception:  # already gone
                 pass
         for thread in self._threads:
             thread.join(5.0)
         self._threads = []
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
+        with self._send_lock:
+            sock, self._sock = self._sock, None
+        if sock is not None:
+            sock.close()
 
     def __enter__(self) -> DeviceClient:
         return self.connect()
@@ -432,7 +521,19 @@ class DeviceClient:
 
     @property
     def connected(self) -> bool:
-        return self.welcome is not None and self.close_code is None and not self._stop.is_set()
+        """A connection is live now (False while reconnecting, and once the session ended)."""
+        return self._live.is_set() and self.close_code is None and not self._stop.is_set()
+
+    def wait_connected(self, timeout_s: float | None = None) -> bool:
+        """Wait until a connection is live (False after ``timeout_s``, or at once if the session ended)."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while self.close_code is None and not self._stop.is_set():
+            left = None if deadline is None else deadline - time.monotonic()
+            if left is not None and left <= 0:
+                return False
+            if self._live.wait(0.1 if left is None else min(0.1, left)):
+                return self.connected
+        return False
 
     # ------------------------------------------------------------------------------------------ sending
 
@@ -455,13 +556,22 @@ class DeviceClient:
         """
         current = wire.as_imu_array(imu)
         bodies = wire.video_bodies(frame_seq, capture_stamp_ns, keyframe, access_unit, current, self._previous_imu)
-        for body in bodies[:-1]:
-            self._send_datagram(wire.VIDEO, body)
-        # stamped and kept as the last fragment goes: its pose can come back before this thread runs again
-        sent_ns = self.clock.now_ns()
-        self._frame_times[frame_seq] = FrameTimes(int(capture_stamp_ns), encoded_ns, sent_ns)
-        self._send_datagram(wire.VIDEO, bodies[-1])
+        # the IMU goes with the next frame sent, whether or not this one gets out
         self._previous_imu = current
+        try:
+            for body in bodies[:-1]:
+                self._send_datagram(wire.VIDEO, body)
+            # stamped and kept as the last fragment goes: its pose can come back before this thread runs again
+            sent_ns = self.clock.now_ns()
+            self._frame_times[frame_seq] = FrameTimes(int(capture_stamp_ns), encoded_ns, sent_ns)
+            self._send_datagram(wire.VIDEO, bodies[-1])
+        except _Reconnecting:
+            self.stats.frames_dropped += 1
+            return self.clock.now_ns()
+        except OSError as exc:  # the local address went away under the socket: the WebSocket thread rebinds it
+            log.debug("%s: frame %d not sent: %s", self.host, frame_seq, exc)
+            self.stats.frames_dropped += 1
+            return self.clock.now_ns()
         while len(self._frame_times) > FRAME_TIMES_KEPT:
             self._frame_times.popitem(last=False)
         self.stats.frames_sent += 1
@@ -480,13 +590,18 @@ class DeviceClient:
                     f"the gateway closed the session ({self.close_code}): {self.close_reason}", self.close_code,
                     self.close_reason,
                 )
+            if not self._live.is_set():
+                raise _Reconnecting("the session is between connections")
             self._seq += 1
-            self._sock.sendto(wire.encode(type_, r.session_id, self._seq, body, r.session_key), self._gateway_addr)
+            self._sock.sendto(wire.encode(type_, r.session_id, self._seq, body, self._key), self._gateway_addr)
             self.stats.datagrams_sent += 1
 
     def _ws_send(self, message: dict) -> None:
         with self._ws_lock:
-            self._ws.send(json.dumps(message))
+            ws = self._ws
+            if ws is None:
+                raise ConnectionClosed(None, None)
+            ws.send(json.dumps(message))
 
     # ------------------------------------------------------------------------------------------ anchors (v2)
 
@@ -690,43 +805,117 @@ class DeviceClient:
             return None
 
     def _ws_loop(self) -> None:
+        """Serve connection after connection until the session ends (a final close, ``close()``)."""
         while not self._stop.is_set():
+            code, reason = self._serve_connection()
+            self._live.clear()
+            with self._state_lock:  # no answer can come now: wake the requests waiting (result None)
+                waiting = list(self._waiters.values())
+            for waiter in waiting:
+                waiter.done.set()
+            if self._stop.is_set():
+                return
+            if not self.reconnect or is_final(code):
+                self.close_code, self.close_reason = code if code is not None else 1006, reason
+                log.warning("%s: gateway closed the session (%s): %s%s", self.host, code, reason,
+                            f" ({FINAL_CLOSES[code]})" if code in FINAL_CLOSES else "")
+                return
+            log.warning("%s: connection to the gateway ended (%s: %s): reconnecting", self.host, code, reason)
+            self._reconnect()
+            if self.close_code is not None:
+                return
+
+    def _serve_connection(self) -> tuple[int | None, str]:
+        """Read the live WebSocket until its connection ends; (close code or None, why)."""
+        ws = self._ws
+        watched_at = time.monotonic()
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if now - watched_at >= WATCH_INTERVAL_S:
+                watched_at = now
+                ended = self._check_liveness(now)
+                if ended is not None:
+                    with contextlib.suppress(Exception):
+                        ws.close()
+                    return None, ended
             try:
-                text = self._ws.recv(timeout=0.5)
+                text = ws.recv(timeout=WATCH_INTERVAL_S)
             except TimeoutError:
                 continue
             except ConnectionClosed as exc:
-                self.close_code, self.close_reason = _close_info(exc)
-                if not self._stop.is_set():
-                    log.warning("%s: gateway closed the session (%s): %s", self.host, *_close_info(exc))
-                with self._state_lock:  # no answer can come now: wake the requests waiting (result None)
-                    waiting = list(self._waiters.values())
-                for waiter in waiting:
-                    waiter.done.set()
+                return _close_info(exc) if exc.rcvd is not None else (None, "connection lost")
+            self._heard_at = time.monotonic()
+            self._on_ws_message(text)
+        return None, "closed by the client"
+
+    def _check_liveness(self, now: float) -> str | None:
+        """Why the live connection must be given up (silence, a new local address), or None."""
+        if now - self._heard_at > self.silence_s:
+            return f"nothing from the gateway for {now - self._heard_at:.1f} s"
+        try:
+            address = self._current_local_address()
+        except OSError:  # no route to the gateway just now: the silence check decides
+            return None
+        if address != self._bound_host:
+            return f"the local address changed from {self._bound_host} to {address}"
+        return None
+
+    def _reconnect(self) -> None:
+        """Open a new connection with backoff, until one is welcomed, a final refusal, or ``close()``."""
+        rng = random.Random()
+        for attempt in itertools.count():
+            if self._stop.wait(self.backoff.delay_s(attempt, rng.random())):
                 return
-            device_ns = self.clock.now_ns()
             try:
-                message = json.loads(text)
-                kind = message["type"]
-            except (ValueError, KeyError, TypeError):
-                log.warning("%s: unreadable message from the gateway: %.100r", self.host, text)
+                if self._current_local_address() != self._bound_host:
+                    self._bind_udp()
+                self._handshake(RECONNECT_OPEN_TIMEOUT_S)
+            except AuthError as exc:
+                self.close_code, self.close_reason = 4401, str(exc)
+                log.warning("%s: reconnecting refused: %s (%s)", self.host, exc, FINAL_CLOSES[4401])
+                return
+            except ConnectionFailed as exc:
+                if is_final(exc.code):
+                    self.close_code, self.close_reason = exc.code, exc.reason
+                    log.warning("%s: reconnecting refused (%s): %s", self.host, exc.code, exc.reason)
+                    return
+                log.debug("%s: reconnect attempt %d failed: %s", self.host, attempt + 1, exc)
                 continue
-            try:
-                if kind == "ping":
-                    self._ws_send({"type": "pong", "server_ns": message["server_ns"], "device_ns": device_ns})
-                    self.stats.pings_answered += 1
-                elif kind == "keyframe_request":
-                    self.stats.keyframe_requests += 1
-                    if self.on_keyframe_request is not None:
-                        self.on_keyframe_request(str(message.get("reason", "")))
-                elif kind in _ANCHOR_MESSAGES and self.protocol >= ANCHOR_PROTOCOL:
-                    self._on_anchor_message(kind, message)
-                elif self.on_message is not None:
-                    self.on_message(message)
-            except ConnectionClosed:
-                continue  # the next recv reports it
-            except Exception:
-                log.exception("%s: handling %s failed", self.host, kind)
+            except (OSError, WireError) as exc:
+                log.debug("%s: reconnect attempt %d failed: %s", self.host, attempt + 1, exc)
+                continue
+            self.stats.reconnects += 1
+            log.info("%s: reconnected (attempt %d, protocol %d)", self.host, attempt + 1, self.protocol)
+            with contextlib.suppress(OSError, ConnectionFailed):
+                self._send_datagram(wire.HELLO, b"")
+            if self.on_keyframe_request is not None:  # P-frames refer to frames the pipeline may never have seen
+                self.on_keyframe_request("reconnected")
+            return
+
+    def _on_ws_message(self, text) -> None:
+        device_ns = self.clock.now_ns()
+        try:
+            message = json.loads(text)
+            kind = message["type"]
+        except (ValueError, KeyError, TypeError):
+            log.warning("%s: unreadable message from the gateway: %.100r", self.host, text)
+            return
+        try:
+            if kind == "ping":
+                self._ws_send({"type": "pong", "server_ns": message["server_ns"], "device_ns": device_ns})
+                self.stats.pings_answered += 1
+            elif kind == "keyframe_request":
+                self.stats.keyframe_requests += 1
+                if self.on_keyframe_request is not None:
+                    self.on_keyframe_request(str(message.get("reason", "")))
+            elif kind in _ANCHOR_MESSAGES and self.protocol >= ANCHOR_PROTOCOL:
+                self._on_anchor_message(kind, message)
+            elif self.on_message is not None:
+                self.on_message(message)
+        except ConnectionClosed:
+            pass  # the next recv reports it
+        except Exception:
+            log.exception("%s: handling %s failed", self.host, kind)
 
     def _udp_loop(self) -> None:
         r = self.registration
@@ -738,26 +927,32 @@ class DeviceClient:
                     self._send_datagram(wire.HELLO, b"")
                 except (OSError, ConnectionFailed):
                     pass
+            sock = self._sock
+            if sock is None:
+                return
             try:
-                data = self._sock.recv(2048)
+                data = sock.recv(2048)
             except TimeoutError:
                 continue
-            except OSError:
+            except OSError:  # closed: by close(), or replaced by a socket on a new local address
                 if self._stop.is_set():
                     return
+                time.sleep(0.01)
                 continue
             arrival_ns = self.clock.now_ns()
+            key, replay = self._downlink
             try:
-                datagram = wire.decode(data, r.session_key, wire.DOWNLINK_TYPES)
+                datagram = wire.decode(data, key, wire.DOWNLINK_TYPES)
                 if datagram.session_id != r.session_id:
                     raise WireError(f"datagram for session {datagram.session_id}")
-                self._replay.accept(datagram.seq)
+                replay.accept(datagram.seq)
                 pose = bus_pb2.SelectedPose()
                 pose.ParseFromString(datagram.body)
             except Exception as exc:  # WireError, AuthError, protobuf DecodeError: never the caller's problem
                 self.stats.poses_rejected += 1
                 log.debug("%s: datagram rejected: %s", self.host, exc)
                 continue
+            self._heard_at = time.monotonic()
             self._deliver(pose, arrival_ns)
 
     def _deliver(self, pose: bus_pb2.SelectedPose, arrival_ns: int) -> None:

@@ -5,6 +5,9 @@ Each frame is sent at its capture time: the sequence's stamps are mapped onto th
 IMU samples since the previous frame (mapped the same way) travel with it. The device clock may be
 offset and drift (``DeviceClock``), which the gateway has to estimate.
 
+Across a gateway restart or a network change the device's ``DeviceClient`` reconnects by itself: the frames
+captured meanwhile are dropped (counted), the first one after it is an IDR.
+
 The result holds, per frame, the device stamps (capture, encoded, sent, pose arrival), the returned
 ``SelectedPose`` with its full trace, and the end-to-end latency; its trajectory is stamped with the
 sequence's own stamps, so it compares with the sequence's ground truth directly.
@@ -75,6 +78,8 @@ class StreamResult:
     keyframe_requests: int = 0
     duration_s: float = 0.0
     gateway_welcome: dict = field(default_factory=dict)
+    reconnects: int = 0  # the session went on over a new connection (a gateway restart, a network change)
+    frames_dropped: int = 0  # frames captured while between connections: not sent
 
     @property
     def frames_sent(self) -> int:
@@ -127,6 +132,7 @@ class StreamResult:
         return {
             "device": self.device, "frames_sent": self.frames_sent, "poses_received": self.poses_received,
             "valid_poses": len(self.trajectory()), "keyframe_requests": self.keyframe_requests,
+            "reconnects": self.reconnects, "frames_dropped": self.frames_dropped,
             "duration_s": round(self.duration_s, 3), "latency": self.latency_summary(),
             "device_clock": {"offset_ns": self.clock_offset_ns, "drift_ppm": self.clock_drift_ppm},
         }
@@ -226,6 +232,7 @@ class DeviceStreamer:
             device=self.client.host, frames=frames, clock_offset_ns=self.clock.offset_ns,
             clock_drift_ppm=self.clock.drift_ppm, keyframe_requests=self.client.stats.keyframe_requests,
             duration_s=duration_s, gateway_welcome=dict(self.client.welcome or {}),
+            reconnects=self.client.stats.reconnects, frames_dropped=self.client.stats.frames_dropped,
         )  # fmt: skip
 
 

@@ -108,7 +108,8 @@ def test_no_version_in_common_closes_4406_and_leaves_the_live_connection_alone(g
     synced(live)
     connection = gateway.gateway.device_session("neg", "phone").connection
     before = metric(WS_REJECTED, reason="protocol")
-    for protocols, says in (([3, 4], "the client speaks [3, 4], the gateway [2, 1]"), ("2", "list of 1-16 integers")):
+    mismatch = "the client speaks [4, 5], the gateway [3, 2, 1]"
+    for protocols, says in (([4, 5], mismatch), ("2", "list of 1-16 integers")):
         with connect(gateway.ws_url) as ws:
             ws.send(json.dumps({"type": "hello", "token": reply["token"], "protocols": protocols}))
             with pytest.raises(ConnectionClosed) as closed:
@@ -121,8 +122,8 @@ def test_no_version_in_common_closes_4406_and_leaves_the_live_connection_alone(g
 
 def test_the_sdk_reports_a_4406_with_its_code(gateway, registration):
     with pytest.raises(ConnectionFailed) as failed:
-        DeviceClient(registration("neg", "sdk"), protocols=(3,)).connect()
-    assert failed.value.code == 4406 and "the client speaks [3]" in failed.value.reason
+        DeviceClient(registration("neg", "sdk"), protocols=(4,)).connect()
+    assert failed.value.code == 4406 and "the client speaks [4]" in failed.value.reason
 
 
 # ---------------------------------------------------------------------------------------------- the anchor stream

@@ -32,10 +32,11 @@ def doc_hex_blocks() -> str:
     return "|".join(b.replace("\n", "") for b in blocks)
 
 
-def version_2_blocks() -> list[list[dict]]:
-    """The JSON objects of each fenced json block of section 8, block by block."""
+def version_blocks(heading: str = "## 8. Version 2", end: str = "## 9. Version 3") -> list[list[dict]]:
+    """The JSON objects of each fenced json block of one section, block by block."""
     text = DOC.read_text()
-    section = text[text.index("## 8. Version 2"):]
+    section = text[text.index(heading):]
+    section = section[:section.index(end)] if end and end in section else section
     decoder, blocks = json.JSONDecoder(), []
     for block in re.findall(r"```json\n(.*?)```", section, re.S):
         objects, at = [], 0
@@ -54,6 +55,21 @@ def test_the_test_vectors_match():
     (body,) = wire.video_bodies(7, 1_000_000_000, True, bytes.fromhex("000000016588"), imu, None)
     assert wire.encode(wire.VIDEO, SID, 2, body, KEY).hex() in vectors
     assert auth.session_key("arcoord-example-secret-of-32-bytes!!", 42).hex() in vectors
+
+
+def version_2_blocks() -> list[list[dict]]:
+    return version_blocks()
+
+
+def test_the_version_3_welcome_and_vectors_are_the_implementations():
+    (welcome,), = version_blocks("## 9. Version 3", "")
+    assert set(welcome) == V1_WELCOME | {"protocol", "connection_nonce"} and welcome["protocol"] == 3
+    nonce = base64.b64decode(welcome["connection_nonce"], validate=True)
+    assert nonce == bytes(range(0xA0, 0xB0)) and len(nonce) == auth.CONNECTION_NONCE_BYTES
+    key = auth.connection_key(KEY, nonce)
+    vectors = doc_hex_blocks()
+    assert key.hex() in vectors and wire.encode(wire.HELLO, SID, 1, b"", key).hex() in vectors
+    assert negotiate([3, 2, 1]) == 3 and SUPPORTED_PROTOCOLS[0] == 3
 
 
 def test_the_documented_limits_are_the_implemented_ones():
@@ -80,7 +96,7 @@ def test_the_documented_version_2_limits_are_the_implemented_ones():
     assert "list of 1-16 integers" in text
     assert all(f"| `{status}` |" in text for status in anchors.STATUSES)
     with pytest.raises(ProtocolMismatch) as refused:
-        negotiate([3])
+        negotiate([4])
     assert f"`{refused.value}`" in text
 
 

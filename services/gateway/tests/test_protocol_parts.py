@@ -29,17 +29,20 @@ POSE = {"position_m": [0.0, 0.0, 1.0], "quat_wxyz": [1.0, 0.0, 0.0, 0.0]}
 HOST = {"type": "anchor_host", "request_id": "r1", "frame_seq": 3, "T_cam_anchor": POSE}
 
 
-@pytest.mark.parametrize("offered, chosen", [(None, 1), ([2, 1], 2), ([1, 2], 1), ([7, 2], 2), ([1], 1), ([2], 2)])
+@pytest.mark.parametrize(
+    "offered, chosen", [(None, 1), ([3, 2, 1], 3), ([2, 1], 2), ([1, 2], 1), ([7, 2], 2), ([1], 1), ([2], 2)]
+)
 def test_the_clients_first_version_the_gateway_speaks_is_chosen(offered, chosen):
     assert negotiate(offered) == chosen
 
 
-@pytest.mark.parametrize("offered", [[3], [0, 4], [], "2", [2.0], [True], list(range(10, 30)), {"v": 2}])
+@pytest.mark.parametrize("offered", [[4], [0, 5], [], "2", [2.0], [True], list(range(10, 30)), {"v": 2}])
 def test_no_version_in_common_or_a_malformed_list_is_refused_naming_both(offered):
     with pytest.raises(ProtocolMismatch) as refused:
         negotiate(offered)
     if isinstance(offered, list) and offered and all(type(v) is int for v in offered) and len(offered) <= 16:
-        assert str(refused.value) == f"no protocol version in common: the client speaks {offered}, the gateway [2, 1]"
+        expected = f"no protocol version in common: the client speaks {offered}, the gateway [3, 2, 1]"
+        assert str(refused.value) == expected
     else:
         assert "protocols must be a list of 1-16 integers" in str(refused.value)
 

@@ -56,7 +56,7 @@ def test_host_anchor_places_a_local_pose_through_the_newest_valid_pose(gateway, 
     world = global_map(space)
     hosted: list[Anchor] = []
     with connected(gateway, space, on_anchor=hosted.append) as client:
-        assert client.protocol == 2 and client.wait_anchors_synced(3.0)
+        assert client.protocol == 3 and client.wait_anchors_synced(3.0)
         T_local_anchor = T([1, 2, 3])
         with pytest.raises(AnchorError) as refused:
             client.host_anchor(T_local_anchor)

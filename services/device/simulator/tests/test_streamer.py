@@ -121,6 +121,26 @@ def test_a_sequence_streams_in_real_time_and_every_pose_comes_back(gateway, echo
     assert np.allclose(tum.positions_m[:, 0], np.arange(n) / 100)
 
 
+def test_a_sequence_streams_on_across_a_gateway_restart(gateway_bus, bus_endpoint, echo, short_sequence):
+    sequence = read_euroc(short_sequence)
+    echo("sim", "restarted")
+    with testing.RestartableGateway(gateway_bus, bus_endpoint) as gateways:
+        restarted = threading.Event()
+
+        def restart_at(frame_seq: int) -> None:
+            if frame_seq == 20:
+                gateways.stop()  # 1012 to the device; frames go on being captured
+                threading.Timer(0.3, lambda: (gateways.start(), restarted.set())).start()
+
+        result = stream_sequence(gateways.reply("sim", "restarted"), sequence, max_frames=75, after_frame=restart_at)
+        assert restarted.wait(5.0)
+    assert result.reconnects == 1 and result.frames_dropped >= 5, result.summary()
+    after = [f for f in result.frames if f.frame_seq > 20 and f.pose is not None]
+    # an IDR first (or right after a frame encoded before the welcome came): a decoder can start at once
+    assert after and any(f.keyframe for f in after[:2])
+    assert all(f.pose is not None for f in result.frames if f.frame_seq >= after[0].frame_seq)
+
+
 def test_the_command_line_streams_with_a_saved_registration(gateway, echo, short_sequence, tmp_path, capsys):
     echo("sim", "cli")
     registration = tmp_path / "reply.json"
