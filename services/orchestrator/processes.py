@@ -85,6 +85,11 @@ class ChildProcess:
         except (ProcessLookupError, PermissionError):
             pass
 
+    def send_signal(self, sig: int) -> None:
+        """``sig`` to the whole process group (SIGKILL: a crash; SIGSTOP / SIGCONT: a hang and its end)."""
+        if self.alive:
+            self._signal_group(sig)
+
     def terminate(self) -> None:
         """Ask the whole process group to stop (SIGTERM); ``wait`` for it."""
         if self.alive:

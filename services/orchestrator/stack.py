@@ -8,6 +8,10 @@ devices through the REST API::
         ...  # a device (SDK / simulator) uses reply["token"], reply["udp"], reply["ws_url"]
         stack.unregister("lab", "phone1")
     # router, gateway, every per-device service and global map are gone here (the spaces' stores stay in run_dir)
+
+``stop_gateway`` / ``start_gateway`` and ``stop_router`` / ``start_router`` take the stack's own parts down and
+up again on the same ports, as a crash and its supervisor's restart would (the fault tests; the orchestrator
+restarts the per-device services it owns by itself).
 """
 
 from __future__ import annotations
@@ -15,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import secrets
+import signal
 import sys
 import tempfile
 import time
@@ -90,6 +95,7 @@ class LocalStack:
         self._settings = {k: v for k, v in settings.items() if v is not None}
         self.gateway: ChildProcess | None = None
         self.orchestrator: OrchestratorRunner | None = None
+        self._router = None  # the open router session's context manager, while it runs
         self._exit = contextlib.ExitStack()
 
     # -- endpoints -----------------------------------------------------------------------------------
@@ -129,12 +135,15 @@ class LocalStack:
             self.run_dir = Path(tempfile.mkdtemp(prefix="arcoord-stack-"))
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.router_listen = _endpoint_with_port(self.router_listen)
-        self._exit.enter_context(open_router(self.router_listen))
-        log.info("Zenoh router listening on %s", self.router_listen)
+        self._exit.callback(self.stop_router)
+        self.start_router()
         self.udp_port = self.udp_port or free_port("udp", self.host)
         self.ws_port = self.ws_port or free_port("tcp", self.host)
         if self.with_gateway:
-            self._start_gateway()
+            if self.gateway_metrics_port == 0:
+                self.gateway_metrics_port = free_port()
+            self._exit.callback(self.stop_gateway, signal.SIGTERM)
+            self.start_gateway()
         settings = load_settings(  # a refused setting (an open API off loopback, say) is one line, not a traceback
             OrchestratorSettings,
             **{
@@ -157,9 +166,33 @@ class LocalStack:
         self._exit.callback(self.orchestrator.stop)
         self.api_port = self.orchestrator.port
 
-    def _start_gateway(self) -> None:
-        if self.gateway_metrics_port == 0:
-            self.gateway_metrics_port = free_port()
+    def start_router(self) -> None:
+        """Open the in-process Zenoh router on ``router_listen`` (nothing if it runs)."""
+        if self._router is None:
+            router = open_router(self.router_listen)
+            router.__enter__()
+            self._router = router
+            log.info("Zenoh router listening on %s", self.router_listen)
+
+    def stop_router(self) -> None:
+        """Close the router: every link through it drops until ``start_router``."""
+        router, self._router = self._router, None
+        if router is not None:
+            router.__exit__(None, None, None)
+
+    def stop_gateway(self, sig: int = signal.SIGTERM) -> None:
+        """End the gateway process with ``sig`` (SIGTERM: a clean stop, devices told 1012; SIGKILL: a crash)."""
+        gateway, self.gateway = self.gateway, None
+        if gateway is None:
+            return
+        if sig == signal.SIGTERM:
+            gateway.stop(self._settings.get("stop_grace_s", 5.0))
+        else:
+            gateway.send_signal(sig)
+            gateway.wait(self._settings.get("stop_grace_s", 5.0))
+
+    def start_gateway(self) -> None:
+        """Start the gateway process on the stack's ports; returns once it answers ``/healthz``."""
         env = {
             "ARCOORD_HOST": self.host,
             "ARCOORD_UDP_PORT": str(self.udp_port),
@@ -172,7 +205,6 @@ class LocalStack:
             "ARCOORD_BUS__CONNECT": self.router,
         }
         self.gateway = ChildProcess("gateway", self.python, "arcoord.gateway", env, self.run_dir / "gateway.log")
-        self._exit.callback(self.gateway.stop, self._settings.get("stop_grace_s", 5.0))
         deadline = time.monotonic() + GATEWAY_START_TIMEOUT_S
         url = f"{self.gateway_url}/healthz"
         while True:
