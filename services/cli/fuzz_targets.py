@@ -62,14 +62,15 @@ def _isolated_session(exit: contextlib.ExitStack):
 
 def _started_gateway(exit: contextlib.ExitStack, **settings):
     """(a started gateway on a real Zenoh session with nobody else on it, a function that runs a call on its event
-    loop's thread and returns its result, as the gateway's own endpoints do), one device attached to it at
-    protocol 2, and that device's session key."""
+    loop's thread and returns its result, as the gateway's own endpoints do), one device attached to it at the
+    newest protocol, and the key of that connection's datagrams."""
     import asyncio
     import threading
 
     from arcoord.common.auth import issue_session
     from arcoord.common.bus import open_session
     from arcoord.common.settings import BusSettings
+    from arcoord.gateway.protocol import SUPPORTED_PROTOCOLS
     from arcoord.gateway.service import Gateway
     from arcoord.gateway.testing import TEST_SECRET, gateway_settings
 
@@ -94,9 +95,9 @@ def _started_gateway(exit: contextlib.ExitStack, **settings):
     exit.callback(loop.call_soon_threadsafe, loop.stop)
     exit.callback(on_loop, gateway.close)
     grant = issue_session(TEST_SECRET, SPACE, DEVICE, 3600)
-    device_session, _ = on_loop(gateway.attach, gateway.authenticate(grant.token), 2)
+    device_session, _ = on_loop(gateway.attach, gateway.authenticate(grant.token), max(SUPPORTED_PROTOCOLS))
     logging.getLogger("arcoord.gateway").setLevel(logging.ERROR)  # every rejection logs; counted here instead
-    return gateway, on_loop, device_session, grant.session_key
+    return gateway, on_loop, device_session, device_session.key  # the connection's datagram key
 
 
 class DatagramTarget(Target):
@@ -155,7 +156,7 @@ class DatagramTarget(Target):
 
 
 class ControlTarget(Target):
-    """WebSocket control messages of a device after its hello (protocol 2, anchors included), as the gateway's
+    """WebSocket control messages of a device after its hello (the newest protocol, anchors included), as the gateway's
     connection reads them (``parse_message``, a JSON object with a type) and hands them on (``on_control``)."""
 
     name = "ws-control"
