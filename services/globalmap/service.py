@@ -351,6 +351,7 @@ class GlobalMapModule:
                 result = self.map.anchor_request(request, int(time.time() * 1e3))
                 ANCHOR_REQUESTS.labels(space=self.space, op=request.op, status=result.status).inc()
                 self._publish_anchors()
+                self._save()  # before the answer: an anchor its host was told is kept survives a crash
                 query.reply(query.key_expr, reply_of(result, self.space).SerializeToString())
                 query.drop()
             elif kind == "anchors_query":
@@ -369,7 +370,9 @@ class GlobalMapModule:
             elif kind == "call":
                 fn, future = item
                 try:
-                    future.set_result(fn(self.map))
+                    result = fn(self.map)
+                    self._save()  # as for the bus's anchor requests: kept before the caller hears so
+                    future.set_result(result)
                 except Exception as exc:
                     future.set_exception(exc)
                 self._publish_anchors()

@@ -211,8 +211,8 @@ def test_anchor_round_trip_through_the_real_global_map(serve, registration, rout
 
     wait_for(serving_again, what="the global map to serve again")
     kept = http.get("/v1/spaces/lab/anchors/cup")
-    # The global map saves its state every fraction of a second: the move just before the kill may be lost.
-    assert kept.status_code == 200 and kept.headers["ETag"] in (etag, moved.headers["ETag"]), (kept.headers, etag)
+    # the global map saves an anchor's change before it answers: the move just before the kill is kept
+    assert kept.status_code == 200 and kept.headers["ETag"] == moved.headers["ETag"], (kept.headers, etag)
     current = kept.headers["ETag"]
 
     # A device's deletion asks the global map to forget it.
