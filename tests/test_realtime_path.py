@@ -22,6 +22,7 @@ import pytest
 from prometheus_client.parser import text_string_to_metric_families
 
 from arcoord.common import wire
+from arcoord.common.auth import connection_key
 from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.metrics import evaluate
 from arcoord.common.stages import STAGES, stage_durations_ms
@@ -51,11 +52,11 @@ def _service_value(device_detail: dict, service: str, metric: str) -> float:
     return sum(v for k, v in detail["stats"]["values"].items() if k.split("{")[0] == metric)
 
 
-def _attack(reply: dict, udp_port: int, stop: threading.Event, sent: dict) -> None:
-    """Bad datagrams at the gateway until ``stop``: random bytes, a wrong MAC, a replayed valid one."""
+def _attack(reply: dict, key: bytes, udp_port: int, stop: threading.Event, sent: dict) -> None:
+    """Bad datagrams at the gateway until ``stop``: random bytes, a wrong MAC, a replayed valid one (``key``: the
+    datagram key of the device's live connection)."""
     rng = np.random.default_rng(0)
     sid = int(reply["session_id"])
-    key = base64.b64decode(reply["session_key"])
     replayed = wire.encode(wire.HELLO, sid, 1, b"", key)  # the device's own first datagram, captured
     forged = wire.encode(wire.HELLO, sid, 5_000, b"", b"k" * 32)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
@@ -79,9 +80,11 @@ def test_phone_streams_and_gets_poses_back_while_another_device_misbehaves(walk,
         pids = [s["pid"] for s in reply["services"] + other["services"]]
 
         stop, sent = threading.Event(), {"rounds": 0}
-        attacker = threading.Thread(target=_attack, args=(other, stack.udp_port, stop, sent))
         intruder_poses = []
         with DeviceClient(other, on_pose=intruder_poses.append) as intruder:
+            nonce = base64.b64decode(intruder.welcome["connection_nonce"])  # protocol 3: a key per connection
+            key = connection_key(base64.b64decode(other["session_key"]), nonce)
+            attacker = threading.Thread(target=_attack, args=(other, key, stack.udp_port, stop, sent))
             attacker.start()
             # the other device's own (authenticated) stream: a real IDR, then garbage instead of H.264
             idr = H264Encoder().encode(walk.image(0))

@@ -176,7 +176,7 @@ def test_the_command_line_registers_at_the_api_with_the_admin_token(gateway, bus
         headers = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
         assert httpx.get(f"{runner.url}/v1/devices/sim/api", headers=headers).status_code == 404  # unregistered
         assert simulator_main([*argv, "--admin-token", "wrong"]) == 1  # the option wins over the variable
-        assert "sent a wrong admin token" in capsys.readouterr().err
+        assert "sent a wrong or revoked key" in capsys.readouterr().err
         monkeypatch.delenv("ARCOORD_ADMIN_TOKEN")
         assert simulator_main([*argv, "--admin-token", ADMIN_TOKEN, "--keep"]) == 0
         assert httpx.get(f"{runner.url}/v1/devices/sim/api", headers=headers).status_code == 200  # --keep kept it
