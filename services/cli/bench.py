@@ -49,10 +49,12 @@ def add_parser(subparsers) -> None:
     from arcoord.cli.accuracy import add_parser as add_accuracy
     from arcoord.cli.coordination import add_parser as add_coordination
     from arcoord.cli.globalmap_bench import add_parser as add_globalmap
+    from arcoord.cli.soak import add_parser as add_soak
 
     add_accuracy(sub)
     add_coordination(sub)
     add_globalmap(sub)
+    add_soak(sub)
 
 
 def _photometry(mode: str):

@@ -187,20 +187,31 @@ class DeviceStreamer:
         if self._on_pose is not None:
             self._on_pose(received)
 
-    def capture_ns(self, i: int) -> int:
-        """Frame ``i``'s capture time on the device clock."""
+    @property
+    def lap_frames(self) -> int:
+        """Frames of one walk through the sequence (from ``start_frame``)."""
+        return len(self.sequence) - self.start_frame
+
+    def capture_ns(self, i: int, lap: int = 0) -> int:
+        """Frame ``i``'s capture time on the device clock (in walk ``lap`` through the sequence)."""
         if self.start_ns is None:
             self.start_ns = self.clock.now_ns() + LEAD_IN_NS
-        return int(self.start_ns + (int(self.sequence.frame_stamps_ns[i]) - int(self.sequence.frame_stamps_ns[
-            self.start_frame])))  # fmt: skip
+        stamps = self.sequence.frame_stamps_ns
+        lap_ns = int(stamps[-1]) - int(stamps[self.start_frame]) + self.frame_period_ns
+        return int(self.start_ns + lap * lap_ns + (int(stamps[i]) - int(stamps[self.start_frame])))
 
-    def send(self, i: int, pace: bool = True) -> int:
-        """Encode and send frame ``i`` (after waiting for its capture time with ``pace``); its frame_seq."""
+    def send(self, i: int, pace: bool = True, lap: int = 0) -> int:
+        """Encode and send frame ``i`` (after waiting for its capture time with ``pace``); its frame_seq.
+
+        ``lap``: the walk through the sequence this is, for a device that walks it again and again (a soak): its
+        frames go on numbering and in time; the camera jumps back to the start, as if carried there unseen."""
         seq = self.sequence
         stamps = seq.frame_stamps_ns
         stamp_ns = int(stamps[i])
-        capture_ns = self.capture_ns(i)
-        previous = self._previous_stamp if self._previous_stamp is not None else stamp_ns - self.frame_period_ns
+        capture_ns = self.capture_ns(i, lap)
+        previous = self._previous_stamp
+        if previous is None or previous >= stamp_ns:  # the first frame, or of a new lap: its own period's IMU
+            previous = stamp_ns - self.frame_period_ns
         imu = seq.imu_between(previous, stamp_ns)
         offset = capture_ns - stamp_ns
         samples = wire.imu_array(np.asarray(imu.stamps_ns, np.int64) + offset, imu.gyro_rad_s, imu.accel_m_s2)
@@ -209,7 +220,7 @@ class DeviceStreamer:
             self.clock.sleep_until(capture_ns)
         encoded = self.h264.encode(image)
         encoded_ns = self.clock.now_ns()
-        frame_seq = i - self.start_frame
+        frame_seq = lap * self.lap_frames + i - self.start_frame
         with self.lock:
             self.records[frame_seq] = FrameRecord(frame_seq, stamp_ns, capture_ns, encoded_ns, 0,
                                                   len(encoded.access_unit), encoded.keyframe, len(samples))  # fmt: skip
