@@ -103,8 +103,8 @@ def _started_gateway(exit: contextlib.ExitStack, **settings):
 class DatagramTarget(Target):
     """UDP datagrams into the gateway (``Gateway.datagram_received``) with one device attached. An input's first
     byte picks how it is sent: as it is (anyone on the network), or as the type, seq (or an offset from the newest)
-    and body of a datagram of the attached session, sealed with its key (the device itself turned hostile, past
-    the MAC)."""
+    and body of a datagram of the attached session, sealed as its connection seals them (the device itself turned
+    hostile, past the AEAD tag, into the body parsers)."""
 
     name = "datagram"
     max_len = 1400
@@ -123,23 +123,23 @@ class DatagramTarget(Target):
         wire = self.wire
         stamps = np.arange(10, dtype=np.int64) * 1_000_000
         imu = wire.imu_array(stamps, np.zeros((10, 3)), np.tile([0.0, 0.0, 9.81], (10, 1)))
-        out = [b"\x00" + wire.encode(wire.HELLO, self.sid, 1, b"", self.key), b"\x01" + bytes([wire.HELLO, 0, 0])]
-        for seq, body in enumerate(wire.video_bodies(3, 1_000_000, bytes(range(256)) * 9, True, imu, imu[:0]), 2):
-            out.append(b"\x00" + wire.encode(wire.VIDEO, self.sid, seq, body, self.key))
+        out = [b"\x00" + self.key.encode(wire.HELLO, self.sid, 1, b""), b"\x01" + bytes([wire.HELLO, 0, 0])]
+        for seq, body in enumerate(wire.video_bodies(3, 1_000_000, True, bytes(range(256)) * 9, imu, imu[:0]), 2):
+            out.append(b"\x00" + self.key.encode(wire.VIDEO, self.sid, seq, body))
             out.append(b"\x01" + bytes([wire.VIDEO, 0, 0]) + body)
             out.append(b"\x03" + bytes([wire.VIDEO]) + seq.to_bytes(8, "big") + body)
         return out
 
     def __call__(self, data: bytes) -> None:
-        if data and data[0] & 1 and len(data) >= 10:  # sealed with the session's key: the parsers behind the MAC
+        if data and data[0] & 1 and len(data) >= 10:  # sealed with the connection's key: the parsers behind it
             wire = self.wire
             if data[0] & 2:  # any sequence number
                 seq, body = int.from_bytes(data[2:10], "big"), data[10:]
             else:  # near the newest, where the replay window lets the body through
                 offset = int.from_bytes(data[2:4], "big", signed=True)
                 seq, body = max(0, self.device_session.replay.top + 1 + offset), data[4:]
-            sealed = wire.HEADER.pack(wire.MAGIC, wire.VERSION, data[1], self.sid, min(seq, (1 << 64) - 1)) + body
-            datagram = sealed + wire.mac(self.key, sealed)
+            head = wire.HEADER.pack(wire.MAGIC, wire.SEALED_VERSION, data[1], self.sid, min(seq, (1 << 64) - 1))
+            datagram = wire.seal_raw(self.key.key, head, body)
         else:
             datagram = data[1:]
         before = _counter_values(self.rejections)

@@ -6,8 +6,9 @@ The orchestrator admits a device and issues a JWT (HS256, secret ``ARCOORD_TOKEN
     session_key = HMAC-SHA256(secret, b"arcoord-session-key" + sid as 8 bytes big-endian)
 
 so any gateway holding the secret derives it from the token's ``sid``. From protocol version 3 on, each
-WebSocket connection keys its datagrams afresh (``connection_key``) with a nonce the gateway's welcome carries,
-so no datagram of an earlier connection (or of a gateway since restarted) verifies on a later one.
+WebSocket connection seals its datagrams under a key of its own (``connection_key``, HKDF-SHA256 of the session
+key with a nonce the gateway's welcome carries), so no datagram of an earlier connection (or of a gateway since
+restarted) opens on a later one.
 """
 
 from __future__ import annotations
@@ -20,6 +21,8 @@ import time
 from dataclasses import dataclass
 
 import jwt
+from cryptography.hazmat.primitives import hashes
+from cryptography.hazmat.primitives.kdf.hkdf import HKDF
 
 from arcoord.common.errors import AuthError, KeyExprError
 from arcoord.common.keys import check_id
@@ -86,11 +89,12 @@ def new_connection_nonce() -> bytes:
 
 
 def connection_key(session_key_: bytes, nonce: bytes) -> bytes:
-    """The 32-byte datagram key of one connection of a session: both sides derive it from the session key
-    and the welcome's nonce, so the device needs nothing beyond its registration."""
+    """The 32-byte ChaCha20-Poly1305 key of one connection's datagrams: HKDF-SHA256 (RFC 5869) of the session key,
+    salted with the welcome's nonce, so the device needs nothing beyond its registration."""
     if len(session_key_) != 32 or len(nonce) != CONNECTION_NONCE_BYTES:
         raise AuthError(f"a connection key needs a 32-byte session key and a {CONNECTION_NONCE_BYTES}-byte nonce")
-    return hmac.new(bytes(session_key_), CONNECTION_KEY_LABEL + bytes(nonce), hashlib.sha256).digest()
+    hkdf = HKDF(algorithm=hashes.SHA256(), length=32, salt=bytes(nonce), info=CONNECTION_KEY_LABEL)
+    return hkdf.derive(bytes(session_key_))
 
 
 def issue_token(secret: str | bytes, space: str, device: str, sid: int, ttl_s: float) -> str:

@@ -5,11 +5,15 @@ normative description (for Kotlin or Swift clients); this module is its referenc
 
 Every datagram, big-endian::
 
-    magic "AR" | version u8 = 1 | type u8 | session_id u64 | seq u64 | body | mac (16 bytes)
+    magic "AR" | version u8 | type u8 | session_id u64 | seq u64 | body | tag (16 bytes)
 
-``mac = HMAC-SHA256(session_key, everything before the mac)[:16]``. ``seq`` counts datagrams per session and
-direction from 1. A VIDEO body carries one fragment of an H.264 access unit; fragment 0 also carries the IMU
-samples since the previous frame and, again, those of the previous frame, so one lost fragment 0 loses no IMU.
+Version 1 (protocols 1 and 2, ``encode``/``decode``): the body in clear, ``tag = HMAC-SHA256(session_key,
+everything before it)[:16]``. Version 3 (protocol 3, ``seal``/``unseal``): the body encrypted with
+ChaCha20-Poly1305 (RFC 8439) under the connection's key, the 20-byte header as associated data, the nonce the
+direction and seq (``aead_nonce``), the tag Poly1305's; so a datagram has the same size either way. ``seq`` counts
+datagrams per session (version 3: per connection) and direction from 1. A VIDEO body carries one fragment of an
+H.264 access unit; fragment 0 also carries the IMU samples since the previous frame and, again, those of the
+previous frame, so one lost fragment 0 loses no IMU.
 """
 
 from __future__ import annotations
@@ -21,11 +25,15 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
+from cryptography.exceptions import InvalidTag
+from cryptography.hazmat.primitives.ciphers.aead import ChaCha20Poly1305
 
 from arcoord.common.errors import AuthError, WireError
 
 MAGIC = b"AR"
-VERSION = 1
+VERSION = 1  # body in clear, HMAC tag: protocols 1 and 2
+SEALED_VERSION = 3  # body sealed with ChaCha20-Poly1305: protocol 3
+VERSIONS = frozenset({VERSION, SEALED_VERSION})
 
 VIDEO = 1  # uplink: one fragment of an access unit
 HELLO = 2  # uplink: empty body; tells the gateway the device's UDP address (sent every 2 s as keepalive)
@@ -35,7 +43,11 @@ UPLINK_TYPES = frozenset({VIDEO, HELLO})
 DOWNLINK_TYPES = frozenset({POSE})
 
 HEADER = struct.Struct(">2sBBQQ")  # magic, version, type, session_id, seq
-MAC_BYTES = 16
+MAC_BYTES = 16  # the HMAC's truncation, and Poly1305's tag
+# The AEAD nonce: direction (UPLINK, DOWNLINK) and seq. Never reused under a key: a key is one connection's, and
+# each direction numbers its datagrams from 1 upwards within a connection, once each.
+NONCE = struct.Struct(">IQ")
+UPLINK, DOWNLINK = 0, 1
 MAX_DATAGRAM_BYTES = 1200  # every datagram, header and MAC included: below any path MTU in practice
 
 VIDEO_HEADER = struct.Struct(">IHHqBH")  # frame_seq, frag_index, frag_count, capture_stamp_ns, flags, imu_len
@@ -64,7 +76,7 @@ class MalformedDatagram(WireError):
 
 
 class BadMac(AuthError):
-    """The MAC does not verify with the session's key."""
+    """The MAC (version 3: the AEAD tag) does not verify with the key of the session's connection."""
 
     reason = "bad_mac"
 
@@ -105,7 +117,8 @@ def encode(type_: int, session_id: int, seq: int, body: bytes, key: bytes) -> by
 
 
 def peek(data: bytes, allowed_types: frozenset[int] = frozenset(TYPE_NAMES)) -> Datagram:
-    """The unauthenticated header and body of ``data`` (to find the session's key); ``MalformedDatagram``."""
+    """The unauthenticated header and body (version 3: still sealed) of ``data``, to find the session's key;
+    ``MalformedDatagram``."""
     if len(data) < HEADER.size + MAC_BYTES:
         raise MalformedDatagram(f"datagram of {len(data)} bytes is shorter than header + MAC")
     if len(data) > MAX_DATAGRAM_BYTES:
@@ -113,8 +126,8 @@ def peek(data: bytes, allowed_types: frozenset[int] = frozenset(TYPE_NAMES)) -> 
     magic, version, type_, session_id, seq = HEADER.unpack_from(data)
     if magic != MAGIC:
         raise MalformedDatagram(f"bad magic {magic!r}")
-    if version != VERSION:
-        raise MalformedDatagram(f"protocol version {version}, expected {VERSION}")
+    if version not in VERSIONS:
+        raise MalformedDatagram(f"datagram version {version}, expected one of {sorted(VERSIONS)}")
     if type_ not in allowed_types:
         raise MalformedDatagram(f"datagram type {type_} not accepted here")
     if seq == 0:
@@ -131,8 +144,62 @@ def verify(data: bytes, key: bytes) -> None:
 def decode(data: bytes, key: bytes, allowed_types: frozenset[int] = frozenset(TYPE_NAMES)) -> Datagram:
     """``peek`` then ``verify``: an authenticated datagram (replay is the caller's ``ReplayWindow``)."""
     datagram = peek(data, allowed_types)
+    if data[2] != VERSION:
+        raise MalformedDatagram(f"datagram version {data[2]} where {VERSION} (MACed) is expected")
     verify(data, key)
     return datagram
+
+
+def aead_nonce(type_: int, seq: int) -> bytes:
+    """The 12-byte ChaCha20-Poly1305 nonce of a version 3 datagram: its direction (by its type) and its seq."""
+    return NONCE.pack(DOWNLINK if type_ in DOWNLINK_TYPES else UPLINK, seq)
+
+
+def seal_raw(key: bytes, head: bytes, body: bytes) -> bytes:
+    """``head`` (a header, unchecked) followed by ``body`` sealed under ``key``: the bytes of one datagram."""
+    type_, seq = head[3], int.from_bytes(head[12:20], "big")
+    return head + ChaCha20Poly1305(key).encrypt(aead_nonce(type_, seq), bytes(body), head)
+
+
+def seal(type_: int, session_id: int, seq: int, body: bytes, key: bytes) -> bytes:
+    """One version 3 datagram, its body encrypted and the tag appended; ``WireError`` as ``encode``."""
+    if type_ not in TYPE_NAMES:
+        raise WireError(f"unknown datagram type {type_}")
+    if not 0 <= session_id < 1 << 64 or not 0 < seq < 1 << 64:
+        raise WireError(f"session_id {session_id} / seq {seq} out of range (u64, seq from 1)")
+    if HEADER.size + len(body) + MAC_BYTES > MAX_DATAGRAM_BYTES:
+        raise WireError(
+            f"{TYPE_NAMES[type_]} datagram of {HEADER.size + len(body) + MAC_BYTES} bytes > {MAX_DATAGRAM_BYTES}"
+        )
+    return seal_raw(key, HEADER.pack(MAGIC, SEALED_VERSION, type_, session_id, seq), body)
+
+
+def unseal(data: bytes, key: bytes, allowed_types: frozenset[int] = frozenset(TYPE_NAMES)) -> Datagram:
+    """The datagram with its body decrypted, if its tag verifies under ``key`` (``BadMac``); ``MalformedDatagram``
+    as ``peek``, or for a version 1 datagram. Replay is the caller's ``ReplayWindow``, as for ``decode``."""
+    datagram = peek(data, allowed_types)
+    if data[2] != SEALED_VERSION:
+        raise MalformedDatagram(f"datagram version {data[2]} where {SEALED_VERSION} (sealed) is expected")
+    head = bytes(data[: HEADER.size])
+    try:
+        body = ChaCha20Poly1305(key).decrypt(aead_nonce(datagram.type, datagram.seq), bytes(data[HEADER.size :]), head)
+    except InvalidTag:
+        raise BadMac("AEAD tag does not verify") from None
+    return Datagram(datagram.type, datagram.session_id, datagram.seq, body)
+
+
+@dataclass(frozen=True)
+class DatagramKey:
+    """How one connection protects its datagrams: ``key`` sealing them (version 3), or MACing them (versions 1-2)."""
+
+    key: bytes
+    sealed: bool = False
+
+    def encode(self, type_: int, session_id: int, seq: int, body: bytes) -> bytes:
+        return (seal if self.sealed else encode)(type_, session_id, seq, body, self.key)
+
+    def decode(self, data: bytes, allowed_types: frozenset[int] = frozenset(TYPE_NAMES)) -> Datagram:
+        return (unseal if self.sealed else decode)(data, self.key, allowed_types)
 
 
 # ------------------------------------------------------------------------------------------ IMU blocks

@@ -154,13 +154,14 @@ class DeviceSession:
     """One device's state, kept per session id for the token's lifetime (so reconnects keep replay state).
 
     ``key``, ``replay`` and ``down_seq`` are the live connection's datagram state: the session key's, which
-    a version 1 or 2 connection continues, or a version 3 connection's own, fresh with every connection.
+    a version 1 or 2 connection continues (MACed), or a version 3 connection's own (sealed), fresh with every
+    connection.
     """
 
     claims: Claims
     session_key: bytes
     clock: ClockModel
-    key: bytes = b""
+    key: wire.DatagramKey | None = None
     nonce: bytes = b""  # the version 3 connection's (told in its welcome); b"" for older versions
     replay: wire.ReplayWindow = field(default_factory=wire.ReplayWindow)
     reassembler: wire.Reassembler = field(default_factory=wire.Reassembler)
@@ -701,7 +702,7 @@ class Gateway:
             session = self._sessions.get(datagram.session_id)
             if session is None or not session.attached:
                 raise UnknownSession(f"session {datagram.session_id} is not connected")
-            wire.verify(data, session.key)
+            datagram = session.key.decode(data, wire.UPLINK_TYPES)  # version 3: the body decrypted
             session.replay.accept(datagram.seq)
             session.addr = addr
             if datagram.type == wire.HELLO:
@@ -843,7 +844,7 @@ class Gateway:
             POSE_TRACES_SHORTENED.labels(space, device).inc()
         session.down_seq += 1
         try:
-            datagram = wire.encode(wire.POSE, session.sid, session.down_seq, body, session.key)
+            datagram = session.key.encode(wire.POSE, session.sid, session.down_seq, body)
         except WireError as exc:
             POSES_DROPPED.labels("too_large").inc()
             self._bad.warning(f"pose_too_large:{space}/{device}", "%s/%s: pose dropped: %s", space, device, exc)
@@ -865,18 +866,18 @@ class Gateway:
 def _key_connection(session: DeviceSession, protocol: int) -> None:
     """The datagram state of a new connection speaking ``protocol`` (``session.protocol``: the previous one's).
 
-    Version 3 numbers its datagrams from 1 under a key of its own, so nothing sent on an earlier connection, or to
-    a gateway since restarted (which knew none of its counters), verifies. Older versions continue the session
-    key's counters, kept aside meanwhile.
+    Version 3 numbers its datagrams from 1 and seals them under a key of its own, so nothing sent on an earlier
+    connection, or to a gateway since restarted (which knew none of its counters), opens. Older versions continue
+    the session key's MACed counters, kept aside meanwhile.
     """
     if session.legacy is None or session.protocol < CONNECTION_KEY_PROTOCOL:
         session.legacy = (session.replay, session.down_seq)
     if protocol >= CONNECTION_KEY_PROTOCOL:
         session.nonce = new_connection_nonce()
-        session.key = connection_key(session.session_key, session.nonce)
+        session.key = wire.DatagramKey(connection_key(session.session_key, session.nonce), sealed=True)
         session.replay, session.down_seq = wire.ReplayWindow(), 0
     else:
-        session.nonce, session.key = b"", session.session_key
+        session.nonce, session.key = b"", wire.DatagramKey(session.session_key)
         session.replay, session.down_seq = session.legacy
 
 

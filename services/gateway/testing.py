@@ -21,7 +21,7 @@ from websockets.sync.client import connect as ws_connect
 
 from arcoord.common import keys, wire
 from arcoord.common.admission import AdmissionBoard
-from arcoord.common.auth import issue_session
+from arcoord.common.auth import connection_key, issue_session
 from arcoord.common.bus import client_settings, open_session, router_settings
 from arcoord.common.net import free_port
 from arcoord.common.pb import bus_pb2
@@ -165,7 +165,8 @@ class RawDevice:
     """A device written from PROTOCOL.md alone: a WebSocket hello, then datagrams built by hand on a UDP socket.
 
     It never answers pings; ``control_messages`` and ``next_message`` read what else the gateway sends on the
-    WebSocket. ``protocols``: the hello's (None: none, as a client before version 2).
+    WebSocket. ``protocols``: the hello's (None: none, as a client before version 2). ``key`` is the session key;
+    ``datagram_key`` what protects this connection's datagrams (version 3: sealed under the connection's key).
     """
 
     def __init__(self, reply: dict, protocols: list | None = None):
@@ -179,6 +180,11 @@ class RawDevice:
             hello["protocols"] = protocols
         self.ws.send(json.dumps(hello))
         self.welcome = json.loads(self.ws.recv(timeout=5))
+        nonce = self.welcome.get("connection_nonce")
+        self.datagram_key = (
+            wire.DatagramKey(connection_key(self.key, base64.b64decode(nonce)), sealed=True) if nonce is not None
+            else wire.DatagramKey(self.key)
+        )
         self.skipped: list[dict] = []  # messages next_message read past
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
@@ -189,8 +195,10 @@ class RawDevice:
         self.seq += 1
         return self.seq
 
-    def datagram(self, type_: int, body: bytes, seq: int | None = None, key: bytes | None = None) -> bytes:
-        return wire.encode(type_, self.sid, self.next_seq() if seq is None else seq, body, key or self.key)
+    def datagram(self, type_: int, body: bytes, seq: int | None = None, key=None) -> bytes:
+        """One datagram under ``key``: a ``wire.DatagramKey``, bytes (MACed under them), None (``datagram_key``)."""
+        return _datagram_key(key, self.datagram_key).encode(type_, self.sid, self.next_seq() if seq is None else seq,
+                                                            body)
 
     def send_raw(self, data: bytes) -> None:
         self.sock.sendto(data, self.addr)
@@ -210,15 +218,15 @@ class RawDevice:
                 self.send_raw(data)
         return len(bodies)
 
-    def poses(self, timeout_s: float = 1.0, key: bytes | None = None) -> list:
-        """POSE datagrams received within ``timeout_s`` that verify with ``key`` (default: the session key)."""
+    def poses(self, timeout_s: float = 1.0, key=None) -> list:
+        """POSE datagrams received within ``timeout_s``, which must open with ``key`` (as ``datagram``)."""
         deadline, poses = time.monotonic() + timeout_s, []
         while time.monotonic() < deadline:
             try:
                 data = self.sock.recv(2048)
             except TimeoutError:
                 continue
-            datagram = wire.decode(data, key or self.key, wire.DOWNLINK_TYPES)
+            datagram = _datagram_key(key, self.datagram_key).decode(data, wire.DOWNLINK_TYPES)
             pose = bus_pb2.SelectedPose()
             pose.ParseFromString(datagram.body)
             poses.append(pose)
@@ -262,13 +270,20 @@ class RawDevice:
         self.sock.close()
 
 
+def _datagram_key(key, default: wire.DatagramKey) -> wire.DatagramKey:
+    if key is None:
+        return default
+    return key if isinstance(key, wire.DatagramKey) else wire.DatagramKey(bytes(key))
+
+
 class UdpTap:
-    """A UDP hop between one device and the gateway keeping a copy of every uplink datagram: what anyone on the
-    path captures. The device sends to ``port``; poses come back through it."""
+    """A UDP hop between one device and the gateway keeping a copy of every datagram, both ways: what anyone on
+    the path captures. The device sends to ``port``; poses come back through it."""
 
     def __init__(self, gateway_addr: tuple[str, int]):
         self.gateway_addr = gateway_addr
         self.captured: list[bytes] = []
+        self.captured_downlink: list[bytes] = []
         self._device_addr = None
         self._near = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # the device's side
         self._near.bind(("127.0.0.1", 0))
@@ -296,6 +311,8 @@ class UdpTap:
                             self._device_addr = addr
                             self._far.sendto(data, self.gateway_addr)
                         elif self._device_addr is not None:
+                            with self._lock:
+                                self.captured_downlink.append(data)
                             self._near.sendto(data, self._device_addr)
                     except OSError:  # ICMP unreachable of a gateway that is down, or the tap closing
                         continue
@@ -303,6 +320,10 @@ class UdpTap:
     def uplink(self) -> list[bytes]:
         with self._lock:
             return list(self.captured)
+
+    def downlink(self) -> list[bytes]:
+        with self._lock:
+            return list(self.captured_downlink)
 
     def registration(self, reply: dict) -> dict:
         """``reply`` with the device sending its datagrams through the tap."""

@@ -108,6 +108,74 @@ def test_encode_refuses_oversized_datagrams():
     assert len(wire.encode(wire.POSE, SID, 1, bytes(wire.BODY_ROOM), KEY)) == wire.MAX_DATAGRAM_BYTES
 
 
+# ------------------------------------------------------------------------------------------ sealed (version 3)
+
+
+@pytest.mark.parametrize("type_,body", [(wire.VIDEO, b"\x01" * 100), (wire.HELLO, b""), (wire.POSE, b"pose")])
+def test_sealed_datagram_round_trip_at_the_size_of_a_maced_one(type_, body):
+    data = wire.seal(type_, SID, 42, body, KEY)
+    assert data[:2] == b"AR" and data[2] == wire.SEALED_VERSION and data[3] == type_
+    assert len(data) == len(wire.encode(type_, SID, 42, body, KEY))
+    datagram = wire.unseal(data, KEY)
+    assert (datagram.type, datagram.session_id, datagram.seq, datagram.body) == (type_, SID, 42, body)
+    assert len(wire.seal(wire.POSE, SID, 1, bytes(wire.BODY_ROOM), KEY)) == wire.MAX_DATAGRAM_BYTES
+    with pytest.raises(WireError, match="1200"):
+        wire.seal(wire.POSE, SID, 1, bytes(wire.BODY_ROOM + 1), KEY)
+
+
+def test_sealing_is_chacha20_poly1305_with_the_header_as_associated_data_and_direction_and_seq_as_nonce():
+    from cryptography.hazmat.primitives.ciphers.aead import ChaCha20Poly1305
+
+    body = b"the plaintext of a fragment"
+    up, down = wire.seal(wire.VIDEO, SID, 7, body, KEY), wire.seal(wire.POSE, SID, 7, body, KEY)
+    head = up[: wire.HEADER.size]
+    assert head == wire.HEADER.pack(b"AR", 3, wire.VIDEO, SID, 7)
+    nonce = bytes(4) + (7).to_bytes(8, "big")
+    assert up[wire.HEADER.size :] == ChaCha20Poly1305(KEY).encrypt(nonce, body, head)
+    assert wire.aead_nonce(wire.POSE, 7) == (1).to_bytes(4, "big") + (7).to_bytes(8, "big")
+    assert body not in up and body not in down
+    assert up[wire.HEADER.size :] != down[wire.HEADER.size :]  # one seq, two directions: two nonces
+
+
+def test_a_flipped_bit_anywhere_in_a_sealed_datagram_is_refused():
+    data = wire.seal(wire.VIDEO, SID, 5, b"payload" * 3, KEY)
+    for bit in range(len(data) * 8):
+        flipped = bytearray(data)
+        flipped[bit // 8] ^= 1 << bit % 8
+        with pytest.raises((wire.BadMac, wire.MalformedDatagram)) as info:
+            wire.unseal(bytes(flipped), KEY)
+        # magic and version are checked as bytes (a type may be, or fail the tag), the rest by the tag
+        assert info.value.reason in (("malformed", "bad_mac") if bit // 8 < 4 else ("bad_mac",)), bit
+    with pytest.raises(wire.BadMac):
+        wire.unseal(data, bytes(32))
+    with pytest.raises((wire.BadMac, wire.MalformedDatagram)):
+        wire.unseal(data[:-1], KEY)
+
+
+def test_each_version_opens_only_its_own_datagrams():
+    sealed, maced = wire.seal(wire.HELLO, SID, 1, b"", KEY), wire.encode(wire.HELLO, SID, 1, b"", KEY)
+    with pytest.raises(wire.MalformedDatagram, match="version 3 where 1"):
+        wire.decode(sealed, KEY)
+    with pytest.raises(wire.MalformedDatagram, match="version 1 where 3"):
+        wire.unseal(maced, KEY)
+    with pytest.raises(wire.MalformedDatagram, match="not accepted"):
+        wire.unseal(wire.seal(wire.POSE, SID, 1, b"", KEY), KEY, wire.UPLINK_TYPES)
+    sealing, macing = wire.DatagramKey(KEY, sealed=True), wire.DatagramKey(KEY)
+    assert sealing.encode(wire.HELLO, SID, 1, b"") == sealed and macing.encode(wire.HELLO, SID, 1, b"") == maced
+    assert sealing.decode(sealed).seq == macing.decode(maced).seq == 1
+
+
+def test_random_bytes_never_unseal():
+    rng = np.random.default_rng(1)
+    for _ in range(2000):
+        data = bytearray(rng.integers(0, 256, int(rng.integers(0, 1500)), dtype=np.uint8).tobytes())
+        if len(data) > 4:
+            data[:4] = b"AR\x03\x01"  # past the header's checks, to the tag
+        with pytest.raises((WireError, AuthError)) as info:
+            wire.unseal(bytes(data), KEY, wire.UPLINK_TYPES)
+        assert info.value.reason in ("malformed", "bad_mac")
+
+
 # ------------------------------------------------------------------------------------------ VIDEO
 
 

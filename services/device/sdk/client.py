@@ -10,7 +10,8 @@ The WebSocket thread also keeps the session alive (``reconnect.py``): when the g
 is not final (1012, its restart), the connection is lost, the gateway falls silent or the local address
 changes, it reconnects with backoff under the same registration; frames sent meanwhile are dropped (counted),
 and the first one after the new welcome is an IDR (``on_keyframe_request("reconnected")``). With protocol
-version 3 every connection has datagram keys and counters of its own (``connection_key``).
+version 3 every connection has datagram keys and counters of its own (``connection_key``), and its datagrams are
+sealed (ChaCha20-Poly1305): video, IMU and poses are not readable on the way.
 
 The device clock is injectable (``DeviceClock``: an offset and a drift over ``time.monotonic_ns``), so a
 simulator can show the gateway estimating it.
@@ -360,7 +361,7 @@ class DeviceClient:
         self._poses: queue.Queue[ReceivedPose] = queue.Queue()
         self._frame_times: OrderedDict[int, FrameTimes] = OrderedDict()
         self._previous_imu = wire.as_imu_array(None)
-        self._key = self.registration.session_key  # of this connection's datagrams (protocol 3: its own)
+        self._key = wire.DatagramKey(self.registration.session_key)  # this connection's (protocol 3: its own, sealed)
         self._downlink = (self._key, wire.ReplayWindow())  # swapped whole: the UDP thread reads it unlocked
         self._seq = 0
         self._live = threading.Event()  # a connection is welcomed and not yet ended
@@ -461,16 +462,16 @@ class DeviceClient:
         if self.stream:
             self.send_stream(**self.stream)
 
-    def _connection_key(self, welcome: dict, protocol: int) -> bytes:
+    def _connection_key(self, welcome: dict, protocol: int) -> wire.DatagramKey:
         if protocol < CONNECTION_KEY_PROTOCOL:
-            return self.registration.session_key
+            return wire.DatagramKey(self.registration.session_key)
         try:
             nonce = base64.b64decode(welcome["connection_nonce"], validate=True)
         except (KeyError, TypeError, ValueError, binascii.Error):
             raise WireError("a version 3 welcome needs connection_nonce, base64") from None
         if len(nonce) != CONNECTION_NONCE_BYTES:
             raise WireError(f"connection_nonce has {len(nonce)} bytes, expected {CONNECTION_NONCE_BYTES}")
-        return connection_key(self.registration.session_key, nonce)
+        return wire.DatagramKey(connection_key(self.registration.session_key, nonce), sealed=True)
 
     def _current_local_address(self) -> str:
         return self._local_address() if self._local_address is not None else route_address(self._gateway_addr)
@@ -593,7 +594,7 @@ class DeviceClient:
             if not self._live.is_set():
                 raise _Reconnecting("the session is between connections")
             self._seq += 1
-            self._sock.sendto(wire.encode(type_, r.session_id, self._seq, body, self._key), self._gateway_addr)
+            self._sock.sendto(self._key.encode(type_, r.session_id, self._seq, body), self._gateway_addr)
             self.stats.datagrams_sent += 1
 
     def _ws_send(self, message: dict) -> None:
@@ -942,7 +943,7 @@ class DeviceClient:
             arrival_ns = self.clock.now_ns()
             key, replay = self._downlink
             try:
-                datagram = wire.decode(data, key, wire.DOWNLINK_TYPES)
+                datagram = key.decode(data, wire.DOWNLINK_TYPES)
                 if datagram.session_id != r.session_id:
                     raise WireError(f"datagram for session {datagram.session_id}")
                 replay.accept(datagram.seq)

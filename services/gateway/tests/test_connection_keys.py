@@ -1,4 +1,5 @@
-"""Protocol version 3: each connection keys its datagrams afresh, so nothing of an earlier connection replays.
+"""Protocol version 3: each connection seals its datagrams under a key of its own, so nothing of an earlier
+connection replays.
 
 A real gateway on a loopback bus; devices written from PROTOCOL.md (``RawDevice``), datagrams by hand.
 """
@@ -13,8 +14,10 @@ from arcoord.common import auth, wire
 from arcoord.gateway.testing import RawDevice, publish_selected_pose, wait_until
 
 
-def _key(device: RawDevice) -> bytes:
-    return auth.connection_key(device.key, base64.b64decode(device.welcome["connection_nonce"]))
+def _key(device: RawDevice) -> wire.DatagramKey:
+    key = auth.connection_key(device.key, base64.b64decode(device.welcome["connection_nonce"]))
+    assert device.datagram_key == wire.DatagramKey(key, sealed=True)
+    return device.datagram_key
 
 
 def test_a_datagram_of_an_earlier_connection_verifies_on_no_later_one(gateway, registration, metric, probe_bus):

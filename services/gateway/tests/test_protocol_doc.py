@@ -67,8 +67,15 @@ def test_the_version_3_welcome_and_vectors_are_the_implementations():
     nonce = base64.b64decode(welcome["connection_nonce"], validate=True)
     assert nonce == bytes(range(0xA0, 0xB0)) and len(nonce) == auth.CONNECTION_NONCE_BYTES
     key = auth.connection_key(KEY, nonce)
-    vectors = doc_hex_blocks()
-    assert key.hex() in vectors and wire.encode(wire.HELLO, SID, 1, b"", key).hex() in vectors
+    vectors, text = doc_hex_blocks(), DOC.read_text()
+    assert key.hex() in vectors and wire.seal(wire.HELLO, SID, 1, b"", key).hex() in vectors
+    imu = wire.imu_array([1_000_000_000], [[0.5, -0.25, 1.0]], [[0.0, 0.0, 9.80665]])
+    (body,) = wire.video_bodies(7, 1_000_000_000, True, bytes.fromhex("000000016588"), imu, None)
+    assert wire.seal(wire.VIDEO, SID, 2, body, key).hex() in vectors
+    assert wire.seal(wire.POSE, SID, 1, b"hello", key).hex() in vectors
+    for type_, seq in ((wire.HELLO, 1), (wire.VIDEO, 2), (wire.POSE, 1)):
+        assert f"nonce `{wire.aead_nonce(type_, seq).hex()}`" in text
+    assert f"version byte **{wire.SEALED_VERSION}**" in text
     assert negotiate([3, 2, 1]) == 3 and SUPPORTED_PROTOCOLS[0] == 3
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import inspect
 import socket
 import threading
@@ -11,7 +12,7 @@ import httpx
 import pytest
 
 from arcoord.common import keys, wire
-from arcoord.common.auth import session_key
+from arcoord.common.auth import connection_key, session_key
 from arcoord.common.errors import OrchestratorError, WireError
 from arcoord.common.pb import bus_pb2
 from arcoord.device.sdk import DeviceClient, DeviceClock, Registration, register
@@ -106,8 +107,10 @@ def test_register_waits_for_the_orchestrators_start_timeout():
 
 def test_forged_and_replayed_poses_are_dropped(gateway, probe_bus):
     reply = testing.registration_reply(gateway, "sdk", "phone")
-    key = Registration.from_reply(reply).session_key
+    session_key_ = Registration.from_reply(reply).session_key
     with DeviceClient(reply) as client:
+        nonce = base64.b64decode(client.welcome["connection_nonce"])  # version 3: the connection's sealing key
+        key = wire.DatagramKey(connection_key(session_key_, nonce), sealed=True)
         assert wait_until(lambda: gateway.gateway.device_session("sdk", "phone").addr is not None, 2.0)
         pose = bus_pb2.SelectedPose(source="real")
         publisher = probe_bus.declare_publisher(keys.selected_pose("sdk", "phone"))
@@ -120,12 +123,14 @@ def test_forged_and_replayed_poses_are_dropped(gateway, probe_bus):
         attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         target = ("127.0.0.1", client.udp_address[1])
         forged = bus_pb2.SelectedPose(source="forged").SerializeToString()
-        attacker.sendto(wire.encode(wire.POSE, reply["session_id"], 100, forged, bytes(32)), target)  # wrong key
-        attacker.sendto(wire.encode(wire.POSE, reply["session_id"] + 1, 101, forged, key), target)  # other session
-        attacker.sendto(wire.encode(wire.POSE, reply["session_id"], 1, forged, key), target)  # seq 1: replayed
-        attacker.sendto(wire.encode(wire.VIDEO, reply["session_id"], 102, forged, key), target)  # uplink type
+        sid = reply["session_id"]
+        attacker.sendto(wire.seal(wire.POSE, sid, 100, forged, bytes(32)), target)  # wrong key
+        attacker.sendto(key.encode(wire.POSE, sid + 1, 101, forged), target)  # other session
+        attacker.sendto(key.encode(wire.POSE, sid, 1, forged), target)  # seq 1: replayed
+        attacker.sendto(key.encode(wire.VIDEO, sid, 102, forged), target)  # uplink type
         attacker.sendto(b"\x00" * 50, target)
-        attacker.sendto(wire.encode(wire.POSE, reply["session_id"], 103, b"\xff\xff\xff", key), target)  # not protobuf
-        assert wait_until(lambda: client.stats.poses_rejected == 6, 2.0)
+        attacker.sendto(key.encode(wire.POSE, sid, 103, b"\xff\xff\xff"), target)  # not protobuf
+        attacker.sendto(wire.encode(wire.POSE, sid, 104, forged, session_key_), target)  # MACed, not sealed
+        assert wait_until(lambda: client.stats.poses_rejected == 7, 2.0)
         assert client.get_pose(0.2) is None and client.stats.poses_received == 1
         attacker.close()
