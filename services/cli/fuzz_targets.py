@@ -115,7 +115,10 @@ class DatagramTarget(Target):
         from arcoord.gateway.service import DATAGRAMS_REJECTED
 
         self.wire, self.rejections = wire, DATAGRAMS_REJECTED
-        self.gateway, self.on_loop, self.device_session, self.key = _started_gateway(self._exit)
+        # no rate limit: every input is to reach the parsers, as fast as the fuzzer makes them
+        self.gateway, self.on_loop, self.device_session, self.key = _started_gateway(
+            self._exit, datagram_rate_hz=1e12, datagram_burst=1 << 40
+        )
         self.sid = self.device_session.sid
         self.addr = ("127.0.0.1", 40000)
 

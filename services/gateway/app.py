@@ -113,7 +113,7 @@ class _Connection:
         ]
         try:
             while True:
-                message, received_ns = await self._receive()
+                message, received_ns = await self._receive(session)
                 if message is not None:
                     self._handle(session, message, received_ns)
         except _Closed:
@@ -144,8 +144,10 @@ class _Connection:
         except ProtocolMismatch as exc:
             await self._reject("protocol", CLOSE_NO_COMMON_PROTOCOL, str(exc))
 
-    async def _receive(self) -> tuple[dict | None, int]:
-        """The next message as a dict (None if it was rejected but the connection lives on), and its arrival."""
+    async def _receive(self, session: DeviceSession | None = None) -> tuple[dict | None, int]:
+        """The next message as a dict (None if it was rejected but the connection lives on), and its arrival.
+
+        After the hello, a message over the ``session``'s rate limit is dropped before it is parsed."""
         event = await self.ws.receive()
         received_ns = time.monotonic_ns()
         if event["type"] == "websocket.disconnect":
@@ -157,6 +159,8 @@ class _Connection:
             await self._reject("binary", CLOSE_UNSUPPORTED, "binary messages are not part of the protocol")
         if len(text) > self.max_bytes or len(text.encode()) > self.max_bytes:
             await self._reject("too_large", CLOSE_TOO_LARGE, f"message over {self.max_bytes} bytes")
+        if session is not None and not self.gateway.allow_control(session, received_ns):
+            return None, received_ns
         try:
             message = parse_message(text)
         except MessageTooDeep as exc:

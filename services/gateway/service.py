@@ -43,6 +43,7 @@ from arcoord.common.clock import ClockModel
 from arcoord.common.errors import ArcoordError, AuthError, BusError, KeyExprError, WireError
 from arcoord.common.net import bind_socket
 from arcoord.common.pb import bus_pb2
+from arcoord.common.ratelimit import TokenBucket
 from arcoord.common.telemetry import RateLimitedLog, setup_logging, stamp, start_metrics
 from arcoord.gateway import anchors
 from arcoord.gateway.outbox import Outbox
@@ -94,6 +95,11 @@ WS_MESSAGES_DROPPED = Counter(
 TOKENS_REJECTED = Counter("arcoord_gateway_tokens_rejected_total", "Tokens rejected, by reason", ["reason"])
 CONTROL_DROPPED = Counter(
     "arcoord_gateway_control_messages_dropped_total", "Control messages dropped (device outbox full)", _per_device
+)
+RATE_LIMITED = Counter(
+    "arcoord_gateway_rate_limited_total",
+    "A device's authenticated datagrams and control messages over its session's rate limit, dropped, by kind",
+    ["space", "device", "kind"],
 )
 SESSIONS = Gauge("arcoord_gateway_sessions", "Devices connected")
 DETACHED_SESSIONS = Gauge(
@@ -175,6 +181,9 @@ class DeviceSession:
     pings: dict[int, None] = field(default_factory=dict)  # server_ns of recent pings (ordered)
     last_keyframe_request_ns: int = 0
     legacy: tuple | None = None  # (replay, down_seq) of the session key while a version 3 connection is live
+    # Per session, not per connection: reconnecting does not refill them.
+    datagram_bucket: TokenBucket | None = None
+    control_bucket: TokenBucket | None = None
     publishers: tuple = ()
     alignment: AlignmentState = field(default_factory=AlignmentState)  # as the device's newest pose says
     newest_frame_seq: int = -1  # of the poses of this connection (a new connection may restart its frame numbers)
@@ -392,9 +401,11 @@ class Gateway:
             self._release(old)
         session = self._sessions.get(claims.sid)
         if session is None or (session.space, session.device) != (claims.space, claims.device):
+            s = self.settings
             session = DeviceSession(
-                claims, session_key(self.settings.token_secret, claims.sid),
-                ClockModel(window_ns=int(self.settings.clock_window_s * 1e9)),
+                claims, session_key(s.token_secret, claims.sid), ClockModel(window_ns=int(s.clock_window_s * 1e9)),
+                datagram_bucket=TokenBucket(s.datagram_rate_hz, s.datagram_burst),
+                control_bucket=TokenBucket(s.control_rate_hz, s.control_burst),
             )
             if old is not None:  # the same device's pipeline goes on: its placement in the space too
                 session.alignment = old.alignment
@@ -482,6 +493,21 @@ class Gateway:
                 evicted.device, self.settings.max_detached_sessions,
             )
         DETACHED_SESSIONS.set(len(self._detached))
+
+    def allow_control(self, session: DeviceSession, received_ns: int) -> bool:
+        """Whether a control message of ``session`` is within its rate limit (else counted, logged: drop it)."""
+        if session.control_bucket.take(received_ns / 1e9):
+            return True
+        WS_REJECTED.labels("rate_limited").inc()
+        self._rate_limited(session, "control", self.settings.control_rate_hz, self.settings.control_burst)
+        return False
+
+    def _rate_limited(self, session: DeviceSession, kind: str, rate_hz: float, burst: int) -> None:
+        RATE_LIMITED.labels(session.space, session.device, kind).inc()
+        self._bad.warning(
+            f"rate_limited:{kind}:{session.space}/{session.device}", "%s/%s: %s dropped: over its rate limit "
+            "(%g a second, bursts of %d)", session.space, session.device, kind, rate_hz, burst,
+        )
 
     def on_control(self, session: DeviceSession, message: dict, received_ns: int) -> None:
         """A control message of a live session (a JSON object with a string ``type``); ``WireError`` when it is
@@ -704,6 +730,12 @@ class Gateway:
                 raise UnknownSession(f"session {datagram.session_id} is not connected")
             datagram = session.key.decode(data, wire.UPLINK_TYPES)  # version 3: the body decrypted
             session.replay.accept(datagram.seq)
+            # After the tag and the window: forged or replayed datagrams cannot spend an honest device's tokens.
+            if not session.datagram_bucket.take(arrival_ns / 1e9):
+                session.reassembler.note_seq(datagram.seq)  # counted as rate limited, not as lost too
+                DATAGRAMS_REJECTED.labels("rate_limited").inc()
+                self._rate_limited(session, "datagram", self.settings.datagram_rate_hz, self.settings.datagram_burst)
+                return
             session.addr = addr
             if datagram.type == wire.HELLO:
                 self._count_losses(session, session.reassembler.note_seq, datagram.seq)

@@ -24,9 +24,17 @@ class GatewaySettings(ArcoordSettings):
     # is forgotten, so a churn of tokens cannot grow the gateway without bound.
     max_detached_sessions: int = 1024
     admission_timeout_s: float = 2.0  # a hello's query to the orchestrator unanswered this long: close 1013
+    # Per session, a token bucket each: a burst, then a steady rate; what a device sends beyond is dropped and
+    # counted (arcoord_gateway_rate_limited_total). A 640x480 IDR takes 100-200 datagrams; 2000 a second carry
+    # about 19 Mbit/s of video, several times what a phone's encoder sends.
+    datagram_rate_hz: float = 2000.0
+    datagram_burst: int = 1000
+    control_rate_hz: float = 20.0  # pongs (5 a second at first), stream descriptions, anchor requests
+    control_burst: int = 50
 
     @field_validator(
-        "anchor_request_timeout_s", "max_outstanding_anchor_requests", "max_detached_sessions", "admission_timeout_s"
+        "anchor_request_timeout_s", "max_outstanding_anchor_requests", "max_detached_sessions", "admission_timeout_s",
+        "datagram_rate_hz", "datagram_burst", "control_rate_hz", "control_burst",
     )
     @classmethod
     def _positive(cls, value):

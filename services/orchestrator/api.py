@@ -32,6 +32,7 @@ from arcoord.common.errors import OrchestratorError, StoreError
 from arcoord.common.keys import check_device_id
 from arcoord.common.limits import MAX_ANCHORS_PER_SPACE as MAX_ANCHORS_LIMIT
 from arcoord.common.pb import bus_pb2, control_pb2
+from arcoord.common.ratelimit import RateLimit
 from arcoord.common.settings import check_field
 from arcoord.orchestrator.anchors import (
     ID_PATTERN,
@@ -41,7 +42,7 @@ from arcoord.orchestrator.anchors import (
     etag_header,
     if_match_etag,
 )
-from arcoord.orchestrator.appkeys import AppKey, RateLimit
+from arcoord.orchestrator.appkeys import AppKey
 from arcoord.orchestrator.backends.base import (
     ENGINE_PRESETS,
     CapacityError,

@@ -3,8 +3,8 @@
 Pure (hashlib, secrets): no store, no HTTP. An application embeds its key instead of the admin token, so a
 leaked app reveals no other space and cannot list, delete or reconfigure anyone. A key reads
 ``ak_<key_id>_<secret>``; only the SHA-256 of the secret is kept (the secret is 256 random bits, so a slow hash
-would add nothing), and the key is shown once, when it is issued. ``RateLimit`` bounds the registrations one
-key may make (a token bucket).
+would add nothing), and the key is shown once, when it is issued. ``arcoord.common.ratelimit.RateLimit`` bounds
+the registrations one key may make (a token bucket).
 """
 
 from __future__ import annotations
@@ -58,24 +58,3 @@ def parse(text: str) -> tuple[str, str]:
 
 def matches(key: AppKey, secret: str) -> bool:
     return hmac.compare_digest(digest(secret), key.secret_sha256)
-
-
-class RateLimit:
-    """A token bucket per key: ``burst`` at once, then ``per_minute``."""
-
-    def __init__(self, per_minute: float, burst: int):
-        self.per_s, self.burst = per_minute / 60.0, float(burst)
-        self._buckets: dict[str, tuple[float, float]] = {}  # key id: (tokens, monotonic s)
-
-    def take(self, key_id: str, now_s: float | None = None) -> bool:
-        now_s = time.monotonic() if now_s is None else now_s
-        tokens, then = self._buckets.get(key_id, (self.burst, now_s))
-        tokens = min(self.burst, tokens + (now_s - then) * self.per_s)
-        if tokens < 1.0:
-            self._buckets[key_id] = (tokens, now_s)
-            return False
-        self._buckets[key_id] = (tokens - 1.0, now_s)
-        return True
-
-    def forget(self, key_id: str) -> None:
-        self._buckets.pop(key_id, None)

@@ -14,8 +14,8 @@ import logging
 
 from prometheus_client import Counter
 
+from arcoord.common.ratelimit import RateLimit
 from arcoord.common.telemetry import RateLimitedLog
-from arcoord.orchestrator.appkeys import RateLimit
 
 log = logging.getLogger(__name__)
 

@@ -87,6 +87,11 @@ def test_the_documented_limits_are_the_implemented_ones():
     assert f"{wire.MAX_IMU_SAMPLES} samples" in text
     assert f"(1 .. {wire.MAX_FRAGMENTS})" in text
     assert f"window of the {wire.REPLAY_WINDOW} newest" in text
+    defaults = {name: field.default for name, field in GatewaySettings.model_fields.items()}
+    assert (f"by default {defaults['datagram_rate_hz']:g} datagrams a second after a burst of "
+            f"{defaults['datagram_burst']}") in " ".join(text.split())
+    assert (f"{defaults['control_rate_hz']:g} WebSocket messages a second after a burst of "
+            f"{defaults['control_burst']}") in " ".join(text.split())
 
 
 def test_the_documented_version_2_limits_are_the_implemented_ones():

@@ -9,6 +9,7 @@ from collections.abc import Callable, Iterator
 import httpx
 import pytest
 
+from arcoord.common.ratelimit import RateLimit
 from arcoord.orchestrator import appkeys
 from arcoord.orchestrator.backends import static as static_backend
 from arcoord.orchestrator.testing import ADMIN_TOKEN, StandInGlobalMap, StandInPipeline
@@ -119,7 +120,7 @@ def test_keys_parse_match_and_the_bucket_refills():
     for bad in ("", "ak_", text + "x", text.replace("ak_", "ka_")):
         with pytest.raises(appkeys.AppKeyError):
             appkeys.parse(bad)
-    rate = appkeys.RateLimit(per_minute=60.0, burst=2)
+    rate = RateLimit(per_minute=60.0, burst=2)
     assert [rate.take("k", now_s=0.0) for _ in range(3)] == [True, True, False]
     assert rate.take("other", now_s=0.0)  # each key its own bucket
     assert not rate.take("k", now_s=0.5) and rate.take("k", now_s=1.6)  # one a second
