@@ -29,7 +29,8 @@
 # map's stores live on named volumes: `docker compose down` keeps them, `down -v` deletes them.
 #
 # Ports published on the host: 7600/udp + 7601 (gateway: devices), 7700 (orchestrator: registration, admin API),
-# 9090 (Prometheus), 7447 on 127.0.0.1 only (Zenoh, for services run by hand). Port plan inside the network
+# 9090 (Prometheus), 7447 on 127.0.0.1 only (Zenoh, for services run by hand). With ARCOORD_TLS_DIR set (see
+# .env.example) the gateway's WebSocket is wss:// and the orchestrator's API https://, with the certificate there. Port plan inside the network
 # (also the images' defaults, the same as in the Helm chart): decoder gRPC 7801 / metrics 9101, selector
 # 7802 / 9102, globalmap 7803 / 9103, engine i of a pipeline 7810+i / 9110+i (here ORB-SLAM3 7810 / 9110 and vio
 # 7811 / 9111, and with `--profile direct` the direct engine 7812 / 9112: the three images default to 7810 / 9110,
@@ -53,6 +54,15 @@ x-grpc-health: &grpc-health
   timeout: 5s
   start_period: 30s
   retries: 5
+
+# TLS at the edges (optional): ARCOORD_TLS_DIR, a folder holding tls.crt (the certificate, for the names devices
+# use: ARCOORD_PUBLIC_HOST), tls.key (its key, readable by uid 10001) and ca.crt (what signed it: the simulator
+# verifies by it), mounted read-only into the gateway, the orchestrator and the simulator. Unset: both serve plain
+# HTTP (./deploy/tls, mounted instead, holds no certificate). With TLS, Prometheus's plain scrape of the
+# orchestrator's /metrics (on its API port) fails: deploy/prometheus/prometheus.yml's job needs `scheme: https`.
+x-tls-env: &tls-env
+  ARCOORD_TLS_CERT: ${ARCOORD_TLS_DIR:+/run/arcoord/tls/tls.crt}
+  ARCOORD_TLS_KEY: ${ARCOORD_TLS_DIR:+/run/arcoord/tls/tls.key}
 
 x-after-zenoh: &after-zenoh
   zenoh:
@@ -82,12 +92,14 @@ services:
       dockerfile: services/gateway/Dockerfile
     image: ${ARCOORD_REGISTRY:-arcoord}/gateway:${ARCOORD_TAG:-0.1.0}
     environment:
-      <<: *bus
+      <<: [*bus, *tls-env]
       ARCOORD_TOKEN_SECRET: ${ARCOORD_TOKEN_SECRET:?set ARCOORD_TOKEN_SECRET in .env (see .env.example)}
       ARCOORD_PUBLIC_HOST: ${ARCOORD_PUBLIC_HOST:-127.0.0.1}
       ARCOORD_UDP_PORT: "7600"
       ARCOORD_HTTP_PORT: "7601"
       ARCOORD_METRICS_PORT: "9100"
+    volumes:
+      - ${ARCOORD_TLS_DIR:-./deploy/tls}:/run/arcoord/tls:ro
     ports:
       - "7600:7600/udp"
       - "7601:7601/tcp"
@@ -218,13 +230,13 @@ services:
       dockerfile: services/orchestrator/Dockerfile
     image: ${ARCOORD_REGISTRY:-arcoord}/orchestrator:${ARCOORD_TAG:-0.1.0}
     environment:
-      <<: *bus
+      <<: [*bus, *tls-env]
       ARCOORD_API_PORT: "7700"
       ARCOORD_TOKEN_SECRET: ${ARCOORD_TOKEN_SECRET:?set ARCOORD_TOKEN_SECRET in .env (see .env.example)}
       ARCOORD_ADMIN_TOKEN: ${ARCOORD_ADMIN_TOKEN:?set ARCOORD_ADMIN_TOKEN in .env (see .env.example)}
       ARCOORD_GATEWAY_UDP_HOST: ${ARCOORD_PUBLIC_HOST:-127.0.0.1}
       ARCOORD_GATEWAY_UDP_PORT: "7600"
-      ARCOORD_GATEWAY_WS_URL: ws://${ARCOORD_PUBLIC_HOST:-127.0.0.1}:7601/v1/ws
+      ARCOORD_GATEWAY_WS_URL: ws${ARCOORD_TLS_DIR:+s}://${ARCOORD_PUBLIC_HOST:-127.0.0.1}:7601/v1/ws
       # The static backend: admits only ARCOORD_STATIC_DEVICE (space/device), whose services already run in the
       # containers above, at ARCOORD_STATIC_SERVICES (service name = host:gRPC port, as in device_plan's names).
       ARCOORD_BACKEND: static
@@ -243,6 +255,7 @@ services:
       ARCOORD_ANCHOR_TTL_S: ${ARCOORD_ANCHOR_TTL_S:-604800}
     volumes:
       - orchestrator-data:/home/arcoord
+      - ${ARCOORD_TLS_DIR:-./deploy/tls}:/run/arcoord/tls:ro
     ports:
       - "7700:7700/tcp"
     depends_on:
@@ -292,9 +305,10 @@ services:
     user: ${ARCOORD_SIM_USER:-10001:10001}
     environment:
       ARCOORD_ADMIN_TOKEN: ${ARCOORD_ADMIN_TOKEN:?set ARCOORD_ADMIN_TOKEN in .env (see .env.example)}  # to register
+      ARCOORD_CA_FILE: ${ARCOORD_TLS_DIR:+/run/arcoord/tls/ca.crt}
     command:
       - ${ARCOORD_SIM_SEQUENCE:-/data/walk}
-      - --api=http://127.0.0.1:7700
+      - --api=http${ARCOORD_TLS_DIR:+s}://127.0.0.1:7700
       - --space=${ARCOORD_SPACE:-demo}
       - --device=${ARCOORD_DEVICE:-phone1}
       - --engines=vio,${ARCOORD_ENGINE:-orbslam3-mono-inertial}
@@ -302,6 +316,7 @@ services:
       - --tum=/data/sim_${ARCOORD_DEVICE:-phone1}.txt
     volumes:
       - ./data:/data
+      - ${ARCOORD_TLS_DIR:-./deploy/tls}:/run/arcoord/tls:ro
     depends_on:
       orchestrator:
         condition: service_healthy

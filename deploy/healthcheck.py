@@ -3,6 +3,9 @@
     python healthcheck.py grpc                    # per-device services: grpc.health.v1 SERVING on ARCOORD_GRPC_PORT
     python healthcheck.py http ENV_VAR PATH       # HTTP 200 from 127.0.0.1:$ENV_VAR PATH (gateway, orchestrator)
 
+The HTTP check speaks HTTPS when the service serves TLS (ARCOORD_TLS_CERT set), without verifying the certificate:
+it names the service's public host, not 127.0.0.1, and the check sends nothing secret (as Kubernetes' probes).
+
 Images copy it to /opt/arcoord/healthcheck.py and name it in their HEALTHCHECK; Kubernetes uses native gRPC and
 HTTP probes instead. The gRPC check is the orchestrator's own client (``arcoord.common.control.wait_healthy``).
 """
@@ -10,6 +13,7 @@ HTTP probes instead. The gRPC check is the orchestrator's own client (``arcoord.
 from __future__ import annotations
 
 import os
+import ssl
 import sys
 import urllib.error
 import urllib.request
@@ -33,9 +37,11 @@ def check_http(port_variable: str, path: str, default_port: str = "") -> None:
     port = os.environ.get(port_variable, default_port)
     if not port:
         raise SystemExit(f"healthcheck: {port_variable} is not set")
-    url = f"http://127.0.0.1:{port}{path}"
+    tls = bool(os.environ.get("ARCOORD_TLS_CERT"))
+    url = f"{'https' if tls else 'http'}://127.0.0.1:{port}{path}"
+    context = ssl._create_unverified_context() if tls else None  # noqa: S323 (see the module)
     try:
-        with urllib.request.urlopen(url, timeout=TIMEOUT_S) as reply:  # noqa: S310 (fixed loopback URL)
+        with urllib.request.urlopen(url, timeout=TIMEOUT_S, context=context) as reply:  # noqa: S310 (loopback)
             if reply.status != 200:
                 raise SystemExit(f"healthcheck: {url} answered {reply.status}")
     except (urllib.error.URLError, OSError) as exc:

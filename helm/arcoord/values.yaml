@@ -61,6 +61,13 @@ zenoh:
     requests: {cpu: 100m, memory: 64Mi}
     limits: {cpu: "1", memory: 256Mi}
 
+# TLS at the edges: the name of a kubernetes.io/tls Secret (keys tls.crt, tls.key) in the release's namespace whose
+# certificate covers gateway.publicHost and the orchestrator's address. Set: the gateway's WebSocket serves wss://
+# and the orchestrator's API https:// with it, and devices are told wss:// URLs. Empty: both plain (gateway.wsScheme
+# then says what devices are told, e.g. wss behind a TLS-terminating proxy).
+tls:
+  secretName: ""
+
 gateway:
   image:
     repository: arcoord/gateway
@@ -75,7 +82,7 @@ gateway:
   udpPort: 7600
   httpPort: 7601
   metricsPort: 9100
-  # Scheme of the WebSocket URL handed out: "ws", or "wss" behind a TLS-terminating proxy.
+  # Scheme of the WebSocket URL handed out without tls.secretName: "ws", or "wss" behind a TLS-terminating proxy.
   wsScheme: ws
   service:
     type: LoadBalancer

@@ -7,15 +7,21 @@ A missing or invalid value fails at start with the variable's name (``SettingsEr
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 from typing import Literal, TypeVar
 
-from pydantic import BaseModel, ValidationError, field_validator
+from pydantic import BaseModel, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from arcoord.common.errors import ArcoordError, SettingsError
 from arcoord.common.keys import check_id
 
 ENV_PREFIX = "ARCOORD_"
+
+
+def empty_is_none(value):
+    """For a ``mode="before"`` validator of an optional path: an empty variable means none."""
+    return None if isinstance(value, str) and not value.strip() else value
 
 
 class BusSettings(BaseModel):
@@ -49,6 +55,30 @@ class ArcoordSettings(BaseSettings):
     metrics_port: int = 0  # Prometheus /metrics; 0 = none
     host: str = "127.0.0.1"  # address the service's own servers bind to
     bus: BusSettings = BusSettings()
+
+
+class TlsServerSettings(ArcoordSettings):
+    """A service whose HTTP port is reached from outside (the orchestrator's API, the gateway's WebSocket): it
+    serves TLS when given a certificate and its key (PEM files), plain HTTP otherwise."""
+
+    tls_cert: Path | None = None  # ARCOORD_TLS_CERT: the certificate chain, the server's first
+    tls_key: Path | None = None  # ARCOORD_TLS_KEY: its private key (unencrypted PEM)
+
+    _empty_tls_is_none = field_validator("tls_cert", "tls_key", mode="before")(empty_is_none)
+
+    @model_validator(mode="after")
+    def _tls_files_load(self):
+        from arcoord.common.tls import check_server_files
+
+        try:
+            check_server_files(self.tls_cert, self.tls_key)
+        except SettingsError as exc:
+            raise ValueError(str(exc)) from None
+        return self
+
+    @property
+    def tls(self) -> bool:
+        return self.tls_cert is not None
 
 
 class DeviceServiceSettings(ArcoordSettings):
@@ -100,11 +130,6 @@ def check_field(check: Callable[[T], object], value: T) -> T:
     return value
 
 
-def empty_is_none(value):
-    """For a ``mode="before"`` validator of an optional path: an empty variable means none."""
-    return None if isinstance(value, str) and not value.strip() else value
-
-
 def check_store_key(value: str) -> str:
     """An ``ARCOORD_STORE_KEY`` (empty: the store is not encrypted), long enough to be one (``ValueError``)."""
     from arcoord.common.sqlstore import MIN_KEY_CHARS
@@ -144,5 +169,5 @@ def load_settings(cls: type[S], **overrides) -> S:
         problems = []
         for error in exc.errors():
             name = ENV_PREFIX + "__".join(str(p) for p in error["loc"]).upper()
-            problems.append(f"{name}: {error['msg']}")
+            problems.append(f"{name}: {error['msg']}" if error["loc"] else error["msg"])  # a check of several fields
         raise SettingsError(f"{cls.__name__}: " + "; ".join(problems)) from None

@@ -45,6 +45,7 @@ from arcoord.common.net import bind_socket
 from arcoord.common.pb import bus_pb2
 from arcoord.common.ratelimit import TokenBucket
 from arcoord.common.telemetry import RateLimitedLog, setup_logging, stamp, start_metrics
+from arcoord.common.tls import uvicorn_options
 from arcoord.gateway import anchors
 from arcoord.gateway.outbox import Outbox
 from arcoord.gateway.protocol import ANCHOR_PROTOCOL, CONNECTION_KEY_PROTOCOL, AlignmentState, ControlRefused
@@ -979,11 +980,13 @@ class GatewayRunner:
 
     @property
     def ws_url(self) -> str:
-        return f"ws://{_url_host(self.settings.public_host or self.settings.host)}:{self.http_port}/v1/ws"
+        scheme = "wss" if self.settings.tls else "ws"
+        return f"{scheme}://{_url_host(self.settings.public_host or self.settings.host)}:{self.http_port}/v1/ws"
 
     @property
     def http_url(self) -> str:
-        return f"http://{_url_host(self.settings.public_host or self.settings.host)}:{self.http_port}"
+        scheme = "https" if self.settings.tls else "http"
+        return f"{scheme}://{_url_host(self.settings.public_host or self.settings.host)}:{self.http_port}"
 
     def start(self, timeout_s: float = 15.0) -> GatewayRunner:
         self._thread = threading.Thread(target=self._run, name="gateway", daemon=True)
@@ -1021,6 +1024,7 @@ class GatewayRunner:
                 create_app(gateway), log_config=None, access_log=False, lifespan="off", ws="websockets-sansio",
                 ws_max_size=self.settings.max_ws_message_bytes, timeout_graceful_shutdown=3,
                 log_level="debug" if self.settings.log_level == "DEBUG" else "warning",
+                **uvicorn_options(self.settings.tls_cert, self.settings.tls_key),
             )
             server = uvicorn.Server(config)
             self._server = server

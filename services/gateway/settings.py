@@ -4,10 +4,12 @@ from __future__ import annotations
 
 from pydantic import field_validator
 
-from arcoord.common.settings import ArcoordSettings, check_secret
+from arcoord.common.settings import TlsServerSettings, check_secret
 
 
-class GatewaySettings(ArcoordSettings):
+class GatewaySettings(TlsServerSettings):
+    """ARCOORD_TLS_CERT and ARCOORD_TLS_KEY given: the WebSocket is wss:// (tokens and session keys pass there)."""
+
     udp_port: int = 7600  # device datagrams; 0 = pick a free port
     http_port: int = 7601  # WebSocket /v1/ws and /healthz (no /metrics: metrics_port); 0 = pick a free port
     token_secret: str  # shared with the orchestrator, which issues the tokens (checked: check_secret)

@@ -23,6 +23,7 @@ from arcoord.common.errors import BusError, OrchestratorError
 from arcoord.common.net import bind_socket
 from arcoord.common.service import wait_signalled
 from arcoord.common.telemetry import setup_logging
+from arcoord.common.tls import uvicorn_options
 from arcoord.orchestrator.api import create_app
 from arcoord.orchestrator.backends.base import Backend, create_backend
 from arcoord.orchestrator.registry import DeviceRegistry
@@ -61,7 +62,7 @@ class OrchestratorRunner:
     @property
     def url(self) -> str:
         host = "127.0.0.1" if self.settings.host in ("0.0.0.0", "") else self.settings.host
-        return f"http://{host}:{self.port}"
+        return f"{'https' if self.settings.tls else 'http'}://{host}:{self.port}"
 
     def start(self, timeout_s: float = 10.0) -> OrchestratorRunner:
         host = self.settings.host
@@ -86,6 +87,7 @@ class OrchestratorRunner:
             access_log=False,
             lifespan="on",
             timeout_graceful_shutdown=5,
+            **uvicorn_options(self.settings.tls_cert, self.settings.tls_key),
         )
         self._server = uvicorn.Server(config)
         self._thread = threading.Thread(

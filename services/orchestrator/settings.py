@@ -6,17 +6,18 @@ import ipaddress
 import sys
 from pathlib import Path
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from arcoord.common.limits import MAX_ANCHORS_PER_SPACE as MAX_ANCHORS_LIMIT
-from arcoord.common.settings import ArcoordSettings, check_field, check_secret, check_store_key, empty_is_none
+from arcoord.common.settings import TlsServerSettings, check_field, check_secret, check_store_key, empty_is_none
 from arcoord.selector.settings import SHIPPED_MODELS
 
 DEFAULT_ENGINES = "orbslam3-mono-inertial"
 
 
-class OrchestratorSettings(ArcoordSettings):
-    """What the orchestrator needs; ``bus.connect`` is what it hands to the services it starts."""
+class OrchestratorSettings(TlsServerSettings):
+    """What the orchestrator needs; ``bus.connect`` is what it hands to the services it starts. With ARCOORD_TLS_CERT
+    and ARCOORD_TLS_KEY the API is HTTPS, and the gateway's URL it tells devices must be wss://."""
 
     api_port: int = 7700  # REST admin API (and /metrics, /healthz, /docs); 0 = pick a free port
     token_secret: str  # HS256 secret shared with the gateway (required; strong: check_secret)
@@ -81,6 +82,16 @@ class OrchestratorSettings(ArcoordSettings):
         return check_field(engines_of, value)
 
     _empty_is_none = field_validator("data_dir", mode="before")(empty_is_none)
+
+    @model_validator(mode="after")
+    def _devices_told_tls(self):
+        # A device that got its token over HTTPS would show it over a plain WebSocket next.
+        if self.tls and not self.gateway_ws_url.startswith("wss://"):
+            raise ValueError(
+                f"ARCOORD_GATEWAY_WS_URL {self.gateway_ws_url!r} must be wss:// when the API serves TLS "
+                "(ARCOORD_TLS_CERT): devices would show their token over it in clear"
+            )
+        return self
     _store_key = field_validator("store_key")(check_store_key)
     _strong_secret = field_validator("token_secret")(check_secret)
 

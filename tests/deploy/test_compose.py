@@ -341,3 +341,45 @@ def test_image_names_match_the_helm_chart(compose_config):
         assert compose_config["services"][name]["environment"]["ARCOORD_ENGINE"] in chart_engines[name], name
     for name, repository in repositories.items():
         assert compose_config["services"][name]["image"] == f"{repository}:{app_version}", name
+
+
+def test_a_certificate_folder_turns_tls_on_at_the_edges(compose_bin, deploy, clean_env, tmp_path, monkeypatch):
+    """ARCOORD_TLS_DIR set: the gateway and the orchestrator get its certificate (mounted read-only) and serve TLS
+    with it, the orchestrator tells devices wss://, the simulator registers over https:// and verifies by ca.crt."""
+    import importlib
+
+    from arcoord.common.settings import load_settings
+    from arcoord.common.testpki import make_pki
+
+    pki = make_pki(tmp_path / "tls")
+    env_file = tmp_path / "tls.env"
+    env_file.write_text((REPO / ".env.example").read_text().replace("\nARCOORD_TLS_DIR=\n",
+                                                                    f"\nARCOORD_TLS_DIR={tmp_path / 'tls'}\n"))
+    result = deploy.run([compose_bin, "--env-file", env_file, "--profile", "sim", "config", "--format", "json"],
+                        env=clean_env)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    services = json.loads(result.stdout)["services"]
+    mounted = "/run/arcoord/tls"
+    for name in ("gateway", "orchestrator", "device"):
+        (mount,) = [v for v in services[name]["volumes"] if v["target"] == mounted]
+        assert Path(mount["source"]) == tmp_path / "tls" and mount["read_only"], name
+    assert services["device"]["environment"]["ARCOORD_CA_FILE"] == f"{mounted}/ca.crt"
+    assert "--api=https://127.0.0.1:7700" in services["device"]["command"]
+    for name in ("gateway", "orchestrator"):
+        module, cls = SETTINGS[name].split(":")
+        for key in list(os.environ):
+            if key.startswith("ARCOORD_"):
+                monkeypatch.delenv(key)
+        for key, value in services[name]["environment"].items():  # the container's paths, here in tmp_path
+            monkeypatch.setenv(key, value.replace(mounted, str(tmp_path / "tls")))
+        for key in SECRETS:
+            monkeypatch.setenv(key, secrets.token_hex(32))
+        settings = load_settings(getattr(importlib.import_module(module), cls))
+        assert settings.tls and settings.tls_cert == pki.cert_file and settings.tls_key == pki.key_file, name
+    assert settings.gateway_ws_url.startswith("wss://")
+    # without the folder, plain: nothing of TLS is set
+    plain = json.loads(deploy.run([compose_bin, "--env-file", ".env.example", "--profile", "sim", "config", "--format",
+                                   "json"], env=clean_env).stdout)["services"]  # fmt: skip
+    assert not plain["gateway"]["environment"]["ARCOORD_TLS_CERT"]
+    assert not plain["device"]["environment"]["ARCOORD_CA_FILE"]
+    assert plain["orchestrator"]["environment"]["ARCOORD_GATEWAY_WS_URL"].startswith("ws://")

@@ -66,6 +66,31 @@ def test_http_check(deploy, http_server):
     assert unset.returncode == 1 and "ARCOORD_HTTP_PORT is not set" in unset.stderr
 
 
+def test_http_check_speaks_https_to_a_service_serving_tls(deploy, tmp_path):
+    import ssl
+
+    from arcoord.common.testpki import make_pki
+
+    pki = make_pki(tmp_path, hosts=("gateway.example",))  # not 127.0.0.1: the check does not verify the name
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Handler)
+    context = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    context.load_cert_chain(pki.cert_file, pki.key_file)
+    server.socket = context.wrap_socket(server.socket, server_side=True)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    port = str(server.server_address[1])
+    try:
+        served = check(deploy, "http", "ARCOORD_HTTP_PORT", "/healthz", ARCOORD_HTTP_PORT=port,
+                       ARCOORD_TLS_CERT=str(pki.cert_file))  # fmt: skip
+        assert served.returncode == 0, served.stderr
+        plain = check(deploy, "http", "ARCOORD_HTTP_PORT", "/healthz", ARCOORD_HTTP_PORT=port)
+        assert plain.returncode == 1
+    finally:
+        server.shutdown()
+        server.server_close()
+        thread.join()
+
+
 def test_usage_errors(deploy):
     result = check(deploy, "tcp")
     assert result.returncode == 1 and "usage" in result.stderr

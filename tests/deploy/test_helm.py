@@ -491,3 +491,35 @@ def test_the_learned_selector_is_a_value_away(chart_render, deploy, repo):
     assert f"COPY deploy/selector-models/ {models}/" in dockerfile
     for engines in (ENGINE_PRESETS["orbslam3+vio"], ("vio", "orbslam3-mono-inertial", "direct")):
         assert set(find_model(repo / "deploy/selector-models", tuple(engines)).engines) == set(engines)
+
+
+def test_a_tls_secret_serves_tls_at_the_edges(chart_render):
+    """tls.secretName: the gateway and the orchestrator mount that Secret and serve TLS with it (their probes and
+    Prometheus follow), devices are told wss://; nothing else changes, and without it nothing of TLS is rendered."""
+    docs = manifests(chart_render, {"tls": {"secretName": "arcoord-tls"}})
+    for version in KUBE_VERSIONS:
+        for doc in [*docs, pipeline_pod(docs)]:
+            kubernetes_validate.validate(doc, version, strict=True)
+    specs = pods(docs)
+    for component in ("gateway", "orchestrator"):
+        container = specs[component]["containers"][0]
+        env = {e["name"]: e.get("value") for e in container["env"]}
+        (mount,) = [m for m in container["volumeMounts"] if m["name"] == "tls"]
+        assert mount["readOnly"] and env["ARCOORD_TLS_CERT"] == f"{mount['mountPath']}/tls.crt", component
+        assert env["ARCOORD_TLS_KEY"] == f"{mount['mountPath']}/tls.key", component
+        (volume,) = [v for v in specs[component]["volumes"] if v["name"] == "tls"]
+        assert volume["secret"]["secretName"] == "arcoord-tls", component
+        for probe in ("readinessProbe", "livenessProbe"):
+            assert container[probe]["httpGet"]["scheme"] == "HTTPS", (component, probe)
+    orchestrator = {e["name"]: e.get("value") for e in specs["orchestrator"]["containers"][0]["env"]}
+    assert orchestrator["ARCOORD_GATEWAY_WS_URL"] == "wss://ar.example.com:7601/v1/ws"
+    annotations = by_kind(docs, "Deployment")["ar-arcoord-orchestrator"]["spec"]["template"]["metadata"]["annotations"]
+    assert annotations["prometheus.io/scheme"] == "https"
+    for component, spec in specs.items():
+        if component not in ("gateway", "orchestrator"):
+            assert not any(v["name"] == "tls" for v in spec.get("volumes", [])), component
+    plain = pods(manifests(chart_render))
+    for component in ("gateway", "orchestrator"):
+        container = plain[component]["containers"][0]
+        assert not any(e["name"].startswith("ARCOORD_TLS") for e in container["env"]), component
+        assert "scheme" not in container["readinessProbe"]["httpGet"], component

@@ -81,6 +81,39 @@ imagePullSecrets:
 {{- end -}}
 
 {{/* Writable /tmp for containers with a read-only root filesystem. */}}
+{{/* TLS at the edges (tls.secretName): the settings, the mount and the volume of its certificate. */}}
+{{- define "arcoord.tlsEnv" -}}
+{{- if .Values.tls.secretName }}
+- name: ARCOORD_TLS_CERT
+  value: /run/arcoord/tls/tls.crt
+- name: ARCOORD_TLS_KEY
+  value: /run/arcoord/tls/tls.key
+{{- end }}
+{{- end -}}
+
+{{- define "arcoord.tlsVolumeMount" -}}
+{{- if .Values.tls.secretName }}
+- name: tls
+  mountPath: /run/arcoord/tls
+  readOnly: true
+{{- end }}
+{{- end -}}
+
+{{- define "arcoord.tlsVolume" -}}
+{{- if .Values.tls.secretName }}
+- name: tls
+  secret:
+    secretName: {{ .Values.tls.secretName }}
+    defaultMode: 0440
+{{- end }}
+{{- end -}}
+
+{{- define "arcoord.probeScheme" -}}
+{{- if .Values.tls.secretName }}
+scheme: HTTPS
+{{- end }}
+{{- end -}}
+
 {{- define "arcoord.tmpVolumeMount" -}}
 - name: tmp
   mountPath: /tmp

@@ -49,6 +49,7 @@ spec:
                 secretKeyRef:
                   name: {{ include "arcoord.secretName" . }}
                   key: token-secret
+            {{- include "arcoord.tlsEnv" . | nindent 12 }}
           ports:
             - name: udp
               containerPort: {{ $g.udpPort }}
@@ -63,11 +64,13 @@ spec:
             httpGet:
               path: /healthz
               port: http
+              {{- include "arcoord.probeScheme" . | nindent 14 }}
             periodSeconds: 5
           livenessProbe:
             httpGet:
               path: /healthz
               port: http
+              {{- include "arcoord.probeScheme" . | nindent 14 }}
             periodSeconds: 10
             failureThreshold: 3
           securityContext:
@@ -76,9 +79,11 @@ spec:
             {{- toYaml $g.resources | nindent 12 }}
           volumeMounts:
             {{- include "arcoord.tmpVolumeMount" . | nindent 12 }}
+            {{- include "arcoord.tlsVolumeMount" . | nindent 12 }}
       volumes:
         - name: tmp
           emptyDir: {}
+        {{- include "arcoord.tlsVolume" . | nindent 8 }}
 ---
 apiVersion: v1
 kind: Service

@@ -66,6 +66,9 @@ spec:
         prometheus.io/scrape: "true"
         prometheus.io/port: {{ $o.apiPort | quote }}
         prometheus.io/path: /metrics
+        {{- if .Values.tls.secretName }}
+        prometheus.io/scheme: https
+        {{- end }}
         checksum/pipeline: {{ include "arcoord.pipelinePod" . | sha256sum }}
     spec:
       serviceAccountName: {{ $name }}
@@ -103,13 +106,14 @@ spec:
                 secretKeyRef:
                   name: {{ include "arcoord.secretName" . }}
                   key: admin-token
+            {{- include "arcoord.tlsEnv" . | nindent 12 }}
             # What a registered device is told to connect to.
             - name: ARCOORD_GATEWAY_UDP_HOST
               value: {{ $g.publicHost | quote }}
             - name: ARCOORD_GATEWAY_UDP_PORT
               value: {{ $g.udpPort | quote }}
             - name: ARCOORD_GATEWAY_WS_URL
-              value: {{ printf "%s://%s:%d/v1/ws" $g.wsScheme $g.publicHost (int $g.httpPort) | quote }}
+              value: {{ printf "%s://%s:%d/v1/ws" (ternary "wss" $g.wsScheme (not (empty .Values.tls.secretName))) $g.publicHost (int $g.httpPort) | quote }}
             # The kubernetes backend: its namespace and the pipeline pod template (the ConfigMap below).
             - name: ARCOORD_KUBERNETES__NAMESPACE
               valueFrom:
@@ -127,11 +131,13 @@ spec:
             httpGet:
               path: /healthz
               port: api
+              {{- include "arcoord.probeScheme" . | nindent 14 }}
             periodSeconds: 5
           livenessProbe:
             httpGet:
               path: /healthz
               port: api
+              {{- include "arcoord.probeScheme" . | nindent 14 }}
             periodSeconds: 10
           securityContext:
             {{- toYaml .Values.containerSecurityContext | nindent 12 }}
@@ -142,12 +148,14 @@ spec:
               mountPath: /etc/arcoord/pipeline
               readOnly: true
             {{- include "arcoord.tmpVolumeMount" . | nindent 12 }}
+            {{- include "arcoord.tlsVolumeMount" . | nindent 12 }}
       volumes:
         - name: pipeline
           configMap:
             name: {{ include "arcoord.component" (dict "root" . "component" "pipeline") }}
         - name: tmp
           emptyDir: {}
+        {{- include "arcoord.tlsVolume" . | nindent 8 }}
 ---
 apiVersion: v1
 kind: Service

@@ -33,6 +33,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -44,6 +45,7 @@ from arcoord.common.auth import CONNECTION_NONCE_BYTES, connection_key
 from arcoord.common.errors import ArcoordError, AuthError, OrchestratorError, WireError
 from arcoord.common.pb import bus_pb2
 from arcoord.common.poses import pose_matrix
+from arcoord.common.tls import client_context
 from arcoord.device.sdk.anchors import (
     TIMEOUT,
     UNSUPPORTED,
@@ -163,6 +165,7 @@ def register(
     timeout_s: float = REGISTER_TIMEOUT_S,
     admin_token: str | None = None,
     app_key: str | None = None,
+    ca_file: str | Path | None = None,
 ) -> dict:
     """Admit a device at the orchestrator (``POST {api_url}/v1/devices``); the reply dict for ``DeviceClient``.
 
@@ -171,7 +174,8 @@ def register(
     at its rate, H.264); ``app_key``: the space's application key (``POST /v1/spaces/{space}/keys``), what an
     app should hold, or ``admin_token``: the orchestrator's ARCOORD_ADMIN_TOKEN, sent as a bearer token
     (neither: none sent, for an orchestrator whose API is open). The orchestrator replies once the
-    device's services run, which takes seconds (up to its start timeout): ``timeout_s`` waits longer.
+    device's services run, which takes seconds (up to its start timeout): ``timeout_s`` waits longer. An
+    ``https://`` orchestrator is verified by ``ca_file`` (a private CA's certificates), else by the system's trust.
     """
     cal = calibration.to_dict() if hasattr(calibration, "to_dict") else dict(calibration)
     if video is None:
@@ -192,7 +196,7 @@ def register(
     url = api_url.rstrip("/") + "/v1/devices"
     timeout = httpx.Timeout(timeout_s, connect=min(timeout_s, REGISTER_CONNECT_TIMEOUT_S))
     try:
-        response = httpx.post(url, json=body, headers=headers, timeout=timeout)
+        response = httpx.post(url, json=body, headers=headers, timeout=timeout, verify=client_context(ca_file))
     except httpx.TimeoutException:
         raise OrchestratorError(f"the orchestrator at {url} did not answer within {timeout_s:.0f} s") from None
     except httpx.HTTPError as exc:
@@ -204,12 +208,13 @@ def register(
     return response.json()
 
 
-def unregister(api_url: str, space: str, device: str, admin_token: str | None = None, timeout_s: float = 30.0) -> None:
+def unregister(api_url: str, space: str, device: str, admin_token: str | None = None, timeout_s: float = 30.0,
+               ca_file: str | Path | None = None) -> None:
     """``DELETE /v1/devices/{space}/{device}``: the orchestrator stops the device's services."""
     url = f"{api_url.rstrip('/')}/v1/devices/{space}/{device}"
     headers = {"Authorization": f"Bearer {admin_token}"} if admin_token else {}
     try:
-        response = httpx.delete(url, headers=headers, timeout=timeout_s)
+        response = httpx.delete(url, headers=headers, timeout=timeout_s, verify=client_context(ca_file))
     except httpx.HTTPError as exc:
         raise OrchestratorError(f"cannot reach the orchestrator at {url}: {exc}") from None
     if response.status_code >= 400:
@@ -323,7 +328,8 @@ class DeviceClient:
     ``reconnect``: keep the session alive across gateway restarts and network changes (see the module); ``backoff``
     paces the attempts; ``silence_s``: no message from the gateway this long ends the connection;
     ``local_address``: where this device's traffic leaves from (default: the route to the gateway), checked
-    every ``WATCH_INTERVAL_S``; the UDP socket is bound to it.
+    every ``WATCH_INTERVAL_S``; the UDP socket is bound to it. A ``wss://`` gateway is verified by ``ca_file``
+    (a private CA's certificates), else by the system's trust.
     """
 
     def __init__(
@@ -342,8 +348,10 @@ class DeviceClient:
         backoff: Backoff = Backoff(),
         silence_s: float = SILENCE_S,
         local_address: Callable[[], str] | None = None,
+        ca_file: str | Path | None = None,
     ):
         self.registration = Registration.from_reply(registration)
+        self._tls = client_context(ca_file) if self.registration.ws_url.startswith("wss://") else None
         self.reconnect, self.backoff, self.silence_s = reconnect, backoff, silence_s
         self._local_address = local_address
         self.protocols = tuple(protocols) if protocols is not None else None
@@ -415,9 +423,9 @@ class DeviceClient:
             # entered as a context manager (what websockets asks for); left in close()
             ws = ws_connect(
                 r.ws_url, open_timeout=timeout_s, close_timeout=WS_CLOSE_TIMEOUT_S, max_size=MAX_WS_MESSAGE_BYTES,
-                compression=None,
+                compression=None, ssl=self._tls,
             ).__enter__()
-        except (OSError, InvalidHandshake, InvalidURI, TimeoutError) as exc:
+        except (OSError, InvalidHandshake, InvalidURI, TimeoutError) as exc:  # ssl.SSLError: an OSError
             raise ConnectionFailed(f"cannot open the gateway WebSocket {r.ws_url}: {exc}") from None
         hello = {"type": "hello", "token": r.token}
         if self.protocols is not None:

@@ -33,6 +33,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="register with the space's application key instead (default: $ARCOORD_APP_KEY); the device then stays "
              "registered (only the admin unregisters)",
     )
+    parser.add_argument(
+        "--ca-file", type=Path, default=None,
+        help="verify an https:// orchestrator and a wss:// gateway by this CA's certificates (PEM; default: "
+             "$ARCOORD_CA_FILE, else the system's trust)",
+    )
     parser.add_argument("--space", default="demo")
     parser.add_argument("--device", default="sim0")
     parser.add_argument("--engines", default=None, help="engines preset to ask for (default: the orchestrator's)")
@@ -55,20 +60,21 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         sequence = read_euroc(args.sequence)
+        ca_file = args.ca_file if args.ca_file is not None else (os.environ.get("ARCOORD_CA_FILE") or None)
         if args.api:
             admin_token = args.admin_token if args.admin_token is not None else os.environ.get("ARCOORD_ADMIN_TOKEN")
             app_key = args.app_key if args.app_key is not None else os.environ.get("ARCOORD_APP_KEY")
             reply = register(args.api, args.space, args.device, DeviceCalibration.of_sequence(sequence),
-                             engines=args.engines, admin_token=admin_token, app_key=app_key)
+                             engines=args.engines, admin_token=admin_token, app_key=app_key, ca_file=ca_file)
         else:
             reply = json.loads(args.registration.read_text())
         clock = DeviceClock(round(args.clock_offset_ms * 1e6), args.clock_drift_ppm)
         try:
             result = stream_sequence(reply, sequence, clock=clock, max_frames=args.frames, start_frame=args.start,
-                                     pose_timeout_s=args.pose_timeout, tum_path=args.tum)
+                                     pose_timeout_s=args.pose_timeout, tum_path=args.tum, ca_file=ca_file)
         finally:
             if args.api and not args.keep and not app_key:  # it registered itself: its services need not outlive it
-                unregister(args.api, args.space, args.device, admin_token)
+                unregister(args.api, args.space, args.device, admin_token, ca_file=ca_file)
     except ArcoordError as exc:
         print(f"arcoord.device.simulator: error: {exc}", file=sys.stderr)
         return 1

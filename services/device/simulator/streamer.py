@@ -258,19 +258,21 @@ def stream_sequence(
     tum_path: str | Path | None = None,
     stop: threading.Event | None = None,
     after_frame: Callable[[int], None] | None = None,
+    ca_file: str | Path | None = None,
 ) -> StreamResult:
     """Stream ``sequence`` to the gateway of ``registration`` (the orchestrator's reply) and collect the poses.
 
     After the last frame, waits up to ``pose_timeout_s`` for outstanding poses. ``stop`` ends early.
     ``after_frame(frame_seq)`` is called once each frame is sent, before the next one: a benchmark's
-    lockstep waits there for every engine's pose (frames then go out at the camera rate at most).
+    lockstep waits there for every engine's pose (frames then go out at the camera rate at most). ``ca_file``
+    verifies a ``wss://`` gateway (None: the system's trust).
     """
     seq = sequence if isinstance(sequence, EurocSequence) else read_euroc(sequence)
     end = len(seq) if max_frames is None else min(len(seq), start_frame + max_frames)
     if not 0 <= start_frame < end:
         raise DatasetError(f"{seq.root}: no frames to stream from {start_frame} (of {len(seq)})")
     started = time.monotonic()
-    with DeviceStreamer(registration, seq, clock, encoder, start_frame=start_frame) as streamer:
+    with DeviceStreamer(registration, seq, clock, encoder, start_frame=start_frame, ca_file=ca_file) as streamer:
         for i in range(start_frame, end):
             if stop is not None and stop.is_set():
                 break

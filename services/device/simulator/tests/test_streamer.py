@@ -181,3 +181,28 @@ def test_the_command_line_registers_at_the_api_with_the_admin_token(gateway, bus
         assert simulator_main([*argv, "--admin-token", ADMIN_TOKEN, "--keep"]) == 0
         assert httpx.get(f"{runner.url}/v1/devices/sim/api", headers=headers).status_code == 200  # --keep kept it
         assert httpx.delete(f"{runner.url}/v1/devices/sim/api", headers=headers).status_code == 204
+
+
+def test_the_command_line_registers_over_https_and_streams_over_wss_with_its_ca(
+    gateway_bus, bus_endpoint, echo, short_sequence, tmp_path, monkeypatch, capsys
+):
+    from arcoord.common.testpki import make_pki
+
+    pki = make_pki(tmp_path / "pki")
+    echo("sim", "tls")
+    monkeypatch.setenv("ARCOORD_ADMIN_TOKEN", ADMIN_TOKEN)
+    monkeypatch.delenv("ARCOORD_CA_FILE", raising=False)
+    tls = dict(tls_cert=pki.cert_file, tls_key=pki.key_file)
+    with testing.running_gateway(gateway_bus, bus_endpoint, admissions=False, **tls) as gateway, \
+            static_orchestrator("sim", "tls", token_secret=testing.TEST_SECRET, gateway_udp_port=gateway.udp_port,
+                                gateway_ws_url=gateway.ws_url, bus=client_settings(bus_endpoint), **tls) as (runner, _):
+        argv = [str(short_sequence), "--api", runner.url, "--space", "sim", "--device", "tls", "--frames", "4",
+                "--json", str(tmp_path / "summary.json")]
+        assert runner.url.startswith("https://") and gateway.ws_url.startswith("wss://")
+        assert simulator_main(argv) == 1  # the system's trust does not know the test CA
+        assert "CERTIFICATE_VERIFY_FAILED" in capsys.readouterr().err
+        assert simulator_main([*argv, "--ca-file", str(pki.ca_file)]) == 0
+        summary = json.loads((tmp_path / "summary.json").read_text())
+        assert summary["frames_sent"] == 4 and summary["poses_received"] == 4
+        monkeypatch.setenv("ARCOORD_CA_FILE", str(pki.ca_file))  # or by the variable
+        assert simulator_main(argv) == 0
