@@ -52,13 +52,13 @@ def _service_value(device_detail: dict, service: str, metric: str) -> float:
     return sum(v for k, v in detail["stats"]["values"].items() if k.split("{")[0] == metric)
 
 
-def _attack(reply: dict, key: bytes, udp_port: int, stop: threading.Event, sent: dict) -> None:
-    """Bad datagrams at the gateway until ``stop``: random bytes, a wrong MAC, a replayed valid one (``key``: the
-    datagram key of the device's live connection)."""
+def _attack(reply: dict, welcome: dict, udp_port: int, stop: threading.Event, sent: dict) -> None:
+    """Bad datagrams at the gateway until ``stop``: random bytes, a wrong tag, a replayed valid one."""
     rng = np.random.default_rng(0)
     sid = int(reply["session_id"])
-    replayed = wire.encode(wire.HELLO, sid, 1, b"", key)  # the device's own first datagram, captured
-    forged = wire.encode(wire.HELLO, sid, 5_000, b"", b"k" * 32)
+    key = connection_key(base64.b64decode(reply["session_key"]), base64.b64decode(welcome["connection_nonce"]))
+    replayed = wire.seal(wire.HELLO, sid, 1, b"", key)  # the device's own first datagram (version 3), captured
+    forged = wire.seal(wire.HELLO, sid, 5_000, b"", b"k" * 32)
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
         while not stop.is_set():
             sock.sendto(rng.bytes(int(rng.integers(1, 1200))), ("127.0.0.1", udp_port))
@@ -82,9 +82,7 @@ def test_phone_streams_and_gets_poses_back_while_another_device_misbehaves(walk,
         stop, sent = threading.Event(), {"rounds": 0}
         intruder_poses = []
         with DeviceClient(other, on_pose=intruder_poses.append) as intruder:
-            nonce = base64.b64decode(intruder.welcome["connection_nonce"])  # protocol 3: a key per connection
-            key = connection_key(base64.b64decode(other["session_key"]), nonce)
-            attacker = threading.Thread(target=_attack, args=(other, key, stack.udp_port, stop, sent))
+            attacker = threading.Thread(target=_attack, args=(other, intruder.welcome, stack.udp_port, stop, sent))
             attacker.start()
             # the other device's own (authenticated) stream: a real IDR, then garbage instead of H.264
             idr = H264Encoder().encode(walk.image(0))
