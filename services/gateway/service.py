@@ -733,7 +733,7 @@ class Gateway:
             session.replay.accept(datagram.seq)
             # After the tag and the window: forged or replayed datagrams cannot spend an honest device's tokens.
             if not session.datagram_bucket.take(arrival_ns / 1e9):
-                session.reassembler.note_seq(datagram.seq)  # counted as rate limited, not as lost too
+                self._count_losses(session, session.reassembler.note_seq, datagram.seq)  # rate limited, not lost
                 DATAGRAMS_REJECTED.labels("rate_limited").inc()
                 self._rate_limited(session, "datagram", self.settings.datagram_rate_hz, self.settings.datagram_burst)
                 return
