@@ -89,12 +89,13 @@ def garbage_datagram(rng: np.random.Generator) -> bytes:
 
 
 def forged_datagram(rng: np.random.Generator, session_id: int) -> bytes:
-    """A well-formed VIDEO or HELLO datagram of a real session, with a MAC nobody could make (a forger's)."""
+    """A well-formed sealed VIDEO or HELLO datagram of a real session, with a tag nobody could make (a forger's)."""
     from arcoord.common import wire
 
     type_ = wire.VIDEO if rng.random() < 0.7 else wire.HELLO
     body = rng.integers(0, 256, int(rng.integers(0, 900)) if type_ == wire.VIDEO else 0, dtype=np.uint8).tobytes()
-    head = wire.HEADER.pack(wire.MAGIC, wire.VERSION, type_, session_id, int(rng.integers(1, 1 << 62))) + body
+    seq = int(rng.integers(1, 1 << 62))
+    head = wire.HEADER.pack(wire.MAGIC, wire.SEALED_VERSION, type_, session_id, seq) + body
     return head + rng.integers(0, 256, wire.MAC_BYTES, dtype=np.uint8).tobytes()
 
 

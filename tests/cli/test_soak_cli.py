@@ -27,8 +27,8 @@ def test_the_hostile_messages_are_what_they_claim_to_be():
         forged = forged_datagram(rng, 1234)
         datagram = wire.peek(forged, wire.UPLINK_TYPES)  # well formed, the honest session's id ...
         assert datagram.session_id == 1234
-        with pytest.raises(wire.BadMac):  # ... and no key makes its MAC
-            wire.verify(forged, bytes(32))
+        with pytest.raises(wire.BadMac):  # ... and no key makes its tag
+            wire.unseal(forged, bytes(32))
         assert 1 <= len(garbage_datagram(rng)) < 1400
     kinds = set()
     for _ in range(30):
