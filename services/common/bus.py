@@ -15,6 +15,7 @@ from collections.abc import Iterator
 
 import zenoh
 
+from arcoord.common.bustls import tls_entries
 from arcoord.common.errors import BusError
 from arcoord.common.settings import BusSettings
 
@@ -24,8 +25,9 @@ DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 CALLBACK_THREAD_JOIN_S = 2.0  # after close, at most this long for the session's callback threads to end
 
 
-def zenoh_config(bus: BusSettings) -> zenoh.Config:
-    """The Zenoh configuration for ``bus``: mode, endpoints, scouting, shared memory."""
+def zenoh_config(bus: BusSettings, extra: dict[str, object] | None = None) -> zenoh.Config:
+    """The Zenoh configuration for ``bus``: mode, endpoints, scouting, shared memory, TLS; then ``extra``
+    (configuration path -> value, e.g. a router's ``access_control``)."""
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(bus.mode))
     conf.insert_json5("connect/endpoints", json.dumps(bus.connect_endpoints if bus.mode != "router" else []))
@@ -38,15 +40,19 @@ def zenoh_config(bus: BusSettings) -> zenoh.Config:
     conf.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
     conf.insert_json5("transport/shared_memory/enabled", json.dumps(bus.shared_memory))
     conf.insert_json5("transport/link/tx/queue/size/interactive_high", json.dumps(bus.tx_queue_batches))
+    entries = tls_entries(bus.tls_ca, bus.tls_cert, bus.tls_key) if bus.tls else {}
+    for path, value in {**entries, **(extra or {})}.items():
+        conf.insert_json5(path, json.dumps(value))
     return conf
 
 
 @contextlib.contextmanager
-def open_session(bus: BusSettings) -> Iterator[zenoh.Session]:
-    """An open Zenoh session for ``bus``, closed on exit (and its callback threads ended, see below)."""
+def open_session(bus: BusSettings, extra: dict[str, object] | None = None) -> Iterator[zenoh.Session]:
+    """An open Zenoh session for ``bus`` (and ``extra``, see ``zenoh_config``), closed on exit (and its
+    callback threads ended, see below)."""
     before = {t.ident for t in threading.enumerate()}
     try:
-        session = zenoh.open(zenoh_config(bus))
+        session = zenoh.open(zenoh_config(bus, extra))
     except zenoh.ZError as exc:
         raise BusError(f"cannot open a Zenoh {bus.mode} session ({bus.connect or bus.listen}): {exc}") from None
     try:
@@ -71,18 +77,20 @@ def _join_callback_threads(before: set, timeout_s: float = CALLBACK_THREAD_JOIN_
             thread.join(max(0.0, deadline - time.monotonic()))
 
 
-def router_settings(listen: str = DEFAULT_ROUTER_ENDPOINT) -> BusSettings:
-    """Settings of the in-process router a local stack runs (clients connect to ``listen``)."""
-    return BusSettings(mode="router", listen=listen, connect="")
+def router_settings(listen: str = DEFAULT_ROUTER_ENDPOINT, **fields) -> BusSettings:
+    """Settings of the in-process router a local stack runs (clients connect to ``listen``); ``fields`` are
+    further ``BusSettings`` (``tls_ca``, ``tls_cert``, ``tls_key``)."""
+    return BusSettings(mode="router", listen=listen, connect="", **fields)
 
 
-def client_settings(connect: str = DEFAULT_ROUTER_ENDPOINT) -> BusSettings:
-    return BusSettings(mode="client", connect=connect)
+def client_settings(connect: str = DEFAULT_ROUTER_ENDPOINT, **fields) -> BusSettings:
+    return BusSettings(mode="client", connect=connect, **fields)
 
 
-def open_router(listen: str = DEFAULT_ROUTER_ENDPOINT):
-    """``open_session`` for a router listening on ``listen``."""
-    return open_session(router_settings(listen))
+def open_router(listen: str = DEFAULT_ROUTER_ENDPOINT, extra: dict[str, object] | None = None, **fields):
+    """``open_session`` for a router listening on ``listen`` (``fields``, ``extra``: see ``router_settings``,
+    ``zenoh_config``)."""
+    return open_session(router_settings(listen, **fields), extra)
 
 
 def realtime_publisher(session: zenoh.Session, key: str, lossless: bool = False) -> zenoh.Publisher:

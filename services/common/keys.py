@@ -148,6 +148,13 @@ ALL_SELECTED_POSES = f"{ROOT}/*/*/pose"
 ALL_KEYFRAME_REQUESTS = f"{ROOT}/*/*/control/keyframe_request"
 ALL_ANCHORS = f"{ROOT}/*/{MAP}/anchors/*"
 ALL_ADMISSIONS = f"{ROOT}/*/*/admission"
+ALL_ANCHOR_REQUESTS = f"{ROOT}/*/{MAP}/anchor_request/*"  # the gateway's queries, one device's key each
+# Every device's and space's keys of a kind, as the shared router's access rules name them (arcoord.common.busacl).
+ALL_IMU = f"{ROOT}/*/*/imu"
+ALL_VIDEO = f"{ROOT}/*/*/video"
+ALL_ENGINE_POSES = f"{ROOT}/*/*/pose/*"
+ALL_KEYFRAMES = f"{ROOT}/*/*/keyframe/*"
+ALL_ALIGNMENTS = f"{ROOT}/*/{MAP}/alignment/*/*/*"
 
 
 def parse_device_key(key: str) -> tuple[str, str, str]:

@@ -13,6 +13,7 @@ from typing import Literal, TypeVar
 from pydantic import BaseModel, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from arcoord.common import bustls
 from arcoord.common.errors import ArcoordError, SettingsError
 from arcoord.common.keys import check_id
 
@@ -36,6 +37,11 @@ class BusSettings(BaseModel):
     # 1 ms of waiting for room before an express sample is dropped) lost 20 of 600 samples with three busy
     # processes on two cores; 16 lost none.
     tx_queue_batches: int = 16
+    # Mutual TLS on every link (arcoord.common.bustls): PEM paths of the bus's CA and of this service's
+    # certificate and key, all three or none. None is plain TCP, which `make demo` keeps on loopback.
+    tls_ca: str = ""
+    tls_cert: str = ""
+    tls_key: str = ""
 
     @property
     def connect_endpoints(self) -> list[str]:
@@ -44,6 +50,28 @@ class BusSettings(BaseModel):
     @property
     def listen_endpoints(self) -> list[str]:
         return [e.strip() for e in self.listen.split(",") if e.strip()]
+
+    @property
+    def tls(self) -> bool:
+        return bool(self.tls_ca)
+
+    @property
+    def scheme(self) -> str:
+        """The link protocol of this bus's endpoints: ``tls`` with certificates, else ``tcp``."""
+        return bustls.TLS if self.tls else bustls.TCP
+
+    @model_validator(mode="after")
+    def _tls_complete(self) -> BusSettings:
+        paths = {"tls_ca": self.tls_ca, "tls_cert": self.tls_cert, "tls_key": self.tls_key}
+        given = [name for name, value in paths.items() if value]
+        if given and len(given) < len(paths):
+            missing = ", ".join(name for name in paths if name not in given)
+            raise ValueError(f"TLS needs tls_ca, tls_cert and tls_key together; {missing} not given")
+        for name in given:
+            if not Path(paths[name]).is_file():
+                raise ValueError(f"{name}: no file {paths[name]!r}")
+        bustls.check_endpoints(self.connect_endpoints + self.listen_endpoints, self.tls)
+        return self
 
 
 class ArcoordSettings(BaseSettings):
