@@ -30,7 +30,7 @@ def zenoh_config(bus: BusSettings, extra: dict[str, object] | None = None) -> ze
     (configuration path -> value, e.g. a router's ``access_control``)."""
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(bus.mode))
-    conf.insert_json5("connect/endpoints", json.dumps(bus.connect_endpoints if bus.mode != "router" else []))
+    conf.insert_json5("connect/endpoints", json.dumps(bus.connect_endpoints))  # a tenant's router: its upstream
     conf.insert_json5("listen/endpoints", json.dumps(bus.listen_endpoints))
     if bus.mode == "peer" and bus.connect_endpoints:
         # a peer told where the router is fails at start when it cannot reach it, as a client does,
@@ -77,10 +77,10 @@ def _join_callback_threads(before: set, timeout_s: float = CALLBACK_THREAD_JOIN_
             thread.join(max(0.0, deadline - time.monotonic()))
 
 
-def router_settings(listen: str = DEFAULT_ROUTER_ENDPOINT, **fields) -> BusSettings:
-    """Settings of the in-process router a local stack runs (clients connect to ``listen``); ``fields`` are
-    further ``BusSettings`` (``tls_ca``, ``tls_cert``, ``tls_key``)."""
-    return BusSettings(mode="router", listen=listen, connect="", **fields)
+def router_settings(listen: str = DEFAULT_ROUTER_ENDPOINT, connect: str = "", **fields) -> BusSettings:
+    """Settings of a router listening on ``listen`` (the in-process one of a local stack, or a tenant's router
+    that links to the shared one at ``connect``); ``fields`` are further ``BusSettings`` (``tls_ca``...)."""
+    return BusSettings(mode="router", listen=listen, connect=connect, **fields)
 
 
 def client_settings(connect: str = DEFAULT_ROUTER_ENDPOINT, **fields) -> BusSettings:

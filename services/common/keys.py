@@ -68,6 +68,11 @@ def keyframe(space: str, device: str, engine: str) -> str:
     return f"{_device(space, device)}/keyframe/{check_id(engine, 'engine')}"
 
 
+def keyframes_of_device(space: str, device: str) -> str:
+    """Every engine's keyframes of one device."""
+    return f"{_device(space, device)}/keyframe/*"
+
+
 def keyframes_of_space(space: str) -> str:
     """Every engine's keyframes of every device of a space (what the space's global map reads)."""
     return f"{ROOT}/{check_id(space, 'space')}/*/keyframe/*"
