@@ -25,23 +25,43 @@ DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
 CALLBACK_THREAD_JOIN_S = 2.0  # after close, at most this long for the session's callback threads to end
 
 
-def zenoh_config(bus: BusSettings, extra: dict[str, object] | None = None) -> zenoh.Config:
-    """The Zenoh configuration for ``bus``: mode, endpoints, scouting, shared memory, TLS; then ``extra``
-    (configuration path -> value, e.g. a router's ``access_control``)."""
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(bus.mode))
-    conf.insert_json5("connect/endpoints", json.dumps(bus.connect_endpoints))  # a tenant's router: its upstream
-    conf.insert_json5("listen/endpoints", json.dumps(bus.listen_endpoints))
+def config_entries(bus: BusSettings, extra: dict[str, object] | None = None) -> dict[str, object]:
+    """The Zenoh configuration for ``bus`` as entries (configuration path -> value): mode, endpoints, scouting,
+    shared memory, TLS; then ``extra`` (e.g. a router's ``access_control``)."""
+    entries: dict[str, object] = {
+        "mode": bus.mode,
+        "connect/endpoints": bus.connect_endpoints,  # a router too: a tenant's router links up to the shared one
+        "listen/endpoints": bus.listen_endpoints,
+    }
     if bus.mode == "peer" and bus.connect_endpoints:
         # a peer told where the router is fails at start when it cannot reach it, as a client does,
         # rather than running alone and never meeting the services it should talk to
-        conf.insert_json5("connect/exit_on_failure", "true")
-        conf.insert_json5("connect/timeout_ms", "10000")
-    conf.insert_json5("scouting/multicast/enabled", json.dumps(bus.multicast_scouting))
-    conf.insert_json5("transport/shared_memory/enabled", json.dumps(bus.shared_memory))
-    conf.insert_json5("transport/link/tx/queue/size/interactive_high", json.dumps(bus.tx_queue_batches))
-    entries = tls_entries(bus.tls_ca, bus.tls_cert, bus.tls_key) if bus.tls else {}
-    for path, value in {**entries, **(extra or {})}.items():
+        entries["connect/exit_on_failure"] = True
+        entries["connect/timeout_ms"] = 10000
+    entries["scouting/multicast/enabled"] = bus.multicast_scouting
+    entries["transport/shared_memory/enabled"] = bus.shared_memory
+    entries["transport/link/tx/queue/size/interactive_high"] = bus.tx_queue_batches
+    if bus.tls:
+        entries.update(tls_entries(bus.tls_ca, bus.tls_cert, bus.tls_key))
+    return {**entries, **(extra or {})}
+
+
+def nested(entries: dict[str, object]) -> dict:
+    """``entries`` as one nested object, the shape of a Zenoh configuration file (``zenohd -c``)."""
+    out: dict = {}
+    for path, value in entries.items():
+        *parents, leaf = path.split("/")
+        node = out
+        for part in parents:
+            node = node.setdefault(part, {})
+        node[leaf] = value
+    return out
+
+
+def zenoh_config(bus: BusSettings, extra: dict[str, object] | None = None) -> zenoh.Config:
+    """``config_entries`` as a ``zenoh.Config``."""
+    conf = zenoh.Config()
+    for path, value in config_entries(bus, extra).items():
         conf.insert_json5(path, json.dumps(value))
     return conf
 

@@ -149,9 +149,11 @@ class BusCA:
             .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(self.key.public_key()), critical=False)
             .sign(self.key, hashes.SHA256())
         )
-        ca_path = folder / self.CERT_FILE
-        if not ca_path.exists():
-            ca_path.write_bytes(self.cert.public_bytes(serialization.Encoding.PEM))
+        ca_path, ca_pem = folder / self.CERT_FILE, self.cert.public_bytes(serialization.Encoding.PEM)
+        if ca_path.exists() and ca_path.read_bytes() != ca_pem:
+            # the certificates beside it would be checked against the wrong CA, and refused
+            raise BusError(f"{ca_path} is another CA's certificate: issue into a folder of this CA's own")
+        ca_path.write_bytes(ca_pem)
         cert_path, key_path = folder / f"{common_name}.pem", folder / f"{common_name}.key"
         cert_path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
         _write_private(key_path, _key_pem(key))

@@ -92,3 +92,8 @@ def test_tls_settings_come_whole_and_every_endpoint_is_tls(pki):
         BusSettings(connect="tls/127.0.0.1:7447", **{**fields, "tls_key": str(pki["folder"] / "missing.key")})
     bus = BusSettings(connect="tls/127.0.0.1:7447", **fields)
     assert bus.tls and bus.scheme == "tls" and BusSettings().scheme == "tcp"
+
+
+def test_certificates_of_another_ca_are_not_issued_beside_a_ca_certificate(pki):
+    with pytest.raises(BusError, match="another CA"):
+        BusCA.create().issue(pki["folder"], "gateway")
