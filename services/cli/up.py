@@ -39,6 +39,16 @@ def add_parser(subparsers) -> None:
     parser.add_argument(
         "--engines", default=None, help="engine preset of registrations that name none (default orbslam3-mono-inertial)"
     )
+    parser.add_argument(
+        "--bus-tls", action="store_true",
+        help="mutual TLS on every bus link, a certificate per service from a CA made under --run-dir/pki "
+        "(default: plain TCP on loopback)",
+    )
+    parser.add_argument(
+        "--bus-tenant-routers", action="store_true",
+        help="also a router per device pipeline and per space, with access rules for that tenant only "
+        "(implies --bus-tls)",
+    )
     parser.set_defaults(func=run)
 
 
@@ -63,6 +73,8 @@ def run(args: argparse.Namespace) -> int:
             admin_token=os.environ.get("ARCOORD_ADMIN_TOKEN", ""),
             vocabulary=args.vocabulary,
             default_engines=args.engines,
+            bus_tls=args.bus_tls,
+            bus_tenant_routers=args.bus_tenant_routers,
         )
         with console.status("starting router, gateway and orchestrator"):
             stack.start()
@@ -71,7 +83,8 @@ def run(args: argparse.Namespace) -> int:
             console.print(f"[bold]arcoord is up[/bold] (logs in {stack.run_dir})")
             console.print(f"  orchestrator API  {stack.api_url}   (docs {stack.api_url}/docs)")
             console.print(f"  gateway           UDP {stack.public_host}:{stack.udp_port}, WebSocket {stack.ws_url}")
-            console.print(f"  Zenoh router      {stack.router_listen}")
+            bus = "mutual TLS" + (", a router per device and space" if stack.bus_tenant_routers else "")
+            console.print(f"  Zenoh router      {stack.router_listen} ({bus if stack.bus_tls else 'plain TCP'})")
             if not stack.admin_token:
                 console.print("  admin API         open (set ARCOORD_ADMIN_TOKEN to require a bearer token)")
             if settings.vocabulary is None:

@@ -9,6 +9,7 @@ access control), the same file ``zenohd -c`` reads. The router runs until SIGTER
 from __future__ import annotations
 
 import json
+import os
 import signal
 import sys
 import threading
@@ -31,10 +32,15 @@ def write_router_config(path: Path | str, bus: BusSettings, access_control: dict
     return path
 
 
+CONFIG_ENV = "ARCOORD_ROUTER_CONFIG"  # the file, when no argument names it (the orchestrator's children)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = sys.argv[1:] if argv is None else argv
+    if not args and os.environ.get(CONFIG_ENV):
+        args = [os.environ[CONFIG_ENV]]
     if len(args) != 1:
-        print("usage: python -m arcoord.common.busrouter CONFIG.json", file=sys.stderr)
+        print(f"usage: python -m arcoord.common.busrouter CONFIG.json (or {CONFIG_ENV}=CONFIG.json)", file=sys.stderr)
         return 2
     try:
         conf = zenoh.Config.from_file(args[0])

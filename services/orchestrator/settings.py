@@ -66,6 +66,13 @@ class OrchestratorSettings(TlsServerSettings):
     restart_limit: int = Field(default=5, ge=0)
     restart_window_s: float = Field(default=60.0, gt=0)
 
+    # The bus on mutual TLS (arcoord.common.bustls): the folder of its CA (ca.pem, ca.key; arcoord.common.buspki),
+    # from which the local backend issues each service it starts a certificate of its role. Unset: none (plain TCP).
+    bus_pki_dir: Path | None = None
+    # A router per device pipeline and per space, started with it and ruled for that tenant only
+    # (arcoord.common.busacl): the tenant's services reach the bus only through it. Needs bus_pki_dir.
+    bus_tenant_routers: bool = False
+
     # Static backend (docker compose): the one device whose services already run, and where their gRPC
     # control + health servers are: "decoder=decoder:7801,engine:orbslam3-mono-inertial=engine-orbslam3:7810,
     # selector=selector:7802" (service name as device_plan names it = host:port).
@@ -81,7 +88,7 @@ class OrchestratorSettings(TlsServerSettings):
 
         return check_field(engines_of, value)
 
-    _empty_is_none = field_validator("data_dir", mode="before")(empty_is_none)
+    _empty_is_none = field_validator("data_dir", "bus_pki_dir", mode="before")(empty_is_none)
 
     @model_validator(mode="after")
     def _devices_told_tls(self):
@@ -91,6 +98,14 @@ class OrchestratorSettings(TlsServerSettings):
                 f"ARCOORD_GATEWAY_WS_URL {self.gateway_ws_url!r} must be wss:// when the API serves TLS "
                 "(ARCOORD_TLS_CERT): devices would show their token over it in clear"
             )
+        return self
+
+    @model_validator(mode="after")
+    def _bus_pki(self) -> OrchestratorSettings:
+        if self.bus_pki_dir is not None and not self.bus.tls:
+            raise ValueError("bus_pki_dir is for a bus on TLS: set ARCOORD_BUS__TLS_CA, _TLS_CERT, _TLS_KEY too")
+        if self.bus_tenant_routers and self.bus_pki_dir is None:
+            raise ValueError("bus_tenant_routers rules its routers by certificate: it needs ARCOORD_BUS_PKI_DIR")
         return self
     _store_key = field_validator("store_key")(check_store_key)
     _strong_secret = field_validator("token_secret")(check_secret)

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import httpx
 
+from arcoord.common import busacl, bustls
 from arcoord.common.bus import open_router
 from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.errors import OrchestratorError
@@ -80,6 +81,8 @@ class LocalStack:
         gateway: bool = True,
         gateway_metrics_port: int | None = None,
         python: str = sys.executable,
+        bus_tls: bool = False,
+        bus_tenant_routers: bool = False,
         **settings,
     ):
         self.api_port, self.udp_port, self.ws_port = api_port, udp_port, ws_port
@@ -92,6 +95,11 @@ class LocalStack:
         self.with_gateway = gateway
         self.gateway_metrics_port = gateway_metrics_port  # None: none; 0: a free port
         self.python = python
+        # Plain TCP on loopback by default (`make demo`); mutual TLS on every link with `bus_tls`, and a router
+        # per device and per space, each ruled for its tenant only, with `bus_tenant_routers` (which needs TLS).
+        self.bus_tls = bus_tls or bus_tenant_routers
+        self.bus_tenant_routers = bus_tenant_routers
+        self._identities: dict[str, dict[str, str]] = {}  # BusSettings TLS fields by common name
         self._settings = {k: v for k, v in settings.items() if v is not None}
         self.gateway: ChildProcess | None = None
         self.orchestrator: OrchestratorRunner | None = None
@@ -135,6 +143,7 @@ class LocalStack:
             self.run_dir = Path(tempfile.mkdtemp(prefix="arcoord-stack-"))
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.router_listen = _endpoint_with_port(self.router_listen)
+        bus_settings = self._start_pki() if self.bus_tls else {}
         self._exit.callback(self.stop_router)
         self.start_router()
         self.udp_port = self.udp_port or free_port("udp", self.host)
@@ -152,7 +161,8 @@ class LocalStack:
                 "token_secret": self.token_secret,
                 "admin_token": self.admin_token,
                 "backend": "local",
-                "bus": {"mode": "client", "connect": self.router},
+                "bus": {"mode": "client", "connect": self.router, **self._identities.get(busacl.ORCHESTRATOR, {})},
+                **bus_settings,
                 "gateway_udp_host": self.public_host,
                 "gateway_udp_port": self.udp_port,
                 "gateway_ws_url": self.ws_url,
@@ -167,9 +177,11 @@ class LocalStack:
         self.api_port = self.orchestrator.port
 
     def start_router(self) -> None:
-        """Open the in-process Zenoh router on ``router_listen`` (nothing if it runs)."""
+        """Open the in-process Zenoh router on ``router_listen`` (nothing if it runs): with the shared router's
+        access rules when tenants have routers of their own, and its certificate on a TLS bus."""
         if self._router is None:
-            router = open_router(self.router_listen)
+            acl = {"access_control": busacl.shared_router_acl()} if self.bus_tenant_routers else None
+            router = open_router(self.router_listen, acl, **self._identities.get(busacl.SHARED_ROUTER, {}))
             router.__enter__()
             self._router = router
             log.info("Zenoh router listening on %s", self.router_listen)
@@ -179,6 +191,20 @@ class LocalStack:
         router, self._router = self._router, None
         if router is not None:
             router.__exit__(None, None, None)
+
+    def _start_pki(self) -> dict:
+        """A CA of this stack's own (its key in ``run_dir/pki/ca``, for the orchestrator to issue the services'
+        certificates), the router's, gateway's and orchestrator's certificates; the orchestrator's settings."""
+        from arcoord.common.buspki import LOOPBACK_HOSTS, BusCA
+
+        self.router_listen = bustls.with_scheme(self.router_listen, bustls.TLS)
+        ca_dir, folder = self.run_dir / "pki" / "ca", self.run_dir / "pki"
+        ca = BusCA.create()
+        ca.save(ca_dir)
+        hosts = tuple(dict.fromkeys((self.host, *LOOPBACK_HOSTS)))
+        for cn in (busacl.SHARED_ROUTER, busacl.GATEWAY, busacl.ORCHESTRATOR):
+            self._identities[cn] = ca.issue(folder, cn, hosts).bus_fields()
+        return {"bus_pki_dir": ca_dir, "bus_tenant_routers": self.bus_tenant_routers}
 
     def stop_gateway(self, sig: int = signal.SIGTERM) -> None:
         """End the gateway process with ``sig`` (SIGTERM: a clean stop, devices told 1012; SIGKILL: a crash)."""
@@ -201,9 +227,12 @@ class LocalStack:
             "ARCOORD_PUBLIC_HOST": self.public_host,
             "ARCOORD_METRICS_PORT": str(self.gateway_metrics_port or 0),
             "ARCOORD_BUS__MODE": "peer",  # direct links to the per-device services (see the local backend)
-            "ARCOORD_BUS__LISTEN": f"tcp/{self.host}:0",
+            "ARCOORD_BUS__LISTEN": f"{bustls.TLS if self.bus_tls else bustls.TCP}/{self.host}:0",
             "ARCOORD_BUS__CONNECT": self.router,
         }
+        if self.bus_tenant_routers:  # the per-device services listen on nothing: every link goes through a router
+            env.update({"ARCOORD_BUS__MODE": "client", "ARCOORD_BUS__LISTEN": ""})
+        env.update({f"ARCOORD_BUS__{k.upper()}": v for k, v in self._identities.get(busacl.GATEWAY, {}).items()})
         self.gateway = ChildProcess("gateway", self.python, "arcoord.gateway", env, self.run_dir / "gateway.log")
         deadline = time.monotonic() + GATEWAY_START_TIMEOUT_S
         url = f"{self.gateway_url}/healthz"

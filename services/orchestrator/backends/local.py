@@ -45,6 +45,7 @@ from arcoord.orchestrator.backends.base import (
     device_plan,
     space_plan,
 )
+from arcoord.orchestrator.backends.tenantbus import TenantBus, TenantRouter
 from arcoord.orchestrator.processes import ChildProcess, PortAllocator, stop_all
 from arcoord.orchestrator.settings import OrchestratorSettings
 
@@ -120,6 +121,7 @@ class _Group:
     key: DeviceId | str
     space: str
     device: str = ""  # the metrics' device label ("" for a space's global map)
+    router: TenantRouter | None = None  # the tenant's own router (settings.bus_tenant_routers), stopped last
 
     def __init__(self, services: list[_Service]):
         self.services = services
@@ -167,6 +169,7 @@ class LocalBackend(Backend):
         self.data_dir = Path(settings.data_dir or self.run_dir / DEFAULT_DATA_DIR)
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self._ports = PortAllocator(settings.host)
+        self._bus = TenantBus(settings, self._ports)
         self._devices: dict[DeviceId, _Device] = {}
         self._spaces: dict[str, _Space] = {}
         self._starting: set[DeviceId | str] = set()
@@ -188,7 +191,9 @@ class LocalBackend(Backend):
             env = {"ARCOORD_SPACE": spec.space, "ARCOORD_DEVICE": spec.device}
             folder = self.run_dir / spec.space / spec.device
             plans = device_plan(spec, self._settings)
-            device = self._start_group(str(device_id), plans, env, folder, lambda services: _Device(spec, services))
+            device = self._start_tenant(
+                str(device_id), plans, env, folder, lambda services: _Device(spec, services), spec.space, spec.device
+            )
             DEVICE_START_SECONDS.labels(self.name).observe(time.monotonic() - started)
             with self._lock:
                 self._devices[device_id] = device
@@ -239,9 +244,9 @@ class LocalBackend(Backend):
             except OSError as exc:
                 raise StartError(f"space {space}: cannot create the folder of its store: {exc}") from None
             plan = space_plan(spec, self._settings, store_path)
-            group = self._start_group(
+            group = self._start_tenant(
                 f"space {space}", [plan], {"ARCOORD_SPACE": space}, self.run_dir / space,
-                lambda services: _Space(spec, store_path, services),
+                lambda services: _Space(spec, store_path, services), space, "",
             )  # fmt: skip
             GLOBALMAP_START_SECONDS.labels(self.name).observe(time.monotonic() - started)
             with self._lock:
@@ -308,15 +313,31 @@ class LocalBackend(Backend):
         running = self._devices if isinstance(group, _Device) else self._spaces
         return running.get(group.key) is group
 
+    def _start_tenant(
+        self, label: str, plans: list[ServicePlan], env: dict[str, str], folder: Path,
+        make: Callable[[list[_Service]], G], space: str, device: str,
+    ) -> G:  # fmt: skip
+        """``_start_group`` behind the tenant's own router when the bus has them (started first, stopped last)."""
+        if not self._bus.tenant_routers:
+            return self._start_group(label, plans, env, folder, make)
+        router = self._bus.start_router(space, device, [p.name for p in plans], folder)
+        try:
+            group = self._start_group(label, plans, env, folder, make, router.endpoint)
+        except BaseException:
+            router.stop(self._settings.stop_grace_s)
+            raise
+        group.router = router
+        return group
+
     def _start_group(
         self, label: str, plans: list[ServicePlan], env: dict[str, str], folder: Path,
-        make: Callable[[list[_Service]], G],
+        make: Callable[[list[_Service]], G], router: str = "",
     ) -> G:  # fmt: skip
         """The processes of ``plans`` started and SERVING (``make`` wraps them), else ``StartError`` with none left."""
         deadline = time.monotonic() + self._settings.start_timeout_s
         retried = False
         while True:
-            group = make(self._spawn(label, plans, env, folder))
+            group = make(self._spawn(label, plans, env, folder, router))
             try:
                 self._wait_serving(group, deadline)
                 return group
@@ -329,8 +350,11 @@ class LocalBackend(Backend):
                 retried = True
                 log.warning("%s: a port was taken before its service bound it; starting again", label)
 
-    def _spawn(self, label: str, plans: list[ServicePlan], common: dict[str, str], folder: Path) -> list[_Service]:
+    def _spawn(
+        self, label: str, plans: list[ServicePlan], common: dict[str, str], folder: Path, router: str = ""
+    ) -> list[_Service]:
         s = self._settings
+        space, device = common["ARCOORD_SPACE"], common.get("ARCOORD_DEVICE", "")
         services: list[_Service] = []
         try:
             for plan in plans:
@@ -341,13 +365,7 @@ class LocalBackend(Backend):
                     "ARCOORD_GRPC_PORT": str(grpc_port),
                     "ARCOORD_METRICS_PORT": str(metrics_port),
                     "ARCOORD_LOG_LEVEL": s.child_log_level,
-                    # Peers that find each other through the router and then talk directly: one TCP hop
-                    # less than clients routed through it (bus hop p50 0.3-0.9 ms instead of 0.5-1.1 ms
-                    # in `arcoord bench latency`, 2 cores).
-                    "ARCOORD_BUS__MODE": "peer",
-                    "ARCOORD_BUS__LISTEN": f"tcp/{s.host}:0",
-                    "ARCOORD_BUS__CONNECT": s.bus.connect,
-                    "ARCOORD_BUS__SHARED_MEMORY": str(s.bus.shared_memory).lower(),
+                    **self._bus.service_env(space, device, plan.name, folder, router),
                     "ARCOORD_GENERATION": "0",
                     **plan.env,
                 }
@@ -390,6 +408,8 @@ class LocalBackend(Backend):
 
     def _stop(self, group: _Group) -> None:
         self._stop_services(group.services)
+        if group.router is not None:
+            group.router.stop(self._settings.stop_grace_s)
 
     def _stop_services(self, services: list[_Service]) -> None:
         for service in services:

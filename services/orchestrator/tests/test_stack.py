@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import secrets
@@ -14,8 +15,10 @@ import httpx
 import psutil
 import pytest
 
+from arcoord.common import busacl
 from arcoord.device.sdk.client import DeviceClient
 from arcoord.orchestrator.stack import LocalStack
+from arcoord.orchestrator.tests.conftest import children_of_this_process
 
 
 def test_local_stack_registers_a_device_the_gateway_accepts(calibration, tmp_path, alive, no_children_left):
@@ -43,6 +46,37 @@ def test_local_stack_registers_a_device_the_gateway_accepts(calibration, tmp_pat
     assert not any(alive(pid) for pid in pids)
     assert (tmp_path / "stack" / "gateway.log").is_file()
     assert (tmp_path / "stack" / "devices" / "lab" / "phone2" / "decoder.log").is_file()
+
+
+@pytest.mark.parametrize("tenant_routers", [False, True], ids=["mtls-peers", "mtls-router-per-tenant"])
+def test_local_stack_on_mutual_tls(tenant_routers, calibration, tmp_path, alive, no_children_left):
+    """Opt-in: every link TLS with a certificate per service; with tenant routers, each device's pipeline and
+    each space's global map behind a router ruled for that tenant only. The gateway's hello is admitted over it
+    (its admission query crosses the shared router's rules to the orchestrator)."""
+    with LocalStack(run_dir=tmp_path / "stack", bus_tls=True, bus_tenant_routers=tenant_routers) as stack:
+        assert stack.router.startswith("tls/127.0.0.1:")
+        reply = stack.register("lab", "phone1", calibration, engines="none")
+        with DeviceClient(reply) as client:
+            assert client.welcome["session_id"] == reply["session_id"]
+            # gateway -> shared router -> the space's router -> its global map, and the answer back
+            assert client.list_anchors(timeout_s=10.0) == []
+        folder = tmp_path / "stack" / "devices" / "lab" / "phone1"
+        assert (folder / "pki" / f"{busacl.decoder_cn('lab', 'phone1')}.pem").is_file()
+        routers = {p.environ()["ARCOORD_ROUTER_CONFIG"]: p for p in children_of_this_process()
+                   if "arcoord.common.busrouter" in p.cmdline()}  # fmt: skip
+        if tenant_routers:
+            rules = json.loads((folder / "router.json").read_text())["access_control"]
+            assert {s["id"] for s in rules["subjects"]} == {
+                busacl.decoder_cn("lab", "phone1"), busacl.selector_cn("lab", "phone1"), busacl.SHARED_ROUTER
+            }
+            device_router = routers[str(folder / "router.json")]
+            space_router = routers[str(tmp_path / "stack" / "devices" / "lab" / "router.json")]
+            assert alive(device_router.pid) and alive(space_router.pid)
+        else:
+            assert routers == {}
+        stack.unregister("lab", "phone1")
+        if tenant_routers:
+            assert not alive(device_router.pid) and alive(space_router.pid)  # the device's ended, the space's stays
 
 
 def test_local_stack_admin_token(calibration, no_children_left):
