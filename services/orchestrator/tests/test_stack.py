@@ -48,6 +48,32 @@ def test_local_stack_registers_a_device_the_gateway_accepts(calibration, tmp_pat
     assert (tmp_path / "stack" / "devices" / "lab" / "phone2" / "decoder.log").is_file()
 
 
+def frame_metas_while_streaming(client: DeviceClient, run_dir, folder, frames: int = 20) -> int:
+    """How many frame_meta samples of the device a selector-role client of its router hears while the device
+    streams ``frames`` H.264 frames."""
+    import numpy as np
+
+    from arcoord.common import keys
+    from arcoord.common.bus import client_settings, open_session
+    from arcoord.common.buspki import BusCA
+    from arcoord.device.sdk.encoder import EncoderSettings, H264Encoder
+
+    identity = BusCA.load(run_dir / "pki" / "ca").issue(folder / "probe", busacl.selector_cn("lab", "phone1"))
+    router = json.loads((folder / "router.json").read_text())["listen"]["endpoints"][0]
+    heard = []
+    with open_session(client_settings(router, **identity.bus_fields())) as probe:
+        probe.declare_subscriber(keys.frame_meta("lab", "phone1"), heard.append)
+        time.sleep(0.5)
+        encoder, rng = H264Encoder(EncoderSettings(width=640, height=480)), np.random.default_rng(0)
+        client.send_stream(640, 480, 30.0)
+        for seq in range(frames):
+            encoded = encoder.encode(rng.integers(0, 255, (480, 640), dtype=np.uint8))
+            client.send_frame(seq, client.clock.now_ns(), encoded.access_unit, encoded.keyframe)
+            time.sleep(1 / 30)
+        time.sleep(1.0)
+    return len(heard)
+
+
 @pytest.mark.parametrize("tenant_routers", [False, True], ids=["mtls-peers", "mtls-router-per-tenant"])
 def test_local_stack_on_mutual_tls(tenant_routers, calibration, tmp_path, alive, no_children_left):
     """Opt-in: every link TLS with a certificate per service; with tenant routers, each device's pipeline and
@@ -56,11 +82,13 @@ def test_local_stack_on_mutual_tls(tenant_routers, calibration, tmp_path, alive,
     with LocalStack(run_dir=tmp_path / "stack", bus_tls=True, bus_tenant_routers=tenant_routers) as stack:
         assert stack.router.startswith("tls/127.0.0.1:")
         reply = stack.register("lab", "phone1", calibration, engines="none")
+        folder = tmp_path / "stack" / "devices" / "lab" / "phone1"
         with DeviceClient(reply) as client:
             assert client.welcome["session_id"] == reply["session_id"]
             # gateway -> shared router -> the space's router -> its global map, and the answer back
             assert client.list_anchors(timeout_s=10.0) == []
-        folder = tmp_path / "stack" / "devices" / "lab" / "phone1"
+            if tenant_routers:  # video: gateway -> shared router -> the device's router -> decoder -> frame_meta
+                assert frame_metas_while_streaming(client, tmp_path / "stack", folder) > 0
         assert (folder / "pki" / f"{busacl.decoder_cn('lab', 'phone1')}.pem").is_file()
         routers = {p.environ()["ARCOORD_ROUTER_CONFIG"]: p for p in children_of_this_process()
                    if "arcoord.common.busrouter" in p.cmdline()}  # fmt: skip
