@@ -21,7 +21,8 @@ def test_router_config_parses_with_zenoh():
     assert setting(config, "scouting/multicast/enabled") is False
     assert setting(config, "scouting/gossip/enabled") is False
     assert setting(config, "adminspace/permissions") == {"read": True, "write": False}
-    assert setting(config, "plugins/rest/http_port") == 8000  # the health check's endpoint
+    # the health check's endpoint, on loopback only: the REST plugin accepts PUTs onto the bus
+    assert setting(config, "plugins/rest/http_port") == "127.0.0.1:8000"
 
 
 def test_services_default_to_this_router_port():

@@ -126,7 +126,7 @@ scheme: HTTPS
   listen: { endpoints: ["tcp/0.0.0.0:{{ .Values.zenoh.port }}"] },
   scouting: { multicast: { enabled: false }, gossip: { enabled: false } },
   adminspace: { enabled: true, permissions: { read: true, write: false } },
-  plugins: { rest: { http_port: 8000 } },
+  plugins: { rest: { http_port: "127.0.0.1:8000" } },
 }
 {{- end -}}
 

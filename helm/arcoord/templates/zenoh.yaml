@@ -8,7 +8,7 @@ metadata:
     {{- include "arcoord.labels" (dict "root" . "component" "zenoh") | nindent 4 }}
 data:
   # The same settings as deploy/zenoh/router.json5 (a test keeps them equal): clients name the router, so no
-  # multicast scouting; the REST plugin (port 8000, never exposed by a Service) answers the probes.
+  # multicast scouting; the REST plugin (on the pod's loopback, port 8000) answers the probes from inside.
   router.json5: |
     {{- include "arcoord.zenohConfig" . | nindent 4 }}
 ---
@@ -47,13 +47,10 @@ spec:
             - name: zenoh
               containerPort: {{ .Values.zenoh.port }}
               protocol: TCP
-            - name: rest
-              containerPort: 8000
-              protocol: TCP
           readinessProbe:
-            httpGet:
-              path: /@/*/router
-              port: rest
+            # the REST plugin listens on the pod's loopback only (it accepts PUTs): asked from inside
+            exec:
+              command: ["wget", "-q", "-O", "/dev/null", "http://127.0.0.1:8000/@/*/router"]
             periodSeconds: 5
           livenessProbe:
             tcpSocket:
