@@ -23,12 +23,16 @@ TIMEOUT_S = 2.0
 
 def check_grpc() -> None:
     from arcoord.common.control import ControlError, wait_healthy
+    from arcoord.common.settings import BusSettings
 
     port = os.environ.get("ARCOORD_GRPC_PORT", "")
     if not port or port == "0":
         raise SystemExit("healthcheck: ARCOORD_GRPC_PORT is not set to a fixed port")
+    # on a bus with certificates the control server wants one of its CA: the service's own
+    paths = {name: os.environ.get(f"ARCOORD_BUS__{name.upper()}", "") for name in ("tls_ca", "tls_cert", "tls_key")}
+    tls = BusSettings(connect="", **paths) if all(paths.values()) else None
     try:
-        wait_healthy(f"127.0.0.1:{port}", timeout_s=TIMEOUT_S)
+        wait_healthy(f"127.0.0.1:{port}", timeout_s=TIMEOUT_S, tls=tls)
     except ControlError as exc:
         raise SystemExit(f"healthcheck: {exc}") from None
 

@@ -3,6 +3,10 @@
 The service side (``ControlServer``) is the same for every service; what a service lets be changed
 at run time is its ``params`` dict and an ``apply`` callback. The client side is what the
 orchestrator calls (``wait_healthy``, ``configure``, ``stats``).
+
+On a bus with certificates (``BusSettings.tls``) control is mutual TLS with the same certificates: a caller
+needs one of the bus's CA, and every method but the health check needs the orchestrator's
+(``CONTROL_CALLER``), so a compromised engine cannot reconfigure another device's services.
 """
 
 from __future__ import annotations
@@ -12,6 +16,8 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent import futures
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import grpc
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
@@ -20,9 +26,49 @@ from arcoord.common.errors import ArcoordError
 from arcoord.common.pb import control_pb2, control_pb2_grpc
 from arcoord.common.telemetry import metric_values
 
+if TYPE_CHECKING:
+    from arcoord.common.settings import BusSettings
+
 log = logging.getLogger(__name__)
 
 CONTROL_SERVICE = "arcoord.v1.Control"
+CONTROL_CALLER = "orchestrator"  # busacl.ORCHESTRATOR: the common name that may call more than the health check
+_HEALTH_METHODS = "/grpc.health.v1.Health/"
+
+
+def _pem(path: str) -> bytes:
+    return Path(path).read_bytes()
+
+
+def channel(address: str, tls: BusSettings | None = None) -> grpc.Channel:
+    """A channel to a control server: mutual TLS with ``tls``'s certificate when it has one, else plain."""
+    if tls is None or not tls.tls:
+        return grpc.insecure_channel(address)
+    credentials = grpc.ssl_channel_credentials(_pem(tls.tls_ca), _pem(tls.tls_key), _pem(tls.tls_cert))
+    return grpc.secure_channel(address, credentials)
+
+
+class _Callers(grpc.ServerInterceptor):
+    """Lets only ``CONTROL_CALLER`` call methods other than the health check (the TLS layer checked the CA)."""
+
+    def intercept_service(self, continuation, handler_call_details):
+        handler = continuation(handler_call_details)
+        if handler is None or handler_call_details.method.startswith(_HEALTH_METHODS):
+            return handler
+        kind = next(k for k in ("unary_unary", "unary_stream", "stream_unary", "stream_stream")
+                    if getattr(handler, k) is not None)  # fmt: skip
+        behaviour = getattr(handler, kind)
+
+        def checked(request, context):
+            names = context.auth_context().get("x509_common_name", [])
+            if CONTROL_CALLER.encode() not in names:
+                context.abort(grpc.StatusCode.PERMISSION_DENIED, f"only the {CONTROL_CALLER} may call this")
+            return behaviour(request, context)
+
+        return getattr(grpc, f"{kind}_rpc_method_handler")(
+            checked, request_deserializer=handler.request_deserializer,
+            response_serializer=handler.response_serializer,
+        )  # fmt: skip
 
 
 class ControlError(ArcoordError):
@@ -57,20 +103,33 @@ class ControlServer:
         host: str = "127.0.0.1",
         port: int = 0,
         servicers: Sequence[Callable[[grpc.Server], None]] = (),
+        tls: BusSettings | None = None,
     ):
-        """``servicers``: more gRPC services beside Control and Health, each added by its ``add_*_to_server``."""
+        """``servicers``: more gRPC services beside Control and Health, each added by its ``add_*_to_server``;
+        ``tls``: bus settings whose certificate (if any) the server presents and whose CA its callers need."""
         self.service, self.space, self.device = service, space, device
         self.params = dict(params or {})
         self._apply = apply
         self._lock = threading.Lock()
         self.started = time.monotonic()
-        self._grpc = grpc.server(futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix=f"{service}-grpc"))
+        secure = tls is not None and tls.tls
+        self._grpc = grpc.server(
+            futures.ThreadPoolExecutor(max_workers=2, thread_name_prefix=f"{service}-grpc"),
+            interceptors=[_Callers()] if secure else None,
+        )
         control_pb2_grpc.add_ControlServicer_to_server(_Servicer(self), self._grpc)
         self.health = health.HealthServicer()
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self._grpc)
         for add in servicers:
             add(self._grpc)
-        self.port = self._grpc.add_insecure_port(f"{host}:{port}")
+        if secure:
+            credentials = grpc.ssl_server_credentials(
+                [(_pem(tls.tls_key), _pem(tls.tls_cert))], root_certificates=_pem(tls.tls_ca),
+                require_client_auth=True,
+            )  # fmt: skip
+            self.port = self._grpc.add_secure_port(f"{host}:{port}", credentials)
+        else:
+            self.port = self._grpc.add_insecure_port(f"{host}:{port}")
         if self.port == 0:
             raise ControlError(f"{service}: cannot bind gRPC control to {host}:{port}")
         self.address = f"{host}:{self.port}"
@@ -104,12 +163,14 @@ class ControlServer:
         self._grpc.stop(grace_s).wait()
 
 
-def wait_healthy(address: str, timeout_s: float = 30.0, service: str = CONTROL_SERVICE) -> None:
+def wait_healthy(
+    address: str, timeout_s: float = 30.0, service: str = CONTROL_SERVICE, tls: BusSettings | None = None
+) -> None:
     """Block until ``address`` reports SERVING for ``service``; ``ControlError`` after ``timeout_s``."""
     deadline = time.monotonic() + timeout_s
     last = "no answer"
-    with grpc.insecure_channel(address) as channel:
-        stub = health_pb2_grpc.HealthStub(channel)
+    with channel(address, tls) as open_channel:
+        stub = health_pb2_grpc.HealthStub(open_channel)
         while time.monotonic() < deadline:
             try:
                 reply = stub.Check(health_pb2.HealthCheckRequest(service=service), timeout=1.0)
@@ -122,13 +183,15 @@ def wait_healthy(address: str, timeout_s: float = 30.0, service: str = CONTROL_S
     raise ControlError(f"{address} not healthy after {timeout_s:.0f} s (last: {last})")
 
 
-def configure(address: str, params: dict[str, str], timeout_s: float = 5.0) -> control_pb2.ConfigureReply:
-    with grpc.insecure_channel(address) as channel:
-        return control_pb2_grpc.ControlStub(channel).Configure(
+def configure(
+    address: str, params: dict[str, str], timeout_s: float = 5.0, tls: BusSettings | None = None
+) -> control_pb2.ConfigureReply:
+    with channel(address, tls) as open_channel:
+        return control_pb2_grpc.ControlStub(open_channel).Configure(
             control_pb2.ConfigureRequest(params=params), timeout=timeout_s
         )
 
 
-def stats(address: str, timeout_s: float = 5.0) -> control_pb2.StatsReply:
-    with grpc.insecure_channel(address) as channel:
-        return control_pb2_grpc.ControlStub(channel).Stats(control_pb2.StatsRequest(), timeout=timeout_s)
+def stats(address: str, timeout_s: float = 5.0, tls: BusSettings | None = None) -> control_pb2.StatsReply:
+    with channel(address, tls) as open_channel:
+        return control_pb2_grpc.ControlStub(open_channel).Stats(control_pb2.StatsRequest(), timeout=timeout_s)

@@ -85,7 +85,7 @@ class DeviceService:
         start_metrics(self.settings.metrics_port, self.settings.host)
         self.control = ControlServer(
             self.name, self.settings.space, getattr(self.settings, "device", ""), self._params, self._apply,
-            host=self.settings.host, port=self.settings.grpc_port, servicers=self._servicers,
+            host=self.settings.host, port=self.settings.grpc_port, servicers=self._servicers, tls=self.settings.bus,
         )
         if self._handle_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGTERM, signal.SIGINT):

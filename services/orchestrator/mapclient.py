@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import grpc
 
+from arcoord.common.control import channel
 from arcoord.common.errors import OrchestratorError
 from arcoord.common.pb import bus_pb2, control_pb2, control_pb2_grpc
 
@@ -25,19 +26,24 @@ class AnchorRefusedError(OrchestratorError):
         self.op = op
 
 
-def space_status(address: str, timeout_s: float = STATUS_TIMEOUT_S) -> control_pb2.SpaceStatus:
-    with grpc.insecure_channel(address) as channel:
-        return control_pb2_grpc.GlobalMapStub(channel).Status(control_pb2.SpaceStatusRequest(), timeout=timeout_s)
+def space_status(address: str, timeout_s: float = STATUS_TIMEOUT_S, tls=None) -> control_pb2.SpaceStatus:
+    """``tls``: the orchestrator's ``BusSettings`` (``arcoord.common.control.channel``); None: plain."""
+    with channel(address, tls) as open_channel:
+        return control_pb2_grpc.GlobalMapStub(open_channel).Status(control_pb2.SpaceStatusRequest(), timeout=timeout_s)
 
 
-def anchors(address: str, request: bus_pb2.AnchorRequest, timeout_s: float = CALL_TIMEOUT_S) -> bus_pb2.AnchorReply:
-    with grpc.insecure_channel(address) as channel:
-        return control_pb2_grpc.GlobalMapStub(channel).Anchors(request, timeout=timeout_s)
+def anchors(
+    address: str, request: bus_pb2.AnchorRequest, timeout_s: float = CALL_TIMEOUT_S, tls=None
+) -> bus_pb2.AnchorReply:
+    with channel(address, tls) as open_channel:
+        return control_pb2_grpc.GlobalMapStub(open_channel).Anchors(request, timeout=timeout_s)
 
 
-def forget_device(address: str, device: str, timeout_s: float = CALL_TIMEOUT_S) -> control_pb2.ForgetDeviceReply:
-    with grpc.insecure_channel(address) as channel:
-        return control_pb2_grpc.GlobalMapStub(channel).ForgetDevice(
+def forget_device(
+    address: str, device: str, timeout_s: float = CALL_TIMEOUT_S, tls=None
+) -> control_pb2.ForgetDeviceReply:
+    with channel(address, tls) as open_channel:
+        return control_pb2_grpc.GlobalMapStub(open_channel).ForgetDevice(
             control_pb2.ForgetDeviceRequest(device=device), timeout=timeout_s
         )
 

@@ -302,7 +302,7 @@ class DeviceRegistry:
         if handle.globalmap.state is not ServiceState.SERVING:
             return f"not serving ({handle.globalmap.state.value})"
         try:
-            return mapclient.space_status(handle.globalmap.grpc)
+            return mapclient.space_status(handle.globalmap.grpc, tls=self._settings.bus)
         except grpc.RpcError as exc:
             return f"status failed: {mapclient.rpc_failure(exc)}"
 
@@ -315,7 +315,7 @@ class DeviceRegistry:
         address = self._serving_globalmap(space)
         request.space, request.device = space, ""
         try:
-            reply = mapclient.anchors(address, request)
+            reply = mapclient.anchors(address, request, tls=self._settings.bus)
         except grpc.RpcError as exc:
             raise GlobalMapUnavailableError(
                 f"space {space}: its global map ({address}) did not answer Anchors: {mapclient.rpc_failure(exc)}"
@@ -405,7 +405,7 @@ class DeviceRegistry:
     def _forget(self, device_id: DeviceId) -> Forgotten:
         try:
             address = self._serving_globalmap(device_id.space)
-            reply = mapclient.forget_device(address, device_id.device)
+            reply = mapclient.forget_device(address, device_id.device, tls=self._settings.bus)
         except GlobalMapUnavailableError as exc:
             failure = str(exc)
         except grpc.RpcError as exc:
@@ -441,7 +441,7 @@ class DeviceRegistry:
                 out[service.name] = f"not serving ({service.state.value})"
                 continue
             try:
-                out[service.name] = stats(service.grpc, timeout_s=2.0)
+                out[service.name] = stats(service.grpc, timeout_s=2.0, tls=self._settings.bus)
             except grpc.RpcError as exc:  # one unreachable service must not hide the others
                 out[service.name] = f"stats failed: {exc.code().name}"
         return out
@@ -453,7 +453,7 @@ class DeviceRegistry:
         if target.state is not ServiceState.SERVING:
             raise ServiceNotServingError(f"{device_id}: {service} is {target.state.value}, not serving")
         try:
-            return configure(target.grpc, params)
+            return configure(target.grpc, params, tls=self._settings.bus)
         except grpc.RpcError as exc:
             raise ControlError(f"{device_id}: {service} ({target.grpc}) Configure failed: {exc.code().name}") from None
 

@@ -97,3 +97,29 @@ def test_tls_settings_come_whole_and_every_endpoint_is_tls(pki):
 def test_certificates_of_another_ca_are_not_issued_beside_a_ca_certificate(pki):
     with pytest.raises(BusError, match="another CA"):
         BusCA.create().issue(pki["folder"], "gateway")
+
+
+def test_grpc_control_on_mutual_tls_answers_only_the_orchestrator_beyond_health(pki):
+    import grpc
+
+    from arcoord.common.control import ControlError, ControlServer, stats, wait_healthy
+
+    ca = BusCA.load(pki["folder"] / "ca")
+    as_bus = {cn: BusSettings(connect="", **ca.issue(pki["folder"], cn).bus_fields())
+              for cn in ("orchestrator", "engine.lab.phone1.vio")}  # fmt: skip
+    decoder = BusSettings(connect="", **pki["decoder"].bus_fields())
+    server = ControlServer("decoder", "lab", "phone1", tls=decoder)
+    server.set_serving(True)
+    try:
+        assert stats(server.address, tls=as_bus["orchestrator"]).device == "phone1"
+        # another service of the bus may ask the health check (a container's probe), nothing more
+        wait_healthy(server.address, timeout_s=5.0, tls=as_bus["engine.lab.phone1.vio"])
+        with pytest.raises(grpc.RpcError) as refused:
+            stats(server.address, tls=as_bus["engine.lab.phone1.vio"])
+        assert refused.value.code() == grpc.StatusCode.PERMISSION_DENIED
+        rogue = BusSettings(connect="", **{**pki["rogue"].bus_fields(), "tls_ca": str(pki["router"].ca)})
+        for caller in (None, rogue):  # no certificate, or one of another CA: no TLS session at all
+            with pytest.raises(ControlError):
+                wait_healthy(server.address, timeout_s=1.0, tls=caller)
+    finally:
+        server.stop()

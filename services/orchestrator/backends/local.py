@@ -400,7 +400,7 @@ class LocalBackend(Backend):
                         f"its log ({service.process.log_path}) ends:\n{service.process.log_tail()}"
                     )
                 try:
-                    wait_healthy(service.grpc, timeout_s=min(1.0, remaining))
+                    wait_healthy(service.grpc, timeout_s=min(1.0, remaining), tls=self._settings.bus)
                 except ControlError:
                     continue
                 service.state = ServiceState.SERVING
@@ -484,7 +484,7 @@ class LocalBackend(Backend):
         serving = False
         if code is None:
             try:
-                wait_healthy(service.grpc, timeout_s=0.2)
+                wait_healthy(service.grpc, timeout_s=0.2, tls=self._settings.bus)
                 serving = True
             except ControlError:
                 if time.monotonic() < service.serving_deadline:
