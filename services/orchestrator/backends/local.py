@@ -427,11 +427,46 @@ class LocalBackend(Backend):
             with self._lock:
                 groups: list[_Group] = [*self._devices.values(), *self._spaces.values()]
             for group in groups:
+                if group.router is not None:
+                    self._check_router(group)
                 for service in group.services:
                     if service.state is ServiceState.SERVING:
                         self._check_exit(group, service)
                     elif service.state is ServiceState.RESTARTING:
                         self._check_restarted(group, service)
+
+    def _check_router(self, group: _Group) -> None:
+        """A tenant's router that ended on its own is started again on its port and file, as a service is (its
+        services, clients of it, link again on their own); beyond the restart limit it stays down."""
+        router = group.router
+        code = router.process.poll()
+        if code is None or router.gave_up:
+            return
+        with self._lock:
+            if not self._current(group):
+                return  # being stopped on purpose
+        SERVICE_EXITS.labels(group.space, group.device, "router").inc()
+        now = time.monotonic()
+        recent = [t for t in router.restarted_at if now - t < self._settings.restart_window_s]
+        if len(recent) >= self._settings.restart_limit:
+            router.gave_up = True
+            log.warning("%s: its router exited with code %d, %d restarts within %.0f s: left down; its log ends:\n%s",
+                        group, code, len(recent), self._settings.restart_window_s, router.process.log_tail())
+            return
+        log.warning("%s: its router exited with code %d; starting it again; its log ends:\n%s",
+                    group, code, router.process.log_tail())  # fmt: skip
+        try:
+            process = router.start_again(self._settings.python)
+        except OrchestratorError as exc:
+            log.warning("%s: its router not started again: %s", group, exc)
+            return
+        with self._lock:
+            if not self._current(group):  # stopped meanwhile
+                process.stop(self._settings.stop_grace_s)
+                return
+            router.process = process
+        router.restarted_at.append(now)
+        SERVICE_RESTARTS.labels(group.space, group.device, "router").inc()
 
     def _check_exit(self, group: _Group, service: _Service) -> None:
         code = service.process.poll()

@@ -97,7 +97,7 @@ class TenantBus:
         except Exception:
             self._ports.release(port)
             raise
-        router = TenantRouter(endpoint, port, process, self._ports)
+        router = TenantRouter(endpoint, port, process, self._ports, config)
         router.wait_listening(s.host, time.monotonic() + s.start_timeout_s, label)
         return router
 
@@ -105,8 +105,16 @@ class TenantBus:
 class TenantRouter:
     """A tenant's router process and the endpoint its services connect to."""
 
-    def __init__(self, endpoint: str, port: int, process: ChildProcess, ports: PortAllocator):
-        self.endpoint, self.port, self.process, self._ports = endpoint, port, process, ports
+    def __init__(self, endpoint: str, port: int, process: ChildProcess, ports: PortAllocator, config: Path):
+        self.endpoint, self.port, self.process, self._ports, self.config = endpoint, port, process, ports, config
+        self.restarted_at: list[float] = []  # monotonic times the backend started it again
+        self.gave_up = False
+
+    def start_again(self, python: str) -> ChildProcess:
+        """The same router again, on the same port and file (``OrchestratorError`` if it cannot be started); the
+        caller makes it ``process``."""
+        return ChildProcess(self.process.name, python, ROUTER_MODULE, {CONFIG_ENV: str(self.config)},
+                            self.process.log_path)  # fmt: skip
 
     def wait_listening(self, host: str, deadline: float, label: str) -> None:
         while True:

@@ -16,6 +16,7 @@ import psutil
 import pytest
 
 from arcoord.common import busacl
+from arcoord.common.errors import BusError
 from arcoord.device.sdk.client import DeviceClient
 from arcoord.orchestrator.stack import LocalStack
 from arcoord.orchestrator.tests.conftest import children_of_this_process
@@ -48,9 +49,22 @@ def test_local_stack_registers_a_device_the_gateway_accepts(calibration, tmp_pat
     assert (tmp_path / "stack" / "devices" / "lab" / "phone2" / "decoder.log").is_file()
 
 
-def frame_metas_while_streaming(client: DeviceClient, run_dir, folder, frames: int = 20) -> int:
+def routers_running() -> list[psutil.Process]:
+    """The tenants' router processes among this process's children (not the ended ones not yet reaped)."""
+    out = []
+    for process in children_of_this_process():
+        try:
+            if process.status() != psutil.STATUS_ZOMBIE and "arcoord.common.busrouter" in process.cmdline():
+                process.environ()  # readable: the test names a router by its file
+                out.append(process)
+        except psutil.Error:
+            continue
+    return out
+
+
+def frame_metas_while_streaming(client: DeviceClient, run_dir, folder, frames: int = 20, first_seq: int = 0) -> int:
     """How many frame_meta samples of the device a selector-role client of its router hears while the device
-    streams ``frames`` H.264 frames."""
+    streams ``frames`` H.264 frames (numbered from ``first_seq``: the gateway drops numbers it has seen)."""
     import numpy as np
 
     from arcoord.common import keys
@@ -66,7 +80,7 @@ def frame_metas_while_streaming(client: DeviceClient, run_dir, folder, frames: i
         time.sleep(0.5)
         encoder, rng = H264Encoder(EncoderSettings(width=640, height=480)), np.random.default_rng(0)
         client.send_stream(640, 480, 30.0)
-        for seq in range(frames):
+        for seq in range(first_seq, first_seq + frames):
             encoded = encoder.encode(rng.integers(0, 255, (480, 640), dtype=np.uint8))
             client.send_frame(seq, client.clock.now_ns(), encoded.access_unit, encoded.keyframe)
             time.sleep(1 / 30)
@@ -90,16 +104,35 @@ def test_local_stack_on_mutual_tls(tenant_routers, calibration, tmp_path, alive,
             if tenant_routers:  # video: gateway -> shared router -> the device's router -> decoder -> frame_meta
                 assert frame_metas_while_streaming(client, tmp_path / "stack", folder) > 0
         assert (folder / "pki" / f"{busacl.decoder_cn('lab', 'phone1')}.pem").is_file()
-        routers = {p.environ()["ARCOORD_ROUTER_CONFIG"]: p for p in children_of_this_process()
-                   if "arcoord.common.busrouter" in p.cmdline()}  # fmt: skip
+        routers = {p.environ()["ARCOORD_ROUTER_CONFIG"]: p for p in routers_running()}
         if tenant_routers:
             rules = json.loads((folder / "router.json").read_text())["access_control"]
             assert {s["id"] for s in rules["subjects"]} == {
                 busacl.decoder_cn("lab", "phone1"), busacl.selector_cn("lab", "phone1"), busacl.SHARED_ROUTER
             }
-            device_router = routers[str(folder / "router.json")]
+            device_file = str(folder / "router.json")
+            device_router = routers[device_file]
             space_router = routers[str(tmp_path / "stack" / "devices" / "lab" / "router.json")]
             assert alive(device_router.pid) and alive(space_router.pid)
+            # a device's router killed is started again on its port; the pipeline and the gateway link again
+            device_router.kill()
+            deadline = time.monotonic() + 10.0
+            while time.monotonic() < deadline:
+                again = [p for p in routers_running() if p.environ()["ARCOORD_ROUTER_CONFIG"] == device_file]
+                if again and again[0].pid != device_router.pid:
+                    break
+                time.sleep(0.1)
+            assert again and again[0].pid != device_router.pid
+            device_router = again[0]
+            started, first_seq, heard = time.monotonic(), 0, 0
+            with DeviceClient(reply) as client:
+                while not heard:  # its clients retry their link every second
+                    assert time.monotonic() - started < 20.0, "no frame_meta after the device's router restarted"
+                    try:
+                        heard = frame_metas_while_streaming(client, tmp_path / "stack", folder, 10, first_seq)
+                    except BusError:  # the probe came before the router listened again
+                        time.sleep(0.2)
+                    first_seq += 10
         else:
             assert routers == {}
         stack.unregister("lab", "phone1")
