@@ -13,7 +13,7 @@ time. So the rules follow the topology (see ``services/orchestrator/README.md``,
 Subjects are matched by the common name of their certificate (mutual TLS, ``buspki``), which names the role
 and, for a tenant's services, the tenant: ``decoder.<space>.<device>`` (ids never hold a ``.``).
 
-Two properties of Zenoh 1.10 shape the rules, both measured (``tests/test_busacl.py``):
+Two properties of Zenoh 1.10 shape the rules, both measured (``services/common/tests/test_busacl.py``):
 
 * a declaration (subscriber, queryable, query) wider than the keys a rule allows is refused whole, so the
   rules name the wildcards the services declare (``keys.ALL_*``, ``keys.*_of_space``), not only their keys;
