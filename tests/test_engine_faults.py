@@ -37,6 +37,8 @@ def _state(pose) -> str:
 def test_an_engine_that_segfaults_is_restarted_and_the_rest_goes_on(walk, orb_vocabulary, tmp_path):
     calibration = DeviceCalibration.of_sequence(walk)
     with LocalStack(vocabulary=orb_vocabulary, run_dir=tmp_path / "stack") as stack:
+        # the restarts counter is this process's, which earlier tests' stacks (with lab/phone1 too) counted in
+        metrics_before = httpx.get(f"http://127.0.0.1:{stack.api_port}/metrics", timeout=5).text
         reply = stack.register("lab", "phone1", calibration, engines=f"{VICTIM},{SURVIVOR}")
         pids = {s["name"]: s["pid"] for s in reply["services"]}
         victim_pid = pids[f"engine:{VICTIM}"]
@@ -87,10 +89,15 @@ def test_an_engine_that_segfaults_is_restarted_and_the_rest_goes_on(walk, orb_vo
     # the orchestrator says so: one restart, serving again, counted
     (engine,) = [s for s in detail["services"] if s["name"] == f"engine:{VICTIM}"]
     assert engine["restarts"] == 1 and engine["state"] == "serving" and engine["pid"] != victim_pid
-    restarts = {
-        s.labels["service"]: s.value
-        for family in text_string_to_metric_families(metrics)
-        for s in family.samples
-        if s.name == "arcoord_orchestrator_service_restarts_total" and s.labels.get("device") == "phone1"
-    }
+
+    def restarts_of(text: str) -> dict[str, float]:
+        return {
+            s.labels["service"]: s.value
+            for family in text_string_to_metric_families(text)
+            for s in family.samples
+            if s.name == "arcoord_orchestrator_service_restarts_total" and s.labels.get("device") == "phone1"
+        }
+
+    before_run = restarts_of(metrics_before)
+    restarts = {k: v - before_run.get(k, 0.0) for k, v in restarts_of(metrics).items() if v != before_run.get(k, 0.0)}
     assert restarts == {f"engine:{VICTIM}": 1.0}

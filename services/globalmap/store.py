@@ -25,10 +25,9 @@ import numpy as np
 from arcoord.common.errors import ArcoordError, KeyExprError
 from arcoord.common.geometry import rotation_from_quat_wxyz
 from arcoord.common.keys import check_id
+from arcoord.common.limits import MAX_COORDINATE_M
 
 QUATERNION_TOLERANCE = 1e-3  # |norm(q) - 1| accepted (then normalised)
-# no coordinate of a local map is farther out (finite ones beyond overflow the graph's and the matcher's sums)
-MAX_COORDINATE_M = 1e5
 
 
 class MapStoreError(ArcoordError):

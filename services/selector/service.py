@@ -24,6 +24,7 @@ from prometheus_client import Counter
 from arcoord.common import keys
 from arcoord.common.bus import parse, realtime_publisher
 from arcoord.common.errors import ArcoordError, BusError, KeyExprError
+from arcoord.common.limits import MAX_COORDINATE_M, MAX_SIGMA_DEG, MAX_SIGMA_M
 from arcoord.common.pb import bus_pb2
 from arcoord.common.poses import pose_matrix, set_pose
 from arcoord.common.service import run_module
@@ -113,6 +114,8 @@ def _pose_problem(pose: bus_pb2.Pose) -> str | None:
     p, q = pose.position_m, (pose.qw, pose.qx, pose.qy, pose.qz)
     if not _finite(p.x, p.y, p.z, *q):
         return "a non-finite pose"
+    if max(abs(p.x), abs(p.y), abs(p.z)) > MAX_COORDINATE_M:
+        return f"a position beyond {MAX_COORDINATE_M:g} m"
     if abs(math.sqrt(sum(v * v for v in q)) - 1.0) > 1e-3:
         return "a quaternion that is not a unit one"
     return None
@@ -138,7 +141,8 @@ def alignment_problem(alignment: bus_pb2.Alignment, space: str, device: str, eng
         return None  # the rest is stale by the contract: nothing else to check
     problem = _pose_problem(alignment.T_global_local)
     if problem is None and not (_finite(alignment.sigma_m, alignment.sigma_deg)
-                                and alignment.sigma_m >= 0 and alignment.sigma_deg >= 0):  # fmt: skip
+                                and 0 <= alignment.sigma_m <= MAX_SIGMA_M
+                                and 0 <= alignment.sigma_deg <= MAX_SIGMA_DEG):  # fmt: skip
         problem = f"sigmas {alignment.sigma_m} m, {alignment.sigma_deg} deg"
     if problem is None and alignment.scale not in (0.0, 1.0):  # 0: unset; only metric maps are placed, rigidly
         problem = f"scale {alignment.scale} (a rigid placement needs 1)"
@@ -148,7 +152,8 @@ def alignment_problem(alignment: bus_pb2.Alignment, space: str, device: str, eng
 def _link_problem(link: bus_pb2.EpochLink, epoch: int) -> str | None:
     if link.previous_epoch == epoch:
         return "it names its own epoch"
-    if not _finite(link.sigma_m, link.sigma_deg) or link.sigma_m < 0 or link.sigma_deg < 0:
+    if not (_finite(link.sigma_m, link.sigma_deg) and 0 <= link.sigma_m <= MAX_SIGMA_M
+            and 0 <= link.sigma_deg <= MAX_SIGMA_DEG):  # fmt: skip
         return f"sigmas {link.sigma_m} m, {link.sigma_deg} deg"
     return _pose_problem(link.T_previous_current)
 

@@ -361,8 +361,9 @@ _nan_devices = itertools.count()
         lambda pose: setattr(pose.T_local_body, "qw", float("inf")),
         lambda pose: setattr(pose.health, "residual_px", float("nan")),
         lambda pose: setattr(pose, "state", -1199592450),  # proto3 parses it; the fuzzer found the traceback
+        lambda pose: setattr(pose.T_local_body.position_m, "y", 1e300),  # finite, but its square overflows
     ],
-    ids=["nan-position", "inf-quaternion", "nan-health", "unknown-state"],
+    ids=["nan-position", "inf-quaternion", "nan-health", "unknown-state", "far-position"],
 )
 def test_a_non_finite_engine_pose_is_dropped_and_counted_and_the_next_one_served(bus_client, spoil, caplog):
     device = f"phone-nan-{next(_nan_devices)}"
