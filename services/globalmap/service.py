@@ -32,6 +32,7 @@ from prometheus_client import Counter, Gauge, Histogram
 from arcoord.common import keys
 from arcoord.common.bus import parse
 from arcoord.common.errors import ArcoordError, BusError, KeyExprError
+from arcoord.common.heap import release_free_memory
 from arcoord.common.pb import bus_pb2, control_pb2, control_pb2_grpc
 from arcoord.common.poses import pose_matrix, set_pose
 from arcoord.common.service import run_module
@@ -54,6 +55,7 @@ from arcoord.globalmap.store import (
 log = logging.getLogger(__name__)
 
 SERVICE = "globalmap"
+TRIM_INTERVAL_S = 10.0  # how often freed native memory is given back (a trim of a settled heap takes ms)
 _S = ("space",)
 KEYFRAMES = Counter("arcoord_globalmap_keyframes_total", "Keyframes received", ("space", "device", "engine"))
 KEYFRAMES_DROPPED = Counter("arcoord_globalmap_keyframes_dropped_total", "Keyframes dropped: the queue was full", _S)
@@ -315,7 +317,7 @@ class GlobalMapModule:
     # -- the worker ------------------------------------------------------------------------------------------
 
     def _run(self) -> None:
-        next_tick = next_save = time.monotonic()
+        next_tick = next_save = next_trim = time.monotonic()
         last_expiry = 0.0
         while not self._stop.is_set():
             self._wake.wait(self.tick_s)
@@ -337,6 +339,9 @@ class GlobalMapModule:
                 if now >= next_save:
                     next_save = now + self.save_interval_s
                     self._save()
+                if now >= next_trim:  # folds rebuild the graph: what the old one freed goes back to the system
+                    next_trim = now + TRIM_INTERVAL_S
+                    release_free_memory()
             except Exception:  # a bug of this wrapper must not end the space's map: logged, the next loop goes on
                 log.exception("globalmap %s: worker step failed", self.space)
 

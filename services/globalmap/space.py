@@ -80,8 +80,8 @@ class SpaceSettings:
     revisit_node_interval_s: float = 2.0
     # nodes without descriptors (revisits, evicted keyframes) are kept up to this many (or half as many more than
     # the last fold kept); beyond it, all but each map's newest few are folded into the nodes before them, so a
-    # room walked for hours keeps a graph of its size
-    max_bare_nodes: int = 500
+    # room walked for hours keeps a graph of its size, and the graph's native memory follows it
+    max_bare_nodes: int = 100
     bare_nodes_kept_per_map: int = 3
     # a map without keyframes or poses for this long has ended: its folds keep only its first and newest nodes
     map_ended_after_s: float = 30.0
