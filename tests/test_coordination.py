@@ -1,6 +1,7 @@
 """Coordination end to end: two phones of one rendered room through the real stack (gateway, decoders, vio
 engines, selectors, the space's global map as a process of its own, real H.264, Zenoh and SQLite), scored
-against the exact ground truth, then both join the saved space again after the stack restarted.
+against the exact ground truth, then both join the saved space again after the stack restarted. On the
+authenticated bus ``make demo`` runs: mutual TLS on every link, a router ruled for each device and the space.
 
 Short on purpose (10 s per device, lockstep): the figures of record come from ``arcoord bench coordination``;
 here the bounds are a little looser than its targets, and what must never happen (a false merge) is exact.
@@ -38,7 +39,7 @@ def test_two_phones_share_one_frame_and_each_others_anchors(scene, orb_vocabular
     overlap = devices[1].first_overlap_s
     assert overlap is not None and overlap >= 1.0  # from the renderer's record of the surfaces each frame sees
     options = SimpleNamespace(vocabulary=orb_vocabulary, engines="vio", seconds=0.0, rejoin_seconds=4.0,
-                              frame_timeout=3.0, record=tmp_path / "space.rec")  # fmt: skip
+                              frame_timeout=3.0, record=tmp_path / "space.rec", bus="tenants")  # fmt: skip
     r = coordination.run_mode("lockstep", devices, options, Console(quiet=True), "shipped", tmp_path)
     assert r["constraints"]["false"] == 0 and r["constraints"]["checked"] > 0
     dev0, dev1 = r["devices"]["dev0"], r["devices"]["dev1"]

@@ -41,6 +41,10 @@ log = logging.getLogger(__name__)
 SPACE = "coord"
 T_CAM_ANCHOR = np.array([[1.0, 0, 0, 0.0], [0, 1.0, 0, 0.0], [0, 0, 1.0, 1.5], [0, 0, 0, 1.0]])  # 1.5 m ahead
 HOST_AFTER_S = 1.0
+# The bus a run's stack uses: plain TCP on loopback; mutual TLS on every link; and a router per device and per
+# space, each ruled for its tenant only (``LocalStack``'s ``bus_tls`` and ``bus_tenant_routers``)
+BUS_MODES = {"plain": {}, "tls": {"bus_tls": True}, "tenants": {"bus_tls": True, "bus_tenant_routers": True}}
+BUS_HELP = "the stack's bus: plain TCP, mutual TLS on every link, or TLS with a router ruled per device and space"
 
 
 def add_parser(sub) -> None:
@@ -54,6 +58,7 @@ def add_parser(sub) -> None:
     p.add_argument("--frame-timeout", type=float, default=3.0, help="lockstep: seconds to wait for each frame")
     p.add_argument("--vocabulary", type=Path, default=Path("data/orb_vocabulary.txt"))
     p.add_argument("--selector-model", default="shipped", help=SELECTOR_MODEL_HELP)
+    p.add_argument("--bus", choices=sorted(BUS_MODES), default="plain", help=BUS_HELP)
     p.add_argument("--json", type=Path, required=True)
     p.add_argument("--plot", type=Path, default=None, help="PNG (default: beside the JSON)")
     p.add_argument("--rescore", action="store_true",
@@ -454,8 +459,7 @@ def anchor_records(drivers: list[Driver], records: dict[str, dict]):
 
 def constraints_of(stack) -> list[dict]:
     """Every constraint the space's global map accepted (over gRPC, as the admin API reaches it)."""
-    import grpc
-
+    from arcoord.common import control
     from arcoord.common.pb import control_pb2, control_pb2_grpc
     from arcoord.common.poses import pose_matrix
 
@@ -464,7 +468,7 @@ def constraints_of(stack) -> list[dict]:
     address = (space.get("globalmap") or {}).get("grpc")
     if not address:
         return []
-    with grpc.insecure_channel(address) as channel:
+    with control.channel(address, stack.control_tls) as channel:
         reply = control_pb2_grpc.GlobalMapStub(channel).Constraints(control_pb2.ConstraintsRequest(), timeout=30)
     return [{"kind": c.kind, "device_a": c.device_a, "frame_seq_a": c.frame_seq_a, "device_b": c.device_b,
              "frame_seq_b": c.frame_seq_b, "T_a_b": pose_matrix(c.T_a_b), "inliers": c.inliers}
@@ -475,7 +479,7 @@ def run_mode(mode: str, devices: list[SceneDevice], args, console, model: str, r
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from arcoord.cli.live import engine_reports
-    from arcoord.common.bus import client_settings, open_session
+    from arcoord.common.bus import open_session
     from arcoord.orchestrator.stack import LocalStack
 
     data_dir = run_dir / "data"
@@ -486,8 +490,9 @@ def run_mode(mode: str, devices: list[SceneDevice], args, console, model: str, r
     for suffix, seconds, starts in runs:
         with (
             LocalStack(vocabulary=args.vocabulary, run_dir=run_dir / f"stack{suffix}", log_level="WARNING",
-                       selector_model=model, data_dir=data_dir) as stack,
-            open_session(client_settings(stack.router)) as bus,
+                       selector_model=model, data_dir=data_dir,
+                       **BUS_MODES[getattr(args, "bus", "plain")]) as stack,
+            open_session(stack.observer_bus()) as bus,
         ):  # fmt: skip
             recorder = MapRecorder(bus, None if suffix else getattr(args, "record", None))
             driver = Driver(stack, bus, devices, args.engines, suffix, seconds or args.seconds, starts,

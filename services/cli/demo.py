@@ -4,9 +4,10 @@ On an embedded default: an ORB vocabulary trained on rendered views (built once,
 walks in one rendered room (the second starting 2 s after the first; rendered once, cached), then the local stack
 (in-process Zenoh router, gateway, orchestrator API) with both devices registered in one space: per device its
 decoder, engines (``--engines``, vio by default) and selector, and the space's global map, each a process of its
-own. Both simulated phones stream H.264 and IMU in real time and get their poses back, placed in the space's
-frame once the global map has aligned them; each hosts an anchor 1.5 m ahead of its camera a second after it is
-placed, and shows the other's. Printed: latency per stage (p50/p95/p99), end to end, CPU per frame per service,
+own, on an authenticated bus by default (mutual TLS on every link, a router ruled for each device and for
+the space: ``--bus``). Both simulated phones stream H.264 and IMU in real time and get their poses back,
+placed in the space's frame once the global map has aligned them; each hosts an anchor 1.5 m ahead of its
+camera a second after it is placed, and shows the other's. Printed: latency per stage (p50/p95/p99), end to end, CPU per frame per service,
 each returned trajectory's ATE against the exact ground truth, then per device its time from first overlap to
 alignment, its alignment error and the world error of the anchor the other hosted. Everything started is
 stopped before it returns.
@@ -22,7 +23,11 @@ from types import SimpleNamespace
 
 import numpy as np
 
+from arcoord.cli.coordination import BUS_HELP, BUS_MODES
 from arcoord.cli.live import SELECTOR_MODEL_HELP
+
+BUS_WORDS = {"plain": "a plain bus", "tls": "a bus of mutual TLS",
+             "tenants": "a bus of mutual TLS with a router ruled for each device and space"}
 
 
 def add_parser(subparsers) -> None:
@@ -34,6 +39,7 @@ def add_parser(subparsers) -> None:
     parser.add_argument("--vocabulary", type=Path, default=Path("data/orb_vocabulary.txt"))
     parser.add_argument("--cache", type=Path, default=Path("data/sequences"), help="rendered walks (reused)")
     parser.add_argument("--selector-model", default="shipped", help=SELECTOR_MODEL_HELP)
+    parser.add_argument("--bus", choices=sorted(BUS_MODES), default="tenants", help=BUS_HELP)
     parser.set_defaults(func=run)
 
 
@@ -82,12 +88,12 @@ def run(args: argparse.Namespace) -> int:
     scene = live.ensure_scene(args.devices, args.seconds, args.cache, console)
     devices = coord.read_scene(scene)
     console.print(f"streaming {args.devices} phones ({args.seconds:.0f} s each, 640x480 at 30 FPS, {args.engines}) "
-                  f"of one space through the local stack ...")  # fmt: skip
+                  f"of one space through the local stack, on {BUS_WORDS[args.bus]} ...")  # fmt: skip
     run_dir = Path(tempfile.mkdtemp(prefix="arcoord-demo-"))
     # each phone's clock off the server's (the gateway estimates offset and drift from its pings)
     clocks = {d.name: ((250.0, 40.0) if i % 2 == 0 else (-130.0, -25.0)) for i, d in enumerate(devices)}
     options = SimpleNamespace(vocabulary=args.vocabulary, engines=args.engines, seconds=0.0, rejoin_seconds=0.0,
-                              frame_timeout=3.0, clocks=clocks)  # fmt: skip
+                              frame_timeout=3.0, clocks=clocks, bus=args.bus)  # fmt: skip
     for noisy in ("arcoord", "httpx", "uvicorn.error", "uvicorn.access"):
         logging.getLogger(noisy).setLevel(logging.WARNING)
     result = coord.run_mode("realtime", devices, options, console, model, run_dir)

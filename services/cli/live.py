@@ -181,7 +181,7 @@ def run_live(
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     from arcoord.cli.accuracy import PoseCollector
-    from arcoord.common.bus import client_settings, open_session
+    from arcoord.common.bus import open_session
     from arcoord.common.calibration import DeviceCalibration
     from arcoord.common.datasets.euroc import read_euroc
     from arcoord.common.stages import BUS_HOPS, stage_table, summarise_ms
@@ -206,7 +206,7 @@ def run_live(
             f"and {stack.ws_url}, orchestrator API {stack.api_url}"
         )
         replies, service_pids = {}, {"gateway": stack.gateway.pid, "router+orchestrator": os.getpid()}
-        bus = resources.enter_context(open_session(client_settings(stack.router)))  # the engines' own poses
+        bus = resources.enter_context(open_session(stack.observer_bus()))  # the engines' own poses
         collectors = {}
         for d in devices:
             reply = stack.register(space, d.name, DeviceCalibration.of_sequence(sequences[d.name]), engines=engines)

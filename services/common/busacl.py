@@ -38,6 +38,9 @@ ORCHESTRATOR = "orchestrator"
 SHARED_ROUTER = "router"  # the shared router's own certificate: the tenants' routers accept their upstream by it
 PIPELINE_ROUTER = "pipeline-router"  # a device pipeline's router, as the shared router sees it
 SPACE_ROUTER = "space-router"  # a space's router (its global map's), as the shared router sees it
+# A benchmark's own listener on a local stack (`arcoord demo`, `bench coordination`): it reads what it scores.
+# Only the stack that runs the benchmark issues it; a deployment's routers know no such role.
+OBSERVER = "observer"
 
 
 def globalmap_cn(space: str) -> str:
@@ -96,6 +99,11 @@ def gateway_grant() -> Grant:
 def orchestrator_grant() -> Grant:
     """The orchestrator announces and answers admissions, and nothing else."""
     return Grant(publishes=(keys.ALL_ADMISSIONS,), answers=(keys.ALL_ADMISSIONS,))
+
+
+def observer_grant() -> Grant:
+    """A benchmark's listener: every space's keyframes, engine and selected poses and alignments, read only."""
+    return Grant(subscribes=(keys.ALL_KEYFRAMES, keys.ALL_ENGINE_POSES, keys.ALL_SELECTED_POSES, keys.ALL_ALIGNMENTS))
 
 
 def decoder_grant(space: str, device: str) -> Grant:
@@ -182,12 +190,13 @@ def space_router_grant() -> Grant:
 # -- the routers' rules ------------------------------------------------------------------------------
 
 
-def shared_router_acl() -> dict:
-    """The shared router's ``access_control``: static, per role."""
-    return acl({
-        GATEWAY: gateway_grant(), ORCHESTRATOR: orchestrator_grant(),
-        PIPELINE_ROUTER: pipeline_router_grant(), SPACE_ROUTER: space_router_grant(),
-    })  # fmt: skip
+def shared_router_acl(observer: bool = False) -> dict:
+    """The shared router's ``access_control``: static, per role (with ``observer``, a benchmark's listener too)."""
+    subjects = {GATEWAY: gateway_grant(), ORCHESTRATOR: orchestrator_grant(),
+                PIPELINE_ROUTER: pipeline_router_grant(), SPACE_ROUTER: space_router_grant()}  # fmt: skip
+    if observer:
+        subjects[OBSERVER] = observer_grant()
+    return acl(subjects)
 
 
 def device_router_acl(space: str, device: str, engines: Iterable[str]) -> dict:

@@ -29,11 +29,11 @@ from pathlib import Path
 import httpx
 
 from arcoord.common import busacl, bustls
-from arcoord.common.bus import open_router
+from arcoord.common.bus import client_settings, open_router
 from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.errors import OrchestratorError
 from arcoord.common.net import free_port
-from arcoord.common.settings import load_settings
+from arcoord.common.settings import BusSettings, load_settings
 from arcoord.orchestrator.processes import ChildProcess
 from arcoord.orchestrator.service import OrchestratorRunner
 from arcoord.orchestrator.settings import OrchestratorSettings
@@ -110,6 +110,7 @@ class LocalStack:
         self.tls_cert, self.tls_key = (Path(tls_cert), Path(tls_key)) if tls_cert is not None else (None, None)
         self.tls_ca = Path(tls_ca) if tls_ca is not None else self.tls_cert
         self._identities: dict[str, dict[str, str]] = {}  # BusSettings TLS fields by common name
+        self._ca = None  # the bus CA, on a TLS bus
         self._settings = {k: v for k, v in settings.items() if v is not None}
         self.gateway: ChildProcess | None = None
         self.orchestrator: OrchestratorRunner | None = None
@@ -200,7 +201,9 @@ class LocalStack:
         """Open the in-process Zenoh router on ``router_listen`` (nothing if it runs): with the shared router's
         access rules when tenants have routers of their own, and its certificate on a TLS bus."""
         if self._router is None:
-            acl = {"access_control": busacl.shared_router_acl()} if self.bus_tenant_routers else None
+            # the observer's rules are there for a benchmark on this stack; no certificate of it exists until
+            # ``observer_bus`` issues one
+            acl = {"access_control": busacl.shared_router_acl(observer=True)} if self.bus_tenant_routers else None
             router = open_router(self.router_listen, acl, **self._identities.get(busacl.SHARED_ROUTER, {}))
             router.__enter__()
             self._router = router
@@ -215,16 +218,33 @@ class LocalStack:
     def _start_pki(self) -> dict:
         """A CA of this stack's own (its key in ``run_dir/pki/ca``, for the orchestrator to issue the services'
         certificates), the router's, gateway's and orchestrator's certificates; the orchestrator's settings."""
-        from arcoord.common.buspki import LOOPBACK_HOSTS, BusCA
+        from arcoord.common.buspki import BusCA
 
         self.router_listen = bustls.with_scheme(self.router_listen, bustls.TLS)
-        ca_dir, folder = self.run_dir / "pki" / "ca", self.run_dir / "pki"
-        ca = BusCA.create()
+        ca_dir = self.run_dir / "pki" / "ca"
+        ca = self._ca = BusCA.create()
         ca.save(ca_dir)
-        hosts = tuple(dict.fromkeys((self.host, *LOOPBACK_HOSTS)))
         for cn in (busacl.SHARED_ROUTER, busacl.GATEWAY, busacl.ORCHESTRATOR):
-            self._identities[cn] = ca.issue(folder, cn, hosts).bus_fields()
+            self._issue(cn)
         return {"bus_pki_dir": ca_dir, "bus_tenant_routers": self.bus_tenant_routers}
+
+    def _issue(self, cn: str) -> dict[str, str]:
+        from arcoord.common.buspki import LOOPBACK_HOSTS
+
+        if cn not in self._identities:
+            hosts = tuple(dict.fromkeys((self.host, *LOOPBACK_HOSTS)))
+            self._identities[cn] = self._ca.issue(self.run_dir / "pki", cn, hosts).bus_fields()
+        return self._identities[cn]
+
+    def observer_bus(self) -> BusSettings:
+        """Bus settings for a benchmark's own listener on this stack: on a TLS bus, with a certificate of the
+        observer role (read only: keyframes, engine poses, alignments)."""
+        return client_settings(self.router, **(self._issue(busacl.OBSERVER) if self.bus_tls else {}))
+
+    @property
+    def control_tls(self) -> BusSettings | None:
+        """What the stack's own gRPC control calls present (the orchestrator's certificate); None when plain."""
+        return client_settings(self.router, **self._identities[busacl.ORCHESTRATOR]) if self.bus_tls else None
 
     def stop_gateway(self, sig: int = signal.SIGTERM) -> None:
         """End the gateway process with ``sig`` (SIGTERM: a clean stop, devices told 1012; SIGKILL: a crash)."""

@@ -30,10 +30,13 @@ FORGED, LEGIT, HONEYPOT = b"forged", b"legit", b"honeypot"
 GET_TIMEOUT_S = 1.0
 
 
-def grants() -> dict[str, busacl.Grant]:
-    """Every service of the fleet by its certificate's common name."""
+def grants(topology: str = "tenant routers") -> dict[str, busacl.Grant]:
+    """Every service of the fleet by its certificate's common name (a benchmark's observer on the shared router
+    of the tenant routers, as a local stack has one)."""
     roles = {busacl.GATEWAY: busacl.gateway_grant(), busacl.ORCHESTRATOR: busacl.orchestrator_grant(),
              busacl.globalmap_cn(SPACE): busacl.globalmap_grant(SPACE)}  # fmt: skip
+    if topology == "tenant routers":
+        roles[busacl.OBSERVER] = busacl.observer_grant()
     for device in (A, B):
         roles[busacl.decoder_cn(SPACE, device)] = busacl.decoder_grant(SPACE, device)
         roles[busacl.engine_cn(SPACE, device, ENGINE)] = busacl.engine_grant(SPACE, device, ENGINE)
@@ -77,7 +80,7 @@ class Fleet:
         self.received: list[tuple[str, str, bytes]] = []  # (service, key, payload) of every sample and reply
         self.routers: dict[str, zenoh.Session] = {}
         ca = BusCA.create()
-        self.grants = grants()
+        self.grants = grants(topology)
         cns = [busacl.SHARED_ROUTER, busacl.PIPELINE_ROUTER, busacl.SPACE_ROUTER, *self.grants]
         self.ids = {cn: ca.issue(folder, cn) for cn in cns}
         if topology == "one router":
@@ -96,8 +99,8 @@ class Fleet:
         time.sleep(PROPAGATION_S)
 
     def _tenant_routers(self) -> None:
-        shared = self._router(busacl.SHARED_ROUTER, busacl.shared_router_acl())
-        self.endpoint = {busacl.GATEWAY: shared, busacl.ORCHESTRATOR: shared}
+        shared = self._router(busacl.SHARED_ROUTER, busacl.shared_router_acl(observer=True))
+        self.endpoint = {busacl.GATEWAY: shared, busacl.ORCHESTRATOR: shared, busacl.OBSERVER: shared}
         space = self._router(busacl.SPACE_ROUTER, busacl.space_router_acl(SPACE), upstream=shared)
         self.endpoint[busacl.globalmap_cn(SPACE)] = space
         for device in (A, B):
@@ -248,7 +251,8 @@ def test_no_operation_outside_a_services_own_keys_is_allowed(fleet, record_prope
 
 def test_only_the_gateway_receives_selected_poses_and_only_the_selector_publishes_them(fleet):
     pose_a = keys.selected_pose(SPACE, A)
-    readers = {cn: fleet.open(cn) for cn in fleet.grants if cn != busacl.GATEWAY}
+    # (and a benchmark's observer, which reads what it scores)
+    readers = {cn: fleet.open(cn) for cn in fleet.grants if cn not in (busacl.GATEWAY, busacl.OBSERVER)}
     got = []
     for cn, session in readers.items():
         session.declare_subscriber(pose_a, lambda s, cn=cn: got.append(cn))
@@ -274,7 +278,8 @@ def test_only_the_global_map_publishes_alignments_and_an_engine_only_its_own_key
         at_services = [(s, k, p) for s, k, p in fleet.received if s in fleet.services]
     alignments = {(s, p.decode()) for s, k, p in at_services if k == keys.alignment(SPACE, A, ENGINE, 7)}
     from_engine = [(s, k) for s, k, p in at_services if p == b"engine"]
-    assert alignments == {(busacl.selector_cn(SPACE, A), busacl.globalmap_cn(SPACE))}
+    readers = {busacl.selector_cn(SPACE, A)} | ({busacl.OBSERVER} & set(fleet.grants))  # a benchmark's listener
+    assert alignments == {(reader, busacl.globalmap_cn(SPACE)) for reader in readers}
     assert from_engine == []
 
 
