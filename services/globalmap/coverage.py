@@ -37,20 +37,25 @@ class HeldViews:
         return int(self.node_ids.shape[0])
 
 
-def redundant(views: HeldViews, spacing_m: float, spacing_deg: float) -> list[int]:
+def redundant(views: HeldViews, spacing_m: float, spacing_deg: float, thin_maps: Iterable[int] = (),
+              thin_factor: float = 2.0) -> list[int]:
     """The nodes of ended maps whose view (camera within ``spacing_m``, optical axis within ``spacing_deg``: the
     axis alone, as a view turned about it sees the same points) a kept node of another map holds. Live maps' nodes
     are all kept; ended maps' are taken newest first (larger id), so each view stays with its newest map and no two
-    nodes give up each other's."""
+    nodes give up each other's. The views of ``thin_maps`` (ended maps down to a few keyframes, each costing a
+    map's nodes and edges) count as held within ``thin_factor`` times both spacings: laps of one walk leave each
+    old map the views in the gaps between the newer maps' keyframes, and those gaps are narrower than that."""
     order = np.lexsort((-views.node_ids, ~views.live))  # live first, then the newest
     kept = np.zeros(len(views), bool)
     out: list[int] = []
-    cos_max = np.cos(np.radians(spacing_deg))
+    thin = np.isin(views.map_ids, np.fromiter(thin_maps, np.int64))
     for i in order.tolist():
         if views.live[i]:
             kept[i] = True
             continue
-        near = kept & (np.sum((views.positions_m - views.positions_m[i]) ** 2, axis=1) < spacing_m**2)
+        factor = thin_factor if thin[i] else 1.0
+        cos_max = np.cos(np.radians(min(factor * spacing_deg, 90.0)))
+        near = kept & (np.sum((views.positions_m - views.positions_m[i]) ** 2, axis=1) < (factor * spacing_m) ** 2)
         near &= (views.axes @ views.axes[i] > cos_max) & (views.map_ids != views.map_ids[i])
         if near.any():
             out.append(int(views.node_ids[i]))

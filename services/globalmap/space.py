@@ -85,6 +85,9 @@ class SpaceSettings:
     bare_nodes_kept_per_map: int = 3
     # a map without keyframes or poses for this long has ended: its folds keep only its first and newest nodes
     map_ended_after_s: float = 30.0
+    # an ended map down to this many keyframes gives up views that others hold within twice the spacing: a lap's
+    # map that keeps one or two views in the gaps of newer laps would otherwise stay, with its nodes and edges
+    thin_map_keyframes: int = 4
     max_constraint_records: int = 10_000  # the audit of accepted constraints keeps this many newest in memory
     candidates: int = 3  # retrieved keyframes verified per query
     local_map_nodes: int = 4  # a candidate's landmarks with those of this many nodes of its map on each side ...
@@ -476,9 +479,11 @@ class SpaceMap:
         labels: dict[MapKey, int] = {}
         maps = [labels.setdefault(self.graph.nodes[n].map_key, len(labels)) for n in ids]
         live = {k: not self._ended(k, now_s) for k in labels}
+        held = Counter(maps)
+        thin = [label for key, label in labels.items() if not live[key] and held[label] <= s.thin_map_keyframes]
         views = HeldViews.of(ids, maps, [live[self.graph.nodes[n].map_key] for n in ids],
                              (self.graph.estimate(n) for n in ids))  # fmt: skip
-        covered = redundant(views, s.node_spacing_m, s.node_spacing_deg)
+        covered = redundant(views, s.node_spacing_m, s.node_spacing_deg, thin)
         for node_id in covered:
             node = self.graph.nodes[node_id]
             self._give_up_descriptors(node.map_key, node_id, node.keyframe_id)

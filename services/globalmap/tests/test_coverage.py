@@ -51,3 +51,13 @@ def test_nodes_of_one_map_never_give_each_other_up():
     held = views((5, False, [(1, cam(0.0)), (2, cam(0.01)), (3, cam(0.02))]))
     assert redundant(held, SPACING_M, SPACING_DEG) == []
     assert redundant(views(), SPACING_M, SPACING_DEG) == []
+
+
+def test_a_thin_ended_map_gives_up_views_held_within_twice_the_spacing_and_keeps_unique_ones():
+    newer = (1, True, [(10, cam(0.0)), (11, cam(1.0))])
+    # ended map 0: a view 0.2 m from one the live map holds, one 15 degrees off another, one 0.5 m from any
+    old = (0, False, [(1, cam(0.2)), (2, cam(1.0, tilt_deg=15.0)), (3, cam(2.5))])
+    assert redundant(views(old, newer), SPACING_M, SPACING_DEG) == []
+    assert sorted(redundant(views(old, newer), SPACING_M, SPACING_DEG, thin_maps=[0])) == [1, 2]
+    # only the thin maps look wider: the live map's views are kept whatever the list says
+    assert sorted(redundant(views(old, newer), SPACING_M, SPACING_DEG, thin_maps=[0, 1])) == [1, 2]
