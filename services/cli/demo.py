@@ -1,16 +1,16 @@
 """``arcoord demo``: two phones in one space through the real-time stack end to end, printing what it measured.
 
-On an embedded default: an ORB vocabulary trained on rendered views (built once, cached), two 20 s handheld
-walks in one rendered room (the second starting 2 s after the first; rendered once, cached), then the local stack
+On an embedded default: an ORB vocabulary trained on rendered views (built once, cached), two 20 s handheld walks
+in one rendered room (the second starting 2 s after the first; rendered once, cached), then the local stack
 (in-process Zenoh router, gateway, orchestrator API) with both devices registered in one space: per device its
 decoder, engines (``--engines``, vio by default) and selector, and the space's global map, each a process of its
-own, on an authenticated bus by default (mutual TLS on every link, a router ruled for each device and for
-the space: ``--bus``). Both simulated phones stream H.264 and IMU in real time and get their poses back,
-placed in the space's frame once the global map has aligned them; each hosts an anchor 1.5 m ahead of its
-camera a second after it is placed, and shows the other's. Printed: latency per stage (p50/p95/p99), end to end, CPU per frame per service,
-each returned trajectory's ATE against the exact ground truth, then per device its time from first overlap to
-alignment, its alignment error and the world error of the anchor the other hosted. Everything started is
-stopped before it returns.
+own, on an authenticated bus by default (mutual TLS on every link, a router ruled for each device and for the
+space: ``--bus``). Both simulated phones stream H.264 and IMU in real time and get their poses back, placed in the
+space's frame once the global map has aligned them; each hosts an anchor 1.5 m ahead of its camera a second after
+it is placed, and shows the other's. Printed: latency per stage (p50/p95/p99), end to end, CPU per frame per
+service, each returned trajectory's ATE against the exact ground truth, then per device its time from first overlap
+to alignment, its alignment error and the world error of the anchor the other hosted. Everything started is stopped
+before it returns.
 """
 
 from __future__ import annotations

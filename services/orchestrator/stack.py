@@ -238,7 +238,7 @@ class LocalStack:
 
     def observer_bus(self) -> BusSettings:
         """Bus settings for a benchmark's own listener on this stack: on a TLS bus, with a certificate of the
-        observer role (read only: keyframes, engine poses, alignments)."""
+        observer role (read only: keyframes, engine and selected poses, alignments)."""
         return client_settings(self.router, **(self._issue(busacl.OBSERVER) if self.bus_tls else {}))
 
     @property
