@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 DATA   ?= data
 
-.PHONY: setup demo test proto suite vocab models up bench fuzz clean
+.PHONY: setup demo test kube proto suite vocab models up bench fuzz clean images
 
 $(STAMP): pyproject.toml requirements.txt
 	$(PYTHON) -m venv $(VENV)
@@ -21,8 +21,13 @@ setup: $(STAMP)
 demo: setup
 	$(BIN)/arcoord demo --out $(DATA)/demo --vocabulary $(DATA)/orb_vocabulary.txt --cache $(DATA)/sequences
 
-test: setup
+test: setup kube
 	$(BIN)/python -m pytest -q
+
+# kube-apiserver, kube-scheduler and kube-controller-manager built from Debian's source, and Debian's etcd, for the
+# tests of the kubernetes backend and the chart (tests/k8s); cached in ~/.cache/arcoord, about 6 minutes the first time.
+kube:
+	bash tests/k8s/build-control-plane.sh
 
 # Coverage-guided fuzzing of every parser an outsider reaches, the full run (results/fuzz.json; `make test`
 # runs a short one).
@@ -55,6 +60,28 @@ models: suite
 # An ORB vocabulary for ORB-SLAM3, trained on views the renderer makes (none can be downloaded).
 vocab: setup
 	$(BIN)/arcoord vocab build --rendered 240 --out $(DATA)/orb_vocabulary.txt
+
+# Every image arcoord builds (each services/**/Dockerfile) after their shared base (deploy/base.Dockerfile), named as
+# the chart and compose name them: $(REGISTRY)arcoord/<name>:$(TAG), <name> the Dockerfile's folder under services/
+# (engines/vio: engine-vio). E.g. `make images REGISTRY=registry.example.com/ TAG=dev` (REGISTRY ends with "/",
+# like the chart's global.imageRegistry); the tag defaults to the chart's appVersion, the images' default tag.
+# Each image builds FROM the base just built (--build-arg BASE_IMAGE), whatever REGISTRY and TAG are.
+REGISTRY ?=
+TAG      ?= $(shell sed -n 's/^appVersion: *"*\([^"]*\)"*$$/\1/p' helm/arcoord/Chart.yaml)
+DOCKER   ?= docker
+IMAGE_DOCKERFILES := $(sort $(shell find services -name Dockerfile -not -path '*/tests/*'))
+image_name = $(subst engines-,engine-,$(subst /,-,$(patsubst services/%/Dockerfile,%,$(1))))
+BASE_IMAGE = $(REGISTRY)arcoord/base:$(TAG)
+define build_image
+	$(DOCKER) build -f $(1) --build-arg BASE_IMAGE=$(BASE_IMAGE) -t $(REGISTRY)arcoord/$(call image_name,$(1)):$(TAG) .
+
+endef
+images:
+	@command -v $(DOCKER) >/dev/null 2>&1 || { \
+		echo "make images: '$(DOCKER)' not found: install Docker (https://docs.docker.com/engine/install/)," \
+			"or name another client with DOCKER=..." >&2; exit 1; }
+	$(DOCKER) build -f deploy/base.Dockerfile -t $(BASE_IMAGE) .
+	$(foreach f,$(IMAGE_DOCKERFILES),$(call build_image,$(f)))
 
 clean:
 	rm -rf $(VENV) $(DATA)/demo .pytest_cache

@@ -37,6 +37,10 @@
 # so vio and direct are given their own; in the chart's pod vio is engine 2, 7812 / 9112, and direct engine 3,
 # 7813 / 9113), gateway metrics 9100, orchestrator metrics 9104. An authenticated bus (mutual TLS and access
 # rules): deploy/bus-tls.compose.yml, on top of this file.
+#
+# Images: each arcoord image builds FROM the shared base arcoord/base (deploy/base.Dockerfile), which the build-only
+# service `base` builds; every other build names it (service:base), so compose builds it first, also when the build
+# is asked for one service only (`docker compose build gateway`).
 
 name: arcoord
 
@@ -65,6 +69,15 @@ x-tls-env: &tls-env
   ARCOORD_TLS_CERT: ${ARCOORD_TLS_DIR:+/run/arcoord/tls/tls.crt}
   ARCOORD_TLS_KEY: ${ARCOORD_TLS_DIR:+/run/arcoord/tls/tls.key}
 
+# The build of every arcoord image: from the repository root, FROM the image of the service `base` (the named context
+# arcoord-base, which the Dockerfiles' ARG BASE_IMAGE is set to).
+x-build: &build
+  context: .
+  additional_contexts:
+    arcoord-base: service:base
+  args:
+    BASE_IMAGE: arcoord-base
+
 x-after-zenoh: &after-zenoh
   zenoh:
     condition: service_healthy
@@ -87,9 +100,18 @@ services:
       retries: 5
     restart: unless-stopped
 
-  gateway:
+  # Build only: the base image of every image below. Its profile is never needed: the builds that name it enable it,
+  # and `docker compose up` starts no container of it.
+  base:
+    profiles: ["base"]
     build:
       context: .
+      dockerfile: deploy/base.Dockerfile
+    image: ${ARCOORD_REGISTRY:-arcoord}/base:${ARCOORD_TAG:-0.1.0}
+
+  gateway:
+    build:
+      <<: *build
       dockerfile: services/gateway/Dockerfile
     image: ${ARCOORD_REGISTRY:-arcoord}/gateway:${ARCOORD_TAG:-0.1.0}
     environment:
@@ -118,7 +140,7 @@ services:
   # The static pipeline of $ARCOORD_SPACE/$ARCOORD_DEVICE.
   decoder:
     build:
-      context: .
+      <<: *build
       dockerfile: services/decoder/Dockerfile
     image: ${ARCOORD_REGISTRY:-arcoord}/decoder:${ARCOORD_TAG:-0.1.0}
     environment:
@@ -133,7 +155,7 @@ services:
 
   engine-orbslam3:
     build:
-      context: .
+      <<: *build
       dockerfile: services/engines/orbslam3/Dockerfile
     image: ${ARCOORD_REGISTRY:-arcoord}/engine-orbslam3:${ARCOORD_TAG:-0.1.0}
     environment:
@@ -150,7 +172,7 @@ services:
   # Apache-2.0 (gtsam, OpenCV): no vocabulary, no GPL code.
   engine-vio:
     build:
-      context: .
+      <<: *build
       dockerfile: services/engines/vio/Dockerfile
     image: ${ARCOORD_REGISTRY:-arcoord}/engine-vio:${ARCOORD_TAG:-0.1.0}
     environment:
@@ -169,7 +191,7 @@ services:
   engine-direct:
     profiles: ["direct"]
     build:
-      context: .
+      <<: *build
       dockerfile: services/engines/direct/Dockerfile
     image: ${ARCOORD_REGISTRY:-arcoord}/engine-direct:${ARCOORD_TAG:-0.1.0}
     environment:
@@ -184,7 +206,7 @@ services:
 
   selector:
     build:
-      context: .
+      <<: *build
       dockerfile: services/selector/Dockerfile
     image: ${ARCOORD_REGISTRY:-arcoord}/selector:${ARCOORD_TAG:-0.1.0}
     environment:
@@ -207,7 +229,7 @@ services:
   # and keeps its anchors, in its store on the volume globalmap-data (encrypted with $ARCOORD_STORE_KEY when set).
   globalmap:
     build:
-      context: .
+      <<: *build
       dockerfile: services/globalmap/Dockerfile
     image: ${ARCOORD_REGISTRY:-arcoord}/globalmap:${ARCOORD_TAG:-0.1.0}
     environment:
@@ -229,7 +251,7 @@ services:
 
   orchestrator:
     build:
-      context: .
+      <<: *build
       dockerfile: services/orchestrator/Dockerfile
     image: ${ARCOORD_REGISTRY:-arcoord}/orchestrator:${ARCOORD_TAG:-0.1.0}
     environment:
@@ -302,7 +324,7 @@ services:
   device:
     profiles: ["sim"]
     build:
-      context: .
+      <<: *build
       dockerfile: services/device/Dockerfile
     image: ${ARCOORD_REGISTRY:-arcoord}/device:${ARCOORD_TAG:-0.1.0}
     network_mode: host

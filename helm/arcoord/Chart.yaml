@@ -6,8 +6,9 @@ description: >-
 type: application
 version: 0.1.0
 appVersion: "0.1.0"
-# gRPC readiness probes (the per-device services' grpc.health.v1) are GA since Kubernetes 1.27.
-kubeVersion: ">=1.27.0-0"
+# From 1.20 (API versions and probes chosen by what the cluster serves: gRPC probes from 1.24, the images' health
+# check before).
+kubeVersion: ">=1.20.0-0"
 keywords: [augmented-reality, slam, edge, zenoh]
 annotations:
   # The chart and the images it names by default are Apache-2.0 (the vio engine image arcoord/engine-vio too),

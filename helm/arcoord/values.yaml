@@ -57,6 +57,14 @@ zenoh:
     tag: "1.10.2"  # the router of the eclipse-zenoh Python binding arcoord pins
   tier: edge
   port: 7447
+  # The routers of the other clusters this release's devices and spaces span (placement across clusters:
+  # ARCOORD_KUBERNETES__CLUSTERS), e.g. ["tcp/zenoh.cloud.example.com:7447"]: this router links to each, so a
+  # device's keyframes reach its space's global map wherever each runs. Those routers must be reachable
+  # (zenoh.service.type LoadBalancer on their side, and the NetworkPolicy's networkPolicy.extraEgress here).
+  connect: []
+  service:
+    type: ClusterIP
+    annotations: {}
   resources:
     requests: {cpu: 100m, memory: 64Mi}
     limits: {cpu: "1", memory: 256Mi}
@@ -67,6 +75,77 @@ zenoh:
 # then says what devices are told, e.g. wss behind a TLS-terminating proxy).
 tls:
   secretName: ""
+
+# The orchestrator's device API (registration, admin, /docs) through an Ingress, for devices and admins outside
+# the cluster (templates/ingress.yaml). host "" answers every host name. TLS at the Ingress: ingress.tls (the
+# Ingress's own list of {secretName, hosts}) when given, else tls.secretName for host. With tls.secretName the
+# orchestrator itself serves HTTPS: tell the controller, e.g. nginx.ingress.kubernetes.io/backend-protocol: HTTPS.
+ingress:
+  enabled: false
+  className: ""
+  host: ""
+  path: /
+  pathType: Prefix
+  annotations: {}
+  tls: []
+
+# NetworkPolicies (templates/networkpolicy.yaml): every pod of the release (the orchestrator's pipeline and global
+# map pods too) refuses what it does not need. Ingress: the gateway's UDP and WebSocket ports and the orchestrator's
+# API from anywhere; the Zenoh router from the release's pods; the pipeline pods' and global maps' gRPC from the
+# orchestrator; metrics ports from metricsFrom. Egress: DNS, the Zenoh router, and for the orchestrator its gRPC to
+# pipeline pods and global maps and the Kubernetes API. Enforced only by a network plugin that implements
+# NetworkPolicy (Calico, Cilium, kube-router as in k3s, ...).
+networkPolicy:
+  enabled: true
+  # Who may scrape the metrics ports (Prometheus): NetworkPolicyPeers, by default every pod of the namespace named
+  # monitoring (Kubernetes labels each namespace with its name). A list, so that yours replaces it whole, e.g.
+  # [{namespaceSelector: {matchLabels: {team: obs}}, podSelector: {matchLabels: {app.kubernetes.io/name: prometheus}}}];
+  # [{namespaceSelector: {}}] is every namespace, [] no one.
+  metricsFrom:
+    - namespaceSelector:
+        matchLabels:
+          kubernetes.io/metadata.name: monitoring
+  # false leaves egress open (only ingress is restricted).
+  restrictEgress: true
+  # Where names are resolved: port 53 (UDP and TCP) of these NetworkPolicyPeers; [] = any address (the cluster
+  # DNS, or NodeLocal DNSCache's link-local one), e.g. [{namespaceSelector: {}, podSelector: {matchLabels: {k8s-app: kube-dns}}}].
+  dnsPeers: []
+  # The Kubernetes API the orchestrator creates pipeline pods with: 443 is the kubernetes Service's port, 6443 the
+  # API server's own (what most CNIs see once the Service address is translated). Narrow cidrs to the control
+  # plane's addresses where they are known.
+  kubernetesApi:
+    cidrs: [0.0.0.0/0]
+    ports: [443, 6443]
+  # More egress rules (NetworkPolicyEgressRule) for every pod of the release, e.g. to an OpenTelemetry collector.
+  extraEgress: []
+  # The routers of other clusters that link to this one (their zenoh.connect): NetworkPolicyPeers, e.g.
+  # [{ipBlock: {cidr: 203.0.113.0/24}}]; [] = only the release's pods reach the router.
+  zenohPeers: []
+
+# PodDisruptionBudgets (templates/pdb.yaml): how many pods of each component a voluntary disruption (a node
+# drain, a cluster upgrade) may take at once. Each takes maxUnavailable, or minAvailable when that is set (a
+# number or a percentage such as "50%"). The router and the orchestrator run one pod each: maxUnavailable 1 lets a
+# drain move them (a short outage, devices reconnect); minAvailable 1 makes every drain wait for you instead.
+podDisruptionBudget:
+  enabled: true
+  gateway:
+    maxUnavailable: 1
+  zenoh:
+    maxUnavailable: 1
+  orchestrator:
+    maxUnavailable: 1
+
+# A Prometheus Operator ServiceMonitor (monitoring.coreos.com/v1, its CRD must exist) for the gateway's and the
+# orchestrator's metrics, through the Services <release>-arcoord-<component>-metrics rendered with it. Off,
+# Prometheus finds every pod by its prometheus.io/* annotations (deploy/prometheus/kubernetes.yml).
+serviceMonitor:
+  enabled: false
+  # The namespace of the ServiceMonitor ("" = the release's); it scrapes the release's namespace either way.
+  namespace: ""
+  # Labels your Prometheus selects ServiceMonitors by, e.g. release: kube-prometheus-stack.
+  labels: {}
+  interval: 30s
+  scrapeTimeout: 10s
 
 gateway:
   image:
@@ -107,6 +186,11 @@ orchestrator:
   # Where device pipelines run: kubernetes (pods in this namespace, from the pipeline template).
   backend: kubernetes
   maxDevices: 16
+  # Placement across clusters: the name of a Secret holding clusters.yaml (a list: name, kind edge or cloud,
+  # rtt_ms, capacity {cpu_m, memory_mib, max_devices}, api_url, token_file, ca_file, namespace; see
+  # arcoord.orchestrator.placement) and the token and CA files it names, under /etc/arcoord/clusters/. Empty: this
+  # cluster alone, through the orchestrator's ServiceAccount, as pipeline.tier.
+  clustersSecret: ""
   service:
     type: ClusterIP
     annotations: {}
@@ -114,21 +198,21 @@ orchestrator:
     requests: {cpu: 100m, memory: 128Mi}
     limits: {cpu: "1", memory: 512Mi}
 
-# The global map: one StatefulSet per space listed (space ids as devices register them; here they also name
-# Kubernetes objects, so lowercase letters, digits and '-'). It places every device of its space in one frame and
-# keeps the space's anchors (at most maxAnchors live, 10000 at most; anchorTtlS the lifetime of one hosted without
-# one), its state in an SQLite file on a PersistentVolumeClaim of storage.size, encrypted with the store key.
-# On the edge tier: the devices of a space are near it, and so are their keyframes.
+# The global map: one pod per space, which the orchestrator starts when the space is created (by its first device's
+# registration, or POST /v1/spaces) and deletes with it, from the template this chart renders into the ConfigMap
+# <release>-arcoord-pipeline. It places every device of its space in one frame and keeps the space's anchors (the
+# space's quotas: at most 10000 live), its state in an SQLite file on a PersistentVolumeClaim of storage.size per
+# space (kept when the pod goes, deleted with the space), encrypted with the store key. On the edge tier: the
+# devices of a space are near it, and so are their keyframes.
 globalmap:
   image:
     repository: arcoord/globalmap
     tag: ""
   tier: edge
-  spaces: [demo]
   maxKeyframesPerMap: 2000
-  maxAnchors: 10000
-  anchorTtlS: 604800
   storage:
+    # false: an emptyDir (a space's map is lost with its pod), for clusters without a storage provisioner
+    persistent: true
     size: 2Gi
     storageClassName: ""
   grpcPort: 7803

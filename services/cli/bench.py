@@ -49,11 +49,15 @@ def add_parser(subparsers) -> None:
     from arcoord.cli.accuracy import add_parser as add_accuracy
     from arcoord.cli.coordination import add_parser as add_coordination
     from arcoord.cli.globalmap_bench import add_parser as add_globalmap
+    from arcoord.cli.kube_bench import add_parser as add_kubernetes
+    from arcoord.cli.placement_bench import add_parser as add_placement
     from arcoord.cli.soak import add_parser as add_soak
 
     add_accuracy(sub)
     add_coordination(sub)
     add_globalmap(sub)
+    add_kubernetes(sub)
+    add_placement(sub)
     add_soak(sub)
 
 

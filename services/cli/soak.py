@@ -196,7 +196,7 @@ class HostileTraffic:
         with httpx.Client(base_url=self.api_url, timeout=10.0) as client:
             for _ in self._paced(0.05):
                 with contextlib.suppress(httpx.HTTPError):
-                    client.post("/v1/devices", content=body, headers={"content-type": "application/json"})
+                    client.post("/v1/devices?wait=true", content=body, headers={"content-type": "application/json"})
                     self.sent["rest_anonymous"] += 1
 
 

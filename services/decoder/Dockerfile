@@ -2,30 +2,27 @@
 # arcoord decoder (one per device): H.264 access units to gray frames with their IMU slice and blur metric.
 #   docker build -f services/decoder/Dockerfile -t arcoord/decoder .      (from the repository root)
 
+# The shared base (deploy/base.Dockerfile: Python, base.txt, healthcheck.py, user 10001), built first: `make images`
+# and compose pass theirs; by hand, tag it as this default (the chart's appVersion).
+ARG BASE_IMAGE=arcoord/base:0.1.0
+
 FROM python:3.11-slim-bookworm AS wheel
 WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY services/ services/
 RUN pip wheel --no-cache-dir --no-deps --wheel-dir /wheels .
 
-FROM python:3.11-slim-bookworm
+FROM ${BASE_IMAGE}
 LABEL org.opencontainers.image.title="arcoord-decoder" \
       org.opencontainers.image.description="arcoord decoder: a device's H.264 video to frames on the Zenoh bus" \
       org.opencontainers.image.licenses="Apache-2.0" \
       org.opencontainers.image.vendor="arcoord"
-ENV PYTHONDONTWRITEBYTECODE=1 \
-    PYTHONUNBUFFERED=1 \
-    PIP_DISABLE_PIP_VERSION_CHECK=1
-COPY deploy/requirements/base.txt deploy/requirements/video.txt /tmp/requirements/
-RUN pip install --no-cache-dir -r /tmp/requirements/base.txt -r /tmp/requirements/video.txt \
-    && rm -rf /tmp/requirements
+USER 0:0
+COPY deploy/requirements/video.txt /tmp/requirements/
+RUN pip install --no-cache-dir -r /tmp/requirements/video.txt && rm -rf /tmp/requirements
 COPY --from=wheel /wheels/ /tmp/wheels/
 RUN pip install --no-cache-dir --no-deps /tmp/wheels/arcoord-*.whl && rm -rf /tmp/wheels
-COPY deploy/healthcheck.py /opt/arcoord/healthcheck.py
-RUN groupadd --gid 10001 arcoord \
-    && useradd --no-log-init --create-home --uid 10001 --gid arcoord --shell /usr/sbin/nologin arcoord
 USER 10001:10001
-WORKDIR /home/arcoord
 # ARCOORD_SPACE and ARCOORD_DEVICE name the device served: the orchestrator (or compose) sets them.
 ENV ARCOORD_HOST=0.0.0.0 \
     ARCOORD_GRPC_PORT=7801 \

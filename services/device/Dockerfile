@@ -5,34 +5,33 @@
 # `docker run --entrypoint arcoord arcoord/device dataset synth ...` makes sequences too.
 #   docker build -f services/device/Dockerfile -t arcoord/device .        (from the repository root)
 
+# The shared base (deploy/base.Dockerfile: Python, base.txt, healthcheck.py, user 10001), built first: `make images`
+# and compose pass theirs; by hand, tag it as this default (the chart's appVersion).
+ARG BASE_IMAGE=arcoord/base:0.1.0
+
 FROM python:3.11-slim-bookworm AS wheel
 WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY services/ services/
 RUN pip wheel --no-cache-dir --no-deps --wheel-dir /wheels .
 
-FROM python:3.11-slim-bookworm
+FROM ${BASE_IMAGE}
 LABEL org.opencontainers.image.title="arcoord-device" \
       org.opencontainers.image.description="arcoord device simulator: streams a sequence like a phone, records its poses" \
       org.opencontainers.image.licenses="Apache-2.0" \
       org.opencontainers.image.vendor="arcoord"
+USER 0:0
 RUN apt-get update \
     && apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 \
     && rm -rf /var/lib/apt/lists/*
-ENV PYTHONDONTWRITEBYTECODE=1 \
-    PYTHONUNBUFFERED=1 \
-    PIP_DISABLE_PIP_VERSION_CHECK=1 \
-    MPLCONFIGDIR=/tmp/matplotlib
-COPY deploy/requirements/base.txt deploy/requirements/api.txt deploy/requirements/video.txt \
-     deploy/requirements/synth.txt /tmp/requirements/
-RUN pip install --no-cache-dir -r /tmp/requirements/base.txt -r /tmp/requirements/api.txt \
-        -r /tmp/requirements/video.txt -r /tmp/requirements/synth.txt \
+ENV MPLCONFIGDIR=/tmp/matplotlib
+COPY deploy/requirements/api.txt deploy/requirements/video.txt deploy/requirements/synth.txt /tmp/requirements/
+RUN pip install --no-cache-dir -r /tmp/requirements/api.txt -r /tmp/requirements/video.txt \
+        -r /tmp/requirements/synth.txt \
     && rm -rf /tmp/requirements
 COPY --from=wheel /wheels/ /tmp/wheels/
-RUN pip install --no-cache-dir --no-deps /tmp/wheels/arcoord-*.whl && rm -rf /tmp/wheels
-RUN groupadd --gid 10001 arcoord \
-    && useradd --no-log-init --create-home --uid 10001 --gid arcoord --shell /usr/sbin/nologin arcoord \
-    && mkdir -p /data && chown arcoord:arcoord /data
+RUN pip install --no-cache-dir --no-deps /tmp/wheels/arcoord-*.whl && rm -rf /tmp/wheels \
+    && mkdir -p /data && chown 10001:10001 /data
 USER 10001:10001
 # Sequences in, recorded poses out: mount a host folder here.
 WORKDIR /data

@@ -6,24 +6,29 @@
 # at build time from views the project's renderer makes, as the orbslam3 image's does; the runtime stage keeps
 # just the file, at /opt/arcoord/orb_vocabulary.txt (ARCOORD_VOCABULARY). State: ARCOORD_STORE_PATH on a volume.
 
+# The shared base (deploy/base.Dockerfile: Python, base.txt, healthcheck.py, user 10001), built first: `make images`
+# and compose pass theirs; by hand, tag it as this default (the chart's appVersion).
+ARG BASE_IMAGE=arcoord/base:0.1.0
+
 FROM python:3.11-slim-bookworm AS wheel
 WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY services/ services/
 RUN pip wheel --no-cache-dir --no-deps --wheel-dir /wheels .
 
-FROM python:3.11-slim-bookworm AS runtime-deps
-ENV PYTHONDONTWRITEBYTECODE=1 \
-    PYTHONUNBUFFERED=1 \
-    PIP_DISABLE_PIP_VERSION_CHECK=1
-COPY deploy/requirements/base.txt deploy/requirements/video.txt deploy/requirements/vio.txt \
-     deploy/requirements/globalmap.txt /tmp/requirements/
-RUN pip install --no-cache-dir -r /tmp/requirements/base.txt -r /tmp/requirements/video.txt \
-        -r /tmp/requirements/vio.txt -r /tmp/requirements/globalmap.txt \
+FROM ${BASE_IMAGE} AS runtime-deps
+USER 0:0
+COPY deploy/requirements/video.txt deploy/requirements/vio.txt deploy/requirements/globalmap.txt /tmp/requirements/
+RUN pip install --no-cache-dir -r /tmp/requirements/video.txt -r /tmp/requirements/vio.txt \
+        -r /tmp/requirements/globalmap.txt \
     && rm -rf /tmp/requirements
+USER 10001:10001
 
 # Build stage only: train the ORB vocabulary (EGL + Mesa llvmpipe for the renderer, the CLI's packages).
 FROM runtime-deps AS vocabulary
+# Root to its end (DL3002): no container runs this stage, the image takes only its vocabulary file.
+# hadolint ignore=DL3002
+USER 0:0
 RUN apt-get update \
     && apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 \
     && rm -rf /var/lib/apt/lists/*
@@ -40,14 +45,11 @@ LABEL org.opencontainers.image.title="arcoord-globalmap" \
       org.opencontainers.image.description="arcoord global map: every device of a space in one frame, and its anchors" \
       org.opencontainers.image.licenses="Apache-2.0" \
       org.opencontainers.image.vendor="arcoord"
+USER 0:0
 COPY --from=wheel /wheels/ /tmp/wheels/
 RUN pip install --no-cache-dir --no-deps /tmp/wheels/arcoord-*.whl && rm -rf /tmp/wheels
-COPY --from=vocabulary /opt/arcoord/orb_vocabulary.txt /opt/arcoord/orb_vocabulary.txt
-COPY deploy/healthcheck.py /opt/arcoord/healthcheck.py
-RUN groupadd --gid 10001 arcoord \
-    && useradd --no-log-init --create-home --uid 10001 --gid arcoord --shell /usr/sbin/nologin arcoord
 USER 10001:10001
-WORKDIR /home/arcoord
+COPY --from=vocabulary /opt/arcoord/orb_vocabulary.txt /opt/arcoord/orb_vocabulary.txt
 # ARCOORD_SPACE is set per space (one global map each); ARCOORD_MAX_KEYFRAMES_PER_MAP bounds each map (2000).
 ENV ARCOORD_HOST=0.0.0.0 \
     ARCOORD_VOCABULARY=/opt/arcoord/orb_vocabulary.txt \

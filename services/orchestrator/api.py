@@ -98,6 +98,11 @@ class RegisterIn(BaseModel):
         "default: the orchestrator's",
     )
     video: VideoIn
+    latency_budget_ms: float | None = Field(
+        default=None, gt=0, le=10_000,
+        description="end-to-end budget of a frame (ms): placement puts the device on a cluster whose round trip plus "
+        "its engines' processing fits; default: the orchestrator's",
+    )
 
     @field_validator("device")
     @classmethod
@@ -137,6 +142,7 @@ class RegisterIn(BaseModel):
             DeviceCalibration.from_dict(self.calibration),
             VideoSpec(v.width, v.height, v.rate_hz, v.codec),
             self.engines or default_preset,
+            self.latency_budget_ms,
         )
 
 
@@ -241,6 +247,15 @@ class RegisterOut(BaseModel):
     ws_url: str
     expires_at: datetime
     services: list[ServiceOut]
+    state: str = Field(description="starting (202: its services start in the background) or running (201)")
+    status_url: str = Field(description="its status (GET): the admin token, or the device's own token above")
+
+
+class PlacementOut(BaseModel):
+    cluster: str
+    kind: str = Field(description="edge | cloud")
+    reason: str = Field(description="why this cluster")
+    node: str = Field(description="the node its cluster's scheduler bound it to")
 
 
 class DeviceOut(BaseModel):
@@ -252,6 +267,9 @@ class DeviceOut(BaseModel):
     registered_at: datetime
     expires_at: datetime
     services: list[ServiceOut]
+    placement: PlacementOut | None = Field(default=None, description="where the backend placed it (Kubernetes)")
+    events: list[str] = Field(default_factory=list, description="what happened to it since (a pod created again)")
+    error: str | None = Field(default=None, description="why it failed to start (state failed)")
 
 
 class DeviceDetailOut(DeviceOut):
@@ -365,6 +383,9 @@ def _device_out(registration: Registration, handle: DeviceHandle) -> dict:
         registered_at=_time(registration.registered_at),
         expires_at=_time(registration.expires_at),
         services=[ServiceOut.of(s) for s in handle.services],
+        placement=PlacementOut(**vars(handle.placement)) if handle.placement is not None else None,
+        events=handle.events,
+        error=handle.error,
     )
 
 
@@ -421,6 +442,8 @@ def require_admin(
 ) -> None:
     if not settings.admin_token or getattr(request.state, "app_key", None) is not None:
         return  # open, or an application key the gate admitted for the one request it may make
+    if getattr(request.state, "device", None) is not None:
+        return  # a device's own token, for its own status (the gate checked both)
     given = credentials.credentials if credentials is not None else ""
     if not hmac.compare_digest(given.encode(), settings.admin_token.encode()):
         raise HTTPException(
@@ -441,30 +464,41 @@ v1 = APIRouter(
 
 @v1.post(
     "/devices",
-    status_code=status.HTTP_201_CREATED,
+    status_code=status.HTTP_202_ACCEPTED,
     response_model=RegisterOut,
-    responses=_errors(
-        e403="its space holds its quota of devices, or this orchestrator does not serve that device, its space, or "
-        "not with those engines (static backend)",
-        e404="its space was deleted while the device was being started",
-        e409="the device is already registered",
-        e503="no capacity, or its services (or its space's global map) could not be started (the detail says why; "
-        "nothing of the device is left running)",
-    ),
+    responses={
+        201: {"model": RegisterOut, "description": "with ?wait=true: admitted, and every service serving"},
+        **_errors(
+            e403="its space holds its quota of devices, or this orchestrator does not serve that device, its space, "
+            "or not with those engines (static backend)",
+            e404="its space was deleted while the device was being started (?wait=true)",
+            e409="the device is already registered",
+            e503="no capacity now (Retry-After says when to ask again, when known), or with ?wait=true its services "
+            "(or its space's global map) could not be started (the detail says why; nothing of the device is left "
+            "running)",
+        ),
+    },
 )
-def register_device(body: RegisterIn, registry: Registry, settings: Settings, request: Request) -> RegisterOut:
-    """Admit a device: start its decoder, engines and selector, and issue its gateway session. A space that does
-    not exist is created first, with the default quotas (and its global map started).
+def register_device(body: RegisterIn, registry: Registry, settings: Settings, request: Request, response: Response,
+                    wait: bool = False) -> RegisterOut:  # fmt: skip
+    """Admit a device and issue its gateway session; start its decoder, engines and selector (and its space's
+    global map, creating a space that does not exist with the default quotas).
 
-    With an application key instead of the admin token, only a device of the key's space (which exists).
-    Returns once every service reports SERVING (up to ARCOORD_START_TIMEOUT_S).
+    Answers 202 at once, the services starting: ``status_url`` (GET, with the admin token or the device's own token)
+    says ``starting``, then ``running``, or ``failed`` with the reason. With ``?wait=true``, answers 201 once every
+    service reports SERVING (up to ARCOORD_START_TIMEOUT_S), or the error that stopped them. With an application key
+    instead of the admin token, only a device of the key's space (which exists).
     """
     key = getattr(request.state, "app_key", None)
     if key is not None and body.space != key.space:
         APP_KEY_REFUSED.inc()
         raise HTTPException(status.HTTP_403_FORBIDDEN, f"application key {key.key_id} registers devices of space "
                                                        f"{key.space} only")  # fmt: skip
-    admission = registry.register(body.spec(settings.default_engines))
+    admission = registry.register(body.spec(settings.default_engines), wait=wait)
+    status_url = request.app.url_path_for("get_device", space=body.space, device=body.device)
+    response.headers["Location"] = status_url
+    if wait:
+        response.status_code = status.HTTP_201_CREATED
     return RegisterOut(
         space=body.space,
         device=body.device,
@@ -475,6 +509,8 @@ def register_device(body: RegisterIn, registry: Registry, settings: Settings, re
         ws_url=settings.gateway_ws_url,
         expires_at=_time(admission.registration.expires_at),
         services=[ServiceOut.of(s) for s in admission.handle.services],
+        state=admission.handle.state,
+        status_url=status_url,
     )
 
 
@@ -768,7 +804,9 @@ def _error_status(exc: Exception) -> int:
 
 
 async def _arcoord_error(request: Request, exc: Exception) -> JSONResponse:
-    return JSONResponse({"detail": str(exc)}, status_code=_error_status(exc))
+    retry_after_s = getattr(exc, "retry_after_s", None)
+    headers = {"Retry-After": str(max(1, math.ceil(retry_after_s)))} if retry_after_s is not None else None
+    return JSONResponse({"detail": str(exc)}, status_code=_error_status(exc), headers=headers)
 
 
 def _json_safe(value):
@@ -809,7 +847,8 @@ def create_app(settings: OrchestratorSettings, registry: DeviceRegistry) -> Fast
     app.state.registry = registry
     app.add_middleware(AdminGate, admin_token=settings.admin_token, max_body_bytes=settings.api_max_body_bytes,
                        app_key=registry.app_key, rate=RateLimit(settings.app_key_registrations_per_minute,
-                                                                settings.app_key_burst))  # fmt: skip
+                                                                settings.app_key_burst),
+                       device_session=registry.is_current_session)  # fmt: skip
     app.include_router(v1)
     app.include_router(spaces)
     app.include_router(anchors)

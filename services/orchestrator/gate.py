@@ -49,6 +49,16 @@ def content_length(headers: list[tuple[bytes, bytes]]) -> int | None:
 
 # The one request an application key may make: register a device (of its space: the route checks).
 APP_KEY_REQUEST = ("POST", "/v1/devices")
+# What a device's own token may ask: its status (the registration's status_url), /v1/devices/<space>/<device>.
+DEVICE_STATUS_PREFIX = "/v1/devices/"
+
+
+def device_of_status_path(path: str) -> tuple[str, str] | None:
+    """(space, device) of a status path, or None."""
+    if not path.startswith(DEVICE_STATUS_PREFIX):
+        return None
+    parts = path[len(DEVICE_STATUS_PREFIX) :].split("/")
+    return (parts[0], parts[1]) if len(parts) == 2 and all(parts) else None
 
 
 class AdminGate:
@@ -57,14 +67,17 @@ class AdminGate:
 
     ``app_key`` (the text of a bearer token: the live application key it is, or None) admits ``APP_KEY_REQUEST``
     with a key instead of the admin token, at most as often as ``rate`` lets that key (429); the key is handed to
-    the route as ``request.state.app_key``."""
+    the route as ``request.state.app_key``. ``device_session`` (a bearer token, space, device: whether it is that
+    device's current session) admits a device's GET of its own status with its token."""
 
-    def __init__(self, app, admin_token: str, max_body_bytes: int, app_key=None, rate: RateLimit | None = None):
+    def __init__(self, app, admin_token: str, max_body_bytes: int, app_key=None, rate: RateLimit | None = None,
+                 device_session=None):  # fmt: skip
         self.app = app
         self._token = admin_token.encode()
         self._max = int(max_body_bytes)
         self._app_key = app_key
         self._rate = rate
+        self._device_session = device_session
         self._warn = RateLimitedLog(log)
 
     async def __call__(self, scope, receive, send) -> None:
@@ -74,7 +87,9 @@ class AdminGate:
         headers = scope.get("headers", [])
         if self._token and scope["path"] not in OPEN_PATHS:
             given = bearer_token(headers) or b""
-            if not hmac.compare_digest(given, self._token):
+            if self._own_status(scope, given):
+                scope.setdefault("state", {})["device"] = device_of_status_path(scope["path"])
+            elif not hmac.compare_digest(given, self._token):
                 key = None
                 if self._app_key is not None and (scope["method"], scope["path"]) == APP_KEY_REQUEST:
                     key = self._app_key(given.decode("ascii", "replace"))
@@ -107,6 +122,13 @@ class AdminGate:
             if not message.get("more_body", False):
                 break
         await self.app(scope, _replay(bytes(body), receive), send)
+
+    def _own_status(self, scope, given: bytes) -> bool:
+        """Whether the request is a device's GET of its own status with its current session's token."""
+        if self._device_session is None or scope["method"] != "GET" or not given:
+            return False
+        device = device_of_status_path(scope["path"])
+        return device is not None and self._device_session(given.decode("ascii", "replace"), *device)
 
     def _too_large(self, what: str) -> str:
         return f"request body too large ({what}; at most {self._max} bytes, ARCOORD_API_MAX_BODY_BYTES)"

@@ -5,13 +5,15 @@ kept in the orchestrator's SQLite store (``<data_dir>/orchestrator.sqlite``): ``
 global maps of the recorded ones again after a restart. A device's registration creates its space with the
 default quotas when it does not exist, and is refused (``QuotaError``) when the space holds its quota of devices.
 
-A registration reserves the device id, starts its services on the backend, and issues the session
-(id, token, key) the device presents to the gateway. The token is a JWT the gateway verifies with the
-shared secret; the session key is derived from the secret and the session id, never stored. The session id
-of each device's current registration is announced on the bus (``AdmissionBoard``): gateways admit no other
-token of the device, so a token stops working when its device is unregistered or registered again.
-Registrations are not stored: a device registers again after an orchestrator restart (its services ended
-with it, and the restarted orchestrator admits none of the old tokens).
+A registration reserves the device id, issues the session (id, token, key) the device presents to the gateway, and
+starts its services on the backend: in the background (``register(spec, wait=False)``: the API's 202, the device's
+status ``starting`` until they serve, ``failed`` with the reason if they do not), or before it returns. The token is
+a JWT the gateway verifies with the shared secret; the session key is derived from the secret and the session id,
+never stored. The session id of each device's current registration is announced on the bus (``AdmissionBoard``):
+gateways admit no other token of the device, so a token stops working when its device is unregistered or registered
+again. A backend that keeps its devices beyond the orchestrator (Kubernetes: the cluster holds each registration and
+its session) hands them back to a restarted orchestrator (``restore_devices``), which admits their sessions again;
+with the others a device registers again after a restart (its services ended with the orchestrator).
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from arcoord.orchestrator.backends.base import (
     ServiceNotServingError,
     ServiceState,
     ServiceStatus,
+    SessionRecord,
     SpaceExistsError,
     SpaceHandle,
     UnknownDeviceError,
@@ -67,6 +70,7 @@ FORGET_FAILURES = Counter(
     "Unregistered devices their space's global map could not be asked to forget",
 )
 RESTORE_WORKERS = 4  # global maps started side by side when the orchestrator starts again
+FAILURE_TTL_S = 600.0  # a failed registration's reason is shown this long (or until the device registers again)
 
 
 @dataclass(frozen=True)
@@ -75,6 +79,15 @@ class Registration:
     session_id: int
     registered_at: float  # Unix seconds
     expires_at: float  # Unix seconds: the token's exp
+
+
+@dataclass(frozen=True)
+class Failure:
+    """Why a registration started in the background did not become a device (kept ``FAILURE_TTL_S``)."""
+
+    registration: Registration
+    error: OrchestratorError
+    at: float  # monotonic seconds
 
 
 @dataclass(frozen=True)
@@ -120,6 +133,9 @@ class DeviceRegistry:
         data_dir = backend.data_dir
         self._records = SpaceRecords(data_dir / STORE_FILE if data_dir is not None else None, settings.store_key)
         self._registrations: dict[DeviceId, Registration] = {}
+        self._starting: dict[DeviceId, Registration] = {}  # started in the background, not serving yet
+        self._cancelled: set[DeviceId] = set()  # unregistered while starting: stopped once started
+        self._failed: dict[DeviceId, Failure] = {}
         self._reserved: set[DeviceId] = set()
         self._admitting: set[DeviceId] = set()  # reserved and within their space's quota, being started
         self._spaces: dict[str, Space] = {}
@@ -136,8 +152,17 @@ class DeviceRegistry:
 
     def restore_spaces(self) -> None:
         """Serve the spaces of the store again (their global maps reopen their stores); one whose global map does
-        not start is kept, shown with the error, and started again by the next registration into it."""
+        not start is kept, shown with the error, and started again by the next registration into it. Spaces the
+        backend still serves (Kubernetes) are taken over as they are."""
         spaces = self._records.load()
+        recorded = {s.space for s in spaces}
+        for handle in self.backend.recorded_spaces():
+            if handle.space not in recorded:
+                spec = handle.spec
+                space = Space(spec.space, spec.max_devices or self._settings.space_max_devices, spec.max_anchors,
+                              spec.anchor_ttl_s, handle.started_at)  # fmt: skip
+                self._records.add(space)
+                spaces.append(space)
         with self._lock:
             self._spaces.update({s.space: s for s in spaces})
         if not spaces:
@@ -147,6 +172,25 @@ class DeviceRegistry:
                 if error is not None:
                     log.error("space %s: its global map did not start again: %s", space.space, error)
         log.info("restored %d spaces from %s", len(spaces), self._records.path or "memory")
+
+    def restore_devices(self) -> int:
+        """Take over the devices the backend still serves with their sessions (their tokens keep working); how
+        many. Called after ``restore_spaces``, which takes over their spaces."""
+        restored = 0
+        for handle in self.backend.list():
+            if handle.session is None:
+                continue
+            session = handle.session
+            registration = Registration(handle.spec, session.session_id, session.registered_at, session.expires_at)
+            with self._lock:
+                if handle.id in self._registrations:
+                    continue
+                self._registrations[handle.id] = registration
+                self._admit(registration)
+            restored += 1
+        if restored:
+            log.info("took over %d devices the backend still serves", restored)
+        return restored
 
     def _start_globalmap(self, space: Space) -> str | None:
         """Start the space's global map; the error, if it did not start (also kept for the API)."""
@@ -336,7 +380,11 @@ class DeviceRegistry:
 
     # -- devices -------------------------------------------------------------------------------------
 
-    def register(self, spec: DeviceSpec) -> Admission:
+    def register(self, spec: DeviceSpec, wait: bool = True) -> Admission:
+        """Admit ``spec``: refuse at once what can be refused at once (a conflict, no room, the space's quota, a
+        device the backend does not serve), issue its session, and start its space (if needed) and its services;
+        with ``wait`` before returning (raising what stopped them), else in the background (the handle says
+        ``starting``; ``get`` shows how it went)."""
         device_id = spec.id
         with self._lock:
             if device_id in self._registrations or device_id in self._reserved:
@@ -346,55 +394,119 @@ class DeviceRegistry:
                 REGISTRATIONS.labels("full").inc()
                 raise CapacityError(f"this orchestrator serves at most {self._settings.max_devices} devices")
             self._reserved.add(device_id)
+            self._failed.pop(device_id, None)
         try:
             try:
                 self.backend.check_device(spec)
-                space = self._ensure_space(spec.space)
             except Exception:
                 REGISTRATIONS.labels("failed").inc()
                 raise
             with self._lock:
-                held = [d for d in (*self._registrations, *self._admitting) if d.space == spec.space]
-                if len(held) >= space.max_devices:
-                    REGISTRATIONS.labels("quota").inc()
-                    raise QuotaError(
-                        f"space {spec.space} holds its quota of {space.max_devices} devices "
-                        f"({', '.join(sorted(d.device for d in held))}): unregister one first"
-                    )
+                self._check_quota(spec, self._spaces.get(spec.space))
                 self._admitting.add(device_id)
             grant = auth.issue_session(
                 self._settings.token_secret, spec.space, spec.device, ttl_s=self._settings.token_ttl_s
             )
+            session = SessionRecord(grant.session_id, time.time(), float(grant.expires_at))
+            registration = Registration(spec, session.session_id, session.registered_at, session.expires_at)
+        except BaseException:
+            self._release(device_id)
+            raise
+        if wait:
             try:
-                handle = self.backend.start_device(spec)
-            except Exception:
-                REGISTRATIONS.labels("failed").inc()
-                raise
-            registration = Registration(spec, grant.session_id, time.time(), float(grant.expires_at))
-            with self._lock:
-                deleted = self._spaces.get(spec.space) is not space
-                if not deleted:
-                    self._registrations[device_id] = registration
-                    self._admit(registration)  # under the lock: an unregistration cannot announce in between
-            if deleted:
-                self.backend.stop_device(device_id)
-                REGISTRATIONS.labels("failed").inc()
-                raise UnknownSpaceError(f"space {spec.space} was deleted while {device_id} started")
-            REGISTRATIONS.labels("admitted").inc()
-            log.info("registered %s (preset %s, session %d)", device_id, spec.preset, grant.session_id)
+                handle = self._start(registration)
+            finally:
+                self._release(device_id)
             return Admission(registration, handle, grant.token, grant.session_key)
-        finally:
+        with self._lock:
+            self._starting[device_id] = registration
+        threading.Thread(target=self._start_in_background, args=(registration,), name=f"arcoord-start-{device_id}",
+                         daemon=True).start()  # fmt: skip
+        return Admission(registration, self._starting_handle(registration), grant.token, grant.session_key)
+
+    def _check_quota(self, spec: DeviceSpec, space: Space | None) -> None:
+        """Under the lock: ``QuotaError`` when the space (None: one to be created, with the default quota) is full."""
+        limit = space.max_devices if space is not None else self._settings.space_max_devices
+        held = [d for d in (*self._registrations, *self._admitting) if d.space == spec.space and d != spec.id]
+        if len(held) >= limit:
+            REGISTRATIONS.labels("quota").inc()
+            raise QuotaError(
+                f"space {spec.space} holds its quota of {limit} devices ({', '.join(sorted(d.device for d in held))}): "
+                "unregister one first"
+            )
+
+    def _start(self, registration: Registration) -> DeviceHandle:
+        """Start the registration's space (if needed) and services, and keep it; raises what stopped them."""
+        spec = registration.spec
+        device_id = spec.id
+        try:
+            space = self._ensure_space(spec.space)
             with self._lock:
-                self._reserved.discard(device_id)
-                self._admitting.discard(device_id)
+                self._check_quota(spec, space)
+            session = SessionRecord(registration.session_id, registration.registered_at, registration.expires_at)
+            handle = self.backend.start_device(spec, session)
+        except Exception:
+            REGISTRATIONS.labels("failed").inc()
+            raise
+        with self._lock:
+            deleted = self._spaces.get(spec.space) is not space
+            cancelled = device_id in self._cancelled
+            if not deleted and not cancelled:
+                self._registrations[device_id] = registration
+                self._admit(registration)  # under the lock: an unregistration cannot announce in between
+        if deleted or cancelled:
+            self.backend.stop_device(device_id)
+            REGISTRATIONS.labels("failed").inc()
+            if deleted:
+                raise UnknownSpaceError(f"space {spec.space} was deleted while {device_id} started")
+            raise UnknownDeviceError(f"{device_id} was unregistered while it started")
+        REGISTRATIONS.labels("admitted").inc()
+        log.info("registered %s (preset %s, session %d)", device_id, spec.preset, registration.session_id)
+        return handle
+
+    def _start_in_background(self, registration: Registration) -> None:
+        device_id = registration.spec.id
+        try:
+            self._start(registration)
+        except OrchestratorError as exc:
+            with self._lock:
+                if device_id not in self._cancelled:
+                    self._failed[device_id] = Failure(registration, exc, time.monotonic())
+            log.error("%s did not start: %s", device_id, exc)
+        except Exception as exc:  # a bug: kept as the device's failure too, with its traceback logged
+            with self._lock:
+                self._failed[device_id] = Failure(registration, OrchestratorError(f"internal error: {exc!r}"),
+                                                  time.monotonic())  # fmt: skip
+            log.exception("%s did not start", device_id)
+        finally:
+            self._release(device_id)
+
+    def _release(self, device_id: DeviceId) -> None:
+        with self._lock:
+            self._reserved.discard(device_id)
+            self._admitting.discard(device_id)
+            self._starting.pop(device_id, None)
+            self._cancelled.discard(device_id)
+
+    def _starting_handle(self, registration: Registration) -> DeviceHandle:
+        spec = registration.spec
+        names = ["decoder", *(f"engine:{e}" for e in spec.engines), "selector"]
+        return DeviceHandle(spec.id, spec, [ServiceStatus(n, "", 0, ServiceState.STARTING) for n in names],
+                            registration.registered_at)  # fmt: skip
 
     def unregister(self, device_id: DeviceId) -> Forgotten:
         """Stop the device's services, then ask its space's global map to forget it (a failure of that is logged
-        and returned, not raised)."""
+        and returned, not raised). A device still starting is stopped once started; a failed one is forgotten."""
         with self._lock:
             registration = self._registrations.pop(device_id, None)
             if registration is not None:
                 self._revoke(device_id)  # first: the gateways close its session while its services stop
+            elif device_id in self._starting:
+                self._cancelled.add(device_id)
+                UNREGISTRATIONS.inc()
+                return Forgotten(False, "it was still starting: its services are stopped once started")
+            elif self._failed.pop(device_id, None) is not None:
+                return Forgotten(False, "it had failed to start: nothing ran")
         if registration is None:
             raise UnknownDeviceError(f"no device {device_id}")
         self.backend.stop_device(device_id)
@@ -421,17 +533,56 @@ class DeviceRegistry:
         return Forgotten(False, failure)
 
     def get(self, device_id: DeviceId) -> tuple[Registration, DeviceHandle]:
+        """The device's registration and state: serving (or degraded), still ``starting``, or ``failed`` (its
+        handle's ``error`` says why) for a while after a start in the background failed."""
         with self._lock:
             registration = self._registrations.get(device_id)
-        if registration is None:
-            raise UnknownDeviceError(f"no device {device_id}")
-        return registration, self.backend.status(device_id)
+            starting = self._starting.get(device_id)
+            failed = self._failed_now(device_id)
+        if registration is not None:
+            return registration, self.backend.status(device_id)
+        if starting is not None:
+            return starting, self._starting_handle(starting)
+        if failed is not None:
+            handle = self._starting_handle(failed.registration)
+            handle.error = str(failed.error)
+            for service in handle.services:
+                service.state = ServiceState.STOPPED
+            return failed.registration, handle
+        raise UnknownDeviceError(f"no device {device_id}")
+
+    def is_current_session(self, token: str, space: str, device: str) -> bool:
+        """Whether ``token`` is the current session of ``space/device`` (registered, starting or failed)."""
+        try:
+            claims = auth.verify_token(self._settings.token_secret, token)
+        except auth.TokenRejected:
+            return False
+        if (claims.space, claims.device) != (space, device):
+            return False
+        device_id = DeviceId(space, device)
+        with self._lock:
+            registration = self._registrations.get(device_id) or self._starting.get(device_id)
+            failed = self._failed.get(device_id)
+        current = registration or (failed.registration if failed is not None else None)
+        return current is not None and current.session_id == claims.sid
+
+    def _failed_now(self, device_id: DeviceId) -> Failure | None:
+        """Under the lock: the device's failure, unless it is too old to show."""
+        failed = self._failed.get(device_id)
+        if failed is not None and time.monotonic() - failed.at > FAILURE_TTL_S:
+            del self._failed[device_id]
+            return None
+        return failed
 
     def list(self) -> list[tuple[Registration, DeviceHandle]]:
+        """The devices registered and serving (or degraded), then those still starting."""
         with self._lock:
             registrations = dict(self._registrations)
+            starting = list(self._starting.values())
         handles = {handle.id: handle for handle in self.backend.list()}
-        return [(r, handles[i]) for i, r in registrations.items() if i in handles]
+        return [(r, handles[i]) for i, r in registrations.items() if i in handles] + [
+            (r, self._starting_handle(r)) for r in starting
+        ]
 
     def stats(self, services: list[ServiceStatus]) -> dict[str, control_pb2.StatsReply | str]:
         """Each serving service's Stats over gRPC (or why there are none)."""

@@ -74,6 +74,7 @@ class OrchestratorRunner:
             raise OrchestratorError(f"cannot bind the orchestrator API to {host}:{self.settings.api_port}: {exc}")
         try:
             self.registry.restore_spaces()
+            self.registry.restore_devices()
         except BaseException:
             sock.close()
             self.registry.close()

@@ -5,14 +5,44 @@ from __future__ import annotations
 import ipaddress
 import sys
 from pathlib import Path
+from typing import Literal
 
-from pydantic import Field, field_validator, model_validator
+from pydantic import BaseModel, Field, field_validator, model_validator
 
 from arcoord.common.limits import MAX_ANCHORS_PER_SPACE as MAX_ANCHORS_LIMIT
 from arcoord.common.settings import TlsServerSettings, check_field, check_secret, check_store_key, empty_is_none
 from arcoord.selector.settings import SHIPPED_MODELS
 
 DEFAULT_ENGINES = "orbslam3-mono-inertial"
+SERVICE_ACCOUNT_DIR = Path("/var/run/secrets/kubernetes.io/serviceaccount")
+
+
+class KubernetesSettings(BaseModel):
+    """The kubernetes backend (``ARCOORD_KUBERNETES__*``): where it creates each device's pipeline pod and each
+    space's global map, from the templates the chart renders (``helm/arcoord/templates/pipeline.yaml``)."""
+
+    namespace: str = "default"  # of this cluster's objects (the chart: the release's namespace)
+    name_prefix: str = "arcoord"  # of the objects it creates (the chart: the release's full name)
+    pod_template: Path | None = None  # device-pod.yaml: the pipeline pod, every engine container in it
+    globalmap_template: Path | None = None  # globalmap-pod.yaml: a space's global map pod
+    globalmap_claim_template: Path | None = None  # globalmap-pvc.yaml: its store's claim; unset: an emptyDir
+    tiers: Path | None = None  # tiers.yaml: nodeSelector and tolerations of the edge and cloud tiers
+    # The API server: empty is this pod's own cluster (KUBERNETES_SERVICE_HOST/PORT and the service account's
+    # token and CA under service_account_dir); else its https URL, with token_file and ca_file.
+    api_url: str = ""
+    service_account_dir: Path = SERVICE_ACCOUNT_DIR
+    token_file: Path | None = None
+    ca_file: Path | None = None
+    kind: Literal["edge", "cloud"] = "edge"  # which tier's placement this cluster's pipeline pods get
+    # Clusters to place devices on (a YAML list: arcoord.orchestrator.placement); unset: this one cluster alone.
+    clusters: Path | None = None
+    watch_interval_s: float = Field(default=2.0, gt=0)  # pods checked this often; a failed one is created again
+    request_timeout_s: float = Field(default=10.0, gt=0)
+
+    _empty_is_none = field_validator(
+        "pod_template", "globalmap_template", "globalmap_claim_template", "tiers", "token_file", "ca_file",
+        "clusters", mode="before",
+    )(empty_is_none)
 
 
 class OrchestratorSettings(TlsServerSettings):
@@ -22,7 +52,7 @@ class OrchestratorSettings(TlsServerSettings):
     api_port: int = 7700  # REST admin API (and /metrics, /healthz, /docs); 0 = pick a free port
     token_secret: str  # HS256 secret shared with the gateway (required; strong: check_secret)
     token_ttl_s: float = Field(default=24 * 3600.0, gt=0)
-    backend: str = "local"  # where per-device services run: "local" (OS processes), "static"; later "kubernetes"
+    backend: str = "local"  # where per-device services run: "local" (OS processes), "static", "kubernetes"
     # Bearer token of the admin API (strong, as check_secret says). Unset: the API is open, allowed only with the
     # local backend bound to a loopback address (a developer's machine); any other backend, or address, requires it.
     admin_token: str = Field(default="", validate_default=True)
@@ -54,6 +84,8 @@ class OrchestratorSettings(TlsServerSettings):
     # device's engines where one ships, else forwarding), a model file or directory, or empty (forwarding)
     selector_model: str = SHIPPED_MODELS
     default_engines: str = DEFAULT_ENGINES  # engine preset of a registration that names none
+    # end-to-end budget (ms) of a registration that gives none: about three frames at 30 FPS, handheld AR's display
+    default_latency_budget_ms: float = Field(default=100.0, gt=0, allow_inf_nan=False)
     child_log_level: str = "INFO"
 
     # Local backend.
@@ -72,6 +104,8 @@ class OrchestratorSettings(TlsServerSettings):
     # A router per device pipeline and per space, started with it and ruled for that tenant only
     # (arcoord.common.busacl): the tenant's services reach the bus only through it. Needs bus_pki_dir.
     bus_tenant_routers: bool = False
+
+    kubernetes: KubernetesSettings = Field(default_factory=KubernetesSettings)
 
     # Static backend (docker compose): the one device whose services already run, and where their gRPC
     # control + health servers are: "decoder=decoder:7801,engine:orbslam3-mono-inertial=engine-orbslam3:7810,

@@ -62,7 +62,7 @@ class Space:
 
     @property
     def spec(self) -> SpaceSpec:
-        return SpaceSpec(self.space, self.max_anchors, self.anchor_ttl_s)
+        return SpaceSpec(self.space, self.max_anchors, self.anchor_ttl_s, self.max_devices)
 
 
 class SpaceRecords:

@@ -338,7 +338,7 @@ class LocalStack:
         if engines is not None:
             body["engines"] = engines
         with self.client() as client:
-            response = client.post("/v1/devices", json=body)
+            response = client.post("/v1/devices", params={"wait": "true"}, json=body)
         if response.status_code != 201:
             raise OrchestratorError(f"registering {space}/{device}: HTTP {response.status_code}: {response.text}")
         return response.json()

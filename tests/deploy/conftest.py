@@ -15,6 +15,7 @@ import shutil
 import subprocess
 import sys
 from dataclasses import dataclass, field
+from functools import cache
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -25,11 +26,15 @@ REPO = Path(__file__).resolve().parents[2]
 VENV_BIN = Path(sys.executable).parent
 
 
+# arcoord's own images that others build FROM: repository -> its Dockerfile (built first by `make images` and compose).
+BASE_DOCKERFILES = {"arcoord/base": Path("deploy/base.Dockerfile")}
+
+
 @dataclass
 class Stage:
     """One FROM ... [AS name] block of a Dockerfile and its instructions (dockerfile-parse's dicts)."""
 
-    base: str
+    base: str  # as written: an earlier stage's name, an image, or an ARG (``${BASE_IMAGE}``)
     name: str | None
     instructions: list[dict] = field(default_factory=list)
 
@@ -38,18 +43,34 @@ class Stage:
 class Dockerfile:
     path: Path  # relative to the repository
     stages: list[Stage]
+    args: dict[str, str] = field(default_factory=dict)  # the ARGs before the first FROM (which FROM may use): defaults
 
     @property
     def final(self) -> Stage:
         return self.stages[-1]
 
+    def image(self, stage: Stage) -> str:
+        """The image ``stage`` is built FROM as a build without --build-arg resolves it (the ARGs' defaults)."""
+        return re.sub(r"\$\{(\w+)\}|\$(\w+)", lambda m: self.args.get(m[1] or m[2], m[0]), stage.base)
+
+    def parent(self, stage: Stage) -> Dockerfile | None:
+        """The Dockerfile of the arcoord image ``stage`` builds FROM (arcoord/base: deploy/base.Dockerfile), if any."""
+        path = BASE_DOCKERFILES.get(image_repository(self.image(stage)))
+        return parse_dockerfile(path) if path is not None else None
+
     def chain(self, stage: Stage) -> list[Stage]:
-        """``stage`` and the stages it is built FROM, base first."""
+        """``stage`` and the stages it is built FROM, base first: across files, into the base image's Dockerfile (so
+        what deploy/base.Dockerfile installs counts for every image built on it)."""
         by_name = {s.name: s for s in self.stages if s.name}
         chain = [stage]
         while chain[0].base in by_name:
             chain.insert(0, by_name[chain[0].base])
-        return chain
+        parent = self.parent(chain[0])
+        return (parent.chain(parent.final) if parent is not None else []) + chain
+
+    def own(self, stage: Stage) -> list[Stage]:
+        """``chain(stage)`` without the base image's stages: what this Dockerfile itself does."""
+        return [s for s in self.chain(stage) if any(s is t for t in self.stages)]
 
     def instructions(self, stage: Stage, kind: str) -> list[dict]:
         return [i for s in self.chain(stage) for i in s.instructions if i["instruction"] == kind]
@@ -83,9 +104,18 @@ def _key_values(text: str) -> dict[str, str]:
     return {k: v.strip('"') for k, v in re.findall(r'([\w.\-]+)=("[^"]*"|\S+)', text)}
 
 
+def image_repository(image: str) -> str:
+    """``arcoord/base`` of ``arcoord/base:0.1.0`` (or ``...@sha256:...``): the reference without tag or digest."""
+    name = image.partition("@")[0]
+    head, _, tail = name.rpartition("/")
+    return f"{head}/{tail.partition(':')[0]}" if head else tail.partition(":")[0]
+
+
+@cache
 def parse_dockerfile(path: Path) -> Dockerfile:
     parser = DockerfileParser(path=str(REPO / path))
     stages: list[Stage] = []
+    args: dict[str, str] = {}
     for instruction in parser.structure:
         if instruction["instruction"] == "FROM":
             words = instruction["value"].split()
@@ -94,7 +124,10 @@ def parse_dockerfile(path: Path) -> Dockerfile:
             stages.append(Stage(base=words[0], name=name))
         elif stages:
             stages[-1].instructions.append(instruction)
-    return Dockerfile(path=path, stages=stages)
+        elif instruction["instruction"] == "ARG":
+            key, _, default = instruction["value"].partition("=")
+            args[key.strip()] = default.strip().strip('"')
+    return Dockerfile(path=Path(path), stages=stages, args=args)
 
 
 # The images arcoord builds: name (as compose and the chart call them) -> Dockerfile.
@@ -227,6 +260,6 @@ def chart_render():
 def deploy() -> SimpleNamespace:
     """The helpers above, for test modules (which cannot import this conftest by name)."""
     return SimpleNamespace(
-        REPO=REPO, IMAGES=IMAGES, COMPOSE_PROFILES=COMPOSE_PROFILES, pins=pins, normalise=normalise, run=run,
-        parse_dockerfile=parse_dockerfile, find_tool=find_tool,
+        REPO=REPO, IMAGES=IMAGES, BASE_DOCKERFILES=BASE_DOCKERFILES, COMPOSE_PROFILES=COMPOSE_PROFILES, pins=pins,
+        normalise=normalise, run=run, parse_dockerfile=parse_dockerfile, find_tool=find_tool,
     )

@@ -56,6 +56,34 @@ def test_every_built_service_has_its_dockerfile(compose_config, deploy):
     assert built == deploy.IMAGES, "compose builds exactly the images arcoord has (one Dockerfile each)"
 
 
+def test_every_image_builds_on_the_base_compose_builds_first(compose_config, compose_bin, deploy, clean_env):
+    """The build-only service `base` builds deploy/base.Dockerfile, tagged like the other images; each built service
+    names its image as the context its Dockerfile's FROM ${BASE_IMAGE} resolves to (service:base), which makes compose
+    build base first. base's profile is one no run enables (`docker compose up` starts no container of it): compose
+    enables it for the builds that need it."""
+    result = deploy.run([compose_bin, "--env-file", ".env.example", *deploy_profiles(), "--profile", "base", "config",
+                         "--format", "json"], env=clean_env)  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    services = json.loads(result.stdout)["services"]
+    base = services["base"]
+    assert Path(base["build"]["context"]).resolve() == REPO and base["build"]["dockerfile"] == "deploy/base.Dockerfile"
+    assert {k for k, v in base.items() if v} <= {"build", "image", "profiles", "networks"}, "build only: nothing to run"
+    assert base["profiles"] == ["base"] and "base" not in deploy.COMPOSE_PROFILES
+    assert "base" not in compose_config["services"], "a run with the usual profiles starts no base container"
+    app_version = yaml.safe_load((REPO / "helm/arcoord/Chart.yaml").read_text())["appVersion"]
+    assert base["image"] == f"arcoord/base:{app_version}", "the tag `make images` gives it"
+    built = {name: service for name, service in compose_config["services"].items() if "build" in service}
+    assert built
+    for name, service in built.items():
+        assert service["image"].rpartition("/")[0] == base["image"].rpartition("/")[0], name  # same registry, tag
+        assert service["image"].rpartition(":")[2] == base["image"].rpartition(":")[2], name
+        context = service["build"].get("args", {}).get("BASE_IMAGE")
+        assert context and service["build"].get("additional_contexts", {}).get(context) == "service:base", (
+            f"{name}: BASE_IMAGE names no additional context of the image of base")
+        dockerfile = deploy.parse_dockerfile(Path(service["build"]["dockerfile"]))
+        assert dockerfile.own(dockerfile.final)[0].base == "${BASE_IMAGE}", f"{name}: not FROM ${{BASE_IMAGE}}"
+
+
 def test_healthchecks_and_start_order(compose_config):
     services = compose_config["services"]
     for name, service in services.items():

@@ -1,5 +1,6 @@
-"""Every image's Dockerfile: hadolint-clean, parseable, building from files that exist and reach the build context,
-running the service's entry point as a non-root user, stating its licence."""
+"""Every image's Dockerfile: hadolint-clean, parseable, built on the shared base image (deploy/base.Dockerfile) without
+redoing what it does, building from files that exist and reach the build context, running the service's entry point
+as a non-root user, stating its licence."""
 
 from __future__ import annotations
 
@@ -8,14 +9,21 @@ import re
 from pathlib import Path
 
 import pytest
+import yaml
 
 REPO = Path(__file__).resolve().parents[2]
 IMAGES = [
     "gateway", "decoder", "engine-orbslam3", "engine-vio", "engine-direct", "selector", "globalmap", "orchestrator",
     "device",
 ]
-BASE_IMAGE = "python:3.11-slim-bookworm"  # python:3.11-slim pinned to Debian 12, the release CI runs on
+PYTHON_IMAGE = "python:3.11-slim-bookworm"  # python:3.11-slim pinned to Debian 12, the release CI runs on
+# The shared base every image's runtime stage builds FROM: FROM ${BASE_IMAGE}, an ARG that `make images` and compose
+# set to the base they build first, by default arcoord/base at the chart's appVersion (what `make images` tags).
+BASE_ARG = "${BASE_IMAGE}"
+BASE_REPOSITORY = "arcoord/base"
+BASE_DOCKERFILE = Path("deploy/base.Dockerfile")
 GPL_IMAGE = "engine-orbslam3"
+APP_VERSION = yaml.safe_load((REPO / "helm/arcoord/Chart.yaml").read_text())["appVersion"]
 
 
 def test_every_image_is_checked(deploy):
@@ -23,8 +31,8 @@ def test_every_image_is_checked(deploy):
 
 
 def test_hadolint_passes_every_dockerfile(hadolint, deploy):
-    """hadolint with the repository's .hadolint.yaml; any finding (infos too) fails."""
-    paths = [str(p) for p in deploy.IMAGES.values()]
+    """hadolint with the repository's .hadolint.yaml, the base image's Dockerfile too; any finding (infos too) fails."""
+    paths = [str(p) for p in (*deploy.IMAGES.values(), *deploy.BASE_DOCKERFILES.values())]
     result = deploy.run([hadolint, "--config", ".hadolint.yaml", "--no-color", *paths])
     assert result.returncode == 0, result.stdout + result.stderr
 
@@ -39,12 +47,48 @@ def test_hadolint_ignores_are_justified(repo):
 
 
 @pytest.mark.parametrize("image", IMAGES)
-def test_base_images_and_stages(image, dockerfiles):
+def test_base_images_and_stages(image, dockerfiles, deploy):
+    """Each stage builds FROM the pinned Python image (build stages), the shared base or an earlier stage; the runtime
+    stage's chain starts at the shared base, which resolves to deploy/base.Dockerfile, itself on the Python image."""
     dockerfile = dockerfiles[image]
     names = {s.name for s in dockerfile.stages if s.name}
     for stage in dockerfile.stages:
-        assert stage.base == BASE_IMAGE or stage.base in names, f"{dockerfile.path}: FROM {stage.base}"
-    assert dockerfile.chain(dockerfile.final)[0].base == BASE_IMAGE
+        assert stage.base in (PYTHON_IMAGE, BASE_ARG) or stage.base in names, f"{dockerfile.path}: FROM {stage.base}"
+    default = f"{BASE_REPOSITORY}:{APP_VERSION}"  # the chart's appVersion, the tag `make images` gives the base
+    assert dockerfile.args.get("BASE_IMAGE") == default, f"{dockerfile.path}: no ARG BASE_IMAGE={default} before FROM"
+    runtime = dockerfile.own(dockerfile.final)[0]
+    assert runtime.base == BASE_ARG, f"{dockerfile.path}: the runtime stage builds FROM {runtime.base}, not {BASE_ARG}"
+    assert deploy.BASE_DOCKERFILES[BASE_REPOSITORY] == BASE_DOCKERFILE
+    base = dockerfile.parent(runtime)
+    assert base is not None and base.path == BASE_DOCKERFILE
+    assert [s.base for s in base.stages] == [PYTHON_IMAGE]
+    assert dockerfile.chain(dockerfile.final)[0] is base.final
+
+
+@pytest.mark.parametrize("image", IMAGES)
+def test_images_leave_to_the_base_what_it_does(image, dockerfiles):
+    """What deploy/base.Dockerfile does (Python's ENV, base.txt, the health check, user 10001) is not done again; its
+    base.txt counts among the image's requirement groups; root only for the installs, then back to user 10001."""
+    dockerfile = dockerfiles[image]
+    base = dockerfile.parent(dockerfile.own(dockerfile.final)[0])
+    assert base is not None, f"{dockerfile.path}: not built on the shared base"
+    base_env = base.env(base.final)
+    for stage in dockerfile.stages:
+        runs = " ".join(i["value"] for i in stage.instructions if i["instruction"] == "RUN")
+        assert "/tmp/requirements/base.txt" not in runs, f"{dockerfile.path}: installs base.txt again"
+        assert not re.search(r"\b(groupadd|useradd)\b", runs), f"{dockerfile.path}: adds the base's user again"
+        copies = " ".join(i["value"] for i in stage.instructions if i["instruction"] == "COPY")
+        assert "deploy/healthcheck.py" not in copies, f"{dockerfile.path}: copies the base's health check again"
+        if any(s is base.final for s in dockerfile.chain(stage)):
+            own_env = {k for i in stage.instructions if i["instruction"] == "ENV" for k in _env_keys(i["value"])}
+            assert not own_env & set(base_env), f"{dockerfile.path}: sets the base's {sorted(own_env & set(base_env))}"
+    assert dockerfile.requirement_groups(dockerfile.final)[0] == "base"
+    users = [i["value"] for i in dockerfile.instructions(dockerfile.final, "USER")]
+    assert users[-1] == "10001:10001", f"{dockerfile.path}: runs as {users[-1]}, not the chart's user 10001"
+
+
+def _env_keys(value: str) -> list[str]:
+    return re.findall(r"([\w.\-]+)=", value)
 
 
 def _dockerignore_patterns(repo: Path) -> list[tuple[bool, str]]:
@@ -102,9 +146,9 @@ def test_dockerignore_keeps_heavy_and_private_folders_out(repo):
         assert not excluded_from_context(repo, path), f"{path} is needed by the images but ignored"
 
 
-@pytest.mark.parametrize("image", IMAGES)
-def test_copy_sources_exist_in_the_build_context(image, dockerfiles, repo):
-    dockerfile = dockerfiles[image]
+@pytest.mark.parametrize("image", [*IMAGES, "base"])
+def test_copy_sources_exist_in_the_build_context(image, dockerfiles, deploy, repo):
+    dockerfile = dockerfiles[image] if image != "base" else deploy.parse_dockerfile(BASE_DOCKERFILE)
     names = {s.name for s in dockerfile.stages if s.name}
     for stage in dockerfile.stages:
         for instruction in stage.instructions:
@@ -190,6 +234,8 @@ def test_healthcheck_matches_the_ports(image, dockerfiles):
     assert checks, f"{dockerfile.path}: no HEALTHCHECK"
     command = checks[-1]["value"]
     assert "/opt/arcoord/healthcheck.py" in command
+    copies = [i["value"] for i in dockerfile.instructions(dockerfile.final, "COPY")]
+    assert "deploy/healthcheck.py /opt/arcoord/healthcheck.py" in copies, "the script is in the image (the base's)"
     port_variable = "ARCOORD_GRPC_PORT" if '"grpc"' in command else re.search(r'"(ARCOORD_\w+_PORT)"', command)[1]
     assert env.get(port_variable), f"{dockerfile.path}: {port_variable} has no default"
     assert f"{env[port_variable]}/tcp" in exposed

@@ -6,6 +6,7 @@ from __future__ import annotations
 import base64
 import importlib
 import json
+import os
 import re
 import secrets
 from pathlib import Path
@@ -27,8 +28,6 @@ SETTINGS = {
     "selector": "arcoord.selector.settings:SelectorSettings",
     "globalmap": "arcoord.globalmap.settings:GlobalMapSettings",
 }
-# Settings of the orchestrator's kubernetes backend, which a later issue implements (ARCOORD_KUBERNETES__*).
-LATER = {"orchestrator": {"kubernetes"}}
 
 
 def chart_values() -> dict:
@@ -56,11 +55,16 @@ def by_kind(docs: list[dict], kind: str) -> dict[str, dict]:
     return {d["metadata"]["name"]: d for d in docs if d["kind"] == kind}
 
 
-def pipeline_pod(docs: list[dict]) -> dict:
+def pipeline_pod(docs: list[dict], template: str = "device-pod.yaml") -> dict:
+    """A template of the pipeline ConfigMap (the device's pod, a space's global map pod or claim)."""
     config = by_kind(docs, "ConfigMap")["ar-arcoord-pipeline"]
-    pod = yaml.safe_load(config["data"]["device-pod.yaml"])
+    pod = yaml.safe_load(config["data"][template])
     pod["metadata"]["name"] = "ar-arcoord-dev-demo-phone1"  # what the orchestrator adds
     return pod
+
+
+def globalmap_pod(docs: list[dict]) -> dict:
+    return pipeline_pod(docs, "globalmap-pod.yaml")
 
 
 def pods(docs: list[dict]) -> dict[str, dict]:
@@ -70,6 +74,7 @@ def pods(docs: list[dict]) -> dict[str, dict]:
         for name, d in {**by_kind(docs, "Deployment"), **by_kind(docs, "StatefulSet")}.items()
     }
     specs["pipeline"] = pipeline_pod(docs)["spec"]
+    specs["globalmap"] = globalmap_pod(docs)["spec"]
     return specs
 
 
@@ -101,12 +106,13 @@ def test_rendered_manifests_validate(chart_render):
             "Service",
             "Service",
             "ServiceAccount",
-            "StatefulSet",
-            "Service",
+            *["NetworkPolicy"] * 7,
+            *["PodDisruptionBudget"] * 3,
         ]
-    )  # the last two: the global map of the space demo
+    )  # the global maps are the orchestrator's, one per space (globalmap-pod.yaml of the pipeline ConfigMap)
+    templates = [pipeline_pod(docs), globalmap_pod(docs), pipeline_pod(docs, "globalmap-pvc.yaml")]
     for version in KUBE_VERSIONS:
-        for doc in [*docs, pipeline_pod(docs)]:
+        for doc in [*docs, *templates]:
             kubernetes_validate.validate(doc, version, strict=True)
 
 
@@ -196,11 +202,13 @@ def test_names_ports_and_selectors(chart_render):
 
 
 def test_orchestrator_may_manage_pods_in_its_namespace(chart_render):
+    """What the kubernetes backend does and no more (tests/k8s shows the API server refusing the rest)."""
     docs = manifests(chart_render)
     role = by_kind(docs, "Role")["ar-arcoord-orchestrator"]
     verbs = {resource: set(rule["verbs"]) for rule in role["rules"] for resource in rule["resources"]}
-    assert {"create", "delete", "get", "list", "watch"} <= verbs["pods"]
-    assert {"create", "delete"} <= verbs["services"]
+    assert verbs == {"pods": {"create", "delete", "get", "list"},
+                     "configmaps": {"create", "delete", "get", "list", "patch"},
+                     "persistentvolumeclaims": {"create", "delete"}}  # fmt: skip
     binding = by_kind(docs, "RoleBinding")["ar-arcoord-orchestrator"]
     assert binding["roleRef"]["name"] == role["metadata"]["name"]
     assert binding["subjects"] == [{"kind": "ServiceAccount", "name": "ar-arcoord-orchestrator", "namespace": "arns"}]
@@ -208,7 +216,11 @@ def test_orchestrator_may_manage_pods_in_its_namespace(chart_render):
     assert spec["serviceAccountName"] == "ar-arcoord-orchestrator"
     mounted = {m["mountPath"]: m["name"] for m in spec["containers"][0]["volumeMounts"]}
     env = {e["name"]: e.get("value") for e in spec["containers"][0]["env"]}
-    assert Path(env["ARCOORD_KUBERNETES__POD_TEMPLATE"]).parent.as_posix() in mounted
+    templates = by_kind(docs, "ConfigMap")["ar-arcoord-pipeline"]["data"]
+    for name in ("POD_TEMPLATE", "GLOBALMAP_TEMPLATE", "GLOBALMAP_CLAIM_TEMPLATE", "TIERS"):
+        path = Path(env[f"ARCOORD_KUBERNETES__{name}"])
+        assert path.parent.as_posix() in mounted and path.name in templates, name
+    assert env["ARCOORD_KUBERNETES__NAME_PREFIX"] == "ar-arcoord" and env["ARCOORD_KUBERNETES__KIND"] == "edge"
     volume = {v["name"]: v for v in spec["volumes"]}[mounted["/etc/arcoord/pipeline"]]
     assert volume["configMap"]["name"] == "ar-arcoord-pipeline"
     assert env["ARCOORD_GATEWAY_WS_URL"] == "ws://ar.example.com:7601/v1/ws"
@@ -216,9 +228,10 @@ def test_orchestrator_may_manage_pods_in_its_namespace(chart_render):
 
 def test_prometheus_annotations(chart_render):
     docs = manifests(chart_render)
-    workloads = {**by_kind(docs, "Deployment"), **by_kind(docs, "StatefulSet")}
-    for name in ("ar-arcoord-gateway", "ar-arcoord-orchestrator", "ar-arcoord-globalmap-demo"):
-        template = workloads[name]["spec"]["template"]
+    workloads = {name: d["spec"]["template"] for name, d in by_kind(docs, "Deployment").items()}
+    workloads["globalmap"] = globalmap_pod(docs)
+    for name in ("ar-arcoord-gateway", "ar-arcoord-orchestrator", "globalmap"):
+        template = workloads[name]
         annotations = template["metadata"]["annotations"]
         assert annotations["prometheus.io/scrape"] == "true"
         ports = {p["containerPort"] for c in template["spec"]["containers"] for p in c["ports"]}
@@ -231,30 +244,29 @@ def test_prometheus_annotations(chart_render):
         assert [p["containerPort"] for p in metrics] == [int(env["ARCOORD_METRICS_PORT"])], container["name"]
 
 
-def test_a_global_map_per_space(chart_render):
-    """globalmap.spaces: one StatefulSet (one replica, its state on a claim of its own) and one gRPC Service per
-    space; its store is encrypted with the Secret's store key and its vocabulary is the image's."""
-    docs = manifests(chart_render, {"globalmap": {"spaces": ["demo", "lab-2"]}})
-    sets, services = by_kind(docs, "StatefulSet"), by_kind(docs, "Service")
-    for space in ("demo", "lab-2"):
-        name = f"ar-arcoord-globalmap-{space}"
-        spec = sets[name]["spec"]
-        assert spec["replicas"] == 1 and spec["selector"]["matchLabels"]["arcoord.io/space"] == space
-        container = spec["template"]["spec"]["containers"][0]
-        env = {e["name"]: e for e in container["env"]}
-        assert env["ARCOORD_SPACE"]["value"] == space and "ARCOORD_DEVICE" not in env
-        assert env["ARCOORD_STORE_KEY"]["valueFrom"]["secretKeyRef"]["key"] == "store-key"
-        assert env["ARCOORD_VOCABULARY"]["value"] == "/opt/arcoord/orb_vocabulary.txt"
-        claim = spec["volumeClaimTemplates"][0]
-        mounts = {m["name"]: m["mountPath"] for m in container["volumeMounts"]}
-        assert str(Path(env["ARCOORD_STORE_PATH"]["value"]).parent) == mounts[claim["metadata"]["name"]]
-        assert claim["spec"]["resources"]["requests"]["storage"] == "2Gi"
-        assert services[name]["spec"]["selector"]["arcoord.io/space"] == space
-        kubernetes_validate.validate(sets[name], KUBE_VERSIONS[-1], strict=True)
+def test_the_global_map_pod_of_a_space(chart_render):
+    """The orchestrator starts a space's global map from globalmap-pod.yaml (filling in the space and its quotas of
+    anchors): its store on the space's claim (globalmap-pvc.yaml), encrypted with the Secret's store key, and its
+    vocabulary the image's. Without persistent storage there is no claim template, and the store is an emptyDir."""
+    docs = manifests(chart_render)
+    pod = globalmap_pod(docs)
+    [container] = pod["spec"]["containers"]
+    env = {e["name"]: e for e in container["env"]}
+    assert {env[n]["value"] for n in ("ARCOORD_SPACE", "ARCOORD_MAX_ANCHORS", "ARCOORD_ANCHOR_TTL_S")} == {""}
+    assert "ARCOORD_DEVICE" not in env
+    assert env["ARCOORD_STORE_KEY"]["valueFrom"]["secretKeyRef"]["key"] == "store-key"
+    assert env["ARCOORD_VOCABULARY"]["value"] == "/opt/arcoord/orb_vocabulary.txt"
+    mounts = {m["name"]: m["mountPath"] for m in container["volumeMounts"]}
+    assert str(Path(env["ARCOORD_STORE_PATH"]["value"]).parent) == mounts["store"]
+    claim = pipeline_pod(docs, "globalmap-pvc.yaml")
+    assert claim["kind"] == "PersistentVolumeClaim" and claim["spec"]["resources"]["requests"]["storage"] == "2Gi"
     secret = by_kind(docs, "Secret")["ar-arcoord-secrets"]["data"]
     assert len(base64.b64decode(secret["store-key"])) >= 32
-    with pytest.raises(helm.HelmError, match="lowercase"):
-        chart_render(merge(VALUES, {"globalmap": {"spaces": ["Lab_1"]}}))
+
+    docs = manifests(chart_render, {"globalmap": {"storage": {"persistent": False}}})
+    assert "globalmap-pvc.yaml" not in by_kind(docs, "ConfigMap")["ar-arcoord-pipeline"]["data"]
+    env = {e["name"] for e in pods(docs)["orchestrator"]["containers"][0]["env"]}
+    assert "ARCOORD_KUBERNETES__GLOBALMAP_CLAIM_TEMPLATE" not in env
 
 
 def _image_env(deploy, image: str) -> dict[str, str]:
@@ -343,10 +355,10 @@ def test_pipeline_pod_runs_the_vio_engine(chart_render):
     assert env["ARCOORD_ENGINE"] == "vio" and "ARCOORD_VOCABULARY" not in env
     assert (env["ARCOORD_GRPC_PORT"], env["ARCOORD_METRICS_PORT"]) == ("7812", "9112")
     assert {p["containerPort"] for p in vio["ports"]} == {7812, 9112}
-    assert vio["startupProbe"]["grpc"]["port"] == vio["readinessProbe"]["grpc"]["port"] == 7812
+    assert vio["startupProbe"]["grpc"]["port"] == vio["readinessProbe"]["grpc"]["port"] == 7812  # Kubernetes 1.24+
     assert vio["resources"] == {"requests": {"cpu": "500m", "memory": "512Mi"}, "limits": {"cpu": "1", "memory": "1Gi"}}
     selector = {e["name"]: e.get("value") for e in containers["selector"]["env"]}
-    assert selector["ARCOORD_ENGINES"].split(",") == ["orbslam3-mono-inertial", "orbslam3-mono", "vio", "direct"]
+    assert selector["ARCOORD_ENGINES"] == ""  # the orchestrator fills in the device's engines
 
 
 def test_the_direct_engine_is_available_but_no_default(chart_render, deploy):
@@ -428,13 +440,13 @@ def test_environment_names_are_settings_fields(chart_render):
     containers = {
         "gateway": specs["gateway"]["containers"][0],
         "orchestrator": specs["orchestrator"]["containers"][0],
-        "globalmap": specs["globalmap-demo"]["containers"][0],
+        "globalmap": specs["globalmap"]["containers"][0],
     }
     for container in specs["pipeline"]["containers"]:
         containers[container["name"].split("-")[0]] = container
     problems = []
     for component, container in containers.items():
-        fields = _settings_fields(component) | LATER.get(component, set())
+        fields = _settings_fields(component)
         for name in (e["name"] for e in container["env"] if e["name"].startswith("ARCOORD_")):
             if name[len("ARCOORD_") :].lower().split("__")[0] not in fields:
                 problems.append(f"{component}: {name}")
@@ -525,3 +537,116 @@ def test_a_tls_secret_serves_tls_at_the_edges(chart_render):
         container = plain[component]["containers"][0]
         assert not any(e["name"].startswith("ARCOORD_TLS") for e in container["env"]), component
         assert "scheme" not in container["readinessProbe"]["httpGet"], component
+
+
+
+
+def _resolved_env(container: dict, docs: list[dict]) -> dict[str, str]:
+    """A container's env as its kubelet gives it: secrets from the chart's Secret, the namespace from the pod."""
+    from arcoord.orchestrator.kubetesting import container_env
+
+    secret = by_kind(docs, "Secret")["ar-arcoord-secrets"]["data"]
+    return container_env(container, lambda name, key: base64.b64decode(secret[key]).decode(), "arns")
+
+
+def test_every_service_builds_its_settings_from_the_chart_env(chart_render, monkeypatch):
+    """Each container's env builds its service's settings: the gateway's and the orchestrator's as rendered, the
+    pipeline's and the global map's as the orchestrator fills them in (kubeobjects, from device_plan and space_plan).
+    So no setting of the chart names something the code lacks, or a value it refuses. (tests/k8s starts the
+    orchestrator itself with this env against a real API server.)"""
+    from arcoord.common.calibration import DeviceCalibration
+    from arcoord.common.settings import load_settings
+    from arcoord.orchestrator.backends import kubeobjects
+    from arcoord.orchestrator.backends.base import DeviceSpec, SpaceSpec, VideoSpec, device_plan, space_plan
+    from arcoord.orchestrator.settings import OrchestratorSettings
+
+    docs = manifests(chart_render)
+    specs = pods(docs)
+    owner = {"apiVersion": "v1", "kind": "ConfigMap", "metadata": {"name": "ar-arcoord-dev-x", "namespace": "arns",
+                                                                   "uid": "1"}}  # fmt: skip
+    orchestrator = _resolved_env(specs["orchestrator"]["containers"][0], docs)
+    for name, value in orchestrator.items():
+        monkeypatch.setenv(name, value)
+    settings = load_settings(OrchestratorSettings)
+    assert settings.backend == "kubernetes" and settings.kubernetes.namespace == "arns"
+    camera = {"width": 640, "height": 480, "fu": 458.0, "fv": 457.0, "cu": 320.0, "cv": 240.0}
+    calibration = DeviceCalibration.from_dict({"camera": camera, "imu": {"rate_hz": 200.0}})
+    containers = [("gateway", specs["gateway"]["containers"][0])]
+    for preset in ("orbslam3+vio", "orbslam3-mono", "direct"):
+        spec = DeviceSpec("demo", "phone1", calibration, VideoSpec(640, 480, 30.0), preset)
+        plans = device_plan(spec, settings, image_vocabulary=True)
+        pod = kubeobjects.device_pod(pipeline_pod(docs), owner, spec, plans, None)
+        containers += [(c["name"].split("-")[0], c) for c in pod["spec"]["containers"]]
+    space = SpaceSpec("demo", 100, 3600.0)
+    pod = kubeobjects.globalmap_pod(globalmap_pod(docs), owner, space, space_plan(space, settings, None), "claim", None)
+    containers.append(("globalmap", pod["spec"]["containers"][0]))
+    for component, container in containers:
+        module, cls_name = SETTINGS[component].split(":")
+        cls = getattr(importlib.import_module(module), cls_name)
+        with monkeypatch.context() as env:
+            for name in [n for n in os.environ if n.startswith("ARCOORD_")]:
+                env.delenv(name)
+            for name, value in _resolved_env(container, docs).items():
+                env.setenv(name, value)
+            built = load_settings(cls)
+        if component != "gateway":
+            assert built.space == "demo", container["name"]
+
+
+def test_linked_routers_carry_a_devices_keyframes_to_another_clusters_global_map(chart_render):
+    """zenoh.connect links this cluster's router to another's: a keyframe a device's engine publishes through one
+    reaches a global map that is a client of the other. Two real routers on loopback, the second run with the
+    chart's own rendered configuration (its listen port and REST plugin moved off the pod's fixed ports)."""
+    import threading
+
+    import zenoh
+
+    from arcoord.common import keys
+    from arcoord.common.bus import client_settings, open_router, open_session
+    from arcoord.common.net import free_port
+
+    cloud = f"tcp/127.0.0.1:{free_port()}"
+    docs = manifests(chart_render, {"zenoh": {"connect": [cloud]}})
+    rendered = by_kind(docs, "ConfigMap")["ar-arcoord-zenoh"]["data"]["router.json5"]
+    config = zenoh.Config.from_json5(rendered)
+    assert json.loads(config.get_json("connect/endpoints")) == [cloud]
+    edge = f"tcp/127.0.0.1:{free_port()}"
+    config.insert_json5("listen/endpoints", json.dumps([edge]))
+    config.insert_json5("plugins", "{}")
+    key = keys.keyframe("lab", "phone1", "vio")
+    got = threading.Event()
+    with open_router(cloud), zenoh.open(config), open_session(client_settings(cloud)) as globalmap, \
+            open_session(client_settings(edge)) as engine:  # fmt: skip
+        subscriber = globalmap.declare_subscriber(key, lambda sample: got.set())
+        for _ in range(50):  # until the routers have exchanged the subscription
+            engine.put(key, b"keyframe")
+            if got.wait(0.1):
+                break
+        subscriber.undeclare()
+    assert got.is_set(), "the keyframe did not cross the linked routers"
+    policy = by_kind(docs, "NetworkPolicy")["ar-arcoord-zenoh"]["spec"]
+    assert "Egress" in policy["policyTypes"] and policy["egress"][0]["ports"] == [{"protocol": "TCP",
+                                                                                  "port": int(cloud.rsplit(":")[1])}]
+
+
+def test_placement_across_clusters_reads_the_clusters_secret(chart_render):
+    docs = manifests(chart_render, {"orchestrator": {"clustersSecret": "arcoord-clusters"}})
+    spec = pods(docs)["orchestrator"]
+    env = {e["name"]: e.get("value") for e in spec["containers"][0]["env"]}
+    mounts = {m["name"]: m["mountPath"] for m in spec["containers"][0]["volumeMounts"]}
+    assert Path(env["ARCOORD_KUBERNETES__CLUSTERS"]).parent.as_posix() == mounts["clusters"]
+    assert {v["name"]: v for v in spec["volumes"]}["clusters"]["secret"]["secretName"] == "arcoord-clusters"
+    assert "ARCOORD_KUBERNETES__CLUSTERS" not in {e["name"] for e in pods(manifests(chart_render))["orchestrator"][
+        "containers"][0]["env"]}  # fmt: skip
+
+
+def test_the_placement_benchmark_uses_the_charts_requests():
+    """``arcoord bench placement`` sizes devices by the chart's requests (it runs without the chart)."""
+    from arcoord.cli.placement_bench import CHART_REQUESTS
+    from arcoord.orchestrator.backends.kubeobjects import cpu_millicores, memory_mebibytes
+
+    pipeline = chart_values()["pipeline"]
+    requests = {name: pipeline[name]["resources"]["requests"] for name in ("decoder", "selector")}
+    requests |= {f"engine:{e['name']}": e["resources"]["requests"] for e in pipeline["engines"]}
+    assert CHART_REQUESTS == {name: (cpu_millicores(r["cpu"]), memory_mebibytes(r["memory"]))
+                              for name, r in requests.items()}  # fmt: skip

@@ -124,10 +124,26 @@ scheme: HTTPS
 {
   mode: "router",
   listen: { endpoints: ["tcp/0.0.0.0:{{ .Values.zenoh.port }}"] },
+  {{- with .Values.zenoh.connect }}
+  connect: { endpoints: {{ toJson . }} },
+  {{- end }}
   scouting: { multicast: { enabled: false }, gossip: { enabled: false } },
   adminspace: { enabled: true, permissions: { read: true, write: false } },
   plugins: { rest: { http_port: "127.0.0.1:8000" } },
 }
+{{- end -}}
+
+{{/* A gRPC health probe of the container's port: Kubernetes' own where it has one (beta from 1.24, GA 1.27), else
+the images' health check (deploy/healthcheck.py, the same grpc.health.v1 check). */}}
+{{- define "arcoord.grpcProbe" -}}
+{{- if semverCompare ">=1.24.0-0" .root.Capabilities.KubeVersion.Version -}}
+grpc:
+  port: {{ .port }}
+{{- else -}}
+exec:
+  command: [python, /opt/arcoord/healthcheck.py, grpc]
+timeoutSeconds: 5
+{{- end -}}
 {{- end -}}
 
 {{/* The pipeline pod of one device (before the orchestrator fills in the device): see templates/pipeline.yaml. */}}
@@ -174,8 +190,7 @@ spec:
         - {name: grpc-dec, containerPort: {{ $p.decoder.grpcPort }}, protocol: TCP}
         - {name: metrics-dec, containerPort: {{ $p.decoder.metricsPort }}, protocol: TCP}
       readinessProbe:
-        grpc:
-          port: {{ $p.decoder.grpcPort }}
+        {{- include "arcoord.grpcProbe" (dict "root" . "port" $p.decoder.grpcPort) | nindent 8 }}
         periodSeconds: 2
       securityContext:
         {{- toYaml .Values.containerSecurityContext | nindent 8 }}
@@ -204,13 +219,11 @@ spec:
         - {name: {{ printf "metrics-e%d" $i }}, containerPort: {{ $e.metricsPort }}, protocol: TCP}
       # Starting the engine takes a few seconds (ORB-SLAM3 loads its vocabulary).
       startupProbe:
-        grpc:
-          port: {{ $e.grpcPort }}
+        {{- include "arcoord.grpcProbe" (dict "root" $ "port" $e.grpcPort) | nindent 8 }}
         periodSeconds: 2
         failureThreshold: 60
       readinessProbe:
-        grpc:
-          port: {{ $e.grpcPort }}
+        {{- include "arcoord.grpcProbe" (dict "root" $ "port" $e.grpcPort) | nindent 8 }}
         periodSeconds: 2
       securityContext:
         {{- toYaml $.Values.containerSecurityContext | nindent 8 }}
@@ -228,8 +241,8 @@ spec:
         - {name: ARCOORD_SPACE, value: ""}
         - {name: ARCOORD_DEVICE, value: ""}
         - {name: ARCOORD_CALIBRATION, value: ""}
-        - name: ARCOORD_ENGINES
-          value: {{ join "," $engineNames | quote }}
+        # the engines of the device, in its preset's order of preference (of {{ join "," $engineNames }})
+        - {name: ARCOORD_ENGINES, value: ""}
         - name: ARCOORD_SELECTOR_MODEL
           value: {{ $p.selector.model | quote }}
         - name: ARCOORD_GRPC_PORT
@@ -240,8 +253,7 @@ spec:
         - {name: grpc-sel, containerPort: {{ $p.selector.grpcPort }}, protocol: TCP}
         - {name: metrics-sel, containerPort: {{ $p.selector.metricsPort }}, protocol: TCP}
       readinessProbe:
-        grpc:
-          port: {{ $p.selector.grpcPort }}
+        {{- include "arcoord.grpcProbe" (dict "root" . "port" $p.selector.grpcPort) | nindent 8 }}
         periodSeconds: 2
       securityContext:
         {{- toYaml .Values.containerSecurityContext | nindent 8 }}

@@ -86,13 +86,18 @@ spec:
         - name: tmp
           emptyDir: {}
         {{- include "arcoord.tlsVolume" . | nindent 8 }}
+{{- /* A LoadBalancer mixes UDP and TCP from Kubernetes 1.24 (MixedProtocolLBService); before, two Services: give
+them one address with the load balancer's shared-IP annotation (gateway.service.annotations, e.g. MetalLB's
+metallb.universe.tf/allow-shared-ip), as devices are told one host for both. */}}
+{{- $split := and (eq $g.service.type "LoadBalancer") (semverCompare "<1.24.0-0" .Capabilities.KubeVersion.Version) }}
+{{- range $protocol := ternary (list "UDP" "TCP") (list "") $split }}
 ---
 apiVersion: v1
 kind: Service
 metadata:
-  name: {{ $name }}
+  name: {{ ternary (printf "%s-udp" $name) $name (eq $protocol "UDP") }}
   labels:
-    {{- include "arcoord.labels" (dict "root" . "component" "gateway") | nindent 4 }}
+    {{- include "arcoord.labels" (dict "root" $ "component" "gateway") | nindent 4 }}
   {{- with $g.service.annotations }}
   annotations:
     {{- toYaml . | nindent 4 }}
@@ -106,14 +111,19 @@ spec:
   sessionAffinity: ClientIP
   {{- end }}
   selector:
-    {{- include "arcoord.selectorLabels" (dict "root" . "component" "gateway") | nindent 4 }}
+    {{- include "arcoord.selectorLabels" (dict "root" $ "component" "gateway") | nindent 4 }}
   # Only the device-facing ports: /metrics stays inside the cluster (Prometheus scrapes the pods).
   ports:
+    {{- if ne $protocol "TCP" }}
     - name: udp
       port: {{ $g.udpPort }}
       targetPort: udp
       protocol: UDP
+    {{- end }}
+    {{- if ne $protocol "UDP" }}
     - name: http
       port: {{ $g.httpPort }}
       targetPort: http
       protocol: TCP
+    {{- end }}
+{{- end }}

@@ -10,8 +10,8 @@ metadata:
     {{- include "arcoord.labels" (dict "root" . "component" "orchestrator") | nindent 4 }}
 automountServiceAccountToken: true
 ---
-# What the kubernetes backend does, in its own namespace only: create and delete the devices' pipeline pods
-# (and services), and watch them.
+# What the kubernetes backend does, in its own namespace only: a ConfigMap per device and per space (the record it
+# rebuilds itself from), the pods they own (pipelines, global maps), and the global maps' claims.
 apiVersion: rbac.authorization.k8s.io/v1
 kind: Role
 metadata:
@@ -20,14 +20,14 @@ metadata:
     {{- include "arcoord.labels" (dict "root" . "component" "orchestrator") | nindent 4 }}
 rules:
   - apiGroups: [""]
-    resources: ["pods"]
-    verbs: ["create", "delete", "get", "list", "watch"]
+    resources: ["configmaps"]
+    verbs: ["create", "delete", "get", "list", "patch"]
   - apiGroups: [""]
-    resources: ["services"]
+    resources: ["pods"]
     verbs: ["create", "delete", "get", "list"]
   - apiGroups: [""]
-    resources: ["pods/log"]
-    verbs: ["get"]
+    resources: ["persistentvolumeclaims"]
+    verbs: ["create", "delete"]
 ---
 apiVersion: rbac.authorization.k8s.io/v1
 kind: RoleBinding
@@ -66,7 +66,7 @@ spec:
         prometheus.io/scrape: "true"
         prometheus.io/port: {{ $o.metricsPort | quote }}
         prometheus.io/path: /metrics
-        checksum/pipeline: {{ include "arcoord.pipelinePod" . | sha256sum }}
+        checksum/pipeline: {{ print (include "arcoord.pipelinePod" .) (include "arcoord.globalmapPod" .) | sha256sum }}
     spec:
       serviceAccountName: {{ $name }}
       {{- with (include "arcoord.imagePullSecrets" .) }}
@@ -113,15 +113,30 @@ spec:
               value: {{ $g.udpPort | quote }}
             - name: ARCOORD_GATEWAY_WS_URL
               value: {{ printf "%s://%s:%d/v1/ws" (ternary "wss" $g.wsScheme (not (empty .Values.tls.secretName))) $g.publicHost (int $g.httpPort) | quote }}
-            # The kubernetes backend: its namespace and the pipeline pod template (the ConfigMap below).
+            # The kubernetes backend: its namespace, the names of what it creates, and the templates of the pipeline
+            # ConfigMap (templates/pipeline.yaml).
             - name: ARCOORD_KUBERNETES__NAMESPACE
               valueFrom:
                 fieldRef:
                   fieldPath: metadata.namespace
+            - name: ARCOORD_KUBERNETES__NAME_PREFIX
+              value: {{ include "arcoord.fullname" . | quote }}
+            - name: ARCOORD_KUBERNETES__KIND
+              value: {{ .Values.pipeline.tier | quote }}
             - name: ARCOORD_KUBERNETES__POD_TEMPLATE
               value: /etc/arcoord/pipeline/device-pod.yaml
+            - name: ARCOORD_KUBERNETES__GLOBALMAP_TEMPLATE
+              value: /etc/arcoord/pipeline/globalmap-pod.yaml
+            {{- if .Values.globalmap.storage.persistent }}
+            - name: ARCOORD_KUBERNETES__GLOBALMAP_CLAIM_TEMPLATE
+              value: /etc/arcoord/pipeline/globalmap-pvc.yaml
+            {{- end }}
             - name: ARCOORD_KUBERNETES__TIERS
               value: /etc/arcoord/pipeline/tiers.yaml
+            {{- if $o.clustersSecret }}
+            - name: ARCOORD_KUBERNETES__CLUSTERS
+              value: /etc/arcoord/clusters/clusters.yaml
+            {{- end }}
           ports:
             - name: api
               containerPort: {{ $o.apiPort }}
@@ -149,12 +164,23 @@ spec:
             - name: pipeline
               mountPath: /etc/arcoord/pipeline
               readOnly: true
+            {{- if $o.clustersSecret }}
+            - name: clusters
+              mountPath: /etc/arcoord/clusters
+              readOnly: true
+            {{- end }}
             {{- include "arcoord.tmpVolumeMount" . | nindent 12 }}
             {{- include "arcoord.tlsVolumeMount" . | nindent 12 }}
       volumes:
         - name: pipeline
           configMap:
             name: {{ include "arcoord.component" (dict "root" . "component" "pipeline") }}
+        {{- if $o.clustersSecret }}
+        - name: clusters
+          secret:
+            secretName: {{ $o.clustersSecret }}
+            defaultMode: 0440
+        {{- end }}
         - name: tmp
           emptyDir: {}
         {{- include "arcoord.tlsVolume" . | nindent 8 }}

@@ -75,8 +75,13 @@ metadata:
   name: {{ $name }}
   labels:
     {{- include "arcoord.labels" (dict "root" . "component" "zenoh") | nindent 4 }}
+  {{- with .Values.zenoh.service.annotations }}
+  annotations:
+    {{- toYaml . | nindent 4 }}
+  {{- end }}
 spec:
-  type: ClusterIP
+  # LoadBalancer where other clusters' routers link to this one (their zenoh.connect)
+  type: {{ .Values.zenoh.service.type }}
   selector:
     {{- include "arcoord.selectorLabels" (dict "root" . "component" "zenoh") | nindent 4 }}
   ports:

@@ -152,6 +152,7 @@ class Registration:
 # SERVING, which it allows up to its ARCOORD_START_TIMEOUT_S (60 s by default), plus a margin.
 REGISTER_TIMEOUT_S = 90.0
 REGISTER_CONNECT_TIMEOUT_S = 10.0
+REGISTER_POLL_S = 0.2  # a starting device's status read this often
 VIDEO_FIELDS = ("width", "height", "rate_hz", "codec")  # what the API's ``video`` object takes (no other key)
 
 
@@ -166,16 +167,20 @@ def register(
     admin_token: str | None = None,
     app_key: str | None = None,
     ca_file: str | Path | None = None,
+    latency_budget_ms: float | None = None,
 ) -> dict:
-    """Admit a device at the orchestrator (``POST {api_url}/v1/devices``); the reply dict for ``DeviceClient``.
+    """Admit a device at the orchestrator (``POST {api_url}/v1/devices``); the reply dict for ``DeviceClient``,
+    once the device's services serve.
 
     ``calibration``: a ``DeviceCalibration`` or its dict; ``engines``: a preset name (None: the
     orchestrator's default); ``video``: {width, height, rate_hz, codec} (default: the calibration's camera
-    at its rate, H.264); ``app_key``: the space's application key (``POST /v1/spaces/{space}/keys``), what an
+    at its rate, H.264); ``latency_budget_ms``: the end-to-end budget placement must meet (None: the
+    orchestrator's); ``app_key``: the space's application key (``POST /v1/spaces/{space}/keys``), what an
     app should hold, or ``admin_token``: the orchestrator's ARCOORD_ADMIN_TOKEN, sent as a bearer token
-    (neither: none sent, for an orchestrator whose API is open). The orchestrator replies once the
-    device's services run, which takes seconds (up to its start timeout): ``timeout_s`` waits longer. An
-    ``https://`` orchestrator is verified by ``ca_file`` (a private CA's certificates), else by the system's trust.
+    (neither: none sent, for an orchestrator whose API is open). The orchestrator answers at once (202) and starts
+    the device's services; this polls the device's status with the device's own token until they serve, which
+    takes seconds (up to the orchestrator's start timeout): ``timeout_s`` bounds the whole. An ``https://``
+    orchestrator is verified by ``ca_file`` (a private CA's certificates), else by the system's trust.
     """
     cal = calibration.to_dict() if hasattr(calibration, "to_dict") else dict(calibration)
     if video is None:
@@ -191,21 +196,49 @@ def register(
     body = {"space": space, "device": device, "calibration": cal, "video": dict(video)}
     if engines is not None:
         body["engines"] = engines
+    if latency_budget_ms is not None:
+        body["latency_budget_ms"] = latency_budget_ms
     bearer = app_key or admin_token
     headers = {"Authorization": f"Bearer {bearer}"} if bearer else {}
-    url = api_url.rstrip("/") + "/v1/devices"
-    timeout = httpx.Timeout(timeout_s, connect=min(timeout_s, REGISTER_CONNECT_TIMEOUT_S))
+    base = api_url.rstrip("/")
+    url = base + "/v1/devices"
+    deadline = time.monotonic() + timeout_s
+    verify = client_context(ca_file)
+
+    def remaining() -> httpx.Timeout:
+        left = max(deadline - time.monotonic(), 0.1)
+        return httpx.Timeout(left, connect=min(left, REGISTER_CONNECT_TIMEOUT_S))
+
     try:
-        response = httpx.post(url, json=body, headers=headers, timeout=timeout, verify=client_context(ca_file))
+        response = httpx.post(url, json=body, headers=headers, timeout=remaining(), verify=verify)
+        if response.status_code >= 400:
+            raise OrchestratorError(
+                f"registration of {space}/{device} refused ({response.status_code}): {_refusal(response, bearer)}"
+            )
+        reply = response.json()
+        own = {"Authorization": f"Bearer {reply['token']}"}  # the device's own token reads its status
+        while reply.get("state") == "starting":
+            if time.monotonic() > deadline:
+                raise httpx.TimeoutException("starting")
+            time.sleep(REGISTER_POLL_S)
+            status = httpx.get(base + reply["status_url"], headers=own, timeout=remaining(), verify=verify)
+            if status.status_code >= 400:
+                raise OrchestratorError(f"registration of {space}/{device}: its status ({status.status_code}): "
+                                        f"{_refusal(status, reply['token'])}")  # fmt: skip
+            state = status.json()
+            if state["state"] == "failed":
+                raise OrchestratorError(f"registration of {space}/{device}: its services did not start: "
+                                        f"{state.get('error')}")  # fmt: skip
+            if state["state"] != "starting":
+                reply.update(state=state["state"], services=state["services"])
     except httpx.TimeoutException:
-        raise OrchestratorError(f"the orchestrator at {url} did not answer within {timeout_s:.0f} s") from None
+        raise OrchestratorError(
+            f"the orchestrator at {url} did not answer within {timeout_s:.0f} s (or {space}/{device} did not start "
+            "in that time)"
+        ) from None
     except httpx.HTTPError as exc:
         raise OrchestratorError(f"cannot reach the orchestrator at {url}: {exc}") from None
-    if response.status_code >= 400:
-        raise OrchestratorError(
-            f"registration of {space}/{device} refused ({response.status_code}): {_refusal(response, bearer)}"
-        )
-    return response.json()
+    return reply
 
 
 def unregister(api_url: str, space: str, device: str, admin_token: str | None = None, timeout_s: float = 30.0,

@@ -8,20 +8,21 @@
 # no GPL code: gtsam is BSD-licensed, OpenCV Apache-2.0, numpy BSD, numba and llvmlite BSD-2-Clause (LLVM itself
 # Apache-2.0 with the LLVM exception). No vocabulary is needed.
 
+# The shared base (deploy/base.Dockerfile: Python, base.txt, healthcheck.py, user 10001), built first: `make images`
+# and compose pass theirs; by hand, tag it as this default (the chart's appVersion).
+ARG BASE_IMAGE=arcoord/base:0.1.0
+
 FROM python:3.11-slim-bookworm AS wheel
 WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY services/ services/
 RUN pip wheel --no-cache-dir --no-deps --wheel-dir /wheels .
 
-FROM python:3.11-slim-bookworm
-ENV PYTHONDONTWRITEBYTECODE=1 \
-    PYTHONUNBUFFERED=1 \
-    PIP_DISABLE_PIP_VERSION_CHECK=1
-COPY deploy/requirements/base.txt deploy/requirements/video.txt deploy/requirements/vio.txt deploy/requirements/direct.txt \
-    /tmp/requirements/
-RUN pip install --no-cache-dir -r /tmp/requirements/base.txt -r /tmp/requirements/video.txt \
-        -r /tmp/requirements/vio.txt -r /tmp/requirements/direct.txt \
+FROM ${BASE_IMAGE}
+USER 0:0
+COPY deploy/requirements/video.txt deploy/requirements/vio.txt deploy/requirements/direct.txt /tmp/requirements/
+RUN pip install --no-cache-dir -r /tmp/requirements/video.txt -r /tmp/requirements/vio.txt \
+        -r /tmp/requirements/direct.txt \
     && rm -rf /tmp/requirements
 LABEL org.opencontainers.image.title="arcoord-engine-direct" \
       org.opencontainers.image.description="arcoord direct engine (experimental: photometric odometry, IMU-scaled) on the Zenoh bus" \
@@ -29,11 +30,7 @@ LABEL org.opencontainers.image.title="arcoord-engine-direct" \
       org.opencontainers.image.vendor="arcoord"
 COPY --from=wheel /wheels/ /tmp/wheels/
 RUN pip install --no-cache-dir --no-deps /tmp/wheels/arcoord-*.whl && rm -rf /tmp/wheels
-COPY deploy/healthcheck.py /opt/arcoord/healthcheck.py
-RUN groupadd --gid 10001 arcoord \
-    && useradd --no-log-init --create-home --uid 10001 --gid arcoord --shell /usr/sbin/nologin arcoord
 USER 10001:10001
-WORKDIR /home/arcoord
 # ARCOORD_SPACE, ARCOORD_DEVICE and ARCOORD_CALIBRATION (the device's DeviceCalibration JSON) are set per device.
 ENV ARCOORD_HOST=0.0.0.0 \
     ARCOORD_ENGINE=direct \

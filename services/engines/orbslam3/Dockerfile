@@ -12,6 +12,10 @@
 # /opt/arcoord/orb_vocabulary.txt (ARCOORD_VOCABULARY). To use another vocabulary, mount it over that path
 # (or elsewhere and point ARCOORD_VOCABULARY at it); VOCAB_VIEWS=N changes how many views are rendered.
 
+# The shared base (deploy/base.Dockerfile: Python, base.txt, healthcheck.py, user 10001), built first: `make images`
+# and compose pass theirs; by hand, tag it as this default (the chart's appVersion).
+ARG BASE_IMAGE=arcoord/base:0.1.0
+
 FROM python:3.11-slim-bookworm AS wheel
 WORKDIR /src
 COPY pyproject.toml README.md ./
@@ -20,20 +24,21 @@ RUN pip wheel --no-cache-dir --no-deps --wheel-dir /wheels .
 
 # What the engine needs at run time: the GL/X11 client libraries pyorbslam3's extension links (ORB-SLAM3's
 # Pangolin viewer is never opened), and the Python packages.
-FROM python:3.11-slim-bookworm AS runtime-deps
+FROM ${BASE_IMAGE} AS runtime-deps
+USER 0:0
 RUN apt-get update \
     && apt-get install -y --no-install-recommends libgl1 libopengl0 libegl1 libsm6 libice6 libx11-6 libxext6 \
     && rm -rf /var/lib/apt/lists/*
-ENV PYTHONDONTWRITEBYTECODE=1 \
-    PYTHONUNBUFFERED=1 \
-    PIP_DISABLE_PIP_VERSION_CHECK=1
-COPY deploy/requirements/base.txt deploy/requirements/video.txt deploy/requirements/orbslam3.txt /tmp/requirements/
-RUN pip install --no-cache-dir -r /tmp/requirements/base.txt -r /tmp/requirements/video.txt \
-        -r /tmp/requirements/orbslam3.txt \
+COPY deploy/requirements/video.txt deploy/requirements/orbslam3.txt /tmp/requirements/
+RUN pip install --no-cache-dir -r /tmp/requirements/video.txt -r /tmp/requirements/orbslam3.txt \
     && rm -rf /tmp/requirements
+USER 10001:10001
 
 # Build stage only: train the ORB vocabulary (EGL + Mesa llvmpipe for the renderer, the CLI's packages).
 FROM runtime-deps AS vocabulary
+# Root to its end (DL3002): no container runs this stage, the image takes only its vocabulary file.
+# hadolint ignore=DL3002
+USER 0:0
 RUN apt-get update \
     && apt-get install -y --no-install-recommends libegl-mesa0 libgl1-mesa-dri libgbm1 \
     && rm -rf /var/lib/apt/lists/*
@@ -50,14 +55,11 @@ LABEL org.opencontainers.image.title="arcoord-engine-orbslam3" \
       org.opencontainers.image.description="arcoord ORB-SLAM3 engine (mono / mono-inertial) on the Zenoh bus" \
       org.opencontainers.image.licenses="GPL-3.0-only" \
       org.opencontainers.image.vendor="arcoord"
+USER 0:0
 COPY --from=wheel /wheels/ /tmp/wheels/
 RUN pip install --no-cache-dir --no-deps /tmp/wheels/arcoord-*.whl && rm -rf /tmp/wheels
-COPY --from=vocabulary /opt/arcoord/orb_vocabulary.txt /opt/arcoord/orb_vocabulary.txt
-COPY deploy/healthcheck.py /opt/arcoord/healthcheck.py
-RUN groupadd --gid 10001 arcoord \
-    && useradd --no-log-init --create-home --uid 10001 --gid arcoord --shell /usr/sbin/nologin arcoord
 USER 10001:10001
-WORKDIR /home/arcoord
+COPY --from=vocabulary /opt/arcoord/orb_vocabulary.txt /opt/arcoord/orb_vocabulary.txt
 # ARCOORD_SPACE, ARCOORD_DEVICE and ARCOORD_CALIBRATION (the device's DeviceCalibration JSON) are set per device.
 ENV ARCOORD_HOST=0.0.0.0 \
     ARCOORD_ENGINE=orbslam3-mono-inertial \

@@ -6,19 +6,20 @@
 # LICENCE: Apache-2.0, the project's own licence, like every arcoord image but the ORB-SLAM3 one. It holds
 # no GPL code: gtsam is BSD-licensed, OpenCV Apache-2.0, numpy BSD. No vocabulary is needed.
 
+# The shared base (deploy/base.Dockerfile: Python, base.txt, healthcheck.py, user 10001), built first: `make images`
+# and compose pass theirs; by hand, tag it as this default (the chart's appVersion).
+ARG BASE_IMAGE=arcoord/base:0.1.0
+
 FROM python:3.11-slim-bookworm AS wheel
 WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY services/ services/
 RUN pip wheel --no-cache-dir --no-deps --wheel-dir /wheels .
 
-FROM python:3.11-slim-bookworm
-ENV PYTHONDONTWRITEBYTECODE=1 \
-    PYTHONUNBUFFERED=1 \
-    PIP_DISABLE_PIP_VERSION_CHECK=1
-COPY deploy/requirements/base.txt deploy/requirements/video.txt deploy/requirements/vio.txt /tmp/requirements/
-RUN pip install --no-cache-dir -r /tmp/requirements/base.txt -r /tmp/requirements/video.txt \
-        -r /tmp/requirements/vio.txt \
+FROM ${BASE_IMAGE}
+USER 0:0
+COPY deploy/requirements/video.txt deploy/requirements/vio.txt /tmp/requirements/
+RUN pip install --no-cache-dir -r /tmp/requirements/video.txt -r /tmp/requirements/vio.txt \
     && rm -rf /tmp/requirements
 LABEL org.opencontainers.image.title="arcoord-engine-vio" \
       org.opencontainers.image.description="arcoord vio engine (gtsam visual-inertial odometry) on the Zenoh bus" \
@@ -26,11 +27,7 @@ LABEL org.opencontainers.image.title="arcoord-engine-vio" \
       org.opencontainers.image.vendor="arcoord"
 COPY --from=wheel /wheels/ /tmp/wheels/
 RUN pip install --no-cache-dir --no-deps /tmp/wheels/arcoord-*.whl && rm -rf /tmp/wheels
-COPY deploy/healthcheck.py /opt/arcoord/healthcheck.py
-RUN groupadd --gid 10001 arcoord \
-    && useradd --no-log-init --create-home --uid 10001 --gid arcoord --shell /usr/sbin/nologin arcoord
 USER 10001:10001
-WORKDIR /home/arcoord
 # ARCOORD_SPACE, ARCOORD_DEVICE and ARCOORD_CALIBRATION (the device's DeviceCalibration JSON) are set per device.
 ENV ARCOORD_HOST=0.0.0.0 \
     ARCOORD_ENGINE=vio \

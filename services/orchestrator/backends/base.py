@@ -41,7 +41,11 @@ class NotServedError(OrchestratorError):
 
 
 class CapacityError(OrchestratorError):
-    """The backend admits no more devices now."""
+    """The backend admits no more devices now; ``retry_after_s``: when to try again (None: not known)."""
+
+    def __init__(self, message: str, retry_after_s: float | None = None):
+        super().__init__(message)
+        self.retry_after_s = retry_after_s
 
 
 class StartError(OrchestratorError):
@@ -122,11 +126,15 @@ class DeviceSpec:
     calibration: DeviceCalibration
     video: VideoSpec
     preset: str = "orbslam3-mono-inertial"
+    latency_budget_ms: float | None = None  # end to end, for placement across clusters (None: the orchestrator's)
 
     def __post_init__(self):
         check_id(self.space, "space")
         check_device_id(self.device)
         engines_of(self.preset)  # OrchestratorError when unknown
+        budget = self.latency_budget_ms
+        if budget is not None and not (isinstance(budget, (int, float)) and math.isfinite(budget) and budget > 0):
+            raise OrchestratorError(f"{self.space}/{self.device}: latency_budget_ms must be a positive number")
 
     @property
     def id(self) -> DeviceId:
@@ -146,10 +154,18 @@ class ServicePlan:
     env: dict[str, str]
 
 
-def device_plan(spec: DeviceSpec, settings: OrchestratorSettings) -> list[ServicePlan]:
-    """The services of ``spec`` with the environment each needs beyond the common per-device variables."""
+def device_plan(
+    spec: DeviceSpec, settings: OrchestratorSettings, *, image_vocabulary: bool = False
+) -> list[ServicePlan]:
+    """The services of ``spec`` with the environment each needs beyond the common per-device variables.
+
+    ``image_vocabulary``: the engines' images hold their ORB vocabulary (Kubernetes), so ``settings.vocabulary``
+    (a path on the orchestrator's machine) is neither required nor passed on.
+    """
     needing = [e for e in spec.engines if engine_registry.preset(e).needs_vocabulary]
-    if needing and (settings.vocabulary is None or not settings.vocabulary.is_file()):
+    if image_vocabulary:
+        settings = settings.model_copy(update={"vocabulary": None})
+    elif needing and (settings.vocabulary is None or not settings.vocabulary.is_file()):
         where = "ARCOORD_VOCABULARY is unset" if settings.vocabulary is None else f"{settings.vocabulary} is missing"
         raise StartError(
             f"{spec.id}: {', '.join(needing)} need an ORB vocabulary and {where} "
@@ -188,6 +204,7 @@ class SpaceSpec:
     space: str
     max_anchors: int
     anchor_ttl_s: float
+    max_devices: int | None = None  # the space's quota, for a backend that stores the space (None: not told)
 
     def __post_init__(self):
         check_id(self.space, "space")
@@ -249,6 +266,33 @@ def state_of(services: list[ServiceStatus]) -> str:
     return "starting"
 
 
+@dataclass(frozen=True)
+class SessionRecord:
+    """The session a device's registration issued, kept with the device where the backend stores it, so that a
+    restarted orchestrator admits the same token again."""
+
+    session_id: int
+    registered_at: float  # Unix seconds
+    expires_at: float  # Unix seconds: the token's exp
+
+    def to_dict(self) -> dict:
+        return {"session_id": self.session_id, "registered_at": self.registered_at, "expires_at": self.expires_at}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> SessionRecord:
+        return cls(int(data["session_id"]), float(data["registered_at"]), float(data["expires_at"]))
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where a backend put a device, and why."""
+
+    cluster: str
+    kind: str  # "edge" | "cloud" (or "local")
+    reason: str
+    node: str = ""  # where the cluster's scheduler bound it, once known
+
+
 @dataclass
 class DeviceHandle:
     """A snapshot of a device placed on a backend."""
@@ -257,10 +301,14 @@ class DeviceHandle:
     spec: DeviceSpec
     services: list[ServiceStatus]
     started_at: float = field(default_factory=time.time)  # Unix seconds
+    session: SessionRecord | None = None  # what the backend stored of its registration (None: nothing)
+    placement: Placement | None = None
+    events: list[str] = field(default_factory=list)  # what happened to it since it started (a pod recreated, ...)
+    error: str | None = None  # why it failed to start (its state is then "failed")
 
     @property
     def state(self) -> str:
-        return state_of(self.services)
+        return "failed" if self.error is not None else state_of(self.services)
 
     def service(self, name: str) -> ServiceStatus:
         for status in self.services:
@@ -302,10 +350,11 @@ class Backend(abc.ABC):
         ``StartError``), so a registration refused so is refused before its space is created."""
 
     @abc.abstractmethod
-    def start_device(self, spec: DeviceSpec) -> DeviceHandle:
-        """Start every service of ``spec`` and return once all report SERVING.
+    def start_device(self, spec: DeviceSpec, session: SessionRecord | None = None) -> DeviceHandle:
+        """Start every service of ``spec`` and return once all report SERVING. A backend that keeps its devices
+        beyond the orchestrator's life (Kubernetes) stores ``session`` with it and returns it in its handles.
 
-        Raises ``DeviceExistsError``, or ``StartError`` (having stopped whatever it started).
+        Raises ``DeviceExistsError``, ``CapacityError``, or ``StartError`` (having stopped whatever it started).
         """
 
     @abc.abstractmethod
@@ -319,6 +368,11 @@ class Backend(abc.ABC):
     @abc.abstractmethod
     def list(self) -> list[DeviceHandle]:
         """Every device placed here."""
+
+    def recorded_spaces(self) -> list[SpaceHandle]:
+        """The spaces this backend found served when it started (a Kubernetes cluster keeps them beyond the
+        orchestrator); none for a backend that keeps nothing beyond it."""
+        return []
 
     @abc.abstractmethod
     def start_space(self, spec: SpaceSpec) -> SpaceHandle:
@@ -344,13 +398,15 @@ class Backend(abc.ABC):
 
     @abc.abstractmethod
     def close(self) -> None:
-        """Stop every device and every global map; the backend is unusable afterwards."""
+        """Stop every device and every global map it runs itself (a Kubernetes backend leaves the cluster's pods
+        to the next orchestrator); the backend is unusable afterwards."""
 
 
 # Backends by name, as "module:Class", imported only when chosen (a local run needs no Kubernetes client).
 BACKENDS: dict[str, str] = {
     "local": "arcoord.orchestrator.backends.local:LocalBackend",
     "static": "arcoord.orchestrator.backends.static:StaticBackend",
+    "kubernetes": "arcoord.orchestrator.backends.kubernetes:KubernetesBackend",
 }
 
 

@@ -36,6 +36,7 @@ from arcoord.orchestrator.backends.base import (
     ServicePlan,
     ServiceState,
     ServiceStatus,
+    SessionRecord,
     SpaceExistsError,
     SpaceHandle,
     SpaceSpec,
@@ -183,7 +184,7 @@ class LocalBackend(Backend):
     def check_device(self, spec: DeviceSpec) -> None:
         device_plan(spec, self._settings)
 
-    def start_device(self, spec: DeviceSpec) -> DeviceHandle:
+    def start_device(self, spec: DeviceSpec, session: SessionRecord | None = None) -> DeviceHandle:
         device_id = spec.id
         self._reserve(device_id, self._devices, DeviceExistsError(f"device {device_id} is already running"))
         try:

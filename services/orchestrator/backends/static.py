@@ -45,6 +45,7 @@ from arcoord.orchestrator.backends.base import (
     NotServedError,
     ServiceState,
     ServiceStatus,
+    SessionRecord,
     SpaceExistsError,
     SpaceHandle,
     SpaceSpec,
@@ -212,7 +213,7 @@ class StaticBackend(Backend):
     def check_device(self, spec: DeviceSpec) -> None:
         self._check_served(spec)
 
-    def start_device(self, spec: DeviceSpec) -> DeviceHandle:
+    def start_device(self, spec: DeviceSpec, session: SessionRecord | None = None) -> DeviceHandle:
         self._check_served(spec)
         with self._lock:
             if self._closed.is_set():

@@ -216,7 +216,7 @@ def test_anchor_round_trip_through_the_real_global_map(serve, registration, rout
     current = kept.headers["ETag"]
 
     # A device's deletion asks the global map to forget it.
-    assert http.post("/v1/devices", json=registration("phone1")).status_code == 201
+    assert http.post("/v1/devices?wait=true", json=registration("phone1")).status_code == 201
     deleted = http.delete("/v1/devices/lab/phone1")
     assert deleted.status_code == 204 and deleted.headers["X-Arcoord-Forget-Device"].startswith("ok; ")
 

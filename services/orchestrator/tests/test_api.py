@@ -20,7 +20,7 @@ from arcoord.orchestrator.testing import ADMIN_TOKEN, wait_for
 
 
 def test_register_get_configure_delete(api, registration, token_secret, alive):
-    reply = api.http.post("/v1/devices", json=registration("phone1"))
+    reply = api.http.post("/v1/devices?wait=true", json=registration("phone1"))
     assert reply.status_code == 201, reply.text
     body = reply.json()
 
@@ -64,7 +64,7 @@ def test_register_get_configure_delete(api, registration, token_secret, alive):
     assert api.http.post("/v1/devices/lab/phone1/configure", json={"service": "nope", "params": {}}).status_code == 404
 
     # A second registration of the same device is refused and leaves the first one alone.
-    duplicate = api.http.post("/v1/devices", json=registration("phone1"))
+    duplicate = api.http.post("/v1/devices?wait=true", json=registration("phone1"))
     assert duplicate.status_code == 409 and "already registered" in duplicate.json()["detail"]
     assert all(alive(s["pid"]) for s in services.values())
 
@@ -95,7 +95,7 @@ def test_unknown_device_is_404(api):
     ],
 )
 def test_bad_body_is_422(api, registration, change, needle):
-    reply = api.http.post("/v1/devices", json=registration(**change))
+    reply = api.http.post("/v1/devices?wait=true", json=registration(**change))
     assert reply.status_code == 422, reply.text
     assert needle in reply.text
     assert api.http.get("/v1/devices").json() == []
@@ -119,7 +119,8 @@ NAN, INF = float("nan"), float("inf")
 def test_a_non_finite_number_in_a_registration_is_422(api, registration, spoil, needle):
     body = registration("nan-phone")
     spoil(body)
-    reply = api.http.post("/v1/devices", content=json.dumps(body), headers={"Content-Type": "application/json"})
+    json_type = {"Content-Type": "application/json"}
+    reply = api.http.post("/v1/devices?wait=true", content=json.dumps(body), headers=json_type)
     assert reply.status_code == 422, reply.text
     assert needle in reply.text
     configure = api.http.post("/v1/devices/lab/nan-phone/configure", content=b'{"service": "decoder", '
@@ -131,7 +132,7 @@ def test_a_non_finite_number_in_a_registration_is_422(api, registration, spoil, 
 def test_missing_field_is_422(api, registration):
     body = registration()
     del body["video"]
-    reply = api.http.post("/v1/devices", json=body)
+    reply = api.http.post("/v1/devices?wait=true", json=body)
     assert reply.status_code == 422 and "video" in reply.text
 
 
@@ -142,7 +143,7 @@ def test_admin_token_enforced(serve, registration):
     with anonymous, wrong:
         for client in (anonymous, wrong):
             assert client.get("/v1/devices").status_code == 401
-            assert client.post("/v1/devices", json=registration()).status_code == 401
+            assert client.post("/v1/devices?wait=true", json=registration()).status_code == 401
             assert client.delete("/v1/devices/lab/phone1").status_code == 401
             assert client.get("/v1/devices").headers["www-authenticate"] == "Bearer"
         # Operations endpoints and the API description stay open.
@@ -153,7 +154,7 @@ def test_admin_token_enforced(serve, registration):
 
 
 def test_a_killed_service_is_started_again_with_the_next_generation(api, registration, alive):
-    body = api.http.post("/v1/devices", json=registration("phone3")).json()
+    body = api.http.post("/v1/devices?wait=true", json=registration("phone3")).json()
     decoder = next(s for s in body["services"] if s["name"] == "decoder")
     selector = next(s for s in body["services"] if s["name"] == "selector")
     os.kill(decoder["pid"], signal.SIGKILL)
@@ -178,7 +179,7 @@ def test_a_killed_service_is_started_again_with_the_next_generation(api, registr
 
 def test_killed_service_beyond_the_restart_limit_is_reported(serve, registration, alive):
     api = serve(restart_limit=0)
-    body = api.http.post("/v1/devices", json=registration("phone2")).json()
+    body = api.http.post("/v1/devices?wait=true", json=registration("phone2")).json()
     decoder = next(s for s in body["services"] if s["name"] == "decoder")
     os.kill(decoder["pid"], signal.SIGKILL)
 
@@ -202,7 +203,7 @@ def test_killed_service_beyond_the_restart_limit_is_reported(serve, registration
 
 
 def test_start_failure_is_503_and_leaves_nothing(api, registration):
-    reply = api.http.post("/v1/devices", json=registration(engines="orbslam3-mono-inertial"))
+    reply = api.http.post("/v1/devices?wait=true", json=registration(engines="orbslam3-mono-inertial"))
     assert reply.status_code == 503
     assert "ARCOORD_VOCABULARY" in reply.json()["detail"]
     assert api.http.get("/v1/devices").json() == []
@@ -212,8 +213,8 @@ def test_start_failure_is_503_and_leaves_nothing(api, registration):
 
 def test_capacity_is_503(serve, registration):
     api = serve(max_devices=1)
-    assert api.http.post("/v1/devices", json=registration("a")).status_code == 201
-    full = api.http.post("/v1/devices", json=registration("b"))
+    assert api.http.post("/v1/devices?wait=true", json=registration("a")).status_code == 201
+    full = api.http.post("/v1/devices?wait=true", json=registration("b"))
     assert full.status_code == 503 and "at most 1" in full.json()["detail"]
 
 
@@ -221,7 +222,7 @@ def test_stopping_the_orchestrator_stops_every_device(serve, registration, alive
     api = serve()
     pids = []
     for device in ("d1", "d2"):
-        reply = api.http.post("/v1/devices", json=registration(device))
+        reply = api.http.post("/v1/devices?wait=true", json=registration(device))
         assert reply.status_code == 201
         pids += [s["pid"] for s in reply.json()["services"]]
     assert all(alive(pid) for pid in pids) and len(pids) == 4
@@ -290,7 +291,7 @@ def test_a_body_over_the_limit_is_413_whether_declared_or_streamed(serve, regist
     reply = api.http.post("/v1/devices", content=b"x" * (65 << 10), headers={"Content-Type": "application/json"})
     assert reply.status_code == 413 and "ARCOORD_API_MAX_BODY_BYTES" in reply.json()["detail"]
     assert refused("body_too_large") == before + 3
-    assert api.http.post("/v1/devices", json=registration("small")).status_code == 201  # a real body passes
+    assert api.http.post("/v1/devices?wait=true", json=registration("small")).status_code == 201  # a real body passes
     assert api.http.delete("/v1/devices/lab/small").status_code == 204
 
 
@@ -301,3 +302,63 @@ def test_an_open_api_may_bind_only_a_loopback_address(make_settings):
     for host in ("127.0.0.1", "127.0.0.2", "::1", "localhost"):
         assert make_settings(host=host).admin_token == ""
     assert make_settings(host="0.0.0.0", admin_token=ADMIN_TOKEN).host == "0.0.0.0"
+
+
+def test_registration_answers_at_once_and_its_status_follows_the_start(serve, registration):
+    api = serve(admin_token=ADMIN_TOKEN)
+    reply = api.http.post("/v1/devices", json=registration("phone1"))
+    assert reply.status_code == 202, reply.text
+    body = reply.json()
+    assert reply.headers["location"] == body["status_url"] == "/v1/devices/lab/phone1"
+    assert body["state"] == "starting" and {s["state"] for s in body["services"]} == {"starting"}
+    assert api.http.post("/v1/devices", json=registration("phone1")).status_code == 409  # starting: taken
+
+    own = {"Authorization": f"Bearer {body['token']}"}
+    with httpx.Client(base_url=api.runner.url, timeout=30) as device:  # the device, with its own token only
+        def started():
+            state = device.get(body["status_url"], headers=own).json()
+            return state if state["state"] != "starting" else None
+
+        state = wait_for(started, 60, "the device started")
+        assert state["state"] == "running" and state["session_id"] == body["session_id"]
+        assert {s["state"] for s in state["services"]} == {"serving"}
+        # Its token reads its own status, nothing else.
+        for forbidden in (device.get("/v1/devices/lab/phone2", headers=own), device.get("/v1/devices", headers=own),
+                          device.delete(body["status_url"], headers=own), device.get("/v1/spaces", headers=own)):
+            assert forbidden.status_code == 401
+        # A token of the device's earlier session no longer reads it.
+        assert api.http.delete(body["status_url"]).status_code == 204
+        again = api.http.post("/v1/devices?wait=true", json=registration("phone1")).json()
+        assert device.get(body["status_url"], headers=own).status_code == 401
+        fresh = {"Authorization": f"Bearer {again['token']}"}
+        assert device.get(body["status_url"], headers=fresh).json()["state"] == "running"
+
+
+def test_a_start_that_fails_in_the_background_shows_why(serve, registration, tmp_path):
+    api = serve(python=str(tmp_path / "no-python"))  # every service's start fails
+    reply = api.http.post("/v1/devices", json=registration("phone1"))
+    assert reply.status_code == 202
+
+    def ended():
+        state = api.http.get("/v1/devices/lab/phone1").json()
+        return state if state["state"] != "starting" else None
+
+    state = wait_for(ended, 30, "the start to end")
+    assert state["state"] == "failed" and "no-python" in state["error"], state
+    assert api.http.get("/v1/devices").json() == []  # not a device
+    metrics = api.http.get("/metrics").text
+    assert 'arcoord_orchestrator_registrations_total{result="failed"}' in metrics
+    # Registering again tries again (and fails again: it shows the new attempt's session).
+    second = api.http.post("/v1/devices", json=registration("phone1")).json()
+    assert wait_for(ended, 30, "the second start to end")["session_id"] == second["session_id"]
+    assert api.http.delete("/v1/devices/lab/phone1").status_code == 204  # forgotten
+    assert api.http.get("/v1/devices/lab/phone1").status_code == 404
+
+
+def test_a_device_unregistered_while_starting_is_stopped_once_started(api, registration, alive):
+    reply = api.http.post("/v1/devices", json=registration("phone1"))
+    assert reply.status_code == 202
+    assert api.http.delete("/v1/devices/lab/phone1").status_code == 204
+    wait_for(lambda: api.http.get("/v1/devices/lab/phone1").status_code == 404, 60, "the device gone")
+    assert api.http.get("/v1/devices").json() == []
+    # the fixture checks that no service of it is left running

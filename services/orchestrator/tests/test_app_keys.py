@@ -57,8 +57,9 @@ def test_a_key_registers_devices_of_its_space_and_nothing_else(keyed_api, regist
     assert [k["key_id"] for k in listed] == [issued.json()["key_id"]] and "key" not in listed[0]  # shown once
     assert key not in api.http.get("/v1/spaces/lab").text
     with as_app(api, key) as app:
-        assert app.post("/v1/devices", json=registration("phone1", space="other", engines=ENGINE)).status_code == 403
-        admitted = app.post("/v1/devices", json=registration("phone1", space="lab", engines=ENGINE))
+        other_space = registration("phone1", space="other", engines=ENGINE)
+        assert app.post("/v1/devices?wait=true", json=other_space).status_code == 403
+        admitted = app.post("/v1/devices?wait=true", json=registration("phone1", space="lab", engines=ENGINE))
         assert admitted.status_code == 201, admitted.text
         assert admitted.json()["token"]
         # and nothing else: not the admin's reads, deletions, reconfiguration, keys or spaces
@@ -73,7 +74,7 @@ def test_a_key_registers_devices_of_its_space_and_nothing_else(keyed_api, regist
         forged = key[:-4] + ("AAAA" if not key.endswith("AAAA") else "BBBB")
         for bad in (forged, "ak_nothing", ADMIN_TOKEN[:-1]):
             with as_app(api, bad) as other:
-                assert other.post("/v1/devices", json=registration("phone1", space="lab")).status_code == 401
+                assert other.post("/v1/devices?wait=true", json=registration("phone1", space="lab")).status_code == 401
     assert api.http.get("/v1/devices/lab/phone1").status_code == 200  # the admin still sees it
 
 
@@ -91,14 +92,14 @@ def test_a_revoked_key_registers_nothing_and_keys_survive_a_restart(keyed_api, r
     assert [k["key_id"] for k in again.http.get("/v1/spaces/lab/keys").json()] == [kept["key_id"]]
     body = registration("phone1", space="lab", engines=ENGINE)
     with as_app(again, revoked["key"]) as app:
-        assert app.post("/v1/devices", json=body).status_code == 401
+        assert app.post("/v1/devices?wait=true", json=body).status_code == 401
     with as_app(again, kept["key"]) as app:
-        assert app.post("/v1/devices", json=body).status_code == 201
+        assert app.post("/v1/devices?wait=true", json=body).status_code == 201
     # a deleted space takes its keys with it
     assert again.http.delete("/v1/spaces/lab").status_code == 204
     assert again.http.get("/v1/spaces/lab/keys").status_code == 404
     with as_app(again, kept["key"]) as app:
-        assert app.post("/v1/devices", json=body).status_code == 401
+        assert app.post("/v1/devices?wait=true", json=body).status_code == 401
 
 
 def test_a_key_registers_at_most_its_burst_at_once(keyed_api, registration):
@@ -107,9 +108,11 @@ def test_a_key_registers_at_most_its_burst_at_once(keyed_api, registration):
     key = api.http.post("/v1/spaces/lab/keys", json={"name": "app"}).json()["key"]
     with as_app(api, key) as app:
         # the static backend admits only lab/phone1: other devices are 403 after the gate let them through
-        codes = [app.post("/v1/devices", json=registration(f"phone{k}", space="lab")).status_code for k in (7, 8, 9)]
+        codes = [app.post("/v1/devices?wait=true", json=registration(f"phone{k}", space="lab")).status_code
+                 for k in (7, 8, 9)]
     assert codes == [403, 403, 429]
-    assert api.http.post("/v1/devices", json=registration("phone1", space="lab", engines=ENGINE)).status_code == 201
+    body = registration("phone1", space="lab", engines=ENGINE)
+    assert api.http.post("/v1/devices?wait=true", json=body).status_code == 201
 
 
 def test_keys_parse_match_and_the_bucket_refills():

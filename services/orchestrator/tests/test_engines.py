@@ -13,7 +13,7 @@ pytest.importorskip("pyorbslam3")
 def test_orbslam3_preset_starts_serves_and_stops(serve, registration, orb_vocabulary, alive):
     api = serve(vocabulary=orb_vocabulary, start_timeout_s=120.0)
     started = time.monotonic()
-    reply = api.http.post("/v1/devices", json=registration("phone1", engines="orbslam3-mono-inertial"))
+    reply = api.http.post("/v1/devices?wait=true", json=registration("phone1", engines="orbslam3-mono-inertial"))
     assert reply.status_code == 201, reply.text
     start_s = time.monotonic() - started
     services = {s["name"]: s for s in reply.json()["services"]}

@@ -84,14 +84,14 @@ def test_bad_space_is_422(api, body, needle):
 
 def test_a_registration_creates_its_space_and_its_quota_refuses_more(serve, registration, alive):
     api = serve(space_max_devices=1, space_max_anchors=20)
-    reply = api.http.post("/v1/devices", json=registration("phone1"))
+    reply = api.http.post("/v1/devices?wait=true", json=registration("phone1"))
     assert reply.status_code == 201, reply.text
     space = api.http.get("/v1/spaces/lab").json()
     assert (space["max_devices"], space["max_anchors"], space["state"]) == (1, 20, "running")
     assert [d["device"] for d in space["devices"]] == ["phone1"] and space["devices"][0]["state"] == "running"
     assert alive(space["globalmap"]["pid"])
 
-    refused = api.http.post("/v1/devices", json=registration("phone2"))
+    refused = api.http.post("/v1/devices?wait=true", json=registration("phone2"))
     assert refused.status_code == 403, refused.text
     assert refused.json()["detail"] == "space lab holds its quota of 1 devices (phone1): unregister one first"
     assert 'arcoord_orchestrator_registrations_total{result="quota"} 1.0' in api.http.get("/metrics").text
@@ -101,20 +101,20 @@ def test_a_registration_creates_its_space_and_its_quota_refuses_more(serve, regi
     deleted = api.http.delete("/v1/devices/lab/phone1")
     assert deleted.status_code == 204
     assert deleted.headers["X-Arcoord-Forget-Device"].startswith("ok; "), deleted.headers
-    assert api.http.post("/v1/devices", json=registration("phone2")).status_code == 201  # room again
+    assert api.http.post("/v1/devices?wait=true", json=registration("phone2")).status_code == 201  # room again
     # The space outlives its devices; its global map runs on.
     assert api.http.get("/v1/spaces/lab").json()["globalmap"]["pid"] == space["globalmap"]["pid"]
 
 
 def test_a_refused_registration_creates_no_space(api, registration):
-    reply = api.http.post("/v1/devices", json=registration(engines="orbslam3-mono-inertial"))  # no vocabulary
+    reply = api.http.post("/v1/devices?wait=true", json=registration(engines="orbslam3-mono-inertial"))  # no vocabulary
     assert reply.status_code == 503 and "ARCOORD_VOCABULARY" in reply.json()["detail"]
     assert api.http.get("/v1/spaces").json() == []
 
 
 def test_deleting_a_space_stops_its_devices_and_global_map_and_removes_its_store(api, registration, alive):
     assert api.http.post("/v1/spaces", json={"space": "lab"}).status_code == 201
-    device = api.http.post("/v1/devices", json=registration("phone1")).json()
+    device = api.http.post("/v1/devices?wait=true", json=registration("phone1")).json()
     space = api.http.get("/v1/spaces/lab").json()
     pids = [space["globalmap"]["pid"], *(s["pid"] for s in device["services"])]
     assert len(pids) == 3 and all(alive(pid) for pid in pids)
@@ -193,6 +193,6 @@ def test_a_space_whose_global_map_does_not_start_again_is_kept_and_shown(serve, 
     assert "cannot start globalmap" in spaces[0]["error"]
     assert "cannot start globalmap" in broken.http.get("/v1/spaces/lab").json()["status_error"]
     # A registration into it tries again, and says why it cannot.
-    reply = broken.http.post("/v1/devices", json=registration("phone1"))
+    reply = broken.http.post("/v1/devices?wait=true", json=registration("phone1"))
     assert reply.status_code == 503 and "its global map does not start" in reply.json()["detail"]
     assert broken.http.get("/v1/spaces/lab/anchors").status_code == 503

@@ -192,7 +192,7 @@ def _stop_up(up: subprocess.Popen, stop_signal, output: list[str]) -> None:
 def test_arcoord_up_runs_and_stops_everything(stop_signal, registration, tmp_path):
     with running_up(tmp_path) as (up, api_url, output):
         assert api_url.startswith("http://"), api_url
-        reply = httpx.post(f"{api_url}/v1/devices", json=registration("phone1"), timeout=60)
+        reply = httpx.post(f"{api_url}/v1/devices?wait=true", json=registration("phone1"), timeout=60)
         assert reply.status_code == 201, reply.text
         descendants = psutil.Process(up.pid).children(recursive=True)
         assert len(descendants) == 4  # gateway, the space's global map, decoder, selector
@@ -217,7 +217,7 @@ def test_arcoord_up_serves_tls_at_the_edges(registration, tmp_path):
         with pytest.raises(httpx.ConnectError):  # not trusted without the CA
             httpx.get(f"{api_url}/healthz", timeout=5)
         trusted = ssl.create_default_context(cafile=str(pki.ca_file))
-        reply = httpx.post(f"{api_url}/v1/devices", json=registration("phone1"), timeout=60, verify=trusted)
+        reply = httpx.post(f"{api_url}/v1/devices?wait=true", json=registration("phone1"), timeout=60, verify=trusted)
         assert reply.status_code == 201, reply.text
         body = reply.json()
         assert body["ws_url"].startswith("wss://")

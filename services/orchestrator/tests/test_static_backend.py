@@ -57,7 +57,7 @@ def test_admits_the_static_device_and_forgets_it_on_delete(static_api, pipeline,
     pipeline.serve()
     assert api.http.get("/healthz").json() == {"status": "ok", "backend": "static", "devices": 0}
 
-    reply = api.http.post("/v1/devices", json=body(registration))
+    reply = api.http.post("/v1/devices?wait=true", json=body(registration))
     assert reply.status_code == 201, reply.text
     services = {s["name"]: s for s in reply.json()["services"]}
     assert list(services) == list(NAMES)
@@ -76,21 +76,21 @@ def test_admits_the_static_device_and_forgets_it_on_delete(static_api, pipeline,
     assert configured["applied"] is True
     assert pipeline.servers["decoder"].params["keyframe_request_interval_s"] == "0.5"
 
-    assert api.http.post("/v1/devices", json=body(registration)).status_code == 409
+    assert api.http.post("/v1/devices?wait=true", json=body(registration)).status_code == 409
 
     # DELETE forgets the registration; the services keep serving, so the device can register again.
     assert api.http.delete("/v1/devices/demo/phone1").status_code == 204
     assert api.http.get("/v1/devices").json() == []
     assert api.http.get("/v1/devices/demo/phone1").status_code == 404
     assert api.http.delete("/v1/devices/demo/phone1").status_code == 404
-    assert api.http.post("/v1/devices", json=body(registration)).status_code == 201
+    assert api.http.post("/v1/devices?wait=true", json=body(registration)).status_code == 201
     assert api.http.get("/healthz").json()["devices"] == 1
 
 
 def test_a_registration_without_engines_gets_the_default_preset(static_api, pipeline, registration):
     api = static_api(default_engines=ENGINE)
     pipeline.serve()
-    reply = api.http.post("/v1/devices", json=body(registration, engines=None))
+    reply = api.http.post("/v1/devices?wait=true", json=body(registration, engines=None))
     assert reply.status_code == 201, reply.text
     assert api.http.get("/v1/devices").json()[0]["engines"] == ENGINE
 
@@ -108,7 +108,7 @@ def test_other_devices_and_engines_are_refused_with_403(static_api, pipeline, re
                                                        needle):
     api = static_api()
     pipeline.serve()
-    reply = api.http.post("/v1/devices", json=body(registration, device, space, engines))
+    reply = api.http.post("/v1/devices?wait=true", json=body(registration, device, space, engines))
     assert reply.status_code == 403, reply.text
     assert needle in reply.json()["detail"]
     assert api.http.get("/v1/devices").json() == []
@@ -118,14 +118,14 @@ def test_services_not_serving_in_time_are_503(static_api, pipeline, registration
     api = static_api(start_timeout_s=1.0)
     pipeline.serve(False)
     started = time.monotonic()
-    reply = api.http.post("/v1/devices", json=body(registration))
+    reply = api.http.post("/v1/devices?wait=true", json=body(registration))
     assert reply.status_code == 503, reply.text
     assert time.monotonic() - started < 5.0
     detail = reply.json()["detail"]
     assert f"decoder at {pipeline.servers['decoder'].address}" in detail and "NOT_SERVING" in detail
     # Once they serve, the same device is admitted.
     pipeline.serve()
-    assert api.http.post("/v1/devices", json=body(registration)).status_code == 201
+    assert api.http.post("/v1/devices?wait=true", json=body(registration)).status_code == 201
 
 
 def test_a_service_of_another_device_at_the_address_is_503(serve, pipeline, globalmap, registration, fast_watch):
@@ -135,7 +135,7 @@ def test_a_service_of_another_device_at_the_address_is_503(serve, pipeline, glob
         services = pipeline.setting.replace(pipeline.servers["selector"].address, other.servers["selector"].address)
         api = serve(backend="static", admin_token=ADMIN, static_device="demo/phone1", static_services=services,
                     static_globalmaps=globalmap.setting)
-        reply = api.http.post("/v1/devices", json=body(registration))
+        reply = api.http.post("/v1/devices?wait=true", json=body(registration))
         assert reply.status_code == 503, reply.text
         assert "is selector of demo/phone9, not selector of demo/phone1" in reply.json()["detail"]
     finally:
@@ -145,7 +145,7 @@ def test_a_service_of_another_device_at_the_address_is_503(serve, pipeline, glob
 def test_a_service_that_stops_serving_degrades_the_device(static_api, pipeline, registration):
     api = static_api()
     pipeline.serve()
-    assert api.http.post("/v1/devices", json=body(registration)).status_code == 201
+    assert api.http.post("/v1/devices?wait=true", json=body(registration)).status_code == 201
     pipeline.servers["selector"].set_serving(False)
 
     def state(wanted):
@@ -233,7 +233,7 @@ def test_spaces_are_served_by_the_configured_global_maps(static_api, pipeline, g
     assert detail["state"] == "running" and detail["globalmap"]["stats"]["uptime_s"] > 0
     assert detail["status"] is None and detail["status_error"].startswith("status failed: UNIMPLEMENTED")
 
-    assert api.http.post("/v1/devices", json=body(registration)).status_code == 201
+    assert api.http.post("/v1/devices?wait=true", json=body(registration)).status_code == 201
     assert [d["device"] for d in api.http.get("/v1/spaces/demo").json()["devices"]] == ["phone1"]
     # The stand-in serves no GlobalMap: the device is deleted all the same, the header says what failed.
     deleted = api.http.delete("/v1/devices/demo/phone1")
@@ -296,7 +296,7 @@ def test_on_an_authenticated_bus_the_static_backend_speaks_mutual_tls_to_the_ser
                     static_services=pipeline.setting, static_globalmaps=globalmap.setting, start_timeout_s=5.0,
                     bus=client_settings(endpoint, **fields[busacl.ORCHESTRATOR]))  # fmt: skip
         pipeline.serve()
-        reply = api.http.post("/v1/devices", json=body(registration))
+        reply = api.http.post("/v1/devices?wait=true", json=body(registration))
         assert reply.status_code == 201, reply.text
         detail = api.http.get("/v1/devices/demo/phone1").json()
         assert all(s["stats"]["uptime_s"] > 0 and s["stats_error"] is None for s in detail["services"])

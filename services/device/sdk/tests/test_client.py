@@ -86,7 +86,8 @@ def test_register_at_the_real_api():
 
 
 def test_register_waits_for_the_orchestrators_start_timeout():
-    """The orchestrator answers once the services serve, up to its start timeout: register waits that long."""
+    """The orchestrator starts the services in the background, up to its start timeout: register waits that long
+    for them, reading the device's status with its own token."""
     assert REGISTER_TIMEOUT_S >= OrchestratorSettings.model_fields["start_timeout_s"].default
     assert inspect.signature(register).parameters["timeout_s"].default == REGISTER_TIMEOUT_S
     calibration = {"camera": {"width": 64, "height": 48, "fu": 50.0, "fv": 50.0, "cu": 32.0, "cv": 24.0}}
@@ -101,7 +102,7 @@ def test_register_waits_for_the_orchestrators_start_timeout():
         # Shorter than the orchestrator takes: a clear error, not a hang.
         pipeline.serve(False)
         httpx.delete(f"{runner.url}/v1/devices/lab/slow", headers={"Authorization": f"Bearer {ADMIN_TOKEN}"})
-        with pytest.raises(OrchestratorError, match="did not answer within 1 s"):
+        with pytest.raises(OrchestratorError, match="did not answer within 1 s .or lab/slow did not start"):
             register(runner.url, "lab", "slow", calibration, admin_token=ADMIN_TOKEN, timeout_s=1)
 
 

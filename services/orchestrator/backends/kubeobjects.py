@@ -1,0 +1,371 @@
+"""The Kubernetes objects of the kubernetes backend, as plain manifests (dicts), built from the chart's templates.
+
+Pure: no API calls. Per device, an owner ConfigMap (``<prefix>-dev-<slug>``: the registration, its session and
+what happened to it) and its pipeline pod of the same name, owned by it (``ownerReferences``: deleting the
+ConfigMap makes the garbage collector remove the pod). Per space, an owner ConfigMap (``<prefix>-space-<slug>``:
+its quotas) and its global map's pod, owned by it, on a PersistentVolumeClaim (``<prefix>-map-<slug>``) that
+is not owned: it outlives the pod and is deleted only when the space is erased.
+
+The templates' env entries with an empty value are filled in from ``device_plan`` / ``space_plan`` (and the
+entries the plan has and the template lacks are added); an entry the template sets (a value or a ``valueFrom``,
+such as the store key's secretKeyRef) stays as the chart set it.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import re
+from dataclasses import dataclass
+
+from arcoord.common.calibration import DeviceCalibration
+from arcoord.common.errors import OrchestratorError
+from arcoord.orchestrator.backends.base import (
+    GLOBALMAP,
+    DeviceId,
+    DeviceSpec,
+    ServicePlan,
+    ServiceState,
+    ServiceStatus,
+    SessionRecord,
+    SpaceSpec,
+    VideoSpec,
+)
+
+GROUP = "arcoord.io"
+MANAGED_BY = "app.kubernetes.io/managed-by"
+MANAGER = "arcoord-orchestrator"
+KIND_LABEL = f"{GROUP}/object"  # "device" | "space": what an owner ConfigMap records
+SPACE_LABEL = f"{GROUP}/space"
+DEVICE_LABEL = f"{GROUP}/device"
+KEY_LABEL = f"{GROUP}/key"  # a hash of space/device (ids may be too long or shaped wrong for a label value)
+SPACE_ANNOTATION = f"{GROUP}/space"
+DEVICE_ANNOTATION = f"{GROUP}/device"
+CLUSTER_ANNOTATION = f"{GROUP}/cluster"
+REASON_ANNOTATION = f"{GROUP}/placement-reason"
+MAX_EVENTS = 20  # kept per device in its ConfigMap, newest last
+STORE_VOLUME = "store"  # the global map template's volume its store lives on
+
+_LABEL_VALUE = re.compile(r"(([A-Za-z0-9][-A-Za-z0-9_.]*)?[A-Za-z0-9])?")
+_NAME_LENGTH = 63  # a pod's name is its hostname: a DNS label
+
+
+class TemplateError(OrchestratorError):
+    """A chart template lacks what the backend fills in (a container of an engine, the store volume, ...)."""
+
+
+def _slug(text: str, length: int) -> str:
+    return re.sub(r"[^a-z0-9-]+", "-", text.lower()).strip("-")[:length].strip("-")
+
+
+def _key(*parts: str) -> str:
+    return hashlib.sha256("/".join(parts).encode()).hexdigest()[:16]
+
+
+def object_name(prefix: str, what: str, *ids: str) -> str:
+    """``<prefix>-<what>-<readable ids>-<hash>``: a DNS label, unique per ids (ids differing only in case or in
+    characters a name cannot hold get different hashes)."""
+    digest = _key(*ids)[:8]
+    head = f"{prefix}-{what}-"
+    room = _NAME_LENGTH - len(head) - len(digest) - 1
+    if room < 1:
+        raise OrchestratorError(f"ARCOORD_KUBERNETES__NAME_PREFIX={prefix!r} is too long for object names")
+    readable = _slug("-".join(ids), room)
+    return f"{head}{readable}-{digest}" if readable else f"{head}{digest}"
+
+
+def device_labels(device_id: DeviceId) -> dict[str, str]:
+    labels = {MANAGED_BY: MANAGER, KEY_LABEL: _key(*device_id)}
+    for label, value in ((SPACE_LABEL, device_id.space), (DEVICE_LABEL, device_id.device)):
+        if len(value) <= 63 and _LABEL_VALUE.fullmatch(value):
+            labels[label] = value  # for `kubectl get pods -l arcoord.io/space=demo`
+    return labels
+
+
+def space_labels(space: str) -> dict[str, str]:
+    labels = {MANAGED_BY: MANAGER, KEY_LABEL: _key(space)}
+    if len(space) <= 63 and _LABEL_VALUE.fullmatch(space):
+        labels[SPACE_LABEL] = space
+    return labels
+
+
+def selector(labels: dict[str, str]) -> str:
+    return ",".join(f"{k}={v}" for k, v in sorted(labels.items()))
+
+
+# -- owners -----------------------------------------------------------------------------------------------------
+
+
+def device_owner(prefix: str, namespace: str, spec: DeviceSpec, session: SessionRecord | None, cluster: str,
+                 reason: str) -> dict:  # fmt: skip
+    """The device's ConfigMap: what a restarted orchestrator rebuilds the device from."""
+    record = {
+        "space": spec.space,
+        "device": spec.device,
+        "preset": spec.preset,
+        "latency_budget_ms": spec.latency_budget_ms,
+        "video": {"width": spec.video.width, "height": spec.video.height, "rate_hz": spec.video.rate_hz,
+                  "codec": spec.video.codec},  # fmt: skip
+        "calibration": spec.calibration.to_dict(),
+    }
+    data = {"device.json": json.dumps(record), "events.json": "[]"}
+    if session is not None:
+        data["session.json"] = json.dumps(session.to_dict())
+    return {
+        "apiVersion": "v1",
+        "kind": "ConfigMap",
+        "metadata": {
+            "name": object_name(prefix, "dev", *spec.id),
+            "namespace": namespace,
+            "labels": {**device_labels(spec.id), KIND_LABEL: "device"},
+            "annotations": {SPACE_ANNOTATION: spec.space, DEVICE_ANNOTATION: spec.device, CLUSTER_ANNOTATION: cluster,
+                            REASON_ANNOTATION: reason},  # fmt: skip
+        },
+        "data": data,
+    }
+
+
+@dataclass(frozen=True)
+class DeviceRecord:
+    spec: DeviceSpec
+    session: SessionRecord | None
+    cluster: str
+    reason: str
+    events: list[str]
+
+
+def read_device_owner(config_map: dict) -> DeviceRecord:
+    """The device a ConfigMap of ``device_owner`` records; ``OrchestratorError`` when it is not one."""
+    name = config_map.get("metadata", {}).get("name", "?")
+    try:
+        data = config_map["data"]
+        record = json.loads(data["device.json"])
+        video = record["video"]
+        spec = DeviceSpec(
+            record["space"], record["device"], DeviceCalibration.from_dict(record["calibration"]),
+            VideoSpec(int(video["width"]), int(video["height"]), float(video["rate_hz"]), video.get("codec", "h264")),
+            record["preset"], record.get("latency_budget_ms"),
+        )  # fmt: skip
+        session = SessionRecord.from_dict(json.loads(data["session.json"])) if "session.json" in data else None
+        events = [str(e) for e in json.loads(data.get("events.json", "[]"))]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise OrchestratorError(f"ConfigMap {name} is not a device record: {exc!r}") from None
+    annotations = config_map["metadata"].get("annotations") or {}
+    return DeviceRecord(spec, session, annotations.get(CLUSTER_ANNOTATION, ""), annotations.get(REASON_ANNOTATION, ""),
+                        events)  # fmt: skip
+
+
+def object_cluster(stored: dict) -> str:
+    """The cluster an owner says it was created in ("" when it says none)."""
+    return (stored.get("metadata", {}).get("annotations") or {}).get(CLUSTER_ANNOTATION, "")
+
+
+def space_owner(prefix: str, namespace: str, spec: SpaceSpec, cluster: str) -> dict:
+    record = {"space": spec.space, "max_anchors": spec.max_anchors, "anchor_ttl_s": spec.anchor_ttl_s,
+              "max_devices": spec.max_devices}  # fmt: skip
+    return {
+        "apiVersion": "v1",
+        "kind": "ConfigMap",
+        "metadata": {
+            "name": object_name(prefix, "space", spec.space),
+            "namespace": namespace,
+            "labels": {**space_labels(spec.space), KIND_LABEL: "space"},
+            "annotations": {SPACE_ANNOTATION: spec.space, CLUSTER_ANNOTATION: cluster},
+        },
+        "data": {"space.json": json.dumps(record)},
+    }
+
+
+def read_space_owner(config_map: dict) -> SpaceSpec:
+    name = config_map.get("metadata", {}).get("name", "?")
+    try:
+        record = json.loads(config_map["data"]["space.json"])
+        return SpaceSpec(record["space"], int(record["max_anchors"]), float(record["anchor_ttl_s"]),
+                         record.get("max_devices"))  # fmt: skip
+    except (KeyError, TypeError, ValueError) as exc:
+        raise OrchestratorError(f"ConfigMap {name} is not a space record: {exc!r}") from None
+
+
+def owner_reference(owner: dict) -> dict:
+    """What makes the garbage collector delete the owned object with ``owner`` (a stored object: it has a uid)."""
+    meta = owner["metadata"]
+    return {"apiVersion": owner.get("apiVersion", "v1"), "kind": owner.get("kind", "ConfigMap"), "name": meta["name"],
+            "uid": meta["uid"], "controller": True, "blockOwnerDeletion": True}  # fmt: skip
+
+
+# -- pods -------------------------------------------------------------------------------------------------------
+
+
+def _env(container: dict) -> dict[str, dict]:
+    return {e["name"]: e for e in container.get("env") or []}
+
+
+def env_value(container: dict, name: str) -> str:
+    return str(_env(container).get(name, {}).get("value") or "")
+
+
+def _fill_env(container: dict, values: dict[str, str]) -> None:
+    """Fill the template's empty entries and add the missing ones; what the template sets stays."""
+    entries = container.setdefault("env", [])
+    present = _env(container)
+    for name, value in values.items():
+        entry = present.get(name)
+        if entry is None:
+            entries.append({"name": name, "value": value})
+        elif not entry.get("value") and "valueFrom" not in entry:
+            entry["value"] = value
+
+
+def _service_of(container: dict) -> str:
+    """The service a template's container runs, as ``device_plan`` names it (``engine:<preset>``)."""
+    engine = env_value(container, "ARCOORD_ENGINE")
+    return f"engine:{engine}" if engine else container["name"]
+
+
+def _place(pod_spec: dict, tier: dict | None) -> None:
+    if tier is not None:
+        pod_spec["nodeSelector"] = dict(tier.get("nodeSelector") or {})
+        pod_spec["tolerations"] = list(tier.get("tolerations") or [])
+
+
+def device_pod(template: dict, owner: dict, spec: DeviceSpec, plans: list[ServicePlan], tier: dict | None) -> dict:
+    """The device's pipeline pod: the template's decoder, selector and the containers of the engines ``spec``
+    names (the others dropped), their env filled from ``plans``, owned by ``owner`` and placed on ``tier``."""
+    pod = copy.deepcopy(template)
+    by_service = {_service_of(c): c for c in pod.get("spec", {}).get("containers") or []}
+    missing = [p.name for p in plans if p.name not in by_service]
+    if missing:
+        raise TemplateError(
+            f"the pipeline pod template has no container for {', '.join(missing)} (it has "
+            f"{', '.join(by_service) or 'none'}): add the engine to the chart's pipeline.engines"
+        )
+    wanted = {p.name for p in plans}
+    pod["spec"]["containers"] = [c for name, c in by_service.items() if name in wanted]
+    ids = {"ARCOORD_SPACE": spec.space, "ARCOORD_DEVICE": spec.device}
+    for plan in plans:
+        _fill_env(by_service[plan.name], {**ids, **plan.env})
+    _own(pod, owner, device_labels(spec.id), {SPACE_ANNOTATION: spec.space, DEVICE_ANNOTATION: spec.device})
+    _place(pod["spec"], tier)
+    return pod
+
+
+def _own(obj: dict, owner: dict, labels: dict[str, str], annotations: dict[str, str]) -> None:
+    meta = obj.setdefault("metadata", {})
+    meta["name"] = owner["metadata"]["name"]
+    meta["namespace"] = owner["metadata"]["namespace"]
+    meta["labels"] = {**(meta.get("labels") or {}), **labels}
+    meta["annotations"] = {**(meta.get("annotations") or {}), **annotations}
+    meta["ownerReferences"] = [owner_reference(owner)]
+
+
+def claim_name(prefix: str, space: str) -> str:
+    return object_name(prefix, "map", space)
+
+
+def globalmap_claim(template: dict, prefix: str, namespace: str, space: str) -> dict:
+    claim = copy.deepcopy(template)
+    meta = claim.setdefault("metadata", {})
+    meta["name"] = claim_name(prefix, space)
+    meta["namespace"] = namespace
+    meta["labels"] = {**(meta.get("labels") or {}), **space_labels(space)}
+    meta["annotations"] = {**(meta.get("annotations") or {}), SPACE_ANNOTATION: space}
+    return claim
+
+
+def globalmap_pod(template: dict, owner: dict, spec: SpaceSpec, plan: ServicePlan, claim: str | None,
+                  tier: dict | None) -> dict:  # fmt: skip
+    """The space's global map pod: its store on the claim ``claim`` (None: an emptyDir, lost with the pod)."""
+    pod = copy.deepcopy(template)
+    containers = pod.get("spec", {}).get("containers") or []
+    if len(containers) != 1:
+        raise TemplateError(f"the global map pod template must hold one container, not {len(containers)}")
+    volumes = pod["spec"].get("volumes") or []
+    store = next((v for v in volumes if v.get("name") == STORE_VOLUME), None)
+    if store is None:
+        raise TemplateError(f"the global map pod template has no volume {STORE_VOLUME!r} for its store")
+    for key in [k for k in store if k != "name"]:
+        del store[key]
+    if claim is None:
+        store["emptyDir"] = {}
+    else:
+        store["persistentVolumeClaim"] = {"claimName": claim}
+    env = {k: v for k, v in plan.env.items() if k != "ARCOORD_STORE_KEY"}  # the template's secretKeyRef gives it
+    _fill_env(containers[0], {"ARCOORD_SPACE": spec.space, **env})
+    _own(pod, owner, space_labels(spec.space), {SPACE_ANNOTATION: spec.space})
+    _place(pod["spec"], tier)
+    return pod
+
+
+# -- status -----------------------------------------------------------------------------------------------------
+
+
+def _port(container: dict, name: str) -> int:
+    value = env_value(container, name)
+    return int(value) if value.isdigit() else 0
+
+
+def service_statuses(pod: dict) -> list[ServiceStatus]:
+    """Each service of a stored pod (a dict as the API returns it), by its container's status."""
+    status = pod.get("status") or {}
+    ip = status.get("podIP") or ""
+    phase = status.get("phase") or "Pending"
+    by_name = {c["name"]: c for c in status.get("containerStatuses") or []}
+    deleting = bool(pod.get("metadata", {}).get("deletionTimestamp"))
+    out = []
+    for container in pod["spec"]["containers"]:
+        port = _port(container, "ARCOORD_GRPC_PORT")
+        observed = by_name.get(container["name"], {})
+        restarts = int(observed.get("restartCount") or 0)
+        state = observed.get("state") or {}
+        if deleting:
+            current = ServiceState.STOPPED
+        elif phase in ("Failed", "Succeeded") or ("terminated" in state and restarts == 0):
+            current = ServiceState.EXITED
+        elif observed.get("ready"):
+            current = ServiceState.SERVING
+        elif restarts > 0:
+            current = ServiceState.RESTARTING
+        else:
+            current = ServiceState.STARTING
+        exit_code = (state.get("terminated") or (observed.get("lastState") or {}).get("terminated") or {}).get(
+            "exitCode"
+        )
+        out.append(ServiceStatus(_service_of(container), f"{ip}:{port}" if ip and port else "",
+                                 _port(container, "ARCOORD_METRICS_PORT"), current, None, exit_code, None,
+                                 restarts))  # fmt: skip
+    return out
+
+
+def globalmap_status(pod: dict) -> ServiceStatus:
+    [service] = service_statuses(pod)
+    service.name = GLOBALMAP
+    return service
+
+
+def container_requests(pod: dict) -> dict[str, tuple[int, int]]:
+    """The CPU (millicores) and memory (MiB) each container of a pod (template) requests, by the service it runs
+    (``decoder``, ``engine:<preset>``, ``selector``, ``globalmap``)."""
+    out = {}
+    for container in pod.get("spec", {}).get("containers") or []:
+        requests = (container.get("resources") or {}).get("requests") or {}
+        out[_service_of(container)] = (cpu_millicores(str(requests.get("cpu", "0"))),
+                                       memory_mebibytes(str(requests.get("memory", "0"))))  # fmt: skip
+    return out
+
+
+def cpu_millicores(quantity: str) -> int:
+    if quantity.endswith("m"):
+        return int(float(quantity[:-1]))
+    return int(round(float(quantity) * 1000))
+
+
+_MEMORY_UNITS = {"Ki": 1 / 1024, "Mi": 1, "Gi": 1024, "Ti": 1 << 20, "k": 1e3 / (1 << 20), "M": 1e6 / (1 << 20),
+                 "G": 1e9 / (1 << 20), "T": 1e12 / (1 << 20)}  # fmt: skip
+
+
+def memory_mebibytes(quantity: str) -> int:
+    for unit, mib in sorted(_MEMORY_UNITS.items(), key=lambda u: -len(u[0])):
+        if quantity.endswith(unit):
+            return int(round(float(quantity[: -len(unit)]) * mib))
+    return int(round(float(quantity) / (1 << 20)))

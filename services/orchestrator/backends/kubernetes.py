@@ -1,0 +1,721 @@
+"""The kubernetes backend: each device's pipeline as one pod, each space's global map as one pod, on one or more
+clusters, with the cluster as the source of truth.
+
+Objects (``kubeobjects``): per device an owner ConfigMap holding its registration and session, and its pipeline
+pod owned by it; per space an owner ConfigMap holding its quotas, its global map pod owned by it, and the map's
+PersistentVolumeClaim. Deleting a device or space deletes its owner; the cluster's garbage collector removes the
+pod. A restarted orchestrator (or a second one) rebuilds every device and space from the owners it finds, so
+nothing is lost with it; ``close()`` leaves the cluster's objects alone.
+
+A watcher lists the pods every ``watch_interval_s``: a device's or space's pod that failed is deleted and one
+that is gone is created again, and the event is kept in the device's owner (shown in its status).
+
+A device waits for its pod to be bound, running and ready (the kubelet runs the containers' gRPC readiness
+probes), or is refused with the reason the cluster gives (unschedulable, a manifest the API server rejects) and
+leaves nothing behind. With several clusters (``ARCOORD_KUBERNETES__CLUSTERS``) ``arcoord.orchestrator.placement``
+chooses one per device.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+from prometheus_client import Counter
+
+from arcoord.common.errors import OrchestratorError
+from arcoord.orchestrator import placement
+from arcoord.orchestrator.backends import kubeobjects as objects
+from arcoord.orchestrator.backends.base import (
+    Backend,
+    CapacityError,
+    DeviceExistsError,
+    DeviceHandle,
+    DeviceId,
+    DeviceSpec,
+    Placement,
+    ServiceState,
+    SessionRecord,
+    SpaceExistsError,
+    SpaceHandle,
+    SpaceSpec,
+    StartError,
+    UnknownDeviceError,
+    UnknownSpaceError,
+    device_plan,
+    space_plan,
+)
+from arcoord.orchestrator.backends.local import DEVICE_START_SECONDS, GLOBALMAP_START_SECONDS
+from arcoord.orchestrator.settings import KubernetesSettings, OrchestratorSettings
+
+log = logging.getLogger(__name__)
+
+PODS_RECREATED = Counter(
+    "arcoord_orchestrator_pods_recreated_total", "Pipeline and global map pods created again after they failed or went",
+    ["kind"],
+)
+PLACEMENTS = Counter("arcoord_orchestrator_placements_total", "Devices placed, by cluster kind (or refused)", ["kind"])
+API_ERRORS = Counter("arcoord_orchestrator_kubernetes_errors_total", "Kubernetes API calls that failed", ["call"])
+POLL_S = 0.1  # a starting pod's state read this often
+
+
+def _read_yaml(path: Path | None, what: str, setting: str) -> dict | None:
+    if path is None:
+        return None
+    try:
+        doc = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError) as exc:
+        raise OrchestratorError(f"ARCOORD_KUBERNETES__{setting}: cannot read {what} {path}: {exc}") from None
+    if not isinstance(doc, dict):
+        raise OrchestratorError(f"ARCOORD_KUBERNETES__{setting}: {path} is not a YAML mapping ({what})")
+    return doc
+
+
+def api_client(url: str, token_file: Path, ca_file: Path):
+    """A client of the API server at ``url``, authenticated by the bearer token in ``token_file`` (read again
+    before each call: service account tokens are rotated) and checking its certificate against ``ca_file``."""
+    from kubernetes import client
+
+    def token() -> str:
+        try:
+            return Path(token_file).read_text().strip()
+        except OSError as exc:
+            raise OrchestratorError(f"cannot read the Kubernetes token {token_file}: {exc}") from None
+
+    for path, what in ((token_file, "token"), (ca_file, "CA certificate")):
+        if not Path(path).is_file():
+            raise OrchestratorError(f"the Kubernetes API {url}: no {what} file {path}")
+    conf = client.Configuration()
+    conf.host = url
+    conf.ssl_ca_cert = str(ca_file)
+    conf.api_key = {"authorization": token()}
+    conf.api_key_prefix = {"authorization": "Bearer"}
+    conf.refresh_api_key_hook = lambda c: c.api_key.update(authorization=token())
+    conf.retries = 1
+    api = client.ApiClient(conf)
+    api.user_agent = "arcoord-orchestrator"
+    return api
+
+
+class _Timed:
+    """An API object whose every call gives up after ``timeout_s`` (the client waits forever by default: a cluster
+    that stops answering would hang the call, and with it a registration or the watcher)."""
+
+    def __init__(self, api, timeout_s: float):
+        self._api = api
+        self._timeout_s = timeout_s
+
+    def __getattr__(self, name: str):
+        call = getattr(self._api, name)
+        return functools.partial(call, _request_timeout=self._timeout_s) if callable(call) else call
+
+
+def in_cluster_url() -> str:
+    import os
+
+    host, port = os.environ.get("KUBERNETES_SERVICE_HOST", ""), os.environ.get("KUBERNETES_SERVICE_PORT", "443")
+    if not host:
+        raise OrchestratorError(
+            "the kubernetes backend runs outside a cluster (KUBERNETES_SERVICE_HOST is unset): set "
+            "ARCOORD_KUBERNETES__API_URL, _TOKEN_FILE and _CA_FILE"
+        )
+    return f"https://[{host}]:{port}" if ":" in host else f"https://{host}:{port}"
+
+
+def failure(exc) -> str:
+    """What the API server said when it refused a call, in one line."""
+    try:
+        body = json.loads(exc.body)
+        return f"{exc.status} {body.get('reason', '')}: {body.get('message', '')}".strip()
+    except (TypeError, ValueError, AttributeError):
+        return f"{getattr(exc, 'status', '?')} {getattr(exc, 'reason', exc)}"
+
+
+@dataclass
+class Cluster:
+    """One API server the backend places pods on, and what placement knows of it."""
+
+    plan: placement.Cluster
+    namespace: str
+    api: object  # kubernetes.client.ApiClient
+    timeout_s: float
+    core: object = None  # kubernetes.client.CoreV1Api, each call with timeout_s
+
+    def __post_init__(self):
+        from kubernetes import client
+
+        self.core = _Timed(client.CoreV1Api(self.api), self.timeout_s)
+
+    @property
+    def name(self) -> str:
+        return self.plan.name
+
+    @property
+    def kind(self) -> str:
+        return self.plan.kind.value
+
+
+# One cluster of its own, with no clusters file: placement checks only the budget, its scheduler checks the room.
+UNBOUNDED = placement.Capacity(cpu_m=1 << 40, memory_mib=1 << 40)
+
+
+@dataclass
+class _Device:
+    spec: DeviceSpec
+    session: SessionRecord | None
+    cluster: str
+    reason: str
+    name: str  # of its owner and its pod
+    owner: dict  # the stored owner ConfigMap (its uid owns the pod)
+    events: list[str] = field(default_factory=list)
+    started_at: float = field(default_factory=time.time)
+    node: str = ""
+
+
+@dataclass
+class _Space:
+    spec: SpaceSpec
+    cluster: str
+    name: str
+    owner: dict
+    claim: str | None
+    started_at: float = field(default_factory=time.time)
+
+
+class KubernetesBackend(Backend):
+    name = "kubernetes"
+
+    def __init__(self, settings: OrchestratorSettings):
+        self._settings = settings
+        k: KubernetesSettings = settings.kubernetes
+        self._k = k
+        self.data_dir = settings.data_dir
+        self._pod_template = _read_yaml(k.pod_template, "the pipeline pod template", "POD_TEMPLATE")
+        if self._pod_template is None:
+            raise OrchestratorError(
+                "the kubernetes backend needs ARCOORD_KUBERNETES__POD_TEMPLATE (the chart's device-pod.yaml)"
+            )
+        self._map_template = _read_yaml(k.globalmap_template, "the global map pod template", "GLOBALMAP_TEMPLATE")
+        self._claim_template = _read_yaml(k.globalmap_claim_template, "the global map's claim template",
+                                          "GLOBALMAP_CLAIM_TEMPLATE")  # fmt: skip
+        self._tiers = _read_yaml(k.tiers, "the tiers", "TIERS") or {}
+        self._requests = objects.container_requests(self._pod_template)
+        self._map_requests = objects.container_requests(self._map_template or {}).get("globalmap", (0, 0))
+        self._clusters = {c.name: c for c in self._connect()}
+        self._ledger = placement.Ledger()
+        self._reachable: set[str] = set()
+        self._devices: dict[DeviceId, _Device] = {}
+        self._spaces: dict[str, _Space] = {}
+        self._starting: set[DeviceId] = set()
+        self._spaces_starting: set[str] = set()
+        self._lock = threading.Lock()
+        self._closed = threading.Event()
+        for cluster in self._clusters.values():
+            try:
+                self._adopt(cluster)
+            except OrchestratorError as exc:  # served again once it answers (the watcher adopts it then)
+                log.error("%s", exc)
+        self._watcher = threading.Thread(target=self._watch, name="arcoord-kube-watcher", daemon=True)
+        self._watcher.start()
+        log.info(
+            "kubernetes backend: clusters %s; %d devices and %d spaces found in them",
+            ", ".join(f"{c.name} ({c.kind}, namespace {c.namespace})" for c in self._clusters.values()),
+            len(self._devices), len(self._spaces),
+        )  # fmt: skip
+
+    def _connect(self) -> list[Cluster]:
+        k = self._k
+        if k.clusters is None:
+            url = k.api_url or in_cluster_url()
+            token = k.token_file or k.service_account_dir / "token"
+            ca = k.ca_file or k.service_account_dir / "ca.crt"
+            plan = placement.Cluster("default", placement.Kind(k.kind), UNBOUNDED, 0.0)
+            return [Cluster(plan, k.namespace, api_client(url, token, ca), k.request_timeout_s)]
+        try:
+            text = Path(k.clusters).read_text()
+        except OSError as exc:
+            raise OrchestratorError(f"ARCOORD_KUBERNETES__CLUSTERS: cannot read {k.clusters}: {exc}") from None
+        try:
+            plans = placement.parse_clusters(text)
+        except OrchestratorError as exc:
+            raise OrchestratorError(f"ARCOORD_KUBERNETES__CLUSTERS ({k.clusters}): {exc}") from None
+        out = []
+        for plan in plans:
+            missing = [f for f in ("api_url", "token_file", "ca_file") if not getattr(plan, f)]
+            if missing:
+                raise OrchestratorError(f"ARCOORD_KUBERNETES__CLUSTERS ({k.clusters}): cluster {plan.name} lacks "
+                                        f"{', '.join(missing)}")  # fmt: skip
+            api = api_client(plan.api_url, Path(plan.token_file), Path(plan.ca_file))
+            out.append(Cluster(plan, plan.namespace or k.namespace, api, k.request_timeout_s))
+        return out
+
+    # -- rebuilding from the cluster ----------------------------------------------------------------------------
+
+    def _adopt(self, cluster: Cluster) -> None:
+        """Take over every device and space whose owner ``cluster`` holds."""
+        from kubernetes.client import ApiException
+
+        managed = f"{objects.MANAGED_BY}={objects.MANAGER}"
+        try:
+            owners = cluster.core.list_namespaced_config_map(cluster.namespace, label_selector=managed).items
+        except ApiException as exc:
+            raise OrchestratorError(
+                f"cluster {cluster.name}: cannot list its ConfigMaps in {cluster.namespace}: {failure(exc)}"
+            ) from None
+        for owner in owners:
+            stored = cluster.api.sanitize_for_serialization(owner)
+            if objects.object_cluster(stored) not in ("", cluster.name):
+                continue  # another cluster's, in a namespace two clusters share: adopted from there
+            kind = (stored["metadata"].get("labels") or {}).get(objects.KIND_LABEL)
+            try:
+                if kind == "device":
+                    record = objects.read_device_owner(stored)
+                    with self._lock:
+                        if record.spec.id in self._devices:
+                            continue
+                        self._devices[record.spec.id] = _Device(
+                            record.spec, record.session, cluster.name, record.reason, stored["metadata"]["name"],
+                            stored, record.events, _created(stored),
+                        )  # fmt: skip
+                        self._account(record.spec, cluster)
+                elif kind == "space":
+                    spec = objects.read_space_owner(stored)
+                    claim = objects.claim_name(self._k.name_prefix, spec.space) if self._claim_template else None
+                    with self._lock:
+                        if spec.space in self._spaces:
+                            continue
+                        self._spaces[spec.space] = _Space(spec, cluster.name, stored["metadata"]["name"], stored,
+                                                          claim, _created(stored))  # fmt: skip
+                        self._ledger.set_globalmap(spec.space, cluster.name)
+            except OrchestratorError as exc:
+                log.error("cluster %s: %s (left alone)", cluster.name, exc)
+        with self._lock:
+            self._reachable.add(cluster.name)
+
+    def _demand(self, spec: DeviceSpec) -> placement.Demand:
+        budget = spec.latency_budget_ms or self._settings.default_latency_budget_ms
+        return placement.demand_of(spec.space, spec.engines, budget, self._requests)
+
+    def _account(self, spec: DeviceSpec, cluster: Cluster) -> None:
+        """Count a device found running on ``cluster`` (under the lock), even past its capacity: it runs."""
+        try:
+            self._ledger.allocate(spec.id, cluster.plan, self._demand(spec))
+        except OrchestratorError as exc:
+            log.warning("cluster %s: %s (it runs there; not counted)", cluster.name, exc)
+
+    def recorded_spaces(self) -> list[SpaceHandle]:
+        return [self.space_status(space) for space in list(self._spaces)]
+
+    # -- devices ------------------------------------------------------------------------------------------------
+
+    def check_device(self, spec: DeviceSpec) -> None:
+        plans = device_plan(spec, self._settings, image_vocabulary=True)
+        objects.device_pod(self._pod_template, _unstored_owner(), spec, plans, None)  # TemplateError when it cannot
+
+    def start_device(self, spec: DeviceSpec, session: SessionRecord | None = None) -> DeviceHandle:
+        with self._lock:
+            if self._closed.is_set():
+                raise OrchestratorError("the kubernetes backend is closed")
+            if spec.id in self._devices or spec.id in self._starting:
+                raise DeviceExistsError(f"device {spec.id} is already running")
+            self._starting.add(spec.id)
+        try:
+            started = time.monotonic()
+            plans = device_plan(spec, self._settings, image_vocabulary=True)
+            cluster, reason = self._choose(spec)
+            try:
+                return self._start_on(cluster, reason, spec, plans, session, started)
+            except BaseException:
+                with self._lock:
+                    self._ledger.release(spec.id)
+                raise
+        finally:
+            with self._lock:
+                self._starting.discard(spec.id)
+
+    def _start_on(self, cluster: Cluster, reason: str, spec: DeviceSpec, plans, session: SessionRecord | None,
+                  started: float) -> DeviceHandle:  # fmt: skip
+
+        body = objects.device_owner(self._k.name_prefix, cluster.namespace, spec, session, cluster.name, reason)
+        owner = self._create_owner(cluster, body, str(spec.id), DeviceExistsError(
+            f"device {spec.id} is already registered in cluster {cluster.name} (by another orchestrator)"))  # fmt: skip
+        device = _Device(spec, session, cluster.name, reason, owner["metadata"]["name"], owner)
+        try:
+            pod = objects.device_pod(self._pod_template, owner, spec, plans, self._tiers.get(cluster.kind))
+            self._create_pod(cluster, pod, str(spec.id))
+            stored = self._wait_ready(cluster, device.name, started + self._settings.start_timeout_s, str(spec.id))
+        except BaseException:
+            self._delete_owner(cluster, device.name)
+            raise
+        device.node = stored["spec"].get("nodeName") or ""
+        DEVICE_START_SECONDS.labels(self.name).observe(time.monotonic() - started)
+        with self._lock:
+            self._devices[spec.id] = device
+        log.info("%s: pod %s bound to %s in cluster %s (%s)", spec.id, device.name, device.node, cluster.name,
+                 reason)  # fmt: skip
+        return self._handle(device, stored)
+
+    def _choose(self, spec: DeviceSpec) -> tuple[Cluster, str]:
+        """The cluster placement chooses, its room counted for ``spec``; ``CapacityError`` when none can take it."""
+        demand = self._demand(spec)
+        plans = [c.plan for c in self._clusters.values()]
+        with self._lock:
+            decision = placement.place(demand, plans, self._ledger, reachable=self._reachable)
+            if decision.cluster is None:
+                PLACEMENTS.labels("refused").inc()
+                raise CapacityError(f"{spec.id}: {decision.reason}", decision.retry_after_s)
+            cluster = self._clusters[decision.cluster]
+            self._ledger.allocate(spec.id, cluster.plan, demand)
+        PLACEMENTS.labels(cluster.kind).inc()
+        return cluster, decision.reason
+
+    def stop_device(self, device_id: DeviceId) -> None:
+        with self._lock:
+            device = self._devices.pop(device_id, None)
+        if device is None:
+            raise UnknownDeviceError(f"no device {device_id}")
+        with self._lock:
+            if self._ledger.cluster_of(device_id) is not None:
+                self._ledger.release(device_id)
+        self._delete_owner(self._clusters[device.cluster], device.name)
+        log.info("%s: owner %s deleted (the garbage collector removes its pod)", device_id, device.name)
+
+    def status(self, device_id: DeviceId) -> DeviceHandle:
+        with self._lock:
+            device = self._devices.get(device_id)
+        if device is None:
+            raise UnknownDeviceError(f"no device {device_id}")
+        return self._handle(device, self._read_pod(self._clusters[device.cluster], device.name))
+
+    def list(self) -> list[DeviceHandle]:
+        with self._lock:
+            devices = list(self._devices.values())
+        pods = {name: self._pods(cluster) for name, cluster in self._clusters.items()}
+        return [self._handle(d, pods[d.cluster].get(d.name)) for d in devices]
+
+    def _handle(self, device: _Device, pod: dict | None) -> DeviceHandle:
+        if pod is None:  # gone: the watcher creates it again
+            plans = device_plan(device.spec, self._settings, image_vocabulary=True)
+            services = [objects.ServiceStatus(p.name, "", 0, ServiceState.RESTARTING) for p in plans]
+        else:
+            services = objects.service_statuses(pod)
+            device.node = (pod.get("spec") or {}).get("nodeName") or device.node
+        kind = self._clusters[device.cluster].kind
+        where = Placement(device.cluster, kind, device.reason, device.node)
+        return DeviceHandle(device.spec.id, device.spec, services, device.started_at, device.session, where,
+                            list(device.events))  # fmt: skip
+
+    # -- spaces -------------------------------------------------------------------------------------------------
+
+    def start_space(self, spec: SpaceSpec) -> SpaceHandle:
+
+        if self._map_template is None:
+            raise StartError(
+                f"space {spec.space}: no global map pod template (ARCOORD_KUBERNETES__GLOBALMAP_TEMPLATE, the chart's "
+                "globalmap-pod.yaml)"
+            )
+        with self._lock:
+            if self._closed.is_set():
+                raise OrchestratorError("the kubernetes backend is closed")
+            if spec.space in self._spaces or spec.space in self._spaces_starting:
+                raise SpaceExistsError(f"space {spec.space} is already served")
+            self._spaces_starting.add(spec.space)
+        try:
+            started = time.monotonic()
+            cluster = self._space_cluster(spec.space)
+            claim = self._ensure_claim(cluster, spec.space)
+            body = objects.space_owner(self._k.name_prefix, cluster.namespace, spec, cluster.name)
+            owner = self._create_owner(cluster, body, f"space {spec.space}", SpaceExistsError(
+                f"space {spec.space}: cluster {cluster.name} serves it already"))  # fmt: skip
+            entry = _Space(spec, cluster.name, owner["metadata"]["name"], owner, claim)
+            try:
+                plan = space_plan(spec, self._settings, None)
+                pod = objects.globalmap_pod(self._map_template, owner, spec, plan, claim, self._tiers.get(cluster.kind))
+                self._create_pod(cluster, pod, f"space {spec.space}")
+                stored = self._wait_ready(cluster, entry.name, started + self._settings.start_timeout_s,
+                                          f"space {spec.space}")  # fmt: skip
+            except BaseException:
+                self._delete_owner(cluster, entry.name)
+                raise
+            GLOBALMAP_START_SECONDS.labels(self.name).observe(time.monotonic() - started)
+            with self._lock:
+                self._spaces[spec.space] = entry
+                self._ledger.set_globalmap(spec.space, cluster.name)
+            log.info("space %s: global map pod %s in cluster %s, store %s", spec.space, entry.name, cluster.name,
+                     f"on claim {claim}" if claim else "in an emptyDir (lost with the pod)")  # fmt: skip
+            return self._space_handle(entry, stored)
+        finally:
+            with self._lock:
+                self._spaces_starting.discard(spec.space)
+
+    def _space_cluster(self, space: str) -> Cluster:
+        """Where the space's global map goes: as a device without a latency budget would (off the pose path), so
+        that the space's devices, which placement keeps with it where their budget allows, follow it."""
+        cpu_m, memory_mib = self._map_requests
+        demand = placement.Demand(space, cpu_m, memory_mib, float("inf"), 0.0)
+        with self._lock:
+            decision = placement.place(demand, [c.plan for c in self._clusters.values()], self._ledger,
+                                       reachable=self._reachable)  # fmt: skip
+        if decision.cluster is None:
+            raise CapacityError(f"space {space}: {decision.reason}", decision.retry_after_s)
+        return self._clusters[decision.cluster]
+
+    def _ensure_claim(self, cluster: Cluster, space: str) -> str | None:
+        from kubernetes.client import ApiException
+
+        if self._claim_template is None:
+            return None
+        body = objects.globalmap_claim(self._claim_template, self._k.name_prefix, cluster.namespace, space)
+        try:
+            cluster.core.create_namespaced_persistent_volume_claim(cluster.namespace, body)
+        except ApiException as exc:
+            if exc.status != 409:  # 409: the claim the space's map left when it stopped, with its store
+                API_ERRORS.labels("create_claim").inc()
+                raise StartError(f"space {space}: cluster {cluster.name} refused its claim: {failure(exc)}") from None
+        return body["metadata"]["name"]
+
+    def stop_space(self, space: str) -> None:
+        with self._lock:
+            entry = self._spaces.pop(space, None)
+        if entry is None:
+            raise UnknownSpaceError(f"no space {space} is served")
+        with self._lock:
+            self._ledger.set_globalmap(space, None)
+        self._delete_owner(self._clusters[entry.cluster], entry.name)
+        log.info("space %s: owner %s deleted (its claim and store stay)", space, entry.name)
+
+    def erase_space(self, space: str) -> None:
+        from kubernetes.client import ApiException
+
+        if self._claim_template is None:
+            return
+        name = objects.claim_name(self._k.name_prefix, space)
+        for cluster in self._clusters.values():
+            try:
+                cluster.core.delete_namespaced_persistent_volume_claim(name, cluster.namespace)
+                log.info("space %s: claim %s deleted from cluster %s", space, name, cluster.name)
+            except ApiException as exc:
+                if exc.status != 404:
+                    API_ERRORS.labels("delete_claim").inc()
+                    raise OrchestratorError(f"space {space}: cannot delete its claim {name}: {failure(exc)}") from None
+
+    def space_status(self, space: str) -> SpaceHandle:
+        with self._lock:
+            entry = self._spaces.get(space)
+        if entry is None:
+            raise UnknownSpaceError(f"no space {space} is served")
+        return self._space_handle(entry, self._read_pod(self._clusters[entry.cluster], entry.name))
+
+    def _space_handle(self, entry: _Space, pod: dict | None) -> SpaceHandle:
+        if pod is None:
+            status = objects.ServiceStatus(objects.GLOBALMAP, "", 0, ServiceState.RESTARTING)
+        else:
+            status = objects.globalmap_status(pod)
+        store = f"{entry.cluster}: persistentvolumeclaim/{entry.claim}" if entry.claim else None
+        return SpaceHandle(entry.spec, status, store, entry.started_at)
+
+    def close(self) -> None:
+        self._closed.set()
+        self._watcher.join(timeout=self._k.watch_interval_s + self._k.request_timeout_s)
+        for cluster in self._clusters.values():
+            cluster.api.close()
+
+    # -- the API ------------------------------------------------------------------------------------------------
+
+    def _create_owner(self, cluster: Cluster, body: dict, label: str, exists: OrchestratorError) -> dict:
+        """The stored owner ConfigMap ``body``; ``exists`` raised when one of its name is there already."""
+        from kubernetes.client import ApiException
+
+        try:
+            return cluster.api.sanitize_for_serialization(
+                cluster.core.create_namespaced_config_map(cluster.namespace, body)
+            )
+        except ApiException as exc:
+            API_ERRORS.labels("create_owner").inc()
+            if exc.status == 409:
+                raise exists from None
+            raise StartError(f"{label}: cluster {cluster.name} refused its ConfigMap: {failure(exc)}") from None
+
+    def _create_pod(self, cluster: Cluster, pod: dict, label: str) -> None:
+        from kubernetes.client import ApiException
+
+        try:
+            cluster.core.create_namespaced_pod(cluster.namespace, pod)
+        except ApiException as exc:
+            API_ERRORS.labels("create_pod").inc()
+            raise StartError(f"{label}: cluster {cluster.name} refused its pod: {failure(exc)}") from None
+
+    def _wait_ready(self, cluster: Cluster, name: str, deadline: float, label: str) -> dict:
+        """The stored pod once bound, running and every container ready; else ``StartError`` with the reason the
+        cluster gives (its conditions, a container's waiting reason)."""
+        while True:
+            pod = self._read_pod(cluster, name)
+            if pod is not None:
+                statuses = objects.service_statuses(pod)
+                if all(s.state is ServiceState.SERVING for s in statuses):
+                    return pod
+                if any(s.state is ServiceState.EXITED for s in statuses):
+                    raise StartError(f"{label}: pod {name} failed: {_why(pod)}")
+            if time.monotonic() > deadline:
+                why = _why(pod) if pod is not None else "the pod is gone"
+                raise StartError(f"{label}: pod {name} not ready within {self._settings.start_timeout_s:.0f} s: {why}")
+            time.sleep(POLL_S)
+
+    def _read_pod(self, cluster: Cluster, name: str) -> dict | None:
+        from kubernetes.client import ApiException
+
+        try:
+            return cluster.api.sanitize_for_serialization(cluster.core.read_namespaced_pod(name, cluster.namespace))
+        except ApiException as exc:
+            if exc.status == 404:
+                return None
+            API_ERRORS.labels("read_pod").inc()
+            raise OrchestratorError(f"cluster {cluster.name}: cannot read pod {name}: {failure(exc)}") from None
+
+    def _pods(self, cluster: Cluster) -> dict[str, dict]:
+        from kubernetes.client import ApiException
+
+        try:
+            listed = cluster.core.list_namespaced_pod(
+                cluster.namespace, label_selector=f"{objects.MANAGED_BY}={objects.MANAGER}"
+            )
+        except ApiException as exc:
+            API_ERRORS.labels("list_pods").inc()
+            raise OrchestratorError(f"cluster {cluster.name}: cannot list pods: {failure(exc)}") from None
+        return {p.metadata.name: cluster.api.sanitize_for_serialization(p) for p in listed.items}
+
+    def _delete_owner(self, cluster: Cluster, name: str) -> None:
+        from kubernetes.client import ApiException, V1DeleteOptions
+
+        try:
+            background = V1DeleteOptions(propagation_policy="Background")  # the garbage collector removes the pod
+            cluster.core.delete_namespaced_config_map(name, cluster.namespace, body=background)
+        except ApiException as exc:
+            if exc.status != 404:
+                API_ERRORS.labels("delete_owner").inc()
+                log.error("cluster %s: cannot delete %s: %s", cluster.name, name, failure(exc))
+
+    # -- watching -----------------------------------------------------------------------------------------------
+
+    def _watch(self) -> None:
+        while not self._closed.wait(self._k.watch_interval_s):
+            for cluster in list(self._clusters.values()):
+                try:
+                    if cluster.name not in self._reachable:
+                        self._adopt(cluster)  # it answers again (or for the first time)
+                    self._mend(cluster)
+                except Exception as exc:  # an unreachable cluster must not stop the others' watch
+                    API_ERRORS.labels("watch").inc()
+                    with self._lock:
+                        was = cluster.name in self._reachable
+                        self._reachable.discard(cluster.name)
+                    if was:
+                        log.warning("cluster %s: unreachable, no device is placed on it until it answers: %s",
+                                    cluster.name, exc)  # fmt: skip
+
+    def _mend(self, cluster: Cluster) -> None:
+        """Create again the pods of ``cluster`` that failed or went, and record it with their device."""
+        pods = self._pods(cluster)
+        with self._lock:
+            devices = [d for d in self._devices.values() if d.cluster == cluster.name]
+            spaces = [s for s in self._spaces.values() if s.cluster == cluster.name]
+        for device in devices:
+            event = self._mend_pod(cluster, pods.get(device.name), device.name, lambda: self._device_pod(device))
+            if event:
+                self._record(cluster, device, event)
+        for entry in spaces:
+            event = self._mend_pod(cluster, pods.get(entry.name), entry.name, lambda: self._map_pod(entry))
+            if event:
+                log.warning("space %s: %s", entry.spec.space, event)
+
+    def _mend_pod(self, cluster: Cluster, pod: dict | None, name: str, build) -> str:
+        """What was done to the pod ``name`` ("" when nothing was needed)."""
+        from kubernetes.client import ApiException
+
+        if pod is not None:
+            phase = (pod.get("status") or {}).get("phase")
+            if phase not in ("Failed", "Succeeded") or pod["metadata"].get("deletionTimestamp"):
+                return ""
+            why = _why(pod)
+            try:
+                cluster.core.delete_namespaced_pod(name, cluster.namespace, grace_period_seconds=0)
+            except ApiException as exc:
+                if exc.status != 404:
+                    raise
+            return f"pod {name} {phase.lower()} ({why}): deleted, to be created again"
+        with self._lock:  # stopped meanwhile: nothing to create
+            if not any(d.name == name for d in self._devices.values()) and not any(
+                s.name == name for s in self._spaces.values()
+            ):
+                return ""
+        try:
+            cluster.core.create_namespaced_pod(cluster.namespace, build())
+        except ApiException as exc:
+            if exc.status == 409:  # still being deleted
+                return ""
+            raise
+        PODS_RECREATED.labels("globalmap" if "-space-" in name else "device").inc()
+        return f"pod {name} was gone: created again"
+
+    def _device_pod(self, device: _Device) -> dict:
+        plans = device_plan(device.spec, self._settings, image_vocabulary=True)
+        tier = self._tiers.get(self._clusters[device.cluster].kind)
+        return objects.device_pod(self._pod_template, device.owner, device.spec, plans, tier)
+
+    def _map_pod(self, entry: _Space) -> dict:
+        plan = space_plan(entry.spec, self._settings, None)
+        tier = self._tiers.get(self._clusters[entry.cluster].kind)
+        return objects.globalmap_pod(self._map_template, entry.owner, entry.spec, plan, entry.claim, tier)
+
+    def _record(self, cluster: Cluster, device: _Device, event: str) -> None:
+        from kubernetes.client import ApiException
+
+        stamped = f"{time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} {event}"
+        log.warning("%s: %s", device.spec.id, event)
+        with self._lock:
+            device.events = (device.events + [stamped])[-objects.MAX_EVENTS :]
+            events = list(device.events)
+        try:
+            cluster.core.patch_namespaced_config_map(device.name, cluster.namespace,
+                                                     {"data": {"events.json": json.dumps(events)}})  # fmt: skip
+        except ApiException as exc:
+            API_ERRORS.labels("record_event").inc()
+            log.error("%s: the event was not kept in %s: %s", device.spec.id, device.name, failure(exc))
+
+
+def _created(stored: dict) -> float:
+    import datetime
+
+    stamp = stored["metadata"].get("creationTimestamp")
+    try:
+        return datetime.datetime.fromisoformat(str(stamp).replace("Z", "+00:00")).timestamp()
+    except ValueError:
+        return time.time()
+
+
+def _unstored_owner() -> dict:
+    return {"apiVersion": "v1", "kind": "ConfigMap", "metadata": {"name": "check", "namespace": "check", "uid": "-"}}
+
+
+def _why(pod: dict) -> str:
+    """The cluster's reason a pod is not ready: a false condition's message, a container's waiting reason."""
+    status = pod.get("status") or {}
+    reasons = []
+    for condition in status.get("conditions") or []:
+        if condition.get("status") != "True" and (condition.get("message") or condition.get("reason")):
+            reasons.append(f"{condition['type']}: {condition.get('message') or condition.get('reason')}")
+    for container in status.get("containerStatuses") or []:
+        for kind, state in (container.get("state") or {}).items():
+            if kind != "running" and state and (state.get("reason") or state.get("message")):
+                reasons.append(f"{container['name']} {kind}: {state.get('reason', '')} {state.get('message', '')}"
+                               .strip())  # fmt: skip
+    if not status.get("phase") or status.get("phase") == "Pending" and not (pod.get("spec") or {}).get("nodeName"):
+        reasons = reasons or ["not scheduled yet"]
+    return "; ".join(reasons) or f"phase {status.get('phase', '?')}"
+

@@ -1,0 +1,268 @@
+"""Placement: the cluster document, a device's demand, the ledger's accounting, and the policy's choices."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from arcoord.orchestrator.placement import (
+    DEFAULT_PROCESSING_MS,
+    RETRY_AFTER_S,
+    Capacity,
+    Cluster,
+    Demand,
+    Kind,
+    Ledger,
+    PlacementError,
+    demand_of,
+    parse_clusters,
+    place,
+)
+
+RESOURCES = {"decoder": (250, 128), "selector": (100, 128), "engine:vio": (500, 512),
+             "engine:orbslam3-mono-inertial": (1000, 1024)}  # fmt: skip
+
+
+def cluster(name: str, kind: str = "edge", rtt_ms: float = 5.0, cpu_m: int = 10_000, memory_mib: int = 10_000,
+            max_devices: int | None = None) -> Cluster:  # fmt: skip
+    return Cluster(name, Kind(kind), Capacity(cpu_m, memory_mib, max_devices), rtt_ms)
+
+
+def demand(space: str = "lab", budget_ms: float = 100.0, processing_ms: float = 30.0, cpu_m: int = 1000,
+           memory_mib: int = 1000) -> Demand:  # fmt: skip
+    return Demand(space, cpu_m, memory_mib, budget_ms, processing_ms)
+
+
+def placed(ledger: Ledger, clusters: list[Cluster], device: str, d: Demand) -> str:
+    """Place ``d`` and record it; the cluster's name."""
+    decision = place(d, clusters, ledger)
+    assert decision.cluster is not None, decision.reason
+    ledger.allocate(device, next(c for c in clusters if c.name == decision.cluster), d)
+    return decision.cluster
+
+
+# The cluster document
+
+
+def test_a_document_lists_its_clusters_with_their_connection_fields():
+    text = """
+clusters:
+  - {name: edge-a, kind: edge, rtt_ms: 4, capacity: {cpu_m: 32000, memory_mib: 65536, max_devices: 20},
+     api_url: "https://edge-a:6443", token_file: /run/edge-a/token, ca_file: /run/edge-a/ca.crt, namespace: ar}
+  - {name: cloud-1, kind: cloud, rtt_ms: 35.5, capacity: {cpu_m: 512000, memory_mib: 2097152}}
+"""
+    edge, cloud = parse_clusters(text)
+    assert edge == Cluster("edge-a", Kind.EDGE, Capacity(32000, 65536, 20), 4, "https://edge-a:6443",
+                           "/run/edge-a/token", "/run/edge-a/ca.crt", "ar")  # fmt: skip
+    assert (cloud.kind, cloud.rtt_ms, cloud.capacity.max_devices, cloud.api_url) == ("cloud", 35.5, None, "")
+    as_json = json.dumps([{"name": "c", "kind": "cloud", "rtt_ms": 1, "capacity": {"cpu_m": 1, "memory_mib": 1}}])
+    assert [c.name for c in parse_clusters(as_json)] == ["c"]
+
+
+GOOD = {"name": "edge-a", "kind": "edge", "rtt_ms": 4, "capacity": {"cpu_m": 1000, "memory_mib": 1000}}
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"kind": "fog"}, "cluster 'edge-a': kind must be 'edge' or 'cloud', not 'fog'"),
+        ({"capacity": {"cpu_m": -5, "memory_mib": 1000}}, "cluster 'edge-a': capacity.cpu_m must be a positive"),
+        ({"capacity": {"cpu_m": 1000, "memory_mib": 0}}, "cluster 'edge-a': capacity.memory_mib must be a positive"),
+        ({"capacity": {"cpu_m": True, "memory_mib": 1}}, "capacity.cpu_m must be a positive whole number"),
+        ({"capacity": {"cpu_m": 1000, "memory_mib": 1, "max_devices": 0}}, "capacity.max_devices must be a positive"),
+        ({"capacity": {"cpu_m": 1000}}, "clusters[0] (edge-a): capacity.memory_mib missing"),
+        ({"capacity": {"cpu": 1000, "cpu_m": 1, "memory_mib": 1}}, "clusters[0] (edge-a): unknown capacity field cpu"),
+        ({"capacity": "4 cores"}, "clusters[0] (edge-a): capacity must be a mapping"),
+        ({"rtt_ms": -1}, "cluster 'edge-a': rtt_ms must be a number of milliseconds >= 0"),
+        ({"rtt_ms": "fast"}, "cluster 'edge-a': rtt_ms must be a number"),
+        ({"rtt": 4}, "clusters[0] (edge-a): unknown field rtt"),
+        ({"name": "Edge_A"}, "cluster name 'Edge_A' must be 1-63 lower-case letters"),
+        ({"namespace": 7}, "cluster 'edge-a': namespace must be a string"),
+    ],
+)
+def test_a_bad_cluster_is_refused_naming_it_and_its_field(change, message):
+    with pytest.raises(PlacementError) as error:
+        parse_clusters({"clusters": [dict(GOOD, **change)]})
+    assert message in str(error.value)
+
+
+def test_a_cluster_without_a_required_field_is_refused_naming_the_field():
+    entry = {k: v for k, v in GOOD.items() if k != "rtt_ms"}
+    with pytest.raises(PlacementError, match=r"clusters\[0\] \(edge-a\): rtt_ms missing"):
+        parse_clusters([entry])
+
+
+def test_two_clusters_of_one_name_are_refused():
+    with pytest.raises(PlacementError, match=r"clusters\[1\] \(edge-a\): the name 'edge-a' is taken by clusters\[0\]"):
+        parse_clusters([GOOD, dict(GOOD, kind="cloud")])
+
+
+@pytest.mark.parametrize(
+    ("doc", "message"),
+    [("clusters: [", "not valid YAML or JSON"), ("[]", "at least one cluster"), ({"edges": []}, "only 'clusters'"),
+     ("[3]", r"clusters\[0\] must be a mapping")],
+)  # fmt: skip
+def test_a_malformed_document_is_refused(doc, message):
+    with pytest.raises(PlacementError, match=message):
+        parse_clusters(doc)
+
+
+# A device's demand
+
+
+def test_a_demand_sums_its_containers_and_waits_for_its_slowest_engine():
+    d = demand_of("lab", ("vio", "orbslam3-mono-inertial"), 80, RESOURCES)
+    assert (d.space, d.cpu_m, d.memory_mib, d.latency_budget_ms) == ("lab", 1850, 1792, 80.0)
+    assert d.processing_ms == DEFAULT_PROCESSING_MS["decoder+selector"] + 25.0  # orbslam3-mono-inertial, not vio
+    alone = demand_of("lab", (), 80, RESOURCES, processing_ms={"decoder+selector": 2.0})
+    assert (alone.cpu_m, alone.memory_mib, alone.processing_ms) == (350, 256, 2.0)
+
+
+def test_a_demand_names_what_it_lacks():
+    with pytest.raises(PlacementError, match="no resource requests for engine:direct"):
+        demand_of("lab", ("direct",), 80, RESOURCES)
+    with pytest.raises(PlacementError, match="no processing time for vio"):
+        demand_of("lab", ("vio",), 80, RESOURCES, processing_ms={"decoder+selector": 5.0})
+    with pytest.raises(PlacementError, match="latency budget must be a positive number"):
+        demand_of("lab", ("vio",), 0, RESOURCES)
+
+
+# The policy
+
+
+def test_a_tight_budget_goes_to_the_edge_and_a_loose_one_to_the_cloud():
+    clusters = [cluster("edge-a", "edge", 5), cluster("cloud-1", "cloud", 40)]
+    tight = place(demand(budget_ms=50), clusters, Ledger())
+    assert tight.cluster == "edge-a" and "(edge)" in tight.reason
+    loose = place(demand(budget_ms=70), clusters, Ledger())  # 40 + 30 fits exactly
+    assert loose.cluster == "cloud-1" and "70 ms budget with 40 ms rtt + 30 ms processing" in loose.reason
+
+
+def test_a_space_stays_on_the_edge_cluster_of_its_global_map_even_when_the_cloud_fits():
+    clusters = [cluster("edge-a", "edge", 5), cluster("cloud-1", "cloud", 40)]
+    ledger = Ledger()
+    ledger.set_globalmap("lab", "edge-a")
+    decision = place(demand(budget_ms=150), clusters, ledger)
+    assert decision.cluster == "edge-a" and "keeps space lab with its global map" in decision.reason
+    assert place(demand("other", budget_ms=150), clusters, ledger).cluster == "cloud-1"
+
+
+def test_a_space_stays_with_its_devices_over_a_cluster_with_more_room():
+    clusters = [cluster("cloud-1", "cloud", 40, cpu_m=100_000), cluster("cloud-2", "cloud", 40, cpu_m=5_000)]
+    ledger = Ledger()
+    ledger.allocate("lab/p1", clusters[1], demand())
+    decision = place(demand(), clusters, ledger)
+    assert decision.cluster == "cloud-2" and "1 of its devices" in decision.reason
+
+
+def test_the_budget_outranks_the_space():
+    clusters = [cluster("edge-a", "edge", 5), cluster("cloud-1", "cloud", 40)]
+    ledger = Ledger()
+    ledger.set_globalmap("lab", "cloud-1")
+    assert place(demand(budget_ms=50), clusters, ledger).cluster == "edge-a"
+
+
+def test_a_full_home_sends_the_device_to_another_cluster_of_its_space_first():
+    clusters = [cluster("edge-a", cpu_m=1000), cluster("edge-b"), cluster("edge-c", cpu_m=50_000)]
+    ledger = Ledger()
+    ledger.set_globalmap("lab", "edge-a")
+    ledger.allocate("lab/p1", clusters[0], demand())  # edge-a is full now
+    ledger.allocate("lab/p2", clusters[1], demand())
+    assert place(demand(), clusters, ledger).cluster == "edge-b"
+
+
+def test_a_full_cluster_sends_the_device_to_the_next():
+    clusters = [cluster("edge-a", cpu_m=1500), cluster("edge-b", cpu_m=1200)]
+    ledger = Ledger()
+    assert placed(ledger, clusters, "x/p1", demand("x")) == "edge-a"  # most free CPU
+    assert placed(ledger, clusters, "y/p1", demand("y")) == "edge-b"
+
+
+def test_equal_clusters_are_chosen_by_name():
+    clusters = [cluster("edge-b"), cluster("edge-a")]
+    assert place(demand(), clusters, Ledger()).cluster == "edge-a"
+
+
+def test_a_device_cap_and_memory_count_as_room():
+    clusters = [cluster("edge-a", max_devices=1), cluster("edge-b", memory_mib=500), cluster("edge-c", cpu_m=2000)]
+    ledger = Ledger()
+    assert placed(ledger, clusters, "x/p1", demand("x")) == "edge-a"
+    assert placed(ledger, clusters, "y/p1", demand("y")) == "edge-c"  # edge-a holds its one device, edge-b lacks MiB
+
+
+def test_full_everywhere_is_refused_with_a_retry():
+    clusters = [cluster("edge-a", cpu_m=1000, max_devices=1), cluster("cloud-1", "cloud", 40, cpu_m=1500)]
+    ledger = Ledger()
+    placed(ledger, clusters, "x/p1", demand("x", budget_ms=150))
+    placed(ledger, clusters, "y/p1", demand("y", budget_ms=150))
+    decision = place(demand("z", budget_ms=150), clusters, ledger)
+    assert decision.cluster is None and decision.retry_after_s == RETRY_AFTER_S
+    assert decision.refusals == {"edge-a": "full: 0 m CPU, 9000 MiB, room for 0 devices free",
+                                 "cloud-1": "full: 500 m CPU, 9000 MiB free"}  # fmt: skip
+    assert decision.reason.startswith("no cluster can take it now (1000 m CPU, 1000 MiB, 30 ms processing): edge-a:")
+
+
+def test_a_budget_no_cluster_meets_is_refused_for_good():
+    clusters = [cluster("edge-a", "edge", 5), cluster("cloud-1", "cloud", 40, cpu_m=500)]
+    decision = place(demand(budget_ms=30), clusters, Ledger())
+    assert decision.cluster is None and decision.retry_after_s is None
+    assert decision.refusals["edge-a"] == "budget: 5 ms rtt + 30 ms processing > 30 ms"
+    assert decision.reason.startswith("no cluster can ever take it as configured")
+    too_big = place(demand(budget_ms=100), [clusters[1]], Ledger())
+    assert too_big.retry_after_s is None and too_big.refusals == {"cloud-1": "too small: 500 m CPU, 10000 MiB in all"}
+
+
+def test_an_unreachable_cluster_is_skipped_and_waited_for():
+    clusters = [cluster("edge-a", "edge", 5), cluster("cloud-1", "cloud", 40)]
+    assert place(demand(budget_ms=100), clusters, Ledger(), reachable={"edge-a"}).cluster == "edge-a"
+    ledger = Ledger()
+    ledger.set_globalmap("lab", "edge-a")
+    assert place(demand(budget_ms=100), clusters, ledger, reachable={"cloud-1"}).cluster == "cloud-1"
+    decision = place(demand(budget_ms=100), clusters, Ledger(), reachable=set(), retry_after_s=5.0)
+    assert decision.cluster is None and decision.retry_after_s == 5.0
+    assert decision.refusals == {"edge-a": "unreachable", "cloud-1": "unreachable"}
+
+
+# The ledger
+
+
+def test_release_gives_back_what_allocate_took():
+    edge = cluster("edge-a", cpu_m=3000, memory_mib=4000, max_devices=3)
+    ledger = Ledger()
+    ledger.allocate("lab/p1", edge, demand(cpu_m=1000, memory_mib=1500))
+    ledger.allocate("lab/p2", edge, demand(cpu_m=1200, memory_mib=500))
+    assert ledger.free(edge) == Capacity(800, 2000, 1)
+    assert ledger.usage("edge-a").devices == 2 and ledger.cluster_of("lab/p2") == "edge-a"
+    assert ledger.clusters_of("lab") == {"edge-a": 2}
+    assert ledger.release("lab/p1") == "edge-a"
+    assert ledger.free(edge) == Capacity(1800, 3500, 2)
+    ledger.release("lab/p2")
+    assert ledger.free(edge) == Capacity(3000, 4000, 3) and ledger.clusters_of("lab") == {}
+    assert ledger.cluster_of("lab/p2") is None and ledger.homes("lab") == []
+
+
+def test_the_ledger_refuses_a_double_allocation_an_overflow_and_an_unknown_release():
+    edge = cluster("edge-a", cpu_m=1500)
+    ledger = Ledger()
+    ledger.allocate("lab/p1", edge, demand())
+    with pytest.raises(PlacementError, match="lab/p1 is placed already, on edge-a"):
+        ledger.allocate("lab/p1", edge, demand())
+    with pytest.raises(PlacementError, match="lab/p2 does not fit on edge-a: it needs 1000 m CPU .* 500 m and"):
+        ledger.allocate("lab/p2", edge, demand())
+    with pytest.raises(PlacementError, match="lab/p3 is not placed"):
+        ledger.release("lab/p3")
+    assert ledger.usage("edge-a").cpu_m == 1000
+
+
+def test_homes_rank_the_global_map_then_the_most_devices():
+    a, b, c = cluster("edge-a"), cluster("edge-b"), cluster("edge-c")
+    ledger = Ledger()
+    ledger.allocate("lab/p1", a, demand())
+    for device in ("lab/p2", "lab/p3"):
+        ledger.allocate(device, b, demand())
+    assert ledger.homes("lab") == ["edge-b", "edge-a"]
+    ledger.set_globalmap("lab", c.name)
+    assert ledger.homes("lab") == ["edge-c", "edge-b", "edge-a"]
+    ledger.set_globalmap("lab", None)
+    assert ledger.globalmap_of("lab") is None

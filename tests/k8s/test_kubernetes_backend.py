@@ -1,0 +1,284 @@
+"""The kubernetes backend against a real API server, scheduler and controller manager (Kubernetes 1.20.2 on loopback),
+with the chart's own templates. No kubelet runs here: a stand-in reports bound pods running and ready and removes
+deleted ones (``arcoord.orchestrator.kubetesting.Kubelet``), so these tests show what the cluster stores and decides
+(pods, owners, scheduling, garbage collection), not containers running."""
+
+from __future__ import annotations
+
+import secrets
+from pathlib import Path
+
+import pytest
+import yaml
+
+from arcoord.common.calibration import DeviceCalibration
+from arcoord.orchestrator.backends import kubeobjects as objects
+from arcoord.orchestrator.backends.base import DeviceSpec, ServiceState, SessionRecord, SpaceSpec, StartError, VideoSpec
+from arcoord.orchestrator.backends.kubernetes import KubernetesBackend
+from arcoord.orchestrator.registry import DeviceRegistry
+from arcoord.orchestrator.settings import OrchestratorSettings
+from arcoord.orchestrator.testing import wait_for
+from tests.k8s.conftest import TIER_LABEL
+
+NAMESPACE = "arcoord"
+CALIBRATION = {
+    "camera": {"width": 640, "height": 480, "fu": 458.0, "fv": 457.0, "cu": 320.0, "cv": 240.0,
+               "distortion_model": "radial-tangential", "distortion_coefficients": [-0.28, 0.07, 0.0002, 0.00002],
+               "rate_hz": 30.0},
+    "imu": {"rate_hz": 200.0},
+}  # fmt: skip
+
+
+def spec(device: str = "phone1", preset: str = "vio", space: str = "lab") -> DeviceSpec:
+    return DeviceSpec(space, device, DeviceCalibration.from_dict(CALIBRATION), VideoSpec(640, 480, 30.0), preset)
+
+
+@pytest.fixture(scope="module")
+def namespace(cluster):
+    from kubernetes import client
+
+    _, _, api = cluster
+    core = client.CoreV1Api(api)
+    core.create_namespace(client.V1Namespace(metadata=client.V1ObjectMeta(name=NAMESPACE)))
+    return core
+
+
+@pytest.fixture
+def settings_of(cluster, chart_templates, tmp_path):
+    plane, _, _ = cluster
+    token = tmp_path / "token"
+    token.write_text(plane.admin_token)
+
+    def make(**kubernetes) -> OrchestratorSettings:
+        values = dict(
+            api_url=plane.url, token_file=token, ca_file=plane.ca_file, namespace=NAMESPACE, name_prefix="ar-arcoord",
+            pod_template=chart_templates / "device-pod.yaml", globalmap_template=chart_templates / "globalmap-pod.yaml",
+            tiers=chart_templates / "tiers.yaml", watch_interval_s=0.3,
+        )  # fmt: skip
+        values.update(kubernetes)
+        return OrchestratorSettings(backend="kubernetes", token_secret=secrets.token_hex(32),
+                                    admin_token=secrets.token_hex(32), start_timeout_s=20.0,
+                                    kubernetes=values)  # fmt: skip
+
+    return make
+
+
+@pytest.fixture
+def backend_of(settings_of, namespace):
+    made = []
+
+    def make(**kubernetes) -> KubernetesBackend:
+        backend = KubernetesBackend(settings_of(**kubernetes))
+        made.append(backend)
+        return backend
+
+    yield make
+    for backend in made:
+        backend.close()
+    for config_map in namespace.list_namespaced_config_map(NAMESPACE, label_selector=objects.selector(
+            {objects.MANAGED_BY: objects.MANAGER})).items:  # fmt: skip
+        namespace.delete_namespaced_config_map(config_map.metadata.name, NAMESPACE, propagation_policy="Background")
+    wait_for(lambda: not namespace.list_namespaced_pod(NAMESPACE).items, 20, "every pod gone")
+
+
+def stored_pod(core, name: str) -> dict:
+    return core.api_client.sanitize_for_serialization(core.read_namespaced_pod(name, NAMESPACE))
+
+
+def env_of(container: dict) -> dict[str, str]:
+    return {e["name"]: e.get("value", "") for e in container.get("env") or []}
+
+
+def test_a_device_gets_one_pod_of_its_engines_owned_by_its_record(backend_of, namespace, chart_templates):
+    backend = backend_of()
+    session = SessionRecord(12345, 1.7e9, 1.7e9 + 3600)
+    handle = backend.start_device(spec(preset="orbslam3+vio"), session)
+    assert handle.state == "running"
+    assert [s.name for s in handle.services] == ["decoder", "engine:orbslam3-mono-inertial", "engine:vio", "selector"]
+    assert handle.placement.cluster == "default" and handle.placement.kind == "edge"
+    assert handle.placement.node == "a-edge-0"  # the real scheduler, by the edge tier's nodeSelector
+
+    name = objects.object_name("ar-arcoord", "dev", "lab", "phone1")
+    pod = stored_pod(namespace, name)
+    template = yaml.safe_load((chart_templates / "device-pod.yaml").read_text())
+    containers = {c["name"]: c for c in pod["spec"]["containers"]}
+    assert list(containers) == ["decoder", "engine-orbslam3-mono-inertial", "engine-vio", "selector"]
+    for c in containers.values():
+        env = env_of(c)
+        assert env["ARCOORD_SPACE"] == "lab" and env["ARCOORD_DEVICE"] == "phone1"
+        assert DeviceCalibration.from_json(env["ARCOORD_CALIBRATION"]).camera.distortion_coefficients[0] == -0.28
+        # resources per container as the chart sets them for that engine
+        [original] = [t for t in template["spec"]["containers"] if t["name"] == c["name"]]
+        assert c["resources"]["requests"] == original["resources"]["requests"]
+    assert env_of(containers["decoder"])["ARCOORD_WIDTH"] == "640"
+    assert env_of(containers["selector"])["ARCOORD_ENGINES"] == "vio,orbslam3-mono-inertial"
+    assert "ARCOORD_VOCABULARY" not in env_of(containers["engine-vio"])  # the ORB-SLAM3 image holds its own
+    assert pod["spec"]["nodeSelector"] == {TIER_LABEL: "edge"}
+    shm = {v["name"]: v for v in pod["spec"]["volumes"]}["shm"]
+    assert shm["emptyDir"]["medium"] == "Memory"
+    assert pod["metadata"]["labels"][objects.SPACE_LABEL] == "lab"
+    assert pod["metadata"]["labels"][objects.DEVICE_LABEL] == "phone1"
+    [owner] = pod["metadata"]["ownerReferences"]
+    record = namespace.read_namespaced_config_map(name, NAMESPACE)
+    assert owner["kind"] == "ConfigMap" and owner["uid"] == record.metadata.uid
+    assert objects.read_device_owner(namespace.api_client.sanitize_for_serialization(record)).session == session
+
+    # gRPC addresses: the pod's IP and each container's port
+    port = env_of(containers["engine-vio"])["ARCOORD_GRPC_PORT"]
+    assert handle.service("engine:vio").grpc == f"{pod['status']['podIP']}:{port}"
+
+
+def test_deleting_a_device_removes_its_pod_through_its_owner(backend_of, namespace):
+    backend = backend_of()
+    backend.start_device(spec("phone2", "none"))
+    name = objects.object_name("ar-arcoord", "dev", "lab", "phone2")
+    backend.stop_device(spec("phone2").id)
+    # The backend deleted the ConfigMap alone; the garbage collector marks the pod, the kubelet stand-in removes it.
+    wait_for(lambda: not namespace.list_namespaced_pod(NAMESPACE, field_selector=f"metadata.name={name}").items,
+             20, "the pod gone")  # fmt: skip
+    assert not backend.list()
+
+
+def test_a_restarted_backend_and_registry_rebuild_from_the_cluster(backend_of, settings_of, namespace):
+    first = backend_of()
+    session = SessionRecord(777, 1.7e9, 4.1e9)
+    first.start_device(spec("phone3", "vio"), session)
+    first.close()  # the orchestrator goes; its pods stay
+
+    second = backend_of()
+    [handle] = second.list()
+    assert handle.id == spec("phone3").id and handle.session == session and handle.state == "running"
+    registry = DeviceRegistry(second, settings_of())
+    assert registry.restore_devices() == 1
+    registration, _ = registry.get(spec("phone3").id)
+    assert registration.session_id == 777
+    second.stop_device(handle.id)
+
+
+def test_a_failed_pod_is_created_again_and_the_event_kept(backend_of, cluster, namespace):
+    _, kubelet, _ = cluster
+    backend = backend_of()
+    backend.start_device(spec("phone4", "none"))
+    name = objects.object_name("ar-arcoord", "dev", "lab", "phone4")
+    first_uid = namespace.read_namespaced_pod(name, NAMESPACE).metadata.uid
+    kubelet.fail(name, NAMESPACE, "Evicted")
+
+    def recreated():
+        pods = namespace.list_namespaced_pod(NAMESPACE, field_selector=f"metadata.name={name}").items
+        return pods and pods[0].metadata.uid != first_uid and pods[0].status.phase == "Running"
+
+    wait_for(recreated, 20, "a new pod running")
+    handle = wait_for(lambda: (h := backend.status(spec("phone4").id)).state == "running" and len(h.events) >= 2
+                      and h, 10, "the device running with its events")  # fmt: skip
+    assert "failed (Ready: Evicted" in handle.events[0] or "Evicted" in handle.events[0]
+    assert "created again" in handle.events[-1]
+    # kept in the cluster: a restarted orchestrator shows them too
+    assert backend_of().status(spec("phone4").id).events == handle.events
+
+
+def test_a_pod_the_api_server_rejects_is_a_clear_error_and_leaves_nothing(backend_of, namespace, chart_templates,
+                                                                           tmp_path):  # fmt: skip
+    pod = yaml.safe_load((chart_templates / "device-pod.yaml").read_text())
+    pod["spec"]["containers"][0]["resources"]["requests"]["cpu"] = "-1"  # a negative request: invalid
+    bad = tmp_path / "bad-pod.yaml"
+    bad.write_text(yaml.safe_dump(pod))
+    backend = backend_of(pod_template=bad)
+    with pytest.raises(StartError, match=r"refused its pod: 422 Invalid.*must be greater than or equal to 0"):
+        backend.start_device(spec("phone5", "none"))
+    assert not backend.list()
+    assert not namespace.list_namespaced_config_map(NAMESPACE, label_selector=f"{objects.KIND_LABEL}=device").items
+
+
+def test_an_unschedulable_device_is_refused_with_the_schedulers_reason(backend_of, namespace, chart_templates,
+                                                                       tmp_path, settings_of):  # fmt: skip
+    pod = yaml.safe_load((chart_templates / "device-pod.yaml").read_text())
+    for container in pod["spec"]["containers"]:
+        container["resources"] = {"requests": {"cpu": "64"}}  # more than any node has
+    big = tmp_path / "big-pod.yaml"
+    big.write_text(yaml.safe_dump(pod))
+    backend = KubernetesBackend(settings_of(pod_template=big).model_copy(update={"start_timeout_s": 4.0}))
+    try:
+        with pytest.raises(StartError, match=r"not ready within 4 s: PodScheduled: 0/2 nodes are available.*cpu"):
+            backend.start_device(spec("phone6", "none"))
+        assert not backend.list()
+    finally:
+        backend.close()
+
+
+def test_a_space_gets_a_global_map_pod_on_a_claim_that_outlives_it(backend_of, namespace, chart_templates):
+    backend = backend_of(globalmap_claim_template=chart_templates / "globalmap-pvc.yaml")
+    # No storage provisioner runs here: a volume for the claim to bind to, as an administrator would provide.
+    from kubernetes import client
+
+    volume = client.V1PersistentVolume(
+        metadata=client.V1ObjectMeta(name="map-volume"),
+        spec=client.V1PersistentVolumeSpec(capacity={"storage": "10Gi"}, access_modes=["ReadWriteOnce"],
+                                           host_path=client.V1HostPathVolumeSource(path="/tmp/arcoord-map")),
+    )  # fmt: skip
+    namespace.create_persistent_volume(volume)
+    try:
+        handle = backend.start_space(SpaceSpec("lab", 500, 3600.0, 8))
+        assert handle.state == "running" and "persistentvolumeclaim/" in handle.store_path
+        name = objects.object_name("ar-arcoord", "space", "lab")
+        pod = stored_pod(namespace, name)
+        [container] = pod["spec"]["containers"]
+        env = {e["name"]: e for e in container["env"]}
+        assert env["ARCOORD_SPACE"]["value"] == "lab" and env["ARCOORD_MAX_ANCHORS"]["value"] == "500"
+        assert "secretKeyRef" in env["ARCOORD_STORE_KEY"]["valueFrom"]  # the chart's Secret, never the key itself
+        claim = objects.claim_name("ar-arcoord", "lab")
+        store = {v["name"]: v for v in pod["spec"]["volumes"]}["store"]
+        assert store == {"name": "store", "persistentVolumeClaim": {"claimName": claim}}
+
+        [recorded] = backend_of(globalmap_claim_template=chart_templates / "globalmap-pvc.yaml").recorded_spaces()
+        assert recorded.spec == SpaceSpec("lab", 500, 3600.0, 8)
+
+        backend.stop_space("lab")
+        wait_for(lambda: not namespace.list_namespaced_pod(NAMESPACE, field_selector=f"metadata.name={name}").items,
+                 20, "the global map pod gone")  # fmt: skip
+        assert namespace.read_namespaced_persistent_volume_claim(claim, NAMESPACE)  # the store stays
+        backend.erase_space("lab")
+        wait_for(lambda: not namespace.list_namespaced_persistent_volume_claim(NAMESPACE).items, 20, "claim gone")
+    finally:
+        namespace.delete_persistent_volume("map-volume")
+
+
+def test_check_device_refuses_an_engine_the_template_lacks(backend_of, chart_templates, tmp_path):
+    pod = yaml.safe_load((chart_templates / "device-pod.yaml").read_text())
+    pod["spec"]["containers"] = [c for c in pod["spec"]["containers"] if c["name"] != "engine-vio"]
+    lacking = tmp_path / "no-vio.yaml"
+    lacking.write_text(yaml.safe_dump(pod))
+    backend = backend_of(pod_template=lacking)
+    with pytest.raises(objects.TemplateError, match="no container for engine:vio"):
+        backend.check_device(spec("phone7", "vio"))
+    backend.check_device(spec("phone7", "orbslam3-mono"))
+
+
+def test_services_are_read_from_container_states():
+    pod = {"metadata": {}, "spec": {"containers": [
+        {"name": "decoder", "env": [{"name": "ARCOORD_GRPC_PORT", "value": "7801"}]},
+        {"name": "engine-vio", "env": [{"name": "ARCOORD_ENGINE", "value": "vio"},
+                                       {"name": "ARCOORD_GRPC_PORT", "value": "7812"}]},
+        {"name": "selector", "env": []}]},
+        "status": {"phase": "Running", "podIP": "10.1.2.3", "containerStatuses": [
+            {"name": "decoder", "ready": True, "restartCount": 0, "state": {"running": {}}},
+            {"name": "engine-vio", "ready": False, "restartCount": 2,
+             "state": {"waiting": {"reason": "CrashLoopBackOff"}}, "lastState": {"terminated": {"exitCode": 3}}}]}}
+    decoder, vio, selector = objects.service_statuses(pod)  # fmt: skip
+    assert (decoder.name, decoder.grpc, decoder.state) == ("decoder", "10.1.2.3:7801", ServiceState.SERVING)
+    assert (vio.name, vio.state, vio.restarts, vio.exit_code) == ("engine:vio", ServiceState.RESTARTING, 2, 3)
+    assert (selector.state, selector.grpc) == (ServiceState.STARTING, "")
+
+
+def test_object_names_are_dns_labels_unique_per_id():
+    long = "x" * 64
+    names = {objects.object_name("ar-arcoord", "dev", s, d) for s, d in [("Lab", "a"), ("lab", "a"), ("lab", "A_"),
+                                                                           (long, long)]}  # fmt: skip
+    assert len(names) == 4
+    for name in names:
+        assert len(name) <= 63 and name == name.lower() and name[0].isalnum() and name[-1].isalnum()
+    assert objects.device_labels(spec("-odd-").id).get(objects.DEVICE_LABEL) is None  # not a label value: hash only
+
+
+def test_settings_paths_must_exist(settings_of, tmp_path):
+    with pytest.raises(Exception, match="cannot read the pipeline pod template"):
+        KubernetesBackend(settings_of(pod_template=Path(tmp_path / "missing.yaml")))
