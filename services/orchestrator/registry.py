@@ -11,9 +11,9 @@ status ``starting`` until they serve, ``failed`` with the reason if they do not)
 a JWT the gateway verifies with the shared secret; the session key is derived from the secret and the session id,
 never stored. The session id of each device's current registration is announced on the bus (``AdmissionBoard``):
 gateways admit no other token of the device, so a token stops working when its device is unregistered or registered
-again. A backend that keeps its devices beyond the orchestrator (Kubernetes: the cluster holds each registration and
-its session) hands them back to a restarted orchestrator (``restore_devices``), which admits their sessions again;
-with the others a device registers again after a restart (its services ended with the orchestrator).
+again. A backend that keeps its devices beyond the orchestrator (Kubernetes: the cluster holds each registration and its
+session; local: its store, for a crashed orchestrator's successor) hands them back to a restarted orchestrator
+(``restore_devices``), which admits their sessions again; otherwise a device registers again after a restart.
 """
 
 from __future__ import annotations

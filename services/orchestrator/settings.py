@@ -97,6 +97,10 @@ class OrchestratorSettings(TlsServerSettings):
     # ARCOORD_GENERATION), at most restart_limit times within restart_window_s; beyond that it stays exited.
     restart_limit: int = Field(default=5, ge=0)
     restart_window_s: float = Field(default=60.0, gt=0)
+    # Its services and global maps outlive a crashed orchestrator (SIGKILL, OOM) this long, recorded in
+    # <data_dir>/local-backend.sqlite, for the next orchestrator on that data_dir to take over: its devices keep being
+    # served and their sessions admitted. 0: they end with it. Not with bus_tenant_routers.
+    adopt_window_s: float = Field(default=30.0, ge=0, allow_inf_nan=False)
 
     # The bus on mutual TLS (arcoord.common.bustls): the folder of its CA (ca.pem, ca.key; arcoord.common.buspki),
     # from which the local backend issues each service it starts a certificate of its role. Unset: none (plain TCP).

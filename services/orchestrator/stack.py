@@ -189,6 +189,7 @@ class LocalStack:
                 "python": self.python,
                 "run_dir": self.run_dir / "devices",  # logs of devices and global maps
                 "data_dir": self.run_dir / "data",  # the spaces, and their global maps' stores
+                "adopt_window_s": 0.0,  # the bus is this process's router: the services cannot outlive it
                 **({"tls_cert": self.tls_cert, "tls_key": self.tls_key} if self.tls else {}),
                 **self._settings,
             },

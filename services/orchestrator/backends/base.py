@@ -144,6 +144,22 @@ class DeviceSpec:
     def engines(self) -> tuple[str, ...]:
         return engines_of(self.preset)
 
+    def to_dict(self) -> dict:
+        """What a backend that keeps its devices records of one (JSON)."""
+        v = self.video
+        return {"space": self.space, "device": self.device, "preset": self.preset,
+                "latency_budget_ms": self.latency_budget_ms, "calibration": self.calibration.to_dict(),
+                "video": {"width": v.width, "height": v.height, "rate_hz": v.rate_hz, "codec": v.codec}}  # fmt: skip
+
+    @classmethod
+    def from_dict(cls, data: dict) -> DeviceSpec:
+        """The spec ``to_dict`` recorded; ``KeyError``, ``TypeError``, ``ValueError`` or ``OrchestratorError`` when it
+        is not one."""
+        video = data["video"]
+        return cls(data["space"], data["device"], DeviceCalibration.from_dict(data["calibration"]),
+                   VideoSpec(int(video["width"]), int(video["height"]), float(video["rate_hz"]),
+                             video.get("codec", "h264")), data["preset"], data.get("latency_budget_ms"))  # fmt: skip
+
 
 @dataclass(frozen=True)
 class ServicePlan:

@@ -19,8 +19,7 @@ import json
 import re
 from dataclasses import dataclass
 
-from arcoord.common.calibration import DeviceCalibration
-from arcoord.common.errors import OrchestratorError
+from arcoord.common.errors import ArcoordError, OrchestratorError
 from arcoord.orchestrator.backends.base import (
     GLOBALMAP,
     DeviceId,
@@ -30,7 +29,6 @@ from arcoord.orchestrator.backends.base import (
     ServiceStatus,
     SessionRecord,
     SpaceSpec,
-    VideoSpec,
 )
 
 GROUP = "arcoord.io"
@@ -100,15 +98,7 @@ def selector(labels: dict[str, str]) -> str:
 def device_owner(prefix: str, namespace: str, spec: DeviceSpec, session: SessionRecord | None, cluster: str,
                  reason: str) -> dict:  # fmt: skip
     """The device's ConfigMap: what a restarted orchestrator rebuilds the device from."""
-    record = {
-        "space": spec.space,
-        "device": spec.device,
-        "preset": spec.preset,
-        "latency_budget_ms": spec.latency_budget_ms,
-        "video": {"width": spec.video.width, "height": spec.video.height, "rate_hz": spec.video.rate_hz,
-                  "codec": spec.video.codec},  # fmt: skip
-        "calibration": spec.calibration.to_dict(),
-    }
+    record = spec.to_dict()
     data = {"device.json": json.dumps(record), "events.json": "[]"}
     if session is not None:
         data["session.json"] = json.dumps(session.to_dict())
@@ -140,16 +130,10 @@ def read_device_owner(config_map: dict) -> DeviceRecord:
     name = config_map.get("metadata", {}).get("name", "?")
     try:
         data = config_map["data"]
-        record = json.loads(data["device.json"])
-        video = record["video"]
-        spec = DeviceSpec(
-            record["space"], record["device"], DeviceCalibration.from_dict(record["calibration"]),
-            VideoSpec(int(video["width"]), int(video["height"]), float(video["rate_hz"]), video.get("codec", "h264")),
-            record["preset"], record.get("latency_budget_ms"),
-        )  # fmt: skip
+        spec = DeviceSpec.from_dict(json.loads(data["device.json"]))
         session = SessionRecord.from_dict(json.loads(data["session.json"])) if "session.json" in data else None
         events = [str(e) for e in json.loads(data.get("events.json", "[]"))]
-    except (KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError, ArcoordError) as exc:
         raise OrchestratorError(f"ConfigMap {name} is not a device record: {exc!r}") from None
     annotations = config_map["metadata"].get("annotations") or {}
     return DeviceRecord(spec, session, annotations.get(CLUSTER_ANNOTATION, ""), annotations.get(REASON_ANNOTATION, ""),

@@ -26,7 +26,7 @@ from typing import TypeVar
 from prometheus_client import Counter, Histogram
 
 from arcoord.common.control import ControlError, wait_healthy
-from arcoord.common.errors import OrchestratorError
+from arcoord.common.errors import ArcoordError, OrchestratorError
 from arcoord.orchestrator.backends.base import (
     Backend,
     DeviceExistsError,
@@ -46,8 +46,17 @@ from arcoord.orchestrator.backends.base import (
     device_plan,
     space_plan,
 )
+from arcoord.orchestrator.backends.localrecords import STORE_FILE as RECORDS_FILE
+from arcoord.orchestrator.backends.localrecords import LocalRecords
 from arcoord.orchestrator.backends.tenantbus import TenantBus, TenantRouter
-from arcoord.orchestrator.processes import ChildProcess, PortAllocator, stop_all
+from arcoord.orchestrator.processes import (
+    LEASE_ENV,
+    LEASE_S_ENV,
+    AdoptedProcess,
+    ChildProcess,
+    PortAllocator,
+    stop_all,
+)
 from arcoord.orchestrator.settings import OrchestratorSettings
 
 log = logging.getLogger(__name__)
@@ -82,12 +91,14 @@ WATCH_INTERVAL_S = 0.25
 DEFAULT_DATA_DIR = "orchestrator.data"
 SPACES_DIR = "spaces"
 GLOBALMAP_STORE = "globalmap.sqlite"
+LEASE_FILE = "local-backend.lease"  # touched every LEASE_TOUCH_S while this backend runs: its children live by it
+LEASE_TOUCH_S = 1.0
 
 
 @dataclass
 class _Service:
     name: str
-    process: ChildProcess
+    process: ChildProcess | AdoptedProcess
     grpc_port: int
     metrics_port: int
     host: str
@@ -115,6 +126,13 @@ class _Service:
             restarts=self.generation,
         )
 
+    def record(self) -> dict:
+        """What a successor takes the service over by (``LocalBackend._adopt``)."""
+        p = self.process
+        return {"name": self.name, "module": self.module, "pid": p.pid, "create_time": p.create_time,
+                "grpc_port": self.grpc_port, "metrics_port": self.metrics_port, "generation": self.generation,
+                "env": self.env, "log_path": str(p.log_path)}  # fmt: skip
+
 
 class _Group:
     """Processes started, watched and stopped together: the services of a device, or the global map of a space."""
@@ -133,13 +151,18 @@ class _Group:
 
 
 class _Device(_Group):
-    def __init__(self, spec: DeviceSpec, services: list[_Service]):
+    def __init__(self, spec: DeviceSpec, services: list[_Service], session: SessionRecord | None = None):
         super().__init__(services)
-        self.spec = spec
+        self.spec, self.session = spec, session
         self.key, self.space, self.device = spec.id, spec.space, spec.device
 
     def snapshot(self) -> DeviceHandle:
-        return DeviceHandle(self.spec.id, self.spec, [s.snapshot() for s in self.services], self.started_at)
+        return DeviceHandle(self.spec.id, self.spec, [s.snapshot() for s in self.services], self.started_at,
+                            self.session)  # fmt: skip
+
+    def record(self) -> dict:
+        return {"spec": self.spec.to_dict(), "session": self.session.to_dict() if self.session else None,
+                "started_at": self.started_at, "services": [s.record() for s in self.services]}  # fmt: skip
 
 
 class _Space(_Group):
@@ -153,6 +176,12 @@ class _Space(_Group):
 
     def snapshot(self) -> SpaceHandle:
         return SpaceHandle(self.spec, self.services[0].snapshot(), str(self.store_path), self.started_at)
+
+    def record(self) -> dict:
+        spec = self.spec
+        return {"spec": {"space": spec.space, "max_anchors": spec.max_anchors, "anchor_ttl_s": spec.anchor_ttl_s,
+                         "max_devices": spec.max_devices}, "store_path": str(self.store_path),
+                "started_at": self.started_at, "services": [s.record() for s in self.services]}  # fmt: skip
 
 
 G = TypeVar("G", bound=_Group)
@@ -176,6 +205,14 @@ class LocalBackend(Backend):
         self._starting: set[DeviceId | str] = set()
         self._lock = threading.Lock()
         self._closed = threading.Event()
+        # Children outlive a crash of this orchestrator by adopt_window_s, for its successor on this data_dir to take
+        # them over; not behind tenant routers, whose processes the successor would have to take over too.
+        self._adopt_s = 0.0 if self._bus.tenant_routers else settings.adopt_window_s
+        self._lease = self.data_dir / LEASE_FILE
+        self._records = LocalRecords(self.data_dir / RECORDS_FILE, settings.store_key) if self._adopt_s else None
+        if self._records is not None:
+            self._lease.touch()
+            self._adopt()
         self._watcher = threading.Thread(target=self._watch, name="arcoord-local-watcher", daemon=True)
         self._watcher.start()
 
@@ -193,11 +230,13 @@ class LocalBackend(Backend):
             folder = self.run_dir / spec.space / spec.device
             plans = device_plan(spec, self._settings)
             device = self._start_tenant(
-                str(device_id), plans, env, folder, lambda services: _Device(spec, services), spec.space, spec.device
-            )
+                str(device_id), plans, env, folder, lambda services: _Device(spec, services, session), spec.space,
+                spec.device,
+            )  # fmt: skip
             DEVICE_START_SECONDS.labels(self.name).observe(time.monotonic() - started)
             with self._lock:
                 self._devices[device_id] = device
+            self._record(device)
             log.info(
                 "%s started in %.1f s: %s",
                 device_id,
@@ -215,6 +254,7 @@ class LocalBackend(Backend):
         if device is None:
             raise UnknownDeviceError(f"no device {device_id}")
         self._stop(device)
+        self._forget(device)
         log.info("%s stopped", device_id)
 
     def status(self, device_id: DeviceId) -> DeviceHandle:
@@ -252,6 +292,7 @@ class LocalBackend(Backend):
             GLOBALMAP_START_SECONDS.labels(self.name).observe(time.monotonic() - started)
             with self._lock:
                 self._spaces[space] = group
+            self._record(group)
             service = group.services[0]
             log.info(
                 "space %s: global map started in %.1f s (pid %d, grpc %s, store %s)",
@@ -268,6 +309,7 @@ class LocalBackend(Backend):
         if group is None:
             raise UnknownSpaceError(f"no global map of space {space} runs here")
         self._stop(group)
+        self._forget(group)
         log.info("space %s: global map stopped", space)
 
     def erase_space(self, space: str) -> None:
@@ -297,7 +339,56 @@ class LocalBackend(Backend):
             self._spaces.clear()
         for group in groups:  # devices first: they stop publishing to their space's global map
             self._stop(group)
+            self._forget(group)
         self._watcher.join(timeout=2.0)
+        if self._records is not None:
+            self._lease.unlink(missing_ok=True)
+            self._records.close()
+
+    def recorded_spaces(self) -> list[SpaceHandle]:
+        with self._lock:
+            return [group.snapshot() for group in self._spaces.values()]
+
+    # -- a successor's take-over ---------------------------------------------------------------------
+
+    def _record(self, group: _Group) -> None:
+        if self._records is not None:
+            self._records.put(str(group.key), "device" if isinstance(group, _Device) else "space", group.record())
+
+    def _forget(self, group: _Group) -> None:
+        if self._records is not None:
+            self._records.remove(str(group.key))
+
+    def _adopt(self) -> None:
+        """Take over the devices and spaces a crashed predecessor recorded: the processes still running are watched
+        as this backend's own; those that ended meanwhile are seen exited by the watcher and started again."""
+        for kind, record in self._records.load():
+            try:
+                services = [self._adopted(s) for s in record["services"]]
+                if kind == "device":
+                    spec = DeviceSpec.from_dict(record["spec"])
+                    session = SessionRecord.from_dict(record["session"]) if record.get("session") else None
+                    group: _Group = _Device(spec, services, session)
+                else:
+                    group = _Space(SpaceSpec(**record["spec"]), Path(record["store_path"]), services)
+                group.started_at = float(record["started_at"])
+            except (KeyError, TypeError, ValueError, ArcoordError) as exc:
+                log.error("a recorded %s could not be taken over (forgotten): %r", kind, exc)
+                continue
+            for service in services:
+                self._ports.claim(service.grpc_port)
+                self._ports.claim(service.metrics_port)
+            (self._devices if isinstance(group, _Device) else self._spaces)[group.key] = group
+            running = sum(s.process.alive for s in services)
+            log.info("%s taken over: %d of %d services still running (%s)", group, running, len(services),
+                     ", ".join(f"{s.name} pid {s.process.pid}" for s in services))  # fmt: skip
+
+    def _adopted(self, record: dict) -> _Service:
+        process = AdoptedProcess(record["name"], int(record["pid"]), float(record["create_time"]), record["module"],
+                                 Path(record["log_path"]))  # fmt: skip
+        return _Service(record["name"], process, int(record["grpc_port"]), int(record["metrics_port"]),
+                        self._settings.host, record["module"], dict(record["env"]), ServiceState.SERVING,
+                        generation=int(record["generation"]))  # fmt: skip
 
     # -- processes -----------------------------------------------------------------------------------
 
@@ -362,6 +453,7 @@ class LocalBackend(Backend):
                 grpc_port, metrics_port = self._ports.allocate(), self._ports.allocate()
                 env = {
                     **common,
+                    **({LEASE_ENV: str(self._lease), LEASE_S_ENV: repr(self._adopt_s)} if self._adopt_s else {}),
                     "ARCOORD_HOST": s.host,
                     "ARCOORD_GRPC_PORT": str(grpc_port),
                     "ARCOORD_METRICS_PORT": str(metrics_port),
@@ -424,7 +516,11 @@ class LocalBackend(Backend):
             self._ports.release(service.metrics_port)
 
     def _watch(self) -> None:
+        touched = 0.0
         while not self._closed.wait(WATCH_INTERVAL_S):
+            if self._records is not None and time.monotonic() - touched >= LEASE_TOUCH_S:
+                touched = time.monotonic()
+                self._lease.touch()
             with self._lock:
                 groups: list[_Group] = [*self._devices.values(), *self._spaces.values()]
             for group in groups:
@@ -514,6 +610,7 @@ class LocalBackend(Backend):
             service.state = ServiceState.RESTARTING
             service.serving_deadline = now + self._settings.start_timeout_s
         SERVICE_RESTARTS.labels(group.space, group.device, service.name).inc()
+        self._record(group)
 
     def _check_restarted(self, group: _Group, service: _Service) -> None:
         code = service.process.poll()

@@ -130,7 +130,8 @@ def test_settings_errors_name_the_variable(monkeypatch):
 
 
 def test_children_die_with_a_killed_orchestrator(router_endpoint, calibration, tmp_path, alive):
-    """The parent-death signal: a SIGKILLed orchestrator (no clean-up at all) leaves no service behind."""
+    """The parent-death signal (no successor may take them over: adopt_window_s 0): a SIGKILLed orchestrator (no
+    clean-up at all) leaves no service behind."""
     script = textwrap.dedent(
         f"""
         import json, sys, time
@@ -140,7 +141,7 @@ def test_children_die_with_a_killed_orchestrator(router_endpoint, calibration, t
 
         settings = OrchestratorSettings(
             token_secret={secrets.token_hex(32)!r}, bus={{"mode": "client", "connect": {router_endpoint!r}}},
-            run_dir={str(tmp_path / "run")!r},
+            run_dir={str(tmp_path / "run")!r}, adopt_window_s=0,
         )
         backend = create_backend(settings)
         calibration = DeviceCalibration.from_dict(json.loads({json.dumps(calibration)!r}))
