@@ -148,8 +148,8 @@ class Registration:
         return registration
 
 
-# How long ``register`` waits for the orchestrator's reply: it answers once the device's services all report
-# SERVING, which it allows up to its ARCOORD_START_TIMEOUT_S (60 s by default), plus a margin.
+# How long ``register`` waits for the device's services to report SERVING, which the orchestrator allows up to its
+# ARCOORD_START_TIMEOUT_S (60 s by default), plus a margin.
 REGISTER_TIMEOUT_S = 90.0
 REGISTER_CONNECT_TIMEOUT_S = 10.0
 REGISTER_POLL_S = 0.2  # a starting device's status read this often

@@ -9,6 +9,10 @@ a native library, say): it is logged once, counted, and started again with the s
 the next ``ARCOORD_GENERATION`` (an engine starts a new map epoch from it; a global map reopens its store),
 at most ``restart_limit`` times within ``restart_window_s``; beyond that it stays ``exited`` and the device
 (or space) ``degraded``. Stopping sends SIGTERM, and SIGKILL after ``stop_grace_s``.
+
+What runs is recorded (``localrecords``), and the children live by a lease the backend touches: a crashed
+orchestrator's children keep serving for ``adopt_window_s``, and its successor on the same data_dir takes them over
+(``_adopt``), sessions included. With ``adopt_window_s`` 0, or behind tenant routers, they die with it instead.
 """
 
 from __future__ import annotations
