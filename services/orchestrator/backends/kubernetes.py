@@ -303,7 +303,8 @@ class KubernetesBackend(Backend):
         return placement.demand_of(spec.space, spec.engines, budget, self._requests)
 
     def _account(self, spec: DeviceSpec, cluster: Cluster) -> None:
-        """Count a device found running on ``cluster`` (under the lock), even past its capacity: it runs."""
+        """Count a device found running on ``cluster`` (under the lock); one past the cluster's capacity (the clusters
+        file shrank it) runs there all the same, and is logged and not counted."""
         try:
             self._ledger.allocate(spec.id, cluster.plan, self._demand(spec))
         except OrchestratorError as exc:
