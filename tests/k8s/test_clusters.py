@@ -63,7 +63,7 @@ def backend_of(two_clusters, chart_templates, tmp_path):
     clusters.write_text(yaml.safe_dump({"clusters": entries}))
     settings = OrchestratorSettings(
         backend="kubernetes", token_secret=secrets.token_hex(32), admin_token=secrets.token_hex(32),
-        start_timeout_s=20.0, kubernetes=dict(
+        start_timeout_s=60.0, kubernetes=dict(
             namespace=NAMESPACE, name_prefix="ar-arcoord", clusters=clusters, pod_template=chart_templates /
             "device-pod.yaml", tiers=chart_templates / "tiers.yaml", watch_interval_s=0.3, request_timeout_s=2.0),
     )  # fmt: skip

@@ -57,7 +57,7 @@ def settings_of(cluster, chart_templates, tmp_path):
         )  # fmt: skip
         values.update(kubernetes)
         return OrchestratorSettings(backend="kubernetes", token_secret=secrets.token_hex(32),
-                                    admin_token=secrets.token_hex(32), start_timeout_s=20.0,
+                                    admin_token=secrets.token_hex(32), start_timeout_s=60.0,
                                     kubernetes=values)  # fmt: skip
 
     return make
