@@ -50,6 +50,7 @@ from arcoord.orchestrator.backends.base import (
     SpaceHandle,
     UnknownDeviceError,
     UnknownSpaceError,
+    device_plan,
 )
 from arcoord.orchestrator.mapclient import AnchorRefusedError, GlobalMapUnavailableError
 from arcoord.orchestrator.settings import OrchestratorSettings
@@ -490,8 +491,8 @@ class DeviceRegistry:
 
     def _starting_handle(self, registration: Registration) -> DeviceHandle:
         spec = registration.spec
-        names = ["decoder", *(f"engine:{e}" for e in spec.engines), "selector"]
-        return DeviceHandle(spec.id, spec, [ServiceStatus(n, "", 0, ServiceState.STARTING) for n in names],
+        plans = device_plan(spec, self._settings, image_vocabulary=True)  # its services' names, nothing checked
+        return DeviceHandle(spec.id, spec, [ServiceStatus(p.name, "", 0, ServiceState.STARTING) for p in plans],
                             registration.registered_at)  # fmt: skip
 
     def unregister(self, device_id: DeviceId) -> Forgotten:

@@ -339,17 +339,12 @@ def container_requests(pod: dict) -> dict[str, tuple[int, int]]:
 
 
 def cpu_millicores(quantity: str) -> int:
-    if quantity.endswith("m"):
-        return int(float(quantity[:-1]))
-    return int(round(float(quantity) * 1000))
+    from kubernetes.utils import parse_quantity  # the client's own reading of Kubernetes quantities
 
-
-_MEMORY_UNITS = {"Ki": 1 / 1024, "Mi": 1, "Gi": 1024, "Ti": 1 << 20, "k": 1e3 / (1 << 20), "M": 1e6 / (1 << 20),
-                 "G": 1e9 / (1 << 20), "T": 1e12 / (1 << 20)}  # fmt: skip
+    return int(parse_quantity(quantity) * 1000)
 
 
 def memory_mebibytes(quantity: str) -> int:
-    for unit, mib in sorted(_MEMORY_UNITS.items(), key=lambda u: -len(u[0])):
-        if quantity.endswith(unit):
-            return int(round(float(quantity[: -len(unit)]) * mib))
-    return int(round(float(quantity) / (1 << 20)))
+    from kubernetes.utils import parse_quantity
+
+    return int(round(parse_quantity(quantity) / (1 << 20)))
