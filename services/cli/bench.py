@@ -51,6 +51,7 @@ def add_parser(subparsers) -> None:
     from arcoord.cli.globalmap_bench import add_parser as add_globalmap
     from arcoord.cli.kube_bench import add_parser as add_kubernetes
     from arcoord.cli.placement_bench import add_parser as add_placement
+    from arcoord.cli.pool_bench import add_parser as add_pool
     from arcoord.cli.soak import add_parser as add_soak
 
     add_accuracy(sub)
@@ -58,6 +59,7 @@ def add_parser(subparsers) -> None:
     add_globalmap(sub)
     add_kubernetes(sub)
     add_placement(sub)
+    add_pool(sub)
     add_soak(sub)
 
 

@@ -46,6 +46,11 @@ def add_parser(subparsers) -> None:
         "--engines", default=None, help="engine preset of registrations that name none (default orbslam3-mono-inertial)"
     )
     parser.add_argument(
+        "--warm-pool", type=int, default=0, metavar="N",
+        help="keep N idle, warmed processes of each service of the default pipeline and of a global map, handed to "
+        "devices and spaces as they register (ARCOORD_WARM_POOL; default 0: none)",
+    )
+    parser.add_argument(
         "--bus-tls", action="store_true",
         help="mutual TLS on every bus link, a certificate per service from a CA made under --run-dir/pki "
         "(default: plain TCP on loopback)",
@@ -85,6 +90,7 @@ def run(args: argparse.Namespace) -> int:
             admin_token=os.environ.get("ARCOORD_ADMIN_TOKEN", ""),
             vocabulary=args.vocabulary,
             default_engines=args.engines,
+            warm_pool=args.warm_pool,
             bus_tls=args.bus_tls,
             bus_tenant_routers=args.bus_tenant_routers,
             tls_cert=args.tls_cert,
@@ -100,6 +106,9 @@ def run(args: argparse.Namespace) -> int:
             console.print(f"  gateway           UDP {stack.public_host}:{stack.udp_port}, WebSocket {stack.ws_url}")
             bus = "mutual TLS" + (", a router per device and space" if stack.bus_tenant_routers else "")
             console.print(f"  Zenoh router      {stack.router_listen} ({bus if stack.bus_tls else 'plain TCP'})")
+            if settings.warm_pool:
+                console.print(f"  warm pool         {settings.warm_pool} idle of each of "
+                              f"{', '.join(stack.orchestrator.backend.pool.services)}")
             if not stack.admin_token:
                 console.print("  admin API         open (set ARCOORD_ADMIN_TOKEN to require a bearer token)")
             if settings.vocabulary is None:

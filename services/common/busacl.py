@@ -41,6 +41,9 @@ SPACE_ROUTER = "space-router"  # a space's router (its global map's), as the sha
 # A benchmark's own listener on a local stack (`arcoord demo`, `bench coordination`): it reads what it scores.
 # Only the stack that runs the benchmark issues it; a deployment's routers know no such role.
 OBSERVER = "observer"
+# An idle pooled process's certificate (the local backend's warm pool): its control server presents it until the
+# process is assigned a device and that device's certificate. No rule names it, so no router lets it do anything.
+POOL = "pool"
 
 
 def globalmap_cn(space: str) -> str:

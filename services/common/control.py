@@ -1,8 +1,11 @@
-"""gRPC control of a per-device service: Configure, Stats, and the standard grpc.health.v1 health check.
+"""gRPC control of a per-device service: Configure, Stats, Assign, and the standard grpc.health.v1 health check.
 
 The service side (``ControlServer``) is the same for every service; what a service lets be changed
 at run time is its ``params`` dict and an ``apply`` callback. The client side is what the
-orchestrator calls (``wait_healthy``, ``configure``, ``stats``).
+orchestrator calls (``wait_healthy``, ``configure``, ``stats``, ``assign``).
+
+A service started idle for a warm pool (``arcoord.common.service.serve_pooled``) has a control server with no
+identity and an ``assign`` callback: ``Assign`` hands it the variables it would have been started with, once.
 
 On a bus with certificates (``BusSettings.tls``) control is mutual TLS with the same certificates: a caller
 needs one of the bus's CA, and every method but the health check needs the orchestrator's
@@ -32,6 +35,7 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 
 CONTROL_SERVICE = "arcoord.v1.Control"
+POOL_SERVICE = "arcoord.v1.Pool"  # SERVING while an idle pooled service is warm and has no identity yet
 CONTROL_CALLER = "orchestrator"  # busacl.ORCHESTRATOR: the common name that may call more than the health check
 _HEALTH_METHODS = "/grpc.health.v1.Health/"
 
@@ -82,6 +86,9 @@ class _Servicer(control_pb2_grpc.ControlServicer):
     def Configure(self, request, context):
         return self._server.configure(dict(request.params))
 
+    def Assign(self, request, context):
+        return self._server.assign(dict(request.env))
+
     def Stats(self, request, context):
         s = self._server
         return control_pb2.StatsReply(
@@ -104,12 +111,16 @@ class ControlServer:
         port: int = 0,
         servicers: Sequence[Callable[[grpc.Server], None]] = (),
         tls: BusSettings | None = None,
+        assign: Callable[[dict[str, str]], None] | None = None,
     ):
         """``servicers``: more gRPC services beside Control and Health, each added by its ``add_*_to_server``;
-        ``tls``: bus settings whose certificate (if any) the server presents and whose CA its callers need."""
+        ``tls``: bus settings whose certificate (if any) the server presents and whose CA its callers need;
+        ``assign``: an idle pooled service's taking of its identity (raises ``ValueError`` or ``ArcoordError`` to
+        refuse it); without it, Assign is refused."""
         self.service, self.space, self.device = service, space, device
         self.params = dict(params or {})
         self._apply = apply
+        self._assign = assign
         self._lock = threading.Lock()
         self.started = time.monotonic()
         secure = tls is not None and tls.tls
@@ -135,6 +146,33 @@ class ControlServer:
         self.address = f"{host}:{self.port}"
         self._grpc.start()
         self.set_serving(False)
+
+    def assume(
+        self, service: str, space: str, device: str, params: dict[str, str] | None,
+        apply: Callable[[dict[str, str]], None] | None,
+    ) -> None:  # fmt: skip
+        """Take the identity and parameters of the service an idle server now serves (after ``assign``)."""
+        with self._lock:
+            self.service, self.space, self.device = service, space, device
+            self.params, self._apply = dict(params or {}), apply
+
+    def assign(self, env: dict[str, str]) -> control_pb2.AssignReply:
+        with self._lock:
+            if self._assign is None:
+                served = f"{self.space}/{self.device}" if self.device else self.space
+                return control_pb2.AssignReply(assigned=False, message=f"{self.service} is not idle: it serves "
+                                               f"{served or 'what it was started for'}")  # fmt: skip
+            try:
+                self._assign(env)
+            except (ValueError, ArcoordError) as exc:
+                return control_pb2.AssignReply(assigned=False, message=str(exc))
+            self._assign = None
+        self.health.set(POOL_SERVICE, health_pb2.HealthCheckResponse.NOT_SERVING)
+        return control_pb2.AssignReply(assigned=True, message="ok")
+
+    def set_warm(self) -> None:
+        """Report an idle pooled server ready for Assign (``POOL_SERVICE`` SERVING)."""
+        self.health.set(POOL_SERVICE, health_pb2.HealthCheckResponse.SERVING)
 
     def set_serving(self, serving: bool) -> None:
         status = health_pb2.HealthCheckResponse.SERVING if serving else health_pb2.HealthCheckResponse.NOT_SERVING
@@ -190,6 +228,13 @@ def configure(
         return control_pb2_grpc.ControlStub(open_channel).Configure(
             control_pb2.ConfigureRequest(params=params), timeout=timeout_s
         )
+
+
+def assign(
+    address: str, env: dict[str, str], timeout_s: float = 5.0, tls: BusSettings | None = None
+) -> control_pb2.AssignReply:
+    with channel(address, tls) as open_channel:
+        return control_pb2_grpc.ControlStub(open_channel).Assign(control_pb2.AssignRequest(env=env), timeout=timeout_s)
 
 
 def stats(address: str, timeout_s: float = 5.0, tls: BusSettings | None = None) -> control_pb2.StatsReply:

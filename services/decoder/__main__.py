@@ -8,10 +8,10 @@ from arcoord.common.service import entry_point
 
 
 def run() -> int:
-    from arcoord.decoder.service import main
+    from arcoord.decoder.service import main, warm
     from arcoord.decoder.settings import DecoderSettings
 
-    return entry_point("arcoord.decoder", main, DecoderSettings)
+    return entry_point("arcoord.decoder", main, DecoderSettings, warm)
 
 
 if __name__ == "__main__":

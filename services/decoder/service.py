@@ -318,6 +318,16 @@ class DecoderModule:
         self._decoder.close()
 
 
-def main(settings: DecoderSettings, stop_event: threading.Event | None = None) -> None:
-    """Run the decoder until SIGTERM/SIGINT, or until ``stop_event`` is set (in-process runs: no signals)."""
-    run_module(SERVICE, settings, DecoderModule.params(settings), lambda s: DecoderModule(s, settings), stop_event)
+def warm() -> None:
+    """What an idle pooled decoder does before it has a device (``arcoord.common.service.serve_pooled``): FFmpeg's
+    H.264 decoder opened once, so its libraries are loaded."""
+    import av
+
+    av.CodecContext.create("h264", "r")
+
+
+def main(settings: DecoderSettings, stop_event: threading.Event | None = None, control=None) -> None:
+    """Run the decoder until SIGTERM/SIGINT, or until ``stop_event`` is set (in-process runs: no signals);
+    ``control``: an assigned pooled process's control server."""
+    run_module(SERVICE, settings, DecoderModule.params(settings), lambda s: DecoderModule(s, settings), stop_event,
+               control=control)

@@ -8,10 +8,10 @@ from arcoord.common.service import entry_point
 
 
 def run() -> int:
-    from arcoord.engines.runtime import main
+    from arcoord.engines.runtime import main, warm
     from arcoord.engines.settings import EngineSettings
 
-    return entry_point("arcoord.engines", main, EngineSettings)
+    return entry_point("arcoord.engines", main, EngineSettings, warm)
 
 
 if __name__ == "__main__":

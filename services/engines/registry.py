@@ -27,6 +27,7 @@ class EnginePreset:
     inertial: bool = False
     needs_vocabulary: bool = False
     package: str = ""  # the engine's package under arcoord.engines (its code: ``source_digest``)
+    lazy_imports: tuple[str, ...] = ()  # modules its engine imports only when built (an idle pooled process warms them)
 
 
 _PRESETS: dict[str, EnginePreset] = {}
@@ -69,12 +70,13 @@ def _orbslam3(inertial: bool) -> Factory:
 
 
 register(
-    EnginePreset("orbslam3-mono", "ORB-SLAM3, monocular (scale arbitrary)", _orbslam3(False), False, True, "orbslam3")
+    EnginePreset("orbslam3-mono", "ORB-SLAM3, monocular (scale arbitrary)", _orbslam3(False), False, True, "orbslam3",
+                 ("pyorbslam3",))
 )
 register(
     EnginePreset(
         "orbslam3-mono-inertial", "ORB-SLAM3, monocular-inertial (metric once the IMU initialises)",
-        _orbslam3(True), True, True, "orbslam3",
+        _orbslam3(True), True, True, "orbslam3", ("pyorbslam3",),
     )
 )  # fmt: skip
 

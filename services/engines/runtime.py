@@ -323,8 +323,32 @@ class EngineModule:
         self.engine.close()
 
 
-def main(settings, stop_event: threading.Event | None = None) -> None:
-    """Build the engine of ``settings.engine`` and run it until SIGTERM/SIGINT (or ``stop_event``)."""
+VOCABULARY_READ_BYTES = 1 << 20
+
+
+def warm() -> None:
+    """What an idle pooled engine does before it has a device (``arcoord.common.service.serve_pooled``): its
+    engine's package imported (gtsam, pyorbslam3, OpenCV) and its vocabulary file read once into the page cache;
+    the engine itself is built on assignment, from the device's calibration."""
+    import importlib
+
+    from arcoord.common.settings import load_settings
+    from arcoord.engines.registry import preset
+    from arcoord.engines.settings import IdleEngineSettings
+
+    settings = load_settings(IdleEngineSettings)
+    p = preset(settings.engine)
+    for module in ((f"arcoord.engines.{p.package}.engine",) if p.package else ()) + p.lazy_imports:
+        importlib.import_module(module)
+    if settings.vocabulary is not None and settings.vocabulary.is_file():
+        with settings.vocabulary.open("rb") as f:
+            while f.read(VOCABULARY_READ_BYTES):
+                pass
+
+
+def main(settings, stop_event: threading.Event | None = None, control=None) -> None:
+    """Build the engine of ``settings.engine`` and run it until SIGTERM/SIGINT (or ``stop_event``); ``control``: an
+    assigned pooled process's control server."""
     from arcoord.engines.registry import build_engine, preset
 
     preset(settings.engine)  # an unknown preset fails before anything starts
@@ -333,4 +357,4 @@ def main(settings, stop_event: threading.Event | None = None) -> None:
         engine = build_engine(settings.engine, settings.device_calibration, settings.vocabulary)
         return EngineModule(session, settings, engine)
 
-    run_module(f"engine:{settings.engine}", settings, {"engine": settings.engine}, start, stop_event)
+    run_module(f"engine:{settings.engine}", settings, {"engine": settings.engine}, start, stop_event, control=control)

@@ -8,7 +8,7 @@ from pydantic import Field, field_validator
 
 from arcoord.common.calibration import DeviceCalibration
 from arcoord.common.keys import check_id
-from arcoord.common.settings import CalibratedDeviceSettings, check_field
+from arcoord.common.settings import ArcoordSettings, CalibratedDeviceSettings, check_field, empty_is_none
 
 
 class EngineSettings(CalibratedDeviceSettings):
@@ -31,3 +31,12 @@ class EngineSettings(CalibratedDeviceSettings):
     @property
     def device_calibration(self) -> DeviceCalibration:
         return DeviceCalibration.from_json(self.calibration)  # required here, so never None
+
+
+class IdleEngineSettings(ArcoordSettings):
+    """What an idle pooled engine process knows before its device: its preset and vocabulary (what it warms)."""
+
+    engine: str
+    vocabulary: Path | None = None
+
+    _empty_is_none = field_validator("vocabulary", mode="before")(empty_is_none)

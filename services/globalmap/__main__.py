@@ -8,10 +8,15 @@ from arcoord.common.service import entry_point
 
 
 def run() -> int:
-    from arcoord.globalmap.service import main
+    from functools import partial
+
+    from arcoord.globalmap.service import GlobalMapServicer, main
     from arcoord.globalmap.settings import GlobalMapSettings
 
-    return entry_point("arcoord.globalmap", main, GlobalMapSettings)
+    # on the control server from the start, idle or not; an idle global map's warming is its imports (most of its start)
+    servicer = GlobalMapServicer()
+    return entry_point("arcoord.globalmap", partial(main, servicer=servicer), GlobalMapSettings,
+                       servicers=[servicer.add_to])
 
 
 if __name__ == "__main__":

@@ -464,6 +464,9 @@ class GlobalMapServicer(control_pb2_grpc.GlobalMapServicer):
     def __init__(self):
         self.module: GlobalMapModule | None = None
 
+    def add_to(self, server: grpc.Server) -> None:
+        control_pb2_grpc.add_GlobalMapServicer_to_server(self, server)
+
     def _module(self, context) -> GlobalMapModule:
         if self.module is None:
             context.abort(grpc.StatusCode.UNAVAILABLE, "the global map is starting")
@@ -527,14 +530,19 @@ def space_status(space_name: str, space: SpaceMap) -> control_pb2.SpaceStatus:
     return out
 
 
-def main(settings: GlobalMapSettings, stop_event: threading.Event | None = None) -> None:
+def main(
+    settings: GlobalMapSettings, stop_event: threading.Event | None = None, control=None,
+    servicer: GlobalMapServicer | None = None,
+) -> None:  # fmt: skip
     """Run the global map of ``settings.space`` until SIGTERM/SIGINT, or until ``stop_event`` is set (in-process
-    runs: no signals)."""
-    servicer = GlobalMapServicer()
+    runs: no signals). ``control``: an assigned pooled process's control server, which serves ``servicer`` (added
+    to it while idle: a gRPC server takes no services once started)."""
+    servicer = servicer if servicer is not None else GlobalMapServicer()
 
     def start(session):
         servicer.module = GlobalMapModule(session, settings)
         return servicer.module
 
-    run_module(SERVICE, settings, GlobalMapModule.params(settings), start, stop_event,
-               servicers=[lambda server: control_pb2_grpc.add_GlobalMapServicer_to_server(servicer, server)])
+    servicers = [] if control is not None else [servicer.add_to]
+    run_module(SERVICE, settings, GlobalMapModule.params(settings), start, stop_event, servicers=servicers,
+               control=control)

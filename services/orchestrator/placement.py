@@ -231,6 +231,7 @@ class Ledger:
         self._devices: dict[Hashable, tuple[str, Demand]] = {}
         self._spaces: dict[str, dict[str, int]] = {}  # space -> cluster -> devices of it there
         self._globalmaps: dict[str, str] = {}  # space -> cluster of its global map
+        self._map_demands: dict[str, Demand] = {}  # space -> what its global map requests (held on its cluster)
 
     def usage(self, cluster: str) -> Usage:
         used = self._usage.get(cluster)
@@ -299,12 +300,23 @@ class Ledger:
         """The clusters holding devices of ``space``, with how many each holds."""
         return dict(self._spaces.get(space, {}))
 
-    def set_globalmap(self, space: str, cluster: str | None) -> None:
-        """Record where the global map of ``space`` runs (None: nowhere, it was deleted)."""
+    def set_globalmap(self, space: str, cluster: str | None, demand: Demand | None = None) -> None:
+        """Record where the global map of ``space`` runs (None: nowhere, it was deleted), holding ``demand`` (its pod's
+        requests; no device of the cluster's count) on that cluster until it moves or is deleted. Never refused: a
+        map the cluster already runs is counted even where it no longer fits (``free`` goes negative)."""
+        before, held = self._globalmaps.pop(space, None), self._map_demands.pop(space, None)
+        if before is not None and held is not None:
+            used = self._usage[before]
+            used.cpu_m -= held.cpu_m
+            used.memory_mib -= held.memory_mib
         if cluster is None:
-            self._globalmaps.pop(space, None)
-        else:
-            self._globalmaps[space] = cluster
+            return
+        self._globalmaps[space] = cluster
+        if demand is not None:
+            used = self._usage.setdefault(cluster, Usage())
+            used.cpu_m += demand.cpu_m
+            used.memory_mib += demand.memory_mib
+            self._map_demands[space] = demand
 
     def globalmap_of(self, space: str) -> str | None:
         return self._globalmaps.get(space)

@@ -101,6 +101,10 @@ class OrchestratorSettings(TlsServerSettings):
     # <data_dir>/local-backend.sqlite, for the next orchestrator on that data_dir to take over: its devices keep being
     # served and their sessions admitted. 0: they end with it. Not with bus_tenant_routers.
     adopt_window_s: float = Field(default=30.0, ge=0, allow_inf_nan=False)
+    # Idle processes of each service of a default_engines pipeline, and of a global map, kept warm (imports and files
+    # loaded, no identity, no bus session), each handed its device or space over gRPC at registration (Control.Assign)
+    # instead of being started then. 0: none.
+    warm_pool: int = Field(default=0, ge=0, le=64)
 
     # The bus on mutual TLS (arcoord.common.bustls): the folder of its CA (ca.pem, ca.key; arcoord.common.buspki),
     # from which the local backend issues each service it starts a certificate of its role. Unset: none (plain TCP).

@@ -8,10 +8,10 @@ from arcoord.common.service import entry_point
 
 
 def run() -> int:
-    from arcoord.selector.service import main
+    from arcoord.selector.service import main, warm
     from arcoord.selector.settings import SelectorSettings
 
-    return entry_point("arcoord.selector", main, SelectorSettings)
+    return entry_point("arcoord.selector", main, SelectorSettings, warm)
 
 
 if __name__ == "__main__":

@@ -363,6 +363,16 @@ class SelectorModule:
             subscriber.undeclare()
 
 
-def main(settings: SelectorSettings, stop_event: threading.Event | None = None) -> None:
-    """Run the selector until SIGTERM/SIGINT, or until ``stop_event`` is set (in-process runs: no signals)."""
-    run_module(SERVICE, settings, SelectorModule.params(settings), lambda s: SelectorModule(s, settings), stop_event)
+def warm() -> None:
+    """What an idle pooled selector does before it has a device (``arcoord.common.service.serve_pooled``): the
+    learned policy's modules imported (torch is most of a selector's start)."""
+    import arcoord.selector.learned  # noqa: F401
+    import arcoord.selector.model  # noqa: F401
+    import arcoord.selector.switching  # noqa: F401
+
+
+def main(settings: SelectorSettings, stop_event: threading.Event | None = None, control=None) -> None:
+    """Run the selector until SIGTERM/SIGINT, or until ``stop_event`` is set (in-process runs: no signals);
+    ``control``: an assigned pooled process's control server."""
+    run_module(SERVICE, settings, SelectorModule.params(settings), lambda s: SelectorModule(s, settings), stop_event,
+               control=control)

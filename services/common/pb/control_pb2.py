@@ -26,51 +26,59 @@ _sym_db = _symbol_database.Default()
 from . import bus_pb2 as arcoord_dot_v1_dot_bus__pb2
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x18\x61rcoord/v1/control.proto\x12\narcoord.v1\x1a\x14\x61rcoord/v1/bus.proto\"{\n\x10\x43onfigureRequest\x12\x38\n\x06params\x18\x01 \x03(\x0b\x32(.arcoord.v1.ConfigureRequest.ParamsEntry\x1a-\n\x0bParamsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"\x99\x01\n\x0e\x43onfigureReply\x12\x0f\n\x07\x61pplied\x18\x01 \x01(\x08\x12\x0f\n\x07message\x18\x02 \x01(\t\x12\x36\n\x06params\x18\x03 \x03(\x0b\x32&.arcoord.v1.ConfigureReply.ParamsEntry\x1a-\n\x0bParamsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"\x0e\n\x0cStatsRequest\"\xb1\x01\n\nStatsReply\x12\x0f\n\x07service\x18\x01 \x01(\t\x12\r\n\x05space\x18\x02 \x01(\t\x12\x0e\n\x06\x64\x65vice\x18\x03 \x01(\t\x12\x10\n\x08uptime_s\x18\x04 \x01(\x01\x12\x32\n\x06values\x18\x05 \x03(\x0b\x32\".arcoord.v1.StatsReply.ValuesEntry\x1a-\n\x0bValuesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"\x14\n\x12SpaceStatusRequest\"\xba\x01\n\tMapStatus\x12\x0e\n\x06\x64\x65vice\x18\x01 \x01(\t\x12\x0e\n\x06\x65ngine\x18\x02 \x01(\t\x12\x11\n\tmap_epoch\x18\x03 \x01(\r\x12\x11\n\tkeyframes\x18\x04 \x01(\r\x12\x0e\n\x06metric\x18\x05 \x01(\x08\x12\x17\n\x0fgravity_aligned\x18\x06 \x01(\x08\x12\x0f\n\x07\x61ligned\x18\x07 \x01(\x08\x12\x0b\n\x03via\x18\x08 \x01(\t\x12\x0f\n\x07sigma_m\x18\t \x01(\x01\x12\x0f\n\x07version\x18\n \x01(\r\"\x88\x02\n\x0bSpaceStatus\x12\r\n\x05space\x18\x01 \x01(\t\x12\x13\n\x0b\x66rame_fixed\x18\x02 \x01(\x08\x12\x14\n\x0c\x66rame_device\x18\x03 \x01(\t\x12\x1b\n\x13\x66rame_fixed_unix_ms\x18\x04 \x01(\x03\x12\x11\n\tkeyframes\x18\x05 \x01(\r\x12\x11\n\tlandmarks\x18\x06 \x01(\r\x12\x13\n\x0b\x63onstraints\x18\x07 \x01(\r\x12\x0f\n\x07\x61nchors\x18\x08 \x01(\r\x12#\n\x04maps\x18\t \x03(\x0b\x32\x15.arcoord.v1.MapStatus\x12\x18\n\x10keyframes_culled\x18\n \x01(\x04\x12\x17\n\x0fmatches_refused\x18\x0b \x01(\x04\"%\n\x13\x46orgetDeviceRequest\x12\x0e\n\x06\x64\x65vice\x18\x01 \x01(\t\"c\n\x11\x46orgetDeviceReply\x12\x19\n\x11keyframes_removed\x18\x01 \x01(\r\x12\x1b\n\x13\x63onstraints_removed\x18\x02 \x01(\r\x12\x16\n\x0emaps_unaligned\x18\x03 \x01(\r\"&\n\x12\x43onstraintsRequest\x12\x10\n\x08\x61\x66ter_id\x18\x01 \x01(\x04\"\x99\x02\n\nConstraint\x12\x15\n\rconstraint_id\x18\x01 \x01(\x04\x12\x0c\n\x04kind\x18\x02 \x01(\t\x12\x10\n\x08\x64\x65vice_a\x18\x03 \x01(\t\x12\x10\n\x08\x65ngine_a\x18\x04 \x01(\t\x12\x13\n\x0bmap_epoch_a\x18\x05 \x01(\r\x12\x13\n\x0b\x66rame_seq_a\x18\x06 \x01(\x04\x12\x10\n\x08\x64\x65vice_b\x18\x07 \x01(\t\x12\x10\n\x08\x65ngine_b\x18\x08 \x01(\t\x12\x13\n\x0bmap_epoch_b\x18\t \x01(\r\x12\x13\n\x0b\x66rame_seq_b\x18\n \x01(\x04\x12\x1f\n\x05T_a_b\x18\x0b \x01(\x0b\x32\x10.arcoord.v1.Pose\x12\x0f\n\x07inliers\x18\x0c \x01(\r\x12\x18\n\x10\x61\x63\x63\x65pted_unix_ms\x18\r \x01(\x03\"?\n\x10\x43onstraintsReply\x12+\n\x0b\x63onstraints\x18\x01 \x03(\x0b\x32\x16.arcoord.v1.Constraint2\x8b\x01\n\x07\x43ontrol\x12\x45\n\tConfigure\x12\x1c.arcoord.v1.ConfigureRequest\x1a\x1a.arcoord.v1.ConfigureReply\x12\x39\n\x05Stats\x12\x18.arcoord.v1.StatsRequest\x1a\x16.arcoord.v1.StatsReply2\xaa\x02\n\tGlobalMap\x12\x41\n\x06Status\x12\x1e.arcoord.v1.SpaceStatusRequest\x1a\x17.arcoord.v1.SpaceStatus\x12=\n\x07\x41nchors\x12\x19.arcoord.v1.AnchorRequest\x1a\x17.arcoord.v1.AnchorReply\x12N\n\x0c\x46orgetDevice\x12\x1f.arcoord.v1.ForgetDeviceRequest\x1a\x1d.arcoord.v1.ForgetDeviceReply\x12K\n\x0b\x43onstraints\x12\x1e.arcoord.v1.ConstraintsRequest\x1a\x1c.arcoord.v1.ConstraintsReplyb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\x18\x61rcoord/v1/control.proto\x12\narcoord.v1\x1a\x14\x61rcoord/v1/bus.proto\"l\n\rAssignRequest\x12/\n\x03\x65nv\x18\x01 \x03(\x0b\x32\".arcoord.v1.AssignRequest.EnvEntry\x1a*\n\x08\x45nvEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"0\n\x0b\x41ssignReply\x12\x10\n\x08\x61ssigned\x18\x01 \x01(\x08\x12\x0f\n\x07message\x18\x02 \x01(\t\"{\n\x10\x43onfigureRequest\x12\x38\n\x06params\x18\x01 \x03(\x0b\x32(.arcoord.v1.ConfigureRequest.ParamsEntry\x1a-\n\x0bParamsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"\x99\x01\n\x0e\x43onfigureReply\x12\x0f\n\x07\x61pplied\x18\x01 \x01(\x08\x12\x0f\n\x07message\x18\x02 \x01(\t\x12\x36\n\x06params\x18\x03 \x03(\x0b\x32&.arcoord.v1.ConfigureReply.ParamsEntry\x1a-\n\x0bParamsEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\t:\x02\x38\x01\"\x0e\n\x0cStatsRequest\"\xb1\x01\n\nStatsReply\x12\x0f\n\x07service\x18\x01 \x01(\t\x12\r\n\x05space\x18\x02 \x01(\t\x12\x0e\n\x06\x64\x65vice\x18\x03 \x01(\t\x12\x10\n\x08uptime_s\x18\x04 \x01(\x01\x12\x32\n\x06values\x18\x05 \x03(\x0b\x32\".arcoord.v1.StatsReply.ValuesEntry\x1a-\n\x0bValuesEntry\x12\x0b\n\x03key\x18\x01 \x01(\t\x12\r\n\x05value\x18\x02 \x01(\x01:\x02\x38\x01\"\x14\n\x12SpaceStatusRequest\"\xba\x01\n\tMapStatus\x12\x0e\n\x06\x64\x65vice\x18\x01 \x01(\t\x12\x0e\n\x06\x65ngine\x18\x02 \x01(\t\x12\x11\n\tmap_epoch\x18\x03 \x01(\r\x12\x11\n\tkeyframes\x18\x04 \x01(\r\x12\x0e\n\x06metric\x18\x05 \x01(\x08\x12\x17\n\x0fgravity_aligned\x18\x06 \x01(\x08\x12\x0f\n\x07\x61ligned\x18\x07 \x01(\x08\x12\x0b\n\x03via\x18\x08 \x01(\t\x12\x0f\n\x07sigma_m\x18\t \x01(\x01\x12\x0f\n\x07version\x18\n \x01(\r\"\x88\x02\n\x0bSpaceStatus\x12\r\n\x05space\x18\x01 \x01(\t\x12\x13\n\x0b\x66rame_fixed\x18\x02 \x01(\x08\x12\x14\n\x0c\x66rame_device\x18\x03 \x01(\t\x12\x1b\n\x13\x66rame_fixed_unix_ms\x18\x04 \x01(\x03\x12\x11\n\tkeyframes\x18\x05 \x01(\r\x12\x11\n\tlandmarks\x18\x06 \x01(\r\x12\x13\n\x0b\x63onstraints\x18\x07 \x01(\r\x12\x0f\n\x07\x61nchors\x18\x08 \x01(\r\x12#\n\x04maps\x18\t \x03(\x0b\x32\x15.arcoord.v1.MapStatus\x12\x18\n\x10keyframes_culled\x18\n \x01(\x04\x12\x17\n\x0fmatches_refused\x18\x0b \x01(\x04\"%\n\x13\x46orgetDeviceRequest\x12\x0e\n\x06\x64\x65vice\x18\x01 \x01(\t\"c\n\x11\x46orgetDeviceReply\x12\x19\n\x11keyframes_removed\x18\x01 \x01(\r\x12\x1b\n\x13\x63onstraints_removed\x18\x02 \x01(\r\x12\x16\n\x0emaps_unaligned\x18\x03 \x01(\r\"&\n\x12\x43onstraintsRequest\x12\x10\n\x08\x61\x66ter_id\x18\x01 \x01(\x04\"\x99\x02\n\nConstraint\x12\x15\n\rconstraint_id\x18\x01 \x01(\x04\x12\x0c\n\x04kind\x18\x02 \x01(\t\x12\x10\n\x08\x64\x65vice_a\x18\x03 \x01(\t\x12\x10\n\x08\x65ngine_a\x18\x04 \x01(\t\x12\x13\n\x0bmap_epoch_a\x18\x05 \x01(\r\x12\x13\n\x0b\x66rame_seq_a\x18\x06 \x01(\x04\x12\x10\n\x08\x64\x65vice_b\x18\x07 \x01(\t\x12\x10\n\x08\x65ngine_b\x18\x08 \x01(\t\x12\x13\n\x0bmap_epoch_b\x18\t \x01(\r\x12\x13\n\x0b\x66rame_seq_b\x18\n \x01(\x04\x12\x1f\n\x05T_a_b\x18\x0b \x01(\x0b\x32\x10.arcoord.v1.Pose\x12\x0f\n\x07inliers\x18\x0c \x01(\r\x12\x18\n\x10\x61\x63\x63\x65pted_unix_ms\x18\r \x01(\x03\"?\n\x10\x43onstraintsReply\x12+\n\x0b\x63onstraints\x18\x01 \x03(\x0b\x32\x16.arcoord.v1.Constraint2\xc9\x01\n\x07\x43ontrol\x12\x45\n\tConfigure\x12\x1c.arcoord.v1.ConfigureRequest\x1a\x1a.arcoord.v1.ConfigureReply\x12\x39\n\x05Stats\x12\x18.arcoord.v1.StatsRequest\x1a\x16.arcoord.v1.StatsReply\x12<\n\x06\x41ssign\x12\x19.arcoord.v1.AssignRequest\x1a\x17.arcoord.v1.AssignReply2\xaa\x02\n\tGlobalMap\x12\x41\n\x06Status\x12\x1e.arcoord.v1.SpaceStatusRequest\x1a\x17.arcoord.v1.SpaceStatus\x12=\n\x07\x41nchors\x12\x19.arcoord.v1.AnchorRequest\x1a\x17.arcoord.v1.AnchorReply\x12N\n\x0c\x46orgetDevice\x12\x1f.arcoord.v1.ForgetDeviceRequest\x1a\x1d.arcoord.v1.ForgetDeviceReply\x12K\n\x0b\x43onstraints\x12\x1e.arcoord.v1.ConstraintsRequest\x1a\x1c.arcoord.v1.ConstraintsReplyb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'arcoord.common.pb.control_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
+  _globals['_ASSIGNREQUEST_ENVENTRY']._loaded_options = None
+  _globals['_ASSIGNREQUEST_ENVENTRY']._serialized_options = b'8\001'
   _globals['_CONFIGUREREQUEST_PARAMSENTRY']._loaded_options = None
   _globals['_CONFIGUREREQUEST_PARAMSENTRY']._serialized_options = b'8\001'
   _globals['_CONFIGUREREPLY_PARAMSENTRY']._loaded_options = None
   _globals['_CONFIGUREREPLY_PARAMSENTRY']._serialized_options = b'8\001'
   _globals['_STATSREPLY_VALUESENTRY']._loaded_options = None
   _globals['_STATSREPLY_VALUESENTRY']._serialized_options = b'8\001'
-  _globals['_CONFIGUREREQUEST']._serialized_start=62
-  _globals['_CONFIGUREREQUEST']._serialized_end=185
-  _globals['_CONFIGUREREQUEST_PARAMSENTRY']._serialized_start=140
-  _globals['_CONFIGUREREQUEST_PARAMSENTRY']._serialized_end=185
-  _globals['_CONFIGUREREPLY']._serialized_start=188
-  _globals['_CONFIGUREREPLY']._serialized_end=341
-  _globals['_CONFIGUREREPLY_PARAMSENTRY']._serialized_start=140
-  _globals['_CONFIGUREREPLY_PARAMSENTRY']._serialized_end=185
-  _globals['_STATSREQUEST']._serialized_start=343
-  _globals['_STATSREQUEST']._serialized_end=357
-  _globals['_STATSREPLY']._serialized_start=360
-  _globals['_STATSREPLY']._serialized_end=537
-  _globals['_STATSREPLY_VALUESENTRY']._serialized_start=492
-  _globals['_STATSREPLY_VALUESENTRY']._serialized_end=537
-  _globals['_SPACESTATUSREQUEST']._serialized_start=539
-  _globals['_SPACESTATUSREQUEST']._serialized_end=559
-  _globals['_MAPSTATUS']._serialized_start=562
-  _globals['_MAPSTATUS']._serialized_end=748
-  _globals['_SPACESTATUS']._serialized_start=751
-  _globals['_SPACESTATUS']._serialized_end=1015
-  _globals['_FORGETDEVICEREQUEST']._serialized_start=1017
-  _globals['_FORGETDEVICEREQUEST']._serialized_end=1054
-  _globals['_FORGETDEVICEREPLY']._serialized_start=1056
-  _globals['_FORGETDEVICEREPLY']._serialized_end=1155
-  _globals['_CONSTRAINTSREQUEST']._serialized_start=1157
-  _globals['_CONSTRAINTSREQUEST']._serialized_end=1195
-  _globals['_CONSTRAINT']._serialized_start=1198
-  _globals['_CONSTRAINT']._serialized_end=1479
-  _globals['_CONSTRAINTSREPLY']._serialized_start=1481
-  _globals['_CONSTRAINTSREPLY']._serialized_end=1544
-  _globals['_CONTROL']._serialized_start=1547
-  _globals['_CONTROL']._serialized_end=1686
-  _globals['_GLOBALMAP']._serialized_start=1689
-  _globals['_GLOBALMAP']._serialized_end=1987
+  _globals['_ASSIGNREQUEST']._serialized_start=62
+  _globals['_ASSIGNREQUEST']._serialized_end=170
+  _globals['_ASSIGNREQUEST_ENVENTRY']._serialized_start=128
+  _globals['_ASSIGNREQUEST_ENVENTRY']._serialized_end=170
+  _globals['_ASSIGNREPLY']._serialized_start=172
+  _globals['_ASSIGNREPLY']._serialized_end=220
+  _globals['_CONFIGUREREQUEST']._serialized_start=222
+  _globals['_CONFIGUREREQUEST']._serialized_end=345
+  _globals['_CONFIGUREREQUEST_PARAMSENTRY']._serialized_start=300
+  _globals['_CONFIGUREREQUEST_PARAMSENTRY']._serialized_end=345
+  _globals['_CONFIGUREREPLY']._serialized_start=348
+  _globals['_CONFIGUREREPLY']._serialized_end=501
+  _globals['_CONFIGUREREPLY_PARAMSENTRY']._serialized_start=300
+  _globals['_CONFIGUREREPLY_PARAMSENTRY']._serialized_end=345
+  _globals['_STATSREQUEST']._serialized_start=503
+  _globals['_STATSREQUEST']._serialized_end=517
+  _globals['_STATSREPLY']._serialized_start=520
+  _globals['_STATSREPLY']._serialized_end=697
+  _globals['_STATSREPLY_VALUESENTRY']._serialized_start=652
+  _globals['_STATSREPLY_VALUESENTRY']._serialized_end=697
+  _globals['_SPACESTATUSREQUEST']._serialized_start=699
+  _globals['_SPACESTATUSREQUEST']._serialized_end=719
+  _globals['_MAPSTATUS']._serialized_start=722
+  _globals['_MAPSTATUS']._serialized_end=908
+  _globals['_SPACESTATUS']._serialized_start=911
+  _globals['_SPACESTATUS']._serialized_end=1175
+  _globals['_FORGETDEVICEREQUEST']._serialized_start=1177
+  _globals['_FORGETDEVICEREQUEST']._serialized_end=1214
+  _globals['_FORGETDEVICEREPLY']._serialized_start=1216
+  _globals['_FORGETDEVICEREPLY']._serialized_end=1315
+  _globals['_CONSTRAINTSREQUEST']._serialized_start=1317
+  _globals['_CONSTRAINTSREQUEST']._serialized_end=1355
+  _globals['_CONSTRAINT']._serialized_start=1358
+  _globals['_CONSTRAINT']._serialized_end=1639
+  _globals['_CONSTRAINTSREPLY']._serialized_start=1641
+  _globals['_CONSTRAINTSREPLY']._serialized_end=1704
+  _globals['_CONTROL']._serialized_start=1707
+  _globals['_CONTROL']._serialized_end=1908
+  _globals['_GLOBALMAP']._serialized_start=1911
+  _globals['_GLOBALMAP']._serialized_end=2209
 # @@protoc_insertion_point(module_scope)

@@ -46,6 +46,11 @@ class ControlStub:
                 request_serializer=arcoord_dot_v1_dot_control__pb2.StatsRequest.SerializeToString,
                 response_deserializer=arcoord_dot_v1_dot_control__pb2.StatsReply.FromString,
                 _registered_method=True)
+        self.Assign = channel.unary_unary(
+                '/arcoord.v1.Control/Assign',
+                request_serializer=arcoord_dot_v1_dot_control__pb2.AssignRequest.SerializeToString,
+                response_deserializer=arcoord_dot_v1_dot_control__pb2.AssignReply.FromString,
+                _registered_method=True)
 
 
 class ControlServicer:
@@ -65,6 +70,14 @@ class ControlServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def Assign(self, request, context):
+        """Give an idle pooled service its identity: the ARCOORD_* variables it would have been started with (space,
+        device, calibration, bus credentials...). Only once; refused (assigned = false) by a service that has one.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_ControlServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -77,6 +90,11 @@ def add_ControlServicer_to_server(servicer, server):
                     servicer.Stats,
                     request_deserializer=arcoord_dot_v1_dot_control__pb2.StatsRequest.FromString,
                     response_serializer=arcoord_dot_v1_dot_control__pb2.StatsReply.SerializeToString,
+            ),
+            'Assign': grpc.unary_unary_rpc_method_handler(
+                    servicer.Assign,
+                    request_deserializer=arcoord_dot_v1_dot_control__pb2.AssignRequest.FromString,
+                    response_serializer=arcoord_dot_v1_dot_control__pb2.AssignReply.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -133,6 +151,33 @@ class Control:
             '/arcoord.v1.Control/Stats',
             arcoord_dot_v1_dot_control__pb2.StatsRequest.SerializeToString,
             arcoord_dot_v1_dot_control__pb2.StatsReply.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Assign(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/arcoord.v1.Control/Assign',
+            arcoord_dot_v1_dot_control__pb2.AssignRequest.SerializeToString,
+            arcoord_dot_v1_dot_control__pb2.AssignReply.FromString,
             options,
             channel_credentials,
             insecure,

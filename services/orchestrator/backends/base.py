@@ -14,6 +14,7 @@ import enum
 import importlib
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
@@ -170,6 +171,19 @@ class ServicePlan:
     env: dict[str, str]
 
 
+def pipeline_plans(engines: Sequence[str], settings: OrchestratorSettings) -> list[ServicePlan]:
+    """The services of a pipeline running ``engines``, each with only the variables that do not depend on its device
+    (the engine preset, the vocabulary, the selector model): what an idle pooled process is started with."""
+    plans = [ServicePlan("decoder", "arcoord.decoder", {})]
+    for engine in engines:
+        env = {"ARCOORD_ENGINE": engine}
+        if settings.vocabulary is not None:
+            env["ARCOORD_VOCABULARY"] = str(settings.vocabulary)
+        plans.append(ServicePlan(f"engine:{engine}", "arcoord.engines", env))
+    plans.append(ServicePlan("selector", "arcoord.selector", {"ARCOORD_SELECTOR_MODEL": settings.selector_model}))
+    return plans
+
+
 def device_plan(
     spec: DeviceSpec, settings: OrchestratorSettings, *, image_vocabulary: bool = False
 ) -> list[ServicePlan]:
@@ -188,26 +202,15 @@ def device_plan(
             "(build one with `arcoord vocab build --rendered 240 --out FILE.txt`)"
         )
     calibration = spec.calibration.to_json()
-    plans = [
-        ServicePlan(
-            "decoder",
-            "arcoord.decoder",
-            {
-                "ARCOORD_WIDTH": str(spec.video.width),
-                "ARCOORD_HEIGHT": str(spec.video.height),
-                "ARCOORD_CALIBRATION": calibration,  # the camera-IMU time shift of the IMU slices
-            },
-        )
-    ]
-    for engine in spec.engines:
-        env = {"ARCOORD_ENGINE": engine, "ARCOORD_CALIBRATION": calibration}
-        if settings.vocabulary is not None:
-            env["ARCOORD_VOCABULARY"] = str(settings.vocabulary)
-        plans.append(ServicePlan(f"engine:{engine}", "arcoord.engines", env))
-    selector = {"ARCOORD_ENGINES": ",".join(spec.engines), "ARCOORD_CALIBRATION": calibration,
-                "ARCOORD_SELECTOR_MODEL": settings.selector_model}  # fmt: skip
-    plans.append(ServicePlan("selector", "arcoord.selector", selector))
-    return plans
+    device_env = {
+        # the camera-IMU time shift of the IMU slices
+        "decoder": {"ARCOORD_WIDTH": str(spec.video.width), "ARCOORD_HEIGHT": str(spec.video.height),
+                    "ARCOORD_CALIBRATION": calibration},
+        "selector": {"ARCOORD_ENGINES": ",".join(spec.engines), "ARCOORD_CALIBRATION": calibration},
+    }  # fmt: skip
+    engine_env = {"ARCOORD_CALIBRATION": calibration}
+    return [ServicePlan(plan.name, plan.module, {**plan.env, **device_env.get(plan.name, engine_env)})
+            for plan in pipeline_plans(spec.engines, settings)]  # fmt: skip
 
 
 GLOBALMAP = "globalmap"  # the service name of a space's global map (its logs, its Stats' service)
@@ -230,6 +233,12 @@ class SpaceSpec:
             raise OrchestratorError(f"space {self.space}: anchor_ttl_s must be a positive number of seconds")
 
 
+def globalmap_plan(settings: OrchestratorSettings) -> ServicePlan:
+    """A global map with only the variables that do not depend on its space: what an idle pooled one starts with."""
+    env = {"ARCOORD_VOCABULARY": str(settings.vocabulary)} if settings.vocabulary is not None else {}
+    return ServicePlan(GLOBALMAP, "arcoord.globalmap", env)
+
+
 def space_plan(spec: SpaceSpec, settings: OrchestratorSettings, store_path: Path | None) -> ServicePlan:
     """The global map of ``spec`` with the environment it needs beyond the common per-space variables.
 
@@ -242,9 +251,8 @@ def space_plan(spec: SpaceSpec, settings: OrchestratorSettings, store_path: Path
     }
     if settings.store_key:
         env["ARCOORD_STORE_KEY"] = settings.store_key
-    if settings.vocabulary is not None:
-        env["ARCOORD_VOCABULARY"] = str(settings.vocabulary)
-    return ServicePlan(GLOBALMAP, "arcoord.globalmap", env)
+    plan = globalmap_plan(settings)
+    return ServicePlan(plan.name, plan.module, {**env, **plan.env})
 
 
 class ServiceState(str, enum.Enum):

@@ -292,7 +292,7 @@ class KubernetesBackend(Backend):
                             continue
                         self._spaces[spec.space] = _Space(spec, cluster.name, stored["metadata"]["name"], stored,
                                                           claim, _created(stored))  # fmt: skip
-                        self._ledger.set_globalmap(spec.space, cluster.name)
+                        self._ledger.set_globalmap(spec.space, cluster.name, self._map_demand(spec.space))
             except OrchestratorError as exc:
                 log.error("cluster %s: %s (left alone)", cluster.name, exc)
         with self._lock:
@@ -447,7 +447,7 @@ class KubernetesBackend(Backend):
             GLOBALMAP_START_SECONDS.labels(self.name).observe(time.monotonic() - started)
             with self._lock:
                 self._spaces[spec.space] = entry
-                self._ledger.set_globalmap(spec.space, cluster.name)
+                self._ledger.set_globalmap(spec.space, cluster.name, self._map_demand(spec.space))
             log.info("space %s: global map pod %s in cluster %s, store %s", spec.space, entry.name, cluster.name,
                      f"on claim {claim}" if claim else "in an emptyDir (lost with the pod)")  # fmt: skip
             return self._space_handle(entry, stored)
@@ -455,11 +455,15 @@ class KubernetesBackend(Backend):
             with self._lock:
                 self._spaces_starting.discard(spec.space)
 
+    def _map_demand(self, space: str) -> placement.Demand:
+        """What a global map's pod requests, as placement counts it: no latency budget (it is off the pose path)."""
+        cpu_m, memory_mib = self._map_requests
+        return placement.Demand(space, cpu_m, memory_mib, float("inf"), 0.0)
+
     def _space_cluster(self, space: str) -> Cluster:
         """Where the space's global map goes: as a device without a latency budget would (off the pose path), so
         that the space's devices, which placement keeps with it where their budget allows, follow it."""
-        cpu_m, memory_mib = self._map_requests
-        demand = placement.Demand(space, cpu_m, memory_mib, float("inf"), 0.0)
+        demand = self._map_demand(space)
         with self._lock:
             decision = placement.place(demand, [c.plan for c in self._clusters.values()], self._ledger,
                                        reachable=self._reachable)  # fmt: skip

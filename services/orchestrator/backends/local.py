@@ -1,7 +1,8 @@
 """The local backend: each per-device service, and each space's global map, is an OS process on this host.
 
 For a device it starts the decoder, one engine process per engine of the preset, and the selector,
-each in its own process group with its output in ``<run_dir>/<space>/<device>/<service>.log``, on free
+each in its own process group with its output in ``<run_dir>/<space>/<device>/<service>.log`` (a service assigned
+from the warm pool keeps its idle log, ``<run_dir>/pool/<service>-<pid>-<n>/service.log``: the status names it), on free
 ports it allocates; it returns once every one reports SERVING on its gRPC health check. A space's global
 map is one more such process (``<run_dir>/<space>/globalmap.log``), keeping its map in
 ``<data_dir>/spaces/<space>/globalmap.sqlite``. A watcher notices a process that ends on its own (a crash of
@@ -13,11 +14,18 @@ at most ``restart_limit`` times within ``restart_window_s``; beyond that it stay
 What runs is recorded (``localrecords``), and the children live by a lease the backend touches: a crashed
 orchestrator's children keep serving for ``adopt_window_s``, and its successor on the same data_dir takes them over
 (``_adopt``), sessions included. With ``adopt_window_s`` 0, or behind tenant routers, they die with it instead.
+
+With ``warm_pool``, a device's services (and a new space's global map) are idle processes of the default pipeline
+started ahead (``warmpool``), assigned their device or space over gRPC (``Control.Assign``) when it registers; a
+service the pool has none of, or whose assignment fails, starts cold as before. Either way its recorded environment
+is the one a cold start gets, so a restart or a successor's take-over does not depend on the pool.
 """
 
 from __future__ import annotations
 
+import fcntl
 import logging
+import os
 import shutil
 import tempfile
 import threading
@@ -27,10 +35,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TypeVar
 
+import grpc
 from prometheus_client import Counter, Histogram
 
-from arcoord.common.control import ControlError, wait_healthy
+from arcoord.common.control import ControlError, assign, wait_healthy
 from arcoord.common.errors import ArcoordError, OrchestratorError
+from arcoord.engines import registry as engine_registry
 from arcoord.orchestrator.backends.base import (
     Backend,
     DeviceExistsError,
@@ -48,11 +58,15 @@ from arcoord.orchestrator.backends.base import (
     UnknownDeviceError,
     UnknownSpaceError,
     device_plan,
+    engines_of,
+    globalmap_plan,
+    pipeline_plans,
     space_plan,
 )
 from arcoord.orchestrator.backends.localrecords import STORE_FILE as RECORDS_FILE
 from arcoord.orchestrator.backends.localrecords import LocalRecords
 from arcoord.orchestrator.backends.tenantbus import TenantBus, TenantRouter
+from arcoord.orchestrator.backends.warmpool import Idle, WarmPool, assignment
 from arcoord.orchestrator.processes import (
     LEASE_ENV,
     LEASE_S_ENV,
@@ -97,6 +111,9 @@ SPACES_DIR = "spaces"
 GLOBALMAP_STORE = "globalmap.sqlite"
 LEASE_FILE = "local-backend.lease"  # touched every LEASE_TOUCH_S while this backend runs: its children live by it
 LEASE_TOUCH_S = 1.0
+LOCK_FILE = "local-backend.lock"  # held (flock) while this backend runs: one orchestrator per data_dir
+POOL_DIR = "pool"  # <run_dir>/pool/<service>-<n>/: an idle process's log (and, on a TLS bus, its certificate)
+ASSIGN_TIMEOUT_S = 5.0
 
 
 @dataclass
@@ -193,6 +210,30 @@ G = TypeVar("G", bound=_Group)
 _PORT_CLASH = "Address already in use"  # what a child's log ends with when its port was taken meanwhile
 
 
+def _hold_data_dir(data_dir: Path):
+    """The open lock file of ``data_dir``, locked for this process (``OrchestratorError`` when another holds it): two
+    orchestrators on one data_dir would each take the other's processes over and write the same stores. The kernel
+    drops the lock when the process ends, however it ends, so a crashed orchestrator's successor is not kept out."""
+    path = data_dir / LOCK_FILE
+    try:
+        f = open(path, "a+")
+    except OSError as exc:
+        raise OrchestratorError(f"cannot open {path}: {exc}") from None
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        f.seek(0)
+        holder = f.read().strip() or "unknown"
+        f.close()
+        raise OrchestratorError(f"{data_dir} is in use by another orchestrator (pid {holder}): give this one its own "
+                                "ARCOORD_DATA_DIR, or stop that one first") from None  # fmt: skip
+    f.seek(0)
+    f.truncate()
+    f.write(f"{os.getpid()}\n")
+    f.flush()
+    return f
+
+
 class LocalBackend(Backend):
     name = "local"
 
@@ -202,6 +243,7 @@ class LocalBackend(Backend):
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self.data_dir = Path(settings.data_dir or self.run_dir / DEFAULT_DATA_DIR)
         self.data_dir.mkdir(parents=True, exist_ok=True)
+        self._lock_file = _hold_data_dir(self.data_dir)
         self._ports = PortAllocator(settings.host)
         self._bus = TenantBus(settings, self._ports)
         self._devices: dict[DeviceId, _Device] = {}
@@ -217,6 +259,7 @@ class LocalBackend(Backend):
         if self._records is not None:
             self._lease.touch()
             self._adopt()
+        self._pool = self._start_pool() if settings.warm_pool else None
         self._watcher = threading.Thread(target=self._watch, name="arcoord-local-watcher", daemon=True)
         self._watcher.start()
 
@@ -341,6 +384,8 @@ class LocalBackend(Backend):
             groups: list[_Group] = [*self._devices.values(), *self._spaces.values()]
             self._devices.clear()
             self._spaces.clear()
+        if self._pool is not None:
+            self._pool.close()
         for group in groups:  # devices first: they stop publishing to their space's global map
             self._stop(group)
             self._forget(group)
@@ -348,6 +393,7 @@ class LocalBackend(Backend):
         if self._records is not None:
             self._lease.unlink(missing_ok=True)
             self._records.close()
+        self._lock_file.close()  # the lock goes with it
 
     def recorded_spaces(self) -> list[SpaceHandle]:
         with self._lock:
@@ -367,6 +413,9 @@ class LocalBackend(Backend):
         """Take over the devices and spaces a crashed predecessor recorded: the processes still running are watched
         as this backend's own; those that ended meanwhile are seen exited by the watcher and started again."""
         for kind, record in self._records.load():
+            if kind == "pool":
+                self._stop_left_idle(record)
+                continue
             try:
                 services = [self._adopted(s) for s in record["services"]]
                 if kind == "device":
@@ -386,6 +435,77 @@ class LocalBackend(Backend):
             running = sum(s.process.alive for s in services)
             log.info("%s taken over: %d of %d services still running (%s)", group, running, len(services),
                      ", ".join(f"{s.name} pid {s.process.pid}" for s in services))  # fmt: skip
+
+    def _stop_left_idle(self, record: dict) -> None:
+        """An idle pooled process a crashed predecessor left: it serves nobody, so it is stopped, not taken over."""
+        try:
+            process = AdoptedProcess(record["name"], int(record["pid"]), float(record["create_time"]),
+                                     record["module"], Path(record["log_path"]))  # fmt: skip
+        except (KeyError, TypeError, ValueError) as exc:
+            log.error("a recorded idle process could not be read (forgotten): %r", exc)
+        else:
+            if process.alive:
+                log.info("stopping idle %s (pid %d), left by the orchestrator before", process.name, process.pid)
+                process.stop(self._settings.stop_grace_s)
+        self._records.remove(f"pool:{record.get('pid')}")
+
+    # -- the warm pool -------------------------------------------------------------------------------
+
+    def _start_pool(self) -> WarmPool:
+        s = self._settings
+        vocabulary = s.vocabulary is not None and s.vocabulary.is_file()
+        # an engine that cannot start here (no vocabulary) is not pooled: its registration fails with the reason
+        plans = [p for p in pipeline_plans(engines_of(s.default_engines), s)
+                 if vocabulary or not p.name.startswith("engine:")
+                 or not engine_registry.preset(p.name.partition(":")[2]).needs_vocabulary]  # fmt: skip
+        plans.append(globalmap_plan(s))
+        records = self._records
+
+        def common_env(grpc_port: int, metrics_port: int, folder: Path) -> dict[str, str]:
+            return {**self._lease_env(), "ARCOORD_HOST": s.host, "ARCOORD_GRPC_PORT": str(grpc_port),
+                    "ARCOORD_METRICS_PORT": str(metrics_port), "ARCOORD_LOG_LEVEL": s.child_log_level,
+                    **self._bus.pool_env(folder)}  # fmt: skip
+
+        pool = WarmPool(
+            plans, s.warm_pool, python=s.python, host=s.host, folder=self.run_dir / POOL_DIR, ports=self._ports,
+            common_env=common_env, bus=s.bus, stop_grace_s=s.stop_grace_s,
+            record=(lambda idle: records.put(f"pool:{idle.process.pid}", "pool", idle.record())) if records else
+            (lambda idle: None),
+            forget=(lambda idle: records.remove(f"pool:{idle.process.pid}")) if records else (lambda idle: None),
+        )  # fmt: skip
+        log.info("warm pool: %d idle of each of %s", s.warm_pool, ", ".join(pool.services))
+        return pool
+
+    @property
+    def pool(self) -> WarmPool | None:
+        """The warm pool (``warm_pool`` > 0), else None."""
+        return self._pool
+
+    def _lease_env(self) -> dict[str, str]:
+        return {LEASE_ENV: str(self._lease), LEASE_S_ENV: repr(self._adopt_s)} if self._adopt_s else {}
+
+    def _assigned(self, label: str, plan: ServicePlan, env: dict[str, str]) -> _Service | None:
+        """``plan``'s service as a pooled process assigned ``env`` (its own ports in place of the ones given), or
+        None when the pool has none warm or the assignment fails (that process is then stopped)."""
+        idle: Idle | None = self._pool.take(plan.name) if self._pool is not None else None
+        if idle is None:
+            return None
+        env = {**env, "ARCOORD_GRPC_PORT": str(idle.grpc_port), "ARCOORD_METRICS_PORT": str(idle.metrics_port)}
+        try:
+            reply = assign(idle.grpc, assignment(idle.env, env), timeout_s=ASSIGN_TIMEOUT_S, tls=self._settings.bus)
+            refused = None if reply.assigned else reply.message
+        except grpc.RpcError as exc:
+            refused = f"{exc.code().name}: {exc.details()}"
+        self._pool.assigned(idle, refused is None)
+        if refused is not None:
+            log.warning("%s: pooled %s (pid %d) refused its assignment (%s); starting one cold", label, plan.name,
+                        idle.process.pid, refused)  # fmt: skip
+            idle.process.stop(self._settings.stop_grace_s)
+            self._ports.release(idle.grpc_port)
+            self._ports.release(idle.metrics_port)
+            return None
+        return _Service(plan.name, idle.process, idle.grpc_port, idle.metrics_port, self._settings.host, plan.module,
+                        env)  # fmt: skip
 
     def _adopted(self, record: dict) -> _Service:
         process = AdoptedProcess(record["name"], int(record["pid"]), float(record["create_time"]), record["module"],
@@ -454,18 +574,20 @@ class LocalBackend(Backend):
         services: list[_Service] = []
         try:
             for plan in plans:
-                grpc_port, metrics_port = self._ports.allocate(), self._ports.allocate()
                 env = {
                     **common,
-                    **({LEASE_ENV: str(self._lease), LEASE_S_ENV: repr(self._adopt_s)} if self._adopt_s else {}),
+                    **self._lease_env(),
                     "ARCOORD_HOST": s.host,
-                    "ARCOORD_GRPC_PORT": str(grpc_port),
-                    "ARCOORD_METRICS_PORT": str(metrics_port),
                     "ARCOORD_LOG_LEVEL": s.child_log_level,
                     **self._bus.service_env(space, device, plan.name, folder, router),
                     "ARCOORD_GENERATION": "0",
                     **plan.env,
                 }
+                if (pooled := self._assigned(label, plan, env)) is not None:
+                    services.append(pooled)
+                    continue
+                grpc_port, metrics_port = self._ports.allocate(), self._ports.allocate()
+                env.update({"ARCOORD_GRPC_PORT": str(grpc_port), "ARCOORD_METRICS_PORT": str(metrics_port)})
                 log_path = folder / f"{plan.name.replace(':', '-')}.log"
                 try:
                     process = ChildProcess(plan.name, s.python, plan.module, env, log_path)

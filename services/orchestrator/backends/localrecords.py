@@ -1,7 +1,8 @@
 """What the local backend runs, kept in ``<data_dir>/local-backend.sqlite`` (the project's versioned SQLite store,
 encrypted with the store key when one is set): per device and per space, its spec and, per service, the process
 (pid and start time), ports, generation and environment, so that the orchestrator that follows a crashed one takes
-the processes over (``AdoptedProcess``) or starts again the ones that ended meanwhile."""
+the processes over (``AdoptedProcess``) or starts again the ones that ended meanwhile. The warm pool's idle processes
+are recorded too (kind ``pool``), for that orchestrator to stop them: they serve nobody yet."""
 
 from __future__ import annotations
 
@@ -25,6 +26,19 @@ SCHEMA = Schema(
                     kind TEXT NOT NULL CHECK (kind IN ('device', 'space')),
                     record TEXT NOT NULL
                 )""",
+            ),
+        ),
+        Migration(
+            2,
+            statements=(
+                """CREATE TABLE groups_v2 (
+                    key TEXT PRIMARY KEY,
+                    kind TEXT NOT NULL CHECK (kind IN ('device', 'space', 'pool')),
+                    record TEXT NOT NULL
+                )""",
+                "INSERT INTO groups_v2 (key, kind, record) SELECT key, kind, record FROM groups",
+                "DROP TABLE groups",
+                "ALTER TABLE groups_v2 RENAME TO groups",
             ),
         ),
     ),

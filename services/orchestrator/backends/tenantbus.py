@@ -81,6 +81,14 @@ class TenantBus:
             env.update(self._identity(folder, role_cn(space, device, service)).env())
         return env
 
+    def pool_env(self, folder: Path) -> dict[str, str]:
+        """The ``ARCOORD_BUS__*`` variables of an idle pooled process: on a TLS bus, the certificate its control
+        server presents (``busacl.POOL``, which no rule names); it opens no bus session until assigned."""
+        if self._ca is None:
+            return {}
+        return {"ARCOORD_BUS__CONNECT": self._settings.bus.connect,
+                **self._identity(folder, busacl.POOL).env()}  # fmt: skip
+
     def start_router(self, space: str, device: str, services: list[str], folder: Path) -> TenantRouter:
         """A tenant's router, listening once this returns (else ``StartError`` with its log's end)."""
         s = self._settings

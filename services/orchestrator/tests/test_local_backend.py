@@ -185,3 +185,13 @@ def test_a_port_taken_before_its_service_binds_it_is_retried_on_fresh_ports(back
     assert "a port was taken before its service bound it" in caplog.text
     assert len(calls) == 8  # two services, two ports each, twice
     backend.stop_device(handle.id)
+
+
+def test_a_second_backend_on_the_same_data_dir_is_refused_with_the_holders_pid(backend_of, make_settings, tmp_path):
+    """One orchestrator per data_dir: a second backend on it stops at start naming the first one's pid; once the first
+    is closed, the folder is free again."""
+    first = backend_of(data_dir=tmp_path / "data")
+    with pytest.raises(OrchestratorError, match=f"in use by another orchestrator \\(pid {os.getpid()}\\)"):
+        create_backend(make_settings(data_dir=tmp_path / "data"))
+    first.close()
+    backend_of(data_dir=tmp_path / "data")  # free again

@@ -266,3 +266,18 @@ def test_homes_rank_the_global_map_then_the_most_devices():
     assert ledger.homes("lab") == ["edge-c", "edge-b", "edge-a"]
     ledger.set_globalmap("lab", None)
     assert ledger.globalmap_of("lab") is None
+
+
+def test_a_global_map_holds_its_requests_on_its_cluster_until_it_moves_or_goes():
+    a, b = cluster("edge-a", cpu_m=2000), cluster("edge-b", cpu_m=2000)
+    ledger = Ledger()
+    map_demand = demand(cpu_m=1500, budget_ms=float("inf"), processing_ms=0.0)
+    ledger.set_globalmap("lab", a.name, map_demand)
+    assert ledger.usage("edge-a").cpu_m == 1500 and ledger.usage("edge-a").devices == 0
+    assert not ledger.fits(demand(cpu_m=1000), a)  # the map's 1.5 cores leave no room for a device of 1
+    assert placed(ledger, [a, b], "lab/p1", demand(cpu_m=1000)) == "edge-b"
+    ledger.set_globalmap("lab", b.name, map_demand)  # moved: held on edge-b now, edge-a free again
+    assert ledger.usage("edge-a").cpu_m == 0 and ledger.usage("edge-b").cpu_m == 2500
+    assert ledger.free(b).cpu_m == -500  # counted even where it no longer fits
+    ledger.set_globalmap("lab", None)
+    assert ledger.usage("edge-b").cpu_m == 1000 and ledger.globalmap_of("lab") is None
