@@ -22,7 +22,7 @@ if have_all; then
 fi
 
 need=()
-for pkg in golang-go etcd-server golang-github-modern-go-reflect2-dev dpkg-dev debian-archive-keyring; do
+for pkg in golang-go etcd-server golang-github-modern-go-reflect2-dev dpkg-dev debian-archive-keyring rsync; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need+=("$pkg")
 done
 if [ ${#need[@]} -gt 0 ]; then
