@@ -218,6 +218,16 @@ class Kubelet:
         self._thread.start()
         return self
 
+    def add(self, node: NodeSpec) -> None:
+        """A node joins the cluster (registered, then kept Ready with the others)."""
+        self._register(node)
+        self.nodes = {**self.nodes, node.name: node}
+
+    def remove(self, name: str) -> None:
+        """A node leaves the cluster (no longer kept Ready; its Node object deleted)."""
+        self.nodes = {k: v for k, v in self.nodes.items() if k != name}
+        self.core.delete_node(name)
+
     def _register(self, node: NodeSpec) -> None:
         from kubernetes import client
 

@@ -4,7 +4,11 @@ Pure: clusters come from a parsed document, the usage of each from a ``Ledger`` 
 from a set the caller measures; ``place`` reads them and decides, ``Ledger.allocate`` records what it chose.
 
 Policy (issue 23): a cluster is eligible when it is reachable, has room (CPU, memory, device count) and its
-``rtt_ms`` plus the device's processing time fits the device's budget. Among the eligible, in this order:
+``rtt_ms`` plus the device's processing time fits the device's budget. Room is the configured capacity, or less
+where the caller read less on the cluster's schedulable nodes (``room``): what its nodes hold now can grow back, so
+a device refused by it is asked to come again, where one bigger than the configured capacity is not.
+
+Among the eligible, in this order:
 
 1. a cluster already holding the space (its global map first, then the one with most of its devices), so that
    the devices of a space and their global map stay together where the budget allows;
@@ -237,18 +241,19 @@ class Ledger:
         used = self._usage.get(cluster)
         return Usage(used.cpu_m, used.memory_mib, used.devices) if used else Usage()
 
-    def free(self, cluster: Cluster) -> Capacity:
-        """Room left (negative when the cluster was re-read with a smaller capacity than is given out)."""
+    def free(self, cluster: Cluster, capacity: Capacity | None = None) -> Capacity:
+        """Room left of ``capacity`` (None: the cluster's); negative when less is there than is given out."""
         used = self._usage.get(cluster.name) or Usage()
-        cap = cluster.capacity
+        cap = capacity or cluster.capacity
         devices = None if cap.max_devices is None else cap.max_devices - used.devices
         return Capacity(cap.cpu_m - used.cpu_m, cap.memory_mib - used.memory_mib, devices)
 
-    def fits(self, demand: Demand, cluster: Cluster) -> bool:
+    def fits(self, demand: Demand, cluster: Cluster, capacity: Capacity | None = None) -> bool:
+        """Whether ``demand`` fits in what ``capacity`` (None: the cluster's) leaves."""
+        cap = capacity or cluster.capacity
         used = self._usage.get(cluster.name)
         if used is None:
-            return _fits_empty(demand, cluster.capacity)
-        cap = cluster.capacity
+            return _fits_empty(demand, cap)
         return (
             used.cpu_m + demand.cpu_m <= cap.cpu_m
             and used.memory_mib + demand.memory_mib <= cap.memory_mib
@@ -333,6 +338,14 @@ def _fits_empty(demand: Demand, cap: Capacity) -> bool:
     return demand.cpu_m <= cap.cpu_m and demand.memory_mib <= cap.memory_mib
 
 
+def within(configured: Capacity, room: Capacity | None) -> Capacity:
+    """The configured capacity, cut down to ``room`` (what the cluster's nodes hold; None: not known)."""
+    if room is None:
+        return configured
+    return Capacity(min(configured.cpu_m, room.cpu_m), min(configured.memory_mib, room.memory_mib),
+                    configured.max_devices)  # fmt: skip
+
+
 @dataclass(frozen=True)
 class Decision:
     """Where a device goes (``cluster``) and why; on a refusal (``cluster`` None) why each cluster could not take
@@ -354,11 +367,14 @@ def place(
     ledger: Ledger,
     reachable: Container[str] | None = None,
     retry_after_s: float = RETRY_AFTER_S,
+    room: Mapping[str, Capacity] | None = None,
 ) -> Decision:
     """The cluster for ``demand`` by the module's policy; nothing is recorded (``Ledger.allocate`` does that).
 
-    ``reachable``: the names of the clusters that answer now (None: all of them).
+    ``reachable``: the names of the clusters that answer now (None: all of them). ``room``: by cluster name, what
+    its schedulable nodes can hold in all (a cluster missing from it: its configured capacity only).
     """
+    room = room or {}
     eligible: dict[str, Cluster] = {}
     best: dict[Kind, tuple[int, str]] = {}  # kind -> (-free cpu_m, name) of its best eligible cluster
     not_eligible: dict[str, str] = {}
@@ -371,12 +387,13 @@ def place(
         if reachable is not None and name not in reachable:
             not_eligible[name] = _UNREACHABLE
             continue
-        if not ledger.fits(demand, cluster):
+        capacity = within(cluster.capacity, room.get(name))
+        if not ledger.fits(demand, cluster, capacity):
             not_eligible[name] = _FULL if _fits_empty(demand, cluster.capacity) else _TOO_SMALL
             continue
         eligible[name] = cluster
         used = usage.get(name)
-        rank = ((used.cpu_m if used else 0) - cluster.capacity.cpu_m, name)
+        rank = ((used.cpu_m if used else 0) - capacity.cpu_m, name)
         if cluster.kind not in best or rank < best[cluster.kind]:
             best[cluster.kind] = rank
     if eligible:
@@ -395,11 +412,11 @@ def place(
         name = best[Kind.EDGE][1]
         why = f"no cloud cluster can take it now within the {demand.latency_budget_ms:g} ms budget (rtt, room or reach)"
         return Decision(name, f"{name} (edge): {why}")
-    return _refusal(demand, clusters, ledger, not_eligible, retry_after_s)
+    return _refusal(demand, clusters, ledger, not_eligible, retry_after_s, room)
 
 
 def _refusal(demand: Demand, clusters: Sequence[Cluster], ledger: Ledger, not_eligible: dict[str, str],
-             retry_after_s: float) -> Decision:  # fmt: skip
+             retry_after_s: float, room: Mapping[str, Capacity]) -> Decision:  # fmt: skip
     refusals: dict[str, str] = {}
     for cluster in clusters:
         why = not_eligible[cluster.name]
@@ -407,10 +424,13 @@ def _refusal(demand: Demand, clusters: Sequence[Cluster], ledger: Ledger, not_el
             refusals[cluster.name] = (f"budget: {cluster.rtt_ms:g} ms rtt + {demand.processing_ms:g} ms processing > "
                                       f"{demand.latency_budget_ms:g} ms")  # fmt: skip
         elif why in (_FULL, _TOO_SMALL):
-            free = ledger.free(cluster) if why == _FULL else cluster.capacity
+            nodes = room.get(cluster.name)
+            free = ledger.free(cluster, within(cluster.capacity, nodes)) if why == _FULL else cluster.capacity
             devices = "" if free.max_devices is None else f", room for {max(free.max_devices, 0)} devices"
-            refusals[cluster.name] = (f"full: {free.cpu_m} m CPU, {free.memory_mib} MiB{devices} free" if why == _FULL
-                                      else f"too small: {free.cpu_m} m CPU, {free.memory_mib} MiB in all")  # fmt: skip
+            held = "" if nodes is None else f" (its schedulable nodes hold {nodes.cpu_m} m, {nodes.memory_mib} MiB)"
+            refusals[cluster.name] = (f"full: {free.cpu_m} m CPU, {free.memory_mib} MiB{devices} free{held}"
+                                      if why == _FULL else
+                                      f"too small: {free.cpu_m} m CPU, {free.memory_mib} MiB in all")  # fmt: skip
         else:
             refusals[cluster.name] = why
     if not clusters:

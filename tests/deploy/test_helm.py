@@ -99,6 +99,8 @@ def test_rendered_manifests_validate(chart_render):
             "Deployment",
             "Deployment",
             "Deployment",
+            "ClusterRole",
+            "ClusterRoleBinding",
             "Role",
             "RoleBinding",
             "Secret",
@@ -212,6 +214,13 @@ def test_orchestrator_may_manage_pods_in_its_namespace(chart_render):
     binding = by_kind(docs, "RoleBinding")["ar-arcoord-orchestrator"]
     assert binding["roleRef"]["name"] == role["metadata"]["name"]
     assert binding["subjects"] == [{"kind": "ServiceAccount", "name": "ar-arcoord-orchestrator", "namespace": "arns"}]
+    # Cluster-wide: nodes only, listed only (placement reads what they hold), named per release namespace.
+    [nodes] = by_kind(docs, "ClusterRole").values()
+    assert nodes["metadata"]["name"] == "arns-ar-arcoord-orchestrator-nodes"
+    assert nodes["rules"] == [{"apiGroups": [""], "resources": ["nodes"], "verbs": ["list"]}]
+    [nodes_binding] = by_kind(docs, "ClusterRoleBinding").values()
+    assert nodes_binding["roleRef"]["name"] == nodes["metadata"]["name"]
+    assert nodes_binding["subjects"] == binding["subjects"]
     spec = pods(docs)["orchestrator"]
     assert spec["serviceAccountName"] == "ar-arcoord-orchestrator"
     mounted = {m["mountPath"]: m["name"] for m in spec["containers"][0]["volumeMounts"]}

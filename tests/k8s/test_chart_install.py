@@ -62,8 +62,8 @@ def installed(cluster):
 
 def test_every_rendered_manifest_passes_the_api_servers_dry_run(installed):
     kinds = sorted({d["kind"] for d in installed})
-    assert {"Deployment", "ConfigMap", "Role", "RoleBinding", "ServiceAccount", "Secret", "Service",
-            "NetworkPolicy", "PodDisruptionBudget"} <= set(kinds), kinds  # fmt: skip
+    assert {"Deployment", "ConfigMap", "Role", "RoleBinding", "ClusterRole", "ClusterRoleBinding", "ServiceAccount",
+            "Secret", "Service", "NetworkPolicy", "PodDisruptionBudget"} <= set(kinds), kinds  # fmt: skip
     [pdb] = {d["apiVersion"] for d in installed if d["kind"] == "PodDisruptionBudget"}
     assert pdb == "policy/v1beta1"  # what 1.20 serves
 
@@ -104,8 +104,12 @@ def test_the_chart_role_allows_what_the_backend_does_and_nothing_else(cluster, i
         core, apps = client.CoreV1Api(scoped), client.AppsV1Api(scoped)
         core.list_namespaced_pod(NAMESPACE)
         core.list_namespaced_config_map(NAMESPACE)
+        assert core.list_node().items  # what placement reads, and no more of the nodes:
+        node = core.api_client.sanitize_for_serialization(core.list_node().items[0])["metadata"]["name"]
         for forbidden in (lambda: core.list_namespaced_secret(NAMESPACE), lambda: core.list_namespaced_pod("default"),
-                          lambda: apps.list_namespaced_deployment(NAMESPACE), lambda: core.list_node(),
+                          lambda: apps.list_namespaced_deployment(NAMESPACE), lambda: core.read_node(node),
+                          lambda: core.patch_node(node, {"spec": {"unschedulable": True}}),
+                          lambda: core.delete_node(node),
                           lambda: core.delete_namespaced_service("ar-arcoord-gateway", NAMESPACE)):  # fmt: skip
             with pytest.raises(client.ApiException) as refused:
                 forbidden()

@@ -5,7 +5,10 @@ deleted ones (``arcoord.orchestrator.kubetesting.Kubelet``), so these tests show
 
 from __future__ import annotations
 
+import base64
+import logging
 import secrets
+import time
 from pathlib import Path
 
 import pytest
@@ -13,8 +16,17 @@ import yaml
 
 from arcoord.common.calibration import DeviceCalibration
 from arcoord.orchestrator.backends import kubeobjects as objects
-from arcoord.orchestrator.backends.base import DeviceSpec, ServiceState, SessionRecord, SpaceSpec, StartError, VideoSpec
+from arcoord.orchestrator.backends.base import (
+    CapacityError,
+    DeviceSpec,
+    ServiceState,
+    SessionRecord,
+    SpaceSpec,
+    StartError,
+    VideoSpec,
+)
 from arcoord.orchestrator.backends.kubernetes import KubernetesBackend
+from arcoord.orchestrator.kubetesting import NodeSpec, wait_service_account
 from arcoord.orchestrator.registry import DeviceRegistry
 from arcoord.orchestrator.settings import OrchestratorSettings
 from arcoord.orchestrator.testing import wait_for
@@ -193,16 +205,89 @@ def test_an_unschedulable_device_is_refused_with_the_schedulers_reason(backend_o
                                                                        tmp_path, settings_of):  # fmt: skip
     pod = yaml.safe_load((chart_templates / "device-pod.yaml").read_text())
     for container in pod["spec"]["containers"]:
-        container["resources"] = {"requests": {"cpu": "64"}}  # more than any node has
-    big = tmp_path / "big-pod.yaml"
+        # What no node has and placement does not count (it sums CPU and memory): the scheduler has the last word.
+        container["resources"] = {"requests": {"example.com/gpu": "1"}, "limits": {"example.com/gpu": "1"}}
+    big = tmp_path / "gpu-pod.yaml"
     big.write_text(yaml.safe_dump(pod))
     backend = KubernetesBackend(settings_of(pod_template=big).model_copy(update={"start_timeout_s": 4.0}))
     try:
-        with pytest.raises(StartError, match=r"not ready within 4 s: PodScheduled: 0/2 nodes are available.*cpu"):
+        with pytest.raises(StartError, match=r"not ready within 4 s: PodScheduled: 0/2 nodes are available.*"
+                                             r"Insufficient example.com/gpu"):  # fmt: skip
             backend.start_device(spec("phone6", "none"))
         assert not backend.list()
     finally:
         backend.close()
+
+
+def node_room(resource: str = "cpu_millicores") -> float | None:
+    from prometheus_client import REGISTRY
+
+    return REGISTRY.get_sample_value("arcoord_orchestrator_cluster_node_room",
+                                     {"cluster": "default", "resource": resource})  # fmt: skip
+
+
+def test_what_the_nodes_hold_refuses_a_device_before_any_pod_and_grows(backend_of, cluster, namespace):
+    _, kubelet, _ = cluster
+    backend = backend_of()  # one cluster, no configured capacity: its edge nodes alone bound it
+    wait_for(lambda: node_room() == 4000 and node_room("nodes") == 1, 10, "the edge node's room read")
+    assert node_room("memory_mebibytes") == 16384
+    phones = [backend.start_device(spec(f"room{i}", "vio")) for i in range(4)]  # 850 m each: 3400 of 4000 m
+    assert {p.placement.node for p in phones} == {"a-edge-0"}
+
+    def refused(device: str) -> CapacityError:
+        with pytest.raises(CapacityError) as caught:
+            backend.start_device(spec(device, "vio"))
+        assert not namespace.list_namespaced_config_map(NAMESPACE, label_selector=objects.selector(
+            objects.device_labels(spec(device).id))).items  # nothing made for it
+        return caught.value
+
+    full = refused("room4")
+    assert "default: full: 600 m CPU" in str(full) and "its schedulable nodes hold 4000 m" in str(full)
+    assert full.retry_after_s == 30.0  # nodes come back; a device past a configured capacity is not asked again
+    try:
+        kubelet.add(NodeSpec("a-edge-1", {TIER_LABEL: "edge"}, cpu="2"))
+        wait_for(lambda: node_room() == 6000, 10, "the new node counted")
+        extra = backend.start_device(spec("room4", "vio"))
+        assert extra.placement.node == "a-edge-1"  # the scheduler agrees: only the new node has room
+        namespace.patch_node("a-edge-1", {"spec": {"unschedulable": True}})  # cordoned: its room is gone again
+        wait_for(lambda: node_room() == 4000, 10, "the cordoned node no longer counted")
+        assert "its schedulable nodes hold 4000 m" in str(refused("room5"))
+        for handle in [*phones, extra]:
+            backend.stop_device(handle.id)
+        wait_for(lambda: not namespace.list_namespaced_pod(NAMESPACE).items, 20, "every pod gone")
+    finally:
+        kubelet.remove("a-edge-1")
+    wait_for(lambda: node_room("nodes") == 1, 10, "the node gone")
+
+
+def test_without_the_right_to_list_nodes_the_configured_capacity_counts(settings_of, namespace, tmp_path, caplog):
+    from kubernetes import client
+
+    rbac = client.RbacAuthorizationV1Api(namespace.api_client)
+    name = "no-nodes"  # an account with what the backend does in the namespace, and no ClusterRole
+    namespace.create_namespaced_service_account(NAMESPACE, {"metadata": {"name": name}})
+    verbs = ["create", "delete", "get", "list", "patch"]
+    rbac.create_namespaced_role(NAMESPACE, {"metadata": {"name": name}, "rules": [
+        {"apiGroups": [""], "resources": ["configmaps", "pods"], "verbs": verbs}]})
+    rbac.create_namespaced_role_binding(NAMESPACE, {"metadata": {"name": name}, "roleRef": {
+        "apiGroup": "rbac.authorization.k8s.io", "kind": "Role", "name": name}, "subjects": [
+        {"kind": "ServiceAccount", "name": name, "namespace": NAMESPACE}]})  # fmt: skip
+    account = wait_service_account(namespace, name, NAMESPACE, token=True)
+    token = tmp_path / "no-nodes.token"
+    secret = namespace.read_namespaced_secret(account.secrets[0].name, NAMESPACE)
+    token.write_bytes(base64.b64decode(secret.data["token"]))
+    with caplog.at_level(logging.WARNING, logger="arcoord.orchestrator.backends.kubernetes"):
+        backend = KubernetesBackend(settings_of(token_file=token))
+        try:
+            handle = backend.start_device(spec("unbounded", "vio"))
+            assert handle.placement.cluster == "default" and handle.placement.node == "a-edge-0"
+            time.sleep(1.0)  # three watch intervals, each refused the nodes
+            backend.stop_device(handle.id)
+        finally:
+            backend.close()
+    warned = [r.getMessage() for r in caplog.records if "may not list its nodes" in r.getMessage()]
+    assert len(warned) == 1 and "403" in warned[0] and "configured capacity only" in warned[0]
+    wait_for(lambda: not namespace.list_namespaced_pod(NAMESPACE).items, 20, "every pod gone")
 
 
 def test_a_space_gets_a_global_map_pod_on_a_claim_that_outlives_it(backend_of, namespace, chart_templates):

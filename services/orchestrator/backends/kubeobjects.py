@@ -338,6 +338,59 @@ def container_requests(pod: dict) -> dict[str, tuple[int, int]]:
     return out
 
 
+# -- nodes ------------------------------------------------------------------------------------------------------
+
+
+def scheduling_of(template: dict, tier: dict | None) -> tuple[dict[str, str], list[dict]]:
+    """The nodeSelector and tolerations a pod of ``template`` placed on ``tier`` gets (as ``_place`` sets them)."""
+    spec = (tier if tier is not None else template.get("spec")) or {}
+    return dict(spec.get("nodeSelector") or {}), list(spec.get("tolerations") or [])
+
+
+def tolerates(tolerations: list[dict], taint: dict) -> bool:
+    """Whether one of ``tolerations`` matches ``taint``, by the rules of the scheduler's TaintToleration."""
+    for toleration in tolerations:
+        effect = toleration.get("effect") or ""
+        if effect and effect != taint.get("effect"):
+            continue
+        key = toleration.get("key") or ""
+        if key and key != taint.get("key"):
+            continue
+        if (toleration.get("operator") or "Equal") == "Exists":
+            return True
+        if (toleration.get("value") or "") == (taint.get("value") or ""):
+            return True
+    return False
+
+
+def node_schedulable(node: dict, node_selector: dict[str, str], tolerations: list[dict]) -> bool:
+    """Whether a pod with ``node_selector`` and ``tolerations`` may go on ``node`` (a stored Node): Ready, not
+    cordoned, its labels matching, each of its NoSchedule and NoExecute taints tolerated."""
+    spec, status = node.get("spec") or {}, node.get("status") or {}
+    if spec.get("unschedulable"):
+        return False
+    if not any(c.get("type") == "Ready" and c.get("status") == "True" for c in status.get("conditions") or []):
+        return False
+    labels = (node.get("metadata") or {}).get("labels") or {}
+    if any(labels.get(k) != v for k, v in node_selector.items()):
+        return False
+    return all(tolerates(tolerations, t) for t in spec.get("taints") or []
+               if t.get("effect") in ("NoSchedule", "NoExecute"))  # fmt: skip
+
+
+def node_room(nodes: list[dict], node_selector: dict[str, str], tolerations: list[dict]) -> tuple[int, int, int]:
+    """What the nodes a pod may go on can hold in all: (CPU millicores, memory MiB, how many such nodes), their
+    allocatable summed (the kubelet's figure, net of what the node reserves for itself)."""
+    cpu_m = memory_mib = count = 0
+    for node in nodes:
+        if node_schedulable(node, node_selector, tolerations):
+            allocatable = (node.get("status") or {}).get("allocatable") or {}
+            cpu_m += cpu_millicores(str(allocatable.get("cpu", "0")))
+            memory_mib += memory_mebibytes(str(allocatable.get("memory", "0")))
+            count += 1
+    return cpu_m, memory_mib, count
+
+
 def cpu_millicores(quantity: str) -> int:
     from kubernetes.utils import parse_quantity  # the client's own reading of Kubernetes quantities
 

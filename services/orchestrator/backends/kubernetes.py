@@ -14,6 +14,12 @@ A device waits for its pod to be bound, running and ready (the kubelet runs the 
 probes), or is refused with the reason the cluster gives (unschedulable, a manifest the API server rejects) and
 leaves nothing behind. With several clusters (``ARCOORD_KUBERNETES__CLUSTERS``) ``arcoord.orchestrator.placement``
 chooses one per device.
+
+Placement counts a cluster's room as the smaller of its configured capacity and what its nodes can hold: the
+watcher sums the allocatable CPU and memory of the Ready, schedulable nodes a pod of its tier may go on (labels and
+taints), so a device is refused (and asked to come again) before a pod is made that no node takes. Other
+workloads' requests on those nodes are not subtracted: the scheduler stays the last word. Without the right to list
+nodes (a Role without the chart's ClusterRole) the configured capacity alone counts, and the log says so once.
 """
 
 from __future__ import annotations
@@ -27,7 +33,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import yaml
-from prometheus_client import Counter
+from prometheus_client import Counter, Gauge
 
 from arcoord.common.errors import OrchestratorError
 from arcoord.orchestrator import placement
@@ -62,6 +68,9 @@ PODS_RECREATED = Counter(
 )
 PLACEMENTS = Counter("arcoord_orchestrator_placements_total", "Devices placed, by cluster kind (or refused)", ["kind"])
 API_ERRORS = Counter("arcoord_orchestrator_kubernetes_errors_total", "Kubernetes API calls that failed", ["call"])
+NODE_ROOM = Gauge("arcoord_orchestrator_cluster_node_room",
+                  "What a cluster's Ready, schedulable nodes of its tier hold in all (allocatable)",
+                  ["cluster", "resource"])  # fmt: skip
 POLL_S = 0.1  # a starting pod's state read this often
 
 
@@ -210,6 +219,8 @@ class KubernetesBackend(Backend):
         self._clusters = {c.name: c for c in self._connect()}
         self._ledger = placement.Ledger()
         self._reachable: set[str] = set()
+        self._room: dict[str, placement.Capacity] = {}  # what each cluster's nodes hold, where they can be read
+        self._nodes_unread: set[str] = set()  # clusters that refused to list their nodes (logged once)
         self._devices: dict[DeviceId, _Device] = {}
         self._spaces: dict[str, _Space] = {}
         self._starting: set[DeviceId] = set()
@@ -295,8 +306,41 @@ class KubernetesBackend(Backend):
                         self._ledger.set_globalmap(spec.space, cluster.name, self._map_demand(spec.space))
             except OrchestratorError as exc:
                 log.error("cluster %s: %s (left alone)", cluster.name, exc)
+        self._read_room(cluster)
         with self._lock:
             self._reachable.add(cluster.name)
+
+    def _read_room(self, cluster: Cluster) -> None:
+        """What the nodes of ``cluster`` that its pods may go on hold now, for placement."""
+        from kubernetes.client import ApiException
+
+        try:
+            listed = cluster.core.list_node(resource_version="0")  # from the API server's cache, not etcd
+        except ApiException as exc:
+            if exc.status != 403:
+                API_ERRORS.labels("list_nodes").inc()
+                raise OrchestratorError(f"cluster {cluster.name}: cannot list its nodes: {failure(exc)}") from None
+            with self._lock:
+                self._room.pop(cluster.name, None)
+                first = cluster.name not in self._nodes_unread
+                self._nodes_unread.add(cluster.name)
+            if first:
+                log.warning("cluster %s: may not list its nodes (%s): placement counts its configured capacity "
+                            "only (the chart's ClusterRole grants it)", cluster.name, failure(exc))  # fmt: skip
+            return
+        nodes = [cluster.api.sanitize_for_serialization(n) for n in listed.items]
+        tier = self._tiers.get(cluster.kind)
+        cpu_m, memory_mib, count = objects.node_room(nodes, *objects.scheduling_of(self._pod_template, tier))
+        room = placement.Capacity(cpu_m, memory_mib)
+        with self._lock:
+            before = self._room.get(cluster.name)
+            self._room[cluster.name] = room
+            self._nodes_unread.discard(cluster.name)
+        for resource, value in (("cpu_millicores", cpu_m), ("memory_mebibytes", memory_mib), ("nodes", count)):
+            NODE_ROOM.labels(cluster.name, resource).set(value)
+        if before != room:
+            log.info("cluster %s: %d schedulable nodes of its tier hold %d m CPU and %d MiB", cluster.name, count,
+                     cpu_m, memory_mib)  # fmt: skip
 
     def _demand(self, spec: DeviceSpec) -> placement.Demand:
         budget = spec.latency_budget_ms or self._settings.default_latency_budget_ms
@@ -367,7 +411,7 @@ class KubernetesBackend(Backend):
         demand = self._demand(spec)
         plans = [c.plan for c in self._clusters.values()]
         with self._lock:
-            decision = placement.place(demand, plans, self._ledger, reachable=self._reachable)
+            decision = placement.place(demand, plans, self._ledger, reachable=self._reachable, room=self._room)
             if decision.cluster is None:
                 PLACEMENTS.labels("refused").inc()
                 raise CapacityError(f"{spec.id}: {decision.reason}", decision.retry_after_s)
@@ -466,7 +510,7 @@ class KubernetesBackend(Backend):
         demand = self._map_demand(space)
         with self._lock:
             decision = placement.place(demand, [c.plan for c in self._clusters.values()], self._ledger,
-                                       reachable=self._reachable)  # fmt: skip
+                                       reachable=self._reachable, room=self._room)  # fmt: skip
         if decision.cluster is None:
             raise CapacityError(f"space {space}: {decision.reason}", decision.retry_after_s)
         return self._clusters[decision.cluster]
@@ -614,6 +658,8 @@ class KubernetesBackend(Backend):
                 try:
                     if cluster.name not in self._reachable:
                         self._adopt(cluster)  # it answers again (or for the first time)
+                    else:
+                        self._read_room(cluster)
                     self._mend(cluster)
                 except Exception as exc:  # an unreachable cluster must not stop the others' watch
                     API_ERRORS.labels("watch").inc()

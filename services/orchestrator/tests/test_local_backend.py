@@ -104,7 +104,8 @@ def test_start_timeout_is_a_start_error(backend_of, calibration):
     with pytest.raises(StartError, match=r"not SERVING after"):
         backend.start_device(spec_of(calibration))
     assert backend.list() == []
-    # The id is free again.
+    # The id is free again (for the next orchestrator on this data dir: one holds it at a time).
+    backend.close()
     backend_ok = backend_of()
     assert backend_ok.start_device(spec_of(calibration)).state == "running"
 

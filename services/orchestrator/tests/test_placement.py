@@ -281,3 +281,33 @@ def test_a_global_map_holds_its_requests_on_its_cluster_until_it_moves_or_goes()
     assert ledger.free(b).cpu_m == -500  # counted even where it no longer fits
     ledger.set_globalmap("lab", None)
     assert ledger.usage("edge-b").cpu_m == 1000 and ledger.globalmap_of("lab") is None
+
+
+def test_what_the_nodes_hold_cuts_the_room_and_asks_to_come_again():
+    edge, cloud = cluster("edge-a", cpu_m=10_000), cluster("cloud-b", "cloud", rtt_ms=40.0, cpu_m=10_000)
+    ledger = Ledger()
+    # The cloud's nodes hold 1.5 CPU now (the configured 10 do not matter): one device, then it is full.
+    room = {"cloud-b": Capacity(1500, 64_000)}
+    assert place(demand(), [edge, cloud], ledger, room=room).cluster == "cloud-b"
+    ledger.allocate("d1", cloud, demand())
+    decision = place(demand(), [edge, cloud], ledger, room=room)
+    assert decision.cluster == "edge-a" and "no cloud cluster can take it now" in decision.reason
+    # With the edge's nodes gone too, the refusal says what the nodes hold and to come again.
+    room["edge-a"] = Capacity(0, 0)
+    refused = place(demand(), [edge, cloud], ledger, room=room)
+    assert refused.cluster is None and refused.retry_after_s == RETRY_AFTER_S
+    assert refused.refusals == {
+        "edge-a": "full: 0 m CPU, 0 MiB free (its schedulable nodes hold 0 m, 0 MiB)",
+        "cloud-b": "full: 500 m CPU, 9000 MiB free (its schedulable nodes hold 1500 m, 64000 MiB)",  # 10000 configured
+    }
+    # More nodes than configured: the configured capacity still caps the room.
+    assert place(demand(cpu_m=10_500), [edge], Ledger(), room={"edge-a": Capacity(64_000, 64_000)}).cluster is None
+    # Without a figure for a cluster, its configured capacity alone counts.
+    assert place(demand(cpu_m=9_000), [edge], Ledger(), room={}).cluster == "edge-a"
+
+
+def test_the_nodes_room_ranks_clusters_of_a_kind():
+    big, small = cluster("cloud-a", "cloud", cpu_m=20_000), cluster("cloud-b", "cloud", cpu_m=10_000)
+    assert place(demand(), [big, small], Ledger()).cluster == "cloud-a"  # most free CPU configured
+    nodes = {"cloud-a": Capacity(4_000, 64_000), "cloud-b": Capacity(8_000, 64_000)}
+    assert place(demand(), [big, small], Ledger(), room=nodes).cluster == "cloud-b"  # most free on its nodes

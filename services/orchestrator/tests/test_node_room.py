@@ -1,0 +1,60 @@
+"""What a cluster's nodes hold for a tier's pods: Ready, not cordoned, labels matching, taints tolerated."""
+
+from __future__ import annotations
+
+from arcoord.orchestrator.backends.kubeobjects import node_room, node_schedulable, scheduling_of, tolerates
+
+EDGE = {"arcoord.io/tier": "edge"}
+
+
+def node(name: str, cpu: str = "4", memory: str = "16Gi", labels: dict | None = None, ready: str = "True",
+         unschedulable: bool = False, taints: list | None = None) -> dict:  # fmt: skip
+    return {"metadata": {"name": name, "labels": {"kubernetes.io/hostname": name, **(labels or EDGE)}},
+            "spec": {"unschedulable": unschedulable, "taints": taints or []},
+            "status": {"allocatable": {"cpu": cpu, "memory": memory, "pods": "110"},
+                       "conditions": [{"type": "MemoryPressure", "status": "False"},
+                                      {"type": "Ready", "status": ready}]}}  # fmt: skip
+
+
+def test_only_ready_schedulable_matching_nodes_count():
+    nodes = [
+        node("a", cpu="3500m", memory="16318036Ki"),  # a kubelet's figures, net of what it reserves
+        node("b", cpu="2", memory="8Gi"),
+        node("not-ready", ready="False"),
+        node("unknown", ready="Unknown"),
+        node("cordoned", unschedulable=True),
+        node("cloud", labels={"arcoord.io/tier": "cloud"}),
+        node("gpu-only", taints=[{"key": "gpu", "value": "yes", "effect": "NoSchedule"}]),
+        node("prefers", cpu="1", memory="1Gi", taints=[{"key": "slow", "effect": "PreferNoSchedule"}]),
+    ]
+    cpu_m, memory_mib, count = node_room(nodes, EDGE, [])
+    assert (cpu_m, memory_mib, count) == (3500 + 2000 + 1000, 15936 + 8192 + 1024, 3)
+    assert node_room(nodes, {}, [])[2] == 4  # no selector: the cloud node too
+    assert node_room([], EDGE, []) == (0, 0, 0)
+    no_conditions = node("fresh")
+    del no_conditions["status"]["conditions"]
+    assert not node_schedulable(no_conditions, EDGE, [])  # a node not yet reported Ready takes no pod
+
+
+def test_tolerations_match_as_the_scheduler_matches_them():
+    taint = {"key": "gpu", "value": "yes", "effect": "NoSchedule"}
+    assert tolerates([{"key": "gpu", "operator": "Equal", "value": "yes", "effect": "NoSchedule"}], taint)
+    assert tolerates([{"key": "gpu", "value": "yes"}], taint)  # Equal by default; any effect
+    assert tolerates([{"key": "gpu", "operator": "Exists"}], taint)
+    assert tolerates([{"operator": "Exists"}], taint)  # an empty key with Exists tolerates every taint
+    assert not tolerates([{"key": "gpu", "value": "no"}], taint)
+    assert not tolerates([{"key": "gpu", "operator": "Exists", "effect": "NoExecute"}], taint)
+    assert not tolerates([{"key": "other", "operator": "Exists"}], taint)
+    assert not tolerates([], taint)
+    tainted = node("g", taints=[taint, {"key": "zone", "value": "x", "effect": "NoExecute"}])
+    assert not node_schedulable(tainted, EDGE, [{"key": "gpu", "operator": "Exists"}])  # each taint must be
+    assert node_schedulable(tainted, EDGE, [{"key": "gpu", "operator": "Exists"}, {"key": "zone", "value": "x"}])
+
+
+def test_a_tier_places_as_the_pod_is_placed():
+    template = {"spec": {"nodeSelector": {"pool": "ar"}, "tolerations": [{"key": "a", "operator": "Exists"}],
+                         "containers": []}}  # fmt: skip
+    assert scheduling_of(template, None) == ({"pool": "ar"}, [{"key": "a", "operator": "Exists"}])
+    tier = {"nodeSelector": EDGE, "tolerations": []}
+    assert scheduling_of(template, tier) == (EDGE, [])  # a tier replaces the template's, as device_pod does
+    assert scheduling_of({"spec": {}}, {}) == ({}, [])
