@@ -1,4 +1,4 @@
-"""Fixtures every test folder shares: the read-only real data beside the repository.
+"""Fixtures every test folder shares: the read-only real data beside the repository, a Zenoh router.
 
 The real data lives in ``../shared/data`` (or ``$ARCOORD_SHARED_DATA``); it is never copied into
 the project. A test that needs it skips with a message saying where it looked.
@@ -7,7 +7,7 @@ the project. A test that needs it skips with a message saying where it looked.
 from __future__ import annotations
 
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -149,3 +149,14 @@ def gateway(gateway_bus, bus_endpoint):
 
     with testing.running_gateway(gateway_bus, bus_endpoint) as runner:
         yield runner
+
+
+@pytest.fixture(scope="module")
+def router_endpoint() -> Iterator[str]:
+    """A Zenoh router of this test process on a free loopback port (what the tests' child processes connect to)."""
+    from arcoord.common.bus import open_router
+    from arcoord.common.net import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with open_router(endpoint):
+        yield endpoint

@@ -128,14 +128,6 @@ def assert_idle(pooled: Pooled, tls: BusSettings | None = None) -> None:
     assert health(pooled.address, CONTROL_SERVICE, tls) == NOT_SERVING
 
 
-@pytest.fixture(scope="module")
-def router() -> Iterator[str]:
-    """A Zenoh router of this test process on a free loopback port."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with open_router(endpoint):
-        yield endpoint
-
-
 @pytest.fixture
 def pooled(tmp_path) -> Iterator:
     """``pooled(module, **env)`` starts an idle process; every one is killed after the test if still running."""
@@ -154,36 +146,36 @@ def pooled(tmp_path) -> Iterator:
                 p.process.wait(10)
 
 
-def test_an_idle_decoder_is_warm_with_no_identity_and_no_bus_session(pooled, router):
+def test_an_idle_decoder_is_warm_with_no_identity_and_no_bus_session(pooled, router_endpoint):
     """Warm (POOL SERVING) yet not serving, its Stats name no space or device, /metrics answers, and although its
     bus settings name a live router it has no connection to it."""
     import httpx
 
-    idle = pooled("arcoord.decoder", ARCOORD_BUS__MODE="client", ARCOORD_BUS__CONNECT=router)
+    idle = pooled("arcoord.decoder", ARCOORD_BUS__MODE="client", ARCOORD_BUS__CONNECT=router_endpoint)
     idle.wait_warm()
     assert_idle(idle)
     reply = stats(idle.address)
     assert (reply.service, reply.space, reply.device) == ("arcoord.decoder", "", "")
     assert "arcoord_" in httpx.get(f"http://127.0.0.1:{idle.metrics_port}/metrics", timeout=5).text
     time.sleep(0.5)  # a session, had it opened one, would have linked by now
-    assert not idle.connected_to(port_of(router))
+    assert not idle.connected_to(port_of(router_endpoint))
     assert "idle in the pool" in idle.log()
 
 
-def test_sigterm_while_idle_exits_0(pooled, router):
+def test_sigterm_while_idle_exits_0(pooled, router_endpoint):
     """An idle process stopped before any assignment ends cleanly, with exit code 0, saying so."""
-    idle = pooled("arcoord.decoder", ARCOORD_BUS__MODE="client", ARCOORD_BUS__CONNECT=router)
+    idle = pooled("arcoord.decoder", ARCOORD_BUS__MODE="client", ARCOORD_BUS__CONNECT=router_endpoint)
     idle.wait_warm()
     assert idle.terminate() == 0
     assert "arcoord.decoder stopped while idle" in idle.log()
     assert health(idle.address, POOL_SERVICE) is None  # its control server is gone with it
 
 
-def test_assign_refuses_foreign_fixed_and_invalid_variables_and_stays_idle(pooled, router):
+def test_assign_refuses_foreign_fixed_and_invalid_variables_and_stays_idle(pooled, router_endpoint):
     """Refused: names outside ARCOORD_*, a change of a variable the idle process is bound to, settings that do not
     validate; after each it is still idle (POOL SERVING, no identity, no bus session), a refused assignment leaves
     nothing behind for the next one, and a valid assignment still succeeds."""
-    idle = pooled("arcoord.decoder", ARCOORD_BUS__MODE="client", ARCOORD_BUS__CONNECT=router)
+    idle = pooled("arcoord.decoder", ARCOORD_BUS__MODE="client", ARCOORD_BUS__CONNECT=router_endpoint)
     idle.wait_warm()
     other_port = str(free_port())
     refusals = [
@@ -207,7 +199,7 @@ def test_assign_refuses_foreign_fixed_and_invalid_variables_and_stays_idle(poole
         assert_idle(idle)
     reply = stats(idle.address)
     assert (reply.service, reply.space, reply.device) == ("arcoord.decoder", "", "")
-    assert not idle.connected_to(port_of(router))
+    assert not idle.connected_to(port_of(router_endpoint))
 
     # the same value of a fixed variable is no change
     reply = assign(idle.address, decoder_env(ARCOORD_GRPC_PORT=str(idle.grpc_port), ARCOORD_POOL="1"))
@@ -216,14 +208,14 @@ def test_assign_refuses_foreign_fixed_and_invalid_variables_and_stays_idle(poole
     assert stats(idle.address).device == "phone1"
 
 
-def test_an_assigned_decoder_serves_its_device_on_the_same_control_server(pooled, router):
+def test_an_assigned_decoder_serves_its_device_on_the_same_control_server(pooled, router_endpoint):
     """After Assign: SERVING on the health check the orchestrator waits for, POOL no longer SERVING, Stats and
     Configure those of the decoder of lab/phone1 (with the assigned settings), a bus session that decodes the
     device's video, a second Assign refused, and SIGTERM a clean stop."""
-    idle = pooled("arcoord.decoder", ARCOORD_BUS__MODE="client", ARCOORD_BUS__CONNECT=router)
+    idle = pooled("arcoord.decoder", ARCOORD_BUS__MODE="client", ARCOORD_BUS__CONNECT=router_endpoint)
     stream = record_stream(panning_frames(12), keyint=6)  # meanwhile it warms
     idle.wait_warm()
-    assert not idle.connected_to(port_of(router))
+    assert not idle.connected_to(port_of(router_endpoint))
 
     reply = assign(idle.address, decoder_env(ARCOORD_KEYFRAME_REQUEST_INTERVAL_S="0.25"))
     assert reply.assigned and reply.message == "ok"
@@ -234,9 +226,9 @@ def test_an_assigned_decoder_serves_its_device_on_the_same_control_server(pooled
     assert (reply.service, reply.space, reply.device) == ("decoder", "lab", "phone1")
     configured = configure(idle.address, {})
     assert configured.applied and configured.params["keyframe_request_interval_s"] == "0.25"
-    assert idle.connected_to(port_of(router))
+    assert idle.connected_to(port_of(router_endpoint))
 
-    with open_session(client_settings(router)) as session:
+    with open_session(client_settings(router_endpoint)) as session:
         metas = Inbox(session, keys.frame_meta("lab", "phone1"), bus_pb2.FrameMeta)
         time.sleep(0.5)  # the subscriber reaches the router
         play_stream(session, "lab", "phone1", stream, period_s=0.02)
@@ -253,14 +245,14 @@ def test_an_assigned_decoder_serves_its_device_on_the_same_control_server(pooled
     assert "arcoord.decoder assigned to lab/phone1" in log and "stopped while idle" not in log
 
 
-def test_a_pooled_selector_is_assigned_its_device_and_engines(pooled, router):
+def test_a_pooled_selector_is_assigned_its_device_and_engines(pooled, router_endpoint):
     """The selector warms (its learned policy's imports) idle and, once assigned, serves the device's engines."""
     idle = pooled("arcoord.selector", ARCOORD_SELECTOR_MODEL="shipped")
     idle.wait_warm()
     assert_idle(idle)
     assert stats(idle.address).service == "arcoord.selector"
     env = {"ARCOORD_SPACE": "lab", "ARCOORD_DEVICE": "phone3", "ARCOORD_ENGINES": "vio",
-           "ARCOORD_CALIBRATION": CALIBRATION, "ARCOORD_BUS__MODE": "client", "ARCOORD_BUS__CONNECT": router}
+           "ARCOORD_CALIBRATION": CALIBRATION, "ARCOORD_BUS__MODE": "client", "ARCOORD_BUS__CONNECT": router_endpoint}
     bad = assign(idle.address, {**env, "ARCOORD_ENGINES": "vio,bad engine"})  # fmt: skip
     assert not bad.assigned and "ARCOORD_ENGINES" in bad.message
     assert_idle(idle)
@@ -270,7 +262,7 @@ def test_a_pooled_selector_is_assigned_its_device_and_engines(pooled, router):
     reply = stats(idle.address)
     assert (reply.service, reply.space, reply.device) == ("selector", "lab", "phone3")
     assert configure(idle.address, {}).params["engines"] == "vio"
-    assert idle.connected_to(port_of(router))
+    assert idle.connected_to(port_of(router_endpoint))
     assert idle.terminate() == 0
 
 

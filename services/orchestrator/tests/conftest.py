@@ -11,8 +11,6 @@ import httpx
 import psutil
 import pytest
 
-from arcoord.common.bus import open_router
-from arcoord.common.net import free_port
 from arcoord.orchestrator.backends import Backend, create_backend
 from arcoord.orchestrator.service import OrchestratorRunner
 from arcoord.orchestrator.settings import OrchestratorSettings
@@ -23,14 +21,6 @@ TOKEN_SECRET = secrets.token_hex(32)
 @pytest.fixture
 def token_secret() -> str:
     return TOKEN_SECRET
-
-
-@pytest.fixture(scope="module")
-def router_endpoint() -> Iterator[str]:
-    """A Zenoh router of this test process on a free loopback port (what the children connect to)."""
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with open_router(endpoint):
-        yield endpoint
 
 
 @pytest.fixture
