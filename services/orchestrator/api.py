@@ -46,6 +46,7 @@ from arcoord.orchestrator.appkeys import AppKey
 from arcoord.orchestrator.backends.base import (
     ENGINE_PRESETS,
     CapacityError,
+    ClusterView,
     DeviceExistsError,
     DeviceHandle,
     DeviceId,
@@ -256,6 +257,48 @@ class PlacementOut(BaseModel):
     kind: str = Field(description="edge | cloud")
     reason: str = Field(description="why this cluster")
     node: str = Field(description="the node its cluster's scheduler bound it to")
+
+
+class ResourcesOut(BaseModel):
+    cpu_m: int = Field(description="CPU, millicores")
+    memory_mib: int = Field(description="memory, MiB")
+
+
+class CapacityOut(ResourcesOut):
+    max_devices: int | None = Field(description="null: no cap on the count")
+
+
+class NodesOut(ResourcesOut):
+    count: int = Field(description="its Ready, schedulable nodes of the tier its pods go on, whose allocatable "
+                                   "CPU and memory are summed here")  # fmt: skip
+
+
+class RequestedOut(ResourcesOut):
+    devices: int
+    globalmaps: int
+
+
+class ClusterOut(BaseModel):
+    name: str
+    kind: str = Field(description="edge | cloud")
+    rtt_ms: float = Field(description="the round trip from the gateway placement counts")
+    reachable: bool = Field(description="its API server answered the last watch")
+    capacity: CapacityOut | None = Field(description="configured (null: no clusters file; its nodes bound it)")
+    nodes: NodesOut | None = Field(description="what its nodes hold (null: not read, or may not be listed)")
+    requested: RequestedOut = Field(description="by the pods placed there")
+    free: ResourcesOut | None = Field(description="what placement sees left: the smaller of capacity and nodes, "
+                                                   "less requested (null: unbounded as far as it knows)")  # fmt: skip
+
+    @classmethod
+    def of(cls, c: ClusterView) -> ClusterOut:
+        capacity = None if c.capacity is None else CapacityOut(cpu_m=c.capacity[0], memory_mib=c.capacity[1],
+                                                               max_devices=c.capacity[2])  # fmt: skip
+        nodes = None if c.nodes is None else NodesOut(cpu_m=c.nodes[0], memory_mib=c.nodes[1], count=c.nodes[2])
+        free = None if c.free is None else ResourcesOut(cpu_m=c.free[0], memory_mib=c.free[1])
+        requested = RequestedOut(cpu_m=c.requested_cpu_m, memory_mib=c.requested_memory_mib, devices=c.devices,
+                                 globalmaps=c.globalmaps)  # fmt: skip
+        return cls(name=c.name, kind=c.kind, rtt_ms=c.rtt_ms, reachable=c.reachable, capacity=capacity, nodes=nodes,
+                   requested=requested, free=free)  # fmt: skip
 
 
 class DeviceOut(BaseModel):
@@ -568,6 +611,12 @@ def configure_device(space: str, device: str, body: ConfigureIn, registry: Regis
     """Forward run-time parameters to one service over gRPC Configure (``applied`` false if it refused)."""
     reply = registry.configure(DeviceId(space, device), body.service, body.params)
     return ConfigureOut(service=body.service, applied=reply.applied, message=reply.message, params=dict(reply.params))
+
+
+@v1.get("/clusters", response_model=list[ClusterOut], tags=["clusters"])
+def list_clusters(registry: Registry) -> list[ClusterOut]:
+    """The clusters devices are placed on, as placement counts them (none with the local or static backend)."""
+    return [ClusterOut.of(c) for c in registry.backend.clusters()]
 
 
 # -- spaces --------------------------------------------------------------------------------------------

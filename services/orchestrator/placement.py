@@ -326,6 +326,10 @@ class Ledger:
     def globalmap_of(self, space: str) -> str | None:
         return self._globalmaps.get(space)
 
+    def globalmaps_on(self, cluster: str) -> int:
+        """How many global maps run on ``cluster``."""
+        return sum(1 for held in self._globalmaps.values() if held == cluster)
+
     def homes(self, space: str) -> list[str]:
         """The clusters holding ``space``, most preferred first: its global map's, then by devices held."""
         held = self._spaces.get(space, {})

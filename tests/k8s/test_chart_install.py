@@ -194,6 +194,14 @@ def test_the_orchestrator_the_chart_configures_serves_devices_and_survives_a_res
             assert core.read_namespaced_pod(name, NAMESPACE).spec.node_name == "a-edge-0"
             space = http.get("/v1/spaces/lab").json()
             assert space["globalmap"]["state"] == "serving", space
+            # The ClusterRole lets it read the edge tier's one node: placement counts what it holds.
+            [where] = http.get("/v1/clusters").json()
+            assert where["name"] == "default" and where["reachable"] and where["capacity"] is None, where
+            assert where["nodes"] == {"cpu_m": 4000, "memory_mib": 16384, "count": 1}, where
+            requested = where["requested"]
+            assert (requested["devices"], requested["globalmaps"]) == (1, 1), where
+            assert where["free"] == {"cpu_m": 4000 - requested["cpu_m"], "memory_mib": 16384 - requested["memory_mib"]}
+            print(f"/v1/clusters: {where}")
 
             process.send_signal(signal.SIGKILL)  # the orchestrator dies mid-way; its pods stay
             process.wait()

@@ -12,7 +12,7 @@ import yaml
 
 from arcoord.common.calibration import DeviceCalibration
 from arcoord.orchestrator.backends import kubeobjects as objects
-from arcoord.orchestrator.backends.base import CapacityError, DeviceSpec, VideoSpec
+from arcoord.orchestrator.backends.base import CapacityError, ClusterView, DeviceSpec, VideoSpec
 from arcoord.orchestrator.backends.kubernetes import KubernetesBackend
 from arcoord.orchestrator.kubetesting import NodeSpec
 from arcoord.orchestrator.settings import OrchestratorSettings
@@ -103,6 +103,12 @@ def test_budget_room_and_reach_decide_the_cluster(two_clusters, backend_of):
     assert far.placement.cluster == "cloud-b" and far.placement.kind == "cloud"
     assert pods_in(cloud_api)[objects.object_name("ar-arcoord", "dev", "lab", "far")]["spec"]["nodeName"] == "cloud-b-0"
 
+    # What placement counts, as the API shows it: configured capacity, the nodes' room, requests and what is left.
+    views = {v.name: v for v in backend.clusters()}
+    assert views["edge-a"] == ClusterView("edge-a", "edge", 3.0, True, 1, 0, 850, 768, (1000, 4096, None),
+                                          (8000, 16384, 1), (150, 3328))  # fmt: skip
+    assert views["cloud-b"].kind == "cloud" and views["cloud-b"].free == (150, 3328)
+
     # ... and with both full the next is refused, with when to ask again.
     with pytest.raises(CapacityError, match="no cluster can take it now.*edge-a: full.*cloud-b: full") as refused:
         backend.start_device(spec("third", 200.0))
@@ -129,12 +135,16 @@ def test_budget_room_and_reach_decide_the_cluster(two_clusters, backend_of):
     wait_for(lambda: not pods_in(edge_api) and not pods_in(cloud_api), 20, "every pod gone")
 
 
+def reachable(backend: KubernetesBackend) -> dict[str, bool]:
+    return {view.name: view.reachable for view in backend.clusters()}
+
+
 def test_an_unreachable_cluster_is_skipped_until_it_answers(two_clusters, backend_of):
     (_, _, _, _, edge_api), (_, _, cloud_plane, _, _) = two_clusters
     backend = backend_of()
     cloud_plane.processes["kube-apiserver"].send_signal(19)  # SIGSTOP: it stops answering, its port stays open
     try:
-        wait_for(lambda: "cloud-b" not in backend._reachable, 30, "the cloud seen unreachable")
+        wait_for(lambda: not reachable(backend)["cloud-b"], 30, "the cloud seen unreachable")
         placed = backend.start_device(spec("relaxed", 200.0))
         assert placed.placement.cluster == "edge-a"  # the cloud would be preferred, but does not answer
         with pytest.raises(CapacityError, match="cloud-b: unreachable") as refused:
@@ -142,7 +152,7 @@ def test_an_unreachable_cluster_is_skipped_until_it_answers(two_clusters, backen
         assert refused.value.retry_after_s == 30.0
     finally:
         cloud_plane.processes["kube-apiserver"].send_signal(18)  # SIGCONT
-    wait_for(lambda: "cloud-b" in backend._reachable, 30, "the cloud answering again")
+    wait_for(lambda: reachable(backend)["cloud-b"], 30, "the cloud answering again")
     assert backend.start_device(spec("next", 200.0)).placement.cluster == "cloud-b"
     for device in ("relaxed", "next"):
         backend.stop_device(spec(device, 1.0).id)

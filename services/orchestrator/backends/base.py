@@ -317,6 +317,23 @@ class Placement:
     node: str = ""  # where the cluster's scheduler bound it, once known
 
 
+@dataclass(frozen=True)
+class ClusterView:
+    """What placement knows of one cluster a backend places on: CPU in millicores, memory in MiB."""
+
+    name: str
+    kind: str  # "edge" | "cloud"
+    rtt_ms: float
+    reachable: bool
+    devices: int
+    globalmaps: int
+    requested_cpu_m: int  # by the pods placed there (devices and global maps)
+    requested_memory_mib: int
+    capacity: tuple[int, int, int | None] | None  # configured (cpu_m, memory_mib, max_devices); None: unbounded
+    nodes: tuple[int, int, int] | None  # what its schedulable nodes hold (cpu_m, memory_mib, count); None: unread
+    free: tuple[int, int] | None  # what placement sees left (cpu_m, memory_mib); None: unbounded as far as it knows
+
+
 @dataclass
 class DeviceHandle:
     """A snapshot of a device placed on a backend."""
@@ -392,6 +409,11 @@ class Backend(abc.ABC):
     @abc.abstractmethod
     def list(self) -> list[DeviceHandle]:
         """Every device placed here."""
+
+    def clusters(self) -> list[ClusterView]:
+        """The clusters this backend places devices on, as placement counts them; none for a backend that places on
+        no cluster (local processes, a static list)."""
+        return []
 
     def recorded_spaces(self) -> list[SpaceHandle]:
         """The spaces this backend found served when it started (a Kubernetes cluster keeps them beyond the

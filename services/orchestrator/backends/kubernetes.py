@@ -41,6 +41,7 @@ from arcoord.orchestrator.backends import kubeobjects as objects
 from arcoord.orchestrator.backends.base import (
     Backend,
     CapacityError,
+    ClusterView,
     DeviceExistsError,
     DeviceHandle,
     DeviceId,
@@ -220,6 +221,7 @@ class KubernetesBackend(Backend):
         self._ledger = placement.Ledger()
         self._reachable: set[str] = set()
         self._room: dict[str, placement.Capacity] = {}  # what each cluster's nodes hold, where they can be read
+        self._node_counts: dict[str, int] = {}
         self._nodes_unread: set[str] = set()  # clusters that refused to list their nodes (logged once)
         self._devices: dict[DeviceId, _Device] = {}
         self._spaces: dict[str, _Space] = {}
@@ -322,6 +324,7 @@ class KubernetesBackend(Backend):
                 raise OrchestratorError(f"cluster {cluster.name}: cannot list its nodes: {failure(exc)}") from None
             with self._lock:
                 self._room.pop(cluster.name, None)
+                self._node_counts.pop(cluster.name, None)
                 first = cluster.name not in self._nodes_unread
                 self._nodes_unread.add(cluster.name)
             if first:
@@ -335,6 +338,7 @@ class KubernetesBackend(Backend):
         with self._lock:
             before = self._room.get(cluster.name)
             self._room[cluster.name] = room
+            self._node_counts[cluster.name] = count
             self._nodes_unread.discard(cluster.name)
         for resource, value in (("cpu_millicores", cpu_m), ("memory_mebibytes", memory_mib), ("nodes", count)):
             NODE_ROOM.labels(cluster.name, resource).set(value)
@@ -356,6 +360,25 @@ class KubernetesBackend(Backend):
 
     def recorded_spaces(self) -> list[SpaceHandle]:
         return [self.space_status(space) for space in list(self._spaces)]
+
+    def clusters(self) -> list[ClusterView]:
+        out = []
+        with self._lock:
+            for cluster in self._clusters.values():
+                configured, room = cluster.plan.capacity, self._room.get(cluster.name)
+                used = self._ledger.usage(cluster.name)
+                unbounded = configured is UNBOUNDED
+                free = None
+                if room is not None or not unbounded:
+                    left = self._ledger.free(cluster.plan, placement.within(configured, room))
+                    free = (left.cpu_m, left.memory_mib)
+                out.append(ClusterView(
+                    cluster.name, cluster.kind, cluster.plan.rtt_ms, cluster.name in self._reachable, used.devices,
+                    self._ledger.globalmaps_on(cluster.name), used.cpu_m, used.memory_mib,
+                    None if unbounded else (configured.cpu_m, configured.memory_mib, configured.max_devices),
+                    None if room is None else (room.cpu_m, room.memory_mib, self._node_counts[cluster.name]), free,
+                ))  # fmt: skip
+        return out
 
     # -- devices ------------------------------------------------------------------------------------------------
 

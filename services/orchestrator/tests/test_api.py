@@ -143,6 +143,7 @@ def test_admin_token_enforced(serve, registration):
     with anonymous, wrong:
         for client in (anonymous, wrong):
             assert client.get("/v1/devices").status_code == 401
+            assert client.get("/v1/clusters").status_code == 401
             assert client.post("/v1/devices?wait=true", json=registration()).status_code == 401
             assert client.delete("/v1/devices/lab/phone1").status_code == 401
             assert client.get("/v1/devices").headers["www-authenticate"] == "Bearer"
@@ -151,6 +152,7 @@ def test_admin_token_enforced(serve, registration):
         assert anonymous.get("/metrics").status_code == 200
         assert "/v1/devices" in anonymous.get("/openapi.json").json()["paths"]
     assert api.http.get("/v1/devices").status_code == 200  # with the right token
+    assert api.http.get("/v1/clusters").json() == []  # local processes: no cluster to place on
 
 
 def test_a_killed_service_is_started_again_with_the_next_generation(api, registration, alive):
