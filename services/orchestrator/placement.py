@@ -5,8 +5,9 @@ from a set the caller measures; ``place`` reads them and decides, ``Ledger.alloc
 
 Policy (issue 23): a cluster is eligible when it is reachable, has room (CPU, memory, device count) and its
 ``rtt_ms`` plus the device's processing time fits the device's budget. Room is the configured capacity, or less
-where the caller read less on the cluster's schedulable nodes (``room``): what its nodes hold now can grow back, so
-a device refused by it is asked to come again, where one bigger than the configured capacity is not.
+where the caller read less on the cluster's schedulable nodes (``room``), and one of those nodes must hold the
+device's pod alone: what the nodes hold now can grow back, so a device refused by them is asked to come again,
+where one bigger than the configured capacity is not.
 
 Among the eligible, in this order:
 
@@ -24,7 +25,7 @@ from __future__ import annotations
 import enum
 import math
 import re
-from collections.abc import Container, Hashable, Mapping, Sequence
+from collections.abc import Container, Hashable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 
 import yaml
@@ -342,6 +343,25 @@ def _fits_empty(demand: Demand, cap: Capacity) -> bool:
     return demand.cpu_m <= cap.cpu_m and demand.memory_mib <= cap.memory_mib
 
 
+@dataclass(frozen=True)
+class NodeRoom:
+    """What a cluster's schedulable nodes hold: in all, and each node's allocatable (a pod goes on one node)."""
+
+    total: Capacity
+    count: int
+    sizes: tuple[tuple[int, int], ...]  # distinct (cpu_m, memory_mib) of its nodes, largest CPU first
+
+    @classmethod
+    def of(cls, nodes: Iterable[tuple[int, int]]) -> NodeRoom:
+        nodes = list(nodes)
+        total = Capacity(sum(cpu_m for cpu_m, _ in nodes), sum(memory_mib for _, memory_mib in nodes))
+        return cls(total, len(nodes), tuple(sorted(set(nodes), reverse=True)))
+
+    def holds(self, demand: Demand) -> bool:
+        """Whether one of the nodes, empty, could take ``demand``'s pod."""
+        return any(cpu_m >= demand.cpu_m and memory_mib >= demand.memory_mib for cpu_m, memory_mib in self.sizes)
+
+
 def within(configured: Capacity, room: Capacity | None) -> Capacity:
     """The configured capacity, cut down to ``room`` (what the cluster's nodes hold; None: not known)."""
     if room is None:
@@ -361,8 +381,8 @@ class Decision:
     refusals: Mapping[str, str] = field(default_factory=dict)
 
 
-# Why a cluster is not eligible; the first two may pass, the last two do not while the clusters stay as they are.
-_FULL, _UNREACHABLE, _BUDGET, _TOO_SMALL = "full", "unreachable", "budget", "too small"
+# Why a cluster is not eligible; the first three may pass, the last two do not while the clusters stay as they are.
+_FULL, _UNREACHABLE, _NO_NODE, _BUDGET, _TOO_SMALL = "full", "unreachable", "no node", "budget", "too small"
 
 
 def place(
@@ -371,12 +391,12 @@ def place(
     ledger: Ledger,
     reachable: Container[str] | None = None,
     retry_after_s: float = RETRY_AFTER_S,
-    room: Mapping[str, Capacity] | None = None,
+    room: Mapping[str, NodeRoom] | None = None,
 ) -> Decision:
     """The cluster for ``demand`` by the module's policy; nothing is recorded (``Ledger.allocate`` does that).
 
     ``reachable``: the names of the clusters that answer now (None: all of them). ``room``: by cluster name, what
-    its schedulable nodes can hold in all (a cluster missing from it: its configured capacity only).
+    its schedulable nodes hold (a cluster missing from it: its configured capacity only).
     """
     room = room or {}
     eligible: dict[str, Cluster] = {}
@@ -391,7 +411,11 @@ def place(
         if reachable is not None and name not in reachable:
             not_eligible[name] = _UNREACHABLE
             continue
-        capacity = within(cluster.capacity, room.get(name))
+        nodes = room.get(name)
+        capacity = within(cluster.capacity, None if nodes is None else nodes.total)
+        if nodes is not None and not nodes.holds(demand) and _fits_empty(demand, cluster.capacity):
+            not_eligible[name] = _NO_NODE
+            continue
         if not ledger.fits(demand, cluster, capacity):
             not_eligible[name] = _FULL if _fits_empty(demand, cluster.capacity) else _TOO_SMALL
             continue
@@ -420,7 +444,7 @@ def place(
 
 
 def _refusal(demand: Demand, clusters: Sequence[Cluster], ledger: Ledger, not_eligible: dict[str, str],
-             retry_after_s: float, room: Mapping[str, Capacity]) -> Decision:  # fmt: skip
+             retry_after_s: float, room: Mapping[str, NodeRoom]) -> Decision:  # fmt: skip
     refusals: dict[str, str] = {}
     for cluster in clusters:
         why = not_eligible[cluster.name]
@@ -429,17 +453,23 @@ def _refusal(demand: Demand, clusters: Sequence[Cluster], ledger: Ledger, not_el
                                       f"{demand.latency_budget_ms:g} ms")  # fmt: skip
         elif why in (_FULL, _TOO_SMALL):
             nodes = room.get(cluster.name)
-            free = ledger.free(cluster, within(cluster.capacity, nodes)) if why == _FULL else cluster.capacity
+            total = None if nodes is None else nodes.total
+            free = ledger.free(cluster, within(cluster.capacity, total)) if why == _FULL else cluster.capacity
             devices = "" if free.max_devices is None else f", room for {max(free.max_devices, 0)} devices"
-            held = "" if nodes is None else f" (its schedulable nodes hold {nodes.cpu_m} m, {nodes.memory_mib} MiB)"
+            held = "" if total is None else f" (its schedulable nodes hold {total.cpu_m} m, {total.memory_mib} MiB)"
             refusals[cluster.name] = (f"full: {free.cpu_m} m CPU, {free.memory_mib} MiB{devices} free{held}"
                                       if why == _FULL else
                                       f"too small: {free.cpu_m} m CPU, {free.memory_mib} MiB in all")  # fmt: skip
+        elif why == _NO_NODE:
+            nodes = room[cluster.name]
+            largest = (f"the largest holds {nodes.sizes[0][0]} m, {nodes.sizes[0][1]} MiB" if nodes.sizes
+                       else "it has none of its tier")  # fmt: skip
+            refusals[cluster.name] = f"no node: no schedulable node holds the pod alone ({largest})"
         else:
             refusals[cluster.name] = why
     if not clusters:
         return Decision(None, "no cluster is configured", None, refusals)
-    waiting = any(why in (_FULL, _UNREACHABLE) for why in not_eligible.values())
+    waiting = any(why in (_FULL, _UNREACHABLE, _NO_NODE) for why in not_eligible.values())
     need = f"{demand.cpu_m} m CPU, {demand.memory_mib} MiB, {demand.processing_ms:g} ms processing"
     detail = "; ".join(f"{name}: {why}" for name, why in refusals.items())
     if waiting:

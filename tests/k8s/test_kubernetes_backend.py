@@ -226,7 +226,8 @@ def node_room(resource: str = "cpu_millicores") -> float | None:
                                      {"cluster": "default", "resource": resource})  # fmt: skip
 
 
-def test_what_the_nodes_hold_refuses_a_device_before_any_pod_and_grows(backend_of, cluster, namespace):
+def test_what_the_nodes_hold_refuses_a_device_before_any_pod_and_grows(backend_of, cluster, namespace,
+                                                                        chart_templates, tmp_path):  # fmt: skip
     _, kubelet, _ = cluster
     backend = backend_of()  # one cluster, no configured capacity: its edge nodes alone bound it
     wait_for(lambda: node_room() == 4000 and node_room("nodes") == 1, 10, "the edge node's room read")
@@ -249,6 +250,21 @@ def test_what_the_nodes_hold_refuses_a_device_before_any_pod_and_grows(backend_o
         wait_for(lambda: node_room() == 6000, 10, "the new node counted")
         extra = backend.start_device(spec("room4", "vio"))
         assert extra.placement.node == "a-edge-1"  # the scheduler agrees: only the new node has room
+
+        # 4.5 CPU a device: the two edge nodes hold 6 in all, but a pod goes on one node and neither holds it.
+        pod = yaml.safe_load((chart_templates / "device-pod.yaml").read_text())
+        for container in pod["spec"]["containers"]:
+            container["resources"]["requests"]["cpu"] = "1500m"
+        (tmp_path / "wide-pod.yaml").write_text(yaml.safe_dump(pod))
+        wide = backend_of(pod_template=tmp_path / "wide-pod.yaml")
+        with pytest.raises(CapacityError, match=r"default: no node: no schedulable node holds the pod alone \(the "
+                                                r"largest holds 4000 m, 16384 MiB\)") as no_node:  # fmt: skip
+            wide.start_device(spec("wide", "vio"))
+        assert no_node.value.retry_after_s == 30.0
+        assert not namespace.list_namespaced_config_map(NAMESPACE, label_selector=objects.selector(
+            objects.device_labels(spec("wide").id))).items  # fmt: skip
+        wide.close()
+
         namespace.patch_node("a-edge-1", {"spec": {"unschedulable": True}})  # cordoned: its room is gone again
         wait_for(lambda: node_room() == 4000, 10, "the cordoned node no longer counted")
         assert "its schedulable nodes hold 4000 m" in str(refused("room5"))

@@ -378,17 +378,16 @@ def node_schedulable(node: dict, node_selector: dict[str, str], tolerations: lis
                if t.get("effect") in ("NoSchedule", "NoExecute"))  # fmt: skip
 
 
-def node_room(nodes: list[dict], node_selector: dict[str, str], tolerations: list[dict]) -> tuple[int, int, int]:
-    """What the nodes a pod may go on can hold in all: (CPU millicores, memory MiB, how many such nodes), their
-    allocatable summed (the kubelet's figure, net of what the node reserves for itself)."""
-    cpu_m = memory_mib = count = 0
+def node_sizes(nodes: list[dict], node_selector: dict[str, str], tolerations: list[dict]) -> list[tuple[int, int]]:
+    """The allocatable (CPU millicores, memory MiB) of each node a pod may go on (the kubelet's figures, net of what
+    the node reserves for itself)."""
+    out = []
     for node in nodes:
         if node_schedulable(node, node_selector, tolerations):
             allocatable = (node.get("status") or {}).get("allocatable") or {}
-            cpu_m += cpu_millicores(str(allocatable.get("cpu", "0")))
-            memory_mib += memory_mebibytes(str(allocatable.get("memory", "0")))
-            count += 1
-    return cpu_m, memory_mib, count
+            out.append((cpu_millicores(str(allocatable.get("cpu", "0"))),
+                        memory_mebibytes(str(allocatable.get("memory", "0")))))  # fmt: skip
+    return out
 
 
 def cpu_millicores(quantity: str) -> int:

@@ -16,8 +16,9 @@ leaves nothing behind. With several clusters (``ARCOORD_KUBERNETES__CLUSTERS``) 
 chooses one per device.
 
 Placement counts a cluster's room as the smaller of its configured capacity and what its nodes can hold: the
-watcher sums the allocatable CPU and memory of the Ready, schedulable nodes a pod of its tier may go on (labels and
-taints), so a device is refused (and asked to come again) before a pod is made that no node takes. Other
+watcher reads the allocatable CPU and memory of the Ready, schedulable nodes a pod of its tier may go on (labels and
+taints): their sum bounds the cluster, and one of them must hold the device's pod alone, so a device is refused
+(and asked to come again) before a pod is made that no node takes. Other
 workloads' requests on those nodes are not subtracted: the scheduler stays the last word. Without the right to list
 nodes (a Role without the chart's ClusterRole) the configured capacity alone counts, and the log says so once.
 """
@@ -220,8 +221,7 @@ class KubernetesBackend(Backend):
         self._clusters = {c.name: c for c in self._connect()}
         self._ledger = placement.Ledger()
         self._reachable: set[str] = set()
-        self._room: dict[str, placement.Capacity] = {}  # what each cluster's nodes hold, where they can be read
-        self._node_counts: dict[str, int] = {}
+        self._room: dict[str, placement.NodeRoom] = {}  # what each cluster's nodes hold, where they can be read
         self._nodes_unread: set[str] = set()  # clusters that refused to list their nodes (logged once)
         self._devices: dict[DeviceId, _Device] = {}
         self._spaces: dict[str, _Space] = {}
@@ -324,7 +324,6 @@ class KubernetesBackend(Backend):
                 raise OrchestratorError(f"cluster {cluster.name}: cannot list its nodes: {failure(exc)}") from None
             with self._lock:
                 self._room.pop(cluster.name, None)
-                self._node_counts.pop(cluster.name, None)
                 first = cluster.name not in self._nodes_unread
                 self._nodes_unread.add(cluster.name)
             if first:
@@ -333,18 +332,18 @@ class KubernetesBackend(Backend):
             return
         nodes = [cluster.api.sanitize_for_serialization(n) for n in listed.items]
         tier = self._tiers.get(cluster.kind)
-        cpu_m, memory_mib, count = objects.node_room(nodes, *objects.scheduling_of(self._pod_template, tier))
-        room = placement.Capacity(cpu_m, memory_mib)
+        room = placement.NodeRoom.of(objects.node_sizes(nodes, *objects.scheduling_of(self._pod_template, tier)))
         with self._lock:
             before = self._room.get(cluster.name)
             self._room[cluster.name] = room
-            self._node_counts[cluster.name] = count
             self._nodes_unread.discard(cluster.name)
-        for resource, value in (("cpu_millicores", cpu_m), ("memory_mebibytes", memory_mib), ("nodes", count)):
+        total = room.total
+        for resource, value in (("cpu_millicores", total.cpu_m), ("memory_mebibytes", total.memory_mib),
+                                ("nodes", room.count)):  # fmt: skip
             NODE_ROOM.labels(cluster.name, resource).set(value)
         if before != room:
-            log.info("cluster %s: %d schedulable nodes of its tier hold %d m CPU and %d MiB", cluster.name, count,
-                     cpu_m, memory_mib)  # fmt: skip
+            log.info("cluster %s: %d schedulable nodes of its tier hold %d m CPU and %d MiB", cluster.name, room.count,
+                     total.cpu_m, total.memory_mib)  # fmt: skip
 
     def _demand(self, spec: DeviceSpec) -> placement.Demand:
         budget = spec.latency_budget_ms or self._settings.default_latency_budget_ms
@@ -366,17 +365,18 @@ class KubernetesBackend(Backend):
         with self._lock:
             for cluster in self._clusters.values():
                 configured, room = cluster.plan.capacity, self._room.get(cluster.name)
+                total = None if room is None else room.total
                 used = self._ledger.usage(cluster.name)
                 unbounded = configured is UNBOUNDED
                 free = None
                 if room is not None or not unbounded:
-                    left = self._ledger.free(cluster.plan, placement.within(configured, room))
+                    left = self._ledger.free(cluster.plan, placement.within(configured, total))
                     free = (left.cpu_m, left.memory_mib)
                 out.append(ClusterView(
                     cluster.name, cluster.kind, cluster.plan.rtt_ms, cluster.name in self._reachable, used.devices,
                     self._ledger.globalmaps_on(cluster.name), used.cpu_m, used.memory_mib,
                     None if unbounded else (configured.cpu_m, configured.memory_mib, configured.max_devices),
-                    None if room is None else (room.cpu_m, room.memory_mib, self._node_counts[cluster.name]), free,
+                    None if room is None else (total.cpu_m, total.memory_mib, room.count), free,
                 ))  # fmt: skip
         return out
 

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from arcoord.orchestrator.backends.kubeobjects import node_room, node_schedulable, scheduling_of, tolerates
+from arcoord.orchestrator.backends.kubeobjects import node_schedulable, node_sizes, scheduling_of, tolerates
 
 EDGE = {"arcoord.io/tier": "edge"}
 
@@ -27,10 +27,9 @@ def test_only_ready_schedulable_matching_nodes_count():
         node("gpu-only", taints=[{"key": "gpu", "value": "yes", "effect": "NoSchedule"}]),
         node("prefers", cpu="1", memory="1Gi", taints=[{"key": "slow", "effect": "PreferNoSchedule"}]),
     ]
-    cpu_m, memory_mib, count = node_room(nodes, EDGE, [])
-    assert (cpu_m, memory_mib, count) == (3500 + 2000 + 1000, 15936 + 8192 + 1024, 3)
-    assert node_room(nodes, {}, [])[2] == 4  # no selector: the cloud node too
-    assert node_room([], EDGE, []) == (0, 0, 0)
+    assert node_sizes(nodes, EDGE, []) == [(3500, 15936), (2000, 8192), (1000, 1024)]
+    assert len(node_sizes(nodes, {}, [])) == 4  # no selector: the cloud node too
+    assert node_sizes([], EDGE, []) == []
     no_conditions = node("fresh")
     del no_conditions["status"]["conditions"]
     assert not node_schedulable(no_conditions, EDGE, [])  # a node not yet reported Ready takes no pod

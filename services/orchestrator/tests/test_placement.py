@@ -14,6 +14,7 @@ from arcoord.orchestrator.placement import (
     Demand,
     Kind,
     Ledger,
+    NodeRoom,
     PlacementError,
     demand_of,
     parse_clusters,
@@ -287,27 +288,43 @@ def test_what_the_nodes_hold_cuts_the_room_and_asks_to_come_again():
     edge, cloud = cluster("edge-a", cpu_m=10_000), cluster("cloud-b", "cloud", rtt_ms=40.0, cpu_m=10_000)
     ledger = Ledger()
     # The cloud's nodes hold 1.5 CPU now (the configured 10 do not matter): one device, then it is full.
-    room = {"cloud-b": Capacity(1500, 64_000)}
+    room = {"cloud-b": NodeRoom.of([(1000, 32_000), (500, 32_000)])}
+    assert room["cloud-b"].total == Capacity(1500, 64_000) and room["cloud-b"].count == 2
     assert place(demand(), [edge, cloud], ledger, room=room).cluster == "cloud-b"
     ledger.allocate("d1", cloud, demand())
     decision = place(demand(), [edge, cloud], ledger, room=room)
     assert decision.cluster == "edge-a" and "no cloud cluster can take it now" in decision.reason
     # With the edge's nodes gone too, the refusal says what the nodes hold and to come again.
-    room["edge-a"] = Capacity(0, 0)
+    room["edge-a"] = NodeRoom.of([])
     refused = place(demand(), [edge, cloud], ledger, room=room)
     assert refused.cluster is None and refused.retry_after_s == RETRY_AFTER_S
     assert refused.refusals == {
-        "edge-a": "full: 0 m CPU, 0 MiB free (its schedulable nodes hold 0 m, 0 MiB)",
+        "edge-a": "no node: no schedulable node holds the pod alone (it has none of its tier)",
         "cloud-b": "full: 500 m CPU, 9000 MiB free (its schedulable nodes hold 1500 m, 64000 MiB)",  # 10000 configured
     }
     # More nodes than configured: the configured capacity still caps the room.
-    assert place(demand(cpu_m=10_500), [edge], Ledger(), room={"edge-a": Capacity(64_000, 64_000)}).cluster is None
+    many = {"edge-a": NodeRoom.of([(64_000, 64_000)])}
+    assert place(demand(cpu_m=10_500), [edge], Ledger(), room=many).cluster is None
     # Without a figure for a cluster, its configured capacity alone counts.
     assert place(demand(cpu_m=9_000), [edge], Ledger(), room={}).cluster == "edge-a"
+
+
+def test_a_pod_must_fit_one_node_not_only_their_sum():
+    edge = cluster("edge-a", cpu_m=10_000)
+    room = {"edge-a": NodeRoom.of([(2000, 8192), (2000, 8192), (1000, 16_384)])}  # 5 CPU in all
+    assert room["edge-a"].sizes == ((2000, 8192), (1000, 16_384))
+    assert place(demand(cpu_m=2000, memory_mib=8000), [edge], Ledger(), room=room).cluster == "edge-a"
+    for too_big in (demand(cpu_m=3000, memory_mib=1000), demand(cpu_m=1500, memory_mib=9000)):  # no node has both
+        refused = place(too_big, [edge], Ledger(), room=room)
+        assert refused.cluster is None and refused.retry_after_s == RETRY_AFTER_S  # a bigger node may join
+        assert refused.refusals["edge-a"] == "no node: no schedulable node holds the pod alone (the largest holds " \
+                                             "2000 m, 8192 MiB)"
+    # Bigger than the configured capacity: never, whatever the nodes.
+    assert place(demand(cpu_m=12_000), [edge], Ledger(), room=room).retry_after_s is None
 
 
 def test_the_nodes_room_ranks_clusters_of_a_kind():
     big, small = cluster("cloud-a", "cloud", cpu_m=20_000), cluster("cloud-b", "cloud", cpu_m=10_000)
     assert place(demand(), [big, small], Ledger()).cluster == "cloud-a"  # most free CPU configured
-    nodes = {"cloud-a": Capacity(4_000, 64_000), "cloud-b": Capacity(8_000, 64_000)}
+    nodes = {"cloud-a": NodeRoom.of([(4_000, 64_000)]), "cloud-b": NodeRoom.of([(8_000, 64_000)])}
     assert place(demand(), [big, small], Ledger(), room=nodes).cluster == "cloud-b"  # most free on its nodes
