@@ -143,6 +143,14 @@ class OrchestratorSettings(TlsServerSettings):
         return self
 
     @model_validator(mode="after")
+    def _warm_pool_is_local(self) -> OrchestratorSettings:
+        # Said at start rather than ignored: an operator who asked for a pool would wait for pods none keeps warm.
+        if self.warm_pool and self.backend != "local":
+            raise ValueError(f"warm_pool is built for the local backend only: the {self.backend!r} backend starts each "
+                             "device's services when it registers (set ARCOORD_WARM_POOL=0)")  # fmt: skip
+        return self
+
+    @model_validator(mode="after")
     def _bus_pki(self) -> OrchestratorSettings:
         if self.bus_pki_dir is not None and not self.bus.tls:
             raise ValueError("bus_pki_dir is for a bus on TLS: set ARCOORD_BUS__TLS_CA, _TLS_CERT, _TLS_KEY too")

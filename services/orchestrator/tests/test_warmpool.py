@@ -30,6 +30,7 @@ from arcoord.common.telemetry import metric_values
 from arcoord.orchestrator.backends import DeviceSpec, VideoSpec, local, warmpool
 from arcoord.orchestrator.backends.base import ServiceState
 from arcoord.orchestrator.backends.localrecords import STORE_FILE, LocalRecords
+from arcoord.orchestrator.settings import OrchestratorSettings
 from arcoord.orchestrator.testing import wait_for
 
 pytestmark = pytest.mark.slow
@@ -355,3 +356,10 @@ def recorded_space_env(data_dir, space: str) -> dict[str, str]:
         if kind == "space" and record["spec"]["space"] == space:
             return record["services"][0]["env"]
     raise AssertionError(f"no record of space {space}")
+
+
+@pytest.mark.parametrize("backend", ["static", "kubernetes"])
+def test_a_pool_asked_of_a_backend_without_one_is_refused_at_start(backend):
+    with pytest.raises(ValueError, match=f"warm_pool is built for the local backend only: the '{backend}' backend"):
+        OrchestratorSettings(backend=backend, warm_pool=2, token_secret=secrets.token_hex(32),
+                             admin_token=secrets.token_hex(32))  # fmt: skip
