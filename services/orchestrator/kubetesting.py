@@ -216,12 +216,27 @@ class Kubelet:
         for node in self.nodes.values():
             self._register(node)
         self._thread.start()
+        for name in self.nodes:
+            self.wait_schedulable(name)
         return self
 
     def add(self, node: NodeSpec) -> None:
-        """A node joins the cluster (registered, then kept Ready with the others)."""
+        """A node joins the cluster (registered, then kept Ready with the others); returns once it takes pods."""
         self._register(node)
         self.nodes = {**self.nodes, node.name: node}
+        self.wait_schedulable(node.name)
+
+    def wait_schedulable(self, name: str, timeout_s: float = 30.0) -> None:
+        """Until the node controller has lifted the not-ready taint it puts on a new node (about 1.5 s here): the
+        node then takes pods, as an administrator would see it before using the cluster."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            taints = self.core.read_node(name).spec.taints or []
+            if not any(t.key.startswith("node.kubernetes.io/") for t in taints):
+                return
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"node {name} still tainted after {timeout_s:.0f} s: {[t.key for t in taints]}")
+            time.sleep(0.1)
 
     def remove(self, name: str) -> None:
         """A node leaves the cluster (no longer kept Ready; its Node object deleted)."""
