@@ -17,10 +17,10 @@ chooses one per device.
 
 Placement counts a cluster's room as the smaller of its configured capacity and what its nodes can hold: the
 watcher reads the allocatable CPU and memory of the Ready, schedulable nodes a pod of its tier may go on (labels and
-taints): their sum bounds the cluster, and one of them must hold the device's pod alone, so a device is refused
-(and asked to come again) before a pod is made that no node takes. Other
-workloads' requests on those nodes are not subtracted: the scheduler stays the last word. Without the right to list
-nodes (a Role without the chart's ClusterRole) the configured capacity alone counts, and the log says so once.
+taints); their sum bounds the cluster, and one of them must hold the device's pod alone, so a device is refused
+(and asked to come again) before a pod is made that no node takes. Other workloads' requests on those nodes are
+not subtracted: the scheduler stays the last word. Without the right to list nodes (a Role without the chart's
+ClusterRole) the configured capacity alone counts, and the log says so once.
 """
 
 from __future__ import annotations
