@@ -84,6 +84,27 @@ groups:
           summary: "{{ $labels.space }}/{{ $labels.device }}: corrupt access units"
           description: "More than one corrupt access unit every 10 s: each one costs frames until the next IDR."
 
+  - name: arcoord-capacity
+    rules:
+      # The kubernetes backend: registrations answered 503 for want of room, and clusters whose tier has no node
+      # that takes pods (every device placed there would be refused).
+      - alert: ArcoordDevicesRefused
+        expr: increase(arcoord_orchestrator_placements_total{kind="refused"}[10m]) > 0
+        labels:
+          severity: warning
+        annotations:
+          summary: "{{ $value | humanize }} device registrations refused by placement in 10 min"
+          description: "No cluster could take them (full, no node that holds the pod, unreachable, or over budget): GET /v1/clusters shows what each holds."
+
+      - alert: ArcoordClusterWithoutNodes
+        expr: arcoord_orchestrator_cluster_node_room{resource="nodes"} == 0
+        for: 5m
+        labels:
+          severity: critical
+        annotations:
+          summary: "cluster {{ $labels.cluster }} has no schedulable node of its tier"
+          description: "No Ready, uncordoned node matches its tier's selector and tolerations: devices placed there are refused."
+
   - name: arcoord-security
     rules:
       - alert: ArcoordDatagramsRejected

@@ -93,3 +93,41 @@ tests:
             exp_annotations:
               summary: "orbslam3-mono-inertial of demo/phone1 drops 50% of frames"
               description: "The engine is slower than the camera: more than 20 % of frames are replaced by newer ones before it takes them."
+
+  # Two refusals in the first minutes, then none: the alert fires, then clears once 10 min hold none.
+  - interval: 1m
+    input_series:
+      - series: 'arcoord_orchestrator_placements_total{kind="refused", job="arcoord-orchestrator"}'
+        values: '0 1 2 2 2 2 2 2 2 2 2 2 2 2 2 2 2'
+      - series: 'arcoord_orchestrator_placements_total{kind="edge", job="arcoord-orchestrator"}'
+        values: '0+5x16'
+    alert_rule_test:
+      - eval_time: 3m
+        alertname: ArcoordDevicesRefused
+        exp_alerts:
+          - exp_labels: {severity: warning, kind: refused, job: arcoord-orchestrator}
+            exp_annotations:
+              summary: "2 device registrations refused by placement in 10 min"
+              description: "No cluster could take them (full, no node that holds the pod, unreachable, or over budget): GET /v1/clusters shows what each holds."
+      - eval_time: 16m
+        alertname: ArcoordDevicesRefused
+        exp_alerts: []
+
+  # The edge cluster's only node cordoned at minute 2; the cloud keeps its nodes.
+  - interval: 1m
+    input_series:
+      - series: 'arcoord_orchestrator_cluster_node_room{cluster="edge-a", resource="nodes"}'
+        values: '1 1 0 0 0 0 0 0 0 0'
+      - series: 'arcoord_orchestrator_cluster_node_room{cluster="cloud-b", resource="nodes"}'
+        values: '3 3 3 3 3 3 3 3 3 3'
+    alert_rule_test:
+      - eval_time: 4m
+        alertname: ArcoordClusterWithoutNodes
+        exp_alerts: []
+      - eval_time: 8m
+        alertname: ArcoordClusterWithoutNodes
+        exp_alerts:
+          - exp_labels: {severity: critical, cluster: edge-a, resource: nodes}
+            exp_annotations:
+              summary: "cluster edge-a has no schedulable node of its tier"
+              description: "No Ready, uncordoned node matches its tier's selector and tolerations: devices placed there are refused."
