@@ -317,7 +317,13 @@ class KubernetesBackend(Backend):
         from kubernetes.client import ApiException
 
         try:
-            listed = cluster.core.list_node(resource_version="0")  # from the API server's cache, not etcd
+            # From the API server's cache, not etcd; read as plain JSON, which the client's models take about ten
+            # times as long to build (a thousand nodes every watch pass).
+            listed = cluster.core.list_node(resource_version="0", _preload_content=False)
+            try:
+                nodes = json.loads(listed.data)["items"]
+            finally:
+                listed.release_conn()  # a response read unpreloaded keeps its connection until told
         except ApiException as exc:
             if exc.status != 403:
                 API_ERRORS.labels("list_nodes").inc()
@@ -330,7 +336,9 @@ class KubernetesBackend(Backend):
                 log.warning("cluster %s: may not list its nodes (%s): placement counts its configured capacity "
                             "only (the chart's ClusterRole grants it)", cluster.name, failure(exc))  # fmt: skip
             return
-        nodes = [cluster.api.sanitize_for_serialization(n) for n in listed.items]
+        except (ValueError, KeyError, TypeError) as exc:
+            API_ERRORS.labels("list_nodes").inc()
+            raise OrchestratorError(f"cluster {cluster.name}: its node list is not JSON: {exc!r}") from None
         tier = self._tiers.get(cluster.kind)
         room = placement.NodeRoom.of(objects.node_sizes(nodes, *objects.scheduling_of(self._pod_template, tier)))
         with self._lock:
