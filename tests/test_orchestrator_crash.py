@@ -18,7 +18,6 @@ import sys
 import threading
 
 import httpx
-import psutil
 import pytest
 
 from arcoord.common.bus import open_router
@@ -27,6 +26,7 @@ from arcoord.common.net import free_port
 from arcoord.device.sdk.client import ConnectionFailed, DeviceClient
 from arcoord.device.simulator.streamer import stream_sequence
 from arcoord.orchestrator.testing import ADMIN_TOKEN, wait_for
+from arcoord.orchestrator.testing import pid_alive as alive
 
 pytestmark = pytest.mark.slow
 
@@ -41,12 +41,6 @@ def longest_run(values: list[bool], value: bool) -> int:
         longest = max(longest, current)
     return longest
 
-
-def alive(pid: int) -> bool:
-    try:
-        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
-    except psutil.NoSuchProcess:
-        return False
 
 
 def spawn(module: str, env: dict[str, str], log_path) -> subprocess.Popen:

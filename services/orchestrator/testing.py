@@ -13,6 +13,8 @@ import secrets
 import time
 from collections.abc import Iterator
 
+import psutil
+
 from arcoord.common.bus import client_settings, open_router
 from arcoord.common.control import ControlServer
 from arcoord.common.net import free_port
@@ -21,6 +23,14 @@ from arcoord.orchestrator.service import OrchestratorRunner
 from arcoord.orchestrator.settings import OrchestratorSettings
 
 ADMIN_TOKEN = secrets.token_hex(32)  # random per test run: the orchestrator refuses weak or published tokens
+
+
+def pid_alive(pid: int) -> bool:
+    """Whether ``pid`` is a running process (a zombie, ended but not reaped, is not)."""
+    try:
+        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+    except psutil.NoSuchProcess:
+        return False
 
 
 def wait_for(predicate, timeout_s: float = 20.0, what: str = "condition"):

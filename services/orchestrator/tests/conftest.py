@@ -14,6 +14,7 @@ import pytest
 from arcoord.orchestrator.backends import Backend, create_backend
 from arcoord.orchestrator.service import OrchestratorRunner
 from arcoord.orchestrator.settings import OrchestratorSettings
+from arcoord.orchestrator.testing import pid_alive
 
 TOKEN_SECRET = secrets.token_hex(32)
 
@@ -43,12 +44,6 @@ def make_settings(router_endpoint: str, tmp_path: Path) -> Callable[..., Orchest
 
     return make
 
-
-def _alive(pid: int) -> bool:
-    try:
-        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
-    except psutil.NoSuchProcess:
-        return False
 
 
 def children_of_this_process() -> list[psutil.Process]:
@@ -147,11 +142,11 @@ def registration() -> Callable[..., dict]:
 @pytest.fixture
 def alive() -> Callable[[int], bool]:
     """Whether a pid is a running (not zombie) process."""
-    return _alive
+    return pid_alive
 
 
 def assert_no_children_left(before: set[int]) -> None:
-    left = [p for p in children_of_this_process() if p.pid not in before and _alive(p.pid)]
+    left = [p for p in children_of_this_process() if p.pid not in before and pid_alive(p.pid)]
     for p in left:
         p.kill()
     assert not left, f"child processes left running: {[(p.pid, p.cmdline()) for p in left]}"

@@ -13,12 +13,12 @@ import sys
 import time
 
 import httpx
-import psutil
 import pytest
 
 from arcoord.common.control import ControlError, stats, wait_healthy
 from arcoord.common.net import free_port
 from arcoord.orchestrator.testing import ADMIN_TOKEN, wait_for
+from arcoord.orchestrator.testing import pid_alive as alive
 
 pytestmark = pytest.mark.slow
 
@@ -48,12 +48,6 @@ def start(env: dict[str, str], log) -> tuple[subprocess.Popen, httpx.Client]:
     wait_for(healthy, 30, "the orchestrator healthy")
     return process, http
 
-
-def alive(pid: int) -> bool:
-    try:
-        return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
-    except psutil.NoSuchProcess:
-        return False
 
 
 def test_a_successor_takes_over_the_devices_of_a_killed_orchestrator(router_endpoint, registration, tmp_path):
