@@ -314,16 +314,20 @@ def run_soak(args) -> int:
                         if rss is not None:
                             memory.setdefault(name, []).append((now - started, rss))
                     with stack.client() as client:
-                        status = client.get(f"/v1/spaces/{SPACE}").json().get("status") or {}
+                        space = client.get(f"/v1/spaces/{SPACE}").json()
+                        status = space.get("status") or {}
                         held.append((now - started, {k: status.get(k) for k in GLOBALMAP_COUNTS}
                                      | {"maps": len(status.get("maps") or ())}))  # fmt: skip
+                        services = [(SPACE, space.get("globalmap") or {})]
                         for device in replies:
                             detail = client.get(f"/v1/devices/{SPACE}/{device}").json()
-                            for service in detail.get("services", []):
-                                for key, value in ((service.get("stats") or {}).get("values") or {}).items():
-                                    if "queue" in key and "_created" not in key:  # a counter's creation time
-                                        name = f"{device}/{service['name']}:{key}"
-                                        queues[name] = max(queues.get(name, 0.0), value)
+                            services += [(device, service) for service in detail.get("services", [])]
+                        for owner, service in services:
+                            for key, value in ((service.get("stats") or {}).get("values") or {}).items():
+                                # the queues, and what they dropped (not a counter's creation time)
+                                if ("queue" in key or "dropped" in key) and "_created" not in key:
+                                    name = f"{owner}/{service['name']}:{key}"
+                                    queues[name] = max(queues.get(name, 0.0), value)
                     elapsed_min = (now - started) / 60.0
                     console.print(f"soak: {elapsed_min:.1f} of {args.minutes:g} min; hostile sent "
                                   f"{sum(hostile.sent.values()):,}")  # fmt: skip

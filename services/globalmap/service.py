@@ -55,6 +55,9 @@ from arcoord.globalmap.store import (
 log = logging.getLogger(__name__)
 
 SERVICE = "globalmap"
+# Keyframes waiting for the worker, newest kept: 8 s of three vio devices (8 keyframes a second). A
+# longer backlog is stale by the time it is matched, and held its bytes (55 KB a keyframe) for nothing.
+QUEUE_SIZE = 64
 TRIM_INTERVAL_S = 10.0  # how often freed native memory is given back (a trim of a settled heap takes ms)
 _S = ("space",)
 KEYFRAMES = Counter("arcoord_globalmap_keyframes_total", "Keyframes received", ("space", "device", "engine"))
@@ -194,7 +197,7 @@ class GlobalMapModule:
     """The global map of ``settings.space`` on ``session``; ``close()`` stops it (after a last save)."""
 
     def __init__(self, session: zenoh.Session, settings: GlobalMapSettings, space_settings: SpaceSettings | None = None,
-                 tick_s: float = 0.1, queue_size: int = 256, save_interval_s: float = 0.5):  # fmt: skip
+                 tick_s: float = 0.1, queue_size: int = QUEUE_SIZE, save_interval_s: float = 0.5):  # fmt: skip
         self.session = session
         self.settings = settings
         self.space = settings.space
@@ -245,10 +248,12 @@ class GlobalMapModule:
         except (KeyExprError, IndexError):
             self._reject("bad_key", f"not a keyframe key: {sample.key_expr}")
             return
+        payload = sample.payload.to_bytes()
+        message = bus_pb2.Keyframe()
         try:
-            message = parse(bus_pb2.Keyframe, sample)
-        except BusError as exc:
-            self._reject("bad_keyframe", str(exc))
+            message.ParseFromString(payload)
+        except Exception as exc:  # protobuf raises DecodeError, or others on truncated input
+            self._reject("bad_keyframe", f"{sample.key_expr}: not a Keyframe ({type(exc).__name__})")
             return
         for what, said, keyed in (("space", message.header.space, space), ("device", message.header.device, device),
                                   ("engine", message.engine, engine)):  # fmt: skip
@@ -258,8 +263,9 @@ class GlobalMapModule:
         KEYFRAMES.labels(space=self.space, device=device, engine=engine).inc()
         if len(self._keyframes) == self._keyframes.maxlen:
             KEYFRAMES_DROPPED.labels(space=self.space).inc()
-        # converted by the worker, and only as far as the map needs: a keyframe dropped here costs nothing more
-        self._keyframes.append((device, engine, message))
+        # queued as its bytes (a parsed keyframe holds half as much again, in many small blocks) and parsed again
+        # by the worker, which converts only as far as the map needs: a keyframe dropped here costs nothing more
+        self._keyframes.append((device, engine, payload))
         self._wake.set()
 
     def _on_pose(self, sample: zenoh.Sample) -> None:
@@ -389,8 +395,9 @@ class GlobalMapModule:
             self.map.add_engine_pose(device, engine, epoch, frame_seq, T, metric, gravity, now_s, link)
 
     def _take_keyframe(self) -> None:
-        device, engine, message = self._keyframes.popleft()
+        device, engine, payload = self._keyframes.popleft()
         started = time.perf_counter()
+        message = bus_pb2.Keyframe.FromString(payload)  # parsed once already, in the callback
         what = f"{device}/{engine}/{message.map_epoch} keyframe {message.keyframe_id}"
         try:
             keyframe = pending_keyframe_of(message)
