@@ -69,6 +69,28 @@ zenoh:
     requests: {cpu: 100m, memory: 64Mi}
     limits: {cpu: "1", memory: 256Mi}
 
+# The authenticated bus (arcoord.common.busacl): mutual TLS on every Zenoh link and on gRPC control, and access rules
+# so that each service may put, subscribe and query only its own keys. The shared router knows roles (the gateway,
+# the orchestrator, the tenants' routers); each device's pod and each space's global map pod holds a router of its
+# own, ruled for that one tenant and linked up to the shared router, whose certificates the orchestrator issues from
+# the bus's CA when it creates the pod (a Secret owned with the pod). Every container mounts the CA's certificate
+# and its own certificate and key only; the orchestrator alone holds the CA's key.
+bus:
+  tls:
+    enabled: true
+    # A Secret of the bus's CA and the static roles' certificates (keys ca.pem, ca.key, router.pem, router.key,
+    # gateway.pem, gateway.key, orchestrator.pem, orchestrator.key; the router's names must cover its Service
+    # <release>-arcoord-zenoh), e.g. to share one CA between the clusters whose routers link (zenoh.connect).
+    # Empty: the chart generates a CA and those certificates once and keeps them across upgrades (delete the
+    # Secret <release>-arcoord-bus and upgrade to issue new ones).
+    existingSecret: ""
+  # The router in each tenant's pod: what it requests; it listens on the pod's loopback only.
+  router:
+    port: 7447
+    resources:
+      requests: {cpu: 50m, memory: 64Mi}
+      limits: {cpu: 500m, memory: 256Mi}
+
 # TLS at the edges: the name of a kubernetes.io/tls Secret (keys tls.crt, tls.key) in the release's namespace whose
 # certificate covers gateway.publicHost and the orchestrator's address. Set: the gateway's WebSocket serves wss://
 # and the orchestrator's API https:// with it, and devices are told wss:// URLs. Empty: both plain (gateway.wsScheme

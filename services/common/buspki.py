@@ -118,18 +118,15 @@ class BusCA:
         """The CA's certificate and key written to ``folder`` (the key readable by its owner only)."""
         folder = Path(folder)
         folder.mkdir(parents=True, exist_ok=True)
-        (folder / self.CERT_FILE).write_bytes(self.cert.public_bytes(serialization.Encoding.PEM))
+        (folder / self.CERT_FILE).write_bytes(self.cert_pem)
         _write_private(folder / self.KEY_FILE, _key_pem(self.key))
         return folder / self.CERT_FILE
 
-    def issue(
-        self, folder: Path | str, common_name: str, hosts: tuple[str, ...] = LOOPBACK_HOSTS,
-        validity_days: int = CERT_VALIDITY_DAYS,
-    ) -> Identity:  # fmt: skip
-        """A certificate for ``common_name``, valid as server and client for ``hosts`` (its names and
-        addresses, checked by whoever connects to it), written with its key and the CA's certificate."""
-        folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
+    def issue_pem(
+        self, common_name: str, hosts: tuple[str, ...] = LOOPBACK_HOSTS, validity_days: int = CERT_VALIDITY_DAYS,
+    ) -> tuple[bytes, bytes]:  # fmt: skip
+        """(certificate, key) PEM of a new certificate for ``common_name``, valid as server and client for ``hosts``
+        (its names and addresses, checked by whoever connects to it)."""
         key = ec.generate_private_key(ec.SECP256R1())
         now = datetime.datetime.now(datetime.timezone.utc)
         cert = (
@@ -149,14 +146,28 @@ class BusCA:
             .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(self.key.public_key()), critical=False)
             .sign(self.key, hashes.SHA256())
         )
-        ca_path, ca_pem = folder / self.CERT_FILE, self.cert.public_bytes(serialization.Encoding.PEM)
-        if ca_path.exists() and ca_path.read_bytes() != ca_pem:
+        return cert.public_bytes(serialization.Encoding.PEM), _key_pem(key)
+
+    @property
+    def cert_pem(self) -> bytes:
+        return self.cert.public_bytes(serialization.Encoding.PEM)
+
+    def issue(
+        self, folder: Path | str, common_name: str, hosts: tuple[str, ...] = LOOPBACK_HOSTS,
+        validity_days: int = CERT_VALIDITY_DAYS,
+    ) -> Identity:  # fmt: skip
+        """``issue_pem``'s certificate and key written to ``folder`` beside the CA's certificate."""
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        cert_pem, key_pem = self.issue_pem(common_name, hosts, validity_days)
+        ca_path = folder / self.CERT_FILE
+        if ca_path.exists() and ca_path.read_bytes() != self.cert_pem:
             # the certificates beside it would be checked against the wrong CA, and refused
             raise BusError(f"{ca_path} is another CA's certificate: issue into a folder of this CA's own")
-        ca_path.write_bytes(ca_pem)
+        ca_path.write_bytes(self.cert_pem)
         cert_path, key_path = folder / f"{common_name}.pem", folder / f"{common_name}.key"
-        cert_path.write_bytes(cert.public_bytes(serialization.Encoding.PEM))
-        _write_private(key_path, _key_pem(key))
+        cert_path.write_bytes(cert_pem)
+        _write_private(key_path, key_pem)
         return Identity(ca_path, cert_path, key_path)
 
 

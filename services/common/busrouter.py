@@ -22,13 +22,18 @@ if TYPE_CHECKING:
     from arcoord.common.settings import BusSettings
 
 
-def write_router_config(path: Path | str, bus: BusSettings, access_control: dict) -> Path:
-    """The configuration of a router for ``bus`` (mode router) with ``access_control``, written to ``path``."""
+def router_config(bus: BusSettings, access_control: dict) -> dict:
+    """The whole Zenoh configuration of a router for ``bus`` (mode router) with ``access_control``."""
     from arcoord.common.bus import config_entries, nested  # here: the router's own process needs only zenoh (-22 MB)
     if bus.mode != "router":
         raise ValueError(f"a router's settings, not a {bus.mode}'s")
+    return nested(config_entries(bus, {"access_control": access_control}))
+
+
+def write_router_config(path: Path | str, bus: BusSettings, access_control: dict) -> Path:
+    """``router_config`` written to ``path``."""
     path = Path(path)
-    path.write_text(json.dumps(nested(config_entries(bus, {"access_control": access_control})), indent=2))
+    path.write_text(json.dumps(router_config(bus, access_control), indent=2))
     return path
 
 

@@ -44,12 +44,15 @@ def _pem(path: str) -> bytes:
     return Path(path).read_bytes()
 
 
-def channel(address: str, tls: BusSettings | None = None) -> grpc.Channel:
-    """A channel to a control server: mutual TLS with ``tls``'s certificate when it has one, else plain."""
+def channel(address: str, tls: BusSettings | None = None, tls_name: str = "") -> grpc.Channel:
+    """A channel to a control server: mutual TLS with ``tls``'s certificate when it has one, else plain.
+    ``tls_name``: the name the server's certificate must hold, where it is not ``address``'s host (a pod's
+    certificate is issued before the pod has an address)."""
     if tls is None or not tls.tls:
         return grpc.insecure_channel(address)
     credentials = grpc.ssl_channel_credentials(_pem(tls.tls_ca), _pem(tls.tls_key), _pem(tls.tls_cert))
-    return grpc.secure_channel(address, credentials)
+    options = [("grpc.ssl_target_name_override", tls_name)] if tls_name else None
+    return grpc.secure_channel(address, credentials, options=options)
 
 
 class _Callers(grpc.ServerInterceptor):
@@ -222,9 +225,9 @@ def wait_healthy(
 
 
 def configure(
-    address: str, params: dict[str, str], timeout_s: float = 5.0, tls: BusSettings | None = None
+    address: str, params: dict[str, str], timeout_s: float = 5.0, tls: BusSettings | None = None, tls_name: str = ""
 ) -> control_pb2.ConfigureReply:
-    with channel(address, tls) as open_channel:
+    with channel(address, tls, tls_name) as open_channel:
         return control_pb2_grpc.ControlStub(open_channel).Configure(
             control_pb2.ConfigureRequest(params=params), timeout=timeout_s
         )
@@ -237,6 +240,8 @@ def assign(
         return control_pb2_grpc.ControlStub(open_channel).Assign(control_pb2.AssignRequest(env=env), timeout=timeout_s)
 
 
-def stats(address: str, timeout_s: float = 5.0, tls: BusSettings | None = None) -> control_pb2.StatsReply:
-    with channel(address, tls) as open_channel:
+def stats(
+    address: str, timeout_s: float = 5.0, tls: BusSettings | None = None, tls_name: str = ""
+) -> control_pb2.StatsReply:
+    with channel(address, tls, tls_name) as open_channel:
         return control_pb2_grpc.ControlStub(open_channel).Stats(control_pb2.StatsRequest(), timeout=timeout_s)

@@ -26,23 +26,26 @@ class AnchorRefusedError(OrchestratorError):
         self.op = op
 
 
-def space_status(address: str, timeout_s: float = STATUS_TIMEOUT_S, tls=None) -> control_pb2.SpaceStatus:
-    """``tls``: the orchestrator's ``BusSettings`` (``arcoord.common.control.channel``); None: plain."""
-    with channel(address, tls) as open_channel:
+def space_status(
+    address: str, timeout_s: float = STATUS_TIMEOUT_S, tls=None, tls_name: str = ""
+) -> control_pb2.SpaceStatus:
+    """``tls``: the orchestrator's ``BusSettings``, ``tls_name`` the name the global map's certificate holds
+    (``arcoord.common.control.channel``); no ``tls``: plain."""
+    with channel(address, tls, tls_name) as open_channel:
         return control_pb2_grpc.GlobalMapStub(open_channel).Status(control_pb2.SpaceStatusRequest(), timeout=timeout_s)
 
 
 def anchors(
-    address: str, request: bus_pb2.AnchorRequest, timeout_s: float = CALL_TIMEOUT_S, tls=None
+    address: str, request: bus_pb2.AnchorRequest, timeout_s: float = CALL_TIMEOUT_S, tls=None, tls_name: str = ""
 ) -> bus_pb2.AnchorReply:
-    with channel(address, tls) as open_channel:
+    with channel(address, tls, tls_name) as open_channel:
         return control_pb2_grpc.GlobalMapStub(open_channel).Anchors(request, timeout=timeout_s)
 
 
 def forget_device(
-    address: str, device: str, timeout_s: float = CALL_TIMEOUT_S, tls=None
+    address: str, device: str, timeout_s: float = CALL_TIMEOUT_S, tls=None, tls_name: str = ""
 ) -> control_pb2.ForgetDeviceReply:
-    with channel(address, tls) as open_channel:
+    with channel(address, tls, tls_name) as open_channel:
         return control_pb2_grpc.GlobalMapStub(open_channel).ForgetDevice(
             control_pb2.ForgetDeviceRequest(device=device), timeout=timeout_s
         )

@@ -187,6 +187,11 @@ class Demand:
     engines: tuple[str, ...] = ()
 
 
+# Containers a pipeline pod may hold beside its services, counted when its template has them: the device's own
+# bus router (an authenticated bus).
+BESIDE_SERVICES = ("router",)
+
+
 def demand_of(
     space: str,
     engines: Sequence[str],
@@ -203,6 +208,7 @@ def demand_of(
         raise PlacementError(f"the latency budget must be a positive number of milliseconds, not {budget_ms!r}")
     engines = tuple(engines)
     containers = ["decoder", *(f"engine:{e}" for e in engines), "selector"]
+    containers += [c for c in BESIDE_SERVICES if c in resources]
     missing = [c for c in containers if c not in resources]
     if missing:
         raise PlacementError(f"no resource requests for {', '.join(missing)} (known: {', '.join(resources)})")

@@ -347,7 +347,8 @@ class DeviceRegistry:
         if handle.globalmap.state is not ServiceState.SERVING:
             return f"not serving ({handle.globalmap.state.value})"
         try:
-            return mapclient.space_status(handle.globalmap.grpc, tls=self._settings.bus)
+            return mapclient.space_status(handle.globalmap.grpc, tls=self._settings.bus,
+                                            tls_name=handle.globalmap.tls_name)
         except grpc.RpcError as exc:
             return f"status failed: {mapclient.rpc_failure(exc)}"
 
@@ -357,10 +358,11 @@ class DeviceRegistry:
         with self._lock:
             if space not in self._spaces:
                 raise UnknownSpaceError(f"no space {space}")
-        address = self._serving_globalmap(space)
+        globalmap = self._serving_globalmap(space)
+        address = globalmap.grpc
         request.space, request.device = space, ""
         try:
-            reply = mapclient.anchors(address, request, tls=self._settings.bus)
+            reply = mapclient.anchors(address, request, tls=self._settings.bus, tls_name=globalmap.tls_name)
         except grpc.RpcError as exc:
             raise GlobalMapUnavailableError(
                 f"space {space}: its global map ({address}) did not answer Anchors: {mapclient.rpc_failure(exc)}"
@@ -370,14 +372,14 @@ class DeviceRegistry:
             raise AnchorRefusedError(reply.status, request.op, f"space {space}: {reply.message or name.lower()}")
         return reply
 
-    def _serving_globalmap(self, space: str) -> str:
+    def _serving_globalmap(self, space: str) -> ServiceStatus:
         try:
             globalmap: ServiceStatus = self.backend.space_status(space).globalmap
         except UnknownSpaceError:
             raise GlobalMapUnavailableError(f"space {space}: its global map is not running") from None
         if globalmap.state is not ServiceState.SERVING:
             raise GlobalMapUnavailableError(f"space {space}: its global map is {globalmap.state.value}, not serving")
-        return globalmap.grpc
+        return globalmap
 
     # -- devices -------------------------------------------------------------------------------------
 
@@ -517,8 +519,9 @@ class DeviceRegistry:
 
     def _forget(self, device_id: DeviceId) -> Forgotten:
         try:
-            address = self._serving_globalmap(device_id.space)
-            reply = mapclient.forget_device(address, device_id.device, tls=self._settings.bus)
+            globalmap = self._serving_globalmap(device_id.space)
+            reply = mapclient.forget_device(globalmap.grpc, device_id.device, tls=self._settings.bus,
+                                            tls_name=globalmap.tls_name)  # fmt: skip
         except GlobalMapUnavailableError as exc:
             failure = str(exc)
         except grpc.RpcError as exc:
@@ -593,7 +596,8 @@ class DeviceRegistry:
                 out[service.name] = f"not serving ({service.state.value})"
                 continue
             try:
-                out[service.name] = stats(service.grpc, timeout_s=2.0, tls=self._settings.bus)
+                out[service.name] = stats(service.grpc, timeout_s=2.0, tls=self._settings.bus,
+                                          tls_name=service.tls_name)  # fmt: skip
             except grpc.RpcError as exc:  # one unreachable service must not hide the others
                 out[service.name] = f"stats failed: {exc.code().name}"
         return out
@@ -605,7 +609,7 @@ class DeviceRegistry:
         if target.state is not ServiceState.SERVING:
             raise ServiceNotServingError(f"{device_id}: {service} is {target.state.value}, not serving")
         try:
-            return configure(target.grpc, params, tls=self._settings.bus)
+            return configure(target.grpc, params, tls=self._settings.bus, tls_name=target.tls_name)
         except grpc.RpcError as exc:
             raise ControlError(f"{device_id}: {service} ({target.grpc}) Configure failed: {exc.code().name}") from None
 

@@ -9,6 +9,7 @@ import json
 import os
 import re
 import secrets
+import time
 from pathlib import Path
 
 import helm_python as helm
@@ -103,7 +104,8 @@ def test_rendered_manifests_validate(chart_render):
             "ClusterRoleBinding",
             "Role",
             "RoleBinding",
-            "Secret",
+            "Secret",  # the tokens and store key
+            "Secret",  # the bus's CA and the chart's own roles' certificates
             "Service",
             "Service",
             "Service",
@@ -134,6 +136,7 @@ def test_variants_validate(chart_render):
             "cloud": {"nodeSelector": {"arcoord.io/tier": "cloud"}, "tolerations": []},
         },
         "secrets": {"existingSecret": "my-arcoord"},
+        "bus": {"tls": {"existingSecret": "my-arcoord-bus"}},
         "gateway": {"replicas": 2, "service": {"type": "NodePort"}},
     }
     docs = manifests(chart_render, values)
@@ -210,7 +213,8 @@ def test_orchestrator_may_manage_pods_in_its_namespace(chart_render):
     verbs = {resource: set(rule["verbs"]) for rule in role["rules"] for resource in rule["resources"]}
     assert verbs == {"pods": {"create", "delete", "get", "list"},
                      "configmaps": {"create", "delete", "get", "list", "patch"},
-                     "persistentvolumeclaims": {"create", "delete"}}  # fmt: skip
+                     "persistentvolumeclaims": {"create", "delete"},
+                     "secrets": {"create"}}  # fmt: skip (each pod's bus certificates: created, never read)
     binding = by_kind(docs, "RoleBinding")["ar-arcoord-orchestrator"]
     assert binding["roleRef"]["name"] == role["metadata"]["name"]
     assert binding["subjects"] == [{"kind": "ServiceAccount", "name": "ar-arcoord-orchestrator", "namespace": "arns"}]
@@ -243,11 +247,11 @@ def test_prometheus_annotations(chart_render):
         template = workloads[name]
         annotations = template["metadata"]["annotations"]
         assert annotations["prometheus.io/scrape"] == "true"
-        ports = {p["containerPort"] for c in template["spec"]["containers"] for p in c["ports"]}
+        ports = {p["containerPort"] for c in template["spec"]["containers"] for p in c.get("ports", ())}
         assert int(annotations["prometheus.io/port"]) in ports
     pod = pipeline_pod(docs)
     assert pod["metadata"]["annotations"]["prometheus.io/scrape"] == "true"
-    for container in pod["spec"]["containers"]:
+    for container in [c for c in pod["spec"]["containers"] if c["name"] != "router"]:  # the bus's, not a service
         env = {e["name"]: e.get("value") for e in container["env"]}
         metrics = [p for p in container["ports"] if p["name"].startswith("metrics-")]
         assert [p["containerPort"] for p in metrics] == [int(env["ARCOORD_METRICS_PORT"])], container["name"]
@@ -259,7 +263,7 @@ def test_the_global_map_pod_of_a_space(chart_render):
     vocabulary the image's. Without persistent storage there is no claim template, and the store is an emptyDir."""
     docs = manifests(chart_render)
     pod = globalmap_pod(docs)
-    [container] = pod["spec"]["containers"]
+    [container] = [c for c in pod["spec"]["containers"] if c["name"] != "router"]
     env = {e["name"]: e for e in container["env"]}
     assert {env[n]["value"] for n in ("ARCOORD_SPACE", "ARCOORD_MAX_ANCHORS", "ARCOORD_ANCHOR_TTL_S")} == {""}
     assert "ARCOORD_DEVICE" not in env
@@ -351,6 +355,7 @@ def test_pipeline_pod_runs_the_vio_engine(chart_render):
     docs = manifests(chart_render)
     containers = {c["name"]: c for c in pipeline_pod(docs)["spec"]["containers"]}
     assert list(containers) == [
+        "router",  # the device's own router on the authenticated bus (bus.tls)
         "decoder",
         "engine-orbslam3-mono-inertial",
         "engine-orbslam3-mono",
@@ -364,7 +369,11 @@ def test_pipeline_pod_runs_the_vio_engine(chart_render):
     assert env["ARCOORD_ENGINE"] == "vio" and "ARCOORD_VOCABULARY" not in env
     assert (env["ARCOORD_GRPC_PORT"], env["ARCOORD_METRICS_PORT"]) == ("7812", "9112")
     assert {p["containerPort"] for p in vio["ports"]} == {7812, 9112}
-    assert vio["startupProbe"]["grpc"]["port"] == vio["readinessProbe"]["grpc"]["port"] == 7812  # Kubernetes 1.24+
+    # the image's health check, which presents the engine's bus certificate (Kubernetes' gRPC probe cannot)
+    assert vio["startupProbe"]["exec"] == vio["readinessProbe"]["exec"]
+    plain = {c["name"]: c for c in pipeline_pod(manifests(chart_render, {"bus": {"tls": {"enabled": False}}}))[
+        "spec"]["containers"]}["engine-vio"]  # fmt: skip
+    assert plain["startupProbe"]["grpc"]["port"] == plain["readinessProbe"]["grpc"]["port"] == 7812  # 1.24+
     assert vio["resources"] == {"requests": {"cpu": "500m", "memory": "512Mi"}, "limits": {"cpu": "1", "memory": "1Gi"}}
     selector = {e["name"]: e.get("value") for e in containers["selector"]["env"]}
     assert selector["ARCOORD_ENGINES"] == ""  # the orchestrator fills in the device's engines
@@ -391,7 +400,7 @@ def test_the_direct_engine_is_available_but_no_default(chart_render, deploy):
     assert env["ARCOORD_ENGINE"] == "direct" and "ARCOORD_VOCABULARY" not in env
     assert (env["ARCOORD_GRPC_PORT"], env["ARCOORD_METRICS_PORT"]) == ("7813", "9113")
     assert {p["containerPort"] for p in direct["ports"]} == {7813, 9113}
-    assert direct["startupProbe"]["grpc"]["port"] == direct["readinessProbe"]["grpc"]["port"] == 7813
+    assert direct["startupProbe"]["exec"] == direct["readinessProbe"]["exec"]
     orchestrator = {e["name"]: e.get("value") for e in pods(docs)["orchestrator"]["containers"][0]["env"]}
     default = orchestrator.get("ARCOORD_DEFAULT_ENGINES", OrchestratorSettings.model_fields["default_engines"].default)
     assert "direct" not in engines_of(default), default
@@ -453,6 +462,11 @@ def test_environment_names_are_settings_fields(chart_render):
     }
     for container in specs["pipeline"]["containers"]:
         containers[container["name"].split("-")[0]] = container
+    # the routers' env is the orchestrator's to read (kubeobjects.router_endpoints), for their router.json
+    for spec in (specs["pipeline"], specs["globalmap"]):
+        router = containers.pop("router", None) or next(c for c in spec["containers"] if c["name"] == "router")
+        assert {e["name"] for e in router["env"]} == {"ARCOORD_BUS__LISTEN", "ARCOORD_BUS__CONNECT"}
+    containers["globalmap"] = next(c for c in specs["globalmap"]["containers"] if c["name"] == "globalmap")
     problems = []
     for component, container in containers.items():
         fields = _settings_fields(component)
@@ -463,9 +477,11 @@ def test_environment_names_are_settings_fields(chart_render):
 
 
 def test_zenoh_router_config_equals_the_compose_one(chart_render, repo):
+    """On a plain bus (deploy/zenoh/router.json5 is compose's plain router; its authenticated one is written by
+    `arcoord bus-pki`, and the chart's is tested below)."""
     import zenoh
 
-    docs = manifests(chart_render)
+    docs = manifests(chart_render, {"bus": {"tls": {"enabled": False}}})
     rendered = zenoh.Config.from_json5(by_kind(docs, "ConfigMap")["ar-arcoord-zenoh"]["data"]["router.json5"])
     reference = zenoh.Config.from_file(str(repo / "deploy/zenoh/router.json5"))
     for key in (
@@ -550,15 +566,28 @@ def test_a_tls_secret_serves_tls_at_the_edges(chart_render):
 
 
 
-def _resolved_env(container: dict, docs: list[dict]) -> dict[str, str]:
-    """A container's env as its kubelet gives it: secrets from the chart's Secret, the namespace from the pod."""
+def _resolved_env(container: dict, docs: list[dict], bus: Path | None = None) -> dict[str, str]:
+    """A container's env as its kubelet gives it: secrets from the chart's Secret, the namespace from the pod; its
+    bus files (/run/arcoord/bus*) in ``bus`` (``bus_mount``)."""
     from arcoord.orchestrator.kubetesting import container_env
 
     secret = by_kind(docs, "Secret")["ar-arcoord-secrets"]["data"]
-    return container_env(container, lambda name, key: base64.b64decode(secret[key]).decode(), "arns")
+    env = container_env(container, lambda name, key: base64.b64decode(secret[key]).decode(), "arns")
+    if bus is not None:
+        env = {k: re.sub(r"^/run/arcoord/bus(-ca)?", str(bus), v) for k, v in env.items()}
+    return env
 
 
-def test_every_service_builds_its_settings_from_the_chart_env(chart_render, monkeypatch):
+def bus_mount(docs: list[dict], folder: Path) -> Path:
+    """The chart's bus Secret in ``folder`` with a certificate of it as service.pem/.key: what each container
+    mounts (the CA's key too, as the orchestrator's bus-ca does)."""
+    bus_files(docs, folder)
+    for ext in ("pem", "key"):
+        (folder / f"service.{ext}").write_bytes((folder / f"gateway.{ext}").read_bytes())
+    return folder
+
+
+def test_every_service_builds_its_settings_from_the_chart_env(chart_render, monkeypatch, tmp_path):
     """Each container's env builds its service's settings: the gateway's and the orchestrator's as rendered, the
     pipeline's and the global map's as the orchestrator fills them in (kubeobjects, from device_plan and space_plan).
     So no setting of the chart names something the code lacks, or a value it refuses. (tests/k8s starts the
@@ -571,9 +600,10 @@ def test_every_service_builds_its_settings_from_the_chart_env(chart_render, monk
 
     docs = manifests(chart_render)
     specs = pods(docs)
+    bus = bus_mount(docs, tmp_path / "bus")
     owner = {"apiVersion": "v1", "kind": "ConfigMap", "metadata": {"name": "ar-arcoord-dev-x", "namespace": "arns",
                                                                    "uid": "1"}}  # fmt: skip
-    orchestrator = _resolved_env(specs["orchestrator"]["containers"][0], docs)
+    orchestrator = _resolved_env(specs["orchestrator"]["containers"][0], docs, bus)
     for name, value in orchestrator.items():
         monkeypatch.setenv(name, value)
     settings = load_settings(OrchestratorSettings)
@@ -585,17 +615,17 @@ def test_every_service_builds_its_settings_from_the_chart_env(chart_render, monk
         spec = DeviceSpec("demo", "phone1", calibration, VideoSpec(640, 480, 30.0), preset)
         plans = device_plan(spec, settings, image_vocabulary=True)
         pod = kubeobjects.device_pod(pipeline_pod(docs), owner, spec, plans, None)
-        containers += [(c["name"].split("-")[0], c) for c in pod["spec"]["containers"]]
+        containers += [(c["name"].split("-")[0], c) for c in pod["spec"]["containers"] if c["name"] != "router"]
     space = SpaceSpec("demo", 100, 3600.0)
     pod = kubeobjects.globalmap_pod(globalmap_pod(docs), owner, space, space_plan(space, settings, None), "claim", None)
-    containers.append(("globalmap", pod["spec"]["containers"][0]))
+    containers.append(("globalmap", next(c for c in pod["spec"]["containers"] if c["name"] == "globalmap")))
     for component, container in containers:
         module, cls_name = SETTINGS[component].split(":")
         cls = getattr(importlib.import_module(module), cls_name)
         with monkeypatch.context() as env:
             for name in [n for n in os.environ if n.startswith("ARCOORD_")]:
                 env.delenv(name)
-            for name, value in _resolved_env(container, docs).items():
+            for name, value in _resolved_env(container, docs, bus).items():
                 env.setenv(name, value)
             built = load_settings(cls)
         if component != "gateway":
@@ -615,7 +645,7 @@ def test_linked_routers_carry_a_devices_keyframes_to_another_clusters_global_map
     from arcoord.common.net import free_port
 
     cloud = f"tcp/127.0.0.1:{free_port()}"
-    docs = manifests(chart_render, {"zenoh": {"connect": [cloud]}})
+    docs = manifests(chart_render, {"zenoh": {"connect": [cloud]}, "bus": {"tls": {"enabled": False}}})
     rendered = by_kind(docs, "ConfigMap")["ar-arcoord-zenoh"]["data"]["router.json5"]
     config = zenoh.Config.from_json5(rendered)
     assert json.loads(config.get_json("connect/endpoints")) == [cloud]
@@ -659,3 +689,138 @@ def test_the_placement_benchmark_uses_the_charts_requests():
     requests |= {f"engine:{e['name']}": e["resources"]["requests"] for e in pipeline["engines"]}
     assert CHART_REQUESTS == {name: (cpu_millicores(r["cpu"]), memory_mebibytes(r["memory"]))
                               for name, r in requests.items()}  # fmt: skip
+
+
+# -- the authenticated bus -------------------------------------------------------------------------------------
+
+
+def bus_files(docs: list[dict], folder: Path) -> Path:
+    """The chart's bus Secret written to ``folder`` (a file per key), as its pods mount it."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for key, value in by_kind(docs, "Secret")["ar-arcoord-bus"]["data"].items():
+        (folder / key).write_bytes(base64.b64decode(value))
+    return folder
+
+
+def test_the_shared_router_rules_are_busacls(repo):
+    """files/shared-router-acl.json is what arcoord.common.busacl gives (regenerate it from there when this fails)."""
+    from arcoord.common import busacl
+
+    shipped = json.loads((repo / "helm/arcoord/files/shared-router-acl.json").read_text())
+    assert shipped == json.loads(json.dumps(busacl.shared_router_acl()))
+
+
+def test_every_component_is_on_the_authenticated_bus_by_default(chart_render):
+    docs = manifests(chart_render)
+    router = by_kind(docs, "ConfigMap")["ar-arcoord-zenoh"]["data"]["router.json5"]
+    import zenoh
+
+    config = zenoh.Config.from_json5(router)
+    assert json.loads(config.get_json("listen/endpoints")) == ["tls/0.0.0.0:7447"]
+    assert json.loads(config.get_json("transport/link/protocols")) == ["tls"]
+    assert json.loads(config.get_json("transport/link/tls/enable_mtls")) is True
+    assert json.loads(config.get_json("access_control/enabled")) is True
+    specs = pods(docs)
+    for component in ("gateway", "orchestrator", "zenoh"):
+        [container] = specs[component]["containers"]
+        mounts = {m["name"]: m["mountPath"] for m in container["volumeMounts"]}
+        assert mounts["bus"] == "/run/arcoord/bus"
+        [volume] = [v for v in specs[component]["volumes"] if v["name"] == "bus"]
+        role = "router" if component == "zenoh" else component
+        # its own certificate and key, never another role's, and the CA's key only for the orchestrator
+        assert [i["key"] for i in volume["secret"]["items"]] == ["ca.pem", f"{role}.pem", f"{role}.key"]
+        if component != "zenoh":
+            env = {e["name"]: e.get("value") for e in container["env"]}
+            assert env["ARCOORD_BUS__CONNECT"] == "tls/ar-arcoord-zenoh:7447"
+            assert env["ARCOORD_BUS__TLS_CERT"] == "/run/arcoord/bus/service.pem"
+    [orchestrator] = specs["orchestrator"]["containers"]
+    env = {e["name"]: e.get("value") for e in orchestrator["env"]}
+    assert env["ARCOORD_BUS_PKI_DIR"] == "/run/arcoord/bus-ca" and env["ARCOORD_BUS_TENANT_ROUTERS"] == "true"
+    [ca] = [v for v in specs["orchestrator"]["volumes"] if v["name"] == "bus-ca"]
+    assert [i["key"] for i in ca["secret"]["items"]] == ["ca.pem", "ca.key"]
+    # a tenant's pod: its router first, each container on it with its own files of the pod's Secret
+    for spec in (specs["pipeline"], specs["globalmap"]):
+        names = [c["name"] for c in spec["containers"]]
+        assert names[0] == "router"
+        volumes = {v["name"]: v for v in spec["volumes"]}
+        for container in spec["containers"]:
+            volume = volumes[f"bus-{container['name']}"]["secret"]
+            assert volume["secretName"] == ""  # the orchestrator's, per pod
+            assert [i["key"] for i in volume["items"]][:3] == ["ca.pem", f"{container['name']}.pem",
+                                                               f"{container['name']}.key"]  # fmt: skip
+            env = {e["name"]: e.get("value") for e in container.get("env") or []}
+            if container["name"] != "router":
+                assert env["ARCOORD_BUS__CONNECT"] == "tls/localhost:7447"
+                probe = container["readinessProbe"]
+                assert "exec" in probe, "a native gRPC probe cannot present a certificate"
+        [router] = [c for c in spec["containers"] if c["name"] == "router"]
+        env = {e["name"]: e["value"] for e in router["env"]}
+        assert env == {"ARCOORD_BUS__LISTEN": "tls/127.0.0.1:7447", "ARCOORD_BUS__CONNECT": "tls/ar-arcoord-zenoh:7447"}
+
+
+def test_a_plain_bus_is_one_value_away(chart_render):
+    docs = manifests(chart_render, {"bus": {"tls": {"enabled": False}}})
+    assert "ar-arcoord-bus" not in by_kind(docs, "Secret")
+    specs = pods(docs)
+    assert [c["name"] for c in specs["pipeline"]["containers"]][0] == "decoder"
+    for spec in specs.values():
+        assert not [v for v in spec.get("volumes") or [] if v["name"].startswith("bus")]
+    router = by_kind(docs, "ConfigMap")["ar-arcoord-zenoh"]["data"]["router.json5"]
+    assert "access_control" not in router and "tcp/0.0.0.0:7447" in router
+
+
+def test_an_existing_bus_secret_replaces_the_generated_one(chart_render):
+    docs = manifests(chart_render, {"bus": {"tls": {"existingSecret": "shared-bus-ca"}}})
+    assert "ar-arcoord-bus" not in by_kind(docs, "Secret")
+    specs = pods(docs)
+    for component in ("gateway", "orchestrator", "zenoh"):
+        assert {v["secret"]["secretName"] for v in specs[component]["volumes"]
+                if v["name"].startswith("bus")} == {"shared-bus-ca"}  # fmt: skip
+
+
+def test_the_charts_certificates_carry_its_bus_with_its_rules(chart_render, tmp_path):
+    """The shared router run with the chart's rendered configuration and generated certificates (paths moved from
+    the pod's mount to a folder, its port off the pod's): the gateway's video for one device reaches that device's
+    pipeline router, whose certificate the orchestrator issues from the chart's CA; a device's engine certificate
+    on the shared router itself is refused, since that router knows roles and no tenant."""
+    import threading
+
+    import zenoh
+
+    from arcoord.common import busacl, keys
+    from arcoord.common.bus import client_settings, open_session
+    from arcoord.common.buspki import BusCA
+    from arcoord.common.net import free_port
+
+    docs = manifests(chart_render)
+    folder = bus_files(docs, tmp_path / "bus")
+    (folder / "service.pem").write_bytes((folder / "router.pem").read_bytes())
+    (folder / "service.key").write_bytes((folder / "router.key").read_bytes())
+    ca = BusCA.load(folder)  # the orchestrator's mount of the chart's CA (RSA, from Helm's genCA)
+    for cn in (busacl.PIPELINE_ROUTER, busacl.engine_cn("lab", "phone1", "vio")):
+        ca.issue(folder, cn)
+    rendered = by_kind(docs, "ConfigMap")["ar-arcoord-zenoh"]["data"]["router.json5"]
+    config = zenoh.Config.from_json5(rendered.replace("/run/arcoord/bus", str(folder)))
+    port = free_port()
+    config.insert_json5("listen/endpoints", json.dumps([f"tls/127.0.0.1:{port}"]))
+    config.insert_json5("plugins", "{}")
+
+    def identity(cn: str) -> dict:
+        return {"tls_ca": str(folder / "ca.pem"), "tls_cert": str(folder / f"{cn}.pem"),
+                "tls_key": str(folder / f"{cn}.key")}  # fmt: skip
+
+    endpoint = f"tls/localhost:{port}"
+    video = keys.video("lab", "phone1")
+    got = {"pipeline": threading.Event(), "engine": threading.Event()}
+    with zenoh.open(config), open_session(client_settings(endpoint, **identity("gateway"))) as gateway, \
+            open_session(client_settings(endpoint, **identity(busacl.PIPELINE_ROUTER))) as pipeline, \
+            open_session(client_settings(endpoint, **identity(busacl.engine_cn("lab", "phone1", "vio")))) as engine:
+        pipeline.declare_subscriber(video, lambda s: got["pipeline"].set())
+        engine.declare_subscriber(video, lambda s: got["engine"].set())
+        for _ in range(50):
+            gateway.put(video, b"frame")
+            if got["pipeline"].wait(0.1):
+                break
+        time.sleep(0.3)
+    assert got["pipeline"].is_set(), "the device's video did not reach its pipeline's router"
+    assert not got["engine"].is_set(), "a tenant's certificate read video through the shared router"

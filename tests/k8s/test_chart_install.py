@@ -4,8 +4,10 @@ The chart is rendered by Helm for this cluster (Kubernetes 1.20.2), every manife
 dry run, and the release installs. The orchestrator's pod is then run as its kubelet would run it: its process with
 the container's env (secrets and the namespace resolved from the cluster), the chart ServiceAccount's token and the
 pipeline ConfigMap's files where the pod would mount them. What differs, since no container runtime runs here: the
-API server is reached at 127.0.0.1 (KUBERNETES_SERVICE_HOST), the bus is a Zenoh router of this test, and the
-ports are free ones. The pods it creates are reported running by the kubelet stand-in.
+API server is reached at 127.0.0.1 (KUBERNETES_SERVICE_HOST), the bus is a Zenoh router of this test run with the
+chart's router configuration and the certificates of the chart's bus Secret as the cluster stores it, files are in
+folders of the test where the pod would mount them, and the ports are free ones. The pods it creates are reported
+running by the kubelet stand-in.
 """
 
 from __future__ import annotations
@@ -106,7 +108,9 @@ def test_the_chart_role_allows_what_the_backend_does_and_nothing_else(cluster, i
         core.list_namespaced_config_map(NAMESPACE)
         assert core.list_node().items  # what placement reads, and no more of the nodes:
         node = core.api_client.sanitize_for_serialization(core.list_node().items[0])["metadata"]["name"]
-        for forbidden in (lambda: core.list_namespaced_secret(NAMESPACE), lambda: core.list_namespaced_pod("default"),
+        for forbidden in (lambda: core.list_namespaced_secret(NAMESPACE),
+                          lambda: core.read_namespaced_secret("ar-arcoord-bus", NAMESPACE),  # it may create, not read
+                          lambda: core.list_namespaced_pod("default"),
                           lambda: apps.list_namespaced_deployment(NAMESPACE), lambda: core.read_node(node),
                           lambda: core.patch_node(node, {"spec": {"unschedulable": True}}),
                           lambda: core.delete_node(node),
@@ -116,7 +120,41 @@ def test_the_chart_role_allows_what_the_backend_does_and_nothing_else(cluster, i
             assert refused.value.status == 403
 
 
-def orchestrator_env(core, deployment: dict, templates, account, router: str, api_port: int, plane) -> dict:
+def mounted_secret(core, name: str, items: dict[str, str], folder) -> object:
+    """The keys ``items`` (key -> file name) of the stored Secret ``name`` in ``folder``, as its volume mounts them."""
+    data = core.read_namespaced_secret(name, NAMESPACE).data
+    folder.mkdir(parents=True, exist_ok=True)
+    for key, file in items.items():
+        (folder / file).write_bytes(base64.b64decode(data[key]))
+    return folder
+
+
+def bus_mount(core, role: str, folder):
+    """A role's bus volume of the chart (its Secret's CA certificate, and its own certificate and key)."""
+    return mounted_secret(core, "ar-arcoord-bus", {"ca.pem": "ca.pem", f"{role}.pem": "service.pem",
+                                                   f"{role}.key": "service.key"}, folder)  # fmt: skip
+
+
+@pytest.fixture
+def chart_router(cluster, installed, tmp_path):
+    """The chart's shared router (its rendered ConfigMap, the installed bus Secret's certificates) on a free port of
+    127.0.0.1 (a name its certificate holds); yields its endpoint."""
+    import zenoh
+    from kubernetes import client
+
+    _, _, api = cluster
+    mount = bus_mount(client.CoreV1Api(api), "router", tmp_path / "router-bus")
+    [config_map] = [d for d in installed if (d["kind"], d["metadata"]["name"]) == ("ConfigMap", "ar-arcoord-zenoh")]
+    config = zenoh.Config.from_json5(config_map["data"]["router.json5"].replace("/run/arcoord/bus", str(mount)))
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    config.insert_json5("listen/endpoints", f'["{endpoint}"]')
+    config.insert_json5("plugins", "{}")
+    with zenoh.open(config):
+        yield endpoint
+
+
+def orchestrator_env(core, deployment: dict, templates, account, router: str, api_port: int, plane,
+                     folder) -> dict:  # fmt: skip
     """The orchestrator container's env as its kubelet would give it, with this test's differences (module doc)."""
     [container] = deployment["spec"]["template"]["spec"]["containers"]
 
@@ -124,10 +162,14 @@ def orchestrator_env(core, deployment: dict, templates, account, router: str, ap
         return base64.b64decode(core.read_namespaced_secret(name, NAMESPACE).data[key]).decode()
 
     env = container_env(container, secret_value, NAMESPACE)
-    mount = "/etc/arcoord/pipeline/"
+    mounts = {"/etc/arcoord/pipeline": templates, "/run/arcoord/bus-ca": mounted_secret(
+        core, "ar-arcoord-bus", {"ca.pem": "ca.pem", "ca.key": "ca.key"}, folder / "bus-ca"),
+              "/run/arcoord/bus": bus_mount(core, "orchestrator", folder / "bus")}  # fmt: skip
     for name, value in env.items():
-        if value.startswith(mount):
-            env[name] = str(templates / value.removeprefix(mount))
+        for mount, there in mounts.items():
+            if value == mount or value.startswith(mount + "/"):
+                env[name] = str(there) + value.removeprefix(mount)
+                break
     env.update(ARCOORD_KUBERNETES__SERVICE_ACCOUNT_DIR=str(account), KUBERNETES_SERVICE_HOST="127.0.0.1",
                KUBERNETES_SERVICE_PORT=str(plane.port), ARCOORD_BUS__CONNECT=router, ARCOORD_API_PORT=str(api_port),
                ARCOORD_METRICS_PORT="0", ARCOORD_HOST="127.0.0.1")  # fmt: skip
@@ -152,7 +194,7 @@ def start_orchestrator(env: dict, log_path) -> subprocess.Popen:
 
 
 def test_the_orchestrator_the_chart_configures_serves_devices_and_survives_a_restart(
-    cluster, installed, chart_templates, zenoh_router, tmp_path
+    cluster, installed, chart_templates, chart_router, tmp_path
 ):
     from kubernetes import client
 
@@ -166,9 +208,10 @@ def test_the_orchestrator_the_chart_configures_serves_devices_and_survives_a_res
     wanted = ("Deployment", "ar-arcoord-orchestrator")
     [deployment] = [d for d in installed if (d["kind"], d["metadata"]["name"]) == wanted]
     port = free_port()
-    env = orchestrator_env(core, deployment, chart_templates, service_account_dir(core, tmp_path), zenoh_router, port,
-                           plane)  # fmt: skip
+    env = orchestrator_env(core, deployment, chart_templates, service_account_dir(core, tmp_path), chart_router, port,
+                           plane, tmp_path)  # fmt: skip
     assert env["ARCOORD_BACKEND"] == "kubernetes"
+    assert env["ARCOORD_BUS_TENANT_ROUTERS"] == "true"  # on the chart's authenticated bus (bus.tls)
     log_path = tmp_path / "orchestrator.log"
     process = start_orchestrator(env, log_path)
     headers = {"Authorization": f"Bearer {env['ARCOORD_ADMIN_TOKEN']}"}
@@ -191,7 +234,11 @@ def test_the_orchestrator_the_chart_configures_serves_devices_and_survives_a_res
             assert device["placement"]["cluster"] == "default" and device["placement"]["node"] == "a-edge-0"
             assert [s["name"] for s in device["services"]] == ["decoder", "engine:vio", "selector"]
             name = objects.object_name("ar-arcoord", "dev", "lab", "phone1")
-            assert core.read_namespaced_pod(name, NAMESPACE).spec.node_name == "a-edge-0"
+            stored = core.read_namespaced_pod(name, NAMESPACE)
+            assert stored.spec.node_name == "a-edge-0"
+            # its own router first, and its certificates in a Secret of its name the orchestrator issued
+            assert [c.name for c in stored.spec.containers] == ["router", "decoder", "engine-vio", "selector"]
+            assert "router.json" in core.read_namespaced_secret(name, NAMESPACE).data
             space = http.get("/v1/spaces/lab").json()
             assert space["globalmap"]["state"] == "serving", space
             # The ClusterRole lets it read the edge tier's one node: placement counts what it holds.

@@ -61,7 +61,7 @@ def settings_of(cluster, chart_templates, tmp_path):
     token = tmp_path / "token"
     token.write_text(plane.admin_token)
 
-    def make(**kubernetes) -> OrchestratorSettings:
+    def make(top: dict | None = None, **kubernetes) -> OrchestratorSettings:
         values = dict(
             api_url=plane.url, token_file=token, ca_file=plane.ca_file, namespace=NAMESPACE, name_prefix="ar-arcoord",
             pod_template=chart_templates / "device-pod.yaml", globalmap_template=chart_templates / "globalmap-pod.yaml",
@@ -70,7 +70,7 @@ def settings_of(cluster, chart_templates, tmp_path):
         values.update(kubernetes)
         return OrchestratorSettings(backend="kubernetes", token_secret=secrets.token_hex(32),
                                     admin_token=secrets.token_hex(32), start_timeout_s=60.0,
-                                    kubernetes=values)  # fmt: skip
+                                    kubernetes=values, **(top or {}))  # fmt: skip
 
     return make
 
@@ -79,8 +79,8 @@ def settings_of(cluster, chart_templates, tmp_path):
 def backend_of(settings_of, namespace):
     made = []
 
-    def make(**kubernetes) -> KubernetesBackend:
-        backend = KubernetesBackend(settings_of(**kubernetes))
+    def make(top: dict | None = None, **kubernetes) -> KubernetesBackend:
+        backend = KubernetesBackend(settings_of(top, **kubernetes))
         made.append(backend)
         return backend
 
@@ -370,6 +370,35 @@ def test_services_are_read_from_container_states():
     assert (selector.state, selector.grpc) == (ServiceState.STARTING, "")
 
 
+def test_a_pods_bus_follows_the_bus():
+    """tenant_bus: a plain bus drops the router and the bus volumes; an authenticated one points each container's
+    volume at the tenant's Secret, drops those of containers the device does not run, and refuses a container
+    without one. The router is no service of the device."""
+    def volume(name: str) -> dict:
+        return {"name": f"bus-{name}", "secret": {"secretName": "", "items": []}}
+
+    def pod() -> dict:
+        return {"metadata": {"name": "p"}, "spec": {
+            "containers": [{"name": "router", "env": []}, {"name": "decoder", "volumeMounts": [
+                {"name": "bus-decoder", "mountPath": objects.BUS_MOUNT}, {"name": "tmp", "mountPath": "/tmp"}]}],
+            "volumes": [volume("router"), volume("decoder"), volume("engine-vio"), {"name": "tmp", "emptyDir": {}}]}}
+
+    plain = objects.tenant_bus(pod(), None)["spec"]
+    assert [c["name"] for c in plain["containers"]] == ["decoder"]
+    assert [v["name"] for v in plain["volumes"]] == ["tmp"]
+    assert plain["containers"][0]["volumeMounts"] == [{"name": "tmp", "mountPath": "/tmp"}]
+    tls = objects.tenant_bus(pod(), "p")["spec"]
+    assert [(v["name"], v.get("secret", {}).get("secretName")) for v in tls["volumes"]] == [
+        ("bus-router", "p"), ("bus-decoder", "p"), ("tmp", None)]  # fmt: skip
+    lacking = pod()
+    lacking["spec"]["volumes"] = lacking["spec"]["volumes"][1:]
+    with pytest.raises(objects.TemplateError, match="no bus volume for router"):
+        objects.tenant_bus(lacking, "p")
+    assert [s.name for s in objects.service_statuses(pod())] == ["decoder"]
+    with pytest.raises(objects.TemplateError, match="ARCOORD_BUS__LISTEN"):
+        objects.router_endpoints(pod())
+
+
 def test_object_names_are_dns_labels_unique_per_id():
     long = "x" * 64
     names = {objects.object_name("ar-arcoord", "dev", s, d) for s, d in [("Lab", "a"), ("lab", "a"), ("lab", "A_"),
@@ -383,3 +412,134 @@ def test_object_names_are_dns_labels_unique_per_id():
 def test_settings_paths_must_exist(settings_of, tmp_path):
     with pytest.raises(Exception, match="cannot read the pipeline pod template"):
         KubernetesBackend(settings_of(pod_template=Path(tmp_path / "missing.yaml")))
+
+
+# -- the authenticated bus -------------------------------------------------------------------------------------
+
+
+def secret_files(core, name: str, folder: Path) -> dict[str, bytes]:
+    """The stored Secret ``name`` written to ``folder``, a file per key (as the pod's volumes mount its items)."""
+    stored = core.read_namespaced_secret(name, NAMESPACE)
+    folder.mkdir(parents=True, exist_ok=True)
+    files = {key: base64.b64decode(value) for key, value in stored.data.items()}
+    for key, data in files.items():
+        (folder / key).write_bytes(data)
+    return files
+
+
+def test_on_an_authenticated_bus_each_pod_holds_its_tenants_router_and_certificates(backend_of, namespace,
+                                                                                    tmp_path):  # fmt: skip
+    """The backend issues every container of a device's pod (and of a space's global map pod) a certificate of its
+    role into a Secret owned with the pod, and its router the tenant's rules; then, with real routers on loopback
+    (no kubelet runs the pod's): the pod's router, run from that Secret, carries the gateway's video to the device's
+    decoder and nothing of another device; the orchestrator's control calls check the pod's name; the Secret goes
+    with the device."""
+    import json
+    import threading
+
+    import grpc
+    import zenoh
+
+    from arcoord.common import busacl, keys
+    from arcoord.common.bus import client_settings, open_router, open_session
+    from arcoord.common.buspki import BusCA, common_name_of
+    from arcoord.common.control import ControlServer, stats
+    from arcoord.common.net import free_port
+    from arcoord.common.settings import BusSettings
+
+    ca = BusCA.create()
+    ca.save(tmp_path / "ca")
+    me = ca.issue(tmp_path / "orchestrator", busacl.ORCHESTRATOR)
+    top = {"bus": BusSettings(connect="tls/ar-arcoord-zenoh:7447", **me.bus_fields()), "bus_pki_dir": tmp_path / "ca",
+           "bus_tenant_routers": True}  # fmt: skip
+    backend = backend_of(top)
+    handle = backend.start_device(spec(preset="vio"))
+    name = objects.object_name("ar-arcoord", "dev", "lab", "phone1")
+    pod = stored_pod(namespace, name)
+    assert [c["name"] for c in pod["spec"]["containers"]] == ["router", "decoder", "engine-vio", "selector"]
+    volumes = {v["name"]: v for v in pod["spec"]["volumes"] if v["name"].startswith("bus-")}
+    assert set(volumes) == {"bus-router", "bus-decoder", "bus-engine-vio", "bus-selector"}  # no unused engine's
+    assert {v["secret"]["secretName"] for v in volumes.values()} == {name}
+    files = secret_files(namespace, name, tmp_path / "pod")
+    [owner] = namespace.read_namespaced_secret(name, NAMESPACE).metadata.owner_references
+    assert owner.kind == "ConfigMap" and owner.uid == namespace.read_namespaced_config_map(name, NAMESPACE).metadata.uid
+    roles = {"router": busacl.PIPELINE_ROUTER, "decoder": busacl.decoder_cn("lab", "phone1"),
+             "engine-vio": busacl.engine_cn("lab", "phone1", "vio"),
+             "selector": busacl.selector_cn("lab", "phone1")}  # fmt: skip
+    assert set(files) == {"ca.pem", "router.json", *(f"{c}.{ext}" for c in roles for ext in ("pem", "key"))}
+    for container, cn in roles.items():
+        assert common_name_of(tmp_path / "pod" / f"{container}.pem") == cn
+    config = json.loads(files["router.json"])
+    assert config["listen"]["endpoints"] == ["tls/127.0.0.1:7447"]
+    assert config["connect"]["endpoints"] == ["tls/ar-arcoord-zenoh:7447"]
+    assert config["access_control"] == json.loads(json.dumps(busacl.device_router_acl("lab", "phone1", ["vio"])))
+    assert handle.service("decoder").tls_name == name
+
+    # The pod's router as its container would run it (the mount moved to a folder, its ports free ones) below a
+    # shared router with the chart's rules, and the services' certificates from the Secret.
+    shared_port, pod_port = free_port(), free_port()
+    shared = ca.issue(tmp_path / "shared", busacl.SHARED_ROUTER)
+    gateway = ca.issue(tmp_path / "gateway", busacl.GATEWAY)
+    mount = tmp_path / "pod"
+    (mount / "service.pem").write_bytes(files["router.pem"])
+    (mount / "service.key").write_bytes(files["router.key"])
+    text = files["router.json"].decode().replace(objects.BUS_MOUNT, str(mount))
+    pod_config = json.loads(text.replace("tls/ar-arcoord-zenoh:7447", f"tls/localhost:{shared_port}")
+                            .replace("tls/127.0.0.1:7447", f"tls/127.0.0.1:{pod_port}"))  # fmt: skip
+    (tmp_path / "pod-router.json").write_text(json.dumps(pod_config))
+
+    def service(container: str) -> dict:
+        return {"tls_ca": str(mount / "ca.pem"), "tls_cert": str(mount / f"{container}.pem"),
+                "tls_key": str(mount / f"{container}.key")}  # fmt: skip
+
+    got = {"own": threading.Event(), "other": threading.Event()}
+    with open_router(f"tls/127.0.0.1:{shared_port}", {"access_control": busacl.shared_router_acl()},
+                     **shared.bus_fields()), \
+            zenoh.open(zenoh.Config.from_file(str(tmp_path / "pod-router.json"))), \
+            open_session(client_settings(f"tls/localhost:{shared_port}", **gateway.bus_fields())) as gw, \
+            open_session(client_settings(f"tls/localhost:{pod_port}", **service("decoder"))) as decoder:  # fmt: skip
+        decoder.declare_subscriber(keys.video("lab", "phone1"), lambda s: got["own"].set())
+        decoder.declare_subscriber(keys.video("lab", "phone2"), lambda s: got["other"].set())
+        for _ in range(50):
+            gw.put(keys.video("lab", "phone1"), b"frame")
+            gw.put(keys.video("lab", "phone2"), b"frame")
+            if got["own"].wait(0.1):
+                break
+        time.sleep(0.3)
+    assert got["own"].is_set(), "the device's video did not reach its decoder through the pod's router"
+    assert not got["other"].is_set(), "a device's decoder read another device's video"
+
+    # Control: the decoder's certificate names the pod, not an address the pod gets only once it runs.
+    server = ControlServer("decoder", "lab", "phone1", host="127.0.0.2",
+                           tls=BusSettings(connect="", **service("decoder")))  # fmt: skip
+    try:
+        assert stats(server.address, tls=backend._settings.bus, tls_name=name).device == "phone1"
+        with pytest.raises(grpc.RpcError):
+            stats(server.address, timeout_s=2.0, tls=backend._settings.bus)  # 127.0.0.2 is no name it holds
+    finally:
+        server.stop(0)
+
+    # A space's global map pod: the space's router and rules.
+    backend.start_space(SpaceSpec("lab", 100, 3600.0))
+    map_name = objects.object_name("ar-arcoord", "space", "lab")
+    assert [c["name"] for c in stored_pod(namespace, map_name)["spec"]["containers"]] == ["router", "globalmap"]
+    map_files = secret_files(namespace, map_name, tmp_path / "map")
+    assert common_name_of(tmp_path / "map" / "router.pem") == busacl.SPACE_ROUTER
+    assert common_name_of(tmp_path / "map" / "globalmap.pem") == busacl.globalmap_cn("lab")
+    assert json.loads(map_files["router.json"])["access_control"] == json.loads(
+        json.dumps(busacl.space_router_acl("lab")))
+
+    backend.stop_device(spec().id)
+    wait_for(lambda: not namespace.list_namespaced_secret(NAMESPACE, field_selector=f"metadata.name={name}").items,
+             20, "the device's bus Secret gone with its owner")  # fmt: skip
+
+
+def test_a_bus_with_certificates_needs_the_tenants_routers(settings_of, namespace, tmp_path):
+    from arcoord.common import busacl
+    from arcoord.common.buspki import BusCA
+    from arcoord.common.errors import OrchestratorError
+    from arcoord.common.settings import BusSettings
+
+    me = BusCA.create().issue(tmp_path, busacl.ORCHESTRATOR)
+    with pytest.raises(OrchestratorError, match="ARCOORD_BUS_TENANT_ROUTERS"):
+        KubernetesBackend(settings_of({"bus": BusSettings(connect="tls/r:7447", **me.bus_fields())}))

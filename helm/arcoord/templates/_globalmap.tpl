@@ -26,11 +26,12 @@ spec:
   securityContext:
     {{- toYaml .Values.podSecurityContext | nindent 4 }}
   containers:
+    {{- include "arcoord.tenantRouter" (dict "root" . "image" $m.image) | nindent 4 }}
     - name: globalmap
       image: {{ include "arcoord.image" (dict "root" . "image" $m.image) | quote }}
       imagePullPolicy: {{ .Values.global.imagePullPolicy }}
       env:
-        {{- include "arcoord.commonEnv" . | nindent 8 }}
+        {{- include "arcoord.tenantEnv" . | nindent 8 }}
         - {name: ARCOORD_SPACE, value: ""}
         - {name: ARCOORD_MAX_ANCHORS, value: ""}
         - {name: ARCOORD_ANCHOR_TTL_S, value: ""}
@@ -66,12 +67,15 @@ spec:
       volumeMounts:
         - {name: tmp, mountPath: /tmp}
         - {name: store, mountPath: /var/lib/arcoord}
+        {{- include "arcoord.busVolumeMount" (dict "root" . "volume" "bus-globalmap") | nindent 8 }}
   volumes:
     - name: tmp
       emptyDir: {}
     # the orchestrator points it at the space's claim (globalmap-pvc.yaml), or an emptyDir without one
     - name: store
       emptyDir: {}
+    {{- include "arcoord.tenantBusVolume" (dict "root" . "container" "router") | nindent 4 }}
+    {{- include "arcoord.tenantBusVolume" (dict "root" . "container" "globalmap") | nindent 4 }}
 {{- end -}}
 
 {{- define "arcoord.globalmapClaim" -}}

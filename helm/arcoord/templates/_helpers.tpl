@@ -64,11 +64,16 @@ imagePullSecrets:
 {{- end -}}
 
 {{/* The Zenoh endpoint every arcoord service connects to as a client. */}}
-{{- define "arcoord.zenohEndpoint" -}}
-{{- printf "tcp/%s:%d" (include "arcoord.component" (dict "root" . "component" "zenoh")) (int .Values.zenoh.port) -}}
+{{- define "arcoord.busScheme" -}}
+{{- ternary "tls" "tcp" (.Values.bus.tls.enabled | default false) -}}
 {{- end -}}
 
-{{/* Environment every arcoord container gets: logging, bind address, the bus. */}}
+{{- define "arcoord.zenohEndpoint" -}}
+{{- printf "%s/%s:%d" (include "arcoord.busScheme" .) (include "arcoord.component" (dict "root" . "component" "zenoh")) (int .Values.zenoh.port) -}}
+{{- end -}}
+
+{{/* Environment every arcoord container of the chart's own (static) pods gets: logging, bind address, the shared
+router. */}}
 {{- define "arcoord.commonEnv" -}}
 - name: ARCOORD_LOG_LEVEL
   value: {{ .Values.global.logLevel | quote }}
@@ -78,6 +83,121 @@ imagePullSecrets:
   value: client
 - name: ARCOORD_BUS__CONNECT
   value: {{ include "arcoord.zenohEndpoint" . | quote }}
+{{- include "arcoord.busTlsEnv" . }}
+{{- end -}}
+
+{{/* The same for a container of a tenant's pod (a device's pipeline, a space's global map): on an authenticated bus
+it reaches the bus only through the pod's own router. */}}
+{{- define "arcoord.tenantEnv" -}}
+{{- if .Values.bus.tls.enabled -}}
+- name: ARCOORD_LOG_LEVEL
+  value: {{ .Values.global.logLevel | quote }}
+- name: ARCOORD_HOST
+  value: "0.0.0.0"
+- name: ARCOORD_BUS__MODE
+  value: client
+- name: ARCOORD_BUS__CONNECT
+  value: {{ printf "tls/localhost:%d" (int .Values.bus.router.port) | quote }}
+{{- include "arcoord.busTlsEnv" . }}
+{{- else -}}
+{{- include "arcoord.commonEnv" . }}
+{{- end -}}
+{{- end -}}
+
+{{/* The bus: the Secret of its CA and static certificates, and each container's TLS settings, mount and volume. */}}
+{{- define "arcoord.busSecretName" -}}
+{{- .Values.bus.tls.existingSecret | default (include "arcoord.component" (dict "root" . "component" "bus")) -}}
+{{- end -}}
+
+{{- define "arcoord.busTlsEnv" -}}
+{{- if .Values.bus.tls.enabled }}
+- name: ARCOORD_BUS__TLS_CA
+  value: /run/arcoord/bus/ca.pem
+- name: ARCOORD_BUS__TLS_CERT
+  value: /run/arcoord/bus/service.pem
+- name: ARCOORD_BUS__TLS_KEY
+  value: /run/arcoord/bus/service.key
+{{- end }}
+{{- end -}}
+
+{{/* arcoord.busVolumeMount (dict "root" $ "volume" "bus"): a container's bus files at /run/arcoord/bus. */}}
+{{- define "arcoord.busVolumeMount" -}}
+{{- if .root.Values.bus.tls.enabled }}
+- name: {{ .volume }}
+  mountPath: /run/arcoord/bus
+  readOnly: true
+{{- end }}
+{{- end -}}
+
+{{/* arcoord.busVolume (dict "root" $ "role" "gateway"): the CA's certificate and the role's own certificate and key
+from the chart's bus Secret (the orchestrator's also the CA's key, to issue the tenants' certificates). */}}
+{{- define "arcoord.busVolume" -}}
+{{- if .root.Values.bus.tls.enabled }}
+- name: bus
+  secret:
+    secretName: {{ include "arcoord.busSecretName" .root }}
+    defaultMode: 0440
+    items:
+      - {key: ca.pem, path: ca.pem}
+      - {key: {{ printf "%s.pem" .role }}, path: service.pem}
+      - {key: {{ printf "%s.key" .role }}, path: service.key}
+{{- end }}
+{{- end -}}
+
+{{/* arcoord.tenantBusVolume (dict "root" $ "container" "decoder"): a tenant pod container's files, from the Secret
+the orchestrator issues with the pod (it fills in secretName). */}}
+{{- define "arcoord.tenantBusVolume" -}}
+{{- if .root.Values.bus.tls.enabled }}
+- name: {{ printf "bus-%s" .container | trunc 63 | trimSuffix "-" }}
+  secret:
+    secretName: ""
+    defaultMode: 0440
+    items:
+      - {key: ca.pem, path: ca.pem}
+      - {key: {{ printf "%s.pem" .container }}, path: service.pem}
+      - {key: {{ printf "%s.key" .container }}, path: service.key}
+      {{- if eq .container "router" }}
+      - {key: router.json, path: router.json}
+      {{- end }}
+{{- end }}
+{{- end -}}
+
+{{/* arcoord.tenantRouter (dict "root" $ "image" ...): a tenant pod's own router, first among its containers: the
+kubelet starts the others once its postStart hook has seen it listen. The orchestrator writes its configuration
+(router.json: its listen endpoint and upstream as its env says, TLS, the tenant's access rules). */}}
+{{- define "arcoord.tenantRouter" -}}
+{{- if .root.Values.bus.tls.enabled }}
+{{- $r := .root.Values.bus.router -}}
+- name: router
+  image: {{ include "arcoord.image" (dict "root" .root "image" .image) | quote }}
+  imagePullPolicy: {{ .root.Values.global.imagePullPolicy }}
+  command: [python, -m, arcoord.common.busrouter, /run/arcoord/bus/router.json]
+  env:
+    - name: ARCOORD_BUS__LISTEN
+      value: {{ printf "tls/127.0.0.1:%d" (int $r.port) | quote }}
+    - name: ARCOORD_BUS__CONNECT
+      value: {{ include "arcoord.zenohEndpoint" .root | quote }}
+  lifecycle:
+    postStart:
+      exec:
+        command:
+          - python
+          - -c
+          - |
+            import socket, time
+            for _ in range(600):
+                try:
+                    socket.create_connection(("127.0.0.1", {{ int $r.port }}), 0.5).close()
+                    break
+                except OSError:
+                    time.sleep(0.1)
+  securityContext:
+    {{- toYaml .root.Values.containerSecurityContext | nindent 4 }}
+  resources:
+    {{- toYaml $r.resources | nindent 4 }}
+  volumeMounts:
+    - {name: bus-router, mountPath: /run/arcoord/bus, readOnly: true}
+{{- end }}
 {{- end -}}
 
 {{/* Writable /tmp for containers with a read-only root filesystem. */}}
@@ -123,20 +243,32 @@ scheme: HTTPS
 {{- define "arcoord.zenohConfig" -}}
 {
   mode: "router",
-  listen: { endpoints: ["tcp/0.0.0.0:{{ .Values.zenoh.port }}"] },
+  listen: { endpoints: ["{{ include "arcoord.busScheme" . }}/0.0.0.0:{{ .Values.zenoh.port }}"] },
   {{- with .Values.zenoh.connect }}
   connect: { endpoints: {{ toJson . }} },
   {{- end }}
   scouting: { multicast: { enabled: false }, gossip: { enabled: false } },
   adminspace: { enabled: true, permissions: { read: true, write: false } },
   plugins: { rest: { http_port: "127.0.0.1:8000" } },
+  {{- if .Values.bus.tls.enabled }}
+  // arcoord.common.bustls.tls_entries: mutual TLS on every link, TLS links only
+  transport: { link: { protocols: ["tls"], tls: {
+    root_ca_certificate: "/run/arcoord/bus/ca.pem", enable_mtls: true,
+    listen_certificate: "/run/arcoord/bus/service.pem", listen_private_key: "/run/arcoord/bus/service.key",
+    connect_certificate: "/run/arcoord/bus/service.pem", connect_private_key: "/run/arcoord/bus/service.key",
+    close_link_on_expiration: true, verify_name_on_connect: true,
+  } } },
+  // arcoord.common.busacl.shared_router_acl(): roles, not devices (a test keeps the file equal to it)
+  access_control: {{ .Files.Get "files/shared-router-acl.json" | trim | nindent 2 }},
+  {{- end }}
 }
 {{- end -}}
 
 {{/* A gRPC health probe of the container's port: Kubernetes' own where it has one (beta from 1.24, GA 1.27), else
 the images' health check (deploy/healthcheck.py, the same grpc.health.v1 check). */}}
 {{- define "arcoord.grpcProbe" -}}
-{{- if semverCompare ">=1.24.0-0" .root.Capabilities.KubeVersion.Version -}}
+{{- /* Kubernetes' own cannot present a certificate: on an authenticated bus the health check (with the service's) */ -}}
+{{- if and (semverCompare ">=1.24.0-0" .root.Capabilities.KubeVersion.Version) (not .root.Values.bus.tls.enabled) -}}
 grpc:
   port: {{ .port }}
 {{- else -}}
@@ -172,11 +304,12 @@ spec:
   securityContext:
     {{- toYaml .Values.podSecurityContext | nindent 4 }}
   containers:
+    {{- include "arcoord.tenantRouter" (dict "root" . "image" $p.decoder.image) | nindent 4 }}
     - name: decoder
       image: {{ include "arcoord.image" (dict "root" . "image" $p.decoder.image) | quote }}
       imagePullPolicy: {{ .Values.global.imagePullPolicy }}
       env:
-        {{- include "arcoord.commonEnv" . | nindent 8 }}
+        {{- include "arcoord.tenantEnv" . | nindent 8 }}
         - {name: ARCOORD_SPACE, value: ""}
         - {name: ARCOORD_DEVICE, value: ""}
         - {name: ARCOORD_WIDTH, value: ""}
@@ -199,12 +332,14 @@ spec:
       volumeMounts:
         - {name: shm, mountPath: /dev/shm}
         - {name: tmp, mountPath: /tmp}
+        {{- include "arcoord.busVolumeMount" (dict "root" . "volume" "bus-decoder") | nindent 8 }}
     {{- range $i, $e := $p.engines }}
-    - name: {{ printf "engine-%s" $e.name | trunc 63 | trimSuffix "-" }}
+    {{- $container := printf "engine-%s" $e.name | trunc 63 | trimSuffix "-" }}
+    - name: {{ $container }}
       image: {{ include "arcoord.image" (dict "root" $ "image" $e.image) | quote }}
       imagePullPolicy: {{ $.Values.global.imagePullPolicy }}
       env:
-        {{- include "arcoord.commonEnv" $ | nindent 8 }}
+        {{- include "arcoord.tenantEnv" $ | nindent 8 }}
         - {name: ARCOORD_SPACE, value: ""}
         - {name: ARCOORD_DEVICE, value: ""}
         - {name: ARCOORD_CALIBRATION, value: ""}
@@ -232,12 +367,13 @@ spec:
       volumeMounts:
         - {name: shm, mountPath: /dev/shm}
         - {name: tmp, mountPath: /tmp}
+        {{- include "arcoord.busVolumeMount" (dict "root" $ "volume" (printf "bus-%s" $container | trunc 63 | trimSuffix "-")) | nindent 8 }}
     {{- end }}
     - name: selector
       image: {{ include "arcoord.image" (dict "root" . "image" $p.selector.image) | quote }}
       imagePullPolicy: {{ .Values.global.imagePullPolicy }}
       env:
-        {{- include "arcoord.commonEnv" . | nindent 8 }}
+        {{- include "arcoord.tenantEnv" . | nindent 8 }}
         - {name: ARCOORD_SPACE, value: ""}
         - {name: ARCOORD_DEVICE, value: ""}
         - {name: ARCOORD_CALIBRATION, value: ""}
@@ -262,6 +398,7 @@ spec:
       volumeMounts:
         - {name: shm, mountPath: /dev/shm}
         - {name: tmp, mountPath: /tmp}
+        {{- include "arcoord.busVolumeMount" (dict "root" . "volume" "bus-selector") | nindent 8 }}
   volumes:
     - name: shm
       emptyDir:
@@ -269,4 +406,10 @@ spec:
         sizeLimit: {{ $p.shmSizeLimit }}
     - name: tmp
       emptyDir: {}
+    {{- include "arcoord.tenantBusVolume" (dict "root" . "container" "router") | nindent 4 }}
+    {{- include "arcoord.tenantBusVolume" (dict "root" . "container" "decoder") | nindent 4 }}
+    {{- range $p.engines }}
+    {{- include "arcoord.tenantBusVolume" (dict "root" $ "container" (printf "engine-%s" .name | trunc 63 | trimSuffix "-")) | nindent 4 }}
+    {{- end }}
+    {{- include "arcoord.tenantBusVolume" (dict "root" . "container" "selector") | nindent 4 }}
 {{- end -}}

@@ -82,10 +82,12 @@ spec:
           volumeMounts:
             {{- include "arcoord.tmpVolumeMount" . | nindent 12 }}
             {{- include "arcoord.tlsVolumeMount" . | nindent 12 }}
+            {{- include "arcoord.busVolumeMount" (dict "root" . "volume" "bus") | nindent 12 }}
       volumes:
         - name: tmp
           emptyDir: {}
         {{- include "arcoord.tlsVolume" . | nindent 8 }}
+        {{- include "arcoord.busVolume" (dict "root" . "role" "gateway") | nindent 8 }}
 {{- /* A LoadBalancer mixes UDP and TCP from Kubernetes 1.24 (MixedProtocolLBService); before, two Services: give
 them one address with the load balancer's shared-IP annotation (gateway.service.annotations, e.g. MetalLB's
 metallb.universe.tf/allow-shared-ip), as devices are told one host for both. */}}

@@ -28,6 +28,10 @@ rules:
   - apiGroups: [""]
     resources: ["persistentvolumeclaims"]
     verbs: ["create", "delete"]
+  # each pod's bus certificates (an authenticated bus), owned with the pod: created, never read back or listed
+  - apiGroups: [""]
+    resources: ["secrets"]
+    verbs: ["create"]
 ---
 apiVersion: rbac.authorization.k8s.io/v1
 kind: RoleBinding
@@ -118,6 +122,13 @@ spec:
               value: {{ $o.backend | quote }}
             - name: ARCOORD_MAX_DEVICES
               value: {{ $o.maxDevices | quote }}
+            {{- if .Values.bus.tls.enabled }}
+            # Each pod it creates gets a router of its own and a certificate per container, from this CA.
+            - name: ARCOORD_BUS_PKI_DIR
+              value: /run/arcoord/bus-ca
+            - name: ARCOORD_BUS_TENANT_ROUTERS
+              value: "true"
+            {{- end }}
             # The learned selector's model (every device's selector gets it): shipped, a path in the selector image,
             # or empty (forwarding).
             - name: ARCOORD_SELECTOR_MODEL
@@ -198,6 +209,12 @@ spec:
             {{- end }}
             {{- include "arcoord.tmpVolumeMount" . | nindent 12 }}
             {{- include "arcoord.tlsVolumeMount" . | nindent 12 }}
+            {{- include "arcoord.busVolumeMount" (dict "root" . "volume" "bus") | nindent 12 }}
+            {{- if .Values.bus.tls.enabled }}
+            - name: bus-ca
+              mountPath: /run/arcoord/bus-ca
+              readOnly: true
+            {{- end }}
       volumes:
         - name: pipeline
           configMap:
@@ -211,6 +228,16 @@ spec:
         - name: tmp
           emptyDir: {}
         {{- include "arcoord.tlsVolume" . | nindent 8 }}
+        {{- include "arcoord.busVolume" (dict "root" . "role" "orchestrator") | nindent 8 }}
+        {{- if .Values.bus.tls.enabled }}
+        - name: bus-ca
+          secret:
+            secretName: {{ include "arcoord.busSecretName" . }}
+            defaultMode: 0440
+            items:
+              - {key: ca.pem, path: ca.pem}
+              - {key: ca.key, path: ca.key}
+        {{- end }}
 ---
 apiVersion: v1
 kind: Service

@@ -64,10 +64,12 @@ spec:
             - name: config
               mountPath: /etc/zenoh
               readOnly: true
+            {{- include "arcoord.busVolumeMount" (dict "root" . "volume" "bus") | nindent 12 }}
       volumes:
         - name: config
           configMap:
             name: {{ $name }}
+        {{- include "arcoord.busVolume" (dict "root" . "role" "router") | nindent 8 }}
 ---
 apiVersion: v1
 kind: Service

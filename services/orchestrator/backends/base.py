@@ -276,6 +276,7 @@ class ServiceStatus:
     exit_code: int | None = None
     log_path: str | None = None
     restarts: int = 0  # times it was started again after ending on its own
+    tls_name: str = ""  # the name its control server's certificate holds where it is not grpc's host ("": it is)
 
 
 def state_of(services: list[ServiceStatus]) -> str:

@@ -44,6 +44,15 @@ CLUSTER_ANNOTATION = f"{GROUP}/cluster"
 REASON_ANNOTATION = f"{GROUP}/placement-reason"
 MAX_EVENTS = 20  # kept per device in its ConfigMap, newest last
 STORE_VOLUME = "store"  # the global map template's volume its store lives on
+# On an authenticated bus a template's pod holds its tenant's router beside its services, and a volume per container
+# (bus-<container>) of that container's files in the tenant's bus Secret: the CA's certificate and its own
+# certificate and key (<container>.pem, <container>.key), and for the router its configuration (router.json).
+ROUTER_CONTAINER = "router"
+BUS_VOLUME_PREFIX = "bus-"
+ROUTER_CONFIG_KEY = "router.json"
+CA_CERT = "ca.pem"
+BUS_MOUNT = "/run/arcoord/bus"  # where each container mounts its bus files: the CA's, its own as service.*
+SERVICE_CERT, SERVICE_KEY = "service.pem", "service.key"
 
 _LABEL_VALUE = re.compile(r"(([A-Za-z0-9][-A-Za-z0-9_.]*)?[A-Za-z0-9])?")
 _NAME_LENGTH = 63  # a pod's name is its hostname: a DNS label
@@ -217,7 +226,9 @@ def device_pod(template: dict, owner: dict, spec: DeviceSpec, plans: list[Servic
     """The device's pipeline pod: the template's decoder, selector and the containers of the engines ``spec``
     names (the others dropped), their env filled from ``plans``, owned by ``owner`` and placed on ``tier``."""
     pod = copy.deepcopy(template)
-    by_service = {_service_of(c): c for c in pod.get("spec", {}).get("containers") or []}
+    containers = pod.get("spec", {}).get("containers") or []
+    routers = [c for c in containers if c["name"] == ROUTER_CONTAINER]
+    by_service = {_service_of(c): c for c in containers if c["name"] != ROUTER_CONTAINER}
     missing = [p.name for p in plans if p.name not in by_service]
     if missing:
         raise TemplateError(
@@ -225,7 +236,7 @@ def device_pod(template: dict, owner: dict, spec: DeviceSpec, plans: list[Servic
             f"{', '.join(by_service) or 'none'}): add the engine to the chart's pipeline.engines"
         )
     wanted = {p.name for p in plans}
-    pod["spec"]["containers"] = [c for name, c in by_service.items() if name in wanted]
+    pod["spec"]["containers"] = routers + [c for name, c in by_service.items() if name in wanted]
     ids = {"ARCOORD_SPACE": spec.space, "ARCOORD_DEVICE": spec.device}
     for plan in plans:
         _fill_env(by_service[plan.name], {**ids, **plan.env})
@@ -261,9 +272,10 @@ def globalmap_pod(template: dict, owner: dict, spec: SpaceSpec, plan: ServicePla
                   tier: dict | None) -> dict:  # fmt: skip
     """The space's global map pod: its store on the claim ``claim`` (None: an emptyDir, lost with the pod)."""
     pod = copy.deepcopy(template)
-    containers = pod.get("spec", {}).get("containers") or []
+    containers = [c for c in pod.get("spec", {}).get("containers") or [] if c["name"] != ROUTER_CONTAINER]
     if len(containers) != 1:
-        raise TemplateError(f"the global map pod template must hold one container, not {len(containers)}")
+        raise TemplateError(f"the global map pod template must hold one container beside its router, not "
+                            f"{len(containers)}")  # fmt: skip
     volumes = pod["spec"].get("volumes") or []
     store = next((v for v in volumes if v.get("name") == STORE_VOLUME), None)
     if store is None:
@@ -279,6 +291,66 @@ def globalmap_pod(template: dict, owner: dict, spec: SpaceSpec, plan: ServicePla
     _own(pod, owner, space_labels(spec.space), {SPACE_ANNOTATION: spec.space})
     _place(pod["spec"], tier)
     return pod
+
+
+def bus_containers(pod: dict) -> dict[str, str]:
+    """Container name -> the service it runs, as ``device_plan`` names it (``router`` for the tenant's router), of
+    every container of ``pod`` that is on the bus."""
+    return {c["name"]: ROUTER_CONTAINER if c["name"] == ROUTER_CONTAINER else _service_of(c)
+            for c in pod["spec"]["containers"]}  # fmt: skip
+
+
+def router_endpoints(pod: dict) -> tuple[str, str]:
+    """(listen, upstream) of the pod's router: its container's ARCOORD_BUS__LISTEN and ARCOORD_BUS__CONNECT."""
+    router = next((c for c in pod["spec"]["containers"] if c["name"] == ROUTER_CONTAINER), None)
+    if router is None:
+        raise TemplateError(f"the pod template has no {ROUTER_CONTAINER!r} container: an authenticated bus needs "
+                            "the chart's bus.tls.enabled")  # fmt: skip
+    listen, upstream = env_value(router, "ARCOORD_BUS__LISTEN"), env_value(router, "ARCOORD_BUS__CONNECT")
+    if not listen or not upstream:
+        raise TemplateError(f"the {ROUTER_CONTAINER!r} container of the pod template must set ARCOORD_BUS__LISTEN and "
+                            "ARCOORD_BUS__CONNECT (its endpoint in the pod, and the shared router's)")  # fmt: skip
+    return listen, upstream
+
+
+def tenant_bus(pod: dict, secret_name: str | None) -> dict:
+    """``pod`` (built from a template) with its bus volumes on the Secret ``secret_name``; with None (a plain bus),
+    without its router and bus volumes. ``TemplateError`` if a container on the bus has no volume of its own."""
+    spec = pod["spec"]
+    volumes = spec.get("volumes") or []
+    if secret_name is None:
+        spec["containers"] = [c for c in spec["containers"] if c["name"] != ROUTER_CONTAINER]
+        spec["volumes"] = [v for v in volumes if not v["name"].startswith(BUS_VOLUME_PREFIX)]
+        for container in spec["containers"]:
+            mounts = container.get("volumeMounts") or []
+            container["volumeMounts"] = [m for m in mounts if not m["name"].startswith(BUS_VOLUME_PREFIX)]
+        return pod
+    names = {c["name"] for c in spec["containers"]}
+    kept = []
+    for volume in volumes:
+        if volume["name"].startswith(BUS_VOLUME_PREFIX):
+            if volume["name"].removeprefix(BUS_VOLUME_PREFIX) not in names:
+                continue  # an engine the device does not run
+            volume["secret"]["secretName"] = secret_name
+        kept.append(volume)
+    spec["volumes"] = kept
+    lacking = sorted(n for n in names if not any(v["name"] == BUS_VOLUME_PREFIX + n for v in kept))
+    if lacking:
+        raise TemplateError(f"the pod template has no bus volume for {', '.join(lacking)} "
+                            f"({BUS_VOLUME_PREFIX}<container>, from the tenant's bus Secret)")  # fmt: skip
+    return pod
+
+
+def bus_secret(owner: dict, files: dict[str, bytes]) -> dict:
+    """The tenant's bus Secret: ``files`` (certificates, keys, the router's configuration), named and owned as
+    the pod is, so that it goes with its owner."""
+    import base64
+
+    secret = {"apiVersion": "v1", "kind": "Secret", "type": "Opaque",
+              "data": {name: base64.b64encode(data).decode() for name, data in files.items()}}  # fmt: skip
+    labels = {k: v for k, v in (owner["metadata"].get("labels") or {}).items() if k != KIND_LABEL}
+    _own(secret, owner, labels, {})
+    return secret
 
 
 # -- status -----------------------------------------------------------------------------------------------------
@@ -298,6 +370,8 @@ def service_statuses(pod: dict) -> list[ServiceStatus]:
     deleting = bool(pod.get("metadata", {}).get("deletionTimestamp"))
     out = []
     for container in pod["spec"]["containers"]:
+        if container["name"] == ROUTER_CONTAINER:
+            continue  # not a service: its services cannot serve without it
         port = _port(container, "ARCOORD_GRPC_PORT")
         observed = by_name.get(container["name"], {})
         restarts = int(observed.get("restartCount") or 0)
@@ -317,7 +391,7 @@ def service_statuses(pod: dict) -> list[ServiceStatus]:
         )
         out.append(ServiceStatus(_service_of(container), f"{ip}:{port}" if ip and port else "",
                                  _port(container, "ARCOORD_METRICS_PORT"), current, None, exit_code, None,
-                                 restarts))  # fmt: skip
+                                 restarts, pod["metadata"]["name"]))  # fmt: skip
     return out
 
 

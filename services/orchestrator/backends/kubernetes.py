@@ -21,6 +21,15 @@ taints); their sum bounds the cluster, and one of them must hold the device's po
 (and asked to come again) before a pod is made that no node takes. Other workloads' requests on those nodes are
 not subtracted: the scheduler stays the last word. Without the right to list nodes (a Role without the chart's
 ClusterRole) the configured capacity alone counts, and the log says so once.
+
+On an authenticated bus (``bus_pki_dir`` and ``bus_tenant_routers``, as the chart's ``bus.tls`` sets them) each
+device's pod, and each space's global map pod, holds its tenant's own router, ruled for that tenant only
+(``arcoord.common.busacl``), as the local backend's tenant routers are: the backend issues a certificate per
+container of the pod from the bus's CA (common name: its role; names: loopback, for the pod's own links and
+probes, and the pod's name, which the orchestrator's control calls check since the pod's address is not known
+before it runs) and keeps them with the router's configuration in a Secret of the pod's name, owned by the same
+owner (the garbage collector removes it with the pod). Each container mounts the CA's certificate and its own
+certificate and key only.
 """
 
 from __future__ import annotations
@@ -36,6 +45,7 @@ from pathlib import Path
 import yaml
 from prometheus_client import Counter, Gauge
 
+from arcoord.common import busacl
 from arcoord.common.errors import OrchestratorError
 from arcoord.orchestrator import placement
 from arcoord.orchestrator.backends import kubeobjects as objects
@@ -60,6 +70,7 @@ from arcoord.orchestrator.backends.base import (
     space_plan,
 )
 from arcoord.orchestrator.backends.local import DEVICE_START_SECONDS, GLOBALMAP_START_SECONDS
+from arcoord.orchestrator.backends.tenantbus import role_cn, tenant_acl
 from arcoord.orchestrator.settings import KubernetesSettings, OrchestratorSettings
 
 log = logging.getLogger(__name__)
@@ -217,7 +228,10 @@ class KubernetesBackend(Backend):
                                           "GLOBALMAP_CLAIM_TEMPLATE")  # fmt: skip
         self._tiers = _read_yaml(k.tiers, "the tiers", "TIERS") or {}
         self._requests = objects.container_requests(self._pod_template)
-        self._map_requests = objects.container_requests(self._map_template or {}).get("globalmap", (0, 0))
+        map_requests = objects.container_requests(self._map_template or {})
+        self._map_requests = tuple(sum(r[i] for n, r in map_requests.items() if n in ("globalmap", "router"))
+                                   for i in (0, 1))  # fmt: skip
+        self._ca = self._bus_ca(settings)
         self._clusters = {c.name: c for c in self._connect()}
         self._ledger = placement.Ledger()
         self._reachable: set[str] = set()
@@ -241,6 +255,60 @@ class KubernetesBackend(Backend):
             ", ".join(f"{c.name} ({c.kind}, namespace {c.namespace})" for c in self._clusters.values()),
             len(self._devices), len(self._spaces),
         )  # fmt: skip
+
+    @staticmethod
+    def _bus_ca(settings: OrchestratorSettings):
+        """The bus CA the pods' certificates are issued from (None: a plain bus)."""
+        if not settings.bus.tls:
+            return None
+        if settings.bus_pki_dir is None or not settings.bus_tenant_routers:
+            # on the shared router alone, whose rules know roles and not devices, no pod could join the bus
+            raise OrchestratorError("on a bus with certificates the kubernetes backend gives every pod a router of its "
+                                    "own: set ARCOORD_BUS_PKI_DIR and ARCOORD_BUS_TENANT_ROUTERS=true (the chart's "
+                                    "bus.tls does)")  # fmt: skip
+        from arcoord.common.buspki import BusCA  # only a TLS bus needs cryptography
+
+        return BusCA.load(settings.bus_pki_dir)
+
+    def _bus_files(self, pod: dict, space: str, device: str) -> dict[str, bytes]:
+        """The tenant bus Secret's files of ``pod``: a certificate and key per container, the router's configuration."""
+        from arcoord.common.buspki import LOOPBACK_HOSTS
+        from arcoord.common.busrouter import router_config
+        from arcoord.common.settings import BusSettings
+
+        name = pod["metadata"]["name"]
+        containers = objects.bus_containers(pod)
+        services = [service for service in containers.values() if service != objects.ROUTER_CONTAINER]
+        files = {objects.CA_CERT: self._ca.cert_pem}
+        for container, service in containers.items():
+            cn = (busacl.PIPELINE_ROUTER if device else busacl.SPACE_ROUTER) if service == objects.ROUTER_CONTAINER \
+                else role_cn(space, device, service)  # fmt: skip
+            files[f"{container}.pem"], files[f"{container}.key"] = self._ca.issue_pem(cn, (*LOOPBACK_HOSTS, name))
+        listen, upstream = objects.router_endpoints(pod)
+        files_in_pod = {"ca": objects.CA_CERT, "cert": objects.SERVICE_CERT, "key": objects.SERVICE_KEY}
+        paths = {f"tls_{what}": f"{objects.BUS_MOUNT}/{file}" for what, file in files_in_pod.items()}
+        # the pod's paths, not this process's: not checked for files here
+        bus = BusSettings.model_construct(mode="router", listen=listen, connect=upstream, **paths)
+        config = router_config(bus, tenant_acl(space, device, services))
+        files[objects.ROUTER_CONFIG_KEY] = json.dumps(config, indent=2).encode()
+        return files
+
+    def _with_bus(self, cluster: Cluster, pod: dict, owner: dict, space: str, device: str = "") -> dict:
+        """``pod`` on the bus: on an authenticated one, with its tenant's Secret (created here unless it is there)."""
+        from kubernetes.client import ApiException
+
+        if self._ca is None:
+            return objects.tenant_bus(pod, None)
+        objects.tenant_bus(pod, pod["metadata"]["name"])
+        secret = objects.bus_secret(owner, self._bus_files(pod, space, device))
+        try:
+            cluster.core.create_namespaced_secret(cluster.namespace, secret)
+        except ApiException as exc:
+            if exc.status != 409:  # 409: a pod created again finds its owner's Secret
+                API_ERRORS.labels("create_secret").inc()
+                raise StartError(f"{space}/{device or 'globalmap'}: cluster {cluster.name} refused its bus Secret: "
+                                 f"{failure(exc)}") from None  # fmt: skip
+        return pod
 
     def _connect(self) -> list[Cluster]:
         k = self._k
@@ -424,7 +492,7 @@ class KubernetesBackend(Backend):
         device = _Device(spec, session, cluster.name, reason, owner["metadata"]["name"], owner)
         try:
             pod = objects.device_pod(self._pod_template, owner, spec, plans, self._tiers.get(cluster.kind))
-            self._create_pod(cluster, pod, str(spec.id))
+            self._create_pod(cluster, self._with_bus(cluster, pod, owner, spec.space, spec.device), str(spec.id))
             stored = self._wait_ready(cluster, device.name, started + self._settings.start_timeout_s, str(spec.id))
         except BaseException:
             self._delete_owner(cluster, device.name)
@@ -513,7 +581,7 @@ class KubernetesBackend(Backend):
             try:
                 plan = space_plan(spec, self._settings, None)
                 pod = objects.globalmap_pod(self._map_template, owner, spec, plan, claim, self._tiers.get(cluster.kind))
-                self._create_pod(cluster, pod, f"space {spec.space}")
+                self._create_pod(cluster, self._with_bus(cluster, pod, owner, spec.space), f"space {spec.space}")
                 stored = self._wait_ready(cluster, entry.name, started + self._settings.start_timeout_s,
                                           f"space {spec.space}")  # fmt: skip
             except BaseException:
@@ -747,13 +815,16 @@ class KubernetesBackend(Backend):
 
     def _device_pod(self, device: _Device) -> dict:
         plans = device_plan(device.spec, self._settings, image_vocabulary=True)
-        tier = self._tiers.get(self._clusters[device.cluster].kind)
-        return objects.device_pod(self._pod_template, device.owner, device.spec, plans, tier)
+        cluster = self._clusters[device.cluster]
+        pod = objects.device_pod(self._pod_template, device.owner, device.spec, plans, self._tiers.get(cluster.kind))
+        return self._with_bus(cluster, pod, device.owner, device.spec.space, device.spec.device)
 
     def _map_pod(self, entry: _Space) -> dict:
         plan = space_plan(entry.spec, self._settings, None)
-        tier = self._tiers.get(self._clusters[entry.cluster].kind)
-        return objects.globalmap_pod(self._map_template, entry.owner, entry.spec, plan, entry.claim, tier)
+        cluster = self._clusters[entry.cluster]
+        pod = objects.globalmap_pod(self._map_template, entry.owner, entry.spec, plan, entry.claim,
+                                    self._tiers.get(cluster.kind))  # fmt: skip
+        return self._with_bus(cluster, pod, entry.owner, entry.spec.space)
 
     def _record(self, cluster: Cluster, device: _Device, event: str) -> None:
         from kubernetes.client import ApiException

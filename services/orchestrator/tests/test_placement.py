@@ -118,6 +118,9 @@ def test_a_demand_sums_its_containers_and_waits_for_its_slowest_engine():
     assert d.processing_ms == DEFAULT_PROCESSING_MS["decoder+selector"] + 25.0  # orbslam3-mono-inertial, not vio
     alone = demand_of("lab", (), 80, RESOURCES, processing_ms={"decoder+selector": 2.0})
     assert (alone.cpu_m, alone.memory_mib, alone.processing_ms) == (350, 256, 2.0)
+    # the pod's own bus router (an authenticated bus) counts where the template has one
+    routed = demand_of("lab", ("vio", "orbslam3-mono-inertial"), 80, {**RESOURCES, "router": (50, 64)})
+    assert (routed.cpu_m, routed.memory_mib) == (1900, 1856)
 
 
 def test_a_demand_names_what_it_lacks():
