@@ -191,7 +191,8 @@ def test_a_failed_pod_is_created_again_and_the_event_kept(backend_of, cluster, n
 def test_a_pod_the_api_server_rejects_is_a_clear_error_and_leaves_nothing(backend_of, namespace, chart_templates,
                                                                            tmp_path):  # fmt: skip
     pod = yaml.safe_load((chart_templates / "device-pod.yaml").read_text())
-    pod["spec"]["containers"][0]["resources"]["requests"]["cpu"] = "-1"  # a negative request: invalid
+    [decoder] = [c for c in pod["spec"]["containers"] if c["name"] == "decoder"]
+    decoder["resources"]["requests"]["cpu"] = "-1"  # a negative request: invalid
     bad = tmp_path / "bad-pod.yaml"
     bad.write_text(yaml.safe_dump(pod))
     backend = backend_of(pod_template=bad)

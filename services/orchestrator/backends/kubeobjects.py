@@ -391,7 +391,7 @@ def service_statuses(pod: dict) -> list[ServiceStatus]:
         )
         out.append(ServiceStatus(_service_of(container), f"{ip}:{port}" if ip and port else "",
                                  _port(container, "ARCOORD_METRICS_PORT"), current, None, exit_code, None,
-                                 restarts, pod["metadata"]["name"]))  # fmt: skip
+                                 restarts, pod.get("metadata", {}).get("name", "")))  # fmt: skip
     return out
 
 
