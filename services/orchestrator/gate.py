@@ -94,11 +94,13 @@ class AdminGate:
                 if self._app_key is not None and (scope["method"], scope["path"]) == APP_KEY_REQUEST:
                     key = self._app_key(given.decode("ascii", "replace"))
                 if key is None:
+                    await self._discard_body(headers, receive)
                     await self._refuse(send, 401, "unauthorized", "admin bearer token (or, to register a device, an "
                                        "application key of its space) required",
                                        [(b"www-authenticate", b"Bearer")])  # fmt: skip
                     return
                 if self._rate is not None and not self._rate.take(key.key_id):
+                    await self._discard_body(headers, receive)
                     await self._refuse(send, 429, "rate_limited", f"application key {key.key_id}: too many "
                                        "registrations (ARCOORD_APP_KEY_REGISTRATIONS_PER_MINUTE)")  # fmt: skip
                     return
@@ -122,6 +124,19 @@ class AdminGate:
             if not message.get("more_body", False):
                 break
         await self.app(scope, _replay(bytes(body), receive), send)
+
+    async def _discard_body(self, headers, receive) -> None:
+        """Read and drop a refused request's body while it stays within the limit (never parsed): a connection closed
+        with unread bytes is reset, and the reset can reach the client before its answer does."""
+        declared = content_length(headers)
+        if declared is not None and not 0 < declared <= self._max:
+            return
+        seen = 0
+        while seen <= self._max:
+            message = await receive()
+            if message["type"] == "http.disconnect" or not message.get("more_body", False):
+                return
+            seen += len(message.get("body", b""))
 
     def _own_status(self, scope, given: bytes) -> bool:
         """Whether the request is a device's GET of its own status with its current session's token."""
