@@ -228,13 +228,12 @@ class KubernetesBackend(Backend):
                                           "GLOBALMAP_CLAIM_TEMPLATE")  # fmt: skip
         self._tiers = _read_yaml(k.tiers, "the tiers", "TIERS") or {}
         self._ca = self._bus_ca(settings)
-        # a pod's router runs (and counts) on an authenticated bus only: on a plain one it is dropped
-        counted = {objects.ROUTER_CONTAINER} if self._ca is not None else set()
-        self._requests = {name: r for name, r in objects.container_requests(self._pod_template).items()
-                          if name != objects.ROUTER_CONTAINER or name in counted}  # fmt: skip
+        self._requests = objects.container_requests(self._pod_template)
         map_requests = objects.container_requests(self._map_template or {})
-        self._map_requests = tuple(sum(r[i] for n, r in map_requests.items() if n == "globalmap" or n in counted)
-                                   for i in (0, 1))  # fmt: skip
+        if self._ca is None:  # a pod's router runs (and counts) on an authenticated bus only
+            self._requests.pop(objects.ROUTER_CONTAINER, None)
+            map_requests.pop(objects.ROUTER_CONTAINER, None)
+        self._map_requests = tuple(sum(r[i] for r in map_requests.values()) for i in (0, 1))
         self._clusters = {c.name: c for c in self._connect()}
         self._ledger = placement.Ledger()
         self._reachable: set[str] = set()
