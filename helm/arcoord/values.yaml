@@ -213,6 +213,10 @@ orchestrator:
   # arcoord.orchestrator.placement) and the token and CA files it names, under /etc/arcoord/clusters/. Empty: this
   # cluster alone, through the orchestrator's ServiceAccount, as pipeline.tier.
   clustersSecret: ""
+  # Placement counts what other workloads' pods request on the nodes, as the scheduler does: the ClusterRole then
+  # lets the orchestrator list the pods of every namespace (their specs included). false: it lists nodes only, and
+  # placement counts their allocatable as if nothing else ran there (the scheduler still has the last word).
+  countOtherWorkloads: true
   service:
     type: ClusterIP
     annotations: {}

@@ -270,7 +270,9 @@ class CapacityOut(ResourcesOut):
 
 class NodesOut(ResourcesOut):
     count: int = Field(description="its Ready, schedulable nodes of the tier its pods go on, whose allocatable "
-                                   "CPU and memory are summed here")  # fmt: skip
+                                   "CPU and memory are summed here, less other_workloads")  # fmt: skip
+    other_workloads: ResourcesOut | None = Field(description="what pods other than arcoord's request on those "
+                                                             "nodes (null: they may not be listed)")  # fmt: skip
 
 
 class RequestedOut(ResourcesOut):
@@ -293,7 +295,9 @@ class ClusterOut(BaseModel):
     def of(cls, c: ClusterView) -> ClusterOut:
         capacity = None if c.capacity is None else CapacityOut(cpu_m=c.capacity[0], memory_mib=c.capacity[1],
                                                                max_devices=c.capacity[2])  # fmt: skip
-        nodes = None if c.nodes is None else NodesOut(cpu_m=c.nodes[0], memory_mib=c.nodes[1], count=c.nodes[2])
+        others = None if c.others is None else ResourcesOut(cpu_m=c.others[0], memory_mib=c.others[1])
+        nodes = None if c.nodes is None else NodesOut(cpu_m=c.nodes[0], memory_mib=c.nodes[1], count=c.nodes[2],
+                                                      other_workloads=others)  # fmt: skip
         free = None if c.free is None else ResourcesOut(cpu_m=c.free[0], memory_mib=c.free[1])
         requested = RequestedOut(cpu_m=c.requested_cpu_m, memory_mib=c.requested_memory_mib, devices=c.devices,
                                  globalmaps=c.globalmaps)  # fmt: skip

@@ -5,9 +5,10 @@ from a set the caller measures; ``place`` reads them and decides, ``Ledger.alloc
 
 Policy (issue 23): a cluster is eligible when it is reachable, has room (CPU, memory, device count) and its
 ``rtt_ms`` plus the device's processing time fits the device's budget. Room is the configured capacity, or less
-where the caller read less on the cluster's schedulable nodes (``room``), and one of those nodes must hold the
-device's pod alone: what the nodes hold now can grow back, so a device refused by them is asked to come again,
-where one bigger than the configured capacity is not.
+where the caller read less on the cluster's schedulable nodes (``room``: their allocatable less what other
+workloads request there), and one of those nodes must hold the device's pod alone, and have room for it beside
+arcoord's pods on it now (where the caller says what they take, ``NodeRoom.less``): what the nodes hold can grow
+back, so a device refused by them is asked to come again, where one bigger than the configured capacity is not.
 
 Among the eligible, in this order:
 
@@ -26,7 +27,7 @@ import enum
 import math
 import re
 from collections.abc import Container, Hashable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 
 import yaml
 
@@ -350,22 +351,62 @@ def _fits_empty(demand: Demand, cap: Capacity) -> bool:
 
 
 @dataclass(frozen=True)
+class NodeLoad:
+    """One schedulable node: its allocatable, and what other workloads' pods bound to it request (CPU millicores,
+    memory MiB). arcoord's own pods are not in it: the ledger counts them."""
+
+    cpu_m: int
+    memory_mib: int
+    other_cpu_m: int = 0
+    other_memory_mib: int = 0
+    name: str = ""
+
+
+def _frontier(sizes: Iterable[tuple[int, int]]) -> tuple[tuple[int, int], ...]:
+    """The (cpu_m, memory_mib) no other of ``sizes`` exceeds in both, by CPU: a thousand nodes of a few shapes stay
+    a few sizes to look through."""
+    kept: list[tuple[int, int]] = []
+    for cpu_m, memory_mib in sorted(set(sizes), reverse=True):
+        if not kept or memory_mib > kept[-1][1]:
+            kept.append((cpu_m, memory_mib))
+    return tuple(kept)
+
+
+@dataclass(frozen=True)
 class NodeRoom:
-    """What a cluster's schedulable nodes hold: in all, and each node's allocatable (a pod goes on one node)."""
+    """What a cluster's schedulable nodes hold for arcoord, in all and per node (a pod goes on one node): their
+    allocatable less what other workloads' pods request on them; and, once ``less`` is told what arcoord's own
+    pods take of each node, what each has left now."""
 
     total: Capacity
     count: int
-    sizes: tuple[tuple[int, int], ...]  # distinct (cpu_m, memory_mib) of its nodes, largest CPU first
+    sizes: tuple[tuple[int, int], ...]  # each node's room without arcoord's pods (its frontier, by CPU)
+    others: Capacity = Capacity(0, 0)  # what other workloads' pods request on these nodes
+    nodes: tuple[tuple[str, int, int], ...] = ()  # (name, cpu_m, memory_mib) of each, without arcoord's pods
+    now: tuple[tuple[int, int], ...] | None = None  # each node's room left beside arcoord's pods; None: not told
 
     @classmethod
-    def of(cls, nodes: Iterable[tuple[int, int]]) -> NodeRoom:
-        nodes = list(nodes)
-        total = Capacity(sum(cpu_m for cpu_m, _ in nodes), sum(memory_mib for _, memory_mib in nodes))
-        return cls(total, len(nodes), tuple(sorted(set(nodes), reverse=True)))
+    def of(cls, nodes: Iterable[NodeLoad | tuple[int, int]]) -> NodeRoom:
+        loads = [n if isinstance(n, NodeLoad) else NodeLoad(*n) for n in nodes]
+        room = tuple((n.name, n.cpu_m - n.other_cpu_m, n.memory_mib - n.other_memory_mib) for n in loads)
+        total = Capacity(sum(cpu_m for _, cpu_m, _ in room), sum(memory_mib for _, _, memory_mib in room))
+        others = Capacity(sum(n.other_cpu_m for n in loads), sum(n.other_memory_mib for n in loads))
+        return cls(total, len(loads), _frontier((cpu_m, memory_mib) for _, cpu_m, memory_mib in room), others, room)
+
+    def less(self, taken: Mapping[str, tuple[int, int]]) -> NodeRoom:
+        """This room with what arcoord's pods take of each node (by node name: cpu_m, memory_mib) taken off."""
+        left = ((cpu_m - taken.get(name, (0, 0))[0], memory_mib - taken.get(name, (0, 0))[1])
+                for name, cpu_m, memory_mib in self.nodes)  # fmt: skip
+        return replace(self, now=_frontier(left))
 
     def holds(self, demand: Demand) -> bool:
-        """Whether one of the nodes, empty, could take ``demand``'s pod."""
+        """Whether one of the nodes, empty of arcoord's pods, could take ``demand``'s pod."""
         return any(cpu_m >= demand.cpu_m and memory_mib >= demand.memory_mib for cpu_m, memory_mib in self.sizes)
+
+    def has_room(self, demand: Demand) -> bool:
+        """Whether one of the nodes has room for ``demand``'s pod beside arcoord's pods on it now (True: not told)."""
+        return self.now is None or any(cpu_m >= demand.cpu_m and memory_mib >= demand.memory_mib
+                                       for cpu_m, memory_mib in self.now)  # fmt: skip
 
 
 def within(configured: Capacity, room: Capacity | None) -> Capacity:
@@ -387,8 +428,9 @@ class Decision:
     refusals: Mapping[str, str] = field(default_factory=dict)
 
 
-# Why a cluster is not eligible; the first three may pass, the last two do not while the clusters stay as they are.
-_FULL, _UNREACHABLE, _NO_NODE, _BUDGET, _TOO_SMALL = "full", "unreachable", "no node", "budget", "too small"
+# Why a cluster is not eligible; the first four may pass, the last two do not while the clusters stay as they are.
+_FULL, _UNREACHABLE, _NO_NODE, _NO_ROOM = "full", "unreachable", "no node", "no room"
+_BUDGET, _TOO_SMALL = "budget", "too small"
 
 
 def place(
@@ -424,6 +466,9 @@ def place(
             continue
         if not ledger.fits(demand, cluster, capacity):
             not_eligible[name] = _FULL if _fits_empty(demand, cluster.capacity) else _TOO_SMALL
+            continue
+        if nodes is not None and not nodes.has_room(demand):
+            not_eligible[name] = _NO_ROOM
             continue
         eligible[name] = cluster
         used = usage.get(name)
@@ -462,7 +507,10 @@ def _refusal(demand: Demand, clusters: Sequence[Cluster], ledger: Ledger, not_el
             total = None if nodes is None else nodes.total
             free = ledger.free(cluster, within(cluster.capacity, total)) if why == _FULL else cluster.capacity
             devices = "" if free.max_devices is None else f", room for {max(free.max_devices, 0)} devices"
-            held = "" if total is None else f" (its schedulable nodes hold {total.cpu_m} m, {total.memory_mib} MiB)"
+            held = "" if total is None else f" (its schedulable nodes hold {total.cpu_m} m, {total.memory_mib} MiB"
+            if nodes is not None and (nodes.others.cpu_m or nodes.others.memory_mib):
+                held += f" beside other workloads' {nodes.others.cpu_m} m, {nodes.others.memory_mib} MiB"
+            held += ")" if held else ""
             refusals[cluster.name] = (f"full: {free.cpu_m} m CPU, {free.memory_mib} MiB{devices} free{held}"
                                       if why == _FULL else
                                       f"too small: {free.cpu_m} m CPU, {free.memory_mib} MiB in all")  # fmt: skip
@@ -470,12 +518,18 @@ def _refusal(demand: Demand, clusters: Sequence[Cluster], ledger: Ledger, not_el
             nodes = room[cluster.name]
             largest = (f"the largest holds {nodes.sizes[0][0]} m, {nodes.sizes[0][1]} MiB" if nodes.sizes
                        else "it has none of its tier")  # fmt: skip
+            if nodes.sizes and (nodes.others.cpu_m or nodes.others.memory_mib):
+                largest += " beside other workloads"
             refusals[cluster.name] = f"no node: no schedulable node holds the pod alone ({largest})"
+        elif why == _NO_ROOM:
+            roomiest = room[cluster.name].now[0] if room[cluster.name].now else (0, 0)
+            refusals[cluster.name] = (f"no room: no schedulable node has room for the pod beside arcoord's pods on "
+                                      f"it (the roomiest has {roomiest[0]} m, {roomiest[1]} MiB left)")  # fmt: skip
         else:
             refusals[cluster.name] = why
     if not clusters:
         return Decision(None, "no cluster is configured", None, refusals)
-    waiting = any(why in (_FULL, _UNREACHABLE, _NO_NODE) for why in not_eligible.values())
+    waiting = any(why in (_FULL, _UNREACHABLE, _NO_NODE, _NO_ROOM) for why in not_eligible.values())
     need = f"{demand.cpu_m} m CPU, {demand.memory_mib} MiB, {demand.processing_ms:g} ms processing"
     detail = "; ".join(f"{name}: {why}" for name, why in refusals.items())
     if waiting:

@@ -218,10 +218,15 @@ def test_orchestrator_may_manage_pods_in_its_namespace(chart_render):
     binding = by_kind(docs, "RoleBinding")["ar-arcoord-orchestrator"]
     assert binding["roleRef"]["name"] == role["metadata"]["name"]
     assert binding["subjects"] == [{"kind": "ServiceAccount", "name": "ar-arcoord-orchestrator", "namespace": "arns"}]
-    # Cluster-wide: nodes only, listed only (placement reads what they hold), named per release namespace.
+    # Cluster-wide: nodes and the pods bound to them, listed only (placement reads what the nodes hold and what
+    # other workloads take of it), named per release namespace; without the pods when told not to count them.
     [nodes] = by_kind(docs, "ClusterRole").values()
     assert nodes["metadata"]["name"] == "arns-ar-arcoord-orchestrator-nodes"
-    assert nodes["rules"] == [{"apiGroups": [""], "resources": ["nodes"], "verbs": ["list"]}]
+    assert nodes["rules"] == [{"apiGroups": [""], "resources": ["nodes"], "verbs": ["list"]},
+                              {"apiGroups": [""], "resources": ["pods"], "verbs": ["list"]}]  # fmt: skip
+    [nodes_only] = by_kind(manifests(chart_render, {"orchestrator": {"countOtherWorkloads": False}}),
+                           "ClusterRole").values()  # fmt: skip
+    assert nodes_only["rules"] == [{"apiGroups": [""], "resources": ["nodes"], "verbs": ["list"]}]
     [nodes_binding] = by_kind(docs, "ClusterRoleBinding").values()
     assert nodes_binding["roleRef"]["name"] == nodes["metadata"]["name"]
     assert nodes_binding["subjects"] == binding["subjects"]

@@ -106,11 +106,15 @@ def test_the_chart_role_allows_what_the_backend_does_and_nothing_else(cluster, i
         core, apps = client.CoreV1Api(scoped), client.AppsV1Api(scoped)
         core.list_namespaced_pod(NAMESPACE)
         core.list_namespaced_config_map(NAMESPACE)
-        assert core.list_node().items  # what placement reads, and no more of the nodes:
+        assert core.list_node().items  # what placement reads, and no more of the nodes or other namespaces' pods:
+        core.list_pod_for_all_namespaces(field_selector="spec.nodeName!=")
         node = core.api_client.sanitize_for_serialization(core.list_node().items[0])["metadata"]["name"]
         for forbidden in (lambda: core.list_namespaced_secret(NAMESPACE),
                           lambda: core.read_namespaced_secret("ar-arcoord-bus", NAMESPACE),  # it may create, not read
-                          lambda: core.list_namespaced_pod("default"),
+                          lambda: core.read_namespaced_pod("theirs", "default"),
+                          lambda: core.delete_collection_namespaced_pod("default"),
+                          lambda: core.create_namespaced_pod("default", {"metadata": {"name": "x"}, "spec": {
+                              "containers": [{"name": "x", "image": "x"}]}}),
                           lambda: apps.list_namespaced_deployment(NAMESPACE), lambda: core.read_node(node),
                           lambda: core.patch_node(node, {"spec": {"unschedulable": True}}),
                           lambda: core.delete_node(node),
@@ -241,13 +245,25 @@ def test_the_orchestrator_the_chart_configures_serves_devices_and_survives_a_res
             assert "router.json" in core.read_namespaced_secret(name, NAMESPACE).data
             space = http.get("/v1/spaces/lab").json()
             assert space["globalmap"]["state"] == "serving", space
-            # The ClusterRole lets it read the edge tier's one node: placement counts what it holds.
-            [where] = http.get("/v1/clusters").json()
+            # The ClusterRole lets it read the edge tier's one node and the pods bound to it: placement counts what
+            # the node holds less what the chart's other pods there (its router, its gateway) request.
+            others = {"cpu_m": 0, "memory_mib": 0}
+            for bound in core.list_pod_for_all_namespaces(field_selector="spec.nodeName=a-edge-0").items:
+                if (bound.metadata.labels or {}).get(objects.MANAGED_BY) != objects.MANAGER:
+                    for c in bound.spec.containers:
+                        requests = (c.resources.requests if c.resources else None) or {}
+                        others["cpu_m"] += objects.cpu_millicores(requests.get("cpu", "0"))
+                        others["memory_mib"] += objects.memory_mebibytes(requests.get("memory", "0"))
+            assert others["cpu_m"] > 0, others
+            where = wait_for(lambda: (w := http.get("/v1/clusters").json()[0])["nodes"]["other_workloads"] == others
+                             and w, 10, "the other pods counted")  # fmt: skip
             assert where["name"] == "default" and where["reachable"] and where["capacity"] is None, where
-            assert where["nodes"] == {"cpu_m": 4000, "memory_mib": 16384, "count": 1}, where
+            room = {"cpu_m": 4000 - others["cpu_m"], "memory_mib": 16384 - others["memory_mib"]}
+            assert where["nodes"] == {**room, "count": 1, "other_workloads": others}, where
             requested = where["requested"]
             assert (requested["devices"], requested["globalmaps"]) == (1, 1), where
-            assert where["free"] == {"cpu_m": 4000 - requested["cpu_m"], "memory_mib": 16384 - requested["memory_mib"]}
+            assert where["free"] == {"cpu_m": room["cpu_m"] - requested["cpu_m"],
+                                     "memory_mib": room["memory_mib"] - requested["memory_mib"]}  # fmt: skip
             print(f"/v1/clusters: {where}")
 
             process.send_signal(signal.SIGKILL)  # the orchestrator dies mid-way; its pods stay

@@ -106,7 +106,7 @@ def test_budget_room_and_reach_decide_the_cluster(two_clusters, backend_of):
     # What placement counts, as the API shows it: configured capacity, the nodes' room, requests and what is left.
     views = {v.name: v for v in backend.clusters()}
     assert views["edge-a"] == ClusterView("edge-a", "edge", 3.0, True, 1, 0, 850, 768, (1000, 4096, None),
-                                          (8000, 16384, 1), (150, 3328))  # fmt: skip
+                                          (8000, 16384, 1), (150, 3328), (0, 0))  # fmt: skip
     assert views["cloud-b"].kind == "cloud" and views["cloud-b"].free == (150, 3328)
 
     # ... and with both full the next is refused, with when to ask again.

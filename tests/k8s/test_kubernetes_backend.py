@@ -277,6 +277,73 @@ def test_what_the_nodes_hold_refuses_a_device_before_any_pod_and_grows(backend_o
     wait_for(lambda: node_room("nodes") == 1, 10, "the node gone")
 
 
+def test_other_workloads_on_a_node_take_its_room_from_placement(backend_of, namespace):
+    from kubernetes import client
+
+    backend = backend_of()  # one cluster, no configured capacity: the edge node's 4 CPU less what else runs there
+    wait_for(lambda: node_room() == 4000, 10, "the edge node's room read")
+    # Another team's pod in another namespace, which the real scheduler binds to the edge node (the stand-in
+    # kubelet reports it running): 2.5 CPU and 1 GiB of the node are theirs.
+    other = client.V1Pod(metadata=client.V1ObjectMeta(name="their-batch", namespace="default"), spec=client.V1PodSpec(
+        automount_service_account_token=False, node_selector={TIER_LABEL: "edge"},
+        init_containers=[client.V1Container(name="setup", image="busybox", resources=client.V1ResourceRequirements(
+            requests={"cpu": "100m", "memory": "2Gi"}))],
+        containers=[client.V1Container(name=n, image="busybox", resources=client.V1ResourceRequirements(
+            requests={"cpu": "1250m", "memory": "512Mi"})) for n in ("a", "b")]))  # fmt: skip
+    namespace.create_namespaced_pod("default", other)
+    try:
+        wait_for(lambda: node_room() == 1500, 10, "the other workload's requests taken from the node's room")
+        assert node_room("memory_mebibytes") == 16384 - 2048  # its init container's 2 GiB, more than its containers'
+        [view] = backend.clusters()
+        assert view.others == (2500, 2048) and view.nodes == (1500, 14336, 1)
+        first = backend.start_device(spec("beside1", "vio"))  # 850 m of the 1500 left
+        assert first.placement.node == "a-edge-0"
+        with pytest.raises(CapacityError, match=r"default: full: 650 m CPU.*beside other workloads' 2500 m, 2048 MiB"):
+            backend.start_device(spec("beside2", "vio"))  # the scheduler could not bind it either: 650 m are free
+        assert not namespace.list_namespaced_config_map(NAMESPACE, label_selector=objects.selector(
+            objects.device_labels(spec("beside2").id))).items  # nothing made for it  # fmt: skip
+    finally:
+        namespace.delete_namespaced_pod("their-batch", "default")
+    wait_for(lambda: node_room() == 4000, 10, "the node's room back once the other workload went")
+    second = backend.start_device(spec("beside2", "vio"))
+    assert second.placement.node == "a-edge-0" and backend.clusters()[0].others == (0, 0)
+    for handle in (first, second):
+        backend.stop_device(handle.id)
+    wait_for(lambda: not namespace.list_namespaced_pod(NAMESPACE).items, 20, "every pod gone")
+
+
+def test_a_device_needs_a_node_with_room_beside_the_pods_on_it(backend_of, cluster, namespace, chart_templates,
+                                                                tmp_path):  # fmt: skip
+    _, kubelet, _ = cluster
+    pod = yaml.safe_load((chart_templates / "device-pod.yaml").read_text())
+    for container in pod["spec"]["containers"]:
+        container["resources"]["requests"]["cpu"] = "500m"  # 1.5 CPU a vio device (decoder, engine, selector)
+    (tmp_path / "pod.yaml").write_text(yaml.safe_dump(pod))
+    kubelet.add(NodeSpec("a-edge-1", {TIER_LABEL: "edge"}, cpu="4"))
+    try:
+        backend = backend_of(pod_template=tmp_path / "pod.yaml")
+        wait_for(lambda: node_room() == 8000, 10, "both edge nodes counted")
+        phones = [backend.start_device(spec(f"frag{i}", "vio")) for i in range(4)]
+        # The real scheduler puts two on each node (three would not fit one): 5 CPU of 8 are taken, 3 are free in
+        # all, but each node has 1 CPU left and the next device's pod needs 1.5 on one node.
+        assert sorted(p.placement.node for p in phones) == ["a-edge-0", "a-edge-0", "a-edge-1", "a-edge-1"]
+        no_room_left = r"default: no room: no schedulable node has room for the pod beside arcoord's pods on it"
+        with pytest.raises(CapacityError, match=no_room_left + r" \(the roomiest has 1000 m") as no_room:
+            backend.start_device(spec("frag4", "vio"))
+        assert no_room.value.retry_after_s == 30.0
+        assert not namespace.list_namespaced_config_map(NAMESPACE, label_selector=objects.selector(
+            objects.device_labels(spec("frag4").id))).items  # refused before any pod, not left Pending  # fmt: skip
+        backend.stop_device(phones[0].id)  # its node has room again: the next one goes there
+        extra = backend.start_device(spec("frag4", "vio"))
+        assert extra.placement.node == phones[0].placement.node
+        for handle in [*phones[1:], extra]:
+            backend.stop_device(handle.id)
+        wait_for(lambda: not namespace.list_namespaced_pod(NAMESPACE).items, 20, "every pod gone")
+    finally:
+        kubelet.remove("a-edge-1")
+    wait_for(lambda: node_room("nodes") == 1, 10, "the node gone")
+
+
 def test_without_the_right_to_list_nodes_the_configured_capacity_counts(settings_of, namespace, tmp_path, caplog):
     from kubernetes import client
 

@@ -48,7 +48,8 @@ subjects:
     name: {{ $name }}
     namespace: {{ .Release.Namespace }}
 ---
-# Reading the nodes (cluster-wide objects) lets placement count what they hold before it makes a pod; nothing more.
+# Reading the nodes (cluster-wide objects), and the pods bound to them, lets placement count what they hold before
+# it makes a pod; nothing more.
 apiVersion: rbac.authorization.k8s.io/v1
 kind: ClusterRole
 metadata:
@@ -59,6 +60,11 @@ rules:
   - apiGroups: [""]
     resources: ["nodes"]
     verbs: ["list"]
+  {{- if .Values.orchestrator.countOtherWorkloads }}
+  - apiGroups: [""]
+    resources: ["pods"]
+    verbs: ["list"]
+  {{- end }}
 ---
 apiVersion: rbac.authorization.k8s.io/v1
 kind: ClusterRoleBinding

@@ -331,8 +331,10 @@ class ClusterView:
     requested_cpu_m: int  # by the pods placed there (devices and global maps)
     requested_memory_mib: int
     capacity: tuple[int, int, int | None] | None  # configured (cpu_m, memory_mib, max_devices); None: unbounded
-    nodes: tuple[int, int, int] | None  # what its schedulable nodes hold (cpu_m, memory_mib, count); None: unread
+    # what its schedulable nodes hold, less other workloads' requests (cpu_m, memory_mib, count); None: unread
+    nodes: tuple[int, int, int] | None
     free: tuple[int, int] | None  # what placement sees left (cpu_m, memory_mib); None: unbounded as far as it knows
+    others: tuple[int, int] | None = None  # what other workloads' pods request on those nodes; None: not read
 
 
 @dataclass

@@ -30,6 +30,7 @@ from arcoord.orchestrator.backends.base import (
     SessionRecord,
     SpaceSpec,
 )
+from arcoord.orchestrator.placement import NodeLoad
 
 GROUP = "arcoord.io"
 MANAGED_BY = "app.kubernetes.io/managed-by"
@@ -455,13 +456,61 @@ def node_schedulable(node: dict, node_selector: dict[str, str], tolerations: lis
 def node_sizes(nodes: list[dict], node_selector: dict[str, str], tolerations: list[dict]) -> list[tuple[int, int]]:
     """The allocatable (CPU millicores, memory MiB) of each node a pod may go on (the kubelet's figures, net of what
     the node reserves for itself)."""
-    out = []
-    for node in nodes:
-        if node_schedulable(node, node_selector, tolerations):
-            allocatable = (node.get("status") or {}).get("allocatable") or {}
-            out.append((cpu_millicores(str(allocatable.get("cpu", "0"))),
-                        memory_mebibytes(str(allocatable.get("memory", "0")))))  # fmt: skip
-    return out
+    return [_allocatable(node) for node in nodes if node_schedulable(node, node_selector, tolerations)]
+
+
+def _allocatable(node: dict) -> tuple[int, int]:
+    allocatable = (node.get("status") or {}).get("allocatable") or {}
+    return cpu_millicores(str(allocatable.get("cpu", "0"))), memory_mebibytes(str(allocatable.get("memory", "0")))
+
+
+def node_loads(nodes: list[dict], pods: list[dict] | None, node_selector: dict[str, str], tolerations: list[dict],
+               namespace: str) -> list[NodeLoad]:  # fmt: skip
+    """Each node a pod may go on (``node_sizes``), with what the stored ``pods`` bound to it request, other than
+    arcoord's own (this manager's pods in ``namespace``, which placement's ledger counts). ``pods`` None: not known,
+    nothing counted."""
+    from decimal import Decimal
+
+    from kubernetes.utils import parse_quantity
+
+    sizes = {(node.get("metadata") or {}).get("name", ""): _allocatable(node) for node in nodes
+             if node_schedulable(node, node_selector, tolerations)}  # fmt: skip
+    taken: dict[str, list[Decimal]] = {}  # node -> [cpu cores, memory bytes]
+    for pod in pods or ():
+        spec, meta = pod.get("spec") or {}, pod.get("metadata") or {}
+        node = spec.get("nodeName")
+        if node not in sizes or (pod.get("status") or {}).get("phase") in ("Succeeded", "Failed"):
+            continue  # a finished pod holds nothing (the scheduler counts it no more)
+        if _ours(meta, namespace):
+            continue
+        used = taken.setdefault(node, [Decimal(0), Decimal(0)])
+        for i, resource in enumerate(("cpu", "memory")):
+            # As the scheduler counts a pod: its containers run together, its init containers one at a time first.
+            running = sum(_requested(spec.get("containers"), resource), Decimal(0))
+            used[i] += max([running, *_requested(spec.get("initContainers"), resource)])
+            used[i] += parse_quantity(str((spec.get("overhead") or {}).get(resource, "0")))
+    loads = []
+    for name, (cpu_m, memory_mib) in sizes.items():
+        cpu, memory = taken.get(name, (Decimal(0), Decimal(0)))
+        loads.append(NodeLoad(cpu_m, memory_mib, int(cpu * 1000), int(round(memory / (1 << 20))), name))
+    return loads
+
+
+def own_pods(pods: list[dict] | None, namespace: str) -> dict[str, str]:
+    """The node each of arcoord's own bound pods (this manager's in ``namespace``) is on, by pod name."""
+    return {pod["metadata"]["name"]: pod["spec"]["nodeName"] for pod in pods or ()
+            if _ours(pod.get("metadata") or {}, namespace) and (pod.get("spec") or {}).get("nodeName")}  # fmt: skip
+
+
+def _ours(meta: dict, namespace: str) -> bool:
+    return meta.get("namespace") == namespace and (meta.get("labels") or {}).get(MANAGED_BY) == MANAGER
+
+
+def _requested(containers: list[dict] | None, resource: str) -> list:
+    from kubernetes.utils import parse_quantity
+
+    return [parse_quantity(str(((c.get("resources") or {}).get("requests") or {}).get(resource, "0")))
+            for c in containers or []]  # fmt: skip
 
 
 def cpu_millicores(quantity: str) -> int:

@@ -208,6 +208,7 @@ class _Space:
     owner: dict
     claim: str | None
     started_at: float = field(default_factory=time.time)
+    node: str = ""
 
 
 class KubernetesBackend(Backend):
@@ -238,7 +239,8 @@ class KubernetesBackend(Backend):
         self._ledger = placement.Ledger()
         self._reachable: set[str] = set()
         self._room: dict[str, placement.NodeRoom] = {}  # what each cluster's nodes hold, where they can be read
-        self._nodes_unread: set[str] = set()  # clusters that refused to list their nodes (logged once)
+        self._on_nodes: dict[str, dict[str, str]] = {}  # cluster -> the node of each of its pods of ours, as read
+        self._unlisted: set[tuple[str, str]] = set()  # (cluster, nodes | pods) it refused to list (logged once)
         self._devices: dict[DeviceId, _Device] = {}
         self._spaces: dict[str, _Space] = {}
         self._starting: set[DeviceId] = set()
@@ -383,45 +385,81 @@ class KubernetesBackend(Backend):
             self._reachable.add(cluster.name)
 
     def _read_room(self, cluster: Cluster) -> None:
-        """What the nodes of ``cluster`` that its pods may go on hold now, for placement."""
-        from kubernetes.client import ApiException
-
-        try:
-            # From the API server's cache, not etcd; read as plain JSON, which the client's models take about ten
-            # times as long to build (a thousand nodes every watch pass).
-            listed = cluster.core.list_node(resource_version="0", _preload_content=False)
-            try:
-                nodes = json.loads(listed.data)["items"]
-            finally:
-                listed.release_conn()  # a response read unpreloaded keeps its connection until told
-        except ApiException as exc:
-            if exc.status != 403:
-                API_ERRORS.labels("list_nodes").inc()
-                raise OrchestratorError(f"cluster {cluster.name}: cannot list its nodes: {failure(exc)}") from None
+        """What the nodes of ``cluster`` that its pods may go on hold now, less what the pods bound to them request,
+        for placement."""
+        nodes = self._list_json(cluster, "nodes", cluster.core.list_node)
+        if nodes is None:
             with self._lock:
                 self._room.pop(cluster.name, None)
-                first = cluster.name not in self._nodes_unread
-                self._nodes_unread.add(cluster.name)
-            if first:
-                log.warning("cluster %s: may not list its nodes (%s): placement counts its configured capacity "
-                            "only (the chart's ClusterRole grants it)", cluster.name, failure(exc))  # fmt: skip
+                self._on_nodes.pop(cluster.name, None)
             return
-        except (ValueError, KeyError, TypeError) as exc:
-            API_ERRORS.labels("list_nodes").inc()
-            raise OrchestratorError(f"cluster {cluster.name}: its node list is not JSON: {exc!r}") from None
+        # Bound pods of every namespace, what the scheduler counts against a node's allocatable.
+        bound = "spec.nodeName!=,status.phase!=Succeeded,status.phase!=Failed"
+        pods = self._list_json(cluster, "pods", cluster.core.list_pod_for_all_namespaces, field_selector=bound)
         tier = self._tiers.get(cluster.kind)
-        room = placement.NodeRoom.of(objects.node_sizes(nodes, *objects.scheduling_of(self._pod_template, tier)))
+        loads = objects.node_loads(nodes, pods, *objects.scheduling_of(self._pod_template, tier), cluster.namespace)
+        room = placement.NodeRoom.of(loads)
         with self._lock:
             before = self._room.get(cluster.name)
             self._room[cluster.name] = room
-            self._nodes_unread.discard(cluster.name)
+            self._on_nodes[cluster.name] = objects.own_pods(pods, cluster.namespace)
         total = room.total
         for resource, value in (("cpu_millicores", total.cpu_m), ("memory_mebibytes", total.memory_mib),
                                 ("nodes", room.count)):  # fmt: skip
             NODE_ROOM.labels(cluster.name, resource).set(value)
         if before != room:
-            log.info("cluster %s: %d schedulable nodes of its tier hold %d m CPU and %d MiB", cluster.name, room.count,
-                     total.cpu_m, total.memory_mib)  # fmt: skip
+            others = "" if pods is not None else " (other workloads' pods not counted: they may not be listed)"
+            if room.others.cpu_m or room.others.memory_mib:
+                others = f" beside other workloads' {room.others.cpu_m} m and {room.others.memory_mib} MiB"
+            log.info("cluster %s: %d schedulable nodes of its tier hold %d m CPU and %d MiB%s", cluster.name,
+                     room.count, total.cpu_m, total.memory_mib, others)  # fmt: skip
+
+    def _list_json(self, cluster: Cluster, what: str, call, **query) -> list[dict] | None:
+        """The items of a cluster-wide list (``what``: nodes or pods), or None where the cluster refuses to list them
+        (logged once: the chart's ClusterRole grants it)."""
+        from kubernetes.client import ApiException
+
+        try:
+            # From the API server's cache, not etcd; read as plain JSON, which the client's models take about ten
+            # times as long to build (a thousand nodes every watch pass).
+            listed = call(resource_version="0", _preload_content=False, **query)
+            try:
+                items = json.loads(listed.data)["items"]
+            finally:
+                listed.release_conn()  # a response read unpreloaded keeps its connection until told
+        except ApiException as exc:
+            if exc.status != 403:
+                API_ERRORS.labels(f"list_{what}").inc()
+                raise OrchestratorError(f"cluster {cluster.name}: cannot list its {what}: {failure(exc)}") from None
+            with self._lock:
+                first = (cluster.name, what) not in self._unlisted
+                self._unlisted.add((cluster.name, what))
+            if first:
+                counted = ("its configured capacity only" if what == "nodes"
+                           else "the nodes' allocatable as if nothing else ran on them")  # fmt: skip
+                log.warning("cluster %s: may not list its %s (%s): placement counts %s (the chart's ClusterRole "
+                            "grants it)", cluster.name, what, failure(exc), counted)  # fmt: skip
+            return None
+        except (ValueError, KeyError, TypeError) as exc:
+            API_ERRORS.labels(f"list_{what}").inc()
+            raise OrchestratorError(f"cluster {cluster.name}: its {what} list is not JSON: {exc!r}") from None
+        with self._lock:
+            self._unlisted.discard((cluster.name, what))
+        return items
+
+    def _room_now(self) -> dict[str, placement.NodeRoom]:
+        """Under the lock: each cluster's node room less what our devices' and maps' pods take of each node now (a
+        pod's node as last read, or as it was bound since; one not yet bound takes nothing yet)."""
+        taken: dict[str, dict[str, list[int]]] = {name: {} for name in self._room}
+        placed = [(d.cluster, d.name, d.node, self._demand(d.spec)) for d in self._devices.values()]
+        placed += [(m.cluster, m.name, m.node, self._map_demand(m.spec.space)) for m in self._spaces.values()]
+        for cluster, name, bound, demand in placed:
+            node = self._on_nodes.get(cluster, {}).get(name) or bound
+            if node and cluster in taken:
+                used = taken[cluster].setdefault(node, [0, 0])
+                used[0] += demand.cpu_m
+                used[1] += demand.memory_mib
+        return {name: room.less({n: (c, m) for n, (c, m) in taken[name].items()}) for name, room in self._room.items()}
 
     def _demand(self, spec: DeviceSpec) -> placement.Demand:
         budget = spec.latency_budget_ms or self._settings.default_latency_budget_ms
@@ -455,6 +493,8 @@ class KubernetesBackend(Backend):
                     self._ledger.globalmaps_on(cluster.name), used.cpu_m, used.memory_mib,
                     None if unbounded else (configured.cpu_m, configured.memory_mib, configured.max_devices),
                     None if room is None else (total.cpu_m, total.memory_mib, room.count), free,
+                    None if room is None or (cluster.name, "pods") in self._unlisted
+                    else (room.others.cpu_m, room.others.memory_mib),
                 ))  # fmt: skip
         return out
 
@@ -512,7 +552,7 @@ class KubernetesBackend(Backend):
         demand = self._demand(spec)
         plans = [c.plan for c in self._clusters.values()]
         with self._lock:
-            decision = placement.place(demand, plans, self._ledger, reachable=self._reachable, room=self._room)
+            decision = placement.place(demand, plans, self._ledger, reachable=self._reachable, room=self._room_now())
             if decision.cluster is None:
                 PLACEMENTS.labels("refused").inc()
                 raise CapacityError(f"{spec.id}: {decision.reason}", decision.retry_after_s)
@@ -589,6 +629,7 @@ class KubernetesBackend(Backend):
             except BaseException:
                 self._delete_owner(cluster, entry.name)
                 raise
+            entry.node = stored["spec"].get("nodeName") or ""
             GLOBALMAP_START_SECONDS.labels(self.name).observe(time.monotonic() - started)
             with self._lock:
                 self._spaces[spec.space] = entry
@@ -611,7 +652,7 @@ class KubernetesBackend(Backend):
         demand = self._map_demand(space)
         with self._lock:
             decision = placement.place(demand, [c.plan for c in self._clusters.values()], self._ledger,
-                                       reachable=self._reachable, room=self._room)  # fmt: skip
+                                       reachable=self._reachable, room=self._room_now())  # fmt: skip
         if decision.cluster is None:
             raise CapacityError(f"space {space}: {decision.reason}", decision.retry_after_s)
         return self._clusters[decision.cluster]

@@ -1,8 +1,17 @@
-"""What a cluster's nodes hold for a tier's pods: Ready, not cordoned, labels matching, taints tolerated."""
+"""What a cluster's nodes hold for a tier's pods: Ready, not cordoned, labels matching, taints tolerated, less what
+other workloads' pods bound to them request."""
 
 from __future__ import annotations
 
-from arcoord.orchestrator.backends.kubeobjects import node_schedulable, node_sizes, scheduling_of, tolerates
+from arcoord.orchestrator.backends.kubeobjects import (
+    MANAGED_BY,
+    MANAGER,
+    node_loads,
+    node_schedulable,
+    node_sizes,
+    scheduling_of,
+    tolerates,
+)
 
 EDGE = {"arcoord.io/tier": "edge"}
 
@@ -57,3 +66,40 @@ def test_a_tier_places_as_the_pod_is_placed():
     tier = {"nodeSelector": EDGE, "tolerations": []}
     assert scheduling_of(template, tier) == (EDGE, [])  # a tier replaces the template's, as device_pod does
     assert scheduling_of({"spec": {}}, {}) == ({}, [])
+
+
+def pod(name: str, node: str | None, cpu: list[str], memory: list[str], namespace: str = "default",
+        phase: str = "Running", labels: dict | None = None, init: list[tuple[str, str]] = (),
+        overhead: dict | None = None) -> dict:  # fmt: skip
+    spec = {"nodeName": node,
+            "containers": [{"name": f"c{i}", "resources": {"requests": {"cpu": c, "memory": m}}}
+                           for i, (c, m) in enumerate(zip(cpu, memory))],
+            "initContainers": [{"name": f"i{i}", "resources": {"requests": {"cpu": c, "memory": m}}}
+                               for i, (c, m) in enumerate(init)]}  # fmt: skip
+    if overhead:
+        spec["overhead"] = overhead
+    return {"metadata": {"name": name, "namespace": namespace, "labels": labels or {}}, "spec": spec,
+            "status": {"phase": phase}}  # fmt: skip
+
+
+def test_other_workloads_requests_are_taken_from_their_nodes_as_the_scheduler_counts_them():
+    nodes = [node("a", cpu="4", memory="16Gi"), node("b", cpu="2", memory="8Gi"), node("down", ready="False")]
+    ours = {MANAGED_BY: MANAGER}
+    pods = [
+        pod("web", "a", ["500m", "250m"], ["1Gi", "512Mi"]),  # containers summed: 750 m, 1536 MiB
+        pod("batch", "b", ["100m"], ["128Mi"], init=[("1500m", "64Mi")]),  # its init container needs more CPU first
+        pod("sandboxed", "b", ["100m"], ["100Mi"], overhead={"cpu": "250m", "memory": "120Mi"}),
+        pod("done", "a", ["3"], ["8Gi"], phase="Succeeded"),  # finished: holds nothing
+        pod("failed", "a", ["3"], ["8Gi"], phase="Failed"),
+        pod("pending", None, ["3"], ["8Gi"], phase="Pending"),  # not bound yet: on no node
+        pod("elsewhere", "down", ["1"], ["1Gi"]),  # on a node no pod of the tier goes on
+        pod("mine", "a", ["2"], ["4Gi"], namespace="arcoord", labels=ours),  # arcoord's own: the ledger's
+        pod("another-release", "a", ["1"], ["1Gi"], namespace="other", labels=ours),  # not this namespace's
+    ]
+    loads = {(n.cpu_m, n.memory_mib): n for n in node_loads(nodes, pods, EDGE, [], "arcoord")}
+    a, b = loads[(4000, 16384)], loads[(2000, 8192)]
+    assert len(loads) == 2
+    assert (a.other_cpu_m, a.other_memory_mib) == (1750, 2560)
+    assert (b.other_cpu_m, b.other_memory_mib) == (1500 + 350, 128 + 220)  # max(100, 1500) init; 100 + 250 overhead
+    unknown = node_loads(nodes, None, EDGE, [], "arcoord")  # the pods may not be listed: nothing taken
+    assert [(n.other_cpu_m, n.other_memory_mib) for n in unknown] == [(0, 0), (0, 0)]

@@ -14,6 +14,7 @@ from arcoord.orchestrator.placement import (
     Demand,
     Kind,
     Ledger,
+    NodeLoad,
     NodeRoom,
     PlacementError,
     demand_of,
@@ -331,3 +332,43 @@ def test_the_nodes_room_ranks_clusters_of_a_kind():
     assert place(demand(), [big, small], Ledger()).cluster == "cloud-a"  # most free CPU configured
     nodes = {"cloud-a": NodeRoom.of([(4_000, 64_000)]), "cloud-b": NodeRoom.of([(8_000, 64_000)])}
     assert place(demand(), [big, small], Ledger(), room=nodes).cluster == "cloud-b"  # most free on its nodes
+
+
+def test_other_workloads_on_the_nodes_take_their_room():
+    edge = cluster("edge-a", cpu_m=10_000)
+    # Two 4-CPU nodes; other workloads request 3.5 CPU of one and 1 CPU of the other.
+    room = {"edge-a": NodeRoom.of([NodeLoad(4000, 16_384, 3500, 4096), NodeLoad(4000, 16_384, 1000, 1024)])}
+    assert room["edge-a"].total == Capacity(3500, 27_648) and room["edge-a"].others == Capacity(4500, 5120)
+    assert room["edge-a"].sizes == ((3000, 15_360),)  # the other node (500 m, 12288 MiB) is beaten in both
+    assert place(demand(cpu_m=3000), [edge], Ledger(), room=room).cluster == "edge-a"
+    wide = place(demand(cpu_m=3200), [edge], Ledger(), room=room)  # 3.5 CPU free in all, on no one node
+    assert wide.cluster is None and wide.retry_after_s == RETRY_AFTER_S
+    assert wide.refusals["edge-a"] == ("no node: no schedulable node holds the pod alone (the largest holds 3000 m, "
+                                       "15360 MiB beside other workloads)")  # fmt: skip
+    ledger = Ledger()
+    ledger.allocate("d1", edge, demand(cpu_m=3000))
+    full = place(demand(cpu_m=1000), [edge], ledger, room=room)
+    assert full.refusals["edge-a"] == ("full: 500 m CPU, 9000 MiB free (its schedulable nodes hold 3500 m, 27648 MiB "
+                                       "beside other workloads' 4500 m, 5120 MiB)")  # fmt: skip
+    # Many nodes of a few shapes: the sizes to look through stay few.
+    many = NodeRoom.of([NodeLoad(4000, 16_384, i % 3 * 1000, 0) for i in range(1000)])
+    assert many.count == 1000 and many.sizes == ((4000, 16_384),)
+
+
+def test_a_pod_needs_a_node_with_room_beside_the_pods_on_it_now():
+    edge, cloud = cluster("edge-a", cpu_m=10_000), cluster("cloud-b", "cloud", rtt_ms=40.0, cpu_m=10_000)
+    nodes = NodeRoom.of([NodeLoad(4000, 16_384, name="n0"), NodeLoad(4000, 16_384, name="n1")])
+    ledger = Ledger()
+    for i in range(4):  # 1.5 CPU each, two on each node: 3 CPU of 8 free in all, but 1 CPU on each node
+        ledger.allocate(f"d{i}", edge, demand(cpu_m=1500, budget_ms=40.0))
+    room = {"edge-a": nodes.less({"n0": (3000, 2000), "n1": (3000, 2000)})}
+    assert room["edge-a"].now == ((1000, 14_384),) and nodes.now is None
+    refused = place(demand(cpu_m=1500, budget_ms=40.0), [edge], ledger, room=room)
+    assert refused.cluster is None and refused.retry_after_s == RETRY_AFTER_S  # a pod goes, room comes back
+    assert refused.refusals["edge-a"] == ("no room: no schedulable node has room for the pod beside arcoord's pods "
+                                          "on it (the roomiest has 1000 m, 14384 MiB left)")  # fmt: skip
+    # A budget the cloud meets goes there instead; one that fits a node's 1000 m stays.
+    assert place(demand(cpu_m=1500), [edge, cloud], ledger, room=room).cluster == "cloud-b"
+    assert place(demand(cpu_m=1000, budget_ms=40.0), [edge], ledger, room=room).cluster == "edge-a"
+    # Not told what the nodes run: the totals alone count.
+    assert place(demand(cpu_m=1500, budget_ms=40.0), [edge], ledger, room={"edge-a": nodes}).cluster == "edge-a"
