@@ -22,6 +22,7 @@ import pytest
 
 from arcoord.common.bus import open_router
 from arcoord.common.calibration import DeviceCalibration
+from arcoord.common.datasets.euroc import read_euroc
 from arcoord.common.net import free_port
 from arcoord.device.sdk.client import ConnectionFailed, DeviceClient
 from arcoord.device.simulator.streamer import stream_sequence
@@ -30,8 +31,10 @@ from arcoord.orchestrator.testing import pid_alive as alive
 
 pytestmark = pytest.mark.slow
 
-KILL_AT_FRAME = 60  # 2 s into the 9 s walk
+KILL_AT_FRAME = 60  # 2 s into the 14 s walk
 SUCCESSOR_AT_FRAME = 120  # the next orchestrator starts 2 s later
+# Long enough that the successor is serving well before the walk ends: under a loaded CI its start took 5 s.
+WALK_S = 14.0
 
 
 def longest_run(values: list[bool], value: bool) -> int:
@@ -90,6 +93,11 @@ def start_orchestrator(env: dict[str, str], log_path) -> tuple[subprocess.Popen,
                         headers={"Authorization": f"Bearer {ADMIN_TOKEN}"})  # fmt: skip
     wait_for(lambda: healthy(process, f"{http.base_url}/healthz"), 60, "the orchestrator healthy")
     return process, http
+
+
+@pytest.fixture(scope="module")
+def walk(render_walk):
+    return read_euroc(render_walk(WALK_S, seed=5))
 
 
 def test_a_phone_streaming_through_an_orchestrator_crash_keeps_its_poses(stack, walk, tmp_path):
