@@ -17,7 +17,6 @@ default is the one that measured better (``DEFAULT_RETRIEVAL``).
 from __future__ import annotations
 
 import abc
-from array import array
 from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from arcoord.common.errors import ArcoordError
-from arcoord.common.vocabulary import BowVector, Vocabulary
+from arcoord.common.vocabulary import BowVector, Vocabulary, score_l1
 
 DESCRIPTOR_BYTES = 32
 
@@ -93,30 +92,27 @@ class Retrieval(abc.ABC):
         return ref in self.refs()
 
 
-class _Posting:
-    """One word's keyframes (slots) and values; ``array`` appends cost little and queries copy them in one go."""
-
-    __slots__ = ("slots", "values")
-
-    def __init__(self) -> None:
-        self.slots = array("q")
-        self.values = array("d")
-
-
 class BowRetrieval(Retrieval):
-    """DBoW2 bags of words over ``vocabulary`` with an inverted index (see the module docstring)."""
+    """DBoW2 bags of words over ``vocabulary`` with an inverted index (see the module docstring).
+
+    The index is three flat arrays sorted by word (word, slot, value): no object per word, so a space's hundreds of
+    thousands of words cost a few bytes an entry and churn leaves no scattered small blocks behind. Keyframes
+    added since the last merge are scored one by one and merged in batches; removed ones leave the arrays at the
+    next merge (``_merge``)."""
 
     name = "bow"
+    merge_every = 32  # keyframes added between merges (each merge copies the index once)
 
     def __init__(self, vocabulary: Vocabulary):
         self.vocabulary = vocabulary
         self._vectors: dict[Hashable, BowVector] = {}
-        self._slots: dict[Hashable, int] = {}  # ref -> its slot in the postings
-        # slot -> ref, None once removed: slots are not reused, so a posting's entry is never another ref's; the
-        # removed refs' entries are dropped when they outnumber half the live refs (``_compact``)
-        self._refs: list[Hashable | None] = []
-        self._postings: dict[int, _Posting] = {}
-        self._dead = 0
+        self._slots: dict[Hashable, int] = {}  # ref -> its slot
+        self._refs: list[Hashable | None] = []  # slot -> ref, None once removed (until the next merge renumbers)
+        self._words = np.empty(0, np.int32)
+        self._entry_slots = np.empty(0, np.int32)
+        self._values = np.empty(0, np.float64)
+        self._recent: list[int] = []  # slots added since the last merge, not in the arrays yet
+        self._dead = 0  # removed slots the arrays still hold
 
     def __len__(self) -> int:
         return len(self._vectors)
@@ -134,48 +130,61 @@ class BowRetrieval(Retrieval):
         self._refs.append(ref)
         self._slots[ref] = slot
         self._vectors[ref] = bow
-        for word, value in zip(bow.word_ids.tolist(), bow.values.tolist()):
-            posting = self._postings.get(word)
-            if posting is None:
-                posting = self._postings[word] = _Posting()
-            posting.slots.append(slot)
-            posting.values.append(value)
+        self._recent.append(slot)
+        if len(self._recent) >= self.merge_every:
+            self._merge()
 
     def remove(self, ref) -> None:
         if self._vectors.pop(ref, None) is None:
             return
-        self._refs[self._slots.pop(ref)] = None
-        self._dead += 1
-        if self._dead > len(self._vectors) // 2 + 256:
-            self._compact()
+        slot = self._slots.pop(ref)
+        self._refs[slot] = None
+        if slot in self._recent:
+            self._recent.remove(slot)
+        else:
+            self._dead += 1
+            if self._dead > max(self.merge_every, len(self._vectors) // 4):
+                self._merge()
 
-    def _compact(self) -> None:
-        """The index again from the live refs only (slots renumbered)."""
-        vectors = self._vectors
-        self._vectors, self._slots, self._refs, self._postings, self._dead = {}, {}, [], {}, 0
-        for ref, bow in vectors.items():
-            self.add_code(ref, bow)
+    def _merge(self) -> None:
+        """The arrays without the removed slots and with the recent ones; slots renumbered in order."""
+        alive = np.array([ref is not None for ref in self._refs], bool)
+        renumbered = (np.cumsum(alive) - 1).astype(np.int32)
+        words, slots, values = self._words, self._entry_slots, self._values
+        if self._dead:  # else the arrays' slots all precede the recent ones, so the renumbering leaves them be
+            keep = alive[slots]
+            words, slots, values = words[keep], renumbered[slots[keep]], values[keep]
+        if self._recent:
+            vectors = [self._vectors[self._refs[slot]] for slot in self._recent]  # type: ignore[index]
+            new_words = np.concatenate([v.word_ids for v in vectors]).astype(np.int32)
+            new_slots = np.repeat(renumbered[self._recent], [len(v) for v in vectors])
+            new_values = np.concatenate([v.values for v in vectors])
+            order = np.argsort(new_words, kind="stable")
+            at = np.searchsorted(words, new_words[order], side="right")
+            words, slots = np.insert(words, at, new_words[order]), np.insert(slots, at, new_slots[order])
+            values = np.insert(values, at, new_values[order])
+        self._words, self._entry_slots, self._values = words, slots, values
+        self._refs = [ref for ref in self._refs if ref is not None]
+        self._slots = {ref: slot for slot, ref in enumerate(self._refs)}
+        self._recent, self._dead = [], 0
 
     def query_code(self, code: object, k: int, allow=None) -> list[Candidate]:
         bow: BowVector = code  # type: ignore[assignment]
         if not len(bow) or not self._vectors:
             return []
-        slots, values, query_values, lengths = array("q"), array("d"), [], []
-        for word, value in zip(bow.word_ids.tolist(), bow.values.tolist()):
-            posting = self._postings.get(word)
-            if posting is not None:
-                slots.extend(posting.slots)
-                values.extend(posting.values)
-                query_values.append(value)
-                lengths.append(len(posting.slots))
-        if not lengths:
-            return []
+        query_words = bow.word_ids.astype(np.int32)
+        lo = np.searchsorted(self._words, query_words, side="left")
+        lengths = np.searchsorted(self._words, query_words, side="right") - lo
+        ends = np.cumsum(lengths)
+        rows = np.arange(int(ends[-1])) + np.repeat(lo - ends + lengths, lengths)
         # DBoW2's L1 score of L1-normalised vectors: sum over shared words of |a| + |b| - |a - b|, halved (a word
         # is once in a vector, so each slot's entries are distinct words)
-        a = np.repeat(np.asarray(query_values), lengths)
-        b = np.frombuffer(values, np.float64)
-        scores = 0.5 * np.bincount(np.frombuffer(slots, np.int64), weights=np.abs(a) + np.abs(b) - np.abs(a - b),
+        a = np.repeat(bow.values, lengths)
+        b = self._values[rows]
+        scores = 0.5 * np.bincount(self._entry_slots[rows], weights=np.abs(a) + np.abs(b) - np.abs(a - b),
                                    minlength=len(self._refs))  # fmt: skip
+        for slot in self._recent:
+            scores[slot] = score_l1(bow, self._vectors[self._refs[slot]])  # type: ignore[index]
         live = np.flatnonzero(scores > 0)
         out: list[Candidate] = []
         for slot in live[np.argsort(-scores[live], kind="stable")].tolist():

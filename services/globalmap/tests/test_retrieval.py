@@ -56,11 +56,17 @@ def test_bow_scores_are_dbow2_l1_scores_after_many_removals(places, world_vocabu
     fillers = [1000 + j for j in range(600)]
     for ref in fillers:  # other keyframes: random parts of the room
         retrieval.add(ref, places[int(rng.integers(20))][rng.permutation(200)[:80]])
-    for ref in fillers + list(range(0, 20, 2)):  # enough removals to compact the index (slots renumbered)
+    for ref in fillers + list(range(0, 20, 2)):
         retrieval.remove(ref)
-    assert len(retrieval._refs) < 20 + len(fillers)
     for i in range(0, 10, 2):
         retrieval.add(100 + i, places[i])
+    # merged, the index holds what its live refs hold and no more: removed refs left it, slots renumbered
+    retrieval._merge()
+    assert retrieval._refs == list(retrieval._vectors) and len(retrieval._words) == sum(
+        len(v) for v in retrieval._vectors.values())
+    assert np.all(np.diff(retrieval._words) >= 0)
+    for i in range(20, 26):  # added after the merge: scored on their own until the next
+        retrieval.add(200 + i, places[i - 9][rng.permutation(200)[:120]])
     query = places[4][:150]
     got = {c.ref: c.score for c in retrieval.query(query, 50)}
     v = world_vocabulary.transform(query)
@@ -73,6 +79,10 @@ def test_bow_scores_are_dbow2_l1_scores_after_many_removals(places, world_vocabu
     code = retrieval.encode(query)  # encoded once, added and queried: the same as from descriptors
     retrieval.add_code("again", code)
     assert retrieval.query_code(code, 1)[0].ref in ("again", 104)
+    for ref in retrieval.refs():
+        retrieval.remove(ref)
+    retrieval._merge()
+    assert len(retrieval._words) == 0 and retrieval._refs == [] and retrieval.query(query, 3) == []
 
 
 def test_building_by_name(world_vocabulary_path):
