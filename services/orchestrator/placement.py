@@ -401,12 +401,15 @@ class NodeRoom:
 
     def holds(self, demand: Demand) -> bool:
         """Whether one of the nodes, empty of arcoord's pods, could take ``demand``'s pod."""
-        return any(cpu_m >= demand.cpu_m and memory_mib >= demand.memory_mib for cpu_m, memory_mib in self.sizes)
+        return _any_fits(self.sizes, demand)
 
     def has_room(self, demand: Demand) -> bool:
         """Whether one of the nodes has room for ``demand``'s pod beside arcoord's pods on it now (True: not told)."""
-        return self.now is None or any(cpu_m >= demand.cpu_m and memory_mib >= demand.memory_mib
-                                       for cpu_m, memory_mib in self.now)  # fmt: skip
+        return self.now is None or _any_fits(self.now, demand)
+
+
+def _any_fits(sizes: Iterable[tuple[int, int]], demand: Demand) -> bool:
+    return any(cpu_m >= demand.cpu_m and memory_mib >= demand.memory_mib for cpu_m, memory_mib in sizes)
 
 
 def within(configured: Capacity, room: Capacity | None) -> Capacity:

@@ -344,22 +344,33 @@ def test_a_device_needs_a_node_with_room_beside_the_pods_on_it(backend_of, clust
     wait_for(lambda: node_room("nodes") == 1, 10, "the node gone")
 
 
-def test_without_the_right_to_list_nodes_the_configured_capacity_counts(settings_of, namespace, tmp_path, caplog):
+def account_token(namespace, name: str, tmp_path, cluster_rules: list[dict] | None = None):
+    """The token file of a new ServiceAccount ``name`` that may do what the backend does in the namespace, and
+    ``cluster_rules`` cluster-wide (none: no ClusterRole)."""
     from kubernetes import client
 
     rbac = client.RbacAuthorizationV1Api(namespace.api_client)
-    name = "no-nodes"  # an account with what the backend does in the namespace, and no ClusterRole
     namespace.create_namespaced_service_account(NAMESPACE, {"metadata": {"name": name}})
+    subjects = [{"kind": "ServiceAccount", "name": name, "namespace": NAMESPACE}]
     verbs = ["create", "delete", "get", "list", "patch"]
     rbac.create_namespaced_role(NAMESPACE, {"metadata": {"name": name}, "rules": [
         {"apiGroups": [""], "resources": ["configmaps", "pods"], "verbs": verbs}]})
     rbac.create_namespaced_role_binding(NAMESPACE, {"metadata": {"name": name}, "roleRef": {
-        "apiGroup": "rbac.authorization.k8s.io", "kind": "Role", "name": name}, "subjects": [
-        {"kind": "ServiceAccount", "name": name, "namespace": NAMESPACE}]})  # fmt: skip
+        "apiGroup": "rbac.authorization.k8s.io", "kind": "Role", "name": name}, "subjects": subjects})  # fmt: skip
+    if cluster_rules:
+        rbac.create_cluster_role({"metadata": {"name": name}, "rules": cluster_rules})
+        rbac.create_cluster_role_binding({"metadata": {"name": name}, "roleRef": {
+            "apiGroup": "rbac.authorization.k8s.io", "kind": "ClusterRole", "name": name},
+            "subjects": subjects})  # fmt: skip
     account = wait_service_account(namespace, name, NAMESPACE, token=True)
-    token = tmp_path / "no-nodes.token"
+    token = tmp_path / f"{name}.token"
     secret = namespace.read_namespaced_secret(account.secrets[0].name, NAMESPACE)
     token.write_bytes(base64.b64decode(secret.data["token"]))
+    return token
+
+
+def test_without_the_right_to_list_nodes_the_configured_capacity_counts(settings_of, namespace, tmp_path, caplog):
+    token = account_token(namespace, "no-nodes", tmp_path)
     with caplog.at_level(logging.WARNING, logger="arcoord.orchestrator.backends.kubernetes"):
         backend = KubernetesBackend(settings_of(token_file=token))
         try:
@@ -371,6 +382,38 @@ def test_without_the_right_to_list_nodes_the_configured_capacity_counts(settings
             backend.close()
     warned = [r.getMessage() for r in caplog.records if "may not list its nodes" in r.getMessage()]
     assert len(warned) == 1 and "403" in warned[0] and "configured capacity only" in warned[0]
+    wait_for(lambda: not namespace.list_namespaced_pod(NAMESPACE).items, 20, "every pod gone")
+
+
+def test_without_the_right_to_list_pods_the_nodes_allocatable_counts(settings_of, namespace, tmp_path, caplog):
+    from kubernetes import client
+
+    # the chart's ClusterRole with orchestrator.countOtherWorkloads false: nodes, not every namespace's pods
+    token = account_token(namespace, "no-pods", tmp_path, [{"apiGroups": [""], "resources": ["nodes"],
+                                                            "verbs": ["list"]}])  # fmt: skip
+    other = client.V1Pod(metadata=client.V1ObjectMeta(name="their-job", namespace="default"), spec=client.V1PodSpec(
+        automount_service_account_token=False, node_selector={TIER_LABEL: "edge"},
+        containers=[client.V1Container(name="a", image="busybox", resources=client.V1ResourceRequirements(
+            requests={"cpu": "3", "memory": "1Gi"}))]))  # fmt: skip
+    namespace.create_namespaced_pod("default", other)
+    try:
+        with caplog.at_level(logging.WARNING, logger="arcoord.orchestrator.backends.kubernetes"):
+            backend = KubernetesBackend(settings_of(token_file=token))
+            try:
+                time.sleep(1.0)  # three watch intervals, each refused the pods
+                [view] = backend.clusters()
+                # the other workload's 3 CPU are not seen: the edge node's allocatable counts whole
+                assert view.nodes == (4000, 16384, 1) and view.others is None
+                handle = backend.start_device(spec("unlisted", "vio"))
+                assert handle.placement.node == "a-edge-0"
+                backend.stop_device(handle.id)
+            finally:
+                backend.close()
+    finally:
+        namespace.delete_namespaced_pod("their-job", "default")
+    warned = [r.getMessage() for r in caplog.records if "may not list its pods" in r.getMessage()]
+    assert len(warned) == 1 and "403" in warned[0] and "as if nothing else ran on them" in warned[0]
+    assert not [r for r in caplog.records if "may not list its nodes" in r.getMessage()]
     wait_for(lambda: not namespace.list_namespaced_pod(NAMESPACE).items, 20, "every pod gone")
 
 

@@ -453,12 +453,6 @@ def node_schedulable(node: dict, node_selector: dict[str, str], tolerations: lis
                if t.get("effect") in ("NoSchedule", "NoExecute"))  # fmt: skip
 
 
-def node_sizes(nodes: list[dict], node_selector: dict[str, str], tolerations: list[dict]) -> list[tuple[int, int]]:
-    """The allocatable (CPU millicores, memory MiB) of each node a pod may go on (the kubelet's figures, net of what
-    the node reserves for itself)."""
-    return [_allocatable(node) for node in nodes if node_schedulable(node, node_selector, tolerations)]
-
-
 def _allocatable(node: dict) -> tuple[int, int]:
     allocatable = (node.get("status") or {}).get("allocatable") or {}
     return cpu_millicores(str(allocatable.get("cpu", "0"))), memory_mebibytes(str(allocatable.get("memory", "0")))
@@ -466,7 +460,8 @@ def _allocatable(node: dict) -> tuple[int, int]:
 
 def node_loads(nodes: list[dict], pods: list[dict] | None, node_selector: dict[str, str], tolerations: list[dict],
                namespace: str) -> list[NodeLoad]:  # fmt: skip
-    """Each node a pod may go on (``node_sizes``), with what the stored ``pods`` bound to it request, other than
+    """Each node a pod may go on (``node_schedulable``) with its allocatable (the kubelet's figures, net of what the
+    node reserves for itself) and what the stored ``pods`` bound to it request, other than
     arcoord's own (this manager's pods in ``namespace``, which placement's ledger counts). ``pods`` None: not known,
     nothing counted."""
     from decimal import Decimal

@@ -17,10 +17,11 @@ chooses one per device.
 
 Placement counts a cluster's room as the smaller of its configured capacity and what its nodes can hold: the
 watcher reads the allocatable CPU and memory of the Ready, schedulable nodes a pod of its tier may go on (labels and
-taints); their sum bounds the cluster, and one of them must hold the device's pod alone, so a device is refused
-(and asked to come again) before a pod is made that no node takes. Other workloads' requests on those nodes are
-not subtracted: the scheduler stays the last word. Without the right to list nodes (a Role without the chart's
-ClusterRole) the configured capacity alone counts, and the log says so once.
+taints), less what other workloads' pods bound to them request; their sum bounds the cluster, and one of them
+must hold the device's pod beside arcoord's pods on it, so a device is refused (and asked to come again) before a
+pod is made that no node takes. Without the right to list nodes (a Role without the chart's ClusterRole) the
+configured capacity alone counts, and without the right to list pods the nodes' allocatable alone; the log says
+so once.
 
 On an authenticated bus (``bus_pki_dir`` and ``bus_tenant_routers``, as the chart's ``bus.tls`` sets them) each
 device's pod, and each space's global map pod, holds its tenant's own router, ruled for that tenant only
@@ -195,6 +196,7 @@ class _Device:
     reason: str
     name: str  # of its owner and its pod
     owner: dict  # the stored owner ConfigMap (its uid owns the pod)
+    demand: placement.Demand  # what its pod requests, as placement counted it
     events: list[str] = field(default_factory=list)
     started_at: float = field(default_factory=time.time)
     node: str = ""
@@ -207,6 +209,7 @@ class _Space:
     name: str
     owner: dict
     claim: str | None
+    demand: placement.Demand
     started_at: float = field(default_factory=time.time)
     node: str = ""
 
@@ -364,20 +367,21 @@ class KubernetesBackend(Backend):
                     with self._lock:
                         if record.spec.id in self._devices:
                             continue
-                        self._devices[record.spec.id] = _Device(
-                            record.spec, record.session, cluster.name, record.reason, stored["metadata"]["name"],
-                            stored, record.events, _created(stored),
-                        )  # fmt: skip
-                        self._account(record.spec, cluster)
+                        device = _Device(record.spec, record.session, cluster.name, record.reason,
+                                         stored["metadata"]["name"], stored, self._demand(record.spec), record.events,
+                                         _created(stored))  # fmt: skip
+                        self._devices[record.spec.id] = device
+                        self._account(device, cluster)
                 elif kind == "space":
                     spec = objects.read_space_owner(stored)
                     claim = objects.claim_name(self._k.name_prefix, spec.space) if self._claim_template else None
                     with self._lock:
                         if spec.space in self._spaces:
                             continue
-                        self._spaces[spec.space] = _Space(spec, cluster.name, stored["metadata"]["name"], stored,
-                                                          claim, _created(stored))  # fmt: skip
-                        self._ledger.set_globalmap(spec.space, cluster.name, self._map_demand(spec.space))
+                        entry = _Space(spec, cluster.name, stored["metadata"]["name"], stored, claim,
+                                       self._map_demand(spec.space), _created(stored))  # fmt: skip
+                        self._spaces[spec.space] = entry
+                        self._ledger.set_globalmap(spec.space, cluster.name, entry.demand)
             except OrchestratorError as exc:
                 log.error("cluster %s: %s (left alone)", cluster.name, exc)
         self._read_room(cluster)
@@ -451,25 +455,24 @@ class KubernetesBackend(Backend):
         """Under the lock: each cluster's node room less what our devices' and maps' pods take of each node now (a
         pod's node as last read, or as it was bound since; one not yet bound takes nothing yet)."""
         taken: dict[str, dict[str, list[int]]] = {name: {} for name in self._room}
-        placed = [(d.cluster, d.name, d.node, self._demand(d.spec)) for d in self._devices.values()]
-        placed += [(m.cluster, m.name, m.node, self._map_demand(m.spec.space)) for m in self._spaces.values()]
-        for cluster, name, bound, demand in placed:
-            node = self._on_nodes.get(cluster, {}).get(name) or bound
-            if node and cluster in taken:
-                used = taken[cluster].setdefault(node, [0, 0])
-                used[0] += demand.cpu_m
-                used[1] += demand.memory_mib
+        # a device adopted past a shrunken capacity is not in the ledger, but its pod takes its node all the same
+        for entry in (*self._devices.values(), *self._spaces.values()):
+            node = self._on_nodes.get(entry.cluster, {}).get(entry.name) or entry.node
+            if node and entry.cluster in taken:
+                used = taken[entry.cluster].setdefault(node, [0, 0])
+                used[0] += entry.demand.cpu_m
+                used[1] += entry.demand.memory_mib
         return {name: room.less({n: (c, m) for n, (c, m) in taken[name].items()}) for name, room in self._room.items()}
 
     def _demand(self, spec: DeviceSpec) -> placement.Demand:
         budget = spec.latency_budget_ms or self._settings.default_latency_budget_ms
         return placement.demand_of(spec.space, spec.engines, budget, self._requests)
 
-    def _account(self, spec: DeviceSpec, cluster: Cluster) -> None:
+    def _account(self, device: _Device, cluster: Cluster) -> None:
         """Count a device found running on ``cluster`` (under the lock); one past the cluster's capacity (the clusters
         file shrank it) runs there all the same, and is logged and not counted."""
         try:
-            self._ledger.allocate(spec.id, cluster.plan, self._demand(spec))
+            self._ledger.allocate(device.spec.id, cluster.plan, device.demand)
         except OrchestratorError as exc:
             log.warning("cluster %s: %s (it runs there; not counted)", cluster.name, exc)
 
@@ -514,9 +517,9 @@ class KubernetesBackend(Backend):
         try:
             started = time.monotonic()
             plans = device_plan(spec, self._settings, image_vocabulary=True)
-            cluster, reason = self._choose(spec)
+            cluster, reason, demand = self._choose(spec)
             try:
-                return self._start_on(cluster, reason, spec, plans, session, started)
+                return self._start_on(cluster, reason, demand, spec, plans, session, started)
             except BaseException:
                 with self._lock:
                     self._ledger.release(spec.id)
@@ -525,13 +528,13 @@ class KubernetesBackend(Backend):
             with self._lock:
                 self._starting.discard(spec.id)
 
-    def _start_on(self, cluster: Cluster, reason: str, spec: DeviceSpec, plans, session: SessionRecord | None,
-                  started: float) -> DeviceHandle:  # fmt: skip
+    def _start_on(self, cluster: Cluster, reason: str, demand: placement.Demand, spec: DeviceSpec, plans,
+                  session: SessionRecord | None, started: float) -> DeviceHandle:  # fmt: skip
 
         body = objects.device_owner(self._k.name_prefix, cluster.namespace, spec, session, cluster.name, reason)
         owner = self._create_owner(cluster, body, str(spec.id), DeviceExistsError(
             f"device {spec.id} is already registered in cluster {cluster.name} (by another orchestrator)"))  # fmt: skip
-        device = _Device(spec, session, cluster.name, reason, owner["metadata"]["name"], owner)
+        device = _Device(spec, session, cluster.name, reason, owner["metadata"]["name"], owner, demand)
         try:
             pod = objects.device_pod(self._pod_template, owner, spec, plans, self._tiers.get(cluster.kind))
             self._create_pod(cluster, self._with_bus(cluster, pod, owner, spec.space, spec.device), str(spec.id))
@@ -547,8 +550,9 @@ class KubernetesBackend(Backend):
                  reason)  # fmt: skip
         return self._handle(device, stored)
 
-    def _choose(self, spec: DeviceSpec) -> tuple[Cluster, str]:
-        """The cluster placement chooses, its room counted for ``spec``; ``CapacityError`` when none can take it."""
+    def _choose(self, spec: DeviceSpec) -> tuple[Cluster, str, placement.Demand]:
+        """(the cluster placement chooses, why, the demand counted there for ``spec``); ``CapacityError`` when none
+        can take it."""
         demand = self._demand(spec)
         plans = [c.plan for c in self._clusters.values()]
         with self._lock:
@@ -559,7 +563,7 @@ class KubernetesBackend(Backend):
             cluster = self._clusters[decision.cluster]
             self._ledger.allocate(spec.id, cluster.plan, demand)
         PLACEMENTS.labels(cluster.kind).inc()
-        return cluster, decision.reason
+        return cluster, decision.reason, demand
 
     def stop_device(self, device_id: DeviceId) -> None:
         with self._lock:
@@ -619,7 +623,7 @@ class KubernetesBackend(Backend):
             body = objects.space_owner(self._k.name_prefix, cluster.namespace, spec, cluster.name)
             owner = self._create_owner(cluster, body, f"space {spec.space}", SpaceExistsError(
                 f"space {spec.space}: cluster {cluster.name} serves it already"))  # fmt: skip
-            entry = _Space(spec, cluster.name, owner["metadata"]["name"], owner, claim)
+            entry = _Space(spec, cluster.name, owner["metadata"]["name"], owner, claim, self._map_demand(spec.space))
             try:
                 plan = space_plan(spec, self._settings, None)
                 pod = objects.globalmap_pod(self._map_template, owner, spec, plan, claim, self._tiers.get(cluster.kind))
@@ -633,7 +637,7 @@ class KubernetesBackend(Backend):
             GLOBALMAP_START_SECONDS.labels(self.name).observe(time.monotonic() - started)
             with self._lock:
                 self._spaces[spec.space] = entry
-                self._ledger.set_globalmap(spec.space, cluster.name, self._map_demand(spec.space))
+                self._ledger.set_globalmap(spec.space, cluster.name, entry.demand)
             log.info("space %s: global map pod %s in cluster %s, store %s", spec.space, entry.name, cluster.name,
                      f"on claim {claim}" if claim else "in an emptyDir (lost with the pod)")  # fmt: skip
             return self._space_handle(entry, stored)

@@ -8,7 +8,6 @@ from arcoord.orchestrator.backends.kubeobjects import (
     MANAGER,
     node_loads,
     node_schedulable,
-    node_sizes,
     scheduling_of,
     tolerates,
 )
@@ -36,9 +35,10 @@ def test_only_ready_schedulable_matching_nodes_count():
         node("gpu-only", taints=[{"key": "gpu", "value": "yes", "effect": "NoSchedule"}]),
         node("prefers", cpu="1", memory="1Gi", taints=[{"key": "slow", "effect": "PreferNoSchedule"}]),
     ]
-    assert node_sizes(nodes, EDGE, []) == [(3500, 15936), (2000, 8192), (1000, 1024)]
-    assert len(node_sizes(nodes, {}, [])) == 4  # no selector: the cloud node too
-    assert node_sizes([], EDGE, []) == []
+    sizes = [(n.name, n.cpu_m, n.memory_mib) for n in node_loads(nodes, None, EDGE, [], "arcoord")]
+    assert sizes == [("a", 3500, 15936), ("b", 2000, 8192), ("prefers", 1000, 1024)]
+    assert len(node_loads(nodes, None, {}, [], "arcoord")) == 4  # no selector: the cloud node too
+    assert node_loads([], None, EDGE, [], "arcoord") == []
     no_conditions = node("fresh")
     del no_conditions["status"]["conditions"]
     assert not node_schedulable(no_conditions, EDGE, [])  # a node not yet reported Ready takes no pod
