@@ -10,6 +10,12 @@ from arcoord.common.service import entry_point
 def run() -> int:
     from functools import partial
 
+    from arcoord.common.heap import map_large_blocks
+
+    # verification, triangulation and the index's merges free arrays of megabytes every few seconds: carved from the
+    # heaps (glibc's default once one such block was freed) they fragment them, and the map's memory creeps
+    map_large_blocks()
+
     from arcoord.globalmap.service import GlobalMapServicer, main
     from arcoord.globalmap.settings import GlobalMapSettings
 

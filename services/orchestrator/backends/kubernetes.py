@@ -618,12 +618,12 @@ class KubernetesBackend(Backend):
             self._spaces_starting.add(spec.space)
         try:
             started = time.monotonic()
-            cluster = self._space_cluster(spec.space)
+            cluster, demand = self._space_cluster(spec.space)
             claim = self._ensure_claim(cluster, spec.space)
             body = objects.space_owner(self._k.name_prefix, cluster.namespace, spec, cluster.name)
             owner = self._create_owner(cluster, body, f"space {spec.space}", SpaceExistsError(
                 f"space {spec.space}: cluster {cluster.name} serves it already"))  # fmt: skip
-            entry = _Space(spec, cluster.name, owner["metadata"]["name"], owner, claim, self._map_demand(spec.space))
+            entry = _Space(spec, cluster.name, owner["metadata"]["name"], owner, claim, demand)
             try:
                 plan = space_plan(spec, self._settings, None)
                 pod = objects.globalmap_pod(self._map_template, owner, spec, plan, claim, self._tiers.get(cluster.kind))
@@ -650,16 +650,17 @@ class KubernetesBackend(Backend):
         cpu_m, memory_mib = self._map_requests
         return placement.Demand(space, cpu_m, memory_mib, float("inf"), 0.0)
 
-    def _space_cluster(self, space: str) -> Cluster:
-        """Where the space's global map goes: as a device without a latency budget would (off the pose path), so
-        that the space's devices, which placement keeps with it where their budget allows, follow it."""
+    def _space_cluster(self, space: str) -> tuple[Cluster, placement.Demand]:
+        """Where the space's global map goes, with what it requests there: as a device without a latency budget
+        would (off the pose path), so that the space's devices, which placement keeps with it where their budget
+        allows, follow it."""
         demand = self._map_demand(space)
         with self._lock:
             decision = placement.place(demand, [c.plan for c in self._clusters.values()], self._ledger,
                                        reachable=self._reachable, room=self._room_now())  # fmt: skip
         if decision.cluster is None:
             raise CapacityError(f"space {space}: {decision.reason}", decision.retry_after_s)
-        return self._clusters[decision.cluster]
+        return self._clusters[decision.cluster], demand
 
     def _ensure_claim(self, cluster: Cluster, space: str) -> str | None:
         from kubernetes.client import ApiException
