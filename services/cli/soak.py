@@ -7,11 +7,12 @@ services as processes of their own). ``--devices`` simulated phones (each its ow
 sequence again and again at ``--fps`` (every n-th frame, with all the IMU between) for ``--minutes``. Beside them,
 from this process: UDP garbage and forged datagrams claiming the honest sessions (each from one of many source
 addresses on the loopback net: 127.0.0.2 up), WebSocket hellos with forged tokens or hostile JSON, and anonymous
-REST requests with large bodies (``--hostile-per-s`` of each kind together). Every 10 s: the resident memory of
-every service, the decoders' queue depth, the gateway's rejection counters. Reported: each service's memory after
-the first minute and at the end (growth share), the queues' maximum, every hostile message sent against what the
-gateway and the API counted, and each honest device's share of frames answered per minute. JSON, and a PNG of
-memory over time.
+REST requests with large bodies (``--hostile-per-s`` of each kind together); an attacker would spend its own
+machine's CPU, this one shares the platform's cores, so the rate it reached and the CPU it took are reported.
+Every 10 s: the resident memory of every service, the decoders' queue depth, the gateway's rejection counters.
+Reported: each service's memory after the first minute and at the end (growth share), the queues' maximum, every
+hostile message sent against what the gateway and the API counted, and each honest device's share of frames
+answered per minute. JSON, and a PNG of memory over time.
 """
 
 from __future__ import annotations
@@ -118,14 +119,16 @@ def hostile_hello(rng: np.random.Generator) -> str:
 class HostileTraffic:
     """Threads sending, at ``per_s`` in all, datagrams to ``udp`` (garbage, and forgeries of ``session_ids``)
     from many loopback source addresses, hostile WebSocket hellos to ``ws_url`` and anonymous large REST bodies
-    to ``api_url``. ``sent`` counts what went, by kind."""
+    to ``api_url``, each kind from a thread of its own. ``sent`` counts what went, by kind; ``cpu_s`` holds each
+    sender's CPU time once it ended."""
 
     def __init__(self, udp: tuple[str, int], ws_url: str, api_url: str, session_ids: list[int], per_s: float):
         self.udp, self.ws_url, self.api_url, self.session_ids = udp, ws_url, api_url, session_ids
         self.per_s = per_s
         self.sent: Counter = Counter()
+        self.cpu_s: dict[str, float] = {}
         self._stop = threading.Event()
-        self._threads = [threading.Thread(target=t, daemon=True, name=f"hostile-{t.__name__}")
+        self._threads = [threading.Thread(target=self._sender, args=(t,), daemon=True, name=f"hostile-{t.__name__}")
                          for t in (self._datagrams, self._websockets, self._rest)]  # fmt: skip
 
     def __enter__(self) -> HostileTraffic:
@@ -137,6 +140,12 @@ class HostileTraffic:
         self._stop.set()
         for t in self._threads:
             t.join(10.0)
+
+    def _sender(self, send) -> None:
+        try:
+            send()
+        finally:
+            self.cpu_s[send.__name__.lstrip("_")] = time.thread_time()
 
     def _paced(self, share: float):
         """Yield at ``share`` of ``per_s`` until stopped."""
@@ -342,6 +351,7 @@ def run_soak(args) -> int:
                 else:
                     errors.append(payload)
             sent = dict(hostile.sent)
+            hostile_s = time.monotonic() - started
         after = _scrape(gateway_metrics)
         for child in children:
             child.join(10)
@@ -366,6 +376,8 @@ def run_soak(args) -> int:
     report = {
         "benchmark": "soak", "devices": args.devices, "minutes": args.minutes, "fps": args.fps,
         "engines": args.engines, "hostile_per_s": args.hostile_per_s, "hostile_sent": sent,
+        "hostile_per_s_reached": sum(sent.values()) / max(hostile_s, 1e-9),
+        "hostile_cpu_s": {k: round(v, 2) for k, v in sorted(hostile.cpu_s.items())},
         "gateway_rejected": {k: v for k, v in sorted(gateway_rejected.items()) if v},
         "api_refused": refused, "memory": trend, "queues_max": queues, "honest": honest,
         "targets": {"rss_within_10pct_after_first_minute": all(abs(m["growth_share"]) <= TARGETS["rss_growth_share"]
@@ -383,7 +395,9 @@ def run_soak(args) -> int:
     for device, h in honest.items():
         console.print(f"{device}: {h['frames']} frames, {100 * h['answered_share']:.1f} % answered; per minute "
                       + " ".join(f"{100 * v:.0f}" for v in h["per_minute"]))  # fmt: skip
-    console.print(f"hostile sent {sent}; gateway rejected {report['gateway_rejected']}; API refused {refused}")
+    console.print(f"hostile sent {sent} ({report['hostile_per_s_reached']:.0f}/s, its senders' CPU "
+                  f"{sum(hostile.cpu_s.values()):.0f} s); gateway rejected {report['gateway_rejected']}; API refused "
+                  f"{refused}")  # fmt: skip
     console.print(f"wrote {args.json} and {plot}")
     return 0
 

@@ -51,6 +51,7 @@ def test_hostile_traffic_is_turned_away_and_counted_by_a_real_gateway(gateway):
         time.sleep(2.0)
     sent = dict(hostile.sent)
     assert sent["garbage_datagram"] > 100 and sent["forged_datagram"] > 100 and sent["ws_hello"] >= 1
+    assert set(hostile.cpu_s) == {"datagrams", "websockets", "rest"} and hostile.cpu_s["datagrams"] > 0
     deadline = time.monotonic() + 5.0
     while rejected() - before < sent["garbage_datagram"] + sent["forged_datagram"] and time.monotonic() < deadline:
         time.sleep(0.1)
