@@ -187,6 +187,24 @@ def save(space: SpaceMap, store: Store, changes: Changes) -> None:
         db.execute("INSERT OR REPLACE INTO space VALUES ('frame', ?)", (json.dumps(frame),))
 
 
+def _constraint(row) -> ConstraintRecord:
+    cid, kind, a, frame_a, b, frame_b, T, inliers, accepted = row
+    return ConstraintRecord(cid, kind, _map_of(a), frame_a, _map_of(b), frame_b, _matrix(T), inliers, accepted)
+
+
+def constraints_after(space: SpaceMap, store: Store, after_id: int) -> list[ConstraintRecord]:
+    """The accepted constraints after ``after_id``, oldest first: those the space no longer holds in memory from
+    the file, the rest from memory (the newest are not saved yet)."""
+    held = [c for c in space.constraints if c.constraint_id > after_id]
+    oldest_held = space.constraints[0].constraint_id if space.constraints else None
+    if oldest_held is not None and oldest_held <= after_id + 1:
+        return held
+    with store.read() as db:
+        rows = db.execute("SELECT * FROM constraints WHERE constraint_id > ? AND constraint_id < ? "
+                          "ORDER BY constraint_id", (after_id, oldest_held or 2**62)).fetchall()  # fmt: skip
+    return [_constraint(row) for row in rows] + held
+
+
 def save_all(space: SpaceMap, store: Store) -> None:
     """Write the whole state (a first save of a space that was held in memory)."""
     space.graph.take_new_edges()
@@ -207,7 +225,9 @@ def load(space: SpaceMap, store: Store) -> int:
         edges = db.execute("SELECT * FROM edges ORDER BY edge_id").fetchall()
         keyframes = db.execute("SELECT device, engine, epoch, data FROM keyframes").fetchall()
         anchors = db.execute("SELECT * FROM anchors").fetchall()
-        constraints = db.execute("SELECT * FROM constraints ORDER BY constraint_id").fetchall()
+        # the audit in memory is the newest records (the file keeps every one): a long-lived space's start stays small
+        constraints = db.execute("SELECT * FROM constraints ORDER BY constraint_id DESC LIMIT ?",
+                                 (space.settings.max_constraint_records,)).fetchall()[::-1]  # fmt: skip
     graph_nodes, estimates = [], {}
     for node_id, device, engine, epoch, keyframe_id, T_local, gravity, frame_seq, stamp_ns, T_global in nodes:
         graph_nodes.append(Node(node_id, MapKey(device, engine, epoch), keyframe_id, _matrix(T_local), bool(gravity),
@@ -245,9 +265,7 @@ def load(space: SpaceMap, store: Store) -> int:
         space.anchors.replace(Anchor(anchor_id, node_id, _matrix(T_node), _matrix(T_global), created_by, created,
                                      updated, expires, etag, version, bytes(payload or b""),
                                      json.loads(attributes)))  # fmt: skip
-    for cid, kind, a, frame_a, b, frame_b, T, inliers, accepted in constraints:
-        space.constraints.append(ConstraintRecord(cid, kind, _map_of(a), frame_a, _map_of(b), frame_b, _matrix(T),
-                                                  inliers, accepted))  # fmt: skip
+    space.constraints.extend(_constraint(row) for row in constraints)
     space.restored(max((c[0] for c in constraints), default=0))
     log.info("space %s: %d nodes, %d edges, %d keyframes, %d anchors restored", space.space, len(graph_nodes),
              len(graph_edges), len(keyframes), len(anchors))  # fmt: skip

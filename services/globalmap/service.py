@@ -503,7 +503,7 @@ class GlobalMapServicer(control_pb2_grpc.GlobalMapServicer):
 
     def Constraints(self, request, context):
         module = self._module(context)
-        records = module.call(lambda space: [c for c in space.constraints if c.constraint_id > request.after_id])
+        records = module.call(lambda space: persist.constraints_after(space, module.store, request.after_id))
         reply = control_pb2.ConstraintsReply()
         for c in records:
             out = reply.constraints.add(

@@ -88,7 +88,7 @@ class SpaceSettings:
     # an ended map down to this many keyframes gives up views that others hold within twice the spacing: a lap's
     # map that keeps one or two views in the gaps of newer laps would otherwise stay, with its nodes and edges
     thin_map_keyframes: int = 4
-    max_constraint_records: int = 10_000  # the audit of accepted constraints keeps this many newest in memory
+    max_constraint_records: int = 2_000  # the audit of accepted constraints keeps this many newest in memory
     candidates: int = 3  # retrieved keyframes verified per query
     local_map_nodes: int = 4  # a candidate's landmarks with those of this many nodes of its map on each side ...
     # ... and this many for a floating map's queries: its placement is what its user waits for, and more of the

@@ -72,6 +72,24 @@ def test_a_saved_space_comes_back_as_it_was(saved, world_vocabulary):
     assert after.graph.placed(after.graph.maps[MapKey("b", "vio", 0)].nodes[-1])
 
 
+def test_a_restart_holds_only_the_newest_constraints_in_memory_and_serves_the_rest(saved, world_vocabulary):
+    path, before, _ = saved
+    ids = [c.constraint_id for c in before.constraints]
+    assert len(ids) >= 4
+    after = SpaceMap("lab", BowRetrieval(world_vocabulary), SpaceSettings(max_constraint_records=len(ids) // 2))
+    with open_store(path, persist.SCHEMA, KEY) as store:
+        persist.load(after, store)
+        with store.read() as db:
+            on_file = db.execute("SELECT COUNT(*) FROM constraints").fetchone()[0]
+    assert [c.constraint_id for c in after.constraints] == ids[-(len(ids) // 2):] and on_file == len(ids)
+    with open_store(path, persist.SCHEMA, KEY) as store:  # those it let go are read from the file
+        for after_id in (0, ids[1], ids[-2], ids[-1]):
+            asked = persist.constraints_after(after, store, after_id)
+            assert [c.constraint_id for c in asked] == [i for i in ids if i > after_id]
+        first = persist.constraints_after(after, store, 0)[0]
+        assert first.map_a == before.constraints[0].map_a and np.allclose(first.T_a_b, before.constraints[0].T_a_b)
+
+
 def test_the_file_is_encrypted_and_needs_its_key(saved, world_vocabulary):
     path, _, _ = saved
     raw = path.read_bytes() + b"".join(p.read_bytes() for p in path.parent.glob("*-wal"))
